@@ -1,0 +1,1 @@
+"""Subcommands of ``magicmap``; each module registers itself (see ``agent.cli``)."""
