@@ -1,0 +1,285 @@
+"""Agent configuration: one TOML file per host, validated with pydantic.
+
+A host's config says who the agent is (fleet, id, role, master flag), where its sensor readings
+come from (the simulator, a CARMEN log, or nothing for the GCS), how it reaches the fleet over
+Zenoh, how many bits per second it may send, how often the mapbuilder cycle runs, where its store
+lives and which fault-injection rules apply. Every value is checked when the file is loaded, and a
+bad one is reported as ``<file>: <section.field>: <why>`` so that an operator can fix the file
+without reading code. Relative paths are resolved against the config file's folder.
+
+Example (``deploy/small/r1.toml``)::
+
+    [fleet]
+    name = "small"
+    datum = [0.0, 0.0]
+
+    [agent]
+    id = "r1"
+    role = "robot"
+
+    [sensors]
+    source = "sim"
+    scenario = "small"
+    robot = "r1"
+
+    [zenoh]
+    listen = ["tcp/127.0.0.1:7451"]
+    connect = ["tcp/127.0.0.1:7450"]
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+_NAME = re.compile(r"^[A-Za-z0-9_\-.:@+]{1,64}$")  # one Zenoh key chunk, as protocol.keys
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+
+
+class ConfigError(ValueError):
+    """A config file could not be read or holds a bad value; the message names file and field."""
+
+
+def _check_name(value: str, what: str) -> str:
+    """Names become Zenoh key chunks, so they must not hold '/', '*', '$' or whitespace."""
+    if not _NAME.match(value):
+        raise ValueError(
+            f"{what} {value!r} must be 1-64 of letters, digits and _ - . : @ + (it becomes a "
+            "Zenoh key chunk)"
+        )
+    return value
+
+
+class _Section(BaseModel):
+    """Unknown keys are errors: a misspelt field must not be silently ignored."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class FleetConfig(_Section):
+    """The fleet every agent of one deployment shares."""
+
+    name: str = "magicmap"
+    datum: tuple[float, float] = (0.0, 0.0)
+    """UTM easting/northing subtracted from GPS so fleet-frame floats keep mm precision."""
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        return _check_name(v, "fleet name")
+
+
+class AgentSection(_Section):
+    """Who this agent is."""
+
+    id: str
+    role: Literal["robot", "gcs"] = "robot"
+    master: bool = False
+    """The master broadcasts lockdowns; exactly one agent of a fleet (the GCS) should be it."""
+
+    @field_validator("id")
+    @classmethod
+    def _id(cls, v: str) -> str:
+        return _check_name(v, "agent id")
+
+
+class SensorsConfig(_Section):
+    """Where the agent's sensor readings come from."""
+
+    source: Literal["sim", "carmen", "none"] = "none"
+    scenario: str | None = None
+    """Simulator scenario name (``small``, ``orsc``, ``phase2``, ``urban500``)."""
+    robot: str | None = None
+    """Which of the scenario's robots this host is."""
+    seed: int = 0
+    duration_s: float | None = Field(default=None, gt=0)
+    """Robot seconds of readings to produce; None = the scenario's own length."""
+    path: Path | None = None
+    """CARMEN log (``.clf`` or ``.clf.gz``) when ``source = "carmen"``."""
+
+    @model_validator(mode="after")
+    def _complete(self) -> SensorsConfig:
+        if self.source == "sim" and (not self.scenario or not self.robot):
+            raise ValueError("source 'sim' needs both 'scenario' and 'robot'")
+        if self.source == "carmen" and self.path is None:
+            raise ValueError("source 'carmen' needs 'path' (a .clf or .clf.gz log)")
+        return self
+
+
+class ZenohConfig(_Section):
+    """How this agent's one Zenoh session reaches the fleet."""
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = Field(default_factory=list)
+    connect: list[str] = Field(default_factory=list)
+    multicast_scouting: bool = True
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for i, ep in enumerate(v):
+            if not _ENDPOINT.match(ep):
+                raise ValueError(
+                    f"endpoint [{i}] {ep!r} is not a Zenoh locator like 'tcp/127.0.0.1:7447'"
+                )
+        return v
+
+    @model_validator(mode="after")
+    def _reachable(self) -> ZenohConfig:
+        if self.mode == "client" and not self.connect:
+            raise ValueError("mode 'client' needs at least one router in 'connect'")
+        return self
+
+
+class BudgetConfig(_Section):
+    """The token bucket every message this agent sends draws from."""
+
+    bps: float = Field(default=10_000.0, gt=0)
+    """Bits per second of robot (clock) time; the paper's UGVs used about 10 kbit/s."""
+    burst_bits: float | None = Field(default=None, gt=0)
+    """Bucket depth; None = two seconds' worth."""
+
+
+class CycleConfig(_Section):
+    """The mapbuilder cycle: optimise, then match in the time left, then maybe rebuild the map."""
+
+    rate_hz: float = Field(default=1.0, gt=0, le=100)
+    """Cycles per second of clock time."""
+    map_rate_hz: float = Field(default=0.0, ge=0, le=100)
+    """Global-map rebuilds per second of clock time; 0 = only when a map is queried."""
+    matcher: bool = True
+    """Search for loop closures between submaps (robots and GCS alike)."""
+    pose_rate_hz: float = Field(default=1.0, ge=0, le=100)
+    """How often a robot publishes its current pose; 0 = never."""
+
+
+class StoreConfig(_Section):
+    path: Path = Path("var/agent.sqlite")
+
+
+class ClockConfig(_Section):
+    """Real time, or a simulated clock that several processes share."""
+
+    kind: Literal["real", "sim"] = "real"
+    start_wall: float | None = None
+    """Wall time (Unix seconds) at which simulated time was 0; None = when the agent starts."""
+    scale: float = Field(default=1.0, gt=0, le=1000)
+    """Simulated seconds per wall second."""
+
+
+class MasterConfig(_Section):
+    """The master's lockdown policy (only read when ``agent.master`` is true)."""
+
+    lockdown_translation_m: float = Field(default=0.05, gt=0)
+    lockdown_rotation_deg: float = Field(default=0.5, gt=0)
+
+
+class FaultsConfig(_Section):
+    file: Path | None = None
+    """Fault-injection rules (TOML, see ``deploy/faults/``), applied inside the transport."""
+
+
+class AgentConfig(_Section):
+    """The whole host config."""
+
+    fleet: FleetConfig = Field(default_factory=FleetConfig)
+    agent: AgentSection
+    sensors: SensorsConfig = Field(default_factory=SensorsConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    budget: BudgetConfig = Field(default_factory=BudgetConfig)
+    cycle: CycleConfig = Field(default_factory=CycleConfig)
+    store: StoreConfig = Field(default_factory=StoreConfig)
+    clock: ClockConfig = Field(default_factory=ClockConfig)
+    master: MasterConfig = Field(default_factory=MasterConfig)
+    faults: FaultsConfig = Field(default_factory=FaultsConfig)
+
+    @model_validator(mode="after")
+    def _roles(self) -> AgentConfig:
+        if self.agent.role == "robot" and self.sensors.source == "none":
+            raise ValueError("a robot needs a sensor source ('sensors.source' is 'none')")
+        if self.agent.role == "gcs" and self.sensors.source != "none":
+            raise ValueError("the GCS has no sensors; set 'sensors.source = \"none\"'")
+        return self
+
+
+def _format_errors(where: str, err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "extra_forbidden":
+            msg = "unknown field (misspelt?)"
+        elif e["type"] == "missing":
+            msg = "required field is missing"
+        given = e.get("input")
+        if e["type"] not in ("missing", "extra_forbidden") and not isinstance(given, dict):
+            msg += f" (got {given!r})"
+        lines.append(f"{where}: {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def parse_config(data: Mapping[str, Any], where: str = "<config>",
+                 base_dir: Path | None = None) -> AgentConfig:
+    """Validate a config mapping; relative paths are resolved against ``base_dir``."""
+    try:
+        cfg = AgentConfig.model_validate(dict(data))
+    except ValidationError as err:
+        raise ConfigError(_format_errors(where, err)) from None
+    if base_dir is not None:
+        cfg = _resolve_paths(cfg, base_dir)
+    return cfg
+
+
+def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) -> AgentConfig:
+    """Read and validate ``path``; ``overrides`` (``{"section": {"field": value}}``) win."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read config: {err.strerror or err}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p}: not valid TOML: {err}") from None
+    for section, values in (overrides or {}).items():
+        data.setdefault(section, {}).update(values)
+    return parse_config(data, where=str(p), base_dir=p.resolve().parent)
+
+
+def _resolve_paths(cfg: AgentConfig, base: Path) -> AgentConfig:
+    def fix(p: Path | None) -> Path | None:
+        return p if p is None or p.is_absolute() else (base / p)
+
+    return cfg.model_copy(update={
+        "store": cfg.store.model_copy(update={"path": fix(cfg.store.path)}),
+        "sensors": cfg.sensors.model_copy(update={"path": fix(cfg.sensors.path)}),
+        "faults": cfg.faults.model_copy(update={"file": fix(cfg.faults.file)}),
+    })
+
+
+def dump_config(cfg: AgentConfig) -> str:
+    """The config as TOML text (for launchers that write per-run host files)."""
+    out: list[str] = []
+    for section, values in cfg.model_dump(mode="json", exclude_none=True).items():
+        out.append(f"[{section}]")
+        for key, value in values.items():
+            out.append(f"{key} = {_toml_value(value)}")
+        out.append("")
+    return "\n".join(out)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")

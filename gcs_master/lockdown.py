@@ -1,0 +1,65 @@
+"""The master's lockdown policy: which submap poses to broadcast as fixed after an optimisation.
+
+Every agent optimises the whole fleet graph, so without a common anchor their estimates would
+wander apart. The master (the GCS) publishes a Lockdown for a submap whenever its pose has moved
+more than a threshold since the last lockdown of it (or was never locked); every other optimiser
+then holds that submap fixed at the master's pose. The thresholds keep traffic small: a submap
+that the master's optimiser barely nudges is not re-broadcast. Pure computation: no I/O here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.geometry import wrap_angle
+
+
+@dataclass(frozen=True, slots=True)
+class LockdownOptions:
+    translation_m: float = 0.05
+    rotation_rad: float = float(np.deg2rad(0.5))
+
+
+@dataclass(slots=True)
+class LockdownPolicy:
+    """Remembers the last pose locked for each submap and decides what to lock next."""
+
+    options: LockdownOptions = field(default_factory=LockdownOptions)
+    locked: dict[Hashable, np.ndarray] = field(default_factory=dict)
+    revisions: dict[Hashable, int] = field(default_factory=dict)
+
+    def restore(self, key: Hashable, pose: np.ndarray, revision: int) -> None:
+        """Seed from a lockdown already in the store (after a restart)."""
+        self.locked[key] = np.asarray(pose, dtype=np.float64).copy()
+        self.revisions[key] = max(revision, self.revisions.get(key, -1))
+
+    def select(
+        self, poses: Mapping[Hashable, np.ndarray], eligible: Iterable[Hashable] | None = None
+    ) -> list[tuple[Hashable, np.ndarray, int]]:
+        """The submaps to lock now, each with its pose and new lockdown revision.
+
+        ``eligible`` limits the choice (the master locks only submaps it holds the grid of, for
+        instance); None means every key of ``poses``. The returned lockdowns are recorded, so a
+        second call with the same poses returns nothing.
+        """
+        keys = list(poses) if eligible is None else [k for k in eligible if k in poses]
+        if not keys:
+            return []
+        new = np.array([poses[k] for k in keys], dtype=np.float64).reshape(-1, 3)
+        old = np.array([self.locked.get(k, (np.nan, np.nan, np.nan)) for k in keys],
+                       dtype=np.float64).reshape(-1, 3)
+        never = np.isnan(old[:, 0])
+        dxy = np.hypot(new[:, 0] - old[:, 0], new[:, 1] - old[:, 1])
+        dth = np.abs(wrap_angle(new[:, 2] - old[:, 2]))
+        moved = never | (dxy > self.options.translation_m) | (dth > self.options.rotation_rad)
+        out = []
+        for i in np.flatnonzero(moved):
+            k = keys[i]
+            rev = self.revisions.get(k, -1) + 1
+            self.revisions[k] = rev
+            self.locked[k] = new[i].copy()
+            out.append((k, new[i].copy(), rev))
+        return out
