@@ -1,0 +1,40 @@
+"""The wire contract of a magicmap fleet, and nothing else (no I/O, no Zenoh).
+
+- :mod:`protocol.keys`: the key-space, its builders, the parser, subscription patterns.
+- :mod:`protocol.messages`: pydantic models of every body (SubmapMeta, SubmapGrid, Constraint,
+  RobotPose, Lockdown, Digest).
+- :mod:`protocol.envelope`: msgpack envelope with version, kind, sender, seq, stamp, optional
+  fleet HMAC; ``decode`` raises only :class:`DecodeError`; :class:`ReplayGuard`.
+- :mod:`protocol.errors`: :class:`DecodeError` and its reason codes.
+
+User documentation: ``docs/protocol.md``.
+"""
+
+from protocol import keys
+from protocol.envelope import (
+    PROTOCOL_VERSION,
+    Envelope,
+    ReplayGuard,
+    check_key_agrees,
+    decode,
+    encode,
+    key_for,
+)
+from protocol.errors import REASONS, DecodeError
+from protocol.messages import (
+    MODELS,
+    Constraint,
+    Digest,
+    Lockdown,
+    Message,
+    RobotPose,
+    SubmapGrid,
+    SubmapMeta,
+    constraint_id,
+)
+
+__all__ = [
+    "keys", "PROTOCOL_VERSION", "Envelope", "ReplayGuard", "check_key_agrees", "decode",
+    "encode", "key_for", "REASONS", "DecodeError", "MODELS", "Constraint", "Digest", "Lockdown",
+    "Message", "RobotPose", "SubmapGrid", "SubmapMeta", "constraint_id",
+]

@@ -1,0 +1,381 @@
+"""The envelope every payload travels in: msgpack, optionally signed with the fleet key.
+
+Wire layout (one msgpack map; short keys because every grid re-send pays for them)::
+
+    {"v": 1,            protocol version (int)
+     "k": "submap_grid", body kind (a key of protocol.messages.MODELS)
+     "s": "r1",         sender agent name
+     "n": 42,           sender's sequence number (int, 0 .. 2**63-1, increasing per sender)
+     "t": 1234.5,       sender's stamp (float seconds)
+     "b": <bin>,        the body: msgpack of the model's fields
+     "h": <bin 32>}     optional HMAC-SHA256 tag (present when encoded with a fleet key)
+
+The body is nested as bytes so that the tag covers exactly the bytes that were sent, and so a
+forged envelope is rejected before its body is even parsed. The tag is
+``HMAC-SHA256(fleet_key, "magicmap-envelope\\0" + msgpack([v, k, s, n, t, b]))``.
+
+:func:`decode` accepts any byte string and either returns an :class:`Envelope` whose body passed
+its model's strict validation (and agrees with the key it arrived on) or raises
+:class:`~protocol.errors.DecodeError`; nothing else escapes it.
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+from hashlib import sha256
+from typing import Any
+
+import msgpack
+from pydantic import ValidationError
+
+from protocol import keys
+from protocol.errors import DecodeError
+from protocol.keys import Kind, ParsedKey
+from protocol.messages import (
+    MAX_STAMP,
+    MODELS,
+    Constraint,
+    Digest,
+    GridError,
+    Lockdown,
+    Message,
+    RobotPose,
+    SubmapGrid,
+    SubmapMeta,
+)
+
+PROTOCOL_VERSION = 1
+SUPPORTED_VERSIONS = frozenset({PROTOCOL_VERSION})
+MAX_ENVELOPE_BYTES = 16 * 1024 * 1024
+MAX_ENVELOPE_SEQ = 2**63 - 1
+TAG_BYTES = 32
+_TAG_DOMAIN = b"magicmap-envelope\0"
+_REQUIRED = frozenset("vksntb")
+_ALLOWED = _REQUIRED | {"h"}
+
+
+@dataclass(frozen=True, slots=True)
+class Envelope:
+    """A decoded payload: who sent it, when, in which order, and the validated body."""
+
+    version: int
+    kind: str
+    sender: str
+    seq: int
+    stamp: float
+    body: Message
+    signed: bool = False  # True only when the tag was verified against a fleet key
+    key_expr: str | None = None
+
+    @property
+    def revision(self) -> int:
+        """What the store orders versions by: the body's revision, else the envelope seq
+        (robot poses, whose newest is simply the latest sent)."""
+        hint = self.body.revision_hint
+        return self.seq if hint is None else hint
+
+
+# --- encoding ---------------------------------------------------------------------------------
+
+
+def _tag(fleet_key: bytes, head: list[Any], body: bytes) -> bytes:
+    signed = _TAG_DOMAIN + msgpack.packb([*head, body], use_bin_type=True)
+    return hmac.new(fleet_key, signed, sha256).digest()
+
+
+def _check_fleet_key(key: object) -> bytes:
+    if not isinstance(key, bytes | bytearray) or len(key) < 16:
+        raise ValueError("the fleet key must be at least 16 bytes")
+    return bytes(key)
+
+
+def encode(msg: Message, sender: str, seq: int, stamp: float, key: bytes | None = None) -> bytes:
+    """The wire bytes of ``msg`` from ``sender``; signed when a fleet ``key`` is given.
+
+    ``seq`` must increase per sender (take it from ``Store.next_seq``) so that receivers'
+    :class:`ReplayGuard` accepts it. Raises ``ValueError`` on a bad argument.
+    """
+    if not isinstance(msg, Message) or MODELS.get(msg.KIND) is not type(msg):
+        raise ValueError(f"cannot encode {type(msg).__name__}: not a protocol message model")
+    keys.check_name(sender, "sender")
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq <= MAX_ENVELOPE_SEQ:
+        raise ValueError(f"envelope seq must be an int in [0, 2**63-1], got {seq!r}")
+    stamp = float(stamp)
+    if not (math.isfinite(stamp) and abs(stamp) <= MAX_STAMP):
+        raise ValueError(f"envelope stamp must be finite and within +-{MAX_STAMP:g}, got {stamp}")
+    body = msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
+    head = [PROTOCOL_VERSION, msg.KIND, sender, seq, stamp]
+    out: dict[str, Any] = dict(zip("vksnt", head, strict=True))
+    out["b"] = body
+    if key is not None:
+        out["h"] = _tag(_check_fleet_key(key), head, body)
+    data = msgpack.packb(out, use_bin_type=True)
+    if len(data) > MAX_ENVELOPE_BYTES:
+        raise ValueError(f"encoded envelope is {len(data)} bytes, over {MAX_ENVELOPE_BYTES}")
+    return data
+
+
+# --- decoding ---------------------------------------------------------------------------------
+
+
+def _unpack(data: bytes, what: str, key_expr: str | None) -> Any:
+    try:
+        return msgpack.unpackb(data, raw=False, use_list=False, strict_map_key=True)
+    except Exception as exc:  # noqa: BLE001 - msgpack raises many types; all mean "not msgpack"
+        raise DecodeError("msgpack", f"{what}: {type(exc).__name__}: {exc}"[:300],
+                          key_expr) from None
+
+
+def _schema_reason(exc: ValidationError) -> str:
+    for err in exc.errors():
+        if isinstance(err.get("ctx", {}).get("error"), GridError):
+            return "grid"
+    return "schema"
+
+
+def _describe(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors()[:3]:
+        loc = ".".join(str(p) for p in err["loc"]) or "body"
+        parts.append(f"{loc}: {err['msg']}")
+    more = exc.error_count() - len(parts)
+    return "; ".join(parts) + (f" (+{more} more)" if more > 0 else "")
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_head(outer: object, key_expr: str | None) -> None:
+    if not isinstance(outer, dict):
+        raise DecodeError("envelope", f"expected a map, got {type(outer).__name__}", key_expr)
+    if "v" in outer and _is_int(outer["v"]) and outer["v"] not in SUPPORTED_VERSIONS:
+        raise DecodeError("version", f"protocol version {outer['v']} is not supported "
+                          f"(this build speaks {sorted(SUPPORTED_VERSIONS)})", key_expr)
+    fields = set(outer)
+    if not (_REQUIRED <= fields <= _ALLOWED):
+        missing, extra = sorted(_REQUIRED - fields), sorted(map(str, fields - _ALLOWED))
+        raise DecodeError("envelope", f"fields missing {missing}, unexpected {extra[:5]}",
+                          key_expr)
+    v, k, s, n, t, b = (outer[c] for c in "vksntb")
+    problems = []
+    if not _is_int(v):
+        problems.append("v is not an int")
+    if not isinstance(k, str):
+        problems.append("k is not a string")
+    if not isinstance(s, str):
+        problems.append("s is not a string")
+    if not (_is_int(n) and 0 <= n <= MAX_ENVELOPE_SEQ):
+        problems.append("n is not an int in [0, 2**63-1]")
+    if not (isinstance(t, float | int) and not isinstance(t, bool)
+            and math.isfinite(t) and abs(t) <= MAX_STAMP):
+        problems.append("t is not a finite stamp")
+    if not isinstance(b, bytes):
+        problems.append("b is not bytes")
+    if "h" in outer and not (isinstance(outer["h"], bytes) and len(outer["h"]) == TAG_BYTES):
+        problems.append(f"h is not {TAG_BYTES} bytes")
+    if problems:
+        raise DecodeError("envelope", "; ".join(problems), key_expr)
+    if k not in MODELS:
+        raise DecodeError("kind", f"unknown body kind {k[:60]!r}", key_expr)
+    try:
+        keys.check_name(s, "sender")
+    except keys.InvalidKey as exc:
+        raise DecodeError("envelope", str(exc), key_expr) from None
+
+
+def decode(data: object, key_expr: str | None = None, key: bytes | None = None,
+           *, max_size: int = MAX_ENVELOPE_BYTES) -> Envelope:
+    """Decode and validate one envelope; raise only :class:`DecodeError`.
+
+    ``key_expr``: the concrete key the payload arrived on; when given, the body must agree with
+    it (kind, robot, seq, constraint id, agent). ``key``: the fleet key; when given, the
+    envelope must be signed with it. Without a fleet key a tag, if present, is not checked and
+    ``Envelope.signed`` is False.
+    """
+    try:
+        return _decode(data, key_expr, key, max_size)
+    except DecodeError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the contract: nothing but DecodeError escapes
+        raise DecodeError("internal", f"{type(exc).__name__}: {exc}"[:300], key_expr) from exc
+
+
+def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int) -> Envelope:
+    if isinstance(data, bytearray | memoryview):
+        data = bytes(data)
+    if not isinstance(data, bytes):
+        raise DecodeError("envelope", f"payload must be bytes, got {type(data).__name__}",
+                          key_expr)
+    if not data or len(data) > max_size:
+        raise DecodeError("size", f"payload is {len(data)} bytes (accepted: 1 to {max_size})",
+                          key_expr)
+    outer = _unpack(data, "envelope", key_expr)
+    _check_head(outer, key_expr)
+    head = [outer[c] for c in "vksnt"]
+    body_bytes: bytes = outer["b"]
+    signed = False
+    if key is not None:
+        fleet_key = _check_fleet_key(key)
+        if "h" not in outer:
+            raise DecodeError("unsigned", "the fleet requires signed envelopes", key_expr)
+        if not hmac.compare_digest(outer["h"], _tag(fleet_key, head, body_bytes)):
+            raise DecodeError("signature", "tag does not verify under the fleet key", key_expr)
+        signed = True
+    raw_body = _unpack(body_bytes, "body", key_expr)
+    if not isinstance(raw_body, dict):
+        raise DecodeError("schema", f"body is a {type(raw_body).__name__}, not a map", key_expr)
+    model = MODELS[head[1]]
+    try:
+        body = model.model_validate(raw_body, strict=True)
+    except ValidationError as exc:
+        raise DecodeError(_schema_reason(exc), f"{model.__name__}: {_describe(exc)}",
+                          key_expr) from None
+    env = Envelope(version=head[0], kind=head[1], sender=head[2], seq=head[3],
+                   stamp=float(head[4]), body=body, signed=signed, key_expr=key_expr)
+    if key_expr is not None:
+        check_key_agrees(key_expr, body)
+    return env
+
+
+# --- key agreement ----------------------------------------------------------------------------
+
+#: which key kinds may carry which body model
+_KEY_KINDS: dict[Kind, type[Message]] = {
+    Kind.SUBMAP_META: SubmapMeta,
+    Kind.SUBMAP_GRID: SubmapGrid,
+    Kind.CONSTRAINT: Constraint,
+    Kind.OPERATOR_CONSTRAINT: Constraint,
+    Kind.ROBOT_POSE: RobotPose,
+    Kind.LOCKDOWN: Lockdown,
+    Kind.AGENT_DIGEST: Digest,
+}
+
+
+def _disagreements(parsed: ParsedKey, body: Message) -> list[str]:
+    out: list[str] = []
+
+    def same(what: str, in_key: object, in_body: object) -> None:
+        if in_key != in_body:
+            out.append(f"{what} is {in_key!r} in the key but {in_body!r} in the body")
+
+    if isinstance(body, SubmapMeta | SubmapGrid | Lockdown):
+        same("robot", parsed.robot, body.robot)
+        same("seq", parsed.seq, body.seq)
+    elif isinstance(body, RobotPose):
+        same("robot", parsed.robot, body.robot)
+    elif isinstance(body, Constraint):
+        same("constraint id", parsed.id, body.id)
+        if parsed.kind is Kind.OPERATOR_CONSTRAINT:
+            same("constraint kind", "operator", body.kind)
+        else:
+            same("robot", parsed.robot, body.frm.robot)
+            if body.kind == "operator":
+                out.append("operator constraints belong under operator/constraints/")
+    elif isinstance(body, Digest):
+        same("agent", parsed.agent, body.agent)
+    return out
+
+
+def check_key_agrees(key_expr: str, body: Message) -> None:
+    """Raise ``DecodeError("key-mismatch")`` unless ``body`` belongs under ``key_expr``."""
+    try:
+        parsed = keys.parse(key_expr)
+    except keys.InvalidKey as exc:
+        raise DecodeError("key-mismatch", str(exc), key_expr[:200]) from None
+    expected = _KEY_KINDS.get(parsed.kind)
+    if expected is not type(body):
+        raise DecodeError("key-mismatch", f"a {parsed.kind.value} key cannot carry a "
+                          f"{type(body).__name__}", key_expr)
+    problems = _disagreements(parsed, body)
+    if problems:
+        raise DecodeError("key-mismatch", "; ".join(problems), key_expr)
+
+
+def key_for(fleet: str, body: Message) -> str:
+    """The key ``body`` is published (and stored) under in ``fleet``."""
+    if isinstance(body, SubmapMeta):
+        return keys.submap_meta(fleet, body.robot, body.seq)
+    if isinstance(body, SubmapGrid):
+        return keys.submap_grid(fleet, body.robot, body.seq)
+    if isinstance(body, Constraint):
+        if body.kind == "operator":
+            return keys.operator_constraint(fleet, body.id)
+        return keys.constraint(fleet, body.frm.robot, body.id)
+    if isinstance(body, RobotPose):
+        return keys.robot_pose(fleet, body.robot)
+    if isinstance(body, Lockdown):
+        return keys.lockdown(fleet, body.robot, body.seq)
+    if isinstance(body, Digest):
+        return keys.agent_digest(fleet, body.agent)
+    raise ValueError(f"no key for {type(body).__name__}")
+
+
+# --- replay protection ------------------------------------------------------------------------
+
+
+class ReplayGuard:
+    """Rejects envelopes whose (sender, seq) was already accepted or is too old.
+
+    Senders number envelopes increasingly, but a sender's priority queue may send them out of
+    order (a lockdown overtakes a queued grid), so a strict "greater than the last" rule would
+    drop good messages. Like IPsec's anti-replay window, each sender keeps its highest seq and
+    a bitmap of the ``window`` seqs below it: anything newer is accepted, anything inside the
+    window is accepted once, anything older than the window is rejected.
+
+    Use it on live subscriptions only: resync replies legitimately re-deliver old envelopes
+    (the store's revisions make those idempotent). Memory is bounded by ``max_senders``; the
+    least recently heard sender is forgotten first. Not thread-safe (asyncio thread only).
+    """
+
+    def __init__(self, window: int = 1024, max_senders: int = 4096) -> None:
+        if window < 1 or max_senders < 1:
+            raise ValueError("window and max_senders must be positive")
+        self.window = window
+        self.max_senders = max_senders
+        self._state: OrderedDict[str, tuple[int, int]] = OrderedDict()  # sender -> (high, bits)
+
+    def accept(self, sender: str, seq: int) -> bool:
+        """Record ``(sender, seq)``; False (and nothing recorded) when it is a replay."""
+        state = self._state.get(sender)
+        if state is None:
+            self._state[sender] = (seq, 1)
+            if len(self._state) > self.max_senders:
+                self._state.popitem(last=False)
+            return True
+        high, bits = state
+        self._state.move_to_end(sender)
+        if seq > high:
+            shift = seq - high
+            bits = ((bits << shift) | 1) & ((1 << self.window) - 1) if shift < self.window else 1
+            self._state[sender] = (seq, bits)
+            return True
+        age = high - seq
+        if age >= self.window or bits >> age & 1:
+            return False
+        self._state[sender] = (high, bits | (1 << age))
+        return True
+
+    def check(self, env: Envelope) -> Envelope:
+        """Return ``env`` if it is fresh, else raise ``DecodeError("replay")``."""
+        if not self.accept(env.sender, env.seq):
+            raise DecodeError("replay", f"seq {env.seq} from {env.sender!r} was already seen "
+                              "or is older than the window", env.key_expr)
+        return env
+
+    def forget(self, sender: str) -> None:
+        """Drop a sender's state (e.g. an operator confirmed it restarted with a fresh store)."""
+        self._state.pop(sender, None)
+
+    def highest(self, sender: str) -> int | None:
+        state = self._state.get(sender)
+        return None if state is None else state[0]
+
+
+__all__ = [
+    "PROTOCOL_VERSION", "SUPPORTED_VERSIONS", "MAX_ENVELOPE_BYTES", "Envelope", "encode",
+    "decode", "check_key_agrees", "key_for", "ReplayGuard",
+]
