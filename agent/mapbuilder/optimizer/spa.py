@@ -1,0 +1,176 @@
+"""Sparse pose adjustment: Levenberg-Marquardt on SE(2) over the free poses of a PoseGraph.
+
+After Konolige et al., "Efficient Sparse Pose Adjustment for 2D Mapping" (IROS 2010): all
+residuals and Jacobians are evaluated at once, the sparse normal equations are filled into a
+cached CSC pattern in a fill-reducing order, and the damped system ``(H + lambda diag(H)) dx =
+-g`` is solved by a sparse factorisation. A step that lowers the cost is kept and lambda
+shrinks; one that does not is undone and lambda grows. The loop stops when an accepted step
+lowers the cost by less than ``relative_tolerance`` of it (gtsam's rule), so a warm-started
+incremental call after a small change ends after one or two iterations.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.geometry import wrap_angle
+from agent.mapbuilder.optimizer.graph import PoseGraph
+from agent.mapbuilder.optimizer.residuals import between_linearize, prior_linearize
+from agent.mapbuilder.optimizer.robust import costs_and_weights
+from agent.mapbuilder.optimizer.system import SystemPattern, assemble, build_pattern, factorize
+
+
+@dataclass(frozen=True)
+class SpaOptions:
+    """Levenberg-Marquardt settings; the defaults serve every graph (no per-log tuning)."""
+
+    max_iterations: int = 100
+    relative_tolerance: float = 1e-5  # stop when an accepted step gains less than this fraction
+    absolute_tolerance: float = 1e-9  # ... or less than this much cost
+    lambda_initial: float = 1e-6  # Marquardt damping, relative to the Hessian's diagonal
+    lambda_factor: float = 10.0
+    lambda_min: float = 1e-12
+    lambda_max: float = 1e8
+
+
+@dataclass
+class OptimizeResult:
+    cost_before: float
+    cost_after: float
+    iterations: int  # accepted linearisations (each may include rejected, re-damped solves)
+    seconds: float
+    converged: bool
+    free_nodes: int = 0
+    solves: int = 0  # factorisations, including rejected steps
+    message: str = ""
+    cost_history: list[float] = field(default_factory=list)
+
+
+class _Objective:
+    """Cost and linearisation restricted to the constraints that touch free nodes."""
+
+    def __init__(self, arrays: dict[str, NDArray], pat: SystemPattern) -> None:
+        a, ea, pa = arrays, pat.e_act, pat.p_act
+        self.ei, self.ej = a["ei"][ea], a["ej"][ea]
+        self.ez, self.einfo = a["ez"][ea], a["einfo"][ea]
+        self.rcode, self.rwidth = a["ercode"][ea], a["erwidth"][ea]
+        self.robust = bool(self.rcode.any())
+        self.pi, self.pz, self.pinfo = a["pi"][pa], a["pz"][pa], a["pinfo"][pa]
+
+    def cost(self, x: NDArray) -> float:
+        re, _, _ = between_linearize(x[self.ei], x[self.ej], self.ez, jacobians=False)
+        rp, _ = prior_linearize(x[self.pi], self.pz, jacobians=False)
+        ce = np.einsum("ma,mab,mb->m", re, self.einfo, re)
+        if self.robust:
+            rho, _ = costs_and_weights(ce, self.rcode, self.rwidth)
+            ce_sum = float(rho.sum())
+        else:
+            ce_sum = 0.5 * float(ce.sum())
+        return ce_sum + 0.5 * float(np.einsum("ma,mab,mb->", rp, self.pinfo, rp))
+
+    def linearize(self, pat: SystemPattern, x: NDArray) -> tuple[NDArray, NDArray, float]:
+        re, a_jac, b_jac = between_linearize(x[self.ei], x[self.ej], self.ez)
+        rp, p_jac = prior_linearize(x[self.pi], self.pz)
+        w_e = self.einfo
+        ce = np.einsum("ma,mab,mb->m", re, w_e, re)
+        if self.robust:
+            rho, weight = costs_and_weights(ce, self.rcode, self.rwidth)
+            w_e = w_e * weight[:, None, None]
+            cost_e = float(rho.sum())
+        else:
+            cost_e = 0.5 * float(ce.sum())
+        cost = cost_e + 0.5 * float(np.einsum("ma,mab,mb->", rp, self.pinfo, rp))
+        data, g = assemble(pat, a_jac, b_jac, w_e, re, p_jac, self.pinfo, rp)
+        return data, g, cost
+
+
+class SpaOptimizer:
+    """Optimises a PoseGraph in place. Keeps its sparsity pattern between calls on one graph."""
+
+    def __init__(self, options: SpaOptions | None = None) -> None:
+        self.options = options or SpaOptions()
+        self._cache: tuple[int, SystemPattern, _Objective] | None = None
+
+    def _prepare(self, graph: PoseGraph) -> tuple[SystemPattern, _Objective]:
+        arrays = graph.arrays()
+        key = (id(graph), graph.structure_version)
+        if self._cache is not None and self._cache[0] == key:
+            pat, obj = self._cache[1], self._cache[2]
+        else:
+            pat = build_pattern(arrays, graph.structure_version)
+            obj = _Objective(arrays, pat)
+            self._cache = (key, pat, obj)
+        return pat, obj
+
+    def optimize(self, graph: PoseGraph) -> OptimizeResult:
+        """Minimise the graph's cost over its free poses, starting from (and writing back) them."""
+        t0 = time.perf_counter()
+        opt = self.options
+        pat, obj = self._prepare(graph)
+        x = graph.arrays()["poses"].copy()
+        const = graph.cost_of_slots(pat.e_const) if len(pat.e_const) else 0.0
+        if pat.nf == 0:
+            c = obj.cost(x) + const
+            return OptimizeResult(c, c, 0, time.perf_counter() - t0, True, 0, 0,
+                                  "no free nodes", [c])
+        free = np.flatnonzero(pat.pos >= 0)
+        # unknown k of the system is component (k % 3) of the node at block position k // 3
+        block_node = np.empty(pat.nf, dtype=np.int64)
+        block_node[pat.pos[free]] = free
+        data, g, cost = obj.linearize(pat, x)
+        cost_before = cost
+        history = [cost + const]
+        lam = opt.lambda_initial
+        iterations = solves = 0
+        converged = False
+        message = "maximum iterations reached"
+        diag = pat.diag_pos
+        while iterations < opt.max_iterations:
+            d = data[diag]
+            d_floor = np.maximum(d, 1e-9 * max(float(d.max()), 1e-300))
+            damped = data.copy()
+            damped[diag] = d + lam * d_floor
+            try:
+                step = factorize(pat, damped).solve(-g)
+                solves += 1
+                ok = bool(np.isfinite(step).all())
+            except RuntimeError:  # singular factor: damp harder
+                ok = False
+            if ok:
+                x_new = x.copy()
+                dx = step.reshape(-1, 3)
+                x_new[block_node] += dx
+                x_new[block_node, 2] = wrap_angle(x_new[block_node, 2])
+                new_cost = obj.cost(x_new)
+            if ok and new_cost < cost:
+                gain = cost - new_cost
+                x = x_new
+                iterations += 1
+                lam = max(lam / opt.lambda_factor, opt.lambda_min)
+                history.append(new_cost + const)
+                if gain <= opt.relative_tolerance * cost or gain <= opt.absolute_tolerance:
+                    cost = new_cost
+                    converged = True
+                    message = "relative cost decrease below tolerance"
+                    break
+                data, g, cost = obj.linearize(pat, x)
+            else:
+                if ok and new_cost - cost <= 1e-12 * max(cost, 1e-300):
+                    converged = True  # no decrease possible at this precision: at a minimum
+                    message = "cost cannot decrease further"
+                    break
+                lam *= opt.lambda_factor
+                if lam > opt.lambda_max:
+                    message = "lambda exceeded its maximum without a cost decrease"
+                    converged = cost <= opt.absolute_tolerance
+                    break
+        graph._write_poses(x)
+        return OptimizeResult(
+            cost_before=cost_before + const, cost_after=cost + const, iterations=iterations,
+            seconds=time.perf_counter() - t0, converged=converged, free_nodes=pat.nf,
+            solves=solves, message=message, cost_history=history,
+        )

@@ -1,0 +1,207 @@
+"""The sparse normal equations of the free poses: pattern, ordering and vectorised assembly.
+
+Building the pattern (which blocks of the 3x3-block Hessian are non-zero, where each lands in
+the CSC arrays, and a fill-reducing order of the free nodes) costs more than filling it, so it
+is computed once per graph structure and reused by every iteration and every later call until a
+node, edge or fixed flag changes. Filling is then a few stacked 3x3 products, two ``bincount``
+calls and two fancy-index writes, with no sort and no Python loop over edges.
+
+Held nodes (fixed, or the gauge node of a component with no anchor) are not unknowns at all:
+their rows and columns are dropped, which holds them exactly and shrinks the system.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import splu
+
+
+def gauge_held(n: int, fixed: NDArray, ei: NDArray, ej: NDArray, pi: NDArray) -> NDArray:
+    """Nodes to hold: the fixed ones, plus the first node of every component with no anchor.
+
+    A component is anchored when it has a fixed node or a prior; otherwise its absolute pose is
+    unobservable (a gauge freedom) and holding its first node removes it without a prior.
+    """
+    held = fixed.copy()
+    if n == 0:
+        return held
+    adj = sp.coo_matrix((np.ones(len(ei)), (ei, ej)), shape=(n, n))
+    ncomp, label = connected_components(adj, directed=False)
+    anchored = np.zeros(ncomp, dtype=bool)
+    anchored[label[fixed]] = True
+    anchored[label[pi]] = True
+    if not anchored.all():
+        # first node (lowest index) of each component
+        first = np.full(ncomp, n, dtype=np.int64)
+        np.minimum.at(first, label, np.arange(n))
+        held[first[~anchored]] = True
+    return held
+
+
+def fill_reducing_order(nf: int, u: NDArray, v: NDArray) -> NDArray:
+    """Rank of each free node in a minimum-degree order of the block graph (u[k]-v[k] edges).
+
+    Ordering the 3x3 blocks instead of the 3n scalar unknowns is nine times smaller and gives
+    the same fill; SuperLU's multiple minimum degree on A+A^T does the work.
+    """
+    if nf <= 2:
+        return np.arange(nf)
+    off = sp.coo_matrix((np.ones(2 * len(u)), (np.r_[u, v], np.r_[v, u])), shape=(nf, nf))
+    a = off.tocsc()
+    a.data[:] = -1.0
+    deg = -np.asarray(a.sum(axis=0)).ravel()
+    a = (a + sp.diags(deg + 1.0)).tocsc()
+    lu = splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+              options={"SymmetricMode": True})
+    return np.asarray(lu.perm_c, dtype=np.int64)
+
+
+@dataclass
+class SystemPattern:
+    """Everything about the normal equations that depends only on the graph structure."""
+
+    version: int
+    held: NDArray  # bool per node
+    pos: NDArray  # node -> block position in the system, -1 when held
+    nf: int
+    # active constraints: those touching at least one free node
+    e_act: NDArray  # edge slots
+    p_act: NDArray  # prior slots
+    e_const: NDArray  # edge slots with both ends held
+    # assembly maps
+    blk_inv: NDArray  # per block contribution -> unique block (or dump = n_unique)
+    swap: NDArray  # active edges whose off-diagonal block is stored transposed
+    pos_direct: NDArray
+    pos_mirror: NDArray
+    off_mask: NDArray  # unique blocks that are off-diagonal
+    g_index: NDArray  # gradient bincount index for [gi, gj, gp] rows (dump = 3 nf)
+    diag_pos: NDArray
+    indices: NDArray
+    indptr: NDArray
+    n_unique: int
+
+    @property
+    def size(self) -> int:
+        return 3 * self.nf
+
+
+def build_pattern(arrays: dict[str, NDArray], version: int) -> SystemPattern:
+    """Compute the pattern, ordering and assembly maps for the graph's current structure."""
+    n = len(arrays["poses"])
+    ei, ej, pi = arrays["ei"], arrays["ej"], arrays["pi"]
+    held = gauge_held(n, arrays["fixed"], ei, ej, pi)
+    free_nodes = np.flatnonzero(~held)
+    nf = len(free_nodes)
+    fi, fj = ~held[ei], ~held[ej]
+    e_act = np.flatnonzero(fi | fj)
+    e_const = np.flatnonzero(~(fi | fj))
+    p_act = np.flatnonzero(~held[pi])
+
+    natural = np.full(n, -1, dtype=np.int64)
+    natural[free_nodes] = np.arange(nf)
+    both = fi & fj
+    rank = fill_reducing_order(nf, natural[ei[both]], natural[ej[both]])
+    pos = np.full(n, -1, dtype=np.int64)
+    pos[free_nodes] = rank
+
+    ai, aj = pos[ei[e_act]], pos[ej[e_act]]
+    ap = pos[pi[p_act]]
+    # Contributions in the order [ii (ma), jj (ma), ij (ma), pp (mp)]; -1 marks "not a block".
+    lo = np.minimum(ai, aj)
+    hi = np.maximum(ai, aj)
+    has_off = (ai >= 0) & (aj >= 0)
+    row = np.concatenate([ai, aj, np.where(has_off, lo, -1), ap])
+    col = np.concatenate([ai, aj, np.where(has_off, hi, -1), ap])
+    valid = row >= 0
+    lin = np.where(valid, row * max(nf, 1) + col, -1)
+    uniq, inv = np.unique(lin[valid], return_inverse=True)
+    n_unique = len(uniq)
+    blk_inv = np.full(len(lin), n_unique, dtype=np.int64)
+    blk_inv[valid] = inv
+    ur, uc = uniq // max(nf, 1), uniq % max(nf, 1)
+    off_mask = ur != uc
+    # Block CSC: every unique block at (ur, uc), plus the mirror (uc, ur) of off-diagonal ones.
+    br = np.concatenate([ur, uc[off_mask]])
+    bc = np.concatenate([uc, ur[off_mask]])
+    order = np.lexsort((br, bc))
+    k_of = np.empty(len(order), dtype=np.int64)
+    k_of[order] = np.arange(len(order))  # index of each block in the block-CSC order
+    cnt = np.bincount(bc, minlength=nf)
+    colstart = np.concatenate([[0], np.cumsum(cnt)])
+    rank_in_col = k_of - colstart[bc]
+    r3 = np.arange(3)
+    # scalar position of element (a, b) of block k: 9*colstart + b*3*cnt + 3*rank + a
+    base = 9 * colstart[bc] + 3 * rank_in_col
+    stride = 3 * cnt[bc]
+    pos_all = base[:, None, None] + r3[None, :, None] + r3[None, None, :] * stride[:, None, None]
+    pos_direct = pos_all[:n_unique].reshape(-1)
+    # mirror block element (a, b) holds S[b, a]: transpose so data[pos_mirror] = S.ravel()
+    pos_mirror = pos_all[n_unique:].transpose(0, 2, 1).reshape(-1)
+    nnz = 9 * len(br)
+    # scalar indices/indptr
+    indptr = np.concatenate([[0], np.cumsum(np.repeat(3 * cnt, 3))]).astype(np.int32)
+    indices = np.empty(nnz, dtype=np.int32)
+    scalar_rows = 3 * br[:, None, None] + r3[None, :, None] + 0 * r3[None, None, :]
+    indices[pos_all.reshape(-1)] = np.broadcast_to(scalar_rows, pos_all.shape).reshape(-1)
+    diag_blocks = np.flatnonzero(~off_mask)
+    diag_pos = pos_all[diag_blocks][:, r3, r3]  # (nf, 3) in the order of diag_blocks' rows
+    dp = np.empty((nf, 3), dtype=np.int64)
+    dp[ur[diag_blocks]] = diag_pos
+    g_rows = np.concatenate([ai, aj, ap])
+    g_index = np.where(g_rows[:, None] >= 0, 3 * g_rows[:, None] + r3[None, :], 3 * nf)
+    return SystemPattern(
+        version=version, held=held, pos=pos, nf=nf, e_act=e_act, p_act=p_act, e_const=e_const,
+        blk_inv=blk_inv, swap=(ai > aj) & has_off, pos_direct=pos_direct, pos_mirror=pos_mirror,
+        off_mask=off_mask, g_index=g_index.reshape(-1), diag_pos=dp.reshape(-1),
+        indices=indices, indptr=indptr, n_unique=n_unique,
+    )
+
+
+def assemble(
+    pat: SystemPattern,
+    a_jac: NDArray, b_jac: NDArray, w_e: NDArray, r_e: NDArray,
+    p_jac: NDArray, w_p: NDArray, r_p: NDArray,
+) -> tuple[NDArray, NDArray]:
+    """CSC data of ``H = J^T W J`` and the gradient ``g = J^T W r`` for the active constraints.
+
+    ``w_e``/``w_p`` are the (robust-weighted) information matrices, ``(m, 3, 3)``.
+    """
+    at_w = np.matmul(a_jac.transpose(0, 2, 1), w_e)
+    bt_w = np.matmul(b_jac.transpose(0, 2, 1), w_e)
+    pt_w = np.matmul(p_jac.transpose(0, 2, 1), w_p)
+    h_ij = np.matmul(at_w, b_jac)
+    if pat.swap.any():
+        h_ij[pat.swap] = h_ij[pat.swap].transpose(0, 2, 1)
+    blocks = np.concatenate(
+        [np.matmul(at_w, a_jac), np.matmul(bt_w, b_jac), h_ij, np.matmul(pt_w, p_jac)]
+    ).reshape(-1, 9)
+    nb = pat.n_unique + 1
+    idx = (pat.blk_inv[:, None] * 9 + np.arange(9)[None, :]).reshape(-1)
+    summed = np.bincount(idx, weights=blocks.reshape(-1), minlength=9 * nb)[: 9 * pat.n_unique]
+    data = np.empty(9 * (2 * pat.n_unique - int((~pat.off_mask).sum())))
+    data[pat.pos_direct] = summed
+    summed = summed.reshape(-1, 9)
+    data[pat.pos_mirror] = summed[pat.off_mask].reshape(-1)
+    grads = np.concatenate([
+        np.matmul(at_w, r_e[:, :, None])[:, :, 0],
+        np.matmul(bt_w, r_e[:, :, None])[:, :, 0],
+        np.matmul(pt_w, r_p[:, :, None])[:, :, 0],
+    ]).reshape(-1)
+    g = np.bincount(pat.g_index, weights=grads, minlength=pat.size + 1)[: pat.size]
+    return data, g
+
+
+def matrix(pat: SystemPattern, data: NDArray) -> sp.csc_matrix:
+    n = pat.size
+    return sp.csc_matrix((data, pat.indices, pat.indptr), shape=(n, n))
+
+
+def factorize(pat: SystemPattern, data: NDArray):
+    """Sparse LU of the (already fill-reduced) SPD matrix, without pivoting or reordering."""
+    return splu(matrix(pat, data), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True})
