@@ -210,6 +210,16 @@ class SubmapGrid(Message):
         self._b = _decompress_channel(self.vertical, n, "vertical").reshape(shape)
         return self
 
+    def __eq__(self, other: object) -> bool:
+        # Equal fields (the compressed bytes included) mean equal cells; pydantic's own __eq__
+        # would also compare the decompressed arrays, which NumPy cannot reduce to one bool.
+        if not isinstance(other, SubmapGrid):
+            return NotImplemented
+        return all(getattr(self, f) == getattr(other, f) for f in type(self).model_fields)
+
+    def __hash__(self) -> int:
+        return hash((self.robot, self.seq, self.revision, self.occupancy, self.vertical))
+
     @property
     def id(self) -> SubmapId:
         return SubmapId(self.robot, self.seq)
