@@ -1,0 +1,445 @@
+"""The agent process: every robot and the GCS run this, wiring sensors, front-end, store,
+transport, fleet graph and mapbuilder cycle together on one asyncio loop.
+
+Paths through it:
+
+- produce (robots): sensor reading -> front-end events -> protocol messages -> **store** ->
+  transport publish -> fleet graph. Persisting first means a message the fleet may have seen is
+  never lost by a crash, and a restarted agent (even after SIGKILL) resumes from its store with
+  its envelope and submap sequence numbers continuing.
+- receive: Zenoh sample -> decode and validate (bad payloads counted and logged once per key and
+  reason, never applied) -> **store** (keeps the highest revision; duplicates are no-ops) ->
+  fleet graph.
+- cycle (1 Hz of clock time by default): optimise, (master) broadcast lockdowns for submaps that
+  moved, match in the time left, rebuild the map at a set rate or when queried.
+- queryables: ``agents/<id>/map`` (PNG or raw tiles), ``.../graph`` (JSON), ``.../digest``.
+
+Slow work never runs on Zenoh's threads: the transport hands samples to this loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import signal
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.clock import Clock, make_clock
+from agent.config import AgentConfig
+from agent.geometry import compose
+from agent.runtime import storage
+from agent.runtime.codec import (
+    Outgoing,
+    apply,
+    event_messages,
+    lockdown_message,
+    match_message,
+    robot_pose_message,
+)
+from agent.runtime.cycle import CycleOptions, MapbuilderCycle
+from agent.runtime.fleet_graph import FleetGraph
+from agent.runtime.queries import graph_snapshot, render_map
+from agent.runtime.sources import open_source
+from agent.submap import SubmapId
+from gcs_master.lockdown import LockdownOptions, LockdownPolicy
+from protocol import envelope, keys
+from protocol.errors import DecodeError
+from protocol.messages import Digest, Lockdown
+
+log = logging.getLogger(__name__)
+
+#: readings processed between yields to the event loop, so receiving never starves
+READINGS_PER_YIELD = 20
+TRAJECTORY_PERIOD_S = 1.0
+
+
+class Agent:
+    """One fleet member. ``run()`` until ``stop()`` (or SIGTERM/SIGINT via :func:`run_agent`)."""
+
+    def __init__(self, cfg: AgentConfig, clock: Clock | None = None) -> None:
+        self.cfg = cfg
+        self.id = cfg.agent.id
+        self.fleet = cfg.fleet.name
+        self.clock = clock or make_clock(cfg.clock.kind, cfg.clock.start_wall, cfg.clock.scale)
+        self.is_master = cfg.agent.master
+        self.graph = FleetGraph(honour_lockdowns=not self.is_master)
+        self.policy = (LockdownPolicy(LockdownOptions(
+            translation_m=cfg.master.lockdown_translation_m,
+            rotation_rad=float(np.deg2rad(cfg.master.lockdown_rotation_deg))))
+            if self.is_master else None)
+        self.cycle = MapbuilderCycle(
+            self.graph, self.id,
+            CycleOptions(budget_s=0.5 * self.clock.to_wall(1.0 / cfg.cycle.rate_hz),
+                         matcher=cfg.cycle.matcher and cfg.agent.role == "robot"),
+            lockdown_policy=self.policy)
+        self.store = None
+        self.transport = None
+        self.resync = None
+        self.slam = None
+        self._stop = asyncio.Event()
+        self._opened: dict[SubmapId, float] = {}
+        self.rejects: Counter[str] = Counter()
+        self._logged_rejects: set[tuple[str, str]] = set()
+        self.cycle_log: list[dict[str, float]] = []
+        self.trajectory: list[tuple[float, str, int, float, float, float]] = []
+        self.sensors_done = cfg.agent.role != "robot"
+        self.started_wall = time.time()
+        self._map_cache: tuple[int, Any] | None = None
+        self._last_map_build = -1e18
+        self.applied = 0
+
+    # --- lifecycle --------------------------------------------------------------------------
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.store = storage.open_store(self.cfg.store.path)
+        self._replay_store()
+        self.transport = self._make_transport()
+        await self.transport.start(loop)
+        self.transport.subscribe(keys.fleet_all(self.fleet), self._on_sample)
+        self.transport.queryable(keys.agent_digest(self.fleet, self.id), self._q_digest)
+        self.transport.queryable(keys.agent_graph(self.fleet, self.id), self._q_graph)
+        self.transport.queryable(keys.agent_map(self.fleet, self.id), self._q_map)
+        self.resync = self._make_resync()
+        if self.resync is not None:
+            await self.resync.start()
+        self._republish_own()
+        tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
+        if self.cfg.agent.role == "robot":
+            tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
+        log.info("agent %s (%s%s) up in fleet %s", self.id, self.cfg.agent.role,
+                 ", master" if self.is_master else "", self.fleet)
+        try:
+            stop_wait = asyncio.create_task(self._stop.wait())
+            done, _ = await asyncio.wait([stop_wait, *tasks], return_when=asyncio.FIRST_COMPLETED)
+            for t in done:
+                if t is not stop_wait and t.exception() is not None:
+                    raise t.exception()  # type: ignore[misc]
+            if not self._stop.is_set():
+                await self._stop.wait()
+        finally:
+            for t in tasks:
+                t.cancel()
+            for t in tasks:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await t
+            self.write_summary()
+            if self.resync is not None:
+                with contextlib.suppress(Exception):
+                    await self.resync.close()
+            with contextlib.suppress(Exception):
+                await self.transport.close()
+            storage.close(self.store)
+
+    def _make_transport(self):
+        from agent.transport import Transport, TransportOptions
+
+        faults = None
+        if self.cfg.faults.file is not None:
+            from agent.faults import load_fault_plan
+
+            faults = load_fault_plan(self.cfg.faults.file)
+        z = self.cfg.zenoh
+        opts = TransportOptions(mode=z.mode, listen=list(z.listen), connect=list(z.connect),
+                                multicast_scouting=z.multicast_scouting,
+                                budget_bps=self.cfg.budget.bps)
+        return Transport(opts, fleet=self.fleet, agent_id=self.id, clock=self.clock,
+                         faults=faults)
+
+    def _make_resync(self):
+        try:
+            from agent.resync import Resync
+        except ImportError:
+            log.warning("agent.resync not available: no digest-based catch-up")
+            return None
+        return Resync(transport=self.transport, store=self.store, fleet=self.fleet,
+                      agent_id=self.id, clock=self.clock, on_item=self._on_resynced)
+
+    # --- persistence ------------------------------------------------------------------------
+
+    def _replay_store(self) -> None:
+        """Rebuild the fleet graph from the store (a restart resumes where it stopped)."""
+        n = 0
+        for key, data in storage.items(self.store, keys.fleet_prefix(self.fleet)):
+            try:
+                env = envelope.decode(data, key_expr=key)
+            except DecodeError as err:  # a store written by an older build, say
+                self._reject(key, err)
+                continue
+            self._apply(env.body)
+            if isinstance(env.body, Lockdown) and self.policy is not None:
+                self.policy.restore(env.body.id, np.asarray(env.body.pose), env.body.epoch)
+            n += 1
+        self._own_seq_floor = self._max_own_submap_seq()
+        if n:
+            log.info("%s: resumed %d items from %s", self.id, n, self.cfg.store.path)
+
+    def _max_own_submap_seq(self) -> int:
+        own = [sid.seq for sid in self.graph.submaps if sid.robot == self.id]
+        own += [sid.seq for sid in self.graph.nodes() if sid.robot == self.id]
+        return max(own, default=-1)
+
+    def _republish_own(self) -> None:
+        """After a restart, offer what this agent made again (cheap: the budget orders it)."""
+        if self.transport is None:
+            return
+
+    def _emit(self, out: Outgoing) -> None:
+        """Persist, then publish, then apply: the order that makes a crash lose nothing."""
+        seq = storage.next_seq(self.store, self.id)
+        data = envelope.encode(out.body, sender=self.id, seq=seq, stamp=self.clock.now())
+        storage.put(self.store, out.key, data, self._revision(out.body, seq))
+        self.transport.publish(out.key, data, out.cls, replace=True)
+        self._apply(out.body)
+
+    @staticmethod
+    def _revision(body, seq: int) -> int:
+        hint = body.revision_hint
+        return seq if hint is None else hint
+
+    def _apply(self, body) -> None:
+        try:
+            if apply(self.graph, body):
+                self.applied += 1
+        except ValueError as err:  # GraphError: a constraint the optimiser cannot take
+            log.warning("%s: not applied (%s): %s", self.id, type(body).__name__, err)
+
+    # --- receive path -----------------------------------------------------------------------
+
+    def _reject(self, key: str, err: Exception) -> None:
+        reason = getattr(err, "reason", type(err).__name__)
+        self.rejects[reason] += 1
+        if (key, reason) not in self._logged_rejects and len(self._logged_rejects) < 10_000:
+            self._logged_rejects.add((key, reason))
+            log.warning("%s: rejected payload on %s: %s", self.id, key, err)
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        try:
+            parsed = keys.parse(key)
+        except keys.InvalidKey as err:
+            self._reject(key, err)
+            return
+        if parsed.kind in (keys.Kind.AGENT_LIVELINESS, keys.Kind.AGENT_MAP,
+                           keys.Kind.AGENT_GRAPH, keys.Kind.AGENT_DIGEST):
+            return
+        try:
+            env = envelope.decode(payload, key_expr=key)
+        except DecodeError as err:
+            self._reject(key, err)
+            return
+        if env.sender == self.id:
+            return  # our own publication, already stored and applied
+        self._receive(key, payload, env)
+
+    def _on_resynced(self, key: str, payload: bytes) -> None:
+        """An item fetched by resync (already decoded and stored by it, or not: be idempotent)."""
+        try:
+            env = envelope.decode(payload, key_expr=key)
+        except DecodeError as err:
+            self._reject(key, err)
+            return
+        self._receive(key, payload, env)
+
+    def _receive(self, key: str, payload: bytes, env) -> None:
+        if storage.put(self.store, key, payload, env.revision):
+            self._apply(env.body)
+
+    # --- sensors ----------------------------------------------------------------------------
+
+    def _make_slam(self):
+        from agent.slam import LocalSlam, LocalSlamOptions
+
+        kwargs: dict[str, Any] = {"robot": self.id, "options": LocalSlamOptions(),
+                                  "datum": tuple(self.cfg.fleet.datum)}
+        first = self._own_seq_floor + 1
+        try:
+            return LocalSlam(first_seq=first, **kwargs)
+        except TypeError:
+            if first > 0:
+                log.warning("%s: front-end cannot continue submap numbering at %d", self.id,
+                            first)
+            return LocalSlam(**kwargs)
+
+    async def _sensor_loop(self) -> None:
+        source = open_source(self.cfg.sensors)
+        if source is None:
+            self.sensors_done = True
+            return
+        self.slam = self._make_slam()
+        sim_paced = self.cfg.clock.kind == "sim" and self.cfg.sensors.source == "sim"
+        offset: float | None = 0.0 if sim_paced else None
+        resume_after = self.clock.now() if sim_paced else -np.inf
+        next_traj = -np.inf
+        next_pose = -np.inf
+        pose_period = (1.0 / self.cfg.cycle.pose_rate_hz if self.cfg.cycle.pose_rate_hz > 0
+                       else np.inf)
+        n = 0
+        for reading in source:
+            if reading.stamp < resume_after - 0.05:
+                continue  # restarted mid-run: the robot's sensors were off while it was down
+            if offset is None:
+                offset = self.clock.now() - reading.stamp
+            due = reading.stamp + offset
+            if due > self.clock.now():
+                await self.clock.sleep_until(due)
+            elif (n := n + 1) % READINGS_PER_YIELD == 0:
+                await asyncio.sleep(0)
+            if self._stop.is_set():
+                return
+            for event in self.slam.add(reading):
+                for out in event_messages(self.fleet, self.id, event, self.clock.now(),
+                                          self._opened):
+                    self._emit(out)
+            if reading.stamp >= next_traj or reading.stamp >= next_pose:
+                sid, local = self.slam.current_pose()
+                if reading.stamp >= next_traj:
+                    self.trajectory.append((float(reading.stamp), sid.robot, int(sid.seq),
+                                            *map(float, local)))
+                    next_traj = reading.stamp + TRAJECTORY_PERIOD_S
+                if reading.stamp >= next_pose:
+                    self._publish_pose(sid, np.asarray(local, dtype=np.float64))
+                    next_pose = reading.stamp + pose_period
+        self.sensors_done = True
+        log.info("%s: sensor source finished at t=%.1f", self.id, self.clock.now())
+
+    def _publish_pose(self, sid: SubmapId, local: np.ndarray) -> None:
+        glob = None
+        if sid in self.graph.graph:
+            glob = compose(self.graph.graph.pose(sid), local)
+        self._emit(robot_pose_message(self.fleet, self.id, sid, local, self.clock.now(), glob))
+
+    # --- mapbuilder cycle -------------------------------------------------------------------
+
+    async def _cycle_loop(self) -> None:
+        period = 1.0 / self.cfg.cycle.rate_hz
+        next_t = self.clock.now()
+        map_period = 1.0 / self.cfg.cycle.map_rate_hz if self.cfg.cycle.map_rate_hz > 0 else None
+        while not self._stop.is_set():
+            next_t += period
+            await self.clock.sleep_until(next_t)
+            if self.clock.now() - next_t > 5 * period:
+                next_t = self.clock.now()  # fell far behind: skip, don't burst
+            now = self.clock.now()
+            res = self.cycle.step(now)
+            for t, s, z, info, score in res.matches:
+                self._emit(match_message(self.fleet, self.id, t, s, z, info, score, now))
+            for sid, pose, epoch in res.lockdowns:
+                self._emit(lockdown_message(self.fleet, sid, pose, epoch, now))
+            build_s = 0.0
+            if map_period is not None and now - self._last_map_build >= map_period:
+                t0 = time.perf_counter()
+                self.global_map()
+                build_s = time.perf_counter() - t0
+                self._last_map_build = now
+            self.cycle_log.append({
+                "t": now, "optimize_s": res.optimize_s, "match_s": res.match_s,
+                "build_s": build_s, "iterations": res.iterations,
+                "matches_tried": res.matches_tried, "matches": len(res.matches),
+                "lockdowns": len(res.lockdowns), "nodes": len(self.graph.graph),
+            })
+            await asyncio.sleep(0)
+
+    # --- queries ----------------------------------------------------------------------------
+
+    def global_map(self):
+        """The fused global map at the current poses (cached until the graph changes)."""
+        version = (self.graph.version, len(self.graph.submaps),
+                   sum(sm.revision for sm in self.graph.submaps.values()))
+        if self._map_cache is None or self._map_cache[0] != version:
+            self._map_cache = (version, render_map(self.graph))
+        return self._map_cache[1]
+
+    async def _q_digest(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        entries = storage.entries(self.store, params.get("prefix", keys.fleet_prefix(self.fleet)))
+        entries = {k: v for k, v in entries.items() if _is_item(k)}
+        body = Digest.of(self.id, self.clock.now(), entries,
+                         prefix=params.get("prefix", keys.fleet_prefix(self.fleet)),
+                         compact=params.get("compact", "") in ("1", "true"))
+        data = envelope.encode(body, sender=self.id, seq=storage.next_seq(self.store, self.id),
+                               stamp=self.clock.now())
+        return [(key, data)]
+
+    async def _q_graph(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        snap = graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master)
+        snap["sensors_done"] = self.sensors_done
+        snap["stats"] = self.stats()
+        return [(key, json.dumps(snap).encode())]
+
+    async def _q_map(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        from agent.runtime.queries import map_reply
+
+        return [(key, map_reply(self.global_map(), params))]
+
+    # --- reporting --------------------------------------------------------------------------
+
+    def stats(self) -> dict[str, Any]:
+        ts = self.transport.stats() if self.transport is not None else {}
+        return {"transport": _jsonable(ts), "rejects": dict(self.rejects),
+                "applied": self.applied, "clock": self.clock.now(),
+                "wall_s": time.time() - self.started_wall}
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "agent": self.id, "role": self.cfg.agent.role, "master": self.is_master,
+            "fleet": self.fleet, "clock_end": self.clock.now(), "pid": os.getpid(),
+            "stats": self.stats(), "cycles": self.cycle_log, "trajectory": self.trajectory,
+            "graph": graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master),
+        }
+
+    def write_summary(self) -> Path:
+        """``<store>.summary.json`` beside the store: what the demo report reads at the end."""
+        path = Path(self.cfg.store.path).with_suffix(".summary.json")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.summary()))
+        tmp.replace(path)
+        return path
+
+
+def _is_item(key: str) -> bool:
+    """Items resync exchanges: submaps, constraints, lockdowns, operator input (not poses)."""
+    try:
+        kind = keys.parse(key).kind
+    except keys.InvalidKey:
+        return False
+    return kind in (keys.Kind.SUBMAP_META, keys.Kind.SUBMAP_GRID, keys.Kind.CONSTRAINT,
+                    keys.Kind.LOCKDOWN, keys.Kind.OPERATOR_CONSTRAINT)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(getattr(k, "name", k)): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, int | float | str | bool) or x is None:
+        return x
+    if hasattr(x, "_asdict"):
+        return _jsonable(x._asdict())
+    if hasattr(x, "__dataclass_fields__"):
+        return _jsonable({k: getattr(x, k) for k in x.__dataclass_fields__})
+    return str(x)
+
+
+def run_agent(cfg: AgentConfig) -> int:
+    """Run one agent until SIGTERM or SIGINT; returns the process exit code."""
+
+    async def main() -> None:
+        agent = Agent(cfg)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, agent.stop)
+        await agent.run()
+
+    asyncio.run(main())
+    return 0

@@ -1,0 +1,165 @@
+"""The fleet's pose graph as one agent knows it, built from messages that arrive in any order.
+
+Constraints, priors, lockdowns and submap grids travel on different keys and priority classes, so
+an edge can arrive before either of its submaps and a lockdown before the submap it fixes. This
+class holds such items until they can be placed, gives every new node a first pose guess (from a
+lockdown, a GPS prior, or an odometry chain to a node already placed) and keeps the optimiser's
+graph in step. Pure bookkeeping: no I/O, no clocks.
+
+Gauge: a component of the graph with no prior and no fixed node has no unique solution. Every node
+therefore carries a vanishingly weak prior (``GAUGE_INFORMATION``, a standard deviation of 10 km)
+at its first guess: it makes every system well posed and moves no estimate by more than
+micrometres, so agents whose first guesses differ still agree.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.geometry import compose, inverse
+from agent.mapbuilder.optimizer import PoseGraph
+from agent.submap import Submap, SubmapId
+
+GAUGE_INFORMATION = np.diag([1e-8, 1e-8, 1e-8])
+
+
+@dataclass(frozen=True, slots=True)
+class Relative:
+    """Edge ``frm -> to`` measuring ``relative(x_frm, x_to)``, information in frm's frame."""
+
+    id: str
+    kind: str
+    frm: SubmapId
+    to: SubmapId
+    z: np.ndarray
+    information: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Prior:
+    """Unary constraint on a submap's pose in the fleet frame (GPS, operator-fixed pose)."""
+
+    id: str
+    kind: str
+    node: SubmapId
+    z: np.ndarray
+    information: np.ndarray
+
+
+@dataclass(slots=True)
+class FleetGraph:
+    """Submaps, constraints and lockdowns held by one agent, mirrored into a :class:`PoseGraph`."""
+
+    honour_lockdowns: bool = True
+    """False on the master: it issues lockdowns and must not be bound by its own past ones."""
+    graph: PoseGraph = field(default_factory=PoseGraph)
+    submaps: dict[SubmapId, Submap] = field(default_factory=dict)
+    relatives: dict[str, Relative] = field(default_factory=dict)
+    priors: dict[str, Prior] = field(default_factory=dict)
+    lockdowns: dict[SubmapId, tuple[np.ndarray, int]] = field(default_factory=dict)
+    _placed_edges: set[str] = field(default_factory=set)
+    _pending: dict[str, Relative] = field(default_factory=dict)
+    version: int = 0
+    """Bumped whenever the graph changes, so the cycle can skip an optimisation of nothing new."""
+
+    # --- inputs ---------------------------------------------------------------------------
+
+    def add_submap(self, submap: Submap) -> bool:
+        """A grid revision; returns True when it is newer than what was held."""
+        old = self.submaps.get(submap.id)
+        if old is not None and (old.revision, old.closed) >= (submap.revision, submap.closed):
+            return False
+        self.submaps[submap.id] = submap
+        return True
+
+    def add_relative(self, rel: Relative) -> bool:
+        if rel.id in self.relatives:
+            return False
+        self.relatives[rel.id] = rel
+        self._pending[rel.id] = rel
+        self._settle()
+        return True
+
+    def add_prior(self, prior: Prior) -> bool:
+        if prior.id in self.priors:
+            return False
+        self.priors[prior.id] = prior
+        if prior.node not in self.graph:
+            self._add_node(prior.node, np.asarray(prior.z, dtype=np.float64))
+        self.graph.add_prior(prior.node, np.asarray(prior.z, dtype=np.float64),
+                             np.asarray(prior.information, dtype=np.float64),
+                             kind=prior.kind, edge_id=prior.id)
+        self.version += 1
+        self._settle()
+        return True
+
+    def apply_lockdown(self, node: SubmapId, pose: np.ndarray, revision: int) -> bool:
+        """Record the master's fixed pose for ``node``; returns True if it was news."""
+        held = self.lockdowns.get(node)
+        if held is not None and held[1] >= revision:
+            return False
+        pose = np.asarray(pose, dtype=np.float64)
+        self.lockdowns[node] = (pose.copy(), revision)
+        if self.honour_lockdowns:
+            if node not in self.graph:
+                self._add_node(node, pose)
+            self.graph.set_fixed(node, pose)
+            self.version += 1
+            self._settle()
+        return True
+
+    # --- queries --------------------------------------------------------------------------
+
+    def poses(self) -> dict[SubmapId, np.ndarray]:
+        return self.graph.poses()
+
+    def nodes(self) -> list[SubmapId]:
+        return list(self.graph.poses())
+
+    def pending_edges(self) -> list[str]:
+        """Edges still waiting for one of their submaps to be placed."""
+        return list(self._pending)
+
+    def edge_list(self) -> list[tuple[str, str, SubmapId, SubmapId]]:
+        """``(id, kind, frm, to)`` of every relative edge in the graph (for pictures, queries)."""
+        return [(r.id, r.kind, r.frm, r.to) for eid, r in self.relatives.items()
+                if eid in self._placed_edges]
+
+    # --- placement ------------------------------------------------------------------------
+
+    def _add_node(self, key: Hashable, pose: np.ndarray) -> None:
+        self.graph.add_node(key, pose)
+        self.graph.add_prior(key, pose, GAUGE_INFORMATION, kind="gauge", edge_id=f"gauge:{key}")
+        held = self.lockdowns.get(key)  # type: ignore[arg-type]
+        if held is not None and self.honour_lockdowns:
+            self.graph.set_fixed(key, held[0])
+        self.version += 1
+
+    def _settle(self) -> None:
+        """Place every waiting edge whose ends can be placed; repeat until nothing moves.
+
+        A submap known only by its grid (no prior, no edge, no lockdown yet) stays unplaced: a
+        guess of the origin would be meaningless and could trap the optimiser.
+        """
+        progress = True
+        while progress and self._pending:
+            progress = False
+            for eid, rel in list(self._pending.items()):
+                has_i, has_j = rel.frm in self.graph, rel.to in self.graph
+                if not (has_i or has_j):
+                    continue
+                z = np.asarray(rel.z, dtype=np.float64)
+                if not has_j:
+                    self._add_node(rel.to, compose(self.graph.pose(rel.frm), z))
+                elif not has_i:
+                    self._add_node(rel.frm, compose(self.graph.pose(rel.to), inverse(z)))
+                self.graph.add_edge(rel.frm, rel.to, z,
+                                    np.asarray(rel.information, dtype=np.float64),
+                                    kind=rel.kind, edge_id=eid)
+                self._placed_edges.add(eid)
+                del self._pending[eid]
+                self.version += 1
+                progress = True

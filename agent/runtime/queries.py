@@ -1,0 +1,117 @@
+"""What an agent answers on its queryables: a pose-graph snapshot and the global map.
+
+``agents/<id>/graph`` replies with JSON (people read it: ``magicmap query graph``), and
+``agents/<id>/map`` with a PNG (default) or raw tiles. Map parameters (Zenoh selector
+parameters, ``key?region=x0,y0,x1,y1;channel=r;resolution=0.2;format=png``):
+
+- ``region``: fleet-frame window in metres; default the whole map.
+- ``channel``: ``rgb`` (default), ``r`` (occupancy), ``g`` (navigation cost), ``b`` (vertical).
+- ``resolution``: metres per output cell, a multiple of the map's 10 cm (block-sampled).
+- ``format``: ``png`` or ``raw`` (msgpack: shape, origin, resolution, zstd channel bytes).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+import zstandard
+
+from agent.runtime.fleet_graph import FleetGraph
+
+
+def graph_snapshot(graph: FleetGraph, agent: str, now: float, master: bool) -> dict[str, Any]:
+    """Nodes (pose, fixed, closed, revision), edges and counts, as plain JSON values."""
+    g = graph.graph
+    nodes = []
+    for sid, pose in g.poses().items():
+        sm = graph.submaps.get(sid)
+        nodes.append({
+            "robot": sid.robot, "seq": int(sid.seq), "pose": [float(v) for v in pose],
+            "fixed": bool(g.is_fixed(sid)), "grid": sm is not None,
+            "closed": bool(sm.closed) if sm is not None else False,
+            "revision": int(sm.revision) if sm is not None else -1,
+        })
+    edges = [{"id": eid, "kind": kind, "frm": [f.robot, int(f.seq)], "to": [t.robot, int(t.seq)]}
+             for eid, kind, f, t in graph.edge_list()]
+    kinds: dict[str, int] = {}
+    for _eid, kind, _f, _t in graph.edge_list():
+        kinds[kind] = kinds.get(kind, 0) + 1
+    for p in graph.priors.values():
+        kinds[p.kind] = kinds.get(p.kind, 0) + 1
+    return {
+        "agent": agent, "master": master, "stamp": now, "nodes": nodes, "edges": edges,
+        "constraints": len(graph.relatives) + len(graph.priors), "constraint_kinds": kinds,
+        "pending_edges": len(graph.pending_edges()), "lockdowns": len(graph.lockdowns),
+        "submaps": len(graph.submaps),
+        "closed_submaps": sum(1 for s in graph.submaps.values() if s.closed),
+    }
+
+
+def render_map(graph: FleetGraph):
+    """Fuse every placed submap at its current pose into the global map (the builder's job)."""
+    from agent.mapbuilder.builder import BuilderOptions, MapBuilder
+
+    poses = graph.poses()
+    submaps = {sid: sm for sid, sm in graph.submaps.items() if sid in poses}
+    builder = _builder_cache.get("b")
+    if builder is None:
+        builder = _builder_cache["b"] = MapBuilder(BuilderOptions())
+    return builder.render(submaps, {sid: poses[sid] for sid in submaps})
+
+
+_builder_cache: dict[str, Any] = {}
+
+
+def _channels(gmap, channel: str) -> np.ndarray:
+    if channel == "rgb":
+        return np.stack([gmap.r, gmap.g, gmap.b], axis=-1)
+    if channel in ("r", "g", "b"):
+        return getattr(gmap, channel)
+    raise ValueError(f"channel must be rgb, r, g or b, got {channel!r}")
+
+
+def crop(gmap, params: dict[str, str]) -> tuple[np.ndarray, tuple[float, float], float]:
+    """The map's cells for ``params`` (region, channel, resolution) with origin and cell size."""
+    data = _channels(gmap, params.get("channel", "rgb").lower())
+    res0 = float(gmap.resolution)
+    ox, oy = float(gmap.origin[0]), float(gmap.origin[1])
+    if "region" in params:
+        try:
+            x0, y0, x1, y1 = (float(v) for v in params["region"].split(","))
+        except ValueError:
+            raise ValueError(
+                f"region must be x0,y0,x1,y1 in metres, got {params['region']!r}") from None
+        if not (x1 > x0 and y1 > y0):
+            raise ValueError(f"region {params['region']!r} is empty")
+        c0 = int(np.clip(np.floor((x0 - ox) / res0), 0, data.shape[1]))
+        c1 = int(np.clip(np.ceil((x1 - ox) / res0), 0, data.shape[1]))
+        r0 = int(np.clip(np.floor((y0 - oy) / res0), 0, data.shape[0]))
+        r1 = int(np.clip(np.ceil((y1 - oy) / res0), 0, data.shape[0]))
+        data = data[r0:r1, c0:c1]
+        ox, oy = ox + c0 * res0, oy + r0 * res0
+    res = res0
+    if "resolution" in params:
+        want = float(params["resolution"])
+        step = max(1, int(round(want / res0)))
+        data = data[::step, ::step]
+        res = res0 * step
+    return np.ascontiguousarray(data), (ox, oy), res
+
+
+def map_reply(gmap, params: dict[str, str]) -> bytes:
+    """The bytes a map query gets: PNG (image rows top = north) or raw msgpack tiles."""
+    data, origin, res = crop(gmap, params)
+    fmt = params.get("format", "png").lower()
+    if fmt == "png":
+        from agent.mapbuilder.builder.outputs import encode_png
+
+        return encode_png(data[::-1])
+    if fmt == "raw":
+        z = zstandard.ZstdCompressor(level=3)
+        return msgpack.packb({"shape": list(data.shape), "origin": list(origin),
+                              "resolution": res, "dtype": "uint8",
+                              "channel": params.get("channel", "rgb"),
+                              "data": z.compress(data.tobytes())}, use_bin_type=True)
+    raise ValueError(f"format must be png or raw, got {fmt!r}")

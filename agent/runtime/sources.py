@@ -1,0 +1,61 @@
+"""Sensor sources an agent can read from: one robot of the fleet simulator, or a CARMEN log.
+
+Both yield ``agent.sensors`` readings in stamp order. The agent paces them against its clock
+(a reading is processed once the clock passes its stamp), so the same source serves real time
+and a simulated fleet running faster than real time.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+
+from agent.config import SensorsConfig
+from agent.sensors import SensorReading
+
+log = logging.getLogger(__name__)
+
+
+def scenario_datum(scenario: str, seed: int = 0) -> tuple[float, float]:
+    """The UTM datum a simulator scenario's GPS is relative to (for fleet configs)."""
+    from agent.sim import load_scenario
+
+    sc = load_scenario(scenario, seed=seed)
+    return tuple(float(v) for v in sc.datum)  # type: ignore[return-value]
+
+
+def simulated_robot(scenario: str, robot: str, seed: int = 0,
+                    duration_s: float | None = None) -> Iterator[SensorReading]:
+    """One robot's readings from the deterministic fleet simulator.
+
+    Every robot process runs the same seeded simulation and keeps its own robot's readings: the
+    other robots must still be simulated because they appear in this robot's laser scans.
+    """
+    from agent.sim import FleetSimulator, load_scenario
+
+    sc = load_scenario(scenario, seed=seed)
+    names = sc.robot_names
+    if robot not in names:
+        raise ValueError(f"scenario {scenario!r} has no robot {robot!r} (has {names})")
+    sim = FleetSimulator(sc, seed=seed)
+    duration = duration_s if duration_s is not None else sc.duration
+    for rid, reading in sim.run(duration):
+        if rid == robot:
+            yield reading
+
+
+def carmen_log(path: str) -> Iterator[SensorReading]:
+    """Scans and odometry of a CARMEN log; malformed lines are reported once at the end."""
+    from agent.io.carmen import read_carmen
+
+    yield from read_carmen(path)
+
+
+def open_source(cfg: SensorsConfig) -> Iterator[SensorReading] | None:
+    """The readings a host config names; None for an agent without sensors (the GCS)."""
+    if cfg.source == "sim":
+        assert cfg.scenario and cfg.robot
+        return simulated_robot(cfg.scenario, cfg.robot, cfg.seed, cfg.duration_s)
+    if cfg.source == "carmen":
+        return carmen_log(str(cfg.path))
+    return None
