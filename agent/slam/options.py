@@ -1,0 +1,154 @@
+"""Options of the local SLAM front-end, one small dataclass per stage (Cartographer style).
+
+The defaults are the one profile that serves every environment: the simulator's MAGIC-like
+worlds and the real CARMEN logs alike. Nothing here is tuned to one log; the only differences a
+deployment may need are sensor facts (field of view, range, whether GPS exists), and those the
+front-end reads from the readings themselves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True, slots=True)
+class RegistrationOptions:
+    """Scan-to-submap registration: point-to-line ICP on a KD-tree of the submap's points."""
+
+    scan_voxel: float = 0.05
+    """Scan points are thinned to one per ``scan_voxel`` square (m) before matching."""
+    max_scan_points: int = 400
+    """At most this many scan points are matched (evenly subsampled after the voxel filter)."""
+    reference_voxel: float = 0.03
+    """The submap's reference cloud keeps one mean point per ``reference_voxel`` square (m)."""
+    rebuild_every: int = 3
+    """Rebuild the reference KD-tree (and its normals) after this many integrated scans."""
+    normal_neighbours: int = 7
+    """Neighbours used to fit each reference point's line (local PCA)."""
+    max_line_thickness: float = 0.35
+    """A neighbourhood whose spread across its line is over this fraction of the spread along
+    it is no line: such reference points are matched point-to-point instead."""
+    max_correspondence: float = 0.5
+    """First ICP iteration pairs points up to this distance (m); it shrinks to ``min_...``."""
+    min_correspondence: float = 0.15
+    robust_scale: float = 0.03
+    """Cauchy kernel scale (m): residuals well beyond it (moving things, clutter) weigh little."""
+    max_iterations: int = 20
+    converged_step: float = 1e-4
+    """Stop once a Gauss-Newton step moves less than this (m, and rad)."""
+    min_inlier_fraction: float = 0.3
+    """A match with fewer scan points within ``3 * robust_scale`` of their line has failed."""
+    min_points: int = 20
+    residual_floor: float = 0.01
+    """Lower bound on the per-point residual sigma (m) used for the match's covariance, which
+    keeps the EKF from trusting a single match beyond what 10 cm submaps can hold."""
+
+
+@dataclass(frozen=True, slots=True)
+class EkfOptions:
+    """EKF on the pose inside the current submap, with the tilt-driven motion-model switch."""
+
+    odom_trans_noise: float = 0.05
+    """Odometry translation sigma per metre travelled (fraction), normal model."""
+    odom_rot_noise: float = 0.02
+    """Odometry rotation sigma per metre travelled (rad/m), normal model."""
+    odom_rot_per_rad: float = 0.05
+    """Odometry rotation sigma per radian turned (fraction)."""
+    gyro_noise: float = 0.005
+    """Integrated gyro sigma per radian turned (fraction); the gyro also adds
+    ``gyro_noise_per_s`` (rad/sqrt(s)) of drift."""
+    gyro_noise_per_s: float = 0.002
+    slip_tilt: float = 0.087
+    """|roll| or |pitch| above this (rad, 5 deg) means ramps or rough ground: switch to the
+    model that trusts registration (wheel slip)."""
+    slip_trans_factor: float = 10.0
+    """In the slip model the odometry translation noise is multiplied by this factor."""
+    min_process_noise: float = 1e-4
+    """Sigma (m, rad) added to every prediction so the filter never becomes singular."""
+    registration_gate: float = 25.0
+    """Mahalanobis chi-square (3 dof) above which a registration result contradicts the motion
+    model and is rejected; in the slip model the gate is ``slip_gate_factor`` wider."""
+    slip_gate_factor: float = 4.0
+    gate_floor_m: float = 0.05
+    gate_floor_rad: float = 0.05
+    """Innovations smaller than these are always accepted: the gate is for false matches
+    (jumps), not for the centimetres by which a per-scan odometry noise model is optimistic."""
+    max_consecutive_rejects: int = 5
+    """After this many rejected matches in a row the filter follows the matcher again."""
+
+
+@dataclass(frozen=True, slots=True)
+class GridOptions:
+    """The 10 cm log-odds grid of a submap."""
+
+    resolution: float = 0.10
+    max_range: float = 20.0
+    """Laser returns and free space beyond this range (m) are not integrated: far cells are
+    poorly localised and cost bandwidth."""
+    hit_log_odds: float = 0.85
+    miss_log_odds: float = -0.4
+    min_log_odds: float = -2.0
+    max_log_odds: float = 3.5
+    free_stop: float = 0.15
+    """Free-space rays stop this far (m) before the hit, so grazing beams do not erase walls."""
+    min_hit_ratio: float = 0.3
+    """A cell counts as occupied only while hits / (hits + misses) is at least this: a moving
+    thing that was seen once and then seen through many times leaves no obstacle."""
+    occupied_log_odds: float = 0.5
+    free_log_odds: float = -0.5
+    """Render: above ``occupied_log_odds`` (and hit ratio) -> 255, below ``free_log_odds`` -> 0,
+    anything else observed or not -> 128. Three levels keep the zstd payload small."""
+    crop_margin: int = 1
+    """Cells kept around the observed bounding box when rendering."""
+    slope_max: float = 0.6
+    """Terrain slope (rad) that maps to the full vertical cost 255."""
+    step_max: float = 0.25
+    """Height step (m) between profile samples that maps to the full vertical cost 255."""
+
+
+@dataclass(frozen=True, slots=True)
+class GpsOptions:
+    """Which GPS / compass readings become ground-truth priors."""
+
+    max_hdop: float = 1.5
+    min_satellites: int = 8
+    sigma_per_hdop: float = 2.0
+    """Position sigma (m) per unit of HDOP."""
+    compass_sigma: float = 0.17
+    """Compass heading sigma (rad, ~10 deg)."""
+    max_compass_age: float = 1.0
+    """A compass reading older than this (s) at the fix is not used."""
+    gate_chi2: float = 9.21
+    """Chi-square gate (2 dof, 99 %) on the position innovation against the filter."""
+    heading_gate_chi2: float = 6.63
+    """Chi-square gate (1 dof, 99 %) on the heading innovation."""
+    drift_per_metre: float = 0.05
+    """Growth of the alignment's position sigma per metre travelled (m/m) and heading sigma
+    (rad/m), because the chain of submaps drifts between fixes."""
+    init_fixes: int = 3
+    """Fixes needed, mutually consistent, before the first prior is emitted."""
+
+
+@dataclass(frozen=True, slots=True)
+class LocalSlamOptions:
+    """Everything the front-end can be told; the defaults are the one shared profile."""
+
+    close_distance: float = 4.0
+    """Close the submap after this much travel (m) from its origin along the path."""
+    close_rotation: float = 6.3
+    """... or after this much accumulated rotation (rad): spinning on the spot smears a grid."""
+    update_period: float = 5.0
+    """Emit a SubmapUpdated with the grid every this many seconds while a submap is open."""
+    carry_over_radius: float = 15.0
+    """When a submap opens, the previous reference points within this radius (m) seed its
+    registration so that the first scans have something to match."""
+    constraint_sigma_floor: tuple[float, float] = (0.01, 0.005)
+    """Sigmas (m, rad) added to the EKF covariance before it becomes an odometry constraint's
+    information: scan matching inside a 10 cm grid is not better than this, and an
+    overconfident chain would fight every loop closure."""
+    mover_timeout: float = 0.5
+    """KnownMovers older than this (s) no longer mask scans."""
+    registration: RegistrationOptions = field(default_factory=RegistrationOptions)
+    ekf: EkfOptions = field(default_factory=EkfOptions)
+    grid: GridOptions = field(default_factory=GridOptions)
+    gps: GpsOptions = field(default_factory=GpsOptions)
