@@ -38,18 +38,25 @@ def occupied_mask(submap: Submap, threshold: int) -> NDArray[np.bool_]:
     return submap.occupancy > threshold
 
 
-def build_likelihood(target: Submap, sigma_m: float, threshold: int) -> LikelihoodGrid:
-    """The uint8 match likelihood of ``target`` for a Gaussian of ``sigma_m`` metres."""
+def obstacle_distance(target: Submap, threshold: int) -> NDArray[np.float64] | None:
+    """Distance in cells from every cell to the nearest occupied one (``None``: none occupied).
+
+    Computed once per target and shared by the likelihoods of every sigma."""
     occ = occupied_mask(target, threshold)
     if not occ.any():
-        values = np.zeros(occ.shape, dtype=np.uint8)
+        return None
+    return ndimage.distance_transform_edt(~occ)
+
+
+def build_likelihood(target: Submap, sigma_m: float, threshold: int,
+                     distance: NDArray[np.float64] | None = None) -> LikelihoodGrid:
+    """The uint8 match likelihood of ``target`` for a Gaussian of ``sigma_m`` metres."""
+    d = obstacle_distance(target, threshold) if distance is None else distance
+    if d is None:
+        values = np.zeros(target.shape, dtype=np.uint8)
     else:
         sigma_cells = sigma_m / target.resolution
-        reach = int(np.ceil(3.0 * sigma_cells)) + 1
-        # distance (in cells) to the nearest occupied cell; beyond 3 sigma the value rounds to 0
-        d = ndimage.distance_transform_edt(~occ)
         like = np.exp(-0.5 * (d / sigma_cells) ** 2)
-        like[d > reach] = 0.0
         values = np.round(like * LIKELIHOOD_MAX).astype(np.uint8)
     return LikelihoodGrid(values=values, origin=(float(target.origin[0]), float(target.origin[1])),
                           resolution=float(target.resolution), sigma_m=float(sigma_m))

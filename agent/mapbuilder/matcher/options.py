@@ -56,8 +56,11 @@ class MatcherOptions:
       match likelihood for the coarse search; wide enough that the 7.5-degree angle steps still
       find the basin of the true pose.
     - ``refine_sigma_m``, ``refine_half_theta_deg``, ``refine_angle_step_deg``,
-      ``refine_half_cells``: the fine search around the coarse best (half-cell shifts and fine
-      angles) that gives the constraint's mean to a few centimetres and a fraction of a degree.
+      ``refine_half_cells``: the fine search around the coarse best (the coarse angle steps
+      leave the coarse translation up to ~0.5 m off, hence +-6 cells).
+    - ``posterior_half_cells``, ``posterior_half_theta_deg``: the small surface around the
+      refined best (fine angles times half-cell shifts) whose posterior mean and covariance
+      give the constraint to a few centimetres and a fraction of a degree.
     - ``survey_half_m``: translations surveyed at the refined angle to measure how constrained
       the match is (a corridor gives a long ridge here).
     - ``score_temperature``: score units per e-fold of likelihood (log L = score / T).
@@ -72,7 +75,9 @@ class MatcherOptions:
     refine_sigma_m: float = 0.10
     refine_half_theta_deg: float = 4.5
     refine_angle_step_deg: float = 0.25
-    refine_half_cells: int = 2
+    refine_half_cells: int = 6
+    posterior_half_cells: int = 2
+    posterior_half_theta_deg: float = 0.75
     survey_half_m: float = 1.5
     score_temperature: float = 0.01
     method: Literal["auto", "exhaustive", "branch_bound"] = "auto"
@@ -96,5 +101,6 @@ class MatcherOptions:
         if self.method not in ("auto", "exhaustive", "branch_bound"):
             raise ValueError(f"MatcherOptions.method must be auto, exhaustive or branch_bound, "
                              f"got {self.method!r}")
-        if self.refine_half_cells < 0 or self.survey_half_m < 0 or self.refine_half_theta_deg < 0:
+        if min(self.refine_half_cells, self.posterior_half_cells, self.survey_half_m,
+               self.refine_half_theta_deg, self.posterior_half_theta_deg) < 0:
             raise ValueError("MatcherOptions refine/survey extents must be >= 0")
