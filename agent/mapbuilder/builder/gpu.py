@@ -1,0 +1,122 @@
+"""The WGSL back end of the builder: submaps resident in storage buffers, tile jobs dispatched.
+
+Pipelines come from the process's :class:`~agent.gpu.GpuContext` (created once); the two
+submap stores grow only when they must; each render uploads the entry lists and reads back one
+buffer per kernel.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.gpu import GpuContext
+from agent.mapbuilder.builder.reference import binomial_weights
+from agent.mapbuilder.builder.tiles import TILE, SubmapTable, TileLists
+
+FUSE_SHADER = "build_fuse.wgsl"
+BLUR_SHADER = "build_blur.wgsl"
+_MAX_GROUPS = 65535
+
+
+class GpuSink:
+    """Packed submap channels in two GPU storage buffers."""
+
+    def __init__(self, ctx: GpuContext) -> None:
+        self.ctx = ctx
+        self.r: Any = None
+        self.b: Any = None
+
+    def allocate(self, capacity: int) -> None:
+        if self.r is not None:
+            self.r.destroy()
+            self.b.destroy()
+        self.r = self.ctx.storage_buffer(size=capacity)
+        self.b = self.ctx.storage_buffer(size=capacity)
+
+    def write(self, offset: int, r: NDArray[np.uint8], b: NDArray[np.uint8]) -> None:
+        self.ctx.device.queue.write_buffer(self.r, offset, r.tobytes())
+        self.ctx.device.queue.write_buffer(self.b, offset, b.tobytes())
+
+
+def _job_groups(n_jobs: int) -> tuple[int, int]:
+    return min(n_jobs, _MAX_GROUPS), (n_jobs + _MAX_GROUPS - 1) // _MAX_GROUPS
+
+
+class GpuKernels:
+    """Runs the fuse and blur shaders; results equal :mod:`.reference` exactly."""
+
+    def __init__(self, ctx: GpuContext) -> None:
+        self.ctx = ctx
+        self.fuse_pipe = ctx.pipeline(FUSE_SHADER, "fuse")
+        self.blur_pipe = ctx.pipeline(BLUR_SHADER, "blur")
+        self.sink = GpuSink(ctx)
+        self.gpu_bytes = 0
+        """Bytes of the transient buffers of the last call (for the memory figure)."""
+
+    def fuse(self, lists: TileLists, table: SubmapTable, offsets: NDArray[np.int64], wc: int
+             ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+        m = lists.tiles.size
+        if m == 0:
+            empty = np.zeros((0, TILE, TILE), dtype=np.uint8)
+            return empty, empty
+        n = len(table)
+        subs = np.zeros((n, 3, 4), dtype=np.int32)
+        subs[:, 0, :] = table.affine
+        subs[:, 1, 0] = table.width
+        subs[:, 1, 1] = table.height
+        subs[:, 1, 2] = offsets
+        subs[:, 1, 3] = table.origin_col
+        subs[:, 2, 0] = table.origin_row
+        subs[:, 2, 1] = table.age
+        subs[:, 2, 2] = table.dist_scale
+        # entries of the listed tiles, gathered in job order
+        total = int(lists.count.sum())
+        order = np.repeat(lists.start - (np.cumsum(lists.count) - lists.count), lists.count) \
+            + np.arange(total)
+        entries = np.empty((max(total, 1), 4), dtype=np.int32)
+        if total:
+            entries[:total, 0] = lists.sub[order]
+            entries[:total, 1] = np.minimum(lists.lb[order], 2**31 - 1)
+            entries[:total, 2] = lists.bu[order]
+            entries[:total, 3] = lists.bv[order]
+        jobs = np.empty((m, 2), dtype=np.uint32)
+        jobs[:, 0] = np.cumsum(lists.count) - lists.count
+        jobs[:, 1] = lists.count
+        params = np.array([wc, m, 0, 0], dtype=np.uint32)
+        ctx = self.ctx
+        out = ctx.storage_buffer(size=m * TILE * TILE * 4, readable=True)
+        bufs = {0: ctx.storage_buffer(subs), 1: ctx.storage_buffer(entries),
+                2: ctx.storage_buffer(jobs), 3: self.sink.r, 4: self.sink.b, 5: out,
+                6: ctx.uniform_buffer(params)}
+        self.gpu_bytes = sum(bufs[k].size for k in (0, 1, 2, 5))
+        gy, gz = _job_groups(m)
+        ctx.dispatch(self.fuse_pipe, ctx.bind_group(self.fuse_pipe, bufs), (16, gy, gz))
+        packed = ctx.read(out, np.uint32, m * TILE * TILE).reshape(m, TILE, TILE)
+        for k in (0, 1, 2, 5):
+            bufs[k].destroy()
+        return (packed & 0xFF).astype(np.uint8), ((packed >> 8) & 0xFF).astype(np.uint8)
+
+    def blur(self, r_padded: NDArray[np.uint8], n: int, tiles_xy: NDArray[np.int64]
+             ) -> NDArray[np.uint8]:
+        m = tiles_xy.shape[0]
+        if m == 0:
+            return np.zeros((0, TILE, TILE), dtype=np.uint8)
+        h, w = r_padded.shape
+        pitch = (w + 3) & ~3
+        raster = np.zeros((h, pitch), dtype=np.uint8)
+        raster[:, :w] = r_padded
+        ctx = self.ctx
+        out = ctx.storage_buffer(size=m * TILE * TILE * 4, readable=True)
+        bufs = {0: ctx.storage_buffer(raster), 1: ctx.storage_buffer(tiles_xy.astype(np.uint32)),
+                2: ctx.storage_buffer(binomial_weights(n).astype(np.uint32)), 3: out,
+                4: ctx.uniform_buffer(np.array([n, pitch, m, 0], dtype=np.uint32))}
+        self.gpu_bytes = max(self.gpu_bytes, sum(bufs[k].size for k in (0, 1, 3)))
+        gx, gy = _job_groups(m)
+        ctx.dispatch(self.blur_pipe, ctx.bind_group(self.blur_pipe, bufs), (gx, gy, 1))
+        g = ctx.read(out, np.uint32, m * TILE * TILE).reshape(m, TILE, TILE).astype(np.uint8)
+        for k in (0, 1, 3):
+            bufs[k].destroy()
+        return g

@@ -1,0 +1,297 @@
+"""MapBuilder: fuses every submap at its optimised pose into the global map, incrementally.
+
+One call of :meth:`MapBuilder.render` is one frame of the paper's builder. The builder keeps the
+last frame as tiles: the next call redraws only the tiles touched by submaps that appeared,
+disappeared, changed grid (revision) or moved beyond ``move_threshold_m`` /
+``turn_threshold_rad`` (their old footprint and their new one), so a loop closure that shifts a
+few submaps costs a few tiles. A submap that moved less keeps the pose it was drawn at, so the
+frame always equals a full render at those "drawn" poses.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.mapbuilder.builder import depth_cost, reference
+from agent.mapbuilder.builder.global_map import GlobalMap
+from agent.mapbuilder.builder.options import BuilderOptions
+from agent.mapbuilder.builder.packing import HostSink, PackedSubmaps
+from agent.mapbuilder.builder.tiles import (
+    TILE,
+    Region,
+    SubmapTable,
+    TileLists,
+    check_submap,
+    footprint_tiles,
+    submap_table,
+    tile_lists,
+)
+from agent.mapbuilder.builder.window import choose_region
+from agent.submap import Submap, SubmapId
+
+log = logging.getLogger(__name__)
+
+_STORE_LIMIT = 120 * 2**20  # per channel, under lavapipe's 128 MiB per binding
+
+
+@dataclass(slots=True)
+class _Drawn:
+    """What a submap looked like when its tiles were last drawn."""
+
+    pose: NDArray[np.float64]
+    version: tuple
+
+
+@dataclass(slots=True)
+class _Frame:
+    """The cached last render."""
+
+    region: Region
+    r: NDArray[np.uint8]
+    g: NDArray[np.uint8]
+    b: NDArray[np.uint8]
+    ids: list[SubmapId]
+    drawn: dict[SubmapId, _Drawn]
+    # every (submap, tile) entry of the frame, unsorted; lbd = lower bound without age
+    e_sub: NDArray[np.int64]
+    e_tile: NDArray[np.int64]
+    e_lbd: NDArray[np.int64]
+    e_bu: NDArray[np.int64]
+    e_bv: NDArray[np.int64]
+
+
+@dataclass(slots=True)
+class RenderStats:
+    """What the last render did (for logs and benchmarks)."""
+
+    tiles_total: int = 0
+    tiles_fused: int = 0
+    tiles_blurred: int = 0
+    entries: int = 0
+    submaps_in_region: int = 0
+    backend: str = "numpy"
+    gpu_bytes: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def _version(sm: Submap) -> tuple:
+    return (sm.revision, sm.shape, sm.origin, sm.resolution, sm.stamp, id(sm.occupancy),
+            id(sm.vertical))
+
+
+class MapBuilder:
+    """Renders the global map from submaps and their optimised poses (pure computation)."""
+
+    def __init__(self, options: BuilderOptions | None = None, use_gpu: bool | None = None,
+                 datum: tuple[float, float] | None = None) -> None:
+        self.options = options or BuilderOptions()
+        self.datum = datum
+        want_gpu = self.options.use_gpu if use_gpu is None else use_gpu
+        self._kernels = None
+        if want_gpu:
+            from agent.gpu import get_context
+
+            ctx = get_context()
+            if ctx is not None:
+                from agent.mapbuilder.builder.gpu import GpuKernels
+
+                self._kernels = GpuKernels(ctx)
+        sink = self._kernels.sink if self._kernels is not None else HostSink()
+        self._store = PackedSubmaps(sink, _STORE_LIMIT)
+        self._frame: _Frame | None = None
+        self._wc = depth_cost.certainty_weight(self.options)
+        if 127 * self._wc >= 2**30:
+            raise ValueError("BuilderOptions.certainty_weight_m2="
+                             f"{self.options.certainty_weight_m2} is too large for the integer "
+                             "depth cost")
+        self.stats = RenderStats()
+
+    @property
+    def backend(self) -> str:
+        """``"wgpu"`` when the shader runs, ``"numpy"`` for the reference."""
+        return "wgpu" if self._kernels is not None else "numpy"
+
+    def invalidate(self) -> None:
+        """Forget the cached frame: the next render draws every tile."""
+        self._frame = None
+
+    # ------------------------------------------------------------------ render
+    def render(self, submaps: dict[SubmapId, Submap], poses: dict[SubmapId, NDArray[np.float64]],
+               window: tuple[float, float, float, float] | None = None) -> GlobalMap:
+        """The global map of ``submaps`` at ``poses`` (fleet frame), or of ``window``.
+
+        Submaps without a pose are left out (not yet in the graph). ``window`` is
+        ``(xmin, ymin, xmax, ymax)`` in metres; it must fit ``memory_limit_mb``. Without one the
+        map covers every submap, or, when that would exceed the limit, a sliding window of the
+        largest size that fits, centred on the newest submap (``GlobalMap.windowed``).
+        """
+        opts = self.options
+        ids = sorted(k for k in submaps if k in poses)
+        subs = [submaps[k] for k in ids]
+        for k, sm in zip(ids, subs, strict=True):
+            if sm.id != k:
+                raise ValueError(f"MapBuilder.render: submaps[{k}] holds submap {sm.id}")
+            check_submap(sm, "MapBuilder.render")
+        pose_arr = np.array([np.asarray(poses[k], dtype=np.float64).reshape(3) for k in ids],
+                            dtype=np.float64).reshape(-1, 3)
+        if not np.all(np.isfinite(pose_arr)):
+            bad = ids[int(np.argmax(~np.isfinite(pose_arr).all(axis=1)))]
+            raise ValueError(f"MapBuilder.render: pose of {bad} is not finite: {poses[bad]}")
+        pose_arr = self._drawn_poses(ids, subs, pose_arr)
+
+        region, windowed = choose_region(subs, pose_arr, window, opts)
+        # only the submaps whose footprint reaches the region take part (and are uploaded)
+        full_table = submap_table(subs, pose_arr, region, opts)
+        rng = footprint_tiles(full_table, region)
+        inside = np.flatnonzero((rng[:, 2] >= rng[:, 0]) & (rng[:, 3] >= rng[:, 1]))
+        ids = [ids[i] for i in inside]
+        subs = [subs[i] for i in inside]
+        pose_arr = pose_arr[inside]
+        table = submap_table(subs, pose_arr, region, opts)
+        offsets = self._store.sync(subs)
+
+        frame = self._frame
+        stats = RenderStats(tiles_total=region.n_tiles, submaps_in_region=len(subs),
+                            backend=self.backend)
+        if frame is not None and frame.region == region:
+            dirty, changed, keep = self._dirty_tiles(frame, ids, subs, pose_arr, region)
+            old_to_new = {k: i for i, k in enumerate(ids)}
+            remap = np.array([old_to_new.get(k, -1) for k in frame.ids], dtype=np.int64)
+            keep_mask = keep[frame.e_sub] if frame.e_sub.size else np.zeros(0, bool)
+            e = [a[keep_mask] for a in (frame.e_sub, frame.e_tile, frame.e_lbd, frame.e_bu,
+                                        frame.e_bv)]
+            e[0] = remap[e[0]]
+            new = self._entries(table, region, np.flatnonzero(changed))
+            dirty[new[1]] = True  # new footprints
+            e = [np.concatenate([a, b]) for a, b in zip(e, new, strict=True)]
+            r_map, g_map, b_map = frame.r, frame.g, frame.b
+        else:
+            dirty = np.ones(region.n_tiles, dtype=bool)
+            e = list(self._entries(table, region, None))
+            r_map = np.full(region.shape, 128, dtype=np.uint8)
+            g_map = np.zeros(region.shape, dtype=np.uint8)
+            b_map = np.zeros(region.shape, dtype=np.uint8)
+
+        if dirty.any():
+            lists = self._lists(e, table, region, dirty)
+            stats.entries = int(lists.sub.size)
+            stats.tiles_fused = int(lists.tiles.size)
+            if self._kernels is not None:
+                r_t, b_t = self._kernels.fuse(lists, table, offsets, self._wc)
+            else:
+                r_t, b_t = reference.fuse(lists, table, self._store.sink.r, self._store.sink.b,
+                                          offsets, self._wc)
+            _put_tiles(r_map, region, lists.tiles, r_t)
+            _put_tiles(b_map, region, lists.tiles, b_t)
+            blur = _dilate(dirty, region)
+            bt = np.flatnonzero(blur)
+            stats.tiles_blurred = int(bt.size)
+            n = opts.blur_taps_half
+            r_pad = np.pad(r_map, n, constant_values=0) if n else r_map
+            txy = np.stack([bt % region.tiles_x, bt // region.tiles_x], axis=-1)
+            if self._kernels is not None:
+                g_t = self._kernels.blur(r_pad, n, txy)
+                stats.gpu_bytes = self._kernels.gpu_bytes
+            else:
+                g_t = reference.blur_tiles(r_pad, n, txy)
+            _put_tiles(g_map, region, bt, g_t)
+
+        self._frame = _Frame(region=region, r=r_map, g=g_map, b=b_map, ids=ids,
+                             drawn={k: _Drawn(pose_arr[i].copy(), _version(subs[i]))
+                                    for i, k in enumerate(ids)},
+                             e_sub=e[0], e_tile=e[1], e_lbd=e[2], e_bu=e[3], e_bv=e[4])
+        self.stats = stats
+        return GlobalMap(r=r_map.copy(), g=g_map.copy(), b=b_map.copy(), origin=region.origin,
+                         resolution=region.resolution, datum=self.datum, windowed=windowed,
+                         submaps=len(subs))
+
+    # ------------------------------------------------------------------ helpers
+    def _drawn_poses(self, ids: list[SubmapId], subs: list[Submap],
+                     poses: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Poses to draw at: a submap that moved less than the thresholds keeps its old one."""
+        frame = self._frame
+        if frame is None:
+            return poses
+        out = poses.copy()
+        opts = self.options
+        for i, (k, sm) in enumerate(zip(ids, subs, strict=True)):
+            d = frame.drawn.get(k)
+            if d is None or d.version != _version(sm):
+                continue
+            dxy = math.hypot(poses[i, 0] - d.pose[0], poses[i, 1] - d.pose[1])
+            dth = abs(math.remainder(poses[i, 2] - d.pose[2], 2 * math.pi))
+            if dxy < opts.move_threshold_m and dth < opts.turn_threshold_rad:
+                out[i] = d.pose
+        return out
+
+    def _dirty_tiles(self, frame: _Frame, ids: list[SubmapId], subs: list[Submap],
+                     poses: NDArray[np.float64], region: Region
+                     ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
+        """Tiles to redraw, submaps (new numbering) whose entries must be rebuilt, and old
+        submaps (old numbering) whose cached entries still hold."""
+        changed = np.zeros(len(ids), dtype=bool)
+        for i, (k, sm) in enumerate(zip(ids, subs, strict=True)):
+            d = frame.drawn.get(k)
+            changed[i] = d is None or d.version != _version(sm) or \
+                not np.array_equal(d.pose, poses[i])
+        current = set(ids)
+        changed_ids = {ids[i] for i in np.flatnonzero(changed)}
+        keep = np.array([k in current and k not in changed_ids for k in frame.ids], dtype=bool)
+        dirty = np.zeros(region.n_tiles, dtype=bool)
+        if frame.e_sub.size and not keep.all():
+            dirty[frame.e_tile[~keep[frame.e_sub]]] = True  # old footprints
+        return dirty, changed, keep
+
+    def _entries(self, table: SubmapTable, region: Region, subset: NDArray[np.int64] | None
+                 ) -> tuple[NDArray[np.int64], ...]:
+        """All (submap, tile) entries of ``subset`` (all submaps when None), unsorted."""
+        if subset is not None and subset.size == 0:
+            z = np.zeros(0, dtype=np.int64)
+            return z, z, z, z, z
+        lists = tile_lists(table, region, None, subset)
+        tile = np.repeat(lists.tiles, lists.count)
+        lbd = lists.lb - table.age[lists.sub]
+        return lists.sub, tile, lbd, lists.bu, lists.bv
+
+    def _lists(self, e: list[NDArray[np.int64]], table: SubmapTable, region: Region,
+               dirty: NDArray[np.bool_]) -> TileLists:
+        """Per-tile lists of the dirty tiles from the frame's entries."""
+        sel = dirty[e[1]]
+        sub, tile, lbd, bu, bv = (a[sel] for a in e)
+        lb = lbd + table.age[sub]
+        key = (tile << 31) | np.minimum(lb, (1 << 31) - 1)
+        order = np.lexsort((sub, key))
+        sub, tile, lb, bu, bv = sub[order], tile[order], lb[order], bu[order], bv[order]
+        tiles = np.flatnonzero(dirty).astype(np.int64)
+        start = np.searchsorted(tile, tiles, side="left")
+        end = np.searchsorted(tile, tiles, side="right")
+        return TileLists(tiles=tiles, start=start, count=end - start, sub=sub, lb=lb, bu=bu,
+                         bv=bv)
+
+
+def _put_tiles(dst: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64],
+               data: NDArray[np.uint8]) -> None:
+    """Write ``(m, 32, 32)`` tile blocks into the region raster."""
+    if tiles.size == region.n_tiles:
+        dst[...] = data.reshape(region.tiles_y, region.tiles_x, TILE, TILE) \
+            .transpose(0, 2, 1, 3).reshape(region.shape)
+        return
+    view = dst.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
+    view[tiles // region.tiles_x, :, tiles % region.tiles_x, :] = data
+
+
+def _dilate(mask: NDArray[np.bool_], region: Region) -> NDArray[np.bool_]:
+    """Tiles within one tile of a marked tile (the blur reaches less than a tile)."""
+    m = mask.reshape(region.tiles_y, region.tiles_x)
+    p = np.pad(m, 1)
+    out = np.zeros_like(m)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            out |= p[dy:dy + m.shape[0], dx:dx + m.shape[1]]
+    return out.reshape(-1)
+

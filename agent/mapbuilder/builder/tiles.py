@@ -1,0 +1,253 @@
+"""Where submaps land in the global map: the output region, its tiles, and per-tile submap lists.
+
+Both the shader and the NumPy reference work in *gather* form: for each output tile (32 x 32
+cells) a list of the submaps whose footprint overlaps it, each entry carrying the fixed-point
+affine map from the tile's cells to that submap's cells. All floating point happens here, once
+per (tile, submap) pair; everything per cell is integer, so both back ends agree exactly.
+
+Fixed point: a submap cell coordinate ``u`` (column, continuous) of output cell
+``(tx * 32 + di, ty * 32 + dj)`` is ``(bu + a11 * di + a12 * dj) >> 16``; the same for ``v``
+(row). ``>> 16`` of a signed integer is a floor in WGSL and in NumPy alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.mapbuilder.builder import depth_cost
+from agent.mapbuilder.builder.options import BuilderOptions
+from agent.submap import Submap
+
+TILE = 32
+FIXED_BITS = 16
+FIXED_ONE = 1 << FIXED_BITS
+MAX_SUBMAP_SIDE = 4096
+
+
+@dataclass(frozen=True, slots=True)
+class Region:
+    """A rectangle of whole tiles of the global map, in the fleet frame.
+
+    Cell ``[row, col]`` covers ``x in origin[0] + col * resolution + [0, resolution)`` and the
+    same for y with ``row`` (rows grow with y, as in :class:`~agent.submap.Submap`).
+    """
+
+    origin: tuple[float, float]
+    resolution: float
+    tiles_x: int
+    tiles_y: int
+
+    @property
+    def width(self) -> int:
+        return self.tiles_x * TILE
+
+    @property
+    def height(self) -> int:
+        return self.tiles_y * TILE
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.height, self.width
+
+    @property
+    def n_tiles(self) -> int:
+        return self.tiles_x * self.tiles_y
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        x0, y0 = self.origin
+        return x0, y0, x0 + self.width * self.resolution, y0 + self.height * self.resolution
+
+    @staticmethod
+    def covering(bounds: tuple[float, float, float, float], resolution: float,
+                 snap_tiles: int = 1) -> Region:
+        """The smallest region on the global tile lattice (multiples of ``snap_tiles`` tiles
+        from the fleet frame's origin) that contains ``bounds``."""
+        xmin, ymin, xmax, ymax = bounds
+        if not all(np.isfinite(v) for v in bounds) or xmax <= xmin or ymax <= ymin:
+            raise ValueError(f"map bounds must be finite and non-empty, got {bounds}")
+        step = TILE * snap_tiles * resolution
+        ix0, iy0 = np.floor(xmin / step), np.floor(ymin / step)
+        ix1, iy1 = np.ceil(xmax / step), np.ceil(ymax / step)
+        ix1, iy1 = max(ix1, ix0 + 1), max(iy1, iy0 + 1)
+        return Region(origin=(float(ix0 * step), float(iy0 * step)), resolution=resolution,
+                      tiles_x=int(ix1 - ix0) * snap_tiles, tiles_y=int(iy1 - iy0) * snap_tiles)
+
+
+@dataclass(slots=True)
+class SubmapTable:
+    """The per-submap facts the kernels need, as arrays indexed by submap number (sorted ids).
+
+    ``affine`` is ``(n, 4)`` int64: a11, a12, a21, a22 in 1/65536 submap cells per output cell;
+    ``u0``/``v0`` (float64) the submap cell coordinate of output cell (0, 0)'s centre.
+    """
+
+    affine: NDArray[np.int64]
+    affine_f: NDArray[np.float64]
+    u0: NDArray[np.float64]
+    v0: NDArray[np.float64]
+    width: NDArray[np.int64]
+    height: NDArray[np.int64]
+    origin_col: NDArray[np.int64]
+    origin_row: NDArray[np.int64]
+    dist_scale: NDArray[np.int64]
+    age: NDArray[np.int64]
+
+    def __len__(self) -> int:
+        return int(self.width.size)
+
+
+def check_submap(sm: Submap, where: str) -> None:
+    """Reject a submap the integer cost cannot represent, naming it and why."""
+    h, w = sm.shape
+    if h == 0 or w == 0:
+        raise ValueError(f"{where}: submap {sm.id} has an empty grid {sm.shape}")
+    if h > MAX_SUBMAP_SIDE or w > MAX_SUBMAP_SIDE:
+        raise ValueError(f"{where}: submap {sm.id} grid {sm.shape} exceeds "
+                         f"{MAX_SUBMAP_SIDE} cells per side")
+    if not all(np.isfinite(v) for v in sm.origin):
+        raise ValueError(f"{where}: submap {sm.id} origin {sm.origin} is not finite")
+    if not np.isfinite(sm.stamp):
+        raise ValueError(f"{where}: submap {sm.id} stamp {sm.stamp} is not finite")
+
+
+def submap_table(submaps: list[Submap], poses: NDArray[np.float64], region: Region,
+                 options: BuilderOptions) -> SubmapTable:
+    """Affine maps from ``region``'s cells into each submap's cells, and the cost terms."""
+    n = len(submaps)
+    res = np.array([s.resolution for s in submaps], dtype=np.float64)
+    ox = np.array([s.origin[0] for s in submaps], dtype=np.float64)
+    oy = np.array([s.origin[1] for s in submaps], dtype=np.float64)
+    h = np.array([s.shape[0] for s in submaps], dtype=np.int64)
+    w = np.array([s.shape[1] for s in submaps], dtype=np.int64)
+    stamps = np.array([s.stamp for s in submaps], dtype=np.float64)
+    x, y, th = (poses[:, 0], poses[:, 1], poses[:, 2]) if n else (res, res, res)
+    c, s = np.cos(th), np.sin(th)
+    ro = region.resolution
+    k = ro / res
+    # centre of output cell (0, 0) relative to the submap's pose
+    dx = region.origin[0] + 0.5 * ro - x
+    dy = region.origin[1] + 0.5 * ro - y
+    u0 = (c * dx + s * dy - ox) / res
+    v0 = (-s * dx + c * dy - oy) / res
+    affine_f = np.stack([c * k, s * k, -s * k, c * k], axis=-1).reshape(n, 4)
+    affine = np.round(affine_f * FIXED_ONE).astype(np.int64)
+    ocol = np.floor(-ox / res).astype(np.int64)
+    orow = np.floor(-oy / res).astype(np.int64)
+    kscale = depth_cost.distance_scale(res, options)
+    far = np.maximum(np.abs(ocol), np.abs(w - 1 - ocol)) ** 2 + \
+        np.maximum(np.abs(orow), np.abs(h - 1 - orow)) ** 2
+    too_far = far * kscale >= depth_cost.DIST_COST_MAX
+    if np.any(too_far):
+        bad = submaps[int(np.argmax(too_far))]
+        raise ValueError(f"MapBuilder: submap {bad.id} reaches too far from its origin "
+                         f"({bad.shape} cells, origin {bad.origin}) for the depth cost")
+    return SubmapTable(affine=affine, affine_f=affine_f, u0=u0, v0=v0, width=w, height=h,
+                       origin_col=ocol, origin_row=orow, dist_scale=kscale,
+                       age=depth_cost.age_costs(stamps, options))
+
+
+def footprint_tiles(table: SubmapTable, region: Region) -> NDArray[np.int64]:
+    """``(n, 4)`` inclusive tile ranges ``tx0, ty0, tx1, ty1`` of each submap's bounding box
+    in ``region`` (clipped; empty where ``tx1 < tx0``)."""
+    n = len(table)
+    if n == 0:
+        return np.zeros((0, 4), dtype=np.int64)
+    # submap grid corners in submap cells -> output cells (inverse of the affine)
+    cu = np.stack([np.zeros(n), table.width, table.width, np.zeros(n)], axis=-1)
+    cv = np.stack([np.zeros(n), np.zeros(n), table.height, table.height], axis=-1)
+    a = table.affine_f
+    det = a[:, 0] * a[:, 3] - a[:, 1] * a[:, 2]
+    du, dv = cu - table.u0[:, None], cv - table.v0[:, None]
+    gx = (a[:, 3, None] * du - a[:, 1, None] * dv) / det[:, None] + 0.5
+    gy = (-a[:, 2, None] * du + a[:, 0, None] * dv) / det[:, None] + 0.5
+    tx0 = np.floor(gx.min(axis=1) / TILE) - 1
+    ty0 = np.floor(gy.min(axis=1) / TILE) - 1
+    tx1 = np.floor(gx.max(axis=1) / TILE) + 1
+    ty1 = np.floor(gy.max(axis=1) / TILE) + 1
+    out = np.stack([np.maximum(tx0, 0), np.maximum(ty0, 0),
+                    np.minimum(tx1, region.tiles_x - 1), np.minimum(ty1, region.tiles_y - 1)],
+                   axis=-1)
+    return out.astype(np.int64)
+
+
+@dataclass(slots=True)
+class TileLists:
+    """Per-tile submap lists for the tiles to render, in CSR form.
+
+    ``tiles``: ``(m,)`` tile numbers (``ty * tiles_x + tx``) to render, ascending.
+    ``start``/``count``: each tile's slice of the entry arrays.
+    Entries (sorted by tile, then lower bound, then submap): ``sub`` submap number, ``lb`` a
+    lower bound of the cost of any of the submap's cells in the tile (the shader stops once it
+    exceeds the best cost found), ``bu``/``bv`` fixed-point submap coordinates of the tile's
+    first cell.
+    """
+
+    tiles: NDArray[np.int64]
+    start: NDArray[np.int64]
+    count: NDArray[np.int64]
+    sub: NDArray[np.int64]
+    lb: NDArray[np.int64]
+    bu: NDArray[np.int64]
+    bv: NDArray[np.int64]
+
+
+def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | None = None,
+               subset: NDArray[np.int64] | None = None) -> TileLists:
+    """Entries for every (tile, submap) pair whose footprints overlap, over the tiles marked in
+    ``dirty`` (``(n_tiles,)`` bool; all tiles when None). ``subset`` restricts the submaps."""
+    ranges = footprint_tiles(table, region)
+    subs = np.arange(len(table)) if subset is None else np.asarray(subset, dtype=np.int64)
+    ranges = ranges[subs]
+    nx = np.maximum(ranges[:, 2] - ranges[:, 0] + 1, 0)
+    ny = np.maximum(ranges[:, 3] - ranges[:, 1] + 1, 0)
+    counts = nx * ny
+    total = int(counts.sum())
+    sub = np.repeat(subs, counts)
+    first = np.repeat(np.cumsum(counts) - counts, counts)
+    local = np.arange(total, dtype=np.int64) - first
+    rep_nx = np.repeat(nx, counts)
+    tx = np.repeat(ranges[:, 0], counts) + local % np.maximum(rep_nx, 1)
+    ty = np.repeat(ranges[:, 1], counts) + local // np.maximum(rep_nx, 1)
+    tile = ty * region.tiles_x + tx
+    if dirty is not None:
+        keep = dirty[tile]
+        sub, tx, ty, tile = sub[keep], tx[keep], ty[keep], tile[keep]
+
+    a = table.affine_f[sub]
+    gx0 = (tx * TILE).astype(np.float64)
+    gy0 = (ty * TILE).astype(np.float64)
+    bu = np.round((table.u0[sub] + a[:, 0] * gx0 + a[:, 1] * gy0) * FIXED_ONE).astype(np.int64)
+    bv = np.round((table.v0[sub] + a[:, 2] * gx0 + a[:, 3] * gy0) * FIXED_ONE).astype(np.int64)
+    ai = table.affine[sub]
+    # the exact integer range of cells the tile reaches in the submap (corners of the tile)
+    last = TILE - 1
+    cu = np.stack([bu, bu + ai[:, 0] * last, bu + ai[:, 1] * last,
+                   bu + ai[:, 0] * last + ai[:, 1] * last], axis=-1) >> FIXED_BITS
+    cv = np.stack([bv, bv + ai[:, 2] * last, bv + ai[:, 3] * last,
+                   bv + ai[:, 2] * last + ai[:, 3] * last], axis=-1) >> FIXED_BITS
+    umin, umax = cu.min(axis=1), cu.max(axis=1)
+    vmin, vmax = cv.min(axis=1), cv.max(axis=1)
+    w, h = table.width[sub], table.height[sub]
+    hit = (umax >= 0) & (umin < w) & (vmax >= 0) & (vmin < h)
+    sub, tile, bu, bv = sub[hit], tile[hit], bu[hit], bv[hit]
+    umin, umax = np.maximum(umin[hit], 0), np.minimum(umax[hit], w[hit] - 1)
+    vmin, vmax = np.maximum(vmin[hit], 0), np.minimum(vmax[hit], h[hit] - 1)
+    oc, orow = table.origin_col[sub], table.origin_row[sub]
+    dc = np.maximum(0, np.maximum(umin - oc, oc - umax))
+    dr = np.maximum(0, np.maximum(vmin - orow, orow - vmax))
+    lb = (dc * dc + dr * dr) * table.dist_scale[sub] + table.age[sub]
+
+    order = np.argsort((tile << 31) | np.minimum(lb, (1 << 31) - 1), kind="stable")
+    sub, tile, bu, bv, lb = sub[order], tile[order], bu[order], bv[order], lb[order]
+    if dirty is None:
+        tiles = np.arange(region.n_tiles, dtype=np.int64)
+    else:
+        tiles = np.flatnonzero(dirty).astype(np.int64)
+    start = np.searchsorted(tile, tiles, side="left")
+    end = np.searchsorted(tile, tiles, side="right")
+    return TileLists(tiles=tiles, start=start.astype(np.int64),
+                     count=(end - start).astype(np.int64),
+                     sub=sub, lb=lb, bu=bu, bv=bv)

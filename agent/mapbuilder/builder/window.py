@@ -1,0 +1,72 @@
+"""Which part of the world a render covers: the whole map, an asked-for window, or a sliding
+window when the whole map would not fit the memory limit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.mapbuilder.builder.options import BuilderOptions
+from agent.mapbuilder.builder.tiles import TILE, Region
+from agent.submap import Submap
+
+BYTES_PER_CELL = 26
+"""What one output cell costs during a render: the frame's R, G, B and the returned copy
+(6), the fuse readback and its copy (8), the blur raster, readback and copy (10), and the
+padded R (1), rounded up."""
+
+
+def max_cells(options: BuilderOptions) -> int:
+    return int(options.memory_limit_mb * 2**20 // BYTES_PER_CELL)
+
+
+def world_bounds(submaps: list[Submap], poses: NDArray[np.float64]
+                 ) -> tuple[float, float, float, float] | None:
+    """Fleet-frame bounding box of every submap's grid at its pose (None when empty)."""
+    if not submaps:
+        return None
+    ext = np.array([sm.extent() for sm in submaps], dtype=np.float64)  # local x0 y0 x1 y1
+    lx = ext[:, [0, 2, 2, 0]]
+    ly = ext[:, [1, 1, 3, 3]]
+    c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+    gx = poses[:, 0:1] + c * lx - s * ly
+    gy = poses[:, 1:2] + s * lx + c * ly
+    return float(gx.min()), float(gy.min()), float(gx.max()), float(gy.max())
+
+
+def choose_region(submaps: list[Submap], poses: NDArray[np.float64],
+                  window: tuple[float, float, float, float] | None,
+                  options: BuilderOptions) -> tuple[Region, bool]:
+    """The region to render and whether it is a window of a larger area."""
+    res = options.resolution
+    limit = max_cells(options)
+    if window is not None:
+        region = Region.covering(tuple(float(v) for v in window), res, 1)
+        cells = region.width * region.height
+        if cells > limit:
+            raise ValueError(f"MapBuilder.render: window {window} needs {cells} cells "
+                             f"({cells * BYTES_PER_CELL / 2**20:.0f} MiB), over "
+                             f"memory_limit_mb={options.memory_limit_mb}")
+        return region, True
+    bounds = world_bounds(submaps, poses)
+    if bounds is None:
+        return Region(origin=(0.0, 0.0), resolution=res, tiles_x=1, tiles_y=1), False
+    region = Region.covering(bounds, res, options.chunk_tiles)
+    if region.width * region.height <= limit:
+        return region, False
+    # sliding window: the largest rectangle that fits, centred on the newest submap, moving
+    # in whole chunks so that consecutive frames share their region (and cached tiles)
+    chunk = TILE * options.chunk_tiles
+    side_cells = int(math.isqrt(limit))
+    w = min(region.width, max(chunk, side_cells // chunk * chunk))
+    h = min(region.height, max(chunk, (limit // w) // chunk * chunk))
+    newest = int(np.argmax([sm.stamp for sm in submaps]))
+    step = chunk * res
+    cx = round((poses[newest, 0] - w * res / 2 - region.origin[0]) / step)
+    cy = round((poses[newest, 1] - h * res / 2 - region.origin[1]) / step)
+    cx = min(max(cx, 0), (region.width - w) // chunk)
+    cy = min(max(cy, 0), (region.height - h) // chunk)
+    origin = (region.origin[0] + cx * step, region.origin[1] + cy * step)
+    return Region(origin=origin, resolution=res, tiles_x=w // TILE, tiles_y=h // TILE), True

@@ -1,0 +1,116 @@
+"""Builder fusion: the depth-cost rules, and the WGSL shader held equal to the NumPy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.mapbuilder.builder import BuilderOptions, MapBuilder
+from agent.mapbuilder.builder.synthetic import make_submaps, make_world
+from agent.submap import Submap, SubmapId
+
+
+@pytest.fixture(scope="module")
+def scene():
+    world = make_world(45, 35, seed=3)
+    return world, *make_submaps(world, 14, robots=3, seed=3)
+
+
+def _square(robot: str, seq: int, value: int, size: int = 40, stamp: float = 0.0,
+            origin: tuple[float, float] = (-2.0, -2.0), res: float = 0.1) -> Submap:
+    occ = np.full((size, size), value, dtype=np.uint8)
+    vert = np.full((size, size), seq, dtype=np.uint8)
+    return Submap(id=SubmapId(robot, seq), resolution=res, origin=origin, occupancy=occ,
+                  vertical=vert, stamp=stamp)
+
+
+def _at(gmap, x: float, y: float, channel: str = "r") -> int:
+    col = int((x - gmap.origin[0]) / gmap.resolution)
+    row = int((y - gmap.origin[1]) / gmap.resolution)
+    return int(gmap.channel(channel)[row, col])
+
+
+def test_unknown_never_hides_known():
+    known = _square("a", 1, 250, stamp=0.0)
+    unknown = _square("b", 2, 128, stamp=100.0)  # newer, same place, all unknown
+    m = MapBuilder(use_gpu=False).render({known.id: known, unknown.id: unknown},
+                                         {known.id: np.zeros(3), unknown.id: np.zeros(3)})
+    assert _at(m, 0.05, 0.05) == 250
+    assert _at(m, 0.05, 0.05, "b") == 1
+
+
+def test_nearer_origin_wins_and_certainty_beats_distance():
+    a = _square("a", 1, 250, size=80, origin=(-4.0, -4.0))
+    b = _square("b", 2, 6, size=80, origin=(-4.0, -4.0))  # as certain as a
+    poses = {a.id: np.array([0.0, 0.0, 0.0]), b.id: np.array([3.0, 0.0, 0.0])}
+    m = MapBuilder(use_gpu=False).render({a.id: a, b.id: b}, poses)
+    assert _at(m, 0.5, 0.0) == 250  # nearer a's origin
+    assert _at(m, 2.5, 0.0) == 6  # nearer b's origin
+    # a barely known cell loses to a certain one even near its own origin
+    c = _square("c", 3, 140, size=80, origin=(-4.0, -4.0))
+    poses[c.id] = np.array([0.4, 0.0, 0.0])
+    m = MapBuilder(use_gpu=False).render({a.id: a, b.id: b, c.id: c}, poses)
+    assert _at(m, 0.45, 0.05) == 250
+
+
+def test_newer_submap_wins_at_equal_distance():
+    old = _square("a", 1, 230, stamp=10.0)
+    new = _square("b", 2, 26, stamp=500.0)  # as certain as the old one
+    poses = {old.id: np.zeros(3), new.id: np.zeros(3)}
+    m = MapBuilder(use_gpu=False).render({old.id: old, new.id: new}, poses)
+    assert _at(m, 0.55, 0.35) == 26
+
+
+def test_ties_go_to_the_first_submap_id_whatever_the_input_order():
+    a = _square("a", 1, 230)
+    b = _square("b", 2, 30)
+    poses = {a.id: np.zeros(3), b.id: np.zeros(3)}
+    m1 = MapBuilder(use_gpu=False).render({a.id: a, b.id: b}, poses)
+    m2 = MapBuilder(use_gpu=False).render({b.id: b, a.id: a}, dict(reversed(poses.items())))
+    assert _at(m1, 0.3, 0.3) == 230
+    np.testing.assert_array_equal(m1.r, m2.r)
+
+
+def test_map_matches_the_world(scene):
+    world, submaps, poses = scene
+    m = MapBuilder(use_gpu=False).render(submaps, poses)
+    assert m.origin[0] <= 0 and m.origin[1] <= 0
+    occ_rows, occ_cols = np.nonzero(m.r > 160)
+    wx = m.origin[0] + (occ_cols + 0.5) * m.resolution
+    wy = m.origin[1] + (occ_rows + 0.5) * m.resolution
+    wc, wr = (wx / 0.1).astype(int), (wy / 0.1).astype(int)
+    ok = (wc >= 0) & (wr >= 0) & (wc < world.occupied.shape[1]) & (wr < world.occupied.shape[0])
+    assert ok.all()
+    near = np.zeros_like(world.occupied)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            near |= np.roll(np.roll(world.occupied, dr, 0), dc, 1)
+    assert near[wr, wc].mean() > 0.99  # occupied map cells are walls of the world
+    assert (m.r == 10).sum() > 10 * (m.r > 160).sum()
+    assert m.g.max() > 60 and m.g[m.r < 96].mean() < m.g[m.r > 160].mean()
+
+
+def test_bad_input_is_named():
+    a = _square("a", 1, 230)
+    with pytest.raises(ValueError, match="a/1"):
+        MapBuilder(use_gpu=False).render({a.id: a}, {a.id: np.array([np.nan, 0, 0])})
+    with pytest.raises(ValueError, match="holds submap"):
+        MapBuilder(use_gpu=False).render({SubmapId("z", 9): a}, {SubmapId("z", 9): np.zeros(3)})
+    with pytest.raises(ValueError, match="blur_sigma_m"):
+        BuilderOptions(blur_sigma_m=5.0)
+
+
+@pytest.mark.gpu
+def test_shader_equals_reference(gpu, scene):
+    _, submaps, poses = scene
+    # rotate some, add a coarser submap and exact duplicates (ties) to exercise every path
+    poses = dict(poses)
+    extra = _square("z", 0, 250, size=50, origin=(-2.5, -2.5), res=0.2, stamp=1e4)
+    dup = _square("z", 1, 250, size=50, origin=(-2.5, -2.5), res=0.2, stamp=1e4)
+    submaps = dict(submaps) | {extra.id: extra, dup.id: dup}
+    poses[extra.id] = poses[dup.id] = np.array([10.0, 10.0, 0.7])
+    ref = MapBuilder(use_gpu=False).render(submaps, poses)
+    shd = MapBuilder(use_gpu=True).render(submaps, poses)
+    for c in "rgb":
+        np.testing.assert_array_equal(ref.channel(c), shd.channel(c), err_msg=c)
+    assert (ref.r != 128).mean() > 0.1

@@ -1,0 +1,85 @@
+"""Incremental tiles and the sliding window: a cached frame equals a full render."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.mapbuilder.builder import BuilderOptions, MapBuilder
+from agent.mapbuilder.builder.synthetic import make_submaps, make_world
+from agent.submap import Submap
+
+
+@pytest.fixture(scope="module")
+def scene():
+    world = make_world(50, 40, seed=5)
+    return make_submaps(world, 12, robots=2, seed=5)
+
+
+def _moved(poses, keys, dx):
+    out = dict(poses)
+    for k in keys:
+        out[k] = poses[k] + np.array([dx, -dx, 0.03])
+    return out
+
+
+def _check_incremental(use_gpu: bool, submaps, poses):
+    b = MapBuilder(use_gpu=use_gpu)
+    b.render(submaps, poses)
+    keys = sorted(submaps)[3:5]
+    moved = _moved(poses, keys, 0.6)
+    inc = b.render(submaps, moved)
+    assert 0 < b.stats.tiles_fused < b.stats.tiles_total
+    full = MapBuilder(use_gpu=use_gpu).render(submaps, moved)
+    for c in "rgb":
+        np.testing.assert_array_equal(inc.channel(c), full.channel(c), err_msg=c)
+    # a move under the threshold redraws nothing and keeps the drawn pose
+    tiny = dict(moved)
+    tiny[keys[0]] = moved[keys[0]] + np.array([0.005, 0.0, 0.0])
+    again = b.render(submaps, tiny)
+    assert b.stats.tiles_fused == 0
+    np.testing.assert_array_equal(again.r, inc.r)
+    # a new revision of a grid, and a submap taken away
+    k = keys[1]
+    sm = submaps[k]
+    rev = Submap(id=k, resolution=sm.resolution, origin=sm.origin,
+                 occupancy=np.where(sm.occupancy == 10, 250, sm.occupancy).astype(np.uint8),
+                 vertical=sm.vertical, stamp=sm.stamp, revision=sm.revision + 1)
+    changed = dict(submaps) | {k: rev}
+    del changed[sorted(submaps)[0]]
+    inc = b.render(changed, moved)
+    full = MapBuilder(use_gpu=use_gpu).render(changed, moved)
+    for c in "rgb":
+        np.testing.assert_array_equal(inc.channel(c), full.channel(c), err_msg=c)
+
+
+def test_incremental_equals_full_numpy(scene):
+    _check_incremental(False, *scene)
+
+
+@pytest.mark.gpu
+def test_incremental_equals_full_shader(gpu, scene):
+    _check_incremental(True, *scene)
+
+
+def test_sliding_window_bounded_and_consistent(scene):
+    submaps, poses = scene
+    full = MapBuilder(use_gpu=False).render(submaps, poses)
+    opts = BuilderOptions(memory_limit_mb=(512 * 512 * 26) / 2**20, chunk_tiles=4)
+    b = MapBuilder(opts, use_gpu=False)
+    win = b.render(submaps, poses)
+    assert win.windowed and win.r.size <= 512 * 512 < full.r.size
+    assert win.submaps <= full.submaps
+    # the window is the same cells as the full map (same lattice, same winners)
+    x0, y0, _, _ = win.bounds()
+    c0 = round((x0 - full.origin[0]) / 0.1)
+    r0 = round((y0 - full.origin[1]) / 0.1)
+    crop = full.r[r0:r0 + win.shape[0], c0:c0 + win.shape[1]]
+    inner = np.s_[8:-8, 8:-8]  # the blur's reach (8 cells) aside
+    np.testing.assert_array_equal(win.r, crop)
+    np.testing.assert_array_equal(win.g[inner],
+                                  full.g[r0:r0 + win.shape[0], c0:c0 + win.shape[1]][inner])
+    with pytest.raises(ValueError, match="memory_limit_mb"):
+        b.render(submaps, poses, window=(0, 0, 500, 500))
+    part = b.render(submaps, poses, window=(10.0, 10.0, 20.0, 15.0))
+    assert part.windowed and part.bounds()[0] <= 10.0 and part.bounds()[2] >= 20.0
