@@ -1,1 +1,4 @@
-"""Readers and writers for files from outside the agent (pose-graph benchmarks, logs)."""
+"""Readers for recorded sensor logs: CARMEN laser logs and splitting one log into robots.
+
+Pose-graph files (g2o, TORO, iSAM) live in ``agent.io.posegraph_files``.
+"""
