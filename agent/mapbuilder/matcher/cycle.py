@@ -1,0 +1,110 @@
+"""One matching cycle: candidates -> prior -> match -> validation, within a time budget.
+
+Pure computation: it takes the pose graph and the submaps, and returns the accepted ``match``
+constraints for the runtime to publish and add to the graph. It never touches the network.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.mapbuilder.matcher.candidates import (
+    CandidateSelector,
+    Footprint,
+    Pair,
+    footprint,
+    local_known_box,
+)
+from agent.mapbuilder.matcher.matcher import MatchResult, SubmapMatcher
+from agent.mapbuilder.matcher.prior import PriorOptions, relative_pose_prior
+from agent.mapbuilder.matcher.validation import MatchValidator, RejectionCounts, ValidationResult
+from agent.submap import Submap, SubmapId
+
+
+@dataclass(frozen=True)
+class MatchConstraint:
+    """An accepted match: ``z = relative(x_target, x_source)`` with its information (frame of
+    the target), ready to be published as a ``match`` constraint."""
+
+    target: SubmapId
+    source: SubmapId
+    z: NDArray[np.float64]
+    information: NDArray[np.float64]
+    score: float
+    kind: str = "match"
+
+
+@dataclass
+class CycleReport:
+    accepted: list[MatchConstraint] = field(default_factory=list)
+    tried: list[tuple[Pair, MatchResult, ValidationResult | None]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def joined_pairs(graph) -> set[frozenset]:
+    """Pairs already joined directly by a constraint (odometry, match, operator)."""
+    return {frozenset((e.key_i, e.key_j)) for e in graph.edges() if e.key_j is not None}
+
+
+class MatchingCycle:
+    def __init__(self, matcher: SubmapMatcher | None = None,
+                 validator: MatchValidator | None = None,
+                 selector: CandidateSelector | None = None,
+                 prior_options: PriorOptions | None = None, budget_s: float = 0.5) -> None:
+        self.matcher = matcher or SubmapMatcher()
+        self.validator = validator or MatchValidator()
+        self.selector = selector or CandidateSelector()
+        self.prior_options = prior_options or PriorOptions()
+        self.budget_s = budget_s
+        self.rejections = RejectionCounts()
+        self._boxes: dict[tuple, tuple[float, float, float, float]] = {}
+
+    def footprints(self, graph, submaps: Mapping[SubmapId, Submap]) -> dict[SubmapId, Footprint]:
+        out = {}
+        for sid, sm in submaps.items():
+            if sid not in graph:
+                continue
+            key = (sid, sm.revision)
+            if key not in self._boxes:
+                self._boxes[key] = local_known_box(sm)
+            out[sid] = footprint(self._boxes[key], graph.pose(sid))
+        return out
+
+    def try_pair(self, graph, submaps: Mapping[SubmapId, Submap], pair: Pair
+                 ) -> tuple[MatchResult, ValidationResult | None]:
+        target, source = pair
+        prior = relative_pose_prior(graph, target, source, self.prior_options)
+        result = self.matcher.match(submaps[source], submaps[target], prior)
+        if not result.proposed:
+            self.rejections.add(result.reason)
+            return result, None
+        check = self.validator.validate(graph, target, source, result.pose, result.information)
+        self.rejections.add(check.reason)
+        return result, check
+
+    def run(self, graph, submaps: Mapping[SubmapId, Submap], robot: str | None = None,
+            now: float = 0.0) -> CycleReport:
+        """Try candidates until the budget is spent; ``robot`` selects the robot-side policy,
+        ``None`` the GCS policy. Accepted constraints are returned, not added to ``graph``."""
+        start = time.perf_counter()
+        fps = self.footprints(graph, submaps)
+        joined = joined_pairs(graph)
+        pairs = (self.selector.robot_candidates(robot, fps, joined) if robot is not None
+                 else self.selector.gcs_candidates(fps, joined, now))
+        report = CycleReport()
+        for pair in pairs:
+            if time.perf_counter() - start > self.budget_s:
+                break
+            self.selector.mark_tried(pair, now)
+            result, check = self.try_pair(graph, submaps, pair)
+            report.tried.append((pair, result, check))
+            if check is not None and check.accepted:
+                report.accepted.append(MatchConstraint(pair[0], pair[1], result.pose,
+                                                       result.information, result.score))
+        report.seconds = time.perf_counter() - start
+        return report

@@ -1,0 +1,167 @@
+"""The Gaussian prior on a relative pose, from what the pose graph already knows.
+
+Two sources, the more certain (smaller covariance determinant) wins:
+
+- a depth-limited recursive search through the existing constraints from the target to the
+  source, composing relative poses and propagating covariances along each path (paper III-D-3);
+- where the graph joins the two submaps (one component, or both anchored in the fleet frame by
+  priors or fixed nodes), the optimiser's current poses and ``relative_covariance``.
+
+With neither, the prior is flat around the relative pose of the current estimates: the matcher
+then searches its whole window with no preference.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Hashable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.geometry import compose, inverse, relative
+from agent.mapbuilder.matcher.gaussian import PosePrior
+
+
+@dataclass(frozen=True)
+class PriorOptions:
+    max_depth: int = 6  # constraints in a path
+    max_expansions: int = 5000  # bounds the recursion on dense graphs
+    min_sigma_m: float = 0.05  # keep a prior from being sharper than a cell or two
+    min_sigma_deg: float = 0.5
+
+
+def compose_with_covariance(a: NDArray, cov_a: NDArray, b: NDArray, cov_b: NDArray
+                            ) -> tuple[NDArray, NDArray]:
+    """``a (+) b`` and its first-order covariance (independent a and b)."""
+    c, s = np.cos(a[2]), np.sin(a[2])
+    ja = np.array([[1.0, 0.0, -s * b[0] - c * b[1]], [0.0, 1.0, c * b[0] - s * b[1]],
+                   [0.0, 0.0, 1.0]])
+    jb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return compose(a, b), ja @ cov_a @ ja.T + jb @ cov_b @ jb.T
+
+
+def inverse_with_covariance(a: NDArray, cov: NDArray) -> tuple[NDArray, NDArray]:
+    """``inverse(a)`` and its first-order covariance."""
+    c, s = np.cos(a[2]), np.sin(a[2])
+    x, y = a[0], a[1]
+    j = np.array([[-c, -s, s * x - c * y], [s, -c, c * x + s * y], [0.0, 0.0, -1.0]])
+    return inverse(a), j @ cov @ j.T
+
+
+def _adjacency(graph) -> dict[Hashable, list]:
+    """node -> [(other, z as seen from node, covariance)] over the relative constraints."""
+    adj: dict[Hashable, list] = {k: [] for k in graph.keys()}
+    for e in graph.edges():
+        if e.key_j is None:
+            continue
+        try:
+            cov = np.linalg.inv(e.information)
+        except np.linalg.LinAlgError:
+            continue
+        adj[e.key_i].append((e.key_j, e.z, cov))
+        zi, ci = inverse_with_covariance(e.z, cov)
+        adj[e.key_j].append((e.key_i, zi, ci))
+    return adj
+
+
+def path_prior(graph, target: Hashable, source: Hashable, options: PriorOptions | None = None,
+               adjacency: dict | None = None) -> PosePrior | None:
+    """The most certain composition of constraints along a path target -> ... -> source of at
+    most ``max_depth`` constraints (``None`` if no such path)."""
+    opt = options or PriorOptions()
+    adj = adjacency if adjacency is not None else _adjacency(graph)
+    if target not in adj or source not in adj:
+        return None
+    best: tuple[float, NDArray, NDArray] | None = None
+    budget = [opt.max_expansions]
+
+    def visit(node, z, cov, depth, seen):
+        nonlocal best
+        if budget[0] <= 0:
+            return
+        budget[0] -= 1
+        if node == source:
+            det = float(np.linalg.det(cov))
+            if best is None or det < best[0]:
+                best = (det, z, cov)
+            return
+        if depth == opt.max_depth:
+            return
+        for other, ze, ce in adj[node]:
+            if other in seen:
+                continue
+            z2, c2 = compose_with_covariance(z, cov, ze, ce)
+            if best is not None and np.linalg.det(c2) >= best[0]:
+                continue  # covariance only grows along a path
+            seen.add(other)
+            visit(other, z2, c2, depth + 1, seen)
+            seen.discard(other)
+
+    visit(target, np.zeros(3), np.zeros((3, 3)), 0, {target})
+    if best is None:
+        return None
+    return PosePrior(best[1], _floored(best[2], opt), source="path")
+
+
+def _floored(cov: NDArray, opt: PriorOptions) -> NDArray:
+    return cov + np.diag([opt.min_sigma_m**2, opt.min_sigma_m**2,
+                          np.radians(opt.min_sigma_deg) ** 2])
+
+
+def joined(graph, a: Hashable, b: Hashable, adjacency: dict | None = None) -> bool:
+    """True when the graph fixes the relative pose of a and b: one component, or both
+    components anchored (a unary prior or a fixed node in each)."""
+    adj = adjacency if adjacency is not None else _adjacency(graph)
+
+    def component(start):
+        seen, queue = {start}, deque([start])
+        while queue:
+            u = queue.popleft()
+            for v, _, _ in adj[u]:
+                if v not in seen:
+                    seen.add(v)
+                    queue.append(v)
+        return seen
+
+    ca = component(a)
+    if b in ca:
+        return True
+    anchored = {e.key_i for e in graph.edges() if e.key_j is None}
+
+    def is_anchored(comp):
+        return any(k in anchored or graph.is_fixed(k) for k in comp)
+
+    return is_anchored(ca) and is_anchored(component(b))
+
+
+def graph_prior(graph, target: Hashable, source: Hashable,
+                options: PriorOptions | None = None, adjacency: dict | None = None
+                ) -> PosePrior | None:
+    """The optimiser's estimate: relative pose of the current poses and ``relative_covariance``
+    (``None`` when the graph does not join the two)."""
+    from agent.mapbuilder.optimizer import GraphError, relative_covariance
+
+    opt = options or PriorOptions()
+    if not joined(graph, target, source, adjacency):
+        return None
+    try:
+        cov = relative_covariance(graph, target, source)
+    except GraphError:
+        return None
+    if not np.isfinite(cov).all() or np.linalg.eigvalsh(cov).min() < 0:
+        return None
+    return PosePrior(relative(graph.pose(target), graph.pose(source)), _floored(cov, opt),
+                     source="graph")
+
+
+def relative_pose_prior(graph, target: Hashable, source: Hashable,
+                        options: PriorOptions | None = None) -> PosePrior:
+    """The matcher's prior on ``relative(x_target, x_source)`` (see the module docstring)."""
+    adj = _adjacency(graph)
+    found = [p for p in (path_prior(graph, target, source, options, adj),
+                         graph_prior(graph, target, source, options, adj)) if p is not None]
+    if not found:
+        return PosePrior(relative(graph.pose(target), graph.pose(source)), None, source="poses")
+    return min(found, key=lambda p: float(np.linalg.det(p.covariance)))

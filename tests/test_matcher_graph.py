@@ -1,0 +1,153 @@
+"""Priors from the pose graph, validation against it, and candidate selection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.geometry import compose, relative
+from agent.mapbuilder.matcher.candidates import CandidateSelector, Footprint
+from agent.mapbuilder.matcher.cycle import MatchingCycle
+from agent.mapbuilder.matcher.prior import (
+    compose_with_covariance,
+    inverse_with_covariance,
+    path_prior,
+    relative_pose_prior,
+)
+from agent.mapbuilder.matcher.synthetic import build_submap, free_start, make_world, straight_path
+from agent.mapbuilder.matcher.validation import MatchValidator
+from agent.mapbuilder.optimizer import PoseGraph
+from agent.submap import SubmapId
+
+
+def _chain(n=5, step=(2.0, 0.0, 0.1), sigma=(0.05, 0.05, 0.01)):
+    g = PoseGraph()
+    info = np.diag(1.0 / np.square(sigma))
+    pose = np.zeros(3)
+    for k in range(n):
+        g.add_node(SubmapId("r1", k), pose)
+        if k:
+            g.add_edge(SubmapId("r1", k - 1), SubmapId("r1", k), np.array(step), info,
+                       kind="odometry")
+        pose = compose(pose, step)
+    g.set_fixed(SubmapId("r1", 0))
+    return g
+
+
+def test_covariance_propagation_matches_monte_carlo():
+    rng = np.random.default_rng(0)
+    a, b = np.array([1.0, 2.0, 0.5]), np.array([3.0, -1.0, 0.3])
+    ca, cb = np.diag([0.001, 0.002, 0.0003]), np.diag([0.003, 0.001, 0.0002])
+    _, cov = compose_with_covariance(a, ca, b, cb)
+    n = 100_000
+    sa = rng.multivariate_normal(a, ca, n)
+    sb = rng.multivariate_normal(b, cb, n)
+
+    def close(samples, expected):
+        sd = np.sqrt(np.diag(expected))
+        tol = 5 * np.outer(sd, sd) / np.sqrt(n) + 0.02 * np.abs(expected)  # sampling error
+        assert (np.abs(np.cov(samples.T) - expected) <= tol).all()
+
+    close(compose(sa, sb), cov)
+    _, ci = inverse_with_covariance(a, ca)
+    from agent.geometry import inverse
+    close(inverse(sa), ci)
+
+
+def test_path_prior_composes_the_chain_and_respects_depth():
+    g = _chain()
+    a, b = SubmapId("r1", 0), SubmapId("r1", 4)
+    p = path_prior(g, a, b)
+    assert p is not None and p.source == "path"
+    np.testing.assert_allclose(p.mean, relative(g.pose(a), g.pose(b)), atol=1e-9)
+    # uncertainty grows along the chain
+    p2 = path_prior(g, a, SubmapId("r1", 2))
+    assert np.linalg.det(p2.covariance) < np.linalg.det(p.covariance)
+    from agent.mapbuilder.matcher.prior import PriorOptions
+    assert path_prior(g, a, b, PriorOptions(max_depth=3)) is None
+
+
+def test_prior_without_any_connection_is_flat():
+    g = _chain(3)
+    g.add_node(SubmapId("r2", 0), np.array([5.0, 5.0, 0.0]))
+    p = relative_pose_prior(g, SubmapId("r1", 0), SubmapId("r2", 0))
+    assert p.flat and p.source == "poses"
+
+
+def test_graph_prior_used_when_both_are_anchored():
+    g = _chain(3)
+    g.add_node(SubmapId("r2", 0), np.array([5.0, 5.0, 0.0]))
+    g.add_prior(SubmapId("r2", 0), np.array([5.0, 5.0, 0.0]), np.diag([0.25, 0.25, 10.0]),
+                kind="gps")
+    p = relative_pose_prior(g, SubmapId("r1", 0), SubmapId("r2", 0))
+    assert p.source == "graph" and not p.flat
+    assert 1.0 < p.covariance[0, 0] < 10.0  # about the GPS variance (2 m sigma)
+
+
+def test_validation_accepts_a_consistent_loop_and_rejects_a_contradiction():
+    g = _chain(5)
+    a, b = SubmapId("r1", 1), SubmapId("r1", 3)
+    truth = relative(g.pose(a), g.pose(b))
+    info = np.diag([400.0, 400.0, 4000.0])
+    v = MatchValidator()
+    good = v.validate(g, a, b, truth + [0.02, -0.01, 0.002], info)
+    assert good.accepted, good.reason
+    bad = v.validate(g, a, b, truth + [1.5, 0.8, 0.2], info)
+    assert not bad.accepted and bad.reason.startswith("error_rise")
+    assert len(g.edges()) == 4  # the real graph is untouched
+    with pytest.raises(ValueError, match="not in the pose graph"):
+        v.validate(g, a, SubmapId("zz", 0), truth, info)
+
+
+def test_gcs_candidates_prefer_untried_and_skip_joined():
+    fp = {SubmapId("r1", 0): Footprint((0, 0, 10, 10)),
+          SubmapId("r2", 0): Footprint((2, 2, 12, 12)),
+          SubmapId("r3", 0): Footprint((4, 4, 14, 14)),
+          SubmapId("r4", 0): Footprint((50, 50, 60, 60))}
+    sel = CandidateSelector()
+    pairs = sel.gcs_candidates(fp, joined={frozenset((SubmapId("r1", 0), SubmapId("r2", 0)))})
+    keys = [frozenset(p) for p in pairs]
+    assert frozenset((SubmapId("r1", 0), SubmapId("r2", 0))) not in keys
+    assert all(SubmapId("r4", 0) not in k for k in keys)
+    assert len(pairs) == 2
+    sel.mark_tried(pairs[0], now=0.0)
+    later = sel.gcs_candidates(fp, now=100.0)
+    assert frozenset(later[-1]) == frozenset(pairs[0])  # tried longest ago... still last
+
+
+def test_robot_candidates_are_recent_and_overlapping():
+    fp = {SubmapId("r1", k): Footprint((4.0 * k, 0, 4.0 * k + 20, 20)) for k in range(10)}
+    fp[SubmapId("r2", 0)] = Footprint((30, 0, 50, 20))
+    pairs = CandidateSelector().robot_candidates("r1", fp)
+    assert all(m.robot == "r1" and m.seq >= 6 for _, m in pairs)
+    assert all(abs(o.seq - m.seq) > 2 or o.robot != "r1" for o, m in pairs)
+    assert any(o == SubmapId("r2", 0) for o, _ in pairs)
+
+
+@pytest.mark.slow
+def test_cycle_joins_two_robots_with_a_correct_constraint():
+    world = make_world(2)
+    rng = np.random.default_rng(4)
+    p = free_start(world, rng)
+    q = compose(p, [1.0, 0.8, 0.2])
+    a, b = SubmapId("r1", 0), SubmapId("r2", 0)
+    subs = {a: build_submap(world, straight_path(p), a, seed=1),
+            b: build_submap(world, straight_path(q, turn_rad=0.3), b, seed=2)}
+    g = PoseGraph()
+    # GPS-like priors: each submap anchored with 1.5 m / 6 deg noise
+    noise = np.array([1.2, -0.9, 0.08])
+    g.add_node(a, p)
+    g.add_node(b, q + noise)
+    info = np.diag([1 / 1.5**2, 1 / 1.5**2, 1 / 0.1**2])
+    g.add_prior(a, p, info, kind="gps")
+    g.add_prior(b, q + noise, info, kind="gps")
+    from agent.mapbuilder.matcher import MatcherOptions
+    from agent.mapbuilder.matcher.matcher import SubmapMatcher
+    cycle = MatchingCycle(SubmapMatcher(MatcherOptions(method="branch_bound", use_gpu=False)),
+                          budget_s=30.0)
+    report = cycle.run(g, subs)
+    assert len(report.accepted) == 1
+    c = report.accepted[0]
+    truth = relative(p, q) if c.target == a else relative(q, p)
+    assert np.hypot(*(c.z[:2] - truth[:2])) < 0.1
+    assert cycle.rejections.as_dict() == {"accepted": 1}
