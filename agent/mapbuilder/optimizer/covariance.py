@@ -29,7 +29,7 @@ def _joint_covariance(graph: PoseGraph, keys: list[Hashable]) -> NDArray:
     live = np.flatnonzero(blocks >= 0)
     if len(live) == 0:
         return out
-    data, _, _ = _Objective(arrays, pat).linearize(pat, arrays["poses"])
+    data, _, _ = _Objective(arrays, pat).linearize(pat, np.ascontiguousarray(arrays["poses"].T))
     try:
         lu = factorize(pat, data)
     except RuntimeError as exc:

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agent.geometry import wrap_angle
-from agent.mapbuilder.optimizer.residuals import between_linearize, prior_linearize
+from agent.mapbuilder.optimizer.residuals import between_linearize, chi2, prior_linearize
 from agent.mapbuilder.optimizer.robust import RobustKernel, as_kernel, costs_and_weights
 
 Key = Hashable
@@ -440,11 +440,11 @@ class PoseGraph:
     # ----------------------------------------------------------------- cost
     def _chi2(self, poses: NDArray | None = None) -> tuple[NDArray, NDArray]:
         a = self.arrays()
-        x = a["poses"] if poses is None else poses
-        re, _, _ = between_linearize(x[a["ei"]], x[a["ej"]], a["ez"], jacobians=False)
-        rp, _ = prior_linearize(x[a["pi"]], a["pz"], jacobians=False)
-        ce = np.einsum("ma,mab,mb->m", re, a["einfo"], re)
-        cp = np.einsum("ma,mab,mb->m", rp, a["pinfo"], rp)
+        x = (a["poses"] if poses is None else poses).T
+        re, _, _ = between_linearize(x[:, a["ei"]], x[:, a["ej"]], a["ez"].T, jacobians=False)
+        rp, _ = prior_linearize(x[:, a["pi"]], a["pz"].T, jacobians=False)
+        ce = chi2(re, a["einfo"].transpose(1, 2, 0))
+        cp = chi2(rp, a["pinfo"].transpose(1, 2, 0))
         return ce, cp
 
     def cost(self, poses: NDArray | None = None) -> float:
@@ -460,10 +460,10 @@ class PoseGraph:
     def cost_of_slots(self, slots: NDArray) -> float:
         """Cost of the relative constraints in the given table rows (the solver's constants)."""
         a = self.arrays()
-        x = a["poses"]
+        x = a["poses"].T
         ei, ej = a["ei"][slots], a["ej"][slots]
-        re, _, _ = between_linearize(x[ei], x[ej], a["ez"][slots], jacobians=False)
-        ce = np.einsum("ma,mab,mb->m", re, a["einfo"][slots], re)
+        re, _, _ = between_linearize(x[:, ei], x[:, ej], a["ez"][slots].T, jacobians=False)
+        ce = chi2(re, a["einfo"][slots].transpose(1, 2, 0))
         rho, _ = costs_and_weights(ce, a["ercode"][slots], a["erwidth"][slots])
         return float(rho.sum())
 

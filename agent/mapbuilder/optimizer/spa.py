@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from agent.geometry import wrap_angle
 from agent.mapbuilder.optimizer.graph import PoseGraph
-from agent.mapbuilder.optimizer.residuals import between_linearize, prior_linearize
+from agent.mapbuilder.optimizer.residuals import between_linearize, chi2, prior_linearize
 from agent.mapbuilder.optimizer.robust import costs_and_weights
 from agent.mapbuilder.optimizer.system import SystemPattern, assemble, build_pattern, factorize
 
@@ -51,39 +51,41 @@ class OptimizeResult:
 
 
 class _Objective:
-    """Cost and linearisation restricted to the constraints that touch free nodes."""
+    """Cost and linearisation restricted to the constraints that touch free nodes.
+
+    Holds structure-of-arrays copies of those constraints (see ``residuals``), made once per
+    graph structure.
+    """
 
     def __init__(self, arrays: dict[str, NDArray], pat: SystemPattern) -> None:
         a, ea, pa = arrays, pat.e_act, pat.p_act
         self.ei, self.ej = a["ei"][ea], a["ej"][ea]
-        self.ez, self.einfo = a["ez"][ea], a["einfo"][ea]
+        self.ez = np.ascontiguousarray(a["ez"][ea].T)
+        self.einfo = np.ascontiguousarray(a["einfo"][ea].transpose(1, 2, 0))
         self.rcode, self.rwidth = a["ercode"][ea], a["erwidth"][ea]
         self.robust = bool(self.rcode.any())
-        self.pi, self.pz, self.pinfo = a["pi"][pa], a["pz"][pa], a["pinfo"][pa]
+        self.pi = a["pi"][pa]
+        self.pz = np.ascontiguousarray(a["pz"][pa].T)
+        self.pinfo = np.ascontiguousarray(a["pinfo"][pa].transpose(1, 2, 0))
 
-    def cost(self, x: NDArray) -> float:
-        re, _, _ = between_linearize(x[self.ei], x[self.ej], self.ez, jacobians=False)
-        rp, _ = prior_linearize(x[self.pi], self.pz, jacobians=False)
-        ce = np.einsum("ma,mab,mb->m", re, self.einfo, re)
-        if self.robust:
-            rho, _ = costs_and_weights(ce, self.rcode, self.rwidth)
-            ce_sum = float(rho.sum())
-        else:
-            ce_sum = 0.5 * float(ce.sum())
-        return ce_sum + 0.5 * float(np.einsum("ma,mab,mb->", rp, self.pinfo, rp))
+    def _edge_cost(self, ce: NDArray) -> tuple[float, NDArray | None]:
+        if not self.robust:
+            return 0.5 * float(ce.sum()), None
+        rho, weight = costs_and_weights(ce, self.rcode, self.rwidth)
+        return float(rho.sum()), weight
 
-    def linearize(self, pat: SystemPattern, x: NDArray) -> tuple[NDArray, NDArray, float]:
-        re, a_jac, b_jac = between_linearize(x[self.ei], x[self.ej], self.ez)
-        rp, p_jac = prior_linearize(x[self.pi], self.pz)
-        w_e = self.einfo
-        ce = np.einsum("ma,mab,mb->m", re, w_e, re)
-        if self.robust:
-            rho, weight = costs_and_weights(ce, self.rcode, self.rwidth)
-            w_e = w_e * weight[:, None, None]
-            cost_e = float(rho.sum())
-        else:
-            cost_e = 0.5 * float(ce.sum())
-        cost = cost_e + 0.5 * float(np.einsum("ma,mab,mb->", rp, self.pinfo, rp))
+    def cost(self, xt: NDArray) -> float:
+        """Cost of the active constraints at poses ``xt`` given as ``(3, n)`` rows."""
+        re, _, _ = between_linearize(xt[:, self.ei], xt[:, self.ej], self.ez, jacobians=False)
+        rp, _ = prior_linearize(xt[:, self.pi], self.pz, jacobians=False)
+        return self._edge_cost(chi2(re, self.einfo))[0] + 0.5 * float(chi2(rp, self.pinfo).sum())
+
+    def linearize(self, pat: SystemPattern, xt: NDArray) -> tuple[NDArray, NDArray, float]:
+        re, a_jac, b_jac = between_linearize(xt[:, self.ei], xt[:, self.ej], self.ez)
+        rp, p_jac = prior_linearize(xt[:, self.pi], self.pz)
+        cost_e, weight = self._edge_cost(chi2(re, self.einfo))
+        w_e = self.einfo if weight is None else self.einfo * weight
+        cost = cost_e + 0.5 * float(chi2(rp, self.pinfo).sum())
         data, g = assemble(pat, a_jac, b_jac, w_e, re, p_jac, self.pinfo, rp)
         return data, g, cost
 
@@ -111,7 +113,7 @@ class SpaOptimizer:
         t0 = time.perf_counter()
         opt = self.options
         pat, obj = self._prepare(graph)
-        x = graph.arrays()["poses"].copy()
+        x = np.ascontiguousarray(graph.arrays()["poses"].T)  # (3, n) rows
         const = graph.cost_of_slots(pat.e_const) if len(pat.e_const) else 0.0
         if pat.nf == 0:
             c = obj.cost(x) + const
@@ -142,9 +144,8 @@ class SpaOptimizer:
                 ok = False
             if ok:
                 x_new = x.copy()
-                dx = step.reshape(-1, 3)
-                x_new[block_node] += dx
-                x_new[block_node, 2] = wrap_angle(x_new[block_node, 2])
+                x_new[:, block_node] += step.reshape(-1, 3).T
+                x_new[2, block_node] = wrap_angle(x_new[2, block_node])
                 new_cost = obj.cost(x_new)
             if ok and new_cost < cost:
                 gain = cost - new_cost
@@ -168,7 +169,7 @@ class SpaOptimizer:
                     message = "lambda exceeded its maximum without a cost decrease"
                     converged = cost <= opt.absolute_tolerance
                     break
-        graph._write_poses(x)
+        graph._write_poses(x.T)
         return OptimizeResult(
             cost_before=cost_before + const, cost_after=cost + const, iterations=iterations,
             seconds=time.perf_counter() - t0, converged=converged, free_nodes=pat.nf,

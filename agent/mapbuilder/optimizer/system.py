@@ -74,12 +74,13 @@ class SystemPattern:
     p_act: NDArray  # prior slots
     e_const: NDArray  # edge slots with both ends held
     # assembly maps
-    blk_inv: NDArray  # per block contribution -> unique block (or dump = n_unique)
+    blk_index: NDArray  # bincount index of every element of the (9, C) contribution array
+    n_act: int  # number of active edges (contributions are [ii, jj, ij] per edge, then priors)
     swap: NDArray  # active edges whose off-diagonal block is stored transposed
     pos_direct: NDArray
     pos_mirror: NDArray
     off_mask: NDArray  # unique blocks that are off-diagonal
-    g_index: NDArray  # gradient bincount index for [gi, gj, gp] rows (dump = 3 nf)
+    g_index: NDArray  # bincount index of the (3, 2 n_act + n_priors) gradient contributions
     diag_pos: NDArray
     indices: NDArray
     indptr: NDArray
@@ -153,10 +154,12 @@ def build_pattern(arrays: dict[str, NDArray], version: int) -> SystemPattern:
     dp = np.empty((nf, 3), dtype=np.int64)
     dp[ur[diag_blocks]] = diag_pos
     g_rows = np.concatenate([ai, aj, ap])
-    g_index = np.where(g_rows[:, None] >= 0, 3 * g_rows[:, None] + r3[None, :], 3 * nf)
+    g_index = np.where(g_rows[None, :] >= 0, 3 * g_rows[None, :] + r3[:, None], 3 * nf)
+    blk_index = blk_inv[None, :] * 9 + np.arange(9)[:, None]
     return SystemPattern(
         version=version, held=held, pos=pos, nf=nf, e_act=e_act, p_act=p_act, e_const=e_const,
-        blk_inv=blk_inv, swap=(ai > aj) & has_off, pos_direct=pos_direct, pos_mirror=pos_mirror,
+        blk_index=blk_index.reshape(-1), n_act=len(e_act), swap=(ai > aj) & has_off,
+        pos_direct=pos_direct, pos_mirror=pos_mirror,
         off_mask=off_mask, g_index=g_index.reshape(-1), diag_pos=dp.reshape(-1),
         indices=indices, indptr=indptr, n_unique=n_unique,
     )
@@ -169,31 +172,33 @@ def assemble(
 ) -> tuple[NDArray, NDArray]:
     """CSC data of ``H = J^T W J`` and the gradient ``g = J^T W r`` for the active constraints.
 
-    ``w_e``/``w_p`` are the (robust-weighted) information matrices, ``(m, 3, 3)``.
+    Inputs are structure-of-arrays: Jacobians and (robust-weighted) information ``(3, 3, m)``,
+    errors ``(3, m)``.
     """
-    at_w = np.matmul(a_jac.transpose(0, 2, 1), w_e)
-    bt_w = np.matmul(b_jac.transpose(0, 2, 1), w_e)
-    pt_w = np.matmul(p_jac.transpose(0, 2, 1), w_p)
-    h_ij = np.matmul(at_w, b_jac)
+    ma, mp = pat.n_act, r_p.shape[1]
+    wa = np.einsum("acm,cbm->abm", w_e, a_jac)
+    wb = np.einsum("acm,cbm->abm", w_e, b_jac)
+    wp = np.einsum("acm,cbm->abm", w_p, p_jac)
+    blocks = np.empty((3, 3, 3 * ma + mp))
+    np.einsum("cam,cbm->abm", a_jac, wa, out=blocks[:, :, :ma])
+    np.einsum("cam,cbm->abm", b_jac, wb, out=blocks[:, :, ma : 2 * ma])
+    h_ij = np.einsum("cam,cbm->abm", a_jac, wb)
     if pat.swap.any():
-        h_ij[pat.swap] = h_ij[pat.swap].transpose(0, 2, 1)
-    blocks = np.concatenate(
-        [np.matmul(at_w, a_jac), np.matmul(bt_w, b_jac), h_ij, np.matmul(pt_w, p_jac)]
-    ).reshape(-1, 9)
+        h_ij[:, :, pat.swap] = h_ij.transpose(1, 0, 2)[:, :, pat.swap]
+    blocks[:, :, 2 * ma : 3 * ma] = h_ij
+    np.einsum("cam,cbm->abm", p_jac, wp, out=blocks[:, :, 3 * ma :])
     nb = pat.n_unique + 1
-    idx = (pat.blk_inv[:, None] * 9 + np.arange(9)[None, :]).reshape(-1)
-    summed = np.bincount(idx, weights=blocks.reshape(-1), minlength=9 * nb)[: 9 * pat.n_unique]
+    summed = np.bincount(pat.blk_index, weights=blocks.reshape(-1), minlength=9 * nb)
+    summed = summed[: 9 * pat.n_unique]
     data = np.empty(9 * (2 * pat.n_unique - int((~pat.off_mask).sum())))
     data[pat.pos_direct] = summed
-    summed = summed.reshape(-1, 9)
-    data[pat.pos_mirror] = summed[pat.off_mask].reshape(-1)
-    grads = np.concatenate([
-        np.matmul(at_w, r_e[:, :, None])[:, :, 0],
-        np.matmul(bt_w, r_e[:, :, None])[:, :, 0],
-        np.matmul(pt_w, r_p[:, :, None])[:, :, 0],
-    ]).reshape(-1)
-    g = np.bincount(pat.g_index, weights=grads, minlength=pat.size + 1)[: pat.size]
-    return data, g
+    data[pat.pos_mirror] = summed.reshape(-1, 9)[pat.off_mask].reshape(-1)
+    grads = np.empty((3, 2 * ma + mp))
+    np.einsum("cam,cm->am", wa, r_e, out=grads[:, :ma])
+    np.einsum("cam,cm->am", wb, r_e, out=grads[:, ma : 2 * ma])
+    np.einsum("cam,cm->am", wp, r_p, out=grads[:, 2 * ma :])
+    g = np.bincount(pat.g_index, weights=grads.reshape(-1), minlength=pat.size + 1)
+    return data, g[: pat.size]
 
 
 def matrix(pat: SystemPattern, data: NDArray) -> sp.csc_matrix:
@@ -203,5 +208,7 @@ def matrix(pat: SystemPattern, data: NDArray) -> sp.csc_matrix:
 
 def factorize(pat: SystemPattern, data: NDArray):
     """Sparse LU of the (already fill-reduced) SPD matrix, without pivoting or reordering."""
+    # relax=1, panel_size=4 measured fastest on M3500 and city10000 (about 1.5x SuperLU's
+    # defaults) for these 3x3-block systems.
     return splu(matrix(pat, data), permc_spec="NATURAL", diag_pivot_thresh=0.0,
-                options={"SymmetricMode": True})
+                options={"SymmetricMode": True}, relax=1, panel_size=4)
