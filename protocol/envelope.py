@@ -187,15 +187,19 @@ def _check_head(outer: object, key_expr: str | None) -> None:
         raise DecodeError("envelope", str(exc), key_expr) from None
 
 
-def decode(data: object, key_expr: str | None = None, key: bytes | None = None,
+def decode(data: object, key_expr: object = None, key: bytes | None = None,
            *, max_size: int = MAX_ENVELOPE_BYTES) -> Envelope:
     """Decode and validate one envelope; raise only :class:`DecodeError`.
 
-    ``key_expr``: the concrete key the payload arrived on; when given, the body must agree with
-    it (kind, robot, seq, constraint id, agent). ``key``: the fleet key; when given, the
+    ``key_expr``: the concrete key the payload arrived on (a ``str``, or a ``zenoh.KeyExpr``,
+    which is read as its string); when given, the body must agree with it (kind, robot, seq,
+    constraint id, agent). ``data`` may be ``bytes``, ``bytearray`` or ``memoryview`` (pass
+    ``sample.payload.to_bytes()`` from Zenoh). ``key``: the fleet key; when given, the
     envelope must be signed with it. Without a fleet key a tag, if present, is not checked and
     ``Envelope.signed`` is False.
     """
+    if key_expr is not None and not isinstance(key_expr, str):
+        key_expr = str(key_expr)  # a zenoh.KeyExpr (sample.key_expr) prints as its key
     try:
         return _decode(data, key_expr, key, max_size)
     except DecodeError:
@@ -205,14 +209,15 @@ def decode(data: object, key_expr: str | None = None, key: bytes | None = None,
 
 
 def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int) -> Envelope:
-    if isinstance(data, bytearray | memoryview):
-        data = bytes(data)
-    if not isinstance(data, bytes):
+    if not isinstance(data, bytes | bytearray | memoryview):
         raise DecodeError("envelope", f"payload must be bytes, got {type(data).__name__}",
                           key_expr)
-    if not data or len(data) > max_size:
-        raise DecodeError("size", f"payload is {len(data)} bytes (accepted: 1 to {max_size})",
+    size = data.nbytes if isinstance(data, memoryview) else len(data)
+    if not 0 < size <= max_size:
+        raise DecodeError("size", f"payload is {size} bytes (accepted: 1 to {max_size})",
                           key_expr)
+    if not isinstance(data, bytes):
+        data = data.tobytes() if isinstance(data, memoryview) else bytes(data)
     outer = _unpack(data, "envelope", key_expr)
     _check_head(outer, key_expr)
     head = [outer[c] for c in "vksnt"]

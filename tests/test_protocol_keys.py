@@ -103,3 +103,42 @@ def test_subscription_patterns_select_what_they_name():
 def test_prefixes_stop_at_a_chunk_boundary():
     assert keys.submap_grid("f", "r10", 1).startswith(keys.robot_prefix("f", "r10"))
     assert not keys.submap_grid("f", "r10", 1).startswith(keys.robot_prefix("f", "r1"))
+
+
+def _patterns(fleet: str, robot: str) -> list[str]:
+    return [
+        keys.fleet_all(fleet), keys.robot_all(fleet), keys.robot_all(fleet, robot),
+        keys.submap_meta_all(fleet), keys.submap_grid_all(fleet, robot), keys.submaps_all(fleet),
+        keys.constraint_all(fleet), keys.constraint_all(fleet, robot), keys.robot_pose_all(fleet),
+        keys.lockdown_all(fleet), keys.lockdown_all(fleet, robot),
+        keys.operator_constraint_all(fleet), keys.agent_liveliness_all(fleet),
+        keys.agent_digest_all(fleet), "magicmap/**/grid", "**/pose",
+    ]
+
+
+@settings(max_examples=150, deadline=None)
+@given(fleet=names, robot=names, other=names, seq=seqs, cid=ids)
+def test_zenoh_accepts_every_key_and_agrees_on_matching(fleet, robot, other, seq, cid):
+    """The real Zenoh key-expression engine accepts what we build, and ``keys.matches`` selects
+    exactly what Zenoh's subscriptions would deliver."""
+    zenoh = pytest.importorskip("zenoh")
+    concrete = [
+        keys.submap_meta(fleet, robot, seq), keys.submap_grid(fleet, other, seq),
+        keys.constraint(fleet, robot, cid), keys.robot_pose(fleet, other),
+        keys.lockdown(fleet, robot, seq), keys.operator_constraint(fleet, cid),
+        keys.agent_liveliness(fleet, robot), keys.agent_digest(fleet, other),
+    ]
+    for pattern in _patterns(fleet, robot):
+        zp = zenoh.KeyExpr(pattern)
+        for key in concrete:
+            assert str(zenoh.KeyExpr(key)) == key  # already canonical
+            assert keys.matches(pattern, key) == zp.intersects(zenoh.KeyExpr(key)), (pattern, key)
+
+
+def test_decode_takes_a_zenoh_key_expr():
+    zenoh = pytest.importorskip("zenoh")
+    from protocol import decode, encode
+    from protocol.examples import example_keyed
+
+    key, msg = example_keyed("f")[0]
+    assert decode(encode(msg, "r1", 1, 0.0), zenoh.KeyExpr(key)).key_expr == key
