@@ -35,7 +35,7 @@ from agent.slam.events import Event, GpsPrior, OdometryConstraint, SubmapClosed,
 from agent.slam.gps_filter import GpsFilter, origin_prior
 from agent.slam.grid import LogOddsGrid, vertical_cost
 from agent.slam.options import LocalSlamOptions
-from agent.slam.registration import ReferenceCloud, ScanRegistration
+from agent.slam.registration import ReferenceCloud, ScanRegistration, scan_normals
 from agent.submap import Submap, SubmapId
 
 _READING_TYPES = (LaserScan, Odometry, Imu, GpsFix, Compass, TerrainProfile, KnownMovers)
@@ -243,7 +243,8 @@ class LocalSlam:
         origin = transform_points(pose, np.array([sensor_xy]))[0]
         hits = transform_points(pose, hits_robot)
         self.grid.insert_scan(origin, dirs_robot @ rot.T, free, hits)
-        self.reference.add(hits)
+        normals, is_line = scan_normals(hits, origin, self.options.registration)
+        self.reference.add(hits, normals, is_line)
         if self.reference.needs_rebuild():
             keep = ~self.grid.is_seen_through(self.reference.points)
             self.reference.rebuild(keep)
@@ -323,12 +324,8 @@ class LocalSlam:
         ref = self.reference
         if ref.needs_rebuild() or len(ref.points) == 0:
             ref.rebuild()
-        pts = transform_points(inverse(z), ref.points)
-        near = np.hypot(pts[:, 0], pts[:, 1]) <= o.carry_over_radius
-        seeded = ReferenceCloud(o.registration)
-        seeded.points, seeded.weights = pts[near], ref.weights[near]
-        seeded._pending = []
-        seeded.rebuild()
+        dist = np.hypot(ref.points[:, 0] - z[0], ref.points[:, 1] - z[1])
+        seeded = ref.subset(dist <= o.carry_over_radius, inverse(z))
         self._chain_origin = compose(self._chain_origin, z)
         self._open_submap(stamp, seeded)
         # the scan that closed the old submap is the first scan of the new one, at its origin

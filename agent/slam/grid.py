@@ -42,12 +42,13 @@ class LogOddsGrid:
 
     # ------------------------------------------------------------------ indexing
     def cells_of(self, points: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
-        """Flat cell indices of local points ``(N, 2)`` and whether each falls inside the grid."""
-        res = self.options.resolution
-        col = np.floor((points[:, 0] - self.origin[0]) / res).astype(np.int64)
-        row = np.floor((points[:, 1] - self.origin[1]) / res).astype(np.int64)
-        inside = (col >= 0) & (col < self.size) & (row >= 0) & (row < self.size)
-        return row * self.size + col, inside
+        """Flat cell indices of local points ``(N, 2)`` and whether each falls inside the grid
+        (indices of points outside are meaningless)."""
+        inv = 1.0 / self.options.resolution
+        u = (points[:, 0] - self.origin[0]) * inv
+        v = (points[:, 1] - self.origin[1]) * inv
+        inside = (u >= 0) & (u < self.size) & (v >= 0) & (v < self.size)
+        return v.astype(np.int64) * self.size + u.astype(np.int64), inside
 
     def occupied_mask(self) -> NDArray[np.bool_]:
         """Flat mask of the cells that count as static obstacles now."""
@@ -98,18 +99,20 @@ class LogOddsGrid:
         """
         o = self.options
         res = o.resolution
-        step = res * 0.7  # below one cell so a ray's cells form a contiguous run
+        step = res  # one sample per cell length: a ray may skip a corner it only grazes
         n_steps = np.ceil(np.clip(free_length, 0.0, o.max_range) / step).astype(np.int64)
         total = int(n_steps.sum())
         miss_cells = np.zeros(0, dtype=np.int64)
         if total:
             beam = np.repeat(np.arange(len(n_steps)), n_steps)
             starts = np.cumsum(n_steps) - n_steps
-            t = (np.arange(total) - np.repeat(starts, n_steps)) * step
-            xs = sensor_xy[0] + t * directions[beam, 0]
-            ys = sensor_xy[1] + t * directions[beam, 1]
-            idx, inside = self.cells_of(np.stack([xs, ys], axis=-1))
-            miss_cells = idx[inside]
+            t = (np.arange(total) - np.repeat(starts, n_steps)) * (step / res)
+            inv = 1.0 / res
+            u = t * directions[beam, 0] + (sensor_xy[0] - self.origin[0]) * inv
+            v = t * directions[beam, 1] + (sensor_xy[1] - self.origin[1]) * inv
+            inside = (u >= 0) & (u < self.size) & (v >= 0) & (v < self.size)
+            miss_cells = (v[inside].astype(np.int64) * self.size
+                          + u[inside].astype(np.int64))
         hit_cells = np.zeros(0, dtype=np.int64)
         if len(hit_points):
             idx, inside = self.cells_of(hit_points)

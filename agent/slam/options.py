@@ -17,14 +17,17 @@ class RegistrationOptions:
 
     scan_voxel: float = 0.05
     """Scan points are thinned to one per ``scan_voxel`` square (m) before matching."""
-    max_scan_points: int = 400
+    max_scan_points: int = 300
     """At most this many scan points are matched (evenly subsampled after the voxel filter)."""
     reference_voxel: float = 0.03
     """The submap's reference cloud keeps one mean point per ``reference_voxel`` square (m)."""
     rebuild_every: int = 3
     """Rebuild the reference KD-tree (and its normals) after this many integrated scans."""
     normal_neighbours: int = 7
-    """Neighbours used to fit each reference point's line (local PCA)."""
+    """Beams (centred on a point) used to fit its line by local PCA."""
+    normal_radius: float = 0.3
+    """Only neighbours within this distance (m) of the point join its line fit, so depth
+    discontinuities do not bend the normals."""
     max_line_thickness: float = 0.35
     """A neighbourhood whose spread across its line is over this fraction of the spread along
     it is no line: such reference points are matched point-to-point instead."""
@@ -33,7 +36,9 @@ class RegistrationOptions:
     min_correspondence: float = 0.15
     robust_scale: float = 0.03
     """Cauchy kernel scale (m): residuals well beyond it (moving things, clutter) weigh little."""
-    max_iterations: int = 20
+    max_iterations: int = 12
+    steps_per_query: int = 2
+    """Gauss-Newton steps per correspondence search (the KD-tree query is the dear part)."""
     converged_step: float = 1e-4
     """Stop once a Gauss-Newton step moves less than this (m, and rad)."""
     min_inlier_fraction: float = 0.3

@@ -2,7 +2,8 @@
 
 The reference cloud is every registered scan point of the submap (plus the previous submap's
 points near the new origin, so the first scans of a submap have something to match), averaged
-per 3 cm voxel. Each reference point carries a line normal from a local PCA of its neighbours;
+per 3 cm voxel. Each reference point carries a line normal from a local PCA of its neighbours
+along the scan it came from (cheap: no KD-tree query), averaged over the scans that saw it;
 scan points are pulled onto those lines (point-to-line, Censi's PLICP idea) or, where the
 neighbourhood is no line, onto the point itself.
 
@@ -37,82 +38,133 @@ def voxel_filter(points: NDArray[np.float64], voxel: float) -> NDArray[np.float6
 
 
 def voxel_mean(
-    points: NDArray[np.float64], weights: NDArray[np.float64], voxel: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Weighted mean point and summed weight per ``voxel`` square."""
+    points: NDArray[np.float64], weights: NDArray[np.float64], voxel: float,
+    normal_sums: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Weighted mean point, summed weight and summed normals per ``voxel`` square."""
     keys = np.floor(points / voxel).astype(np.int64)
     flat = keys[:, 0] * 1_000_003 + keys[:, 1]
     uniq, inv = np.unique(flat, return_inverse=True)
     w = np.bincount(inv, weights=weights, minlength=len(uniq))
     x = np.bincount(inv, weights=weights * points[:, 0], minlength=len(uniq)) / w
     y = np.bincount(inv, weights=weights * points[:, 1], minlength=len(uniq)) / w
-    return np.stack([x, y], axis=-1), w
+    nx = np.bincount(inv, weights=normal_sums[:, 0], minlength=len(uniq))
+    ny = np.bincount(inv, weights=normal_sums[:, 1], minlength=len(uniq))
+    return np.stack([x, y], axis=-1), w, np.stack([nx, ny], axis=-1)
+
+
+def scan_normals(
+    points: NDArray[np.float64], sensor_xy: NDArray[np.float64], options: RegistrationOptions
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Line normals of scan points from their neighbours in beam order (no KD-tree needed).
+
+    ``points`` ``(N, 2)`` must be in beam order. Each point's line is the PCA of the points up
+    to ``half`` beams either side that lie within ``normal_radius`` of it; a point whose
+    neighbourhood is too thick (a corner, clutter) or too small is flagged as no line. Normals
+    face the sensor, so normals of one surface seen in many scans average instead of cancelling.
+    """
+    n = len(points)
+    half = options.normal_neighbours // 2
+    if n < 3:
+        return np.tile([1.0, 0.0], (n, 1)), np.zeros(n, dtype=bool)
+    offs = np.arange(-half, half + 1)
+    idx = np.clip(np.arange(n)[:, None] + offs[None, :], 0, n - 1)
+    nb = points[idx]  # (n, k, 2)
+    d = nb - points[:, None, :]
+    use = (np.einsum("nki,nki->nk", d, d) <= options.normal_radius**2).astype(np.float64)
+    cnt = use.sum(axis=1)
+    mean = np.einsum("nk,nki->ni", use, nb) / cnt[:, None]
+    c = (nb - mean[:, None, :]) * use[..., None]
+    a = np.einsum("nk,nk->n", c[..., 0], c[..., 0]) / cnt
+    b = np.einsum("nk,nk->n", c[..., 0], c[..., 1]) / cnt
+    cc = np.einsum("nk,nk->n", c[..., 1], c[..., 1]) / cnt
+    phi = 0.5 * np.arctan2(2 * b, a - cc)  # direction of the major axis
+    half_tr = 0.5 * (a + cc)
+    rad = np.sqrt((0.5 * (a - cc)) ** 2 + b**2)
+    lmax, lmin = half_tr + rad, np.maximum(half_tr - rad, 0.0)
+    normals = np.stack([-np.sin(phi), np.cos(phi)], axis=-1)
+    toward = np.einsum("ni,ni->n", normals, sensor_xy[None, :] - points)
+    normals[toward < 0] *= -1.0
+    thick = np.sqrt(lmin / np.maximum(lmax, 1e-12))
+    is_line = (thick < options.max_line_thickness) & (cnt >= 3) & (lmax > 1e-6)
+    return normals, is_line
 
 
 class ReferenceCloud:
-    """The submap's points to register against, with a KD-tree and per-point line normals."""
+    """The submap's points to register against, with a KD-tree and per-point line normals.
+
+    Points arrive with their scan-order normals; per voxel the points are averaged and the
+    (sensor-facing) normals summed, so a voxel is a line only where its scans agree on the
+    direction of the surface.
+    """
 
     def __init__(self, options: RegistrationOptions | None = None) -> None:
         self.options = options or RegistrationOptions()
         self.points = np.zeros((0, 2))
         self.weights = np.zeros(0)
-        self._pending: list[NDArray[np.float64]] = []
+        self.normal_sums = np.zeros((0, 2))
+        self._pending: list[tuple[NDArray, NDArray, NDArray]] = []
         self.tree: cKDTree | None = None
         self.normals = np.zeros((0, 2))
         self.is_line = np.zeros(0, dtype=bool)
         self._since_rebuild = 0
 
     def __len__(self) -> int:
-        return len(self.points) + sum(len(p) for p in self._pending)
+        return len(self.points) + sum(len(p[0]) for p in self._pending)
 
-    def add(self, points: NDArray[np.float64]) -> None:
-        """Queue registered points (submap frame); they join the tree at the next rebuild."""
+    def add(self, points: NDArray[np.float64], normals: NDArray[np.float64],
+            is_line: NDArray[np.bool_]) -> None:
+        """Queue registered points (submap frame) with their normals; they join the tree at
+        the next rebuild."""
         if len(points):
-            self._pending.append(np.asarray(points, dtype=np.float64))
+            self._pending.append((np.asarray(points, dtype=np.float64), normals, is_line))
         self._since_rebuild += 1
 
     def needs_rebuild(self) -> bool:
         return self.tree is None or self._since_rebuild >= self.options.rebuild_every
 
+    def subset(self, keep: NDArray[np.bool_], pose_inverse: NDArray[np.float64] | None = None
+               ) -> ReferenceCloud:
+        """A new cloud of the kept points, optionally moved into another frame by the pose
+        ``pose_inverse`` (points and normals), rebuilt and ready to match."""
+        out = ReferenceCloud(self.options)
+        pts, ns = self.points[keep], self.normal_sums[keep]
+        if pose_inverse is not None:
+            c, s = np.cos(pose_inverse[2]), np.sin(pose_inverse[2])
+            rot = np.array([[c, -s], [s, c]])
+            pts = pts @ rot.T + pose_inverse[:2]
+            ns = ns @ rot.T
+        out.points, out.weights, out.normal_sums = pts, self.weights[keep], ns
+        out.rebuild()
+        return out
+
     def rebuild(self, keep: NDArray[np.bool_] | None = None) -> None:
         """Merge the queued points, drop those where ``keep`` (aligned with ``self.points``
-        before merging) is False, average per voxel, rebuild the tree and the normals."""
-        pts, w = self.points, self.weights
+        before merging) is False, average per voxel and rebuild the tree."""
+        pts, w, ns = self.points, self.weights, self.normal_sums
         if keep is not None:
-            pts, w = pts[keep], w[keep]
+            pts, w, ns = pts[keep], w[keep], ns[keep]
         if self._pending:
-            new = np.concatenate(self._pending)
-            pts = np.concatenate([pts, new])
-            w = np.concatenate([w, np.ones(len(new))])
+            new_p = np.concatenate([p[0] for p in self._pending])
+            new_n = np.concatenate([p[1] * np.where(p[2], 1.0, 0.0)[:, None]
+                                    for p in self._pending])
+            pts = np.concatenate([pts, new_p])
+            w = np.concatenate([w, np.ones(len(new_p))])
+            ns = np.concatenate([ns, new_n])
             self._pending = []
         self._since_rebuild = 0
         if len(pts) == 0:
-            self.points, self.weights, self.tree = pts, w, None
+            self.points, self.weights, self.normal_sums, self.tree = pts, w, ns, None
+            self.normals, self.is_line = np.zeros((0, 2)), np.zeros(0, dtype=bool)
             return
-        self.points, self.weights = voxel_mean(pts, w, self.options.reference_voxel)
+        self.points, self.weights, self.normal_sums = voxel_mean(
+            pts, w, self.options.reference_voxel, ns)
         self.tree = cKDTree(self.points)
-        self._fit_normals()
-
-    def _fit_normals(self) -> None:
-        n = len(self.points)
-        k = min(self.options.normal_neighbours, n)
-        if k < 3:
-            self.normals = np.tile([1.0, 0.0], (n, 1))
-            self.is_line = np.zeros(n, dtype=bool)
-            return
-        _, idx = self.tree.query(self.points, k=k)
-        nb = self.points[idx]  # (n, k, 2)
-        d = nb - nb.mean(axis=1, keepdims=True)
-        a = np.mean(d[..., 0] ** 2, axis=1)
-        b = np.mean(d[..., 0] * d[..., 1], axis=1)
-        c = np.mean(d[..., 1] ** 2, axis=1)
-        phi = 0.5 * np.arctan2(2 * b, a - c)  # direction of the major axis
-        half = 0.5 * (a + c)
-        rad = np.sqrt((0.5 * (a - c)) ** 2 + b**2)
-        lmax, lmin = half + rad, np.maximum(half - rad, 0.0)
-        self.normals = np.stack([-np.sin(phi), np.cos(phi)], axis=-1)
-        thick = np.sqrt(lmin / np.maximum(lmax, 1e-12))
-        self.is_line = (thick < self.options.max_line_thickness) & (lmax > 1e-6)
+        length = np.hypot(self.normal_sums[:, 0], self.normal_sums[:, 1])
+        self.normals = self.normal_sums / np.maximum(length, 1e-12)[:, None]
+        # agreeing normals sum to nearly their count; disagreeing ones (a thin pole seen from
+        # two sides, a corner) cancel
+        self.is_line = length >= 0.7 * self.weights
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,72 +215,91 @@ class ScanRegistration:
     def _icp(
         self, pts: NDArray[np.float64], ref: ReferenceCloud, start: NDArray[np.float64]
     ) -> RegistrationResult:
+        """Gauss-Newton on robust point-to-line residuals; each KD-tree query of the
+        correspondences is followed by ``steps_per_query`` Gauss-Newton steps."""
         o = self.options
         pose = start.copy()
         c2 = o.robust_scale**2
         it = 0
         for it in range(1, o.max_iterations + 1):
-            radius = max(o.min_correspondence, o.max_correspondence * 0.6 ** (it - 1))
-            r, jac, w, _ = self._linearise(pts, ref, pose, radius, c2)
-            if len(r) < o.min_points:
+            radius = max(o.min_correspondence, o.max_correspondence * 0.5 ** (it - 1))
+            corr = self._correspond(pts, ref, pose, radius)
+            if len(corr[0]) < o.min_points:
                 return RegistrationResult(pose, np.eye(3), 0.0, it, False)
-            jw = jac * w[:, None]
-            h = jw.T @ jac + 1e-9 * np.eye(3)
-            step = -np.linalg.solve(h, jw.T @ r)
-            pose = pose + step
-            pose[2] = wrap_angle(pose[2])
-            if radius <= o.min_correspondence and abs(step[0]) + abs(step[1]) < o.converged_step \
-                    and abs(step[2]) < o.converged_step:
+            done = False
+            for _ in range(o.steps_per_query):
+                h, g, _, _ = self._normal_equations(corr, pose, c2)
+                step = -np.linalg.solve(h + 1e-9 * np.eye(3), g)
+                pose = pose + step
+                pose[2] = wrap_angle(pose[2])
+                done = abs(step[0]) + abs(step[1]) < o.converged_step and \
+                    abs(step[2]) < o.converged_step
+                if done:
+                    break
+            if done and radius <= o.min_correspondence:
                 break
-        r, jac, w, n_scan = self._linearise(pts, ref, pose, o.min_correspondence, c2)
-        inliers = np.abs(r) < 3 * o.robust_scale
-        # point-to-point rows come in pairs; count scan points, not rows, for the fraction
-        frac = float(min(1.0, inliers.sum() / max(len(pts), 1))) if len(r) else 0.0
-        ok = frac >= o.min_inlier_fraction and n_scan >= o.min_points
-        cov = np.eye(3)
-        if len(r) >= 3:
-            jw = jac * w[:, None]
-            h = jw.T @ jac
-            sigma2 = max(float(np.sum(w * r * r) / max(np.sum(w), 1e-9)), o.residual_floor**2)
-            try:
-                cov = sigma2 * np.linalg.inv(h + 1e-9 * np.eye(3))
-            except np.linalg.LinAlgError:
-                ok = False
+        if not (done and radius <= o.min_correspondence):
+            corr = self._correspond(pts, ref, pose, o.min_correspondence)
+        n_corr = len(corr[0])
+        if n_corr < 3:
+            return RegistrationResult(pose, np.eye(3), 0.0, it, False)
+        h, _, chi, wsum = self._normal_equations(corr, pose, c2)
+        frac = float(self._inliers(corr, pose).sum() / max(len(pts), 1))
+        ok = frac >= o.min_inlier_fraction and n_corr >= o.min_points
+        sigma2 = max(chi / max(wsum, 1e-9), o.residual_floor**2)
+        try:
+            cov = sigma2 * np.linalg.inv(h + 1e-9 * np.eye(3))
+        except np.linalg.LinAlgError:
+            cov, ok = np.eye(3), False
         return RegistrationResult(pose, cov, frac, it, bool(ok))
 
-    def _linearise(
-        self, pts: NDArray[np.float64], ref: ReferenceCloud, pose: NDArray[np.float64],
-        radius: float, c2: float,
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], int]:
-        """Residual rows, their Jacobian and Cauchy weights at ``pose``."""
+    @staticmethod
+    def _correspond(
+        pts: NDArray[np.float64], ref: ReferenceCloud, pose: NDArray[np.float64], radius: float
+    ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """Nearest reference point within ``radius`` of each transformed scan point:
+        (scan points, their partners, partner normals, weight of the along-line row)."""
         c, s = np.cos(pose[2]), np.sin(pose[2])
-        px, py = pts[:, 0], pts[:, 1]
-        wx = pose[0] + c * px - s * py
-        wy = pose[1] + s * px + c * py
-        dist, j = ref.tree.query(np.stack([wx, wy], axis=-1), distance_upper_bound=radius)
-        v = np.isfinite(dist)
+        w = pts @ np.array([[c, s], [-s, c]]) + pose[:2]
+        dist, j = ref.tree.query(w, distance_upper_bound=radius)
+        v = dist < np.inf
         j = j[v]
-        dx = wx[v] - ref.points[j, 0]
-        dy = wy[v] - ref.points[j, 1]
-        # derivative of the world point with respect to theta
-        tx = -s * px[v] - c * py[v]
-        ty = c * px[v] - s * py[v]
-        line = ref.is_line[j]
-        n = ref.normals[j[line]]
-        r_line = n[:, 0] * dx[line] + n[:, 1] * dy[line]
-        j_line = np.stack([n[:, 0], n[:, 1], n[:, 0] * tx[line] + n[:, 1] * ty[line]], axis=-1)
-        pt = ~line
-        k = int(pt.sum())
-        r_pt = np.concatenate([dx[pt], dy[pt]])
-        ones, zeros = np.ones(k), np.zeros(k)
-        j_pt = np.concatenate([
-            np.stack([ones, zeros, tx[pt]], axis=-1),
-            np.stack([zeros, ones, ty[pt]], axis=-1),
-        ])
-        r = np.concatenate([r_line, r_pt])
-        jac = np.concatenate([j_line, j_pt])
-        w = 1.0 / (1.0 + r * r / c2)
-        return r, jac, w, int(v.sum())
+        # a line partner constrains only across the line; a non-line one in both directions
+        along = np.where(ref.is_line[j], 0.0, 1.0)
+        return pts[v], ref.points[j], ref.normals[j], along
+
+    @staticmethod
+    def _rows(corr, pose):
+        p, q, n, _ = corr
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        px, py = p[:, 0], p[:, 1]
+        dx = pose[0] + c * px - s * py - q[:, 0]
+        dy = pose[1] + s * px + c * py - q[:, 1]
+        tx = -s * px - c * py  # derivative of the world point with respect to theta
+        ty = c * px - s * py
+        nx, ny = n[:, 0], n[:, 1]
+        r1 = nx * dx + ny * dy
+        r2 = nx * dy - ny * dx
+        j1 = np.stack([nx, ny, nx * tx + ny * ty], axis=-1)
+        j2 = np.stack([-ny, nx, nx * ty - ny * tx], axis=-1)
+        return r1, r2, j1, j2
+
+    def _normal_equations(self, corr, pose, c2):
+        """Gauss-Newton normal equations with Cauchy weights; also the weighted chi-square
+        and weight sum (for the residual variance)."""
+        r1, r2, j1, j2 = self._rows(corr, pose)
+        w1 = 1.0 / (1.0 + r1 * r1 / c2)
+        w2 = corr[3] / (1.0 + r2 * r2 / c2)
+        jw1, jw2 = j1 * w1[:, None], j2 * w2[:, None]
+        h = jw1.T @ j1 + jw2.T @ j2
+        g = jw1.T @ r1 + jw2.T @ r2
+        chi = float(w1 @ (r1 * r1) + w2 @ (r2 * r2))
+        return h, g, chi, float(w1.sum() + w2.sum())
+
+    def _inliers(self, corr, pose) -> NDArray[np.bool_]:
+        r1, r2, _, _ = self._rows(corr, pose)
+        lim = 3 * self.options.robust_scale
+        return (np.abs(r1) < lim) & (corr[3] * np.abs(r2) < lim)
 
     def _correlative_search(
         self, pts: NDArray[np.float64], ref: ReferenceCloud, prior: NDArray[np.float64]
