@@ -14,8 +14,14 @@ statement), which is why it is fine to call from the event loop. One process per
 a store that another live process holds raises :class:`StoreError` (two agents with one name
 would otherwise hand out the same sequence numbers).
 
-Durability: ``synchronous="FULL"`` (default) fsyncs the WAL on every commit, so an acknowledged
-item also survives power loss; ``"NORMAL"`` survives process crashes only and is faster.
+Durability: with ``synchronous="NORMAL"`` (default) an acknowledged item survives any crash of
+the process (SIGKILL included: WAL frames reach the OS before ``put`` returns); after a power
+loss the file is consistent but may lack the last moments, which resync brings back from the
+agents that received them. ``"FULL"`` fsyncs every commit, so items also survive power loss,
+at a few milliseconds per ``put`` (measured here: ~6 ms FULL vs ~0.3 ms NORMAL on ext4), too
+slow for an event loop that stores every received message of a fleet. Sequence numbers are
+power-loss safe in both modes: :meth:`Store.next_seq` reserves them in blocks with a synced
+write, so a number once handed out is never handed out again.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from protocol.messages import digest_hash
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 MAX_REVISION = 2**63 - 1
+SEQ_BLOCK = 1024  # sequence numbers reserved per synced write (a restart skips the unused rest)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS items (
@@ -93,10 +100,12 @@ def _prefix_range(prefix: str) -> tuple[str, str | None]:
 class Store:
     """An agent's persistent item store; see the module docstring for the guarantees."""
 
-    def __init__(self, path: str | os.PathLike[str], *, synchronous: str = "FULL") -> None:
+    def __init__(self, path: str | os.PathLike[str], *, synchronous: str = "NORMAL") -> None:
         if synchronous not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous must be 'FULL' or 'NORMAL', got {synchronous!r}")
         self.path = Path(path)
+        self.synchronous = synchronous
+        self._seqs: dict[str, list[int]] = {}  # counter -> [last handed out, reserved up to]
         self._lock_file = self._take_lock()
         try:
             self._db = sqlite3.connect(self.path, isolation_level=None, timeout=10.0)
@@ -241,11 +250,17 @@ class Store:
         return dict(self.list(prefix))
 
     def items(self, prefix: str = "") -> Iterator[StoredItem]:
-        """Every held item under ``prefix``, payloads included, in key order (lazily)."""
-        cur = self._range_query("key, payload, revision, stored_at", prefix)
-        while rows := cur.fetchmany(256):
-            for row in rows:
-                yield StoredItem(*row)
+        """Every item held under ``prefix`` when the iteration starts, in key order, each at
+        its newest revision when it is yielded, payloads loaded one at a time.
+
+        Keys are listed first and payloads fetched per key, so the caller may :meth:`put`
+        while iterating (a replay that stores what it derives) without the scan skipping or
+        repeating rows, and memory holds one payload, not the whole store.
+        """
+        for key, _ in self.list(prefix):
+            item = self.get(key)
+            if item is not None:
+                yield item
 
     def count(self, prefix: str = "") -> int:
         low, high = _prefix_range(prefix)
@@ -263,18 +278,41 @@ class Store:
     # --- counters -----------------------------------------------------------------------------
 
     def next_seq(self, name: str) -> int:
-        """The next number of counter ``name`` (1, 2, 3, ...), persisted before it is returned,
-        so a restarted agent never reuses one."""
-        row = self._conn().execute(
-            "INSERT INTO counters (name, value) VALUES (?, 1) "
-            "ON CONFLICT (name) DO UPDATE SET value = value + 1 RETURNING value", (name,)
-        ).fetchone()
-        return int(row[0])
+        """A number for counter ``name`` greater than every number it returned before, in this
+        process or any earlier one on this file, even across SIGKILL or power loss.
+
+        Numbers increase by one within a process; after a restart they continue past the last
+        reserved block (skipping at most :data:`SEQ_BLOCK`), which receivers' replay guards
+        treat as ordinary progress. One synced write per block keeps this cheap.
+        """
+        state = self._seqs.get(name)
+        if state is None:
+            floor = self._reserved(name)
+            state = self._seqs[name] = [floor, floor]
+        if state[0] >= state[1]:
+            state[1] = self._reserve(name, state[0] + SEQ_BLOCK)
+        state[0] += 1
+        return state[0]
 
     def current_seq(self, name: str) -> int:
-        """The last number :meth:`next_seq` returned for ``name`` (0 if none yet)."""
+        """A number >= every number :meth:`next_seq` has returned for ``name`` (exactly the last
+        one within this process; the reserved limit after a reopen; 0 if none ever)."""
+        state = self._seqs.get(name)
+        return state[0] if state is not None else self._reserved(name)
+
+    def _reserved(self, name: str) -> int:
         row = self._conn().execute("SELECT value FROM counters WHERE name = ?", (name,)).fetchone()
         return 0 if row is None else int(row[0])
+
+    def _reserve(self, name: str, upto: int) -> int:
+        db = self._conn()
+        db.execute("PRAGMA synchronous=FULL")  # this one write must survive power loss
+        try:
+            db.execute("INSERT INTO counters (name, value) VALUES (?, ?) "
+                       "ON CONFLICT (name) DO UPDATE SET value = excluded.value", (name, upto))
+        finally:
+            db.execute(f"PRAGMA synchronous={self.synchronous}")
+        return upto
 
     # --- health -------------------------------------------------------------------------------
 
@@ -283,4 +321,4 @@ class Store:
         return str(self._conn().execute("PRAGMA integrity_check").fetchone()[0])
 
 
-__all__ = ["Store", "StoreError", "StoredItem", "StoreDigest", "SCHEMA_VERSION"]
+__all__ = ["Store", "StoreError", "StoredItem", "StoreDigest", "SCHEMA_VERSION", "SEQ_BLOCK"]

@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from agent.store import Store, StoreError
+from agent.store import SEQ_BLOCK, Store, StoreError
 from protocol import keys
 from protocol.messages import Digest, digest_hash
 
@@ -81,18 +81,32 @@ def test_swapped_arguments_fail_loudly(store):
         store.put(K1, 3, "text")  # type: ignore[arg-type]
 
 
-def test_counters_and_items_survive_reopening(tmp_path):
+@pytest.mark.parametrize("synchronous", ["NORMAL", "FULL"])
+def test_counters_and_items_survive_reopening(tmp_path, synchronous):
     path = tmp_path / "agent.sqlite"
-    with Store(path) as s:
+    with Store(path, synchronous=synchronous) as s:
         assert [s.next_seq("r1") for _ in range(3)] == [1, 2, 3]
+        assert s.current_seq("r1") == 3
         assert s.next_seq("other") == 1
         s.put(K1, 5, b"grid")
-    with Store(path) as s:
-        assert s.current_seq("r1") == 3 and s.next_seq("r1") == 4
+    with Store(path, synchronous=synchronous) as s:
+        assert s.current_seq("r1") >= 3
+        after = s.next_seq("r1")
+        assert 3 < after <= 3 + SEQ_BLOCK + 1  # continues past everything handed out
+        assert s.next_seq("r1") == after + 1
         assert s.current_seq("nobody") == 0
         assert s.get(K1).payload == b"grid"
         assert s.integrity_check() == "ok"
         assert s._conn().execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_sequence_numbers_cross_block_boundaries(tmp_path):
+    path = tmp_path / "agent.sqlite"
+    with Store(path) as s:
+        issued = [s.next_seq("r1") for _ in range(SEQ_BLOCK + 5)]
+    with Store(path) as s:
+        issued += [s.next_seq("r1") for _ in range(3)]
+    assert issued == sorted(set(issued)) and issued[:SEQ_BLOCK + 5] == list(range(1, SEQ_BLOCK + 6))
 
 
 def test_one_process_per_file(tmp_path):
@@ -131,3 +145,14 @@ def test_closed_store_says_so(tmp_path):
     s.close()
     with pytest.raises(StoreError, match="closed"):
         s.get(K1)
+
+
+def test_writing_while_iterating_neither_skips_nor_repeats(store):
+    store.put_many([(keys.submap_grid("f", "r1", i), 1, b"v1") for i in range(600)])
+    seen = []
+    for item in store.items(keys.fleet_prefix("f")):
+        seen.append(item.key)
+        store.put(item.key, 2, b"v2")  # rewrite the current row
+        store.put(keys.submap_meta("f", "r9", len(seen)), 1, b"new")  # and add others
+    assert len(seen) == len(set(seen)) == 600
+    assert all(store.revision(k) == 2 for k in seen)
