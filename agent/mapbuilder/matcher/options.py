@@ -82,10 +82,10 @@ class MatcherOptions:
     score_temperature: float = 0.01
     method: Literal["auto", "exhaustive", "branch_bound"] = "auto"
     use_gpu: bool = True
-    min_score: float = 0.30
+    min_score: float = 0.10
     min_points: int = 50
     max_points: int = 20000
-    covariance_floor_m: float = 0.03
+    covariance_floor_m: float = 0.05
     covariance_floor_deg: float = 0.25
 
     def __post_init__(self) -> None:

@@ -1,7 +1,11 @@
 """Validation of a proposed match before acceptance (paper III-D-3, last paragraph).
 
-The graph is cut to the neighbourhood of the two submaps (two constraints deep; the boundary
-held fixed), optimised as it is, then optimised again with the proposed constraint. When the sum
+The graph is cut to the neighbourhood of the two submaps (two constraints deep), optimised as it
+is, then optimised again with the proposed constraint. The neighbourhood's boundary is left free
+(unless the master fixed it): held at its current estimate, a cross-robot match would have to
+bend the odometry to absorb the ~GPS-sized error of the current relative estimate, which is
+exactly what the match is there to correct. Free, the two pieces move as near-rigid bodies and
+only a match that contradicts their priors or their own constraints raises the error. When the sum
 of the constraint errors (chi-square) rises by more than a factor, the match contradicts what
 the graph already knows and is rejected. Rejections are counted by reason.
 """
@@ -26,6 +30,7 @@ class ValidationOptions:
     neighbourhood depth (the paper's 2)."""
 
     depth: int = 2
+    free_boundary: bool = True
     max_error_ratio: float = 2.0
     slack_per_edge: float = 1.0
     max_new_edge_chi2: float | None = None  # optional cap on the new constraint's own error
@@ -79,6 +84,10 @@ class MatchValidator:
             if key not in graph:
                 raise ValueError(f"validate: submap {key!r} is not in the pose graph")
         sub = graph.neighbourhood([target, source], o.depth)
+        if o.free_boundary:
+            for key in sub.keys():
+                if sub.is_fixed(key) and not graph.is_fixed(key):
+                    sub.unfix(key)
         constrained = joined(sub, target, source)
         try:
             self.optimizer.optimize(sub)
