@@ -198,14 +198,16 @@ def decode(data: object, key_expr: object = None, key: bytes | None = None,
     envelope must be signed with it. Without a fleet key a tag, if present, is not checked and
     ``Envelope.signed`` is False.
     """
-    if key_expr is not None and not isinstance(key_expr, str):
-        key_expr = str(key_expr)  # a zenoh.KeyExpr (sample.key_expr) prints as its key
+    fleet_key = None if key is None else _check_fleet_key(key)  # a config error: ValueError
     try:
-        return _decode(data, key_expr, key, max_size)
+        if key_expr is not None and not isinstance(key_expr, str):
+            key_expr = str(key_expr)  # a zenoh.KeyExpr (sample.key_expr) prints as its key
+        return _decode(data, key_expr, fleet_key, max_size)
     except DecodeError:
         raise
     except Exception as exc:  # noqa: BLE001 - the contract: nothing but DecodeError escapes
-        raise DecodeError("internal", f"{type(exc).__name__}: {exc}"[:300], key_expr) from exc
+        where = key_expr if isinstance(key_expr, str) else None
+        raise DecodeError("internal", f"{type(exc).__name__}: {exc}"[:300], where) from exc
 
 
 def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int) -> Envelope:
@@ -224,10 +226,9 @@ def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int
     body_bytes: bytes = outer["b"]
     signed = False
     if key is not None:
-        fleet_key = _check_fleet_key(key)
         if "h" not in outer:
             raise DecodeError("unsigned", "the fleet requires signed envelopes", key_expr)
-        if not hmac.compare_digest(outer["h"], _tag(fleet_key, head, body_bytes)):
+        if not hmac.compare_digest(outer["h"], _tag(key, head, body_bytes)):
             raise DecodeError("signature", "tag does not verify under the fleet key", key_expr)
         signed = True
     raw_body = _unpack(body_bytes, "body", key_expr)

@@ -252,6 +252,9 @@ def test_signatures():
         assert reason(forged, key=FLEET_KEY) == "signature"
     with pytest.raises(ValueError):
         encode(msg, "r2", 5, 1.0, key=b"short")
+    with pytest.raises(ValueError) as info:  # a misconfigured key is not the payload's fault
+        decode(signed, key=b"short")
+    assert not isinstance(info.value, DecodeError)
 
 
 def test_encode_refuses_bad_arguments():
