@@ -1,0 +1,88 @@
+"""Counters the transport keeps per message class, and their report form.
+
+Why a separate module: the demo report shows "bytes per robot per second by class", and a test
+must be able to check that what was counted is what went on the wire. Counters touched from
+Zenoh's threads (receive-side drops) go through a lock; the rest are updated on the event loop.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import asdict, dataclass, field
+
+from agent.transport.budget import MessageClass
+
+
+@dataclass
+class ClassCounters:
+    sent_messages: int = 0
+    sent_bytes: int = 0
+    """Key + payload + attachment of every put that went out."""
+    reply_bytes: int = 0
+    """Bytes of query replies this agent answered with (also charged to the bucket)."""
+    replaced: int = 0
+    """Queued messages overwritten by a newer payload for the same key before they went out."""
+    evicted: int = 0
+    """Queued messages thrown away because the class queue was full."""
+    dropped_fault: int = 0
+    """Messages not sent because a fault rule cut this agent off."""
+    received_messages: int = 0
+    received_bytes: int = 0
+    dropped_rx_fault: int = 0
+    """Messages received but discarded by a fault rule (link down, partition, drop fraction)."""
+
+
+@dataclass
+class TransportStats:
+    """All counters of one transport."""
+
+    classes: dict[MessageClass, ClassCounters] = field(
+        default_factory=lambda: {c: ClassCounters() for c in MessageClass}
+    )
+    rx_overflow: int = 0
+    """Samples dropped because the hand-off queue to the event loop was full."""
+    rx_unclassified: int = 0
+    """Samples received without a magicmap attachment (foreign publishers)."""
+    handler_errors: int = 0
+    """Exceptions raised by subscriber / queryable handlers (logged, never fatal)."""
+    queries_answered: int = 0
+    queries_dropped: int = 0
+    gets: int = 0
+    reserved_bytes: int = 0
+    """Bytes reserved through the budget for fetches this agent asked others for (resync)."""
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def count_rx_drop(self, cls: MessageClass | None) -> None:
+        with self._lock:
+            self.classes[cls if cls is not None else MessageClass.GRID].dropped_rx_fault += 1
+
+    def count_query_drop(self) -> None:
+        with self._lock:
+            self.queries_dropped += 1
+
+    def as_dict(self, elapsed_s: float) -> dict:
+        """A JSON-ready snapshot; rates are per second of the shared clock."""
+        with self._lock:
+            per_class = {}
+            for c, k in self.classes.items():
+                d = asdict(k)
+                d["kbit_per_s"] = _kbps(k.sent_bytes + k.reply_bytes, elapsed_s)
+                per_class[c.name] = d
+            total = sum(k.sent_bytes + k.reply_bytes for k in self.classes.values())
+            return {
+                "elapsed_s": elapsed_s,
+                "classes": per_class,
+                "sent_bytes": total,
+                "kbit_per_s": _kbps(total, elapsed_s),
+                "rx_overflow": self.rx_overflow,
+                "rx_unclassified": self.rx_unclassified,
+                "handler_errors": self.handler_errors,
+                "queries_answered": self.queries_answered,
+                "queries_dropped": self.queries_dropped,
+                "gets": self.gets,
+                "reserved_bytes": self.reserved_bytes,
+            }
+
+
+def _kbps(nbytes: int, elapsed_s: float) -> float:
+    return nbytes * 8 / 1000.0 / elapsed_s if elapsed_s > 0 else 0.0
