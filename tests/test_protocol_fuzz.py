@@ -55,13 +55,15 @@ def test_every_prefix_of_every_seed():
 
 
 @settings(FUZZ, max_examples=3500)
-@given(seed=st.sampled_from(SEEDS),
-       flips=st.lists(st.integers(min_value=0, max_value=10**7), min_size=1, max_size=8))
+@given(seed=st.sampled_from(SEEDS), flips=st.binary(min_size=3, max_size=24))
 def test_bit_flipped(seed, flips):
+    """1 to 8 bit flips; each 3 bytes of ``flips`` name one bit (a binary draw is several
+    times cheaper for Hypothesis than a list of integers)."""
     key_expr, fleet_key, data = seed
     buf = bytearray(data)
-    for f in flips:
-        buf[(f // 8) % len(buf)] ^= 1 << (f % 8)
+    for i in range(0, len(flips) - 2, 3):
+        bit = int.from_bytes(flips[i:i + 3], "little")
+        buf[(bit // 8) % len(buf)] ^= 1 << (bit % 8)
     env = decode_or_reject(bytes(buf), key_expr, fleet_key)
     if fleet_key is not None and bytes(buf) != data:
         assert env is None, "a changed signed envelope must never verify"
