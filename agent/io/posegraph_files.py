@@ -131,6 +131,17 @@ def read_posegraph(path: str | Path, report: ReadReport | None = None) -> PoseGr
             raise PoseGraphFormatError(f"{path}:{tag_rows[0][0]}: unknown record {tag!r}")
     g = PoseGraph()
     vrows = by_tag.get(vtag, [])
+    erows = by_tag.get(etag, [])
+    e = _numbers(erows, 11, path, etag)
+    ij = _ids(e[:, :2], erows, path, etag)
+    upper = e[:, 5:11] if fmt == "g2o" else _toro_to_upper(e[:, 5:11])
+    labels = [f"{path}:{lineno}" for lineno, _ in erows]
+    if not vrows:
+        # Edge-only files (e.g. SE-Sync's CSAIL.g2o): compose an initial guess, as for iSAM.
+        keys, poses = _compose_initial(ij, e[:, 2:5])
+        g.add_nodes(keys, poses)
+        _add_edges(g, ij, e[:, 2:5], _upper_to_matrix(upper), labels)
+        return g
     v = _numbers(vrows, 4, path, vtag)
     ids = _ids(v[:, 0], vrows, path, vtag)
     seen: dict[int, int] = {}
@@ -144,11 +155,6 @@ def read_posegraph(path: str | Path, report: ReadReport | None = None) -> PoseGr
         g.add_nodes(ids, v[:, 1:4])
     except GraphError as exc:
         raise GraphError(f"{path}: {exc}") from None
-    erows = by_tag.get(etag, [])
-    e = _numbers(erows, 11, path, etag)
-    ij = _ids(e[:, :2], erows, path, etag)
-    upper = e[:, 5:11] if fmt == "g2o" else _toro_to_upper(e[:, 5:11])
-    labels = [f"{path}:{lineno}" for lineno, _ in erows]
     _add_edges(g, ij, e[:, 2:5], _upper_to_matrix(upper), labels)
     prow = by_tag.get("EDGE_PRIOR_SE2", [])
     if prow:
@@ -187,7 +193,20 @@ def _read_isam(path: Path, rows, by_tag, report: ReadReport) -> PoseGraph:
     e = _numbers(erows, 11, path, "EDGE2")
     ij = _ids(e[:, :2], erows, path, "EDGE2")
     z = e[:, 2:5]
-    # Initial guess by composing measurements in file order (the file carries no vertices).
+    g = PoseGraph()
+    keys, poses = _compose_initial(ij, z)
+    g.add_nodes(keys, poses)
+    labels = [f"{path}:{lineno}" for lineno, _ in erows]
+    _add_edges(g, ij, z, _sqrt_to_information(e[:, 5:11]), labels)
+    return g
+
+
+def _compose_initial(ij: list, z: np.ndarray) -> tuple[list[int], np.ndarray]:
+    """Initial poses from composing measurements in file order (for files without vertices).
+
+    Each edge that reaches a new node from a known one places it; an edge between two new
+    nodes starts a new chain at the origin. This is the dead-reckoning guess iSAM starts from.
+    """
     poses: dict[int, np.ndarray] = {}
     for (a, b), zk in zip(ij, z, strict=True):
         if a in poses and b not in poses:
@@ -197,12 +216,8 @@ def _read_isam(path: Path, rows, by_tag, report: ReadReport) -> PoseGraph:
         elif a not in poses and b not in poses:
             poses[a] = np.zeros(3)
             poses[b] = compose(poses[a], zk)
-    g = PoseGraph()
     keys = sorted(poses)
-    g.add_nodes(keys, np.array([poses[k] for k in keys]).reshape(-1, 3))
-    labels = [f"{path}:{lineno}" for lineno, _ in erows]
-    _add_edges(g, ij, z, _sqrt_to_information(e[:, 5:11]), labels)
-    return g
+    return keys, np.array([poses[k] for k in keys]).reshape(-1, 3)
 
 
 def _fmt(values) -> str:

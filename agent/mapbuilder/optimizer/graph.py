@@ -139,6 +139,20 @@ def _check_information(info: NDArray, names: list[str]) -> NDArray:
     return sym
 
 
+def _stack(value: ArrayLike, k: int, shape: tuple[int, ...], name: str, what: str) -> NDArray:
+    """``value`` as ``(k, *shape)`` floats, or a GraphError saying what shape was wrong."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise GraphError(f"{name}: {what} is not numeric") from None
+    if arr.shape == shape and k == 1:
+        return arr[None]
+    if arr.shape != (k, *shape):
+        want = "(x, y, theta)" if shape == (3,) else "3x3"
+        raise GraphError(f"{name}: {what} must be {want}, got shape {arr.shape}")
+    return arr
+
+
 def _check_vectors(z: NDArray, names: list[str], what: str) -> NDArray:
     if z.ndim != 2 or z.shape[1] != 3:
         raise GraphError(f"{names[0]}: {what} must be (x, y, theta), got shape {z.shape[1:]}")
@@ -339,9 +353,10 @@ class PoseGraph:
         for a, b, n in zip(idx_i, idx_j, names, strict=True):
             if a == b:
                 raise GraphError(f"{n}: an edge must join two different nodes")
-        zz = _check_vectors(np.asarray(z, dtype=np.float64).reshape(k, -1), names, "measurement")
-        info = _check_information(np.asarray(information, dtype=np.float64).reshape(k, 3, -1),
-                                  names)
+        zz = _check_vectors(_stack(z, k, (3,), names[0], "measurement"), names, "measurement")
+        info = _check_information(
+            _stack(information, k, (3, 3), names[0], "information"), names
+        )
         ids = self._new_ids(edge_ids, names)
         rows = self._edges.append(ids, idx_i, idx_j, zz, info, [kind] * k, [kernel] * k)
         for eid, slot, a, b in zip(ids, rows, idx_i, idx_j, strict=True):
@@ -362,9 +377,8 @@ class PoseGraph:
         """Add a unary constraint measuring the pose of ``key`` in the fleet frame."""
         name = f"prior {edge_id!r} on {key!r}" if edge_id is not None else f"prior on {key!r}"
         i = self._idx(key, name)
-        zz = _check_vectors(np.asarray(z, dtype=np.float64).reshape(1, -1), [name], "measurement")
-        info = _check_information(np.asarray(information, dtype=np.float64).reshape(1, 3, -1),
-                                  [name])
+        zz = _check_vectors(_stack(z, 1, (3,), name, "measurement"), [name], "measurement")
+        info = _check_information(_stack(information, 1, (3, 3), name, "information"), [name])
         (eid,) = self._new_ids([edge_id], [name])
         (slot,) = self._priors.append([eid], [i], [i], zz, info, [kind], [None])
         self._slot[eid] = (True, slot)

@@ -12,6 +12,7 @@ incremental call after a small change ends after one or two iterations.
 from __future__ import annotations
 
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,7 +22,13 @@ from agent.geometry import wrap_angle
 from agent.mapbuilder.optimizer.graph import PoseGraph
 from agent.mapbuilder.optimizer.residuals import between_linearize, chi2, prior_linearize
 from agent.mapbuilder.optimizer.robust import costs_and_weights
-from agent.mapbuilder.optimizer.system import SystemPattern, assemble, build_pattern, factorize
+from agent.mapbuilder.optimizer.system import (
+    SystemPattern,
+    assemble,
+    build_pattern,
+    factorize,
+    matrix,
+)
 
 
 @dataclass(frozen=True)
@@ -31,10 +38,16 @@ class SpaOptions:
     max_iterations: int = 100
     relative_tolerance: float = 1e-5  # stop when an accepted step gains less than this fraction
     absolute_tolerance: float = 1e-9  # ... or less than this much cost
-    lambda_initial: float = 1e-6  # Marquardt damping, relative to the Hessian's diagonal
+    # Marquardt damping relative to the Hessian diagonal. Nearly Gauss-Newton: on the nine 2D
+    # benchmark graphs in the shared datasets 1e-9 needed the fewest factorisations, and
+    # lambda grows by itself where a step fails.
+    lambda_initial: float = 1e-9
     lambda_factor: float = 10.0
     lambda_min: float = 1e-12
     lambda_max: float = 1e8
+    # After a full step, try one step with the previous factorisation (a "chord" step): it
+    # costs a triangular solve instead of a factorisation and usually confirms convergence.
+    reuse_factorization: bool = True
 
 
 @dataclass
@@ -90,22 +103,43 @@ class _Objective:
         return data, g, cost
 
 
+def _chord_trustworthy(
+    pat: SystemPattern, data: NDArray, g: NDArray, step: NDArray, cost: float,
+    opt: SpaOptions,
+) -> bool:
+    """Whether a small gain from a stale-factor step really means convergence.
+
+    The step ``dx = -F^-1 g`` used the previous factor F. If F agrees with the current Hessian
+    H along dx (``dx^T H dx`` close to ``-g.dx = g^T F^-1 g``), then the Gauss-Newton model's
+    best decrease ``0.5 g^T H^-1 g`` is close to ``-0.5 g.dx``, and that must be small too.
+    """
+    gdx = -float(g @ step)
+    if gdx <= 0:
+        return False
+    curv = float(step @ (matrix(pat, data) @ step))
+    agreement = curv / gdx
+    predicted = 0.5 * gdx
+    return 0.5 <= agreement <= 2.0 and predicted <= 2.0 * opt.relative_tolerance * cost
+
+
 class SpaOptimizer:
     """Optimises a PoseGraph in place. Keeps its sparsity pattern between calls on one graph."""
 
     def __init__(self, options: SpaOptions | None = None) -> None:
         self.options = options or SpaOptions()
-        self._cache: tuple[int, SystemPattern, _Objective] | None = None
+        self._cache: tuple[weakref.ref, SystemPattern, _Objective] | None = None
 
     def _prepare(self, graph: PoseGraph) -> tuple[SystemPattern, _Objective]:
+        """The pattern for the graph's structure: cached, or rebuilt reusing the last order."""
         arrays = graph.arrays()
-        key = (id(graph), graph.structure_version)
-        if self._cache is not None and self._cache[0] == key:
-            pat, obj = self._cache[1], self._cache[2]
-        else:
-            pat = build_pattern(arrays, graph.structure_version)
-            obj = _Objective(arrays, pat)
-            self._cache = (key, pat, obj)
+        previous = None
+        if self._cache is not None and self._cache[0]() is graph:
+            if self._cache[1].version == graph.structure_version:
+                return self._cache[1], self._cache[2]
+            previous = self._cache[1]
+        pat = build_pattern(arrays, graph.structure_version, previous)
+        obj = _Objective(arrays, pat)
+        self._cache = (weakref.ref(graph), pat, obj)
         return pat, obj
 
     def optimize(self, graph: PoseGraph) -> OptimizeResult:
@@ -131,17 +165,25 @@ class SpaOptimizer:
         converged = False
         message = "maximum iterations reached"
         diag = pat.diag_pos
-        while iterations < opt.max_iterations:
-            d = data[diag]
-            d_floor = np.maximum(d, 1e-9 * max(float(d.max()), 1e-300))
-            damped = data.copy()
-            damped[diag] = d + lam * d_floor
-            try:
-                step = factorize(pat, damped).solve(-g)
-                solves += 1
-                ok = bool(np.isfinite(step).all())
-            except RuntimeError:  # singular factor: damp harder
-                ok = False
+        lu = None
+        chord_ready = False
+        if cost <= opt.absolute_tolerance:
+            converged, message = True, "cost already at its minimum (zero)"
+        while not converged and iterations < opt.max_iterations:
+            chord = chord_ready and lu is not None
+            chord_ready = False
+            if not chord:
+                d = data[diag]
+                d_floor = np.maximum(d, 1e-9 * max(float(d.max()), 1e-300))
+                damped = data.copy()
+                damped[diag] = d + lam * d_floor
+                try:
+                    lu = factorize(pat, damped)
+                    solves += 1
+                except RuntimeError:  # singular factor: damp harder
+                    lu = None
+            step = lu.solve(-g) if lu is not None else None
+            ok = step is not None and bool(np.isfinite(step).all())
             if ok:
                 x_new = x.copy()
                 x_new[:, block_node] += step.reshape(-1, 3).T
@@ -149,16 +191,24 @@ class SpaOptimizer:
                 new_cost = obj.cost(x_new)
             if ok and new_cost < cost:
                 gain = cost - new_cost
+                small = gain <= opt.relative_tolerance * cost or gain <= opt.absolute_tolerance
+                if chord and small and not _chord_trustworthy(pat, data, g, step, cost, opt):
+                    # The stale factor may be why the gain is small: take a fresh step instead.
+                    continue
                 x = x_new
                 iterations += 1
-                lam = max(lam / opt.lambda_factor, opt.lambda_min)
                 history.append(new_cost + const)
-                if gain <= opt.relative_tolerance * cost or gain <= opt.absolute_tolerance:
+                if not chord:
+                    lam = max(lam / opt.lambda_factor, opt.lambda_min)
+                if small:
                     cost = new_cost
                     converged = True
                     message = "relative cost decrease below tolerance"
                     break
                 data, g, cost = obj.linearize(pat, x)
+                chord_ready = opt.reuse_factorization and not chord
+            elif chord:
+                continue  # the stale factor's step failed: take a fresh one from the same point
             else:
                 if ok and new_cost - cost <= 1e-12 * max(cost, 1e-300):
                     converged = True  # no decrease possible at this precision: at a minimum

@@ -85,14 +85,52 @@ class SystemPattern:
     indices: NDArray
     indptr: NDArray
     n_unique: int
+    order_base: tuple[int, int] = (0, 0)  # (nodes, edges) when the ordering was computed
 
     @property
     def size(self) -> int:
         return 3 * self.nf
 
 
-def build_pattern(arrays: dict[str, NDArray], version: int) -> SystemPattern:
-    """Compute the pattern, ordering and assembly maps for the graph's current structure."""
+# A reused ordering is recomputed once the graph has grown this much since it was computed.
+REORDER_GROWTH = 0.1
+
+
+def _reuse_order(prev: SystemPattern | None, held: NDArray, m: int) -> NDArray | None:
+    """Ranks for the free nodes from ``prev``'s ordering when the graph only grew a little.
+
+    Incremental use adds a submap and a few constraints per cycle; a fresh minimum-degree
+    ordering each time costs about as much as the factorisation. Old free nodes keep their
+    relative order and new ones go last (they touch the newest part of the graph, which is
+    where a minimum-degree order puts them anyway). The order is recomputed once nodes or edges
+    have grown by ``REORDER_GROWTH`` since the last full ordering, so fill cannot creep.
+    """
+    if prev is None:
+        return None
+    old_n = len(prev.held)
+    n = len(held)
+    if n < old_n or not np.array_equal(held[:old_n], prev.held):
+        return None
+    base_n, base_m = prev.order_base
+    if n > (1 + REORDER_GROWTH) * base_n or m > (1 + REORDER_GROWTH) * base_m or m < base_m:
+        return None
+    pos_old = prev.pos
+    free = ~held
+    ranks = np.empty(int(free.sum()), dtype=np.int64)
+    nf_old = prev.nf
+    ranks[: nf_old] = pos_old[free[:old_n] & (pos_old >= 0)]
+    ranks[nf_old:] = np.arange(nf_old, len(ranks))
+    return ranks
+
+
+def build_pattern(
+    arrays: dict[str, NDArray], version: int, previous: SystemPattern | None = None
+) -> SystemPattern:
+    """Compute the pattern, ordering and assembly maps for the graph's current structure.
+
+    ``previous`` (the pattern of the same graph before its latest change) lets a graph that
+    only grew keep its fill-reducing order; see ``_reuse_order``.
+    """
     n = len(arrays["poses"])
     ei, ej, pi = arrays["ei"], arrays["ej"], arrays["pi"]
     held = gauge_held(n, arrays["fixed"], ei, ej, pi)
@@ -106,7 +144,12 @@ def build_pattern(arrays: dict[str, NDArray], version: int) -> SystemPattern:
     natural = np.full(n, -1, dtype=np.int64)
     natural[free_nodes] = np.arange(nf)
     both = fi & fj
-    rank = fill_reducing_order(nf, natural[ei[both]], natural[ej[both]])
+    rank = _reuse_order(previous, held, len(ei))
+    if rank is None:
+        rank = fill_reducing_order(nf, natural[ei[both]], natural[ej[both]])
+        order_base = (n, len(ei))
+    else:
+        order_base = previous.order_base
     pos = np.full(n, -1, dtype=np.int64)
     pos[free_nodes] = rank
 
@@ -161,7 +204,7 @@ def build_pattern(arrays: dict[str, NDArray], version: int) -> SystemPattern:
         blk_index=blk_index.reshape(-1), n_act=len(e_act), swap=(ai > aj) & has_off,
         pos_direct=pos_direct, pos_mirror=pos_mirror,
         off_mask=off_mask, g_index=g_index.reshape(-1), diag_pos=dp.reshape(-1),
-        indices=indices, indptr=indptr, n_unique=n_unique,
+        indices=indices, indptr=indptr, n_unique=n_unique, order_base=order_base,
     )
 
 

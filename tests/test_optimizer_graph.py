@@ -1,0 +1,114 @@
+"""PoseGraph bookkeeping and bad input: clear GraphError naming the constraint, nothing changed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.mapbuilder.optimizer import GraphError, PoseGraph
+from agent.submap import SubmapId
+
+
+def _graph() -> PoseGraph:
+    g = PoseGraph()
+    g.add_node(SubmapId("r1", 0), (0.0, 0.0, 0.0))
+    g.add_node(SubmapId("r1", 1), (1.0, 0.0, 0.1))
+    g.add_node(SubmapId("r2", 0), (0.0, 5.0, 3.0))
+    g.add_edge(SubmapId("r1", 0), SubmapId("r1", 1), (1.0, 0.0, 0.1), np.eye(3), edge_id="odo")
+    g.add_prior(SubmapId("r2", 0), (0.0, 5.0, 3.0), np.eye(3), edge_id="gps")
+    return g
+
+
+def _snapshot(g: PoseGraph):
+    return (g.keys(), g.pose_array().tolist(), [(e.edge_id, e.key_i, e.key_j, e.z.tolist(),
+                                                 e.information.tolist()) for e in g.edges()],
+            [g.is_fixed(k) for k in g.keys()], g.structure_version)
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r9", 0), (0, 0, 0), np.eye(3),
+                              edge_id="m7"), "m7.*unknown node"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, np.nan, 0), np.eye(3),
+                              edge_id="m7"), "m7.*measurement has NaN"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, 0, 0),
+                              np.diag([1.0, 1.0, np.nan]), edge_id="m7"), "m7.*NaN"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, 0, 0),
+                              np.diag([1.0, -1.0, 1.0]), edge_id="m7"),
+         "m7.*not positive definite"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, 0, 0),
+                              np.diag([1.0, 0.0, 1.0]), edge_id="m7"),
+         "m7.*not positive definite"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, 0, 0),
+                              np.array([[1.0, 0.5, 0], [0, 1.0, 0], [0, 0, 1.0]]),
+                              edge_id="m7"), "m7.*not symmetric"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, 0, 0), np.eye(3),
+                              edge_id="odo"), "duplicate edge id 'odo'"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r1", 0), (0, 0, 0), np.eye(3)),
+         "two different nodes"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, 0), np.eye(3)),
+         "measurement must be"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, 0, 0), np.eye(2)),
+         "3x3"),
+        (lambda g: g.add_prior(SubmapId("r3", 0), (0, 0, 0), np.eye(3), edge_id="g2"),
+         "g2.*unknown node"),
+        (lambda g: g.add_prior(SubmapId("r1", 0), (0, 0, 0), -np.eye(3), edge_id="g2"),
+         "g2.*not positive definite"),
+        (lambda g: g.add_node(SubmapId("r1", 0), (0, 0, 0)), "duplicate node"),
+        (lambda g: g.add_node(SubmapId("r1", 5), (0, np.inf, 0)), "NaN or infinite"),
+        (lambda g: g.remove_edge("nope"), "unknown edge id"),
+        (lambda g: g.set_fixed(SubmapId("r5", 1)), "unknown node"),
+        (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, 0, 0), np.eye(3),
+                              robust="tukey"), "unknown robust kernel"),
+    ],
+)
+def test_bad_input_raises_graph_error_and_changes_nothing(call, message):
+    g = _graph()
+    before = _snapshot(g)
+    with pytest.raises(GraphError, match=message):
+        call(g)
+    assert _snapshot(g) == before
+
+
+def test_bulk_add_is_all_or_nothing():
+    g = _graph()
+    before = _snapshot(g)
+    with pytest.raises(GraphError, match="line 2"):
+        g.add_edges([SubmapId("r1", 0), SubmapId("r1", 1)], [SubmapId("r2", 0), SubmapId("r2", 0)],
+                    np.zeros((2, 3)), np.stack([np.eye(3), -np.eye(3)]),
+                    labels=["line 1", "line 2"])
+    assert _snapshot(g) == before
+
+
+def test_graph_error_is_a_value_error():
+    assert issubclass(GraphError, ValueError)
+
+
+def test_edges_remove_fix_and_views():
+    g = _graph()
+    a, b, c = SubmapId("r1", 0), SubmapId("r1", 1), SubmapId("r2", 0)
+    m = g.add_edge(b, c, (0.0, 5.0, 2.9), np.eye(3), kind="match", robust="cauchy")
+    assert set(g.edges_of(b)) == {"odo", m}
+    assert set(g.edges_of(c)) == {"gps", m}
+    assert g.edge(m).kind == "match" and g.edge(m).robust.name == "cauchy"
+    assert g.edge("gps").is_prior and g.num_priors == 1 and g.num_edges == 2
+    g.remove_edge("odo")
+    assert g.num_edges == 1 and g.edge(m).key_i == b  # the moved row keeps its identity
+    assert g.edges_of(a) == []
+    g.set_fixed(a, pose=(3.0, 4.0, 7.0))
+    assert g.is_fixed(a) and g.pose(a)[2] == pytest.approx(7.0 - 2 * np.pi)
+    g.unfix(a)
+    assert not g.is_fixed(a)
+    assert len(g) == 3 and a in g and SubmapId("r7", 0) not in g
+    assert set(g.poses()) == {a, b, c}
+    assert set(g.edge_errors()) == {m, "gps"}
+
+
+def test_copy_is_independent():
+    g = _graph()
+    h = g.copy()
+    h.set_pose(SubmapId("r1", 0), (9.0, 9.0, 0.0))
+    h.add_edge(SubmapId("r1", 1), SubmapId("r2", 0), (0, 0, 0), np.eye(3))
+    assert g.pose(SubmapId("r1", 0))[0] == 0.0 and g.num_edges == 1 and h.num_edges == 2
+    assert h.cost() != g.cost()
