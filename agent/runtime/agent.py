@@ -56,8 +56,9 @@ from protocol.messages import Digest, Lockdown
 
 log = logging.getLogger(__name__)
 
-#: readings processed between yields to the event loop, so receiving never starves
-READINGS_PER_YIELD = 20
+#: wall seconds of sensor processing between yields to the event loop when running behind the
+#: clock, so sending and receiving never starve
+SLICE_S = 0.02
 TRAJECTORY_PERIOD_S = 1.0
 
 
@@ -95,6 +96,7 @@ class Agent:
         self._map_cache: tuple[int, Any] | None = None
         self._last_map_build = -1e18
         self.applied = 0
+        self._matcher_free_at = 0.0
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -284,7 +286,7 @@ class Agent:
         next_pose = -np.inf
         pose_period = (1.0 / self.cfg.cycle.pose_rate_hz if self.cfg.cycle.pose_rate_hz > 0
                        else np.inf)
-        n = 0
+        slice_start = time.perf_counter()
         for reading in source:
             if reading.stamp < resume_after - 0.05:
                 continue  # restarted mid-run: the robot's sensors were off while it was down
@@ -293,8 +295,10 @@ class Agent:
             due = reading.stamp + offset
             if due > self.clock.now():
                 await self.clock.sleep_until(due)
-            elif (n := n + 1) % READINGS_PER_YIELD == 0:
-                await asyncio.sleep(0)
+                slice_start = time.perf_counter()
+            elif time.perf_counter() - slice_start > SLICE_S:
+                await asyncio.sleep(0)  # behind the clock: still let the loop send and receive
+                slice_start = time.perf_counter()
             if self._stop.is_set():
                 return
             for event in self.slam.add(reading):
@@ -310,6 +314,10 @@ class Agent:
                 if reading.stamp >= next_pose:
                     self._publish_pose(sid, np.asarray(local, dtype=np.float64))
                     next_pose = reading.stamp + pose_period
+        for event in self.slam.finish():  # close the last submap: no more scans will come
+            for out in event_messages(self.fleet, self.id, event, self.clock.now(),
+                                      self._opened):
+                self._emit(out)
         self.sensors_done = True
         log.info("%s: sensor source finished at t=%.1f", self.id, self.clock.now())
 
@@ -331,11 +339,11 @@ class Agent:
             if self.clock.now() - next_t > 5 * period:
                 next_t = self.clock.now()  # fell far behind: skip, don't burst
             now = self.clock.now()
-            res = self.cycle.step(now)
-            for t, s, z, info, score in res.matches:
-                self._emit(match_message(self.fleet, self.id, t, s, z, info, score, now))
+            res = self.cycle.step(now, match=False)
             for sid, pose, epoch in res.lockdowns:
                 self._emit(lockdown_message(self.fleet, sid, pose, epoch, now))
+            if self.cycle.options.matcher and time.perf_counter() >= self._matcher_free_at:
+                await self._match_in_thread(res)
             build_s = 0.0
             if map_period is not None and now - self._last_map_build >= map_period:
                 t0 = time.perf_counter()
@@ -349,6 +357,26 @@ class Agent:
                 "lockdowns": len(res.lockdowns), "nodes": len(self.graph.graph),
             })
             await asyncio.sleep(0)
+
+    async def _match_in_thread(self, res) -> None:
+        """Run this cycle's matcher searches in a worker thread (the loop keeps receiving and
+        sending meanwhile), then hold the matcher off long enough to keep its duty cycle."""
+        jobs = self.cycle.next_jobs()
+        if not jobs:
+            return
+        t0 = time.perf_counter()
+        for source, target, prior in jobs:
+            found = await asyncio.to_thread(self.cycle.run_job, source, target, prior)
+            res.matches_tried += 1
+            if found is not None:
+                t, s, z, info, score = found
+                self._emit(match_message(self.fleet, self.id, t, s, z, info, score,
+                                         self.clock.now()))
+                res.matches.append(found)
+        spent = time.perf_counter() - t0
+        res.match_s += spent
+        duty = self.cycle.options.matcher_duty
+        self._matcher_free_at = time.perf_counter() + spent * (1.0 - duty) / duty
 
     # --- queries ----------------------------------------------------------------------------
 
@@ -373,12 +401,19 @@ class Agent:
     async def _q_graph(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
         snap = graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master)
         snap["sensors_done"] = self.sensors_done
-        snap["stats"] = self.stats()
+        if params.get("summary", "") in ("1", "true"):
+            # counts only: cheap enough to poll without eating the agent's send budget
+            snap.pop("nodes")
+            snap.pop("edges")
+        else:
+            snap["stats"] = self.stats()
         return [(key, json.dumps(snap).encode())]
 
     async def _q_map(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
         from agent.runtime.queries import map_reply
 
+        if not any(sid in self.graph.graph for sid in self.graph.submaps):
+            return []  # nothing placed yet: no map to give
         return [(key, map_reply(self.global_map(), params))]
 
     # --- reporting --------------------------------------------------------------------------

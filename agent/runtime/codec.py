@@ -26,6 +26,10 @@ from protocol.messages import (
     constraint_id,
 )
 
+#: zstd level for grids: ~20% smaller than the default level 3 for ~5 ms per grid, and the
+#: radio, not the CPU, is what a robot runs short of (measured on the small scenario's grids)
+GRID_ZSTD_LEVEL = 9
+
 
 @dataclass(frozen=True, slots=True)
 class Outgoing:
@@ -50,7 +54,7 @@ def submap_messages(fleet: str, submap: Submap, opened: float) -> list[Outgoing]
     """Meta (small, CONTROL) and grid (large, GRID, replacing a queued older revision)."""
     sid = submap.id
     meta = SubmapMeta.from_submap(submap, opened=min(opened, submap.stamp))
-    grid = SubmapGrid.from_submap(submap)
+    grid = SubmapGrid.from_submap(submap, level=GRID_ZSTD_LEVEL)
     return [
         Outgoing(keys.submap_meta(fleet, sid.robot, sid.seq), meta, MessageClass.CONTROL),
         Outgoing(keys.submap_grid(fleet, sid.robot, sid.seq), grid, MessageClass.GRID),
@@ -65,6 +69,7 @@ def event_messages(fleet: str, origin: str, event: object, now: float,
         first = opened.setdefault(sm.id, sm.stamp)
         return submap_messages(fleet, sm, first)
     if isinstance(event, OdometryConstraint):
+        opened.setdefault(event.to, event.stamp or now)  # the new submap opens here
         cid = constraint_id("odometry", event.frm, event.to)
         body = Constraint(id=cid, kind="odometry", frm=event.frm, to=event.to,
                           z=_pose(event.z), information=_sym(event.information),

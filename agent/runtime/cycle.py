@@ -37,15 +37,20 @@ class CycleOptions:
     - ``budget_s``: wall seconds one step may take in all (optimiser first, matcher after).
     - ``match_radius_m``: submaps whose centres are estimated closer than this are candidates.
     - ``max_matches_per_cycle``: at most this many matcher searches per step.
+    - ``targets_per_source``: each submap is searched against this many nearest candidates.
     - ``min_seq_gap``: two submaps of one robot this close in sequence are already tied by
       odometry and are not matched.
     """
 
     budget_s: float = 0.5
     match_radius_m: float = 6.0
-    max_matches_per_cycle: int = 4
+    max_matches_per_cycle: int = 1
+    targets_per_source: int = 2
     min_seq_gap: int = 3
     matcher: bool = True
+    matcher_duty: float = 0.2
+    """Largest fraction of wall time the matcher may use (the agent enforces it): searches
+    are expensive on a CPU rasteriser, and the front-end and transport must keep up."""
 
 
 @dataclass(slots=True)
@@ -91,7 +96,8 @@ class MapbuilderCycle:
     def _get_matcher(self):
         if self._matcher is None and not self._matcher_failed:
             try:
-                from agent.mapbuilder.matcher import MatcherOptions, SubmapMatcher
+                from agent.mapbuilder.matcher import MatcherOptions
+                from agent.mapbuilder.matcher.matcher import SubmapMatcher
 
                 self._matcher = SubmapMatcher(MatcherOptions())
             except ImportError as err:  # matcher not installed in this tree yet
@@ -129,35 +135,61 @@ class MapbuilderCycle:
         out.sort(key=lambda t: t[0])
         return [(t, s) for _, t, s in out]
 
-    def _match(self, deadline: float, result: CycleResult) -> None:
-        matcher = self._get_matcher()
-        if matcher is None:
-            return
+    def next_jobs(self, limit: int | None = None) -> list[tuple[Submap, Submap, np.ndarray]]:
+        """Up to ``limit`` searches ``(source, target, prior)`` to run next, marked as tried.
+
+        Each source submap is searched against its ``targets_per_source`` nearest candidates
+        only: the nearest overlap most, and a loop closed once needs no second proof.
+        """
+        if self._get_matcher() is None:
+            return []
         poses = self.graph.poses()
-        for tgt, src in self.candidates()[: self.options.max_matches_per_cycle]:
+        jobs = []
+        per_source: dict[SubmapId, int] = {}
+        for tgt, src in self.candidates():
+            if len(jobs) >= (limit or self.options.max_matches_per_cycle):
+                break
+            if per_source.get(src, 0) >= self.options.targets_per_source:
+                self._tried.add((tgt, src))  # farther candidates of a matched source: skip
+                continue
+            per_source[src] = per_source.get(src, 0) + 1
+            self._tried.add((tgt, src))
+            jobs.append((self.graph.submaps[src], self.graph.submaps[tgt],
+                         relative(poses[tgt], poses[src])))
+        return jobs
+
+    def run_job(self, source: Submap, target: Submap, prior: np.ndarray
+                ) -> tuple[SubmapId, SubmapId, np.ndarray, np.ndarray, float] | None:
+        """One matcher search (pure; safe to run in a worker thread). Returns the loop closure
+        ``(target, source, z, information, score)`` when the matcher proposes it."""
+        try:
+            res = self._get_matcher().match(source, target, prior)
+        except ValueError as err:  # e.g. too few occupied cells to align
+            log.debug("match %s -> %s skipped: %s", target.id, source.id, err)
+            return None
+        if not res.proposed:
+            return None
+        return (target.id, source.id, np.asarray(res.pose, dtype=np.float64),
+                np.asarray(res.information, dtype=np.float64), float(res.score))
+
+    def _match(self, deadline: float, result: CycleResult) -> None:
+        for source, target, prior in self.next_jobs():
             if time.perf_counter() >= deadline:
                 break
-            self._tried.add((tgt, src))
-            prior = relative(poses[tgt], poses[src])
             t0 = time.perf_counter()
-            try:
-                res = matcher.match(self.graph.submaps[src], self.graph.submaps[tgt], prior)
-            except ValueError as err:  # e.g. too few occupied cells to align
-                log.debug("match %s -> %s skipped: %s", tgt, src, err)
-                continue
-            finally:
-                result.match_s += time.perf_counter() - t0
-                result.matches_tried += 1
-            if res is None or not getattr(res, "accepted", True):
-                continue
-            result.matches.append((tgt, src, np.asarray(res.pose, dtype=np.float64),
-                                   np.asarray(res.information, dtype=np.float64),
-                                   float(res.score)))
+            found = self.run_job(source, target, prior)
+            result.match_s += time.perf_counter() - t0
+            result.matches_tried += 1
+            if found is not None:
+                result.matches.append(found)
 
     # --- one step ---------------------------------------------------------------------------
 
-    def step(self, now: float) -> CycleResult:
-        """Optimise if the graph changed, choose lockdowns (master), then match."""
+    def step(self, now: float, match: bool = True) -> CycleResult:
+        """Optimise if the graph changed, choose lockdowns (master), then (``match``) run
+        matcher searches inline until the budget is spent. The agent passes ``match=False``
+        and runs :meth:`next_jobs` / :meth:`run_job` in a worker thread instead, so that a
+        long search never stalls its event loop."""
         result = CycleResult()
         start = time.perf_counter()
         deadline = start + self.options.budget_s
@@ -169,7 +201,7 @@ class MapbuilderCycle:
             self._optimized_version = self.graph.version
         if self.policy is not None:
             result.lockdowns = self.policy.select(self.graph.poses())
-        if self.options.matcher:
+        if self.options.matcher and match:
             self._match(deadline, result)
         return result
 

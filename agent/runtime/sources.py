@@ -26,22 +26,15 @@ def scenario_datum(scenario: str, seed: int = 0) -> tuple[float, float]:
 
 def simulated_robot(scenario: str, robot: str, seed: int = 0,
                     duration_s: float | None = None) -> Iterator[SensorReading]:
-    """One robot's readings from the deterministic fleet simulator.
-
-    Every robot process runs the same seeded simulation and keeps its own robot's readings: the
-    other robots must still be simulated because they appear in this robot's laser scans.
-    """
+    """One robot's readings from the deterministic fleet simulator (the same readings a whole-
+    fleet run gives it, so separate robot processes together replay one consistent world)."""
     from agent.sim import FleetSimulator, load_scenario
 
     sc = load_scenario(scenario, seed=seed)
-    names = sc.robot_names
-    if robot not in names:
-        raise ValueError(f"scenario {scenario!r} has no robot {robot!r} (has {names})")
-    sim = FleetSimulator(sc, seed=seed)
-    duration = duration_s if duration_s is not None else sc.duration
-    for rid, reading in sim.run(duration):
-        if rid == robot:
-            yield reading
+    if robot not in sc.robot_names:
+        raise ValueError(f"scenario {scenario!r} has no robot {robot!r} (has {sc.robot_names})")
+    sim = FleetSimulator(sc, seed=seed, robots=[robot])
+    yield from sim.readings(robot, duration_s)
 
 
 def carmen_log(path: str) -> Iterator[SensorReading]:

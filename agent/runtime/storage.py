@@ -20,18 +20,18 @@ def open_store(path: Path):
 
 def put(store, key: str, data: bytes, revision: int) -> bool:
     """Write ``data`` under ``key`` if it is newer than what is held; True when it was."""
-    return bool(store.put(key, data, revision))
+    return bool(store.put(key, revision, data))
 
 
 def items(store, prefix: str) -> Iterator[tuple[str, bytes]]:
     """Every ``(key, payload)`` held under ``prefix``."""
     for rec in store.items(prefix):
-        yield rec[0], rec[1]
+        yield rec.key, rec.payload
 
 
 def entries(store, prefix: str) -> dict[str, int]:
     """``key -> revision`` of everything held under ``prefix`` (what a digest lists)."""
-    return dict(store.revisions(prefix))
+    return store.revisions(prefix)
 
 
 def next_seq(store, sender: str) -> int:

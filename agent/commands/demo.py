@@ -1,0 +1,59 @@
+"""``magicmap demo [--scenario small|phase2] [--faults FILE] [--json] [--duration S]``.
+
+Runs a simulated fleet as separate agent processes over loopback Zenoh on a shared simulated
+clock, and writes ``runs/<timestamp>/`` with ``map.png``, ``report.md`` and ``report.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="run the demo fleet (GCS + robots as separate processes) and "
+                                    "write a report")
+    p.add_argument("--scenario", default="small", choices=["small", "phase2"],
+                   help="simulator scenario and its fleet (default: small, 3 robots + GCS)")
+    p.add_argument("--faults", type=Path, default=None,
+                   help="fault-injection rules (TOML), e.g. deploy/faults/dropout.toml")
+    p.add_argument("--duration", type=float, default=None,
+                   help="robot seconds to simulate (default: the scenario's full routes)")
+    p.add_argument("--scale", type=float, default=None,
+                   help="simulated seconds per wall second (default: 3 for small, 1 for phase2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--budget", type=float, default=10_000.0,
+                   help="send budget per agent, bits per second of robot time (default 10000)")
+    p.add_argument("--runs", type=Path, default=Path("runs"),
+                   help="folder for run directories (default: runs/)")
+    p.add_argument("--json", action="store_true", help="print report.json to stdout at the end")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from agent.runtime.demo import DemoOptions, run_demo
+
+    if args.faults is not None and not args.faults.is_file():
+        print(f"magicmap demo: fault file {args.faults} not found", file=sys.stderr)
+        return 2
+    if args.faults is not None:
+        from agent.faults import FaultConfigError, load_fault_plan
+
+        try:
+            load_fault_plan(args.faults)
+        except FaultConfigError as err:
+            print(f"magicmap demo: bad fault file\n{err}", file=sys.stderr)
+            return 2
+    opts = DemoOptions(scenario=args.scenario, duration_s=args.duration, scale=args.scale,
+                       faults=args.faults, seed=args.seed, runs_dir=args.runs,
+                       budget_bps=args.budget)
+    report = run_demo(opts)
+    if args.json:
+        print(json.dumps(report, indent=2, default=str))
+    else:
+        from agent.runtime.report import markdown
+
+        print(markdown(report))
+    return 0

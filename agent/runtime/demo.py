@@ -1,0 +1,274 @@
+"""The demo fleet: separate agent processes on loopback Zenoh, a shared simulated clock, a report.
+
+``run_demo(DemoOptions(...))`` writes the host configs of a simulated fleet into a fresh run
+directory (unique fleet name, free loopback ports, multicast scouting off, so parallel runs never
+cross-talk), starts one ``magicmap agent`` process per host, prints a progress line while the
+robots map, waits until every agent holds the same items and agrees with the master, reads each
+agent's end state over Zenoh (``digest`` and ``graph`` queryables; the map from the GCS), stops
+the agents (each writes its summary: traffic, cycle times, trajectory) and writes ``map.png``,
+``report.md`` and ``report.json`` (see :mod:`agent.runtime.report`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from agent.runtime.launcher import Fleet, fleet_configs, free_ports, write_configs
+from agent.runtime.observer import FleetObserver
+
+#: default real-time factors: the small fleet has 3 front-ends on 2 cores, phase2 has 7
+DEFAULT_SCALE = {"small": 3.0, "phase2": 1.0}
+STARTUP_S = 6.0
+"""Wall seconds from launch to simulated time 0: every process imports, opens its store and
+its Zenoh session and has met its peers before the first reading is due."""
+
+
+@dataclass
+class DemoOptions:
+    scenario: str = "small"
+    duration_s: float | None = None
+    """Robot seconds to simulate; None = the scenario's full routes."""
+    scale: float | None = None
+    """Simulated seconds per wall second; None = the scenario's default."""
+    faults: Path | None = None
+    seed: int = 0
+    runs_dir: Path = Path("runs")
+    run_dir: Path | None = None
+    budget_bps: float = 10_000.0
+    settle_s: float = 60.0
+    """Most robot seconds to wait after the robots finish for the fleet to converge."""
+    wall_limit_s: float = 600.0
+    lockdown_translation_m: float = 0.05
+    lockdown_rotation_deg: float = 0.5
+    progress: Callable[[str], None] | None = None
+    write_outputs: bool = True
+    cycle: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class FleetState:
+    """What the demo last saw of the fleet over Zenoh."""
+
+    t: float
+    graphs: dict[str, dict | None]
+    hashes: dict[str, str | None]
+
+    def robots_done(self, robots: list[str]) -> bool:
+        return all((self.graphs.get(r) or {}).get("sensors_done", False) for r in robots)
+
+    def same_items(self) -> bool:
+        hs = list(self.hashes.values())
+        return bool(hs) and None not in hs and len(set(hs)) == 1
+
+
+def closed_submaps(graph: dict | None) -> set[tuple[str, int]]:
+    """The submaps whose final (closed) grid an agent holds, from its graph snapshot."""
+    if not graph:
+        return set()
+    return {(n["robot"], n["seq"]) for n in graph["nodes"] if n["grid"] and n["closed"]}
+
+
+def link_return_times(faults: Path | None, duration: float) -> list[float]:
+    """Clock times at which a fault window (link down, partition) ends within the run."""
+    if faults is None:
+        return []
+    from agent.faults import load_fault_plan
+
+    plan = load_fault_plan(faults)
+    ends = [r.end_s for r in (*plan.link_down, *plan.partition) if r.end_s < duration]
+    return sorted(set(ends))
+
+
+def recovery_from_stores(stores: dict[str, Path], returns: list[float],
+                         clock) -> list[dict[str, Any]]:
+    """Robot seconds after each link return until every agent held every submap that had been
+    closed before it, read from the stores after the run (each revision's write time is kept),
+    so measuring costs the fleet nothing while it runs."""
+    from agent.store import Store
+    from protocol import envelope
+    from protocol.messages import SubmapGrid
+
+    closed_at: dict[str, dict[tuple[str, int], float]] = {}
+    for aid, path in stores.items():
+        held: dict[tuple[str, int], float] = {}
+        with Store(path) as st:
+            for item in st.items():
+                if not item.key.endswith("/grid"):
+                    continue
+                body = envelope.decode(item.payload, key_expr=item.key).body
+                if isinstance(body, SubmapGrid) and body.closed:
+                    t = (item.stored_at - clock.start_wall) * clock.scale
+                    held[(body.robot, body.seq)] = t
+        closed_at[aid] = held
+    out = []
+    for t_up in returns:
+        target = {sid for aid, held in closed_at.items() for sid, t in held.items()
+                  if sid[0] == aid and t < t_up}
+        times = [closed_at[a].get(sid) for a in closed_at for sid in target]
+        rec = None if any(t is None for t in times) else max([t_up, *times]) - t_up
+        out.append({"link_return_s": t_up, "submaps_to_catch_up": len(target),
+                    "recovered_after_s": rec})
+    return out
+
+
+def make_run_dir(runs: Path) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    d = runs / stamp
+    k = 1
+    while d.exists():
+        d = runs / f"{stamp}-{k}"
+        k += 1
+    d.mkdir(parents=True)
+    return d
+
+
+def max_disagreement(graphs: dict[str, dict | None], master: str) -> tuple[float, float]:
+    """Largest translation (m) and rotation (rad) difference between any agent's submap poses
+    and the master's, over the submaps both hold."""
+    import numpy as np
+
+    from agent.geometry import wrap_angle
+
+    ref = graphs.get(master)
+    if not ref:
+        return float("nan"), float("nan")
+    mp = {(n["robot"], n["seq"]): n["pose"] for n in ref["nodes"]}
+    worst_t, worst_r = 0.0, 0.0
+    for aid, g in graphs.items():
+        if aid == master or not g:
+            continue
+        common = [(n["pose"], mp[(n["robot"], n["seq"])]) for n in g["nodes"]
+                  if (n["robot"], n["seq"]) in mp]
+        if not common:
+            continue
+        a = np.array([c[0] for c in common])
+        b = np.array([c[1] for c in common])
+        worst_t = max(worst_t, float(np.max(np.hypot(*(a[:, :2] - b[:, :2]).T))))
+        worst_r = max(worst_r, float(np.max(np.abs(wrap_angle(a[:, 2] - b[:, 2])))))
+    return worst_t, worst_r
+
+
+def observe(obs: FleetObserver, agents: list[str], now: float, full: bool = False
+            ) -> FleetState:
+    """Counts (or, with ``full``, whole graphs) and compact digests of every agent."""
+    graphs = {a: obs.graph(a, timeout_s=3.0, summary=not full) for a in agents}
+    hashes = {}
+    for a in agents:
+        d = obs.digest(a, compact=True, timeout_s=3.0)
+        hashes[a] = d.hash if d is not None else None
+    return FleetState(now, graphs, hashes)
+
+
+def run_demo(opts: DemoOptions) -> dict[str, Any]:
+    """Run the fleet to its end state and return the report (also written to the run dir)."""
+    from agent.clock import SimClock
+    from agent.runtime import report as rep
+    from agent.sim import load_scenario
+
+    say = opts.progress or (lambda s: print(s, file=sys.stderr, flush=True))
+    sc = load_scenario(opts.scenario, seed=opts.seed)
+    robots = list(sc.robot_names)
+    duration = float(opts.duration_s or sc.duration)
+    scale = float(opts.scale or DEFAULT_SCALE.get(opts.scenario, 2.0))
+    run_dir = opts.run_dir or make_run_dir(opts.runs_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fleet_name = f"demo-{os.getpid()}-{int(time.time() * 1000) % 10**9}"
+    ports = free_ports(len(robots) + 1)
+    start_wall = time.time() + STARTUP_S
+    configs = fleet_configs(
+        fleet=fleet_name, scenario=opts.scenario, robots=robots, datum=tuple(sc.datum),
+        store_dir=run_dir / "store", ports=ports, seed=opts.seed, duration_s=duration,
+        clock={"kind": "sim", "start_wall": start_wall, "scale": scale},
+        budget_bps=opts.budget_bps,
+        faults=opts.faults.resolve() if opts.faults else None, cycle=opts.cycle,
+        master={"lockdown_translation_m": opts.lockdown_translation_m,
+                "lockdown_rotation_deg": opts.lockdown_rotation_deg})
+    paths = write_configs(configs, run_dir / "hosts")
+    agents = [c.agent.id for c in configs]
+    master = configs[0].agent.id
+    clock = SimClock(start_wall, scale)
+    say(f"demo: {opts.scenario} fleet {agents} as {len(agents)} processes, fleet "
+        f"'{fleet_name}', {duration:.0f} s of robot time at {scale:g}x; run dir {run_dir}")
+    wall0 = time.time()
+    fleet = Fleet(paths, run_dir / "logs")
+    fleet.start()
+    endpoints = [c.zenoh.listen[0] for c in configs]
+    history: list[dict[str, Any]] = []
+    converged_at: float | None = None
+    final: FleetState | None = None
+    try:
+        with FleetObserver(fleet_name, endpoints) as obs:
+            last_line = 0.0
+            while True:
+                time.sleep(1.0)
+                now = clock.now()
+                dead = [a for a, ok in fleet.alive().items() if not ok]
+                if dead:
+                    raise RuntimeError(f"agent(s) {dead} exited early; see {run_dir}/logs/")
+                if now < 0:
+                    continue
+                state = observe(obs, agents, now)
+                history.append(_snapshot(state, master))
+                if time.time() - last_line >= 2.0:
+                    say(_progress_line(state, master, duration))
+                    last_line = time.time()
+                settled = now > duration + opts.settle_s
+                if state.robots_done(robots) and now >= duration and state.same_items():
+                    final = observe(obs, agents, clock.now(), full=True)
+                    dt, _dr = max_disagreement(final.graphs, master)
+                    if dt <= opts.lockdown_translation_m and final.same_items():
+                        converged_at = final.t
+                        say(f"demo: converged at t={final.t:.1f} s (every agent holds the "
+                            f"same items; largest disagreement {dt * 100:.2f} cm)")
+                        break
+                if settled and state.robots_done(robots):
+                    say("demo: fleet did not converge within the settle time; reporting as is")
+                    break
+                if time.time() - wall0 > opts.wall_limit_s:
+                    say("demo: wall-clock limit reached; reporting as is")
+                    break
+            if final is None or converged_at is None:
+                final = observe(obs, agents, clock.now(), full=True)
+            full = {a: obs.digest(a, timeout_s=5.0) for a in agents}
+            raw_map = obs.map(master, {"format": "raw", "channel": "rgb"}, timeout_s=60.0)
+    finally:
+        codes = fleet.stop()
+    wall_s = time.time() - wall0
+    summaries = {}
+    for c in configs:
+        p = Path(c.store.path).with_suffix(".summary.json")
+        summaries[c.agent.id] = json.loads(p.read_text()) if p.exists() else None
+    recovery = recovery_from_stores({c.agent.id: Path(c.store.path) for c in configs},
+                                    link_return_times(opts.faults, duration), clock)
+    result = rep.build_report(
+        scenario=sc, seed=opts.seed, robots=robots, master=master, duration=duration,
+        scale=scale, wall_s=wall_s, final=final, digests=full, summaries=summaries,
+        raw_map=raw_map, history=history, faults=opts.faults, exit_codes=codes,
+        converged_at=converged_at, run_dir=run_dir, recovery=recovery)
+    if opts.write_outputs:
+        rep.write_outputs(result, run_dir, sc, summaries, final, raw_map, master)
+    return result
+
+
+def _snapshot(state: FleetState, master: str) -> dict[str, Any]:
+    g = state.graphs.get(master) or {}
+    return {"t": state.t, "hashes": state.hashes,
+            "submaps": {a: (x or {}).get("submaps") for a, x in state.graphs.items()},
+            "master_submaps": g.get("submaps"), "master_constraints": g.get("constraints")}
+
+
+def _progress_line(state: FleetState, master: str, duration: float) -> str:
+    g = state.graphs.get(master) or {}
+    held = " ".join(f"{a}:{(x or {}).get('submaps', '?')}" for a, x in state.graphs.items())
+    same = "in sync" if state.same_items() else "syncing"
+    return (f"t={state.t:6.1f}/{duration:.0f} s  submaps={g.get('submaps', '?')} "
+            f"constraints={g.get('constraints', '?')} lockdowns={g.get('lockdowns', '?')}  "
+            f"[{held}] {same}")

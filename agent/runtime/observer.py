@@ -1,0 +1,83 @@
+"""A read-only client of a fleet's queryables: graph, digest and map of any agent.
+
+Used by ``magicmap query`` and by the demo to read every agent's end state over Zenoh, the way
+an operator's laptop would. It opens a plain Zenoh session and declares nothing (no liveliness
+token), so the fleet never mistakes it for a member and never tries to resync with it.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import zenoh
+
+from protocol import envelope, keys
+from protocol.messages import Digest
+
+
+class FleetObserver:
+    """``FleetObserver(fleet, connect=[...])``; use as a context manager or call ``close()``."""
+
+    def __init__(self, fleet: str, connect: list[str], mode: str = "peer",
+                 multicast_scouting: bool = False) -> None:
+        self.fleet = keys.check_name(fleet, "fleet")
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        conf.insert_json5("listen/endpoints", json.dumps([]))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+        self.session = zenoh.open(conf)
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self) -> FleetObserver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _get(self, key: str, params: dict[str, str] | None = None,
+             timeout_s: float = 5.0) -> list[tuple[str, bytes]]:
+        selector = key
+        if params:
+            selector += "?" + ";".join(f"{k}={v}" for k, v in params.items())
+        out = []
+        for reply in self.session.get(selector, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+        return out
+
+    def graph(self, agent: str, timeout_s: float = 5.0,
+              summary: bool = False) -> dict[str, Any] | None:
+        """The agent's pose-graph snapshot (JSON), or None if it did not answer; ``summary``
+        asks for the counts only (no nodes and edges), which costs the agent little budget."""
+        params = {"summary": "1"} if summary else None
+        for _key, data in self._get(keys.agent_graph(self.fleet, agent), params, timeout_s):
+            return json.loads(data)
+        return None
+
+    def digest(self, agent: str, compact: bool = False,
+               timeout_s: float = 5.0) -> Digest | None:
+        params = {"compact": "1"} if compact else None
+        for key, data in self._get(keys.agent_digest(self.fleet, agent), params, timeout_s):
+            body = envelope.decode(data, key_expr=key).body
+            if isinstance(body, Digest):
+                return body
+        return None
+
+    def map(self, agent: str, params: dict[str, str] | None = None,
+            timeout_s: float = 30.0) -> bytes | None:
+        for _key, data in self._get(keys.agent_map(self.fleet, agent), params, timeout_s):
+            return data
+        return None
+
+    def agents(self, timeout_s: float = 2.0) -> list[str]:
+        """Agents whose liveliness token is visible now."""
+        out = []
+        for reply in self.session.liveliness().get(keys.agent_liveliness_all(self.fleet),
+                                                   timeout=timeout_s):
+            if reply.ok is not None:
+                out.append(keys.parse(str(reply.ok.key_expr)).agent)
+        return sorted(a for a in out if a)

@@ -1,0 +1,317 @@
+"""The demo report: what a run achieved against ground truth, and what it cost.
+
+Inputs are what a user of the fleet can see: every agent's end state read over Zenoh (graph and
+digest queryables), the GCS's global map (map queryable), and the summary each agent writes when
+it stops (traffic by class, cycle timings, the robot's own trajectory as ``(stamp, submap,
+pose in submap)``). Ground truth comes from the simulator's scenario (its trajectories and world
+raster), never from the agents.
+
+Figures (``report.json`` keys; ``report.md`` shows the same):
+
+- ``ate_m``: RMS position error of every robot's trajectory, each sample placed with the
+  master's final pose of its submap, against the true pose at that stamp (no alignment: GPS
+  ties the fleet frame to the world). ``ate_per_robot_m`` splits it.
+- ``max_pose_disagreement_m`` / ``_deg``: the largest difference between any agent's pose of a
+  submap and the master's.
+- ``kbit_per_s_per_robot``: the largest robot's sent kbit (puts and query replies, all
+  classes) per second of robot time from time 0 until it stopped (``traffic`` splits by class).
+- ``all_agents_complete``: every agent holds exactly the same items (submap metas and grids at
+  the same revision, constraints, lockdowns) as every other: equal full digests.
+- ``map_quality``: occupied-cell precision / recall against the world raster.
+- ``timings_ms``: optimiser, matcher and builder time per cycle (median, 95th pct, max).
+- ``wall_s``, ``realtime_factor``: wall time of the whole run and robot seconds per wall second.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zstandard
+
+from agent.geometry import compose
+
+
+def decode_raw_map(raw: bytes | None):
+    """The GlobalMap of a ``format=raw`` map reply (see ``agent.runtime.queries``)."""
+    if raw is None:
+        return None
+    from agent.mapbuilder.builder import GlobalMap
+
+    d = msgpack.unpackb(raw, raw=False)
+    shape = tuple(d["shape"])
+    data = np.frombuffer(zstandard.ZstdDecompressor().decompress(d["data"]),
+                         dtype=np.uint8).reshape(shape)
+    if data.ndim == 3:
+        r, g, b = data[..., 0], data[..., 1], data[..., 2]
+    else:
+        r = data
+        g = b = np.zeros_like(data)
+    return GlobalMap(r=np.ascontiguousarray(r), g=np.ascontiguousarray(g),
+                     b=np.ascontiguousarray(b), origin=tuple(d["origin"]),
+                     resolution=float(d["resolution"]))
+
+
+def estimated_trajectories(summaries: dict[str, Any], master_graph: dict | None
+                           ) -> dict[str, np.ndarray]:
+    """Per robot ``(n, 4)`` of ``stamp, x, y, theta`` in the fleet frame, from its own
+    trajectory log and the master's final submap poses (samples in unknown submaps dropped)."""
+    if not master_graph:
+        return {}
+    poses = {(n["robot"], n["seq"]): n["pose"] for n in master_graph["nodes"]}
+    out = {}
+    for aid, s in summaries.items():
+        if not s or not s.get("trajectory"):
+            continue
+        rows = [r for r in s["trajectory"] if (r[1], r[2]) in poses]
+        if not rows:
+            continue
+        base = np.array([poses[(r[1], r[2])] for r in rows], dtype=np.float64)
+        local = np.array([r[3:6] for r in rows], dtype=np.float64)
+        glob = compose(base, local)
+        out[aid] = np.column_stack([np.array([r[0] for r in rows]), glob])
+    return out
+
+
+def ate(est: dict[str, np.ndarray], ground_truth) -> tuple[float, dict[str, float]]:
+    per = {}
+    sq = []
+    for robot, tr in est.items():
+        truth = ground_truth.pose(robot, tr[:, 0])
+        err = np.hypot(tr[:, 1] - truth[:, 0], tr[:, 2] - truth[:, 1])
+        per[robot] = float(np.sqrt(np.mean(err ** 2)))
+        sq.append(err ** 2)
+    if not sq:
+        return float("nan"), per
+    return float(np.sqrt(np.mean(np.concatenate(sq)))), per
+
+
+def map_quality(gmap, ground_truth, tolerance_m: float = 0.2) -> dict[str, float] | None:
+    """Occupied-cell precision and recall within ``tolerance_m``, against the cells of the world
+    raster some laser beam actually saw (what a map could contain)."""
+    if gmap is None:
+        return None
+    try:
+        from agent.eval.map_quality import occupancy_precision_recall
+    except ImportError:
+        occupancy_precision_recall = None
+    if occupancy_precision_recall is not None:
+        return dict(occupancy_precision_recall(gmap, ground_truth, tolerance_m=tolerance_m))
+    from scipy import ndimage
+
+    from agent.submap import OCCUPIED_THRESHOLD
+
+    res = float(gmap.resolution)
+    truth = ground_truth.occupancy >= OCCUPIED_THRESHOLD
+    if ground_truth.seen is not None and ground_truth.seen.any():
+        truth = truth & ground_truth.seen
+    est_rc = np.argwhere(gmap.r > OCCUPIED_THRESHOLD)
+    if len(est_rc) == 0 or not truth.any():
+        return {"precision": 0.0, "recall": 0.0, "occupied_cells": int(len(est_rc))}
+    # distances to the nearest true (resp. estimated) occupied cell, on the truth raster
+    tres = float(ground_truth.resolution)
+    d_truth = ndimage.distance_transform_edt(~truth) * tres
+    xy = np.column_stack([gmap.origin[0] + (est_rc[:, 1] + 0.5) * res,
+                          gmap.origin[1] + (est_rc[:, 0] + 0.5) * res])
+    ti = np.clip((xy / tres).astype(int), 0, np.array(truth.shape[::-1]) - 1)
+    precision = float(np.mean(d_truth[ti[:, 1], ti[:, 0]] <= tolerance_m))
+    est_raster = np.zeros_like(truth)
+    est_raster[ti[:, 1], ti[:, 0]] = True
+    d_est = ndimage.distance_transform_edt(~est_raster) * tres
+    recall = float(np.mean(d_est[truth] <= tolerance_m))
+    return {"precision": precision, "recall": recall, "occupied_cells": int(len(est_rc)),
+            "tolerance_m": tolerance_m}
+
+
+def _timing(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"median": 0.0, "p95": 0.0, "max": 0.0, "cycles": 0}
+    a = np.asarray(values) * 1000.0
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max()), "cycles": len(values)}
+
+
+def build_report(*, scenario, seed: int, robots: list[str], master: str, duration: float,
+                 scale: float, wall_s: float, final, digests: dict, summaries: dict,
+                 raw_map: bytes | None, history: list, faults, exit_codes: dict,
+                 converged_at: float | None, run_dir: Path,
+                 recovery: list | None = None) -> dict[str, Any]:
+    from agent.runtime.demo import closed_submaps, max_disagreement
+    from agent.sim import FleetSimulator
+
+    gt = FleetSimulator(scenario, seed=seed).ground_truth
+    graphs = final.graphs
+    mg = graphs.get(master)
+    dt, dr = max_disagreement(graphs, master)
+    est = estimated_trajectories(summaries, mg)
+    ate_all, ate_per = ate(est, gt)
+    gmap = decode_raw_map(raw_map)
+    # completeness: equal full digests, and each agent's missing items named
+    entries = {a: (d.entries if d is not None else None) for a, d in digests.items()}
+    union: dict[str, int] = {}
+    for e in entries.values():
+        for k, v in (e or {}).items():
+            union[k] = max(v, union.get(k, -1))
+    missing = {a: (sorted(k for k, v in union.items() if (e or {}).get(k, -1) < v)
+                   if e is not None else ["(no digest)"]) for a, e in entries.items()}
+    complete = all(not m for m in missing.values())
+    # traffic per robot per second of robot time, by class
+    traffic = {}
+    for aid, s in summaries.items():
+        if not s:
+            continue
+        t = s["stats"]["transport"]
+        robot_s = max(float(s.get("clock_end", 0.0)), 1e-9)  # robot seconds since time 0
+        classes = {c: (v["sent_bytes"] + v["reply_bytes"]) * 8 / 1000.0 / robot_s
+                   for c, v in t.get("classes", {}).items()}
+        traffic[aid] = {"kbit_per_s": sum(classes.values()), "by_class_kbit_per_s": classes,
+                        "sent_bytes": t.get("sent_bytes"),
+                        "replaced": {c: v["replaced"] for c, v in t.get("classes", {}).items()}}
+    kbps = max((traffic[r]["kbit_per_s"] for r in robots if r in traffic), default=float("nan"))
+    timings = {}
+    for aid, s in summaries.items():
+        if not s:
+            continue
+        cyc = s.get("cycles", [])
+        timings[aid] = {
+            "optimize": _timing([c["optimize_s"] for c in cyc if c["optimize_s"] > 0]),
+            "match": _timing([c["match_s"] for c in cyc if c["matches_tried"] > 0]),
+            "build": _timing([c["build_s"] for c in cyc if c["build_s"] > 0]),
+            "matches_tried": sum(c["matches_tried"] for c in cyc),
+            "matches_accepted": sum(c["matches"] for c in cyc),
+            "lockdowns_sent": sum(c["lockdowns"] for c in cyc),
+        }
+    rejects = {a: s["stats"]["rejects"] for a, s in summaries.items() if s}
+    held = {a: len(closed_submaps(g)) for a, g in graphs.items()}
+    return {
+        "scenario": scenario.name, "seed": seed, "agents": [master, *robots],
+        "robot_seconds": duration, "clock_scale": scale,
+        "wall_s": wall_s, "realtime_factor": duration / wall_s if wall_s > 0 else None,
+        "ate_m": ate_all, "ate_per_robot_m": ate_per,
+        "max_pose_disagreement_m": dt, "max_pose_disagreement_deg": float(np.rad2deg(dr)),
+        "kbit_per_s_per_robot": kbps, "traffic": traffic,
+        "all_agents_complete": complete, "missing_items": {a: m[:20] for a, m in missing.items()},
+        "items": len(union),
+        "submaps": (mg or {}).get("submaps", 0),
+        "closed_submaps_held": held,
+        "constraints": (mg or {}).get("constraints", 0),
+        "constraint_kinds": (mg or {}).get("constraint_kinds", {}),
+        "lockdowns": (mg or {}).get("lockdowns", 0),
+        "map_quality": map_quality(gmap, gt),
+        "timings_ms": timings,
+        "rejected_payloads": rejects,
+        "faults": str(faults) if faults else None,
+        "recovery": recovery or [],
+        "converged_at_s": converged_at,
+        "exit_codes": exit_codes,
+        "run_dir": str(run_dir),
+    }
+
+
+ROBOT_COLOURS = [(220, 40, 40), (40, 90, 230), (230, 140, 0), (150, 40, 200), (0, 160, 160),
+                 (200, 0, 120), (120, 120, 0)]
+TRUTH_COLOUR = (0, 170, 0)
+ODOMETRY_COLOUR = (110, 150, 230)
+MATCH_COLOUR = (255, 0, 255)
+
+
+def draw_map(gmap, scenario, seed: int, summaries: dict, master_graph: dict | None) -> np.ndarray:
+    """RGB picture: the master's map, true paths (green), estimated paths (one colour per
+    robot), and the constraint graph (odometry light blue, loop closures magenta)."""
+    from agent.mapbuilder.builder.outputs import draw_polylines, map_image
+    from agent.sim import FleetSimulator
+
+    gt = FleetSimulator(scenario, seed=seed).ground_truth
+    img = np.repeat(map_image(gmap)[:, :, None], 3, axis=2)
+    poses = {(n["robot"], n["seq"]): np.asarray(n["pose"]) for n in (master_graph or {})
+             .get("nodes", [])}
+    for kind, colour in (("odometry", ODOMETRY_COLOUR), ("match", MATCH_COLOUR),
+                         ("operator", MATCH_COLOUR)):
+        seg = [[poses[tuple(e["frm"])][:2], poses[tuple(e["to"])][:2]]
+               for e in (master_graph or {}).get("edges", [])
+               if e["kind"] == kind and tuple(e["frm"]) in poses and tuple(e["to"]) in poses]
+        if seg:
+            draw_polylines(img, gmap, np.array(seg), colour)
+    est = estimated_trajectories(summaries, master_graph)
+    for i, robot in enumerate(sorted(gt.trajectories)):
+        tr = est.get(robot)
+        if tr is None or len(tr) < 2:
+            continue
+        truth = gt.pose(robot, tr[:, 0])[:, :2]
+        draw_polylines(img, gmap, np.stack([truth[:-1], truth[1:]], axis=1), TRUTH_COLOUR, 2)
+        p = tr[:, 1:3]
+        draw_polylines(img, gmap, np.stack([p[:-1], p[1:]], axis=1),
+                       ROBOT_COLOURS[i % len(ROBOT_COLOURS)], 2)
+    if poses:
+        pts = np.array([p[:2] for p in poses.values()])
+        tiny = np.stack([pts - 0.15, pts + 0.15], axis=1)
+        draw_polylines(img, gmap, tiny, (0, 0, 0), 2)
+    return img
+
+
+def markdown(r: dict[str, Any]) -> str:
+    def f(v: Any, nd: int = 3) -> str:
+        return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+
+    lines = [
+        f"# magicmap demo: {r['scenario']} fleet ({len(r['agents'])} agents)", "",
+        f"Run directory `{r['run_dir']}`; {f(r['robot_seconds'], 0)} s of robot time at a "
+        f"{f(r['clock_scale'], 1)}x clock; faults: {r['faults'] or 'none'}.", "",
+        "| figure | value | target |", "|---|---|---|",
+        f"| wall time | {f(r['wall_s'], 1)} s | <= 180 s |",
+        f"| real-time factor (robot s / wall s) | {f(r['realtime_factor'], 2)} | |",
+        f"| ATE vs ground truth | {f(r['ate_m'])} m | <= 0.5 m (paper 0.57 m vs imagery) |",
+        f"| largest pose disagreement with master | {f(r['max_pose_disagreement_m'] * 100, 2)}"
+        f" cm / {f(r['max_pose_disagreement_deg'], 3)} deg | <= 5 cm |",
+        f"| traffic, largest robot | {f(r['kbit_per_s_per_robot'], 2)} kbit/s | <= 10 kbit/s "
+        "(paper ~10) |",
+        f"| every agent holds every item | {r['all_agents_complete']} ({r['items']} items) | "
+        "True |",
+        f"| submaps / constraints / lockdowns (master) | {r['submaps']} / {r['constraints']} / "
+        f"{r['lockdowns']} | |",
+    ]
+    mq = r.get("map_quality")
+    if mq:
+        lines.append(f"| map: occupied precision / recall (+-{mq.get('tolerance_m', 0.2)} m) | "
+                     f"{f(mq['precision'])} / {f(mq['recall'])} | |")
+    for rec in r.get("recovery", []):
+        lines.append(f"| catch-up after link return at {f(rec['link_return_s'], 0)} s | "
+                     f"{f(rec['recovered_after_s'], 1)} s of robot time "
+                     f"({rec['submaps_to_catch_up']} submaps) | <= 10 s |")
+    lines += ["", "## Traffic by class (kbit/s of robot time)", "",
+              "| agent | CONTROL | POSE | GRID | total |", "|---|---|---|---|---|"]
+    for a, t in r["traffic"].items():
+        c = t["by_class_kbit_per_s"]
+        lines.append(f"| {a} | {f(c.get('CONTROL', 0.0), 2)} | {f(c.get('POSE', 0.0), 2)} | "
+                     f"{f(c.get('GRID', 0.0), 2)} | {f(t['kbit_per_s'], 2)} |")
+    lines += ["", "## Time per cycle (ms: median / 95th percentile / max)", "",
+              "| agent | optimiser | matcher | builder | matches tried / accepted | "
+              "lockdowns sent |", "|---|---|---|---|---|---|"]
+    for a, t in r["timings_ms"].items():
+        def m(d: dict) -> str:
+            return f"{d['median']:.1f} / {d['p95']:.1f} / {d['max']:.1f} ({d['cycles']})"
+        lines.append(f"| {a} | {m(t['optimize'])} | {m(t['match'])} | {m(t['build'])} | "
+                     f"{t['matches_tried']} / {t['matches_accepted']} | {t['lockdowns_sent']} |")
+    lines += ["", "ATE per robot (m): " + ", ".join(f"{k} {v:.3f}" for k, v in
+                                                    r["ate_per_robot_m"].items()), ""]
+    if not r["all_agents_complete"]:
+        lines.append("Missing items: " + json.dumps(r["missing_items"]))
+    lines += ["", "`map.png`: the master's map; green = true paths, one colour per robot = "
+              "estimated paths, light blue = odometry constraints, magenta = loop closures, "
+              "black ticks = submap origins.", ""]
+    return "\n".join(lines)
+
+
+def write_outputs(r: dict[str, Any], run_dir: Path, scenario, summaries: dict, final,
+                  raw_map: bytes | None, master: str) -> None:
+    from agent.mapbuilder.builder.outputs import encode_png
+
+    (run_dir / "report.json").write_text(json.dumps(r, indent=2, default=str))
+    (run_dir / "report.md").write_text(markdown(r))
+    gmap = decode_raw_map(raw_map)
+    if gmap is not None:
+        img = draw_map(gmap, scenario, r["seed"], summaries, final.graphs.get(master))
+        (run_dir / "map.png").write_bytes(encode_png(img))
