@@ -283,6 +283,12 @@ def _disagreements(parsed: ParsedKey, body: Message) -> list[str]:
                 out.append("operator constraints belong under operator/constraints/")
     elif isinstance(body, Digest):
         same("agent", parsed.agent, body.agent)
+        fleet = keys.fleet_prefix(parsed.fleet)
+        if body.prefix and not body.prefix.startswith(fleet):
+            out.append(f"digest prefix {body.prefix[:100]!r} is outside fleet {parsed.fleet!r}")
+        stray = next((k for k in body.entries or () if not k.startswith(fleet)), None)
+        if stray is not None:
+            out.append(f"digest lists {stray[:100]!r}, outside fleet {parsed.fleet!r}")
     return out
 
 

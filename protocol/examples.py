@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.submap import UNKNOWN, Submap, SubmapId
+from protocol import keys
 from protocol.envelope import key_for
 from protocol.messages import (
     Constraint,
@@ -36,15 +37,16 @@ def example_submap(width: int = 48, height: int = 32, seed: int = 0) -> Submap:
                   occupancy=occupancy, vertical=vertical, stamp=105.25, closed=True, revision=4)
 
 
-def example_messages() -> list[Message]:
-    """Every body model, and every constraint kind (binary and unary)."""
+def example_messages(fleet: str = FLEET) -> list[Message]:
+    """Every body model, and every constraint kind (binary and unary); digests list keys of
+    ``fleet``."""
     sm = example_submap()
     a, b, c = SubmapId("r1", 3), SubmapId("r1", 4), SubmapId("r2", 9)
     info = ((400.0, 12.0, 0.0), (12.0, 300.0, 1.0), (0.0, 1.0, 2500.0))
     digest_entries = {
-        "magicmap/demo/robots/r1/submaps/3/meta": 4,
-        "magicmap/demo/robots/r1/submaps/3/grid": 4,
-        "magicmap/demo/master/lockdowns/r1/3": 2,
+        keys.submap_meta(fleet, "r1", 3): 4,
+        keys.submap_grid(fleet, "r1", 3): 4,
+        keys.lockdown(fleet, "r1", 3): 2,
     }
     return [
         SubmapMeta.from_submap(sm, opened=100.0),
@@ -64,14 +66,14 @@ def example_messages() -> list[Message]:
                   global_pose=(300.0, -20.0, 1.5)),
         RobotPose(robot="r1", submap_seq=4, pose=(0.0, 0.0, 0.0), stamp=141.0),
         Lockdown(robot="r1", seq=3, pose=(510.0, -87.0, 1.21), epoch=2, stamp=150.0),
-        Digest.of("gcs", 160.0, digest_entries, prefix="magicmap/demo/"),
+        Digest.of("gcs", 160.0, digest_entries, prefix=keys.fleet_prefix(fleet)),
         Digest.of("r2", 161.0, digest_entries, compact=True),
     ]
 
 
 def example_keyed(fleet: str = FLEET) -> list[tuple[str, Message]]:
     """``(key, message)`` for every example: where each is published."""
-    return [(key_for(fleet, m), m) for m in example_messages()]
+    return [(key_for(fleet, m), m) for m in example_messages(fleet)]
 
 
 __all__ = ["FLEET", "example_submap", "example_messages", "example_keyed"]

@@ -234,8 +234,11 @@ def test_key_must_agree_with_body():
     op = next(m for m in example_messages() if getattr(m, "kind", "") == "operator")
     data = encode(op, "gcs", 1, 0.0)
     assert reason(data, keys.constraint("f", op.frm.robot, op.id)) == "key-mismatch"
-    digest = next(m for m in example_messages() if isinstance(m, Digest))
-    assert reason(encode(digest, "gcs", 1, 0.0), keys.agent_digest("f", "r9")) == "key-mismatch"
+    digest = next(m for m in example_messages("f") if isinstance(m, Digest))
+    data = encode(digest, "gcs", 1, 0.0)
+    assert decode(data, keys.agent_digest("f", digest.agent))
+    assert reason(data, keys.agent_digest("f", "r9")) == "key-mismatch"
+    assert reason(data, keys.agent_digest("g", digest.agent)) == "key-mismatch"  # other fleet
 
 
 def test_signatures():
