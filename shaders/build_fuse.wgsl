@@ -8,22 +8,35 @@
 struct Params {
     wc: u32,
     n_jobs: u32,
-    _pad0: u32,
-    _pad1: u32,
+    split: u32,     // R blocks below this are in rdata, the rest in rdata_hi
+    _pad: u32,
 }
 
-// per submap, 3 x vec4: (a11, a12, a21, a22) fixed 16.16; (width, height, byte offset,
-// origin col); (origin row, age cost, distance scale k_s, 0)
+// per submap, 3 x vec4: (a11, a12, a21, a22) fixed 16.16; (width, height, first block-table
+// pair, origin col); (origin row, age cost, distance scale k_s, 0)
 @group(0) @binding(0) var<storage, read> subs: array<vec4<i32>>;
 // per entry: (submap, lower bound, bu, bv)
 @group(0) @binding(1) var<storage, read> entries: array<vec4<i32>>;
 // per job (tile): (first entry, entry count)
 @group(0) @binding(2) var<storage, read> jobs: array<vec2<u32>>;
+// 16 x 16-cell blocks of R and of B (256 bytes each), and per submap its block table of
+// (R block, B block) pairs, 0xffffffff for a block not stored (all unknown / all zero)
 @group(0) @binding(3) var<storage, read> rdata: array<u32>;
 @group(0) @binding(4) var<storage, read> bdata: array<u32>;
+@group(0) @binding(7) var<storage, read> blocks: array<vec2<u32>>;
+@group(0) @binding(8) var<storage, read> rdata_hi: array<u32>;
 // per job 32 x 32 cells: R | B << 8
 @group(0) @binding(5) var<storage, read_write> result: array<u32>;
 @group(0) @binding(6) var<uniform> params: Params;
+
+fn r_at(blk: u32, inner: u32) -> u32 {
+    if (blk < params.split) {
+        let c = blk * 256u + inner;
+        return (rdata[c >> 2u] >> ((c & 3u) * 8u)) & 0xffu;
+    }
+    let c = (blk - params.split) * 256u + inner;
+    return (rdata_hi[c >> 2u] >> ((c & 3u) * 8u)) & 0xffu;
+}
 
 @compute @workgroup_size(8, 8)
 fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
@@ -36,7 +49,8 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     let span = jobs[job];
     var best = 0xffffffffu;
     var best_sub = 0xffffffffu;
-    var best_cell = 0u;
+    var best_slot = 0u;
+    var best_inner = 0u;
     let last = span.x + span.y;
     for (var k = span.x; k < last; k = k + 1u) {
         let e = entries[k];
@@ -51,8 +65,13 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         if (u < 0 || v < 0 || u >= g.x || v >= g.y) {
             continue;
         }
-        let cell = u32(g.z + v * g.x + u);
-        let r = (rdata[cell >> 2u] >> ((cell & 3u) * 8u)) & 0xffu;
+        let slot = u32(g.z + (v >> 4u) * ((g.x + 15) >> 4u) + (u >> 4u));
+        let blk = blocks[slot].x;
+        if (blk == 0xffffffffu) {
+            continue;
+        }
+        let inner = u32((v & 15) * 16 + (u & 15));
+        let r = r_at(blk, inner);
         if (r == 128u) {
             continue;
         }
@@ -64,13 +83,19 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         if (cost < best || (cost == best && sub < best_sub)) {
             best = cost;
             best_sub = sub;
-            best_cell = cell;
+            best_slot = slot;
+            best_inner = inner;
         }
     }
     var packed = 128u;
     if (best_sub != 0xffffffffu) {
-        let r = (rdata[best_cell >> 2u] >> ((best_cell & 3u) * 8u)) & 0xffu;
-        let b = (bdata[best_cell >> 2u] >> ((best_cell & 3u) * 8u)) & 0xffu;
+        let pair = blocks[best_slot];
+        let r = r_at(pair.x, best_inner);
+        var b = 0u;
+        if (pair.y != 0xffffffffu) {
+            let bc = pair.y * 256u + best_inner;
+            b = (bdata[bc >> 2u] >> ((bc & 3u) * 8u)) & 0xffu;
+        }
         packed = r | (b << 8u);
     }
     result[job * 1024u + u32(dj) * 32u + u32(di)] = packed;

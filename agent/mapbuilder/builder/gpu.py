@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.gpu import GpuContext
+from agent.mapbuilder.builder.packing import BLOCK_CELLS
 from agent.mapbuilder.builder.reference import binomial_weights
 from agent.mapbuilder.builder.tiles import TILE, SubmapTable, TileLists
 
@@ -22,23 +23,43 @@ _MAX_GROUPS = 65535
 
 
 class GpuSink:
-    """Packed submap channels in two GPU storage buffers."""
+    """Packed submap blocks in GPU storage buffers: the R pool split over two bindings at
+    block ``split`` (one binding is limited to 128 MiB on lavapipe), the B pool, the tables."""
 
-    def __init__(self, ctx: GpuContext) -> None:
+    def __init__(self, ctx: GpuContext, split_blocks: int) -> None:
         self.ctx = ctx
-        self.r: Any = None
+        self.split = int(split_blocks)
+        self.r0: Any = None
+        self.r1: Any = None
         self.b: Any = None
+        self.index: Any = None
 
-    def allocate(self, capacity: int) -> None:
-        if self.r is not None:
-            self.r.destroy()
-            self.b.destroy()
-        self.r = self.ctx.storage_buffer(size=capacity)
-        self.b = self.ctx.storage_buffer(size=capacity)
+    @property
+    def nbytes(self) -> int:
+        return sum(x.size for x in (self.r0, self.r1, self.b, self.index) if x is not None)
 
-    def write(self, offset: int, r: NDArray[np.uint8], b: NDArray[np.uint8]) -> None:
-        self.ctx.device.queue.write_buffer(self.r, offset, r.tobytes())
-        self.ctx.device.queue.write_buffer(self.b, offset, b.tobytes())
+    def allocate(self, r_blocks: int, b_blocks: int, index_pairs: int) -> None:
+        for buf in (self.r0, self.r1, self.b, self.index):
+            if buf is not None:
+                buf.destroy()
+        self.r0 = self.ctx.storage_buffer(size=max(min(r_blocks, self.split), 1) * BLOCK_CELLS)
+        self.r1 = self.ctx.storage_buffer(size=max(r_blocks - self.split, 1) * BLOCK_CELLS)
+        self.b = self.ctx.storage_buffer(size=max(b_blocks, 1) * BLOCK_CELLS)
+        self.index = self.ctx.storage_buffer(size=max(index_pairs, 1) * 8)
+
+    def write(self, r_at: int, r: NDArray[np.uint8], b_at: int, b: NDArray[np.uint8],
+              index_at: int, index: NDArray[np.uint32]) -> None:
+        queue = self.ctx.device.queue
+        n0 = max(0, min(r.size // BLOCK_CELLS, self.split - r_at))  # blocks into r0
+        if n0:
+            queue.write_buffer(self.r0, r_at * BLOCK_CELLS, r[:n0 * BLOCK_CELLS].tobytes())
+        if r.size > n0 * BLOCK_CELLS:
+            at1 = max(r_at, self.split) - self.split
+            queue.write_buffer(self.r1, at1 * BLOCK_CELLS, r[n0 * BLOCK_CELLS:].tobytes())
+        if b.size:
+            queue.write_buffer(self.b, b_at * BLOCK_CELLS, b.tobytes())
+        if index.size:
+            queue.write_buffer(self.index, index_at * 8, index.tobytes())
 
 
 def _job_groups(n_jobs: int) -> tuple[int, int]:
@@ -48,11 +69,11 @@ def _job_groups(n_jobs: int) -> tuple[int, int]:
 class GpuKernels:
     """Runs the fuse and blur shaders; results equal :mod:`.reference` exactly."""
 
-    def __init__(self, ctx: GpuContext) -> None:
+    def __init__(self, ctx: GpuContext, split_blocks: int) -> None:
         self.ctx = ctx
         self.fuse_pipe = ctx.pipeline(FUSE_SHADER, "fuse")
         self.blur_pipe = ctx.pipeline(BLUR_SHADER, "blur")
-        self.sink = GpuSink(ctx)
+        self.sink = GpuSink(ctx, split_blocks)
         self.gpu_bytes = 0
         """Bytes of the transient buffers of the last call (for the memory figure)."""
 
@@ -85,12 +106,12 @@ class GpuKernels:
         jobs = np.empty((m, 2), dtype=np.uint32)
         jobs[:, 0] = np.cumsum(lists.count) - lists.count
         jobs[:, 1] = lists.count
-        params = np.array([wc, m, 0, 0], dtype=np.uint32)
+        params = np.array([wc, m, self.sink.split, 0], dtype=np.uint32)
         ctx = self.ctx
         out = ctx.storage_buffer(size=m * TILE * TILE * 4, readable=True)
         bufs = {0: ctx.storage_buffer(subs), 1: ctx.storage_buffer(entries),
-                2: ctx.storage_buffer(jobs), 3: self.sink.r, 4: self.sink.b, 5: out,
-                6: ctx.uniform_buffer(params)}
+                2: ctx.storage_buffer(jobs), 3: self.sink.r0, 4: self.sink.b, 5: out,
+                6: ctx.uniform_buffer(params), 7: self.sink.index, 8: self.sink.r1}
         self.gpu_bytes = sum(bufs[k].size for k in (0, 1, 2, 5))
         gy, gz = _job_groups(m)
         ctx.dispatch(self.fuse_pipe, ctx.bind_group(self.fuse_pipe, bufs), (16, gy, gz))

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from agent.mapbuilder.builder import depth_cost, reference
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.options import BuilderOptions
-from agent.mapbuilder.builder.packing import HostSink, PackedSubmaps
+from agent.mapbuilder.builder.packing import BLOCK_CELLS, HostSink, PackedSubmaps
 from agent.mapbuilder.builder.tiles import (
     TILE,
     Region,
@@ -32,11 +32,9 @@ from agent.mapbuilder.builder.tiles import (
     tile_lists,
 )
 from agent.mapbuilder.builder.window import choose_region
-from agent.submap import Submap, SubmapId
+from agent.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
 
 log = logging.getLogger(__name__)
-
-_STORE_LIMIT = 120 * 2**20  # per channel, under lavapipe's 128 MiB per binding
 
 
 @dataclass(slots=True)
@@ -92,6 +90,7 @@ class MapBuilder:
         self.options = options or BuilderOptions()
         self.datum = datum
         want_gpu = self.options.use_gpu if use_gpu is None else use_gpu
+        store_limit = int(self.options.store_limit_mb * 2**20)
         self._kernels = None
         if want_gpu:
             from agent.gpu import get_context
@@ -100,9 +99,9 @@ class MapBuilder:
             if ctx is not None:
                 from agent.mapbuilder.builder.gpu import GpuKernels
 
-                self._kernels = GpuKernels(ctx)
+                self._kernels = GpuKernels(ctx, store_limit // BLOCK_CELLS)
         sink = self._kernels.sink if self._kernels is not None else HostSink()
-        self._store = PackedSubmaps(sink, _STORE_LIMIT)
+        self._store = PackedSubmaps(sink, store_limit)
         self._frame: _Frame | None = None
         self._wc = depth_cost.certainty_weight(self.options)
         if 127 * self._wc >= 2**30:
@@ -180,27 +179,20 @@ class MapBuilder:
         if dirty.any():
             lists = self._lists(e, table, region, dirty)
             stats.entries = int(lists.sub.size)
-            stats.tiles_fused = int(lists.tiles.size)
-            if self._kernels is not None:
-                r_t, b_t = self._kernels.fuse(lists, table, offsets, self._wc)
-            else:
-                r_t, b_t = reference.fuse(lists, table, self._store.sink.r, self._store.sink.b,
-                                          offsets, self._wc)
-            _put_tiles(r_map, region, lists.tiles, r_t)
-            _put_tiles(b_map, region, lists.tiles, b_t)
-            blur = _dilate(dirty, region)
-            bt = np.flatnonzero(blur)
-            stats.tiles_blurred = int(bt.size)
-            n = opts.blur_taps_half
-            r_pad = np.pad(r_map, n, constant_values=0) if n else r_map
-            txy = np.stack([bt % region.tiles_x, bt // region.tiles_x], axis=-1)
-            if self._kernels is not None:
-                g_t = self._kernels.blur(r_pad, n, txy)
-                stats.gpu_bytes = self._kernels.gpu_bytes
-            else:
-                g_t = reference.blur_tiles(r_pad, n, txy)
-            _put_tiles(g_map, region, bt, g_t)
-
+            # tiles no submap reaches are unknown without asking a kernel
+            empty = lists.count == 0
+            _put_tiles(r_map, region, lists.tiles[empty], np.uint8(128))
+            _put_tiles(b_map, region, lists.tiles[empty], np.uint8(0))
+            busy = _select(lists, ~empty)
+            stats.tiles_fused = int(busy.tiles.size)
+            if busy.tiles.size:
+                if self._kernels is not None:
+                    r_t, b_t = self._kernels.fuse(busy, table, offsets, self._wc)
+                else:
+                    r_t, b_t = reference.fuse(busy, table, self._store.sink, offsets, self._wc)
+                _put_tiles(r_map, region, busy.tiles, r_t)
+                _put_tiles(b_map, region, busy.tiles, b_t)
+            self._blur(region, r_map, g_map, dirty, stats)
         self._frame = _Frame(region=region, r=r_map, g=g_map, b=b_map, ids=ids,
                              drawn={k: _Drawn(pose_arr[i].copy(), _version(subs[i]))
                                     for i, k in enumerate(ids)},
@@ -211,6 +203,28 @@ class MapBuilder:
                          submaps=len(subs))
 
     # ------------------------------------------------------------------ helpers
+    def _blur(self, region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
+              dirty: NDArray[np.bool_], stats: RenderStats) -> None:
+        """Recompute G on the tiles within one tile of a redrawn one; tiles with no occupied
+        cell within one tile are 0 without asking a kernel."""
+        n = self.options.blur_taps_half
+        near = _dilate(dirty, region)
+        occ = (r_map > OCCUPIED_THRESHOLD).reshape(region.tiles_y, TILE, region.tiles_x, TILE)
+        has_occ = _dilate(occ.any(axis=(1, 3)).reshape(-1), region)
+        bt = np.flatnonzero(near & has_occ)
+        _put_tiles(g_map, region, np.flatnonzero(near & ~has_occ), np.uint8(0))
+        stats.tiles_blurred = int(bt.size)
+        if bt.size == 0:
+            return
+        r_pad = np.pad(r_map, n, constant_values=0) if n else r_map
+        txy = np.stack([bt % region.tiles_x, bt // region.tiles_x], axis=-1)
+        if self._kernels is not None:
+            g_t = self._kernels.blur(r_pad, n, txy)
+            stats.gpu_bytes = self._kernels.gpu_bytes
+        else:
+            g_t = reference.blur_tiles(r_pad, n, txy)
+        _put_tiles(g_map, region, bt, g_t)
+
     def _drawn_poses(self, ids: list[SubmapId], subs: list[Submap],
                      poses: NDArray[np.float64]) -> NDArray[np.float64]:
         """Poses to draw at: a submap that moved less than the thresholds keeps its old one."""
@@ -274,10 +288,18 @@ class MapBuilder:
                          bv=bv)
 
 
+def _select(lists: TileLists, keep: NDArray[np.bool_]) -> TileLists:
+    """The lists of the tiles marked in ``keep`` (entries are shared, not copied)."""
+    return TileLists(tiles=lists.tiles[keep], start=lists.start[keep], count=lists.count[keep],
+                     sub=lists.sub, lb=lists.lb, bu=lists.bu, bv=lists.bv)
+
+
 def _put_tiles(dst: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64],
-               data: NDArray[np.uint8]) -> None:
-    """Write ``(m, 32, 32)`` tile blocks into the region raster."""
-    if tiles.size == region.n_tiles:
+               data: NDArray[np.uint8] | np.uint8) -> None:
+    """Write ``(m, 32, 32)`` tile blocks (or one value) into the region raster."""
+    if tiles.size == 0:
+        return
+    if tiles.size == region.n_tiles and np.ndim(data) == 3:
         dst[...] = data.reshape(region.tiles_y, region.tiles_x, TILE, TILE) \
             .transpose(0, 2, 1, 3).reshape(region.shape)
         return

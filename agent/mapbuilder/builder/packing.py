@@ -1,10 +1,16 @@
-"""Submap channels packed back to back into two flat byte stores (R and B), with offsets.
+"""Submap channels packed as 16 x 16-cell blocks into flat pools, with per-submap block tables.
 
-The paper keeps every submap resident as a texture; here they live in two storage buffers (or,
-for the NumPy path, two arrays) so that a render uploads nothing that has not changed: a new
-submap or a new revision is appended, and the store is compacted (rebuilt from the submaps of
-the current render only) when it runs out of room. That rebuild is also what keeps a sliding
-window's memory bounded: only the submaps the window needs are ever packed.
+The paper keeps every submap resident as a texture; here they live in storage buffers (or, for
+the NumPy path, arrays) so that a render uploads nothing that has not changed. Each submap is
+cut into 16 x 16 blocks; a block whose R is all UNKNOWN is not stored at all (about half of a
+laser submap's bounding box is unseen), nor is a block whose B is all 0, so 1000 submaps fit
+lavapipe's 128 MiB per binding and the shader skips unseen blocks without reading them.
+
+Layout: ``index`` holds, per submap, its blocks row-major as pairs ``(r_block, b_block)``
+(``NONE`` when not stored); block ``k`` of a pool occupies bytes ``[256 k, 256 k + 256)``, cell
+``(row, col)`` of a block at byte ``16 row + col``. A new submap or revision is appended; the
+pools are compacted (rebuilt from the submaps of the current render only) when full. That
+rebuild also keeps a sliding window's memory bounded: only the submaps it needs are packed.
 """
 
 from __future__ import annotations
@@ -15,94 +21,126 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.submap import Submap, SubmapId
+from agent.submap import UNKNOWN, Submap, SubmapId
+
+BLOCK = 16
+BLOCK_CELLS = BLOCK * BLOCK
+NONE = 0xFFFFFFFF
 
 
-class ByteSink(Protocol):
-    """Where packed bytes go: host arrays or GPU buffers."""
+class BlockSink(Protocol):
+    """Where packed blocks go: host arrays or GPU buffers."""
 
-    def allocate(self, capacity: int) -> None: ...
+    def allocate(self, r_blocks: int, b_blocks: int, index_pairs: int) -> None: ...
 
-    def write(self, offset: int, r: NDArray[np.uint8], b: NDArray[np.uint8]) -> None: ...
+    def write(self, r_at: int, r: NDArray[np.uint8], b_at: int, b: NDArray[np.uint8],
+              index_at: int, index: NDArray[np.uint32]) -> None: ...
 
 
 class HostSink:
-    """Packed channels in NumPy arrays (the reference path)."""
+    """Packed blocks in NumPy arrays (the reference path)."""
 
     def __init__(self) -> None:
-        self.r = np.zeros(0, dtype=np.uint8)
-        self.b = np.zeros(0, dtype=np.uint8)
+        self.allocate(0, 0, 0)
 
-    def allocate(self, capacity: int) -> None:
-        self.r = np.full(capacity, 128, dtype=np.uint8)
-        self.b = np.zeros(capacity, dtype=np.uint8)
+    def allocate(self, r_blocks: int, b_blocks: int, index_pairs: int) -> None:
+        self.r = np.full(max(r_blocks, 1) * BLOCK_CELLS, UNKNOWN, dtype=np.uint8)
+        self.b = np.zeros(max(b_blocks, 1) * BLOCK_CELLS, dtype=np.uint8)
+        self.index = np.full((max(index_pairs, 1), 2), NONE, dtype=np.uint32)
 
-    def write(self, offset: int, r: NDArray[np.uint8], b: NDArray[np.uint8]) -> None:
-        self.r[offset:offset + r.size] = r
-        self.b[offset:offset + b.size] = b
+    def write(self, r_at: int, r: NDArray[np.uint8], b_at: int, b: NDArray[np.uint8],
+              index_at: int, index: NDArray[np.uint32]) -> None:
+        self.r[r_at * BLOCK_CELLS:r_at * BLOCK_CELLS + r.size] = r
+        self.b[b_at * BLOCK_CELLS:b_at * BLOCK_CELLS + b.size] = b
+        self.index[index_at:index_at + index.shape[0]] = index
 
 
 @dataclass(slots=True)
 class _Slot:
-    offset: int
-    nbytes: int
+    index_at: int
     version: tuple
+
+
+@dataclass(slots=True)
+class _Packed:
+    r: NDArray[np.uint8]  # (n_r, 256) stored R blocks
+    b: NDArray[np.uint8]
+    r_local: NDArray[np.int64]  # per block of the grid: stored R block number or -1
+    b_local: NDArray[np.int64]
 
 
 def _version(sm: Submap) -> tuple:
     return (sm.revision, sm.shape, id(sm.occupancy), id(sm.vertical))
 
 
-def _align(n: int) -> int:
-    return (n + 3) & ~3
+def blocks_of(sm: Submap) -> _Packed:
+    """Cut a submap into 16 x 16 blocks and keep the ones that hold anything."""
+    h, w = sm.shape
+    bh, bw = -(-h // BLOCK), -(-w // BLOCK)
+    r = np.full((bh * BLOCK, bw * BLOCK), UNKNOWN, dtype=np.uint8)
+    b = np.zeros((bh * BLOCK, bw * BLOCK), dtype=np.uint8)
+    r[:h, :w] = sm.occupancy
+    b[:h, :w] = sm.vertical
+    rb = r.reshape(bh, BLOCK, bw, BLOCK).transpose(0, 2, 1, 3).reshape(bh * bw, BLOCK_CELLS)
+    bb = b.reshape(bh, BLOCK, bw, BLOCK).transpose(0, 2, 1, 3).reshape(bh * bw, BLOCK_CELLS)
+    r_keep = (rb != UNKNOWN).any(axis=1)
+    b_keep = bb.any(axis=1)
+    r_local = np.where(r_keep, np.cumsum(r_keep) - 1, -1)
+    b_local = np.where(b_keep, np.cumsum(b_keep) - 1, -1)
+    return _Packed(r=rb[r_keep], b=bb[b_keep], r_local=r_local, b_local=b_local)
 
 
 class PackedSubmaps:
-    """Keeps a sink's contents equal to the submaps asked for, rewriting only what changed."""
+    """Keeps a sink's pools equal to the submaps asked for, rewriting only what changed."""
 
-    def __init__(self, sink: ByteSink, limit_bytes: int) -> None:
+    def __init__(self, sink: BlockSink, limit_bytes: int, r_bindings: int = 2) -> None:
         self.sink = sink
-        self.limit = int(limit_bytes)
-        self.capacity = 0
-        self.used = 0
+        self.limit_blocks = int(limit_bytes) // BLOCK_CELLS
+        """Blocks one binding may hold (B pool); the R pool may span ``r_bindings`` of them."""
+        self.r_limit_blocks = self.limit_blocks * r_bindings
+        self.cap = (0, 0, 0)
+        self.used = [0, 0, 0]  # r blocks, b blocks, index pairs
         self.slots: dict[SubmapId, _Slot] = {}
         self.bytes_written = 0
 
     def sync(self, submaps: list[Submap]) -> NDArray[np.int64]:
-        """Offsets of ``submaps`` in the store, uploading the new and the changed ones."""
+        """Block-table offsets of ``submaps``, uploading the new and the changed ones."""
         stale = [sm for sm in submaps
                  if (slot := self.slots.get(sm.id)) is None or slot.version != _version(sm)]
-        need = sum(_align(sm.occupancy.size) for sm in stale)
-        if stale and self.used + need > self.capacity:
-            self._rebuild(submaps)
-        else:
-            for sm in stale:
-                self._put(sm, self.used)
-        return np.array([self.slots[sm.id].offset for sm in submaps], dtype=np.int64)
+        if stale:
+            packed = [blocks_of(sm) for sm in stale]
+            need = [sum(p.r.shape[0] for p in packed), sum(p.b.shape[0] for p in packed),
+                    sum(p.r_local.size for p in packed)]
+            if any(u + n > c for u, n, c in zip(self.used, need, self.cap, strict=True)):
+                self._rebuild(submaps, dict(zip([s.id for s in stale], packed, strict=True)))
+            else:
+                for sm, p in zip(stale, packed, strict=True):
+                    self._put(sm, p)
+        return np.array([self.slots[sm.id].index_at for sm in submaps], dtype=np.int64)
 
-    def _rebuild(self, submaps: list[Submap]) -> None:
-        total = sum(_align(sm.occupancy.size) for sm in submaps)
-        if total > self.limit:
+    def _rebuild(self, submaps: list[Submap], fresh: dict[SubmapId, _Packed]) -> None:
+        packed = [fresh.get(sm.id) or blocks_of(sm) for sm in submaps]
+        need = [sum(p.r.shape[0] for p in packed), sum(p.b.shape[0] for p in packed),
+                sum(p.r_local.size for p in packed)]
+        if need[0] > self.r_limit_blocks or need[1] > self.limit_blocks:
             raise ValueError(f"MapBuilder: the {len(submaps)} submaps this render needs hold "
-                             f"{total / 2**20:.1f} MiB per channel, over the "
-                             f"{self.limit / 2**20:.1f} MiB the store may use; render a "
-                             f"smaller window")
-        self.capacity = min(self.limit, max(4096, int(total * 1.5)))
-        self.sink.allocate(self.capacity)
+                             f"{need[0] * BLOCK_CELLS / 2**20:.1f} MiB of R blocks, over the "
+                             f"{self.r_limit_blocks * BLOCK_CELLS / 2**20:.1f} MiB the store "
+                             f"may use; render a smaller window")
+        self.cap = (min(self.r_limit_blocks, int(need[0] * 1.25) + 64),
+                    min(self.limit_blocks, int(need[1] * 1.25) + 64), int(need[2] * 1.25) + 64)
+        self.sink.allocate(*self.cap)
         self.slots.clear()
-        self.used = 0
-        for sm in submaps:
-            self._put(sm, self.used)
+        self.used = [0, 0, 0]
+        for sm, p in zip(submaps, packed, strict=True):
+            self._put(sm, p)
 
-    def _put(self, sm: Submap, offset: int) -> None:
-        n = sm.occupancy.size
-        r = np.ascontiguousarray(sm.occupancy).reshape(-1)
-        b = np.ascontiguousarray(sm.vertical).reshape(-1)
-        pad = _align(n) - n
-        if pad:
-            r = np.concatenate([r, np.full(pad, 128, np.uint8)])
-            b = np.concatenate([b, np.zeros(pad, np.uint8)])
-        self.sink.write(offset, r, b)
-        self.bytes_written += 2 * r.size
-        self.slots[sm.id] = _Slot(offset=offset, nbytes=r.size, version=_version(sm))
-        self.used = max(self.used, offset + r.size)
+    def _put(self, sm: Submap, p: _Packed) -> None:
+        r_at, b_at, i_at = self.used
+        index = np.empty((p.r_local.size, 2), dtype=np.uint32)
+        index[:, 0] = np.where(p.r_local >= 0, p.r_local + r_at, NONE)
+        index[:, 1] = np.where(p.b_local >= 0, p.b_local + b_at, NONE)
+        self.sink.write(r_at, p.r.reshape(-1), b_at, p.b.reshape(-1), i_at, index)
+        self.bytes_written += p.r.nbytes + p.b.nbytes + index.nbytes
+        self.slots[sm.id] = _Slot(index_at=i_at, version=_version(sm))
+        self.used = [r_at + p.r.shape[0], b_at + p.b.shape[0], i_at + index.shape[0]]

@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.mapbuilder.builder import depth_cost
+from agent.mapbuilder.builder.packing import BLOCK, BLOCK_CELLS, NONE, HostSink
 from agent.mapbuilder.builder.tiles import FIXED_BITS, TILE, SubmapTable, TileLists
 from agent.submap import OCCUPIED_THRESHOLD, UNKNOWN
 
@@ -19,14 +20,14 @@ _DJ = np.repeat(np.arange(TILE, dtype=np.int64), TILE)  # row within the tile, p
 _CHUNK_ENTRIES = 2048
 
 
-def fuse(lists: TileLists, table: SubmapTable, r_flat: NDArray[np.uint8],
-         b_flat: NDArray[np.uint8], offsets: NDArray[np.int64], wc: int
-         ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+def fuse(lists: TileLists, table: SubmapTable, store: HostSink, offsets: NDArray[np.int64],
+         wc: int) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
     """R and B of each listed tile, ``(m, 32, 32)`` each (row = dj, column = di).
 
-    ``r_flat``/``b_flat`` hold every submap's channels back to back (row-major), submap ``i``
-    starting at ``offsets[i]``.
+    ``store`` holds the submaps' blocks (see :mod:`.packing`); submap ``i``'s block table
+    starts at pair ``offsets[i]``.
     """
+    r_pool, b_pool, index = store.r, store.b, store.index.astype(np.int64)
     m = lists.tiles.size
     r_out = np.full((m, TILE * TILE), UNKNOWN, dtype=np.uint8)
     b_out = np.zeros((m, TILE * TILE), dtype=np.uint8)
@@ -49,8 +50,13 @@ def fuse(lists: TileLists, table: SubmapTable, r_flat: NDArray[np.uint8],
         v = (lists.bv[idx, None] + a[:, 2, None] * _DI + a[:, 3, None] * _DJ) >> FIXED_BITS
         w, h = table.width[sub, None], table.height[sub, None]
         inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        cell = np.where(inside, offsets[sub, None] + v * w + u, 0)
-        r = np.where(inside, r_flat[cell], UNKNOWN)
+        bw = (table.width[sub, None] + BLOCK - 1) // BLOCK
+        slot = np.where(inside, offsets[sub, None] + (v // BLOCK) * bw + u // BLOCK, 0)
+        blk = index[slot, 0]
+        known = inside & (blk != NONE)
+        inner = (v % BLOCK) * BLOCK + u % BLOCK
+        r = np.where(known, r_pool[np.where(known, blk * BLOCK_CELLS + inner, 0)], UNKNOWN)
+        cell = (slot << 8) | inner
         dc = u - table.origin_col[sub, None]
         dr = v - table.origin_row[sub, None]
         cost = depth_cost.cell_cost(r, (dc * dc + dr * dr) * table.dist_scale[sub, None],
@@ -68,8 +74,11 @@ def fuse(lists: TileLists, table: SubmapTable, r_flat: NDArray[np.uint8],
         rr, cc = np.nonzero(hit)
         best_cell[run_t[run_of_row[rr]], cc] = cell[rr, cc]
     found = best_cell >= 0
-    r_out[found] = r_flat[best_cell[found]]
-    b_out[found] = b_flat[best_cell[found]]
+    slot, inner = best_cell[found] >> 8, best_cell[found] & 0xFF
+    r_out[found] = r_pool[index[slot, 0] * BLOCK_CELLS + inner]
+    bblk = index[slot, 1]
+    b_out[found] = np.where(bblk != NONE, b_pool[np.where(bblk != NONE, bblk, 0) * BLOCK_CELLS
+                                                 + inner], 0)
     return r_out.reshape(m, TILE, TILE), b_out.reshape(m, TILE, TILE)
 
 

@@ -1,7 +1,7 @@
 """Synthetic submaps for tests and benchmarks: ray-cast crops of a synthetic world raster.
 
 A world of walls and building blocks (occupied cells) with patches of rough ground (vertical
-cost) is scanned by a virtual 360-degree, 20 m laser from two stops 4 m apart per submap (the
+cost) is scanned by a virtual 270-degree, 20 m laser from two stops 4 m apart per submap (the
 front-end closes a submap after 4 m); each submap is cropped to the cells it saw, like the
 front-end's grids. Their true poses render a consistent map, so tests can compare the global
 map with the world.
@@ -58,11 +58,13 @@ def make_world(width_m: float, height_m: float, seed: int = 0, blocks_per_100m2:
 
 
 def scan_submap(world: World, pose: NDArray[np.float64], sid: SubmapId, stamp: float,
-                step_m: float = 4.0, max_range: float = 20.0, beams: int = 360) -> Submap:
-    """A submap opened at ``pose`` (world frame) from scans at the pose and ``step_m`` ahead."""
+                step_m: float = 4.0, max_range: float = 20.0, beams: int = 271,
+                fov: float = 1.5 * np.pi) -> Submap:
+    """A submap opened at ``pose`` (world frame) from scans at the pose and ``step_m`` ahead,
+    with a forward-looking laser of ``fov`` (270 degrees, like the MAGIC robots' LIDAR)."""
     x, y, th = (float(v) for v in pose)
     stops = np.array([[0.0, 0.0], [step_m, 0.0]])  # local frame: straight ahead
-    ang = np.linspace(-np.pi, np.pi, beams, endpoint=False)
+    ang = np.linspace(-fov / 2, fov / 2, beams)
     t = np.arange(0.0, max_range, RES * 0.7)
     # sample points of every beam of every stop, local frame
     px = stops[:, 0, None, None] + np.cos(ang)[None, :, None] * t[None, None, :]
