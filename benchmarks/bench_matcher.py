@@ -30,7 +30,7 @@ from agent.mapbuilder.matcher.exhaustive import correlate_numpy, gpu_correlator
 from agent.mapbuilder.matcher.likelihood import source_points
 from agent.mapbuilder.matcher.matcher import SubmapMatcher
 from agent.mapbuilder.matcher.options import MatcherOptions
-from agent.mapbuilder.matcher.prior import relative_pose_prior
+from agent.mapbuilder.matcher.prior import index_graph, relative_pose_prior
 from agent.mapbuilder.matcher.synthetic import (
     World,
     build_submap,
@@ -149,8 +149,9 @@ def _pairs(subs, truth, rng, n_high: int, n_low: int):
 
 def _evaluate(pairs, subs, truth, graph, matcher, validator, counts, label):
     rows = []
+    index = index_graph(graph)
     for a, b, ov in pairs:
-        prior = relative_pose_prior(graph, a, b)
+        prior = relative_pose_prior(graph, a, b, index=index)
         r = matcher.match(subs[b], subs[a], prior)
         accepted, reason = False, r.reason
         if r.proposed:

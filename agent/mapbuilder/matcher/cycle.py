@@ -21,7 +21,12 @@ from agent.mapbuilder.matcher.candidates import (
     local_known_box,
 )
 from agent.mapbuilder.matcher.matcher import MatchResult, SubmapMatcher
-from agent.mapbuilder.matcher.prior import PriorOptions, relative_pose_prior
+from agent.mapbuilder.matcher.prior import (
+    GraphIndex,
+    PriorOptions,
+    index_graph,
+    relative_pose_prior,
+)
 from agent.mapbuilder.matcher.validation import MatchValidator, RejectionCounts, ValidationResult
 from agent.submap import Submap, SubmapId
 
@@ -75,10 +80,11 @@ class MatchingCycle:
             out[sid] = footprint(self._boxes[key], graph.pose(sid))
         return out
 
-    def try_pair(self, graph, submaps: Mapping[SubmapId, Submap], pair: Pair
+    def try_pair(self, graph, submaps: Mapping[SubmapId, Submap], pair: Pair,
+                 index: GraphIndex | None = None
                  ) -> tuple[MatchResult, ValidationResult | None]:
         target, source = pair
-        prior = relative_pose_prior(graph, target, source, self.prior_options)
+        prior = relative_pose_prior(graph, target, source, self.prior_options, index)
         result = self.matcher.match(submaps[source], submaps[target], prior)
         if not result.proposed:
             self.rejections.add(result.reason)
@@ -97,11 +103,12 @@ class MatchingCycle:
         pairs = (self.selector.robot_candidates(robot, fps, joined) if robot is not None
                  else self.selector.gcs_candidates(fps, joined, now))
         report = CycleReport()
+        index = index_graph(graph) if pairs else None
         for pair in pairs:
             if time.perf_counter() - start > self.budget_s:
                 break
             self.selector.mark_tried(pair, now)
-            result, check = self.try_pair(graph, submaps, pair)
+            result, check = self.try_pair(graph, submaps, pair, index)
             report.tried.append((pair, result, check))
             if check is not None and check.accepted:
                 report.accepted.append(MatchConstraint(pair[0], pair[1], result.pose,

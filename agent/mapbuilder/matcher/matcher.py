@@ -150,9 +150,12 @@ class SubmapMatcher:
         return BranchAndBound(problem).search(prior, t), None
 
     def _use_exhaustive(self) -> bool:
+        """``auto``: the exhaustive kernel on a real GPU; on a CPU rasteriser (lavapipe) or with
+        no adapter, branch and bound, which finds the same optimum with ~0.1% of the work."""
         m = self.options.method
         if m == "auto":
-            return self.options.use_gpu and gpu_correlator() is not None
+            corr = gpu_correlator() if self.options.use_gpu else None
+            return corr is not None and not corr.ctx.is_cpu
         return m == "exhaustive"
 
     # -- the match ----------------------------------------------------------------------------

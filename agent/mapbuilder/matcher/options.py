@@ -64,7 +64,8 @@ class MatcherOptions:
     - ``survey_half_m``: translations surveyed at the refined angle to measure how constrained
       the match is (a corridor gives a long ridge here).
     - ``score_temperature``: score units per e-fold of likelihood (log L = score / T).
-    - ``method``: "auto" = GPU exhaustive when a GPU exists, else branch and bound.
+    - ``method``: "auto" = exhaustive on a real GPU (full surface, figure 4), else branch and
+      bound (same optimum; on lavapipe it is far faster than the kernel).
     - ``min_score``: least corridor-penalised score for a match to be proposed at all.
     - ``min_points``: sources with fewer occupied cells are not matched (nothing to align).
     """

@@ -50,10 +50,24 @@ def inverse_with_covariance(a: NDArray, cov: NDArray) -> tuple[NDArray, NDArray]
     return inverse(a), j @ cov @ j.T
 
 
-def _adjacency(graph) -> dict[Hashable, list]:
+@dataclass
+class GraphIndex:
+    """What the prior search reads from a graph, built once per matching cycle: adjacency
+    ``node -> [(other, z seen from node, covariance)]`` and the nodes with a unary prior."""
+
+    adjacency: dict[Hashable, list]
+    anchored: set
+
+
+def index_graph(graph) -> GraphIndex:
+    edges = graph.edges()
+    return GraphIndex(_adjacency(graph, edges), {e.key_i for e in edges if e.key_j is None})
+
+
+def _adjacency(graph, edges=None) -> dict[Hashable, list]:
     """node -> [(other, z as seen from node, covariance)] over the relative constraints."""
     adj: dict[Hashable, list] = {k: [] for k in graph.keys()}
-    for e in graph.edges():
+    for e in (graph.edges() if edges is None else edges):
         if e.key_j is None:
             continue
         try:
@@ -67,11 +81,11 @@ def _adjacency(graph) -> dict[Hashable, list]:
 
 
 def path_prior(graph, target: Hashable, source: Hashable, options: PriorOptions | None = None,
-               adjacency: dict | None = None) -> PosePrior | None:
+               index: GraphIndex | None = None) -> PosePrior | None:
     """The most certain composition of constraints along a path target -> ... -> source of at
     most ``max_depth`` constraints (``None`` if no such path)."""
     opt = options or PriorOptions()
-    adj = adjacency if adjacency is not None else _adjacency(graph)
+    adj = (index or index_graph(graph)).adjacency
     if target not in adj or source not in adj:
         return None
     best: tuple[float, NDArray, NDArray] | None = None
@@ -110,10 +124,11 @@ def _floored(cov: NDArray, opt: PriorOptions) -> NDArray:
                           np.radians(opt.min_sigma_deg) ** 2])
 
 
-def joined(graph, a: Hashable, b: Hashable, adjacency: dict | None = None) -> bool:
+def joined(graph, a: Hashable, b: Hashable, index: GraphIndex | None = None) -> bool:
     """True when the graph fixes the relative pose of a and b: one component, or both
     components anchored (a unary prior or a fixed node in each)."""
-    adj = adjacency if adjacency is not None else _adjacency(graph)
+    index = index or index_graph(graph)
+    adj = index.adjacency
 
     def component(start):
         seen, queue = {start}, deque([start])
@@ -128,7 +143,7 @@ def joined(graph, a: Hashable, b: Hashable, adjacency: dict | None = None) -> bo
     ca = component(a)
     if b in ca:
         return True
-    anchored = {e.key_i for e in graph.edges() if e.key_j is None}
+    anchored = index.anchored
 
     def is_anchored(comp):
         return any(k in anchored or graph.is_fixed(k) for k in comp)
@@ -137,14 +152,14 @@ def joined(graph, a: Hashable, b: Hashable, adjacency: dict | None = None) -> bo
 
 
 def graph_prior(graph, target: Hashable, source: Hashable,
-                options: PriorOptions | None = None, adjacency: dict | None = None
+                options: PriorOptions | None = None, index: GraphIndex | None = None
                 ) -> PosePrior | None:
     """The optimiser's estimate: relative pose of the current poses and ``relative_covariance``
     (``None`` when the graph does not join the two)."""
     from agent.mapbuilder.optimizer import GraphError, relative_covariance
 
     opt = options or PriorOptions()
-    if not joined(graph, target, source, adjacency):
+    if not joined(graph, target, source, index):
         return None
     try:
         cov = relative_covariance(graph, target, source)
@@ -157,11 +172,13 @@ def graph_prior(graph, target: Hashable, source: Hashable,
 
 
 def relative_pose_prior(graph, target: Hashable, source: Hashable,
-                        options: PriorOptions | None = None) -> PosePrior:
-    """The matcher's prior on ``relative(x_target, x_source)`` (see the module docstring)."""
-    adj = _adjacency(graph)
-    found = [p for p in (path_prior(graph, target, source, options, adj),
-                         graph_prior(graph, target, source, options, adj)) if p is not None]
+                        options: PriorOptions | None = None,
+                        index: GraphIndex | None = None) -> PosePrior:
+    """The matcher's prior on ``relative(x_target, x_source)`` (see the module docstring);
+    pass ``index`` (:func:`index_graph`) when asking about many pairs of one graph."""
+    index = index or index_graph(graph)
+    found = [p for p in (path_prior(graph, target, source, options, index),
+                         graph_prior(graph, target, source, options, index)) if p is not None]
     if not found:
         return PosePrior(relative(graph.pose(target), graph.pose(source)), None, source="poses")
     return min(found, key=lambda p: float(np.linalg.det(p.covariance)))
