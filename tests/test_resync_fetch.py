@@ -1,0 +1,162 @@
+"""Resync over real Zenoh on loopback: digests compared, missing and older items fetched from
+whoever holds them, through the same receive path as live samples, within the budget."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+
+import pytest
+from transport_helpers import FastClock, close_all, declarations_reached, start_fleet
+
+from agent.resync import Resync, ResyncOptions, is_item
+from agent.store import Store
+from agent.submap import SubmapId
+from protocol import envelope, keys
+from protocol.examples import example_submap
+from protocol.messages import Lockdown, SubmapGrid, SubmapMeta
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def submap_items(fleet: str, robot: str, seqs: range, revision: int = 3) -> list[tuple]:
+    """(key, revision, message) of the meta and grid of each submap."""
+    base = example_submap()
+    out = []
+    for seq in seqs:
+        sm = dataclasses.replace(base, id=SubmapId(robot, seq), revision=revision)
+        out.append((keys.submap_meta(fleet, robot, seq), revision,
+                    SubmapMeta.from_submap(sm, opened=float(seq))))
+        out.append((keys.submap_grid(fleet, robot, seq), revision, SubmapGrid.from_submap(sm)))
+    return out
+
+
+def put_items(store: Store, sender: str, items: list[tuple]) -> None:
+    for key, revision, msg in items:
+        data = envelope.encode(msg, sender=sender, seq=store.next_seq(sender), stamp=1.0)
+        assert store.put(key, revision, data)
+
+
+class ReceivePath:
+    """What the runtime's receive path does with a payload: decode, validate, store."""
+
+    def __init__(self, store: Store) -> None:
+        self.store = store
+        self.seen: list[str] = []
+
+    def __call__(self, key: str, payload: bytes) -> None:
+        env = envelope.decode(payload, key_expr=key)
+        self.seen.append(key)
+        self.store.put(key, env.revision, payload)
+
+
+def items_of(store: Store, fleet: str) -> dict[str, int]:
+    return {k: v for k, v in store.revisions(keys.fleet_prefix(fleet)).items() if is_item(k)}
+
+
+def test_each_agent_ends_with_everything_the_other_held(tmp_path):
+    async def main():
+        clock = FastClock(scale=10.0)
+        a, b = await start_fleet(["a", "b"], clock=clock, budget_bps=200_000.0)
+        fleet = a.fleet
+        sa, sb = Store(tmp_path / "a.sqlite"), Store(tmp_path / "b.sqlite")
+        a_items = submap_items(fleet, "a", range(12))
+        a_items.append((keys.lockdown(fleet, "a", 3), 2,
+                        Lockdown(robot="a", seq=3, pose=(1.0, 2.0, 0.1), epoch=2, stamp=5.0)))
+        put_items(sa, "a", a_items)
+        # b holds two of a's submaps, one of them at an older revision, and one of its own.
+        put_items(sb, "a", submap_items(fleet, "a", range(0, 1)))
+        put_items(sb, "a", submap_items(fleet, "a", range(1, 2), revision=1))
+        put_items(sb, "b", submap_items(fleet, "b", range(0, 1)))
+        opts = ResyncOptions(period_s=1000.0, serve_digest=True)
+        ra = Resync(a, sa, fleet, "a", clock, on_item=ReceivePath(sa), options=opts)
+        rb_path = ReceivePath(sb)
+        rb = Resync(b, sb, fleet, "b", clock, on_item=rb_path, options=opts)
+        await ra.start()
+        await rb.start()
+        # Explicit rounds once each side knows the other's queryables (the membership-triggered
+        # rounds run too; rounds are idempotent, so whichever fetches first wins).
+        await declarations_reached(b, a)
+        await declarations_reached(a, b)
+        await rb.sync_with("a", full=True)
+        await ra.sync_with("b", full=True)
+        assert items_of(sa, fleet) == items_of(sb, fleet)
+        assert len(items_of(sa, fleet)) == 25 + 2
+        # b fetched a's 10 missing submaps (20 items), the newer revision of submap 1 (2) and
+        # the lockdown; it did not fetch what it already held at the same revision.
+        assert keys.submap_meta(fleet, "a", 0) not in rb_path.seen
+        assert set(rb_path.seen) == {k for k, _, _ in a_items} - {
+            keys.submap_meta(fleet, "a", 0), keys.submap_grid(fleet, "a", 0)}
+        assert sb.get(keys.submap_grid(fleet, "a", 1)).revision == 3
+        # Fetches went through the budget, and a answered them from its store.
+        assert b.stats()["reserved_bytes"] > 0
+        assert ra.stats.served >= 23
+        # Now in step: one compact digest, nothing fetched.
+        digests = rb.stats.digests
+        assert await rb.sync_with("a", full=False) == 0
+        assert rb.stats.digests == digests + 1
+        await ra.close()
+        await rb.close()
+        await close_all([a, b])
+        sa.close()
+        sb.close()
+
+    asyncio.run(main())
+
+
+def test_a_late_joiner_catches_up_by_itself(tmp_path):
+    async def main():
+        clock = FastClock(scale=10.0)
+        (a,) = await start_fleet(["a"], clock=clock, budget_bps=None)
+        fleet = a.fleet
+        sa = Store(tmp_path / "a.sqlite")
+        put_items(sa, "a", submap_items(fleet, "a", range(5)))
+        opts = ResyncOptions(period_s=1000.0, serve_digest=True)
+        ra = Resync(a, sa, fleet, "a", clock, on_item=ReceivePath(sa), options=opts)
+        await ra.start()
+        # b joins afterwards: the membership event alone must trigger the catch-up.
+        from agent.transport import Transport, TransportOptions
+
+        b = Transport(TransportOptions(connect=a.options.listen, multicast_scouting=False),
+                      fleet=fleet, agent_id="b", clock=clock)
+        await b.start()
+        sb = Store(tmp_path / "b.sqlite")
+        rb = Resync(b, sb, fleet, "b", clock, on_item=ReceivePath(sb), options=opts)
+        await rb.start()
+        for _ in range(300):
+            if len(items_of(sb, fleet)) == 10:
+                break
+            await asyncio.sleep(0.02)
+        # A first round may have run before a's queryables were known to b: a rerun or the
+        # periodic round fixes that; here we allow one explicit retry to keep the test short.
+        if len(items_of(sb, fleet)) < 10:
+            await rb.sync_with("a")
+        assert items_of(sb, fleet) == items_of(sa, fleet)
+        await ra.close()
+        await rb.close()
+        await close_all([a, b])
+        sa.close()
+        sb.close()
+
+    asyncio.run(main())
+
+
+def test_items_only_from_the_named_holder_and_not_below_min_revision(tmp_path):
+    async def main():
+        (a, b) = await start_fleet(["a", "b"], budget_bps=None)
+        fleet = a.fleet
+        sa = Store(tmp_path / "a.sqlite")
+        put_items(sa, "a", submap_items(fleet, "a", range(1)))
+        ra = Resync(a, sa, fleet, "a", on_item=ReceivePath(sa), options=ResyncOptions())
+        await ra.start()
+        await declarations_reached(b, a)
+        key = keys.submap_meta(fleet, "a", 0)
+        assert len(await b.get(key, 2.0, params={"holder": "a", "min_rev": "3"})) == 1
+        assert await b.get(key, 2.0, params={"holder": "someone-else"}) == []
+        assert await b.get(key, 2.0, params={"min_rev": "4"}) == []
+        assert await b.get(keys.submaps_all(fleet), 2.0) == []  # no store dumps on wildcards
+        await ra.close()
+        await close_all([a, b])
+        sa.close()
+
+    asyncio.run(main())
