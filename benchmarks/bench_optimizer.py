@@ -74,21 +74,25 @@ def _gtsam_values(g: PoseGraph):
 def bench_dataset(path: Path, repeats: int) -> dict[str, Any]:
     base = read_posegraph(path)
     base.set_fixed(base.keys()[0])
-    ours_t, res, g = [], None, None
-    for _ in range(repeats):
-        g = base.copy()
-        res = SpaOptimizer().optimize(g)
-        ours_t.append(res.seconds)
+    ours_t, ours_cpu, res, g = [], [], None, None
     graph, initial = _gtsam_problem(path)
-    gt_t, gt_res, gt_it = [], None, 0
-    for _ in range(repeats):
+    gt_t, gt_cpu, gt_res, gt_it = [], [], None, 0
+    for _ in range(repeats):  # interleaved, so load on the shared machine hits both alike
+        g = base.copy()
+        c0 = time.process_time()
+        res = SpaOptimizer().optimize(g)
+        ours_cpu.append(time.process_time() - c0)
+        ours_t.append(res.seconds)
+        c0 = time.process_time()
         gt_res, gt_it, dt = _gtsam_solve(graph, initial)
+        gt_cpu.append(time.process_time() - c0)
         gt_t.append(dt)
     ours_s, gtsam_s = statistics.median(ours_t), statistics.median(gt_t)
     ours_cost = float(graph.error(_gtsam_values(g)))
     gtsam_cost = float(graph.error(gt_res))
     return {
         "ours_s": ours_s, "gtsam_s": gtsam_s, "time_ratio": ours_s / gtsam_s,
+        "ours_cpu_s": statistics.median(ours_cpu), "gtsam_cpu_s": statistics.median(gt_cpu),
         "ours_cost": ours_cost, "gtsam_cost": gtsam_cost,
         "cost_rel_diff": (ours_cost - gtsam_cost) / gtsam_cost,
         "ours_cost_own": g.cost(), "initial_cost": float(graph.error(initial)),
@@ -191,15 +195,18 @@ def bench_incremental(fixed_fraction: float, cycles: int, seed: int = 0) -> dict
     opt = SpaOptimizer()
     opt.optimize(g)
     rng = np.random.default_rng(seed + 1)
-    times, iters = [], []
+    times, cpu, iters = [], [], []
+    n0 = len(g)
     for step in range(cycles):
         _new_submap(g, rng, step)
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         res = opt.optimize(g)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         iters.append(res.iterations)
     return {
-        "median_ms": 1e3 * statistics.median(times), "iterations_median": statistics.median(iters),
+        "median_ms": 1e3 * statistics.median(times), "cpu_median_ms": 1e3 * statistics.median(cpu),
+        "iterations_median": statistics.median(iters), "nodes_start": n0,
         "nodes": len(g), "edges": g.num_edges, "priors": g.num_priors, "free_nodes": res.free_nodes,
     }
 
@@ -236,30 +243,38 @@ def markdown(result: dict[str, Any]) -> str:
         "Full solves from the file's initial guess, first pose held; cost = gtsam "
         "`graph.error` (0.5 sum r^T Omega r) of each solver's result; times are medians.",
         "",
-        "| dataset | ours (s) | gtsam LM (s) | ratio | ours cost | gtsam cost | rel. diff |"
-        " iterations ours / gtsam |",
-        "|---|---|---|---|---|---|---|---|",
+        "| dataset | ours (s) | gtsam LM (s) | ratio | CPU s ours / gtsam | ours cost | gtsam cost "
+        "| rel. diff | iterations ours / gtsam |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, d in result["datasets"].items():
         if "missing" in d:
-            lines.append(f"| {name} | missing: {d['missing']} | | | | | | |")
+            lines.append(f"| {name} | missing: {d['missing']} | | | | | | | |")
             continue
         lines.append(
             f"| {name} | {d['ours_s']:.3f} | {d['gtsam_s']:.3f} | {d['time_ratio']:.2f} | "
+            f"{d['ours_cpu_s']:.3f} / {d['gtsam_cpu_s']:.3f} | "
             f"{d['ours_cost']:.6f} | {d['gtsam_cost']:.6f} | {d['cost_rel_diff']:+.2e} | "
             f"{d['ours_iterations']} / {d['gtsam_iterations']} |"
         )
     inc, fix = result["incremental"], result["incremental_fixed"]
     lines += [
         "",
-        f"Incremental cycle (Phase 2 size: {inc['nodes']} submaps, {inc['edges']} relative "
-        f"constraints, {inc['priors']} GPS priors; one submap + 3 constraints added per cycle):",
+        f"Incremental cycle (Phase 2 size: {inc['nodes_start']} submaps, 1284 relative "
+        f"constraints, {inc['priors']} GPS priors at the start; each cycle adds one submap with "
+        f"3 constraints and re-optimises warm; {inc['nodes'] - inc['nodes_start']} cycles):",
         "",
-        "| case | ours (ms, median) | paper (ms) | iterations (median) | free nodes |",
-        "|---|---|---|---|---|",
-        f"| all free | {inc['median_ms']:.2f} | {result['paper_incremental_ms']:.0f} | "
-        f"{inc['iterations_median']} | {inc['free_nodes']} |",
-        f"| 90% fixed | {fix['median_ms']:.2f} | < {result['paper_incremental_fixed_ms']:.0f} | "
-        f"{fix['iterations_median']} | {fix['free_nodes']} |",
+        "| case | ours wall (ms, median) | ours CPU (ms, median) | paper (ms) | iterations "
+        "(median) | free nodes (last) |",
+        "|---|---|---|---|---|---|",
+        f"| all free | {inc['median_ms']:.2f} | {inc['cpu_median_ms']:.2f} | "
+        f"{result['paper_incremental_ms']:.0f} | {inc['iterations_median']} | "
+        f"{inc['free_nodes']} |",
+        f"| 90% fixed | {fix['median_ms']:.2f} | {fix['cpu_median_ms']:.2f} | "
+        f"< {result['paper_incremental_fixed_ms']:.0f} | {fix['iterations_median']} | "
+        f"{fix['free_nodes']} |",
+        "",
+        "The paper's figures are from its own hardware (2010); ours from the machine above, "
+        "which is shared: CPU time is less affected by other load than wall time.",
     ]
     return "\n".join(lines)

@@ -29,7 +29,8 @@ def _joint_covariance(graph: PoseGraph, keys: list[Hashable]) -> NDArray:
     live = np.flatnonzero(blocks >= 0)
     if len(live) == 0:
         return out
-    data, _, _ = _Objective(arrays, pat).linearize(pat, np.ascontiguousarray(arrays["poses"].T))
+    obj = _Objective(arrays, pat.e_act, pat.p_act)
+    data = obj.linearize(pat, np.ascontiguousarray(arrays["poses"].T)).hessian
     try:
         lu = factorize(pat, data)
     except RuntimeError as exc:

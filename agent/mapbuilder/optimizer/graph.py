@@ -17,6 +17,7 @@ import itertools
 from collections import deque
 from collections.abc import Hashable, Iterable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -181,6 +182,9 @@ class PoseGraph:
         # Bumped on every change of structure (nodes, edges, fixed set); the optimiser caches
         # its sparsity pattern and ordering against it.
         self.structure_version = next(_VERSIONS)
+        # Counts removals and unfixes: while it is unchanged the graph has only grown, which
+        # lets the optimiser update rather than recompute parts of its pattern.
+        self.shrinks = 0
 
     # ----------------------------------------------------------------- nodes
     def __len__(self) -> int:
@@ -279,6 +283,7 @@ class PoseGraph:
         i = self._idx(key, "unfix")
         if self._fixed[i]:
             self._fixed[i] = False
+            self.shrinks += 1
             self.structure_version = next(_VERSIONS)
 
     def is_fixed(self, key: Key) -> bool:
@@ -400,6 +405,7 @@ class PoseGraph:
         moved = table.remove(slot)
         if moved is not None:
             self._slot[moved] = (is_prior, slot)
+        self.shrinks += 1
         self.structure_version = next(_VERSIONS)
 
     def edge(self, edge_id: Hashable) -> Edge:
@@ -435,7 +441,7 @@ class PoseGraph:
         return self._priors.n
 
     # ----------------------------------------------------------------- arrays for the solver
-    def arrays(self) -> dict[str, NDArray]:
+    def arrays(self) -> dict[str, Any]:
         """Views of the internal arrays (do not write): poses, fixed, edge and prior columns."""
         n, m, p = len(self._keys), self._edges.n, self._priors.n
         e, q = self._edges, self._priors
@@ -443,7 +449,7 @@ class PoseGraph:
             "poses": self._poses[:n], "fixed": self._fixed[:n],
             "ei": e.i[:m], "ej": e.j[:m], "ez": e.z[:m], "einfo": e.info[:m],
             "ercode": e.rcode[:m], "erwidth": e.rwidth[:m],
-            "pi": q.i[:p], "pz": q.z[:p], "pinfo": q.info[:p],
+            "pi": q.i[:p], "pz": q.z[:p], "pinfo": q.info[:p], "shrinks": self.shrinks,
         }
 
     def _write_poses(self, poses: NDArray) -> None:

@@ -24,10 +24,12 @@ from agent.mapbuilder.optimizer.residuals import between_linearize, chi2, prior_
 from agent.mapbuilder.optimizer.robust import costs_and_weights
 from agent.mapbuilder.optimizer.system import (
     SystemPattern,
-    assemble,
+    assemble_gradient,
+    assemble_hessian,
     build_pattern,
+    curvature,
     factorize,
-    matrix,
+    weighted_jacobians,
 )
 
 
@@ -70,8 +72,8 @@ class _Objective:
     graph structure.
     """
 
-    def __init__(self, arrays: dict[str, NDArray], pat: SystemPattern) -> None:
-        a, ea, pa = arrays, pat.e_act, pat.p_act
+    def __init__(self, arrays: dict[str, NDArray], ea: NDArray, pa: NDArray) -> None:
+        a = arrays
         self.ei, self.ej = a["ei"][ea], a["ej"][ea]
         self.ez = np.ascontiguousarray(a["ez"][ea].T)
         self.einfo = np.ascontiguousarray(a["einfo"][ea].transpose(1, 2, 0))
@@ -93,33 +95,55 @@ class _Objective:
         rp, _ = prior_linearize(xt[:, self.pi], self.pz, jacobians=False)
         return self._edge_cost(chi2(re, self.einfo))[0] + 0.5 * float(chi2(rp, self.pinfo).sum())
 
-    def linearize(self, pat: SystemPattern, xt: NDArray) -> tuple[NDArray, NDArray, float]:
-        re, a_jac, b_jac = between_linearize(xt[:, self.ei], xt[:, self.ej], self.ez)
-        rp, p_jac = prior_linearize(xt[:, self.pi], self.pz)
-        cost_e, weight = self._edge_cost(chi2(re, self.einfo))
-        w_e = self.einfo if weight is None else self.einfo * weight
-        cost = cost_e + 0.5 * float(chi2(rp, self.pinfo).sum())
-        data, g = assemble(pat, a_jac, b_jac, w_e, re, p_jac, self.pinfo, rp)
-        return data, g, cost
+    def linearize(self, pat: SystemPattern, xt: NDArray) -> _Linearization:
+        return _Linearization(self, pat, xt)
 
 
-def _chord_trustworthy(
-    pat: SystemPattern, data: NDArray, g: NDArray, step: NDArray, cost: float,
-    opt: SpaOptions,
-) -> bool:
+class _Linearization:
+    """Residuals, Jacobians and gradient at one point; the Hessian is assembled on demand.
+
+    A chord step needs only the gradient and one curvature ``dx^T H dx``, so when it confirms
+    convergence the Hessian of the last point is never built.
+    """
+
+    def __init__(self, obj: _Objective, pat: SystemPattern, xt: NDArray) -> None:
+        re, self.a_jac, self.b_jac = between_linearize(xt[:, obj.ei], xt[:, obj.ej], obj.ez)
+        rp, self.p_jac = prior_linearize(xt[:, obj.pi], obj.pz)
+        cost_e, weight = obj._edge_cost(chi2(re, obj.einfo))
+        self.w_e = obj.einfo if weight is None else obj.einfo * weight
+        self.w_p = obj.pinfo
+        self.cost = cost_e + 0.5 * float(chi2(rp, obj.pinfo).sum())
+        self.pat = pat
+        self.wa, self.wb, self.wp = weighted_jacobians(self.w_e, self.a_jac, self.b_jac,
+                                                       self.w_p, self.p_jac)
+        self.g = assemble_gradient(pat, self.wa, self.wb, self.wp, re, rp)
+        self._data: NDArray | None = None
+
+    @property
+    def hessian(self) -> NDArray:
+        """CSC data of the Gauss-Newton Hessian in the pattern's layout."""
+        if self._data is None:
+            self._data = assemble_hessian(self.pat, self.a_jac, self.b_jac, self.p_jac,
+                                          self.wa, self.wb, self.wp)
+        return self._data
+
+    def curvature(self, step: NDArray) -> float:
+        return curvature(self.pat, self.a_jac, self.b_jac, self.p_jac, self.w_e, self.w_p, step)
+
+
+def _chord_trustworthy(lin: _Linearization, step: NDArray, opt: SpaOptions) -> bool:
     """Whether a small gain from a stale-factor step really means convergence.
 
     The step ``dx = -F^-1 g`` used the previous factor F. If F agrees with the current Hessian
     H along dx (``dx^T H dx`` close to ``-g.dx = g^T F^-1 g``), then the Gauss-Newton model's
     best decrease ``0.5 g^T H^-1 g`` is close to ``-0.5 g.dx``, and that must be small too.
     """
-    gdx = -float(g @ step)
+    gdx = -float(lin.g @ step)
     if gdx <= 0:
         return False
-    curv = float(step @ (matrix(pat, data) @ step))
-    agreement = curv / gdx
+    agreement = lin.curvature(step) / gdx
     predicted = 0.5 * gdx
-    return 0.5 <= agreement <= 2.0 and predicted <= 2.0 * opt.relative_tolerance * cost
+    return 0.5 <= agreement <= 2.0 and predicted <= 2.0 * opt.relative_tolerance * lin.cost
 
 
 class SpaOptimizer:
@@ -128,6 +152,7 @@ class SpaOptimizer:
     def __init__(self, options: SpaOptions | None = None) -> None:
         self.options = options or SpaOptions()
         self._cache: tuple[weakref.ref, SystemPattern, _Objective] | None = None
+        self._const: _Objective | None = None  # constraints between held nodes (cost only)
 
     def _prepare(self, graph: PoseGraph) -> tuple[SystemPattern, _Objective]:
         """The pattern for the graph's structure: cached, or rebuilt reusing the last order."""
@@ -138,7 +163,8 @@ class SpaOptimizer:
                 return self._cache[1], self._cache[2]
             previous = self._cache[1]
         pat = build_pattern(arrays, graph.structure_version, previous)
-        obj = _Objective(arrays, pat)
+        obj = _Objective(arrays, pat.e_act, pat.p_act)
+        self._const = _Objective(arrays, pat.e_const, pat.p_act[:0])
         self._cache = (weakref.ref(graph), pat, obj)
         return pat, obj
 
@@ -148,7 +174,7 @@ class SpaOptimizer:
         opt = self.options
         pat, obj = self._prepare(graph)
         x = np.ascontiguousarray(graph.arrays()["poses"].T)  # (3, n) rows
-        const = graph.cost_of_slots(pat.e_const) if len(pat.e_const) else 0.0
+        const = self._const.cost(x) if len(pat.e_const) else 0.0
         if pat.nf == 0:
             c = obj.cost(x) + const
             return OptimizeResult(c, c, 0, time.perf_counter() - t0, True, 0, 0,
@@ -157,8 +183,8 @@ class SpaOptimizer:
         # unknown k of the system is component (k % 3) of the node at block position k // 3
         block_node = np.empty(pat.nf, dtype=np.int64)
         block_node[pat.pos[free]] = free
-        data, g, cost = obj.linearize(pat, x)
-        cost_before = cost
+        lin = obj.linearize(pat, x)
+        cost = cost_before = lin.cost
         history = [cost + const]
         lam = opt.lambda_initial
         iterations = solves = 0
@@ -173,6 +199,7 @@ class SpaOptimizer:
             chord = chord_ready and lu is not None
             chord_ready = False
             if not chord:
+                data = lin.hessian
                 d = data[diag]
                 d_floor = np.maximum(d, 1e-9 * max(float(d.max()), 1e-300))
                 damped = data.copy()
@@ -182,7 +209,7 @@ class SpaOptimizer:
                     solves += 1
                 except RuntimeError:  # singular factor: damp harder
                     lu = None
-            step = lu.solve(-g) if lu is not None else None
+            step = lu.solve(-lin.g) if lu is not None else None
             ok = step is not None and bool(np.isfinite(step).all())
             if ok:
                 x_new = x.copy()
@@ -192,7 +219,7 @@ class SpaOptimizer:
             if ok and new_cost < cost:
                 gain = cost - new_cost
                 small = gain <= opt.relative_tolerance * cost or gain <= opt.absolute_tolerance
-                if chord and small and not _chord_trustworthy(pat, data, g, step, cost, opt):
+                if chord and small and not _chord_trustworthy(lin, step, opt):
                     # The stale factor may be why the gain is small: take a fresh step instead.
                     continue
                 x = x_new
@@ -205,7 +232,8 @@ class SpaOptimizer:
                     converged = True
                     message = "relative cost decrease below tolerance"
                     break
-                data, g, cost = obj.linearize(pat, x)
+                lin = obj.linearize(pat, x)
+                cost = lin.cost
                 chord_ready = opt.reuse_factorization and not chord
             elif chord:
                 continue  # the stale factor's step failed: take a fresh one from the same point

@@ -43,6 +43,34 @@ def gauge_held(n: int, fixed: NDArray, ei: NDArray, ej: NDArray, pi: NDArray) ->
     return held
 
 
+def _grown_all_anchored(prev: SystemPattern | None, arrays: dict) -> bool:
+    """True when the graph only grew since ``prev``, every component was anchored then, and
+    every new node is tied (directly or through other new nodes) to an old node, a prior or a
+    fixed node. Then nothing needs a gauge node and the component search can be skipped,
+    which matters in the 1 Hz incremental cycle.
+    """
+    if prev is None or arrays["shrinks"] != prev.shrinks:
+        return False
+    n, m = len(arrays["poses"]), len(arrays["ei"])
+    old_n, old_m = len(prev.held), prev.n_edges
+    fixed = arrays["fixed"]
+    if n < old_n or m < old_m or not np.array_equal(prev.held, fixed[:old_n]):
+        return False
+    if n == old_n:
+        return True
+    anchored = np.zeros(n, dtype=bool)
+    anchored[:old_n] = True
+    anchored |= fixed
+    anchored[arrays["pi"][prev.n_priors :]] = True
+    ei, ej = arrays["ei"][old_m:], arrays["ej"][old_m:]
+    for _ in range(4):  # new nodes reached through chains of new edges
+        if anchored[old_n:].all():
+            return True
+        anchored[ej[anchored[ei]]] = True
+        anchored[ei[anchored[ej]]] = True
+    return bool(anchored[old_n:].all())
+
+
 def fill_reducing_order(nf: int, u: NDArray, v: NDArray) -> NDArray:
     """Rank of each free node in a minimum-degree order of the block graph (u[k]-v[k] edges).
 
@@ -85,7 +113,15 @@ class SystemPattern:
     indices: NDArray
     indptr: NDArray
     n_unique: int
+    nnz: int = 0
+    any_swap: bool = False
+    e_pos_i: NDArray | None = None  # block position of each active edge's ends (nf = held)
+    e_pos_j: NDArray | None = None
+    p_pos: NDArray | None = None
     order_base: tuple[int, int] = (0, 0)  # (nodes, edges) when the ordering was computed
+    shrinks: int = 0  # the graph's count of removals and unfixes when this was built
+    n_edges: int = 0
+    n_priors: int = 0
 
     @property
     def size(self) -> int:
@@ -133,7 +169,10 @@ def build_pattern(
     """
     n = len(arrays["poses"])
     ei, ej, pi = arrays["ei"], arrays["ej"], arrays["pi"]
-    held = gauge_held(n, arrays["fixed"], ei, ej, pi)
+    if _grown_all_anchored(previous, arrays):
+        held = arrays["fixed"].copy()
+    else:
+        held = gauge_held(n, arrays["fixed"], ei, ej, pi)
     free_nodes = np.flatnonzero(~held)
     nf = len(free_nodes)
     fi, fj = ~held[ei], ~held[ej]
@@ -205,43 +244,64 @@ def build_pattern(
         pos_direct=pos_direct, pos_mirror=pos_mirror,
         off_mask=off_mask, g_index=g_index.reshape(-1), diag_pos=dp.reshape(-1),
         indices=indices, indptr=indptr, n_unique=n_unique, order_base=order_base,
+        shrinks=arrays["shrinks"], n_edges=len(ei), n_priors=len(pi), nnz=nnz,
+        any_swap=bool(((ai > aj) & has_off).any()),
+        e_pos_i=np.where(ai >= 0, ai, nf), e_pos_j=np.where(aj >= 0, aj, nf),
+        p_pos=np.where(ap >= 0, ap, nf),
     )
 
 
-def assemble(
-    pat: SystemPattern,
-    a_jac: NDArray, b_jac: NDArray, w_e: NDArray, r_e: NDArray,
-    p_jac: NDArray, w_p: NDArray, r_p: NDArray,
-) -> tuple[NDArray, NDArray]:
-    """CSC data of ``H = J^T W J`` and the gradient ``g = J^T W r`` for the active constraints.
+def weighted_jacobians(w_e: NDArray, a_jac: NDArray, b_jac: NDArray, w_p: NDArray,
+                       p_jac: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """``W A``, ``W B`` and ``W_p P`` (``(3, 3, m)`` each), shared by gradient and Hessian."""
+    return (np.einsum("acm,cbm->abm", w_e, a_jac), np.einsum("acm,cbm->abm", w_e, b_jac),
+            np.einsum("acm,cbm->abm", w_p, p_jac))
 
-    Inputs are structure-of-arrays: Jacobians and (robust-weighted) information ``(3, 3, m)``,
-    errors ``(3, m)``.
-    """
+
+def assemble_gradient(pat: SystemPattern, wa: NDArray, wb: NDArray, wp: NDArray,
+                      r_e: NDArray, r_p: NDArray) -> NDArray:
+    """The gradient ``g = J^T W r`` of the free unknowns (``3 nf``)."""
     ma, mp = pat.n_act, r_p.shape[1]
-    wa = np.einsum("acm,cbm->abm", w_e, a_jac)
-    wb = np.einsum("acm,cbm->abm", w_e, b_jac)
-    wp = np.einsum("acm,cbm->abm", w_p, p_jac)
-    blocks = np.empty((3, 3, 3 * ma + mp))
-    np.einsum("cam,cbm->abm", a_jac, wa, out=blocks[:, :, :ma])
-    np.einsum("cam,cbm->abm", b_jac, wb, out=blocks[:, :, ma : 2 * ma])
-    h_ij = np.einsum("cam,cbm->abm", a_jac, wb)
-    if pat.swap.any():
-        h_ij[:, :, pat.swap] = h_ij.transpose(1, 0, 2)[:, :, pat.swap]
-    blocks[:, :, 2 * ma : 3 * ma] = h_ij
-    np.einsum("cam,cbm->abm", p_jac, wp, out=blocks[:, :, 3 * ma :])
-    nb = pat.n_unique + 1
-    summed = np.bincount(pat.blk_index, weights=blocks.reshape(-1), minlength=9 * nb)
-    summed = summed[: 9 * pat.n_unique]
-    data = np.empty(9 * (2 * pat.n_unique - int((~pat.off_mask).sum())))
-    data[pat.pos_direct] = summed
-    data[pat.pos_mirror] = summed.reshape(-1, 9)[pat.off_mask].reshape(-1)
     grads = np.empty((3, 2 * ma + mp))
     np.einsum("cam,cm->am", wa, r_e, out=grads[:, :ma])
     np.einsum("cam,cm->am", wb, r_e, out=grads[:, ma : 2 * ma])
     np.einsum("cam,cm->am", wp, r_p, out=grads[:, 2 * ma :])
     g = np.bincount(pat.g_index, weights=grads.reshape(-1), minlength=pat.size + 1)
-    return data, g[: pat.size]
+    return g[: pat.size]
+
+
+def assemble_hessian(pat: SystemPattern, a_jac: NDArray, b_jac: NDArray, p_jac: NDArray,
+                     wa: NDArray, wb: NDArray, wp: NDArray) -> NDArray:
+    """CSC data of ``H = J^T W J`` in the pattern's layout.
+
+    Inputs are structure-of-arrays: Jacobians and weighted Jacobians ``(3, 3, m)``.
+    """
+    ma, mp = pat.n_act, p_jac.shape[2]
+    blocks = np.empty((3, 3, 3 * ma + mp))
+    np.einsum("cam,cbm->abm", a_jac, wa, out=blocks[:, :, :ma])
+    np.einsum("cam,cbm->abm", b_jac, wb, out=blocks[:, :, ma : 2 * ma])
+    h_ij = np.einsum("cam,cbm->abm", a_jac, wb)
+    if pat.any_swap:
+        h_ij[:, :, pat.swap] = h_ij.transpose(1, 0, 2)[:, :, pat.swap]
+    blocks[:, :, 2 * ma : 3 * ma] = h_ij
+    np.einsum("cam,cbm->abm", p_jac, wp, out=blocks[:, :, 3 * ma :])
+    summed = np.bincount(pat.blk_index, weights=blocks.reshape(-1),
+                         minlength=9 * (pat.n_unique + 1))[: 9 * pat.n_unique]
+    data = np.empty(pat.nnz)
+    data[pat.pos_direct] = summed
+    data[pat.pos_mirror] = summed.reshape(-1, 9)[pat.off_mask].reshape(-1)
+    return data
+
+
+def curvature(pat: SystemPattern, a_jac: NDArray, b_jac: NDArray, p_jac: NDArray,
+              w_e: NDArray, w_p: NDArray, step: NDArray) -> float:
+    """``dx^T H dx = sum_e (J_e dx)^T W_e (J_e dx)`` without assembling H."""
+    blocks = np.zeros((3, pat.nf + 1))  # last column: held nodes (no motion)
+    blocks[:, : pat.nf] = step.reshape(-1, 3).T
+    de = (np.einsum("abm,bm->am", a_jac, blocks[:, pat.e_pos_i])
+          + np.einsum("abm,bm->am", b_jac, blocks[:, pat.e_pos_j]))
+    dp = np.einsum("abm,bm->am", p_jac, blocks[:, pat.p_pos])
+    return float(np.einsum("am,abm,bm->", de, w_e, de) + np.einsum("am,abm,bm->", dp, w_p, dp))
 
 
 def matrix(pat: SystemPattern, data: NDArray) -> sp.csc_matrix:
