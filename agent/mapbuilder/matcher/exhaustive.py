@@ -40,34 +40,51 @@ class GpuCorrelator:
         self.pipeline = ctx.pipeline(SHADER, "main")
 
     @staticmethod
-    def pack(problem: CorrelationProblem) -> tuple[NDArray[np.uint32], NDArray[np.uint32], int]:
-        """The four shifted packed copies of the likelihood and each point's word address."""
+    def pack(problem: CorrelationProblem) -> tuple[NDArray[np.uint8], NDArray[np.uint32]]:
+        """The likelihood as 16 shifted layers of rgba32uint texels (16 cells each), and each
+        point's texel code ``shift << 28 | row << 14 | texel``."""
         hp, wp = problem.padded.shape
-        row_words = (wp + 3) // 4 + 1
-        copies = np.zeros((4, hp, 4 * row_words), dtype=np.uint8)
-        for s in range(4):
-            copies[s, :, :wp - s] = problem.padded[:, s:]
-        packed = copies.view("<u4").reshape(-1)
+        texels = (wp + BLOCK - 1) // BLOCK + 1
+        if hp >= 1 << 14 or texels >= 1 << 14:
+            raise ValueError(f"likelihood of {hp} x {wp} cells is too large for the kernel's "
+                             f"point codes (under 16384 rows and 16384 texels per row)")
+        layers = np.zeros((BLOCK, hp, BLOCK * texels), dtype=np.uint8)
+        for s in range(BLOCK):  # sixteen shifted copies, not a loop over cells
+            layers[s, :, :wp - s] = problem.padded[:, s:]
         cols = problem.cols_flat.astype(np.int64)
-        addr = ((cols % 4) * hp + problem.rows_flat) * row_words + cols // 4
-        return packed, addr.astype(np.uint32), row_words
+        code = ((cols % BLOCK) << 28) | (problem.rows_flat.astype(np.int64) << 14) | (cols // BLOCK)
+        return layers, code.astype(np.uint32)
 
     def correlate(self, problem: CorrelationProblem) -> NDArray[np.uint32]:
+        import wgpu
+
         t_count, ny, nx = problem.shape
-        packed, addr, row_words = self.pack(problem)
-        if packed.nbytes > self.ctx.max_storage_binding:
-            raise ValueError(f"likelihood of {packed.nbytes} bytes exceeds the device's storage "
-                             f"binding limit {self.ctx.max_storage_binding}; use a smaller window")
+        layers, code = self.pack(problem)
+        depth, hp, row_bytes = layers.shape
+        texels = row_bytes // 16
+        limit = int(self.ctx.device.limits.get("max-texture-dimension-2d", 8192))
+        if hp > limit or texels > limit:
+            raise ValueError(f"likelihood of {hp} rows x {texels} texels exceeds the device's "
+                             f"texture limit {limit}; use a smaller window or submap")
+        dev = self.ctx.device
+        tex = dev.create_texture(size=(texels, hp, depth), format=wgpu.TextureFormat.rgba32uint,
+                                 usage=wgpu.TextureUsage.TEXTURE_BINDING
+                                 | wgpu.TextureUsage.COPY_DST, dimension="2d")
+        dev.queue.write_texture({"texture": tex, "mip_level": 0, "origin": (0, 0, 0)},
+                                layers.tobytes(),
+                                {"offset": 0, "bytes_per_row": row_bytes, "rows_per_image": hp},
+                                (texels, hp, depth))
         blocks = (nx + BLOCK - 1) // BLOCK
-        params = np.array([nx, ny, t_count, blocks, row_words, 0, 0, 0], dtype=np.uint32)
+        params = np.array([nx, ny, t_count, blocks], dtype=np.uint32)
         out = self.ctx.storage_buffer(size=4 * t_count * ny * nx, readable=True)
-        bind = self.ctx.bind_group(self.pipeline, {
-            0: self.ctx.storage_buffer(packed),
-            1: self.ctx.storage_buffer(addr),
-            2: self.ctx.storage_buffer(problem.offsets.astype(np.uint32)),
-            3: out,
-            4: self.ctx.uniform_buffer(params),
-        })
+        buffers = {1: self.ctx.storage_buffer(code),
+                   2: self.ctx.storage_buffer(problem.offsets.astype(np.uint32)),
+                   3: out, 4: self.ctx.uniform_buffer(params)}
+        entries = [{"binding": 0, "resource": tex.create_view(dimension="2d-array")}]
+        entries += [{"binding": b, "resource": {"buffer": buf, "offset": 0, "size": buf.size}}
+                    for b, buf in buffers.items()]
+        bind = dev.create_bind_group(layout=self.pipeline.get_bind_group_layout(0),
+                                     entries=entries)
         invocations = blocks * ny * t_count
         self.ctx.dispatch(self.pipeline, bind, ((invocations + 63) // 64, 1, 1))
         return self.ctx.read(out, np.uint32, t_count * ny * nx).reshape(t_count, ny, nx).copy()
