@@ -194,6 +194,30 @@ def test_incremental_cycle_takes_one_or_two_iterations():
         res = opt.optimize(g)
         assert res.converged
         assert res.iterations <= 2
+        assert res.cost_after == pytest.approx(g.cost(), rel=1e-9)
+
+
+def test_incremental_with_most_nodes_fixed_reports_the_full_cost():
+    g, _ = _noisy_loop_graph(seed=11, n=60, loops=25)
+    for k in range(54):
+        g.set_fixed(k)
+    opt = SpaOptimizer()
+    opt.optimize(g)
+    rng = np.random.default_rng(2)
+    for step in range(4):
+        new = 2000 + step
+        last = g.keys()[-1]
+        g.add_node(new, compose(g.pose(last), [1.0, 0.0, 0.0]))
+        g.add_edge(last, new, [1.0, 0.0, 0.0], ODO)
+        # a new constraint between two fixed nodes only changes the constant part of the cost
+        a, b = (int(v) for v in rng.choice(54, 2, replace=False))
+        g.add_edge(a, b, relative(g.pose(a), g.pose(b)) + 0.1, LOOP)
+        res = opt.optimize(g)
+        assert res.free_nodes == len(g) - 54
+        assert res.cost_after == pytest.approx(g.cost(), rel=1e-9)
+    g.set_pose(3, g.pose(3) + 0.5)  # moving a fixed node changes the constant part too
+    moved = g.cost()
+    assert opt.optimize(g).cost_before == pytest.approx(moved, rel=1e-9)
 
 
 def test_neighbourhood_fixes_its_boundary():

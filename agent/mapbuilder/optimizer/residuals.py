@@ -29,17 +29,20 @@ from agent.geometry import wrap_angle
 _SMALL = 1e-4
 
 
-def _log_factors(theta: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+def _log_factors(theta: NDArray, derivative: bool = True) -> tuple[NDArray, NDArray, NDArray]:
     """``V(theta)^-1 = [[a, b], [-b, a]]`` with ``b = theta/2``; returns a, b, da/dtheta.
 
     ``a = (theta/2) cot(theta/2)``; a Taylor series near zero avoids 0/0. ``db/dtheta = 1/2``.
+    ``da`` is None when ``derivative`` is False (cost-only evaluations).
     """
     half = 0.5 * theta
     small = np.abs(theta) < _SMALL
     safe = np.where(small, 1.0, half)
     tan_half = np.tan(safe)
-    sin_half = np.sin(safe)
     a = np.where(small, 1.0 - theta * theta / 12.0, safe / tan_half)
+    if not derivative:
+        return a, half, None
+    sin_half = np.sin(safe)
     # d/dtheta [ (t/2) cot(t/2) ] = cot(t/2)/2 - (t/4) csc^2(t/2)
     da = np.where(small, -theta / 6.0, 0.5 / tan_half - 0.5 * safe / (sin_half * sin_half))
     return a, half, da
@@ -47,7 +50,7 @@ def _log_factors(theta: NDArray) -> tuple[NDArray, NDArray, NDArray]:
 
 def _log(tx: NDArray, ty: NDArray, th: NDArray, jac: bool) -> tuple[NDArray, NDArray | None]:
     """``Log`` of error poses and its Jacobian ``d log / d (tx, ty, th)`` as ``(3, 3, m)``."""
-    a, b, da = _log_factors(th)
+    a, b, da = _log_factors(th, jac)
     err = np.empty((3,) + th.shape)
     err[0] = a * tx + b * ty
     err[1] = a * ty - b * tx

@@ -146,13 +146,33 @@ def _chord_trustworthy(lin: _Linearization, step: NDArray, opt: SpaOptions) -> b
     return 0.5 <= agreement <= 2.0 and predicted <= 2.0 * opt.relative_tolerance * lin.cost
 
 
+class _ConstantChunk:
+    """Constraints whose ends are all held: their cost, cached against their nodes' poses."""
+
+    def __init__(self, obj: _Objective) -> None:
+        self.obj = obj
+        self.nodes = np.unique(np.concatenate([obj.ei, obj.ej]))
+        self.poses: NDArray | None = None
+        self.value = 0.0
+
+    def cost(self, x: NDArray) -> float:
+        if len(self.nodes) == 0:
+            return 0.0
+        current = x[:, self.nodes]
+        if self.poses is None or not np.array_equal(current, self.poses):
+            self.poses = current
+            self.value = self.obj.cost(x)
+        return self.value
+
+
 class SpaOptimizer:
     """Optimises a PoseGraph in place. Keeps its sparsity pattern between calls on one graph."""
 
     def __init__(self, options: SpaOptions | None = None) -> None:
         self.options = options or SpaOptions()
         self._cache: tuple[weakref.ref, SystemPattern, _Objective] | None = None
-        self._const: _Objective | None = None  # constraints between held nodes (cost only)
+        # Constraints between held nodes, in chunks (one per growth step): cost only, cached.
+        self._const: list[_ConstantChunk] = []
 
     def _prepare(self, graph: PoseGraph) -> tuple[SystemPattern, _Objective]:
         """The pattern for the graph's structure: cached, or rebuilt reusing the last order."""
@@ -164,9 +184,23 @@ class SpaOptimizer:
             previous = self._cache[1]
         pat = build_pattern(arrays, graph.structure_version, previous)
         obj = _Objective(arrays, pat.e_act, pat.p_act)
-        self._const = _Objective(arrays, pat.e_const, pat.p_act[:0])
+        if pat.grown and previous is not None:
+            # Held nodes kept their status: old constant edges stay constant; add the new ones.
+            new = pat.e_const[pat.e_const >= previous.n_edges]
+            if len(new):
+                self._const.append(_ConstantChunk(_Objective(arrays, new, pat.p_act[:0])))
+        else:
+            self._const = [_ConstantChunk(_Objective(arrays, pat.e_const, pat.p_act[:0]))]
         self._cache = (weakref.ref(graph), pat, obj)
         return pat, obj
+
+    def _constant_cost(self, x: NDArray) -> float:
+        """Cost of the constraints between held nodes (most of the graph when most is fixed).
+
+        It never changes during a solve, and each chunk is recomputed only when the poses of
+        its nodes changed since the last call.
+        """
+        return sum(chunk.cost(x) for chunk in self._const)
 
     def optimize(self, graph: PoseGraph) -> OptimizeResult:
         """Minimise the graph's cost over its free poses, starting from (and writing back) them."""
@@ -174,7 +208,7 @@ class SpaOptimizer:
         opt = self.options
         pat, obj = self._prepare(graph)
         x = np.ascontiguousarray(graph.arrays()["poses"].T)  # (3, n) rows
-        const = self._const.cost(x) if len(pat.e_const) else 0.0
+        const = self._constant_cost(x)
         if pat.nf == 0:
             c = obj.cost(x) + const
             return OptimizeResult(c, c, 0, time.perf_counter() - t0, True, 0, 0,

@@ -114,6 +114,7 @@ class SystemPattern:
     indptr: NDArray
     n_unique: int
     nnz: int = 0
+    grown: bool = False  # built from a previous pattern of a graph that only grew since
     any_swap: bool = False
     e_pos_i: NDArray | None = None  # block position of each active edge's ends (nf = held)
     e_pos_j: NDArray | None = None
@@ -169,7 +170,8 @@ def build_pattern(
     """
     n = len(arrays["poses"])
     ei, ej, pi = arrays["ei"], arrays["ej"], arrays["pi"]
-    if _grown_all_anchored(previous, arrays):
+    grown = _grown_all_anchored(previous, arrays)
+    if grown:
         held = arrays["fixed"].copy()
     else:
         held = gauge_held(n, arrays["fixed"], ei, ej, pi)
@@ -244,7 +246,7 @@ def build_pattern(
         pos_direct=pos_direct, pos_mirror=pos_mirror,
         off_mask=off_mask, g_index=g_index.reshape(-1), diag_pos=dp.reshape(-1),
         indices=indices, indptr=indptr, n_unique=n_unique, order_base=order_base,
-        shrinks=arrays["shrinks"], n_edges=len(ei), n_priors=len(pi), nnz=nnz,
+        shrinks=arrays["shrinks"], n_edges=len(ei), n_priors=len(pi), nnz=nnz, grown=grown,
         any_swap=bool(((ai > aj) & has_off).any()),
         e_pos_i=np.where(ai >= 0, ai, nf), e_pos_j=np.where(aj >= 0, aj, nf),
         p_pos=np.where(ap >= 0, ap, nf),
