@@ -7,16 +7,19 @@ source of truth, so after a (re)appearance and periodically each agent *pulls*:
    it holds; equal to ours -> nothing to do (the steady state costs one small reply);
 2. otherwise per bucket (``robots/<r>/``, ``master/lockdowns/<r>/``, ``operator/``) it compares
    compact digests, and for a bucket that differs asks for the full ``key -> revision`` map;
-3. it fetches each item the peer holds that we lack, or hold at an older revision, with a Zenoh
-   ``get`` on the item's own key: every agent answers such queries from its store (origin robot
-   and GCS alike), the query names the holder the digest came from and the minimum revision;
+3. it fetches the items the peer holds that we lack, or hold at an older revision, with Zenoh
+   ``get``: one query per bucket and batch, ``<bucket>**?holder=<peer>;items=<rel>+<rev>,...``.
+   Every agent answers such queries from its store (origin robot and GCS alike); ``holder``
+   names the agent whose digest listed the items (so one copy comes back, not one per holder)
+   and each ``rev`` the minimum revision wanted. A plain ``get`` of one item key (no
+   ``items``) is answered by every holder;
 4. each fetched payload goes to ``on_item(key, payload)`` - the runtime's receive path, which
    decodes, validates, stores and applies it exactly like a live sample (one path, one set of
    checks).
 
-Cost: digests and fetches draw on this agent's send budget at GRID priority through
-``Transport.reserve`` (an estimate before, the rest after the bytes arrive), so a catch-up never
-starves lockdowns, constraints or poses, and the long-run rate stays within the budget. To keep
+Cost: whoever sends pays. Item replies are GRID-class budgeted replies of the answering agent
+(``Transport.queryable``), so a catch-up waits behind its lockdowns, constraints and poses and
+keeps within its budget; the queries themselves are charged to the asking agent. To keep
 the periodic check cheap, a periodic round fetches a full bucket digest only for a mismatch that
 has not changed since the previous round (so it is not just traffic in flight) and that it has
 not already compared in full; every ``full_every``-th round and every (re)appearance compares
@@ -65,14 +68,14 @@ class ResyncOptions:
     """Clock seconds between periodic rounds with every member."""
     full_every: int = 5
     """Every n-th periodic round compares every differing bucket in full."""
-    timeout_s: float = 2.0
-    """Wall seconds to wait for one digest or item reply."""
-    concurrency: int = 4
-    """Item fetches in flight at once."""
-    fetch_estimate_bytes: int = 512
-    """Budget reserved before each fetch; the rest is reserved once the reply's size is known."""
-    digest_entry_bytes: int = 72
-    """Estimated bytes per entry of a full digest (budget reserved before asking for one)."""
+    timeout_s: float = 10.0
+    """Wall seconds to wait for a digest (the peer's reply waits for its budget)."""
+    fetch_timeout_s: float = 30.0
+    """Wall seconds to wait for one batch of items."""
+    batch: int = 16
+    """Items asked for in one query."""
+    max_items_per_query: int = 256
+    """Most items this agent answers in one query (a bigger ask is truncated, not refused)."""
     retries: int = 5
     """Rounds retried when the peer does not answer (it may be just joining)."""
     retry_wall_s: float = 0.2
@@ -138,11 +141,10 @@ class Resync:
         """Serve items (and optionally digests), follow membership, start the periodic rounds."""
         t = self.transport
         f = self.fleet
-        t.queryable(keys.submap_grid_all(f), self._serve_item, cls=MessageClass.GRID)
-        t.queryable(keys.submap_meta_all(f), self._serve_item, cls=MessageClass.CONTROL)
-        t.queryable(keys.constraint_all(f), self._serve_item, cls=MessageClass.CONTROL)
-        t.queryable(keys.lockdown_all(f), self._serve_item, cls=MessageClass.CONTROL)
-        t.queryable(keys.operator_constraint_all(f), self._serve_item, cls=MessageClass.CONTROL)
+        # Catch-up replies are GRID class: they wait behind live lockdowns, constraints, poses.
+        for expr in (f"{self.prefix}robots/*/**", f"{self.prefix}master/lockdowns/**",
+                     keys.operator_constraint_all(f)):
+            t.queryable(expr, self._serve_items, cls=MessageClass.GRID)
         if self.options.serve_digest:
             t.queryable(keys.agent_digest(f, self.agent_id), self.digest_handler,
                         cls=MessageClass.CONTROL)
@@ -175,24 +177,36 @@ class Resync:
                                stamp=self.clock.now())
         return [(keys.agent_digest(self.fleet, self.agent_id), data)]
 
-    async def _serve_item(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        """Answer a fetch of one concrete item key from the store (wildcards get nothing)."""
+    async def _serve_items(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        """Answer a fetch from the store: a batch (``<prefix>**?items=...``) or one item key.
+
+        A wildcard without ``items`` gets nothing: no agent dumps its store on a pattern.
+        """
         holder = params.get("holder")
         if holder is not None and holder != self.agent_id:
             return []
-        if not is_item(key):
-            return []
-        item = self.store.get(key)
-        if item is None:
-            return []
+        wanted: list[tuple[str, int]] = []
         try:
-            min_rev = int(params.get("min_rev", "0"))
+            if "items" in params:
+                if not key.endswith("/**") or not key.startswith(self.prefix):
+                    return []
+                base = key[:-2]
+                for entry in params["items"].split(",")[: self.options.max_items_per_query]:
+                    rel, _, rev = entry.rpartition("+")
+                    wanted.append((base + rel, int(rev)))
+            else:
+                wanted.append((key, int(params.get("min_rev", "0"))))
         except ValueError:
-            return []
-        if item.revision < min_rev:
-            return []
-        self.stats.served += 1
-        return [(key, item.payload)]
+            return []  # a garbled request: nothing to give
+        out = []
+        for k, min_rev in wanted:
+            if not is_item(k):
+                continue
+            item = self.store.get(k)
+            if item is not None and item.revision >= min_rev:
+                out.append((k, item.payload))
+        self.stats.served += len(out)
+        return out
 
     # ------------------------------------------------------------------ scheduling
     def _on_membership(self, agent: str, alive: bool) -> None:
@@ -257,7 +271,7 @@ class Resync:
         own_top = self._own_entries(self.prefix)
         if top.hash == digest_hash(own_top):
             return 0
-        wanted: dict[str, int] = {}
+        wanted: dict[str, dict[str, int]] = {}  # bucket -> key -> revision
         buckets = self._buckets(peer, own_top)
         covered = 0
         for bucket in buckets:
@@ -276,21 +290,25 @@ class Resync:
                 or self._checked.get((peer, bucket)) == compact.hash  # compared already
             ):
                 continue
-            entries = await self._full_digest(peer, bucket, compact.count)
+            entries = await self._full_digest(peer, bucket)
             if entries is not None:
-                wanted.update(self._lacking(entries, own_top))
+                wanted[bucket] = self._lacking(entries, own_top)
                 self._checked[(peer, bucket)] = compact.hash
         if covered < top.count:  # items outside every bucket we know of (an unknown robot)
-            entries = await self._full_digest(peer, self.prefix, top.count)
+            entries = await self._full_digest(peer, self.prefix)
             if entries is not None:
-                wanted.update(self._lacking(entries, own_top))
-        if not wanted:
+                known = {k for b in wanted.values() for k in b}
+                for k, r in self._lacking(entries, own_top).items():
+                    if k not in known:
+                        wanted.setdefault(_bucket_of(k, self.prefix), {})[k] = r
+        total = sum(len(w) for w in wanted.values())
+        if not total:
             return 0
-        got = await self._fetch_all(peer, wanted)
+        got = 0
+        for bucket, items in wanted.items():
+            got += await self._fetch_bucket(peer, bucket, items)
         self.stats.per_peer[peer] = self.stats.per_peer.get(peer, 0) + got
-        if got:
-            log.info("%s: resync fetched %d/%d items from %s", self.agent_id, got, len(wanted),
-                     peer)
+        log.info("%s: resync fetched %d/%d items from %s", self.agent_id, got, total, peer)
         return got
 
     def _buckets(self, peer: str, own: dict[str, int]) -> list[str]:
@@ -317,9 +335,6 @@ class Resync:
         return {k: r for k, r in theirs.items() if is_item(k) and ours.get(k, -1) < r}
 
     async def _digest(self, peer: str, prefix: str, compact: bool) -> Digest | None:
-        cost = 256 if compact else 0
-        if cost:
-            await self.transport.reserve(cost, MessageClass.GRID)
         params = {"prefix": prefix}
         if compact:
             params["compact"] = "1"
@@ -337,55 +352,47 @@ class Resync:
                 return body
         return None
 
-    async def _full_digest(self, peer: str, prefix: str, count: int) -> dict[str, int] | None:
-        await self.transport.reserve(count * self.options.digest_entry_bytes, MessageClass.GRID)
+    async def _full_digest(self, peer: str, prefix: str) -> dict[str, int] | None:
         body = await self._digest(peer, prefix, compact=False)
         self.stats.full_digests += 1
         if body is None or body.entries is None:
             return None
         return dict(body.entries)
 
-    async def _fetch_all(self, peer: str, wanted: dict[str, int]) -> int:
+    async def _fetch_bucket(self, peer: str, bucket: str, items: dict[str, int]) -> int:
+        """Fetch ``items`` (all under ``bucket``) from ``peer`` in batches; returns the count."""
         # Metas and constraints before grids: a node (and its edges) is useful before its cells.
-        order = sorted(wanted, key=lambda k: (k.endswith("/grid"), k))
-        queue: asyncio.Queue[str] = asyncio.Queue()
-        for k in order:
-            queue.put_nowait(k)
+        order = sorted(items, key=lambda k: (k.endswith("/grid"), k))
         got = 0
-
-        async def worker() -> None:
-            nonlocal got
-            while not queue.empty() and not self._closed:
-                key = queue.get_nowait()
-                if await self._fetch(peer, key, wanted[key]):
-                    got += 1
-
-        workers = [asyncio.ensure_future(worker()) for _ in range(self.options.concurrency)]
-        try:
-            await asyncio.gather(*workers)
-        finally:
-            for w in workers:
-                w.cancel()
+        for i in range(0, len(order), self.options.batch):
+            if self._closed:
+                break
+            chunk = order[i : i + self.options.batch]
+            ask = ",".join(f"{k[len(bucket):]}+{items[k]}" for k in chunk)
+            replies = await self.transport.get(
+                bucket + "**", self.options.fetch_timeout_s,
+                params={"holder": peer, "items": ask},
+            )
+            wanted = set(chunk)
+            for rkey, payload in replies:
+                if rkey not in wanted:
+                    continue
+                wanted.discard(rkey)
+                got += 1
+                self.stats.fetched += 1
+                self.stats.fetched_bytes += len(payload)
+                result = self.on_item(rkey, payload)
+                if asyncio.iscoroutine(result):
+                    await result
+            self.stats.failed += len(wanted)
         return got
 
-    async def _fetch(self, peer: str, key: str, revision: int) -> bool:
-        est = self.options.fetch_estimate_bytes
-        cls = MessageClass.GRID
-        await self.transport.reserve(est, cls)
-        replies = await self.transport.get(
-            key, self.options.timeout_s, params={"holder": peer, "min_rev": str(revision)}
-        )
-        for rkey, payload in replies:
-            if rkey != key:
-                continue
-            extra = len(rkey) + len(payload) - est
-            if extra > 0:
-                await self.transport.reserve(extra, cls)
-            self.stats.fetched += 1
-            self.stats.fetched_bytes += len(payload)
-            result = self.on_item(rkey, payload)
-            if asyncio.iscoroutine(result):
-                await result
-            return True
-        self.stats.failed += 1
-        return False
+
+def _bucket_of(key: str, prefix: str) -> str:
+    """The resync bucket (a string prefix ending in '/') an item key falls in."""
+    p = keys.parse(key)
+    if p.kind is keys.Kind.LOCKDOWN:
+        return f"{prefix}master/lockdowns/{p.robot}/"
+    if p.kind is keys.Kind.OPERATOR_CONSTRAINT:
+        return f"{prefix}operator/"
+    return f"{prefix}robots/{p.robot}/"

@@ -88,9 +88,10 @@ def test_each_agent_ends_with_everything_the_other_held(tmp_path):
         assert set(rb_path.seen) == {k for k, _, _ in a_items} - {
             keys.submap_meta(fleet, "a", 0), keys.submap_grid(fleet, "a", 0)}
         assert sb.get(keys.submap_grid(fleet, "a", 1)).revision == 3
-        # Fetches went through the budget, and a answered them from its store.
-        assert b.stats()["reserved_bytes"] > 0
+        # a answered from its store, with budgeted GRID-class replies; b paid for its queries.
         assert ra.stats.served >= 23
+        assert a.stats()["classes"]["GRID"]["reply_bytes"] > 0
+        assert b.stats()["query_bytes"] > 0
         # Now in step: one compact digest, nothing fetched.
         digests = rb.stats.digests
         assert await rb.sync_with("a", full=False) == 0
@@ -155,6 +156,12 @@ def test_items_only_from_the_named_holder_and_not_below_min_revision(tmp_path):
         assert await b.get(key, 2.0, params={"holder": "someone-else"}) == []
         assert await b.get(key, 2.0, params={"min_rev": "4"}) == []
         assert await b.get(keys.submaps_all(fleet), 2.0) == []  # no store dumps on wildcards
+        # A batch names items relative to the bucket, each with its minimum revision.
+        batch = await b.get(keys.robot_prefix(fleet, "a") + "**", 2.0, params={
+            "holder": "a", "items": "submaps/0/meta+3,submaps/0/grid+9,submaps/7/grid+0"})
+        assert [k for k, _ in batch] == [key]
+        assert await b.get(keys.robot_prefix(fleet, "a") + "**", 2.0,
+                           params={"items": "submaps/0/meta+x"}) == []
         await ra.close()
         await close_all([a, b])
         sa.close()

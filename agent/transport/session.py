@@ -129,6 +129,7 @@ class _Reservation:
     """A pseudo-message: bandwidth reserved in priority order for bytes someone else sends us."""
 
     future: asyncio.Future
+    counted: bool = True
 
 
 class Transport:
@@ -271,13 +272,16 @@ class Transport:
     async def reserve(self, nbytes: int, cls: MessageClass = MessageClass.GRID) -> None:
         """Wait until ``nbytes`` of budget is ours, in priority order, and spend it.
 
-        Resync calls this before fetching: the bytes arrive as query replies from someone else,
-        but the fetch is this agent's doing and must fit its budget without starving CONTROL.
+        For bytes this agent sends by other means than ``publish`` (the transport uses it for
+        query replies); counted in ``stats()["reserved_bytes"]``.
         """
         self._require_started()
+        await self._wait_for_tokens(nbytes, cls, counted=True)
+
+    async def _wait_for_tokens(self, nbytes: int, cls: MessageClass, counted: bool) -> None:
         fut = self._loop.create_future()
         rid = next(self._seq)
-        self._reservations[rid] = _Reservation(fut)
+        self._reservations[rid] = _Reservation(fut, counted)
         placeholder = QueuedMessage(
             "", b"", MessageClass(cls), reservation=rid, reserved_bytes=max(0, int(nbytes))
         )
@@ -333,7 +337,8 @@ class Transport:
             bucket.consume(8.0 * msg.size_bytes, now)
             if msg.reservation is not None:
                 r = self._reservations.pop(msg.reservation, None)
-                self._stats.reserved_bytes += msg.size_bytes
+                if r is not None and r.counted:
+                    self._stats.reserved_bytes += msg.size_bytes
                 if r is not None and not r.future.done():
                     r.future.set_result(None)
                 continue
@@ -470,12 +475,20 @@ class Transport:
 
     # ------------------------------------------------------------------ queries
     def queryable(
-        self, key_expr: str, handler: QueryHandler, cls: MessageClass = MessageClass.GRID
+        self,
+        key_expr: str,
+        handler: QueryHandler,
+        cls: MessageClass = MessageClass.GRID,
+        budgeted: bool = True,
     ) -> None:
         """Answer queries on ``key_expr`` with ``await handler(key, params)``'s replies.
 
-        Reply bytes are counted under ``cls`` and charged to the bucket (as debt, at most one
-        bucket deep, so answering a large resync never starves this agent's CONTROL traffic).
+        Reply bytes are counted under ``cls`` (``reply_bytes``). With ``budgeted`` (default)
+        each reply waits for its tokens in priority order like a published message of class
+        ``cls``, so answering a large resync never starves this agent's CONTROL traffic nor
+        exceeds its budget; the querier's ``get`` timeout must allow for that wait. Pass
+        ``budgeted=False`` for operator diagnostics (map, graph) that must not wait behind
+        the fleet's traffic: they are counted, not charged.
         """
         self._require_started()
         self._check_key(key_expr)
@@ -484,24 +497,26 @@ class Transport:
             att = decode_attachment(_bytes_or_none(query.attachment))
             key = str(query.key_expr)
             if self._rx_dropped(att, f"{key}?#{att.seq}", MessageClass(cls)) or not (
-                self._hand_off(self._answer, handler, query, cls)
+                self._hand_off(self._answer, handler, query, cls, budgeted)
             ):
                 self._stats.count_query_drop()
                 query.drop()
 
         self._entities.append(self._session.declare_queryable(key_expr, _direct(on_query)))
 
-    def _answer(self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass) -> None:
+    def _answer(
+        self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool
+    ) -> None:
         self._done_pending()
         if self._closed:
             query.drop()
             return
-        task = self._loop.create_task(self._answer_async(handler, query, cls))
+        task = self._loop.create_task(self._answer_async(handler, query, cls, budgeted))
         self._handler_tasks.add(task)
         task.add_done_callback(self._handler_tasks.discard)
 
     async def _answer_async(
-        self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass
+        self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool
     ) -> None:
         try:
             key = str(query.key_expr)
@@ -512,12 +527,17 @@ class Transport:
                 self._handler_error(handler, err)
                 query.reply_err(f"{type(err).__name__}: {err}".encode())
                 return
-            now = self.clock.now()
-            if self.faults is not None and self.faults.cut_off(self.agent_id, now):
-                self._stats.queries_dropped += 1
-                return
-            total = 0
+            counters = self._stats.classes[cls]
             for rkey, payload in replies or ():
+                size = len(rkey) + len(payload) + 40  # attachment: a few dozen bytes
+                if budgeted:
+                    await self._wait_for_tokens(size, cls, counted=False)
+                now = self.clock.now()
+                if self._closed:
+                    return
+                if self.faults is not None and self.faults.cut_off(self.agent_id, now):
+                    counters.dropped_fault += 1
+                    continue
                 seq = next(self._seq)
                 att = encode_attachment(
                     self.agent_id, cls, seq, self._excluded(f"{rkey}!#{seq}", now)
@@ -527,19 +547,17 @@ class Transport:
                 except zenoh.ZError as err:  # e.g. a reply key the query did not ask for
                     self._log_once(f"reply:{key}", "reply %s to %s failed: %s", rkey, key, err)
                     continue
-                total += len(rkey) + len(payload) + len(att)
-            self._stats.classes[cls].reply_bytes += total
+                counters.reply_bytes += len(rkey) + len(payload) + len(att)
             self._stats.queries_answered += 1
-            self._charge_debt(8.0 * total, now)
         finally:
             query.drop()
 
-    def _charge_debt(self, bits: float, now: float) -> None:
+    def _charge_debt(self, nbytes: int, now: float) -> None:
+        """Charge bytes already sent (a query) without waiting; debt at most one bucket deep."""
         b = self._bucket
         b.set_rate(self._rate(now), now)
-        allowed = b.tokens(now) + b.capacity_bits  # debt at most one bucket deep
-        b.consume(min(bits, max(0.0, allowed)), now)
-        self._wake.set()
+        allowed = b.tokens(now) + b.capacity_bits
+        b.consume(min(8.0 * nbytes, max(0.0, allowed)), now)
 
     async def get(
         self,
@@ -593,9 +611,10 @@ class Transport:
         self._stats.gets += 1
         seq = next(self._seq)
         key = selector.split("?", 1)[0]
-        att = encode_attachment(
-            self.agent_id, None, seq, self._excluded(f"{key}?#{seq}", self.clock.now())
-        )
+        now = self.clock.now()
+        att = encode_attachment(self.agent_id, None, seq, self._excluded(f"{key}?#{seq}", now))
+        self._stats.query_bytes += len(selector) + len(att)
+        self._charge_debt(len(selector) + len(att), now)
         self._session.get(
             selector,
             zenoh.handlers.Callback(on_reply, on_done, indirect=False),

@@ -19,7 +19,8 @@ class ClassCounters:
     sent_bytes: int = 0
     """Key + payload + attachment of every put that went out."""
     reply_bytes: int = 0
-    """Bytes of query replies this agent answered with (also charged to the bucket)."""
+    """Bytes of query replies this agent answered with (charged to the bucket when the
+    queryable is budgeted)."""
     replaced: int = 0
     """Queued messages overwritten by a newer payload for the same key before they went out."""
     evicted: int = 0
@@ -48,8 +49,10 @@ class TransportStats:
     queries_answered: int = 0
     queries_dropped: int = 0
     gets: int = 0
+    query_bytes: int = 0
+    """Bytes of the queries this agent sent (selector + attachment), charged to the bucket."""
     reserved_bytes: int = 0
-    """Bytes reserved through the budget for fetches this agent asked others for (resync)."""
+    """Bytes spent through ``Transport.reserve`` (sent by other means than publish)."""
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def count_rx_drop(self, cls: MessageClass | None) -> None:
@@ -68,7 +71,9 @@ class TransportStats:
                 d = asdict(k)
                 d["kbit_per_s"] = _kbps(k.sent_bytes + k.reply_bytes, elapsed_s)
                 per_class[c.name] = d
-            total = sum(k.sent_bytes + k.reply_bytes for k in self.classes.values())
+            total = self.query_bytes + sum(
+                k.sent_bytes + k.reply_bytes for k in self.classes.values()
+            )
             return {
                 "elapsed_s": elapsed_s,
                 "classes": per_class,
@@ -80,6 +85,7 @@ class TransportStats:
                 "queries_answered": self.queries_answered,
                 "queries_dropped": self.queries_dropped,
                 "gets": self.gets,
+                "query_bytes": self.query_bytes,
                 "reserved_bytes": self.reserved_bytes,
             }
 
