@@ -15,7 +15,9 @@ from agent.gpu import GpuContext, get_context
 from agent.mapbuilder.matcher.problem import CorrelationProblem
 
 SHADER = "match_correlate.wgsl"
-BLOCK = 16  # x offsets per invocation; must match the shader
+BLOCK = 32  # x offsets per invocation; must match the shader
+CELLS_PER_TEXEL = 16  # uint8 cells in one rgba32uint texel
+POINT_ROW = 4096  # point codes per row of the points texture
 _POINT_CHUNK = 256  # points per NumPy gather (bounds the temporary to chunk * ny * nx bytes)
 
 
@@ -42,17 +44,18 @@ class GpuCorrelator:
     @staticmethod
     def pack(problem: CorrelationProblem) -> tuple[NDArray[np.uint8], NDArray[np.uint32]]:
         """The likelihood as 16 shifted layers of rgba32uint texels (16 cells each), and each
-        point's texel code ``shift << 28 | row << 14 | texel``."""
+        point's texel code ``shift << 28 | row << 14 | texel`` (its first window cell)."""
+        n = CELLS_PER_TEXEL
         hp, wp = problem.padded.shape
-        texels = (wp + BLOCK - 1) // BLOCK + 1
+        texels = (wp + n - 1) // n + 1
         if hp >= 1 << 14 or texels >= 1 << 14:
             raise ValueError(f"likelihood of {hp} x {wp} cells is too large for the kernel's "
                              f"point codes (under 16384 rows and 16384 texels per row)")
-        layers = np.zeros((BLOCK, hp, BLOCK * texels), dtype=np.uint8)
-        for s in range(BLOCK):  # sixteen shifted copies, not a loop over cells
+        layers = np.zeros((n, hp, n * texels), dtype=np.uint8)
+        for s in range(n):  # sixteen shifted copies, not a loop over cells
             layers[s, :, :wp - s] = problem.padded[:, s:]
         cols = problem.cols_flat.astype(np.int64)
-        code = ((cols % BLOCK) << 28) | (problem.rows_flat.astype(np.int64) << 14) | (cols // BLOCK)
+        code = ((cols % n) << 28) | (problem.rows_flat.astype(np.int64) << 14) | (cols // n)
         return layers, code.astype(np.uint32)
 
     def correlate(self, problem: CorrelationProblem) -> NDArray[np.uint32]:
@@ -77,10 +80,22 @@ class GpuCorrelator:
         blocks = (nx + BLOCK - 1) // BLOCK
         params = np.array([nx, ny, t_count, blocks], dtype=np.uint32)
         out = self.ctx.storage_buffer(size=4 * t_count * ny * nx, readable=True)
-        buffers = {1: self.ctx.storage_buffer(code),
-                   2: self.ctx.storage_buffer(problem.offsets.astype(np.uint32)),
+        rows = max(1, (len(code) + POINT_ROW - 1) // POINT_ROW)
+        if rows > limit:
+            raise ValueError(f"{len(code)} point codes exceed the points texture ({limit} rows)")
+        codes = np.zeros(rows * POINT_ROW, dtype=np.uint32)
+        codes[:len(code)] = code
+        ptex = dev.create_texture(size=(POINT_ROW, rows, 1), format=wgpu.TextureFormat.r32uint,
+                                  usage=wgpu.TextureUsage.TEXTURE_BINDING
+                                  | wgpu.TextureUsage.COPY_DST, dimension="2d")
+        dev.queue.write_texture({"texture": ptex, "mip_level": 0, "origin": (0, 0, 0)},
+                                codes.tobytes(),
+                                {"offset": 0, "bytes_per_row": 4 * POINT_ROW,
+                                 "rows_per_image": rows}, (POINT_ROW, rows, 1))
+        buffers = {2: self.ctx.storage_buffer(problem.offsets.astype(np.uint32)),
                    3: out, 4: self.ctx.uniform_buffer(params)}
-        entries = [{"binding": 0, "resource": tex.create_view(dimension="2d-array")}]
+        entries = [{"binding": 0, "resource": tex.create_view(dimension="2d-array")},
+                   {"binding": 1, "resource": ptex.create_view()}]
         entries += [{"binding": b, "resource": {"buffer": buf, "offset": 0, "size": buf.size}}
                     for b, buf in buffers.items()]
         bind = dev.create_bind_group(layout=self.pipeline.get_bind_group_layout(0),

@@ -87,7 +87,7 @@ class CorrelationProblem:
 
 def build_problem(points: NDArray[np.float64], likelihood: LikelihoodGrid,
                   center: tuple[float, float], transforms: NDArray[np.float64],
-                  half_x: int, half_y: int, extra: int = 16) -> CorrelationProblem:
+                  half_x: int, half_y: int, extra: int = 32) -> CorrelationProblem:
     """Pre-move ``points`` (source-local, ``(N, 2)``) by every transform into the padded grid."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2 or not np.isfinite(pts).all():
