@@ -62,8 +62,9 @@ class GroundTruth:
             raise KeyError(f"no robot {robot!r}; have {sorted(self.trajectories)}")
         return self.trajectories[robot].pose_at(stamps)
 
-    def odometry_origin(self, robot: str) -> NDArray[np.float64]:
-        return self.trajectories[robot].poses[0].copy()
+    def odometry_origin(self, robot: str, start: float = 0.0) -> NDArray[np.float64]:
+        """Fleet-frame pose of the robot's odometry origin for a run that began at ``start``."""
+        return self.pose(robot, start)
 
     def mover_positions(self, stamps: NDArray) -> dict[str, NDArray[np.float64]]:
         """Centres ``(N, 2)`` of every moving object at ``stamps``."""
@@ -127,7 +128,7 @@ class FleetSimulator:
 
     def __init__(self, scenario: Scenario, seed: int = 0,
                  sensors: SensorOptions | None = None, robots: list[str] | None = None,
-                 chunk: float = 1.0) -> None:
+                 chunk: float = 5.0) -> None:
         self.scenario = scenario
         self.seed = int(seed)
         self.options = sensors or SensorOptions()
@@ -143,6 +144,8 @@ class FleetSimulator:
         lo = self.options.laser
         self.pattern = BeamPattern(lo.angle_min, lo.increment, lo.count, lo.range_max)
         self.index = SegmentIndex(world.segments, world.width, world.height, reach=lo.range_max)
+        beam_angles = lo.angle_min + lo.increment * np.arange(lo.count)
+        self._beam_dirs = (np.cos(beam_angles), np.sin(beam_angles))
         # Distance (m) from each terrain cell to the nearest GPS-denied cell: sky-view loss.
         tr = world.terrain_resolution
         self._indoor_distance = (ndimage.distance_transform_edt(~world.indoor_mask) * tr
@@ -161,22 +164,28 @@ class FleetSimulator:
         return self.scenario.duration
 
     # ----------------------------------------------------------------- public iteration
-    def run(self, duration: float | None = None) -> Iterator[tuple[str, SensorReading]]:
-        """Every selected robot's readings in stamp order (ties: robot order, odometry first)."""
-        yield from self._iterate(self.robots, duration)
+    def run(self, duration: float | None = None, start: float = 0.0
+            ) -> Iterator[tuple[str, SensorReading]]:
+        """Every selected robot's readings in stamp order (ties: robot order, odometry first),
+        for ``duration`` seconds (default: until the last route ends) from ``start``. Each
+        robot's odometry frame is its true pose at ``start``."""
+        yield from self._iterate(self.robots, duration, start)
 
-    def readings(self, robot: str, duration: float | None = None) -> Iterator[SensorReading]:
+    def readings(self, robot: str, duration: float | None = None, start: float = 0.0
+                 ) -> Iterator[SensorReading]:
         """One robot's readings in stamp order (identical to that robot's share of ``run``)."""
         if robot not in self.scenario.robot_names:
             raise ValueError(f"no robot {robot!r} in scenario {self.scenario.name!r}")
-        for _, reading in self._iterate([robot], duration):
+        for _, reading in self._iterate([robot], duration, start):
             yield reading
 
-    def _iterate(self, robots: list[str], duration: float | None
+    def _iterate(self, robots: list[str], duration: float | None, start: float
                  ) -> Iterator[tuple[str, SensorReading]]:
-        end = self.duration if duration is None else float(duration)
-        states = {name: self._new_state(name) for name in robots}
-        t0 = 0.0
+        if start < 0 or (duration is not None and duration < 0):
+            raise ValueError(f"start ({start}) and duration ({duration}) must be >= 0")
+        end = self.duration if duration is None else start + float(duration)
+        states = {name: self._new_state(name, start) for name in robots}
+        t0 = float(start)
         while t0 < end - 1e-12:
             t1 = min(t0 + self.chunk, end)
             batch = self._chunk(robots, states, t0, t1)
@@ -186,7 +195,7 @@ class FleetSimulator:
             t0 = t1
 
     # ----------------------------------------------------------------- state
-    def _new_state(self, name: str) -> _RobotState:
+    def _new_state(self, name: str, start: float) -> _RobotState:
         k = self.scenario.robot_names.index(name)
         root = np.random.SeedSequence([self.seed, k, 0x5EED])
         rngs = [np.random.default_rng(s) for s in root.spawn(8)]
@@ -198,7 +207,7 @@ class FleetSimulator:
             odom_scale=1.0 + o.odometry.scale_bias_sigma * rngs[7].standard_normal(),
             yaw_rate_bias=o.imu.yaw_rate_bias_sigma * rngs[7].standard_normal(),
             compass_bias=o.compass.bias_sigma * rngs[7].standard_normal(),
-            last_true=traj.pose_at(0.0),
+            last_true=traj.pose_at(start),
             odom_pose=np.zeros(3),
             gps_error=o.gps.sigma * rngs[7].standard_normal(2),
         )
@@ -253,11 +262,14 @@ class FleetSimulator:
             block = ranges[start:start + len(s)]
             start += len(s)
             rng = states[name].rng_laser
-            noise = rng.standard_normal(block.shape) * lo.range_noise
-            drop = rng.random(block.shape) < lo.dropout
-            r = np.where(np.isfinite(block), block + noise, lo.range_max)
-            r = np.where(drop | (r >= lo.range_max), lo.range_max, np.maximum(r, lo.range_min))
-            r = r.astype(np.float32)
+            noise = rng.standard_normal(block.shape, dtype=np.float32) * np.float32(lo.range_noise)
+            r = np.where(np.isfinite(block), block.astype(np.float32) + noise,
+                         np.float32(lo.range_max))
+            # Dropouts: draw how many beams drop, then which (cheaper than one draw per beam).
+            drops = rng.binomial(block.size, lo.dropout)
+            r.reshape(-1)[rng.integers(0, block.size, drops)] = lo.range_max
+            r = np.where(r >= lo.range_max, np.float32(lo.range_max),
+                         np.maximum(r, np.float32(lo.range_min)))
             for k in range(len(s)):
                 emit(name, LaserScan(stamp=float(s[k]), ranges=r[k], angle_min=lo.angle_min,
                                      angle_increment=lo.increment, range_max=lo.range_max,
@@ -303,10 +315,13 @@ class FleetSimulator:
         rows, beams = np.nonzero(hit)
         if len(rows) == 0:
             return
-        a = sensor[rows, 2] + self.pattern.angle_min + self.pattern.increment * beams
-        r = static[rows, beams] + 0.01   # just beyond the face, inside the wall's cell
-        x = sensor[rows, 0] + r * np.cos(a)
-        y = sensor[rows, 1] + r * np.sin(a)
+        # Beam directions by rotating the fixed beam fan with each scan's heading (no trig per
+        # hit); 1 cm beyond the face lands inside the wall's cell.
+        ux, uy = self._beam_dirs
+        c, s = np.cos(sensor[:, 2])[rows], np.sin(sensor[:, 2])[rows]
+        r = static[rows, beams] + 0.01
+        x = sensor[rows, 0] + r * (c * ux[beams] - s * uy[beams])
+        y = sensor[rows, 1] + r * (s * ux[beams] + c * uy[beams])
         seen = self.ground_truth.seen
         res = self.scenario.world.resolution
         col = np.clip((x / res).astype(np.int64), 0, seen.shape[1] - 1)

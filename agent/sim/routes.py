@@ -87,9 +87,15 @@ class Trajectory:
     """The true pose of one robot over time (fleet frame), interpolated from a dense table."""
 
     def __init__(self, stamps: NDArray, poses: NDArray) -> None:
-        self.stamps = np.asarray(stamps, dtype=np.float64)
+        self.stamps = np.ascontiguousarray(stamps, dtype=np.float64)
         self.poses = np.asarray(poses, dtype=np.float64)
+        # Contiguous columns: np.interp copies strided inputs on every call.
+        self._x = np.ascontiguousarray(self.poses[:, 0])
+        self._y = np.ascontiguousarray(self.poses[:, 1])
         self._unwrapped = np.unwrap(self.poses[:, 2])
+        dt = np.diff(self.stamps)
+        self._speed = np.hypot(np.diff(self._x), np.diff(self._y)) / dt
+        self._yaw_rate = np.diff(self._unwrapped) / dt
 
     @classmethod
     def drive(cls, waypoints: NDArray, start_heading: float, options: DriveOptions,
@@ -130,8 +136,8 @@ class Trajectory:
         """True poses ``(..., 3)`` at any stamps; before the start and after the end the robot
         stands still."""
         t = np.asarray(stamps, dtype=np.float64)
-        x = np.interp(t, self.stamps, self.poses[:, 0])
-        y = np.interp(t, self.stamps, self.poses[:, 1])
+        x = np.interp(t, self.stamps, self._x)
+        y = np.interp(t, self.stamps, self._y)
         th = wrap_angle(np.interp(t, self.stamps, self._unwrapped))
         return np.stack([x, y, th], axis=-1)
 
@@ -139,9 +145,8 @@ class Trajectory:
         """Forward speed (m/s) and yaw rate (rad/s) at stamps, from the table's finite
         differences (the IMU's truth)."""
         t = np.asarray(stamps, dtype=np.float64)
-        dt = np.diff(self.stamps)
-        ds = np.hypot(np.diff(self.poses[:, 0]), np.diff(self.poses[:, 1])) / dt
-        dth = np.diff(self._unwrapped) / dt
-        i = np.clip(np.searchsorted(self.stamps, t, side="right") - 1, 0, len(dt) - 1)
+        if len(self._speed) == 0:
+            return np.zeros(t.shape), np.zeros(t.shape)
+        i = np.clip(np.searchsorted(self.stamps, t, side="right") - 1, 0, len(self._speed) - 1)
         moving = (t >= self.stamps[0]) & (t < self.stamps[-1])
-        return np.where(moving, ds[i], 0.0), np.where(moving, dth[i], 0.0)
+        return np.where(moving, self._speed[i], 0.0), np.where(moving, self._yaw_rate[i], 0.0)

@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.sim.movers import Mover
+from agent.sim.raycast import point_segment_distance
 from agent.sim.routes import DriveOptions, Roadmap, Trajectory
 from agent.sim.world import InterferenceZone, Ramp, RoughPatch, World
 
@@ -77,6 +78,43 @@ class WorldBuilder:
         self.ramps: list[Ramp] = []
         self.rough: list[RoughPatch] = []
         self.interference: list[InterferenceZone] = []
+        self.keep_out = np.zeros((0, 4))
+        """Road-map legs that randomly placed clutter must stay clear of."""
+
+    def clear(self, segments: NDArray, margin: float) -> bool:
+        """True if every point of ``segments`` (K, 4) is at least ``margin`` from every
+        keep-out leg and inside the world."""
+        seg = np.asarray(segments, dtype=np.float64).reshape(-1, 4)
+        length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
+        steps = np.maximum(np.ceil(length / 0.1).astype(np.int64), 1) + 1
+        owner = np.repeat(np.arange(len(seg)), steps)
+        start = np.cumsum(steps) - steps
+        t = (np.arange(steps.sum()) - start[owner]) / (steps[owner] - 1)
+        pts = seg[owner, :2] + t[:, None] * (seg[owner, 2:] - seg[owner, :2])
+        if np.any(pts < 0.5) or np.any(pts[:, 0] > self.width - 0.5) \
+                or np.any(pts[:, 1] > self.height - 0.5):
+            return False
+        if len(self.keep_out) == 0:
+            return True
+        d = point_segment_distance(pts[:, None, :], self.keep_out[None, :, :])
+        return bool(d.min() >= margin)
+
+    def box_if_clear(self, cx: float, cy: float, length: float, width: float,
+                     angle: float = 0.0, margin: float = 1.0) -> bool:
+        """Add a box only where it keeps ``margin`` from the road map; returns whether it did."""
+        before = len(self.segments)
+        self.box(cx, cy, length, width, angle)
+        if self.clear(np.array(self.segments[before:]), margin):
+            return True
+        del self.segments[before:]
+        return False
+
+    def wall_if_clear(self, x0: float, y0: float, x1: float, y1: float,
+                      margin: float = 1.0) -> bool:
+        if self.clear(np.array([[x0, y0, x1, y1]]), margin):
+            self.segments.append((x0, y0, x1, y1))
+            return True
+        return False
 
     def wall(self, x0: float, y0: float, x1: float, y1: float,
              gaps: list[tuple[float, float]] = ()) -> None:

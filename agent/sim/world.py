@@ -139,13 +139,21 @@ class World:
         return cost[np.ix_(rows, cols)]
 
     def _indoor_mask(self) -> NDArray[np.bool_]:
+        """Crossing test per polygon, only over the grid points inside its bounding box (a
+        city has hundreds of small buildings; testing every point against each would not end)."""
         xs, ys = self._terrain_grid()
-        gx, gy = np.meshgrid(xs, ys)
-        pts = np.stack([gx.ravel(), gy.ravel()], axis=-1)
-        mask = np.zeros(len(pts), dtype=bool)
+        mask = np.zeros((len(ys), len(xs)), dtype=bool)
+        r = self.terrain_resolution
         for poly in self.indoor:
-            mask |= points_in_polygon(pts, poly)
-        return mask.reshape(gx.shape)
+            p = np.asarray(poly, dtype=np.float64)
+            j0, j1 = _index_range(p[:, 0].min(), p[:, 0].max(), r, len(xs))
+            i0, i1 = _index_range(p[:, 1].min(), p[:, 1].max(), r, len(ys))
+            if i1 <= i0 or j1 <= j0:
+                continue
+            gx, gy = np.meshgrid(xs[j0:j1], ys[i0:i1])
+            inside = points_in_polygon(np.stack([gx.ravel(), gy.ravel()], axis=-1), p)
+            mask[i0:i1, j0:j1] |= inside.reshape(gx.shape)
+        return mask
 
     # ------------------------------------------------------------------ lookups
     def _terrain_index(self, xy: NDArray) -> tuple[NDArray, NDArray]:
