@@ -221,13 +221,15 @@ class LocalSlam:
         free = np.where(valid, r - o.grid.free_stop, 0.0)
         free = np.where(moving, r - self._mover_radius, free)
         free = np.where(no_return, min(scan.range_max, o.grid.max_range), free)
-        keep_hit = hit & (r <= o.grid.max_range)
-        self._integrate(pose, (sx, sy), dirs, free, ends[keep_hit])
+        ref_hit = hit & (r <= o.registration.reference_max_range)
+        grid_hit = r[ref_hit] <= o.grid.max_range
+        scan_data = ((sx, sy), dirs, free, ends[ref_hit], grid_hit)
+        self._integrate(pose, *scan_data)
         self._scan_stamp = scan.stamp
 
         events: list[Event] = []
         if self._travelled >= o.close_distance or self._turned >= o.close_rotation:
-            events += self._close_and_open(scan.stamp, (sx, sy), dirs, free, ends[keep_hit])
+            events += self._close_and_open(scan.stamp, scan_data)
         elif scan.stamp - self._last_update >= o.update_period:
             self._last_update = scan.stamp
             events.append(SubmapUpdated(self._emit_revision(closed=False)))
@@ -236,13 +238,15 @@ class LocalSlam:
     def _integrate(
         self, pose: NDArray[np.float64], sensor_xy: tuple[float, float],
         dirs_robot: NDArray[np.float64], free: NDArray[np.float64],
-        hits_robot: NDArray[np.float64],
+        hits_robot: NDArray[np.float64], grid_hit: NDArray[np.bool_],
     ) -> None:
+        """Integrate a scan at ``pose``: free space and the ``grid_hit`` hits into the grid,
+        every hit (in beam order) into the registration reference."""
         c, s = np.cos(pose[2]), np.sin(pose[2])
         rot = np.array([[c, -s], [s, c]])
         origin = transform_points(pose, np.array([sensor_xy]))[0]
         hits = transform_points(pose, hits_robot)
-        self.grid.insert_scan(origin, dirs_robot @ rot.T, free, hits)
+        self.grid.insert_scan(origin, dirs_robot @ rot.T, free, hits[grid_hit])
         normals, is_line = scan_normals(hits, origin, self.options.registration)
         self.reference.add(hits, normals, is_line)
         if self.reference.needs_rebuild():
@@ -307,10 +311,7 @@ class LocalSlam:
     def _last_stamp_or_zero(self) -> float:
         return float(self._scan_stamp) if np.isfinite(self._scan_stamp) else 0.0
 
-    def _close_and_open(
-        self, stamp: float, sensor_xy: tuple[float, float], dirs: NDArray[np.float64],
-        free: NDArray[np.float64], hits_robot: NDArray[np.float64],
-    ) -> list[Event]:
+    def _close_and_open(self, stamp: float, scan_data: tuple) -> list[Event]:
         o = self.options
         closed_id = self.submap_id
         final = self._emit_revision(closed=True)
@@ -329,7 +330,7 @@ class LocalSlam:
         self._chain_origin = compose(self._chain_origin, z)
         self._open_submap(stamp, seeded)
         # the scan that closed the old submap is the first scan of the new one, at its origin
-        self._integrate(np.zeros(3), sensor_xy, dirs, free, hits_robot)
+        self._integrate(np.zeros(3), *scan_data)
         new_id = self.submap_id
         return [
             SubmapUpdated(final),

@@ -19,6 +19,9 @@ class RegistrationOptions:
     """Scan points are thinned to one per ``scan_voxel`` square (m) before matching."""
     max_scan_points: int = 300
     """At most this many scan points are matched (evenly subsampled after the voxel filter)."""
+    reference_max_range: float = 30.0
+    """Scan points up to this range (m) join the registration reference, beyond the grid's
+    range: long lines across open yards pin the heading."""
     reference_voxel: float = 0.03
     """The submap's reference cloud keeps one mean point per ``reference_voxel`` square (m)."""
     rebuild_every: int = 3
@@ -44,6 +47,9 @@ class RegistrationOptions:
     min_inlier_fraction: float = 0.3
     """A match with fewer scan points within ``3 * robust_scale`` of their line has failed."""
     min_points: int = 20
+    covariance_scale: float = 1.0
+    """The Gauss-Newton covariance treats every scan point as independent; neighbouring beams
+    on one wall are not, so the covariance handed to the EKF is multiplied by this."""
     residual_floor: float = 0.01
     """Lower bound on the per-point residual sigma (m) used for the match's covariance, which
     keeps the EKF from trusting a single match beyond what 10 cm submaps can hold."""
@@ -87,9 +93,10 @@ class GridOptions:
     """The 10 cm log-odds grid of a submap."""
 
     resolution: float = 0.10
-    max_range: float = 20.0
+    max_range: float = 15.0
     """Laser returns and free space beyond this range (m) are not integrated: far cells are
-    poorly localised and cost bandwidth."""
+    poorly localised and cost bandwidth (the paper's submaps are about 25 m x 25 m; 15 m plus
+    the 4 m of travel keeps a submap near 400 kB raw, ~2.5 kB on the wire)."""
     hit_log_odds: float = 0.85
     miss_log_odds: float = -0.4
     min_log_odds: float = -2.0

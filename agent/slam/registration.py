@@ -248,7 +248,7 @@ class ScanRegistration:
         ok = frac >= o.min_inlier_fraction and n_corr >= o.min_points
         sigma2 = max(chi / max(wsum, 1e-9), o.residual_floor**2)
         try:
-            cov = sigma2 * np.linalg.inv(h + 1e-9 * np.eye(3))
+            cov = o.covariance_scale * sigma2 * np.linalg.inv(h + 1e-9 * np.eye(3))
         except np.linalg.LinAlgError:
             cov, ok = np.eye(3), False
         return RegistrationResult(pose, cov, frac, it, bool(ok))
