@@ -3,8 +3,9 @@
 Live pub/sub is best effort (a cut-off robot, a dropped sample, a late joiner). The store is the
 source of truth, so after a (re)appearance and periodically each agent *pulls*:
 
-1. it asks the peer for its compact digest (count + hash of ``key -> revision``) of everything
-   it holds; equal to ours -> nothing to do (the steady state costs one small reply);
+1. it asks one peer (the one that (re)appeared; periodically, each member in turn) for its
+   compact digest (count + hash of ``key -> revision``) of everything it holds; equal to ours
+   means nothing to do (the steady state costs one small reply per period);
 2. otherwise per bucket (``robots/<r>/``, ``master/lockdowns/<r>/``, ``operator/``) it compares
    compact digests, and for a bucket that differs asks for the full ``key -> revision`` map;
 3. it fetches the items the peer holds that we lack, or hold at an older revision, with Zenoh
@@ -64,9 +65,9 @@ def is_item(key: str) -> bool:
 
 @dataclass(frozen=True)
 class ResyncOptions:
-    period_s: float = 20.0
-    """Clock seconds between periodic rounds with every member."""
-    full_every: int = 5
+    period_s: float = 15.0
+    """Clock seconds between periodic rounds (each with the next member in turn)."""
+    full_every: int = 4
     """Every n-th periodic round compares every differing bucket in full."""
     timeout_s: float = 10.0
     """Wall seconds to wait for a digest (the peer's reply waits for its budget)."""
@@ -244,12 +245,16 @@ class Resync:
             full = True
 
     async def _periodic(self) -> None:
+        # One peer per tick, in turn: every agent is asked about as often as it asks, and the
+        # steady-state cost stays one compact digest per period whatever the fleet's size.
         while True:
             await self._sleep(self.options.period_s)
+            members = sorted(self.transport.members())
+            if not members:
+                continue
             self._round_no += 1
             full = self.options.full_every > 0 and self._round_no % self.options.full_every == 0
-            for peer in sorted(self.transport.members()):
-                self.request(peer, full=full)
+            self.request(members[self._round_no % len(members)], full=full)
 
     async def _sleep(self, dt: float) -> None:
         sleep = getattr(self.clock, "sleep", None)

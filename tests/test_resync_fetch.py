@@ -7,11 +7,20 @@ import asyncio
 import dataclasses
 
 import pytest
-from transport_helpers import FastClock, close_all, declarations_reached, start_fleet
+from transport_helpers import (
+    FastClock,
+    ManualClock,
+    close_all,
+    declarations_reached,
+    start_fleet,
+    wait_until,
+)
 
+from agent.faults import parse_fault_plan
 from agent.resync import Resync, ResyncOptions, is_item
 from agent.store import Store
 from agent.submap import SubmapId
+from agent.transport import MessageClass, Transport, TransportOptions
 from protocol import envelope, keys
 from protocol.examples import example_submap
 from protocol.messages import Lockdown, SubmapGrid, SubmapMeta
@@ -116,8 +125,6 @@ def test_a_late_joiner_catches_up_by_itself(tmp_path):
         ra = Resync(a, sa, fleet, "a", clock, on_item=ReceivePath(sa), options=opts)
         await ra.start()
         # b joins afterwards: the membership event alone must trigger the catch-up.
-        from agent.transport import Transport, TransportOptions
-
         b = Transport(TransportOptions(connect=a.options.listen, multicast_scouting=False),
                       fleet=fleet, agent_id="b", clock=clock)
         await b.start()
@@ -165,5 +172,56 @@ def test_items_only_from_the_named_holder_and_not_below_min_revision(tmp_path):
         await ra.close()
         await close_all([a, b])
         sa.close()
+
+    asyncio.run(main())
+
+
+def test_after_a_dropout_the_rejoin_alone_brings_back_everything(tmp_path):
+    """Live traffic during the window is lost both ways; the link's return triggers resync."""
+    async def main():
+        clock = ManualClock(5.0)
+        plan = parse_fault_plan({"link_down": [{"agent": "b", "start_s": 10.0, "end_s": 20.0}]})
+        a, b = await start_fleet(["a", "b"], clock=clock, faults=plan, budget_bps=None)
+        fleet = a.fleet
+        sa, sb = Store(tmp_path / "a.sqlite"), Store(tmp_path / "b.sqlite")
+        pa, pb = ReceivePath(sa), ReceivePath(sb)
+        for t, path in ((a, pa), (b, pb)):
+            t.subscribe(keys.fleet_all(fleet), path)
+        opts = ResyncOptions(period_s=1e6, serve_digest=True)
+        ra = Resync(a, sa, fleet, "a", clock, on_item=pa, options=opts)
+        rb = Resync(b, sb, fleet, "b", clock, on_item=pb, options=opts)
+        await ra.start()
+        await rb.start()
+        await declarations_reached(a, b)
+        await declarations_reached(b, a)
+
+        def produce(t, store, robot, seqs):  # persist first, then publish (the runtime's order)
+            for key, revision, msg in submap_items(fleet, robot, seqs):
+                data = envelope.encode(msg, sender=robot, seq=store.next_seq(robot), stamp=1.0)
+                store.put(key, revision, data)
+                t.publish(key, data, MessageClass.GRID if key.endswith("grid")
+                          else MessageClass.CONTROL)
+
+        produce(a, sa, "a", range(0, 2))
+        assert await wait_until(lambda: len(items_of(sb, fleet)) == 4)
+        clock.t = 12.0  # b is cut off: both produce, nothing crosses
+        assert await wait_until(lambda: "b" not in a.members() and "a" not in b.members())
+        produce(a, sa, "a", range(2, 6))
+        produce(b, sb, "b", range(0, 3))
+        await a.flush(2.0)
+        await b.flush(2.0)
+        await asyncio.sleep(0.3)
+        assert len(items_of(sb, fleet)) == 4 + 6 and len(items_of(sa, fleet)) == 12
+        clock.t = 20.0  # the link returns: membership sees it, resync runs by itself
+        assert await wait_until(
+            lambda: items_of(sa, fleet) == items_of(sb, fleet) and len(items_of(sa, fleet)) == 18,
+            15.0,
+        ), (len(items_of(sa, fleet)), len(items_of(sb, fleet)))
+        assert rb.stats.fetched >= 8 and ra.stats.fetched >= 6
+        await ra.close()
+        await rb.close()
+        await close_all([a, b])
+        sa.close()
+        sb.close()
 
     asyncio.run(main())

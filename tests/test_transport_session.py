@@ -272,3 +272,32 @@ def test_attachment_round_trip_and_foreign_attachments():
     assert att.excluded == {"r2", "gcs"}
     for junk in (None, b"", b"hello", b"m1;;0;1;", b"\xff\xfe", b"m1;a;9;1;"):
         assert decode_attachment(junk).sender == "?"
+
+
+def test_query_replies_are_paid_from_the_answering_agents_budget():
+    async def main():
+        clock = FastClock(scale=20.0)
+        # b answers under a tight budget: 8 kbit/s, 1 kB bucket.
+        a, b = await start_fleet(["a", "b"], clock=clock, budget_bps=8000.0, burst_bits=8000.0)
+
+        def answer(key):
+            async def handler(_key, params):
+                return [(key, bytes([i]) * 1000) for i in range(3)]
+            return handler
+
+        slow, free = b.prefix + "agents/b/digest", b.prefix + "agents/b/map"
+        b.queryable(slow, answer(slow))
+        b.queryable(free, answer(free), budgeted=False)
+        await declarations_reached(a, b)
+        t0 = clock.now()
+        replies = await a.get(slow, 10.0)
+        waited = clock.now() - t0
+        assert [p[0] for _, p in replies] == [0, 1, 2]
+        # ~3 kB at 8 kbit/s, less the full bucket at the start: at least ~2 s of clock time.
+        assert waited >= (3 * 1000 * 8 - 8000) / 8000 * 0.9
+        assert len(await a.get(free, 10.0)) == 3  # counted, not charged
+        cls = b.stats()["classes"]["GRID"]
+        assert cls["reply_bytes"] > 6000 and b.stats()["reserved_bytes"] == 0
+        await close_all([a, b])
+
+    run(main())

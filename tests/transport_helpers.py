@@ -52,7 +52,10 @@ class ManualClock:
         return self.t
 
     async def sleep(self, dt: float) -> None:
-        await asyncio.sleep(0)
+        """Until the test has moved the clock past ``now + dt``."""
+        until = self.t + dt
+        while self.t < until:
+            await asyncio.sleep(0.01)
 
 
 async def start_fleet(
