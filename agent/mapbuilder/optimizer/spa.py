@@ -50,6 +50,12 @@ class SpaOptions:
     # After a full step, try one step with the previous factorisation (a "chord" step): it
     # costs a triangular solve instead of a factorisation and usually confirms convergence.
     reuse_factorization: bool = True
+    # ... but only after a full step that turned the poses by less than this RMS angle
+    # (radians) and removed less than this fraction of the cost. On M3500, Intel, city10000
+    # and the incremental cycles, stale steps failed after every step beyond these bounds
+    # (RMS 0.007-0.3 rad with gains of 75-99%, or RMS 0.017 rad) and succeeded within them.
+    chord_max_rms_rotation: float = 0.01
+    chord_max_relative_gain: float = 0.5
 
 
 @dataclass
@@ -268,7 +274,14 @@ class SpaOptimizer:
                     break
                 lin = obj.linearize(pat, x)
                 cost = lin.cost
-                chord_ready = opt.reuse_factorization and not chord
+                # The Hessian depends on the poses through their rotations: after a step that
+                # turned the poses little (RMS), in the nearly quadratic regime (the step did
+                # not remove most of the cost), the old factor is still close to the new one.
+                chord_ready = (
+                    opt.reuse_factorization and not chord
+                    and gain < opt.chord_max_relative_gain * (cost + gain)
+                    and float(np.sqrt(np.mean(step[2::3] ** 2))) < opt.chord_max_rms_rotation
+                )
             elif chord:
                 continue  # the stale factor's step failed: take a fresh one from the same point
             else:

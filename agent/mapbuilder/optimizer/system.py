@@ -196,24 +196,27 @@ def build_pattern(
 
     ai, aj = pos[ei[e_act]], pos[ej[e_act]]
     ap = pos[pi[p_act]]
-    # Contributions in the order [ii (ma), jj (ma), ij (ma), pp (mp)]; -1 marks "not a block".
-    lo = np.minimum(ai, aj)
-    hi = np.maximum(ai, aj)
+    # Contributions in the order [ii (ma), jj (ma), ij (ma), pp (mp)]. Unique blocks: the nf
+    # diagonal ones (id = block position; every free node has one, or it would be a gauge
+    # node), then the distinct off-diagonal pairs (lo, hi); n_unique marks "no block".
     has_off = (ai >= 0) & (aj >= 0)
-    row = np.concatenate([ai, aj, np.where(has_off, lo, -1), ap])
-    col = np.concatenate([ai, aj, np.where(has_off, hi, -1), ap])
-    valid = row >= 0
-    lin = np.where(valid, row * max(nf, 1) + col, -1)
-    uniq, inv = np.unique(lin[valid], return_inverse=True)
-    n_unique = len(uniq)
-    blk_inv = np.full(len(lin), n_unique, dtype=np.int64)
-    blk_inv[valid] = inv
-    ur, uc = uniq // max(nf, 1), uniq % max(nf, 1)
-    off_mask = ur != uc
+    lo = np.minimum(ai, aj)[has_off]
+    hi = np.maximum(ai, aj)[has_off]
+    off_lin, off_inv = np.unique(lo * max(nf, 1) + hi, return_inverse=True)
+    n_unique = nf + len(off_lin)
+    off_id = np.full(len(ai), n_unique, dtype=np.int64)
+    off_id[has_off] = nf + off_inv
+    blk_inv = np.concatenate([np.where(ai >= 0, ai, n_unique), np.where(aj >= 0, aj, n_unique),
+                              off_id, np.where(ap >= 0, ap, n_unique)])
+    ar = np.arange(nf)
+    ur = np.concatenate([ar, off_lin // max(nf, 1)])
+    uc = np.concatenate([ar, off_lin % max(nf, 1)])
+    off_mask = np.zeros(n_unique, dtype=bool)
+    off_mask[nf:] = True
     # Block CSC: every unique block at (ur, uc), plus the mirror (uc, ur) of off-diagonal ones.
     br = np.concatenate([ur, uc[off_mask]])
     bc = np.concatenate([uc, ur[off_mask]])
-    order = np.lexsort((br, bc))
+    order = np.argsort(bc * max(nf, 1) + br, kind="stable")
     k_of = np.empty(len(order), dtype=np.int64)
     k_of[order] = np.arange(len(order))  # index of each block in the block-CSC order
     cnt = np.bincount(bc, minlength=nf)
@@ -233,10 +236,7 @@ def build_pattern(
     indices = np.empty(nnz, dtype=np.int32)
     scalar_rows = 3 * br[:, None, None] + r3[None, :, None] + 0 * r3[None, None, :]
     indices[pos_all.reshape(-1)] = np.broadcast_to(scalar_rows, pos_all.shape).reshape(-1)
-    diag_blocks = np.flatnonzero(~off_mask)
-    diag_pos = pos_all[diag_blocks][:, r3, r3]  # (nf, 3) in the order of diag_blocks' rows
-    dp = np.empty((nf, 3), dtype=np.int64)
-    dp[ur[diag_blocks]] = diag_pos
+    dp = pos_all[:nf][:, r3, r3]  # (nf, 3): diagonal block p is unique block p
     g_rows = np.concatenate([ai, aj, ap])
     g_index = np.where(g_rows[None, :] >= 0, 3 * g_rows[None, :] + r3[:, None], 3 * nf)
     blk_index = blk_inv[None, :] * 9 + np.arange(9)[:, None]
