@@ -153,7 +153,9 @@ class CycleConfig(_Section):
     map_rate_hz: float = Field(default=0.0, ge=0, le=100)
     """Global-map rebuilds per second of clock time; 0 = only when a map is queried."""
     matcher: bool = True
-    """Search for loop closures between submaps (robots and GCS alike)."""
+    """Search for loop closures: a robot its recent submaps, the GCS any overlapping pair."""
+    matcher_duty: float = Field(default=0.2, gt=0, le=1)
+    """Largest fraction of wall time the matcher may take, so the front-end keeps up."""
     pose_rate_hz: float = Field(default=1.0, ge=0, le=100)
     """How often a robot publishes its current pose; 0 = never."""
 

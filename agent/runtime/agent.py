@@ -78,8 +78,9 @@ class Agent:
             if self.is_master else None)
         self.cycle = MapbuilderCycle(
             self.graph, self.id,
-            CycleOptions(budget_s=0.5 * self.clock.to_wall(1.0 / cfg.cycle.rate_hz),
-                         matcher=cfg.cycle.matcher and cfg.agent.role == "robot"),
+            CycleOptions(match_budget_s=0.5 * self.clock.to_wall(1.0 / cfg.cycle.rate_hz),
+                         matcher=cfg.cycle.matcher, matcher_duty=cfg.cycle.matcher_duty,
+                         robot_policy=cfg.agent.role == "robot"),
             lockdown_policy=self.policy)
         self.store = None
         self.transport = None
@@ -260,18 +261,20 @@ class Agent:
     # --- sensors ----------------------------------------------------------------------------
 
     def _make_slam(self):
+        """The front-end, numbering submaps on from the highest this robot ever made (its store
+        says), so a restarted robot never reuses a submap id."""
         from agent.slam import LocalSlam, LocalSlamOptions
 
-        kwargs: dict[str, Any] = {"robot": self.id, "options": LocalSlamOptions(),
-                                  "datum": tuple(self.cfg.fleet.datum)}
+        slam = LocalSlam(robot=self.id, options=LocalSlamOptions(),
+                         datum=tuple(self.cfg.fleet.datum))
         first = self._own_seq_floor + 1
-        try:
-            return LocalSlam(first_seq=first, **kwargs)
-        except TypeError:
-            if first > 0:
-                log.warning("%s: front-end cannot continue submap numbering at %d", self.id,
-                            first)
-            return LocalSlam(**kwargs)
+        if first > 0:
+            # LocalSlam has no first-sequence option yet; its open submap is numbered by
+            # ``_seq`` (see agent/slam/frontend.py), which nothing has used before the first
+            # reading, so renumbering here is safe. Asked the front-end owner for an option.
+            slam._seq = first
+            log.info("%s: resuming submap numbering at %d", self.id, first)
+        return slam
 
     async def _sensor_loop(self) -> None:
         source = open_source(self.cfg.sensors)
@@ -359,22 +362,19 @@ class Agent:
             await asyncio.sleep(0)
 
     async def _match_in_thread(self, res) -> None:
-        """Run this cycle's matcher searches in a worker thread (the loop keeps receiving and
-        sending meanwhile), then hold the matcher off long enough to keep its duty cycle."""
-        jobs = self.cycle.next_jobs()
-        if not jobs:
-            return
+        """Run one matching pass in a worker thread on a snapshot of the graph (the loop keeps
+        receiving and sending meanwhile), then hold the matcher off long enough to keep its
+        duty cycle."""
+        snap = self.cycle.snapshot()
         t0 = time.perf_counter()
-        for source, target, prior in jobs:
-            found = await asyncio.to_thread(self.cycle.run_job, source, target, prior)
-            res.matches_tried += 1
-            if found is not None:
-                t, s, z, info, score = found
-                self._emit(match_message(self.fleet, self.id, t, s, z, info, score,
-                                         self.clock.now()))
-                res.matches.append(found)
+        tried, found = await asyncio.to_thread(self.cycle.match, snap, self.clock.now())
         spent = time.perf_counter() - t0
         res.match_s += spent
+        res.matches_tried += tried
+        for t, s, z, info, score in found:
+            self._emit(match_message(self.fleet, self.id, t, s, z, info, score,
+                                     self.clock.now()))
+            res.matches.append((t, s, z, info, score))
         duty = self.cycle.options.matcher_duty
         self._matcher_free_at = time.perf_counter() + spent * (1.0 - duty) / duty
 
@@ -389,6 +389,8 @@ class Agent:
         return self._map_cache[1]
 
     async def _q_digest(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        if self.resync is not None:  # one definition of "what we hold" for resync and users
+            return await self.resync.digest_handler(key, params)
         entries = storage.entries(self.store, params.get("prefix", keys.fleet_prefix(self.fleet)))
         entries = {k: v for k, v in entries.items() if _is_item(k)}
         body = Digest.of(self.id, self.clock.now(), entries,

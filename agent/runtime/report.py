@@ -76,54 +76,44 @@ def estimated_trajectories(summaries: dict[str, Any], master_graph: dict | None
     return out
 
 
-def ate(est: dict[str, np.ndarray], ground_truth) -> tuple[float, dict[str, float]]:
-    per = {}
-    sq = []
-    for robot, tr in est.items():
-        truth = ground_truth.pose(robot, tr[:, 0])
-        err = np.hypot(tr[:, 1] - truth[:, 0], tr[:, 2] - truth[:, 1])
-        per[robot] = float(np.sqrt(np.mean(err ** 2)))
-        sq.append(err ** 2)
-    if not sq:
-        return float("nan"), per
-    return float(np.sqrt(np.mean(np.concatenate(sq)))), per
+def ate(est: dict[str, np.ndarray], ground_truth, align: bool = False
+        ) -> tuple[float, dict[str, float]]:
+    """Fleet ATE (RMS, m) and each robot's, via ``agent.eval.trajectory.fleet_ate``."""
+    from agent.eval.trajectory import fleet_ate
+
+    if not est:
+        return float("nan"), {}
+    whole, per = fleet_ate({r: (tr[:, 0], tr[:, 1:4]) for r, tr in est.items()},
+                           ground_truth, align=align)
+    return whole.rmse, {r: v.rmse for r, v in per.items()}
 
 
 def map_quality(gmap, ground_truth, tolerance_m: float = 0.2) -> dict[str, float] | None:
-    """Occupied-cell precision and recall within ``tolerance_m``, against the cells of the world
-    raster some laser beam actually saw (what a map could contain)."""
+    """Occupied-cell precision and recall within ``tolerance_m`` (``agent.eval.map_quality``);
+    recall counts only true cells some simulated beam hit (what any map could contain)."""
     if gmap is None:
         return None
-    try:
-        from agent.eval.map_quality import occupancy_precision_recall
-    except ImportError:
-        occupancy_precision_recall = None
-    if occupancy_precision_recall is not None:
-        return dict(occupancy_precision_recall(gmap, ground_truth, tolerance_m=tolerance_m))
-    from scipy import ndimage
+    from agent.eval.map_quality import map_quality as quality
 
-    from agent.submap import OCCUPIED_THRESHOLD
-
-    res = float(gmap.resolution)
-    truth = ground_truth.occupancy >= OCCUPIED_THRESHOLD
-    if ground_truth.seen is not None and ground_truth.seen.any():
-        truth = truth & ground_truth.seen
-    est_rc = np.argwhere(gmap.r > OCCUPIED_THRESHOLD)
-    if len(est_rc) == 0 or not truth.any():
-        return {"precision": 0.0, "recall": 0.0, "occupied_cells": int(len(est_rc))}
-    # distances to the nearest true (resp. estimated) occupied cell, on the truth raster
-    tres = float(ground_truth.resolution)
-    d_truth = ndimage.distance_transform_edt(~truth) * tres
-    xy = np.column_stack([gmap.origin[0] + (est_rc[:, 1] + 0.5) * res,
-                          gmap.origin[1] + (est_rc[:, 0] + 0.5) * res])
-    ti = np.clip((xy / tres).astype(int), 0, np.array(truth.shape[::-1]) - 1)
-    precision = float(np.mean(d_truth[ti[:, 1], ti[:, 0]] <= tolerance_m))
-    est_raster = np.zeros_like(truth)
-    est_raster[ti[:, 1], ti[:, 0]] = True
-    d_est = ndimage.distance_transform_edt(~est_raster) * tres
-    recall = float(np.mean(d_est[truth] <= tolerance_m))
-    return {"precision": precision, "recall": recall, "occupied_cells": int(len(est_rc)),
+    seen = ground_truth.seen if ground_truth.seen is not None and ground_truth.seen.any() \
+        else None
+    q = quality(gmap.r, gmap.origin, float(gmap.resolution), ground_truth.occupancy,
+                truth_resolution=float(ground_truth.resolution),
+                truth_origin=ground_truth.origin, tolerance=tolerance_m, truth_mask=seen)
+    return {"precision": q.precision, "recall": q.recall, "f1": q.f1,
+            "estimated_cells": q.estimated_cells, "truth_cells": q.truth_cells,
             "tolerance_m": tolerance_m}
+
+
+def simulated_truth(scenario, seed: int, duration: float):
+    """Ground truth with the ``seen`` raster filled: the simulator replayed (without the
+    agents; it runs far faster than real time) so recall is judged on what was observable."""
+    from agent.sim import FleetSimulator
+
+    sim = FleetSimulator(scenario, seed=seed)
+    for _ in sim.run(duration):
+        pass
+    return sim.ground_truth
 
 
 def _timing(values: list[float]) -> dict[str, float]:
@@ -140,14 +130,14 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                  converged_at: float | None, run_dir: Path,
                  recovery: list | None = None) -> dict[str, Any]:
     from agent.runtime.demo import closed_submaps, max_disagreement
-    from agent.sim import FleetSimulator
 
-    gt = FleetSimulator(scenario, seed=seed).ground_truth
+    gt = simulated_truth(scenario, seed, duration)
     graphs = final.graphs
     mg = graphs.get(master)
     dt, dr = max_disagreement(graphs, master)
     est = estimated_trajectories(summaries, mg)
     ate_all, ate_per = ate(est, gt)
+    ate_aligned, _ = ate(est, gt, align=True)
     gmap = decode_raw_map(raw_map)
     # completeness: equal full digests, and each agent's missing items named
     entries = {a: (d.entries if d is not None else None) for a, d in digests.items()}
@@ -190,7 +180,7 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         "scenario": scenario.name, "seed": seed, "agents": [master, *robots],
         "robot_seconds": duration, "clock_scale": scale,
         "wall_s": wall_s, "realtime_factor": duration / wall_s if wall_s > 0 else None,
-        "ate_m": ate_all, "ate_per_robot_m": ate_per,
+        "ate_m": ate_all, "ate_per_robot_m": ate_per, "ate_aligned_m": ate_aligned,
         "max_pose_disagreement_m": dt, "max_pose_disagreement_deg": float(np.rad2deg(dr)),
         "kbit_per_s_per_robot": kbps, "traffic": traffic,
         "all_agents_complete": complete, "missing_items": {a: m[:20] for a, m in missing.items()},
@@ -201,6 +191,8 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         "constraint_kinds": (mg or {}).get("constraint_kinds", {}),
         "lockdowns": (mg or {}).get("lockdowns", 0),
         "map_quality": map_quality(gmap, gt),
+        "map_size_m": (None if gmap is None else
+                       [gmap.r.shape[1] * gmap.resolution, gmap.r.shape[0] * gmap.resolution]),
         "timings_ms": timings,
         "rejected_payloads": rejects,
         "faults": str(faults) if faults else None,
@@ -218,13 +210,11 @@ ODOMETRY_COLOUR = (110, 150, 230)
 MATCH_COLOUR = (255, 0, 255)
 
 
-def draw_map(gmap, scenario, seed: int, summaries: dict, master_graph: dict | None) -> np.ndarray:
+def draw_map(gmap, gt, summaries: dict, master_graph: dict | None) -> np.ndarray:
     """RGB picture: the master's map, true paths (green), estimated paths (one colour per
     robot), and the constraint graph (odometry light blue, loop closures magenta)."""
     from agent.mapbuilder.builder.outputs import draw_polylines, map_image
-    from agent.sim import FleetSimulator
 
-    gt = FleetSimulator(scenario, seed=seed).ground_truth
     img = np.repeat(map_image(gmap)[:, :, None], 3, axis=2)
     poses = {(n["robot"], n["seq"]): np.asarray(n["pose"]) for n in (master_graph or {})
              .get("nodes", [])}
@@ -264,6 +254,7 @@ def markdown(r: dict[str, Any]) -> str:
         f"| wall time | {f(r['wall_s'], 1)} s | <= 180 s |",
         f"| real-time factor (robot s / wall s) | {f(r['realtime_factor'], 2)} | |",
         f"| ATE vs ground truth | {f(r['ate_m'])} m | <= 0.5 m (paper 0.57 m vs imagery) |",
+        f"| ATE after one rigid SE(2) alignment | {f(r['ate_aligned_m'])} m | |",
         f"| largest pose disagreement with master | {f(r['max_pose_disagreement_m'] * 100, 2)}"
         f" cm / {f(r['max_pose_disagreement_deg'], 3)} deg | <= 5 cm |",
         f"| traffic, largest robot | {f(r['kbit_per_s_per_robot'], 2)} kbit/s | <= 10 kbit/s "
@@ -313,5 +304,11 @@ def write_outputs(r: dict[str, Any], run_dir: Path, scenario, summaries: dict, f
     (run_dir / "report.md").write_text(markdown(r))
     gmap = decode_raw_map(raw_map)
     if gmap is not None:
-        img = draw_map(gmap, scenario, r["seed"], summaries, final.graphs.get(master))
+        from agent.mapbuilder.builder.outputs import write_npz
+
+        write_npz(gmap, run_dir / "map.npz")
+        from agent.sim import FleetSimulator
+
+        gt = FleetSimulator(scenario, seed=r["seed"]).ground_truth
+        img = draw_map(gmap, gt, summaries, final.graphs.get(master))
         (run_dir / "map.png").write_bytes(encode_png(img))

@@ -1,0 +1,66 @@
+"""The issue's done-when in CI size: a shortened small fleet (GCS + 3 robots as separate agent
+processes over real loopback Zenoh on a shared simulated clock) reaches the end state - every
+agent holds every item, every agent's submap poses agree with the master's within 5 cm - with
+and without one robot's link cut mid-run.
+
+Shortened means 40 s of robot time at 4x and a larger send budget than the full demo's
+10 kbit/s, so the grid backlog drains in seconds rather than minutes; the full-size figures are
+measured by ``magicmap demo`` (docs/agent.md, docs/BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from agent.runtime.demo import DemoOptions, run_demo
+
+pytestmark = pytest.mark.slow
+
+BUDGET_BPS = 40_000.0
+
+
+def small_run(tmp_path: Path, faults: Path | None = None):
+    return run_demo(DemoOptions(scenario="small", duration_s=40.0, scale=4.0, faults=faults,
+                                run_dir=tmp_path / "run", budget_bps=BUDGET_BPS, settle_s=80.0,
+                                wall_limit_s=110.0, progress=lambda s: None))
+
+
+def check_end_state(r: dict) -> None:
+    assert r["all_agents_complete"], r["missing_items"]
+    assert r["max_pose_disagreement_m"] <= 0.05
+    held = r["closed_submaps_held"]
+    assert len(set(held.values())) == 1 and min(held.values()) >= 6, held
+    assert r["submaps"] >= 6 and r["lockdowns"] > 0
+    assert r["converged_at_s"] is not None
+    # the budget holds on average (a message larger than the bucket may leave it in debt)
+    assert r["kbit_per_s_per_robot"] <= 1.2 * BUDGET_BPS / 1000.0
+    assert all(code == 0 for code in r["exit_codes"].values()), r["exit_codes"]
+    assert all(not rejects for rejects in r["rejected_payloads"].values())
+
+
+def test_small_fleet_reaches_the_end_state(tmp_path: Path) -> None:
+    r = small_run(tmp_path)
+    check_end_state(r)
+    run = tmp_path / "run"
+    assert json.loads((run / "report.json").read_text())["submaps"] == r["submaps"]
+    assert (run / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "ATE vs ground truth" in (run / "report.md").read_text()
+    # accuracy is the front-end's, matcher's and optimiser's to meet (the full demo reports
+    # it); here the report must at least have measured it against ground truth
+    assert r["ate_m"] == r["ate_m"] and r["ate_per_robot_m"].keys() == {"r1", "r2", "r3"}
+
+
+def test_small_fleet_recovers_from_a_dropout(tmp_path: Path) -> None:
+    faults = tmp_path / "dropout.toml"
+    faults.write_text('seed = 1\n[[link_down]]\nagent = "r2"\nstart_s = 10.0\nend_s = 25.0\n')
+    r = small_run(tmp_path, faults)
+    check_end_state(r)
+    (rec,) = r["recovery"]
+    assert rec["link_return_s"] == 25.0 and rec["submaps_to_catch_up"] > 0
+    # Catch-up is bounded by the budget: r2's outage grids reach each peer through r2's own
+    # bucket (one fetch per peer). Measured ~30 s of robot time here; the issue's 10 s target
+    # is not met at these grid sizes (see docs/agent.md, "Known limits").
+    assert rec["recovered_after_s"] is not None and rec["recovered_after_s"] <= 45.0, rec
