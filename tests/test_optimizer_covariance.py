@@ -129,3 +129,15 @@ def test_marginal_covariance_matches_gtsam_marginals():
         rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
         expected = rot @ marg.marginalCovariance(key) @ rot.T
         np.testing.assert_allclose(marginal_covariance(g, key), expected, rtol=1e-5, atol=1e-10)
+
+
+def test_cached_factor_follows_pose_and_structure_changes():
+    g = _graph(seed=4)
+    first = marginal_covariance(g, 6)
+    np.testing.assert_array_equal(marginal_covariance(g, 6), first)  # cached, same answer
+    g.set_pose(6, g.pose(6) + np.array([0.0, 0.0, 0.3]))
+    np.testing.assert_allclose(marginal_covariance(g, 6), marginal_covariance(g.copy(), 6))
+    assert not np.allclose(marginal_covariance(g, 6), first)
+    g.add_prior(6, g.pose(6), np.eye(3) * 100.0)
+    np.testing.assert_allclose(marginal_covariance(g, 6), marginal_covariance(g.copy(), 6))
+    assert np.trace(marginal_covariance(g, 6)) < 0.1 * np.trace(first)

@@ -3,12 +3,15 @@
 The covariance of the free poses at the optimum is the inverse of the Gauss-Newton Hessian
 ``H = J^T Omega J``. Inverting H is O(n^3) and dense; instead we factorise the sparse H once and
 solve for the 3 (or 6) columns of the identity that belong to the nodes asked about, which costs
-one factorisation plus a few triangular solves. Held nodes (fixed, or the gauge node of an
-unanchored component) have zero covariance: every other covariance is relative to them.
+one factorisation plus a few triangular solves; the factorisation is kept for later calls on
+the same graph while its structure and poses are unchanged. Held nodes (fixed, or the gauge
+node of an unanchored component) have zero covariance: every other covariance is relative to
+them.
 """
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Hashable
 
 import numpy as np
@@ -19,26 +22,54 @@ from agent.mapbuilder.optimizer.spa import _Objective
 from agent.mapbuilder.optimizer.system import build_pattern, factorize
 
 
+class _Factor:
+    """The factorised Hessian of one graph at one set of poses."""
+
+    def __init__(self, graph: PoseGraph) -> None:
+        arrays = graph.arrays()
+        self.version = graph.structure_version
+        self.poses = arrays["poses"].copy()
+        self.pat = build_pattern(arrays, graph.structure_version)
+        obj = _Objective(arrays, self.pat.e_act, self.pat.p_act)
+        data = obj.linearize(self.pat, np.ascontiguousarray(self.poses.T)).hessian
+        self.lu = None
+        if self.pat.nf:
+            try:
+                self.lu = factorize(self.pat, data)
+            except RuntimeError as exc:
+                raise GraphError(f"covariance: the Hessian is singular ({exc})") from None
+
+    def current(self, graph: PoseGraph) -> bool:
+        return (self.version == graph.structure_version
+                and np.array_equal(self.poses, graph.arrays()["poses"]))
+
+
+# The matcher asks for many pairs of one graph between optimisations: keep the last factor of
+# each graph (weakly, so graphs are not kept alive) and reuse it while structure and poses are
+# unchanged.
+_FACTORS: weakref.WeakKeyDictionary[PoseGraph, _Factor] = weakref.WeakKeyDictionary()
+
+
+def _factor_for(graph: PoseGraph) -> _Factor:
+    f = _FACTORS.get(graph)
+    if f is None or not f.current(graph):
+        f = _FACTORS[graph] = _Factor(graph)
+    return f
+
+
 def _joint_covariance(graph: PoseGraph, keys: list[Hashable]) -> NDArray:
     """The ``(3k, 3k)`` joint covariance of ``keys`` at the graph's current poses."""
     idx = [graph._idx(k, "covariance") for k in keys]
-    arrays = graph.arrays()
-    pat = build_pattern(arrays, graph.structure_version)
     out = np.zeros((3 * len(keys), 3 * len(keys)))
-    blocks = pat.pos[idx]
+    f = _factor_for(graph)
+    blocks = f.pat.pos[idx]
     live = np.flatnonzero(blocks >= 0)
     if len(live) == 0:
         return out
-    obj = _Objective(arrays, pat.e_act, pat.p_act)
-    data = obj.linearize(pat, np.ascontiguousarray(arrays["poses"].T)).hessian
-    try:
-        lu = factorize(pat, data)
-    except RuntimeError as exc:
-        raise GraphError(f"covariance: the Hessian is singular ({exc})") from None
     cols = (3 * blocks[live][:, None] + np.arange(3)[None, :]).reshape(-1)
-    rhs = np.zeros((pat.size, len(cols)))
+    rhs = np.zeros((f.pat.size, len(cols)))
     rhs[cols, np.arange(len(cols))] = 1.0
-    sol = lu.solve(rhs)[cols]
+    sol = f.lu.solve(rhs)[cols]
     sel = (3 * live[:, None] + np.arange(3)[None, :]).reshape(-1)
     out[np.ix_(sel, sel)] = 0.5 * (sol + sol.T)
     return out
