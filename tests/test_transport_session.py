@@ -88,7 +88,7 @@ def test_priority_and_replacement_under_a_tight_budget():
         await declarations_reached(a, b)
         grid = a.prefix + "robots/a/submaps/0/grid"
         # Empty the bucket so what follows must queue.
-        a.publish(a.prefix + "robots/a/submaps/9/grid", b"f" * 1000, MessageClass.GRID)
+        a.publish(a.prefix + "robots/a/submaps/9/grid", b"f" * 900, MessageClass.GRID)
         await asyncio.sleep(0)
         await asyncio.sleep(0)
         for rev in range(5):  # five revisions of one open submap: only the newest survives
@@ -141,7 +141,7 @@ def test_reserve_waits_its_turn_and_is_counted():
         clock = FastClock(scale=20.0)
         (a,) = await start_fleet(["a"], clock=clock, budget_bps=8000.0, burst_bits=8000.0)
         order = []
-        a.publish(a.prefix + "g/0", b"x" * 1000, MessageClass.GRID)  # drains the bucket
+        a.publish(a.prefix + "g/0", b"x" * 900, MessageClass.GRID)  # drains the 1 kB bucket
         a.publish(a.prefix + "g/1", b"x" * 1000, MessageClass.GRID)
         r = asyncio.ensure_future(a.reserve(500, MessageClass.CONTROL))
         r.add_done_callback(lambda _: order.append(("reserve", a.stats()["classes"]["GRID"]

@@ -8,11 +8,12 @@ sends is decided here, not by Zenoh. Three priority classes share one bucket:
 * ``GRID`` - submap grids: large, and only the newest revision of an open submap matters, so a
   newer payload for the same key *replaces* the queued one in place (keeping its place in line).
 
-A message larger than the bucket depth (a big closed grid) is still sent whole: it goes out as
-soon as the bucket is full and leaves the bucket in debt, which later messages wait to repay.
-The long-run rate therefore stays exactly the budget while no message is ever split or starved
-forever. Nothing here knows about Zenoh, asyncio or wall time: callers pass ``now`` in seconds of
-the shared (possibly simulated) clock.
+A message larger than the bucket depth (a big closed grid) is still sent whole: while it is
+next in line the bucket may fill up to its size (the burst is one largest message), and it goes
+once its own tokens are there. Tokens are never borrowed for it, so a lockdown queued right
+after a big grid waits only for its own few bytes, and the long-run rate is exactly the budget.
+Nothing here knows about Zenoh, asyncio or wall time: callers pass ``now`` in seconds of the
+shared (possibly simulated) clock.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class MessageClass(enum.IntEnum):
 
 
 class TokenBucket:
-    """Bits-per-second token bucket on an external clock, allowing debt for oversized messages.
+    """Bits-per-second token bucket on an external clock that can save up for one big message.
 
     ``rate_bps`` may be ``None`` (unlimited). The bucket starts full. A fault-injected bandwidth
     cap changes the rate with :meth:`set_rate`, which first credits the time elapsed at the old
@@ -48,15 +49,21 @@ class TokenBucket:
         self.capacity_bits = float(capacity_bits)
         self._tokens = float(capacity_bits)
         self._last = float(now)
+        self._awaited = 0.0  # size of the message waiting for tokens, if bigger than the depth
 
     def _refill(self, now: float) -> None:
-        # Time never runs backwards for the bucket: a clock hiccup must not mint tokens later.
+        """Credit the time since the last call, up to the depth or the awaited message's size.
+
+        Refilling never takes tokens away: what was saved up for a big message stays until
+        spent. Time never runs backwards for the bucket (a clock hiccup must not mint tokens).
+        """
         dt = max(0.0, now - self._last)
         self._last = max(self._last, now)
+        top = max(self.capacity_bits, self._awaited)
         if self.rate_bps is None:
-            self._tokens = self.capacity_bits
+            self._tokens = max(self._tokens, top)
         else:
-            self._tokens = min(self.capacity_bits, self._tokens + dt * self.rate_bps)
+            self._tokens = max(self._tokens, min(top, self._tokens + dt * self.rate_bps))
 
     def set_rate(self, rate_bps: float | None, now: float) -> None:
         """Switch to ``rate_bps`` from ``now`` on."""
@@ -74,17 +81,20 @@ class TokenBucket:
     def wait_time(self, size_bits: float, now: float) -> float:
         """Clock seconds until a message of ``size_bits`` may go (0 when it may go now).
 
-        An oversized message needs only a full bucket; the rest becomes debt.
+        Asking for an oversized message lets the bucket fill up to that size.
         """
-        self._refill(now)
-        deficit = min(size_bits, self.capacity_bits) - self._tokens
+        self._refill(now)  # up to now at the old ceiling, then save up for this message
+        self._awaited = size_bits
+        deficit = size_bits - self._tokens
         if deficit <= 0 or self.rate_bps is None:
             return 0.0
         return deficit / self.rate_bps
 
     def consume(self, size_bits: float, now: float) -> None:
-        """Take ``size_bits``: after ``wait_time`` said 0, or to charge a query reply as debt."""
+        """Take ``size_bits`` (after ``wait_time`` said 0; or a sent query's few bytes, which
+        may leave the bucket briefly in debt)."""
         self._refill(now)
+        self._awaited = 0.0
         if self.rate_bps is not None:
             self._tokens -= size_bits
 

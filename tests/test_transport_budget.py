@@ -1,0 +1,77 @@
+"""The token bucket and the priority queue on their own (pure: no Zenoh, explicit times)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from agent.transport.budget import MessageClass, QueuedMessage, SendQueue, TokenBucket
+
+
+def test_bucket_refills_at_rate_up_to_its_depth():
+    b = TokenBucket(1000.0, 2000.0, now=0.0)
+    assert b.wait_time(2000, 0.0) == 0.0
+    b.consume(2000, 0.0)
+    assert math.isclose(b.wait_time(500, 0.0), 0.5)
+    assert math.isclose(b.tokens(0.25), 250.0)
+    assert b.tokens(100.0) == 2000.0  # never more than the depth after idling
+    assert b.tokens(50.0) == 2000.0  # a clock going backwards mints nothing
+
+
+def test_oversized_message_saves_up_then_leaves_no_debt():
+    b = TokenBucket(1000.0, 2000.0, now=0.0)
+    # 5000 bits needs the bucket to save up beyond its depth: 3 s more.
+    assert math.isclose(b.wait_time(5000, 0.0), 3.0)
+    assert math.isclose(b.wait_time(5000, 2.0), 1.0)  # asking again loses nothing
+    assert b.wait_time(5000, 3.0) == 0.0
+    b.consume(5000, 3.0)
+    assert math.isclose(b.tokens(3.0), 0.0)
+    # A small control message right after waits only for its own bits.
+    assert math.isclose(b.wait_time(100, 3.0), 0.1)
+
+
+def test_rate_change_credits_elapsed_time_at_the_old_rate():
+    b = TokenBucket(1000.0, 10_000.0, now=0.0)
+    b.consume(10_000, 0.0)
+    b.set_rate(100.0, 2.0)  # 2 s at 1000 bit/s = 2000 bits
+    assert math.isclose(b.tokens(2.0), 2000.0)
+    assert math.isclose(b.tokens(3.0), 2100.0)
+    unlimited = TokenBucket(None, 1000.0, now=0.0)
+    unlimited.consume(10**9, 0.0)
+    assert unlimited.wait_time(10**9, 0.0) == 0.0
+
+
+@pytest.mark.parametrize("rate", [0.0, -5.0, math.nan, math.inf])
+def test_bad_rates_are_refused(rate):
+    with pytest.raises(ValueError, match="rate"):
+        TokenBucket(rate, 1000.0, now=0.0)
+    with pytest.raises(ValueError, match="capacity"):
+        TokenBucket(1000.0, 0.0, now=0.0)
+
+
+def _m(key: str, cls: MessageClass, payload: bytes = b"x") -> QueuedMessage:
+    return QueuedMessage(key, payload, cls)
+
+
+def test_queue_orders_by_class_then_age_and_replaces_in_place():
+    q = SendQueue()
+    q.push(_m("g/1", MessageClass.GRID, b"old"))
+    q.push(_m("g/2", MessageClass.GRID))
+    q.push(_m("p", MessageClass.POSE))
+    q.push(_m("c/1", MessageClass.CONTROL))
+    r = q.push(_m("g/1", MessageClass.GRID, b"new"))
+    assert r.replaced and len(q) == 4
+    q.push(_m("c/1", MessageClass.CONTROL), replace=False)  # kept twice when asked
+    order = [(m.key, m.payload) for m in iter(q.pop, None)]
+    assert order == [("c/1", b"x"), ("c/1", b"x"), ("p", b"x"), ("g/1", b"new"), ("g/2", b"x")]
+
+
+def test_queue_evicts_the_oldest_when_a_class_is_full():
+    q = SendQueue(max_per_class=2)
+    q.push(_m("g/1", MessageClass.GRID))
+    q.push(_m("g/2", MessageClass.GRID))
+    r = q.push(_m("g/3", MessageClass.GRID))
+    assert r.evicted is not None and r.evicted.key == "g/1"
+    assert q.push(_m("c", MessageClass.CONTROL)).evicted is None  # other classes unaffected
+    assert q.depth(MessageClass.GRID) == 2 and q.queued_bytes(MessageClass.GRID) == 2 * 4
