@@ -15,7 +15,7 @@ from transport_helpers import (
     wait_until,
 )
 
-from agent.transport import MessageClass, Transport, TransportOptions
+from agent.transport import MessageClass, Transport, TransportError, TransportOptions
 from agent.transport.wire import decode_attachment
 
 pytestmark = pytest.mark.timeout(60)
@@ -253,6 +253,10 @@ def test_bad_input_is_refused_with_a_reason():
 
     async def main():
         (a,) = await start_fleet(["a"])
+        taken = Transport(TransportOptions(listen=a.options.listen, multicast_scouting=False),
+                          fleet=a.fleet, agent_id="b")
+        with pytest.raises(TransportError, match="cannot open the Zenoh session.*in use"):
+            await taken.start()
         with pytest.raises(TypeError, match="bytes"):
             a.publish(a.prefix + "x", "text", MessageClass.GRID)
         with pytest.raises(ValueError, match="outside"):

@@ -5,7 +5,7 @@ are pure and usable on their own. See ``docs/transport.md``.
 """
 
 from agent.transport.budget import MessageClass, SendQueue, TokenBucket
-from agent.transport.session import Transport, TransportOptions
+from agent.transport.session import Transport, TransportError, TransportOptions
 from agent.transport.stats import TransportStats
 
 __all__ = [
@@ -13,6 +13,7 @@ __all__ = [
     "SendQueue",
     "TokenBucket",
     "Transport",
+    "TransportError",
     "TransportOptions",
     "TransportStats",
 ]

@@ -25,6 +25,7 @@ All public methods are called on the event loop.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import inspect
 import json
 import logging
@@ -56,6 +57,10 @@ QueryHandler = Callable[[str, dict[str, str]], Awaitable[list[tuple[str, bytes]]
 """``async handler(key, params) -> [(reply_key, payload), ...]``; ``key`` is the query's key
 expression (it may hold wildcards), each ``reply_key`` a concrete key it matches."""
 MembershipCallback = Callable[[str, bool], Any]
+
+
+class TransportError(RuntimeError):
+    """The session could not be opened (port in use, no router reachable...); says which."""
 
 
 class ClockLike(Protocol):
@@ -193,7 +198,14 @@ class Transport:
         self._bucket = TokenBucket(rate, burst, now)
         conf = self.options.zenoh_config()
         # Opening may take a moment (it binds listeners, dials endpoints): keep the loop free.
-        self._session = await asyncio.to_thread(zenoh.open, conf)
+        try:
+            self._session = await asyncio.to_thread(zenoh.open, conf)
+        except zenoh.ZError as err:
+            first = str(err).split(" at /", 1)[0]  # Zenoh appends Rust source locations
+            raise TransportError(
+                f"agent {self.agent_id}: cannot open the Zenoh session ({self.options.mode}, "
+                f"listen {self.options.listen}, connect {self.options.connect}): {first}"
+            ) from None
         liveliness = self._session.liveliness()
         self._entities.append(
             liveliness.declare_subscriber(
@@ -220,8 +232,12 @@ class Transport:
         for r in self._reservations.values():
             if not r.future.done():
                 r.future.cancel()
-        for t in list(self._handler_tasks):
+        pending = list(self._handler_tasks)
+        for t in pending:
             t.cancel()
+        for t in pending:  # their `finally` finalises open queries before the session goes
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
         if self._session is not None:
             session = self._session
             token, entities = self._token, self._entities
