@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import time
+import zlib
 from typing import Any
 
 import numpy as np
@@ -89,7 +90,7 @@ def _submaps(world: World, routes: dict[str, np.ndarray], prefix: str, max_per_r
     for r, route in sorted(routes.items()):
         for k, poses in enumerate(_cut(route, 4.0, 0.25, max_per_robot)):
             sid = SubmapId(f"{prefix}{r}", k)
-            subs[sid] = build_submap(world, poses, sid, seed=seed + 7919 * k + hash(r) % 1000,
+            subs[sid] = build_submap(world, poses, sid, seed=seed + 7919 * k + zlib.crc32(r.encode()) % 1000,
                                      pose_noise=(0.004, 0.0008))
             truth[sid] = poses[0]
     return subs, truth

@@ -23,8 +23,8 @@ def pair():
     rng = np.random.default_rng(5)
     p = free_start(world, rng)
     q = compose(p, [1.2, -0.7, 0.25])
-    a = build_submap(world, straight_path(p), SubmapId("a", 0), seed=1)
-    b = build_submap(world, straight_path(q, turn_rad=0.3), SubmapId("b", 0), seed=2)
+    a = build_submap(world, straight_path(p, spacing_m=0.5), SubmapId("a", 0), seed=1)
+    b = build_submap(world, straight_path(q, spacing_m=0.5, turn_rad=0.3), SubmapId("b", 0), seed=2)
     return a, b, relative(p, q)
 
 

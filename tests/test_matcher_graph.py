@@ -131,8 +131,8 @@ def test_cycle_joins_two_robots_with_a_correct_constraint():
     p = free_start(world, rng)
     q = compose(p, [1.0, 0.8, 0.2])
     a, b = SubmapId("r1", 0), SubmapId("r2", 0)
-    subs = {a: build_submap(world, straight_path(p), a, seed=1),
-            b: build_submap(world, straight_path(q, turn_rad=0.3), b, seed=2)}
+    subs = {a: build_submap(world, straight_path(p, spacing_m=0.5), a, seed=1),
+            b: build_submap(world, straight_path(q, spacing_m=0.5, turn_rad=0.3), b, seed=2)}
     g = PoseGraph()
     # GPS-like priors: each submap anchored with 1.5 m / 6 deg noise
     noise = np.array([1.2, -0.9, 0.08])

@@ -29,8 +29,8 @@ def pairs():
         rng = np.random.default_rng(seed + 10)
         p = free_start(world, rng)
         q = compose(p, [rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-0.4, 0.4)])
-        a = build_submap(world, straight_path(p), SubmapId("a", seed), seed=seed)
-        b = build_submap(world, straight_path(q, turn_rad=0.4), SubmapId("b", seed),
+        a = build_submap(world, straight_path(p, spacing_m=0.5), SubmapId("a", seed), seed=seed)
+        b = build_submap(world, straight_path(q, spacing_m=0.5, turn_rad=0.4), SubmapId("b", seed),
                          seed=seed + 100, pose_noise=(0.005, 0.001))
         out.append((a, b, relative(p, q), rng))
     return out
@@ -87,8 +87,8 @@ def test_corridor_match_is_penalised():
     world = make_corridor_world()
     p = np.array([30.0, 3.5, 0.0])
     q = compose(p, [2.0, 0.1, 0.05])
-    a = build_submap(world, straight_path(p), SubmapId("a", 0), seed=1)
-    b = build_submap(world, straight_path(q), SubmapId("b", 0), seed=2)
+    a = build_submap(world, straight_path(p, spacing_m=0.5), SubmapId("a", 0), seed=1)
+    b = build_submap(world, straight_path(q, spacing_m=0.5), SubmapId("b", 0), seed=2)
     matcher = SubmapMatcher(MatcherOptions(method="branch_bound", use_gpu=False))
     r = matcher.match(b, a, PosePrior(relative(p, q) + [1.0, 0.0, 0.0],
                                       np.diag([3.0**2, 3.0**2, 0.2**2])))
