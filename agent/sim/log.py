@@ -40,6 +40,9 @@ from agent.sim.world import InterferenceZone, Ramp, RoughPatch, World
 
 FORMAT = "magicmap-sim-log"
 VERSION = 1
+END = "END"
+"""Kind of the last record of every stream, holding the reading count: a stream without it was
+cut short (a crash while writing, a truncated copy) and reading it raises LogError."""
 
 
 class LogError(ValueError):
@@ -99,8 +102,8 @@ def decode(record: list) -> SensorReading:
         if kind == "K":
             pos = np.frombuffer(record[2], "<f8").reshape(-1, 2).copy()
             return KnownMovers(stamp=stamp, positions=pos, radius=float(record[3]))
-    except (IndexError, TypeError, ValueError) as exc:
-        raise LogError(f"malformed {record[:1]!r} record: {exc}") from exc
+    except (IndexError, KeyError, TypeError, ValueError) as exc:
+        raise LogError(f"malformed {str(record)[:20]!r} record: {exc}") from exc
     raise LogError(f"unknown record kind {record[:1]!r}")
 
 
@@ -121,6 +124,8 @@ def write_log(sim: FleetSimulator, out: str | Path, duration: float | None = Non
         for name, reading in sim.run(duration):
             writers[name].write(packer.pack(encode(reading)))
             counts[name] += 1
+        for name, w in writers.items():
+            w.write(packer.pack([END, counts[name]]))
     finally:
         for w in writers.values():
             w.close()
@@ -177,8 +182,17 @@ def read_log(log_dir: str | Path, robot: str) -> Iterator[SensorReading]:
         reader = zstandard.ZstdDecompressor().stream_reader(f)
         unpacker = msgpack.Unpacker(reader, raw=False, max_buffer_size=64 << 20)
         index = 0
+        ended = False
         try:
             for record in unpacker:
+                if ended:
+                    raise LogError(f"{path}: data after the end record")
+                if isinstance(record, list) and record[:1] == [END]:
+                    if len(record) != 2 or record[1] != index:
+                        raise LogError(f"{path}: end record says {record[1:]} readings, "
+                                       f"read {index}")
+                    ended = True
+                    continue
                 try:
                     yield decode(record)
                 except LogError as exc:
@@ -188,6 +202,8 @@ def read_log(log_dir: str | Path, robot: str) -> Iterator[SensorReading]:
             if isinstance(exc, LogError):
                 raise
             raise LogError(f"{path}: corrupt after record {index}: {exc}") from exc
+        if not ended:
+            raise LogError(f"{path}: truncated after record {index} (no end record)")
 
 
 def read_fleet(log_dir: str | Path) -> Iterator[tuple[str, SensorReading]]:

@@ -109,14 +109,17 @@ def cast(poses: NDArray, pattern: BeamPattern, owner: NDArray, segments: NDArray
     k0 = np.ceil(rel - 1e-9).astype(np.int64)
     k1 = np.floor(rel + span / pattern.increment + 1e-9).astype(np.int64)
     counts = np.maximum(k1 - k0 + 1, 0)
-    # A segment seen edge-on through the sensor covers no useful beams; drop it.
-    counts[span > np.pi - 1e-6] = 0
+    # A segment whose line passes through the sensor is seen edge-on: a zero-thickness wall
+    # has no face to hit (and the range formula would divide 0 by 0). Drop it.
+    ex, ey = bx - ax, by - ay
+    line_distance = np.abs(ax * ey - ay * ex) / np.maximum(np.hypot(ex, ey), 1e-12)
+    counts[(span > np.pi - 1e-6) | (line_distance < 1e-6)] = 0
     keep = counts > 0
     if not keep.any():
         return out.reshape(n_scans, n)
     counts, k0 = counts[keep], k0[keep]
     ax, ay = ax[keep], ay[keep]
-    ex, ey = bx[keep] - ax, by[keep] - ay
+    ex, ey = ex[keep], ey[keep]
     numer = ax * ey - ay * ex
     scan = owner[keep]
     pair = np.repeat(np.arange(len(counts)), counts)

@@ -39,9 +39,9 @@ def build(seed: int = 0) -> Scenario:
     b.box(36.5, 25.5, 6.0, 2.4)
     for y in (8.0, 11.0, 14.0, 17.0):
         b.post(26.0, y, 0.25)
-    b.box(30.0, 28.6, 1.4, 1.0)                           # transformer
+    b.box(30.0, 25.2, 1.4, 1.0)                           # transformer
     b.wall(32.5, 6.5, 39.7, 6.5, gaps=[(3.5, 2.0)])       # a fence with a gate
-    b.magnetic(30.0, 28.6, 6.0, 35.0)
+    b.magnetic(30.0, 25.2, 6.0, 35.0)
     b.ramp(25.0, 21.5, 29.0, 23.5, 0.4)
     b.rough_ground(34.5, 8.0, 38.0, 17.0, 0.08)
     world = b.build()
