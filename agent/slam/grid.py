@@ -183,8 +183,8 @@ class LogOddsGrid:
 def vertical_cost(
     distances: NDArray[np.float64], heights: NDArray[np.float64], options: GridOptions
 ) -> tuple[NDArray[np.float64], NDArray[np.uint8]]:
-    """Per-segment vertical cost of a terrain profile: the steeper of the segment's slope
-    (against ``slope_max``) and its height step (against ``step_max``), at segment midpoints.
+    """Per-segment vertical cost of a terrain profile: the segment's slope against
+    ``slope_max``, at segment midpoints (a kerb between two close samples is a steep segment).
 
     Returns the midpoints' distances ahead and their uint8 costs. Non-finite samples break the
     profile: segments touching them are dropped.
@@ -198,6 +198,6 @@ def vertical_cost(
     dd, dh = np.diff(d), np.abs(np.diff(h))
     ok = np.isfinite(dd) & np.isfinite(dh) & (dd > 1e-6)
     slope = np.arctan2(dh[ok], dd[ok])
-    cost = np.maximum(slope / options.slope_max, dh[ok] / options.step_max)
+    cost = slope / options.slope_max
     mid = 0.5 * (d[:-1] + d[1:])[ok]
     return mid, np.round(np.clip(cost, 0.0, 1.0) * 255).astype(np.uint8)

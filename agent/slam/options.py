@@ -113,9 +113,7 @@ class GridOptions:
     crop_margin: int = 1
     """Cells kept around the observed bounding box when rendering."""
     slope_max: float = 0.6
-    """Terrain slope (rad) that maps to the full vertical cost 255."""
-    step_max: float = 0.25
-    """Height step (m) between profile samples that maps to the full vertical cost 255."""
+    """Terrain slope (rad, ~35 deg) that maps to the full vertical cost 255."""
 
 
 @dataclass(frozen=True, slots=True)
