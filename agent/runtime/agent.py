@@ -471,6 +471,11 @@ def _jsonable(x: Any) -> Any:
 def run_agent(cfg: AgentConfig) -> int:
     """Run one agent until SIGTERM or SIGINT; returns the process exit code."""
 
+    if cfg.clock.kind == "sim" and cfg.clock.start_wall is None:
+        log.warning("%s: simulated clock without clock.start_wall: its time starts now and is "
+                    "not shared with other agents (launch with --clock-start, or use "
+                    "deploy/launch.py --sim-start-delay)", cfg.agent.id)
+
     async def main() -> None:
         agent = Agent(cfg)
         loop = asyncio.get_running_loop()

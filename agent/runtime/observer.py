@@ -73,6 +73,10 @@ class FleetObserver:
             return data
         return None
 
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish one payload (the operator's constraints); the fleet stores and applies it."""
+        self.session.put(keys.check_key(key), payload)
+
     def agents(self, timeout_s: float = 2.0) -> list[str]:
         """Agents whose liveliness token is visible now."""
         out = []
@@ -81,3 +85,31 @@ class FleetObserver:
             if reply.ok is not None:
                 out.append(keys.parse(str(reply.ok.key_expr)).agent)
         return sorted(a for a in out if a)
+
+
+def add_connection_args(p) -> None:
+    """``--config HOST.toml`` (fleet and endpoints of that host) or ``--fleet`` + ``--connect``."""
+    p.add_argument("--config", help="a host config of the fleet: use its fleet name and connect "
+                                    "to its listen endpoints (e.g. deploy/small/gcs.toml)")
+    p.add_argument("--fleet", help="fleet name (overrides the config's)")
+    p.add_argument("--connect", action="append", default=[],
+                   help="Zenoh endpoint of an agent, e.g. tcp/127.0.0.1:7450 (repeatable)")
+    p.add_argument("--scout", action="store_true",
+                   help="find agents by multicast scouting instead of explicit endpoints")
+
+
+def observer_from_args(args) -> FleetObserver:
+    """The observer the command-line arguments describe; ValueError says what is missing."""
+    fleet, connect = args.fleet, list(args.connect)
+    if args.config:
+        from agent.config import load_config
+
+        cfg = load_config(args.config)
+        fleet = fleet or cfg.fleet.name
+        connect = connect or [ep.replace("0.0.0.0", "127.0.0.1") for ep in cfg.zenoh.listen]
+    if not fleet:
+        raise ValueError("say which fleet: --config HOST.toml or --fleet NAME")
+    if not connect and not args.scout:
+        raise ValueError("say where the fleet is: --config HOST.toml, --connect ENDPOINT or "
+                         "--scout")
+    return FleetObserver(fleet, connect, multicast_scouting=args.scout)
