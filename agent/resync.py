@@ -145,10 +145,10 @@ class Resync:
         # Catch-up replies are GRID class: they wait behind live lockdowns, constraints, poses.
         for expr in (f"{self.prefix}robots/*/**", f"{self.prefix}master/lockdowns/**",
                      keys.operator_constraint_all(f)):
-            t.queryable(expr, self._serve_items, cls=MessageClass.GRID)
+            t.queryable(expr, self._serve_items, cls=MessageClass.GRID, budgeted=True)
         if self.options.serve_digest:
             t.queryable(keys.agent_digest(f, self.agent_id), self.digest_handler,
-                        cls=MessageClass.CONTROL)
+                        cls=MessageClass.GRID, budgeted=True)
         t.on_membership(self._on_membership)
         self._tasks.append(asyncio.get_running_loop().create_task(self._periodic(),
                                                                   name="resync-periodic"))

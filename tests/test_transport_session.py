@@ -290,8 +290,8 @@ def test_query_replies_are_paid_from_the_answering_agents_budget():
             return handler
 
         slow, free = b.prefix + "agents/b/digest", b.prefix + "agents/b/map"
-        b.queryable(slow, answer(slow))
-        b.queryable(free, answer(free), budgeted=False)
+        b.queryable(slow, answer(slow), budgeted=True)
+        b.queryable(free, answer(free))
         await declarations_reached(a, b)
         t0 = clock.now()
         replies = await a.get(slow, 10.0)

@@ -495,16 +495,16 @@ class Transport:
         key_expr: str,
         handler: QueryHandler,
         cls: MessageClass = MessageClass.GRID,
-        budgeted: bool = True,
+        budgeted: bool = False,
     ) -> None:
         """Answer queries on ``key_expr`` with ``await handler(key, params)``'s replies.
 
-        Reply bytes are counted under ``cls`` (``reply_bytes``). With ``budgeted`` (default)
-        each reply waits for its tokens in priority order like a published message of class
+        Reply bytes are always counted under ``cls`` (``reply_bytes``). With ``budgeted`` each
+        reply also waits for its tokens in priority order like a published message of class
         ``cls``, so answering a large resync never starves this agent's CONTROL traffic nor
-        exceeds its budget; the querier's ``get`` timeout must allow for that wait. Pass
-        ``budgeted=False`` for operator diagnostics (map, graph) that must not wait behind
-        the fleet's traffic: they are counted, not charged.
+        exceeds its budget; the querier's ``get`` timeout must allow for that wait (resync's
+        item queryables are budgeted). Unbudgeted (the default) suits answers a user or a test
+        waits for (map, graph, digest polls): they go at once, counted but not charged.
         """
         self._require_started()
         self._check_key(key_expr)
