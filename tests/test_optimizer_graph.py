@@ -112,3 +112,29 @@ def test_copy_is_independent():
     h.add_edge(SubmapId("r1", 1), SubmapId("r2", 0), (0, 0, 0), np.eye(3))
     assert g.pose(SubmapId("r1", 0))[0] == 0.0 and g.num_edges == 1 and h.num_edges == 2
     assert h.cost() != g.cost()
+
+
+def test_neighbourhood_carries_ids_priors_kernels_and_fixes_the_boundary():
+    g = PoseGraph()
+    for k in range(6):
+        g.add_node(k, (float(k), 0.0, 0.0))
+    for k in range(5):
+        g.add_edge(k, k + 1, (1.0, 0.0, 0.0), np.eye(3), edge_id=f"o{k}")
+    g.add_edge(0, 3, (3.0, 0.0, 0.0), np.eye(3), kind="match", robust="cauchy", edge_id="m")
+    g.add_prior(1, (1.0, 0.0, 0.0), np.eye(3), edge_id="p1")
+    g.add_prior(5, (5.0, 0.0, 0.0), np.eye(3), edge_id="p5")
+    g.set_fixed(2)
+    sub = g.neighbourhood([1], depth=1)
+    assert sorted(sub.keys()) == [0, 1, 2]
+    assert set(sub.edge_errors()) == {"o0", "o1", "p1"}
+    assert sub.is_fixed(0) and sub.is_fixed(2) and not sub.is_fixed(1)  # 0: edge to 3 leaves
+    wide = g.neighbourhood([1], depth=2)
+    assert sorted(wide.keys()) == [0, 1, 2, 3]
+    assert wide.edge("m").robust.name == "cauchy" and wide.edge("m").kind == "match"
+    assert set(wide.edges_of(3)) == {"o2", "m"} and wide.is_fixed(3)
+    wide.set_pose(3, (3.0, 2.0, 0.0))  # the robust edge's cost is Cauchy's, the others' 0.5 chi2
+    chi2 = wide.edge_errors()
+    expected = 0.5 * np.log1p(chi2["m"]) + sum(0.5 * v for e, v in chi2.items() if e != "m")
+    assert wide.cost() == pytest.approx(expected, rel=1e-12)
+    new = wide.add_edge(0, 2, (2.0, 0.0, 0.0), np.eye(3))
+    assert new not in g.edge_errors()

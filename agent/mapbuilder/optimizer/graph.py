@@ -14,7 +14,6 @@ leaves the graph exactly as it was.
 from __future__ import annotations
 
 import itertools
-from collections import deque
 from collections.abc import Hashable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -499,44 +498,47 @@ class PoseGraph:
         """A copy of the nodes within ``depth`` edges of ``keys`` and the constraints among them.
 
         Nodes on the boundary (with an edge leaving the neighbourhood) are fixed in the copy, so
-        optimising it moves only the inside while respecting the rest of the graph.
+        optimising it moves only the inside while respecting the rest of the graph. The search
+        is a vectorised breadth-first expansion over the edge arrays (the matcher's validation
+        calls this for every candidate), and the copy reuses the validated rows as they are.
         """
         seeds = [self._idx(k, "neighbourhood") for k in keys]
-        dist = {s: 0 for s in seeds}
-        queue = deque(seeds)
-        e = self._edges
-        while queue:
-            u = queue.popleft()
-            if dist[u] >= depth:
-                continue
-            for eid in self._adj[u]:
-                is_prior, s = self._slot[eid]
-                if is_prior:
-                    continue
-                v = int(e.j[s]) if int(e.i[s]) == u else int(e.i[s])
-                if v not in dist:
-                    dist[v] = dist[u] + 1
-                    queue.append(v)
-        inside = sorted(dist)
-        inset = set(inside)
+        n = len(self._keys)
+        e, q = self._edges, self._priors
+        ei, ej = e.i[: e.n], e.j[: e.n]
+        inside = np.zeros(n, dtype=bool)
+        inside[seeds] = True
+        for _ in range(max(depth, 0)):
+            grown = inside.copy()
+            grown[ej[inside[ei]]] = True
+            grown[ei[inside[ej]]] = True
+            if np.array_equal(grown, inside):
+                break
+            inside = grown
+        nodes = np.flatnonzero(inside)
+        edge_rows = np.flatnonzero(inside[ei] & inside[ej])
+        leaving = inside[ei] != inside[ej]
+        boundary = np.zeros(n, dtype=bool)
+        boundary[ei[leaving]] = True
+        boundary[ej[leaving]] = True
+        prior_rows = np.flatnonzero(inside[q.i[: q.n]])
         sub = PoseGraph()
-        for u in inside:
-            sub.add_node(self._keys[u], self._poses[u], fixed=bool(self._fixed[u]))
-        for u in inside:
-            for eid in self._adj[u]:
-                is_prior, s = self._slot[eid]
-                if is_prior:
-                    if eid not in sub._slot:
-                        p = self._priors
-                        sub.add_prior(self._keys[u], p.z[s], p.info[s], p.kinds[s], edge_id=eid)
-                    continue
-                a, b = int(e.i[s]), int(e.j[s])
-                if a in inset and b in inset:
-                    if eid not in sub._slot:
-                        sub.add_edge(self._keys[a], self._keys[b], e.z[s], e.info[s],
-                                     e.kinds[s], e.kernels[s], edge_id=eid)
-                else:
-                    sub.set_fixed(self._keys[u])
+        sub.add_nodes([self._keys[u] for u in nodes], self._poses[nodes])
+        sub._fixed[: len(nodes)] = self._fixed[nodes] | boundary[nodes]
+        remap = np.full(n, -1, dtype=np.int64)
+        remap[nodes] = np.arange(len(nodes))
+        for table, target, rows in ((e, sub._edges, edge_rows), (q, sub._priors, prior_rows)):
+            ids = [table.ids[r] for r in rows]
+            slots = target.append(ids, remap[table.i[rows]], remap[table.j[rows]], table.z[rows],
+                                  table.info[rows], [table.kinds[r] for r in rows],
+                                  [table.kernels[r] for r in rows])
+            is_prior = table is q
+            for eid, slot, a, b in zip(ids, slots, target.i[slots], target.j[slots], strict=True):
+                sub._slot[eid] = (is_prior, slot)
+                sub._adj[a].add(eid)
+                sub._adj[b].add(eid)
+        sub._next_auto = self._next_auto
+        sub.structure_version = next(_VERSIONS)
         return sub
 
     def copy(self) -> PoseGraph:
