@@ -9,7 +9,7 @@ source of truth, so after a (re)appearance and periodically each agent *pulls*:
 2. otherwise per bucket (``robots/<r>/``, ``master/lockdowns/<r>/``, ``operator/``) it compares
    compact digests, and for a bucket that differs asks for the full ``key -> revision`` map;
 3. it fetches the items the peer holds that we lack, or hold at an older revision, with Zenoh
-   ``get``: one query per bucket and batch, ``<bucket>**?holder=<peer>;items=<rel>+<rev>,...``.
+   ``get``: one query per bucket and batch of 8, ``<bucket>**?holder=<peer>;items=<rel>+<rev>,...``.
    Every agent answers such queries from its store (origin robot and GCS alike); ``holder``
    names the agent whose digest listed the items (so one copy comes back, not one per holder)
    and each ``rev`` the minimum revision wanted. A plain ``get`` of one item key (no
@@ -73,8 +73,9 @@ class ResyncOptions:
     """Wall seconds to wait for a digest (the peer's reply waits for its budget)."""
     fetch_timeout_s: float = 30.0
     """Wall seconds to wait for one batch of items."""
-    batch: int = 16
-    """Items asked for in one query."""
+    batch: int = 8
+    """Items asked for in one query (its replies must arrive within ``fetch_timeout_s`` even
+    when the answering agent's budget paces them: 8 grids of a few kB at 10 kbit/s is ~20 s)."""
     max_items_per_query: int = 256
     """Most items this agent answers in one query (a bigger ask is truncated, not refused)."""
     retries: int = 5

@@ -257,6 +257,8 @@ def test_bad_input_is_refused_with_a_reason():
                           fleet=a.fleet, agent_id="b")
         with pytest.raises(TransportError, match="cannot open the Zenoh session.*in use"):
             await taken.start()
+        with pytest.raises(ValueError, match="query parameter"):
+            await a.get(a.prefix + "agents/x/digest", 1.0, params={"prefix": "a;b"})
         with pytest.raises(TypeError, match="bytes"):
             a.publish(a.prefix + "x", "text", MessageClass.GRID)
         with pytest.raises(ValueError, match="outside"):

@@ -591,7 +591,10 @@ class Transport:
         if self.faults is not None and self.faults.cut_off(self.agent_id, self.clock.now()):
             return []
         if params:
-            sep = "&" if "?" in selector else "?"
+            for k, v in params.items():
+                if not k or any(ch in f"{k}{v}" for ch in ";=#") or "?" in k:
+                    raise ValueError(f"query parameter {k!r}={v!r} must not hold ';', '=' or '#'")
+            sep = ";" if "?" in selector else "?"
             selector += sep + ";".join(f"{k}={v}" for k, v in params.items())
         loop = self._loop
         done = loop.create_future()
