@@ -255,3 +255,16 @@ def test_intel_matches_gtsam(datasets):
     expected = gtsam.LevenbergMarquardtOptimizer(fg, values,
                                                  gtsam.LevenbergMarquardtParams()).optimize()
     assert res.cost_after <= fg.error(expected) * (1 + 1e-3)
+
+
+def test_optimize_local_moves_only_the_neighbourhood():
+    g, _ = _noisy_loop_graph(seed=12, n=40, loops=0)
+    g.set_fixed(0)
+    SpaOptimizer().optimize(g)
+    g.add_edge(30, 34, (3.8, 0.3, 0.1), LOOP, kind="match")
+    before = g.pose_array()
+    res = SpaOptimizer().optimize_local(g, [30, 34], depth=2)
+    moved = np.flatnonzero(np.abs(g.pose_array() - before).max(axis=1) > 0)
+    assert res.converged and res.cost_after < res.cost_before
+    assert set(moved.tolist()) <= {29, 30, 31, 32, 33, 34, 35} and len(moved) > 0
+    assert not ({28, 36} & set(moved.tolist()))  # boundary nodes were held

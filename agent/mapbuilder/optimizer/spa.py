@@ -177,6 +177,7 @@ class SpaOptimizer:
     def __init__(self, options: SpaOptions | None = None) -> None:
         self.options = options or SpaOptions()
         self._cache: tuple[weakref.ref, SystemPattern, _Objective] | None = None
+        self._local: SpaOptimizer | None = None  # for optimize_local's neighbourhood copies
         # Constraints between held nodes, in chunks (one per growth step): cost only, cached.
         self._const: list[_ConstantChunk] = []
 
@@ -207,6 +208,23 @@ class SpaOptimizer:
         its nodes changed since the last call.
         """
         return sum(chunk.cost(x) for chunk in self._const)
+
+    def optimize_local(self, graph: PoseGraph, keys, depth: int = 3) -> OptimizeResult:
+        """Re-solve only the part of the graph within ``depth`` edges of ``keys``.
+
+        The neighbourhood is copied with its boundary fixed (``PoseGraph.neighbourhood``),
+        optimised, and its free poses written back; the rest of the graph does not move. Costs
+        in the result are those of the neighbourhood. Use after a local change when a full
+        solve is too slow; a full ``optimize`` remains the exact answer.
+        """
+        sub = self._local if self._local is not None else SpaOptimizer(self.options)
+        self._local = sub
+        part = graph.neighbourhood(keys, depth)
+        res = sub.optimize(part)
+        for key, pose in zip(part.keys(), part.pose_array(), strict=True):
+            if not part.is_fixed(key):
+                graph.set_pose(key, pose)
+        return res
 
     def optimize(self, graph: PoseGraph) -> OptimizeResult:
         """Minimise the graph's cost over its free poses, starting from (and writing back) them."""
