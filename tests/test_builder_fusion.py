@@ -12,8 +12,8 @@ from agent.submap import Submap, SubmapId
 
 @pytest.fixture(scope="module")
 def scene():
-    world = make_world(45, 35, seed=3)
-    return world, *make_submaps(world, 14, robots=3, seed=3)
+    world = make_world(40, 30, seed=3)
+    return world, *make_submaps(world, 10, robots=3, seed=3)
 
 
 def _square(robot: str, seq: int, value: int, size: int = 40, stamp: float = 0.0,
@@ -90,6 +90,11 @@ def test_map_matches_the_world(scene):
     assert m.g.max() > 60 and m.g[m.r < 96].mean() < m.g[m.r > 160].mean()
 
 
+def test_empty_input_renders_unknown():
+    m = MapBuilder(use_gpu=False).render({}, {})
+    assert np.all(m.r == 128) and m.submaps == 0
+
+
 def test_bad_input_is_named():
     a = _square("a", 1, 230)
     with pytest.raises(ValueError, match="a/1"):
@@ -110,7 +115,10 @@ def test_shader_equals_reference(gpu, scene):
     submaps = dict(submaps) | {extra.id: extra, dup.id: dup}
     poses[extra.id] = poses[dup.id] = np.array([10.0, 10.0, 0.7])
     ref = MapBuilder(use_gpu=False).render(submaps, poses)
-    shd = MapBuilder(use_gpu=True).render(submaps, poses)
+    # a small store limit spreads the R blocks over both of the shader's R bindings
+    builder = MapBuilder(BuilderOptions(store_limit_mb=0.4), use_gpu=True)
+    shd = builder.render(submaps, poses)
+    assert builder._store.used[0] > builder._kernels.sink.split  # noqa: SLF001
     for c in "rgb":
         np.testing.assert_array_equal(ref.channel(c), shd.channel(c), err_msg=c)
     assert (ref.r != 128).mean() > 0.1

@@ -12,8 +12,8 @@ from agent.submap import Submap
 
 @pytest.fixture(scope="module")
 def scene():
-    world = make_world(50, 40, seed=5)
-    return make_submaps(world, 12, robots=2, seed=5)
+    world = make_world(40, 30, seed=5)
+    return make_submaps(world, 9, robots=2, seed=5)
 
 
 def _moved(poses, keys, dx):

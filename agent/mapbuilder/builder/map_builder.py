@@ -11,7 +11,6 @@ frame always equals a full render at those "drawn" poses.
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,7 +19,12 @@ from numpy.typing import NDArray
 from agent.mapbuilder.builder import depth_cost, reference
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.options import BuilderOptions
-from agent.mapbuilder.builder.packing import BLOCK_CELLS, HostSink, PackedSubmaps
+from agent.mapbuilder.builder.packing import (
+    BLOCK_CELLS,
+    HostSink,
+    PackedSubmaps,
+    known_block_tables,
+)
 from agent.mapbuilder.builder.tiles import (
     TILE,
     Region,
@@ -103,6 +107,7 @@ class MapBuilder:
         sink = self._kernels.sink if self._kernels is not None else HostSink()
         self._store = PackedSubmaps(sink, store_limit)
         self._frame: _Frame | None = None
+        self._checked: dict[SubmapId, tuple] = {}
         self._wc = depth_cost.certainty_weight(self.options)
         if 127 * self._wc >= 2**30:
             raise ValueError("BuilderOptions.certainty_weight_m2="
@@ -133,9 +138,12 @@ class MapBuilder:
         ids = sorted(k for k in submaps if k in poses)
         subs = [submaps[k] for k in ids]
         for k, sm in zip(ids, subs, strict=True):
+            if self._checked.get(k) == _version(sm):
+                continue
             if sm.id != k:
                 raise ValueError(f"MapBuilder.render: submaps[{k}] holds submap {sm.id}")
             check_submap(sm, "MapBuilder.render")
+            self._checked[k] = _version(sm)
         pose_arr = np.array([np.asarray(poses[k], dtype=np.float64).reshape(3) for k in ids],
                             dtype=np.float64).reshape(-1, 3)
         if not np.all(np.isfinite(pose_arr)):
@@ -153,6 +161,7 @@ class MapBuilder:
         pose_arr = pose_arr[inside]
         table = submap_table(subs, pose_arr, region, opts)
         offsets = self._store.sync(subs)
+        known = known_block_tables(self._store, subs)
 
         frame = self._frame
         stats = RenderStats(tiles_total=region.n_tiles, submaps_in_region=len(subs),
@@ -165,13 +174,13 @@ class MapBuilder:
             e = [a[keep_mask] for a in (frame.e_sub, frame.e_tile, frame.e_lbd, frame.e_bu,
                                         frame.e_bv)]
             e[0] = remap[e[0]]
-            new = self._entries(table, region, np.flatnonzero(changed))
+            new = self._entries(table, region, np.flatnonzero(changed), known)
             dirty[new[1]] = True  # new footprints
             e = [np.concatenate([a, b]) for a, b in zip(e, new, strict=True)]
             r_map, g_map, b_map = frame.r, frame.g, frame.b
         else:
             dirty = np.ones(region.n_tiles, dtype=bool)
-            e = list(self._entries(table, region, None))
+            e = list(self._entries(table, region, None, known))
             r_map = np.full(region.shape, 128, dtype=np.uint8)
             g_map = np.zeros(region.shape, dtype=np.uint8)
             b_map = np.zeros(region.shape, dtype=np.uint8)
@@ -229,30 +238,34 @@ class MapBuilder:
                      poses: NDArray[np.float64]) -> NDArray[np.float64]:
         """Poses to draw at: a submap that moved less than the thresholds keeps its old one."""
         frame = self._frame
-        if frame is None:
+        if frame is None or not ids:
             return poses
-        out = poses.copy()
-        opts = self.options
+        same = np.zeros(len(ids), dtype=bool)
+        old = poses.copy()
         for i, (k, sm) in enumerate(zip(ids, subs, strict=True)):
             d = frame.drawn.get(k)
-            if d is None or d.version != _version(sm):
-                continue
-            dxy = math.hypot(poses[i, 0] - d.pose[0], poses[i, 1] - d.pose[1])
-            dth = abs(math.remainder(poses[i, 2] - d.pose[2], 2 * math.pi))
-            if dxy < opts.move_threshold_m and dth < opts.turn_threshold_rad:
-                out[i] = d.pose
-        return out
+            if d is not None and d.version == _version(sm):
+                same[i] = True
+                old[i] = d.pose
+        opts = self.options
+        dxy = np.hypot(poses[:, 0] - old[:, 0], poses[:, 1] - old[:, 1])
+        dth = np.abs(np.remainder(poses[:, 2] - old[:, 2] + np.pi, 2 * np.pi) - np.pi)
+        keep = same & (dxy < opts.move_threshold_m) & (dth < opts.turn_threshold_rad)
+        return np.where(keep[:, None], old, poses)
 
     def _dirty_tiles(self, frame: _Frame, ids: list[SubmapId], subs: list[Submap],
                      poses: NDArray[np.float64], region: Region
                      ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
         """Tiles to redraw, submaps (new numbering) whose entries must be rebuilt, and old
         submaps (old numbering) whose cached entries still hold."""
-        changed = np.zeros(len(ids), dtype=bool)
+        changed = np.ones(len(ids), dtype=bool)
+        old = np.full((len(ids), 3), np.nan)
         for i, (k, sm) in enumerate(zip(ids, subs, strict=True)):
             d = frame.drawn.get(k)
-            changed[i] = d is None or d.version != _version(sm) or \
-                not np.array_equal(d.pose, poses[i])
+            if d is not None and d.version == _version(sm):
+                changed[i] = False
+                old[i] = d.pose
+        changed |= np.any(old != poses, axis=1)
         current = set(ids)
         changed_ids = {ids[i] for i in np.flatnonzero(changed)}
         keep = np.array([k in current and k not in changed_ids for k in frame.ids], dtype=bool)
@@ -261,13 +274,13 @@ class MapBuilder:
             dirty[frame.e_tile[~keep[frame.e_sub]]] = True  # old footprints
         return dirty, changed, keep
 
-    def _entries(self, table: SubmapTable, region: Region, subset: NDArray[np.int64] | None
-                 ) -> tuple[NDArray[np.int64], ...]:
+    def _entries(self, table: SubmapTable, region: Region, subset: NDArray[np.int64] | None,
+                 known: tuple[NDArray[np.int64], ...]) -> tuple[NDArray[np.int64], ...]:
         """All (submap, tile) entries of ``subset`` (all submaps when None), unsorted."""
         if subset is not None and subset.size == 0:
             z = np.zeros(0, dtype=np.int64)
             return z, z, z, z, z
-        lists = tile_lists(table, region, None, subset)
+        lists = tile_lists(table, region, None, subset, known)  # type: ignore[arg-type]
         tile = np.repeat(lists.tiles, lists.count)
         lbd = lists.lb - table.age[lists.sub]
         return lists.sub, tile, lbd, lists.bu, lists.bv

@@ -59,6 +59,8 @@ class HostSink:
 class _Slot:
     index_at: int
     version: tuple
+    known: NDArray[np.int32]
+    """Summed-area table ``(bh + 1, bw + 1)`` of the submap's stored (not all-unknown) blocks."""
 
 
 @dataclass(slots=True)
@@ -142,5 +144,21 @@ class PackedSubmaps:
         index[:, 1] = np.where(p.b_local >= 0, p.b_local + b_at, NONE)
         self.sink.write(r_at, p.r.reshape(-1), b_at, p.b.reshape(-1), i_at, index)
         self.bytes_written += p.r.nbytes + p.b.nbytes + index.nbytes
-        self.slots[sm.id] = _Slot(index_at=i_at, version=_version(sm))
+        bh, bw = -(-sm.shape[0] // BLOCK), -(-sm.shape[1] // BLOCK)
+        known = np.zeros((bh + 1, bw + 1), dtype=np.int32)
+        known[1:, 1:] = (p.r_local >= 0).reshape(bh, bw).cumsum(0).cumsum(1)
+        self.slots[sm.id] = _Slot(index_at=i_at, version=_version(sm), known=known)
         self.used = [r_at + p.r.shape[0], b_at + p.b.shape[0], i_at + index.shape[0]]
+
+
+def known_block_tables(store: PackedSubmaps, submaps: list[Submap]
+                       ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """The submaps' known-block summed-area tables, flattened: ``(flat, base, pitch)`` so that
+    table ``i`` entry ``[r, c]`` is ``flat[base[i] + r * pitch[i] + c]``."""
+    tables = [store.slots[sm.id].known for sm in submaps]
+    sizes = np.array([t.size for t in tables], dtype=np.int64)
+    base = np.cumsum(sizes) - sizes
+    pitch = np.array([t.shape[1] for t in tables], dtype=np.int64)
+    flat = np.concatenate([t.reshape(-1) for t in tables]).astype(np.int64) if tables \
+        else np.zeros(0, dtype=np.int64)
+    return flat, base, pitch

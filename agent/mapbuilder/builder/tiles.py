@@ -161,12 +161,14 @@ def footprint_tiles(table: SubmapTable, region: Region) -> NDArray[np.int64]:
     a = table.affine_f
     det = a[:, 0] * a[:, 3] - a[:, 1] * a[:, 2]
     du, dv = cu - table.u0[:, None], cv - table.v0[:, None]
-    gx = (a[:, 3, None] * du - a[:, 1, None] * dv) / det[:, None] + 0.5
-    gy = (-a[:, 2, None] * du + a[:, 0, None] * dv) / det[:, None] + 0.5
-    tx0 = np.floor(gx.min(axis=1) / TILE) - 1
-    ty0 = np.floor(gy.min(axis=1) / TILE) - 1
-    tx1 = np.floor(gx.max(axis=1) / TILE) + 1
-    ty1 = np.floor(gy.max(axis=1) / TILE) + 1
+    # continuous output-cell indices of the corners; a cell reaches the grid only if its
+    # centre index lies between them, so one cell of margin covers every rounding
+    gx = (a[:, 3, None] * du - a[:, 1, None] * dv) / det[:, None]
+    gy = (-a[:, 2, None] * du + a[:, 0, None] * dv) / det[:, None]
+    tx0 = np.floor((gx.min(axis=1) - 1.0) / TILE)
+    ty0 = np.floor((gy.min(axis=1) - 1.0) / TILE)
+    tx1 = np.floor((gx.max(axis=1) + 1.0) / TILE)
+    ty1 = np.floor((gy.max(axis=1) + 1.0) / TILE)
     out = np.stack([np.maximum(tx0, 0), np.maximum(ty0, 0),
                     np.minimum(tx1, region.tiles_x - 1), np.minimum(ty1, region.tiles_y - 1)],
                    axis=-1)
@@ -195,9 +197,15 @@ class TileLists:
 
 
 def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | None = None,
-               subset: NDArray[np.int64] | None = None) -> TileLists:
+               subset: NDArray[np.int64] | None = None,
+               known: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]] | None = None
+               ) -> TileLists:
     """Entries for every (tile, submap) pair whose footprints overlap, over the tiles marked in
-    ``dirty`` (``(n_tiles,)`` bool; all tiles when None). ``subset`` restricts the submaps."""
+    ``dirty`` (``(n_tiles,)`` bool; all tiles when None). ``subset`` restricts the submaps.
+
+    ``known`` (see :func:`.packing.known_block_tables`) drops the pairs whose reachable cells
+    all lie in unseen blocks: they could only be skipped cell by cell, so dropping them changes
+    no result and saves the shader a walk through them."""
     ranges = footprint_tiles(table, region)
     subs = np.arange(len(table)) if subset is None else np.asarray(subset, dtype=np.int64)
     ranges = ranges[subs]
@@ -235,6 +243,15 @@ def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | No
     sub, tile, bu, bv = sub[hit], tile[hit], bu[hit], bv[hit]
     umin, umax = np.maximum(umin[hit], 0), np.minimum(umax[hit], w[hit] - 1)
     vmin, vmax = np.maximum(vmin[hit], 0), np.minimum(vmax[hit], h[hit] - 1)
+    if known is not None:
+        flat, base, pitch = known
+        b, pt = base[sub], pitch[sub]
+        c0, c1, r0, r1 = umin >> 4, (umax >> 4) + 1, vmin >> 4, (vmax >> 4) + 1
+        seen = flat[b + r1 * pt + c1] - flat[b + r0 * pt + c1] - flat[b + r1 * pt + c0] \
+            + flat[b + r0 * pt + c0]
+        k = seen > 0
+        sub, tile, bu, bv = sub[k], tile[k], bu[k], bv[k]
+        umin, umax, vmin, vmax = umin[k], umax[k], vmin[k], vmax[k]
     oc, orow = table.origin_col[sub], table.origin_row[sub]
     dc = np.maximum(0, np.maximum(umin - oc, oc - umax))
     dr = np.maximum(0, np.maximum(vmin - orow, orow - vmax))
