@@ -13,6 +13,7 @@ from agent.mapbuilder.builder.outputs import (
     encode_png,
     read_map_server,
     read_npz,
+    region_png,
     write_map_server,
     write_npz,
     write_png,
@@ -100,3 +101,12 @@ def test_extract_region_and_resolution(gmap):
         gmap.extract(None, "r", 0.15)
     with pytest.raises(ValueError, match="unknown channel"):
         gmap.extract(None, "q")
+
+
+def test_region_png_is_north_up(gmap):
+    x0, y0, x1, y1 = gmap.bounds()
+    img = decode_png(region_png(gmap, (x0, y0, x1, y1), "r", 0.2))
+    arr, _, _ = gmap.extract((x0, y0, x1, y1), "r", 0.2)
+    np.testing.assert_array_equal(img, (255 - arr)[::-1])
+    g = decode_png(region_png(gmap, None, "g"))
+    np.testing.assert_array_equal(g, gmap.g[::-1])

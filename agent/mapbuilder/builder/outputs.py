@@ -108,18 +108,14 @@ def draw_polylines(image: NDArray[np.uint8], gmap: GlobalMap,
             image[r[ok], c[ok]] = colour
 
 
-def write_png(gmap: GlobalMap, path: str | Path,
+def png_bytes(gmap: GlobalMap,
               graph_edges: Iterable[tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None,
-              trajectories: Mapping[str, NDArray[np.float64]] | None = None) -> Path:
-    """Write the map for people. ``graph_edges``: pairs of poses (or xy) of constrained
-    submaps, drawn in blue like the paper's figure 5; ``trajectories``: name -> ``(n, 2+)``
-    world points, one colour each."""
-    path = Path(path)
+              trajectories: Mapping[str, NDArray[np.float64]] | None = None) -> bytes:
+    """The PNG :func:`write_png` writes, as bytes (for a map queryable's reply)."""
     grey = map_image(gmap)
     edges = [] if graph_edges is None else list(graph_edges)
     if not edges and not trajectories:
-        path.write_bytes(encode_png(grey))
-        return path
+        return encode_png(grey)
     img = np.repeat(grey[:, :, None], 3, axis=2)
     if edges:
         seg = np.array([[np.asarray(a, float)[:2], np.asarray(b, float)[:2]] for a, b in edges])
@@ -129,7 +125,25 @@ def write_png(gmap: GlobalMap, path: str | Path,
         if len(p) >= 2:
             draw_polylines(img, gmap, np.stack([p[:-1], p[1:]], axis=1),
                            TRAJECTORY_COLOURS[i % len(TRAJECTORY_COLOURS)], thickness=2)
-    path.write_bytes(encode_png(img))
+    return encode_png(img)
+
+
+def region_png(gmap: GlobalMap, bounds: tuple[float, float, float, float] | None = None,
+               channel: str = "r", resolution: float | None = None) -> bytes:
+    """One channel of a region as a north-up grey PNG (see :meth:`GlobalMap.extract`): R as
+    people read it (free white, occupied black), G and B as their raw cost values."""
+    arr, _, _ = gmap.extract(bounds, channel, resolution)
+    return encode_png(((255 - arr) if channel == "r" else arr)[::-1].copy())
+
+
+def write_png(gmap: GlobalMap, path: str | Path,
+              graph_edges: Iterable[tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None,
+              trajectories: Mapping[str, NDArray[np.float64]] | None = None) -> Path:
+    """Write the map for people. ``graph_edges``: pairs of poses (or xy) of constrained
+    submaps, drawn in blue like the paper's figure 5; ``trajectories``: name -> ``(n, 2+)``
+    world points, one colour each."""
+    path = Path(path)
+    path.write_bytes(png_bytes(gmap, graph_edges, trajectories))
     return path
 
 
