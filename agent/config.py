@@ -181,6 +181,16 @@ class MasterConfig(_Section):
     lockdown_rotation_deg: float = Field(default=0.5, gt=0)
 
 
+class ResyncConfig(_Section):
+    """Catch-up after outages: digests compared with one peer per period, plus at once with
+    any agent that (re)appears; missing items fetched within the send budget."""
+
+    period_s: float = Field(default=20.0, gt=0)
+    """Clock seconds between periodic digest rounds (one peer per round, in turn)."""
+    timeout_s: float = Field(default=2.0, gt=0)
+    """Wall seconds to wait for one digest or item reply."""
+
+
 class FaultsConfig(_Section):
     file: Path | None = None
     """Fault-injection rules (TOML, see ``deploy/faults/``), applied inside the transport."""
@@ -198,6 +208,7 @@ class AgentConfig(_Section):
     store: StoreConfig = Field(default_factory=StoreConfig)
     clock: ClockConfig = Field(default_factory=ClockConfig)
     master: MasterConfig = Field(default_factory=MasterConfig)
+    resync: ResyncConfig = Field(default_factory=ResyncConfig)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
 
     @model_validator(mode="after")

@@ -93,3 +93,20 @@ def test_lockdown_policy_locks_new_and_moved_submaps_only() -> None:
     assert second == {b: 1, c: 0}  # a moved only 4 cm
     poses[a] = np.array([0.06, 0.0, 0.0])  # 6 cm from its lock at the origin
     assert [k for k, _, _ in pol.select(poses)] == [a]
+
+
+def test_first_submap_without_any_fix_is_placed_at_the_origin() -> None:
+    from agent.submap import Submap
+
+    def grid(robot: str, seq: int) -> Submap:
+        z = np.full((4, 4), 128, dtype=np.uint8)
+        return Submap(SubmapId(robot, seq), 0.1, (0.0, 0.0), z, np.zeros_like(z), 1.0)
+
+    g = FleetGraph()
+    g.add_submap(grid("r1", 3))
+    assert SubmapId("r1", 3) not in g.graph  # mid-chain: wait for its edges
+    for e in chain("r1", 3):
+        g.add_relative(e)
+    assert len(g.graph) == 0
+    g.add_submap(grid("r1", 0))
+    np.testing.assert_allclose(g.graph.pose(SubmapId("r1", 2)), [8.0, 0.0, 0.0])

@@ -52,7 +52,7 @@ from agent.submap import SubmapId
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
 from protocol import envelope, keys
 from protocol.errors import DecodeError
-from protocol.messages import Digest, Lockdown
+from protocol.messages import Lockdown
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +117,6 @@ class Agent:
         self.resync = self._make_resync()
         if self.resync is not None:
             await self.resync.start()
-        self._republish_own()
         tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
         if self.cfg.agent.role == "robot":
             tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
@@ -125,12 +124,14 @@ class Agent:
                  ", master" if self.is_master else "", self.fleet)
         try:
             stop_wait = asyncio.create_task(self._stop.wait())
-            done, _ = await asyncio.wait([stop_wait, *tasks], return_when=asyncio.FIRST_COMPLETED)
-            for t in done:
-                if t is not stop_wait and t.exception() is not None:
-                    raise t.exception()  # type: ignore[misc]
-            if not self._stop.is_set():
-                await self._stop.wait()
+            pending = {stop_wait, *tasks}
+            while not self._stop.is_set():
+                # a task that ends normally (the sensors, at the end of their log) is fine; one
+                # that fails takes the agent down with its traceback rather than limping on
+                done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
+                for t in done:
+                    if t is not stop_wait and t.exception() is not None:
+                        raise t.exception()  # type: ignore[misc]
         finally:
             for t in tasks:
                 t.cancel()
@@ -156,18 +157,19 @@ class Agent:
         z = self.cfg.zenoh
         opts = TransportOptions(mode=z.mode, listen=list(z.listen), connect=list(z.connect),
                                 multicast_scouting=z.multicast_scouting,
-                                budget_bps=self.cfg.budget.bps)
+                                budget_bps=self.cfg.budget.bps,
+                                burst_bits=self.cfg.budget.burst_bits)
         return Transport(opts, fleet=self.fleet, agent_id=self.id, clock=self.clock,
                          faults=faults)
 
     def _make_resync(self):
-        try:
-            from agent.resync import Resync
-        except ImportError:
-            log.warning("agent.resync not available: no digest-based catch-up")
-            return None
+        from agent.resync import Resync, ResyncOptions
+
+        opts = ResyncOptions(period_s=self.cfg.resync.period_s,
+                             timeout_s=self.cfg.resync.timeout_s)
         return Resync(transport=self.transport, store=self.store, fleet=self.fleet,
-                      agent_id=self.id, clock=self.clock, on_item=self._on_resynced)
+                      agent_id=self.id, clock=self.clock, on_item=self._on_resynced,
+                      options=opts)
 
     # --- persistence ------------------------------------------------------------------------
 
@@ -192,11 +194,6 @@ class Agent:
         own = [sid.seq for sid in self.graph.submaps if sid.robot == self.id]
         own += [sid.seq for sid in self.graph.nodes() if sid.robot == self.id]
         return max(own, default=-1)
-
-    def _republish_own(self) -> None:
-        """After a restart, offer what this agent made again (cheap: the budget orders it)."""
-        if self.transport is None:
-            return
 
     def _emit(self, out: Outgoing) -> None:
         """Persist, then publish, then apply: the order that makes a crash lose nothing."""
@@ -389,16 +386,9 @@ class Agent:
         return self._map_cache[1]
 
     async def _q_digest(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        if self.resync is not None:  # one definition of "what we hold" for resync and users
-            return await self.resync.digest_handler(key, params)
-        entries = storage.entries(self.store, params.get("prefix", keys.fleet_prefix(self.fleet)))
-        entries = {k: v for k, v in entries.items() if _is_item(k)}
-        body = Digest.of(self.id, self.clock.now(), entries,
-                         prefix=params.get("prefix", keys.fleet_prefix(self.fleet)),
-                         compact=params.get("compact", "") in ("1", "true"))
-        data = envelope.encode(body, sender=self.id, seq=storage.next_seq(self.store, self.id),
-                               stamp=self.clock.now())
-        return [(key, data)]
+        """What this agent holds (``?compact=1`` for count and hash only; ``?prefix=``): the
+        same digest resync compares, so users and peers see one definition of it."""
+        return await self.resync.digest_handler(key, params)
 
     async def _q_graph(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
         snap = graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master)
@@ -442,16 +432,6 @@ class Agent:
         tmp.write_text(json.dumps(self.summary()))
         tmp.replace(path)
         return path
-
-
-def _is_item(key: str) -> bool:
-    """Items resync exchanges: submaps, constraints, lockdowns, operator input (not poses)."""
-    try:
-        kind = keys.parse(key).kind
-    except keys.InvalidKey:
-        return False
-    return kind in (keys.Kind.SUBMAP_META, keys.Kind.SUBMAP_GRID, keys.Kind.CONSTRAINT,
-                    keys.Kind.LOCKDOWN, keys.Kind.OPERATOR_CONSTRAINT)
 
 
 def _jsonable(x: Any) -> Any:

@@ -43,7 +43,7 @@ class DemoOptions:
     runs_dir: Path = Path("runs")
     run_dir: Path | None = None
     budget_bps: float = 10_000.0
-    settle_s: float = 60.0
+    settle_s: float = 150.0
     """Most robot seconds to wait after the robots finish for the fleet to converge."""
     wall_limit_s: float = 600.0
     lockdown_translation_m: float = 0.05
@@ -51,6 +51,9 @@ class DemoOptions:
     progress: Callable[[str], None] | None = None
     write_outputs: bool = True
     cycle: dict[str, Any] = field(default_factory=dict)
+    resync: dict[str, Any] = field(default_factory=lambda: {"period_s": 10.0, "timeout_s": 5.0})
+    """Resync every 10 robot seconds with 5 s reply timeouts: the demo's 2 shared cores answer
+    slowly, and a missed fetch waits a whole round."""
 
 
 @dataclass
@@ -189,6 +192,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         clock={"kind": "sim", "start_wall": start_wall, "scale": scale},
         budget_bps=opts.budget_bps,
         faults=opts.faults.resolve() if opts.faults else None, cycle=opts.cycle,
+        resync=opts.resync,
         master={"lockdown_translation_m": opts.lockdown_translation_m,
                 "lockdown_rotation_deg": opts.lockdown_rotation_deg})
     paths = write_configs(configs, run_dir / "hosts")
@@ -251,10 +255,11 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     result = rep.build_report(
         scenario=sc, seed=opts.seed, robots=robots, master=master, duration=duration,
         scale=scale, wall_s=wall_s, final=final, digests=full, summaries=summaries,
-        raw_map=raw_map, history=history, faults=opts.faults, exit_codes=codes,
+        raw_map=raw_map, faults=opts.faults, exit_codes=codes,
         converged_at=converged_at, run_dir=run_dir, recovery=recovery)
     if opts.write_outputs:
         rep.write_outputs(result, run_dir, sc, summaries, final, raw_map, master)
+        (run_dir / "progress.json").write_text(json.dumps(history))
     return result
 
 

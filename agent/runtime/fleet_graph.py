@@ -73,6 +73,11 @@ class FleetGraph:
         if old is not None and (old.revision, old.closed) >= (submap.revision, submap.closed):
             return False
         self.submaps[submap.id] = submap
+        if submap.id.seq == 0 and submap.id not in self.graph:
+            # A robot's first submap with nothing placing it yet (no GPS fix so far, as indoors
+            # or in a CARMEN log): its own origin is the only guess every agent can share.
+            self._add_node(submap.id, np.zeros(3))
+            self._settle()
         return True
 
     def add_relative(self, rel: Relative) -> bool:
@@ -142,7 +147,8 @@ class FleetGraph:
         """Place every waiting edge whose ends can be placed; repeat until nothing moves.
 
         A submap known only by its grid (no prior, no edge, no lockdown yet) stays unplaced: a
-        guess of the origin would be meaningless and could trap the optimiser.
+        guess would be meaningless and could trap the optimiser. The exception is a robot's
+        first submap (seq 0), placed at the fleet origin when its grid arrives unplaced.
         """
         progress = True
         while progress and self._pending:

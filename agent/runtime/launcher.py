@@ -45,7 +45,8 @@ def fleet_configs(
     *, fleet: str, scenario: str, robots: list[str], datum: tuple[float, float],
     store_dir: Path, ports: list[int], seed: int = 0, duration_s: float | None = None,
     clock: dict | None = None, budget_bps: float = 10_000.0, faults: Path | None = None,
-    cycle: dict | None = None, master: dict | None = None, gcs_id: str = "gcs",
+    cycle: dict | None = None, master: dict | None = None, resync: dict | None = None,
+    gcs_id: str = "gcs",
 ) -> list[AgentConfig]:
     """The GCS's and every robot's config for a simulated fleet (GCS first)."""
     ids = [gcs_id, *robots]
@@ -68,6 +69,7 @@ def fleet_configs(
             "clock": clock or {"kind": "real"},
             "cycle": cycle or {},
             "master": master or {},
+            "resync": resync or {},
             "faults": {"file": str(faults)} if faults else {},
         }
         out.append(parse_config(data, where=f"<fleet config {aid}>"))

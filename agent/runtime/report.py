@@ -88,6 +88,37 @@ def ate(est: dict[str, np.ndarray], ground_truth, align: bool = False
     return whole.rmse, {r: v.rmse for r, v in per.items()}
 
 
+def baseline_without_loop_closures(store_path: Path, summaries: dict, ground_truth
+                                   ) -> float | None:
+    """ATE (m) had the fleet used odometry and GPS only: the master's stored constraints minus
+    every loop closure, optimised from scratch with the same optimiser (measured in the same
+    run, so the loop closures' contribution is visible beside ``ate_m``)."""
+    from agent.mapbuilder.optimizer import SpaOptimizer, SpaOptions
+    from agent.runtime.codec import apply
+    from agent.runtime.fleet_graph import FleetGraph
+    from agent.store import Store
+    from protocol import envelope
+    from protocol.messages import Constraint
+
+    if not Path(store_path).exists():
+        return None
+    g = FleetGraph(honour_lockdowns=False)
+    with Store(store_path) as st:
+        for item in st.items():
+            if "/constraints/" not in item.key:
+                continue
+            body = envelope.decode(item.payload, key_expr=item.key).body
+            if isinstance(body, Constraint) and body.kind != "match":
+                apply(g, body)
+    if len(g.graph) == 0:
+        return None
+    SpaOptimizer(SpaOptions()).optimize(g.graph)
+    nodes = [{"robot": k.robot, "seq": int(k.seq), "pose": [float(v) for v in p]}
+             for k, p in g.poses().items()]
+    est = estimated_trajectories(summaries, {"nodes": nodes})
+    return ate(est, ground_truth)[0] if est else None
+
+
 def map_quality(gmap, ground_truth, tolerance_m: float = 0.2) -> dict[str, float] | None:
     """Occupied-cell precision and recall within ``tolerance_m`` (``agent.eval.map_quality``);
     recall counts only true cells some simulated beam hit (what any map could contain)."""
@@ -126,7 +157,7 @@ def _timing(values: list[float]) -> dict[str, float]:
 
 def build_report(*, scenario, seed: int, robots: list[str], master: str, duration: float,
                  scale: float, wall_s: float, final, digests: dict, summaries: dict,
-                 raw_map: bytes | None, history: list, faults, exit_codes: dict,
+                 raw_map: bytes | None, faults, exit_codes: dict,
                  converged_at: float | None, run_dir: Path,
                  recovery: list | None = None) -> dict[str, Any]:
     from agent.runtime.demo import closed_submaps, max_disagreement
@@ -138,6 +169,8 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
     est = estimated_trajectories(summaries, mg)
     ate_all, ate_per = ate(est, gt)
     ate_aligned, _ = ate(est, gt, align=True)
+    master_store = Path(run_dir) / "store" / f"{master}.sqlite"
+    ate_no_loops = baseline_without_loop_closures(master_store, summaries, gt)
     gmap = decode_raw_map(raw_map)
     # completeness: equal full digests, and each agent's missing items named
     entries = {a: (d.entries if d is not None else None) for a, d in digests.items()}
@@ -181,6 +214,7 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         "robot_seconds": duration, "clock_scale": scale,
         "wall_s": wall_s, "realtime_factor": duration / wall_s if wall_s > 0 else None,
         "ate_m": ate_all, "ate_per_robot_m": ate_per, "ate_aligned_m": ate_aligned,
+        "ate_without_loop_closures_m": ate_no_loops,
         "max_pose_disagreement_m": dt, "max_pose_disagreement_deg": float(np.rad2deg(dr)),
         "kbit_per_s_per_robot": kbps, "traffic": traffic,
         "all_agents_complete": complete, "missing_items": {a: m[:20] for a, m in missing.items()},
@@ -255,6 +289,8 @@ def markdown(r: dict[str, Any]) -> str:
         f"| real-time factor (robot s / wall s) | {f(r['realtime_factor'], 2)} | |",
         f"| ATE vs ground truth | {f(r['ate_m'])} m | <= 0.5 m (paper 0.57 m vs imagery) |",
         f"| ATE after one rigid SE(2) alignment | {f(r['ate_aligned_m'])} m | |",
+        f"| baseline: ATE without loop closures (same run) | "
+        f"{f(r['ate_without_loop_closures_m'])} m | |",
         f"| largest pose disagreement with master | {f(r['max_pose_disagreement_m'] * 100, 2)}"
         f" cm / {f(r['max_pose_disagreement_deg'], 3)} deg | <= 5 cm |",
         f"| traffic, largest robot | {f(r['kbit_per_s_per_robot'], 2)} kbit/s | <= 10 kbit/s "

@@ -29,11 +29,6 @@ def items(store, prefix: str) -> Iterator[tuple[str, bytes]]:
         yield rec.key, rec.payload
 
 
-def entries(store, prefix: str) -> dict[str, int]:
-    """``key -> revision`` of everything held under ``prefix`` (what a digest lists)."""
-    return store.revisions(prefix)
-
-
 def next_seq(store, sender: str) -> int:
     """The next envelope sequence number of ``sender``, persisted so a restart continues it."""
     return int(store.next_seq(sender))
