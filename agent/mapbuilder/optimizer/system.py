@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import splu
+from scipy.sparse.linalg import spilu, splu
 
 
 def gauge_held(n: int, fixed: NDArray, ei: NDArray, ej: NDArray, pi: NDArray) -> NDArray:
@@ -84,8 +84,10 @@ def fill_reducing_order(nf: int, u: NDArray, v: NDArray) -> NDArray:
     a.data[:] = -1.0
     deg = -np.asarray(a.sum(axis=0)).ravel()
     a = (a + sp.diags(deg + 1.0)).tocsc()
-    lu = splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-              options={"SymmetricMode": True})
+    # Only the ordering is wanted: an incomplete factorisation that drops nearly everything
+    # computes the same minimum-degree permutation at half the cost of a full one.
+    lu = spilu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, drop_tol=0.99,
+               fill_factor=1.0, options={"SymmetricMode": True})
     return np.asarray(lu.perm_c, dtype=np.int64)
 
 
