@@ -135,10 +135,13 @@ class _Parser:
         self.o = options
         self.report = report
 
-    def flaser(self, tokens: list[str], rear: bool) -> list[SensorReading]:
+    def flaser(self, tokens: list[str]) -> list[SensorReading]:
         # FLASER n r_1..r_n x y theta odom_x odom_y odom_theta ipc_timestamp host logger
-        what = tokens[0]
         v, stamp = _numbers(tokens)
+        return self.flaser_values(tokens[0], v, stamp)
+
+    def flaser_values(self, what: str, v: np.ndarray, stamp: float) -> list[SensorReading]:
+        rear = what == "RLASER"
         n = _count(v, 0, f"{what} num_readings")
         _need(v, 1 + n + 6, f"{what} with {n} readings")
         poses = v[1 + n:]
@@ -153,6 +156,9 @@ class _Parser:
     def odom(self, tokens: list[str]) -> list[SensorReading]:
         # ODOM x y theta tv rv accel ipc_timestamp host logger
         v, stamp = _numbers(tokens)
+        return self.odom_values("ODOM", v, stamp)
+
+    def odom_values(self, what: str, v: np.ndarray, stamp: float) -> list[SensorReading]:
         _need(v, 6, "ODOM (x y theta tv rv accel)")
         return [Odometry(stamp=stamp, pose=tuple(v[:3].tolist()))]
 
@@ -190,11 +196,45 @@ class _Parser:
         self.report.params[tokens[1]] = tokens[2]
         return []
 
+    _FAST = {"FLASER": "flaser_values", "RLASER": "flaser_values", "ODOM": "odom_values"}
+
+    def block(self, tokens: list[list[str]]) -> list[list[SensorReading] | _Malformed]:
+        """Parse many lines: the frequent messages are grouped by type and field count and
+        converted with one NumPy call per group (per-line conversion would dominate on real
+        logs); anything the fast path cannot take goes through :meth:`tokens` one by one."""
+        results: list[list[SensorReading] | _Malformed | None] = [None] * len(tokens)
+        groups: dict[tuple[str, int], list[int]] = {}
+        for i, tok in enumerate(tokens):
+            if tok[0] in self._FAST and len(tok) >= 4:
+                groups.setdefault((tok[0], len(tok)), []).append(i)
+        for (kind, _), idx in groups.items():
+            try:
+                arr = np.array([tokens[i][1:-2] + tokens[i][-1:] for i in idx], dtype=np.float64)
+            except ValueError:
+                continue                       # some line is bad: the slow path names it
+            finite = np.isfinite(arr).all(axis=1)
+            convert = getattr(self, self._FAST[kind])
+            for row, ok, i in zip(arr, finite, idx, strict=True):
+                if ok:
+                    try:
+                        results[i] = convert(kind, row[:-2], float(row[-2]))
+                    except _Malformed as exc:
+                        results[i] = exc
+        for i, r in enumerate(results):
+            if r is None:
+                try:
+                    results[i] = self.tokens(tokens[i])
+                except _Malformed as exc:
+                    results[i] = exc
+        return results
+
     def line(self, text: str) -> list[SensorReading]:
-        tokens = text.split()
+        return self.tokens(text.split())
+
+    def tokens(self, tokens: list[str]) -> list[SensorReading]:
         kind = tokens[0]
         if kind in ("FLASER", "RLASER"):
-            return self.flaser(tokens, rear=kind == "RLASER")
+            return self.flaser(tokens)
         if kind == "ODOM":
             return self.odom(tokens)
         if kind in ("ROBOTLASER1", "ROBOTLASER2"):
@@ -215,6 +255,26 @@ def _open(path: Path) -> io.TextIOBase:
     return open(path, encoding="latin-1")
 
 
+def _blocks(f, report: CarmenReport, size: int = 2048
+            ) -> Iterator[tuple[list[int], list[list[str]]]]:
+    """Line numbers and tokens of the non-comment lines, ``size`` lines at a time; a block also
+    ends after each PARAM line, so a parameter applies to exactly the lines after it."""
+    numbers: list[int] = []
+    tokens: list[list[str]] = []
+    for number, raw in enumerate(f, start=1):
+        report.lines = number
+        tok = raw.split()
+        if not tok or tok[0].startswith("#"):
+            continue
+        numbers.append(number)
+        tokens.append(tok)
+        if len(tokens) >= size or tok[0] == "PARAM":
+            yield numbers, tokens
+            numbers, tokens = [], []
+    if tokens:
+        yield numbers, tokens
+
+
 def read_carmen(path: str | Path, report: CarmenReport | None = None,
                 options: CarmenOptions | None = None) -> Iterator[SensorReading]:
     """Yield the LaserScan and Odometry readings of a CARMEN log in stamp order.
@@ -233,32 +293,26 @@ def read_carmen(path: str | Path, report: CarmenReport | None = None,
     last_out = -math.inf
     newest = -math.inf
     with _open(path) as f:
-        for number, raw in enumerate(f, start=1):
-            report.lines = number
-            text = raw.strip()
-            if not text or text.startswith("#"):
-                continue
-            try:
-                readings = parser.line(text)
-            except _Malformed as exc:
-                report.errors.append(LineError(number, str(exc), text))
-                continue
-            kind = text.split(None, 1)[0]
-            report.counts[kind] = report.counts.get(kind, 0) + 1
-            for r in readings:
-                if r.stamp < last_out:
-                    report.errors.append(LineError(
-                        number, f"stamp {r.stamp:.6f} is {last_out - r.stamp:.3f} s older than "
-                        f"a reading already emitted (reorder window {options.reorder_window} s)",
-                        text))
+        for numbers, tokens in _blocks(f, report):
+            for number, tok, result in zip(numbers, tokens, parser.block(tokens), strict=True):
+                if isinstance(result, _Malformed):
+                    report.errors.append(LineError(number, str(result), " ".join(tok)))
                     continue
-                heapq.heappush(heap, (r.stamp, number, seq, r))
-                seq += 1
-                newest = max(newest, r.stamp)
-            while heap and heap[0][0] < newest - options.reorder_window:
-                stamp, *_, r = heapq.heappop(heap)
-                last_out = stamp
-                yield r
+                report.counts[tok[0]] = report.counts.get(tok[0], 0) + 1
+                for r in result:
+                    if r.stamp < last_out:
+                        report.errors.append(LineError(
+                            number, f"stamp {r.stamp:.6f} is {last_out - r.stamp:.3f} s older "
+                            f"than a reading already emitted (reorder window "
+                            f"{options.reorder_window} s)", " ".join(tok)))
+                        continue
+                    heapq.heappush(heap, (r.stamp, number, seq, r))
+                    seq += 1
+                    newest = max(newest, r.stamp)
+                while heap and heap[0][0] < newest - options.reorder_window:
+                    stamp, *_, r = heapq.heappop(heap)
+                    last_out = stamp
+                    yield r
     while heap:
         stamp, *_, r = heapq.heappop(heap)
         yield r

@@ -3,9 +3,10 @@
 The usual way to test multi-robot mapping on single-robot data (datasets README): the log is cut
 into N pieces of equal duration; every piece's odometry is re-expressed relative to its first
 pose, so each segment starts at (0, 0, 0) in a frame nobody knows, and inter-robot matching must
-recover the alignment. With ``concurrent=True`` every segment's stamps are shifted to start at
-the same time, so the "robots" run side by side; ``Segment.stamp_offset`` maps a segment's stamps
-back to the log's (so the relations files still score the merged result).
+recover the alignment. With ``concurrent=True`` every segment's stamps are shifted so that its
+first reading has the log's first stamp, so the "robots" run side by side;
+``Segment.stamp_offset`` maps a segment's stamps back to the log's (so the relations files
+still score the merged result).
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def split_log(readings: Iterable[SensorReading], n: int, overlap: float = 0.0,
         i0 = int(np.searchsorted(stamps, lo, side="left"))
         i1 = len(items) if last else int(np.searchsorted(stamps, hi, side="left"))
         chunk = items[i0:i1]
-        offset = lo - t0 if concurrent else 0.0
+        offset = (chunk[0].stamp - t0) if concurrent and chunk else 0.0
         origin = next((r.pose for r in chunk if isinstance(r, Odometry)), None)
         segments.append(Segment(robot=f"{prefix}{k + 1}", start=lo, end=min(hi, t1),
                                 stamp_offset=offset, odometry_origin=origin,
