@@ -57,6 +57,7 @@ def _snapshot(g: PoseGraph):
          "g2.*not positive definite"),
         (lambda g: g.add_node(SubmapId("r1", 0), (0, 0, 0)), "duplicate node"),
         (lambda g: g.add_node(SubmapId("r1", 5), (0, np.inf, 0)), "NaN or infinite"),
+        (lambda g: g.add_node(["r1", 5], (0, 0, 0)), "must be hashable"),
         (lambda g: g.remove_edge("nope"), "unknown edge id"),
         (lambda g: g.set_fixed(SubmapId("r5", 1)), "unknown node"),
         (lambda g: g.add_edge(SubmapId("r1", 0), SubmapId("r2", 0), (0, 0, 0), np.eye(3),

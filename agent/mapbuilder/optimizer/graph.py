@@ -200,6 +200,10 @@ class PoseGraph:
 
     def add_node(self, key: Key, pose: ArrayLike, fixed: bool = False) -> None:
         """Add a pose; ``fixed`` nodes are held exactly by the optimiser (master lockdowns)."""
+        try:
+            hash(key)
+        except TypeError:
+            raise GraphError(f"node {key!r}: node keys must be hashable") from None
         if key in self._index:
             raise GraphError(f"node {key!r}: duplicate node id")
         p = self._pose_array(pose, f"node {key!r}")
