@@ -122,3 +122,29 @@ def test_shader_equals_reference(gpu, scene):
     for c in "rgb":
         np.testing.assert_array_equal(ref.channel(c), shd.channel(c), err_msg=c)
     assert (ref.r != 128).mean() > 0.1
+
+
+def test_early_stop_loses_nothing(scene):
+    from agent.mapbuilder.builder import reference
+    from agent.mapbuilder.builder.depth_cost import certainty_weight
+    from agent.mapbuilder.builder.packing import HostSink, PackedSubmaps, known_block_tables
+    from agent.mapbuilder.builder.tiles import submap_table, tile_lists
+    from agent.mapbuilder.builder.window import choose_region
+
+    _, submaps, poses = scene
+    opts = BuilderOptions()
+    ids = sorted(submaps)
+    subs = [submaps[k] for k in ids]
+    pose_arr = np.array([poses[k] for k in ids])
+    region, _ = choose_region(subs, pose_arr, None, opts)
+    table = submap_table(subs, pose_arr, region, opts)
+    sink = HostSink()
+    store = PackedSubmaps(sink, 2**28)
+    offsets = store.sync(subs)
+    lists = tile_lists(table, region, known=known_block_tables(store, subs))
+    wc = certainty_weight(opts)
+    fast = reference.fuse(lists, table, sink, offsets, wc)
+    full = reference.fuse(lists, table, sink, offsets, wc, exhaustive=True)
+    np.testing.assert_array_equal(fast[0], full[0])
+    np.testing.assert_array_equal(fast[1], full[1])
+    assert (full[0] != 128).mean() > 0.1

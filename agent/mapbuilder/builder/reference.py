@@ -20,14 +20,45 @@ _DJ = np.repeat(np.arange(TILE, dtype=np.int64), TILE)  # row within the tile, p
 _CHUNK_ENTRIES = 2048
 
 
+def _lookup(entry: NDArray[np.int64], di: NDArray[np.int64], dj: NDArray[np.int64],
+            lists: TileLists, table: SubmapTable, r_pool: NDArray[np.uint8],
+            index: NDArray[np.int64], offsets: NDArray[np.int64], wc: int
+            ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Keys ``cost << 20 | submap`` (int64 max where unknown) and cell references
+    ``slot << 8 | inner`` of entries ``entry`` at tile cells ``(di, dj)`` (broadcast)."""
+    sub = lists.sub[entry]
+    a = table.affine[sub]
+    u = (lists.bu[entry] + a[..., 0] * di + a[..., 1] * dj) >> FIXED_BITS
+    v = (lists.bv[entry] + a[..., 2] * di + a[..., 3] * dj) >> FIXED_BITS
+    w, h = table.width[sub], table.height[sub]
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    bw = (w + BLOCK - 1) // BLOCK
+    slot = np.where(inside, offsets[sub] + (v // BLOCK) * bw + u // BLOCK, 0)
+    blk = index[slot, 0]
+    known = inside & (blk != NONE)
+    inner = (v % BLOCK) * BLOCK + u % BLOCK
+    r = np.where(known, r_pool[np.where(known, blk * BLOCK_CELLS + inner, 0)], UNKNOWN)
+    dc = u - table.origin_col[sub]
+    dr = v - table.origin_row[sub]
+    cost = depth_cost.cell_cost(r, (dc * dc + dr * dr) * table.dist_scale[sub],
+                                table.age[sub], wc)
+    key = np.where(cost == depth_cost.NO_CANDIDATE, np.iinfo(np.int64).max, (cost << 20) | sub)
+    return key, (slot << 8) | inner
+
+
 def fuse(lists: TileLists, table: SubmapTable, store: HostSink, offsets: NDArray[np.int64],
-         wc: int) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+         wc: int, exhaustive: bool = False) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
     """R and B of each listed tile, ``(m, 32, 32)`` each (row = dj, column = di).
 
     ``store`` holds the submaps' blocks (see :mod:`.packing`); submap ``i``'s block table
-    starts at pair ``offsets[i]``.
+    starts at pair ``offsets[i]``. By default the lists are walked in rounds (the k-th entry
+    of every tile at once) and a cell stops once the next entry's lower bound exceeds its best
+    cost, like the shader; ``exhaustive`` takes the plain minimum over every entry instead
+    (slow; the tests use it to show that the early stop loses nothing).
     """
     r_pool, b_pool, index = store.r, store.b, store.index.astype(np.int64)
+    if not exhaustive:
+        return _fuse_rounds(lists, table, r_pool, b_pool, index, offsets, wc)
     m = lists.tiles.size
     r_out = np.full((m, TILE * TILE), UNKNOWN, dtype=np.uint8)
     b_out = np.zeros((m, TILE * TILE), dtype=np.uint8)
@@ -38,31 +69,14 @@ def fuse(lists: TileLists, table: SubmapTable, store: HostSink, offsets: NDArray
     entry_tile = np.repeat(np.arange(m), lists.count)
     order = np.repeat(lists.start - (np.cumsum(lists.count) - lists.count), lists.count) \
         + np.arange(n_entries)
-    none = np.iinfo(np.int64).max
-    best = np.full((m, TILE * TILE), none, dtype=np.int64)
+    best = np.full((m, TILE * TILE), np.iinfo(np.int64).max, dtype=np.int64)
     best_cell = np.full((m, TILE * TILE), -1, dtype=np.int64)
     for c0 in range(0, n_entries, _CHUNK_ENTRIES):
         idx = order[c0:c0 + _CHUNK_ENTRIES]
         et = entry_tile[c0:c0 + _CHUNK_ENTRIES]
-        sub = lists.sub[idx]
-        a = table.affine[sub]
-        u = (lists.bu[idx, None] + a[:, 0, None] * _DI + a[:, 1, None] * _DJ) >> FIXED_BITS
-        v = (lists.bv[idx, None] + a[:, 2, None] * _DI + a[:, 3, None] * _DJ) >> FIXED_BITS
-        w, h = table.width[sub, None], table.height[sub, None]
-        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        bw = (table.width[sub, None] + BLOCK - 1) // BLOCK
-        slot = np.where(inside, offsets[sub, None] + (v // BLOCK) * bw + u // BLOCK, 0)
-        blk = index[slot, 0]
-        known = inside & (blk != NONE)
-        inner = (v % BLOCK) * BLOCK + u % BLOCK
-        r = np.where(known, r_pool[np.where(known, blk * BLOCK_CELLS + inner, 0)], UNKNOWN)
-        cell = (slot << 8) | inner
-        dc = u - table.origin_col[sub, None]
-        dr = v - table.origin_row[sub, None]
-        cost = depth_cost.cell_cost(r, (dc * dc + dr * dr) * table.dist_scale[sub, None],
-                                    table.age[sub, None], wc)
         # lexicographic (cost, submap): the lower-numbered submap wins a tie
-        key = np.where(cost == depth_cost.NO_CANDIDATE, none, (cost << 20) | sub[:, None])
+        key, cell = _lookup(idx[:, None], _DI[None, :], _DJ[None, :], lists, table, r_pool,
+                            index, offsets, wc)
         # entries of one tile are consecutive: reduce each run of them at once
         starts = np.concatenate([[0], np.flatnonzero(np.diff(et)) + 1])
         run_t = et[starts]
@@ -73,6 +87,44 @@ def fuse(lists: TileLists, table: SubmapTable, store: HostSink, offsets: NDArray
         hit = (key == kmin[run_of_row]) & better[run_of_row]
         rr, cc = np.nonzero(hit)
         best_cell[run_t[run_of_row[rr]], cc] = cell[rr, cc]
+    return _winners(best_cell, r_pool, b_pool, index, r_out, b_out)
+
+
+def _fuse_rounds(lists: TileLists, table: SubmapTable, r_pool: NDArray[np.uint8],
+                 b_pool: NDArray[np.uint8], index: NDArray[np.int64],
+                 offsets: NDArray[np.int64], wc: int
+                 ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    m = lists.tiles.size
+    r_out = np.full((m, TILE * TILE), UNKNOWN, dtype=np.uint8)
+    b_out = np.zeros((m, TILE * TILE), dtype=np.uint8)
+    none = np.iinfo(np.int64).max
+    best = np.full((m, TILE * TILE), none, dtype=np.int64)
+    best_cell = np.full((m, TILE * TILE), -1, dtype=np.int64)
+    live = np.flatnonzero(lists.count > 0)
+    j = 0
+    while live.size:
+        entry = lists.start[live] + j
+        lb = lists.lb[entry]
+        # a cell needs entry j unless its best cost is already below the entry's bound
+        need = (best[live] >> 20) >= lb[:, None]
+        rows, cols = np.nonzero(need)
+        if rows.size:
+            key, cell = _lookup(entry[rows], _DI[cols], _DJ[cols], lists, table, r_pool, index,
+                                offsets, wc)
+            t = live[rows]
+            better = key < best[t, cols]
+            best[t[better], cols[better]] = key[better]
+            best_cell[t[better], cols[better]] = cell[better]
+        j += 1
+        # a tile is done when its list ends or no cell needs its next (larger) bound
+        live = live[(lists.count[live] > j) & need.any(axis=1)]
+    return _winners(best_cell, r_pool, b_pool, index, r_out, b_out)
+
+
+def _winners(best_cell: NDArray[np.int64], r_pool: NDArray[np.uint8], b_pool: NDArray[np.uint8],
+             index: NDArray[np.int64], r_out: NDArray[np.uint8], b_out: NDArray[np.uint8]
+             ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    m = best_cell.shape[0]
     found = best_cell >= 0
     slot, inner = best_cell[found] >> 8, best_cell[found] & 0xFF
     r_out[found] = r_pool[index[slot, 0] * BLOCK_CELLS + inner]
