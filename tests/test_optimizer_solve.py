@@ -268,3 +268,20 @@ def test_optimize_local_moves_only_the_neighbourhood():
     assert res.converged and res.cost_after < res.cost_before
     assert set(moved.tolist()) <= {29, 30, 31, 32, 33, 34, 35} and len(moved) > 0
     assert not ({28, 36} & set(moved.tolist()))  # boundary nodes were held
+
+
+@pytest.mark.parametrize("seed", [21, 22, 23])
+def test_bad_initial_guess_still_reaches_gtsams_minimum(seed):
+    # Large heading errors in the initial guess: the solve goes through big, strongly
+    # nonlinear steps, where stale-factor (chord) steps must not fake convergence.
+    g, _ = _noisy_loop_graph(seed=seed, n=50, loops=30)
+    rng = np.random.default_rng(seed)
+    for k in g.keys()[1:]:
+        g.set_pose(k, g.pose(k) + np.r_[rng.normal(0, 1.0, 2), rng.normal(0, 0.4)])
+    fg, values = _to_gtsam(g)
+    _hold(fg, g, 0)
+    g.set_fixed(0)
+    res = SpaOptimizer().optimize(g)
+    expected = fg.error(_gtsam_lm(fg, values))
+    assert res.converged
+    assert res.cost_after <= expected * (1 + 1e-6)
