@@ -24,7 +24,10 @@ keeps within its budget; the queries themselves are charged to the asking agent.
 the periodic check cheap, a periodic round fetches a full bucket digest only for a mismatch that
 has not changed since the previous round (so it is not just traffic in flight) and that it has
 not already compared in full; every ``full_every``-th round and every (re)appearance compares
-each differing bucket in full.
+each differing bucket in full - except, on a (re)appearance, the peer's own bucket, which is
+compared once it has stopped changing on both sides: a robot back from a dropout first sends
+what it held while alone (``TransportOptions.hold_when_alone``), one put reaching every peer,
+and fetching it as well would pay for it once more per peer. Rounds run one at a time.
 
 Digests follow ``protocol.messages.Digest`` over the same item kinds as the runtime's digest
 queryable (submap metas and grids, constraints, lockdowns, operator constraints; not poses).
@@ -78,6 +81,11 @@ class ResyncOptions:
     when the answering agent's budget paces them: 8 grids of a few kB at 10 kbit/s is ~20 s)."""
     max_items_per_query: int = 256
     """Most items this agent answers in one query (a bigger ask is truncated, not refused)."""
+    settle_s: float = 5.0
+    """Clock seconds a (re)appeared peer's own bucket must stay unchanged (on both sides)
+    before it is compared: the peer may still be sending what it held while cut off."""
+    settle_max_s: float = 60.0
+    """Compare it anyway after this long."""
     retries: int = 5
     """Rounds retried when the peer does not answer (it may be just joining)."""
     retry_wall_s: float = 0.2
@@ -137,6 +145,7 @@ class Resync:
         self._checked: dict[tuple[str, str], str] = {}  # (peer, bucket) -> hash compared in full
         self._round_no = 0
         self._closed = False
+        self._round_lock = asyncio.Lock()
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -213,23 +222,23 @@ class Resync:
     # ------------------------------------------------------------------ scheduling
     def _on_membership(self, agent: str, alive: bool) -> None:
         if alive and not self._closed:
-            self.request(agent, full=True)
+            self.request(agent, full=True, joined=True)
 
-    def request(self, peer: str, full: bool = False) -> None:
+    def request(self, peer: str, full: bool = False, joined: bool = False) -> None:
         """Schedule a round with ``peer`` (coalesced with one already running)."""
         running = self._peer_tasks.get(peer)
         if running is not None and not running.done():
             self._rerun.add(peer)
             return
-        task = asyncio.get_running_loop().create_task(self._round_task(peer, full),
+        task = asyncio.get_running_loop().create_task(self._round_task(peer, full, joined),
                                                       name=f"resync-{peer}")
         self._peer_tasks[peer] = task
 
-    async def _round_task(self, peer: str, full: bool) -> None:
+    async def _round_task(self, peer: str, full: bool, joined: bool = False) -> None:
         retries = 0
         while True:
             try:
-                await self.sync_with(peer, full=full)
+                await self.sync_with(peer, full=full, defer_own=joined)
             except _NoAnswer:
                 # A peer that just appeared may not have its queryables known to us yet.
                 if retries < self.options.retries and peer in self.transport.members():
@@ -265,22 +274,45 @@ class Resync:
             await asyncio.sleep(dt / float(getattr(self.clock, "scale", 1.0) or 1.0))
 
     # ------------------------------------------------------------------ one round
-    async def sync_with(self, peer: str, full: bool = True) -> int:
+    async def sync_with(
+        self,
+        peer: str,
+        full: bool = True,
+        only: list[str] | None = None,
+        defer_own: bool = False,
+    ) -> int:
         """Compare with ``peer`` and fetch what it has that we lack; returns items fetched.
 
-        Raises ``TimeoutError`` when the peer does not answer its digest queries.
+        ``only``: compare just these buckets (no top-level check). ``defer_own``: leave the
+        peer's own bucket to :meth:`_settle_own`, which waits until it stops changing (a peer
+        back from a dropout is still sending its held messages; fetching them as well would
+        pay for them twice). Rounds run one at a time, so that what one peer delivered is not
+        asked of the next. Raises ``TimeoutError`` when the peer does not answer.
         """
+        async with self._round_lock:
+            return await self._sync(peer, full, only, defer_own)
+
+    async def _sync(
+        self, peer: str, full: bool, only: list[str] | None, defer_own: bool
+    ) -> int:
         self.stats.rounds += 1
-        top = await self._digest(peer, self.prefix, compact=True)
-        if top is None:
-            raise _NoAnswer(peer)
         own_top = self._own_entries(self.prefix)
-        if top.hash == digest_hash(own_top):
-            return 0
+        top = None
+        if only is None:
+            top = await self._digest(peer, self.prefix, compact=True)
+            if top is None:
+                raise _NoAnswer(peer)
+            if top.hash == digest_hash(own_top):
+                return 0
         wanted: dict[str, dict[str, int]] = {}  # bucket -> key -> revision
-        buckets = self._buckets(peer, own_top)
-        covered = 0
+        buckets = only if only is not None else self._buckets(peer, own_top)
+        own_bucket = keys.robot_prefix(self.fleet, peer)
+        covered, deferred = 0, False
         for bucket in buckets:
+            if defer_own and bucket == own_bucket:
+                self._spawn(self._settle_own(peer), f"resync-settle-{peer}")
+                deferred = True  # not counted: no "unknown robot" fallback this round
+                continue
             own = {k: v for k, v in own_top.items() if k.startswith(bucket)}
             compact = await self._digest(peer, bucket, compact=True)
             if compact is None:
@@ -300,7 +332,7 @@ class Resync:
             if entries is not None:
                 wanted[bucket] = self._lacking(entries, own_top)
                 self._checked[(peer, bucket)] = compact.hash
-        if covered < top.count:  # items outside every bucket we know of (an unknown robot)
+        if top is not None and not deferred and covered < top.count:  # outside every bucket
             entries = await self._full_digest(peer, self.prefix)
             if entries is not None:
                 known = {k for b in wanted.values() for k in b}
@@ -316,6 +348,38 @@ class Resync:
         self.stats.per_peer[peer] = self.stats.per_peer.get(peer, 0) + got
         log.info("%s: resync fetched %d/%d items from %s", self.agent_id, got, total, peer)
         return got
+
+    async def _settle_own(self, peer: str) -> None:
+        """Compare ``peer``'s own bucket once neither side's copy has changed for a while."""
+        bucket = keys.robot_prefix(self.fleet, peer)
+        deadline = self.clock.now() + self.options.settle_max_s
+        previous = None
+        try:
+            while True:
+                compact = await self._digest(peer, bucket, compact=True)
+                if compact is None:
+                    return
+                own = digest_hash(self._own_entries(bucket))
+                if compact.hash == own:
+                    return
+                state = (compact.hash, own)
+                if state == previous or self.clock.now() >= deadline:
+                    break
+                previous = state
+                await self._sleep(self.options.settle_s)
+            await self.sync_with(peer, full=True, only=[bucket])
+        except Exception as err:  # the next periodic round will try again
+            log.warning("%s: settling %s's bucket failed: %r", self.agent_id, peer, err)
+
+    def _spawn(self, coro, name: str) -> None:
+        task = asyncio.get_running_loop().create_task(coro, name=name)
+        self._tasks.append(task)
+
+        def forget(t: asyncio.Task) -> None:
+            if t in self._tasks:
+                self._tasks.remove(t)
+
+        task.add_done_callback(forget)
 
     def _buckets(self, peer: str, own: dict[str, int]) -> list[str]:
         robots = {peer} | self.transport.members() | {self.agent_id}

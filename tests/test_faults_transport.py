@@ -164,7 +164,7 @@ def test_bandwidth_cap_slows_the_sender_inside_its_window_only():
         plan = parse_fault_plan({"bandwidth_cap": [{"agent": "a", "bps": 8000.0,
                                                     "start_s": 0.0, "end_s": 1e9}]})
         (a,) = await start_fleet(["a"], clock=clock, faults=plan, budget_bps=64_000.0,
-                                 burst_bits=8000.0)
+                                 burst_bits=8000.0, hold_when_alone=False)
         t0 = clock.now()
         for i in range(20):
             a.publish(a.prefix + f"g/{i}", b"x" * 1000, MessageClass.GRID)

@@ -177,51 +177,65 @@ def test_items_only_from_the_named_holder_and_not_below_min_revision(tmp_path):
 
 
 def test_after_a_dropout_the_rejoin_alone_brings_back_everything(tmp_path):
-    """Live traffic during the window is lost both ways; the link's return triggers resync."""
+    """b is cut off while a and c carry on. What a made meanwhile reached c live but not b:
+    b fetches it when the link returns. What b made while alone was held and goes out once,
+    live, to both; resync then has nothing left to fetch from b."""
+
     async def main():
         clock = ManualClock(5.0)
         plan = parse_fault_plan({"link_down": [{"agent": "b", "start_s": 10.0, "end_s": 20.0}]})
-        a, b = await start_fleet(["a", "b"], clock=clock, faults=plan, budget_bps=None)
-        fleet = a.fleet
-        sa, sb = Store(tmp_path / "a.sqlite"), Store(tmp_path / "b.sqlite")
-        pa, pb = ReceivePath(sa), ReceivePath(sb)
-        for t, path in ((a, pa), (b, pb)):
-            t.subscribe(keys.fleet_all(fleet), path)
+        ts = await start_fleet(["a", "b", "c"], clock=clock, faults=plan, budget_bps=None)
+        fleet = ts[0].fleet
+        stores = {t.agent_id: Store(tmp_path / f"{t.agent_id}.sqlite") for t in ts}
+        paths = {x: ReceivePath(st) for x, st in stores.items()}
         opts = ResyncOptions(period_s=1e6, serve_digest=True)
-        ra = Resync(a, sa, fleet, "a", clock, on_item=pa, options=opts)
-        rb = Resync(b, sb, fleet, "b", clock, on_item=pb, options=opts)
-        await ra.start()
-        await rb.start()
-        await declarations_reached(a, b)
-        await declarations_reached(b, a)
+        resyncs = {}
+        for t in ts:
+            t.subscribe(keys.fleet_all(fleet), paths[t.agent_id])
+            resyncs[t.agent_id] = Resync(t, stores[t.agent_id], fleet, t.agent_id, clock,
+                                         on_item=paths[t.agent_id], options=opts)
+            await resyncs[t.agent_id].start()
+        for x in ts:
+            for y in ts:
+                if x is not y:
+                    await declarations_reached(x, y)
+        a, b, c = ts
 
-        def produce(t, store, robot, seqs):  # persist first, then publish (the runtime's order)
+        def produce(t, robot, seqs):  # persist first, then publish (the runtime's order)
+            store = stores[robot]
             for key, revision, msg in submap_items(fleet, robot, seqs):
                 data = envelope.encode(msg, sender=robot, seq=store.next_seq(robot), stamp=1.0)
                 store.put(key, revision, data)
                 t.publish(key, data, MessageClass.GRID if key.endswith("grid")
                           else MessageClass.CONTROL)
 
-        produce(a, sa, "a", range(0, 2))
-        assert await wait_until(lambda: len(items_of(sb, fleet)) == 4)
-        clock.t = 12.0  # b is cut off: both produce, nothing crosses
-        assert await wait_until(lambda: "b" not in a.members() and "a" not in b.members())
-        produce(a, sa, "a", range(2, 6))
-        produce(b, sb, "b", range(0, 3))
+        def count(x):
+            return len(items_of(stores[x], fleet))
+
+        produce(a, "a", range(0, 2))
+        assert await wait_until(lambda: count("b") == 4 and count("c") == 4)
+        clock.t = 12.0  # b is cut off: nothing crosses between b and the others
+        assert await wait_until(lambda: b.members() == set() and a.members() == {"c"})
+        produce(a, "a", range(2, 6))
+        produce(b, "b", range(0, 3))
         await a.flush(2.0)
-        await b.flush(2.0)
+        assert await wait_until(lambda: count("c") == 12)
         await asyncio.sleep(0.3)
-        assert len(items_of(sb, fleet)) == 4 + 6 and len(items_of(sa, fleet)) == 12
-        clock.t = 20.0  # the link returns: membership sees it, resync runs by itself
+        assert count("b") == 4 + 6 and count("a") == 12 and b.holding
+        clock.t = 20.0  # the link returns: membership sees it, the rest happens by itself
         assert await wait_until(
-            lambda: items_of(sa, fleet) == items_of(sb, fleet) and len(items_of(sa, fleet)) == 18,
-            15.0,
-        ), (len(items_of(sa, fleet)), len(items_of(sb, fleet)))
-        assert rb.stats.fetched >= 8 and ra.stats.fetched >= 6
-        await ra.close()
-        await rb.close()
-        await close_all([a, b])
-        sa.close()
-        sb.close()
+            lambda: len({frozenset(items_of(st, fleet).items()) for st in stores.values()}) == 1
+            and count("a") == 18, 15.0,
+        ), {x: count(x) for x in stores}
+        rb = resyncs["b"]
+        assert rb.stats.fetched >= 8  # a's four outage submaps, from a or c
+        # b's outage work went out once per item (held, then flushed), not once per peer.
+        sent = b.stats()["classes"]
+        assert sent["GRID"]["sent_messages"] + sent["CONTROL"]["sent_messages"] == 6
+        for r in resyncs.values():
+            await r.close()
+        await close_all(ts)
+        for st in stores.values():
+            st.close()
 
     asyncio.run(main())

@@ -72,6 +72,31 @@ def test_queue_evicts_the_oldest_when_a_class_is_full():
     q.push(_m("g/1", MessageClass.GRID))
     q.push(_m("g/2", MessageClass.GRID))
     r = q.push(_m("g/3", MessageClass.GRID))
-    assert r.evicted is not None and r.evicted.key == "g/1"
-    assert q.push(_m("c", MessageClass.CONTROL)).evicted is None  # other classes unaffected
+    assert [m.key for m in r.evicted] == ["g/1"]
+    assert q.push(_m("c", MessageClass.CONTROL)).evicted == []  # other classes unaffected
     assert q.depth(MessageClass.GRID) == 2 and q.queued_bytes(MessageClass.GRID) == 2 * 4
+    # A byte cap evicts the oldest until the class fits (never the message just queued).
+    small = SendQueue(max_bytes_per_class=100)
+    small.push(_m("g/1", MessageClass.GRID, b"a" * 40))
+    small.push(_m("g/2", MessageClass.GRID, b"b" * 40))
+    r = small.push(_m("g/3", MessageClass.GRID, b"c" * 40))
+    assert [m.key for m in r.evicted] == ["g/1"] and small.queued_bytes(MessageClass.GRID) == 86
+    r = small.push(_m("g/4", MessageClass.GRID, b"d" * 500))
+    assert [m.key for m in r.evicted] == ["g/2", "g/3"] and small.depth() == 1
+
+
+def test_reservations_wait_in_line_and_can_pass_held_messages():
+    q = SendQueue()
+    q.push(_m("g/1", MessageClass.GRID))
+    q.push(QueuedMessage("", b"", MessageClass.GRID, reservation=7, reserved_bytes=100))
+    q.push(_m("c/1", MessageClass.CONTROL))
+    assert q.peek().key == "c/1"
+    assert q.pop().key == "c/1" and q.pop().key == "g/1"  # FIFO within GRID
+    assert q.peek().reservation == 7 and len(q) == 0 and q.reservations() == 1
+    q.push(_m("g/2", MessageClass.GRID))
+    assert q.peek().reservation == 7  # older than g/2
+    assert q.pop(reservations_only=True).reservation == 7
+    assert q.peek(reservations_only=True) is None and q.peek().key == "g/2"
+    # Replacing keeps the place in line and the byte count right.
+    q.push(_m("g/2", MessageClass.GRID, b"longer"))
+    assert q.queued_bytes(MessageClass.GRID) == len("g/2") + len("longer")

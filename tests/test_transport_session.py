@@ -120,7 +120,8 @@ def test_long_run_rate_matches_the_budget_in_clock_time():
     async def main():
         clock = FastClock(scale=50.0)
         budget = 16_000.0
-        (a,) = await start_fleet(["a"], clock=clock, budget_bps=budget, burst_bits=8000.0)
+        (a,) = await start_fleet(["a"], clock=clock, budget_bps=budget, burst_bits=8000.0,
+                                 hold_when_alone=False)
         t0 = clock.now()
         # 40 messages of ~2.5 kB (each bigger than the 1 kB bucket: sent whole, in debt).
         for i in range(40):
@@ -139,7 +140,8 @@ def test_long_run_rate_matches_the_budget_in_clock_time():
 def test_reserve_waits_its_turn_and_is_counted():
     async def main():
         clock = FastClock(scale=20.0)
-        (a,) = await start_fleet(["a"], clock=clock, budget_bps=8000.0, burst_bits=8000.0)
+        (a,) = await start_fleet(["a"], clock=clock, budget_bps=8000.0, burst_bits=8000.0,
+                                 hold_when_alone=False)
         order = []
         a.publish(a.prefix + "g/0", b"x" * 900, MessageClass.GRID)  # drains the 1 kB bucket
         a.publish(a.prefix + "g/1", b"x" * 1000, MessageClass.GRID)
@@ -304,6 +306,34 @@ def test_query_replies_are_paid_from_the_answering_agents_budget():
         assert len(await a.get(free, 10.0)) == 3  # counted, not charged
         cls = b.stats()["classes"]["GRID"]
         assert cls["reply_bytes"] > 6000 and b.stats()["reserved_bytes"] == 0
+        await close_all([a, b])
+
+    run(main())
+
+
+def test_alone_an_agent_holds_its_messages_until_a_peer_appears():
+    async def main():
+        fleet = unique_fleet()
+        (a,) = await start_fleet(["a"], fleet=fleet, budget_bps=None)
+        for rev in range(3):
+            a.publish(a.prefix + "robots/a/submaps/0/grid", b"rev%d" % rev, MessageClass.GRID)
+        a.publish(a.prefix + "robots/a/submaps/0/meta", b"meta", MessageClass.CONTROL)
+        assert not await a.flush(0.3)  # nobody to send to: kept, newest revision only
+        assert a.stats()["holding"] and a.stats()["classes"]["GRID"]["queued"] == 1
+        b = Transport(TransportOptions(connect=a.options.listen, multicast_scouting=False),
+                      fleet=fleet, agent_id="b")
+        await b.start()
+        got = []
+        b.subscribe(b.prefix + "**", lambda k, p: got.append((k.rsplit("/", 1)[-1], p)))
+        # a sends as soon as it sees b; b's subscription may still be on its way, so a put
+        # may be missed (resync's job). Here: wait for declarations first, then a's flush.
+        await declarations_reached(a, b)
+        assert await a.flush(5.0)
+        assert not a.stats()["holding"]
+        await wait_until(lambda: len(got) == 2, 2.0)
+        sent = a.stats()["classes"]
+        assert sent["GRID"]["sent_messages"] == 1 and sent["GRID"]["replaced"] == 2
+        assert sent["CONTROL"]["sent_messages"] == 1
         await close_all([a, b])
 
     run(main())

@@ -116,6 +116,8 @@ class QueuedMessage:
     reservation: int | None = None
     """Set for a bandwidth reservation (nothing is sent; ``reserved_bytes`` is its cost)."""
     reserved_bytes: int = 0
+    order: int = 0
+    """Queue position (set by :meth:`SendQueue.push`; kept when a newer payload replaces it)."""
 
     @property
     def size_bytes(self) -> int:
@@ -128,59 +130,99 @@ class QueuedMessage:
 @dataclass
 class EnqueueResult:
     replaced: bool = False
-    evicted: QueuedMessage | None = None
+    evicted: list[QueuedMessage] = field(default_factory=list)
 
 
 @dataclass
 class SendQueue:
     """Per-class FIFO queues; a replaceable message is keyed by its Zenoh key.
 
-    ``max_per_class`` bounds memory when the budget is far too small for the traffic: the oldest
-    message of the class is evicted (and reported) rather than growing without bound.
+    ``max_per_class`` and ``max_bytes_per_class`` bound memory when the budget is far too small
+    for the traffic (or the agent is alone and holding what it sends): the oldest messages of
+    the class are evicted, and reported, rather than the queue growing without bound.
+    Reservations (bandwidth spent by other means) wait in their class's line like messages but
+    are kept apart so that they can be served while messages are held.
     """
 
     max_per_class: int = 10_000
+    max_bytes_per_class: int = 64 * 1024 * 1024
     _queues: dict[MessageClass, OrderedDict] = field(
         default_factory=lambda: {c: OrderedDict() for c in MessageClass}
     )
+    _reserved: dict[MessageClass, OrderedDict] = field(
+        default_factory=lambda: {c: OrderedDict() for c in MessageClass}
+    )
+    _bytes: dict[MessageClass, int] = field(default_factory=lambda: dict.fromkeys(MessageClass, 0))
     _ids: count = field(default_factory=count)
 
     def push(self, msg: QueuedMessage, replace: bool = True) -> EnqueueResult:
         """Queue ``msg``; with ``replace`` a queued message with the same key is overwritten."""
-        q = self._queues[msg.cls]
         result = EnqueueResult()
-        slot = ("k", msg.key) if replace else ("n", next(self._ids))
-        if slot in q:
-            result.replaced = True
-            q[slot] = msg  # assignment keeps the older message's place in line
+        if msg.reservation is not None:
+            msg.order = next(self._ids)
+            self._reserved[msg.cls][msg.order] = msg
             return result
-        if len(q) >= self.max_per_class:
-            _, result.evicted = q.popitem(last=False)
-        q[slot] = msg
+        q = self._queues[msg.cls]
+        slot = ("k", msg.key) if replace else ("n", next(self._ids))
+        old = q.get(slot)
+        if old is not None:
+            result.replaced = True
+            msg.order = old.order
+            self._bytes[msg.cls] += msg.size_bytes - old.size_bytes
+            q[slot] = msg  # assignment keeps the older message's place in line
+        else:
+            msg.order = next(self._ids)
+            q[slot] = msg
+            self._bytes[msg.cls] += msg.size_bytes
+        while len(q) > 1 and (
+            len(q) > self.max_per_class or self._bytes[msg.cls] > self.max_bytes_per_class
+        ):
+            _, evicted = q.popitem(last=False)
+            self._bytes[msg.cls] -= evicted.size_bytes
+            result.evicted.append(evicted)
         return result
 
-    def peek(self) -> QueuedMessage | None:
-        """The message that goes next: oldest of the highest-priority non-empty class."""
+    def peek(self, reservations_only: bool = False) -> QueuedMessage | None:
+        """What goes next: the oldest entry of the highest-priority non-empty class."""
         for c in MessageClass:
-            q = self._queues[c]
-            if q:
-                return next(iter(q.values()))
+            r = next(iter(self._reserved[c].values()), None)
+            m = None if reservations_only else next(iter(self._queues[c].values()), None)
+            if r is not None and (m is None or r.order < m.order):
+                return r
+            if m is not None:
+                return m
         return None
 
-    def pop(self) -> QueuedMessage | None:
-        for c in MessageClass:
-            q = self._queues[c]
-            if q:
-                return q.popitem(last=False)[1]
-        return None
+    def remove(self, msg: QueuedMessage) -> None:
+        """Take ``msg`` (as returned by :meth:`peek`) out of the queue."""
+        if msg.reservation is not None:
+            self._reserved[msg.cls].pop(msg.order, None)
+            return
+        q = self._queues[msg.cls]
+        head = next(iter(q), None)  # what peek returned, in the usual case
+        slots = [head] if head is not None and q[head] is msg else [k for k, v in q.items()
+                                                                      if v is msg]
+        for slot in slots:
+            del q[slot]
+            self._bytes[msg.cls] -= msg.size_bytes
+
+    def pop(self, reservations_only: bool = False) -> QueuedMessage | None:
+        msg = self.peek(reservations_only)
+        if msg is not None:
+            self.remove(msg)
+        return msg
 
     def depth(self, cls: MessageClass | None = None) -> int:
+        """Messages queued (reservations not counted)."""
         if cls is not None:
             return len(self._queues[cls])
         return sum(len(q) for q in self._queues.values())
 
+    def reservations(self) -> int:
+        return sum(len(r) for r in self._reserved.values())
+
     def queued_bytes(self, cls: MessageClass) -> int:
-        return sum(m.size_bytes for m in self._queues[cls].values())
+        return self._bytes[cls]
 
     def __len__(self) -> int:
         return self.depth()

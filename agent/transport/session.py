@@ -98,6 +98,12 @@ class TransportOptions(BaseModel):
     """Bucket depth; None = two seconds of budget (at least 8 kbit). A larger message still goes
     whole: while it is next in line the bucket saves up to its size."""
     max_queue_per_class: int = Field(default=10_000, gt=0)
+    max_queue_bytes_per_class: int = Field(default=64 * 1024 * 1024, gt=0)
+    hold_when_alone: bool = True
+    """While no other agent is reachable, keep what is queued (newer revisions still replacing
+    older ones) instead of sending it into the void; it goes out, once, when a peer appears.
+    A robot back from a dropout thus delivers its outage's work to every peer with one put per
+    item rather than one resync reply per peer."""
     max_pending_rx: int = Field(default=10_000, gt=0)
     """Samples handed to the loop but not yet handled; beyond this they are dropped, counted."""
     membership_poll_s: float = Field(default=0.2, gt=0)
@@ -159,7 +165,8 @@ class Transport:
         self.faults = faults if faults is not None and not faults.empty else None
         self._rule_agents = self.faults.agents() if self.faults is not None else set()
         self._stats = TransportStats()
-        self._queue = SendQueue(max_per_class=options.max_queue_per_class)
+        self._queue = SendQueue(max_per_class=options.max_queue_per_class,
+                                max_bytes_per_class=options.max_queue_bytes_per_class)
         self._reservations: dict[int, _Reservation] = {}
         self._seq = count()
         self._session: zenoh.Session | None = None
@@ -280,8 +287,8 @@ class Transport:
         counters = self._stats.classes[cls]
         if res.replaced:
             counters.replaced += 1
-        if res.evicted is not None:
-            self._stats.classes[res.evicted.cls].evicted += 1
+        for evicted in res.evicted:
+            self._stats.classes[evicted.cls].evicted += 1
         self._idle.clear()
         self._wake.set()
 
@@ -320,9 +327,11 @@ class Transport:
         bucket = self._bucket
         scale = float(getattr(self.clock, "scale", 1.0) or 1.0)
         while True:
-            msg = self._queue.peek()
+            holding = self.holding
+            msg = self._queue.peek(reservations_only=holding)
             if msg is None:
-                self._idle.set()
+                if not len(self._queue):
+                    self._idle.set()
                 self._wake.clear()
                 await self._wake.wait()
                 continue
@@ -330,7 +339,7 @@ class Transport:
             if msg.reservation is None and self.faults is not None and self.faults.cut_off(
                 self.agent_id, now
             ):
-                self._queue.pop()
+                self._queue.remove(msg)
                 self._stats.classes[msg.cls].dropped_fault += 1
                 continue
             bucket.set_rate(self._rate(now), now)
@@ -345,7 +354,7 @@ class Transport:
                 except TimeoutError:
                     pass
                 continue
-            self._queue.pop()
+            self._queue.remove(msg)
             if msg.reservation is None:
                 seq = next(self._seq)
                 excluded = self._excluded(f"{msg.key}#{seq}", now)
@@ -664,6 +673,11 @@ class Transport:
         """Other agents currently reachable."""
         return set(self._members)
 
+    @property
+    def holding(self) -> bool:
+        """True while messages are kept back because no other agent is reachable."""
+        return self.options.hold_when_alone and not self._members
+
     def _on_liveliness_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread
         agent = str(sample.key_expr).rsplit("/", 1)[-1]
         if agent == self.agent_id or self._closed:
@@ -692,6 +706,8 @@ class Transport:
         }
         joined, left = reachable - self._members, self._members - reachable
         self._members = reachable
+        if joined and self._wake is not None:
+            self._wake.set()  # held messages may go now
         for agent in sorted(left):
             for cb in self._membership_cbs:
                 self._call(cb, agent, False)
@@ -711,6 +727,7 @@ class Transport:
         elapsed = self.clock.now() - self._started_at if self._session is not None else 0.0
         d = self._stats.as_dict(elapsed)
         d["agent"] = self.agent_id
+        d["holding"] = self.holding
         for c in MessageClass:
             d["classes"][c.name]["queued"] = self._queue.depth(c)
         return d
