@@ -189,7 +189,12 @@ class Transport:
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
-        """Open the session, announce this agent (liveliness) and start the sender."""
+        """Open the session, start the sender, and announce this agent (liveliness token).
+
+        The token is declared when the code that awaited ``start()`` next yields to the loop,
+        so subscribe and declare queryables right after ``start()``, before awaiting anything
+        else, and peers will know them before they know this agent.
+        """
         if self._session is not None:
             raise RuntimeError("transport already started")
         self._loop = loop or asyncio.get_running_loop()
@@ -219,10 +224,19 @@ class Transport:
                 self.prefix + "agents/*", _direct(self._on_liveliness_sample), history=True
             )
         )
-        self._token = liveliness.declare_token(self.prefix + f"agents/{self.agent_id}")
+        # Announce this agent only once the caller has declared what it declares right after
+        # start() (subscribers, queryables): Zenoh keeps declarations in order on each link, so
+        # a peer that sees our token already routes to our subscribers, and a peer holding
+        # messages for us (see hold_when_alone) does not flush them into the void.
+        self._loop.call_soon(self._announce)
         self._tasks.append(self._loop.create_task(self._sender(), name="transport-sender"))
         if self.faults is not None:
             self._tasks.append(self._loop.create_task(self._fault_watch(), name="transport-faults"))
+
+    def _announce(self) -> None:
+        if not self._closed and self._session is not None and self._token is None:
+            key = self.prefix + f"agents/{self.agent_id}"
+            self._token = self._session.liveliness().declare_token(key)
 
     async def close(self) -> None:
         """Stop sending, withdraw the liveliness token and close the session."""
