@@ -90,7 +90,8 @@ def _submaps(world: World, routes: dict[str, np.ndarray], prefix: str, max_per_r
     for r, route in sorted(routes.items()):
         for k, poses in enumerate(_cut(route, 4.0, 0.25, max_per_robot)):
             sid = SubmapId(f"{prefix}{r}", k)
-            subs[sid] = build_submap(world, poses, sid, seed=seed + 7919 * k + zlib.crc32(r.encode()) % 1000,
+            noise_seed = seed + 7919 * k + zlib.crc32(r.encode()) % 1000
+            subs[sid] = build_submap(world, poses, sid, seed=noise_seed,
                                      pose_noise=(0.004, 0.0008))
             truth[sid] = poses[0]
     return subs, truth
@@ -166,6 +167,7 @@ def _evaluate(pairs, subs, truth, graph, matcher, validator, counts, label):
                      "err_m": float(np.hypot(err[0], err[1])),
                      "err_deg": float(abs(np.degrees(wrap_angle(err[2])))),
                      "score": r.score, "eigen_ratio": r.eigen_ratio, "points": r.points,
+                     "runner_up_nats": r.runner_up_nats,
                      "prior": r.prior.source, "match_ms": 1e3 * r.seconds})
     return rows
 

@@ -151,3 +151,23 @@ def test_cycle_joins_two_robots_with_a_correct_constraint():
     truth = relative(p, q) if c.target == a else relative(q, p)
     assert np.hypot(*(c.z[:2] - truth[:2])) < 0.1
     assert cycle.rejections.as_dict() == {"accepted": 1}
+
+
+def test_cycle_respects_its_time_budget_and_counts_skips():
+    world = make_world(2)
+    p = free_start(world, np.random.default_rng(7))
+    a, b = SubmapId("r1", 0), SubmapId("r2", 0)
+    subs = {a: build_submap(world, straight_path(p, spacing_m=0.5), a, seed=1),
+            b: build_submap(world, straight_path(compose(p, [0.5, 0.0, 0.0]), spacing_m=0.5), b,
+                            seed=2)}
+    g = PoseGraph()
+    g.add_node(a, p)
+    g.add_node(b, compose(p, [0.5, 0.0, 0.0]))
+    assert MatchingCycle(budget_s=0.0).run(g, subs).tried == []
+    # a nearly empty source is refused before any search, and the refusal is counted
+    empty = build_submap(world, straight_path(p, spacing_m=0.5), b, seed=3)
+    empty.occupancy[empty.occupancy > 128] = 0
+    cycle = MatchingCycle(budget_s=10.0)
+    report = cycle.run(g, {a: subs[a], b: empty})
+    assert len(report.tried) == 1 and not report.accepted
+    assert cycle.rejections.as_dict() == {"too_few_points": 1}

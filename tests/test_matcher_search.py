@@ -77,6 +77,7 @@ def test_matcher_recovers_ground_truth(pairs, method):
         assert np.hypot(err[0], err[1]) < 0.10
         assert abs(np.degrees(wrap_angle(err[2]))) < 1.0
         assert r.proposed and r.eigen_ratio > 0.3
+        assert r.runner_up_nats < -3.0
         np.testing.assert_allclose(r.information @ r.covariance, np.eye(3), atol=1e-6)
         if method == "exhaustive":
             assert r.surface is not None and r.surface.shape == (9, 101, 101)
@@ -93,6 +94,7 @@ def test_corridor_match_is_penalised():
     r = matcher.match(b, a, PosePrior(relative(p, q) + [1.0, 0.0, 0.0],
                                       np.diag([3.0**2, 3.0**2, 0.2**2])))
     assert r.eigen_ratio < 0.05
+    assert r.runner_up_nats > -3.0  # the survey sees other, equally good shifts along it
     assert not r.proposed
     assert r.reason.startswith("low_score")
 

@@ -59,8 +59,10 @@ class MatchResult:
 
     ``pose`` = posterior mean of ``relative(x_target, x_source)``; ``information`` = inverse of
     ``covariance``; ``score`` = best mean likelihood times ``eigen_ratio`` (corridor penalty);
-    ``proposed`` says whether it passed ``min_score`` (it still needs validation), and
-    ``reason`` why not. ``surface`` is the coarse score surface ``(T, ny, nx)`` when the
+    ``proposed`` says whether it passed ``min_score`` and the ambiguity test (it still needs
+    validation), and ``reason`` why not; ``runner_up_nats`` is the log posterior of the best
+    distinct second mode of the translation survey relative to the best (0 = equally likely).
+    ``surface`` is the coarse score surface ``(T, ny, nx)`` when the
     exhaustive search ran (``surface_poses`` gives each cell's pose).
     """
 
@@ -72,6 +74,7 @@ class MatchResult:
     score: float
     raw_score: float
     eigen_ratio: float
+    runner_up_nats: float
     points: int
     method: str
     lookups: int
@@ -176,8 +179,9 @@ class SubmapMatcher:
         if len(points) < o.min_points:
             eye = np.eye(3)
             return MatchResult(source.id, target.id, pr.mean.copy(), eye * 1e6, eye * 1e-6, 0.0,
-                               0.0, 0.0, len(points), method, 0, time.perf_counter() - start,
-                               pr, False, f"too_few_points ({len(points)} < {o.min_points})")
+                               0.0, 0.0, -np.inf, len(points), method, 0,
+                               time.perf_counter() - start, pr, False,
+                               f"too_few_points ({len(points)} < {o.min_points})")
 
         coarse = self.coarse_problem(points, target, pr.mean)
         best, sums = self._search(coarse, pr, exhaustive)
@@ -206,8 +210,9 @@ class SubmapMatcher:
                                stats.mode[:2], tr, k, k)
         survey_sums = correlate(survey, use_gpu=False)
         lookups += survey.hypotheses * int(survey.offsets[-1])
-        survey_stats = posterior_stats(
-            survey.poses(), objective_surface(survey, survey_sums, pr, o.score_temperature))
+        survey_post = objective_surface(survey, survey_sums, pr, o.score_temperature)
+        survey_stats = posterior_stats(survey.poses(), survey_post)
+        runner_up = _runner_up(survey, survey_post, o.ambiguity_radius_m)
 
         # widen the translation block to the survey's where that is wider (a corridor's ridge
         # reaches beyond the refine window); adding a PSD difference keeps the matrix PSD
@@ -217,8 +222,13 @@ class SubmapMatcher:
         cov = floor_covariance(cov, o.covariance_floor_m, np.radians(o.covariance_floor_deg))
         ratio = eigen_ratio(cov[:2, :2])
         score = raw_score * ratio
-        proposed = score >= o.min_score
-        reason = "" if proposed else f"low_score ({score:.3f} < {o.min_score})"
+        if score < o.min_score:
+            reason = f"low_score ({score:.3f} < {o.min_score})"
+        elif runner_up > -o.ambiguity_nats:
+            reason = f"ambiguous (a second mode {runner_up:.2f} nats below the best)"
+        else:
+            reason = ""
+        proposed = not reason
 
         peaks: list[Peak] = []
         surface = None
@@ -230,10 +240,26 @@ class SubmapMatcher:
         return MatchResult(
             source=source.id, target=target.id, pose=stats.mean, covariance=cov,
             information=np.linalg.inv(cov), score=float(score), raw_score=raw_score,
-            eigen_ratio=ratio, points=len(points), method=method, lookups=int(lookups),
+            eigen_ratio=ratio, runner_up_nats=float(runner_up), points=len(points),
+            method=method, lookups=int(lookups),
             seconds=time.perf_counter() - start, prior=pr, proposed=bool(proposed),
             reason=reason, peaks=peaks, surface=surface,
             coarse_problem=coarse if sums is not None else None)
+
+
+def _runner_up(problem: CorrelationProblem, log_post: NDArray[np.float64], radius_m: float
+               ) -> float:
+    """Log posterior of the best local maximum farther than ``radius_m`` from the best cell,
+    relative to the best (<= 0; ``-inf`` if there is none): a distinct second mode close to 0
+    means the scene repeats itself and either mode could be the truth."""
+    lp = log_post[0]
+    best = np.unravel_index(int(np.argmax(lp)), lp.shape)
+    local = ndimage.maximum_filter(lp, size=3, mode="nearest")
+    jj, ii = np.nonzero((lp == local) & np.isfinite(lp))
+    far = np.hypot(jj - best[0], ii - best[1]) * problem.resolution > radius_m
+    if not far.any():
+        return -np.inf
+    return float(lp[jj[far], ii[far]].max() - lp[best])
 
 
 def _peaks(problem: CorrelationProblem, surface: NDArray[np.float32], count: int = 5

@@ -67,6 +67,9 @@ class MatcherOptions:
     - ``method``: "auto" = exhaustive on a real GPU (full surface, figure 4), else branch and
       bound (same optimum; on lavapipe it is far faster than the kernel).
     - ``min_score``: least corridor-penalised score for a match to be proposed at all.
+    - ``ambiguity_radius_m``, ``ambiguity_nats``: a match is not proposed when the translation
+      survey holds a distinct second mode (beyond the radius) within this many nats of the
+      best: repeated structure, where either mode could be the truth.
     - ``min_points``: sources with fewer occupied cells are not matched (nothing to align).
     """
 
@@ -84,6 +87,8 @@ class MatcherOptions:
     method: Literal["auto", "exhaustive", "branch_bound"] = "auto"
     use_gpu: bool = True
     min_score: float = 0.10
+    ambiguity_radius_m: float = 0.3
+    ambiguity_nats: float = 3.0
     min_points: int = 50
     max_points: int = 20000
     covariance_floor_m: float = 0.05
