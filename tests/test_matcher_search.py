@@ -105,3 +105,17 @@ def test_mismatched_resolutions_are_refused(pairs):
                           SubmapId("c", 0), resolution=0.2)
     with pytest.raises(ValueError, match="m cells"):
         SubmapMatcher().match(coarse, a)
+
+
+@pytest.mark.gpu
+def test_gpu_exhaustive_matcher_agrees_with_branch_and_bound(gpu, pairs):
+    a, b, gt, _ = pairs[2]
+    prior = PosePrior(gt + [0.6, -0.4, 0.05], np.diag([2.0**2, 2.0**2, 0.2**2]))
+    on_gpu = SubmapMatcher(MatcherOptions(method="exhaustive")).match(b, a, prior)
+    bb = SubmapMatcher(MatcherOptions(method="branch_bound", use_gpu=False)).match(b, a, prior)
+    assert on_gpu.method == "exhaustive-gpu" and bb.method == "branch_bound"
+    np.testing.assert_allclose(on_gpu.pose, bb.pose, atol=1e-9)
+    assert on_gpu.surface is not None and bb.surface is None
+    # auto on lavapipe picks branch and bound (same optimum, far less work)
+    if gpu.is_cpu:
+        assert SubmapMatcher().match(b, a, prior).method == "branch_bound"
