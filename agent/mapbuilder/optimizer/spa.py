@@ -191,8 +191,9 @@ class SpaOptimizer:
             previous = self._cache[1]
         pat = build_pattern(arrays, graph.structure_version, previous)
         obj = _Objective(arrays, pat.e_act, pat.p_act)
-        if pat.grown and previous is not None:
-            # Held nodes kept their status: old constant edges stay constant; add the new ones.
+        if pat.grown and previous is not None and len(self._const) < 16:
+            # Held nodes kept their status: old constant edges stay constant; add the new ones
+            # as a chunk (merged into one again after 16 chunks, so checks stay cheap).
             new = pat.e_const[pat.e_const >= previous.n_edges]
             if len(new):
                 self._const.append(_ConstantChunk(_Objective(arrays, new, pat.p_act[:0])))
