@@ -67,17 +67,19 @@ class MatchingCycle:
         self.prior_options = prior_options or PriorOptions()
         self.budget_s = budget_s
         self.rejections = RejectionCounts()
-        self._boxes: dict[tuple, tuple[float, float, float, float]] = {}
+        # local known-cell box per submap, with the revision it was computed for
+        self._boxes: dict[SubmapId, tuple[int, tuple[float, float, float, float]]] = {}
 
     def footprints(self, graph, submaps: Mapping[SubmapId, Submap]) -> dict[SubmapId, Footprint]:
         out = {}
         for sid, sm in submaps.items():
             if sid not in graph:
                 continue
-            key = (sid, sm.revision)
-            if key not in self._boxes:
-                self._boxes[key] = local_known_box(sm)
-            out[sid] = footprint(self._boxes[key], graph.pose(sid))
+            cached = self._boxes.get(sid)
+            if cached is None or cached[0] != sm.revision:
+                cached = (sm.revision, local_known_box(sm))
+                self._boxes[sid] = cached
+            out[sid] = footprint(cached[1], graph.pose(sid))
         return out
 
     def try_pair(self, graph, submaps: Mapping[SubmapId, Submap], pair: Pair,
