@@ -311,6 +311,9 @@ class FleetSimulator:
         return np.concatenate(owners), np.concatenate(segs)
 
     def _mark_seen(self, sensor: NDArray, static: NDArray, dynamic: NDArray) -> None:
+        """Mark the wall cells the beams hit. Every other scan is enough (a wall is in view for
+        many scans) and halves the cost."""
+        sensor, static, dynamic = sensor[::2], static[::2], dynamic[::2]
         hit = np.isfinite(static) & (static < self.pattern.range_max) & (static <= dynamic)
         rows, beams = np.nonzero(hit)
         if len(rows) == 0:

@@ -90,9 +90,9 @@ def cast(poses: NDArray, pattern: BeamPattern, owner: NDArray, segments: NDArray
     tested against; a segment may appear for several scans. Beams that hit nothing read ``inf``.
     """
     n_scans, n = len(poses), pattern.count
-    out = np.full(n_scans * n, np.inf)
+    out = np.full(n_scans * n, np.inf, dtype=np.float32)
     if len(owner) == 0:
-        return out.reshape(n_scans, n)
+        return out.reshape(n_scans, n).astype(np.float64)
     p = poses[owner]
     c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
     # Endpoints in the sensor frame.
@@ -100,41 +100,48 @@ def cast(poses: NDArray, pattern: BeamPattern, owner: NDArray, segments: NDArray
     dx1, dy1 = segments[:, 2] - p[:, 0], segments[:, 3] - p[:, 1]
     ax, ay = c * dx0 + s * dy0, -s * dx0 + c * dy0
     bx, by = c * dx1 + s * dy1, -s * dx1 + c * dy1
+    ex, ey = bx - ax, by - ay
+    # Drop segments out of range, and segments whose line passes through the sensor (seen
+    # edge-on, a zero-thickness wall has no face to hit and the range would be 0 / 0).
+    ee = np.maximum(ex * ex + ey * ey, 1e-24)
+    t = np.clip(-(ax * ex + ay * ey) / ee, 0.0, 1.0)
+    near = np.hypot(ax + t * ex, ay + t * ey) < pattern.range_max
+    numer = ax * ey - ay * ex
+    near &= np.abs(numer) > 1e-6 * np.sqrt(ee)
     a0, a1 = np.arctan2(ay, ax), np.arctan2(by, bx)
     span = np.mod(a1 - a0 + np.pi, 2 * np.pi) - np.pi
     start = np.where(span >= 0, a0, a1)
     span = np.abs(span)
     full = pattern.full_circle
     rel = (start - pattern.angle_min) / pattern.increment
-    k0 = np.ceil(rel - 1e-9).astype(np.int64)
-    k1 = np.floor(rel + span / pattern.increment + 1e-9).astype(np.int64)
-    counts = np.maximum(k1 - k0 + 1, 0)
-    # A segment whose line passes through the sensor is seen edge-on: a zero-thickness wall
-    # has no face to hit (and the range formula would divide 0 by 0). Drop it.
-    ex, ey = bx - ax, by - ay
-    line_distance = np.abs(ax * ey - ay * ex) / np.maximum(np.hypot(ex, ey), 1e-12)
-    counts[(span > np.pi - 1e-6) | (line_distance < 1e-6)] = 0
-    keep = counts > 0
-    if not keep.any():
-        return out.reshape(n_scans, n)
-    counts, k0 = counts[keep], k0[keep]
-    ax, ay = ax[keep], ay[keep]
-    ex, ey = ex[keep], ey[keep]
-    numer = ax * ey - ay * ex
-    scan = owner[keep]
-    pair = np.repeat(np.arange(len(counts)), counts)
-    k = k0[pair] + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
-    k %= full
-    inside = k < n
-    pair, k = pair[inside], k[inside]
-    ang = pattern.angle_min + pattern.increment * np.arange(full)
-    ux, uy = np.cos(ang), np.sin(ang)
-    denom = ux[k] * ey[pair] - uy[k] * ex[pair]
+    first = np.ceil(rel - 1e-9).astype(np.int64)
+    last = np.floor(rel + span / pattern.increment + 1e-9).astype(np.int64)
+    # Beam indices live on a circle of `full`; only 0..n-1 exist. A segment's run [a, b]
+    # (a normalised to 0..full-1, b - a < full / 2) meets the fan in at most two pieces:
+    # [a, min(b, n-1)] when a < n, and [0, b - full] when the run wraps past the back.
+    shift = np.floor_divide(first, full) * full
+    a, b = first - shift, last - shift
+    ok = near & (last >= first)
+    p1 = ok & (a < n)
+    p2 = ok & (b >= full)
+    piece_pair = np.concatenate([np.flatnonzero(p1), np.flatnonzero(p2)])
+    piece_start = np.concatenate([a[p1], np.zeros(int(p2.sum()), dtype=np.int64)])
+    piece_stop = np.concatenate([np.minimum(b[p1], n - 1), np.minimum(b[p2] - full, n - 1)])
+    counts = piece_stop - piece_start + 1
+    if len(counts) == 0 or counts.sum() == 0:
+        return out.reshape(n_scans, n).astype(np.float64)
+    # Expand pieces to (pair, beam) elements: beam = start + position within the piece.
+    offsets = np.cumsum(counts) - counts
+    pair = np.repeat(piece_pair, counts)
+    k = np.arange(counts.sum(), dtype=np.int64) + np.repeat(piece_start - offsets, counts)
+    ang = pattern.angle_min + pattern.increment * np.arange(n)
+    ux, uy = np.cos(ang).astype(np.float32), np.sin(ang).astype(np.float32)
+    denom = ux[k] * ey.astype(np.float32)[pair] - uy[k] * ex.astype(np.float32)[pair]
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = numer[pair] / denom
-    r = np.where(r > 0, r, np.inf)
-    np.minimum.at(out, scan[pair] * n + k, r)
-    return out.reshape(n_scans, n)
+        r = numer.astype(np.float32)[pair] / denom
+    r[~(r > 0)] = np.inf
+    np.minimum.at(out, owner[pair] * n + k, r)
+    return out.reshape(n_scans, n).astype(np.float64)
 
 
 def box_segments(centres: NDArray, headings: NDArray, length: float,
