@@ -238,10 +238,14 @@ class Transport:
             key = self.prefix + f"agents/{self.agent_id}"
             self._token = self._session.liveliness().declare_token(key)
 
-    async def close(self) -> None:
-        """Stop sending, withdraw the liveliness token and close the session."""
+    async def close(self, flush_timeout_s: float = 0.5) -> None:
+        """Send what the budget lets go within ``flush_timeout_s`` (wall), then withdraw the
+        liveliness token and close the session. Anything still queued is dropped here; it is
+        in the store, and resync delivers it after a restart."""
         if self._closed:
             return
+        if self._session is not None and flush_timeout_s > 0 and not self.holding:
+            await self.flush(flush_timeout_s)
         self._closed = True
         for t in self._tasks:
             t.cancel()
