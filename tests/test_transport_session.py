@@ -337,3 +337,20 @@ def test_alone_an_agent_holds_its_messages_until_a_peer_appears():
         await close_all([a, b])
 
     run(main())
+
+
+def test_a_burst_of_large_grids_is_not_dropped_by_zenoh():
+    # Zenoh's default congestion control drops a put that finds its link queue full for 1 ms;
+    # a burst (held messages flushing, a deep bucket) of big grids used to lose most of them.
+    async def main():
+        a, b = await start_fleet(["a", "b"], budget_bps=None)
+        got = []
+        b.subscribe(b.prefix + "**", lambda k, p: got.append(len(p)))
+        await declarations_reached(a, b)
+        for i in range(100):
+            a.publish(a.prefix + f"robots/a/submaps/{i}/grid", b"g" * 60_000, MessageClass.GRID)
+        assert await a.flush(10.0)
+        assert await wait_until(lambda: len(got) == 100, 5.0), len(got)
+        await close_all([a, b])
+
+    run(main())

@@ -110,6 +110,11 @@ class TransportOptions(BaseModel):
     """Wall seconds between re-evaluations of fault rules for membership changes."""
     max_wait_s: float = Field(default=0.25, gt=0)
     """Longest wall sleep of the sender before it re-reads clock and fault rules."""
+    tx_queue_batches: int = Field(default=16, ge=1, le=16)
+    """Zenoh link queue depth (batches) for the priorities we use (Zenoh's default: 2)."""
+    drop_wait_ms: float = Field(default=50.0, gt=0, le=1000)
+    """How long a put may wait for room in a full link queue before Zenoh drops it (Zenoh's
+    default, 1 ms, lost most of a burst of large grids on a loaded 2-core machine)."""
 
     @field_validator("listen", "connect")
     @classmethod
@@ -125,6 +130,12 @@ class TransportOptions(BaseModel):
         conf.insert_json5("listen/endpoints", json.dumps(self.listen))
         conf.insert_json5("connect/endpoints", json.dumps(self.connect))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        # The budget already paces what we send; Zenoh's queue only has to absorb a burst.
+        queue = "transport/link/tx/queue"
+        for prio in ("interactive_high", "data_high", "data"):
+            conf.insert_json5(f"{queue}/size/{prio}", str(self.tx_queue_batches))
+        conf.insert_json5(f"{queue}/congestion_control/drop/wait_before_drop",
+                          str(int(self.drop_wait_ms * 1000)))
         return conf
 
 
