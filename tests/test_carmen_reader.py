@@ -136,3 +136,15 @@ def test_relation_stamps_match_scans_within_1ms_and_odometry_scores(real_log, da
     assert res.n == len(rel) and res.unmatched == 0
     assert 0.05 < res.trans_mean < 20.0
     assert np.isfinite(res.rot_mean)
+
+
+def test_a_localised_laser_pose_is_not_taken_for_a_mount(tmp_path):
+    # Laser pose 30 m from the odometry pose (a corrected pose): the mount falls back to the
+    # PARAM offset and the report says so once.
+    far = f"FLASER 180 {RANGES} 31.0 2.0 0.5 1.0 2.0 0.5 {{t}} nohost 0.1"
+    lines = ["PARAM robot_frontlaser_offset 0.12 nohost 0", far.format(t="1.0"),
+             far.format(t="2.0")]
+    rep = CarmenReport()
+    scans = [r for r in read_carmen(_write(tmp_path, lines), rep) if isinstance(r, LaserScan)]
+    assert [s.sensor_pose for s in scans] == [(0.12, 0.0, 0.0)] * 2
+    assert len(rep.notes) == 1 and "robot_frontlaser_offset" in rep.notes[0]

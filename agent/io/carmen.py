@@ -20,6 +20,7 @@ from __future__ import annotations
 import gzip
 import heapq
 import io
+import logging
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -28,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from agent.sensors import LaserScan, Odometry, SensorReading
+
+log = logging.getLogger(__name__)
 
 IGNORED = frozenset({"SYNC", "TRUEPOS", "NMEA-GGA", "NMEA-RMC", "GPS-GGA", "GPS-RMC", "SONAR",
                      "BUMPER", "SCANMARK", "POSITIONLASER", "VECTORMOVE", "ROBOTVELOCITY",
@@ -54,6 +57,8 @@ class CarmenReport:
     ignored: dict[str, int] = field(default_factory=dict)
     params: dict[str, str] = field(default_factory=dict)
     errors: list[LineError] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    """Things worth knowing that are not errors (e.g. how laser mounts were derived)."""
     lines: int = 0
 
     @property
@@ -63,7 +68,8 @@ class CarmenReport:
     def summary(self) -> str:
         msgs = ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items()))
         return (f"{self.path}: {self.lines} lines, {msgs}; {len(self.errors)} malformed"
-                + "".join(f"\n  {e}" for e in self.errors[:20]))
+                + "".join(f"\n  {e}" for e in self.errors[:20])
+                + "".join(f"\n  note: {n}" for n in self.notes))
 
 
 class _Malformed(ValueError):
@@ -147,11 +153,35 @@ class _Parser:
         poses = v[1 + n:]
         key = "robot_rear_laser_max" if rear else "robot_front_laser_max"
         range_max = float(self.report.params.get(key, self.o.range_max))
+        mount = self.mount(what, poses[3:], poses[:3])
+        # Beams span 180 deg about the laser's heading; a rear laser whose logged pose was not
+        # turned round still looks backwards.
+        backwards = rear and abs(mount[2]) < np.pi / 2
         scan = LaserScan(stamp=stamp, ranges=v[1:1 + n].astype(np.float32),
-                         angle_min=np.pi / 2 if rear else -np.pi / 2,
+                         angle_min=np.pi / 2 if backwards else -np.pi / 2,
                          angle_increment=np.pi / max(n, 1), range_max=range_max,
-                         sensor_pose=_offset(poses[3:], poses[:3]))
+                         sensor_pose=mount)
         return [Odometry(stamp=stamp, pose=tuple(poses[3:].tolist())), scan]
+
+    def mount(self, what: str, odom: np.ndarray, laser: np.ndarray
+              ) -> tuple[float, float, float]:
+        """The laser's pose on the robot, ``relative(odometry pose, laser pose)``. Some loggers
+        write a corrected (localised) laser pose beside raw odometry; then that difference is
+        drift, not a mount. An offset over 1 m falls back to PARAM robot_frontlaser_offset (or
+        robot_rearlaser_offset), noted once in the report."""
+        offset = _offset(odom, laser)
+        if np.hypot(offset[0], offset[1]) <= 1.0:
+            return offset
+        key = "robot_rearlaser_offset" if what == "RLASER" else "robot_frontlaser_offset"
+        note = (f"{what}: laser pose is not a fixed mount on the odometry pose (offset "
+                f"{np.hypot(offset[0], offset[1]):.1f} m); using PARAM {key}")
+        if note.split(" (")[0] not in {n.split(" (")[0] for n in self.report.notes}:
+            self.report.notes.append(note)
+        try:
+            x = float(self.report.params.get(key, 0.0))
+        except ValueError:
+            x = 0.0
+        return (x, 0.0, np.pi if what == "RLASER" else 0.0)
 
     def odom(self, tokens: list[str]) -> list[SensorReading]:
         # ODOM x y theta tv rv accel ipc_timestamp host logger
@@ -180,7 +210,7 @@ class _Parser:
         _need(rest, 11, f"{what} after the remissions")
         scan = LaserScan(stamp=stamp, ranges=ranges.astype(np.float32), angle_min=head[1],
                          angle_increment=head[3], range_max=head[4],
-                         sensor_pose=_offset(rest[3:6], rest[:3]))
+                         sensor_pose=self.mount(what, rest[3:6], rest[:3]))
         return [Odometry(stamp=stamp, pose=tuple(rest[3:6].tolist())), scan]
 
     def rawlaser(self, tokens: list[str]) -> list[SensorReading]:
@@ -316,6 +346,8 @@ def read_carmen(path: str | Path, report: CarmenReport | None = None,
     while heap:
         stamp, *_, r = heapq.heappop(heap)
         yield r
+    if report.errors:
+        log.warning("%s", report.summary())
 
 
 def read_carmen_arrays(path: str | Path, report: CarmenReport | None = None,

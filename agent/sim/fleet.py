@@ -218,8 +218,8 @@ class FleetSimulator:
         out: list[tuple[tuple, str, SensorReading]] = []
         order = {name: k for k, name in enumerate(self.scenario.robot_names)}
 
-        def emit(name: str, reading: SensorReading) -> None:
-            out.append(((reading.stamp, order[name], _KIND_ORDER[type(reading)]), name, reading))
+        def emit(name: str, reading: SensorReading, _append=out.append, _kind=_KIND_ORDER) -> None:
+            _append(((reading.stamp, order[name], _kind[type(reading)]), name, reading))
 
         self._lasers(robots, states, t0, t1, emit)
         for name in robots:
@@ -270,8 +270,8 @@ class FleetSimulator:
             r.reshape(-1)[rng.integers(0, block.size, drops)] = lo.range_max
             r = np.where(r >= lo.range_max, np.float32(lo.range_max),
                          np.maximum(r, np.float32(lo.range_min)))
-            for k in range(len(s)):
-                emit(name, LaserScan(stamp=float(s[k]), ranges=r[k], angle_min=lo.angle_min,
+            for stamp_k, ranges_k in zip(s.tolist(), r, strict=True):
+                emit(name, LaserScan(stamp=stamp_k, ranges=ranges_k, angle_min=lo.angle_min,
                                      angle_increment=lo.increment, range_max=lo.range_max,
                                      range_min=lo.range_min, sensor_pose=lo.mount))
 
@@ -355,9 +355,9 @@ class FleetSimulator:
         theta = wrap_angle(theta)
         st.odom_pose = np.array([x[-1], y[-1], theta[-1]])
         st.last_true = true[-1]
-        for k in range(len(stamps)):
-            emit(name, Odometry(stamp=float(stamps[k]),
-                                pose=(float(x[k]), float(y[k]), float(theta[k]))))
+        for stamp, xk, yk, tk in zip(stamps.tolist(), x.tolist(), y.tolist(), theta.tolist(),
+                                     strict=True):
+            emit(name, Odometry(stamp=stamp, pose=(xk, yk, tk)))
 
     def _tilt(self, pose: NDArray) -> tuple[NDArray, NDArray]:
         """Roll and pitch (REP-103: roll > 0 left side up, pitch > 0 nose down) from the terrain
@@ -380,9 +380,9 @@ class FleetSimulator:
         yr = yaw_rate + st.yaw_rate_bias + n[:, 0] * io.yaw_rate_noise
         roll = roll + n[:, 1] * io.tilt_noise
         pitch = pitch + n[:, 2] * io.tilt_noise
-        for k in range(len(stamps)):
-            emit(name, Imu(stamp=float(stamps[k]), yaw_rate=float(yr[k]), roll=float(roll[k]),
-                           pitch=float(pitch[k])))
+        for stamp, a, b, c in zip(stamps.tolist(), yr.tolist(), roll.tolist(), pitch.tolist(),
+                                  strict=True):
+            emit(name, Imu(stamp=stamp, yaw_rate=a, roll=b, pitch=c))
 
     def _gps(self, name, st: _RobotState, traj: Trajectory, stamps, emit) -> None:
         if len(stamps) == 0:
@@ -434,8 +434,8 @@ class FleetSimulator:
         n = st.rng_compass.standard_normal(len(stamps))
         deflect = self.scenario.world.compass_deflection(true[:, :2])
         heading = wrap_angle(true[:, 2] + st.compass_bias + co.noise * n + deflect)
-        for k in range(len(stamps)):
-            emit(name, Compass(stamp=float(stamps[k]), heading=float(heading[k])))
+        for stamp, h in zip(stamps.tolist(), heading.tolist(), strict=True):
+            emit(name, Compass(stamp=stamp, heading=h))
 
     def _profiler(self, name, st: _RobotState, traj: Trajectory, stamps, emit) -> None:
         if len(stamps) == 0:
@@ -449,8 +449,8 @@ class FleetSimulator:
         h = w.elevation_at(pts) - w.elevation_at(true[:, :2])[:, None]
         h = (h + po.noise * st.rng_profile.standard_normal(h.shape)).astype(np.float32)
         dist32 = d.astype(np.float32)
-        for k in range(len(stamps)):
-            emit(name, TerrainProfile(stamp=float(stamps[k]), distances=dist32, heights=h[k]))
+        for stamp, hk in zip(stamps.tolist(), h, strict=True):
+            emit(name, TerrainProfile(stamp=stamp, distances=dist32, heights=hk))
 
     def _known_movers(self, name, st: _RobotState, traj: Trajectory, stamps, emit) -> None:
         if len(stamps) == 0:
