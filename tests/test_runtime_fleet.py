@@ -3,7 +3,7 @@ processes over real loopback Zenoh on a shared simulated clock) reaches the end 
 agent holds every item, every agent's submap poses agree with the master's within 5 cm - with
 and without one robot's link cut mid-run.
 
-Shortened means 40 s of robot time at 4x and a larger send budget than the full demo's
+Shortened means 40 s of robot time at 2.5x and a larger send budget than the full demo's
 10 kbit/s, so the grid backlog drains in seconds rather than minutes; the full-size figures are
 measured by ``magicmap demo`` (docs/agent.md, docs/BENCHMARKS.md).
 """
@@ -23,9 +23,9 @@ BUDGET_BPS = 40_000.0
 
 
 def small_run(tmp_path: Path, faults: Path | None = None):
-    return run_demo(DemoOptions(scenario="small", duration_s=40.0, scale=4.0, faults=faults,
+    return run_demo(DemoOptions(scenario="small", duration_s=40.0, scale=2.5, faults=faults,
                                 run_dir=tmp_path / "run", budget_bps=BUDGET_BPS, settle_s=80.0,
-                                wall_limit_s=110.0, progress=lambda s: None))
+                                wall_limit_s=120.0, progress=lambda s: None))
 
 
 def check_end_state(r: dict) -> None:

@@ -23,6 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="robot seconds to simulate (default: the scenario's full routes)")
     p.add_argument("--scale", type=float, default=None,
                    help="simulated seconds per wall second (default: 3 for small, 1 for phase2)")
+    p.add_argument("--settle", type=float, default=150.0,
+                   help="most robot seconds to wait after the robots finish for every agent to "
+                        "hold every item (default 150)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget", type=float, default=10_000.0,
                    help="send budget per agent, bits per second of robot time (default 10000)")
@@ -48,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
     opts = DemoOptions(scenario=args.scenario, duration_s=args.duration, scale=args.scale,
                        faults=args.faults, seed=args.seed, runs_dir=args.runs,
-                       budget_bps=args.budget)
+                       budget_bps=args.budget, settle_s=args.settle)
     report = run_demo(opts)
     if args.json:
         print(json.dumps(report, indent=2, default=str))

@@ -93,6 +93,7 @@ class Agent:
         self.cycle_log: list[dict[str, float]] = []
         self.trajectory: list[tuple[float, str, int, float, float, float]] = []
         self.sensors_done = cfg.agent.role != "robot"
+        self.sensors_done_at: float | None = None
         self.started_wall = time.time()
         self._map_cache: tuple[int, Any] | None = None
         self._last_map_build = -1e18
@@ -319,7 +320,8 @@ class Agent:
                                       self._opened):
                 self._emit(out)
         self.sensors_done = True
-        log.info("%s: sensor source finished at t=%.1f", self.id, self.clock.now())
+        self.sensors_done_at = self.clock.now()
+        log.info("%s: sensor source finished at t=%.1f", self.id, self.sensors_done_at)
 
     def _publish_pose(self, sid: SubmapId, local: np.ndarray) -> None:
         glob = None
@@ -420,6 +422,7 @@ class Agent:
         return {
             "agent": self.id, "role": self.cfg.agent.role, "master": self.is_master,
             "fleet": self.fleet, "clock_end": self.clock.now(), "pid": os.getpid(),
+            "sensors_done_at": self.sensors_done_at,
             "stats": self.stats(), "cycles": self.cycle_log, "trajectory": self.trajectory,
             "graph": graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master),
         }

@@ -26,6 +26,8 @@ from agent.runtime.observer import FleetObserver
 
 #: default real-time factors: the small fleet has 3 front-ends on 2 cores, phase2 has 7
 DEFAULT_SCALE = {"small": 3.0, "phase2": 1.0}
+POLL_S = 2.0
+"""Wall seconds between the demo's looks at the fleet."""
 STARTUP_S = 6.0
 """Wall seconds from launch to simulated time 0: every process imports, opens its store and
 its Zenoh session and has met its peers before the first reading is due."""
@@ -210,22 +212,30 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     final: FleetState | None = None
     try:
         with FleetObserver(fleet_name, endpoints) as obs:
-            last_line = 0.0
+            done_robots: set[str] = set()
             while True:
-                time.sleep(1.0)
+                time.sleep(POLL_S)
                 now = clock.now()
                 dead = [a for a, ok in fleet.alive().items() if not ok]
                 if dead:
                     raise RuntimeError(f"agent(s) {dead} exited early; see {run_dir}/logs/")
                 if now < 0:
                     continue
-                state = observe(obs, agents, now)
+                # While the robots map, ask only the master (the progress line): query replies
+                # are sent traffic too, and the demo must not be what fills the robots' radios.
+                ask = [master] if now < duration else \
+                    [master, *(r for r in robots if r not in done_robots)]
+                graphs = {a: obs.graph(a, timeout_s=3.0, summary=True) for a in ask}
+                done_robots |= {r for r in robots if (graphs.get(r) or {}).get("sensors_done")}
+                hashes: dict[str, str | None] = {}
+                if now >= duration and done_robots == set(robots):
+                    for a in agents:
+                        d = obs.digest(a, compact=True, timeout_s=3.0)
+                        hashes[a] = d.hash if d is not None else None
+                state = FleetState(now, graphs, hashes)
                 history.append(_snapshot(state, master))
-                if time.time() - last_line >= 2.0:
-                    say(_progress_line(state, master, duration))
-                    last_line = time.time()
-                settled = now > duration + opts.settle_s
-                if state.robots_done(robots) and now >= duration and state.same_items():
+                say(_progress_line(state, master, duration, len(done_robots), len(robots)))
+                if hashes and state.same_items():
                     final = observe(obs, agents, clock.now(), full=True)
                     dt, _dr = max_disagreement(final.graphs, master)
                     if dt <= opts.lockdown_translation_m and final.same_items():
@@ -233,7 +243,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                         say(f"demo: converged at t={final.t:.1f} s (every agent holds the "
                             f"same items; largest disagreement {dt * 100:.2f} cm)")
                         break
-                if settled and state.robots_done(robots):
+                if now > duration + opts.settle_s and done_robots == set(robots):
                     say("demo: fleet did not converge within the settle time; reporting as is")
                     break
                 if time.time() - wall0 > opts.wall_limit_s:
@@ -270,10 +280,14 @@ def _snapshot(state: FleetState, master: str) -> dict[str, Any]:
             "master_submaps": g.get("submaps"), "master_constraints": g.get("constraints")}
 
 
-def _progress_line(state: FleetState, master: str, duration: float) -> str:
+def _progress_line(state: FleetState, master: str, duration: float, done: int,
+                   robots: int) -> str:
     g = state.graphs.get(master) or {}
-    held = " ".join(f"{a}:{(x or {}).get('submaps', '?')}" for a, x in state.graphs.items())
-    same = "in sync" if state.same_items() else "syncing"
+    sync = ""
+    if state.hashes:
+        same = len({h for h in state.hashes.values() if h is not None})
+        sync = "  all agents hold the same items" if state.same_items() else \
+            f"  {same} different holdings"
     return (f"t={state.t:6.1f}/{duration:.0f} s  submaps={g.get('submaps', '?')} "
             f"constraints={g.get('constraints', '?')} lockdowns={g.get('lockdowns', '?')}  "
-            f"[{held}] {same}")
+            f"robots done {done}/{robots}{sync}")

@@ -190,7 +190,11 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         robot_s = max(float(s.get("clock_end", 0.0)), 1e-9)  # robot seconds since time 0
         classes = {c: (v["sent_bytes"] + v["reply_bytes"]) * 8 / 1000.0 / robot_s
                    for c, v in t.get("classes", {}).items()}
+        published = sum(v["sent_bytes"] for v in t.get("classes", {}).values())
         traffic[aid] = {"kbit_per_s": sum(classes.values()), "by_class_kbit_per_s": classes,
+                        "published_kbit_per_s": published * 8 / 1000.0 / robot_s,
+                        "answered_kbit_per_s": sum(classes.values())
+                        - published * 8 / 1000.0 / robot_s,
                         "sent_bytes": t.get("sent_bytes"),
                         "replaced": {c: v["replaced"] for c, v in t.get("classes", {}).items()}}
     kbps = max((traffic[r]["kbit_per_s"] for r in robots if r in traffic), default=float("nan"))
@@ -208,6 +212,10 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
             "lockdowns_sent": sum(c["lockdowns"] for c in cyc),
         }
     rejects = {a: s["stats"]["rejects"] for a, s in summaries.items() if s}
+    # clock time at which each robot had processed its last reading: later than the run's
+    # length means the machine could not keep up with the clock scale
+    finished = {a: s.get("sensors_done_at") for a, s in summaries.items()
+                if s and a in robots}
     held = {a: len(closed_submaps(g)) for a, g in graphs.items()}
     return {
         "scenario": scenario.name, "seed": seed, "agents": [master, *robots],
@@ -225,6 +233,7 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         "constraint_kinds": (mg or {}).get("constraint_kinds", {}),
         "lockdowns": (mg or {}).get("lockdowns", 0),
         "map_quality": map_quality(gmap, gt),
+        "map_quality_1m": map_quality(gmap, gt, tolerance_m=1.0),
         "map_size_m": (None if gmap is None else
                        [gmap.r.shape[1] * gmap.resolution, gmap.r.shape[0] * gmap.resolution]),
         "timings_ms": timings,
@@ -233,6 +242,7 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         "recovery": recovery or [],
         "converged_at_s": converged_at,
         "exit_codes": exit_codes,
+        "sensors_finished_at_s": finished,
         "run_dir": str(run_dir),
     }
 
@@ -287,6 +297,9 @@ def markdown(r: dict[str, Any]) -> str:
         "| figure | value | target |", "|---|---|---|",
         f"| wall time | {f(r['wall_s'], 1)} s | <= 180 s |",
         f"| real-time factor (robot s / wall s) | {f(r['realtime_factor'], 2)} | |",
+        "| robots done with their readings at (clock s) | " + ", ".join(
+            f"{k} {f(v, 0)}" for k, v in r.get("sensors_finished_at_s", {}).items())
+        + f" | {f(r['robot_seconds'], 0)} = keeping up |",
         f"| ATE vs ground truth | {f(r['ate_m'])} m | <= 0.5 m (paper 0.57 m vs imagery) |",
         f"| ATE after one rigid SE(2) alignment | {f(r['ate_aligned_m'])} m | |",
         f"| baseline: ATE without loop closures (same run) | "
@@ -300,20 +313,22 @@ def markdown(r: dict[str, Any]) -> str:
         f"| submaps / constraints / lockdowns (master) | {r['submaps']} / {r['constraints']} / "
         f"{r['lockdowns']} | |",
     ]
-    mq = r.get("map_quality")
-    if mq:
-        lines.append(f"| map: occupied precision / recall (+-{mq.get('tolerance_m', 0.2)} m) | "
-                     f"{f(mq['precision'])} / {f(mq['recall'])} | |")
+    for mq in (r.get("map_quality"), r.get("map_quality_1m")):
+        if mq:
+            lines.append(f"| map: occupied precision / recall (+-{mq['tolerance_m']} m) | "
+                         f"{f(mq['precision'])} / {f(mq['recall'])} | |")
     for rec in r.get("recovery", []):
         lines.append(f"| catch-up after link return at {f(rec['link_return_s'], 0)} s | "
                      f"{f(rec['recovered_after_s'], 1)} s of robot time "
                      f"({rec['submaps_to_catch_up']} submaps) | <= 10 s |")
     lines += ["", "## Traffic by class (kbit/s of robot time)", "",
-              "| agent | CONTROL | POSE | GRID | total |", "|---|---|---|---|---|"]
+              "| agent | CONTROL | POSE | GRID | total | of it: published / query replies |",
+              "|---|---|---|---|---|---|"]
     for a, t in r["traffic"].items():
         c = t["by_class_kbit_per_s"]
         lines.append(f"| {a} | {f(c.get('CONTROL', 0.0), 2)} | {f(c.get('POSE', 0.0), 2)} | "
-                     f"{f(c.get('GRID', 0.0), 2)} | {f(t['kbit_per_s'], 2)} |")
+                     f"{f(c.get('GRID', 0.0), 2)} | {f(t['kbit_per_s'], 2)} | "
+                     f"{f(t['published_kbit_per_s'], 2)} / {f(t['answered_kbit_per_s'], 2)} |")
     lines += ["", "## Time per cycle (ms: median / 95th percentile / max)", "",
               "| agent | optimiser | matcher | builder | matches tried / accepted | "
               "lockdowns sent |", "|---|---|---|---|---|---|"]

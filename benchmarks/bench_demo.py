@@ -1,0 +1,102 @@
+"""The demo fleet end to end: ``magicmap demo`` (GCS + robots as separate agent processes over
+loopback Zenoh on a shared simulated clock), with and without the dropout fault.
+
+Figures are the demo report's (``docs/agent.md``), each beside its baseline: the paper's
+figure or the issue's target, and, measured in the same run, the ATE the same constraints give
+without loop closures (odometry and GPS only).
+
+    magicmap bench demo [--scenario small] [--duration S] [--scale X] [--no-dropout]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import machine
+
+ROOT = Path(__file__).resolve().parents[1]
+
+KEYS = ["wall_s", "realtime_factor", "ate_m", "ate_aligned_m", "ate_without_loop_closures_m",
+        "max_pose_disagreement_m", "kbit_per_s_per_robot", "all_agents_complete", "submaps",
+        "constraints", "lockdowns", "map_quality", "timings_ms", "recovery", "converged_at_s",
+        "robot_seconds", "clock_scale", "traffic"]
+
+
+def run(argv: list[str]) -> dict[str, Any]:
+    from agent.runtime.demo import DemoOptions, run_demo
+
+    ap = argparse.ArgumentParser(prog="magicmap bench demo")
+    ap.add_argument("--scenario", default="small")
+    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--scale", type=float, default=None)
+    ap.add_argument("--no-dropout", action="store_true")
+    ap.add_argument("--record", action="store_true")  # accepted after the name too
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    runs: dict[str, Any] = {"machine": machine(), "scenario": args.scenario}
+    variants = [("clean", None)]
+    if not args.no_dropout:
+        variants.append(("dropout", ROOT / "deploy" / "faults" / "dropout.toml"))
+    for name, faults in variants:
+        r = run_demo(DemoOptions(scenario=args.scenario, duration_s=args.duration,
+                                 scale=args.scale, faults=faults, runs_dir=ROOT / "runs",
+                                 settle_s=150.0, progress=lambda s: None))
+        runs[name] = {k: r.get(k) for k in KEYS}
+    return runs
+
+
+def _f(v: Any, nd: int = 2) -> str:
+    if v is None:
+        return "n/a"
+    return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+
+
+def markdown(res: dict[str, Any]) -> str:
+    lines = [f"Scenario `{res['scenario']}`: GCS + robots as separate processes over loopback "
+             "Zenoh, simulated clock shared by all. Targets from issue 8; paper figures from "
+             "docs/DESIGN.md.", ""]
+    cols = [k for k in ("clean", "dropout") if k in res]
+    lines += ["| figure | " + " | ".join(cols) + " | baseline |",
+              "|---|" + "---|" * len(cols) + "---|"]
+
+    def row(label: str, get, base: str) -> None:
+        lines.append(f"| {label} | " + " | ".join(get(res[c]) for c in cols) + f" | {base} |")
+
+    row("wall time (s)", lambda r: _f(r["wall_s"], 1), "target <= 180 s on 2 cores")
+    row("robot seconds / clock scale", lambda r: f"{_f(r['robot_seconds'], 0)} / "
+        f"{_f(r['clock_scale'], 1)}x", "")
+    row("real-time factor (robot s / wall s)", lambda r: _f(r["realtime_factor"]), "")
+    row("ATE vs ground truth (m)", lambda r: _f(r["ate_m"]),
+        "target <= 0.5; paper 0.57 vs imagery")
+    row("ATE without loop closures (m, same run)", lambda r: _f(r["ate_without_loop_closures_m"]),
+        "baseline")
+    row("ATE after rigid alignment (m)", lambda r: _f(r["ate_aligned_m"], 3), "")
+    row("largest pose disagreement with master (cm)",
+        lambda r: _f(100 * r["max_pose_disagreement_m"]), "target <= 5")
+    row("traffic, busiest robot (kbit/s)", lambda r: _f(r["kbit_per_s_per_robot"]),
+        "target <= 10; paper ~10")
+    row("every agent holds every item", lambda r: str(r["all_agents_complete"]), "True")
+    row("end state reached at (robot s)", lambda r: _f(r["converged_at_s"], 0), "")
+    row("submaps / constraints / lockdowns", lambda r: f"{r['submaps']} / {r['constraints']} / "
+        f"{r['lockdowns']}", "paper phase 2: 446 / 1703 / -")
+
+    def mq(r):
+        q = r.get("map_quality") or {}
+        return f"{_f(q.get('precision'))} / {_f(q.get('recall'))}" if q else "n/a"
+
+    row("map occupied precision / recall (0.2 m)", mq, "")
+
+    def gcs_opt(r):
+        t = (r.get("timings_ms") or {}).get("gcs", {}).get("optimize", {})
+        return f"{_f(t.get('median'), 1)} / {_f(t.get('max'), 1)}"
+
+    row("GCS optimiser ms per cycle (median / max)", gcs_opt, "paper 21 (phase 2)")
+
+    def rec(r):
+        items = r.get("recovery") or []
+        return ", ".join(_f(x["recovered_after_s"], 1) for x in items) or "-"
+
+    row("catch-up after link return (robot s)", rec, "target <= 10")
+    return "\n".join(lines)
