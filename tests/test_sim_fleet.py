@@ -207,3 +207,11 @@ def test_unknown_robot_and_bad_duration_raise(small):
         next(FleetSimulator(small).readings("zz"))
     with pytest.raises(ValueError, match=">= 0"):
         next(FleetSimulator(small).run(-1.0))
+
+
+def test_observe_fills_the_same_seen_raster_as_a_run(small):
+    a, b = FleetSimulator(small, seed=0), FleetSimulator(small, seed=5)
+    for _ in a.run(8.0):
+        pass
+    seen = b.observe(8.0)      # noise-free: the seed does not matter for what is seen
+    np.testing.assert_array_equal(seen, a.ground_truth.seen)

@@ -82,3 +82,13 @@ def test_bad_logs_raise_errors_naming_the_file(tmp_path, log_dir):
     (broken / "r1.msgpack.zst").write_bytes(data[: len(data) // 2] + b"\x00garbage" * 50)
     with pytest.raises(LogError, match="r1.msgpack.zst"):
         list(read_log(broken, "r1"))
+
+
+@pytest.mark.slow
+def test_cli_writes_a_phase2_log_the_readers_take(tmp_path):
+    assert main(["sim", "--scenario", "phase2", "--duration", "2", "--out", str(tmp_path)]) == 0
+    meta = read_meta(tmp_path)
+    assert meta["robots"] == [f"r{k}" for k in range(1, 8)]
+    scans = [r for r in read_log(tmp_path, "r7") if isinstance(r, LaserScan)]
+    assert len(scans) == 20 and len(scans[0].ranges) == 541
+    assert read_ground_truth(tmp_path).occupancy.shape == (1600, 2000)

@@ -179,6 +179,32 @@ class FleetSimulator:
         for _, reading in self._iterate([robot], duration, start):
             yield reading
 
+    def observe(self, duration: float | None = None, start: float = 0.0) -> NDArray[np.bool_]:
+        """Fill ``ground_truth.seen`` by casting the selected robots' scans only (no noise, no
+        other sensors, no reading objects): the observable walls for map recall, several times
+        faster than a full ``run``. Returns the seen raster."""
+        end = self.duration if duration is None else start + float(duration)
+        lo = self.options.laser
+        t0 = float(start)
+        while t0 < end - 1e-12:
+            t1 = min(t0 + self.chunk, end)
+            names, stamps = [], []
+            for name in self.robots:
+                st = _stamps(lo.rate, self._phase[name], t0, t1)
+                names.extend([name] * len(st))
+                stamps.append(st)
+            stamp = np.concatenate(stamps)
+            if len(stamp):
+                base = np.concatenate([self.scenario.trajectories[n].pose_at(st)
+                                       for n, st in zip(self.robots, stamps, strict=True)])
+                sensor = compose(base, np.asarray(lo.mount))
+                owner, seg = self.index.candidates(sensor[:, :2])
+                static = cast(sensor, self.pattern, owner, self.index.segments[seg])
+                dyn_owner, dyn_seg = self._dynamic_segments(names, stamp, sensor)
+                self._mark_seen(sensor, static, cast(sensor, self.pattern, dyn_owner, dyn_seg))
+            t0 = t1
+        return self.ground_truth.seen
+
     def _iterate(self, robots: list[str], duration: float | None, start: float
                  ) -> Iterator[tuple[str, SensorReading]]:
         if start < 0 or (duration is not None and duration < 0):
