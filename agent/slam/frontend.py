@@ -80,6 +80,8 @@ class LocalSlam:
         self._travelled_total = 0.0
         self._last_stamp = -np.inf
         self._odom: Odometry | None = None
+        self._odom_prev: Odometry | None = None
+        self._anchor: tuple[float, NDArray[np.float64]] | None = None
         self._imu: Imu | None = None
         self._gyro_accum = 0.0
         self._gyro_valid = False
@@ -88,6 +90,7 @@ class LocalSlam:
         self._mover_radius = 0.5
         self._mover_stamp = -np.inf
         self._scan_stamp = -np.inf
+        self._angle_increment = 0.0
         self._open_submap(stamp=0.0, reference=None)
 
     # ------------------------------------------------------------------ public API
@@ -156,16 +159,40 @@ class LocalSlam:
         pose = np.asarray(odo.pose, dtype=np.float64)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)):
             raise ValueError(f"Odometry at {odo.stamp:.6f} s has a bad pose {odo.pose!r}")
-        prev, self._odom = self._odom, odo
-        if prev is None:
+        self._odom_prev, self._odom = self._odom, odo
+        anchor = self._anchor
+        self._anchor = (odo.stamp, pose)
+        if anchor is None:
             self._gyro_accum, self._gyro_valid = 0.0, False
             return []
-        delta = relative(np.asarray(prev.pose, dtype=np.float64), pose)
+        self._predict(relative(anchor[1], pose), odo.stamp - anchor[0])
+        return []
+
+    def _predict(self, delta: NDArray[np.float64], dt: float) -> None:
         gyro = self._gyro_accum if self._gyro_valid else None
         self._gyro_accum, self._gyro_valid = 0.0, False
-        inc = self.motion.increment(delta, gyro, odo.stamp - prev.stamp, self._slip)
-        self.ekf.predict(inc)
-        return []
+        self.ekf.predict(self.motion.increment(delta, gyro, dt, self._slip))
+
+    def _advance_to(self, stamp: float) -> None:
+        """Predict up to a scan's stamp by extrapolating the last odometry velocity.
+
+        Odometry and laser run on their own clocks (CARMEN logs: 5-10 Hz odometry). The scan
+        must be registered from the pose at its own stamp, and the next odometry increment must
+        then start from that same instant, or the part of it before the scan would be counted
+        twice. The anchor remembers which odometry pose the EKF state corresponds to.
+        """
+        anchor, prev, last = self._anchor, self._odom_prev, self._odom
+        if anchor is None or prev is None or last is None:
+            return
+        dt = stamp - anchor[0]
+        span = last.stamp - prev.stamp
+        if not (0.0 < dt <= self.options.max_odometry_extrapolation) or span <= 1e-6:
+            return
+        rate = relative(np.asarray(prev.pose, dtype=np.float64),
+                        np.asarray(last.pose, dtype=np.float64)) / span
+        delta = rate * dt
+        self._predict(delta, dt)
+        self._anchor = (stamp, compose(anchor[1], delta))
 
     def _on_imu(self, imu: Imu) -> list[Event]:
         vals = (imu.yaw_rate, imu.roll, imu.pitch)
@@ -194,6 +221,8 @@ class LocalSlam:
         r = np.where(valid, ranges, 0.0)
         ends = np.array([sx, sy]) + dirs * r[:, None]  # robot frame endpoints
         moving = self._mover_mask(ends, scan.stamp) & valid
+        self._advance_to(scan.stamp)
+        self._angle_increment = float(scan.angle_increment)
 
         # register against the submap
         hit = valid & ~moving
@@ -247,7 +276,8 @@ class LocalSlam:
         origin = transform_points(pose, np.array([sensor_xy]))[0]
         hits = transform_points(pose, hits_robot)
         self.grid.insert_scan(origin, dirs_robot @ rot.T, free, hits[grid_hit])
-        normals, is_line = scan_normals(hits, origin, self.options.registration)
+        normals, is_line = scan_normals(hits, origin, self.options.registration,
+                                        self._angle_increment)
         self.reference.add(hits, normals, is_line)
         if self.reference.needs_rebuild():
             keep = ~self.grid.is_seen_through(self.reference.points)

@@ -31,6 +31,8 @@ class RegistrationOptions:
     normal_radius: float = 0.3
     """Only neighbours within this distance (m) of the point join its line fit, so depth
     discontinuities do not bend the normals."""
+    normal_spacing_factor: float = 2.5
+    """... or within this many beam spacings, where the beams are sparser than the radius."""
     max_line_thickness: float = 0.35
     """A neighbourhood whose spread across its line is over this fraction of the spread along
     it is no line: such reference points are matched point-to-point instead."""
@@ -156,6 +158,9 @@ class LocalSlamOptions:
     """Sigmas (m, rad) added to the EKF covariance before it becomes an odometry constraint's
     information: scan matching inside a 10 cm grid is not better than this, and an
     overconfident chain would fight every loop closure."""
+    max_odometry_extrapolation: float = 0.3
+    """A scan up to this long (s) after the last odometry reading is predicted to its own stamp
+    with the odometry's last velocity; older gaps are left to registration."""
     mover_timeout: float = 0.5
     """KnownMovers older than this (s) no longer mask scans."""
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)
