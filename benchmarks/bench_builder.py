@@ -7,12 +7,13 @@ routes every 4 m (the front-end closes a submap after 4 m) by the builder's synt
 20 m scanner (``agent.mapbuilder.builder.synthetic``), topped up to 1000 with random-walk
 submaps in the same world; a synthetic world when the simulator is not there.
 
-    magicmap bench builder [--json] [--submaps N] [--repeats R] [--quick]
+    magicmap bench [--json] [--record] builder [--submaps N] [--repeats R] [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 import tracemalloc
@@ -119,6 +120,11 @@ def _big_area(n: int, seed: int) -> dict:
 
 
 def run(argv: list[str]) -> dict:
+    misplaced = [a for a in argv if a in ("--json", "--record")]
+    if misplaced:
+        # `magicmap bench NAME --json` hands --json to the benchmark (argparse REMAINDER)
+        raise SystemExit(f"magicmap bench builder: {' '.join(misplaced)} must come before the "
+                         f"name: magicmap bench {' '.join(misplaced)} builder")
     ap = argparse.ArgumentParser(prog="magicmap bench builder")
     ap.add_argument("--submaps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
@@ -183,6 +189,7 @@ def run(argv: list[str]) -> dict:
     result["target_full_ms"] = TARGET_FULL_MS
     result["target_incremental_ms"] = TARGET_INCREMENTAL_MS
     result["big"] = _big_area(args.big_submaps, args.seed)
+    result["load_avg_1m"] = os.getloadavg()[0]  # the cores are shared: how busy they were
     result["peak_mb"] = result["big"]["peak_mb"]
     return result
 
@@ -227,5 +234,6 @@ Shader and reference agree on {100 * same['r']:.3f} % (R), {100 * same['g']:.3f}
 {inc_runs} ms. The 800 m case's peak is NumPy's traced peak during the render
 ({b['host_peak_mb']:.0f} MiB) plus the resident submap blocks ({b['gpu_store_mb']:.0f} MiB)
 and the render's transient GPU buffers ({b['gpu_transient_mb']:.0f} MiB); that render took
-{b['render_ms']:.0f} ms. The 2 CPU cores are shared with other work: read the ratios.
+{b['render_ms']:.0f} ms. The 2 CPU cores are shared with other work (1-minute load average
+{r['load_avg_1m']:.1f} at the end of the run): read the ratios.
 """

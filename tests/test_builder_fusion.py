@@ -12,8 +12,22 @@ from agent.submap import Submap, SubmapId
 
 @pytest.fixture(scope="module")
 def scene():
+    """Trinary front-end-like submaps, plus graded copies of three of them (likelihoods
+    between the extremes, so the certainty term and the bounds' floors take part)."""
     world = make_world(40, 30, seed=3)
-    return world, *make_submaps(world, 10, robots=3, seed=3)
+    submaps, poses = make_submaps(world, 10, robots=3, seed=3)
+    rng = np.random.default_rng(3)
+    for k in sorted(submaps)[:3]:
+        sm = submaps[k]
+        occ = sm.occupancy
+        graded = np.where(occ == 0, rng.integers(5, 60, occ.shape),
+                          np.where(occ == 255, rng.integers(170, 250, occ.shape), 128))
+        gid = SubmapId("g" + k.robot, k.seq)
+        submaps[gid] = Submap(id=gid, resolution=sm.resolution, origin=sm.origin,
+                              occupancy=graded.astype(np.uint8), vertical=sm.vertical,
+                              stamp=sm.stamp + 1.0)
+        poses[gid] = poses[k] + np.array([0.35, -0.2, 0.05])
+    return world, submaps, poses
 
 
 def _square(robot: str, seq: int, value: int, size: int = 40, stamp: float = 0.0,
@@ -73,6 +87,7 @@ def test_ties_go_to_the_first_submap_id_whatever_the_input_order():
 
 def test_map_matches_the_world(scene):
     world, submaps, poses = scene
+    submaps = {k: v for k, v in submaps.items() if not k.robot.startswith("g")}  # true poses
     m = MapBuilder(use_gpu=False).render(submaps, poses)
     assert m.origin[0] <= 0 and m.origin[1] <= 0
     occ_rows, occ_cols = np.nonzero(m.r > 160)
@@ -86,7 +101,7 @@ def test_map_matches_the_world(scene):
         for dc in (-1, 0, 1):
             near |= np.roll(np.roll(world.occupied, dr, 0), dc, 1)
     assert near[wr, wc].mean() > 0.99  # occupied map cells are walls of the world
-    assert (m.r == 10).sum() > 10 * (m.r > 160).sum()
+    assert (m.r == 0).sum() > 10 * (m.r > 160).sum()
     assert m.g.max() > 60 and m.g[m.r < 96].mean() < m.g[m.r > 160].mean()
 
 
@@ -127,7 +142,12 @@ def test_shader_equals_reference(gpu, scene):
 def test_early_stop_loses_nothing(scene):
     from agent.mapbuilder.builder import reference
     from agent.mapbuilder.builder.depth_cost import certainty_weight
-    from agent.mapbuilder.builder.packing import HostSink, PackedSubmaps, known_block_tables
+    from agent.mapbuilder.builder.packing import (
+        HostSink,
+        PackedSubmaps,
+        known_block_tables,
+        min_uncertainties,
+    )
     from agent.mapbuilder.builder.tiles import submap_table, tile_lists
     from agent.mapbuilder.builder.window import choose_region
 
@@ -141,8 +161,10 @@ def test_early_stop_loses_nothing(scene):
     sink = HostSink()
     store = PackedSubmaps(sink, 2**28)
     offsets = store.sync(subs)
-    lists = tile_lists(table, region, known=known_block_tables(store, subs))
     wc = certainty_weight(opts)
+    table.floor = min_uncertainties(store, subs) * wc  # the bounds the builder uses
+    assert table.floor.max() > 0
+    lists = tile_lists(table, region, known=known_block_tables(store, subs))
     fast = reference.fuse(lists, table, sink, offsets, wc)
     full = reference.fuse(lists, table, sink, offsets, wc, exhaustive=True)
     np.testing.assert_array_equal(fast[0], full[0])

@@ -43,7 +43,7 @@ def _check_incremental(use_gpu: bool, submaps, poses):
     k = keys[1]
     sm = submaps[k]
     rev = Submap(id=k, resolution=sm.resolution, origin=sm.origin,
-                 occupancy=np.where(sm.occupancy == 10, 250, sm.occupancy).astype(np.uint8),
+                 occupancy=np.where(sm.occupancy == 0, 250, sm.occupancy).astype(np.uint8),
                  vertical=sm.vertical, stamp=sm.stamp, revision=sm.revision + 1)
     changed = dict(submaps) | {k: rev}
     del changed[sorted(submaps)[0]]

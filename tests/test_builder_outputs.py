@@ -39,8 +39,8 @@ def test_png_roundtrip_and_colours(tmp_path, gmap):
     img = decode_png(path.read_bytes())
     assert img.shape == gmap.shape
     flipped = img[::-1]
-    assert np.all(flipped[gmap.r == 10] == 245)  # free is white-ish
-    assert np.all(flipped[gmap.r == 245] == 10)  # occupied is black-ish
+    assert np.all(flipped[gmap.r == 0] == 255)  # free is white
+    assert np.all(flipped[gmap.r == 255] == 0)  # occupied is black
     assert np.all(flipped[gmap.r == 128] == 127)
     rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
     np.testing.assert_array_equal(decode_png(encode_png(rgb)), rgb)

@@ -24,6 +24,7 @@ from agent.mapbuilder.builder.packing import (
     HostSink,
     PackedSubmaps,
     known_block_tables,
+    min_uncertainties,
 )
 from agent.mapbuilder.builder.tiles import (
     TILE,
@@ -162,6 +163,7 @@ class MapBuilder:
         table = submap_table(subs, pose_arr, region, opts)
         offsets = self._store.sync(subs)
         known = known_block_tables(self._store, subs)
+        table.floor = min_uncertainties(self._store, subs) * self._wc
 
         frame = self._frame
         stats = RenderStats(tiles_total=region.n_tiles, submaps_in_region=len(subs),

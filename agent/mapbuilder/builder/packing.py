@@ -61,6 +61,9 @@ class _Slot:
     version: tuple
     known: NDArray[np.int32]
     """Summed-area table ``(bh + 1, bw + 1)`` of the submap's stored (not all-unknown) blocks."""
+    min_uncertainty: int
+    """The smallest ``127 - min(|R - 128|, 127)`` of the submap's known cells: no cell of it
+    can cost less than that much uncertainty, which tightens the shader's lower bounds."""
 
 
 @dataclass(slots=True)
@@ -147,8 +150,17 @@ class PackedSubmaps:
         bh, bw = -(-sm.shape[0] // BLOCK), -(-sm.shape[1] // BLOCK)
         known = np.zeros((bh + 1, bw + 1), dtype=np.int32)
         known[1:, 1:] = (p.r_local >= 0).reshape(bh, bw).cumsum(0).cumsum(1)
-        self.slots[sm.id] = _Slot(index_at=i_at, version=_version(sm), known=known)
+        r = p.r.astype(np.int16)
+        unc = 127 - np.minimum(np.abs(r - UNKNOWN), 127)
+        seen = r != UNKNOWN
+        min_unc = int(unc[seen].min()) if seen.any() else 127
+        self.slots[sm.id] = _Slot(index_at=i_at, version=_version(sm), known=known,
+                                  min_uncertainty=min_unc)
         self.used = [r_at + p.r.shape[0], b_at + p.b.shape[0], i_at + index.shape[0]]
+
+
+def min_uncertainties(store: PackedSubmaps, submaps: list[Submap]) -> NDArray[np.int64]:
+    return np.array([store.slots[sm.id].min_uncertainty for sm in submaps], dtype=np.int64)
 
 
 def known_block_tables(store: PackedSubmaps, submaps: list[Submap]

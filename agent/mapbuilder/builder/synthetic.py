@@ -3,7 +3,8 @@
 A world of walls and building blocks (occupied cells) with patches of rough ground (vertical
 cost) is scanned by a virtual 270-degree, 20 m laser from two stops 4 m apart per submap (the
 front-end closes a submap after 4 m); each submap is cropped to the cells it saw, like the
-front-end's grids. Their true poses render a consistent map, so tests can compare the global
+front-end's grids, with the front-end's trinary values (0 free, 255 occupied, 128 unseen). Their
+true poses render a consistent map, so tests can compare the global
 map with the world.
 """
 
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.submap import Submap, SubmapId
+from agent.submap import FREE, OCCUPIED, Submap, SubmapId
 
 RES = 0.1
 
@@ -97,13 +98,13 @@ def scan_submap(world: World, pose: NDArray[np.float64], sid: SubmapId, stamp: f
     vert = np.zeros((gh, gw), dtype=np.uint8)
     fc = np.floor((fx - ox) / RES).astype(np.int64)
     fr = np.floor((fy - oy) / RES).astype(np.int64)
-    occ[fr, fc] = 10
+    occ[fr, fc] = FREE
     wsel = seen & valid
     vert[np.floor((py[wsel] - oy) / RES).astype(np.int64),
          np.floor((px[wsel] - ox) / RES).astype(np.int64)] = world.vertical[row[wsel], col[wsel]]
     hc = np.floor((hx - ox) / RES).astype(np.int64)
     hr = np.floor((hy - oy) / RES).astype(np.int64)
-    occ[hr, hc] = 245
+    occ[hr, hc] = OCCUPIED
     return Submap(id=sid, resolution=RES, origin=(float(ox), float(oy)), occupancy=occ,
                   vertical=vert, stamp=stamp, closed=True)
 

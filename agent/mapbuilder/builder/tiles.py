@@ -94,6 +94,9 @@ class SubmapTable:
     origin_row: NDArray[np.int64]
     dist_scale: NDArray[np.int64]
     age: NDArray[np.int64]
+    floor: NDArray[np.int64] | None = None
+    """Per-submap cost every one of its cells pays at least (its least uncertainty times the
+    certainty weight), added to the entries' lower bounds; None counts as 0."""
 
     def __len__(self) -> int:
         return int(self.width.size)
@@ -256,6 +259,8 @@ def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | No
     dc = np.maximum(0, np.maximum(umin - oc, oc - umax))
     dr = np.maximum(0, np.maximum(vmin - orow, orow - vmax))
     lb = (dc * dc + dr * dr) * table.dist_scale[sub] + table.age[sub]
+    if table.floor is not None:
+        lb = lb + table.floor[sub]
 
     order = np.argsort((tile << 31) | np.minimum(lb, (1 << 31) - 1), kind="stable")
     sub, tile, bu, bv, lb = sub[order], tile[order], bu[order], bv[order], lb[order]
