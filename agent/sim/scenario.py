@@ -96,7 +96,16 @@ class WorldBuilder:
             return False
         if len(self.keep_out) == 0:
             return True
-        d = point_segment_distance(pts[:, None, :], self.keep_out[None, :, :])
+        # Only legs whose bounding box comes within the margin can be too close.
+        legs = self.keep_out
+        lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+        near = ((np.minimum(legs[:, 0], legs[:, 2]) <= hi[0])
+                & (np.maximum(legs[:, 0], legs[:, 2]) >= lo[0])
+                & (np.minimum(legs[:, 1], legs[:, 3]) <= hi[1])
+                & (np.maximum(legs[:, 1], legs[:, 3]) >= lo[1]))
+        if not near.any():
+            return True
+        d = point_segment_distance(pts[:, None, :], legs[near][None, :, :])
         return bool(d.min() >= margin)
 
     def box_if_clear(self, cx: float, cy: float, length: float, width: float,

@@ -134,6 +134,11 @@ class World:
         cost = np.clip(slope / 0.35 * 255.0, 0, 255).astype(np.uint8)
         h, w = self.occupancy.shape
         factor = self.terrain_resolution / self.resolution
+        if abs(factor - round(factor)) < 1e-9:
+            f = int(round(factor))
+            up = np.repeat(np.repeat(cost, f, axis=0), f, axis=1)
+            if up.shape[0] >= h and up.shape[1] >= w:
+                return np.ascontiguousarray(up[:h, :w])
         rows = np.minimum((np.arange(h) / factor).astype(np.int64), cost.shape[0] - 1)
         cols = np.minimum((np.arange(w) / factor).astype(np.int64), cost.shape[1] - 1)
         return cost[np.ix_(rows, cols)]
@@ -247,7 +252,8 @@ def extract_features(segments: NDArray, merge: float = 0.3,
                      spacing: float = 2.0) -> NDArray[np.float64]:
     """Distinct point features for the mean-linear-error metric: segment endpoints (wall
     corners, door jambs, free wall ends, post corners), merged within ``merge`` metres and thinned
-    so no two are closer than ``spacing`` (a feature must be unambiguous to find in a map)."""
+    to at most one per ``spacing`` x ``spacing`` cell (so features are spread over the map and
+    each is a distinct place, not a cluster of corners of one box)."""
     if len(segments) == 0:
         return np.zeros((0, 2))
     pts = np.concatenate([segments[:, :2], segments[:, 2:]], axis=0)
