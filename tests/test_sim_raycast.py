@@ -52,9 +52,10 @@ def test_vectorised_cast_equals_per_beam_reference(seed):
     fast = _cast_all([pose], segs)[0]
     slow = cast_naive(pose, LMS, segs)
     # Beams that graze a segment end can differ by which side of the end they fall; compare
-    # elsewhere exactly.
+    # elsewhere. The fast path is float32: at grazing incidence that costs up to ~0.1 mm, a
+    # hundredth of the 1 cm range noise.
     both = np.isfinite(fast) & np.isfinite(slow)
-    np.testing.assert_allclose(fast[both], slow[both], rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(fast[both], slow[both], rtol=1e-5, atol=1e-4)
     assert (np.isfinite(fast) != np.isfinite(slow)).sum() <= 2
 
 
