@@ -14,6 +14,8 @@ source of truth, so after a (re)appearance and periodically each agent *pulls*:
    names the agent whose digest listed the items (so one copy comes back, not one per holder)
    and each ``rev`` the minimum revision wanted. A plain ``get`` of one item key (no
    ``items``) is answered by every holder;
+   Between finding items lacking and fetching, a round waits ``confirm_s`` and then asks only
+   for what is still lacking (live traffic brings most in-flight items meanwhile);
 4. each fetched payload goes to ``on_item(key, payload)`` - the runtime's receive path, which
    decodes, validates, stores and applies it exactly like a live sample (one path, one set of
    checks).
@@ -81,6 +83,8 @@ class ResyncOptions:
     when the answering agent's budget paces them: 8 grids of a few kB at 10 kbit/s is ~20 s)."""
     max_items_per_query: int = 256
     """Most items this agent answers in one query (a bigger ask is truncated, not refused)."""
+    confirm_s: float = 2.0
+    """Clock seconds between finding items lacking and fetching those still lacking then."""
     settle_s: float = 5.0
     """Clock seconds a (re)appeared peer's own bucket must stay unchanged (on both sides)
     before it is compared: the peer may still be sending what it held while cut off."""
@@ -140,7 +144,7 @@ class Resync:
         self.stats = ResyncStats()
         self._tasks: list[asyncio.Task] = []
         self._peer_tasks: dict[str, asyncio.Task] = {}
-        self._rerun: set[str] = set()
+        self._rerun: dict[str, tuple[bool, bool]] = {}  # peer -> (full, joined) asked meanwhile
         self._last_seen: dict[tuple[str, str], str] = {}  # (peer, bucket) -> its hash last round
         self._checked: dict[tuple[str, str], str] = {}  # (peer, bucket) -> hash compared in full
         self._round_no = 0
@@ -162,6 +166,18 @@ class Resync:
         t.on_membership(self._on_membership)
         self._tasks.append(asyncio.get_running_loop().create_task(self._periodic(),
                                                                   name="resync-periodic"))
+
+    async def wait_idle(self, timeout_s: float = 10.0) -> bool:
+        """Wait (wall seconds) until no round or deferred comparison is running; False if not."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while loop.time() < deadline:
+            busy = [t for t in self._peer_tasks.values() if not t.done()]
+            busy += [t for t in self._tasks if not t.done() and t.get_name() != "resync-periodic"]
+            if not busy:
+                return True
+            await asyncio.sleep(0.02)
+        return False
 
     async def close(self) -> None:
         self._closed = True
@@ -228,7 +244,8 @@ class Resync:
         """Schedule a round with ``peer`` (coalesced with one already running)."""
         running = self._peer_tasks.get(peer)
         if running is not None and not running.done():
-            self._rerun.add(peer)
+            was_full, was_joined = self._rerun.get(peer, (False, False))
+            self._rerun[peer] = (full or was_full, joined or was_joined)
             return
         task = asyncio.get_running_loop().create_task(self._round_task(peer, full, joined),
                                                       name=f"resync-{peer}")
@@ -251,8 +268,8 @@ class Resync:
                 log.warning("%s: resync with %s failed: %r", self.agent_id, peer, err)
             if peer not in self._rerun or self._closed:
                 return
-            self._rerun.discard(peer)
-            full = True
+            full, joined = self._rerun.pop(peer)
+            retries = 0
 
     async def _periodic(self) -> None:
         # One peer per tick, in turn: every agent is asked about as often as it asks, and the
@@ -339,6 +356,11 @@ class Resync:
                 for k, r in self._lacking(entries, own_top).items():
                     if k not in known:
                         wanted.setdefault(_bucket_of(k, self.prefix), {})[k] = r
+        if wanted and self.options.confirm_s > 0:
+            # Much of what a digest shows us lacking is on its way live (the peer stores an
+            # item before its budget lets it go): give it a moment, then ask only for the rest.
+            await self._sleep(self.options.confirm_s)
+        wanted = {b: self._still_lacking(items) for b, items in wanted.items()}
         total = sum(len(w) for w in wanted.values())
         if not total:
             return 0
@@ -400,6 +422,16 @@ class Resync:
         out.append(f"{self.prefix}operator/")
         return out
 
+    def _still_lacking(self, items: dict[str, int]) -> dict[str, int]:
+        """Those of ``items`` the store still lacks at the wanted revision (live traffic and
+        earlier fetches may have brought them since the digests were compared)."""
+        out = {}
+        for k, r in items.items():
+            held = self.store.revision(k)
+            if held is None or held < r:
+                out[k] = r
+        return out
+
     @staticmethod
     def _lacking(theirs: dict[str, int], ours: dict[str, int]) -> dict[str, int]:
         return {k: r for k, r in theirs.items() if is_item(k) and ours.get(k, -1) < r}
@@ -437,7 +469,10 @@ class Resync:
         for i in range(0, len(order), self.options.batch):
             if self._closed:
                 break
-            chunk = order[i : i + self.options.batch]
+            batch = {k: items[k] for k in order[i : i + self.options.batch]}
+            chunk = list(self._still_lacking(batch))
+            if not chunk:
+                continue
             ask = ",".join(f"{k[len(bucket):]}+{items[k]}" for k in chunk)
             replies = await self.transport.get(
                 bucket + "**", self.options.fetch_timeout_s,

@@ -102,6 +102,7 @@ def test_each_agent_ends_with_everything_the_other_held(tmp_path):
         assert a.stats()["classes"]["GRID"]["reply_bytes"] > 0
         assert b.stats()["query_bytes"] > 0
         # Now in step: one compact digest, nothing fetched.
+        assert await rb.wait_idle() and await ra.wait_idle()
         digests = rb.stats.digests
         assert await rb.sync_with("a", full=False) == 0
         assert rb.stats.digests == digests + 1
@@ -188,7 +189,8 @@ def test_after_a_dropout_the_rejoin_alone_brings_back_everything(tmp_path):
         fleet = ts[0].fleet
         stores = {t.agent_id: Store(tmp_path / f"{t.agent_id}.sqlite") for t in ts}
         paths = {x: ReceivePath(st) for x, st in stores.items()}
-        opts = ResyncOptions(period_s=1e6, serve_digest=True)
+        # The test moves the clock by hand: no waiting on it inside resync.
+        opts = ResyncOptions(period_s=1e6, serve_digest=True, confirm_s=0.0, settle_s=0.0)
         resyncs = {}
         for t in ts:
             t.subscribe(keys.fleet_all(fleet), paths[t.agent_id])
@@ -237,5 +239,41 @@ def test_after_a_dropout_the_rejoin_alone_brings_back_everything(tmp_path):
         await close_all(ts)
         for st in stores.values():
             st.close()
+
+    asyncio.run(main())
+
+
+def test_items_arriving_live_meanwhile_are_not_fetched_again(tmp_path):
+    async def main():
+        clock = FastClock(scale=10.0)
+        a, b = await start_fleet(["a", "b"], clock=clock, budget_bps=None)
+        fleet = a.fleet
+        sa, sb = Store(tmp_path / "a.sqlite"), Store(tmp_path / "b.sqlite")
+        items = submap_items(fleet, "a", range(4))
+        pb = ReceivePath(sb)
+        b.subscribe(keys.fleet_all(fleet), pb)
+        # confirm_s = 10 clock s = 1 s wall between seeing the lack and fetching.
+        opts = ResyncOptions(period_s=1e6, serve_digest=True, confirm_s=10.0, settle_s=0.0)
+        ra = Resync(a, sa, fleet, "a", clock, on_item=ReceivePath(sa), options=opts)
+        rb = Resync(b, sb, fleet, "b", clock, on_item=pb, options=opts)
+        await ra.start()
+        await rb.start()
+        await declarations_reached(a, b)
+        await declarations_reached(b, a)
+        assert await rb.wait_idle() and await ra.wait_idle()
+        put_items(sa, "a", items)  # after the join rounds: only our round sees them
+        before = rb.stats.fetched
+        round_ = asyncio.ensure_future(rb.sync_with("a", full=True))
+        await asyncio.sleep(0.3)  # b has compared digests and is waiting to confirm
+        for key, _, _ in items[:6]:  # three of the four submaps now arrive live
+            a.publish(key, sa.get(key).payload, MessageClass.CONTROL)
+        assert await round_ == 2  # only the fourth submap's meta and grid were fetched
+        assert rb.stats.fetched - before == 2
+        assert items_of(sb, fleet) == items_of(sa, fleet)
+        await ra.close()
+        await rb.close()
+        await close_all([a, b])
+        sa.close()
+        sb.close()
 
     asyncio.run(main())
