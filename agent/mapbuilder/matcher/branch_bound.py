@@ -66,7 +66,7 @@ class BranchAndBound:
         self.problem = problem
         t_count, ny, nx = problem.shape
         self.top = int(min(max_level, max(0, np.ceil(np.log2(max(nx, ny))))))
-        grid = problem.padded.astype(np.int32)
+        grid = problem.padded  # uint8: maxima of uint8 stay uint8, a quarter of the traffic
         self.width = grid.shape[1]
         self.levels = [grid.reshape(-1)]
         for k in range(1, self.top + 1):
@@ -121,8 +121,8 @@ class BranchAndBound:
         _, ny, nx = self.problem.shape
         s = 1 << (level - 1)
         ct = np.repeat(t, 4)
-        cj = np.repeat(j, 4) + np.tile([0, 0, s, s], len(j))
-        ci = np.repeat(i, 4) + np.tile([0, s, 0, s], len(i))
+        cj = (j[:, None] + np.array([0, 0, s, s])).ravel()
+        ci = (i[:, None] + np.array([0, s, 0, s])).ravel()
         ok = (cj < ny) & (ci < nx)
         return ct[ok], cj[ok], ci[ok]
 
@@ -156,8 +156,8 @@ class BranchAndBound:
                 if ub[b] >= lower:
                     lower, best = float(ub[b]), (int(t[b]), int(j[b]), int(i[b]))
                 break
-            order = np.argsort(-ub)
-            for b in order[:2]:  # dive from the most promising nodes to tighten the bound
+            b = int(np.argmax(ub))
+            if ub[b] > lower:  # dive from the most promising node to tighten the bound
                 v, leaf, w = self._dive(level, int(t[b]), int(j[b]), int(i[b]), prior,
                                         temperature)
                 work += w

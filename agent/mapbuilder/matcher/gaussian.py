@@ -8,6 +8,7 @@ bound of it over a box of translations at one angle (see :meth:`max_log_over_box
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -46,9 +47,21 @@ class PosePrior:
         return self.covariance is None
 
     def information(self) -> NDArray[np.float64]:
+        return self._information.copy()
+
+    @cached_property
+    def _information(self) -> NDArray[np.float64]:
         if self.covariance is None:
             return np.zeros((3, 3))
         return np.linalg.inv(self.covariance)
+
+    @cached_property
+    def _box_terms(self) -> tuple[float, NDArray[np.float64]]:
+        """``lambda_min(A)`` and ``A^-1 b`` of the information's translation block ``A`` and
+        cross column ``b`` (computed once; branch and bound asks thousands of times)."""
+        lam = self._information
+        a, b = lam[:2, :2], lam[:2, 2]
+        return float(np.linalg.eigvalsh(a).min()), np.linalg.solve(a, b)
 
     def log_density(self, poses: ArrayLike) -> NDArray[np.float64]:
         """``-0.5 d^T Sigma^-1 d`` for poses ``(..., 3)`` (0 at the mean; 0 everywhere if flat)."""
@@ -57,7 +70,7 @@ class PosePrior:
             return np.zeros(p.shape[:-1])
         d = p - self.mean
         d[..., 2] = wrap_angle(d[..., 2])
-        lam = self.information()
+        lam = self._information
         return -0.5 * np.einsum("...i,ij,...j->...", d, lam, d)
 
     def max_log_over_box(self, x0: NDArray, x1: NDArray, y0: NDArray, y1: NDArray,
@@ -71,11 +84,9 @@ class PosePrior:
         """
         if self.covariance is None:
             return np.zeros(np.shape(x0))
-        lam = self.information()
-        a, b = lam[:2, :2], lam[:2, 2]
-        lam_min = float(np.linalg.eigvalsh(a).min())
+        lam_min, a_inv_b = self._box_terms
         dt = wrap_angle(np.asarray(theta, dtype=np.float64) - self.mean[2])
-        star = -np.linalg.solve(a, b)[:, None] * dt[None, ...]  # (2, ...)
+        star = -a_inv_b[:, None] * dt[None, ...]  # (2, ...)
         sx = self.mean[0] + star[0]
         sy = self.mean[1] + star[1]
         gx = np.maximum(np.maximum(x0 - sx, sx - x1), 0.0)

@@ -190,7 +190,9 @@ class SubmapMatcher:
 
         refine = self.refine_problem(points, target, coarse_pose, o.refine_half_theta_deg,
                                      o.refine_half_cells, subcell=False)
-        fine_best, _ = self._search(refine, pr, exhaustive=False)
+        # a few thousand hypotheses: the exhaustive reference is quicker than pruning them
+        fine_best = exhaustive_best(refine, correlate(refine, use_gpu=False), pr,
+                                    o.score_temperature)
         lookups += fine_best.lookups
         fine = self.refine_problem(points, target, refine.pose_of(fine_best.t, fine_best.j,
                                                                   fine_best.i),
