@@ -65,6 +65,7 @@ def test_cli_writes_a_log(tmp_path, capsys):
     assert "2 robots" in capsys.readouterr().out
     assert read_meta(tmp_path)["robots"] == ["r1", "r2"]
     assert sum(1 for _ in read_log(tmp_path, "r2")) > 0
+    assert set(read_ground_truth(tmp_path).trajectories) == {"r1", "r2", "r3"}
     assert main(["sim", "--scenario", "nowhere", "--out", str(tmp_path)]) == 2
     assert "unknown scenario" in capsys.readouterr().err
 

@@ -134,6 +134,7 @@ def write_log(sim: FleetSimulator, out: str | Path, duration: float | None = Non
     meta = {
         "format": FORMAT, "version": VERSION, "scenario": sc.name, "description": sc.description,
         "seed": sim.seed, "duration": duration, "robots": sim.robots, "counts": counts,
+        "all_robots": list(gt.trajectories),
         "datum": list(sc.datum), "utm_zone": sc.utm_zone,
         "sensors": dataclasses.asdict(sim.options),
         "world": {
@@ -238,8 +239,9 @@ def read_ground_truth(log_dir: str | Path) -> GroundTruth:
                   vertical=data["vertical"], indoor_mask=data["indoor_mask"],
                   features=data["features"], resolution=w["resolution"],
                   terrain_resolution=w["terrain_resolution"])
+    names = meta.get("all_robots", meta["robots"])    # robots not logged still moved
     trajectories = {name: Trajectory(data[f"traj_{name}_stamps"], data[f"traj_{name}_poses"])
-                    for name in meta["robots"]}
+                    for name in names}
     movers = [Mover(name=m["name"], path=tuple(tuple(p) for p in m["path"]), speed=m["speed"],
                     length=m["length"], width=m["width"], start_delay=m["start_delay"])
               for m in meta["movers"]]
