@@ -95,14 +95,17 @@ def test_lockdown_policy_locks_new_and_moved_submaps_only() -> None:
     assert [k for k, _, _ in pol.select(poses)] == [a]
 
 
-def test_first_submap_without_any_fix_is_placed_at_the_origin() -> None:
+def test_own_first_submap_without_any_fix_is_placed_at_the_origin() -> None:
     from agent.submap import Submap
 
     def grid(robot: str, seq: int) -> Submap:
         z = np.full((4, 4), 128, dtype=np.uint8)
         return Submap(SubmapId(robot, seq), 0.1, (0.0, 0.0), z, np.zeros_like(z), 1.0)
 
-    g = FleetGraph()
+    other = FleetGraph()  # another agent does not guess where r1 is
+    other.add_submap(grid("r1", 0))
+    assert len(other.graph) == 0
+    g = FleetGraph(own_robot="r1")
     g.add_submap(grid("r1", 3))
     assert SubmapId("r1", 3) not in g.graph  # mid-chain: wait for its edges
     for e in chain("r1", 3):

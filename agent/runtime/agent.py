@@ -71,7 +71,8 @@ class Agent:
         self.fleet = cfg.fleet.name
         self.clock = clock or make_clock(cfg.clock.kind, cfg.clock.start_wall, cfg.clock.scale)
         self.is_master = cfg.agent.master
-        self.graph = FleetGraph(honour_lockdowns=not self.is_master)
+        self.graph = FleetGraph(honour_lockdowns=not self.is_master,
+                                own_robot=self.id if cfg.agent.role == "robot" else None)
         self.policy = (LockdownPolicy(LockdownOptions(
             translation_m=cfg.master.lockdown_translation_m,
             rotation_rad=float(np.deg2rad(cfg.master.lockdown_rotation_deg))))
@@ -95,7 +96,8 @@ class Agent:
         self.sensors_done = cfg.agent.role != "robot"
         self.sensors_done_at: float | None = None
         self.started_wall = time.time()
-        self._map_cache: tuple[int, Any] | None = None
+        self._map_cache: tuple[Any, Any] | None = None
+        self._builder = None
         self._last_map_build = -1e18
         self.applied = 0
         self._matcher_free_at = 0.0
@@ -384,7 +386,11 @@ class Agent:
         version = (self.graph.version, len(self.graph.submaps),
                    sum(sm.revision for sm in self.graph.submaps.values()))
         if self._map_cache is None or self._map_cache[0] != version:
-            self._map_cache = (version, render_map(self.graph))
+            if self._builder is None:
+                from agent.mapbuilder.builder import BuilderOptions, MapBuilder
+
+                self._builder = MapBuilder(BuilderOptions(), datum=tuple(self.cfg.fleet.datum))
+            self._map_cache = (version, render_map(self.graph, self._builder))
         return self._map_cache[1]
 
     async def _q_digest(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:

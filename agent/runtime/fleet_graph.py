@@ -55,6 +55,9 @@ class FleetGraph:
 
     honour_lockdowns: bool = True
     """False on the master: it issues lockdowns and must not be bound by its own past ones."""
+    own_robot: str | None = None
+    """The robot this agent is (None on the GCS): its first submap is placed at its own origin
+    when nothing else places it."""
     graph: PoseGraph = field(default_factory=PoseGraph)
     submaps: dict[SubmapId, Submap] = field(default_factory=dict)
     relatives: dict[str, Relative] = field(default_factory=dict)
@@ -73,9 +76,12 @@ class FleetGraph:
         if old is not None and (old.revision, old.closed) >= (submap.revision, submap.closed):
             return False
         self.submaps[submap.id] = submap
-        if submap.id.seq == 0 and submap.id not in self.graph:
-            # A robot's first submap with nothing placing it yet (no GPS fix so far, as indoors
-            # or in a CARMEN log): its own origin is the only guess every agent can share.
+        if (submap.id.seq == 0 and submap.id.robot == self.own_robot
+                and submap.id not in self.graph):
+            # The robot's own first submap with nothing placing it yet (no GPS fix so far, as
+            # indoors or in a CARMEN log): the robot maps on in its own frame. Other agents wait
+            # for a GPS prior, a lockdown or a loop closure: a guess at the fleet origin would
+            # put its map on top of everyone else's.
             self._add_node(submap.id, np.zeros(3))
             self._settle()
         return True
@@ -147,8 +153,8 @@ class FleetGraph:
         """Place every waiting edge whose ends can be placed; repeat until nothing moves.
 
         A submap known only by its grid (no prior, no edge, no lockdown yet) stays unplaced: a
-        guess would be meaningless and could trap the optimiser. The exception is a robot's
-        first submap (seq 0), placed at the fleet origin when its grid arrives unplaced.
+        guess would be meaningless and could trap the optimiser. The exception is the agent's own
+        first submap (seq 0) on a robot, placed at the origin when its grid is made unplaced.
         """
         progress = True
         while progress and self._pending:

@@ -46,9 +46,10 @@ def fleet_configs(
     store_dir: Path, ports: list[int], seed: int = 0, duration_s: float | None = None,
     clock: dict | None = None, budget_bps: float = 10_000.0, faults: Path | None = None,
     cycle: dict | None = None, master: dict | None = None, resync: dict | None = None,
-    gcs_id: str = "gcs",
+    gcs_id: str = "gcs", gcs_map_rate_hz: float = 0.1,
 ) -> list[AgentConfig]:
-    """The GCS's and every robot's config for a simulated fleet (GCS first)."""
+    """The GCS's and every robot's config for a simulated fleet (GCS first). The GCS rebuilds
+    the global map every ``1 / gcs_map_rate_hz`` clock seconds (robots only when asked)."""
     ids = [gcs_id, *robots]
     if len(ports) < len(ids):
         raise ValueError(f"need {len(ids)} ports, got {len(ports)}")
@@ -67,7 +68,7 @@ def fleet_configs(
             "budget": {"bps": budget_bps},
             "store": {"path": str(Path(store_dir) / f"{aid}.sqlite")},
             "clock": clock or {"kind": "real"},
-            "cycle": cycle or {},
+            "cycle": {**({"map_rate_hz": gcs_map_rate_hz} if is_gcs else {}), **(cycle or {})},
             "master": master or {},
             "resync": resync or {},
             "faults": {"file": str(faults)} if faults else {},

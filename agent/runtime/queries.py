@@ -49,19 +49,12 @@ def graph_snapshot(graph: FleetGraph, agent: str, now: float, master: bool) -> d
     }
 
 
-def render_map(graph: FleetGraph):
-    """Fuse every placed submap at its current pose into the global map (the builder's job)."""
-    from agent.mapbuilder.builder import BuilderOptions, MapBuilder
-
+def render_map(graph: FleetGraph, builder):
+    """Fuse every placed submap at its current pose into the global map with ``builder`` (a
+    ``MapBuilder``, kept by the agent so its tile cache makes re-renders incremental)."""
     poses = graph.poses()
     submaps = {sid: sm for sid, sm in graph.submaps.items() if sid in poses}
-    builder = _builder_cache.get("b")
-    if builder is None:
-        builder = _builder_cache["b"] = MapBuilder(BuilderOptions())
     return builder.render(submaps, {sid: poses[sid] for sid in submaps})
-
-
-_builder_cache: dict[str, Any] = {}
 
 
 def _channels(gmap, channel: str) -> np.ndarray:

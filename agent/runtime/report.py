@@ -169,6 +169,10 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
     est = estimated_trajectories(summaries, mg)
     ate_all, ate_per = ate(est, gt)
     ate_aligned, _ = ate(est, gt, align=True)
+    # share of each robot's trajectory the master could place (a robot with no GPS fix and no
+    # loop closure to the rest stays unplaced, and its samples are not in the ATE)
+    coverage = {a: (len(est[a]) / len(s["trajectory"]) if a in est and s["trajectory"] else 0.0)
+                for a, s in summaries.items() if s and a in robots}
     master_store = Path(run_dir) / "store" / f"{master}.sqlite"
     ate_no_loops = baseline_without_loop_closures(master_store, summaries, gt)
     gmap = decode_raw_map(raw_map)
@@ -223,6 +227,7 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         "wall_s": wall_s, "realtime_factor": duration / wall_s if wall_s > 0 else None,
         "ate_m": ate_all, "ate_per_robot_m": ate_per, "ate_aligned_m": ate_aligned,
         "ate_without_loop_closures_m": ate_no_loops,
+        "trajectory_placed_fraction": coverage,
         "max_pose_disagreement_m": dt, "max_pose_disagreement_deg": float(np.rad2deg(dr)),
         "kbit_per_s_per_robot": kbps, "traffic": traffic,
         "all_agents_complete": complete, "missing_items": {a: m[:20] for a, m in missing.items()},
@@ -338,7 +343,9 @@ def markdown(r: dict[str, Any]) -> str:
         lines.append(f"| {a} | {m(t['optimize'])} | {m(t['match'])} | {m(t['build'])} | "
                      f"{t['matches_tried']} / {t['matches_accepted']} | {t['lockdowns_sent']} |")
     lines += ["", "ATE per robot (m): " + ", ".join(f"{k} {v:.3f}" for k, v in
-                                                    r["ate_per_robot_m"].items()), ""]
+                                                    r["ate_per_robot_m"].items()),
+              "", "Share of each robot's trajectory in submaps the master placed: " + ", ".join(
+                  f"{k} {v:.0%}" for k, v in r.get("trajectory_placed_fraction", {}).items()), ""]
     if not r["all_agents_complete"]:
         lines.append("Missing items: " + json.dumps(r["missing_items"]))
     lines += ["", "`map.png`: the master's map; green = true paths, one colour per robot = "
