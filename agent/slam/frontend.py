@@ -90,7 +90,6 @@ class LocalSlam:
         self._mover_radius = 0.5
         self._mover_stamp = -np.inf
         self._scan_stamp = -np.inf
-        self._angle_increment = 0.0
         self._open_submap(stamp=0.0, reference=None)
 
     # ------------------------------------------------------------------ public API
@@ -222,7 +221,6 @@ class LocalSlam:
         ends = np.array([sx, sy]) + dirs * r[:, None]  # robot frame endpoints
         moving = self._mover_mask(ends, scan.stamp) & valid
         self._advance_to(scan.stamp)
-        self._angle_increment = float(scan.angle_increment)
 
         # register against the submap
         hit = valid & ~moving
@@ -276,8 +274,7 @@ class LocalSlam:
         origin = transform_points(pose, np.array([sensor_xy]))[0]
         hits = transform_points(pose, hits_robot)
         self.grid.insert_scan(origin, dirs_robot @ rot.T, free, hits[grid_hit])
-        normals, is_line = scan_normals(hits, origin, self.options.registration,
-                                        self._angle_increment)
+        normals, is_line = scan_normals(hits, origin, self.options.registration)
         self.reference.add(hits, normals, is_line)
         if self.reference.needs_rebuild():
             keep = ~self.grid.is_seen_through(self.reference.points)

@@ -31,8 +31,6 @@ class RegistrationOptions:
     normal_radius: float = 0.3
     """Only neighbours within this distance (m) of the point join its line fit, so depth
     discontinuities do not bend the normals."""
-    normal_spacing_factor: float = 2.5
-    """... or within this many beam spacings, where the beams are sparser than the radius."""
     max_line_thickness: float = 0.35
     """A neighbourhood whose spread across its line is over this fraction of the spread along
     it is no line: such reference points are matched point-to-point instead."""

@@ -54,15 +54,12 @@ def voxel_mean(
 
 
 def scan_normals(
-    points: NDArray[np.float64], sensor_xy: NDArray[np.float64], options: RegistrationOptions,
-    angle_increment: float = 0.0,
+    points: NDArray[np.float64], sensor_xy: NDArray[np.float64], options: RegistrationOptions
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Line normals of scan points from their neighbours in beam order (no KD-tree needed).
 
     ``points`` ``(N, 2)`` must be in beam order. Each point's line is the PCA of the points up
-    to ``half`` beams either side that lie within ``normal_radius`` of it, or within
-    ``normal_spacing_factor`` beam spacings (``range * angle_increment``) where beams are
-    sparser than that (far walls of a 1 deg scanner); a point whose
+    to ``half`` beams either side that lie within ``normal_radius`` of it; a point whose
     neighbourhood is too thick (a corner, clutter) or too small is flagged as no line. Normals
     face the sensor, so normals of one surface seen in many scans average instead of cancelling.
     """
@@ -74,10 +71,7 @@ def scan_normals(
     idx = np.clip(np.arange(n)[:, None] + offs[None, :], 0, n - 1)
     nb = points[idx]  # (n, k, 2)
     d = nb - points[:, None, :]
-    rng = np.hypot(points[:, 0] - sensor_xy[0], points[:, 1] - sensor_xy[1])
-    radius = np.maximum(options.normal_radius,
-                        options.normal_spacing_factor * rng * abs(angle_increment))
-    use = (np.einsum("nki,nki->nk", d, d) <= (radius**2)[:, None]).astype(np.float64)
+    use = (np.einsum("nki,nki->nk", d, d) <= options.normal_radius**2).astype(np.float64)
     cnt = use.sum(axis=1)
     mean = np.einsum("nk,nki->ni", use, nb) / cnt[:, None]
     c = (nb - mean[:, None, :]) * use[..., None]
