@@ -18,7 +18,8 @@ from benchmarks.common import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 
-KEYS = ["wall_s", "realtime_factor", "ate_m", "ate_aligned_m", "ate_without_loop_closures_m",
+KEYS = ["wall_s", "realtime_factor", "sensors_finished_at_s", "ate_m", "ate_aligned_m",
+        "ate_without_loop_closures_m",
         "max_pose_disagreement_m", "kbit_per_s_per_robot", "all_agents_complete", "submaps",
         "constraints", "lockdowns", "map_quality", "timings_ms", "recovery", "converged_at_s",
         "robot_seconds", "clock_scale", "traffic"]
@@ -44,6 +45,13 @@ def run(argv: list[str]) -> dict[str, Any]:
                                  scale=args.scale, faults=faults, runs_dir=ROOT / "runs",
                                  settle_s=150.0, progress=lambda s: None))
         runs[name] = {k: r.get(k) for k in KEYS}
+        runs[name]["run_dir"] = r.get("run_dir")
+    if args.record:  # flags after the name reach the benchmark (as bench_optimizer notes)
+        from benchmarks import common
+
+        rest = [a for a in argv if a not in ("--record", "--json")]
+        common.record(ROOT, "demo", markdown(runs),
+                      " ".join(["magicmap bench demo", *rest]).strip())
     return runs
 
 
@@ -68,6 +76,9 @@ def markdown(res: dict[str, Any]) -> str:
     row("robot seconds / clock scale", lambda r: f"{_f(r['robot_seconds'], 0)} / "
         f"{_f(r['clock_scale'], 1)}x", "")
     row("real-time factor (robot s / wall s)", lambda r: _f(r["realtime_factor"]), "")
+    row("robots done with their readings at (clock s)", lambda r: ", ".join(
+        _f(v, 0) for v in (r.get("sensors_finished_at_s") or {}).values()),
+        "= robot seconds when the machine keeps up")
     row("ATE vs ground truth (m)", lambda r: _f(r["ate_m"]),
         "target <= 0.5; paper 0.57 vs imagery")
     row("ATE without loop closures (m, same run)", lambda r: _f(r["ate_without_loop_closures_m"]),
