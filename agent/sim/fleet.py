@@ -283,20 +283,26 @@ class FleetSimulator:
         dynamic = cast(sensor, self.pattern, dyn_owner, dyn_seg)
         self._mark_seen(sensor, static, dynamic)
         ranges = np.minimum(static, dynamic)
+        # Noise for all robots at once; each robot's block drawn from its own stream (so one
+        # robot alone gets the same readings). inf (no hit) + noise stays inf, then clips.
+        noise = np.empty(ranges.shape, dtype=np.float32)
         start = 0
         for name, s in zip(robots, stamps, strict=True):
-            block = ranges[start:start + len(s)]
+            rng = states[name].rng_laser
+            rng.standard_normal(dtype=np.float32, out=noise[start:start + len(s)])
+            start += len(s)
+        r = ranges + noise * np.float32(lo.range_noise)
+        np.minimum(r, np.float32(lo.range_max), out=r)
+        np.maximum(r, np.float32(lo.range_min), out=r)
+        start = 0
+        for name, s in zip(robots, stamps, strict=True):
+            block = r[start:start + len(s)]
             start += len(s)
             rng = states[name].rng_laser
-            noise = rng.standard_normal(block.shape, dtype=np.float32) * np.float32(lo.range_noise)
-            r = np.where(np.isfinite(block), block.astype(np.float32) + noise,
-                         np.float32(lo.range_max))
             # Dropouts: draw how many beams drop, then which (cheaper than one draw per beam).
             drops = rng.binomial(block.size, lo.dropout)
-            r.reshape(-1)[rng.integers(0, block.size, drops)] = lo.range_max
-            r = np.where(r >= lo.range_max, np.float32(lo.range_max),
-                         np.maximum(r, np.float32(lo.range_min)))
-            for stamp_k, ranges_k in zip(s.tolist(), r, strict=True):
+            block.reshape(-1)[rng.integers(0, block.size, drops)] = lo.range_max
+            for stamp_k, ranges_k in zip(s.tolist(), block, strict=True):
                 emit(name, LaserScan(stamp=stamp_k, ranges=ranges_k, angle_min=lo.angle_min,
                                      angle_increment=lo.increment, range_max=lo.range_max,
                                      range_min=lo.range_min, sensor_pose=lo.mount))

@@ -83,8 +83,9 @@ def point_segment_distance(p: NDArray, seg: NDArray) -> NDArray[np.float64]:
 
 
 def cast(poses: NDArray, pattern: BeamPattern, owner: NDArray, segments: NDArray,
-         ) -> NDArray[np.float64]:
-    """Ranges ``(S, count)`` of S scans taken from sensor ``poses`` (S, 3).
+         ) -> NDArray[np.float32]:
+    """Ranges ``(S, count)`` (float32: micrometre precision, what a scan carries) of S scans
+    taken from sensor ``poses`` (S, 3).
 
     ``owner[i]`` is the scan that segment row ``segments[i]`` (x0, y0, x1, y1, world frame) is
     tested against; a segment may appear for several scans. Beams that hit nothing read ``inf``.
@@ -92,7 +93,7 @@ def cast(poses: NDArray, pattern: BeamPattern, owner: NDArray, segments: NDArray
     n_scans, n = len(poses), pattern.count
     out = np.full(n_scans * n, np.inf, dtype=np.float32)
     if len(owner) == 0:
-        return out.reshape(n_scans, n).astype(np.float64)
+        return out.reshape(n_scans, n)
     p = poses[owner]
     c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
     # Endpoints in the sensor frame.
@@ -129,7 +130,7 @@ def cast(poses: NDArray, pattern: BeamPattern, owner: NDArray, segments: NDArray
     piece_stop = np.concatenate([np.minimum(b[p1], n - 1), np.minimum(b[p2] - full, n - 1)])
     counts = piece_stop - piece_start + 1
     if len(counts) == 0 or counts.sum() == 0:
-        return out.reshape(n_scans, n).astype(np.float64)
+        return out.reshape(n_scans, n)
     # Expand pieces to (pair, beam) elements: beam = start + position within the piece.
     offsets = np.cumsum(counts) - counts
     pair = np.repeat(piece_pair, counts)
@@ -141,7 +142,7 @@ def cast(poses: NDArray, pattern: BeamPattern, owner: NDArray, segments: NDArray
         r = numer.astype(np.float32)[pair] / denom
     r[~(r > 0)] = np.inf
     np.minimum.at(out, owner[pair] * n + k, r)
-    return out.reshape(n_scans, n).astype(np.float64)
+    return out.reshape(n_scans, n)
 
 
 def box_segments(centres: NDArray, headings: NDArray, length: float,
