@@ -105,10 +105,11 @@ def crash(run_dir: Path, opts: FleetOptions, robot: str = "r1",
         conv = f.wait_converged(settle_s=600.0, wall_limit_s=300)
         r = _end_state(f, conv)
     own = r["stores"][robot]
-    seqs_before = [envelope.decode(h.payload, key_expr=k).seq for k, h in own.items()
-                   if h.stored_at < kill_wall]
-    seqs_after = [envelope.decode(h.payload, key_expr=k).seq for k, h in own.items()
-                  if h.stored_at > restart_wall]
+    envs = {k: envelope.decode(h.payload, key_expr=k) for k, h in own.items()}
+    seqs_before = [envs[k].seq for k, h in own.items()
+                   if h.stored_at < kill_wall and envs[k].sender == robot]
+    seqs_after = [envs[k].seq for k, h in own.items()
+                  if h.stored_at > restart_wall and envs[k].sender == robot]
     grids = analysis.closed_grids(own)
     r.update({"submaps_before": sum(1 for s, t in grids.items() if s[0] == robot and
                                     t < kill_wall),
