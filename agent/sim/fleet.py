@@ -121,9 +121,12 @@ def _stamps(rate: float, phase: float, t0: float, t1: float) -> NDArray[np.float
 class FleetSimulator:
     """Simulate a scenario's fleet: ``run(duration)`` yields ``(robot, reading)`` in stamp order.
 
-    Every call starts again at t = 0 with the same seed, so runs are reproducible; consume the
-    generator lazily to feed a simulated clock. ``readings(robot, duration)`` yields one robot's
-    readings only (the same ones ``run`` gives it).
+    Every call starts afresh (at ``start``, default t = 0) with the same seed, so runs are
+    reproducible; consume the generator lazily to feed a simulated clock.
+    ``readings(robot, duration)`` yields one robot's readings only (the same ones ``run`` gives
+    it). Readings are computed ``chunk`` seconds at a time (the noise draws depend on it, so
+    keep the default when comparing runs). Each robot's sensors fire at ``phase + n / rate``
+    with a per-robot phase, so odometry has a reading at every scan stamp.
     """
 
     def __init__(self, scenario: Scenario, seed: int = 0,
@@ -437,7 +440,7 @@ class FleetSimulator:
             err[:, axis], _ = lfilter([b], [1.0, -a], white[:, axis],
                                       zi=[a * st.gps_error[axis]])
         st.gps_error = err[-1].copy()
-        row, col = w._terrain_index(true[:, :2])
+        row, col = w.terrain_index(true[:, :2])
         indoor = w.indoor_mask[row, col]
         near = np.clip(1.0 - self._indoor_distance[row, col] / go.near_building, 0.0, 1.0)
         hdop = go.hdop_base * (1.0 + 1.5 * near) * (1.0 + 0.1 * np.abs(jitter[:, 0]))

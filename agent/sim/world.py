@@ -161,7 +161,8 @@ class World:
         return mask
 
     # ------------------------------------------------------------------ lookups
-    def _terrain_index(self, xy: NDArray) -> tuple[NDArray, NDArray]:
+    def terrain_index(self, xy: NDArray) -> tuple[NDArray, NDArray]:
+        """Row and column of the terrain-raster cell under points ``(..., 2)`` (clipped)."""
         r = self.terrain_resolution
         h, w = self.elevation.shape
         col = np.clip((xy[..., 0] / r).astype(np.int64), 0, w - 1)
@@ -190,7 +191,7 @@ class World:
         return self.vertical[row, col] / 255.0
 
     def is_indoor(self, xy: NDArray) -> NDArray[np.bool_]:
-        row, col = self._terrain_index(xy)
+        row, col = self.terrain_index(xy)
         return self.indoor_mask[row, col]
 
     def compass_deflection(self, xy: NDArray) -> NDArray[np.float64]:
