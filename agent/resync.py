@@ -29,7 +29,8 @@ not already compared in full; every ``full_every``-th round and every (re)appear
 each differing bucket in full - except, on a (re)appearance, the peer's own bucket, which is
 compared once it has stopped changing on both sides: a robot back from a dropout first sends
 what it held while alone (``TransportOptions.hold_when_alone``), one put reaching every peer,
-and fetching it as well would pay for it once more per peer. Rounds run one at a time.
+and fetching it as well would pay for it once more per peer. Digest queries of a round go out
+together; fetches run one peer at a time.
 
 Digests follow ``protocol.messages.Digest`` over the same item kinds as the runtime's digest
 queryable (submap metas and grids, constraints, lockdowns, operator constraints; not poses).
@@ -149,7 +150,7 @@ class Resync:
         self._checked: dict[tuple[str, str], str] = {}  # (peer, bucket) -> hash compared in full
         self._round_no = 0
         self._closed = False
-        self._round_lock = asyncio.Lock()
+        self._fetch_lock = asyncio.Lock()
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -303,11 +304,11 @@ class Resync:
         ``only``: compare just these buckets (no top-level check). ``defer_own``: leave the
         peer's own bucket to :meth:`_settle_own`, which waits until it stops changing (a peer
         back from a dropout is still sending its held messages; fetching them as well would
-        pay for them twice). Rounds run one at a time, so that what one peer delivered is not
-        asked of the next. Raises ``TimeoutError`` when the peer does not answer.
+        pay for them twice). Fetches run one peer at a time and ask only for what is still
+        lacking, so what one peer delivered is not asked of the next. Raises ``TimeoutError``
+        when the peer does not answer.
         """
-        async with self._round_lock:
-            return await self._sync(peer, full, only, defer_own)
+        return await self._sync(peer, full, only, defer_own)
 
     async def _sync(
         self, peer: str, full: bool, only: list[str] | None, defer_own: bool
@@ -324,31 +325,36 @@ class Resync:
         wanted: dict[str, dict[str, int]] = {}  # bucket -> key -> revision
         buckets = only if only is not None else self._buckets(peer, own_top)
         own_bucket = keys.robot_prefix(self.fleet, peer)
-        covered, deferred = 0, False
-        for bucket in buckets:
-            if defer_own and bucket == own_bucket:
-                self._spawn(self._settle_own(peer), f"resync-settle-{peer}")
-                deferred = True  # not counted: no "unknown robot" fallback this round
-                continue
+        deferred = defer_own and own_bucket in buckets
+        if deferred:  # not compared now: and so no "unknown robot" fallback this round
+            self._spawn(self._settle_own(peer), f"resync-settle-{peer}")
+            buckets = [b for b in buckets if b != own_bucket]
+        # All buckets at once: on a loaded machine each answer can take a while, and a round
+        # is as slow as its slowest answer rather than the sum of them.
+        compacts = await asyncio.gather(
+            *(self._digest(peer, b, compact=True) for b in buckets)
+        )
+        if any(c is None for c in compacts):
+            raise _NoAnswer(peer)
+        covered = sum(c.count for c in compacts)
+        to_compare = []
+        for bucket, compact in zip(buckets, compacts, strict=True):
             own = {k: v for k, v in own_top.items() if k.startswith(bucket)}
-            compact = await self._digest(peer, bucket, compact=True)
-            if compact is None:
-                raise _NoAnswer(peer)
-            covered += compact.count
-            h = digest_hash(own)
             previous = self._last_seen.get((peer, bucket))
             self._last_seen[(peer, bucket)] = compact.hash
-            if compact.hash == h or compact.count == 0:
+            if compact.hash == digest_hash(own) or compact.count == 0:
                 continue
             if not full and (
                 previous != compact.hash  # still changing: probably traffic in flight
                 or self._checked.get((peer, bucket)) == compact.hash  # compared already
             ):
                 continue
-            entries = await self._full_digest(peer, bucket)
+            to_compare.append((bucket, compact.hash))
+        fulls = await asyncio.gather(*(self._full_digest(peer, b) for b, _ in to_compare))
+        for (bucket, h), entries in zip(to_compare, fulls, strict=True):
             if entries is not None:
                 wanted[bucket] = self._lacking(entries, own_top)
-                self._checked[(peer, bucket)] = compact.hash
+                self._checked[(peer, bucket)] = h
         if top is not None and not deferred and covered < top.count:  # outside every bucket
             entries = await self._full_digest(peer, self.prefix)
             if entries is not None:
@@ -365,8 +371,9 @@ class Resync:
         if not total:
             return 0
         got = 0
-        for bucket, items in wanted.items():
-            got += await self._fetch_bucket(peer, bucket, items)
+        async with self._fetch_lock:  # one peer at a time: what one delivered, no other is asked
+            for bucket, items in wanted.items():
+                got += await self._fetch_bucket(peer, bucket, items)
         self.stats.per_peer[peer] = self.stats.per_peer.get(peer, 0) + got
         log.info("%s: resync fetched %d/%d items from %s", self.agent_id, got, total, peer)
         return got
