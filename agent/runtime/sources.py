@@ -38,10 +38,13 @@ def simulated_robot(scenario: str, robot: str, seed: int = 0,
 
 
 def carmen_log(path: str) -> Iterator[SensorReading]:
-    """Scans and odometry of a CARMEN log; malformed lines are reported once at the end."""
-    from agent.io.carmen import read_carmen
+    """Scans and odometry of a CARMEN log; malformed lines (with their line numbers) are
+    logged when the log ends, and skipped, never fatal."""
+    from agent.io.carmen import CarmenReport, read_carmen
 
-    yield from read_carmen(path)
+    report = CarmenReport()
+    yield from read_carmen(path, report)
+    (log.info if report.ok else log.warning)("%s", report.summary())
 
 
 def open_source(cfg: SensorsConfig) -> Iterator[SensorReading] | None:
