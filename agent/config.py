@@ -191,6 +191,21 @@ class ResyncConfig(_Section):
     """Wall seconds to wait for one digest or item reply."""
 
 
+class SecurityConfig(_Section):
+    """Fleet authentication (docs/operations.md); the material comes from ``magicmap keys new``."""
+
+    fleet_key: Path | None = None
+    """File with the fleet's HMAC key: every envelope is signed, unsigned/forged/replayed ones
+    are dropped and counted. None = an unsigned fleet."""
+    zenoh_material: Path | None = None
+    """Folder written by ``magicmap keys new``: Zenoh mTLS, user/password and ACL for this
+    agent (endpoints are switched to ``tls/``). None = plain Zenoh links."""
+    zenoh_tls: bool = True
+    zenoh_usrpwd: bool = True
+    masters: list[str] = Field(default_factory=lambda: ["gcs"])
+    """Agents allowed to put on ``master/**`` and ``operator/**`` (Zenoh ACL)."""
+
+
 class FaultsConfig(_Section):
     file: Path | None = None
     """Fault-injection rules (TOML, see ``deploy/faults/``), applied inside the transport."""
@@ -210,6 +225,7 @@ class AgentConfig(_Section):
     master: MasterConfig = Field(default_factory=MasterConfig)
     resync: ResyncConfig = Field(default_factory=ResyncConfig)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
+    security: SecurityConfig = Field(default_factory=SecurityConfig)
 
     @model_validator(mode="after")
     def _roles(self) -> AgentConfig:
@@ -272,6 +288,9 @@ def _resolve_paths(cfg: AgentConfig, base: Path) -> AgentConfig:
         "store": cfg.store.model_copy(update={"path": fix(cfg.store.path)}),
         "sensors": cfg.sensors.model_copy(update={"path": fix(cfg.sensors.path)}),
         "faults": cfg.faults.model_copy(update={"file": fix(cfg.faults.file)}),
+        "security": cfg.security.model_copy(update={
+            "fleet_key": fix(cfg.security.fleet_key),
+            "zenoh_material": fix(cfg.security.zenoh_material)}),
     })
 
 

@@ -93,8 +93,9 @@ def test_agents_reject_a_flood_of_bad_payloads_and_stay_unchanged(tmp_path):
     for a in ids:
         log = (tmp_path / "logs" / f"{a}.log").read_text(errors="replace")
         lines = [ln for ln in log.splitlines() if "rejected" in ln]
-        # logged per interval or per (key, reason) pair, never per message
-        assert len(lines) <= 0.05 * sent["total"], (len(lines), sent["total"])
+        # one summary line per 10 s interval (agent.rejects.RejectLog), never per message
+        assert len(lines) <= attack_s / 10.0 + 3, (len(lines), sent["total"])
+        assert any("payloads in" in ln and "e.g." in ln for ln in lines)
     print(f"\nhostile: log lines {len(lines)}; {sent['total']} payloads in {attack_s:.1f} s "
           f"({sent['rate']:.0f}/s) on {sent['keys']} keys; per kind {sent['messages']}; "
           f"rejects gcs={after['gcs']['stats'].get('rejects')}")

@@ -91,6 +91,11 @@ class Agent:
         self._opened: dict[SubmapId, float] = {}
         self.rejects: Counter[str] = Counter()
         self._logged_rejects: set[tuple[str, str]] = set()
+        from agent.rejects import RejectLog
+        from agent.security.runtime import AgentSecurity
+
+        self.security = AgentSecurity(cfg.security, self.id)  # fleet key, Zenoh auth
+        self.reject_log = RejectLog(self.id)  # one log line per interval, not per payload
         self.cycle_log: list[dict[str, float]] = []
         self.trajectory: list[tuple[float, str, int, float, float, float]] = []
         self.sensors_done = cfg.agent.role != "robot"
@@ -141,6 +146,7 @@ class Agent:
             for t in tasks:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await t
+            self.reject_log.flush()
             self.write_summary()
             if self.resync is not None:
                 with contextlib.suppress(Exception):
@@ -162,6 +168,7 @@ class Agent:
                                 multicast_scouting=z.multicast_scouting,
                                 budget_bps=self.cfg.budget.bps,
                                 burst_bits=self.cfg.budget.burst_bits)
+        opts = self.security.transport_options(opts)  # Zenoh mTLS/usrpwd/ACL when configured
         return Transport(opts, fleet=self.fleet, agent_id=self.id, clock=self.clock,
                          faults=faults)
 
@@ -181,7 +188,7 @@ class Agent:
         n = 0
         for key, data in storage.items(self.store, keys.fleet_prefix(self.fleet)):
             try:
-                env = envelope.decode(data, key_expr=key)
+                env = self.security.decode_stored(data, key)
             except DecodeError as err:  # a store written by an older build, say
                 self._reject(key, err)
                 continue
@@ -201,7 +208,8 @@ class Agent:
     def _emit(self, out: Outgoing) -> None:
         """Persist, then publish, then apply: the order that makes a crash lose nothing."""
         seq = storage.next_seq(self.store, self.id)
-        data = envelope.encode(out.body, sender=self.id, seq=seq, stamp=self.clock.now())
+        data = envelope.encode(out.body, sender=self.id, seq=seq, stamp=self.clock.now(),
+                               key=self.security.key)
         storage.put(self.store, out.key, data, self._revision(out.body, seq))
         self.transport.publish(out.key, data, out.cls, replace=True)
         self._apply(out.body)
@@ -223,9 +231,7 @@ class Agent:
     def _reject(self, key: str, err: Exception) -> None:
         reason = getattr(err, "reason", type(err).__name__)
         self.rejects[reason] += 1
-        if (key, reason) not in self._logged_rejects and len(self._logged_rejects) < 10_000:
-            self._logged_rejects.add((key, reason))
-            log.warning("%s: rejected payload on %s: %s", self.id, key, err)
+        self.reject_log.record_error(key, err)  # a summary line per interval, not per payload
 
     def _on_sample(self, key: str, payload: bytes) -> None:
         try:
@@ -237,7 +243,7 @@ class Agent:
                            keys.Kind.AGENT_GRAPH, keys.Kind.AGENT_DIGEST):
             return
         try:
-            env = envelope.decode(payload, key_expr=key)
+            env = self.security.decode_live(payload, key)  # signature + replay when keyed
         except DecodeError as err:
             self._reject(key, err)
             return
@@ -248,7 +254,7 @@ class Agent:
     def _on_resynced(self, key: str, payload: bytes) -> None:
         """An item fetched by resync (already decoded and stored by it, or not: be idempotent)."""
         try:
-            env = envelope.decode(payload, key_expr=key)
+            env = self.security.decode_stored(payload, key)  # resync re-delivers old ones
         except DecodeError as err:
             self._reject(key, err)
             return
