@@ -370,12 +370,14 @@ class Resync:
         total = sum(len(w) for w in wanted.values())
         if not total:
             return 0
-        got = 0
+        got = asked = 0
         async with self._fetch_lock:  # one peer at a time: what one delivered, no other is asked
             for bucket, items in wanted.items():
-                got += await self._fetch_bucket(peer, bucket, items)
+                g, a = await self._fetch_bucket(peer, bucket, items)
+                got, asked = got + g, asked + a
         self.stats.per_peer[peer] = self.stats.per_peer.get(peer, 0) + got
-        log.info("%s: resync fetched %d/%d items from %s", self.agent_id, got, total, peer)
+        if asked:
+            log.info("%s: resync fetched %d/%d items from %s", self.agent_id, got, asked, peer)
         return got
 
     async def _settle_own(self, peer: str) -> None:
@@ -468,11 +470,14 @@ class Resync:
             return None
         return dict(body.entries)
 
-    async def _fetch_bucket(self, peer: str, bucket: str, items: dict[str, int]) -> int:
-        """Fetch ``items`` (all under ``bucket``) from ``peer`` in batches; returns the count."""
+    async def _fetch_bucket(
+        self, peer: str, bucket: str, items: dict[str, int]
+    ) -> tuple[int, int]:
+        """Fetch ``items`` (all under ``bucket``) from ``peer`` in batches, skipping those that
+        arrived meanwhile; returns (fetched, asked for)."""
         # Metas and constraints before grids: a node (and its edges) is useful before its cells.
         order = sorted(items, key=lambda k: (k.endswith("/grid"), k))
-        got = 0
+        got = asked = 0
         for i in range(0, len(order), self.options.batch):
             if self._closed:
                 break
@@ -480,6 +485,7 @@ class Resync:
             chunk = list(self._still_lacking(batch))
             if not chunk:
                 continue
+            asked += len(chunk)
             ask = ",".join(f"{k[len(bucket):]}+{items[k]}" for k in chunk)
             replies = await self.transport.get(
                 bucket + "**", self.options.fetch_timeout_s,
@@ -497,7 +503,7 @@ class Resync:
                 if asyncio.iscoroutine(result):
                     await result
             self.stats.failed += len(wanted)
-        return got
+        return got, asked
 
 
 def _bucket_of(key: str, prefix: str) -> str:
