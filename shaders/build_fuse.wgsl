@@ -65,6 +65,15 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         if (u < 0 || v < 0 || u >= g.x || v >= g.y) {
             continue;
         }
+        // this cell's own bound (distance, age, the submap's least uncertainty) before any
+        // lookup: most entries past the winner end here
+        let t = subs[3u * sub + 2u];
+        let dc = u - g.w;
+        let dr = v - t.x;
+        let base = u32(dc * dc + dr * dr) * u32(t.z) + u32(t.y);
+        if (base + u32(t.w) > best) {
+            continue;
+        }
         let slot = u32(g.z + (v >> 4u) * ((g.x + 15) >> 4u) + (u >> 4u));
         let blk = blocks[slot].x;
         if (blk == 0xffffffffu) {
@@ -75,11 +84,8 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         if (r == 128u) {
             continue;
         }
-        let t = subs[3u * sub + 2u];
-        let dc = u - g.w;
-        let dr = v - t.x;
         let unc = 127u - min(u32(abs(i32(r) - 128)), 127u);
-        let cost = u32(dc * dc + dr * dr) * u32(t.z) + unc * params.wc + u32(t.y);
+        let cost = base + unc * params.wc;
         if (cost < best || (cost == best && sub < best_sub)) {
             best = cost;
             best_sub = sub;

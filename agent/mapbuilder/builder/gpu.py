@@ -93,6 +93,8 @@ class GpuKernels:
         subs[:, 2, 0] = table.origin_row
         subs[:, 2, 1] = table.age
         subs[:, 2, 2] = table.dist_scale
+        if table.floor is not None:
+            subs[:, 2, 3] = table.floor
         # entries of the listed tiles, gathered in job order
         total = int(lists.count.sum())
         order = np.repeat(lists.start - (np.cumsum(lists.count) - lists.count), lists.count) \
