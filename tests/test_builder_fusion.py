@@ -114,6 +114,8 @@ def test_bad_input_is_named():
     a = _square("a", 1, 230)
     with pytest.raises(ValueError, match="a/1"):
         MapBuilder(use_gpu=False).render({a.id: a}, {a.id: np.array([np.nan, 0, 0])})
+    with pytest.raises(ValueError, match="a/1 must be"):
+        MapBuilder(use_gpu=False).render({a.id: a}, {a.id: np.zeros(2)})
     with pytest.raises(ValueError, match="holds submap"):
         MapBuilder(use_gpu=False).render({SubmapId("z", 9): a}, {SubmapId("z", 9): np.zeros(3)})
     with pytest.raises(ValueError, match="blur_sigma_m"):

@@ -145,8 +145,13 @@ class MapBuilder:
                 raise ValueError(f"MapBuilder.render: submaps[{k}] holds submap {sm.id}")
             check_submap(sm, "MapBuilder.render")
             self._checked[k] = _version(sm)
-        pose_arr = np.array([np.asarray(poses[k], dtype=np.float64).reshape(3) for k in ids],
-                            dtype=np.float64).reshape(-1, 3)
+        pose_arr = np.zeros((len(ids), 3), dtype=np.float64)
+        for i, k in enumerate(ids):
+            p = np.asarray(poses[k], dtype=np.float64)
+            if p.shape != (3,):
+                raise ValueError(f"MapBuilder.render: pose of {k} must be (x, y, theta), got "
+                                 f"shape {p.shape}")
+            pose_arr[i] = p
         if not np.all(np.isfinite(pose_arr)):
             bad = ids[int(np.argmax(~np.isfinite(pose_arr).all(axis=1)))]
             raise ValueError(f"MapBuilder.render: pose of {bad} is not finite: {poses[bad]}")
