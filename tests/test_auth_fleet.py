@@ -226,3 +226,18 @@ def test_fleet_key_file_must_exist(tmp_path: Path):
     with pytest.raises(FleetKeyError, match="cannot read"):
         load_fleet_key(tmp_path / "none")
     assert keys.fleet_prefix("f") == "magicmap/f/"
+
+
+@needs_openssl
+def test_keys_new_command_line(tmp_path, capsys):
+    from agent.cli import main
+
+    out = tmp_path / "k"
+    assert main(["keys", "new", "--out", str(out), "--fleet", "f1", "--agent", "gcs",
+                 "--agent", "r1", "--san", "IP:10.213.7.2"]) == 0
+    assert "fleet f1: material for gcs, r1" in capsys.readouterr().out
+    assert main(["keys", "new", "--out", str(out), "--agent", "gcs"]) == 2
+    assert "refusing" in capsys.readouterr().err
+    assert main(["keys", "new", "--out", str(tmp_path / "x"), "--san", "bogus"]) == 2
+    assert main(["keys", "show", str(out)]) == 0
+    assert "agents/r1.key" in capsys.readouterr().out

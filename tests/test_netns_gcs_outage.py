@@ -19,7 +19,7 @@ def test_gcs_down_robots_carry_on_then_relock(tmp_path):
     from deploy.netns import analysis
     from deploy.netns.fleet import FleetOptions, NetnsFleet
 
-    opts = FleetOptions(robots=["r1", "r2"], duration_s=35.0, scale=SCALE, budget_bps=40_000.0,
+    opts = FleetOptions(robots=["r1", "r2"], duration_s=50.0, scale=SCALE, budget_bps=40_000.0,
                         cycle={"matcher": False})
     with NetnsFleet(opts, tmp_path) as f:
         t_down = f.wait_ready()

@@ -54,8 +54,9 @@ class FleetOptions:
     """Shared cap for the whole fleet in kbit/s of robot time (None: uncapped)."""
     cycle: dict[str, Any] = field(default_factory=dict)
     master: dict[str, Any] = field(default_factory=dict)
-    startup_s: float = 8.0
-    """Wall seconds from launch to simulated time 0 (imports, stores, sessions)."""
+    startup_s: float = 10.0
+    """Wall seconds from launch to simulated time 0 (imports, stores, sessions). A robot that
+    comes up later skips the readings it missed, as a robot switched on late would."""
     gcs_id: str = "gcs"
     probe_interval_s: float = 1.0
 
