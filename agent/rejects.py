@@ -56,6 +56,13 @@ class RejectLog:
         reason = getattr(err, "reason", None) or type(err).__name__
         self.record(reason, key, getattr(err, "message", None) or str(err))
 
+    def tick(self) -> str | None:
+        """Call now and then (the agent's cycle does): logs a pending summary once its
+        interval has passed, so the last burst before a quiet spell is not held back."""
+        if self._window and self._time() - self._window_start >= self.interval_s:
+            return self.flush()
+        return None
+
     def flush(self) -> str | None:
         """Log (and return) the summary of the current interval, if anything was rejected."""
         now = self._time()

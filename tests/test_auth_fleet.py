@@ -218,6 +218,10 @@ def test_reject_log_writes_one_line_per_interval_not_per_message(caplog):
     assert sum(rl.totals.values()) == 10_000
     assert rl.lines_logged == len(caplog.records) <= 4
     assert "e.g. magicmap/f/robots/x" in caplog.records[0].getMessage()
+    rl.record("schema", "k")
+    assert rl.tick() is None  # the interval has not passed
+    now[0] += 11.0
+    assert "schema=1" in rl.tick() and rl.tick() is None
     with pytest.raises(ValueError):
         RejectLog("r1", interval_s=0)
 

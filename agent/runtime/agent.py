@@ -366,6 +366,7 @@ class Agent:
                 "matches_tried": res.matches_tried, "matches": len(res.matches),
                 "lockdowns": len(res.lockdowns), "nodes": len(self.graph.graph),
             })
+            self.reject_log.tick()
             await asyncio.sleep(0)
 
     async def _match_in_thread(self, res) -> None:
