@@ -11,7 +11,9 @@ Why it looks like this:
 * Everything an agent sends goes through one token bucket (``agent.transport.budget``) in
   priority order CONTROL > POSE > GRID, with same-key replacement. The bucket runs on the shared
   clock, so a simulated fleet running 10x faster than real time sends 10x more per wall second
-  and exactly its budget per simulated second.
+  and exactly its budget per simulated second. While no other agent is reachable the queue is
+  held (``hold_when_alone``) and goes out once a peer appears: one put per item reaches every
+  peer, where resync would send one reply per peer.
 * Fault rules (``agent.faults``) are applied on send (a cut-off agent sends nothing) and on
   receive (a message from a cut-off, partitioned or randomly dropped link is discarded), and the
   membership the runtime sees is Zenoh liveliness *and* fault reachability, so a fault-injected
@@ -148,7 +150,8 @@ _ZENOH_PRIORITY = {
 
 @dataclass
 class _Reservation:
-    """A pseudo-message: bandwidth reserved in priority order for bytes someone else sends us."""
+    """A pseudo-message: budget taken in priority order for bytes sent other than by publish
+    (query replies, ``Transport.reserve``)."""
 
     future: asyncio.Future
     counted: bool = True
