@@ -46,16 +46,18 @@ class DemoOptions:
     run_dir: Path | None = None
     budget_bps: float = 10_000.0
     settle_s: float = 150.0
-    """Most robot seconds to wait after the robots finish for the fleet to converge."""
+    """Most clock seconds to wait, after the robots have processed their last readings, for
+    every agent to hold every item."""
     wall_limit_s: float = 600.0
     lockdown_translation_m: float = 0.05
     lockdown_rotation_deg: float = 0.5
     progress: Callable[[str], None] | None = None
     write_outputs: bool = True
     cycle: dict[str, Any] = field(default_factory=dict)
-    resync: dict[str, Any] = field(default_factory=lambda: {"period_s": 10.0, "timeout_s": 5.0})
-    """Resync every 10 robot seconds with 5 s reply timeouts: the demo's 2 shared cores answer
-    slowly, and a missed fetch waits a whole round."""
+    resync: dict[str, Any] = field(default_factory=lambda: {"period_s": 15.0, "timeout_s": 5.0})
+    """Resync every 15 robot seconds with 5 s reply timeouts: the demo's 2 shared cores answer
+    slowly, and a missed fetch waits a whole round; rounds much more often than this fetch
+    grids that are only waiting in their origin's send queue, paying for them twice."""
 
 
 @dataclass
@@ -213,6 +215,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     try:
         with FleetObserver(fleet_name, endpoints) as obs:
             done_robots: set[str] = set()
+            all_done_at: float | None = None
             while True:
                 time.sleep(POLL_S)
                 now = clock.now()
@@ -227,6 +230,8 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     [master, *(r for r in robots if r not in done_robots)]
                 graphs = {a: obs.graph(a, timeout_s=3.0, summary=True) for a in ask}
                 done_robots |= {r for r in robots if (graphs.get(r) or {}).get("sensors_done")}
+                if done_robots == set(robots) and all_done_at is None:
+                    all_done_at = now
                 hashes: dict[str, str | None] = {}
                 if now >= duration and done_robots == set(robots):
                     for a in agents:
@@ -243,7 +248,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                         say(f"demo: converged at t={final.t:.1f} s (every agent holds the "
                             f"same items; largest disagreement {dt * 100:.2f} cm)")
                         break
-                if now > duration + opts.settle_s and done_robots == set(robots):
+                if all_done_at is not None and now > max(duration, all_done_at) + opts.settle_s:
                     say("demo: fleet did not converge within the settle time; reporting as is")
                     break
                 if time.time() - wall0 > opts.wall_limit_s:
