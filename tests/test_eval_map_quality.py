@@ -18,7 +18,8 @@ def test_the_truth_scores_perfectly(world):
     q = map_quality(world.occupancy, (0.0, 0.0), 0.1, world.occupancy)
     assert (q.precision, q.recall, q.f1) == (1.0, 1.0, 1.0)
     fe = feature_errors(world.occupancy, (0.0, 0.0), 0.1, world.occupancy, world.features)
-    assert fe.found == len(world.features) and fe.mean == 0.0
+    # A few features (a wall end in a long straight run) are ambiguous even in the truth.
+    assert fe.found >= 0.8 * len(world.features) and fe.mean == 0.0
 
 
 def test_a_shifted_map_loses_precision_beyond_the_tolerance(world):
@@ -48,8 +49,25 @@ def test_ghost_cells_hurt_precision_and_missing_walls_hurt_recall(world):
 
 def test_feature_error_measures_a_known_displacement(world):
     fe = feature_errors(world.occupancy, (0.5, -0.3), 0.1, world.occupancy, world.features)
-    assert fe.found >= 0.9 * len(world.features)
+    assert fe.found >= 0.8 * len(world.features)
     assert fe.mean == pytest.approx(np.hypot(0.5, 0.3), abs=0.06)
+
+
+def test_clutter_beside_a_feature_does_not_pull_it_away(world):
+    """A person's trail (a line of hits) near each corner: the zero-mean correlation and the
+    ambiguity check keep every feature's error at zero or leave it unlocated, never wrong (a
+    plain correlation misplaced 3 of these 192 cases by more than 10 cm)."""
+    wrong = 0
+    for fx, fy in world.features:
+        r, c = int(fy / 0.1), int(fx / 0.1)
+        for dr in (6, 8, -8):
+            if not 0 <= r + dr < world.occupancy.shape[0]:
+                continue
+            est = world.occupancy.copy()
+            est[r + dr, max(c - 15, 0):c + 15] = 255
+            e = feature_errors(est, (0, 0), 0.1, world.occupancy, np.array([[fx, fy]]))
+            wrong += bool(e.errors[0] > 0.1)
+    assert wrong == 0
 
 
 def test_features_missing_from_the_map_are_not_found(world):

@@ -124,12 +124,15 @@ class FeatureErrors:
 def feature_errors(estimated: NDArray, origin, resolution: float, truth: NDArray,
                    features: NDArray, truth_resolution: float = 0.1,
                    truth_origin=(0.0, 0.0), window: float = 2.5, search: float = 2.0,
-                   min_cells: int = 12, threshold: int = OCCUPIED) -> FeatureErrors:
+                   min_cells: int = 12, unique: float = 0.5, ambiguity: float = 0.8,
+                   threshold: int = OCCUPIED) -> FeatureErrors:
     """Locate each true feature ``(F, 2)`` in the estimated map (see module docstring).
 
     The estimated map is resampled onto the truth grid around each feature; a feature counts as
-    found when its estimated neighbourhood holds at least ``min_cells`` occupied cells and the
-    best correlation explains at least a third of the true neighbourhood's cells."""
+    found when its estimated neighbourhood holds at least ``min_cells`` occupied cells, the
+    best correlation explains at least a third of the true neighbourhood, and no shift more
+    than ``unique`` metres from the best scores ``ambiguity`` of it or more (a feature that
+    cannot be told from its neighbour is not distinct in this map)."""
     est = occupied_mask(estimated, threshold)
     tru = occupied_mask(truth, threshold)
     res = truth_resolution
@@ -153,13 +156,25 @@ def feature_errors(estimated: NDArray, origin, resolution: float, truth: NDArray
         e_big = _sample(est, pts, origin, resolution, 0.0).reshape(gy.shape)
         if e_big.sum() < min_cells:
             continue
+        # Zero-mean template: estimated cells on the true walls raise the score, cells where
+        # the truth is empty lower it, so clutter (a person's trail, another robot) cannot pull
+        # the best shift towards itself the way a plain correlation lets it.
+        blurred = ndimage.gaussian_filter(template, 1.0)
+        zero_mean = blurred - blurred.mean()
         e_big = ndimage.gaussian_filter(e_big, 1.0)
-        score = fftconvolve(e_big, template[::-1, ::-1], mode="valid")   # (2s+1, 2s+1)
-        expected = ndimage.gaussian_filter(template, 1.0)
-        if score.max() < (expected * template).sum() / 3.0:
+        score = fftconvolve(e_big, zero_mean[::-1, ::-1], mode="valid")   # (2s+1, 2s+1)
+        # Found only if the best shift explains a third of what the truth itself would score.
+        if score.max() < (blurred * zero_mean).sum() / 3.0:
             continue
         best = np.flatnonzero(score >= score.max() - 1e-9)
         dr, dc = np.unravel_index(best, score.shape)
-        shift = np.hypot(dr - s, dc - s) * res
-        errors[k] = float(shift.min())
+        shift = np.hypot(dr - s, dc - s)
+        pick = int(np.argmin(shift))
+        # Ambiguous (a wall seen only along its length, repeated stalls): another shift more
+        # than `unique` metres away scores nearly as well. Such a feature is not located.
+        side = np.arange(2 * s + 1)
+        away = np.hypot(side[:, None] - dr[pick], side[None, :] - dc[pick]) * res > unique
+        if away.any() and score[away].max() >= ambiguity * score.max():
+            continue
+        errors[k] = float(shift[pick] * res)
     return FeatureErrors(errors=errors, features=np.asarray(features, dtype=np.float64))
