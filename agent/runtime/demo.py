@@ -185,7 +185,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     robots = list(sc.robot_names)
     duration = float(opts.duration_s or sc.duration)
     scale = float(opts.scale or DEFAULT_SCALE.get(opts.scenario, 2.0))
-    run_dir = opts.run_dir or make_run_dir(opts.runs_dir)
+    run_dir = (opts.run_dir or make_run_dir(opts.runs_dir)).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     fleet_name = f"demo-{os.getpid()}-{int(time.time() * 1000) % 10**9}"
     ports = free_ports(len(robots) + 1)

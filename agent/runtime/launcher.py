@@ -66,7 +66,9 @@ def fleet_configs(
             "zenoh": {"mode": "peer", "listen": [endpoints[i]], "connect": endpoints[:i],
                       "multicast_scouting": False},
             "budget": {"bps": budget_bps},
-            "store": {"path": str(Path(store_dir) / f"{aid}.sqlite")},
+            # absolute: the configs are written elsewhere and relative paths would be read
+            # relative to where they are written
+            "store": {"path": str(Path(store_dir).resolve() / f"{aid}.sqlite")},
             "clock": clock or {"kind": "real"},
             "cycle": {**({"map_rate_hz": gcs_map_rate_hz} if is_gcs else {}), **(cycle or {})},
             "master": master or {},
