@@ -18,6 +18,7 @@ blocks, the most cluttered part of the run).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -37,6 +38,7 @@ def run(argv: list[str]) -> dict:
     p.add_argument("--start", type=float, default=100.0, help="start of the simulated window")
     p.add_argument("--naive-scans", type=int, default=4, help="scans for the per-beam baseline")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=3, help="passes; the fastest is reported")
     args = p.parse_args(argv)
 
     t0 = time.perf_counter()
@@ -44,18 +46,23 @@ def run(argv: list[str]) -> dict:
     sim = FleetSimulator(scenario, seed=args.seed)
     setup_s = time.perf_counter() - t0
 
-    scans = 0
-    readings = 0
-    sample: list[tuple[str, LaserScan]] = []
-    wall0, cpu0 = time.perf_counter(), time.process_time()
-    for name, reading in sim.run(args.duration, start=args.start):
-        readings += 1
-        if isinstance(reading, LaserScan):
-            scans += 1
-            if len(sample) < 400:
-                sample.append((name, reading))
-    wall = time.perf_counter() - wall0
-    cpu = time.process_time() - cpu0
+    # Best of --repeats passes: on a shared machine the fastest pass is the one least disturbed
+    # by other processes (every pass simulates the same readings).
+    walls, cpus = [], []
+    for _ in range(args.repeats):
+        scans = 0
+        readings = 0
+        sample: list[tuple[str, LaserScan]] = []
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        for name, reading in sim.run(args.duration, start=args.start):
+            readings += 1
+            if isinstance(reading, LaserScan):
+                scans += 1
+                if len(sample) < 400:
+                    sample.append((name, reading))
+        walls.append(time.perf_counter() - wall0)
+        cpus.append(time.process_time() - cpu0)
+    wall, cpu = min(walls), min(cpus)
 
     # Ray casting alone, vectorised, on the sampled scans; then the per-beam reference.
     gt = sim.ground_truth
@@ -89,6 +96,8 @@ def run(argv: list[str]) -> dict:
         "raycast_scans_per_s": len(poses) / cast_s,
         "naive_scans_per_s": k / naive_s if k else float("nan"),
         "raycast_speedup_vs_naive": (len(poses) / cast_s) / (k / naive_s) if k else float("nan"),
+        "repeats": args.repeats,
+        "load_average_1min": os.getloadavg()[0],
         "machine": machine(),
     }
 
@@ -111,5 +120,8 @@ def markdown(r: dict) -> str:
     return (f"Simulated {r['window_s'][0]:.0f}-{r['window_s'][1]:.0f} s of the "
             f"`{r['scenario']}` fleet ({r['robots']} robots, every sensor, {r['readings']} "
             f"readings, {r['scans']} scans of 541 beams) in {r['wall_s']:.2f} s wall / "
-            f"{r['cpu_s']:.2f} s CPU (scenario setup {r['setup_s']:.1f} s, not counted).\n\n"
+            f"{r['cpu_s']:.2f} s CPU, fastest of {r['repeats']} passes (scenario setup "
+            f"{r['setup_s']:.1f} s, not counted; 1-minute load average "
+            f"{r['load_average_1min']:.1f} on {os.cpu_count()} cores, so wall time includes "
+            f"waiting for a core).\n\n"
             f"| figure | measured | baseline |\n|---|---|---|\n{table}\n")
