@@ -232,6 +232,18 @@ def run(argv: list[str]) -> dict[str, Any]:
         "map_recall_odometry": float(np.mean([r["q_odo"].recall for r in runs])),
         "gps_priors": len(gps),
         "gps_prior_err_m_p50": float(np.median(gps)) if gps else float("nan"),
+        "per_robot": {
+            r["robot"]: {
+                "submaps": len(r["errs"]),
+                "err_cm_p50": float(np.median([x[0] for x in r["errs"]]) * 100),
+                "err_cm_p95": float(np.percentile([x[0] for x in r["errs"]], 95) * 100),
+                "odometry_err_cm_p50": float(np.median([x[0] for x in r["odo_errs"]]) * 100),
+                "scans_per_s": r["scans"] / r["cpu"],
+                "registration_failed": r["stats"].registration_failed,
+                "registration_rejected": r["stats"].registration_rejected,
+                "slip_scans": r["stats"].slip_scans,
+            } for r in runs if r["errs"]
+        },
         "registration_failed": int(sum(r["stats"].registration_failed for r in runs)),
         "registration_rejected": int(sum(r["stats"].registration_rejected for r in runs)),
     }
@@ -239,6 +251,11 @@ def run(argv: list[str]) -> dict[str, Any]:
 
 def markdown(r: dict[str, Any]) -> str:
     c = r["kbit_per_s_by_class"]
+    per = "".join(
+        f"| {name} | {v['submaps']} | {v['err_cm_p50']:.2f} | {v['err_cm_p95']:.2f} | "
+        f"{v['odometry_err_cm_p50']:.2f} | {v['scans_per_s']:.0f} | "
+        f"{v['registration_failed']} / {v['registration_rejected']} |\n"
+        for name, v in r.get("per_robot", {}).items())
     lines = [
         f"Scenario `{r['scenario']}`, robots {', '.join(r['robots'])}, {r['duration_s']:g} s "
         f"each; {r['submaps']} submap closes, {r['scans']} scans.",
@@ -269,6 +286,12 @@ def markdown(r: dict[str, Any]) -> str:
         f"{r['gps_prior_err_m_p50']:.2f} | |",
         "",
         f"Registrations failed {r['registration_failed']}, rejected by the EKF gate "
-        f"{r['registration_rejected']}.",
+        f"{r['registration_rejected']} (a robot's view blocked by another robot close ahead, "
+        "open yards with few returns).",
+        "",
+        "| robot | submaps | err p50 (cm) | err p95 (cm) | odometry p50 (cm) | scans/CPU s | "
+        "failed / rejected |",
+        "|---|---|---|---|---|---|---|",
+        per,
     ]
     return "\n".join(lines)

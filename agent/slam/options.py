@@ -50,6 +50,11 @@ class RegistrationOptions:
     covariance_scale: float = 1.0
     """The Gauss-Newton covariance treats every scan point as independent; neighbouring beams
     on one wall are not, so the covariance handed to the EKF is multiplied by this."""
+    degenerate_ratio: float = 0.05
+    """A match whose weaker translation direction has less than this fraction of the
+    stronger one's information is degenerate along it (corridors, one long wall)."""
+    degenerate_sigma: float = 0.5
+    """Sigma (m) given to a match along its degenerate direction."""
     residual_floor: float = 0.01
     """Lower bound on the per-point residual sigma (m) used for the match's covariance, which
     keeps the EKF from trusting a single match beyond what 10 cm submaps can hold."""
@@ -149,7 +154,7 @@ class LocalSlamOptions:
     """... or after this much accumulated rotation (rad): spinning on the spot smears a grid."""
     update_period: float = 5.0
     """Emit a SubmapUpdated with the grid every this many seconds while a submap is open."""
-    carry_over_radius: float = 15.0
+    carry_over_radius: float = 30.0
     """When a submap opens, the previous reference points within this radius (m) seed its
     registration so that the first scans have something to match."""
     constraint_sigma_floor: tuple[float, float] = (0.01, 0.005)

@@ -251,7 +251,25 @@ class ScanRegistration:
             cov = o.covariance_scale * sigma2 * np.linalg.inv(h + 1e-9 * np.eye(3))
         except np.linalg.LinAlgError:
             cov, ok = np.eye(3), False
-        return RegistrationResult(pose, cov, frac, it, bool(ok))
+        return RegistrationResult(pose, self._degeneracy_aware(cov, h), frac, it, bool(ok))
+
+    def _degeneracy_aware(self, cov: NDArray[np.float64], h: NDArray[np.float64]
+                          ) -> NDArray[np.float64]:
+        """Widen the covariance along a direction the scene barely constrains.
+
+        In a corridor or along one long wall the Gauss-Newton Hessian is nearly singular in
+        the along-wall direction, yet its inverse, from a few clutter points, still claims
+        centimetres; the match then slides metres and the EKF would follow. Where the weaker
+        translation eigenvalue is below ``degenerate_ratio`` of the stronger, that direction
+        gets ``degenerate_sigma`` so the EKF keeps the motion model there.
+        """
+        o = self.options
+        w, v = np.linalg.eigh(h[:2, :2])
+        if w[1] <= 0 or w[0] >= o.degenerate_ratio * w[1]:
+            return cov
+        d = np.zeros(3)
+        d[:2] = v[:, 0]
+        return cov + o.degenerate_sigma**2 * np.outer(d, d)
 
     @staticmethod
     def _correspond(
