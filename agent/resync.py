@@ -29,8 +29,9 @@ not already compared in full; every ``full_every``-th round and every (re)appear
 each differing bucket in full - except, on a (re)appearance, the peer's own bucket, which is
 compared once it has stopped changing on both sides: a robot back from a dropout first sends
 what it held while alone (``TransportOptions.hold_when_alone``), one put reaching every peer,
-and fetching it as well would pay for it once more per peer. Digest queries of a round go out
-together; fetches run one peer at a time.
+and fetching it as well would pay for it once more per peer. Conversely an agent that was
+alone itself fetches each peer's own bucket from that peer, all at once. Digest queries of a
+round go out together; the fetches of one bucket run one peer at a time.
 
 Digests follow ``protocol.messages.Digest`` over the same item kinds as the runtime's digest
 queryable (submap metas and grids, constraints, lockdowns, operator constraints; not poses).
@@ -145,12 +146,13 @@ class Resync:
         self.stats = ResyncStats()
         self._tasks: list[asyncio.Task] = []
         self._peer_tasks: dict[str, asyncio.Task] = {}
-        self._rerun: dict[str, tuple[bool, bool]] = {}  # peer -> (full, joined) asked meanwhile
+        # peer -> (full, joined, owner_first) asked for while a round with it was running
+        self._rerun: dict[str, tuple[bool, bool, bool]] = {}
         self._last_seen: dict[tuple[str, str], str] = {}  # (peer, bucket) -> its hash last round
         self._checked: dict[tuple[str, str], str] = {}  # (peer, bucket) -> hash compared in full
         self._round_no = 0
         self._closed = False
-        self._fetch_lock = asyncio.Lock()
+        self._bucket_locks: dict[str, asyncio.Lock] = {}
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -239,24 +241,32 @@ class Resync:
     # ------------------------------------------------------------------ scheduling
     def _on_membership(self, agent: str, alive: bool) -> None:
         if alive and not self._closed:
-            self.request(agent, full=True, joined=True)
+            # Who is coming back? If we were alone, it is us: every peer's own bucket holds
+            # what we missed, best fetched from that peer (all of them at once). Otherwise it
+            # is the peer, which is still sending what it held: compare its bucket once settled.
+            we_returned = bool(getattr(self.transport, "was_alone", False))
+            self.request(agent, full=True, joined=not we_returned, owner_first=we_returned)
 
-    def request(self, peer: str, full: bool = False, joined: bool = False) -> None:
+    def request(
+        self, peer: str, full: bool = False, joined: bool = False, owner_first: bool = False
+    ) -> None:
         """Schedule a round with ``peer`` (coalesced with one already running)."""
         running = self._peer_tasks.get(peer)
         if running is not None and not running.done():
-            was_full, was_joined = self._rerun.get(peer, (False, False))
-            self._rerun[peer] = (full or was_full, joined or was_joined)
+            old = self._rerun.get(peer, (False, False, False))
+            self._rerun[peer] = (full or old[0], joined or old[1], owner_first or old[2])
             return
-        task = asyncio.get_running_loop().create_task(self._round_task(peer, full, joined),
-                                                      name=f"resync-{peer}")
+        task = asyncio.get_running_loop().create_task(
+            self._round_task(peer, (full, joined, owner_first)), name=f"resync-{peer}"
+        )
         self._peer_tasks[peer] = task
 
-    async def _round_task(self, peer: str, full: bool, joined: bool = False) -> None:
+    async def _round_task(self, peer: str, mode: tuple[bool, bool, bool]) -> None:
         retries = 0
         while True:
+            full, joined, owner_first = mode
             try:
-                await self.sync_with(peer, full=full, defer_own=joined)
+                await self.sync_with(peer, full=full, defer_own=joined, owner_first=owner_first)
             except _NoAnswer:
                 # A peer that just appeared may not have its queryables known to us yet.
                 if retries < self.options.retries and peer in self.transport.members():
@@ -269,7 +279,7 @@ class Resync:
                 log.warning("%s: resync with %s failed: %r", self.agent_id, peer, err)
             if peer not in self._rerun or self._closed:
                 return
-            full, joined = self._rerun.pop(peer)
+            mode = self._rerun.pop(peer)
             retries = 0
 
     async def _periodic(self) -> None:
@@ -298,20 +308,24 @@ class Resync:
         full: bool = True,
         only: list[str] | None = None,
         defer_own: bool = False,
+        owner_first: bool = False,
     ) -> int:
         """Compare with ``peer`` and fetch what it has that we lack; returns items fetched.
 
         ``only``: compare just these buckets (no top-level check). ``defer_own``: leave the
         peer's own bucket to :meth:`_settle_own`, which waits until it stops changing (a peer
         back from a dropout is still sending its held messages; fetching them as well would
-        pay for them twice). Fetches run one peer at a time and ask only for what is still
-        lacking, so what one peer delivered is not asked of the next. Raises ``TimeoutError``
-        when the peer does not answer.
+        pay for them twice). ``owner_first``: skip other robots' buckets whose robot is a
+        member too (our round with it fetches them, from its own uplink, at the same time).
+        Fetches of one bucket run one peer at a time and ask only for what is still lacking,
+        so what one peer delivered is not asked of the next. Raises ``TimeoutError`` when the
+        peer does not answer.
         """
-        return await self._sync(peer, full, only, defer_own)
+        return await self._sync(peer, full, only, defer_own, owner_first)
 
     async def _sync(
-        self, peer: str, full: bool, only: list[str] | None, defer_own: bool
+        self, peer: str, full: bool, only: list[str] | None, defer_own: bool,
+        owner_first: bool = False,
     ) -> int:
         self.stats.rounds += 1
         own_top = self._own_entries(self.prefix)
@@ -329,6 +343,11 @@ class Resync:
         if deferred:  # not compared now: and so no "unknown robot" fallback this round
             self._spawn(self._settle_own(peer), f"resync-settle-{peer}")
             buckets = [b for b in buckets if b != own_bucket]
+        if owner_first:
+            others = self.transport.members() - {peer, self.agent_id}
+            skip = {keys.robot_prefix(self.fleet, r) for r in others}
+            deferred = deferred or any(b in skip for b in buckets)
+            buckets = [b for b in buckets if b not in skip]
         # All buckets at once: on a loaded machine each answer can take a while, and a round
         # is as slow as its slowest answer rather than the sum of them.
         compacts = await asyncio.gather(
@@ -371,10 +390,11 @@ class Resync:
         if not total:
             return 0
         got = asked = 0
-        async with self._fetch_lock:  # one peer at a time: what one delivered, no other is asked
-            for bucket, items in wanted.items():
+        for bucket, items in wanted.items():
+            # One peer at a time per bucket: what one delivered, the next is not asked for.
+            async with self._bucket_locks.setdefault(bucket, asyncio.Lock()):
                 g, a = await self._fetch_bucket(peer, bucket, items)
-                got, asked = got + g, asked + a
+            got, asked = got + g, asked + a
         self.stats.per_peer[peer] = self.stats.per_peer.get(peer, 0) + got
         if asked:
             log.info("%s: resync fetched %d/%d items from %s", self.agent_id, got, asked, peer)

@@ -179,7 +179,7 @@ def test_items_only_from_the_named_holder_and_not_below_min_revision(tmp_path):
 
 def test_after_a_dropout_the_rejoin_alone_brings_back_everything(tmp_path):
     """b is cut off while a and c carry on. What a made meanwhile reached c live but not b:
-    b fetches it when the link returns. What b made while alone was held and goes out once,
+    b fetches it from a when the link returns. What b made while alone was held and goes out once,
     live, to both; resync then has nothing left to fetch from b."""
 
     async def main():
@@ -230,7 +230,9 @@ def test_after_a_dropout_the_rejoin_alone_brings_back_everything(tmp_path):
             and count("a") == 18, 15.0,
         ), {x: count(x) for x in stores}
         rb = resyncs["b"]
-        assert rb.stats.fetched >= 8  # a's four outage submaps, from a or c
+        # a's four outage submaps, from a itself (c holds them too, but each robot's bucket
+        # comes from its own robot when that one is reachable: the uplinks share the work).
+        assert rb.stats.per_peer.get("a") == 8 and not rb.stats.per_peer.get("c")
         # b's outage work went out once per item (held, then flushed), not once per peer.
         sent = b.stats()["classes"]
         assert sent["GRID"]["sent_messages"] + sent["CONTROL"]["sent_messages"] == 6

@@ -199,6 +199,9 @@ class Transport:
         self._liveliness_alive: set[str] = set()
         self._members: set[str] = set()
         self._membership_cbs: list[MembershipCallback] = []
+        self.was_alone = True
+        """Inside a membership callback: had this agent no reachable peer before this change?
+        (A join seen by an agent that was alone means *it* is the one coming back.)"""
         self._logged_errors: set[str] = set()
 
     # ------------------------------------------------------------------ lifecycle
@@ -737,6 +740,7 @@ class Transport:
             if self.faults is None or self.faults.reachable(self.agent_id, a, now)
         }
         joined, left = reachable - self._members, self._members - reachable
+        self.was_alone = not self._members
         self._members = reachable
         if joined and self._wake is not None:
             self._wake.set()  # held messages may go now
