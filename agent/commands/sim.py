@@ -15,14 +15,28 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="simulated seconds (default: until every robot finishes its route)")
     p.add_argument("--seed", type=int, default=0, help="random seed (world details and noise)")
     p.add_argument("--robots", default=None, help="comma-separated subset of robots to log")
-    p.add_argument("--out", required=True, help="output directory for the log")
+    p.add_argument("--out", help="output directory for the log (required unless --list)")
+    p.add_argument("--list", action="store_true",
+                   help="describe every scenario (size, robots, route length) and exit")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from agent.sim import FleetSimulator, load_scenario
+    from agent.sim import SCENARIOS, FleetSimulator, load_scenario
     from agent.sim.log import write_log
 
+    if args.list:
+        for name in SCENARIOS:
+            sc = load_scenario(name, seed=args.seed)
+            w = sc.world
+            print(f"{name:9s} {w.width:.0f} m x {w.height:.0f} m, {len(sc.robots)} robots "
+                  f"({', '.join(sc.robot_names)}), routes {sc.duration:.0f} s, "
+                  f"{len(w.segments)} wall segments, datum {sc.datum[0]:.0f} E "
+                  f"{sc.datum[1]:.0f} N ({sc.utm_zone})\n          {sc.description}")
+        return 0
+    if not args.out:
+        print("magicmap sim: --out DIR is required", file=sys.stderr)
+        return 2
     try:
         scenario = load_scenario(args.scenario, seed=args.seed)
         robots = args.robots.split(",") if args.robots else None

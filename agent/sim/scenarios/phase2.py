@@ -156,5 +156,5 @@ def build(seed: int = 0) -> Scenario:
     for k, spec in enumerate(robots):
         spec.start_delay = 2.0 * k
         spec.start_heading = np.pi / 2
-    return Scenario(name="phase2", description=__doc__.splitlines()[0], world=world, roadmap=r,
+    return Scenario(name="phase2", description=__doc__.splitlines()[0].split(": ", 1)[-1], world=world, roadmap=r,
                     robots=robots, movers=movers, datum=(280600.0, 6131800.0), seed=seed)

@@ -93,6 +93,6 @@ def build(seed: int = 0) -> Scenario:
                                                                    (490.0, x - 2.0))
         movers.append(Mover(f"car{k + 1}", along, speed=float(rng.uniform(2.0, 6.0)),
                             length=4.4, width=1.8, start_delay=float(rng.uniform(0, 30))))
-    return Scenario(name="urban500", description=__doc__.splitlines()[0], world=world,
+    return Scenario(name="urban500", description=__doc__.splitlines()[0].split(": ", 1)[-1], world=world,
                     roadmap=r, robots=robots, movers=movers, datum=(281000.0, 6133000.0),
                     seed=seed)
