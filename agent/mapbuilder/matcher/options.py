@@ -86,7 +86,7 @@ class MatcherOptions:
     score_temperature: float = 0.01
     method: Literal["auto", "exhaustive", "branch_bound"] = "auto"
     use_gpu: bool = True
-    min_score: float = 0.10
+    min_score: float = 0.07
     ambiguity_radius_m: float = 0.3
     ambiguity_nats: float = 3.0
     min_points: int = 50
