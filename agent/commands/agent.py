@@ -27,6 +27,15 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as err:
         print(f"magicmap agent: bad config\n{err}", file=sys.stderr)
         return 2
+    if cfg.faults.file is not None:  # a bad rule file is a config error too: say so up front
+        from agent.faults import FaultConfigError, load_fault_plan
+
+        try:
+            load_fault_plan(cfg.faults.file)
+        except FaultConfigError as err:
+            print(f"magicmap agent: bad fault file (faults.file in {args.config})\n{err}",
+                  file=sys.stderr)
+            return 2
     if args.check:
         from agent.config import dump_config
 
