@@ -68,6 +68,8 @@ def test_cli_writes_a_log(tmp_path, capsys):
     assert set(read_ground_truth(tmp_path).trajectories) == {"r1", "r2", "r3"}
     assert main(["sim", "--scenario", "nowhere", "--out", str(tmp_path)]) == 2
     assert "unknown scenario" in capsys.readouterr().err
+    assert main(["sim", "--scenario", "small"]) == 2
+    assert "--out DIR is required" in capsys.readouterr().err
 
 
 def test_bad_logs_raise_errors_naming_the_file(tmp_path, log_dir):

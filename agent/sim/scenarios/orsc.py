@@ -14,6 +14,9 @@ from agent.sim.movers import Mover
 from agent.sim.routes import Roadmap
 from agent.sim.scenario import DOOR, RobotSpec, Scenario, WorldBuilder
 
+SUMMARY = __doc__.splitlines()[0].split(": ", 1)[-1]
+"""One line for listings (the docstring's first line without the name)."""
+
 SHED = (7.0, 7.0, 77.0, 47.0)
 AISLE_X = (14.0, 28.0, 42.0, 56.0, 70.0)
 AISLE_Y = (14.0, 27.0, 40.0)
@@ -114,7 +117,7 @@ def build(seed: int = 0) -> Scenario:
         Mover("calf", ((28.0, 40.0), (56.0, 40.0)), speed=0.4, length=1.2, width=0.5),
         Mover("quad_bike", ((3.5, 50.5), (80.5, 50.5)), speed=2.0, length=1.8, width=1.0),
     ]
-    return Scenario(name="orsc", description=__doc__.splitlines()[0].split(": ", 1)[-1], world=world, roadmap=r,
+    return Scenario(name="orsc", description=SUMMARY, world=world, roadmap=r,
                     robots=robots, movers=movers, datum=(279900.0, 6130700.0), seed=seed)
 
 

@@ -16,6 +16,9 @@ from agent.sim.movers import Mover
 from agent.sim.routes import Roadmap
 from agent.sim.scenario import DOOR, RobotSpec, Scenario, WorldBuilder
 
+SUMMARY = __doc__.splitlines()[0].split(": ", 1)[-1]
+"""One line for listings (the docstring's first line without the name)."""
+
 BLOCK_X = (40.0, 100.0, 160.0)
 BLOCK_Y = (50.0, 115.0)
 ROAD_X = (10.0, 70.0, 130.0, 190.0)
@@ -156,5 +159,5 @@ def build(seed: int = 0) -> Scenario:
     for k, spec in enumerate(robots):
         spec.start_delay = 2.0 * k
         spec.start_heading = np.pi / 2
-    return Scenario(name="phase2", description=__doc__.splitlines()[0].split(": ", 1)[-1], world=world, roadmap=r,
+    return Scenario(name="phase2", description=SUMMARY, world=world, roadmap=r,
                     robots=robots, movers=movers, datum=(280600.0, 6131800.0), seed=seed)

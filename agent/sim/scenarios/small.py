@@ -14,6 +14,9 @@ from agent.sim.movers import Mover
 from agent.sim.routes import Roadmap
 from agent.sim.scenario import DOOR, RobotSpec, Scenario, WorldBuilder
 
+SUMMARY = __doc__.splitlines()[0].split(": ", 1)[-1]
+"""One line for listings (the docstring's first line without the name)."""
+
 
 def build(seed: int = 0) -> Scenario:
     b = WorldBuilder(40.0, 30.0, seed=seed)
@@ -89,6 +92,6 @@ def build(seed: int = 0) -> Scenario:
         Mover("person_yard", ((28.0, 5.0), (28.0, 16.0)), speed=0.6),
         Mover("person_w2", ((3.5, 17.5), (8.5, 24.0)), speed=0.4, start_delay=10.0),
     ]
-    return Scenario(name="small", description=__doc__.splitlines()[0].split(": ", 1)[-1], world=world,
+    return Scenario(name="small", description=SUMMARY, world=world,
                     roadmap=r, robots=robots, movers=movers, datum=(281200.0, 6132400.0),
                     seed=seed)

@@ -14,6 +14,9 @@ from agent.sim.movers import Mover
 from agent.sim.routes import Roadmap
 from agent.sim.scenario import RobotSpec, Scenario, WorldBuilder
 
+SUMMARY = __doc__.splitlines()[0].split(": ", 1)[-1]
+"""One line for listings (the docstring's first line without the name)."""
+
 STREETS = tuple(10.0 + 60.0 * i for i in range(9))
 HALF_STREET = 6.0
 
@@ -93,6 +96,6 @@ def build(seed: int = 0) -> Scenario:
                                                                    (490.0, x - 2.0))
         movers.append(Mover(f"car{k + 1}", along, speed=float(rng.uniform(2.0, 6.0)),
                             length=4.4, width=1.8, start_delay=float(rng.uniform(0, 30))))
-    return Scenario(name="urban500", description=__doc__.splitlines()[0].split(": ", 1)[-1], world=world,
+    return Scenario(name="urban500", description=SUMMARY, world=world,
                     roadmap=r, robots=robots, movers=movers, datum=(281000.0, 6133000.0),
                     seed=seed)
