@@ -20,6 +20,7 @@ from agent.mapbuilder.builder.tiles import TILE, SubmapTable, TileLists
 FUSE_SHADER = "build_fuse.wgsl"
 BLUR_SHADER = "build_blur.wgsl"
 _MAX_GROUPS = 65535
+FUSE_GROUPS_PER_TILE = 1  # one 32-invocation workgroup (one per column) per 32 x 32 tile
 
 
 class GpuSink:
@@ -116,7 +117,8 @@ class GpuKernels:
                 6: ctx.uniform_buffer(params), 7: self.sink.index, 8: self.sink.r1}
         self.gpu_bytes = sum(bufs[k].size for k in (0, 1, 2, 5))
         gy, gz = _job_groups(m)
-        ctx.dispatch(self.fuse_pipe, ctx.bind_group(self.fuse_pipe, bufs), (16, gy, gz))
+        ctx.dispatch(self.fuse_pipe, ctx.bind_group(self.fuse_pipe, bufs),
+                     (FUSE_GROUPS_PER_TILE, gy, gz))
         packed = ctx.read(out, np.uint32, m * TILE * TILE).reshape(m, TILE, TILE)
         for k in (0, 1, 2, 5):
             bufs[k].destroy()
