@@ -87,8 +87,8 @@ def _reference(pose):
     o = RegistrationOptions()
     pts = transform_points(pose, _scan_points(pose))
     ref = ReferenceCloud(o)
-    n, line = scan_normals(pts, pose[:2], o)
-    ref.add(pts, n, line)
+    n, line, ok = scan_normals(pts, pose[:2], o)
+    ref.add(pts[ok], n[ok], line[ok])
     ref.rebuild()
     return ref
 

@@ -274,8 +274,8 @@ class LocalSlam:
         origin = transform_points(pose, np.array([sensor_xy]))[0]
         hits = transform_points(pose, hits_robot)
         self.grid.insert_scan(origin, dirs_robot @ rot.T, free, hits[grid_hit])
-        normals, is_line = scan_normals(hits, origin, self.options.registration)
-        self.reference.add(hits, normals, is_line)
+        normals, is_line, supported = scan_normals(hits, origin, self.options.registration)
+        self.reference.add(hits[supported], normals[supported], is_line[supported])
         if self.reference.needs_rebuild():
             keep = ~self.grid.is_seen_through(self.reference.points)
             self.reference.rebuild(keep)

@@ -55,18 +55,22 @@ def voxel_mean(
 
 def scan_normals(
     points: NDArray[np.float64], sensor_xy: NDArray[np.float64], options: RegistrationOptions
-) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
     """Line normals of scan points from their neighbours in beam order (no KD-tree needed).
 
     ``points`` ``(N, 2)`` must be in beam order. Each point's line is the PCA of the points up
     to ``half`` beams either side that lie within ``normal_radius`` of it; a point whose
     neighbourhood is too thick (a corner, clutter) or too small is flagged as no line. Normals
     face the sensor, so normals of one surface seen in many scans average instead of cancelling.
+    The third result flags points with at least two neighbours: an isolated return (a far wall
+    seen at a grazing angle, beams metres apart) is no good partner for point-to-point
+    matching, whose nearest neighbour would then lie anywhere along that wall and bias the
+    match along it.
     """
     n = len(points)
     half = options.normal_neighbours // 2
     if n < 3:
-        return np.tile([1.0, 0.0], (n, 1)), np.zeros(n, dtype=bool)
+        return np.tile([1.0, 0.0], (n, 1)), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
     offs = np.arange(-half, half + 1)
     idx = np.clip(np.arange(n)[:, None] + offs[None, :], 0, n - 1)
     nb = points[idx]  # (n, k, 2)
@@ -87,7 +91,7 @@ def scan_normals(
     normals[toward < 0] *= -1.0
     thick = np.sqrt(lmin / np.maximum(lmax, 1e-12))
     is_line = (thick < options.max_line_thickness) & (cnt >= 3) & (lmax > 1e-6)
-    return normals, is_line
+    return normals, is_line, cnt >= 3
 
 
 class ReferenceCloud:
