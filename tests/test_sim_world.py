@@ -137,3 +137,21 @@ def test_world_is_deterministic_in_the_seed():
     np.testing.assert_array_equal(a.world.segments, b.world.segments)
     assert a.world.segments.shape != c.world.segments.shape or \
         not np.array_equal(a.world.segments, c.world.segments)
+
+
+@pytest.mark.parametrize("name", ["small", "orsc"])
+def test_movers_stay_clear_of_walls_and_only_cross_robot_lanes(name):
+    sc = load_scenario(name)
+    world = sc.world
+    index = SegmentIndex(world.segments, world.width, world.height, reach=1.0, cell=5.0)
+    t = np.arange(0.0, sc.duration, 0.2)
+    for m in sc.movers:
+        xy, _ = m.positions_at(t)
+        owner, seg = index.candidates(xy)
+        d = point_segment_distance(xy[owner], world.segments[seg])
+        assert d.min() >= m.width / 2, f"{m.name} walks through a wall"
+        for robot, traj in sc.trajectories.items():
+            gap = np.hypot(*(traj.pose_at(t)[:, :2] - xy).T)
+            # Boxes may touch only while one crosses the other's lane: a few seconds at most.
+            touching_s = 0.2 * np.sum(gap < m.width / 2 + 0.3)
+            assert touching_s <= 4.0, f"{m.name} and {robot} overlap for {touching_s:.1f} s"

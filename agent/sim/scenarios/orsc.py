@@ -112,10 +112,12 @@ def build(seed: int = 0) -> Scenario:
     for k, spec in enumerate(robots):
         spec.start_delay = 3.0 * k
         spec.start_heading = np.pi / 2
+    # Movers walk beside the robots' lanes, not on them (robots and movers do not plan around
+    # each other; crossings are brief).
     movers = [
-        Mover("farmer", ((14.0, 27.0), (70.0, 27.0)), speed=0.7, start_delay=15.0),
-        Mover("calf", ((28.0, 40.0), (56.0, 40.0)), speed=0.4, length=1.2, width=0.5),
-        Mover("quad_bike", ((3.5, 50.5), (80.5, 50.5)), speed=2.0, length=1.8, width=1.0),
+        Mover("farmer", ((14.0, 27.7), (70.0, 27.7)), speed=0.7, start_delay=15.0),
+        Mover("calf", ((28.0, 40.7), (56.0, 40.7)), speed=0.4, length=1.2, width=0.5),
+        Mover("quad_bike", ((1.9, 5.0), (1.9, 49.0)), speed=2.0, length=1.8, width=1.0),
     ]
     return Scenario(name="orsc", description=SUMMARY, world=world, roadmap=r,
                     robots=robots, movers=movers, datum=(279900.0, 6130700.0), seed=seed)

@@ -97,7 +97,18 @@ def build(seed: int = 0) -> Scenario:
     r.edge("start1", "v70_20")
     r.edge("start7", "v130_20")
 
-    b.keep_out = r.legs()
+    # Movers walk beside the robots' lanes, not on them (robots and movers do not plan around
+    # each other; crossings are brief); their lanes are kept clear of clutter too.
+    movers = [
+        Mover("person_aisle_b1", ((84.0, 50.9), (116.0, 50.9)), speed=0.5),
+        Mover("person_yard", ((40.0, 71.0), (100.0, 71.0)), speed=0.8, start_delay=20.0),
+        Mover("horse", ((150.0, 133.0), (180.0, 133.0)), speed=0.6, length=2.2, width=0.7),
+        Mover("car", ((10.0, 146.6), (190.0, 146.6)), speed=2.5, length=4.4, width=1.8),
+        Mover("person_aisle_b4", ((116.0, 115.9), (84.0, 115.9)), speed=0.4,
+              start_delay=60.0),
+    ]
+    lanes = np.array([[*m.path[0], *m.path[-1]] for m in movers])
+    b.keep_out = np.vstack([r.legs(), lanes])
     # Clutter from the seed: trucks, floats, posts, fence runs, all clear of the road map.
     placed = 0
     while placed < 130:
@@ -147,14 +158,6 @@ def build(seed: int = 0) -> Scenario:
                          "ym2_100", *tour("b2", ["s3", "n8"])]),
         RobotSpec("r7", ["start7", "v130_82.5", *tour("b4", ["n0", "s6"], reverse=True),
                          "yn_40", *tour("b0", ["s3", "n7"], reverse=True)]),
-    ]
-    movers = [
-        Mover("person_aisle_b1", ((84.0, 50.0), (116.0, 50.0)), speed=0.5),
-        Mover("person_yard", ((40.0, 70.0), (100.0, 70.0)), speed=0.8, start_delay=20.0),
-        Mover("horse", ((150.0, 132.0), (180.0, 132.0)), speed=0.6, length=2.2, width=0.7),
-        Mover("car", ((10.0, 145.0), (190.0, 145.0)), speed=2.5, length=4.4, width=1.8),
-        Mover("person_aisle_b4", ((116.0, 115.0), (84.0, 115.0)), speed=0.4,
-              start_delay=60.0),
     ]
     for k, spec in enumerate(robots):
         spec.start_delay = 2.0 * k

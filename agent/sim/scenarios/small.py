@@ -89,8 +89,8 @@ def build(seed: int = 0) -> Scenario:
                   start_delay=4.0, start_heading=np.pi),
     ]
     movers = [
-        Mover("person_yard", ((28.0, 5.0), (28.0, 16.0)), speed=0.6),
-        Mover("person_w2", ((3.5, 17.5), (8.5, 24.0)), speed=0.4, start_delay=10.0),
+        Mover("person_yard", ((26.9, 5.0), (26.9, 15.0)), speed=0.6),
+        Mover("person_w2", ((2.9, 16.5), (2.9, 26.0)), speed=0.4, start_delay=10.0),
     ]
     return Scenario(name="small", description=SUMMARY, world=world,
                     roadmap=r, robots=robots, movers=movers, datum=(281200.0, 6132400.0),
