@@ -16,6 +16,7 @@ from agent.gpu import GpuContext
 from agent.mapbuilder.builder.packing import BLOCK_CELLS
 from agent.mapbuilder.builder.reference import binomial_weights
 from agent.mapbuilder.builder.tiles import TILE, SubmapTable, TileLists
+from agent.submap import OCCUPIED_THRESHOLD
 
 FUSE_SHADER = "build_fuse.wgsl"
 BLUR_SHADER = "build_blur.wgsl"
@@ -130,9 +131,10 @@ class GpuKernels:
         if m == 0:
             return np.zeros((0, TILE, TILE), dtype=np.uint8)
         h, w = r_padded.shape
-        pitch = (w + 3) & ~3
-        raster = np.zeros((h, pitch), dtype=np.uint8)
-        raster[:, :w] = r_padded
+        pitch = (w + 31) // 32 + 1  # words per row, one spare so a window may read past
+        occ = np.zeros((h, pitch * 32), dtype=bool)
+        occ[:, :w] = r_padded > OCCUPIED_THRESHOLD
+        raster = np.packbits(occ, axis=1, bitorder="little").view(np.uint32)
         ctx = self.ctx
         out = ctx.storage_buffer(size=m * TILE * TILE * 4, readable=True)
         bufs = {0: ctx.storage_buffer(raster), 1: ctx.storage_buffer(tiles_xy.astype(np.uint32)),
