@@ -179,7 +179,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--pairs", type=int, default=30, help="pairs overlapping >= half")
     ap.add_argument("--low-pairs", type=int, default=15, help="pairs overlapping 0.2-0.5")
     ap.add_argument("--submaps-per-robot", type=int, default=14)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     t_start = time.perf_counter()
@@ -211,21 +211,31 @@ def run(argv: list[str]) -> dict[str, Any]:
     a, b, _ = all_pairs[int(np.argsort(pts_counts)[len(pts_counts) // 2])]
     pts = source_points(subs[b], options.occupied_threshold, options.max_points)
     problem = matcher.coarse_problem(pts, subs[a], relative(graph.pose(a), graph.pose(b)))
-    t_numpy = median_time(lambda: correlate_numpy(problem), repeats=args.repeats)
+    # kernel and reference timed alternately, so both see the same load on a shared machine
     gpu = gpu_correlator()
-    t_gpu = None
+    t_numpy_all, t_gpu_all = [], []
+    correlate_numpy(problem)
     if gpu is not None:
         assert np.array_equal(gpu.correlate(problem), correlate_numpy(problem))
-        t_gpu = median_time(lambda: gpu.correlate(problem), repeats=args.repeats)
+    for _ in range(max(args.repeats, 1)):
+        t0 = time.perf_counter()
+        correlate_numpy(problem)
+        t_numpy_all.append(time.perf_counter() - t0)
+        if gpu is not None:
+            t0 = time.perf_counter()
+            gpu.correlate(problem)
+            t_gpu_all.append(time.perf_counter() - t0)
+    t_numpy = float(np.median(t_numpy_all))
+    t_gpu = float(np.median(t_gpu_all)) if t_gpu_all else None
     bb_times, bb_fraction = [], []
-    for a, b, _ in all_pairs[:10]:
+    for a, b, _ in all_pairs[:10]:  # branch and bound on ten pairs, 3 repeats each
         pts = source_points(subs[b], options.occupied_threshold, options.max_points)
         prior = relative_pose_prior(graph, a, b)
         prob = matcher.coarse_problem(pts, subs[a], prior.mean)
 
         def search(prob=prob, prior=prior):
             return BranchAndBound(prob).search(prior, options.score_temperature)
-        bb_times.append(median_time(search, repeats=args.repeats))
+        bb_times.append(median_time(search, repeats=3))
         bb_fraction.append(search().lookups / (prob.hypotheses * int(prob.offsets[-1])))
 
     scen = [r for r in rows if r["set"] == "scenario"]
@@ -246,6 +256,8 @@ def run(argv: list[str]) -> dict[str, Any]:
         int(problem.n_points),
         "correlations_per_s": problem.hypotheses / t_gpu if t_gpu else None,
         "correlations_per_s_numpy": problem.hypotheses / t_numpy,
+        "correlations_per_s_best": problem.hypotheses / min(t_gpu_all) if t_gpu_all else None,
+        "correlations_per_s_numpy_best": problem.hypotheses / min(t_numpy_all),
         "paper_correlations_per_s": PAPER_CORRELATIONS_PER_S,
         "target_correlations_per_s": TARGET_CORRELATIONS_PER_S,
         "exhaustive_gpu_ms": 1e3 * t_gpu if t_gpu else None,
@@ -285,8 +297,10 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "| figure | measured | baseline (same run) | target |",
         "|---|---|---|---|",
-        f"| correlations_per_s, WGSL exhaustive | {cps_s} | NumPy reference "
-        f"{r['correlations_per_s_numpy']:,.0f}; paper (9600 GT) "
+        f"| correlations_per_s, WGSL exhaustive (median; best) | {cps_s}; "
+        + (f"{r['correlations_per_s_best']:,.0f}" if r["correlations_per_s_best"] else "n/a")
+        + f" | NumPy reference {r['correlations_per_s_numpy']:,.0f}; "
+        f"{r['correlations_per_s_numpy_best']:,.0f}; paper (9600 GT) "
         f"{r['paper_correlations_per_s']:,} | >= {r['target_correlations_per_s']:,} |",
         f"| match_ms, branch and bound, full window (median / max) | {r['match_ms']:.1f} / "
         f"{r['match_ms_max']:.1f} | exhaustive GPU "
