@@ -101,7 +101,11 @@ def test_noiseless_scans_match_the_world_and_show_other_robots(small):
             others = [gt.pose(o, scan.stamp)[:2] for o in ("r1", "r2", "r3") if o != name]
             movers = list(m[0] for m in gt.mover_positions(scan.stamp).values())
             d = np.min([np.hypot(*(world_pts - c).T) for c in others + movers], axis=0)
-            assert d.max() < 0.6
+            # A beam through a wall's very end may hit it in one caster and miss in the other.
+            ends = small.world.segments.reshape(-1, 2)
+            at_end = np.min(np.hypot(*(world_pts[:, None, :] - ends[None]).transpose(2, 0, 1)),
+                            axis=1) < 0.05
+            assert d[~at_end].max() < 0.6
     assert saw_robot, "robots start side by side; some scan must see another robot"
 
 

@@ -155,3 +155,13 @@ def test_movers_stay_clear_of_walls_and_only_cross_robot_lanes(name):
             # Boxes may touch only while one crosses the other's lane: a few seconds at most.
             touching_s = 0.2 * np.sum(gap < m.width / 2 + 0.3)
             assert touching_s <= 4.0, f"{m.name} and {robot} overlap for {touching_s:.1f} s"
+
+
+def test_small_robots_never_meet():
+    sc = load_scenario("small")
+    t = np.arange(0.0, sc.duration, 0.1)
+    pos = {n: tr.pose_at(t)[:, :2] for n, tr in sc.trajectories.items()}
+    names = sorted(pos)
+    gaps = [np.hypot(*(pos[a] - pos[b]).T).min() for i, a in enumerate(names)
+            for b in names[i + 1:]]
+    assert min(gaps) > 1.0

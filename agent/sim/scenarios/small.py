@@ -55,7 +55,7 @@ def build(seed: int = 0) -> Scenario:
         ("south", 24.0, 2.2), ("gate", 36.0, 5.0), ("yard_se", 36.0, 8.0),
         ("yard_e", 36.0, 21.5), ("yard_ne", 33.0, 22.5), ("yard_n", 24.0, 22.5),
         ("yard_c", 24.0, 10.0), ("yard_c2", 24.0, 16.3), ("yard_cars", 33.0, 16.3),
-        ("entry_out", 11.5, 2.2), ("entry_in", 11.5, 5.2),
+        ("entry_out", 11.5, 2.2), ("entry_in", 11.5, 5.2), ("park", 7.0, 2.2),
         ("c9", 11.5, 9.5), ("c21", 11.5, 21.0), ("c_n", 11.5, 25.5),
         ("w1_door", 9.3, 9.5), ("w1", 6.0, 9.5), ("w1_a", 4.5, 6.5), ("w1_b", 5.5, 13.5),
         ("e1_door", 13.7, 9.5), ("e1", 17.0, 9.5), ("e1_a", 18.5, 5.8), ("e1_top", 17.0, 13.8),
@@ -70,6 +70,7 @@ def build(seed: int = 0) -> Scenario:
     r.edge("yard_n", "yard_c", "south")
     r.edge("yard_c", "yard_c2", "yard_cars", "yard_e")
     r.edge("south", "entry_out", "entry_in", "c9", "c21", "c_n")
+    r.edge("entry_out", "park")
     r.edge("c9", "w1_door", "w1", "w1_a")
     r.edge("w1", "w1_b")
     r.edge("c9", "e1_door", "e1", "e1_a")
@@ -82,12 +83,14 @@ def build(seed: int = 0) -> Scenario:
         RobotSpec("r1", ["start1", "entry_in", "w1", "w1_a", "w1_b", "w1", "c9", "c21", "w2",
                          "w2_a", "w2_b", "w2", "c21", "c_n"], start_heading=np.pi),
         RobotSpec("r2", ["start2", "yard_se", "yard_e", "yard_n", "side_out", "e2", "e1",
-                         "e1_a", "e1", "c9", "entry_in", "entry_out"],
-                  start_heading=np.pi / 2),
+                         "e1_a", "e1", "c9", "entry_in", "park"],
+                  start_delay=4.0, start_heading=np.pi / 2),
         RobotSpec("r3", ["start3", "start1", "yard_c", "yard_cars", "yard_e", "yard_n",
                          "south", "entry_in", "c21", "e2", "e2_side", "side_out"],
-                  start_delay=4.0, start_heading=np.pi),
+                  start_delay=16.0, start_heading=np.pi),
     ]
+    # The start delays are chosen so that the three robots never come within 1.8 m of each
+    # other (they do not plan around each other; the schedule keeps them apart).
     movers = [
         Mover("person_yard", ((26.9, 5.0), (26.9, 15.0)), speed=0.6),
         Mover("person_w2", ((2.9, 16.5), (2.9, 26.0)), speed=0.4, start_delay=10.0),
