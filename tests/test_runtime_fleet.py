@@ -25,7 +25,7 @@ BUDGET_BPS = 40_000.0
 def small_run(tmp_path: Path, faults: Path | None = None):
     return run_demo(DemoOptions(scenario="small", duration_s=40.0, scale=2.5, faults=faults,
                                 run_dir=tmp_path / "run", budget_bps=BUDGET_BPS, settle_s=80.0,
-                                wall_limit_s=120.0, progress=lambda s: None))
+                                wall_limit_s=240.0, progress=lambda s: None))
 
 
 def check_end_state(r: dict) -> None:

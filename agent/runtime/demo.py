@@ -76,13 +76,6 @@ class FleetState:
         return bool(hs) and None not in hs and len(set(hs)) == 1
 
 
-def closed_submaps(graph: dict | None) -> set[tuple[str, int]]:
-    """The submaps whose final (closed) grid an agent holds, from its graph snapshot."""
-    if not graph:
-        return set()
-    return {(n["robot"], n["seq"]) for n in graph["nodes"] if n["grid"] and n["closed"]}
-
-
 def link_return_times(faults: Path | None, duration: float) -> list[float]:
     """Clock times at which a fault window (link down, partition) ends within the run."""
     if faults is None:
@@ -241,9 +234,13 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                 history.append(_snapshot(state, master))
                 say(_progress_line(state, master, duration, len(done_robots), len(robots)))
                 if hashes and state.same_items():
+                    # the end state, read at one moment: full graphs and full digests
                     final = observe(obs, agents, clock.now(), full=True)
+                    full = {a: obs.digest(a, timeout_s=5.0) for a in agents}
                     dt, _dr = max_disagreement(final.graphs, master)
-                    if dt <= opts.lockdown_translation_m and final.same_items():
+                    entries = [d.entries if d is not None else None for d in full.values()]
+                    same = None not in entries and all(e == entries[0] for e in entries)
+                    if dt <= opts.lockdown_translation_m and same:
                         converged_at = final.t
                         say(f"demo: converged at t={final.t:.1f} s (every agent holds the "
                             f"same items; largest disagreement {dt * 100:.2f} cm)")
@@ -256,7 +253,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     break
             if final is None or converged_at is None:
                 final = observe(obs, agents, clock.now(), full=True)
-            full = {a: obs.digest(a, timeout_s=5.0) for a in agents}
+                full = {a: obs.digest(a, timeout_s=5.0) for a in agents}
             raw_map = obs.map(master, {"format": "raw", "channel": "rgb"}, timeout_s=60.0)
     finally:
         codes = fleet.stop()

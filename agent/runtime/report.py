@@ -160,7 +160,7 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                  raw_map: bytes | None, faults, exit_codes: dict,
                  converged_at: float | None, run_dir: Path,
                  recovery: list | None = None) -> dict[str, Any]:
-    from agent.runtime.demo import closed_submaps, max_disagreement
+    from agent.runtime.demo import max_disagreement
 
     gt = simulated_truth(scenario, seed, duration)
     graphs = final.graphs
@@ -220,7 +220,8 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
     # length means the machine could not keep up with the clock scale
     finished = {a: s.get("sensors_done_at") for a, s in summaries.items()
                 if s and a in robots}
-    held = {a: len(closed_submaps(g)) for a, g in graphs.items()}
+    # final grids each agent holds, placed in its graph or not
+    held = {a: (g or {}).get("closed_submaps", 0) for a, g in graphs.items()}
     return {
         "scenario": scenario.name, "seed": seed, "agents": [master, *robots],
         "robot_seconds": duration, "clock_scale": scale,
