@@ -1,0 +1,73 @@
+"""Replay a CARMEN log as one robot or as N robots in unknown frames (consecutive segments).
+
+Reading the log, cutting it and scoring the result are here; the mapping itself is
+:class:`agent.replay.pipeline.ReplayPipeline`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent.eval.relations import RelationsResult, read_relations, relations_error
+from agent.io.carmen import CarmenReport, read_carmen
+from agent.io.split import split_log
+from agent.replay.pipeline import ReplayPipeline, ReplayResult, RobotStream
+from agent.replay.profile import ReplayProfile, load_profile
+from agent.sensors import LaserScan
+
+
+@dataclass
+class CarmenReplay:
+    result: ReplayResult
+    report: CarmenReport
+    data_s: float
+    """Duration of the replayed data (first to last reading), seconds."""
+    log_scans: int
+    """Laser scans in the replayed part of the log (every one must get a pose)."""
+
+
+def replay_carmen(path: str | Path, robots: int = 1, profile: ReplayProfile | str = "carmen",
+                  duration: float | None = None, start: float = 0.0,
+                  progress: Callable[[int, int], None] | None = None) -> CarmenReplay:
+    """Replay ``path`` (optionally only ``[start, start + duration)`` seconds of it).
+
+    With ``robots > 1`` the log is cut into that many segments of equal duration that run side
+    by side, each starting at (0, 0, 0) of its own frame; the matcher must join them.
+    ``progress(done, total)`` is called as scans are processed. Raises ValueError when the log
+    has malformed lines (listed) or no laser scans.
+    """
+    if robots < 1:
+        raise ValueError(f"replay: --robots must be >= 1, got {robots}")
+    prof = load_profile(profile) if isinstance(profile, str) else profile
+    report = CarmenReport()
+    readings = list(read_carmen(path, report))
+    if not report.ok:
+        raise ValueError(f"replay: {report.summary()}")
+    if not readings:
+        raise ValueError(f"replay: {path} holds no readings")
+    t0 = readings[0].stamp + start
+    if start or duration is not None:
+        t1 = np.inf if duration is None else t0 + duration
+        readings = [r for r in readings if t0 <= r.stamp < t1]
+    total = sum(isinstance(r, LaserScan) for r in readings)
+    if total == 0:
+        raise ValueError(f"replay: no laser scans in {path} (in the chosen time span)")
+    data_s = readings[-1].stamp - readings[0].stamp
+    if robots == 1:
+        streams = [RobotStream("r1", readings)]
+    else:
+        segs = split_log(readings, robots, concurrent=True, prefix="r")
+        streams = [RobotStream(s.robot, s.readings, s.stamp_offset) for s in segs]
+    cb = None if progress is None else (lambda done: progress(done, total))
+    result = ReplayPipeline(prof).run(streams, progress=cb)
+    return CarmenReplay(result=result, report=report, data_s=float(data_s), log_scans=total)
+
+
+def score(replay: CarmenReplay, relations_path: str | Path) -> RelationsResult:
+    """Kümmerle relations error of the replayed trajectory."""
+    rel = read_relations(relations_path)
+    return relations_error(replay.result.stamps, replay.result.poses, rel)

@@ -1,0 +1,339 @@
+"""The offline mapping pipeline: front-end per robot, pose graph, loop closure, optimisation.
+
+Readings of one or more robots are merged in stamp order. Each robot's ``LocalSlam`` makes
+submaps and odometry constraints; every closed submap becomes a source for matching against the
+closed submaps of its own connected component whose optimised footprints overlap (the prior
+comes from the graph: path search or optimiser covariance), and accepted, validated matches join
+the graph, which is re-optimised. Robots start in unknown frames: until a robot's component is
+joined to another, its newly closed submaps are also matched against the other components with
+a wide window over all headings, and two agreeing matches join the components (one look-alike
+cannot merge two maps). Each scan's pose is its submap's optimised pose composed with its pose in
+the submap, as the front-end reported it.
+
+Pure computation: no files, no clock but ``time.perf_counter`` for the report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.geometry import compose, inverse, relative, wrap_angle
+from agent.mapbuilder.matcher import (
+    MatchValidator,
+    PosePrior,
+    RejectionCounts,
+    SubmapMatcher,
+    relative_pose_prior,
+)
+from agent.mapbuilder.matcher.candidates import Footprint, footprint, local_known_box
+from agent.mapbuilder.matcher.prior import index_graph
+from agent.mapbuilder.optimizer import PoseGraph, SpaOptimizer, SpaOptions
+from agent.replay.profile import ReplayProfile, load_profile
+from agent.sensors import LaserScan, SensorReading
+from agent.slam import LocalSlam, OdometryConstraint, SubmapClosed, SubmapUpdated
+from agent.submap import Submap, SubmapId
+
+_UNJOINED_SPACING = 10_000.0
+"""Robots not yet joined to the first one are parked this far apart (m) in the graph's frame,
+so their footprints never overlap by accident before the matcher has joined them."""
+
+
+@dataclass
+class RobotStream:
+    """One robot's readings in stamp order; ``stamp_offset`` is added to its stamps to get the
+    original log's stamps (for the trajectory and the relations)."""
+
+    robot: str
+    readings: Iterable[SensorReading]
+    stamp_offset: float = 0.0
+
+
+@dataclass
+class ReplayResult:
+    stamps: NDArray[np.float64]
+    """(N,) log stamps of every scan, in the order they were processed."""
+    poses: NDArray[np.float64]
+    """(N, 3) optimised scan poses in the map frame."""
+    robots: list[str]
+    """Robot of each scan."""
+    graph: PoseGraph
+    submaps: dict[SubmapId, Submap]
+    loop_closures: int
+    """Accepted match constraints (within and across robots)."""
+    inter_robot: int
+    """Of those, between different robots."""
+    components: list[list[str]]
+    """Groups of robots joined into one map (one group = everyone joined)."""
+    rejections: dict[str, int]
+    match_tries: int
+    seconds: dict[str, float] = field(default_factory=dict)
+    """CPU-side time by stage: frontend, matching, optimizing, total."""
+
+    @property
+    def scans(self) -> int:
+        return len(self.stamps)
+
+
+@dataclass
+class _Pending:
+    """A global match waiting for a second, agreeing one before two components are joined."""
+
+    target: SubmapId
+    source: SubmapId
+    z: NDArray[np.float64]
+    information: NDArray[np.float64]
+    align: NDArray[np.float64]
+    """World transform that moves the source's component onto the target's."""
+
+
+class ReplayPipeline:
+    """Replays robot streams through the full mapping pipeline (see the module docstring)."""
+
+    def __init__(self, profile: ReplayProfile | str = "carmen") -> None:
+        self.profile = load_profile(profile) if isinstance(profile, str) else profile
+        p = self.profile
+        self.matcher = SubmapMatcher(p.matcher)
+        self.global_matcher = SubmapMatcher(dataclasses.replace(
+            p.matcher, window=p.global_search.window, min_score=p.global_search.min_score))
+        self.validator = MatchValidator(p.validation)
+        self.optimizer = SpaOptimizer(SpaOptions())
+        self.graph = PoseGraph()
+        self.rejections = RejectionCounts()
+        self.submaps: dict[SubmapId, Submap] = {}
+        self.closed: list[SubmapId] = []
+        self._boxes: dict[SubmapId, tuple[float, float, float, float]] = {}
+        self._component: dict[str, int] = {}
+        self._pending: list[_Pending] = []
+        self._global_cursor: dict[str, int] = {}
+        self._tried: set[tuple[SubmapId, SubmapId]] = set()
+        self.loop_closures = 0
+        self.inter_robot = 0
+        self.match_tries = 0
+        self._t = {"frontend": 0.0, "matching": 0.0, "optimizing": 0.0}
+
+    # ------------------------------------------------------------------ driving
+    def run(self, streams: list[RobotStream],
+            progress: Callable[[int], None] | None = None) -> ReplayResult:
+        """Replay every stream (merged in log-stamp order) and return the optimised result."""
+        if not streams:
+            raise ValueError("replay: no robot streams given")
+        names = [s.robot for s in streams]
+        if len(set(names)) != len(names):
+            raise ValueError(f"replay: robot names must be unique, got {names}")
+        start = time.perf_counter()
+        slams = {}
+        for k, s in enumerate(streams):
+            slams[s.robot] = LocalSlam(s.robot, self.profile.slam)
+            self._component[s.robot] = k
+            first = SubmapId(s.robot, 0)
+            self.graph.add_node(first, np.array([_UNJOINED_SPACING * k, 0.0, 0.0]))
+            self.graph.set_fixed(first)  # each component's gauge, until it is joined
+        offsets = {s.robot: s.stamp_offset for s in streams}
+        merged = heapq.merge(*(_tagged(s, k) for k, s in enumerate(streams)),
+                             key=lambda t: t[0])
+        scan_robot: list[str] = []
+        scan_stamp: list[float] = []
+        scan_sid: list[SubmapId] = []
+        scan_local: list[NDArray[np.float64]] = []
+        for _, robot, reading in merged:
+            slam = slams[robot]
+            t0 = time.perf_counter()
+            events = slam.add(reading)
+            self._t["frontend"] += time.perf_counter() - t0
+            self._consume(events)
+            if isinstance(reading, LaserScan):
+                sid, local = slam.current_pose()
+                scan_robot.append(robot)
+                scan_stamp.append(reading.stamp + offsets[robot])
+                scan_sid.append(sid)
+                scan_local.append(local)
+                if progress is not None:
+                    progress(len(scan_stamp))
+        for slam in slams.values():
+            self._consume(slam.finish())
+        t0 = time.perf_counter()
+        self.optimizer.optimize(self.graph)
+        self._t["optimizing"] += time.perf_counter() - t0
+        nodes = self.graph.poses()
+        base = np.array([nodes[s] for s in scan_sid]).reshape(-1, 3)
+        poses = compose(base, np.array(scan_local).reshape(-1, 3))
+        groups: dict[int, list[str]] = {}
+        for r in names:
+            groups.setdefault(self._find(r), []).append(r)
+        self._t["total"] = time.perf_counter() - start
+        return ReplayResult(
+            stamps=np.array(scan_stamp), poses=poses, robots=scan_robot, graph=self.graph,
+            submaps=self.submaps, loop_closures=self.loop_closures,
+            inter_robot=self.inter_robot, components=list(groups.values()),
+            rejections=self.rejections.as_dict(), match_tries=self.match_tries,
+            seconds=dict(self._t))
+
+    def _consume(self, events: list) -> None:
+        closed = []
+        for ev in events:
+            if isinstance(ev, SubmapUpdated):
+                self.submaps[ev.submap.id] = ev.submap
+            elif isinstance(ev, SubmapClosed):
+                self.submaps[ev.submap.id] = ev.submap
+                self._boxes[ev.submap.id] = local_known_box(ev.submap)
+                closed.append(ev.submap.id)
+            elif isinstance(ev, OdometryConstraint):
+                self.graph.add_node(ev.to, compose(self.graph.pose(ev.frm), ev.z))
+                self.graph.add_edge(ev.frm, ev.to, ev.z, ev.information, kind="odometry")
+        for sid in closed:
+            self._close_loops(sid)
+            self.closed.append(sid)
+
+    # ------------------------------------------------------------------ components
+    def _find(self, robot: str) -> int:
+        return self._component[robot]
+
+    def _same_component(self, a: SubmapId, b: SubmapId) -> bool:
+        return self._find(a.robot) == self._find(b.robot)
+
+    def _join(self, moving: int, onto: int, align: NDArray[np.float64]) -> None:
+        """Move every node of component ``moving`` by ``align`` and merge it into ``onto``."""
+        for key, pose in self.graph.poses().items():
+            if self._component[key.robot] == moving:
+                if self.graph.is_fixed(key):
+                    self.graph.unfix(key)
+                self.graph.set_pose(key, compose(align, pose))
+        for r, c in self._component.items():
+            if c == moving:
+                self._component[r] = onto
+
+    # ------------------------------------------------------------------ loop closure
+    def _footprint(self, sid: SubmapId) -> Footprint:
+        return footprint(self._boxes[sid], self.graph.pose(sid))
+
+    def _eligible(self, target: SubmapId, source: SubmapId) -> bool:
+        ex = self.profile.candidates.exclude_neighbours
+        return not (target.robot == source.robot and abs(target.seq - source.seq) <= ex)
+
+    def _close_loops(self, source: SubmapId) -> None:
+        if source not in self.graph:
+            return
+        t0 = time.perf_counter()
+        accepted = self._local_matches(source)
+        others = [s for s in self.closed if not self._same_component(s, source)]
+        if others:
+            accepted += self._global_matches(source, others)
+        self._t["matching"] += time.perf_counter() - t0
+        if accepted:
+            t0 = time.perf_counter()
+            self.optimizer.optimize(self.graph)
+            self._t["optimizing"] += time.perf_counter() - t0
+
+    def _local_matches(self, source: SubmapId) -> int:
+        """Match ``source`` against overlapping closed submaps of its own component."""
+        p = self.profile
+        fp = self._footprint(source)
+        scored = []
+        for target in self.closed:
+            if not self._same_component(target, source) or not self._eligible(target, source):
+                continue
+            ov = fp.overlap(self._footprint(target))
+            if ov >= p.candidates.min_overlap:
+                scored.append((-ov, target))
+        scored.sort(key=lambda t: t[0])
+        if not scored:
+            return 0
+        index = index_graph(self.graph)
+        accepted = 0
+        covered: list[SubmapId] = []
+        tries = 0
+        for _, target in scored:
+            if tries >= p.max_local_tries:
+                break
+            if any(c.robot == target.robot and abs(c.seq - target.seq) <= p.covered_neighbours
+                   for c in covered):
+                continue  # a constraint to a neighbour of this target already exists
+            tries += 1
+            prior = relative_pose_prior(self.graph, target, source, index=index)
+            if self._try(self.matcher, target, source, prior):
+                accepted += 1
+                covered.append(target)
+        return accepted
+
+    def _try(self, matcher: SubmapMatcher, target: SubmapId, source: SubmapId,
+             prior: PosePrior, validate: bool = True):
+        self.match_tries += 1
+        self._tried.add((target, source))
+        res = matcher.match(self.submaps[source], self.submaps[target], prior)
+        if not res.proposed:
+            self.rejections.add(res.reason)
+            return None
+        if not validate:
+            return res
+        check = self.validator.validate(self.graph, target, source, res.pose, res.information)
+        self.rejections.add(check.reason)
+        if not check.accepted:
+            return None
+        self._add_match(target, source, res.pose, res.information)
+        return res
+
+    def _add_match(self, target: SubmapId, source: SubmapId, z: NDArray, information: NDArray
+                   ) -> None:
+        self.graph.add_edge(target, source, z, information, kind="match",
+                            robust=self.profile.match_robust)
+        self.loop_closures += 1
+        if target.robot != source.robot:
+            self.inter_robot += 1
+
+    def _global_matches(self, source: SubmapId, others: list[SubmapId]) -> int:
+        """Wide search of ``source`` (its component not yet joined to ``others``')."""
+        g = self.profile.global_search
+        cursor = self._global_cursor.get(source.robot, 0)
+        picks = [others[(cursor + k * 7919) % len(others)]
+                 for k in range(min(g.tries_per_submap, len(others)))]
+        self._global_cursor[source.robot] = cursor + 1
+        flat = PosePrior(np.zeros(3), source="global")
+        for target in dict.fromkeys(picks):
+            if self._same_component(target, source):
+                continue  # joined by an earlier pick of this round
+            res = self._try(self.global_matcher, target, source, flat, validate=False)
+            if res is None:
+                continue
+            align = compose(compose(self.graph.pose(target), res.pose),
+                            inverse(self.graph.pose(source)))
+            hyp = _Pending(target, source, res.pose, res.information, align)
+            mate = self._agreeing(hyp)
+            if mate is None:
+                self._pending.append(hyp)
+                continue
+            moving, onto = self._find(source.robot), self._find(target.robot)
+            self._join(moving, onto, align)
+            for h in (mate, hyp):
+                self._add_match(h.target, h.source, h.z, h.information)
+            self._pending = [h for h in self._pending
+                             if not self._same_component(h.target, h.source)]
+            return 2
+        return 0
+
+    def _agreeing(self, hyp: _Pending) -> _Pending | None:
+        g = self.profile.global_search
+        for h in self._pending:
+            if h.source == hyp.source:
+                continue
+            same = ({self._find(h.source.robot), self._find(h.target.robot)}
+                    == {self._find(hyp.source.robot), self._find(hyp.target.robot)})
+            if not same or self._find(h.source.robot) != self._find(hyp.source.robot):
+                continue
+            d = relative(h.align, hyp.align)
+            if (np.hypot(d[0], d[1]) <= g.agree_m
+                    and abs(wrap_angle(d[2])) <= np.radians(g.agree_deg)):
+                return h
+        return None
+
+
+def _tagged(stream: RobotStream, k: int):
+    """``((log stamp, stream index), robot, reading)`` for a stamp-ordered merge."""
+    for r in stream.readings:
+        yield (r.stamp + stream.stamp_offset, k), stream.robot, r

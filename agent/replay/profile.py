@@ -1,0 +1,77 @@
+"""Parameter profiles for replaying recorded logs.
+
+A profile holds only what differs because the *sensor* differs from the simulated MAGIC robots
+(a 180 deg scanner without GPS or IMU, indoor ranges): never a value tuned to one log. The same
+``carmen`` profile replays every CARMEN log (Intel, ACES and any other), as the paper kept its
+parameters fixed between environments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from agent.mapbuilder.matcher import CandidateOptions, MatcherOptions, ValidationOptions
+from agent.mapbuilder.matcher.options import SearchWindow
+from agent.slam import LocalSlamOptions
+
+
+@dataclass(frozen=True)
+class GlobalSearchOptions:
+    """Joining robots that start in unknown frames: a wide search for submaps of a robot that
+    is not yet connected to the others."""
+
+    window: SearchWindow = field(default_factory=lambda: SearchWindow(
+        half_x_m=12.0, half_y_m=12.0, half_theta_deg=180.0, angles=48))
+    tries_per_submap: int = 6
+    """Targets from other components tried for each newly closed submap of an unjoined robot."""
+    min_score: float = 0.12
+    """Stricter than local matching: a global match has no prior to rule out look-alikes."""
+    agree_m: float = 0.5
+    agree_deg: float = 3.0
+    """Two global matches (different source submaps) must imply the same alignment within these
+    bounds before two components are joined: one look-alike cannot merge two maps."""
+
+
+@dataclass(frozen=True)
+class ReplayProfile:
+    name: str
+    slam: LocalSlamOptions = field(default_factory=LocalSlamOptions)
+    matcher: MatcherOptions = field(default_factory=MatcherOptions)
+    validation: ValidationOptions = field(default_factory=ValidationOptions)
+    candidates: CandidateOptions = field(default_factory=CandidateOptions)
+    global_search: GlobalSearchOptions = field(default_factory=GlobalSearchOptions)
+    match_robust: str | None = "huber"
+    """Kernel on match constraints (the validator already rejects gross errors)."""
+    max_local_tries: int = 4
+    """Candidates matched per closed submap (most overlapping first): bounds the time a
+    revisited area costs; the rest are near-duplicates of the constraints already found."""
+    covered_neighbours: int = 2
+    """After a match to target T, T's neighbours within this many submaps are skipped for the
+    same source (they would add nearly the same information)."""
+    map_resolution: float = 0.05
+    """Output map cell (m)."""
+    description: str = ""
+
+
+def _carmen() -> ReplayProfile:
+    return ReplayProfile(
+        name="carmen",
+        description="CARMEN laser logs: 180 deg scanner, wheel odometry, no IMU, no GPS; "
+                    "front-end and matcher defaults otherwise",
+    )
+
+
+def _default() -> ReplayProfile:
+    return ReplayProfile(name="default", description="every stage's defaults (simulator)")
+
+
+PROFILES = {"carmen": _carmen, "default": _default}
+
+
+def load_profile(name: str) -> ReplayProfile:
+    """The named profile; raises ValueError listing the known names."""
+    try:
+        return PROFILES[name]()
+    except KeyError:
+        raise ValueError(f"unknown replay profile {name!r}; known: {', '.join(sorted(PROFILES))}"
+                         ) from None
