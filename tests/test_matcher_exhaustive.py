@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -13,8 +15,17 @@ from agent.mapbuilder.matcher import (
     correlate_numpy,
 )
 from agent.mapbuilder.matcher.likelihood import source_points
-from agent.mapbuilder.matcher.synthetic import build_submap, free_start, make_world, straight_path
+from agent.mapbuilder.matcher.synthetic import (
+    Laser,
+    build_submap,
+    free_start,
+    make_world,
+    straight_path,
+)
 from agent.submap import SubmapId
+
+# a 271-beam laser keeps the test submaps realistic and twice as quick to ray cast
+_build = partial(build_submap, laser=Laser(beams=271))
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +34,8 @@ def pair():
     rng = np.random.default_rng(5)
     p = free_start(world, rng)
     q = compose(p, [1.2, -0.7, 0.25])
-    a = build_submap(world, straight_path(p, spacing_m=0.5), SubmapId("a", 0), seed=1)
-    b = build_submap(world, straight_path(q, spacing_m=0.5, turn_rad=0.3), SubmapId("b", 0), seed=2)
+    a = _build(world, straight_path(p, spacing_m=0.5), SubmapId("a", 0), seed=1)
+    b = _build(world, straight_path(q, spacing_m=0.5, turn_rad=0.3), SubmapId("b", 0), seed=2)
     return a, b, relative(p, q)
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -14,10 +16,19 @@ from agent.mapbuilder.matcher.prior import (
     path_prior,
     relative_pose_prior,
 )
-from agent.mapbuilder.matcher.synthetic import build_submap, free_start, make_world, straight_path
+from agent.mapbuilder.matcher.synthetic import (
+    Laser,
+    build_submap,
+    free_start,
+    make_world,
+    straight_path,
+)
 from agent.mapbuilder.matcher.validation import MatchValidator
 from agent.mapbuilder.optimizer import PoseGraph
 from agent.submap import SubmapId
+
+# a 271-beam laser keeps the test submaps realistic and twice as quick to ray cast
+_build = partial(build_submap, laser=Laser(beams=271))
 
 
 def _chain(n=5, step=(2.0, 0.0, 0.1), sigma=(0.05, 0.05, 0.01)):
@@ -131,8 +142,8 @@ def test_cycle_joins_two_robots_with_a_correct_constraint():
     p = free_start(world, rng)
     q = compose(p, [1.0, 0.8, 0.2])
     a, b = SubmapId("r1", 0), SubmapId("r2", 0)
-    subs = {a: build_submap(world, straight_path(p, spacing_m=0.5), a, seed=1),
-            b: build_submap(world, straight_path(q, spacing_m=0.5, turn_rad=0.3), b, seed=2)}
+    subs = {a: _build(world, straight_path(p, spacing_m=0.5), a, seed=1),
+            b: _build(world, straight_path(q, spacing_m=0.5, turn_rad=0.3), b, seed=2)}
     g = PoseGraph()
     # GPS-like priors: each submap anchored with 1.5 m / 6 deg noise
     noise = np.array([1.2, -0.9, 0.08])
@@ -157,15 +168,15 @@ def test_cycle_respects_its_time_budget_and_counts_skips():
     world = make_world(2)
     p = free_start(world, np.random.default_rng(7))
     a, b = SubmapId("r1", 0), SubmapId("r2", 0)
-    subs = {a: build_submap(world, straight_path(p, spacing_m=0.5), a, seed=1),
-            b: build_submap(world, straight_path(compose(p, [0.5, 0.0, 0.0]), spacing_m=0.5), b,
+    subs = {a: _build(world, straight_path(p, spacing_m=0.5), a, seed=1),
+            b: _build(world, straight_path(compose(p, [0.5, 0.0, 0.0]), spacing_m=0.5), b,
                             seed=2)}
     g = PoseGraph()
     g.add_node(a, p)
     g.add_node(b, compose(p, [0.5, 0.0, 0.0]))
     assert MatchingCycle(budget_s=0.0).run(g, subs).tried == []
     # a nearly empty source is refused before any search, and the refusal is counted
-    empty = build_submap(world, straight_path(p, spacing_m=0.5), b, seed=3)
+    empty = _build(world, straight_path(p, spacing_m=0.5), b, seed=3)
     empty.occupancy[empty.occupancy > 128] = 0
     cycle = MatchingCycle(budget_s=10.0)
     report = cycle.run(g, {a: subs[a], b: empty})

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,7 @@ from agent.mapbuilder.matcher.gaussian import PosePrior
 from agent.mapbuilder.matcher.likelihood import build_likelihood, source_points
 from agent.mapbuilder.matcher.matcher import SubmapMatcher
 from agent.mapbuilder.matcher.synthetic import (
+    Laser,
     build_submap,
     free_start,
     make_corridor_world,
@@ -19,6 +22,9 @@ from agent.mapbuilder.matcher.synthetic import (
     straight_path,
 )
 from agent.submap import SubmapId
+
+# a 271-beam laser keeps the test submaps realistic and twice as quick to ray cast
+_build = partial(build_submap, laser=Laser(beams=271))
 
 
 @pytest.fixture(scope="module")
@@ -29,8 +35,8 @@ def pairs():
         rng = np.random.default_rng(seed + 10)
         p = free_start(world, rng)
         q = compose(p, [rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-0.4, 0.4)])
-        a = build_submap(world, straight_path(p, spacing_m=0.5), SubmapId("a", seed), seed=seed)
-        b = build_submap(world, straight_path(q, spacing_m=0.5, turn_rad=0.4), SubmapId("b", seed),
+        a = _build(world, straight_path(p, spacing_m=0.5), SubmapId("a", seed), seed=seed)
+        b = _build(world, straight_path(q, spacing_m=0.5, turn_rad=0.4), SubmapId("b", seed),
                          seed=seed + 100, pose_noise=(0.005, 0.001))
         out.append((a, b, relative(p, q), rng))
     return out
@@ -88,8 +94,8 @@ def test_corridor_match_is_penalised():
     world = make_corridor_world()
     p = np.array([30.0, 3.5, 0.0])
     q = compose(p, [2.0, 0.1, 0.05])
-    a = build_submap(world, straight_path(p, spacing_m=0.5), SubmapId("a", 0), seed=1)
-    b = build_submap(world, straight_path(q, spacing_m=0.5), SubmapId("b", 0), seed=2)
+    a = _build(world, straight_path(p, spacing_m=0.5), SubmapId("a", 0), seed=1)
+    b = _build(world, straight_path(q, spacing_m=0.5), SubmapId("b", 0), seed=2)
     matcher = SubmapMatcher(MatcherOptions(method="branch_bound", use_gpu=False))
     r = matcher.match(b, a, PosePrior(relative(p, q) + [1.0, 0.0, 0.0],
                                       np.diag([3.0**2, 3.0**2, 0.2**2])))
@@ -101,7 +107,7 @@ def test_corridor_match_is_penalised():
 
 def test_mismatched_resolutions_are_refused(pairs):
     a, b, _, _ = pairs[0]
-    coarse = build_submap(make_world(1), straight_path(np.array([10.0, 10.0, 0.0])),
+    coarse = _build(make_world(1), straight_path(np.array([10.0, 10.0, 0.0])),
                           SubmapId("c", 0), resolution=0.2)
     with pytest.raises(ValueError, match="m cells"):
         SubmapMatcher().match(coarse, a)
