@@ -49,6 +49,17 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from benchmarks import common
 
+    # argparse's REMAINDER swallows flags written after the name (`bench matcher --json`):
+    # take our own flags back out of the benchmark's arguments wherever they stand.
+    rest = []
+    for arg in args.rest:
+        if arg == "--json":
+            args.json = True
+        elif arg == "--record":
+            args.record = True
+        else:
+            rest.append(arg)
+    args.rest = rest
     module = importlib.import_module(f"benchmarks.bench_{args.name}")
     result = module.run(list(args.rest))
     if args.json:
