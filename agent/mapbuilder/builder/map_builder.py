@@ -138,13 +138,14 @@ class MapBuilder:
         opts = self.options
         ids = sorted(k for k in submaps if k in poses)
         subs = [submaps[k] for k in ids]
-        for k, sm in zip(ids, subs, strict=True):
-            if self._checked.get(k) == _version(sm):
+        versions = [_version(sm) for sm in subs]
+        for k, sm, ver in zip(ids, subs, versions, strict=True):
+            if self._checked.get(k) == ver:
                 continue
             if sm.id != k:
                 raise ValueError(f"MapBuilder.render: submaps[{k}] holds submap {sm.id}")
             check_submap(sm, "MapBuilder.render")
-            self._checked[k] = _version(sm)
+            self._checked[k] = ver
         pose_arr = np.zeros((len(ids), 3), dtype=np.float64)
         for i, k in enumerate(ids):
             p = np.asarray(poses[k], dtype=np.float64)
@@ -155,7 +156,7 @@ class MapBuilder:
         if not np.all(np.isfinite(pose_arr)):
             bad = ids[int(np.argmax(~np.isfinite(pose_arr).all(axis=1)))]
             raise ValueError(f"MapBuilder.render: pose of {bad} is not finite: {poses[bad]}")
-        pose_arr = self._drawn_poses(ids, subs, pose_arr)
+        pose_arr = self._drawn_poses(ids, versions, pose_arr)
 
         region, windowed = choose_region(subs, pose_arr, window, opts)
         # only the submaps whose footprint reaches the region take part (and are uploaded)
@@ -164,6 +165,7 @@ class MapBuilder:
         inside = np.flatnonzero((rng[:, 2] >= rng[:, 0]) & (rng[:, 3] >= rng[:, 1]))
         ids = [ids[i] for i in inside]
         subs = [subs[i] for i in inside]
+        versions = [versions[i] for i in inside]
         pose_arr = pose_arr[inside]
         table = submap_table(subs, pose_arr, region, opts)
         offsets = self._store.sync(subs)
@@ -174,7 +176,7 @@ class MapBuilder:
         stats = RenderStats(tiles_total=region.n_tiles, submaps_in_region=len(subs),
                             backend=self.backend)
         if frame is not None and frame.region == region:
-            dirty, changed, keep = self._dirty_tiles(frame, ids, subs, pose_arr, region)
+            dirty, changed, keep = self._dirty_tiles(frame, ids, versions, pose_arr, region)
             old_to_new = {k: i for i, k in enumerate(ids)}
             remap = np.array([old_to_new.get(k, -1) for k in frame.ids], dtype=np.int64)
             keep_mask = keep[frame.e_sub] if frame.e_sub.size else np.zeros(0, bool)
@@ -210,7 +212,7 @@ class MapBuilder:
                 _put_tiles(b_map, region, busy.tiles, b_t)
             self._blur(region, r_map, g_map, dirty, stats)
         self._frame = _Frame(region=region, r=r_map, g=g_map, b=b_map, ids=ids,
-                             drawn={k: _Drawn(pose_arr[i].copy(), _version(subs[i]))
+                             drawn={k: _Drawn(pose_arr[i].copy(), versions[i])
                                     for i, k in enumerate(ids)},
                              e_sub=e[0], e_tile=e[1], e_lbd=e[2], e_bu=e[3], e_bv=e[4])
         self.stats = stats
@@ -241,7 +243,7 @@ class MapBuilder:
             g_t = reference.blur_tiles(r_pad, n, txy)
         _put_tiles(g_map, region, bt, g_t)
 
-    def _drawn_poses(self, ids: list[SubmapId], subs: list[Submap],
+    def _drawn_poses(self, ids: list[SubmapId], versions: list[tuple],
                      poses: NDArray[np.float64]) -> NDArray[np.float64]:
         """Poses to draw at: a submap that moved less than the thresholds keeps its old one."""
         frame = self._frame
@@ -249,9 +251,9 @@ class MapBuilder:
             return poses
         same = np.zeros(len(ids), dtype=bool)
         old = poses.copy()
-        for i, (k, sm) in enumerate(zip(ids, subs, strict=True)):
+        for i, (k, ver) in enumerate(zip(ids, versions, strict=True)):
             d = frame.drawn.get(k)
-            if d is not None and d.version == _version(sm):
+            if d is not None and d.version == ver:
                 same[i] = True
                 old[i] = d.pose
         opts = self.options
@@ -260,16 +262,16 @@ class MapBuilder:
         keep = same & (dxy < opts.move_threshold_m) & (dth < opts.turn_threshold_rad)
         return np.where(keep[:, None], old, poses)
 
-    def _dirty_tiles(self, frame: _Frame, ids: list[SubmapId], subs: list[Submap],
+    def _dirty_tiles(self, frame: _Frame, ids: list[SubmapId], versions: list[tuple],
                      poses: NDArray[np.float64], region: Region
                      ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
         """Tiles to redraw, submaps (new numbering) whose entries must be rebuilt, and old
         submaps (old numbering) whose cached entries still hold."""
         changed = np.ones(len(ids), dtype=bool)
         old = np.full((len(ids), 3), np.nan)
-        for i, (k, sm) in enumerate(zip(ids, subs, strict=True)):
+        for i, (k, ver) in enumerate(zip(ids, versions, strict=True)):
             d = frame.drawn.get(k)
-            if d is not None and d.version == _version(sm):
+            if d is not None and d.version == ver:
                 changed[i] = False
                 old[i] = d.pose
         changed |= np.any(old != poses, axis=1)
