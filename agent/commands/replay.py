@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -35,8 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 class _Progress:
     """A one-line progress bar of scans processed, redrawn at most 4 times a second."""
 
-    def __init__(self, stream=sys.stderr) -> None:
-        self.stream = stream
+    def __init__(self, stream=None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
         self.last = 0.0
         self.start = time.perf_counter()
 
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"magicmap replay: {exc}", file=sys.stderr)
         return 2
-    start = time.perf_counter()
+    start, cpu0 = time.perf_counter(), time.process_time()
     try:
         rep = replay_carmen(args.log, robots=args.robots, profile=profile,
                             duration=args.duration,
@@ -106,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
         write_trajectory(res, args.out / "trajectory.txt")
         write_map(res, args.out, use_gpu=True)
     figures["wall_s"] = round(time.perf_counter() - start, 2)
+    figures["cpu_s"] = round(time.process_time() - cpu0, 2)
+    figures["log"] = str(args.log)
+    figures["load_avg"] = round(os.getloadavg()[0], 1)
     if args.json:
         print(json.dumps(figures))
     else:

@@ -22,7 +22,7 @@ class GlobalSearchOptions:
 
     window: SearchWindow = field(default_factory=lambda: SearchWindow(
         half_x_m=12.0, half_y_m=12.0, half_theta_deg=180.0, angles=48))
-    tries_per_submap: int = 6
+    tries_per_submap: int = 3
     """Targets from other components tried for each newly closed submap of an unjoined robot."""
     min_score: float = 0.12
     """Stricter than local matching: a global match has no prior to rule out look-alikes."""
