@@ -41,7 +41,13 @@ def _args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--load-robots", type=int, default=20)
     ap.add_argument("--load-duration", type=float, default=600.0)
     ap.add_argument("--load-scale", type=float, default=1.5)
+    ap.add_argument("--load-budget", type=float, default=20_000.0,
+                    help="per-agent send budget of the load fleet (the synthetic routes make "
+                         "~15 kbit/s of grids per robot)")
     ap.add_argument("--out", type=Path, default=None, help="keep run folders here")
+    ap.add_argument("--reuse", type=Path, default=None,
+                    help="a previous --json output: its results stand in for scenarios not "
+                         "in --only (the report says which)")
     return ap.parse_args(argv)
 
 
@@ -54,7 +60,16 @@ def run(argv: list[str]) -> dict[str, Any]:
     out = a.out or Path(tempfile.mkdtemp(prefix="bench-faults-"))
     ok, why = available()
     res: dict[str, Any] = {"machine": machine(), "netns": ok, "netns_reason": why,
-                           "results": {}, "seconds": {}}
+                           "results": {}, "seconds": {}, "reused": []}
+    if a.reuse is not None:
+        import json
+
+        prev = json.loads(a.reuse.read_text())
+        for name, v in prev.get("results", {}).items():
+            if name not in only:
+                res["results"][name] = v
+                res["seconds"][name] = prev.get("seconds", {}).get(name, 0.0)
+                res["reused"].append(name)
     for name in only:
         if name in ("dropout", "gcs", "crash", "cap") and not ok:
             res["results"][name] = {"skipped": why}
@@ -158,7 +173,7 @@ def _load(a, d: Path) -> dict:
     from deploy.netns.load import LoadOptions, run_load
 
     opts = LoadOptions(robots=a.load_robots, duration_s=a.load_duration, scale=a.load_scale,
-                       budget_bps=10_000.0, startup_s=20.0, settle_s=300.0,
+                       budget_bps=a.load_budget, startup_s=20.0, settle_s=300.0,
                        wall_limit_s=a.load_duration / a.load_scale + 600)
     return run_load(opts, d)
 
@@ -235,7 +250,13 @@ def markdown(r: dict[str, Any]) -> str:
               f"{_f(x['robot_rss_max_mb'], 0)} / {_f(x['robot_rss_growth_second_half_mb'], 0)}"
               f" MB | bounded |",
               f"| | wall time | {_f(x['wall_s'], 0)} s | |"]
-    L += ["", "Run times: " + ", ".join(f"{k} {v:.0f} s" for k, v in r["seconds"].items()) + ".",
+    if r.get("reused"):
+        L += ["", f"Sections {', '.join(r['reused'])} are from the previous run of this "
+              "benchmark on the same machine (`--reuse`); the others were measured now."]
+    L += ["", "Goodput counts each published byte once; in Zenoh's peer mesh a put travels to "
+          "every subscriber over its own TCP link, so the shared link carries several times "
+          "the goodput (plus framing, resync replies and TCP resends).",
+          "", "Run times: " + ", ".join(f"{k} {v:.0f} s" for k, v in r["seconds"].items()) + ".",
           "Robot seconds are simulated (SimClock); the cap is installed as 500 kbit/s x the clock "
           "scale of wall time. See docs/operations.md for how to read these figures."]
     return "\n".join(L)
