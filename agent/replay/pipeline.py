@@ -128,13 +128,8 @@ class ReplayPipeline:
         if len(set(names)) != len(names):
             raise ValueError(f"replay: robot names must be unique, got {names}")
         start = time.perf_counter()
-        slams = {}
-        for k, s in enumerate(streams):
-            slams[s.robot] = LocalSlam(s.robot, self.profile.slam)
-            self._component[s.robot] = k
-            first = SubmapId(s.robot, 0)
-            self.graph.add_node(first, np.array([_UNJOINED_SPACING * k, 0.0, 0.0]))
-            self.graph.set_fixed(first)  # each component's gauge, until it is joined
+        self.start(names)
+        slams = {s.robot: LocalSlam(s.robot, self.profile.slam) for s in streams}
         offsets = {s.robot: s.stamp_offset for s in streams}
         merged = heapq.merge(*(_tagged(s, k) for k, s in enumerate(streams)),
                              key=lambda t: t[0])
@@ -147,7 +142,7 @@ class ReplayPipeline:
             t0 = time.perf_counter()
             events = slam.add(reading)
             self._t["frontend"] += time.perf_counter() - t0
-            self._consume(events)
+            self.consume(events)
             if isinstance(reading, LaserScan):
                 sid, local = slam.current_pose()
                 scan_robot.append(robot)
@@ -157,25 +152,40 @@ class ReplayPipeline:
                 if progress is not None:
                     progress(len(scan_stamp))
         for slam in slams.values():
-            self._consume(slam.finish())
-        t0 = time.perf_counter()
-        self.optimizer.optimize(self.graph)
-        self._t["optimizing"] += time.perf_counter() - t0
+            self.consume(slam.finish())
+        self.finish()
         nodes = self.graph.poses()
         base = np.array([nodes[s] for s in scan_sid]).reshape(-1, 3)
         poses = compose(base, np.array(scan_local).reshape(-1, 3))
-        groups: dict[int, list[str]] = {}
-        for r in names:
-            groups.setdefault(self._find(r), []).append(r)
         self._t["total"] = time.perf_counter() - start
         return ReplayResult(
             stamps=np.array(scan_stamp), poses=poses, robots=scan_robot, graph=self.graph,
             submaps=self.submaps, loop_closures=self.loop_closures,
-            inter_robot=self.inter_robot, components=list(groups.values()),
+            inter_robot=self.inter_robot, components=self.components(),
             rejections=self.rejections.as_dict(), match_tries=self.match_tries,
             seconds=dict(self._t))
 
-    def _consume(self, events: list) -> None:
+    def start(self, robots: list[str]) -> None:
+        """Give each robot its first submap's node, fixed as its component's gauge; robots
+        after the first are parked far apart (unknown frames) until the matcher joins them."""
+        for name in robots:
+            if name in self._component:
+                raise ValueError(f"replay: robot {name!r} was already started")
+            k = len(self._component)
+            self._component[name] = k
+            first = SubmapId(name, 0)
+            self.graph.add_node(first, np.array([_UNJOINED_SPACING * k, 0.0, 0.0]))
+            self.graph.set_fixed(first)
+
+    def finish(self) -> None:
+        """The final full optimisation."""
+        t0 = time.perf_counter()
+        self.optimizer.optimize(self.graph)
+        self._t["optimizing"] += time.perf_counter() - t0
+
+    def consume(self, events: list) -> None:
+        """Take one batch of front-end events (as ``LocalSlam.add`` returns them): grid
+        revisions, closes (each closed submap is matched at once) and odometry constraints."""
         closed = []
         for ev in events:
             if isinstance(ev, SubmapUpdated):
@@ -192,6 +202,13 @@ class ReplayPipeline:
             self.closed.append(sid)
 
     # ------------------------------------------------------------------ components
+    def components(self) -> list[list[str]]:
+        """Groups of robots joined into one map, in start order (one group: all joined)."""
+        groups: dict[int, list[str]] = {}
+        for r in self._component:
+            groups.setdefault(self._find(r), []).append(r)
+        return list(groups.values())
+
     def _find(self, robot: str) -> int:
         return self._component[robot]
 

@@ -1,0 +1,52 @@
+"""Joining robots that start in unknown frames: two robots drive the same street of a synthetic
+world (ray-cast submaps), each in its own frame; the replay pipeline's global search must find
+agreeing matches, join the two components and place the second robot where it truly was."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.geometry import compose, relative
+from agent.mapbuilder.matcher.synthetic import build_submap, free_start, make_world, straight_path
+from agent.replay import ReplayPipeline
+from agent.slam import OdometryConstraint, SubmapClosed
+from agent.submap import SubmapId
+
+
+def _events(world, starts, robot, seed):
+    """Closes and odometry constraints of a robot whose submaps start at world ``starts``."""
+    info = np.diag([1e4, 1e4, 1e5])
+    batches = []
+    for k, p in enumerate(starts):
+        sm = build_submap(world, straight_path(p, 4.0), SubmapId(robot, k), seed=seed + k)
+        batch = [SubmapClosed(sm)]
+        if k + 1 < len(starts):
+            batch.append(OdometryConstraint(SubmapId(robot, k), SubmapId(robot, k + 1),
+                                            relative(p, starts[k + 1]), info))
+        batches.append(batch)
+    return batches
+
+
+@pytest.mark.slow
+def test_two_robots_in_unknown_frames_are_joined() -> None:
+    world = make_world(seed=3)
+    start = free_start(world, np.random.default_rng(5), length_m=24.0)
+    line = straight_path(start, 24.0, spacing_m=4.0)[:6]  # six submap origins, 4 m apart
+    offset = np.array([0.4, 0.3, 0.08])  # robot b drives the same street a little off a's line
+    b_starts = compose(line, offset)
+    pipe = ReplayPipeline("carmen")
+    pipe.start(["a", "b"])
+    for batch in _events(world, line, "a", 0):
+        pipe.consume(batch)
+    for batch in _events(world, b_starts, "b", 100):
+        pipe.consume(batch)
+    pipe.finish()
+    g = pipe.graph
+    assert pipe.inter_robot >= 2
+    assert pipe.components() == [["a", "b"]]
+    for k in range(6):
+        est = relative(g.pose(SubmapId("a", 0)), g.pose(SubmapId("b", k)))
+        true = relative(line[0], b_starts[k])
+        assert np.hypot(*(est[:2] - true[:2])) < 0.15, (k, est, true)
+        assert abs(est[2] - true[2]) < np.radians(1.0), (k, est, true)
