@@ -49,6 +49,7 @@ from agent.runtime.fleet_graph import FleetGraph
 from agent.runtime.queries import graph_snapshot, render_map
 from agent.runtime.sources import open_source
 from agent.submap import SubmapId
+from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
 from protocol import envelope, keys
 from protocol.errors import DecodeError
@@ -119,7 +120,10 @@ class Agent:
         self.transport = self._make_transport()
         await self.transport.start(loop)
         self.transport.subscribe(keys.fleet_all(self.fleet), self._on_sample)
-        self.transport.queryable(keys.agent_digest(self.fleet, self.id), self._q_digest)
+        # digests are mostly resync's traffic, so they wait for budget like its fetches; map
+        # and graph answers go at once (a person or a test is waiting), counted but not charged
+        self.transport.queryable(keys.agent_digest(self.fleet, self.id), self._q_digest,
+                                 cls=MessageClass.GRID, budgeted=True)
         self.transport.queryable(keys.agent_graph(self.fleet, self.id), self._q_graph)
         self.transport.queryable(keys.agent_map(self.fleet, self.id), self._q_map)
         self.resync = self._make_resync()
