@@ -45,6 +45,10 @@ _UNJOINED_SPACING = 10_000.0
 so their footprints never overlap by accident before the matcher has joined them."""
 
 
+_DESCRIPTOR_BINS = 24
+_DESCRIPTOR_RANGE_M = 24.0
+
+
 @dataclass
 class RobotStream:
     """One robot's readings in stamp order; ``stamp_offset`` is added to its stamps to get the
@@ -111,7 +115,7 @@ class ReplayPipeline:
         self._boxes: dict[SubmapId, tuple[float, float, float, float]] = {}
         self._component: dict[str, int] = {}
         self._pending: list[_Pending] = []
-        self._global_cursor: dict[str, int] = {}
+        self._descriptors: dict[SubmapId, NDArray[np.float64]] = {}
         self._tried: set[tuple[SubmapId, SubmapId]] = set()
         self.loop_closures = 0
         self.inter_robot = 0
@@ -258,15 +262,18 @@ class ReplayPipeline:
                 continue
             ov = fp.overlap(self._footprint(target))
             if ov >= p.candidates.min_overlap:
-                scored.append((-ov, target))
-        scored.sort(key=lambda t: t[0])
+                near = target.robot == source.robot and abs(target.seq - source.seq) <= p.near_seq
+                scored.append((near, -ov, target))
+        # loop closures first: the submaps just before this one overlap it most, but the
+        # odometry chain already ties them; a distant revisit is what corrects drift
+        scored.sort(key=lambda t: (t[0], t[1]))
         if not scored:
             return 0
         index = index_graph(self.graph)
         accepted = 0
         covered: list[SubmapId] = []
         tries = 0
-        for _, target in scored:
+        for _, _, target in scored:
             if tries >= p.max_local_tries:
                 break
             if any(c.robot == target.robot and abs(c.seq - target.seq) <= p.covered_neighbours
@@ -305,14 +312,15 @@ class ReplayPipeline:
             self.inter_robot += 1
 
     def _global_matches(self, source: SubmapId, others: list[SubmapId]) -> int:
-        """Wide search of ``source`` (its component not yet joined to ``others``')."""
+        """Wide search of ``source`` (its component not yet joined to ``others``'): the targets
+        whose rotation-invariant shape descriptor is closest, not yet tried with it."""
         g = self.profile.global_search
-        cursor = self._global_cursor.get(source.robot, 0)
-        picks = [others[(cursor + k * 7919) % len(others)]
-                 for k in range(min(g.tries_per_submap, len(others)))]
-        self._global_cursor[source.robot] = cursor + 1
+        mine = self._descriptor(source)
+        ranked = sorted((float(np.abs(self._descriptor(t) - mine).sum()), t) for t in others
+                        if (t, source) not in self._tried)
+        picks = [t for _, t in ranked[:g.tries_per_submap]]
         flat = PosePrior(np.zeros(3), source="global")
-        for target in dict.fromkeys(picks):
+        for target in picks:
             if self._same_component(target, source):
                 continue  # joined by an earlier pick of this round
             res = self._try(self.global_matcher, target, source, flat, validate=False)
@@ -333,6 +341,22 @@ class ReplayPipeline:
                              if not self._same_component(h.target, h.source)]
             return 2
         return 0
+
+    def _descriptor(self, sid: SubmapId) -> NDArray[np.float64]:
+        """Normalised histogram of the occupied cells' distances from their centroid: the
+        same for any rotation and translation of the submap, so it ranks candidates for a
+        search in unknown frames at no cost."""
+        d = self._descriptors.get(sid)
+        if d is None:
+            pts = self.submaps[sid].occupied_points()
+            if len(pts) == 0:
+                d = np.zeros(_DESCRIPTOR_BINS)
+            else:
+                r = np.hypot(*(pts[:, :2] - pts[:, :2].mean(axis=0)).T)
+                h, _ = np.histogram(r, bins=_DESCRIPTOR_BINS, range=(0.0, _DESCRIPTOR_RANGE_M))
+                d = h / max(h.sum(), 1)
+            self._descriptors[sid] = d
+        return d
 
     def _agreeing(self, hyp: _Pending) -> _Pending | None:
         g = self.profile.global_search

@@ -22,9 +22,9 @@ class GlobalSearchOptions:
 
     window: SearchWindow = field(default_factory=lambda: SearchWindow(
         half_x_m=12.0, half_y_m=12.0, half_theta_deg=180.0, angles=48))
-    tries_per_submap: int = 3
+    tries_per_submap: int = 4
     """Targets from other components tried for each newly closed submap of an unjoined robot."""
-    min_score: float = 0.12
+    min_score: float = 0.09
     """Stricter than local matching: a global match has no prior to rule out look-alikes."""
     agree_m: float = 0.5
     agree_deg: float = 3.0
@@ -45,6 +45,10 @@ class ReplayProfile:
     max_local_tries: int = 4
     """Candidates matched per closed submap (most overlapping first): bounds the time a
     revisited area costs; the rest are near-duplicates of the constraints already found."""
+    near_seq: int = 8
+    """Same-robot targets within this many submaps of the source (about 30 m of travel) are
+    tried only after the distant ones: they overlap most but the odometry chain already ties
+    them, while a revisit after a loop is what corrects the drift."""
     covered_neighbours: int = 2
     """After a match to target T, T's neighbours within this many submaps are skipped for the
     same source (they would add nearly the same information)."""
