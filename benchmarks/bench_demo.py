@@ -43,7 +43,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     for name, faults in variants:
         r = run_demo(DemoOptions(scenario=args.scenario, duration_s=args.duration,
                                  scale=args.scale, faults=faults, runs_dir=ROOT / "runs",
-                                 settle_s=150.0, progress=lambda s: None))
+                                 settle_s=210.0, progress=lambda s: None))
         runs[name] = {k: r.get(k) for k in KEYS}
         runs[name]["run_dir"] = r.get("run_dir")
     if args.record:  # flags after the name reach the benchmark (as bench_optimizer notes)

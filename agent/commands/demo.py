@@ -23,9 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="robot seconds to simulate (default: the scenario's full routes)")
     p.add_argument("--scale", type=float, default=None,
                    help="simulated seconds per wall second (default: 3 for small, 1 for phase2)")
-    p.add_argument("--settle", type=float, default=150.0,
+    p.add_argument("--settle", type=float, default=210.0,
                    help="most robot seconds to wait after the robots finish for every agent to "
-                        "hold every item (default 150)")
+                        "hold every item (default 210)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget", type=float, default=10_000.0,
                    help="send budget per agent, bits per second of robot time (default 10000)")

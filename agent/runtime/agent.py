@@ -120,10 +120,11 @@ class Agent:
         self.transport = self._make_transport()
         await self.transport.start(loop)
         self.transport.subscribe(keys.fleet_all(self.fleet), self._on_sample)
-        # digests are mostly resync's traffic, so they wait for budget like its fetches; map
-        # and graph answers go at once (a person or a test is waiting), counted but not charged
+        # digests are mostly resync's traffic, so they are charged to the budget, as CONTROL:
+        # small, and a digest stuck behind a grid backlog would stall every catch-up; map and
+        # graph answers go at once (a person or a test is waiting), counted but not charged
         self.transport.queryable(keys.agent_digest(self.fleet, self.id), self._q_digest,
-                                 cls=MessageClass.GRID, budgeted=True)
+                                 cls=MessageClass.CONTROL, budgeted=True)
         self.transport.queryable(keys.agent_graph(self.fleet, self.id), self._q_graph)
         self.transport.queryable(keys.agent_map(self.fleet, self.id), self._q_map)
         self.resync = self._make_resync()

@@ -45,7 +45,7 @@ class DemoOptions:
     runs_dir: Path = Path("runs")
     run_dir: Path | None = None
     budget_bps: float = 10_000.0
-    settle_s: float = 150.0
+    settle_s: float = 210.0
     """Most clock seconds to wait, after the robots have processed their last readings, for
     every agent to hold every item."""
     wall_limit_s: float = 600.0
@@ -74,6 +74,19 @@ class FleetState:
     def same_items(self) -> bool:
         hs = list(self.hashes.values())
         return bool(hs) and None not in hs and len(set(hs)) == 1
+
+
+def store_entries(stores: dict[str, Path]) -> dict[str, dict[str, int]]:
+    """``key -> revision`` of the items each (stopped) agent's store holds: the end state read
+    from the source of truth itself, after the run."""
+    from agent.resync import is_item
+    from agent.store import Store
+
+    out = {}
+    for aid, path in stores.items():
+        with Store(path) as st:
+            out[aid] = {k: v for k, v in st.revisions().items() if is_item(k)}
+    return out
 
 
 def link_return_times(faults: Path | None, duration: float) -> list[float]:
@@ -205,6 +218,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     history: list[dict[str, Any]] = []
     converged_at: float | None = None
     final: FleetState | None = None
+    full: dict = {}
     try:
         with FleetObserver(fleet_name, endpoints) as obs:
             done_robots: set[str] = set()
@@ -253,7 +267,6 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     break
             if final is None or converged_at is None:
                 final = observe(obs, agents, clock.now(), full=True)
-                full = {a: obs.digest(a, timeout_s=5.0) for a in agents}
             raw_map = obs.map(master, {"format": "raw", "channel": "rgb"}, timeout_s=60.0)
     finally:
         codes = fleet.stop()
@@ -262,11 +275,15 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     for c in configs:
         p = Path(c.store.path).with_suffix(".summary.json")
         summaries[c.agent.id] = json.loads(p.read_text()) if p.exists() else None
-    recovery = recovery_from_stores({c.agent.id: Path(c.store.path) for c in configs},
-                                    link_return_times(opts.faults, duration), clock)
+    stores = {c.agent.id: Path(c.store.path) for c in configs}
+    recovery = recovery_from_stores(stores, link_return_times(opts.faults, duration), clock)
+    # what every agent held: at the moment the end state was seen (the fleet keeps running,
+    # and a loop closure found while the agents stop may not reach everyone), else at the stop
+    held = ({a: dict(d.entries) for a, d in full.items()} if converged_at is not None
+            else store_entries(stores))
     result = rep.build_report(
         scenario=sc, seed=opts.seed, robots=robots, master=master, duration=duration,
-        scale=scale, wall_s=wall_s, final=final, digests=full, summaries=summaries,
+        scale=scale, wall_s=wall_s, final=final, held=held, summaries=summaries,
         raw_map=raw_map, faults=opts.faults, exit_codes=codes,
         converged_at=converged_at, run_dir=run_dir, recovery=recovery)
     if opts.write_outputs:

@@ -16,7 +16,8 @@ Figures (``report.json`` keys; ``report.md`` shows the same):
 - ``kbit_per_s_per_robot``: the largest robot's sent kbit (puts and query replies, all
   classes) per second of robot time from time 0 until it stopped (``traffic`` splits by class).
 - ``all_agents_complete``: every agent holds exactly the same items (submap metas and grids at
-  the same revision, constraints, lockdowns) as every other: equal full digests.
+  the same revision, constraints, lockdowns) as every other: their full digests at the moment
+  the end state was seen, or (when it never was) their stores after the stop.
 - ``map_quality``: occupied-cell precision / recall against the world raster.
 - ``timings_ms``: optimiser, matcher and builder time per cycle (median, 95th pct, max).
 - ``wall_s``, ``realtime_factor``: wall time of the whole run and robot seconds per wall second.
@@ -156,7 +157,7 @@ def _timing(values: list[float]) -> dict[str, float]:
 
 
 def build_report(*, scenario, seed: int, robots: list[str], master: str, duration: float,
-                 scale: float, wall_s: float, final, digests: dict, summaries: dict,
+                 scale: float, wall_s: float, final, held: dict, summaries: dict,
                  raw_map: bytes | None, faults, exit_codes: dict,
                  converged_at: float | None, run_dir: Path,
                  recovery: list | None = None) -> dict[str, Any]:
@@ -177,7 +178,7 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
     ate_no_loops = baseline_without_loop_closures(master_store, summaries, gt)
     gmap = decode_raw_map(raw_map)
     # completeness: equal full digests, and each agent's missing items named
-    entries = {a: (d.entries if d is not None else None) for a, d in digests.items()}
+    entries = held  # agent -> key -> revision, at the end state (or from the stores)
     union: dict[str, int] = {}
     for e in entries.values():
         for k, v in (e or {}).items():
