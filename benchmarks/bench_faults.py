@@ -246,9 +246,10 @@ def markdown(r: dict[str, Any]) -> str:
               f"| | GCS RSS start / max / end | {_f((x['gcs_rss_mb'] or {}).get('start_mb'), 0)}"
               f" / {_f((x['gcs_rss_mb'] or {}).get('max_mb'), 0)} / "
               f"{_f((x['gcs_rss_mb'] or {}).get('end_mb'), 0)} MB | bounded |",
-              f"| | robot RSS max / largest growth over the second half | "
-              f"{_f(x['robot_rss_max_mb'], 0)} / {_f(x['robot_rss_growth_second_half_mb'], 0)}"
-              f" MB | bounded |",
+              f"| | robot RSS max / largest growth while running | "
+              f"{_f(x['robot_rss_max_mb'], 0)} / "
+              f"{_f(x.get('robot_rss_growth_mb', x.get('robot_rss_growth_second_half_mb')), 0)}"
+              f" MB | grows with the map only |",
               f"| | wall time | {_f(x['wall_s'], 0)} s | |"]
     if r.get("reused"):
         L += ["", f"Sections {', '.join(r['reused'])} are from the previous run of this "

@@ -48,7 +48,7 @@ def seed_items(fleet: str, robot: str = "r1", n: int = 3) -> list[tuple[str, int
         else:
             a = SubmapId(robot, 0)
             body = Constraint(id=constraint_id("gps", a), kind="gps", frm=a, z=(1.0, 2.0, 0.1),
-                              information=((25.0, 0.0, 0.0), (0.0, 25.0, 0.0), (0.0, 0.0, 0.0)),
+                              information=((25.0, 0.0, 0.0), (0.0, 25.0, 0.0), (0.0, 0.0, 100.0)),
                               stamp=1.0, origin=robot)
         seq += 1
         out.append((envelope.key_for(fleet, body), body.revision,

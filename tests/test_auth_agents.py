@@ -69,7 +69,7 @@ def test_keyed_fleet_over_mtls_drops_unsigned_forged_and_replayed(tmp_path):
             assert all(before.values()), "agents did not answer over mTLS"
             assert before["gcs"].count == len(items)
             gps = Constraint(id="gps:r1:1", kind="gps", frm=("r1", 1), z=(5.0, 2.0, 0.1),
-                             information=((25.0, 0, 0), (0, 25.0, 0), (0, 0, 0.0)),
+                             information=((25.0, 0, 0), (0, 25.0, 0), (0, 0, 100.0)),
                              stamp=50.0, origin="r1")
             k = envelope.key_for(fleet, gps)
             obs.session.put(k, envelope.encode(gps, "r1", 900, 50.0))                 # unsigned

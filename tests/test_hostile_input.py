@@ -81,7 +81,7 @@ def test_agents_reject_a_flood_of_bad_payloads_and_stay_unchanged(tmp_path):
                 assert counted + overflow >= 0.5 * sent["total"], (counted, overflow, sent)
             # still a working fleet member: a genuine new item is stored by both
             gps = Constraint(id="gps:r1:1", kind="gps", frm=("r1", 1), z=(5.0, 2.0, 0.1),
-                             information=((25.0, 0, 0), (0, 25.0, 0), (0, 0, 0.0)),
+                             information=((25.0, 0, 0), (0, 25.0, 0), (0, 0, 100.0)),
                              stamp=50.0, origin="r1")
             key = envelope.key_for(fleet, gps)
             obs.session.put(key, envelope.encode(gps, "r1", 99, 50.0))

@@ -61,13 +61,14 @@ class SyntheticRoute:
         poses = [p for _, p in walk]
         P = self.submap_period_s
         odo_info = np.diag([1 / self.odom_sigma_m**2] * 2 + [1 / 0.01**2])
-        gps_info = np.diag([1 / self.gps_sigma_m**2] * 2 + [0.0])
+        # GPS position and a compass heading (0.1 rad), as the front-end's gated priors carry
+        gps_info = np.diag([1 / self.gps_sigma_m**2] * 2 + [1 / 0.1**2])
         for k in range(n):
             sid = SubmapId(self.robot, k)
             t_open = k * P
             if t_open > duration_s:
                 return
-            noisy = poses[k] + np.r_[rng.normal(0, self.gps_sigma_m, 2), 0.0]
+            noisy = poses[k] + np.r_[rng.normal(0, self.gps_sigma_m, 2), rng.normal(0, 0.1)]
             yield t_open, GpsPrior(sid, noisy, gps_info, t_open), (sid, np.zeros(3))
             half = scan_submap(world, poses[k], sid, stamp=t_open + P / 2, step_m=2.0)
             half.closed, half.revision = False, 1
@@ -282,10 +283,14 @@ def summarise(opts: LoadOptions, ids: list[str], rss, summaries, missing, held,
         s = rss[a]
         if not s:
             continue
+        ts = np.array([t for t, _ in s])
         kb = np.array([v for _, v in s])
-        half = len(kb) // 2
+        # growth while running: from half-way through the routes (imports, lazy loads done)
+        # to the end; the first half of the routes would still count the interpreter start
+        steady = np.flatnonzero(ts >= 0.5 * opts.duration_s)
+        base = kb[steady[0]] if steady.size else kb[0]
         mem[a] = {"start_mb": kb[0] / 1024, "max_mb": kb.max() / 1024, "end_mb": kb[-1] / 1024,
-                  "second_half_growth_mb": (kb[-1] - kb[half]) / 1024 if half else 0.0}
+                  "running_growth_mb": (kb[-1] - base) / 1024}
     robots = [a for a in ids if a != "gcs"]
     ratio = [cyc[a]["cycles"] / max(cyc[a]["expected"], 1) for a in ids]
     return {
@@ -298,8 +303,8 @@ def summarise(opts: LoadOptions, ids: list[str], rss, summaries, missing, held,
         "cycles": cyc,
         "gcs_rss_mb": mem.get("gcs"),
         "robot_rss_max_mb": max((mem[a]["max_mb"] for a in robots if a in mem), default=None),
-        "robot_rss_growth_second_half_mb": max(
-            (mem[a]["second_half_growth_mb"] for a in robots if a in mem), default=None),
+        "robot_rss_growth_mb": max(
+            (mem[a]["running_growth_mb"] for a in robots if a in mem), default=None),
         "memory": mem,
     }
 
