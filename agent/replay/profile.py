@@ -22,10 +22,10 @@ class GlobalSearchOptions:
 
     window: SearchWindow = field(default_factory=lambda: SearchWindow(
         half_x_m=12.0, half_y_m=12.0, half_theta_deg=180.0, angles=48))
-    tries_per_submap: int = 4
+    tries_per_submap: int = 6
     """Targets from other components tried for each newly closed submap of an unjoined robot."""
-    min_score: float = 0.09
-    """Stricter than local matching: a global match has no prior to rule out look-alikes."""
+    min_score: float = 0.07
+    """As for local matching; what guards against look-alikes is the agreement of two matches."""
     agree_m: float = 0.5
     agree_deg: float = 3.0
     """Two global matches (different source submaps) must imply the same alignment within these
