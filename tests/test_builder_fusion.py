@@ -172,3 +172,40 @@ def test_early_stop_loses_nothing(scene):
     np.testing.assert_array_equal(fast[0], full[0])
     np.testing.assert_array_equal(fast[1], full[1])
     assert (full[0] != 128).mean() > 0.1
+
+
+def _occupancy_raster(n: int, seed: int) -> np.ndarray:
+    """A padded R raster of 3 x 2 tiles, with occupied cells up to its edges."""
+    rng = np.random.default_rng(seed)
+    r = rng.choice(np.array([0, 128, 200, 255], dtype=np.uint8), size=(64, 96),
+                   p=[0.5, 0.3, 0.05, 0.15])
+    return np.pad(r, n, constant_values=0)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.1, 0.2, 0.24])
+def test_whole_window_blur_equals_tile_blur(sigma):
+    from agent.mapbuilder.builder import reference
+
+    n = BuilderOptions(blur_sigma_m=sigma).blur_taps_half
+    r_pad = _occupancy_raster(n, seed=int(sigma * 100))
+    txy = np.array([[x, y] for y in range(2) for x in range(3)])
+    tiles = reference.blur_tiles(r_pad, n, txy)
+    whole = reference.blur_window(r_pad, n)
+    assert whole.shape == (64, 96)
+    as_tiles = whole.reshape(2, 32, 3, 32).transpose(0, 2, 1, 3).reshape(6, 32, 32)
+    np.testing.assert_array_equal(as_tiles, tiles)
+    assert tiles.max() > 0
+
+
+@pytest.mark.gpu
+def test_blur_shader_equals_reference(gpu):
+    # on a CPU adapter the builder blurs on the host; the shader (for real GPUs) must agree
+    from agent.mapbuilder.builder import reference
+    from agent.mapbuilder.builder.gpu import GpuKernels
+
+    kernels = GpuKernels(gpu, 1 << 16)
+    for n in (1, 8):
+        r_pad = _occupancy_raster(n, seed=n)
+        txy = np.array([[x, y] for y in range(2) for x in range(3)])
+        np.testing.assert_array_equal(kernels.blur(r_pad, n, txy),
+                                      reference.blur_tiles(r_pad, n, txy))

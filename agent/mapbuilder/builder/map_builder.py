@@ -224,24 +224,43 @@ class MapBuilder:
     def _blur(self, region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
               dirty: NDArray[np.bool_], stats: RenderStats) -> None:
         """Recompute G on the tiles within one tile of a redrawn one; tiles with no occupied
-        cell within one tile are 0 without asking a kernel."""
+        cell within one tile are 0 without asking a kernel. Only the bounding box of those
+        tiles (plus the kernel's reach) is read, so an incremental render touches no more."""
         n = self.options.blur_taps_half
         near = _dilate(dirty, region)
-        occ = (r_map > OCCUPIED_THRESHOLD).reshape(region.tiles_y, TILE, region.tiles_x, TILE)
-        has_occ = _dilate(occ.any(axis=(1, 3)).reshape(-1), region)
+        ty0, ty1, tx0, tx1 = _tile_box(near, region, margin=1)
+        sub_r = r_map[ty0 * TILE:ty1 * TILE, tx0 * TILE:tx1 * TILE]
+        occ = (sub_r > OCCUPIED_THRESHOLD).reshape(ty1 - ty0, TILE, tx1 - tx0, TILE)
+        has_occ = np.zeros((region.tiles_y, region.tiles_x), dtype=bool)
+        has_occ[ty0:ty1, tx0:tx1] = occ.any(axis=(1, 3))
+        has_occ = _dilate(has_occ.reshape(-1), region)
         bt = np.flatnonzero(near & has_occ)
         _put_tiles(g_map, region, np.flatnonzero(near & ~has_occ), np.uint8(0))
         stats.tiles_blurred = int(bt.size)
         if bt.size == 0:
             return
-        r_pad = np.pad(r_map, n, constant_values=0) if n else r_map
-        txy = np.stack([bt % region.tiles_x, bt // region.tiles_x], axis=-1)
-        if self._kernels is not None:
-            g_t = self._kernels.blur(r_pad, n, txy)
-            stats.gpu_bytes = self._kernels.gpu_bytes
-        else:
-            g_t = reference.blur_tiles(r_pad, n, txy)
-        _put_tiles(g_map, region, bt, g_t)
+        kernels = self._kernels
+        if kernels is not None and not kernels.ctx.is_cpu:
+            r_pad = np.pad(r_map, n, constant_values=0) if n else r_map
+            txy = np.stack([bt % region.tiles_x, bt // region.tiles_x], axis=-1)
+            g_t = kernels.blur(r_pad, n, txy)
+            stats.gpu_bytes = kernels.gpu_bytes
+            _put_tiles(g_map, region, bt, g_t)
+            return
+        # host blur over the blurred tiles' bounding box, with n cells of context around it
+        bmask = np.zeros(region.n_tiles, dtype=bool)
+        bmask[bt] = True
+        by0, by1, bx0, bx1 = _tile_box(bmask, region, margin=0)
+        y0, y1, x0, x1 = by0 * TILE, by1 * TILE, bx0 * TILE, bx1 * TILE
+        r_win = np.zeros((y1 - y0 + 2 * n, x1 - x0 + 2 * n), dtype=np.uint8)
+        sy0, sy1 = max(y0 - n, 0), min(y1 + n, region.height)
+        sx0, sx1 = max(x0 - n, 0), min(x1 + n, region.width)
+        r_win[sy0 - (y0 - n):sy1 - (y0 - n), sx0 - (x0 - n):sx1 - (x0 - n)] = \
+            r_map[sy0:sy1, sx0:sx1]
+        g_win = reference.blur_window(r_win, n)
+        lx, ly = bt % region.tiles_x - bx0, bt // region.tiles_x - by0
+        tiles = g_win.reshape(by1 - by0, TILE, bx1 - bx0, TILE)[ly, :, lx, :]
+        _put_tiles(g_map, region, bt, tiles)
 
     def _drawn_poses(self, ids: list[SubmapId], versions: list[tuple],
                      poses: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -327,6 +346,19 @@ def _put_tiles(dst: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64],
         return
     view = dst.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
     view[tiles // region.tiles_x, :, tiles % region.tiles_x, :] = data
+
+
+def _tile_box(mask: NDArray[np.bool_], region: Region, margin: int
+              ) -> tuple[int, int, int, int]:
+    """``ty0, ty1, tx0, tx1`` (half-open) of the marked tiles, grown by ``margin`` tiles and
+    clipped to the region."""
+    m = mask.reshape(region.tiles_y, region.tiles_x)
+    rows = np.flatnonzero(m.any(axis=1))
+    cols = np.flatnonzero(m.any(axis=0))
+    if rows.size == 0:
+        return 0, 0, 0, 0
+    return (max(int(rows[0]) - margin, 0), min(int(rows[-1]) + 1 + margin, region.tiles_y),
+            max(int(cols[0]) - margin, 0), min(int(cols[-1]) + 1 + margin, region.tiles_x))
 
 
 def _dilate(mask: NDArray[np.bool_], region: Region) -> NDArray[np.bool_]:

@@ -171,3 +171,28 @@ def blur_tiles(r_padded: NDArray[np.uint8], n: int, tiles_xy: NDArray[np.int64]
     hrow = (hsum * 255 + half) >> shift  # (m, span, TILE)
     vsum = sum(w[k] * hrow[:, k:k + TILE, :] for k in range(2 * n + 1))
     return ((vsum + half) >> shift).astype(np.uint8)
+
+
+def blur_window(r_padded: NDArray[np.uint8], n: int) -> NDArray[np.uint8]:
+    """G of every cell of a window: ``r_padded`` is its R with ``n`` cells of context (or of
+    unoccupied padding) on every side; the result is ``n`` cells smaller on every side.
+
+    The same integers as :func:`blur_tiles` (and the shader), computed as 2n pairwise sums per
+    axis over whole arrays (the binomial weights are the n-fold convolution of ``[1, 1]``):
+    exact integer arithmetic, no per-tile windows. On a CPU adapter this is several times
+    faster than the blur shader, so the builder uses it there.
+    """
+    # int32 unless 255 * 4**n overflows it (n > 11, the widest kernels)
+    wide = np.int64 if 255 * 4**n >= 2**31 else np.int32
+    occ = (r_padded > OCCUPIED_THRESHOLD).astype(wide)
+    if n == 0:
+        return (occ * 255).astype(np.uint8)
+    shift = 2 * n
+    half = 1 << (shift - 1)
+    s = occ
+    for _ in range(shift):
+        s = s[:, :-1] + s[:, 1:]
+    h = (s * 255 + half) >> shift
+    for _ in range(shift):
+        h = h[:-1] + h[1:]
+    return ((h + half) >> shift).astype(np.uint8)
