@@ -54,9 +54,10 @@ class DemoOptions:
     progress: Callable[[str], None] | None = None
     write_outputs: bool = True
     cycle: dict[str, Any] = field(default_factory=dict)
-    resync: dict[str, Any] = field(default_factory=lambda: {"period_s": 15.0, "timeout_s": 5.0})
-    """Resync every 15 robot seconds with 5 s reply timeouts: the demo's 2 shared cores answer
-    slowly, and a missed fetch waits a whole round; rounds much more often than this fetch
+    resync: dict[str, Any] = field(default_factory=lambda: {"period_s": 15.0, "timeout_s": 15.0})
+    """Resync every 15 robot seconds with 15 s reply timeouts: replies wait for their origin's
+    budget (behind its own grid backlog) and the demo's 2 shared cores answer slowly, and a
+    fetch that times out waits for a later full round; rounds much more often than this fetch
     grids that are only waiting in their origin's send queue, paying for them twice."""
 
 
