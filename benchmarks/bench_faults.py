@@ -241,6 +241,8 @@ def markdown(r: dict[str, Any]) -> str:
         L += [f"| load: {x['robots']} robots + GCS, {_f(x['robot_seconds'], 0)} s robot time "
               f"at {x['clock_scale']}x | nothing lost / closed submaps | {x['nothing_lost']} / "
               f"{x['closed_submaps']} | all |",
+              f"| | every agent's digest equal, robot time | {_f(x.get('converged_at_s'), 0)}"
+              f" s | after the routes end at {_f(x['robot_seconds'], 0)} s |",
               f"| | cycles run / expected: min, median | {_f(x['cycle_rate_min'], 2)}, "
               f"{_f(x['cycle_rate_median'], 2)} | 1.0 |",
               f"| | GCS RSS start / max / end | {_f((x['gcs_rss_mb'] or {}).get('start_mb'), 0)}"

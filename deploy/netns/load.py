@@ -26,6 +26,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -231,10 +232,11 @@ def run_load(opts: LoadOptions, run_dir: Path, progress=None) -> dict[str, Any]:
                             rss[a].append((now, kb))
                 if now < opts.duration_s:
                     continue
-                hashes = set()
-                for a in ids:
-                    d = obs.digest(a, compact=True, timeout_s=2.0)
-                    hashes.add(d.hash if d is not None else None)
+                # all agents at once: one round takes one reply time, not 21
+                with ThreadPoolExecutor(max_workers=8) as pool:
+                    ds = list(pool.map(lambda a: obs.digest(a, compact=True, timeout_s=2.0),
+                                       ids))
+                hashes = {d.hash if d is not None else None for d in ds}
                 say(f"t={now:.0f}: {len(hashes)} distinct holdings")
                 if len(hashes) == 1 and None not in hashes:
                     converged_at = now
@@ -297,7 +299,9 @@ def summarise(opts: LoadOptions, ids: list[str], rss, summaries, missing, held,
         "robots": opts.robots, "robot_seconds": opts.duration_s, "clock_scale": opts.scale,
         "wall_s": wall_s, "converged_at_s": converged_at,
         "items": len(held.get("gcs", {})), "missing": {a: len(m) for a, m in missing.items()},
-        "nothing_lost": not any(missing.values()) and converged_at is not None,
+        # every agent's store holds every item at the end (checked on the files)
+        "nothing_lost": not any(missing.values()),
+        "same_items_seen_live": converged_at is not None,
         "closed_submaps": len(analysis.closed_grids(held.get("gcs", {}))),
         "cycle_rate_min": float(min(ratio)), "cycle_rate_median": float(np.median(ratio)),
         "cycles": cyc,
