@@ -20,6 +20,7 @@ def test_twenty_robots_and_gcs_keep_up(tmp_path):
                        startup_s=15.0, settle_s=120.0, wall_limit_s=150.0)
     r = run_load(opts, tmp_path)
     assert r["nothing_lost"], r["missing"]
+    assert r["same_items_seen_live"]  # every agent's digest matched before the settle ran out
     assert r["closed_submaps"] >= 20 * 2
     assert r["cycle_rate_min"] >= 0.7, {a: c for a, c in r["cycles"].items()
                                         if c["cycles"] < 0.7 * c["expected"]}
