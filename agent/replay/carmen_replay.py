@@ -10,8 +10,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from agent.eval.relations import RelationsResult, read_relations, relations_error
 from agent.io.carmen import CarmenReport, read_carmen
 from agent.io.split import split_log
@@ -44,15 +42,19 @@ def replay_carmen(path: str | Path, robots: int = 1, profile: ReplayProfile | st
         raise ValueError(f"replay: --robots must be >= 1, got {robots}")
     prof = load_profile(profile) if isinstance(profile, str) else profile
     report = CarmenReport()
-    readings = list(read_carmen(path, report))
+    readings = []
+    first = None
+    for r in read_carmen(path, report):  # stamp order: a slice stops reading at its end
+        if first is None:
+            first = r.stamp
+        if duration is not None and r.stamp >= first + start + duration:
+            break
+        if r.stamp >= first + start:
+            readings.append(r)
     if not report.ok:
         raise ValueError(f"replay: {report.summary()}")
     if not readings:
-        raise ValueError(f"replay: {path} holds no readings")
-    t0 = readings[0].stamp + start
-    if start or duration is not None:
-        t1 = np.inf if duration is None else t0 + duration
-        readings = [r for r in readings if t0 <= r.stamp < t1]
+        raise ValueError(f"replay: {path} holds no readings (in the chosen time span)")
     total = sum(isinstance(r, LaserScan) for r in readings)
     if total == 0:
         raise ValueError(f"replay: no laser scans in {path} (in the chosen time span)")
