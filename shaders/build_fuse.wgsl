@@ -33,8 +33,11 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> result: array<u32>;
 @group(0) @binding(6) var<uniform> params: Params;
 
-fn r_at(blk: u32, inner: u32) -> u32 {
-    if (blk < params.split) {
+// `two`: whether the pool reaches into the second binding. The entry points pass a constant,
+// so the compiler drops the test where one binding holds every block (10 % of the kernel's
+// time on lavapipe).
+fn r_at(blk: u32, inner: u32, two: bool) -> u32 {
+    if (!two || blk < params.split) {
         let c = blk * 256u + inner;
         return (rdata[c >> 2u] >> ((c & 3u) * 8u)) & 0xffu;
     }
@@ -43,9 +46,51 @@ fn r_at(blk: u32, inner: u32) -> u32 {
 }
 
 const COLUMN: i32 = 32;
+const NONE: u32 = 0xffffffffu;
+const PENDING: u32 = 8u;
+
+// The cost of a cell at fixed-point submap coordinates (u_fx, v_fx) of entry e's submap, or
+// NONE; with its block-table slot << 8 | cell within the block. `bound`: the cost already
+// held, so a cell whose distance and age alone exceed it is not looked up.
+fn cell_cost(u_fx: i32, v_fx: i32, g: vec4<i32>, t: vec4<i32>, bound: u32, two: bool
+             ) -> vec2<u32> {
+    let u = u_fx >> 16u;
+    let v = v_fx >> 16u;
+    if (u < 0 || v < 0 || u >= g.x || v >= g.y) {
+        return vec2<u32>(NONE, 0u);
+    }
+    let dc = u - g.w;
+    let dr = v - t.x;
+    let base = u32(dc * dc + dr * dr) * u32(t.z) + u32(t.y);
+    if (base + u32(t.w) > bound) {
+        return vec2<u32>(NONE, 0u);
+    }
+    let slot = u32(g.z + (v >> 4u) * ((g.x + 15) >> 4u) + (u >> 4u));
+    let blk = blocks[slot].x;
+    if (blk == NONE) {
+        return vec2<u32>(NONE, 0u);
+    }
+    let inner = u32((v & 15) * 16 + (u & 15));
+    let r = r_at(blk, inner, two);
+    if (r == 128u) {
+        return vec2<u32>(NONE, 0u);
+    }
+    let unc = 127u - min(u32(abs(i32(r) - 128)), 127u);
+    return vec2<u32>(base + unc * params.wc, (slot << 8u) | inner);
+}
 
 @compute @workgroup_size(32, 1)
 fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    fuse_tile(wid, lid, true);
+}
+
+// the same where every R block lies in the first binding
+@compute @workgroup_size(32, 1)
+fn fuse_one(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    fuse_tile(wid, lid, false);
+}
+
+fn fuse_tile(wid: vec3<u32>, lid: vec3<u32>, two: bool) {
     let job = wid.y + wid.z * 65535u;
     if (job >= params.n_jobs) {
         return;
@@ -54,17 +99,21 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     let span = jobs[job];
     var best: array<u32, 32>;
     var best_sub: array<u32, 32>;
-    var best_slot: array<u32, 32>;
-    var best_inner: array<u32, 32>;
+    var best_at: array<u32, 32>; // block-table slot << 8 | cell within the block
     for (var c = 0; c < COLUMN; c = c + 1) {
-        best[c] = 0xffffffffu;
-        best_sub[c] = 0xffffffffu;
+        best[c] = NONE;
+        best_sub[c] = NONE;
     }
-    var worst = 0xffffffffu; // the largest best cost of the column
+    var worst = NONE;     // the largest best cost of the column (NONE while a cell is open)
+    var known_worst = 0u; // the largest finite best cost
+    var open = 32u;       // cells of the column without a known value yet
     let last = span.x + span.y;
-    for (var k = span.x; k < last; k = k + 1u) {
+    var k = span.x;
+    // phase 1, every cell of the column: until the known cells are settled (the next bound
+    // exceeds their worst best) and few cells remain open
+    for (; k < last; k = k + 1u) {
         let e = entries[k];
-        if (u32(e.y) > worst) {
+        if (u32(e.y) > worst || (u32(e.y) > known_worst && open <= PENDING)) {
             break;
         }
         let sub = u32(e.x);
@@ -74,51 +123,71 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         var u_fx = e.z + a.x * di;
         var v_fx = e.w + a.z * di;
         for (var c = 0; c < COLUMN; c = c + 1) {
-            let u = u_fx >> 16u;
-            let v = v_fx >> 16u;
+            let hit = cell_cost(u_fx, v_fx, g, t, best[c], two);
             u_fx = u_fx + a.y;
             v_fx = v_fx + a.w;
-            if (u < 0 || v < 0 || u >= g.x || v >= g.y) {
-                continue;
-            }
-            let dc = u - g.w;
-            let dr = v - t.x;
-            let base = u32(dc * dc + dr * dr) * u32(t.z) + u32(t.y);
-            if (base + u32(t.w) > best[c]) {
-                continue;
-            }
-            let slot = u32(g.z + (v >> 4u) * ((g.x + 15) >> 4u) + (u >> 4u));
-            let blk = blocks[slot].x;
-            if (blk == 0xffffffffu) {
-                continue;
-            }
-            let inner = u32((v & 15) * 16 + (u & 15));
-            let r = r_at(blk, inner);
-            if (r == 128u) {
-                continue;
-            }
-            let unc = 127u - min(u32(abs(i32(r) - 128)), 127u);
-            let cost = base + unc * params.wc;
-            if (cost < best[c] || (cost == best[c] && sub < best_sub[c])) {
-                best[c] = cost;
+            if (hit.x < best[c] || (hit.x == best[c] && hit.x != NONE && sub < best_sub[c])) {
+                best[c] = hit.x;
                 best_sub[c] = sub;
-                best_slot[c] = slot;
-                best_inner[c] = inner;
+                best_at[c] = hit.y;
             }
         }
         worst = 0u;
+        known_worst = 0u;
+        open = 0u;
         for (var c = 0; c < COLUMN; c = c + 1) {
             worst = max(worst, best[c]);
+            if (best[c] == NONE) {
+                open = open + 1u;
+            } else {
+                known_worst = max(known_worst, best[c]);
+            }
+        }
+    }
+    // phase 2, the rest of the list for the open cells only (the settled ones cannot improve)
+    if (k < last && open > 0u) {
+        var pend: array<i32, 32>;
+        var n = 0u;
+        for (var c = 0; c < COLUMN; c = c + 1) {
+            if (best[c] == NONE) {
+                pend[n] = c;
+                n = n + 1u;
+            }
+        }
+        for (; k < last; k = k + 1u) {
+            let e = entries[k];
+            var pw = 0u;
+            for (var i = 0u; i < n; i = i + 1u) {
+                pw = max(pw, best[pend[i]]);
+            }
+            if (u32(e.y) > pw) {
+                break;
+            }
+            let sub = u32(e.x);
+            let a = subs[3u * sub];
+            let g = subs[3u * sub + 1u];
+            let t = subs[3u * sub + 2u];
+            for (var i = 0u; i < n; i = i + 1u) {
+                let c = pend[i];
+                let hit = cell_cost(e.z + a.x * di + a.y * c, e.w + a.z * di + a.w * c, g, t,
+                                    best[c], two);
+                if (hit.x < best[c] || (hit.x == best[c] && hit.x != NONE && sub < best_sub[c])) {
+                    best[c] = hit.x;
+                    best_sub[c] = sub;
+                    best_at[c] = hit.y;
+                }
+            }
         }
     }
     for (var c = 0; c < COLUMN; c = c + 1) {
         var packed = 128u;
-        if (best_sub[c] != 0xffffffffu) {
-            let pair = blocks[best_slot[c]];
-            let r = r_at(pair.x, best_inner[c]);
+        if (best_sub[c] != NONE) {
+            let inner = best_at[c] & 0xffu;
+            let pair = blocks[best_at[c] >> 8u];
+            let r = r_at(pair.x, inner, two);
             var b = 0u;
-            if (pair.y != 0xffffffffu) {
-                let bc = pair.y * 256u + best_inner[c];
+            if (pair.y != NONE) {
+                let bc = pair.y * 256u + inner;
                 b = (bdata[bc >> 2u] >> ((bc & 3u) * 8u)) & 0xffu;
             }
             packed = r | (b << 8u);

@@ -35,6 +35,8 @@ class GpuSink:
         self.r1: Any = None
         self.b: Any = None
         self.index: Any = None
+        self.uses_hi = False
+        """Whether any R block lies in the second binding (else the cheaper entry point)."""
 
     @property
     def nbytes(self) -> int:
@@ -48,6 +50,10 @@ class GpuSink:
         self.r1 = self.ctx.storage_buffer(size=max(r_blocks - self.split, 1) * BLOCK_CELLS)
         self.b = self.ctx.storage_buffer(size=max(b_blocks, 1) * BLOCK_CELLS)
         self.index = self.ctx.storage_buffer(size=max(index_pairs, 1) * 8)
+        self.uses_hi = False
+        if index_pairs >= 1 << 24:  # the shader packs a block-table slot into 24 bits
+            raise ValueError(f"MapBuilder: {index_pairs} submap blocks exceed the shader's "
+                             f"2**24; render a smaller window")
 
     def write(self, r_at: int, r: NDArray[np.uint8], b_at: int, b: NDArray[np.uint8],
               index_at: int, index: NDArray[np.uint32]) -> None:
@@ -58,6 +64,7 @@ class GpuSink:
         if r.size > n0 * BLOCK_CELLS:
             at1 = max(r_at, self.split) - self.split
             queue.write_buffer(self.r1, at1 * BLOCK_CELLS, r[n0 * BLOCK_CELLS:].tobytes())
+            self.uses_hi = True
         if b.size:
             queue.write_buffer(self.b, b_at * BLOCK_CELLS, b.tobytes())
         if index.size:
@@ -74,6 +81,7 @@ class GpuKernels:
     def __init__(self, ctx: GpuContext, split_blocks: int) -> None:
         self.ctx = ctx
         self.fuse_pipe = ctx.pipeline(FUSE_SHADER, "fuse")
+        self.fuse_one_pipe = ctx.pipeline(FUSE_SHADER, "fuse_one")
         self.blur_pipe = ctx.pipeline(BLUR_SHADER, "blur")
         self.sink = GpuSink(ctx, split_blocks)
         self.gpu_bytes = 0
@@ -118,8 +126,8 @@ class GpuKernels:
                 6: ctx.uniform_buffer(params), 7: self.sink.index, 8: self.sink.r1}
         self.gpu_bytes = sum(bufs[k].size for k in (0, 1, 2, 5))
         gy, gz = _job_groups(m)
-        ctx.dispatch(self.fuse_pipe, ctx.bind_group(self.fuse_pipe, bufs),
-                     (FUSE_GROUPS_PER_TILE, gy, gz))
+        pipe = self.fuse_pipe if self.sink.uses_hi else self.fuse_one_pipe
+        ctx.dispatch(pipe, ctx.bind_group(pipe, bufs), (FUSE_GROUPS_PER_TILE, gy, gz))
         packed = ctx.read(out, np.uint32, m * TILE * TILE).reshape(m, TILE, TILE)
         for k in (0, 1, 2, 5):
             bufs[k].destroy()
