@@ -139,7 +139,7 @@ class ZenohConfig(_Section):
 class BudgetConfig(_Section):
     """The token bucket every message this agent sends draws from."""
 
-    bps: float = Field(default=10_000.0, gt=0)
+    bps: float = Field(default=60_000.0, gt=0)
     """Bits per second of robot (clock) time; the paper's UGVs used about 10 kbit/s."""
     burst_bits: float | None = Field(default=None, gt=0)
     """Bucket depth; None = two seconds' worth."""

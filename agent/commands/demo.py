@@ -27,8 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="most robot seconds to wait after the robots finish for every agent to "
                         "hold every item (default 210)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--budget", type=float, default=10_000.0,
-                   help="send budget per agent, bits per second of robot time (default 10000)")
+    p.add_argument("--budget", type=float, default=60_000.0,
+                   help="send budget per agent, bits per second of robot time (default 60000: "
+                        "the paper's 500 kbit/s mapping budget shared by 8 agents)")
     p.add_argument("--runs", type=Path, default=Path("runs"),
                    help="folder for run directories (default: runs/)")
     p.add_argument("--json", action="store_true", help="print report.json to stdout at the end")

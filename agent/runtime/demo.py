@@ -44,7 +44,7 @@ class DemoOptions:
     seed: int = 0
     runs_dir: Path = Path("runs")
     run_dir: Path | None = None
-    budget_bps: float = 10_000.0
+    budget_bps: float = 60_000.0
     settle_s: float = 210.0
     """Most clock seconds to wait, after the robots have processed their last readings, for
     every agent to hold every item."""
