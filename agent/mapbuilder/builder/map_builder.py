@@ -43,14 +43,6 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(slots=True)
-class _Drawn:
-    """What a submap looked like when its tiles were last drawn."""
-
-    pose: NDArray[np.float64]
-    version: tuple
-
-
-@dataclass(slots=True)
 class _Frame:
     """The cached last render."""
 
@@ -59,7 +51,10 @@ class _Frame:
     g: NDArray[np.uint8]
     b: NDArray[np.uint8]
     ids: list[SubmapId]
-    drawn: dict[SubmapId, _Drawn]
+    # what each submap (frame numbering) looked like when its tiles were drawn
+    drawn_at: dict[SubmapId, int]
+    drawn_poses: NDArray[np.float64]
+    drawn_versions: list[tuple]
     # every (submap, tile) entry of the frame, unsorted; lbd = lower bound without age
     e_sub: NDArray[np.int64]
     e_tile: NDArray[np.int64]
@@ -169,8 +164,8 @@ class MapBuilder:
         pose_arr = pose_arr[inside]
         table = submap_table(subs, pose_arr, region, opts)
         offsets = self._store.sync(subs)
-        known = known_block_tables(self._store, subs)
-        table.floor = min_uncertainties(self._store, subs) * self._wc
+        known, floors = self._store.derived(subs, _block_facts)
+        table.floor = floors * self._wc
 
         frame = self._frame
         stats = RenderStats(tiles_total=region.n_tiles, submaps_in_region=len(subs),
@@ -212,8 +207,8 @@ class MapBuilder:
                 _put_tiles(b_map, region, busy.tiles, b_t)
             self._blur(region, r_map, g_map, dirty, stats)
         self._frame = _Frame(region=region, r=r_map, g=g_map, b=b_map, ids=ids,
-                             drawn={k: _Drawn(pose_arr[i].copy(), versions[i])
-                                    for i, k in enumerate(ids)},
+                             drawn_at={k: i for i, k in enumerate(ids)},
+                             drawn_poses=pose_arr.copy(), drawn_versions=versions,
                              e_sub=e[0], e_tile=e[1], e_lbd=e[2], e_bu=e[3], e_bv=e[4])
         self.stats = stats
         return GlobalMap(r=r_map.copy(), g=g_map.copy(), b=b_map.copy(), origin=region.origin,
@@ -268,13 +263,8 @@ class MapBuilder:
         frame = self._frame
         if frame is None or not ids:
             return poses
-        same = np.zeros(len(ids), dtype=bool)
-        old = poses.copy()
-        for i, (k, ver) in enumerate(zip(ids, versions, strict=True)):
-            d = frame.drawn.get(k)
-            if d is not None and d.version == ver:
-                same[i] = True
-                old[i] = d.pose
+        same, old = _as_drawn(frame, ids, versions)
+        old = np.where(same[:, None], old, poses)
         opts = self.options
         dxy = np.hypot(poses[:, 0] - old[:, 0], poses[:, 1] - old[:, 1])
         dth = np.abs(np.remainder(poses[:, 2] - old[:, 2] + np.pi, 2 * np.pi) - np.pi)
@@ -286,14 +276,8 @@ class MapBuilder:
                      ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
         """Tiles to redraw, submaps (new numbering) whose entries must be rebuilt, and old
         submaps (old numbering) whose cached entries still hold."""
-        changed = np.ones(len(ids), dtype=bool)
-        old = np.full((len(ids), 3), np.nan)
-        for i, (k, ver) in enumerate(zip(ids, versions, strict=True)):
-            d = frame.drawn.get(k)
-            if d is not None and d.version == ver:
-                changed[i] = False
-                old[i] = d.pose
-        changed |= np.any(old != poses, axis=1)
+        same, old = _as_drawn(frame, ids, versions)
+        changed = ~same | np.any(old != poses, axis=1)
         current = set(ids)
         changed_ids = {ids[i] for i in np.flatnonzero(changed)}
         keep = np.array([k in current and k not in changed_ids for k in frame.ids], dtype=bool)
@@ -327,6 +311,22 @@ class MapBuilder:
         end = np.searchsorted(tile, tiles, side="right")
         return TileLists(tiles=tiles, start=start, count=end - start, sub=sub, lb=lb, bu=bu,
                          bv=bv)
+
+
+def _block_facts(store: PackedSubmaps, subs: list[Submap]
+                 ) -> tuple[tuple[NDArray[np.int64], ...], NDArray[np.int64]]:
+    return known_block_tables(store, subs), min_uncertainties(store, subs)
+
+
+def _as_drawn(frame: _Frame, ids: list[SubmapId], versions: list[tuple]
+              ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """Which of ``ids`` the frame drew with the same grid, and at which pose (NaN if not)."""
+    at = np.array([frame.drawn_at.get(k, -1) for k in ids], dtype=np.int64)
+    same = np.array([i >= 0 and frame.drawn_versions[i] == v
+                     for i, v in zip(at.tolist(), versions, strict=True)], dtype=bool)
+    old = np.full((len(ids), 3), np.nan)
+    old[same] = frame.drawn_poses[at[same]]
+    return same, old
 
 
 def _select(lists: TileLists, keep: NDArray[np.bool_]) -> TileLists:

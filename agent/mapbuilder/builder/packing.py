@@ -107,6 +107,9 @@ class PackedSubmaps:
         self.used = [0, 0, 0]  # r blocks, b blocks, index pairs
         self.slots: dict[SubmapId, _Slot] = {}
         self.bytes_written = 0
+        self.generation = 0
+        """Counts changes of ``slots``, so that tables derived from them can be cached."""
+        self._tables: tuple | None = None
 
     def sync(self, submaps: list[Submap]) -> NDArray[np.int64]:
         """Block-table offsets of ``submaps``, uploading the new and the changed ones."""
@@ -157,6 +160,16 @@ class PackedSubmaps:
         self.slots[sm.id] = _Slot(index_at=i_at, version=_version(sm), known=known,
                                   min_uncertainty=min_unc)
         self.used = [r_at + p.r.shape[0], b_at + p.b.shape[0], i_at + index.shape[0]]
+        self.generation += 1
+
+    def derived(self, submaps: list[Submap], make):  # noqa: ANN001, ANN201
+        """``make(self, submaps)``, reused while the same submaps are asked for and no slot
+        changed (poses move every render, grids rarely: this keeps per-submap table
+        building off the incremental path)."""
+        key = (make, self.generation, tuple(sm.id for sm in submaps))
+        if self._tables is None or self._tables[0] != key:
+            self._tables = (key, make(self, submaps))
+        return self._tables[1]
 
 
 def min_uncertainties(store: PackedSubmaps, submaps: list[Submap]) -> NDArray[np.int64]:
