@@ -90,6 +90,14 @@ def _timed(fn) -> tuple[Any, float]:
     return out, (time.perf_counter() - t0) * 1e3
 
 
+def _timed_cpu(fn) -> tuple[Any, float, float]:
+    """Wall and process CPU time (ms). lavapipe's threads run in this process, so the CPU
+    time is the work done whatever else loads the shared cores (wall time is not)."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    out = fn()
+    return out, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
+
+
 def _big_area(n: int, seed: int) -> dict:
     """Memory of the sliding window over an 800 m x 800 m area."""
     world = make_world(800.0, 800.0, seed=seed + 7, blocks_per_100m2=0.08)
@@ -148,12 +156,14 @@ def run(argv: list[str]) -> dict:
     ref_map, cold_ms = _timed(lambda: gpu.render(submaps, poses, window))
     result["cold_ms"] = cold_ms  # pipelines, first upload of every submap, first render
     result["upload_mb"] = gpu._store.bytes_written / 2**20  # noqa: SLF001
-    fulls = []
+    fulls, full_cpu = [], []
     for _ in range(args.repeats):
         gpu.invalidate()
-        gmap, ms = _timed(lambda: gpu.render(submaps, poses, window))
+        gmap, ms, cpu = _timed_cpu(lambda: gpu.render(submaps, poses, window))
         fulls.append(ms)
+        full_cpu.append(cpu)
     result["full_ms"] = statistics.median(fulls)
+    result["full_cpu_ms"] = statistics.median(full_cpu)
     result["full_runs_ms"] = fulls
     result["cells"] = int(gmap.r.size)
     result["tiles_fused"] = gpu.stats.tiles_fused
@@ -163,24 +173,27 @@ def run(argv: list[str]) -> dict:
     # incremental: 10 consecutive submaps of one robot shift (a loop closure), back and forth
     robot = sorted(submaps)[0].robot
     keys = [k for k in sorted(submaps) if k.robot == robot][20:30]
-    incs, fused = [], []
+    incs, fused, inc_cpu = [], [], []
     moved = dict(poses)
     for rep in range(max(args.repeats, 2)):
         sign = 1.0 if rep % 2 == 0 else -1.0
         for k in keys:
             moved[k] = poses[k] + sign * np.array([0.3, 0.2, 0.01])
-        inc_map, ms = _timed(lambda: gpu.render(submaps, moved, window))
+        inc_map, ms, cpu = _timed_cpu(lambda: gpu.render(submaps, moved, window))
         incs.append(ms)
+        inc_cpu.append(cpu)
         fused.append(gpu.stats.tiles_fused)
     result["incremental_ms"] = statistics.median(incs)
+    result["incremental_cpu_ms"] = statistics.median(inc_cpu)
     result["incremental_runs_ms"] = incs
     result["incremental_tiles"] = int(np.median(fused))
     result["moved_submaps"] = len(keys)
 
     # the NumPy reference, same inputs, one full render
     ref = MapBuilder(BuilderOptions(), use_gpu=False)
-    ref_map, numpy_ms = _timed(lambda: ref.render(submaps, poses, window))
+    ref_map, numpy_ms, numpy_cpu = _timed_cpu(lambda: ref.render(submaps, poses, window))
     result["numpy_ms"] = numpy_ms
+    result["numpy_cpu_ms"] = numpy_cpu
     same = {c: float((ref_map.channel(c) == gmap.channel(c)).mean()) for c in "rgb"}
     result["identical_fraction"] = same
     result["known_cells"] = float((gmap.r != 128).mean())
@@ -230,8 +243,11 @@ on average ({100 * inp['known_fraction']:.0f} % seen), into a 200 m x 160 m map 
 
 {table}
 Shader and reference agree on {100 * same['r']:.3f} % (R), {100 * same['g']:.3f} % (G),
-{100 * same['b']:.3f} % (B) of the cells. Full runs: {full_runs} ms; incremental runs:
-{inc_runs} ms. The 800 m case's peak is NumPy's traced peak during the render
+{100 * same['b']:.3f} % (B) of the cells. Process CPU time (all threads, lavapipe's included;
+independent of the other load): full render {r['full_cpu_ms']:.0f} ms, NumPy reference
+{r['numpy_cpu_ms']:.0f} ms, incremental {r['incremental_cpu_ms']:.0f} ms. Full runs:
+{full_runs} ms; incremental runs: {inc_runs} ms. The 800 m case's peak is NumPy's
+traced peak during the render
 ({b['host_peak_mb']:.0f} MiB) plus the resident submap blocks ({b['gpu_store_mb']:.0f} MiB)
 and the render's transient GPU buffers ({b['gpu_transient_mb']:.0f} MiB); that render took
 {b['render_ms']:.0f} ms. The 2 CPU cores are shared with other work (1-minute load average
