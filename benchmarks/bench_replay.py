@@ -155,6 +155,10 @@ def markdown(result: dict[str, Any]) -> str:
     if measured:
         lines += ["", "Rows measured by these `magicmap replay` commands (same code and profile), "
                   "recorded with `--from`:", ""] + [f"- `{c}`" for c in measured]
+    if any(not r.get("joined", True) for r in result["runs"] if "missing" not in r):
+        lines += ["", "A row with joined = NO: the robots were never joined, so their components "
+                  "stay parked 10 km apart in the graph's frame and the relations error across "
+                  "them is meaningless (it is the parking distance, not a mapping error)."]
     lines += ["", "Scan matching alone (Kümmerle 2009): Intel 0.220 m, Aces 0.173 m. "
               "Cartographer's speed: Intel 15x, Aces 33x real time on 6 cores."]
     return "\n".join(lines) + "\n"
