@@ -41,6 +41,10 @@ from agent.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
 
 log = logging.getLogger(__name__)
 
+BLUR_BAND_TILES = 8
+"""Tile rows the host blur handles at once (256 cells): bounds its temporaries to a few MiB
+per band whatever the map's size, at no measurable cost in time."""
+
 
 @dataclass(slots=True)
 class _Frame:
@@ -242,20 +246,28 @@ class MapBuilder:
             stats.gpu_bytes = kernels.gpu_bytes
             _put_tiles(g_map, region, bt, g_t)
             return
-        # host blur over the blurred tiles' bounding box, with n cells of context around it
+        # host blur over the blurred tiles' bounding box, with n cells of context around it,
+        # in bands of BLUR_BAND_TILES tile rows so that its int32 sums stay small
         bmask = np.zeros(region.n_tiles, dtype=bool)
         bmask[bt] = True
-        by0, by1, bx0, bx1 = _tile_box(bmask, region, margin=0)
-        y0, y1, x0, x1 = by0 * TILE, by1 * TILE, bx0 * TILE, bx1 * TILE
-        r_win = np.zeros((y1 - y0 + 2 * n, x1 - x0 + 2 * n), dtype=np.uint8)
-        sy0, sy1 = max(y0 - n, 0), min(y1 + n, region.height)
-        sx0, sx1 = max(x0 - n, 0), min(x1 + n, region.width)
-        r_win[sy0 - (y0 - n):sy1 - (y0 - n), sx0 - (x0 - n):sx1 - (x0 - n)] = \
-            r_map[sy0:sy1, sx0:sx1]
-        g_win = reference.blur_window(r_win, n)
-        lx, ly = bt % region.tiles_x - bx0, bt // region.tiles_x - by0
-        tiles = g_win.reshape(by1 - by0, TILE, bx1 - bx0, TILE)[ly, :, lx, :]
-        _put_tiles(g_map, region, bt, tiles)
+        _, _, bx0, bx1 = _tile_box(bmask, region, margin=0)
+        bty = bt // region.tiles_x
+        for band in range(int(bty.min()), int(bty.max()) + 1, BLUR_BAND_TILES):
+            in_band = (bty >= band) & (bty < band + BLUR_BAND_TILES)
+            if not in_band.any():
+                continue
+            tiles = bt[in_band]
+            by0, by1 = band, min(int(bty[in_band].max()) + 1, region.tiles_y)
+            y0, y1, x0, x1 = by0 * TILE, by1 * TILE, bx0 * TILE, bx1 * TILE
+            r_win = np.zeros((y1 - y0 + 2 * n, x1 - x0 + 2 * n), dtype=np.uint8)
+            sy0, sy1 = max(y0 - n, 0), min(y1 + n, region.height)
+            sx0, sx1 = max(x0 - n, 0), min(x1 + n, region.width)
+            r_win[sy0 - (y0 - n):sy1 - (y0 - n), sx0 - (x0 - n):sx1 - (x0 - n)] = \
+                r_map[sy0:sy1, sx0:sx1]
+            g_win = reference.blur_window(r_win, n)
+            lx, ly = tiles % region.tiles_x - bx0, tiles // region.tiles_x - by0
+            _put_tiles(g_map, region, tiles,
+                       g_win.reshape(by1 - by0, TILE, bx1 - bx0, TILE)[ly, :, lx, :])
 
     def _drawn_poses(self, ids: list[SubmapId], versions: list[tuple],
                      poses: NDArray[np.float64]) -> NDArray[np.float64]:
