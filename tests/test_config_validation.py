@@ -43,7 +43,7 @@ def test_good_config_loads_and_resolves_paths(tmp_path: Path) -> None:
     assert cfg.fleet.datum == (500000.0, 4000000.0)
     assert cfg.store.path == tmp_path / "var" / "r1.sqlite"
     assert cfg.zenoh.connect == ["tcp/127.0.0.1:7450"]
-    assert cfg.cycle.rate_hz == 1.0 and cfg.budget.bps == 10_000.0
+    assert cfg.cycle.rate_hz == 1.0 and cfg.budget.bps == 60_000.0
 
 
 def test_dump_round_trips(tmp_path: Path) -> None:

@@ -3,9 +3,8 @@ processes over real loopback Zenoh on a shared simulated clock) reaches the end 
 agent holds every item, every agent's submap poses agree with the master's within 5 cm - with
 and without one robot's link cut mid-run.
 
-Shortened means 40 s of robot time at 2.5x and a larger send budget than the full demo's
-10 kbit/s, so the grid backlog drains in seconds rather than minutes; the full-size figures are
-measured by ``magicmap demo`` (docs/agent.md, docs/BENCHMARKS.md).
+Shortened means 40 s of robot time at 2.5x, at the agents' default send budget; the full-size
+figures are measured by ``magicmap demo`` (docs/agent.md, docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ from agent.runtime.demo import DemoOptions, run_demo
 
 pytestmark = pytest.mark.slow
 
-BUDGET_BPS = 40_000.0
+BUDGET_BPS = 60_000.0  # the agents' default (docs/agent.md)
 
 
 def small_run(tmp_path: Path, faults: Path | None = None):
