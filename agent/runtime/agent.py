@@ -469,8 +469,11 @@ def _jsonable(x: Any) -> Any:
     return str(x)
 
 
-def run_agent(cfg: AgentConfig) -> int:
-    """Run one agent until SIGTERM or SIGINT; returns the process exit code."""
+def run_agent(cfg: AgentConfig, agent_class: type[Agent] = Agent) -> int:
+    """Run one agent until SIGTERM or SIGINT; returns the process exit code.
+
+    ``agent_class`` lets a test harness run a subclass (the load fleet's synthetic robots)
+    through the same start-up and signal handling."""
 
     if cfg.clock.kind == "sim" and cfg.clock.start_wall is None:
         log.warning("%s: simulated clock without clock.start_wall: its time starts now and is "
@@ -478,7 +481,7 @@ def run_agent(cfg: AgentConfig) -> int:
                     "deploy/launch.py --sim-start-delay)", cfg.agent.id)
 
     async def main() -> None:
-        agent = Agent(cfg)
+        agent = agent_class(cfg)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, agent.stop)

@@ -18,10 +18,8 @@ unmodified agent. Everything goes over real loopback Zenoh between separate proc
 from __future__ import annotations
 
 import argparse
-import asyncio
 import hashlib
 import json
-import signal
 import subprocess
 import sys
 import time
@@ -122,16 +120,9 @@ def run_load_agent(config: Path, world_seed: int = 0) -> int:
     cfg = load_config(config)
     cls = _load_agent_class()
     cls.world_seed = world_seed
+    from agent.runtime.agent import run_agent
 
-    async def main() -> None:
-        agent = cls(cfg)
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, agent.stop)
-        await agent.run()
-
-    asyncio.run(main())
-    return 0
+    return run_agent(cfg, agent_class=cls)
 
 
 # --- the fleet --------------------------------------------------------------------------------
