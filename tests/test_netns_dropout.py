@@ -9,8 +9,6 @@ fault rule in the transport.
 
 from __future__ import annotations
 
-import time
-
 import pytest
 from netns_support import require_netns
 
@@ -35,11 +33,8 @@ def test_robot_link_down_two_minutes_then_everyone_converges(tmp_path):
     with NetnsFleet(opts, tmp_path) as f:
         t_down = max(DOWN_AT, f.wait_ready())
         f.wait_until(t_down)
-        f.link_down("r2")
-        down_wall = time.time()
-        f.wait_until(t_down + DOWN_S, wall_limit_s=60)
-        f.link_up("r2")
-        up_wall, t_up = time.time(), f.now()
+        out = f.cut_off("r2", t_down + DOWN_S, wall_limit_s=60)
+        down_wall, up_wall, t_up = out.down_wall, out.up_wall, out.up_clock
         converged = f.wait_converged(settle_s=240.0, wall_limit_s=60)
         codes = f.stop()
         summaries = f.summaries()

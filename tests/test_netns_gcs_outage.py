@@ -4,8 +4,6 @@ closed submap ends with a master lockdown, every agent's poses agree with the ma
 
 from __future__ import annotations
 
-import time
-
 import pytest
 from netns_support import require_netns
 
@@ -23,11 +21,8 @@ def test_gcs_down_robots_carry_on_then_relock(tmp_path):
                         cycle={"matcher": False})
     with NetnsFleet(opts, tmp_path) as f:
         t_down = f.wait_ready()
-        f.link_down("gcs")
-        down_wall = time.time()
-        f.wait_until(t_down + DOWN_S, wall_limit_s=60)
-        f.link_up("gcs")
-        up_wall, t_up = time.time(), f.now()
+        out = f.cut_off("gcs", t_down + DOWN_S, wall_limit_s=60)
+        down_wall, up_wall, t_up = out.down_wall, out.up_wall, out.up_clock
         converged = f.wait_converged(settle_s=200.0, wall_limit_s=60)
         codes = f.stop()
         summaries = f.summaries()

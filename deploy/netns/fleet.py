@@ -89,6 +89,15 @@ def scenario_facts(name: str, seed: int) -> tuple[tuple[float, float], tuple[str
     return (float(sc.datum[0]), float(sc.datum[1])), tuple(sc.robot_names)
 
 
+@dataclass(frozen=True)
+class Outage:
+    """When a link was down: wall times of going down and up, and the clock time it came up."""
+
+    down_wall: float
+    up_wall: float
+    up_clock: float
+
+
 class NetnsFleet:
     """``with NetnsFleet(FleetOptions(...), run_dir) as f: f.run_until(...)``."""
 
@@ -268,6 +277,15 @@ class NetnsFleet:
     def link_up(self, agent: str) -> None:
         self.lab.link_up(agent)
         self.events.append((self.now(), "link_up", agent))
+
+    def cut_off(self, agent: str, until_s: float, wall_limit_s: float) -> Outage:
+        """Take ``agent``'s link down now and bring it back at clock time ``until_s``; the
+        scenarios and their tests judge what happened by the wall times the link was down."""
+        self.link_down(agent)
+        down_wall = time.time()
+        self.wait_until(until_s, wall_limit_s=wall_limit_s)
+        self.link_up(agent)
+        return Outage(down_wall=down_wall, up_wall=time.time(), up_clock=self.now())
 
     def kill(self, agent: str) -> None:
         """SIGKILL the agent process (by its pid): nothing in its memory survives."""

@@ -38,11 +38,8 @@ def dropout(run_dir: Path, opts: FleetOptions, robot: str = "r2",
     """A robot's link down for ``down_s`` robot seconds, then up."""
     with NetnsFleet(opts, run_dir) as f:
         t_down = f.wait_ready()
-        f.link_down(robot)
-        down_wall = time.time()
-        f.wait_until(t_down + down_s, wall_limit_s=down_s / opts.scale + 120)
-        f.link_up(robot)
-        up_wall, t_up = time.time(), f.now()
+        out = f.cut_off(robot, t_down + down_s, wall_limit_s=down_s / opts.scale + 120)
+        down_wall, up_wall, t_up = out.down_wall, out.up_wall, out.up_clock
         conv = f.wait_converged(settle_s=600.0, wall_limit_s=300)
         r = _end_state(f, conv)
     st = r["stores"]
@@ -64,11 +61,8 @@ def dropout(run_dir: Path, opts: FleetOptions, robot: str = "r2",
 def gcs_outage(run_dir: Path, opts: FleetOptions, down_s: float = 90.0) -> dict[str, Any]:
     with NetnsFleet(opts, run_dir) as f:
         t_down = f.wait_ready()
-        f.link_down(f.master)
-        down_wall = time.time()
-        f.wait_until(t_down + down_s, wall_limit_s=down_s / opts.scale + 120)
-        f.link_up(f.master)
-        up_wall, t_up = time.time(), f.now()
+        out = f.cut_off(f.master, t_down + down_s, wall_limit_s=down_s / opts.scale + 120)
+        down_wall, up_wall, t_up = out.down_wall, out.up_wall, out.up_clock
         conv = f.wait_converged(settle_s=600.0, wall_limit_s=300)
         r = _end_state(f, conv)
         robots = f.robots
