@@ -118,6 +118,13 @@ class ZenohConfig(_Section):
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     multicast_scouting: bool = True
+    lease_s: float = Field(default=10.0, ge=0.5, le=3600)
+    """Zenoh link lease (wall seconds): a peer whose link has been silent this long is taken
+    as gone, so its liveliness token (and its membership) drops. Zenoh's default is 10 s;
+    shorter notices a real outage sooner, at the cost of keep-alives every lease/4."""
+    rejoin_gap_s: float | None = Field(default=10.0, gt=0)
+    """Clock seconds of silence from a member after which hearing from it again counts as a
+    return (digest exchange at once), for outages shorter than the lease; None = off."""
 
     @field_validator("listen", "connect")
     @classmethod
@@ -189,6 +196,9 @@ class ResyncConfig(_Section):
     """Clock seconds between periodic digest rounds (one peer per round, in turn)."""
     timeout_s: float = Field(default=2.0, gt=0)
     """Wall seconds to wait for one digest or item reply."""
+    fetch_retries: int = Field(default=3, ge=0, le=20)
+    """Times a batch of items a peer listed but did not deliver is asked for again, after
+    0.5, 1, 2 ... wall seconds (capped at 4), instead of waiting for a later round."""
 
 
 class SecurityConfig(_Section):

@@ -96,6 +96,19 @@ class ResyncOptions:
     """Rounds retried when the peer does not answer (it may be just joining)."""
     retry_wall_s: float = 0.2
     """Wall seconds before the first retry (growing linearly)."""
+    fetch_retries: int = 3
+    """Times items a peer listed but did not deliver are asked for again within the round,
+    after ``fetch_backoff_s`` wall seconds, doubling up to ``fetch_backoff_max_s`` (a reply
+    lost to a loaded link is fetched again in seconds, not at a later periodic round)."""
+    fetch_backoff_s: float = 0.5
+    fetch_backoff_max_s: float = 4.0
+    inflight: int = 2
+    """Batch queries outstanding per holder at once."""
+    stripe: bool = True
+    """A fetch of more than one batch is spread over every reachable agent: batches go to the
+    peer that listed the items and to the others in turn, in parallel, each answering from its
+    own store within its own budget (what a helper lacks is then asked of the peer). A robot
+    back from a dropout thus catches up at the fleet's combined uplink, not one robot's."""
     serve_digest: bool = False
     """Also answer ``agents/<id>/digest`` (when the runtime does not)."""
 
@@ -108,7 +121,10 @@ class ResyncStats:
     fetched: int = 0
     fetched_bytes: int = 0
     failed: int = 0
-    """Items a peer listed but did not deliver (it left, or a fault cut the link)."""
+    """Items a peer listed but did not deliver, even when asked again (it left, or a fault
+    cut the link)."""
+    retried: int = 0
+    """Items asked for again within a round (of a helper from the peer, or after a backoff)."""
     served: int = 0
     per_peer: dict[str, int] = field(default_factory=dict)
 
@@ -368,6 +384,12 @@ class Resync:
                 or self._checked.get((peer, bucket)) == compact.hash  # compared already
             ):
                 continue
+            if defer_own and compact.count <= len(own):
+                # The peer is the one coming back: what it holds of other robots is most
+                # likely a subset of ours (it missed things), and its full digest of each
+                # such bucket would take its uplink just when its own outage work must go
+                # out. Compared by the next full periodic round instead.
+                continue
             to_compare.append((bucket, compact.hash))
         fulls = await asyncio.gather(*(self._full_digest(peer, b) for b, _ in to_compare))
         for (bucket, h), entries in zip(to_compare, fulls, strict=True):
@@ -381,7 +403,9 @@ class Resync:
                 for k, r in self._lacking(entries, own_top).items():
                     if k not in known:
                         wanted.setdefault(_bucket_of(k, self.prefix), {})[k] = r
-        if wanted and self.options.confirm_s > 0:
+        if wanted and self.options.confirm_s > 0 and not owner_first:
+            # (not when this agent is the one back: what it missed was sent while it was away
+            # and is not on its way any more)
             # Much of what a digest shows us lacking is on its way live (the peer stores an
             # item before its budget lets it go): give it a moment, then ask only for the rest.
             await self._sleep(self.options.confirm_s)
@@ -395,7 +419,6 @@ class Resync:
             async with self._bucket_locks.setdefault(bucket, asyncio.Lock()):
                 g, a = await self._fetch_bucket(peer, bucket, items)
             got, asked = got + g, asked + a
-        self.stats.per_peer[peer] = self.stats.per_peer.get(peer, 0) + got
         if asked:
             log.info("%s: resync fetched %d/%d items from %s", self.agent_id, got, asked, peer)
         return got
@@ -493,37 +516,92 @@ class Resync:
     async def _fetch_bucket(
         self, peer: str, bucket: str, items: dict[str, int]
     ) -> tuple[int, int]:
-        """Fetch ``items`` (all under ``bucket``) from ``peer`` in batches, skipping those that
-        arrived meanwhile; returns (fetched, asked for)."""
+        """Fetch ``items`` (all under ``bucket``) that ``peer`` listed, skipping those that
+        arrived meanwhile; returns (fetched, asked for).
+
+        Batches of ``batch`` items; more than one batch is striped over the reachable agents
+        (``stripe``): each holder takes every n-th batch and works through its share while the
+        others work through theirs, each paced by its own budget. What a helper did not deliver
+        goes back to ``peer``; what ``peer`` did not deliver is asked again after a bounded
+        backoff (``fetch_retries``), as long as it is still a member.
+        """
         # Metas and constraints before grids: a node (and its edges) is useful before its cells.
         order = sorted(items, key=lambda k: (k.endswith("/grid"), k))
-        got = asked = 0
-        for i in range(0, len(order), self.options.batch):
-            if self._closed:
+        n = self.options.batch
+        batches = [order[i : i + n] for i in range(0, len(order), n)]
+        holders = [peer]
+        if self.options.stripe and len(batches) > 1:
+            holders += sorted(self.transport.members() - {peer, self.agent_id})
+        shares: dict[str, list[list[str]]] = {h: [] for h in holders}
+        for i, b in enumerate(batches):
+            shares[holders[i % len(holders)]].append(b)
+        results = await asyncio.gather(
+            *(self._fetch_share(h, bucket, shares[h], items) for h in holders if shares[h])
+        )
+        got = sum(r[0] for r in results)
+        asked = sum(r[1] for r in results)
+        left = [k for r in results for k in r[2]]
+        backoff = self.options.fetch_backoff_s
+        attempt = 0
+        while left and not self._closed:
+            # Helpers' leftovers go to the peer at once; the peer's own after a backoff.
+            if attempt >= self.options.fetch_retries or peer not in self.transport.members():
                 break
-            batch = {k: items[k] for k in order[i : i + self.options.batch]}
-            chunk = list(self._still_lacking(batch))
-            if not chunk:
-                continue
-            asked += len(chunk)
-            ask = ",".join(f"{k[len(bucket):]}+{items[k]}" for k in chunk)
-            replies = await self.transport.get(
-                bucket + "**", self.options.fetch_timeout_s,
-                params={"holder": peer, "items": ask},
-            )
-            wanted = set(chunk)
-            for rkey, payload in replies:
-                if rkey not in wanted:
-                    continue
-                wanted.discard(rkey)
-                got += 1
-                self.stats.fetched += 1
-                self.stats.fetched_bytes += len(payload)
-                result = self.on_item(rkey, payload)
-                if asyncio.iscoroutine(result):
-                    await result
-            self.stats.failed += len(wanted)
+            if attempt > 0 or all(r[3] == peer for r in results if r[2]):
+                await asyncio.sleep(backoff)
+                backoff = min(2.0 * backoff, self.options.fetch_backoff_max_s)
+            attempt += 1
+            retry = [left[i : i + n] for i in range(0, len(left), n)]
+            g, a, left, _ = await self._fetch_share(peer, bucket, retry, items)
+            got, asked = got + g, asked + a
+            self.stats.retried += a
+        self.stats.failed += len(self._still_lacking({k: items[k] for k in left}))
         return got, asked
+
+    async def _fetch_share(
+        self, holder: str, bucket: str, batches: list[list[str]], items: dict[str, int]
+    ) -> tuple[int, int, list[str], str]:
+        """Ask ``holder`` for its batches, ``inflight`` at a time (the next query already
+        waits in the holder's send queue while it sends the replies to the previous one, so its
+        uplink never idles for a round trip); returns (fetched, asked, still lacking, holder)."""
+        got = asked = 0
+        left: list[str] = []
+        gate = asyncio.Semaphore(max(1, self.options.inflight))
+
+        async def one(batch: list[str]) -> None:
+            nonlocal got, asked
+            async with gate:
+                if self._closed:
+                    return
+                chunk = list(self._still_lacking({k: items[k] for k in batch}))
+                if not chunk:
+                    return
+                asked += len(chunk)
+                ask = ",".join(f"{k[len(bucket):]}+{items[k]}" for k in chunk)
+                replies = await self.transport.get(
+                    bucket + "**", self.options.fetch_timeout_s,
+                    params={"holder": holder, "items": ask},
+                )
+                wanted = set(chunk)
+                for rkey, payload in replies:
+                    if rkey not in wanted:
+                        continue
+                    wanted.discard(rkey)
+                    got += 1
+                    self.stats.fetched += 1
+                    self.stats.fetched_bytes += len(payload)
+                    self.stats.per_peer[holder] = self.stats.per_peer.get(holder, 0) + 1
+                    result = self.on_item(rkey, payload)
+                    if asyncio.iscoroutine(result):
+                        await result
+                left.extend(k for k in chunk if k in wanted)
+
+        await asyncio.gather(*(one(b) for b in batches))
+        return got, asked, self._lacking_keys(left, items), holder
+
+    def _lacking_keys(self, keys_: list[str], items: dict[str, int]) -> list[str]:
+        still = self._still_lacking({k: items[k] for k in keys_})
+        return [k for k in keys_ if k in still]
 
 
 def _bucket_of(key: str, prefix: str) -> str:

@@ -171,6 +171,7 @@ class Agent:
         z = self.cfg.zenoh
         opts = TransportOptions(mode=z.mode, listen=list(z.listen), connect=list(z.connect),
                                 multicast_scouting=z.multicast_scouting,
+                                lease_s=z.lease_s, rejoin_gap_s=z.rejoin_gap_s,
                                 budget_bps=self.cfg.budget.bps,
                                 burst_bits=self.cfg.budget.burst_bits)
         opts = self.security.transport_options(opts)  # Zenoh mTLS/usrpwd/ACL when configured
@@ -181,7 +182,8 @@ class Agent:
         from agent.resync import Resync, ResyncOptions
 
         opts = ResyncOptions(period_s=self.cfg.resync.period_s,
-                             timeout_s=self.cfg.resync.timeout_s)
+                             timeout_s=self.cfg.resync.timeout_s,
+                             fetch_retries=self.cfg.resync.fetch_retries)
         return Resync(transport=self.transport, store=self.store, fleet=self.fleet,
                       agent_id=self.id, clock=self.clock, on_item=self._on_resynced,
                       options=opts)

@@ -26,9 +26,11 @@ from protocol.messages import (
     constraint_id,
 )
 
-#: zstd level for grids: ~20% smaller than the default level 3 for ~5 ms per grid, and the
-#: radio, not the CPU, is what a robot runs short of (measured on the small scenario's grids)
-GRID_ZSTD_LEVEL = 9
+#: zstd level for grids: the radio, not the CPU, is what a robot runs short of. Measured on the
+#: 74 closed grids of a small-scenario demo (301 x 286 cells, both channels): level 3 6.6 kB
+#: in 0.5 ms, 9 5.4 kB in 2 ms, 15 4.5 kB in 16 ms, 19 4.5 kB in 74 ms. A grid is encoded
+#: every few seconds per robot, so 16 ms is ~0.5% of a core for 15% less to send.
+GRID_ZSTD_LEVEL = 15
 
 
 @dataclass(frozen=True, slots=True)

@@ -117,6 +117,14 @@ class TransportOptions(BaseModel):
     drop_wait_ms: float = Field(default=50.0, gt=0, le=1000)
     """How long a put may wait for room in a full link queue before Zenoh drops it (Zenoh's
     default, 1 ms, lost most of a burst of large grids on a loaded 2-core machine)."""
+    lease_s: float = Field(default=10.0, ge=0.5, le=3600)
+    """Zenoh link lease (wall seconds): a link silent this long is closed and the peer's
+    liveliness token withdrawn. Zenoh's default is 10 s; a shorter lease notices a real
+    outage (and so the return that follows it) sooner, for keep-alives every lease / 4."""
+    rejoin_gap_s: float | None = Field(default=10.0, gt=0)
+    """Clock seconds: a member not heard from for this long and then heard again is reported
+    to the membership callbacks as (re)joining, so resync starts at once after an outage too
+    short for the lease to notice (or one the link layer hid). None turns this off."""
 
     @field_validator("listen", "connect")
     @classmethod
@@ -138,6 +146,7 @@ class TransportOptions(BaseModel):
             conf.insert_json5(f"{queue}/size/{prio}", str(self.tx_queue_batches))
         conf.insert_json5(f"{queue}/congestion_control/drop/wait_before_drop",
                           str(int(self.drop_wait_ms * 1000)))
+        conf.insert_json5("transport/link/tx/lease", str(int(round(self.lease_s * 1000))))
         return conf
 
 
@@ -203,6 +212,11 @@ class Transport:
         """Inside a membership callback: had this agent no reachable peer before this change?
         (A join seen by an agent that was alone means *it* is the one coming back.)"""
         self._logged_errors: set[str] = set()
+        self._last_heard: dict[str, float] = {}  # sender -> clock time of its last sample
+        self._last_heard_any: float | None = None
+        self._joined_at: dict[str, float] = {}  # member -> clock time it (re)joined
+        self.reheard = 0
+        """Members reported as rejoining because they were heard again after a silence."""
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
@@ -451,7 +465,8 @@ class Transport:
             key = str(sample.key_expr)
             if self._rx_dropped(att, f"{key}#{att.seq}"):
                 return
-            self._hand_off(self._deliver, handler, key, sample.payload.to_bytes(), att.cls)
+            self._hand_off(self._deliver, handler, key, sample.payload.to_bytes(), att.cls,
+                           att.sender)
 
         self._entities.append(
             self._session.declare_subscriber(
@@ -498,11 +513,14 @@ class Transport:
             self._pending -= 1
 
     def _deliver(
-        self, handler: SubscribeHandler, key: str, payload: bytes, cls: MessageClass | None
+        self, handler: SubscribeHandler, key: str, payload: bytes, cls: MessageClass | None,
+        sender: str = UNKNOWN_SENDER,
     ) -> None:
         self._done_pending()
         if self._closed:
             return
+        if sender != UNKNOWN_SENDER:
+            self._heard(sender)
         if cls is None:
             self._stats.rx_unclassified += 1
         else:
@@ -730,6 +748,26 @@ class Transport:
             self._liveliness_alive.discard(agent)
         self._update_members()
 
+    def _heard(self, sender: str) -> None:
+        """A sample from ``sender`` arrived: after a silence of ``rejoin_gap_s`` (and no
+        leave/join in between, which membership reported already) tell the callbacks it is
+        back, so catching up starts now rather than at the next periodic round. If nobody at
+        all was heard for that long, it is this agent's own link that came back."""
+        now = self.clock.now()
+        last = self._last_heard.get(sender)
+        any_last = self._last_heard_any
+        self._last_heard[sender] = now
+        self._last_heard_any = now
+        gap = self.options.rejoin_gap_s
+        if (gap is None or last is None or now - last < gap or sender not in self._members
+                or self._joined_at.get(sender, -float("inf")) > last):
+            return
+        self.reheard += 1
+        self.was_alone = any_last is None or now - any_last >= gap
+        self._joined_at[sender] = now
+        for cb in self._membership_cbs:
+            self._call(cb, sender, True)
+
     def _update_members(self) -> None:
         if self._closed:
             return
@@ -742,6 +780,8 @@ class Transport:
         joined, left = reachable - self._members, self._members - reachable
         self.was_alone = not self._members
         self._members = reachable
+        for agent in joined:
+            self._joined_at[agent] = now
         if joined and self._wake is not None:
             self._wake.set()  # held messages may go now
         for agent in sorted(left):
@@ -764,6 +804,7 @@ class Transport:
         d = self._stats.as_dict(elapsed)
         d["agent"] = self.agent_id
         d["holding"] = self.holding
+        d["reheard"] = self.reheard
         for c in MessageClass:
             d["classes"][c.name]["queued"] = self._queue.depth(c)
         return d
