@@ -132,10 +132,13 @@ def test_shader_equals_reference(gpu, scene):
     submaps = dict(submaps) | {extra.id: extra, dup.id: dup}
     poses[extra.id] = poses[dup.id] = np.array([10.0, 10.0, 0.7])
     ref = MapBuilder(use_gpu=False).render(submaps, poses)
-    # a small store limit spreads the R blocks over both of the shader's R bindings
-    builder = MapBuilder(BuilderOptions(store_limit_mb=0.4), use_gpu=True)
+    builder = MapBuilder(use_gpu=True)
     shd = builder.render(submaps, poses)
-    assert builder._store.used[0] > builder._kernels.sink.split  # noqa: SLF001
+    # the grids lie in the cell texture row after row: some of them wrap onto the next row
+    width = builder._kernels.sink.width  # noqa: SLF001
+    first = np.array([builder._store.slots[k].offset for k in sorted(submaps)])  # noqa: SLF001
+    end = first + np.array([submaps[k].occupancy.size for k in sorted(submaps)]) - 1
+    assert np.any(first // width != end // width)
     for c in "rgb":
         np.testing.assert_array_equal(ref.channel(c), shd.channel(c), err_msg=c)
     assert (ref.r != 128).mean() > 0.1
@@ -203,7 +206,7 @@ def test_blur_shader_equals_reference(gpu):
     from agent.mapbuilder.builder import reference
     from agent.mapbuilder.builder.gpu import GpuKernels
 
-    kernels = GpuKernels(gpu, 1 << 16)
+    kernels = GpuKernels(gpu)
     for n in (1, 8):
         r_pad = _occupancy_raster(n, seed=n)
         txy = np.array([[x, y] for y in range(2) for x in range(3)])

@@ -1,8 +1,9 @@
-"""The WGSL back end of the builder: submaps resident in storage buffers, tile jobs dispatched.
+"""The WGSL back end of the builder: submaps resident in a GPU texture, tile jobs dispatched.
 
-Pipelines come from the process's :class:`~agent.gpu.GpuContext` (created once); the two
-submap stores grow only when they must; each render uploads the entry lists and reads back one
-buffer per kernel.
+Pipelines come from the process's :class:`~agent.gpu.GpuContext` (created once). The fuse
+shader reads everything through textures (see ``shaders/build_fuse.wgsl`` for why): the
+submaps' cells stay resident in one texture that grows only when it must; each render uploads
+its submap table and entry lists as two small textures and reads back one buffer.
 """
 
 from __future__ import annotations
@@ -13,98 +14,161 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.gpu import GpuContext
-from agent.mapbuilder.builder.packing import BLOCK_CELLS
+from agent.mapbuilder.builder.packing import Packed
 from agent.mapbuilder.builder.reference import binomial_weights
 from agent.mapbuilder.builder.tiles import TILE, SubmapTable, TileLists
-from agent.submap import OCCUPIED_THRESHOLD
+from agent.submap import OCCUPIED_THRESHOLD, Submap
 
 FUSE_SHADER = "build_fuse.wgsl"
 BLUR_SHADER = "build_blur.wgsl"
 _MAX_GROUPS = 65535
-FUSE_GROUPS_PER_TILE = 1  # one 32-invocation workgroup (one per column) per 32 x 32 tile
+CELL_BITS = 14
+"""log2 of the texels per row of the cell texture, where the device allows (16384)."""
+TABLE_BITS = 12
+"""log2 of the texels per row of the submap-table and entry textures (4096)."""
+
+
+def texture_bits(ctx: GpuContext) -> int:
+    """log2 of the widest power-of-two texture side the device allows, at most 2**14."""
+    dim = int(ctx.device.limits.get("max-texture-dimension-2d", 8192))
+    return min(CELL_BITS, dim.bit_length() - 1)
+
+
+def _texture(ctx: GpuContext, width: int, rows: int, fmt: Any) -> Any:
+    import wgpu
+
+    return ctx.device.create_texture(
+        size=(width, max(rows, 1), 1), format=fmt,
+        usage=wgpu.TextureUsage.TEXTURE_BINDING | wgpu.TextureUsage.COPY_DST)
+
+
+def _write_rows(ctx: GpuContext, texture: Any, at: int, texels: NDArray, width: int) -> None:
+    """Write ``texels`` (``(n, ...)`` uint8 views of whole texels) into ``texture`` from
+    linear texel ``at`` on, row-major at ``width`` texels per row: at most three copies (the
+    end of a first row, whole rows, the start of a last row)."""
+    n = texels.shape[0]
+    per = texels[0].nbytes if n else 0
+    done = 0
+    while done < n:
+        row, col = divmod(at + done, width)
+        if col == 0 and n - done >= width:
+            rows = (n - done) // width
+            count, size = rows * width, (width, rows, 1)
+        else:
+            count = min(width - col, n - done)
+            size = (count, 1, 1)
+        chunk = np.ascontiguousarray(texels[done:done + count])
+        ctx.device.queue.write_texture(
+            {"texture": texture, "mip_level": 0, "origin": (col, row, 0)}, chunk.tobytes(),
+            {"offset": 0, "bytes_per_row": size[0] * per, "rows_per_image": size[1]}, size)
+        done += count
 
 
 class GpuSink:
-    """Packed submap blocks in GPU storage buffers: the R pool split over two bindings at
-    block ``split`` (one binding is limited to 128 MiB on lavapipe), the B pool, the tables."""
+    """Every submap's grid, densely: cell ``(row, col)`` of a submap whose first cell is ``f``
+    is texel ``f + row * width + col`` of one rg8uint texture (R, B), 16384 texels per row.
 
-    def __init__(self, ctx: GpuContext, split_blocks: int) -> None:
+    Dense rather than in blocks because a cell then costs the shader one fetch, not two (the
+    block table, then the block): the whole kernel ran 1.35x faster for 2.8x the memory of
+    the seen blocks (2 bytes per cell of each grid: ~230 MiB for 1000 typical submaps)."""
+
+    unit_bytes = (2,)
+
+    def __init__(self, ctx: GpuContext) -> None:
         self.ctx = ctx
-        self.split = int(split_blocks)
-        self.r0: Any = None
-        self.r1: Any = None
-        self.b: Any = None
-        self.index: Any = None
-        self.uses_hi = False
-        """Whether any R block lies in the second binding (else the cheaper entry point)."""
+        self.bits = texture_bits(ctx)
+        self.width = 1 << self.bits
+        self.texture: Any = None
+        self.view: Any = None
+        self.cells = 0
 
     @property
     def nbytes(self) -> int:
-        return sum(x.size for x in (self.r0, self.r1, self.b, self.index) if x is not None)
+        return 2 * self.cells
 
-    def allocate(self, r_blocks: int, b_blocks: int, index_pairs: int) -> None:
-        for buf in (self.r0, self.r1, self.b, self.index):
-            if buf is not None:
-                buf.destroy()
-        self.r0 = self.ctx.storage_buffer(size=max(min(r_blocks, self.split), 1) * BLOCK_CELLS)
-        self.r1 = self.ctx.storage_buffer(size=max(r_blocks - self.split, 1) * BLOCK_CELLS)
-        self.b = self.ctx.storage_buffer(size=max(b_blocks, 1) * BLOCK_CELLS)
-        self.index = self.ctx.storage_buffer(size=max(index_pairs, 1) * 8)
-        self.uses_hi = False
-        if index_pairs >= 1 << 24:  # the shader packs a block-table slot into 24 bits
-            raise ValueError(f"MapBuilder: {index_pairs} submap blocks exceed the shader's "
-                             f"2**24; render a smaller window")
+    def limits(self, limit_bytes: int) -> tuple[int, ...]:
+        return (min(limit_bytes // 2, self.width * self.width),)
 
-    def write(self, r_at: int, r: NDArray[np.uint8], b_at: int, b: NDArray[np.uint8],
-              index_at: int, index: NDArray[np.uint32]) -> None:
-        queue = self.ctx.device.queue
-        n0 = max(0, min(r.size // BLOCK_CELLS, self.split - r_at))  # blocks into r0
-        if n0:
-            queue.write_buffer(self.r0, r_at * BLOCK_CELLS, r[:n0 * BLOCK_CELLS].tobytes())
-        if r.size > n0 * BLOCK_CELLS:
-            at1 = max(r_at, self.split) - self.split
-            queue.write_buffer(self.r1, at1 * BLOCK_CELLS, r[n0 * BLOCK_CELLS:].tobytes())
-            self.uses_hi = True
-        if b.size:
-            queue.write_buffer(self.b, b_at * BLOCK_CELLS, b.tobytes())
-        if index.size:
-            queue.write_buffer(self.index, index_at * 8, index.tobytes())
+    def sizes(self, sm: Submap, p: Packed) -> tuple[int, ...]:
+        return (sm.occupancy.size,)
+
+    def allocate(self, caps: tuple[int, ...]) -> None:
+        import wgpu
+
+        if self.texture is not None:
+            self.texture.destroy()
+        rows = -(-max(caps[0], 1) // self.width)
+        self.texture = _texture(self.ctx, self.width, rows, wgpu.TextureFormat.rg8uint)
+        self.view = self.texture.create_view()
+        self.cells = rows * self.width
+
+    def write(self, at: tuple[int, ...], sm: Submap, p: Packed) -> int:
+        rb = np.empty((sm.occupancy.size, 2), dtype=np.uint8)
+        rb[:, 0] = sm.occupancy.reshape(-1)
+        rb[:, 1] = sm.vertical.reshape(-1)
+        _write_rows(self.ctx, self.texture, at[0], rb, self.width)
+        return at[0]
 
 
 def _job_groups(n_jobs: int) -> tuple[int, int]:
     return min(n_jobs, _MAX_GROUPS), (n_jobs + _MAX_GROUPS - 1) // _MAX_GROUPS
 
 
+def _table_texture(ctx: GpuContext, data: NDArray[np.int32], bits: int) -> Any:
+    """An rgba32sint texture holding the ``(n, 4)`` rows of ``data``, ``2**bits`` per
+    texture row."""
+    import wgpu
+
+    width = 1 << bits
+    rows = -(-max(data.shape[0], 1) // width)
+    if rows > int(ctx.device.limits.get("max-texture-dimension-2d", 8192)):
+        raise ValueError(f"MapBuilder: {data.shape[0]} submap or entry rows exceed the "
+                         f"device's largest texture; render a smaller window")
+    tex = _texture(ctx, width, rows, wgpu.TextureFormat.rgba32sint)
+    _write_rows(ctx, tex, 0, np.ascontiguousarray(data, dtype=np.int32).view(np.uint8)
+                .reshape(data.shape[0], 16), width)
+    return tex
+
+
+def submap_texels(table: SubmapTable, offsets: NDArray[np.int64]) -> NDArray[np.int32]:
+    """The shader's two texels per submap: ``(a11, a12, width | height << 16, first cell)``
+    and ``(origin col, origin row, age cost, k_s)``."""
+    a = table.affine
+    if not (np.array_equal(a[:, 3], a[:, 0]) and np.array_equal(a[:, 2], -a[:, 1])):
+        raise ValueError("MapBuilder: the shader needs rotation-and-scale affines "
+                         "(a21 = -a12, a22 = a11)")
+    n = len(table)
+    texels = np.zeros((n, 2, 4), dtype=np.int32)
+    texels[:, 0, 0] = a[:, 0]
+    texels[:, 0, 1] = a[:, 1]
+    texels[:, 0, 2] = table.width | (table.height << 16)
+    texels[:, 0, 3] = offsets
+    texels[:, 1, 0] = table.origin_col
+    texels[:, 1, 1] = table.origin_row
+    texels[:, 1, 2] = table.age
+    texels[:, 1, 3] = table.dist_scale
+    return texels.reshape(2 * n, 4)
+
+
 class GpuKernels:
     """Runs the fuse and blur shaders; results equal :mod:`.reference` exactly."""
 
-    def __init__(self, ctx: GpuContext, split_blocks: int) -> None:
+    def __init__(self, ctx: GpuContext) -> None:
         self.ctx = ctx
         self.fuse_pipe = ctx.pipeline(FUSE_SHADER, "fuse")
-        self.fuse_one_pipe = ctx.pipeline(FUSE_SHADER, "fuse_one")
         self.blur_pipe = ctx.pipeline(BLUR_SHADER, "blur")
-        self.sink = GpuSink(ctx, split_blocks)
+        self.sink = GpuSink(ctx)
+        self.table_bits = min(TABLE_BITS, self.sink.bits)
         self.gpu_bytes = 0
         """Bytes of the transient buffers of the last call (for the memory figure)."""
 
     def fuse(self, lists: TileLists, table: SubmapTable, offsets: NDArray[np.int64], wc: int
              ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+        """R and B of each listed tile, ``(m, 32, 32)`` each (row = dj, column = di)."""
         m = lists.tiles.size
         if m == 0:
             empty = np.zeros((0, TILE, TILE), dtype=np.uint8)
             return empty, empty
-        n = len(table)
-        subs = np.zeros((n, 3, 4), dtype=np.int32)
-        subs[:, 0, :] = table.affine
-        subs[:, 1, 0] = table.width
-        subs[:, 1, 1] = table.height
-        subs[:, 1, 2] = offsets
-        subs[:, 1, 3] = table.origin_col
-        subs[:, 2, 0] = table.origin_row
-        subs[:, 2, 1] = table.age
-        subs[:, 2, 2] = table.dist_scale
-        if table.floor is not None:
-            subs[:, 2, 3] = table.floor
         # entries of the listed tiles, gathered in job order
         total = int(lists.count.sum())
         order = np.repeat(lists.start - (np.cumsum(lists.count) - lists.count), lists.count) \
@@ -118,20 +182,32 @@ class GpuKernels:
         jobs = np.empty((m, 2), dtype=np.uint32)
         jobs[:, 0] = np.cumsum(lists.count) - lists.count
         jobs[:, 1] = lists.count
-        params = np.array([wc, m, self.sink.split, 0], dtype=np.uint32)
         ctx = self.ctx
-        out = ctx.storage_buffer(size=m * TILE * TILE * 4, readable=True)
-        bufs = {0: ctx.storage_buffer(subs), 1: ctx.storage_buffer(entries),
-                2: ctx.storage_buffer(jobs), 3: self.sink.r0, 4: self.sink.b, 5: out,
-                6: ctx.uniform_buffer(params), 7: self.sink.index, 8: self.sink.r1}
-        self.gpu_bytes = sum(bufs[k].size for k in (0, 1, 2, 5))
+        subs_tex = _table_texture(ctx, submap_texels(table, offsets), self.table_bits)
+        entries_tex = _table_texture(ctx, entries, self.table_bits)
+        out = ctx.storage_buffer(size=m * TILE * TILE * 2, readable=True)
+        jobs_buf = ctx.storage_buffer(jobs)
+        params = ctx.uniform_buffer(np.array([wc, m, self.sink.bits, self.table_bits],
+                                               dtype=np.uint32))
+        pipe = self.fuse_pipe
+        group = ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
+            {"binding": 0, "resource": subs_tex.create_view()},
+            {"binding": 1, "resource": entries_tex.create_view()},
+            {"binding": 2, "resource": {"buffer": jobs_buf, "offset": 0, "size": jobs_buf.size}},
+            {"binding": 3, "resource": self.sink.view},
+            {"binding": 4, "resource": {"buffer": out, "offset": 0, "size": out.size}},
+            {"binding": 5, "resource": {"buffer": params, "offset": 0, "size": params.size}},
+        ])
+        self.gpu_bytes = 16 * (2 * len(table) + entries.shape[0]) + jobs_buf.size + out.size
         gy, gz = _job_groups(m)
-        pipe = self.fuse_pipe if self.sink.uses_hi else self.fuse_one_pipe
-        ctx.dispatch(pipe, ctx.bind_group(pipe, bufs), (FUSE_GROUPS_PER_TILE, gy, gz))
-        packed = ctx.read(out, np.uint32, m * TILE * TILE).reshape(m, TILE, TILE)
-        for k in (0, 1, 2, 5):
-            bufs[k].destroy()
-        return (packed & 0xFF).astype(np.uint8), ((packed >> 8) & 0xFF).astype(np.uint8)
+        ctx.dispatch(pipe, group, (1, gy, gz))
+        raw = ctx.read(out, np.uint8, m * TILE * TILE * 2)
+        for res in (subs_tex, entries_tex, out, jobs_buf, params):
+            res.destroy()
+        # word p * 32 + column holds rows 2p and 2p + 1 of that column, R | B << 8 each
+        cells = raw.reshape(m, TILE // 2, TILE, 2, 2).transpose(4, 0, 1, 3, 2) \
+            .reshape(2, m, TILE, TILE)
+        return cells[0], cells[1]
 
     def blur(self, r_padded: NDArray[np.uint8], n: int, tiles_xy: NDArray[np.int64]
              ) -> NDArray[np.uint8]:

@@ -20,7 +20,6 @@ from agent.mapbuilder.builder import depth_cost, reference
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.options import BuilderOptions
 from agent.mapbuilder.builder.packing import (
-    BLOCK_CELLS,
     HostSink,
     PackedSubmaps,
     known_block_tables,
@@ -103,7 +102,7 @@ class MapBuilder:
             if ctx is not None:
                 from agent.mapbuilder.builder.gpu import GpuKernels
 
-                self._kernels = GpuKernels(ctx, store_limit // BLOCK_CELLS)
+                self._kernels = GpuKernels(ctx)
         sink = self._kernels.sink if self._kernels is not None else HostSink()
         self._store = PackedSubmaps(sink, store_limit)
         self._frame: _Frame | None = None

@@ -36,10 +36,11 @@ class BuilderOptions:
     """Upper bound on what one render holds (output arrays, GPU raster, readback). A map whose
     area needs more is rendered as a sliding window of the largest size that fits, centred on
     the newest submap, unless an explicit window is asked for (which must fit)."""
-    store_limit_mb: float = 120.0
-    """Submap blocks one GPU binding may hold (lavapipe allows 128 MiB per binding); the R
-    pool spans two bindings, so about 1700 typical submaps can be resident at once. A render
-    that needs more must use a smaller window."""
+    store_limit_mb: float = 480.0
+    """What the resident submaps may take: on the GPU their grids, 2 bytes per cell (one
+    rg8uint texture, at most 16384 x 16384 texels: 512 MiB), so about 2000 typical submaps of
+    120 000 cells; in the NumPy path each of its pools (seen 16 x 16 blocks of R, of B). A
+    render that needs more must use a smaller window."""
     chunk_tiles: int = 8
     """The full-map region is snapped outward to multiples of this many tiles, so that a map
     growing by a few cells keeps its region (and its cached tiles)."""
@@ -55,7 +56,7 @@ class BuilderOptions:
             "move_threshold_m": self.move_threshold_m >= 0,
             "turn_threshold_rad": self.turn_threshold_rad >= 0,
             "memory_limit_mb": self.memory_limit_mb > 0,
-            "store_limit_mb": 0 < self.store_limit_mb <= 128,
+            "store_limit_mb": 0 < self.store_limit_mb <= 512,
             "chunk_tiles": self.chunk_tiles >= 1,
         }
         for name, ok in checks.items():
