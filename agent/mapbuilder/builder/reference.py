@@ -173,6 +173,20 @@ def blur_tiles(r_padded: NDArray[np.uint8], n: int, tiles_xy: NDArray[np.int64]
     return ((vsum + half) >> shift).astype(np.uint8)
 
 
+def _pairwise_sums(a: NDArray[np.unsignedinteger], passes: int, axis: int, top: int
+                   ) -> NDArray[np.unsignedinteger]:
+    """``passes`` rounds of ``a[k] + a[k + 1]`` along ``axis`` (each one element shorter),
+    in the narrowest unsigned type that holds the sums (``top`` is the largest value of
+    ``a``): the passes are memory-bound, so uint8 / uint16 sums run 2-3x faster than int32."""
+    for _ in range(passes):
+        top *= 2
+        if top > np.iinfo(a.dtype).max:
+            a = a.astype(np.uint16 if top <= 0xFFFF else np.uint32 if top <= 0xFFFFFFFF
+                         else np.uint64)
+        a = a[:, :-1] + a[:, 1:] if axis == 1 else a[:-1] + a[1:]
+    return a
+
+
 def blur_window(r_padded: NDArray[np.uint8], n: int) -> NDArray[np.uint8]:
     """G of every cell of a window: ``r_padded`` is its R with ``n`` cells of context (or of
     unoccupied padding) on every side; the result is ``n`` cells smaller on every side.
@@ -182,17 +196,12 @@ def blur_window(r_padded: NDArray[np.uint8], n: int) -> NDArray[np.uint8]:
     exact integer arithmetic, no per-tile windows. On a CPU adapter this is several times
     faster than the blur shader, so the builder uses it there.
     """
-    # int32 unless 255 * 4**n overflows it (n > 11, the widest kernels)
-    wide = np.int64 if 255 * 4**n >= 2**31 else np.int32
-    occ = (r_padded > OCCUPIED_THRESHOLD).astype(wide)
+    occ = (r_padded > OCCUPIED_THRESHOLD).view(np.uint8)
     if n == 0:
-        return (occ * 255).astype(np.uint8)
+        return occ * np.uint8(255)
     shift = 2 * n
     half = 1 << (shift - 1)
-    s = occ
-    for _ in range(shift):
-        s = s[:, :-1] + s[:, 1:]
-    h = (s * 255 + half) >> shift
-    for _ in range(shift):
-        h = h[:-1] + h[1:]
+    s = _pairwise_sums(occ, shift, axis=1, top=1)
+    h = ((s.astype(np.uint64 if shift > 24 else np.uint32) * 255 + half) >> shift)
+    h = _pairwise_sums(h.astype(np.uint8), shift, axis=0, top=255)
     return ((h + half) >> shift).astype(np.uint8)

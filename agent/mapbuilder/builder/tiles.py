@@ -232,15 +232,15 @@ def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | No
     gy0 = (ty * TILE).astype(np.float64)
     bu = np.round((table.u0[sub] + a[:, 0] * gx0 + a[:, 1] * gy0) * FIXED_ONE).astype(np.int64)
     bv = np.round((table.v0[sub] + a[:, 2] * gx0 + a[:, 3] * gy0) * FIXED_ONE).astype(np.int64)
-    ai = table.affine[sub]
-    # the exact integer range of cells the tile reaches in the submap (corners of the tile)
-    last = TILE - 1
-    cu = np.stack([bu, bu + ai[:, 0] * last, bu + ai[:, 1] * last,
-                   bu + ai[:, 0] * last + ai[:, 1] * last], axis=-1) >> FIXED_BITS
-    cv = np.stack([bv, bv + ai[:, 2] * last, bv + ai[:, 3] * last,
-                   bv + ai[:, 2] * last + ai[:, 3] * last], axis=-1) >> FIXED_BITS
-    umin, umax = cu.min(axis=1), cu.max(axis=1)
-    vmin, vmax = cv.min(axis=1), cv.max(axis=1)
+    # the exact integer range of cells the tile reaches in the submap: the corners of the
+    # tile, whose extremes are the start plus the negative (positive) steps (the floor shift
+    # is monotone, so the extreme of the shifted corners is the shifted extreme)
+    steps = table.affine * (TILE - 1)
+    lo, hi = np.minimum(steps, 0), np.maximum(steps, 0)
+    umin = (bu + (lo[:, 0] + lo[:, 1])[sub]) >> FIXED_BITS
+    umax = (bu + (hi[:, 0] + hi[:, 1])[sub]) >> FIXED_BITS
+    vmin = (bv + (lo[:, 2] + lo[:, 3])[sub]) >> FIXED_BITS
+    vmax = (bv + (hi[:, 2] + hi[:, 3])[sub]) >> FIXED_BITS
     w, h = table.width[sub], table.height[sub]
     hit = (umax >= 0) & (umin < w) & (vmax >= 0) & (vmin < h)
     sub, tile, bu, bv = sub[hit], tile[hit], bu[hit], bv[hit]
