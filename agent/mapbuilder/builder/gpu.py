@@ -79,7 +79,6 @@ class GpuSink:
         self.bits = texture_bits(ctx)
         self.width = 1 << self.bits
         self.texture: Any = None
-        self.view: Any = None
         self.cells = 0
 
     @property
@@ -99,7 +98,6 @@ class GpuSink:
             self.texture.destroy()
         rows = -(-max(caps[0], 1) // self.width)
         self.texture = _texture(self.ctx, self.width, rows, wgpu.TextureFormat.rg8uint)
-        self.view = self.texture.create_view()
         self.cells = rows * self.width
 
     def write(self, at: tuple[int, ...], sm: Submap, p: Packed) -> int:
@@ -114,20 +112,69 @@ def _job_groups(n_jobs: int) -> tuple[int, int]:
     return min(n_jobs, _MAX_GROUPS), (n_jobs + _MAX_GROUPS - 1) // _MAX_GROUPS
 
 
-def _table_texture(ctx: GpuContext, data: NDArray[np.int32], bits: int) -> Any:
-    """An rgba32sint texture holding the ``(n, 4)`` rows of ``data``, ``2**bits`` per
-    texture row."""
-    import wgpu
+class _Reused:
+    """GPU resources kept from call to call and reallocated only when a call needs more room:
+    creating (and zero-filling) textures and buffers for every render cost lavapipe ~8 ms,
+    a fifth of an incremental render."""
 
-    width = 1 << bits
-    rows = -(-max(data.shape[0], 1) // width)
-    if rows > int(ctx.device.limits.get("max-texture-dimension-2d", 8192)):
-        raise ValueError(f"MapBuilder: {data.shape[0]} submap or entry rows exceed the "
-                         f"device's largest texture; render a smaller window")
-    tex = _texture(ctx, width, rows, wgpu.TextureFormat.rgba32sint)
-    _write_rows(ctx, tex, 0, np.ascontiguousarray(data, dtype=np.int32).view(np.uint8)
-                .reshape(data.shape[0], 16), width)
-    return tex
+    def __init__(self, ctx: GpuContext, table_bits: int) -> None:
+        self.ctx = ctx
+        self.table_bits = table_bits
+        self.have: dict[str, tuple[Any, int]] = {}
+        self.group: tuple[list[Any], Any] | None = None
+
+    def texture(self, name: str, data: NDArray[np.int32]) -> Any:
+        """An rgba32sint texture holding the ``(n, 4)`` rows of ``data`` from texel 0,
+        ``2**table_bits`` per texture row."""
+        import wgpu
+
+        width = 1 << self.table_bits
+        rows = -(-max(data.shape[0], 1) // width)
+        tex, have = self.have.get(name, (None, 0))
+        if rows > have:
+            if rows > int(self.ctx.device.limits.get("max-texture-dimension-2d", 8192)):
+                raise ValueError(f"MapBuilder: {data.shape[0]} submap or entry rows exceed the "
+                                 f"device's largest texture; render a smaller window")
+            if tex is not None:
+                tex.destroy()
+            rows = max(rows, int(have * 1.5))
+            tex = _texture(self.ctx, width, rows, wgpu.TextureFormat.rgba32sint)
+            self.have[name] = (tex, rows)
+        _write_rows(self.ctx, tex, 0, np.ascontiguousarray(data, dtype=np.int32)
+                    .view(np.uint8).reshape(data.shape[0], 16), width)
+        return tex
+
+    def buffer(self, name: str, nbytes: int, readable: bool = False) -> Any:
+        buf, have = self.have.get(name, (None, 0))
+        if nbytes > have:
+            if buf is not None:
+                buf.destroy()
+            have = max(nbytes, int(have * 1.5))
+            buf = self.ctx.storage_buffer(size=have, readable=readable)
+            self.have[name] = (buf, have)
+        return buf
+
+    def bind_group(self, pipe: Any, resources: list[Any]) -> Any:
+        """The bind group of ``resources`` (bindings 0, 1, ...), remade when one changed."""
+        # held, not their ids: a freed resource's id may come back for a new one
+        if self.group is None or len(self.group[0]) != len(resources) or \
+                any(a is not b for a, b in zip(self.group[0], resources, strict=True)):
+            entries = []
+            for i, res in enumerate(resources):
+                if hasattr(res, "create_view"):
+                    res = res.create_view()
+                elif hasattr(res, "size"):
+                    res = {"buffer": res, "offset": 0, "size": res.size}
+                entries.append({"binding": i, "resource": res})
+            group = self.ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0),
+                                                      entries=entries)
+            self.group = (list(resources), group)
+        return self.group[1]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(r.size if hasattr(r, "size") and not hasattr(r, "create_view")
+                   else 16 * n * (1 << self.table_bits) for r, n in self.have.values())
 
 
 def submap_texels(table: SubmapTable, offsets: NDArray[np.int64]) -> NDArray[np.int32]:
@@ -159,6 +206,8 @@ class GpuKernels:
         self.blur_pipe = ctx.pipeline(BLUR_SHADER, "blur")
         self.sink = GpuSink(ctx)
         self.table_bits = min(TABLE_BITS, self.sink.bits)
+        self._reused = _Reused(ctx, self.table_bits)
+        self._params = ctx.uniform_buffer(np.zeros(4, dtype=np.uint32))
         self.gpu_bytes = 0
         """Bytes of the transient buffers of the last call (for the memory figure)."""
 
@@ -183,27 +232,23 @@ class GpuKernels:
         jobs[:, 0] = np.cumsum(lists.count) - lists.count
         jobs[:, 1] = lists.count
         ctx = self.ctx
-        subs_tex = _table_texture(ctx, submap_texels(table, offsets), self.table_bits)
-        entries_tex = _table_texture(ctx, entries, self.table_bits)
-        out = ctx.storage_buffer(size=m * TILE * TILE * 2, readable=True)
-        jobs_buf = ctx.storage_buffer(jobs)
-        params = ctx.uniform_buffer(np.array([wc, m, self.sink.bits, self.table_bits],
-                                               dtype=np.uint32))
+        res = self._reused
+        subs_tex = res.texture("subs", submap_texels(table, offsets))
+        entries_tex = res.texture("entries", entries)
+        jobs_buf = res.buffer("jobs", jobs.nbytes)
+        out = res.buffer("out", m * TILE * TILE * 2, readable=True)
+        ctx.device.queue.write_buffer(jobs_buf, 0, jobs.tobytes())
+        params = self._params
+        ctx.device.queue.write_buffer(params, 0, np.array(
+            [wc, m, self.sink.bits, self.table_bits], dtype=np.uint32).tobytes())
         pipe = self.fuse_pipe
-        group = ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
-            {"binding": 0, "resource": subs_tex.create_view()},
-            {"binding": 1, "resource": entries_tex.create_view()},
-            {"binding": 2, "resource": {"buffer": jobs_buf, "offset": 0, "size": jobs_buf.size}},
-            {"binding": 3, "resource": self.sink.view},
-            {"binding": 4, "resource": {"buffer": out, "offset": 0, "size": out.size}},
-            {"binding": 5, "resource": {"buffer": params, "offset": 0, "size": params.size}},
-        ])
-        self.gpu_bytes = 16 * (2 * len(table) + entries.shape[0]) + jobs_buf.size + out.size
+        group = res.bind_group(pipe, [subs_tex, entries_tex, jobs_buf, self.sink.texture, out,
+                                      params])
+        self.gpu_bytes = res.nbytes
         gy, gz = _job_groups(m)
         ctx.dispatch(pipe, group, (1, gy, gz))
-        raw = ctx.read(out, np.uint8, m * TILE * TILE * 2)
-        for res in (subs_tex, entries_tex, out, jobs_buf, params):
-            res.destroy()
+        raw = np.frombuffer(ctx.device.queue.read_buffer(out, 0, m * TILE * TILE * 2),
+                            dtype=np.uint8)
         # word p * 32 + column holds rows 2p and 2p + 1 of that column, R | B << 8 each
         cells = raw.reshape(m, TILE // 2, TILE, 2, 2).transpose(4, 0, 1, 3, 2) \
             .reshape(2, m, TILE, TILE)

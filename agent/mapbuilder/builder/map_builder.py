@@ -28,11 +28,11 @@ from agent.mapbuilder.builder.packing import (
 from agent.mapbuilder.builder.tiles import (
     TILE,
     Region,
+    SubmapFacts,
     SubmapTable,
     TileLists,
     check_submap,
     footprint_tiles,
-    submap_table,
     tile_lists,
 )
 from agent.mapbuilder.builder.window import choose_region
@@ -107,6 +107,8 @@ class MapBuilder:
         self._store = PackedSubmaps(sink, store_limit)
         self._frame: _Frame | None = None
         self._checked: dict[SubmapId, tuple] = {}
+        self._facts: tuple[list[tuple], SubmapFacts] | None = None
+        """The per-submap arrays of the last render's submaps, with their versions."""
         self._wc = depth_cost.certainty_weight(self.options)
         if 127 * self._wc >= 2**30:
             raise ValueError("BuilderOptions.certainty_weight_m2="
@@ -144,29 +146,34 @@ class MapBuilder:
                 raise ValueError(f"MapBuilder.render: submaps[{k}] holds submap {sm.id}")
             check_submap(sm, "MapBuilder.render")
             self._checked[k] = ver
-        pose_arr = np.zeros((len(ids), 3), dtype=np.float64)
-        for i, k in enumerate(ids):
-            p = np.asarray(poses[k], dtype=np.float64)
-            if p.shape != (3,):
-                raise ValueError(f"MapBuilder.render: pose of {k} must be (x, y, theta), got "
-                                 f"shape {p.shape}")
-            pose_arr[i] = p
+        pose_arr = _pose_array(ids, poses)
         if not np.all(np.isfinite(pose_arr)):
             bad = ids[int(np.argmax(~np.isfinite(pose_arr).all(axis=1)))]
             raise ValueError(f"MapBuilder.render: pose of {bad} is not finite: {poses[bad]}")
-        pose_arr = self._drawn_poses(ids, versions, pose_arr)
+        drawn = _as_drawn(self._frame, ids, versions) if self._frame is not None else None
+        pose_arr = self._drawn_poses(drawn, pose_arr)
 
         region, windowed = choose_region(subs, pose_arr, window, opts)
         # only the submaps whose footprint reaches the region take part (and are uploaded)
-        full_table = submap_table(subs, pose_arr, region, opts)
+        if self._facts is None or self._facts[0] != versions:
+            self._facts = (versions, SubmapFacts.of(subs))
+        full_table = self._facts[1].table(pose_arr, region, opts)
         rng = footprint_tiles(full_table, region)
-        inside = np.flatnonzero((rng[:, 2] >= rng[:, 0]) & (rng[:, 3] >= rng[:, 1]))
-        ids = [ids[i] for i in inside]
-        subs = [subs[i] for i in inside]
-        versions = [versions[i] for i in inside]
-        pose_arr = pose_arr[inside]
-        table = submap_table(subs, pose_arr, region, opts)
-        offsets = self._store.sync(subs)
+        reach = (rng[:, 2] >= rng[:, 0]) & (rng[:, 3] >= rng[:, 1])
+        if reach.all():
+            table = full_table
+        else:
+            inside = np.flatnonzero(reach)
+            ids = [ids[i] for i in inside]
+            subs = [subs[i] for i in inside]
+            versions = [versions[i] for i in inside]
+            pose_arr = pose_arr[inside]
+            if drawn is not None:
+                drawn = (drawn[0][inside], drawn[1][inside])
+            table = full_table.subset(inside)
+            # ages count from the newest submap taking part, as for any render of these
+            table.age = depth_cost.age_costs(self._facts[1].stamps[inside], opts)
+        offsets = self._store.sync(subs, versions)
         known, floors = self._store.derived(subs, _block_facts)
         table.floor = floors * self._wc
 
@@ -174,9 +181,12 @@ class MapBuilder:
         stats = RenderStats(tiles_total=region.n_tiles, submaps_in_region=len(subs),
                             backend=self.backend)
         if frame is not None and frame.region == region:
-            dirty, changed, keep = self._dirty_tiles(frame, ids, versions, pose_arr, region)
-            old_to_new = {k: i for i, k in enumerate(ids)}
-            remap = np.array([old_to_new.get(k, -1) for k in frame.ids], dtype=np.int64)
+            dirty, changed, keep = self._dirty_tiles(frame, ids, drawn, pose_arr, region)
+            if ids == frame.ids:
+                remap = np.arange(len(ids), dtype=np.int64)
+            else:
+                old_to_new = {k: i for i, k in enumerate(ids)}
+                remap = np.array([old_to_new.get(k, -1) for k in frame.ids], dtype=np.int64)
             keep_mask = keep[frame.e_sub] if frame.e_sub.size else np.zeros(0, bool)
             e = [a[keep_mask] for a in (frame.e_sub, frame.e_tile, frame.e_lbd, frame.e_bu,
                                         frame.e_bv)]
@@ -187,13 +197,16 @@ class MapBuilder:
             r_map, g_map, b_map = frame.r, frame.g, frame.b
         else:
             dirty = np.ones(region.n_tiles, dtype=bool)
-            e = list(self._entries(table, region, None, known))
+            full_lists = tile_lists(table, region, None, None, known)
+            e = list(self._entries_of(full_lists, table))
             r_map = np.full(region.shape, 128, dtype=np.uint8)
             g_map = np.zeros(region.shape, dtype=np.uint8)
             b_map = np.zeros(region.shape, dtype=np.uint8)
 
         if dirty.any():
-            lists = self._lists(e, table, region, dirty)
+            # a full render's lists are already in the order _lists would sort them into
+            lists = full_lists if frame is None or frame.region != region \
+                else self._lists(e, table, region, dirty)
             stats.entries = int(lists.sub.size)
             # tiles no submap reaches are unknown without asking a kernel
             empty = lists.count == 0
@@ -268,13 +281,13 @@ class MapBuilder:
             _put_tiles(g_map, region, tiles,
                        g_win.reshape(by1 - by0, TILE, bx1 - bx0, TILE)[ly, :, lx, :])
 
-    def _drawn_poses(self, ids: list[SubmapId], versions: list[tuple],
+    def _drawn_poses(self, drawn: tuple[NDArray[np.bool_], NDArray[np.float64]] | None,
                      poses: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Poses to draw at: a submap that moved less than the thresholds keeps its old one."""
-        frame = self._frame
-        if frame is None or not ids:
+        """Poses to draw at: a submap that moved less than the thresholds keeps its old one.
+        ``drawn`` is :func:`_as_drawn` of the last frame (None without one)."""
+        if drawn is None or poses.shape[0] == 0:
             return poses
-        same, old = _as_drawn(frame, ids, versions)
+        same, old = drawn
         old = np.where(same[:, None], old, poses)
         opts = self.options
         dxy = np.hypot(poses[:, 0] - old[:, 0], poses[:, 1] - old[:, 1])
@@ -282,16 +295,22 @@ class MapBuilder:
         keep = same & (dxy < opts.move_threshold_m) & (dth < opts.turn_threshold_rad)
         return np.where(keep[:, None], old, poses)
 
-    def _dirty_tiles(self, frame: _Frame, ids: list[SubmapId], versions: list[tuple],
+    def _dirty_tiles(self, frame: _Frame, ids: list[SubmapId],
+                     drawn: tuple[NDArray[np.bool_], NDArray[np.float64]] | None,
                      poses: NDArray[np.float64], region: Region
                      ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
         """Tiles to redraw, submaps (new numbering) whose entries must be rebuilt, and old
         submaps (old numbering) whose cached entries still hold."""
-        same, old = _as_drawn(frame, ids, versions)
+        same, old = drawn if drawn is not None else \
+            (np.zeros(len(ids), dtype=bool), np.full((len(ids), 3), np.nan))
         changed = ~same | np.any(old != poses, axis=1)
-        current = set(ids)
-        changed_ids = {ids[i] for i in np.flatnonzero(changed)}
-        keep = np.array([k in current and k not in changed_ids for k in frame.ids], dtype=bool)
+        if ids == frame.ids:
+            keep = ~changed
+        else:
+            current = set(ids)
+            changed_ids = {ids[i] for i in np.flatnonzero(changed)}
+            keep = np.array([k in current and k not in changed_ids for k in frame.ids],
+                            dtype=bool)
         dirty = np.zeros(region.n_tiles, dtype=bool)
         if frame.e_sub.size and not keep.all():
             dirty[frame.e_tile[~keep[frame.e_sub]]] = True  # old footprints
@@ -303,7 +322,10 @@ class MapBuilder:
         if subset is not None and subset.size == 0:
             z = np.zeros(0, dtype=np.int64)
             return z, z, z, z, z
-        lists = tile_lists(table, region, None, subset, known)  # type: ignore[arg-type]
+        return self._entries_of(tile_lists(table, region, None, subset, known), table)
+
+    @staticmethod
+    def _entries_of(lists: TileLists, table: SubmapTable) -> tuple[NDArray[np.int64], ...]:
         tile = np.repeat(lists.tiles, lists.count)
         lbd = lists.lb - table.age[lists.sub]
         return lists.sub, tile, lbd, lists.bu, lists.bv
@@ -322,6 +344,25 @@ class MapBuilder:
         end = np.searchsorted(tile, tiles, side="right")
         return TileLists(tiles=tiles, start=start, count=end - start, sub=sub, lb=lb, bu=bu,
                          bv=bv)
+
+
+def _pose_array(ids: list[SubmapId], poses: dict[SubmapId, NDArray[np.float64]]
+                ) -> NDArray[np.float64]:
+    """The ``(n, 3)`` poses of ``ids`` at once; one at a time only to name a malformed one."""
+    try:
+        arr = np.array([poses[k] for k in ids], dtype=np.float64)
+        if arr.shape == (len(ids), 3):
+            return arr
+    except (ValueError, TypeError):
+        pass
+    if not ids:
+        return np.zeros((0, 3), dtype=np.float64)
+    for k in ids:
+        p = np.asarray(poses[k], dtype=np.float64)
+        if p.shape != (3,):
+            raise ValueError(f"MapBuilder.render: pose of {k} must be (x, y, theta), got "
+                             f"shape {p.shape}")
+    raise AssertionError("unreachable: every pose has shape (3,)")
 
 
 def _block_facts(store: PackedSubmaps, subs: list[Submap]

@@ -144,9 +144,19 @@ class PackedSubmaps:
         self.generation = 0
         """Counts changes of ``slots``, so that tables derived from them can be cached."""
         self._tables: tuple | None = None
+        self._last: tuple[list[SubmapId], list[tuple], int, NDArray[np.int64]] | None = None
 
-    def sync(self, submaps: list[Submap]) -> NDArray[np.int64]:
-        """The kernels' offsets of ``submaps``, uploading the new and the changed ones."""
+    def sync(self, submaps: list[Submap], versions: list[tuple] | None = None
+             ) -> NDArray[np.int64]:
+        """The kernels' offsets of ``submaps``, uploading the new and the changed ones.
+
+        ``versions``: a version tuple per submap that changes whenever its grid does (the
+        builder's, which also covers what :func:`_version` reads); when the list is the same
+        as the last call's, nothing can be stale and the offsets are returned at once."""
+        ids = [sm.id for sm in submaps]
+        if versions is not None and self._last is not None and self._last[0] == ids \
+                and self._last[1] == versions and self._last[2] == self.generation:
+            return self._last[3]
         stale = [sm for sm in submaps
                  if (slot := self.slots.get(sm.id)) is None or slot.version != _version(sm)]
         if stale:
@@ -157,7 +167,10 @@ class PackedSubmaps:
             else:
                 for sm, p in zip(stale, packed, strict=True):
                     self._put(sm, p)
-        return np.array([self.slots[sm.id].offset for sm in submaps], dtype=np.int64)
+        offsets = np.array([self.slots[sm.id].offset for sm in submaps], dtype=np.int64)
+        if versions is not None:
+            self._last = (ids, list(versions), self.generation, offsets)
+        return offsets
 
     def _need(self, submaps: list[Submap], packed: list[Packed]) -> list[int]:
         sizes = [self.sink.sizes(sm, p) for sm, p in zip(submaps, packed, strict=True)]

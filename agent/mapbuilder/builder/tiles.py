@@ -101,6 +101,11 @@ class SubmapTable:
     def __len__(self) -> int:
         return int(self.width.size)
 
+    def subset(self, keep: NDArray[np.int64]) -> SubmapTable:
+        """The table of submaps ``keep`` (renumbered 0, 1, ...), age terms unchanged."""
+        return SubmapTable(**{f: (None if getattr(self, f) is None else getattr(self, f)[keep])
+                              for f in self.__dataclass_fields__})
+
 
 def check_submap(sm: Submap, where: str) -> None:
     """Reject a submap the integer cost cannot represent, naming it and why."""
@@ -116,40 +121,64 @@ def check_submap(sm: Submap, where: str) -> None:
         raise ValueError(f"{where}: submap {sm.id} stamp {sm.stamp} is not finite")
 
 
+@dataclass(frozen=True, slots=True)
+class SubmapFacts:
+    """What :func:`submap_table` needs of each submap apart from its pose, as arrays: read
+    once per set of submaps (a Python pass over thousands of them costs milliseconds, and an
+    incremental render moves poses, not grids)."""
+
+    submaps: list[Submap]
+    res: NDArray[np.float64]
+    ox: NDArray[np.float64]
+    oy: NDArray[np.float64]
+    h: NDArray[np.int64]
+    w: NDArray[np.int64]
+    stamps: NDArray[np.float64]
+
+    @staticmethod
+    def of(submaps: list[Submap]) -> SubmapFacts:
+        shapes = np.array([s.occupancy.shape for s in submaps], dtype=np.int64).reshape(-1, 2)
+        origins = np.array([s.origin for s in submaps], dtype=np.float64).reshape(-1, 2)
+        return SubmapFacts(submaps=list(submaps),
+                           res=np.array([s.resolution for s in submaps], dtype=np.float64),
+                           ox=origins[:, 0], oy=origins[:, 1], h=shapes[:, 0], w=shapes[:, 1],
+                           stamps=np.array([s.stamp for s in submaps], dtype=np.float64))
+
+    def table(self, poses: NDArray[np.float64], region: Region, options: BuilderOptions
+              ) -> SubmapTable:
+        """Affine maps from ``region``'s cells into each submap's cells, and the cost terms."""
+        n = len(self.submaps)
+        res, ox, oy, h, w = self.res, self.ox, self.oy, self.h, self.w
+        x, y, th = (poses[:, 0], poses[:, 1], poses[:, 2]) if n else (res, res, res)
+        c, s = np.cos(th), np.sin(th)
+        ro = region.resolution
+        k = ro / res
+        # centre of output cell (0, 0) relative to the submap's pose
+        dx = region.origin[0] + 0.5 * ro - x
+        dy = region.origin[1] + 0.5 * ro - y
+        u0 = (c * dx + s * dy - ox) / res
+        v0 = (-s * dx + c * dy - oy) / res
+        affine_f = np.stack([c * k, s * k, -s * k, c * k], axis=-1).reshape(n, 4)
+        affine = np.round(affine_f * FIXED_ONE).astype(np.int64)
+        ocol = np.floor(-ox / res).astype(np.int64)
+        orow = np.floor(-oy / res).astype(np.int64)
+        kscale = depth_cost.distance_scale(res, options)
+        far = np.maximum(np.abs(ocol), np.abs(w - 1 - ocol)) ** 2 + \
+            np.maximum(np.abs(orow), np.abs(h - 1 - orow)) ** 2
+        too_far = far * kscale >= depth_cost.DIST_COST_MAX
+        if np.any(too_far):
+            bad = self.submaps[int(np.argmax(too_far))]
+            raise ValueError(f"MapBuilder: submap {bad.id} reaches too far from its origin "
+                             f"({bad.shape} cells, origin {bad.origin}) for the depth cost")
+        return SubmapTable(affine=affine, affine_f=affine_f, u0=u0, v0=v0, width=w, height=h,
+                           origin_col=ocol, origin_row=orow, dist_scale=kscale,
+                           age=depth_cost.age_costs(self.stamps, options))
+
+
 def submap_table(submaps: list[Submap], poses: NDArray[np.float64], region: Region,
                  options: BuilderOptions) -> SubmapTable:
     """Affine maps from ``region``'s cells into each submap's cells, and the cost terms."""
-    n = len(submaps)
-    res = np.array([s.resolution for s in submaps], dtype=np.float64)
-    ox = np.array([s.origin[0] for s in submaps], dtype=np.float64)
-    oy = np.array([s.origin[1] for s in submaps], dtype=np.float64)
-    h = np.array([s.shape[0] for s in submaps], dtype=np.int64)
-    w = np.array([s.shape[1] for s in submaps], dtype=np.int64)
-    stamps = np.array([s.stamp for s in submaps], dtype=np.float64)
-    x, y, th = (poses[:, 0], poses[:, 1], poses[:, 2]) if n else (res, res, res)
-    c, s = np.cos(th), np.sin(th)
-    ro = region.resolution
-    k = ro / res
-    # centre of output cell (0, 0) relative to the submap's pose
-    dx = region.origin[0] + 0.5 * ro - x
-    dy = region.origin[1] + 0.5 * ro - y
-    u0 = (c * dx + s * dy - ox) / res
-    v0 = (-s * dx + c * dy - oy) / res
-    affine_f = np.stack([c * k, s * k, -s * k, c * k], axis=-1).reshape(n, 4)
-    affine = np.round(affine_f * FIXED_ONE).astype(np.int64)
-    ocol = np.floor(-ox / res).astype(np.int64)
-    orow = np.floor(-oy / res).astype(np.int64)
-    kscale = depth_cost.distance_scale(res, options)
-    far = np.maximum(np.abs(ocol), np.abs(w - 1 - ocol)) ** 2 + \
-        np.maximum(np.abs(orow), np.abs(h - 1 - orow)) ** 2
-    too_far = far * kscale >= depth_cost.DIST_COST_MAX
-    if np.any(too_far):
-        bad = submaps[int(np.argmax(too_far))]
-        raise ValueError(f"MapBuilder: submap {bad.id} reaches too far from its origin "
-                         f"({bad.shape} cells, origin {bad.origin}) for the depth cost")
-    return SubmapTable(affine=affine, affine_f=affine_f, u0=u0, v0=v0, width=w, height=h,
-                       origin_col=ocol, origin_row=orow, dist_scale=kscale,
-                       age=depth_cost.age_costs(stamps, options))
+    return SubmapFacts.of(submaps).table(poses, region, options)
 
 
 def footprint_tiles(table: SubmapTable, region: Region) -> NDArray[np.int64]:
