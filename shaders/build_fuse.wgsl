@@ -101,29 +101,40 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         var q6 = q0;
         var q7 = q0;
         var worst = NONE;  // the largest best cost of the run (NONE while a cell is open)
-        for (var k = span.x; k < last; k = k + 1u) {
-            let e = textureLoad(entries, table_at(k), 0);
-            if (u32(e.y) > worst) {
-                break;
+        // The stop test comes at the end of an iteration, on the next entry: lavapipe runs a
+        // loop's body predicated until the end of the iteration in which every lane broke, so
+        // a test at the top would cost one more (masked) pass of the eight visits.
+        var k = span.x;
+        if (k < last) {
+            var e = textureLoad(entries, table_at(k), 0);
+            loop {
+                let sub = u32(e.x);
+                let s0 = textureLoad(subs, table_at(2u * sub), 0);
+                let s1 = textureLoad(subs, table_at(2u * sub + 1u), 0);
+                // submap coordinates of the run's first cell, and the step down the column
+                let u_fx = e.z + s0.x * di + s0.y * c0;
+                let v_fx = e.w - s0.y * di + s0.x * c0;
+                let du = s0.y;
+                let dv = s0.x;
+                visit(&q0, u_fx, v_fx, s0, s1, sub);
+                visit(&q1, u_fx + du, v_fx + dv, s0, s1, sub);
+                visit(&q2, u_fx + 2 * du, v_fx + 2 * dv, s0, s1, sub);
+                visit(&q3, u_fx + 3 * du, v_fx + 3 * dv, s0, s1, sub);
+                visit(&q4, u_fx + 4 * du, v_fx + 4 * dv, s0, s1, sub);
+                visit(&q5, u_fx + 5 * du, v_fx + 5 * dv, s0, s1, sub);
+                visit(&q6, u_fx + 6 * du, v_fx + 6 * dv, s0, s1, sub);
+                visit(&q7, u_fx + 7 * du, v_fx + 7 * dv, s0, s1, sub);
+                worst = max(max(max(q0.cost, q1.cost), max(q2.cost, q3.cost)),
+                            max(max(q4.cost, q5.cost), max(q6.cost, q7.cost)));
+                k = k + 1u;
+                if (k >= last) {
+                    break;
+                }
+                e = textureLoad(entries, table_at(k), 0);
+                if (u32(e.y) > worst) {
+                    break;
+                }
             }
-            let sub = u32(e.x);
-            let s0 = textureLoad(subs, table_at(2u * sub), 0);
-            let s1 = textureLoad(subs, table_at(2u * sub + 1u), 0);
-            // submap coordinates of the run's first cell, and the step down the column
-            let u_fx = e.z + s0.x * di + s0.y * c0;
-            let v_fx = e.w - s0.y * di + s0.x * c0;
-            let du = s0.y;
-            let dv = s0.x;
-            visit(&q0, u_fx, v_fx, s0, s1, sub);
-            visit(&q1, u_fx + du, v_fx + dv, s0, s1, sub);
-            visit(&q2, u_fx + 2 * du, v_fx + 2 * dv, s0, s1, sub);
-            visit(&q3, u_fx + 3 * du, v_fx + 3 * dv, s0, s1, sub);
-            visit(&q4, u_fx + 4 * du, v_fx + 4 * dv, s0, s1, sub);
-            visit(&q5, u_fx + 5 * du, v_fx + 5 * dv, s0, s1, sub);
-            visit(&q6, u_fx + 6 * du, v_fx + 6 * dv, s0, s1, sub);
-            visit(&q7, u_fx + 7 * du, v_fx + 7 * dv, s0, s1, sub);
-            worst = max(max(max(q0.cost, q1.cost), max(q2.cost, q3.cost)),
-                        max(max(q4.cost, q5.cost), max(q6.cost, q7.cost)));
         }
         let at = job * 512u + u32(c0 / 2) * 32u + u32(di);
         result[at] = q0.rb | (q1.rb << 16u);

@@ -155,10 +155,12 @@ class _Reused:
         return buf
 
     def bind_group(self, pipe: Any, resources: list[Any]) -> Any:
-        """The bind group of ``resources`` (bindings 0, 1, ...), remade when one changed."""
+        """The bind group of ``resources`` (bindings 0, 1, ...) for ``pipe``, remade when one
+        of them changed."""
         # held, not their ids: a freed resource's id may come back for a new one
-        if self.group is None or len(self.group[0]) != len(resources) or \
-                any(a is not b for a, b in zip(self.group[0], resources, strict=True)):
+        held = [pipe, *resources]
+        if self.group is None or len(self.group[0]) != len(held) or \
+                any(a is not b for a, b in zip(self.group[0], held, strict=True)):
             entries = []
             for i, res in enumerate(resources):
                 if hasattr(res, "create_view"):
@@ -168,7 +170,7 @@ class _Reused:
                 entries.append({"binding": i, "resource": res})
             group = self.ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0),
                                                       entries=entries)
-            self.group = (list(resources), group)
+            self.group = (held, group)
         return self.group[1]
 
     @property
