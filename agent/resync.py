@@ -519,22 +519,24 @@ class Resync:
         """Fetch ``items`` (all under ``bucket``) that ``peer`` listed, skipping those that
         arrived meanwhile; returns (fetched, asked for).
 
-        Batches of ``batch`` items; more than one batch is striped over the reachable agents
-        (``stripe``): each holder takes every n-th batch and works through its share while the
-        others work through theirs, each paced by its own budget. What a helper did not deliver
-        goes back to ``peer``; what ``peer`` did not deliver is asked again after a bounded
-        backoff (``fetch_retries``), as long as it is still a member.
+        Batches of ``batch`` items; more than one batch's worth is striped over the reachable
+        agents (``stripe``): each holder takes every n-th item and works through its share in
+        batches while the others work through theirs, each paced by its own budget. What a
+        helper did not deliver goes back to ``peer``; what ``peer`` did not deliver is asked
+        again after a bounded backoff (``fetch_retries``), as long as it is still a member.
         """
         # Metas and constraints before grids: a node (and its edges) is useful before its cells.
         order = sorted(items, key=lambda k: (k.endswith("/grid"), k))
         n = self.options.batch
-        batches = [order[i : i + n] for i in range(0, len(order), n)]
         holders = [peer]
-        if self.options.stripe and len(batches) > 1:
+        if self.options.stripe and len(order) > n:
             holders += sorted(self.transport.members() - {peer, self.agent_id})
-        shares: dict[str, list[list[str]]] = {h: [] for h in holders}
-        for i, b in enumerate(batches):
-            shares[holders[i % len(holders)]].append(b)
+        # Every holder takes every len(holders)-th item (not every n-th batch), so the large
+        # grids, which sort last, are spread evenly and no uplink carries most of the bytes.
+        shares: dict[str, list[list[str]]] = {}
+        for h_index, h in enumerate(holders):
+            mine = order[h_index :: len(holders)]
+            shares[h] = [mine[i : i + n] for i in range(0, len(mine), n)]
         results = await asyncio.gather(
             *(self._fetch_share(h, bucket, shares[h], items) for h in holders if shares[h])
         )

@@ -1,11 +1,14 @@
 """The demo fleet end to end: ``magicmap demo`` (GCS + robots as separate agent processes over
-loopback Zenoh on a shared simulated clock), with and without the dropout fault.
+loopback Zenoh on a shared simulated clock), with and without the dropout fault, and (a
+separate option, not the headline) with surveyed start poses.
 
 Figures are the demo report's (``docs/agent.md``), each beside its baseline: the paper's
 figure or the issue's target, and, measured in the same run, the ATE the same constraints give
-without loop closures (odometry and GPS only).
+without loop closures (odometry and GPS only) and the ATE of a perfect map placed by the mean
+of every usable GPS fix of the same data (what GPS allows).
 
     magicmap bench demo [--scenario small] [--duration S] [--scale X] [--no-dropout]
+                        [--no-survey]
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ KEYS = ["wall_s", "realtime_factor", "sensors_finished_at_s", "ate_m", "ate_alig
         "ate_without_loop_closures_m",
         "max_pose_disagreement_m", "kbit_per_s_per_robot", "all_agents_complete", "submaps",
         "constraints", "lockdowns", "map_quality", "timings_ms", "recovery", "converged_at_s",
-        "robot_seconds", "clock_scale", "traffic"]
+        "robot_seconds", "clock_scale", "traffic", "ate_split", "gps_average_baseline",
+        "surveyed_start"]
 
 
 def run(argv: list[str]) -> dict[str, Any]:
@@ -33,17 +37,21 @@ def run(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--scale", type=float, default=None)
     ap.add_argument("--no-dropout", action="store_true")
+    ap.add_argument("--no-survey", action="store_true")
     ap.add_argument("--record", action="store_true")  # accepted after the name too
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     runs: dict[str, Any] = {"machine": machine(), "scenario": args.scenario}
-    variants = [("clean", None)]
+    variants = [("clean", None, False)]
     if not args.no_dropout:
-        variants.append(("dropout", ROOT / "deploy" / "faults" / "dropout.toml"))
-    for name, faults in variants:
+        variants.append(("dropout", ROOT / "deploy" / "faults" / "dropout.toml", False))
+    if not args.no_survey:
+        variants.append(("surveyed start", None, True))
+    for name, faults, survey in variants:
         r = run_demo(DemoOptions(scenario=args.scenario, duration_s=args.duration,
                                  scale=args.scale, faults=faults, runs_dir=ROOT / "runs",
-                                 settle_s=210.0, progress=lambda s: None))
+                                 settle_s=210.0, progress=lambda s: None,
+                                 surveyed_start=survey))
         runs[name] = {k: r.get(k) for k in KEYS}
         runs[name]["run_dir"] = r.get("run_dir")
     if args.record:  # flags after the name reach the benchmark (as bench_optimizer notes)
@@ -65,7 +73,7 @@ def markdown(res: dict[str, Any]) -> str:
     lines = [f"Scenario `{res['scenario']}`: GCS + robots as separate processes over loopback "
              "Zenoh, simulated clock shared by all. Targets from issue 8; paper figures from "
              "docs/DESIGN.md.", ""]
-    cols = [k for k in ("clean", "dropout") if k in res]
+    cols = [k for k in ("clean", "dropout", "surveyed start") if k in res]
     lines += ["| figure | " + " | ".join(cols) + " | baseline |",
               "|---|" + "---|" * len(cols) + "---|"]
 
@@ -84,10 +92,29 @@ def markdown(res: dict[str, Any]) -> str:
     row("ATE without loop closures (m, same run)", lambda r: _f(r["ate_without_loop_closures_m"]),
         "baseline")
     row("ATE after rigid alignment (m)", lambda r: _f(r["ate_aligned_m"], 3), "")
+
+    def split(r):
+        sp = r.get("ate_split") or {}
+        return (f"{_f(sp.get('offset_m'))} / {_f(sp.get('rotation_deg'), 2)} / "
+                f"{_f(sp.get('after_offset_m'))}") if sp else "n/a"
+
+    row("of the ATE: common offset (m) / rotation (deg) / rest after the offset (m)", split, "")
+    row("perfect map placed by the mean of all usable GPS fixes (m, same data)",
+        lambda r: _f((r.get("gps_average_baseline") or {}).get("ate_m")),
+        "what GPS allows")
     row("largest pose disagreement with master (cm)",
         lambda r: _f(100 * r["max_pose_disagreement_m"]), "target <= 5")
     row("traffic, busiest robot (kbit/s)", lambda r: _f(r["kbit_per_s_per_robot"]),
         "target <= 10; paper ~10")
+
+    def observer(r):
+        t = r.get("traffic") or {}
+        v = [x.get("observer_kbit_per_s") for a, x in t.items() if a != "gcs"]
+        v = [x for x in v if x is not None]
+        return _f(max(v)) if v else "n/a"
+
+    row("besides: answers to the demo's own polls, busiest robot (kbit/s)", observer,
+        "not fleet traffic")
     row("every agent holds every item", lambda r: str(r["all_agents_complete"]), "True")
     row("end state reached at (robot s)", lambda r: _f(r["converged_at_s"], 0), "")
     row("submaps / constraints / lockdowns", lambda r: f"{r['submaps']} / {r['constraints']} / "

@@ -113,3 +113,30 @@ def test_own_first_submap_without_any_fix_is_placed_at_the_origin() -> None:
     assert len(g.graph) == 0
     g.add_submap(grid("r1", 0))
     np.testing.assert_allclose(g.graph.pose(SubmapId("r1", 2)), [8.0, 0.0, 0.0])
+
+
+def test_consecutive_gps_priors_share_their_information() -> None:
+    """GPS error is correlated over ~30 s: priors 5 s apart each count 5 / 60 of a fix, the
+    first in full, whatever order they arrive in; a late-arriving earlier prior re-weights the
+    one after it, so every agent holding the same priors weighs them alike."""
+    info = np.diag([0.25, 0.25, 30.0])
+    priors = [Prior(f"gps:r1:{k}", "gps", SubmapId("r1", k), np.array([4.0 * k, 0.0, 0.0]), info,
+                    stamp=5.0 * k) for k in range(4)]
+    in_order, shuffled = FleetGraph(), FleetGraph()
+    for e in chain("r1", 4):
+        in_order.add_relative(e)
+        shuffled.add_relative(e)
+    for p in priors:
+        in_order.add_prior(p)
+    for k in (2, 0, 3, 1):
+        shuffled.add_prior(priors[k])
+    for g in (in_order, shuffled):
+        assert [g.gps_weight(p.id) for p in priors] == [1.0, 5 / 60, 5 / 60, 5 / 60]
+        unary = {e.edge_id: e.information for e in g.graph.edges() if e.key_j is None}
+        np.testing.assert_allclose(unary["gps:r1:2"], info * 5 / 60)
+        np.testing.assert_allclose(unary["gps:r1:0"], info)
+    # a prior far from the previous one (beyond twice the correlation time) counts in full
+    g = FleetGraph()
+    g.add_prior(priors[0])
+    g.add_prior(Prior("gps:r1:9", "gps", SubmapId("r1", 9), np.zeros(3), info, stamp=100.0))
+    assert g.gps_weight("gps:r1:9") == 1.0

@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="most robot seconds to wait after the robots finish for every agent to "
                         "hold every item (default 210)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--surveyed-start", action="store_true",
+                   help="fix each robot's first submap at its true staging pose (an operator "
+                        "ground-truth constraint, 5 cm / 1 deg): a surveyed start point")
     p.add_argument("--budget", type=float, default=60_000.0,
                    help="send budget per agent, bits per second of robot time (default 60000: "
                         "the paper's 500 kbit/s mapping budget shared by 8 agents)")
@@ -52,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
             return 2
     opts = DemoOptions(scenario=args.scenario, duration_s=args.duration, scale=args.scale,
                        faults=args.faults, seed=args.seed, runs_dir=args.runs,
-                       budget_bps=args.budget, settle_s=args.settle)
+                       budget_bps=args.budget, settle_s=args.settle,
+                       surveyed_start=args.surveyed_start)
     report = run_demo(opts)
     if args.json:
         print(json.dumps(report, indent=2, default=str))

@@ -126,7 +126,7 @@ def apply(graph: FleetGraph, body: Message) -> bool:
             return False
         if body.unary:
             return graph.add_prior(Prior(body.id, body.kind, body.frm, body.z_array(),
-                                         body.information_array()))
+                                         body.information_array(), stamp=body.stamp))
         return graph.add_relative(Relative(body.id, body.kind, body.frm, body.to,  # type: ignore[arg-type]
                                            body.z_array(), body.information_array()))
     if isinstance(body, Lockdown):

@@ -103,8 +103,12 @@ class MapbuilderCycle:
     def _matching_cycle(self):
         if self._matching is None:
             from agent.mapbuilder.matcher.cycle import MatchingCycle
+            from agent.mapbuilder.matcher.joins import JoinGate
 
-            self._matching = MatchingCycle(budget_s=self.options.match_budget_s)
+            # first joins between pieces of the map need two agreeing matches that fit the
+            # GPS-anchored estimate (look-alike rooms; see agent/mapbuilder/matcher/joins.py)
+            self._matching = MatchingCycle(budget_s=self.options.match_budget_s,
+                                           joins=JoinGate())
         return self._matching
 
     def snapshot(self):

@@ -51,6 +51,10 @@ class DemoOptions:
     wall_limit_s: float = 600.0
     lockdown_translation_m: float = 0.05
     lockdown_rotation_deg: float = 0.5
+    surveyed_start: bool = False
+    """Fix each robot's first submap at its true staging pose with an operator constraint
+    (the paper's HMI "ground truth" input; 5 cm, 1 deg): a surveyed start point, an option
+    beside the GPS-only headline."""
     progress: Callable[[str], None] | None = None
     write_outputs: bool = True
     cycle: dict[str, Any] = field(default_factory=dict)
@@ -144,6 +148,22 @@ def make_run_dir(runs: Path) -> Path:
     return d
 
 
+def holdings_converged(first, others: list, last) -> bool:
+    """Did every other agent hold everything in the master's ``first`` full digest, and the
+    master's ``last`` (read after the others) everything any other agent held (revisions
+    included)? ``None`` (no answer) is never converged."""
+    if first is None or last is None or any(d is None for d in others):
+        return False
+    m1, m2 = dict(first.entries or {}), dict(last.entries or {})
+    for d in others:
+        e = dict(d.entries or {})
+        if any(e.get(k, -1) < r for k, r in m1.items()):
+            return False
+        if any(m2.get(k, -1) < r for k, r in e.items()):
+            return False
+    return True
+
+
 def max_disagreement(graphs: dict[str, dict | None], master: str) -> tuple[float, float]:
     """Largest translation (m) and rotation (rad) difference between any agent's submap poses
     and the master's, over the submaps both hold."""
@@ -222,6 +242,8 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     full: dict = {}
     try:
         with FleetObserver(fleet_name, endpoints) as obs:
+            if opts.surveyed_start:
+                publish_surveyed_starts(obs, sc, opts.seed, robots, master)
             done_robots: set[str] = set()
             all_done_at: float | None = None
             while True:
@@ -249,17 +271,29 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                 history.append(_snapshot(state, master))
                 say(_progress_line(state, master, duration, len(done_robots), len(robots)))
                 if hashes and state.same_items():
-                    # the end state, read at one moment: full graphs and full digests
+                    # The end state. The agents keep working (the master's matcher still finds
+                    # loop closures and locks what moved), so the digests cannot be read at one
+                    # instant: read the master's full digest, then every other agent's, then
+                    # the master's again. Converged: each agent held everything the master held
+                    # at the first reading, and the master at the last held everything any
+                    # other agent did.
+                    first = obs.digest(master, timeout_s=5.0)
                     final = observe(obs, agents, clock.now(), full=True)
-                    full = {a: obs.digest(a, timeout_s=5.0) for a in agents}
+                    full = {a: obs.digest(a, timeout_s=5.0) for a in agents if a != master}
+                    last = obs.digest(master, timeout_s=5.0)
+                    full[master] = first
                     dt, _dr = max_disagreement(final.graphs, master)
-                    entries = [d.entries if d is not None else None for d in full.values()]
-                    same = None not in entries and all(e == entries[0] for e in entries)
+                    same = holdings_converged(first, [full[a] for a in agents if a != master],
+                                              last)
+                    if same:
+                        full = {a: first for a in agents}
                     if dt <= opts.lockdown_translation_m and same:
                         converged_at = final.t
                         say(f"demo: converged at t={final.t:.1f} s (every agent holds the "
                             f"same items; largest disagreement {dt * 100:.2f} cm)")
                         break
+                    say(f"demo: not yet: largest disagreement {dt * 100:.2f} cm, full digests "
+                        f"{'equal' if same else 'differ'}")
                 if all_done_at is not None and now > max(duration, all_done_at) + opts.settle_s:
                     say("demo: fleet did not converge within the settle time; reporting as is")
                     break
@@ -286,11 +320,42 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         scenario=sc, seed=opts.seed, robots=robots, master=master, duration=duration,
         scale=scale, wall_s=wall_s, final=final, held=held, summaries=summaries,
         raw_map=raw_map, faults=opts.faults, exit_codes=codes,
-        converged_at=converged_at, run_dir=run_dir, recovery=recovery)
+        converged_at=converged_at, run_dir=run_dir, recovery=recovery,
+        surveyed_start=opts.surveyed_start)
     if opts.write_outputs:
         rep.write_outputs(result, run_dir, sc, summaries, final, raw_map, master)
         (run_dir / "progress.json").write_text(json.dumps(history))
     return result
+
+
+SURVEY_SIGMA_M = 0.05
+SURVEY_SIGMA_DEG = 1.0
+
+
+def publish_surveyed_starts(obs: FleetObserver, scenario, seed: int, robots: list[str],
+                            master: str, timeout_s: float = 15.0) -> None:
+    """Publish, as the operator would, each robot's first submap fixed at its true pose at
+    time 0 (its staging point; submap 0's origin is the robot's pose when it opened). Waits
+    until the master answers, so the fleet is listening; resync delivers it to the rest."""
+    from agent.sim import FleetSimulator
+    from agent.submap import SubmapId
+    from gcs_master.operator import OPERATOR, fixed_pose_constraint, information
+    from protocol import envelope, keys
+
+    truth = FleetSimulator(scenario, seed=seed).ground_truth
+    deadline = time.monotonic() + timeout_s
+    while obs.digest(master, compact=True, timeout_s=1.0) is None:
+        if time.monotonic() > deadline:
+            break
+        time.sleep(0.3)
+    info = information(SURVEY_SIGMA_M, SURVEY_SIGMA_DEG)
+    for k, robot in enumerate(robots):
+        pose = truth.pose(robot, 0.0)
+        body = fixed_pose_constraint(SubmapId(robot, 0), pose, info, time.time(),
+                                     cid=f"survey-{robot}")
+        data = envelope.encode(body, sender=OPERATOR, seq=time.time_ns() // 1000 + k,
+                               stamp=time.time())
+        obs.put(keys.operator_constraint(obs.fleet, body.id), data)
 
 
 def _snapshot(state: FleetState, master: str) -> dict[str, Any]:

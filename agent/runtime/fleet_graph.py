@@ -6,6 +6,17 @@ class holds such items until they can be placed, gives every new node a first po
 lockdown, a GPS prior, or an odometry chain to a node already placed) and keeps the optimiser's
 graph in step. Pure bookkeeping: no I/O, no clocks.
 
+GPS priors carry a correlated error: consumer GPS wanders slowly (the paper: "slow drifts ...
+as transient GPS noise is filtered into ground-truth data"; the simulator: a Gauss-Markov error
+with a 30 s correlation time), and the front-end emits one prior per submap, every few seconds,
+each with the per-fix sigma. Taken as independent, N priors over T seconds would claim sqrt(N)
+times the accuracy they have: about T / (2 tau) of them are independent. Each GPS prior's
+information is therefore scaled by ``min(1, dt / (2 tau))``, ``dt`` the clock time since the
+same robot's previous GPS prior (by stamp; the first counts fully). The mean the priors pull the
+map to is unchanged; what changes is the uncertainty the graph reports (the matcher's priors and
+the join gate's test read it), which is then honest for a robot with two priors and for one
+with fifty. Weights depend only on the priors held, so agents holding the same items agree.
+
 Gauge: a component of the graph with no prior and no fixed node has no unique solution. Every node
 therefore carries a vanishingly weak prior (``GAUGE_INFORMATION``, a standard deviation of 10 km)
 at its first guess: it makes every system well posed and moves no estimate by more than
@@ -14,6 +25,7 @@ micrometres, so agents whose first guesses differ still agree.
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Hashable
 from dataclasses import dataclass, field
 
@@ -24,6 +36,9 @@ from agent.mapbuilder.optimizer import PoseGraph
 from agent.submap import Submap, SubmapId
 
 GAUGE_INFORMATION = np.diag([1e-8, 1e-8, 1e-8])
+GPS_CORRELATION_S = 30.0
+"""Correlation time (clock s) assumed for GPS error when weighting consecutive GPS priors."""
+MIN_GPS_WEIGHT = 1e-3
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +62,8 @@ class Prior:
     node: SubmapId
     z: np.ndarray
     information: np.ndarray
+    stamp: float | None = None
+    """Clock time of the measurement (GPS priors are weighted by their spacing)."""
 
 
 @dataclass(slots=True)
@@ -65,6 +82,10 @@ class FleetGraph:
     lockdowns: dict[SubmapId, tuple[np.ndarray, int]] = field(default_factory=dict)
     _placed_edges: set[str] = field(default_factory=set)
     _pending: dict[str, Relative] = field(default_factory=dict)
+    gps_correlation_s: float = GPS_CORRELATION_S
+    """0 = every GPS prior at its full information (independent errors)."""
+    _gps_series: dict[str, list[tuple[float, str]]] = field(default_factory=dict)
+    _gps_weight: dict[str, float] = field(default_factory=dict)
     version: int = 0
     """Bumped whenever the graph changes, so the cycle can skip an optimisation of nothing new."""
 
@@ -97,14 +118,47 @@ class FleetGraph:
     def add_prior(self, prior: Prior) -> bool:
         if prior.id in self.priors:
             return False
+        information = np.asarray(prior.information, dtype=np.float64)
         self.priors[prior.id] = prior
         if prior.node not in self.graph:
             self._add_node(prior.node, np.asarray(prior.z, dtype=np.float64))
-        self.graph.add_prior(prior.node, np.asarray(prior.z, dtype=np.float64),
-                             np.asarray(prior.information, dtype=np.float64),
-                             kind=prior.kind, edge_id=prior.id)
+        weighted = self._weighted_gps(prior)
+        if not weighted:
+            self.graph.add_prior(prior.node, np.asarray(prior.z, dtype=np.float64), information,
+                                 kind=prior.kind, edge_id=prior.id)
         self.version += 1
         self._settle()
+        return True
+
+    def gps_weight(self, prior_id: str) -> float:
+        """The factor a GPS prior's information is taken at (1.0 for other priors)."""
+        return self._gps_weight.get(prior_id, 1.0)
+
+    def _weighted_gps(self, prior: Prior) -> bool:
+        """Place a GPS prior at its spacing weight and re-weight the robot's next one (whose
+        predecessor it now is); False when this prior is not weighted."""
+        tau = self.gps_correlation_s
+        if prior.kind != "gps" or prior.stamp is None or not tau > 0:
+            return False
+        series = self._gps_series.setdefault(prior.node.robot, [])
+        entry = (float(prior.stamp), prior.id)
+        i = bisect.bisect(series, entry)
+        series.insert(i, entry)
+        for k in (i, i + 1):
+            if k >= len(series):
+                continue
+            dt = series[k][0] - series[k - 1][0] if k > 0 else np.inf
+            w = float(np.clip(dt / (2.0 * tau), MIN_GPS_WEIGHT, 1.0))
+            pid = series[k][1]
+            if k != i and self._gps_weight.get(pid) == w:
+                continue
+            p = self.priors[pid]
+            if k != i:
+                self.graph.remove_edge(pid)
+            self.graph.add_prior(p.node, np.asarray(p.z, dtype=np.float64),
+                                 w * np.asarray(p.information, dtype=np.float64),
+                                 kind=p.kind, edge_id=pid)
+            self._gps_weight[pid] = w
         return True
 
     def apply_lockdown(self, node: SubmapId, pose: np.ndarray, revision: int) -> bool:

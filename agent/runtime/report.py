@@ -13,8 +13,10 @@ Figures (``report.json`` keys; ``report.md`` shows the same):
   ties the fleet frame to the world). ``ate_per_robot_m`` splits it.
 - ``max_pose_disagreement_m`` / ``_deg``: the largest difference between any agent's pose of a
   submap and the master's.
-- ``kbit_per_s_per_robot``: the largest robot's sent kbit (puts and query replies, all
-  classes) per second of robot time from time 0 until it stopped (``traffic`` splits by class).
+- ``kbit_per_s_per_robot``: the largest robot's sent kbit (puts and query replies to fleet
+  members, all classes, from time 0 until it stopped) per robot second mapped (the run's
+  ``robot_seconds``); ``traffic`` splits by class, and counts the answers to the demo's own
+  polls apart.
 - ``all_agents_complete``: every agent holds exactly the same items (submap metas and grids at
   the same revision, constraints, lockdowns) as every other: their full digests at the moment
   the end state was seen, or (when it never was) their stores after the stop.
@@ -137,15 +139,68 @@ def map_quality(gmap, ground_truth, tolerance_m: float = 0.2) -> dict[str, float
             "tolerance_m": tolerance_m}
 
 
-def simulated_truth(scenario, seed: int, duration: float):
+def simulated_truth(scenario, seed: int, duration: float, fixes: dict | None = None):
     """Ground truth with the ``seen`` raster filled: the simulator replayed (without the
-    agents; it runs far faster than real time) so recall is judged on what was observable."""
+    agents; it runs far faster than real time) so recall is judged on what was observable.
+    ``fixes``, when given, collects every robot's GPS fixes of the same replay."""
+    from agent.sensors import GpsFix
     from agent.sim import FleetSimulator
 
     sim = FleetSimulator(scenario, seed=seed)
-    for _ in sim.run(duration):
-        pass
+    for robot, reading in sim.run(duration):
+        if fixes is not None and isinstance(reading, GpsFix):
+            fixes.setdefault(robot, []).append(reading)
     return sim.ground_truth
+
+
+def gps_average_baseline(fixes: dict, ground_truth, datum, max_hdop: float = 1.5,
+                         min_satellites: int = 8) -> dict[str, Any]:
+    """What GPS alone can do on this run's own data: a map of perfect shape (the true paths)
+    placed by the mean error of every fix that passes the front-end's quality thresholds
+    (HDOP, satellites; paper: filtered when HDOP > 1.5 or fewer than 8 satellites). Its ATE is
+    the length of that mean error: the GPS bias left after averaging all the fixes there are,
+    which no weighting of the same priors can beat on average."""
+    errs = []
+    per = {}
+    for robot, fx in fixes.items():
+        good = [f for f in fx if f.fix and f.hdop <= max_hdop and f.satellites >= min_satellites
+                and np.isfinite(f.easting) and np.isfinite(f.northing)]
+        if not good:
+            continue
+        st = np.array([f.stamp for f in good])
+        meas = np.array([[f.easting - datum[0], f.northing - datum[1]] for f in good])
+        e = meas - ground_truth.pose(robot, st)[:, :2]
+        errs.append(e)
+        per[robot] = {"fixes": len(good), "seconds": float(st.max() - st.min()),
+                      "mean_error_m": float(np.hypot(*e.mean(axis=0)))}
+    if not errs:
+        return {"ate_m": None, "robots": per}
+    mean = np.concatenate(errs).mean(axis=0)
+    return {"ate_m": float(np.hypot(*mean)), "mean_error": [float(v) for v in mean],
+            "robots": per}
+
+
+def ate_split(est: dict[str, np.ndarray], ground_truth) -> dict[str, Any]:
+    """The ATE split into a common offset (the mean position error), the rotation of the best
+    rigid fit, and what is left after removing the offset alone (rotation + per-robot error)."""
+    from agent.eval.trajectory import align_se2
+    from agent.geometry import wrap_angle
+
+    if not est:
+        return {}
+    e = np.concatenate([tr[:, 1:4] for tr in est.values()])
+    t = np.concatenate([ground_truth.pose(r, tr[:, 0]) for r, tr in est.items()])
+    d = e[:, :2] - t[:, :2]
+    off = d.mean(axis=0)
+    rigid = align_se2(e, t)
+    per = {r: [float(v) for v in (tr[:, 1:3] - ground_truth.pose(r, tr[:, 0])[:, :2]).mean(0)]
+           for r, tr in est.items()}
+    return {"offset_m": float(np.hypot(*off)), "offset": [float(v) for v in off],
+            "after_offset_m": float(np.sqrt(np.mean(np.sum((d - off) ** 2, axis=1)))),
+            "rotation_deg": float(np.rad2deg(wrap_angle(rigid[2]))),
+            "heading_error_deg": float(np.rad2deg(np.angle(np.mean(np.exp(
+                1j * wrap_angle(e[:, 2] - t[:, 2])))))),
+            "mean_error_per_robot": per}
 
 
 def _timing(values: list[float]) -> dict[str, float]:
@@ -160,10 +215,12 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                  scale: float, wall_s: float, final, held: dict, summaries: dict,
                  raw_map: bytes | None, faults, exit_codes: dict,
                  converged_at: float | None, run_dir: Path,
-                 recovery: list | None = None) -> dict[str, Any]:
+                 recovery: list | None = None, surveyed_start: bool = False
+                 ) -> dict[str, Any]:
     from agent.runtime.demo import max_disagreement
 
-    gt = simulated_truth(scenario, seed, duration)
+    fixes: dict = {}
+    gt = simulated_truth(scenario, seed, duration, fixes)
     graphs = final.graphs
     mg = graphs.get(master)
     dt, dr = max_disagreement(graphs, master)
@@ -192,14 +249,20 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         if not s:
             continue
         t = s["stats"]["transport"]
-        robot_s = max(float(s.get("clock_end", 0.0)), 1e-9)  # robot seconds since time 0
+        # Everything sent from time 0 to the stop (the last grids and the catch-up go out
+        # after the robots finish) over the robot seconds mapped: what mapping those seconds
+        # cost. Dividing by the time until the stop instead would make the figure fall the
+        # longer the demo waits for its end state.
+        robot_s = max(float(duration), 1e-9)
         classes = {c: (v["sent_bytes"] + v["reply_bytes"]) * 8 / 1000.0 / robot_s
                    for c, v in t.get("classes", {}).items()}
         published = sum(v["sent_bytes"] for v in t.get("classes", {}).values())
+        observer = t.get("observer_reply_bytes", 0) * 8 / 1000.0 / robot_s
         traffic[aid] = {"kbit_per_s": sum(classes.values()), "by_class_kbit_per_s": classes,
                         "published_kbit_per_s": published * 8 / 1000.0 / robot_s,
                         "answered_kbit_per_s": sum(classes.values())
                         - published * 8 / 1000.0 / robot_s,
+                        "observer_kbit_per_s": observer,
                         "sent_bytes": t.get("sent_bytes"),
                         "replaced": {c: v["replaced"] for c, v in t.get("classes", {}).items()}}
     kbps = max((traffic[r]["kbit_per_s"] for r in robots if r in traffic), default=float("nan"))
@@ -229,6 +292,9 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         "wall_s": wall_s, "realtime_factor": duration / wall_s if wall_s > 0 else None,
         "ate_m": ate_all, "ate_per_robot_m": ate_per, "ate_aligned_m": ate_aligned,
         "ate_without_loop_closures_m": ate_no_loops,
+        "ate_split": ate_split(est, gt),
+        "gps_average_baseline": gps_average_baseline(fixes, gt, scenario.datum),
+        "surveyed_start": surveyed_start,
         "trajectory_placed_fraction": coverage,
         "max_pose_disagreement_m": dt, "max_pose_disagreement_deg": float(np.rad2deg(dr)),
         "kbit_per_s_per_robot": kbps, "traffic": traffic,
@@ -297,10 +363,14 @@ def markdown(r: dict[str, Any]) -> str:
     def f(v: Any, nd: int = 3) -> str:
         return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
 
+    sp = r.get("ate_split") or {}
+    gb = r.get("gps_average_baseline") or {}
+    survey = (" Surveyed start: each robot's first submap fixed at its staging pose by an "
+              "operator constraint (5 cm, 1 deg)." if r.get("surveyed_start") else "")
     lines = [
         f"# magicmap demo: {r['scenario']} fleet ({len(r['agents'])} agents)", "",
         f"Run directory `{r['run_dir']}`; {f(r['robot_seconds'], 0)} s of robot time at a "
-        f"{f(r['clock_scale'], 1)}x clock; faults: {r['faults'] or 'none'}.", "",
+        f"{f(r['clock_scale'], 1)}x clock; faults: {r['faults'] or 'none'}.{survey}", "",
         "| figure | value | target |", "|---|---|---|",
         f"| wall time | {f(r['wall_s'], 1)} s | <= 180 s |",
         f"| real-time factor (robot s / wall s) | {f(r['realtime_factor'], 2)} | |",
@@ -309,6 +379,11 @@ def markdown(r: dict[str, Any]) -> str:
         + f" | {f(r['robot_seconds'], 0)} = keeping up |",
         f"| ATE vs ground truth | {f(r['ate_m'])} m | <= 0.5 m (paper 0.57 m vs imagery) |",
         f"| ATE after one rigid SE(2) alignment | {f(r['ate_aligned_m'])} m | |",
+        f"| of the ATE: common offset / rotation / rest after the offset | "
+        f"{f(sp.get('offset_m'))} m / {f(sp.get('rotation_deg'), 2)} deg / "
+        f"{f(sp.get('after_offset_m'))} m | |",
+        f"| baseline: perfect map placed by the mean of all usable GPS fixes (same data) | "
+        f"{f(gb.get('ate_m'))} m | what GPS allows |",
         f"| baseline: ATE without loop closures (same run) | "
         f"{f(r['ate_without_loop_closures_m'])} m | |",
         f"| largest pose disagreement with master | {f(r['max_pose_disagreement_m'] * 100, 2)}"
@@ -329,13 +404,15 @@ def markdown(r: dict[str, Any]) -> str:
                      f"{f(rec['recovered_after_s'], 1)} s of robot time "
                      f"({rec['submaps_to_catch_up']} submaps) | <= 10 s |")
     lines += ["", "## Traffic by class (kbit/s of robot time)", "",
-              "| agent | CONTROL | POSE | GRID | total | of it: published / query replies |",
-              "|---|---|---|---|---|---|"]
+              "| agent | CONTROL | POSE | GRID | total | of it: published / query replies | "
+              "besides: answers to the demo's observer |",
+              "|---|---|---|---|---|---|---|"]
     for a, t in r["traffic"].items():
         c = t["by_class_kbit_per_s"]
         lines.append(f"| {a} | {f(c.get('CONTROL', 0.0), 2)} | {f(c.get('POSE', 0.0), 2)} | "
                      f"{f(c.get('GRID', 0.0), 2)} | {f(t['kbit_per_s'], 2)} | "
-                     f"{f(t['published_kbit_per_s'], 2)} / {f(t['answered_kbit_per_s'], 2)} |")
+                     f"{f(t['published_kbit_per_s'], 2)} / {f(t['answered_kbit_per_s'], 2)} | "
+                     f"{f(t.get('observer_kbit_per_s', 0.0), 2)} |")
     lines += ["", "## Time per cycle (ms: median / 95th percentile / max)", "",
               "| agent | optimiser | matcher | builder | matches tried / accepted | "
               "lockdowns sent |", "|---|---|---|---|---|---|"]

@@ -575,7 +575,8 @@ class Transport:
             att = decode_attachment(_bytes_or_none(query.attachment))
             key = str(query.key_expr)
             if self._rx_dropped(att, f"{key}?#{att.seq}", MessageClass(cls)) or not (
-                self._hand_off(self._answer, handler, query, cls, budgeted)
+                self._hand_off(self._answer, handler, query, cls, budgeted,
+                               att.sender == UNKNOWN_SENDER)
             ):
                 self._stats.count_query_drop()
                 query.drop()
@@ -583,18 +584,21 @@ class Transport:
         self._entities.append(self._session.declare_queryable(key_expr, _direct(on_query)))
 
     def _answer(
-        self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool
+        self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool,
+        observer: bool = False,
     ) -> None:
         self._done_pending()
         if self._closed:
             query.drop()
             return
-        task = self._loop.create_task(self._answer_async(handler, query, cls, budgeted))
+        task = self._loop.create_task(
+            self._answer_async(handler, query, cls, budgeted, observer))
         self._handler_tasks.add(task)
         task.add_done_callback(self._handler_tasks.discard)
 
     async def _answer_async(
-        self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool
+        self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool,
+        observer: bool = False,
     ) -> None:
         try:
             key = str(query.key_expr)
@@ -625,7 +629,10 @@ class Transport:
                 except zenoh.ZError as err:  # e.g. a reply key the query did not ask for
                     self._log_once(f"reply:{key}", "reply %s to %s failed: %s", rkey, key, err)
                     continue
-                counters.reply_bytes += len(rkey) + len(payload) + len(att)
+                if observer:  # asked from outside the fleet: counted apart
+                    self._stats.observer_reply_bytes += len(rkey) + len(payload) + len(att)
+                else:
+                    counters.reply_bytes += len(rkey) + len(payload) + len(att)
             self._stats.queries_answered += 1
         finally:
             query.drop()

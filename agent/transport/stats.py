@@ -53,6 +53,10 @@ class TransportStats:
     """Bytes of the queries this agent sent (selector + attachment), charged to the bucket."""
     reserved_bytes: int = 0
     """Bytes spent through ``Transport.reserve`` (sent by other means than publish)."""
+    observer_reply_bytes: int = 0
+    """Bytes of replies to queries from outside the fleet (no magicmap attachment: a user's
+    ``magicmap query``, the demo's observer), kept apart from the classes' ``reply_bytes`` so
+    the fleet's own traffic is not confused with what someone watching it asked for."""
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def count_rx_drop(self, cls: MessageClass | None) -> None:
@@ -87,6 +91,7 @@ class TransportStats:
                 "gets": self.gets,
                 "query_bytes": self.query_bytes,
                 "reserved_bytes": self.reserved_bytes,
+                "observer_reply_bytes": self.observer_reply_bytes,
             }
 
 

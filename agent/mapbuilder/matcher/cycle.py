@@ -20,6 +20,7 @@ from agent.mapbuilder.matcher.candidates import (
     footprint,
     local_known_box,
 )
+from agent.mapbuilder.matcher.joins import Candidate, JoinGate
 from agent.mapbuilder.matcher.matcher import MatchResult, SubmapMatcher
 from agent.mapbuilder.matcher.prior import (
     GraphIndex,
@@ -60,8 +61,13 @@ class MatchingCycle:
     def __init__(self, matcher: SubmapMatcher | None = None,
                  validator: MatchValidator | None = None,
                  selector: CandidateSelector | None = None,
-                 prior_options: PriorOptions | None = None, budget_s: float = 0.5) -> None:
+                 prior_options: PriorOptions | None = None, budget_s: float = 0.5,
+                 joins: JoinGate | None = None) -> None:
+        """``joins``: when given, a match that would join two pieces of the graph not yet
+        joined by relative constraints needs the extra evidence of :mod:`.joins` (the agent
+        runtime passes one; None keeps plain validation)."""
         self.matcher = matcher or SubmapMatcher()
+        self.joins = joins
         self.validator = validator or MatchValidator()
         self.selector = selector or CandidateSelector()
         self.prior_options = prior_options or PriorOptions()
@@ -113,7 +119,10 @@ class MatchingCycle:
             result, check = self.try_pair(graph, submaps, pair, index)
             report.tried.append((pair, result, check))
             if check is not None and check.accepted:
-                report.accepted.append(MatchConstraint(pair[0], pair[1], result.pose,
-                                                       result.information, result.score))
+                cand = Candidate(pair[0], pair[1], result.pose, result.information,
+                                 result.score)
+                for c in (self.joins.offer(graph, cand) if self.joins is not None else [cand]):
+                    report.accepted.append(MatchConstraint(c.target, c.source, c.z,
+                                                           c.information, c.score))
         report.seconds = time.perf_counter() - start
         return report

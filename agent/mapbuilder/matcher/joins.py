@@ -1,0 +1,183 @@
+"""The first loop closure between two pieces of the map needs more evidence than the others.
+
+Why: validation (``validation.py``) asks whether a match contradicts the constraints near its two
+submaps. Between two robots that no relative constraint joins yet, nothing near them can: the
+pieces are free to move as rigid bodies, held only by GPS priors (weak, and often absent
+indoors). A look-alike place - the small scenario's two identical rooms 11.5 m apart, a row of
+equal offices - then passes validation and drags a whole robot's map onto the wrong place, and
+every later match between the two follows the wrong placement. So a match that would *join* two
+components of the graph (over relative constraints: odometry, matches, operator relatives) is
+accepted only if
+
+1. when both pieces are anchored in the fleet frame (GPS priors or fixed nodes), it agrees with
+   the anchored estimate of their relative pose within the combined uncertainty (a chi-square
+   gate on the innovation, with the graph's ``relative_covariance`` plus the match's own), and
+2. a second, independent match (another source submap) between the same two components implies
+   the same correction of one piece onto the other within ``agree_m`` / ``agree_deg``
+   (the replay pipeline's rule for joining robots, ``agent/replay/pipeline.py``).
+
+A held match waits (bounded list) for its mate; once the components are joined by anything
+else, held matches are dropped (ordinary validation then applies to new ones). Pure
+computation on a pose graph: no I/O.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Hashable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.geometry import compose, inverse, relative, wrap_angle
+from agent.mapbuilder.matcher.prior import index_graph
+
+
+@dataclass(frozen=True)
+class JoinOptions:
+    """``gate_chi2``: chi-square bound (3 dof; 16.27 = 99.9 %) of rule 1; ``agree_m`` /
+    ``agree_deg``: how closely two joining matches must agree (rule 2); ``max_pending``: held
+    matches kept; ``require_agreement``: rule 2 on (rule 1 always applies when anchored)."""
+
+    gate_chi2: float = 16.27
+    agree_m: float = 0.5
+    agree_deg: float = 3.0
+    max_pending: int = 64
+    require_agreement: bool = True
+
+    def __post_init__(self) -> None:
+        if not (self.gate_chi2 > 0 and self.agree_m > 0 and self.agree_deg > 0
+                and self.max_pending >= 1):
+            raise ValueError("JoinOptions: gate_chi2, agree_m, agree_deg > 0; max_pending >= 1")
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A validated match ``target -> source`` (``z`` in the target's frame)."""
+
+    target: Hashable
+    source: Hashable
+    z: NDArray[np.float64]
+    information: NDArray[np.float64]
+    score: float
+
+
+@dataclass
+class JoinCounts:
+    """What the gate did, by outcome (for reports)."""
+
+    same_component: int = 0
+    held: int = 0
+    joined: int = 0
+    gated: int = 0
+    dropped: int = 0
+
+
+@dataclass
+class JoinGate:
+    """Holds joining matches until a second one agrees (see the module docstring)."""
+
+    options: JoinOptions = field(default_factory=JoinOptions)
+    pending: list[Candidate] = field(default_factory=list)
+    counts: JoinCounts = field(default_factory=JoinCounts)
+
+    def offer(self, graph, cand: Candidate) -> list[Candidate]:
+        """The matches to accept now: ``[cand]`` when it joins nothing new, ``[mate, cand]``
+        when it agrees with a held one, ``[]`` when it is held or fails the gate."""
+        comp = components(graph)
+        self._prune(comp)
+        ct, cs = comp.get(cand.target), comp.get(cand.source)
+        if ct is None or cs is None or ct == cs:
+            self.counts.same_component += 1
+            return [cand]
+        if not self._consistent_with_anchors(graph, cand):
+            self.counts.gated += 1
+            return []
+        if not self.options.require_agreement:
+            self.counts.joined += 1
+            return [cand]
+        align = _alignment(graph, cand)
+        for mate in self.pending:
+            if mate.source == cand.source or {comp.get(mate.target), comp.get(mate.source)} != {
+                    ct, cs}:
+                continue
+            other = _alignment(graph, mate)
+            if comp.get(mate.source) != cs:  # the mate moves the other piece: invert
+                other = inverse(other)
+            d = relative(other, align)
+            if (np.hypot(d[0], d[1]) <= self.options.agree_m
+                    and abs(float(wrap_angle(d[2]))) <= np.radians(self.options.agree_deg)):
+                self.pending.remove(mate)
+                self.counts.joined += 1
+                return [mate, cand]
+        self.pending.append(cand)
+        self.counts.held += 1
+        if len(self.pending) > self.options.max_pending:
+            self.pending.pop(0)
+            self.counts.dropped += 1
+        return []
+
+    def _prune(self, comp: dict[Hashable, int]) -> None:
+        """Forget held matches whose pieces were joined meanwhile (or left the graph)."""
+        keep = []
+        for c in self.pending:
+            a, b = comp.get(c.target), comp.get(c.source)
+            if a is None or b is None or a == b:
+                self.counts.dropped += 1
+                continue
+            keep.append(c)
+        self.pending = keep
+
+    def _consistent_with_anchors(self, graph, cand: Candidate) -> bool:
+        """Rule 1: within the gate of the fleet-frame estimate when both pieces are anchored
+        (a piece with no prior and no fixed node has no estimate to contradict)."""
+        from agent.mapbuilder.optimizer import GraphError, relative_covariance
+
+        index = index_graph(graph)
+        comp = components(graph, index)
+        anchored = {comp[k] for k in index.anchored if k in comp}
+        anchored |= {comp[k] for k in comp if graph.is_fixed(k)}
+        if comp[cand.target] not in anchored or comp[cand.source] not in anchored:
+            return True
+        try:
+            cov = relative_covariance(graph, cand.target, cand.source)
+            match_cov = np.linalg.inv(np.asarray(cand.information, dtype=np.float64))
+        except (GraphError, np.linalg.LinAlgError):
+            return True
+        predicted = relative(graph.pose(cand.target), graph.pose(cand.source))
+        r = np.asarray(cand.z, dtype=np.float64) - predicted
+        r[2] = wrap_angle(r[2])
+        s = cov + match_cov
+        try:
+            chi2 = float(r @ np.linalg.solve(s, r))
+        except np.linalg.LinAlgError:
+            return True
+        return bool(np.isfinite(chi2) and chi2 <= self.options.gate_chi2)
+
+
+def components(graph, index=None) -> dict[Hashable, int]:
+    """Component number of every node over the relative constraints (unary priors join
+    nothing)."""
+    adj = (index or index_graph(graph)).adjacency
+    out: dict[Hashable, int] = {}
+    n = 0
+    for start in adj:
+        if start in out:
+            continue
+        out[start] = n
+        queue = deque([start])
+        while queue:
+            u = queue.popleft()
+            for v, _, _ in adj[u]:
+                if v not in out:
+                    out[v] = n
+                    queue.append(v)
+        n += 1
+    return out
+
+
+def _alignment(graph, cand: Candidate) -> NDArray[np.float64]:
+    """The fleet-frame transform that moves the source's piece where the match puts it."""
+    placed = compose(graph.pose(cand.target), np.asarray(cand.z, dtype=np.float64))
+    return compose(placed, inverse(graph.pose(cand.source)))

@@ -1,0 +1,98 @@
+"""The join gate: a match that would join two pieces of the map needs a second agreeing match
+and must fit the GPS-anchored estimate; matches inside one piece pass straight through."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.geometry import relative
+from agent.mapbuilder.matcher.joins import Candidate, JoinGate, JoinOptions, components
+from agent.mapbuilder.optimizer import PoseGraph, SpaOptimizer, SpaOptions
+from agent.submap import SubmapId
+
+ODO = np.diag([400.0, 400.0, 2500.0])
+MATCH = np.diag([400.0, 400.0, 2500.0])
+GPS = np.diag([1 / 2.0**2, 1 / 2.0**2, 1 / 0.17**2])
+
+
+def two_robots(offset=(0.0, 0.0)) -> tuple[PoseGraph, dict]:
+    """r1 and r2 drive side by side (r2 3 m north), each a chain of 4 submaps anchored by GPS
+    priors that are ``offset`` off for r2; returns the graph and the true poses."""
+    g = PoseGraph()
+    truth = {}
+    for robot, y in (("r1", 0.0), ("r2", 3.0)):
+        for k in range(4):
+            sid = SubmapId(robot, k)
+            truth[sid] = np.array([4.0 * k, y, 0.0])
+            shift = np.array([*offset, 0.0]) if robot == "r2" else np.zeros(3)
+            g.add_node(sid, truth[sid] + shift)
+            g.add_prior(sid, truth[sid] + shift, GPS, kind="gps")
+            if k:
+                g.add_edge(SubmapId(robot, k - 1), sid, np.array([4.0, 0.0, 0.0]), ODO)
+    SpaOptimizer(SpaOptions()).optimize(g)
+    return g, truth
+
+
+def cand(truth, t, s, shift=(0.0, 0.0)) -> Candidate:
+    z = relative(truth[t], truth[s]) + np.array([*shift, 0.0])
+    return Candidate(t, s, z, MATCH, 0.5)
+
+
+def test_a_first_join_waits_for_a_second_agreeing_match() -> None:
+    g, truth = two_robots(offset=(2.0, -1.5))  # r2's GPS 2.5 m off: within its uncertainty
+    gate = JoinGate()
+    a = cand(truth, SubmapId("r1", 1), SubmapId("r2", 1))
+    assert gate.offer(g, a) == [] and gate.counts.held == 1
+    # another source submap of r2, same correction: both are accepted together
+    b = cand(truth, SubmapId("r1", 2), SubmapId("r2", 2))
+    assert gate.offer(g, b) == [a, b] and not gate.pending
+    # the same source again does not count as independent evidence
+    gate2 = JoinGate()
+    gate2.offer(g, a)
+    assert gate2.offer(g, cand(truth, SubmapId("r1", 2), SubmapId("r2", 1))) == []
+
+
+def test_disagreeing_matches_are_held_not_joined() -> None:
+    g, truth = two_robots()
+    gate = JoinGate()
+    assert gate.offer(g, cand(truth, SubmapId("r1", 1), SubmapId("r2", 1))) == []
+    wrong = cand(truth, SubmapId("r1", 2), SubmapId("r2", 2), shift=(1.5, 0.0))
+    assert gate.offer(g, wrong) == [] and len(gate.pending) == 2
+
+
+def test_a_look_alike_place_far_from_the_anchored_estimate_is_gated() -> None:
+    g, truth = two_robots()
+    gate = JoinGate()
+    for k in (1, 2):  # two agreeing matches, both 11.5 m off (identical rooms)
+        assert gate.offer(g, cand(truth, SubmapId("r1", k), SubmapId("r2", k),
+                                  shift=(11.5, 0.0))) == []
+    assert gate.counts.gated == 2 and not gate.pending
+
+
+def test_matches_inside_one_piece_pass_and_joined_pieces_drop_held_matches() -> None:
+    g, truth = two_robots()
+    gate = JoinGate()
+    inside = cand(truth, SubmapId("r1", 0), SubmapId("r1", 3))
+    assert gate.offer(g, inside) == [inside]
+    held = cand(truth, SubmapId("r1", 1), SubmapId("r2", 1))
+    gate.offer(g, held)
+    g.add_edge(SubmapId("r1", 3), SubmapId("r2", 3), relative(truth[SubmapId("r1", 3)],
+               truth[SubmapId("r2", 3)]), MATCH, kind="match")
+    assert len(set(components(g).values())) == 1
+    later = cand(truth, SubmapId("r1", 2), SubmapId("r2", 2))
+    assert gate.offer(g, later) == [later] and not gate.pending
+
+
+def test_without_anchors_only_agreement_decides() -> None:
+    g = PoseGraph()
+    for robot, x0 in (("r1", 0.0), ("r2", 500.0)):  # r2 in its own frame, far away
+        for k in range(3):
+            g.add_node(SubmapId(robot, k), np.array([x0 + 4.0 * k, 0.0, 0.0]))
+            if k:
+                g.add_edge(SubmapId(robot, k - 1), SubmapId(robot, k),
+                           np.array([4.0, 0.0, 0.0]), ODO)
+    g.set_fixed(SubmapId("r1", 0))
+    z = np.array([0.0, 3.0, 0.0])
+    gate = JoinGate(JoinOptions(require_agreement=False))
+    c = Candidate(SubmapId("r1", 1), SubmapId("r2", 1), z, MATCH, 0.4)
+    assert gate.offer(g, c) == [c]  # r2 unanchored: nothing to contradict
