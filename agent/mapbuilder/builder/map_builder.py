@@ -81,7 +81,8 @@ class RenderStats:
 
 
 def _version(sm: Submap) -> tuple:
-    return (sm.revision, sm.shape, sm.origin, sm.resolution, sm.stamp, id(sm.occupancy),
+    occ = sm.occupancy
+    return (sm.revision, occ.shape, sm.origin, sm.resolution, sm.stamp, id(occ),
             id(sm.vertical))
 
 
@@ -373,6 +374,8 @@ def _block_facts(store: PackedSubmaps, subs: list[Submap]
 def _as_drawn(frame: _Frame, ids: list[SubmapId], versions: list[tuple]
               ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
     """Which of ``ids`` the frame drew with the same grid, and at which pose (NaN if not)."""
+    if ids == frame.ids and versions == frame.drawn_versions:  # the usual case: poses moved
+        return np.ones(len(ids), dtype=bool), frame.drawn_poses
     at = np.array([frame.drawn_at.get(k, -1) for k in ids], dtype=np.int64)
     same = np.array([i >= 0 and frame.drawn_versions[i] == v
                      for i, v in zip(at.tolist(), versions, strict=True)], dtype=bool)
