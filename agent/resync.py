@@ -42,6 +42,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -346,7 +347,9 @@ class Resync:
         self.stats.rounds += 1
         own_top = self._own_entries(self.prefix)
         top = None
-        if only is None:
+        if only is None and not owner_first:
+            # (this agent was away: the top-level hashes differ for certain, so it goes straight
+            # to the buckets, one round trip sooner)
             top = await self._digest(peer, self.prefix, compact=True)
             if top is None:
                 raise _NoAnswer(peer)
@@ -369,7 +372,7 @@ class Resync:
         compacts = await asyncio.gather(
             *(self._digest(peer, b, compact=True) for b in buckets)
         )
-        if any(c is None for c in compacts):
+        if any(c is None for c in compacts) or (only is None and top is None and not compacts):
             raise _NoAnswer(peer)
         covered = sum(c.count for c in compacts)
         to_compare = []
@@ -520,10 +523,12 @@ class Resync:
         arrived meanwhile; returns (fetched, asked for).
 
         Batches of ``batch`` items; more than one batch's worth is striped over the reachable
-        agents (``stripe``): each holder takes every n-th item and works through its share in
-        batches while the others work through theirs, each paced by its own budget. What a
-        helper did not deliver goes back to ``peer``; what ``peer`` did not deliver is asked
-        again after a bounded backoff (``fetch_retries``), as long as it is still a member.
+        agents (``stripe``): smaller batches (half as many items) go into one queue that every
+        holder draws from, ``inflight`` at a time, each paced by its own budget, so an agent
+        with spare uplink (the GCS, say) takes more of them than a robot busy with its own
+        grids. What a helper did not deliver goes back to ``peer``; what ``peer`` did not
+        deliver is asked again after a bounded backoff (``fetch_retries``), as long as it is
+        still a member.
         """
         # Metas and constraints before grids: a node (and its edges) is useful before its cells.
         order = sorted(items, key=lambda k: (k.endswith("/grid"), k))
@@ -531,14 +536,10 @@ class Resync:
         holders = [peer]
         if self.options.stripe and len(order) > n:
             holders += sorted(self.transport.members() - {peer, self.agent_id})
-        # Every holder takes every len(holders)-th item (not every n-th batch), so the large
-        # grids, which sort last, are spread evenly and no uplink carries most of the bytes.
-        shares: dict[str, list[list[str]]] = {}
-        for h_index, h in enumerate(holders):
-            mine = order[h_index :: len(holders)]
-            shares[h] = [mine[i : i + n] for i in range(0, len(mine), n)]
+            n = max(2, n // 2)
+        queue = deque(order[i : i + n] for i in range(0, len(order), n))
         results = await asyncio.gather(
-            *(self._fetch_share(h, bucket, shares[h], items) for h in holders if shares[h])
+            *(self._fetch_share(h, bucket, queue, items) for h in holders)
         )
         got = sum(r[0] for r in results)
         asked = sum(r[1] for r in results)
@@ -553,7 +554,7 @@ class Resync:
                 await asyncio.sleep(backoff)
                 backoff = min(2.0 * backoff, self.options.fetch_backoff_max_s)
             attempt += 1
-            retry = [left[i : i + n] for i in range(0, len(left), n)]
+            retry = deque(left[i : i + n] for i in range(0, len(left), n))
             g, a, left, _ = await self._fetch_share(peer, bucket, retry, items)
             got, asked = got + g, asked + a
             self.stats.retried += a
@@ -561,23 +562,22 @@ class Resync:
         return got, asked
 
     async def _fetch_share(
-        self, holder: str, bucket: str, batches: list[list[str]], items: dict[str, int]
+        self, holder: str, bucket: str, batches: deque, items: dict[str, int]
     ) -> tuple[int, int, list[str], str]:
-        """Ask ``holder`` for its batches, ``inflight`` at a time (the next query already
-        waits in the holder's send queue while it sends the replies to the previous one, so its
-        uplink never idles for a round trip); returns (fetched, asked, still lacking, holder)."""
+        """Ask ``holder`` for batches drawn from ``batches`` (shared with other holders),
+        ``inflight`` at a time (the next query already waits in the holder's send queue while
+        it sends the replies to the previous one, so its uplink never idles for a round trip);
+        returns (fetched, asked, still lacking, holder)."""
         got = asked = 0
         left: list[str] = []
-        gate = asyncio.Semaphore(max(1, self.options.inflight))
 
-        async def one(batch: list[str]) -> None:
+        async def one() -> None:
             nonlocal got, asked
-            async with gate:
-                if self._closed:
-                    return
+            while batches and not self._closed:
+                batch = batches.popleft()
                 chunk = list(self._still_lacking({k: items[k] for k in batch}))
                 if not chunk:
-                    return
+                    continue
                 asked += len(chunk)
                 ask = ",".join(f"{k[len(bucket):]}+{items[k]}" for k in chunk)
                 replies = await self.transport.get(
@@ -598,7 +598,7 @@ class Resync:
                         await result
                 left.extend(k for k in chunk if k in wanted)
 
-        await asyncio.gather(*(one(b) for b in batches))
+        await asyncio.gather(*(one() for _ in range(max(1, self.options.inflight))))
         return got, asked, self._lacking_keys(left, items), holder
 
     def _lacking_keys(self, keys_: list[str], items: dict[str, int]) -> list[str]:

@@ -104,8 +104,16 @@ def markdown(res: dict[str, Any]) -> str:
         "what GPS allows")
     row("largest pose disagreement with master (cm)",
         lambda r: _f(100 * r["max_pose_disagreement_m"]), "target <= 5")
-    row("traffic, busiest robot (kbit/s)", lambda r: _f(r["kbit_per_s_per_robot"]),
-        "target <= 10; paper ~10")
+    def until_stop(r):
+        t = r.get("traffic") or {}
+        v = [x.get("kbit_per_s_until_stop") for a, x in t.items() if a != "gcs"]
+        v = [x for x in v if x is not None]
+        return _f(max(v)) if v else "n/a"
+
+    row("traffic, busiest robot (kbit/s per robot second mapped)",
+        lambda r: _f(r["kbit_per_s_per_robot"]), "target <= 10; paper ~10")
+    row("the same bytes per clock second until the agents stopped (kbit/s)", until_stop,
+        "earlier definition")
 
     def observer(r):
         t = r.get("traffic") or {}

@@ -263,6 +263,8 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                         "answered_kbit_per_s": sum(classes.values())
                         - published * 8 / 1000.0 / robot_s,
                         "observer_kbit_per_s": observer,
+                        "kbit_per_s_until_stop": sum(classes.values()) * robot_s
+                        / max(float(s.get("clock_end", 0.0)), 1e-9),
                         "sent_bytes": t.get("sent_bytes"),
                         "replaced": {c: v["replaced"] for c, v in t.get("classes", {}).items()}}
     kbps = max((traffic[r]["kbit_per_s"] for r in robots if r in traffic), default=float("nan"))
@@ -388,8 +390,8 @@ def markdown(r: dict[str, Any]) -> str:
         f"{f(r['ate_without_loop_closures_m'])} m | |",
         f"| largest pose disagreement with master | {f(r['max_pose_disagreement_m'] * 100, 2)}"
         f" cm / {f(r['max_pose_disagreement_deg'], 3)} deg | <= 5 cm |",
-        f"| traffic, largest robot | {f(r['kbit_per_s_per_robot'], 2)} kbit/s | <= 10 kbit/s "
-        "(paper ~10) |",
+        f"| traffic, largest robot (per robot second mapped) | "
+        f"{f(r['kbit_per_s_per_robot'], 2)} kbit/s | <= 10 kbit/s (paper ~10) |",
         f"| every agent holds every item | {r['all_agents_complete']} ({r['items']} items) | "
         "True |",
         f"| submaps / constraints / lockdowns (master) | {r['submaps']} / {r['constraints']} / "
