@@ -73,6 +73,7 @@ class GpuSink:
     the seen blocks (2 bytes per cell of each grid: ~230 MiB for 1000 typical submaps)."""
 
     unit_bytes = (2,)
+    needs_blocks = False
 
     def __init__(self, ctx: GpuContext) -> None:
         self.ctx = ctx
@@ -88,7 +89,7 @@ class GpuSink:
     def limits(self, limit_bytes: int) -> tuple[int, ...]:
         return (min(limit_bytes // 2, self.width * self.width),)
 
-    def sizes(self, sm: Submap, p: Packed) -> tuple[int, ...]:
+    def sizes(self, sm: Submap, p: Packed | None) -> tuple[int, ...]:
         return (sm.occupancy.size,)
 
     def allocate(self, caps: tuple[int, ...]) -> None:
@@ -100,7 +101,7 @@ class GpuSink:
         self.texture = _texture(self.ctx, self.width, rows, wgpu.TextureFormat.rg8uint)
         self.cells = rows * self.width
 
-    def write(self, at: tuple[int, ...], sm: Submap, p: Packed) -> int:
+    def write(self, at: tuple[int, ...], sm: Submap, p: Packed | None) -> int:
         rb = np.empty((sm.occupancy.size, 2), dtype=np.uint8)
         rb[:, 0] = sm.occupancy.reshape(-1)
         rb[:, 1] = sm.vertical.reshape(-1)
@@ -211,7 +212,8 @@ class GpuKernels:
         self._reused = _Reused(ctx, self.table_bits)
         self._params = ctx.uniform_buffer(np.zeros(4, dtype=np.uint32))
         self.gpu_bytes = 0
-        """Bytes of the transient buffers of the last call (for the memory figure)."""
+        """Bytes of the per-render tables and buffers held for the last call (the submap
+        store apart; for the memory figure)."""
 
     def fuse(self, lists: TileLists, table: SubmapTable, offsets: NDArray[np.int64], wc: int
              ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:

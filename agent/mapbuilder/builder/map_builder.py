@@ -218,6 +218,7 @@ class MapBuilder:
             if busy.tiles.size:
                 if self._kernels is not None:
                     r_t, b_t = self._kernels.fuse(busy, table, offsets, self._wc)
+                    stats.gpu_bytes = self._kernels.gpu_bytes
                 else:
                     r_t, b_t = reference.fuse(busy, table, self._store.sink, offsets, self._wc)
                 _put_tiles(r_map, region, busy.tiles, r_t)

@@ -14,8 +14,8 @@ submaps it needs are packed. Each sink chooses its own layout:
 - the GPU sink (:mod:`.gpu`) stores every cell of every grid densely, R and B side by side,
   which makes a cell one texel fetch for the shader.
 
-Whatever the sink, the per-submap facts the tile lists need (which 16 x 16 blocks were ever
-seen, the least uncertainty) are computed here, from the blocks.
+Whatever the sink, the per-submap facts the tile lists need (which 8 x 8 blocks were ever
+seen, the least uncertainty) are computed here, from the grid.
 """
 
 from __future__ import annotations
@@ -48,12 +48,15 @@ class Sink(Protocol):
 
     unit_bytes: tuple[int, ...]
     """Bytes per unit of each pool (for the memory figures and messages)."""
+    needs_blocks: bool
+    """Whether :meth:`sizes` and :meth:`write` read the :class:`Packed` blocks (else they get
+    None and use the submap's grid)."""
 
     def limits(self, limit_bytes: int) -> tuple[int, ...]:
         """Units each pool may hold under a store limit of ``limit_bytes``."""
         ...
 
-    def sizes(self, sm: Submap, p: Packed) -> tuple[int, ...]:
+    def sizes(self, sm: Submap, p: Packed | None) -> tuple[int, ...]:
         """Units of each pool that ``sm`` takes."""
         ...
 
@@ -61,7 +64,7 @@ class Sink(Protocol):
         """Drop everything and make room for ``caps`` units per pool."""
         ...
 
-    def write(self, at: tuple[int, ...], sm: Submap, p: Packed) -> int:
+    def write(self, at: tuple[int, ...], sm: Submap, p: Packed | None) -> int:
         """Store ``sm`` at units ``at``; returns the offset the kernels address it by."""
         ...
 
@@ -70,6 +73,7 @@ class HostSink:
     """Blocks in NumPy arrays (the reference path): R blocks, B blocks, block-table pairs."""
 
     unit_bytes = (BLOCK_CELLS, BLOCK_CELLS, 8)
+    needs_blocks = True
 
     def __init__(self) -> None:
         self.allocate((0, 0, 0))
@@ -102,10 +106,40 @@ class _Slot:
     offset: int
     version: tuple
     known: NDArray[np.int32]
-    """Summed-area table ``(bh + 1, bw + 1)`` of the submap's seen (not all-unknown) blocks."""
+    """:func:`seen_table` of the submap's grid."""
     min_uncertainty: int
     """The smallest ``127 - min(|R - 128|, 127)`` of the submap's known cells: no cell of it
     can cost less than that much uncertainty, which tightens the shader's lower bounds."""
+
+
+KNOWN_BLOCK = 8
+"""Side (cells) of the blocks of a submap's seen-block table. The tile lists drop a (tile,
+submap) pair when every block its tile reaches is unseen; 8 rather than the storage's 16
+drops 5 % more pairs (the shader's time falls as much) for tables 4x larger (~3 KiB per
+typical submap)."""
+KNOWN_SHIFT = KNOWN_BLOCK.bit_length() - 1
+
+
+def seen_table(occupancy: NDArray[np.uint8]) -> NDArray[np.int32]:
+    """Summed-area table ``(bh + 1, bw + 1)`` of the KNOWN_BLOCK-cell blocks of a grid that
+    hold a seen (not UNKNOWN) cell."""
+    h, w = occupancy.shape
+    bh, bw = -(-h // KNOWN_BLOCK), -(-w // KNOWN_BLOCK)
+    pad = np.full((bh * KNOWN_BLOCK, bw * KNOWN_BLOCK), UNKNOWN, dtype=np.uint8)
+    pad[:h, :w] = occupancy
+    seen = (pad != UNKNOWN).reshape(bh, KNOWN_BLOCK, bw, KNOWN_BLOCK).any(axis=(1, 3))
+    known = np.zeros((bh + 1, bw + 1), dtype=np.int32)
+    known[1:, 1:] = seen.cumsum(0).cumsum(1)
+    return known
+
+
+def least_uncertainty(occupancy: NDArray[np.uint8]) -> int:
+    """The smallest ``127 - min(|R - 128|, 127)`` over the grid's seen cells (127 if none)."""
+    seen = occupancy != UNKNOWN
+    if not seen.any():
+        return 127
+    certainty = np.abs(occupancy[seen].astype(np.int16) - UNKNOWN).max()
+    return 127 - min(int(certainty), 127)
 
 
 def _version(sm: Submap) -> tuple:
@@ -160,7 +194,7 @@ class PackedSubmaps:
         stale = [sm for sm in submaps
                  if (slot := self.slots.get(sm.id)) is None or slot.version != _version(sm)]
         if stale:
-            packed = [blocks_of(sm) for sm in stale]
+            packed = [self._pack(sm) for sm in stale]
             need = self._need(stale, packed)
             if any(u + n > c for u, n, c in zip(self.used, need, self.cap, strict=True)):
                 self._rebuild(submaps, dict(zip([s.id for s in stale], packed, strict=True)))
@@ -172,12 +206,15 @@ class PackedSubmaps:
             self._last = (ids, list(versions), self.generation, offsets)
         return offsets
 
-    def _need(self, submaps: list[Submap], packed: list[Packed]) -> list[int]:
+    def _pack(self, sm: Submap) -> Packed | None:
+        return blocks_of(sm) if self.sink.needs_blocks else None
+
+    def _need(self, submaps: list[Submap], packed: list[Packed | None]) -> list[int]:
         sizes = [self.sink.sizes(sm, p) for sm, p in zip(submaps, packed, strict=True)]
         return [sum(s[i] for s in sizes) for i in range(len(self.limits))]
 
-    def _rebuild(self, submaps: list[Submap], fresh: dict[SubmapId, Packed]) -> None:
-        packed = [fresh.get(sm.id) or blocks_of(sm) for sm in submaps]
+    def _rebuild(self, submaps: list[Submap], fresh: dict[SubmapId, Packed | None]) -> None:
+        packed = [fresh[sm.id] if sm.id in fresh else self._pack(sm) for sm in submaps]
         need = self._need(submaps, packed)
         for n, lim, unit in zip(need, self.limits, self.sink.unit_bytes, strict=True):
             if n > lim:
@@ -193,17 +230,12 @@ class PackedSubmaps:
         for sm, p in zip(submaps, packed, strict=True):
             self._put(sm, p)
 
-    def _put(self, sm: Submap, p: Packed) -> None:
+    def _put(self, sm: Submap, p: Packed | None) -> None:
         size = self.sink.sizes(sm, p)
         offset = self.sink.write(tuple(self.used), sm, p)
         self.bytes_written += sum(n * u for n, u in zip(size, self.sink.unit_bytes, strict=True))
-        bh, bw = -(-sm.shape[0] // BLOCK), -(-sm.shape[1] // BLOCK)
-        known = np.zeros((bh + 1, bw + 1), dtype=np.int32)
-        known[1:, 1:] = (p.r_local >= 0).reshape(bh, bw).cumsum(0).cumsum(1)
-        r = p.r.astype(np.int16)
-        unc = 127 - np.minimum(np.abs(r - UNKNOWN), 127)
-        seen = r != UNKNOWN
-        min_unc = int(unc[seen].min()) if seen.any() else 127
+        known = seen_table(sm.occupancy)
+        min_unc = least_uncertainty(sm.occupancy)
         self.slots[sm.id] = _Slot(offset=offset, version=_version(sm), known=known,
                                   min_uncertainty=min_unc)
         self.used = [u + n for u, n in zip(self.used, size, strict=True)]
@@ -225,8 +257,9 @@ def min_uncertainties(store: PackedSubmaps, submaps: list[Submap]) -> NDArray[np
 
 def known_block_tables(store: PackedSubmaps, submaps: list[Submap]
                        ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-    """The submaps' known-block summed-area tables, flattened: ``(flat, base, pitch)`` so that
-    table ``i`` entry ``[r, c]`` is ``flat[base[i] + r * pitch[i] + c]``."""
+    """The submaps' seen-block summed-area tables (:func:`seen_table`, blocks of KNOWN_BLOCK
+    cells), flattened: ``(flat, base, pitch)`` so that table ``i`` entry ``[r, c]`` is
+    ``flat[base[i] + r * pitch[i] + c]``."""
     tables = [store.slots[sm.id].known for sm in submaps]
     sizes = np.array([t.size for t in tables], dtype=np.int64)
     base = np.cumsum(sizes) - sizes

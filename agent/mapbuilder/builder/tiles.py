@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from agent.mapbuilder.builder import depth_cost
 from agent.mapbuilder.builder.options import BuilderOptions
+from agent.mapbuilder.builder.packing import KNOWN_SHIFT
 from agent.submap import Submap
 
 TILE = 32
@@ -278,7 +279,8 @@ def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | No
     if known is not None:
         flat, base, pitch = known
         b, pt = base[sub], pitch[sub]
-        c0, c1, r0, r1 = umin >> 4, (umax >> 4) + 1, vmin >> 4, (vmax >> 4) + 1
+        ks = KNOWN_SHIFT
+        c0, c1, r0, r1 = umin >> ks, (umax >> ks) + 1, vmin >> ks, (vmax >> ks) + 1
         seen = flat[b + r1 * pt + c1] - flat[b + r0 * pt + c1] - flat[b + r1 * pt + c0] \
             + flat[b + r0 * pt + c0]
         k = seen > 0
