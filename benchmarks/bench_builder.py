@@ -227,7 +227,7 @@ def markdown(r: dict) -> str:
          f"{b['peak_mb']:.0f} MiB",
          f"whole area at once: {b['whole_area_would_need_mb']:.0f} MiB",
          f"limit {b['memory_limit_mb']:.0f} MiB + submap store"),
-        (f"cold first render: pipelines, {r['upload_mb']:.0f} MiB of submap blocks uploaded",
+        (f"cold first render: pipelines, {r['upload_mb']:.0f} MiB of submap cells uploaded",
          f"{r['cold_ms']:.0f} ms", "", ""),
     ]
     table = "| figure | measured | baseline (same run) | target / paper |\n|---|---|---|---|\n"
@@ -248,8 +248,8 @@ independent of the other load): full render {r['full_cpu_ms']:.0f} ms, NumPy ref
 {r['numpy_cpu_ms']:.0f} ms, incremental {r['incremental_cpu_ms']:.0f} ms. Full runs:
 {full_runs} ms; incremental runs: {inc_runs} ms. The 800 m case's peak is NumPy's
 traced peak during the render
-({b['host_peak_mb']:.0f} MiB) plus the resident submap blocks ({b['gpu_store_mb']:.0f} MiB)
-and the render's transient GPU buffers ({b['gpu_transient_mb']:.0f} MiB); that render took
+({b['host_peak_mb']:.0f} MiB) plus the resident submap store ({b['gpu_store_mb']:.0f} MiB)
+and the render's GPU tables and buffers ({b['gpu_transient_mb']:.0f} MiB); that render took
 {b['render_ms']:.0f} ms. The 2 CPU cores are shared with other work (1-minute load average
 {r['load_avg_1m']:.1f} at the end of the run): read the ratios.
 """
