@@ -79,6 +79,10 @@ class ReplayResult:
     match_tries: int
     seconds: dict[str, float] = field(default_factory=dict)
     """CPU-side time by stage: frontend, matching, optimizing, total."""
+    scan_submaps: list[SubmapId] = field(default_factory=list)
+    """The submap each scan belongs to (its pose is that submap's pose (+) its local pose)."""
+    local_poses: NDArray[np.float64] | None = None
+    """(N, 3) each scan's pose in its submap's frame, as the front-end reported it."""
 
     @property
     def scans(self) -> int:
@@ -167,7 +171,8 @@ class ReplayPipeline:
             submaps=self.submaps, loop_closures=self.loop_closures,
             inter_robot=self.inter_robot, components=self.components(),
             rejections=self.rejections.as_dict(), match_tries=self.match_tries,
-            seconds=dict(self._t))
+            seconds=dict(self._t), scan_submaps=scan_sid,
+            local_poses=np.array(scan_local).reshape(-1, 3))
 
     def start(self, robots: list[str]) -> None:
         """Give each robot its first submap's node, fixed as its component's gauge; robots
@@ -269,7 +274,7 @@ class ReplayPipeline:
         scored.sort(key=lambda t: (t[0], t[1]))
         if not scored:
             return 0
-        index = index_graph(self.graph)
+        index = index_graph(self.graph) if p.loop_prior == "graph" else None
         accepted = 0
         covered: list[SubmapId] = []
         tries = 0
@@ -280,7 +285,11 @@ class ReplayPipeline:
                    for c in covered):
                 continue  # a constraint to a neighbour of this target already exists
             tries += 1
-            prior = relative_pose_prior(self.graph, target, source, index=index)
+            if index is None:  # flat: the window centred on the estimate (see the profile)
+                prior = PosePrior(relative(self.graph.pose(target), self.graph.pose(source)),
+                                  source="poses")
+            else:
+                prior = relative_pose_prior(self.graph, target, source, index=index)
             if self._try(self.matcher, target, source, prior):
                 accepted += 1
                 covered.append(target)

@@ -40,6 +40,15 @@ class ReplayProfile:
     validation: ValidationOptions = field(default_factory=ValidationOptions)
     candidates: CandidateOptions = field(default_factory=CandidateOptions)
     global_search: GlobalSearchOptions = field(default_factory=GlobalSearchOptions)
+    loop_prior: str = "flat"
+    """Prior handed to the matcher for loop closures within a component: ``"flat"`` centres the
+    search window on the current estimate and lets the correlation alone pick the pose;
+    ``"graph"`` uses the graph's relative pose and covariance (path search or optimiser).
+    Flat, because the graph's covariance only knows the constraints' own (white) noise: after
+    a few hundred metres of real odometry the estimate is degrees off while the covariance
+    claims a fraction of one, and the posterior then sits on the drifted estimate (Intel: most
+    accepted closures were within 1 deg of a prior that was 5-20 deg wrong). The window, the
+    score threshold, the ambiguity check and the validator guard against wrong matches."""
     match_robust: str | None = "huber"
     """Kernel on match constraints (the validator already rejects gross errors)."""
     max_local_tries: int = 4
@@ -72,10 +81,17 @@ def _default() -> ReplayProfile:
 PROFILES = {"carmen": _carmen, "default": _default}
 
 
+def _check(profile: ReplayProfile) -> ReplayProfile:
+    if profile.loop_prior not in ("flat", "graph"):
+        raise ValueError(f"replay profile {profile.name!r}: loop_prior must be 'flat' or "
+                         f"'graph', got {profile.loop_prior!r}")
+    return profile
+
+
 def load_profile(name: str) -> ReplayProfile:
     """The named profile; raises ValueError listing the known names."""
     try:
-        return PROFILES[name]()
+        return _check(PROFILES[name]())
     except KeyError:
         raise ValueError(f"unknown replay profile {name!r}; known: {', '.join(sorted(PROFILES))}"
                          ) from None

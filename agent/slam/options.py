@@ -64,12 +64,20 @@ class RegistrationOptions:
 class EkfOptions:
     """EKF on the pose inside the current submap, with the tilt-driven motion-model switch."""
 
-    odom_trans_noise: float = 0.05
-    """Odometry translation sigma per metre travelled (fraction), normal model."""
-    odom_rot_noise: float = 0.02
-    """Odometry rotation sigma per metre travelled (rad/m), normal model."""
-    odom_rot_per_rad: float = 0.05
-    """Odometry rotation sigma per radian turned (fraction)."""
+    odom_trans_noise: float = 0.10
+    """Odometry translation sigma per metre travelled (fraction), normal model.
+
+    Deliberately wider than a calibrated wheel model: the registration result is fused with
+    the prediction, so whatever weight the wheels keep lets their *systematic* error (a wrong
+    wheel base or tyre radius, which no white-noise model captures) leak into every scan's
+    pose. On the Intel log (odometry heading biased by -0.7 deg/s) the old 0.05 / 0.02 / 0.05
+    kept about a tenth of that bias: the chain drifted 15 deg in 400 s and loop closure could
+    not recover. Rotation three times and translation two times wider remove most of it
+    (docs/frontend.md) at a small cost on the simulator's unbiased odometry."""
+    odom_rot_noise: float = 0.06
+    """Odometry rotation sigma per metre travelled (rad/m), normal model (see above)."""
+    odom_rot_per_rad: float = 0.15
+    """Odometry rotation sigma per radian turned (fraction; see above)."""
     gyro_noise: float = 0.005
     """Integrated gyro sigma per radian turned (fraction); the gyro also adds
     ``gyro_noise_per_s`` (rad/sqrt(s)) of drift."""
