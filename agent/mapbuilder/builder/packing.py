@@ -256,7 +256,7 @@ def min_uncertainties(store: PackedSubmaps, submaps: list[Submap]) -> NDArray[np
 
 
 def known_block_tables(store: PackedSubmaps, submaps: list[Submap]
-                       ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+                       ) -> tuple[NDArray[np.int32], NDArray[np.int64], NDArray[np.int64]]:
     """The submaps' seen-block summed-area tables (:func:`seen_table`, blocks of KNOWN_BLOCK
     cells), flattened: ``(flat, base, pitch)`` so that table ``i`` entry ``[r, c]`` is
     ``flat[base[i] + r * pitch[i] + c]``."""
@@ -264,6 +264,6 @@ def known_block_tables(store: PackedSubmaps, submaps: list[Submap]
     sizes = np.array([t.size for t in tables], dtype=np.int64)
     base = np.cumsum(sizes) - sizes
     pitch = np.array([t.shape[1] for t in tables], dtype=np.int64)
-    flat = np.concatenate([t.reshape(-1) for t in tables]).astype(np.int64) if tables \
-        else np.zeros(0, dtype=np.int64)
+    flat = np.concatenate([t.reshape(-1) for t in tables]) if tables \
+        else np.zeros(0, dtype=np.int32)
     return flat, base, pitch

@@ -231,7 +231,7 @@ class TileLists:
 
 def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | None = None,
                subset: NDArray[np.int64] | None = None,
-               known: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]] | None = None
+               known: tuple[NDArray[np.int32], NDArray[np.int64], NDArray[np.int64]] | None = None
                ) -> TileLists:
     """Entries for every (tile, submap) pair whose footprints overlap, over the tiles marked in
     ``dirty`` (``(n_tiles,)`` bool; all tiles when None). ``subset`` restricts the submaps.
@@ -280,9 +280,9 @@ def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | No
         flat, base, pitch = known
         b, pt = base[sub], pitch[sub]
         ks = KNOWN_SHIFT
-        c0, c1, r0, r1 = umin >> ks, (umax >> ks) + 1, vmin >> ks, (vmax >> ks) + 1
-        seen = flat[b + r1 * pt + c1] - flat[b + r0 * pt + c1] - flat[b + r1 * pt + c0] \
-            + flat[b + r0 * pt + c0]
+        c0, c1 = umin >> ks, (umax >> ks) + 1
+        row0, row1 = b + (vmin >> ks) * pt, b + ((vmax >> ks) + 1) * pt
+        seen = flat[row1 + c1] - flat[row0 + c1] - flat[row1 + c0] + flat[row0 + c0]
         k = seen > 0
         sub, tile, bu, bv = sub[k], tile[k], bu[k], bv[k]
         umin, umax, vmin, vmax = umin[k], umax[k], vmin[k], vmax[k]
