@@ -108,8 +108,10 @@ class TransportOptions(BaseModel):
     item rather than one resync reply per peer."""
     max_pending_rx: int = Field(default=10_000, gt=0)
     """Samples handed to the loop but not yet handled; beyond this they are dropped, counted."""
-    membership_poll_s: float = Field(default=0.2, gt=0)
-    """Wall seconds between re-evaluations of fault rules for membership changes."""
+    membership_poll_s: float = Field(default=0.05, gt=0)
+    """Wall seconds between re-evaluations of fault rules for membership changes (only with
+    fault rules; at a 3x clock 0.2 s of wall was 0.6 s of robot time before a return was
+    noticed)."""
     max_wait_s: float = Field(default=0.25, gt=0)
     """Longest wall sleep of the sender before it re-reads clock and fault rules."""
     tx_queue_batches: int = Field(default=16, ge=1, le=16)
