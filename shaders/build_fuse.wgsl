@@ -14,8 +14,8 @@
 //   address per invocation is a loop over the lanes, one scalar load per lane and per
 //   component (~9 ns each), while a texel fetch is one vector gather of all its components
 //   (~5 ns for a whole vec4).
-// - Submaps are stored densely (R and B of every cell of the grid in one rg8uint texel), so a
-//   cell costs one fetch, with no block table in between.
+// - Submaps are stored densely (R | B << 8 of every cell of the grid, four cells per
+//   rgba16uint texel), so a cell costs one fetch, with no block table in between.
 // - A run's 8 cells live in registers (the eight `Cell` variables; an array indexed in a loop
 //   is not kept in registers) and their stop test is tighter than one test for all 32.
 struct Params {
@@ -33,7 +33,8 @@ struct Params {
 @group(0) @binding(1) var entries: texture_2d<i32>;
 // per job (tile): (first entry, entry count)
 @group(0) @binding(2) var<storage, read> jobs: array<vec2<u32>>;
-// every submap's grid, row-major from its first cell: (R, B) per texel
+// every submap's grid, row-major from its first cell (a multiple of 4): R | B << 8 per cell,
+// four cells per rgba16uint texel
 @group(0) @binding(3) var cells: texture_2d<u32>;
 // per job 32 x 32 cells, two cells of a column per word: R | B << 8 of row 2p in the low
 // half, of row 2p + 1 in the high half; word p * 32 + column
@@ -47,8 +48,14 @@ fn table_at(i: u32) -> vec2<u32> {
     return vec2<u32>(i & ((1u << params.table_bits) - 1u), i >> params.table_bits);
 }
 
-fn cell_at(i: u32) -> vec2<u32> {
-    return vec2<u32>(i & ((1u << params.cell_bits) - 1u), i >> params.cell_bits);
+// (R, B) of linear cell i of the cell texture (four cells per texel)
+fn cell_rb(i: u32) -> vec2<u32> {
+    let t = i >> 2u;
+    let q = textureLoad(cells, vec2<u32>(t & ((1u << params.cell_bits) - 1u),
+                                         t >> params.cell_bits), 0);
+    let c = i & 3u;
+    let rb = select(select(q.x, q.y, c == 1u), select(q.z, q.w, c == 3u), c >= 2u);
+    return vec2<u32>(rb & 0xffu, rb >> 8u);
 }
 
 // The best candidate of one output cell so far: its cost (NONE while no submap knows it),
@@ -69,7 +76,7 @@ fn visit(cell: ptr<function, Cell>, u_fx: i32, v_fx: i32, s0: vec4<i32>, s1: vec
     if (u < 0 || v < 0 || u >= w || v >= (s0.z >> 16u)) {
         return;
     }
-    let rb = textureLoad(cells, cell_at(u32(s0.w + v * w + u)), 0).xy;
+    let rb = cell_rb(u32(s0.w + v * w + u));
     if (rb.x == 128u) {
         return;
     }

@@ -135,7 +135,9 @@ def test_shader_equals_reference(gpu, scene):
     builder = MapBuilder(use_gpu=True)
     shd = builder.render(submaps, poses)
     # the grids lie in the cell texture row after row: some of them wrap onto the next row
-    width = builder._kernels.sink.width  # noqa: SLF001
+    from agent.mapbuilder.builder.gpu import CELLS_PER_TEXEL
+
+    width = builder._kernels.sink.width * CELLS_PER_TEXEL  # noqa: SLF001
     first = np.array([builder._store.slots[k].offset for k in sorted(submaps)])  # noqa: SLF001
     end = first + np.array([submaps[k].occupancy.size for k in sorted(submaps)]) - 1
     assert np.any(first // width != end // width)

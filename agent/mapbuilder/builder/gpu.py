@@ -24,6 +24,10 @@ BLUR_SHADER = "build_blur.wgsl"
 _MAX_GROUPS = 65535
 CELL_BITS = 14
 """log2 of the texels per row of the cell texture, where the device allows (16384)."""
+CELLS_PER_TEXEL = 4
+"""Cells per texel of the cell texture (rgba16uint, R | B << 8 per channel): 4x the cells a
+2D texture holds, so that WebGPU's default 8192 x 8192 limit still fits 268 M cells (a 2D
+array texture would do too, but its fetch cost lavapipe 10 % more)."""
 TABLE_BITS = 12
 """log2 of the texels per row of the submap-table and entry textures (4096)."""
 
@@ -42,12 +46,13 @@ def _texture(ctx: GpuContext, width: int, rows: int, fmt: Any) -> Any:
         usage=wgpu.TextureUsage.TEXTURE_BINDING | wgpu.TextureUsage.COPY_DST)
 
 
-def _write_rows(ctx: GpuContext, texture: Any, at: int, texels: NDArray, width: int) -> None:
+def _write_rows(ctx: GpuContext, texture: Any, at: int, texels: NDArray, bits: int) -> None:
     """Write ``texels`` (``(n, ...)`` uint8 views of whole texels) into ``texture`` from
-    linear texel ``at`` on, row-major at ``width`` texels per row: at most three copies (the
-    end of a first row, whole rows, the start of a last row)."""
+    linear texel ``at`` on, texel ``i`` at column ``i % 2**bits`` of row ``i >> bits``: at most
+    three copies (the end of a first row, whole rows, the start of a last row)."""
     n = texels.shape[0]
     per = texels[0].nbytes if n else 0
+    width = 1 << bits
     done = 0
     while done < n:
         row, col = divmod(at + done, width)
@@ -66,7 +71,8 @@ def _write_rows(ctx: GpuContext, texture: Any, at: int, texels: NDArray, width: 
 
 class GpuSink:
     """Every submap's grid, densely: cell ``(row, col)`` of a submap whose first cell is ``f``
-    is texel ``f + row * width + col`` of one rg8uint texture (R, B), 16384 texels per row.
+    (a multiple of 4) is cell ``f + row * width + col`` of one rgba16uint texture, four cells
+    (R | B << 8 each) per texel, 16384 texels per row where the device allows.
 
     Dense rather than in blocks because a cell then costs the shader one fetch, not two (the
     block table, then the block): the whole kernel ran 1.35x faster for 2.8x the memory of
@@ -79,6 +85,7 @@ class GpuSink:
         self.ctx = ctx
         self.bits = texture_bits(ctx)
         self.width = 1 << self.bits
+        self.max_rows = int(ctx.device.limits.get("max-texture-dimension-2d", 8192))
         self.texture: Any = None
         self.cells = 0
 
@@ -87,25 +94,27 @@ class GpuSink:
         return 2 * self.cells
 
     def limits(self, limit_bytes: int) -> tuple[int, ...]:
-        return (min(limit_bytes // 2, self.width * self.width),)
+        return (min(limit_bytes // 2, self.width * self.max_rows * CELLS_PER_TEXEL),)
 
     def sizes(self, sm: Submap, p: Packed | None) -> tuple[int, ...]:
-        return (sm.occupancy.size,)
+        return (-(-sm.occupancy.size // CELLS_PER_TEXEL) * CELLS_PER_TEXEL,)
 
     def allocate(self, caps: tuple[int, ...]) -> None:
         import wgpu
 
         if self.texture is not None:
             self.texture.destroy()
-        rows = -(-max(caps[0], 1) // self.width)
-        self.texture = _texture(self.ctx, self.width, rows, wgpu.TextureFormat.rg8uint)
-        self.cells = rows * self.width
+        rows = -(-max(caps[0], 1) // (self.width * CELLS_PER_TEXEL))
+        self.texture = _texture(self.ctx, self.width, rows, wgpu.TextureFormat.rgba16uint)
+        self.cells = rows * self.width * CELLS_PER_TEXEL
 
     def write(self, at: tuple[int, ...], sm: Submap, p: Packed | None) -> int:
-        rb = np.empty((sm.occupancy.size, 2), dtype=np.uint8)
-        rb[:, 0] = sm.occupancy.reshape(-1)
-        rb[:, 1] = sm.vertical.reshape(-1)
-        _write_rows(self.ctx, self.texture, at[0], rb, self.width)
+        n = self.sizes(sm, p)[0]
+        rb = np.zeros(n, dtype=np.uint16)
+        rb[:sm.occupancy.size] = sm.occupancy.reshape(-1) | \
+            (sm.vertical.reshape(-1).astype(np.uint16) << 8)
+        _write_rows(self.ctx, self.texture, at[0] // CELLS_PER_TEXEL,
+                    rb.view(np.uint8).reshape(-1, 2 * CELLS_PER_TEXEL), self.bits)
         return at[0]
 
 
@@ -138,11 +147,12 @@ class _Reused:
                                  f"device's largest texture; render a smaller window")
             if tex is not None:
                 tex.destroy()
-            rows = max(rows, int(have * 1.5))
+            max_rows = int(self.ctx.device.limits.get("max-texture-dimension-2d", 8192))
+            rows = min(max(rows, int(have * 1.5)), max_rows)
             tex = _texture(self.ctx, width, rows, wgpu.TextureFormat.rgba32sint)
             self.have[name] = (tex, rows)
         _write_rows(self.ctx, tex, 0, np.ascontiguousarray(data, dtype=np.int32)
-                    .view(np.uint8).reshape(data.shape[0], 16), width)
+                    .view(np.uint8).reshape(data.shape[0], 16), self.table_bits)
         return tex
 
     def buffer(self, name: str, nbytes: int, readable: bool = False) -> Any:
@@ -162,11 +172,13 @@ class _Reused:
         held = [pipe, *resources]
         if self.group is None or len(self.group[0]) != len(held) or \
                 any(a is not b for a, b in zip(self.group[0], held, strict=True)):
+            import wgpu
+
             entries = []
             for i, res in enumerate(resources):
-                if hasattr(res, "create_view"):
+                if isinstance(res, wgpu.GPUTexture):
                     res = res.create_view()
-                elif hasattr(res, "size"):
+                elif isinstance(res, wgpu.GPUBuffer):
                     res = {"buffer": res, "offset": 0, "size": res.size}
                 entries.append({"binding": i, "resource": res})
             group = self.ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0),

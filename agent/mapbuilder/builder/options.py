@@ -38,9 +38,9 @@ class BuilderOptions:
     the newest submap, unless an explicit window is asked for (which must fit)."""
     store_limit_mb: float = 480.0
     """What the resident submaps may take: on the GPU their grids, 2 bytes per cell (one
-    rg8uint texture, at most 16384 x 16384 texels: 512 MiB), so about 2000 typical submaps of
-    120 000 cells; in the NumPy path each of its pools (seen 16 x 16 blocks of R, of B). A
-    render that needs more must use a smaller window."""
+    texture, also bounded by the device's largest), so about 2000 typical submaps of 120 000
+    cells; in the NumPy path each of its pools (seen 16 x 16 blocks of R, of B). A render
+    that needs more must use a smaller window."""
     chunk_tiles: int = 8
     """The full-map region is snapped outward to multiples of this many tiles, so that a map
     growing by a few cells keeps its region (and its cached tiles)."""
