@@ -146,6 +146,26 @@ def test_shader_equals_reference(gpu, scene):
     assert (ref.r != 128).mean() > 0.1
 
 
+@pytest.mark.gpu
+def test_shader_store_grows_and_compacts(gpu, scene):
+    # a builder that first saw few submaps must reallocate its cell texture (compacting the
+    # store) and its per-render tables when more arrive, and stay equal to the reference
+    _, submaps, poses = scene
+    ids = sorted(submaps)
+    builder = MapBuilder(use_gpu=True)
+    few = {k: submaps[k] for k in ids[:2]}
+    builder.render(few, poses)
+    texture = builder._kernels.sink.texture  # noqa: SLF001
+    shd = builder.render(submaps, poses)
+    assert builder._kernels.sink.texture is not texture  # noqa: SLF001
+    ref = MapBuilder(use_gpu=False).render(submaps, poses)
+    for c in "rgb":
+        np.testing.assert_array_equal(ref.channel(c), shd.channel(c), err_msg=c)
+    again = builder.render(few, poses)  # and back: fewer submaps in the same store
+    ref = MapBuilder(use_gpu=False).render(few, poses)
+    np.testing.assert_array_equal(ref.r, again.r)
+
+
 def test_early_stop_loses_nothing(scene):
     from agent.mapbuilder.builder import reference
     from agent.mapbuilder.builder.depth_cost import certainty_weight
