@@ -39,8 +39,9 @@ class BuilderOptions:
     store_limit_mb: float = 480.0
     """What the resident submaps may take: on the GPU their grids, 2 bytes per cell (one
     texture, also bounded by the device's largest), so about 2000 typical submaps of 120 000
-    cells; in the NumPy path each of its pools (seen 16 x 16 blocks of R, of B). A render
-    that needs more must use a smaller window."""
+    cells; in the NumPy path each of its pools (seen 16 x 16 blocks of R, of B). The store
+    holds what the render needs plus a quarter, not the limit. A render that needs more must
+    use a smaller window."""
     chunk_tiles: int = 8
     """The full-map region is snapped outward to multiples of this many tiles, so that a map
     growing by a few cells keeps its region (and its cached tiles)."""
@@ -56,7 +57,7 @@ class BuilderOptions:
             "move_threshold_m": self.move_threshold_m >= 0,
             "turn_threshold_rad": self.turn_threshold_rad >= 0,
             "memory_limit_mb": self.memory_limit_mb > 0,
-            "store_limit_mb": 0 < self.store_limit_mb <= 512,
+            "store_limit_mb": 0 < self.store_limit_mb <= 4096,
             "chunk_tiles": self.chunk_tiles >= 1,
         }
         for name, ok in checks.items():
