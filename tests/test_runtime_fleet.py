@@ -28,12 +28,15 @@ def small_run(tmp_path: Path, faults: Path | None = None):
 
 
 def check_end_state(r: dict) -> None:
+    seen = {k: r.get(k) for k in ("converged_at_s", "max_pose_disagreement_m", "submaps",
+                                  "lockdowns", "closed_submaps_held", "sensors_finished_at_s",
+                                  "exit_codes", "run_dir")}
     assert r["all_agents_complete"], r["missing_items"]
-    assert r["max_pose_disagreement_m"] <= 0.05
+    assert r["max_pose_disagreement_m"] <= 0.05, seen
     held = r["closed_submaps_held"]
-    assert len(set(held.values())) == 1 and min(held.values()) >= 6, held
-    assert r["submaps"] >= 6 and r["lockdowns"] > 0
-    assert r["converged_at_s"] is not None
+    assert len(set(held.values())) == 1 and min(held.values()) >= 6, seen
+    assert r["submaps"] >= 6 and r["lockdowns"] > 0, seen
+    assert r["converged_at_s"] is not None, seen
     # the budget holds on average (a message larger than the bucket may leave it in debt)
     assert r["kbit_per_s_per_robot"] <= 1.2 * BUDGET_BPS / 1000.0
     assert all(code == 0 for code in r["exit_codes"].values()), r["exit_codes"]
