@@ -119,6 +119,7 @@ class ReplayPipeline:
         self._boxes: dict[SubmapId, tuple[float, float, float, float]] = {}
         self._component: dict[str, int] = {}
         self._pending: list[_Pending] = []
+        self._loop_pending: list[_Pending] = []
         self._descriptors: dict[SubmapId, NDArray[np.float64]] = {}
         self._tried: set[tuple[SubmapId, SubmapId]] = set()
         self.loop_closures = 0
@@ -285,15 +286,51 @@ class ReplayPipeline:
                    for c in covered):
                 continue  # a constraint to a neighbour of this target already exists
             tries += 1
+            estimate = relative(self.graph.pose(target), self.graph.pose(source))
             if index is None:  # flat: the window centred on the estimate (see the profile)
-                prior = PosePrior(relative(self.graph.pose(target), self.graph.pose(source)),
-                                  source="poses")
+                prior = PosePrior(estimate, source="poses")
             else:
                 prior = relative_pose_prior(self.graph, target, source, index=index)
-            if self._try(self.matcher, target, source, prior):
-                accepted += 1
-                covered.append(target)
+            res = self._try(self.matcher, target, source, prior, validate=False)
+            if res is None:
+                continue
+            mate = None
+            if self._large_correction(estimate, res.pose):
+                hyp = _Pending(target, source, res.pose, res.information,
+                               self._alignment(target, source, res.pose))
+                mate = self._agreeing(hyp, self._loop_pending)
+                if mate is None:
+                    self._loop_pending = [*self._loop_pending[-31:], hyp]
+                    self.rejections.add("unconfirmed")
+                    continue
+            if not self._validated(target, source, res.pose, res.information):
+                continue
+            self._add_match(target, source, res.pose, res.information)
+            if mate is not None:
+                self._loop_pending.remove(mate)
+                if self._validated(mate.target, mate.source, mate.z, mate.information):
+                    self._add_match(mate.target, mate.source, mate.z, mate.information)
+                    accepted += 1
+            accepted += 1
+            covered.append(target)
         return accepted
+
+    def _large_correction(self, estimate: NDArray, z: NDArray) -> bool:
+        p = self.profile
+        c = relative(estimate, z)
+        return bool(np.hypot(c[0], c[1]) > p.confirm_beyond_m
+                    or abs(wrap_angle(c[2])) > np.radians(p.confirm_beyond_deg))
+
+    def _alignment(self, target: SubmapId, source: SubmapId, z: NDArray) -> NDArray:
+        """World transform that moves ``source`` (and its side of the graph) onto the pose
+        the match ``z`` gives it relative to ``target``."""
+        return compose(compose(self.graph.pose(target), z), inverse(self.graph.pose(source)))
+
+    def _validated(self, target: SubmapId, source: SubmapId, z: NDArray, info: NDArray
+                   ) -> bool:
+        check = self.validator.validate(self.graph, target, source, z, info)
+        self.rejections.add(check.reason)
+        return check.accepted
 
     def _try(self, matcher: SubmapMatcher, target: SubmapId, source: SubmapId,
              prior: PosePrior, validate: bool = True):
@@ -305,9 +342,7 @@ class ReplayPipeline:
             return None
         if not validate:
             return res
-        check = self.validator.validate(self.graph, target, source, res.pose, res.information)
-        self.rejections.add(check.reason)
-        if not check.accepted:
+        if not self._validated(target, source, res.pose, res.information):
             return None
         self._add_match(target, source, res.pose, res.information)
         return res
@@ -335,10 +370,9 @@ class ReplayPipeline:
             res = self._try(self.global_matcher, target, source, flat, validate=False)
             if res is None:
                 continue
-            align = compose(compose(self.graph.pose(target), res.pose),
-                            inverse(self.graph.pose(source)))
+            align = self._alignment(target, source, res.pose)
             hyp = _Pending(target, source, res.pose, res.information, align)
-            mate = self._agreeing(hyp)
+            mate = self._agreeing(hyp, self._pending)
             if mate is None:
                 self._pending.append(hyp)
                 continue
@@ -367,16 +401,20 @@ class ReplayPipeline:
             self._descriptors[sid] = d
         return d
 
-    def _agreeing(self, hyp: _Pending) -> _Pending | None:
+    def _agreeing(self, hyp: _Pending, pending: list[_Pending]) -> _Pending | None:
+        """A held match from another source submap, between the same components, whose
+        alignment agrees with ``hyp``'s."""
         g = self.profile.global_search
-        for h in self._pending:
+        for h in pending:
             if h.source == hyp.source:
                 continue
             same = ({self._find(h.source.robot), self._find(h.target.robot)}
                     == {self._find(hyp.source.robot), self._find(hyp.target.robot)})
             if not same or self._find(h.source.robot) != self._find(hyp.source.robot):
                 continue
-            d = relative(h.align, hyp.align)
+            # both alignments from the current graph: an optimisation since ``h`` was held
+            # moved its submaps, and with them the transform it implies
+            d = relative(self._alignment(h.target, h.source, h.z), hyp.align)
             if (np.hypot(d[0], d[1]) <= g.agree_m
                     and abs(wrap_angle(d[2])) <= np.radians(g.agree_deg)):
                 return h

@@ -49,6 +49,13 @@ class ReplayProfile:
     claims a fraction of one, and the posterior then sits on the drifted estimate (Intel: most
     accepted closures were within 1 deg of a prior that was 5-20 deg wrong). The window, the
     score threshold, the ambiguity check and the validator guard against wrong matches."""
+    confirm_beyond_m: float = 0.5
+    confirm_beyond_deg: float = 3.0
+    """A loop closure that would move the source by more than these from its current estimate
+    is held until a second match, from another source submap, implies the same correction
+    (within ``global_search.agree_m`` / ``agree_deg``): the front-end drifts centimetres between
+    revisits, so a large correction is either real drift seen from several submaps in a row,
+    or a look-alike (ACES: a corridor 8 m away) that one source alone cannot tell apart."""
     match_robust: str | None = "huber"
     """Kernel on match constraints (the validator already rejects gross errors)."""
     max_local_tries: int = 4
