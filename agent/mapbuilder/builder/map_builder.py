@@ -260,17 +260,16 @@ class MapBuilder:
             stats.gpu_bytes = kernels.gpu_bytes
             _put_tiles(g_map, region, bt, g_t)
             return
-        # host blur over the blurred tiles' bounding box, with n cells of context around it,
-        # in bands of BLUR_BAND_TILES tile rows so that its int32 sums stay small
-        bmask = np.zeros(region.n_tiles, dtype=bool)
-        bmask[bt] = True
-        _, _, bx0, bx1 = _tile_box(bmask, region, margin=0)
+        # host blur in bands of BLUR_BAND_TILES tile rows (bounded temporaries), each over the
+        # bounding box of its blurred tiles with n cells of context around it
         bty = bt // region.tiles_x
         for band in range(int(bty.min()), int(bty.max()) + 1, BLUR_BAND_TILES):
             in_band = (bty >= band) & (bty < band + BLUR_BAND_TILES)
             if not in_band.any():
                 continue
             tiles = bt[in_band]
+            btx = tiles % region.tiles_x
+            bx0, bx1 = int(btx.min()), int(btx.max()) + 1
             by0, by1 = band, min(int(bty[in_band].max()) + 1, region.tiles_y)
             y0, y1, x0, x1 = by0 * TILE, by1 * TILE, bx0 * TILE, bx1 * TILE
             r_win = np.zeros((y1 - y0 + 2 * n, x1 - x0 + 2 * n), dtype=np.uint8)
