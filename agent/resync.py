@@ -523,21 +523,30 @@ class Resync:
         arrived meanwhile; returns (fetched, asked for).
 
         Batches of ``batch`` items; more than one batch's worth is striped over the reachable
-        agents (``stripe``): smaller batches (half as many items) go into one queue that every
-        holder draws from, ``inflight`` at a time, each paced by its own budget, so an agent
-        with spare uplink (the GCS, say) takes more of them than a robot busy with its own
-        grids. What a helper did not deliver goes back to ``peer``; what ``peer`` did not
-        deliver is asked again after a bounded backoff (``fetch_retries``), as long as it is
-        still a member.
+        agents (``stripe``): batches (small items many to a query, grids two) go into one
+        queue that every holder draws from, ``inflight`` at a time, each paced by its own
+        budget, so an agent with spare uplink (the GCS, say) takes more of them than a robot
+        busy with its own grids. What a helper did not deliver goes back to ``peer``; what
+        ``peer`` did not deliver is asked again after a bounded backoff (``fetch_retries``),
+        as long as it is still a member.
         """
         # Metas and constraints before grids: a node (and its edges) is useful before its cells.
         order = sorted(items, key=lambda k: (k.endswith("/grid"), k))
         n = self.options.batch
         holders = [peer]
+        queue: deque[list[str]] = deque()
         if self.options.stripe and len(order) > n:
             holders += sorted(self.transport.members() - {peer, self.agent_id})
-            n = max(2, n // 2)
-        queue = deque(order[i : i + n] for i in range(0, len(order), n))
+            # Batches sized by what they hold: the small items (metas, constraints,
+            # lockdowns) two batches' worth per query, the grids (kilobytes each) two per
+            # query, so the bytes spread evenly over the holders while the queries - which
+            # this agent sends, and pays for - stay few.
+            small = [k for k in order if not k.endswith("/grid")]
+            grids = [k for k in order if k.endswith("/grid")]
+            queue.extend(small[i : i + 2 * n] for i in range(0, len(small), 2 * n))
+            queue.extend(grids[i : i + 2] for i in range(0, len(grids), 2))
+        else:
+            queue.extend(order[i : i + n] for i in range(0, len(order), n))
         results = await asyncio.gather(
             *(self._fetch_share(h, bucket, queue, items) for h in holders)
         )
