@@ -8,6 +8,7 @@ parameters fixed between environments.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from agent.mapbuilder.matcher import CandidateOptions, MatcherOptions, ValidationOptions
@@ -73,11 +74,23 @@ class ReplayProfile:
     description: str = ""
 
 
+REAL_CHAIN_SIGMA_FLOOR = (0.05, 0.005)
+"""Sigma floor (m, rad) of the odometry constraint between consecutive submaps of a real robot.
+The simulator's sensors are calibrated exactly, and its front-end's 4 m-mark error is about
+3 mm, so the default floor is 1 cm. Real ones are not: on ACES the laser's motion is about 5 %
+shorter than the ground-truth relations' (every front-end and scan matcher we tried, and the
+raw odometry, agree on it), 20 cm per 4 m submap, and a 1 cm chain holds loop closures 30 cm
+from where they belong. 5 cm is an allowance for an uncalibrated sensor, not a fit to a log:
+it is the same for every real log."""
+
+
 def _carmen() -> ReplayProfile:
+    slam = LocalSlamOptions()
     return ReplayProfile(
         name="carmen",
-        description="CARMEN laser logs: 180 deg scanner, wheel odometry, no IMU, no GPS; "
-                    "front-end and matcher defaults otherwise",
+        slam=dataclasses.replace(slam, constraint_sigma_floor=REAL_CHAIN_SIGMA_FLOOR),
+        description="CARMEN laser logs: 180 deg scanner, wheel odometry, no IMU, no GPS, "
+                    "uncalibrated (5 cm chain floor); front-end and matcher defaults otherwise",
     )
 
 
