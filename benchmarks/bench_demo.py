@@ -63,6 +63,11 @@ def run(argv: list[str]) -> dict[str, Any]:
     return runs
 
 
+#: key kinds of resync's traffic (its replies carry items; its queries ask for digests/items)
+ITEM_AND_DIGEST = {"agent_digest", "submap_grid", "submap_meta", "constraint", "lockdown",
+                   "operator_constraint", "robots", "master", "operator"}
+
+
 def _f(v: Any, nd: int = 2) -> str:
     if v is None:
         return "n/a"
@@ -114,6 +119,34 @@ def markdown(res: dict[str, Any]) -> str:
         lambda r: _f(r["kbit_per_s_per_robot"]), "target <= 10; paper ~10")
     row("the same bytes per clock second until the agents stopped (kbit/s)", until_stop,
         "earlier definition")
+
+    def busiest(r):
+        t = {a: x for a, x in (r.get("traffic") or {}).items() if a != "gcs"}
+        return max(t.values(), key=lambda x: x.get("kbit_per_s", 0.0)) if t else {}
+
+    def kinds(r, names, prefix=""):
+        """kbit/s of the busiest robot's bytes under keys of ``names`` (``prefix`` ``reply:``
+        or ``query:`` for what it answered or asked)."""
+        b = busiest(r)
+        secs = max(float(r.get("robot_seconds") or 0.0), 1e-9)
+        n = sum(v["bytes"] for k, v in (b.get("by_kind") or {}).items()
+                if k.startswith(prefix) and k[len(prefix):] in names)
+        return _f(n * 8 / 1000.0 / secs)
+
+    row("of it: submap grids / metas (kbit/s)", lambda r: f"{kinds(r, {'submap_grid'})} / "
+        f"{kinds(r, {'submap_meta'})}", "front-end's own estimate: grids 6.37, meta 0.37")
+    row("of it: constraints / robot poses (kbit/s)", lambda r: f"{kinds(r, {'constraint'})} / "
+        f"{kinds(r, {'robot_pose'})}", "front-end: constraints 0.84, poses 0.99")
+    row("of it: resync: replies to peers / own queries (kbit/s)",
+        lambda r: f"{kinds(r, ITEM_AND_DIGEST, 'reply:')} / "
+        f"{kinds(r, ITEM_AND_DIGEST, 'query:')}", "")
+
+    def revs(r):
+        o = busiest(r).get("open_revisions") or {}
+        return f"{o.get('published', 'n/a')} / {o.get('superseded', 'n/a')}"
+
+    row("open-submap revisions published / superseded while held, busiest robot", revs,
+        "held 2 s (agent.runtime.agent.OPEN_REVISION_HOLD_S)")
 
     def observer(r):
         t = r.get("traffic") or {}

@@ -48,12 +48,13 @@ from agent.runtime.cycle import CycleOptions, MapbuilderCycle
 from agent.runtime.fleet_graph import FleetGraph
 from agent.runtime.queries import graph_snapshot, render_map
 from agent.runtime.sources import open_source
+from agent.slam.events import SubmapClosed, SubmapUpdated
 from agent.submap import SubmapId
 from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
 from protocol import envelope, keys
 from protocol.errors import DecodeError
-from protocol.messages import Lockdown
+from protocol.messages import Constraint, Lockdown, SubmapGrid
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +62,9 @@ log = logging.getLogger(__name__)
 #: clock, so sending and receiving never starve
 SLICE_S = 0.02
 TRAJECTORY_PERIOD_S = 1.0
+#: clock seconds an open submap's revision waits before it is published (see Agent._produce);
+#: 0 publishes at once
+OPEN_REVISION_HOLD_S = 2.0
 
 
 class Agent:
@@ -107,6 +111,10 @@ class Agent:
         self._last_map_build = -1e18
         self.applied = 0
         self._matcher_free_at = 0.0
+        self.emitted: dict[str, list[int]] = {}
+        self._held: dict[SubmapId, tuple[float, list[tuple[Outgoing, bytes]]]] = {}
+        self.open_revisions_superseded = 0
+        self.open_revisions_published = 0
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -212,14 +220,78 @@ class Agent:
         own += [sid.seq for sid in self.graph.nodes() if sid.robot == self.id]
         return max(own, default=-1)
 
+    def _produce(self, event: object) -> None:
+        """A front-end event to the fleet: persisted and applied at once, published at once or,
+        for a revision of a still-open submap, after :data:`OPEN_REVISION_HOLD_S`.
+
+        Why the hold: the front-end renders an open submap every 5 s (the paper's update
+        period) and most submaps close a second or two later (in the small demo 28 of the 36
+        that lived past 5 s closed within 2 s), so the open revision is mostly superseded by
+        the closed one before anyone could use it - about a third of a robot's grid bytes. A
+        held revision is in the store (resync serves it) and goes out if the submap is still
+        open when the hold ends; the close (or a newer revision) replaces it.
+        """
+        if isinstance(event, SubmapUpdated) and event.submap.closed:
+            return  # the front-end pairs the final revision with SubmapClosed: publish it once
+        outs = event_messages(self.fleet, self.id, event, self.clock.now(), self._opened)
+        if isinstance(event, SubmapUpdated | SubmapClosed):
+            sid = event.submap.id
+            held = self._held.pop(sid, None)
+            if held is not None:
+                self.open_revisions_superseded += 1
+            if not event.submap.closed and OPEN_REVISION_HOLD_S > 0:
+                pending = [(out, self._persist(out)) for out in outs]
+                self._held[sid] = (self.clock.now() + OPEN_REVISION_HOLD_S, pending)
+                return
+        for out in outs:
+            self._emit(out)
+
+    def _release_held(self, force: bool = False) -> None:
+        """Publish the held open-submap revisions whose hold is over (all with ``force``)."""
+        if not self._held:
+            return
+        now = self.clock.now()
+        for sid in [s for s, (due, _) in self._held.items() if force or due <= now]:
+            _, pending = self._held.pop(sid)
+            for out, data in pending:
+                self._publish(out, data)
+            self.open_revisions_published += 1
+
+    def _persist(self, out: Outgoing) -> bytes:
+        """Encode, store and apply ``out``; returns the wire bytes to publish."""
+        seq = storage.next_seq(self.store, self.id)
+        data = envelope.encode(out.body, sender=self.id, seq=seq, stamp=self.clock.now(),
+                               key=self.security.key)
+        storage.put(self.store, out.key, data, self._revision(out.body, seq))
+        self._apply(out.body)
+        return data
+
+    def _publish(self, out: Outgoing, data: bytes) -> None:
+        self.transport.publish(out.key, data, out.cls, replace=True)
+        self._count_emitted(out, len(data))
+
     def _emit(self, out: Outgoing) -> None:
         """Persist, then publish, then apply: the order that makes a crash lose nothing."""
         seq = storage.next_seq(self.store, self.id)
         data = envelope.encode(out.body, sender=self.id, seq=seq, stamp=self.clock.now(),
                                key=self.security.key)
         storage.put(self.store, out.key, data, self._revision(out.body, seq))
-        self.transport.publish(out.key, data, out.cls, replace=True)
+        self._publish(out, data)
         self._apply(out.body)
+
+    def _count_emitted(self, out: Outgoing, nbytes: int) -> None:
+        """Tally what this agent produced, by cause (``grid_open``/``grid_closed``, ``meta``,
+        ``constraint:<kind>``, ``pose``, ``lockdown``): with the transport's per-kind counts of
+        what actually went out, the report says where the bytes go and why."""
+        body = out.body
+        name = type(body).__name__
+        if isinstance(body, SubmapGrid):
+            name = "grid_closed" if body.closed else "grid_open"
+        elif isinstance(body, Constraint):
+            name = f"constraint:{body.kind}"
+        row = self.emitted.setdefault(name, [0, 0])
+        row[0] += 1
+        row[1] += nbytes
 
     @staticmethod
     def _revision(body, seq: int) -> int:
@@ -318,9 +390,8 @@ class Agent:
             if self._stop.is_set():
                 return
             for event in self.slam.add(reading):
-                for out in event_messages(self.fleet, self.id, event, self.clock.now(),
-                                          self._opened):
-                    self._emit(out)
+                self._produce(event)
+            self._release_held()
             if reading.stamp >= next_traj or reading.stamp >= next_pose:
                 sid, local = self.slam.current_pose()
                 if reading.stamp >= next_traj:
@@ -331,9 +402,8 @@ class Agent:
                     self._publish_pose(sid, np.asarray(local, dtype=np.float64))
                     next_pose = reading.stamp + pose_period
         for event in self.slam.finish():  # close the last submap: no more scans will come
-            for out in event_messages(self.fleet, self.id, event, self.clock.now(),
-                                      self._opened):
-                self._emit(out)
+            self._produce(event)
+        self._release_held(force=True)
         self.sensors_done = True
         self.sensors_done_at = self.clock.now()
         log.info("%s: sensor source finished at t=%.1f", self.id, self.sensors_done_at)
@@ -436,6 +506,10 @@ class Agent:
         ts = self.transport.stats() if self.transport is not None else {}
         return {"transport": _jsonable(ts), "rejects": dict(self.rejects),
                 "applied": self.applied, "clock": self.clock.now(),
+                "open_revisions": {"published": self.open_revisions_published,
+                                   "superseded": self.open_revisions_superseded},
+                "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
+                            sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}
 
     def summary(self) -> dict[str, Any]:

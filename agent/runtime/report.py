@@ -13,10 +13,11 @@ Figures (``report.json`` keys; ``report.md`` shows the same):
   ties the fleet frame to the world). ``ate_per_robot_m`` splits it.
 - ``max_pose_disagreement_m`` / ``_deg``: the largest difference between any agent's pose of a
   submap and the master's.
-- ``kbit_per_s_per_robot``: the largest robot's sent kbit (puts and query replies to fleet
-  members, all classes, from time 0 until it stopped) per robot second mapped (the run's
-  ``robot_seconds``); ``traffic`` splits by class, and counts the answers to the demo's own
-  polls apart.
+- ``kbit_per_s_per_robot``: the largest robot's sent kbit (puts, query replies to fleet
+  members and its own queries, all classes, from time 0 until it stopped) per robot second
+  mapped (the run's ``robot_seconds``); ``traffic`` splits by class and by key kind
+  (``by_kind``), says what was produced (``emitted``), and counts the answers to the demo's
+  own polls apart.
 - ``all_agents_complete``: every agent holds exactly the same items (submap metas and grids at
   the same revision, constraints, lockdowns) as every other: their full digests at the moment
   the end state was seen, or (when it never was) their stores after the stop.
@@ -258,15 +259,23 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                    for c, v in t.get("classes", {}).items()}
         published = sum(v["sent_bytes"] for v in t.get("classes", {}).values())
         observer = t.get("observer_reply_bytes", 0) * 8 / 1000.0 / robot_s
-        traffic[aid] = {"kbit_per_s": sum(classes.values()), "by_class_kbit_per_s": classes,
+        # the queries this agent sent (resync's digest and item requests) go over the same
+        # radio: counted in the figure too, beside the classes
+        queries = t.get("query_bytes", 0) * 8 / 1000.0 / robot_s
+        traffic[aid] = {"kbit_per_s": sum(classes.values()) + queries,
+                        "by_class_kbit_per_s": classes, "query_kbit_per_s": queries,
                         "published_kbit_per_s": published * 8 / 1000.0 / robot_s,
                         "answered_kbit_per_s": sum(classes.values())
                         - published * 8 / 1000.0 / robot_s,
                         "observer_kbit_per_s": observer,
-                        "kbit_per_s_until_stop": sum(classes.values()) * robot_s
+                        "kbit_per_s_until_stop": (sum(classes.values()) + queries) * robot_s
                         / max(float(s.get("clock_end", 0.0)), 1e-9),
                         "sent_bytes": t.get("sent_bytes"),
-                        "replaced": {c: v["replaced"] for c, v in t.get("classes", {}).items()}}
+                        "replaced": {c: v["replaced"] for c, v in t.get("classes", {}).items()},
+                        # where the bytes went (what the keys name) and what was produced
+                        "by_kind": t.get("by_kind", {}),
+                        "emitted": s["stats"].get("emitted", {}),
+                        "open_revisions": s["stats"].get("open_revisions", {})}
     kbps = max((traffic[r]["kbit_per_s"] for r in robots if r in traffic), default=float("nan"))
     timings = {}
     for aid, s in summaries.items():
@@ -406,15 +415,21 @@ def markdown(r: dict[str, Any]) -> str:
                      f"{f(rec['recovered_after_s'], 1)} s of robot time "
                      f"({rec['submaps_to_catch_up']} submaps) | <= 10 s |")
     lines += ["", "## Traffic by class (kbit/s of robot time)", "",
-              "| agent | CONTROL | POSE | GRID | total | of it: published / query replies | "
-              "besides: answers to the demo's observer |",
-              "|---|---|---|---|---|---|---|"]
+              "| agent | CONTROL | POSE | GRID | queries sent | total | "
+              "of it: published / query replies | besides: answers to the demo's observer |",
+              "|---|---|---|---|---|---|---|---|"]
     for a, t in r["traffic"].items():
         c = t["by_class_kbit_per_s"]
         lines.append(f"| {a} | {f(c.get('CONTROL', 0.0), 2)} | {f(c.get('POSE', 0.0), 2)} | "
-                     f"{f(c.get('GRID', 0.0), 2)} | {f(t['kbit_per_s'], 2)} | "
+                     f"{f(c.get('GRID', 0.0), 2)} | {f(t.get('query_kbit_per_s', 0.0), 2)} | "
+                     f"{f(t['kbit_per_s'], 2)} | "
                      f"{f(t['published_kbit_per_s'], 2)} / {f(t['answered_kbit_per_s'], 2)} | "
                      f"{f(t.get('observer_kbit_per_s', 0.0), 2)} |")
+    lines += ["", "## Bytes sent by what the key names (messages / kB)", "",
+              "| agent | kind | messages | kB |", "|---|---|---|---|"]
+    for a, t in r["traffic"].items():
+        for kind, v in t.get("by_kind", {}).items():
+            lines.append(f"| {a} | {kind} | {v['messages']} | {f(v['bytes'] / 1000.0, 1)} |")
     lines += ["", "## Time per cycle (ms: median / 95th percentile / max)", "",
               "| agent | optimiser | matcher | builder | matches tried / accepted | "
               "lockdowns sent |", "|---|---|---|---|---|---|"]

@@ -50,6 +50,7 @@ from agent.transport.wire import (
     decode_attachment,
     encode_attachment,
 )
+from protocol import keys
 
 log = logging.getLogger(__name__)
 
@@ -453,6 +454,7 @@ class Transport:
         c = self._stats.classes[msg.cls]
         c.sent_messages += 1
         c.sent_bytes += msg.size_bytes
+        self._stats.count_kind(_key_kind(msg.key), msg.size_bytes)
 
     # ------------------------------------------------------------------ receiving
     def subscribe(self, key_expr: str, handler: SubscribeHandler) -> None:
@@ -631,10 +633,13 @@ class Transport:
                 except zenoh.ZError as err:  # e.g. a reply key the query did not ask for
                     self._log_once(f"reply:{key}", "reply %s to %s failed: %s", rkey, key, err)
                     continue
+                nbytes = len(rkey) + len(payload) + len(att)
                 if observer:  # asked from outside the fleet: counted apart
-                    self._stats.observer_reply_bytes += len(rkey) + len(payload) + len(att)
+                    self._stats.observer_reply_bytes += nbytes
+                    self._stats.count_kind(f"observer:{_key_kind(rkey)}", nbytes)
                 else:
-                    counters.reply_bytes += len(rkey) + len(payload) + len(att)
+                    counters.reply_bytes += nbytes
+                    self._stats.count_kind(f"reply:{_key_kind(rkey)}", nbytes)
             self._stats.queries_answered += 1
         finally:
             query.drop()
@@ -704,6 +709,7 @@ class Transport:
         now = self.clock.now()
         att = encode_attachment(self.agent_id, None, seq, self._excluded(f"{key}?#{seq}", now))
         self._stats.query_bytes += len(selector) + len(att)
+        self._stats.count_kind(f"query:{_key_kind(key)}", len(selector) + len(att))
         self._charge_debt(len(selector) + len(att), now)
         self._session.get(
             selector,
@@ -835,6 +841,16 @@ class Transport:
         if tag not in self._logged_errors:
             self._logged_errors.add(tag)
             log.warning(fmt + " (further occurrences only counted)", *args)
+
+
+def _key_kind(key: str) -> str:
+    """What a key names, for the per-kind counters (``other`` for keys outside the key-space,
+    e.g. a wildcard selector)."""
+    try:
+        return keys.parse(key).kind.value
+    except Exception:
+        parts = key.split("/")
+        return parts[2] if len(parts) > 2 else "other"
 
 
 def _direct(fn: Callable) -> zenoh.handlers.Callback:

@@ -57,7 +57,16 @@ class TransportStats:
     """Bytes of replies to queries from outside the fleet (no magicmap attachment: a user's
     ``magicmap query``, the demo's observer), kept apart from the classes' ``reply_bytes`` so
     the fleet's own traffic is not confused with what someone watching it asked for."""
+    by_kind: dict[str, list[int]] = field(default_factory=dict)
+    """``kind -> [messages, bytes]`` of what went out, by what the key names (``submap_grid``,
+    ``constraint``, ...; replies as ``reply:<kind>``, observer replies as ``observer:<kind>``):
+    the breakdown that says where a robot's bytes go, beyond the three priority classes."""
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def count_kind(self, kind: str, nbytes: int) -> None:
+        row = self.by_kind.setdefault(kind, [0, 0])
+        row[0] += 1
+        row[1] += nbytes
 
     def count_rx_drop(self, cls: MessageClass | None) -> None:
         with self._lock:
@@ -92,6 +101,8 @@ class TransportStats:
                 "query_bytes": self.query_bytes,
                 "reserved_bytes": self.reserved_bytes,
                 "observer_reply_bytes": self.observer_reply_bytes,
+                "by_kind": {k: {"messages": m, "bytes": b}
+                            for k, (m, b) in sorted(self.by_kind.items())},
             }
 
 
