@@ -35,6 +35,7 @@ from agent.mapbuilder.matcher import (
 from agent.mapbuilder.matcher.candidates import Footprint, footprint, local_known_box
 from agent.mapbuilder.matcher.prior import index_graph
 from agent.mapbuilder.optimizer import PoseGraph, SpaOptimizer, SpaOptions
+from agent.replay.consistency import Overlay, overlay
 from agent.replay.profile import ReplayProfile, load_profile
 from agent.sensors import LaserScan, SensorReading
 from agent.slam import LocalSlam, OdometryConstraint, SubmapClosed, SubmapUpdated
@@ -294,6 +295,11 @@ class ReplayPipeline:
             res = self._try(self.matcher, target, source, prior, validate=False)
             if res is None:
                 continue
+            if p.local_max_conflict is not None and overlay(
+                    self.submaps[source], self.submaps[target], res.pose
+            ).conflict > p.local_max_conflict:
+                self.rejections.add("free_space_conflict")
+                continue
             mate = None
             if self._large_correction(estimate, res.pose):
                 hyp = _Pending(target, source, res.pose, res.information,
@@ -376,6 +382,9 @@ class ReplayPipeline:
             if mate is None:
                 self._pending.append(hyp)
                 continue
+            if not self._consistent_join(source, target, align):
+                self.rejections.add("free_space_conflict")
+                continue
             moving, onto = self._find(source.robot), self._find(target.robot)
             self._join(moving, onto, align)
             for h in (mate, hyp):
@@ -384,6 +393,27 @@ class ReplayPipeline:
                              if not self._same_component(h.target, h.source)]
             return 2
         return 0
+
+    def _consistent_join(self, source: SubmapId, target: SubmapId, align: NDArray) -> bool:
+        """Whether, moved by ``align``, the source robot's recent submaps put few of their
+        walls on free space of the target's component (see ``GlobalSearchOptions``)."""
+        g = self.profile.global_search
+        mine = [s for s in self.closed if s.robot == source.robot][-g.conflict_sources:]
+        if source not in mine:
+            mine.append(source)
+        theirs = [t for t in self.closed if self._same_component(t, target)]
+        total = Overlay(0, 0)
+        for s in mine:
+            moved = compose(align, self.graph.pose(s))
+            fp = footprint(self._boxes[s], moved)
+            ranked = sorted(((fp.overlap(self._footprint(t)), t) for t in theirs),
+                            key=lambda o: -o[0])
+            for ov, t in ranked[:g.conflict_targets]:
+                if ov <= 0:
+                    break
+                z = relative(self.graph.pose(t), moved)
+                total = total + overlay(self.submaps[s], self.submaps[t], z)
+        return total.observed >= g.min_observed and total.conflict <= g.max_conflict
 
     def _descriptor(self, sid: SubmapId) -> NDArray[np.float64]:
         """Normalised histogram of the occupied cells' distances from their centroid: the
@@ -412,11 +442,18 @@ class ReplayPipeline:
                     == {self._find(hyp.source.robot), self._find(hyp.target.robot)})
             if not same or self._find(h.source.robot) != self._find(hyp.source.robot):
                 continue
-            # both alignments from the current graph: an optimisation since ``h`` was held
-            # moved its submaps, and with them the transform it implies
-            d = relative(self._alignment(h.target, h.source, h.z), hyp.align)
-            if (np.hypot(d[0], d[1]) <= g.agree_m
-                    and abs(wrap_angle(d[2])) <= np.radians(g.agree_deg)):
+            # both alignments from the current graph (an optimisation since ``h`` was held
+            # moved its submaps, and with them the transform it implies), compared where they
+            # act: at the two source submaps. Compared as world transforms, a 0.01 deg
+            # difference would read as metres at a component parked 10 km away.
+            held = self._alignment(h.target, h.source, h.z)
+            worst_m, worst_rad = 0.0, 0.0
+            for sid in (h.source, hyp.source):
+                at = self.graph.pose(sid)
+                d = relative(compose(held, at), compose(hyp.align, at))
+                worst_m = max(worst_m, float(np.hypot(d[0], d[1])))
+                worst_rad = max(worst_rad, abs(float(wrap_angle(d[2]))))
+            if worst_m <= g.agree_m and worst_rad <= np.radians(g.agree_deg):
                 return h
         return None
 

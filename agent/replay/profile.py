@@ -31,6 +31,19 @@ class GlobalSearchOptions:
     agree_deg: float = 3.0
     """Two global matches (different source submaps) must imply the same alignment within these
     bounds before two components are joined: one look-alike cannot merge two maps."""
+    max_conflict: float = 0.2
+    """... and under that alignment the source robot's recent submaps may put at most this
+    fraction of their walls on cells the other component saw free (``consistency.overlay``;
+    correct matches on ACES: median 0.05, p90 0.12 per pair; look-alikes 0.3-0.5). Two
+    neighbouring source submaps see the same corridor, so their agreement alone is not
+    independent evidence."""
+    conflict_sources: int = 8
+    """Recent closed submaps of the source robot checked, each against its most overlapping
+    target submaps (``conflict_targets``)."""
+    conflict_targets: int = 3
+    min_observed: int = 200
+    """Fewer wall cells than this landing on observed target cells: too little overlap to
+    judge, and the join waits for more."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +70,12 @@ class ReplayProfile:
     (within ``global_search.agree_m`` / ``agree_deg``): the front-end drifts centimetres between
     revisits, so a large correction is either real drift seen from several submaps in a row,
     or a look-alike (ACES: a corridor 8 m away) that one source alone cannot tell apart."""
+    local_max_conflict: float | None = None
+    """If set, a loop-closure proposal whose source puts more than this fraction of its walls
+    on the target's free space (``consistency.overlay``) is rejected. Off: one pair is a noisy
+    sample (correct closures: median 0.05, p90 0.12, max 0.25; wrong ones median 0.32), and at
+    0.3 it cost ACES more good closures than bad (0.046 -> 0.053 m; Intel 0.033 -> 0.032 m).
+    Joins use the pooled check of ``GlobalSearchOptions.max_conflict`` instead."""
     match_robust: str | None = "huber"
     """Kernel on match constraints (the validator already rejects gross errors)."""
     max_local_tries: int = 4
