@@ -47,6 +47,9 @@ def test_pubsub_delivers_in_order_and_counts_bytes():
         assert ctl_b["received_messages"] == 20
         assert ctl_b["received_bytes"] == payload_and_keys
         assert sa["classes"]["GRID"]["sent_messages"] == 0
+        # the same bytes by what the keys name: here all submap metas
+        assert sa["by_kind"] == {"submap_meta": {"messages": 20,
+                                                 "bytes": ctl_a["sent_bytes"]}}
         await close_all([a, b])
 
     run(main())
@@ -190,6 +193,13 @@ def test_queryable_and_get():
         assert b.stats()["handler_errors"] == 1
         assert b.stats()["classes"]["CONTROL"]["reply_bytes"] > 0
         assert b.stats()["queries_answered"] == 2
+        # replies counted by kind (one answer of 3 replies, one of 1), the queries by the asker
+        assert b.stats()["by_kind"]["reply:agent_digest"]["messages"] == 4
+        assert (b.stats()["by_kind"]["reply:agent_digest"]["bytes"]
+                == b.stats()["classes"]["CONTROL"]["reply_bytes"])
+        asked = a.stats()["by_kind"]
+        assert asked["query:agent_digest"]["messages"] == 1
+        assert asked["query:agents"]["messages"] == 2  # a wildcard and a key of no known kind
         assert await a.get(a.prefix + "agents/nobody/digest", 1.0) == []
         with pytest.raises(ValueError, match="outside this fleet"):
             await a.get("magicmap/otherfleet/agents/b/digest")

@@ -65,6 +65,9 @@ TRAJECTORY_PERIOD_S = 1.0
 #: clock seconds an open submap's revision waits before it is published (see Agent._produce);
 #: 0 publishes at once
 OPEN_REVISION_HOLD_S = 2.0
+#: an open submap's revision changing fewer cells (occupancy or vertical) than this since the
+#: last one produced is skipped (see Agent._worth_sending): 100 cells = 1 m^2 at 10 cm
+MIN_CHANGED_CELLS = 100
 
 
 class Agent:
@@ -115,6 +118,9 @@ class Agent:
         self._held: dict[SubmapId, tuple[float, list[tuple[Outgoing, bytes]]]] = {}
         self.open_revisions_superseded = 0
         self.open_revisions_published = 0
+        self.open_revisions_unchanged = 0
+        self.revision_changes: list[int] = []  # cells each later open revision changed
+        self._last_cells: dict[SubmapId, Any] = {}  # the last revision produced, per open submap
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -233,9 +239,16 @@ class Agent:
         """
         if isinstance(event, SubmapUpdated) and event.submap.closed:
             return  # the front-end pairs the final revision with SubmapClosed: publish it once
+        if (isinstance(event, SubmapUpdated) and not event.submap.closed
+                and not self._worth_sending(event.submap)):
+            self.open_revisions_unchanged += 1
+            return
         outs = event_messages(self.fleet, self.id, event, self.clock.now(), self._opened)
         if isinstance(event, SubmapUpdated | SubmapClosed):
             sid = event.submap.id
+            self._last_cells[sid] = event.submap
+            if event.submap.closed:
+                self._last_cells.pop(sid, None)
             held = self._held.pop(sid, None)
             if held is not None:
                 self.open_revisions_superseded += 1
@@ -245,6 +258,21 @@ class Agent:
                 return
         for out in outs:
             self._emit(out)
+
+    def _worth_sending(self, submap) -> bool:
+        """Does this open revision change enough cells since the last one produced?
+
+        A robot standing still renders the same cells every 5 s (one small-demo submap lived
+        53 s and was rendered 11 times); a revision that changes fewer than
+        :data:`MIN_CHANGED_CELLS` cells is not produced at all - not stored, not sent - since
+        the next revision or the close carries everything anyway."""
+        last = self._last_cells.get(submap.id)
+        if last is None or last.occupancy.shape != submap.occupancy.shape:
+            return True
+        changed = int(np.count_nonzero(last.occupancy != submap.occupancy)
+                      + np.count_nonzero(last.vertical != submap.vertical))
+        self.revision_changes.append(changed)
+        return changed >= MIN_CHANGED_CELLS
 
     def _release_held(self, force: bool = False) -> None:
         """Publish the held open-submap revisions whose hold is over (all with ``force``)."""
@@ -507,7 +535,9 @@ class Agent:
         return {"transport": _jsonable(ts), "rejects": dict(self.rejects),
                 "applied": self.applied, "clock": self.clock.now(),
                 "open_revisions": {"published": self.open_revisions_published,
-                                   "superseded": self.open_revisions_superseded},
+                                   "superseded": self.open_revisions_superseded,
+                                   "unchanged": self.open_revisions_unchanged,
+                                   "changed_cells": self.revision_changes},
                 "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
                             sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}

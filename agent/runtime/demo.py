@@ -201,6 +201,16 @@ def observe(obs: FleetObserver, agents: list[str], now: float, full: bool = Fals
     return FleetState(now, graphs, hashes)
 
 
+
+def _base36(n: int) -> str:
+    digits = "0123456789abcdefghijklmnopqrstuvwxyz"
+    out = ""
+    while True:
+        n, r = divmod(n, 36)
+        out = digits[r] + out
+        if n == 0:
+            return out
+
 def run_demo(opts: DemoOptions) -> dict[str, Any]:
     """Run the fleet to its end state and return the report (also written to the run dir)."""
     from agent.clock import SimClock
@@ -214,7 +224,9 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     scale = float(opts.scale or DEFAULT_SCALE.get(opts.scenario, 2.0))
     run_dir = (opts.run_dir or make_run_dir(opts.runs_dir)).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
-    fleet_name = f"demo-{os.getpid()}-{int(time.time() * 1000) % 10**9}"
+    # unique per run (concurrent demos on one machine stay apart) but short: every key carries
+    # it, and a 20-character name cost ~0.15 kbit/s per robot over a deployment's "small"
+    fleet_name = "d" + _base36(os.getpid()) + _base36(int(time.time() * 1000) % 36**6)
     ports = free_ports(len(robots) + 1)
     start_wall = time.time() + STARTUP_S
     configs = fleet_configs(
