@@ -81,6 +81,10 @@ class FleetState:
         return bool(hs) and None not in hs and len(set(hs)) == 1
 
 
+DEMO_REJOIN_GAP_S = 10.0
+"""Clock seconds of silence after which a member heard again counts as back (zenoh.rejoin_gap_s)."""
+
+
 def store_entries(stores: dict[str, Path]) -> dict[str, dict[str, int]]:
     """``key -> revision`` of the items each (stopped) agent's store holds: the end state read
     from the source of truth itself, after the run."""
@@ -237,7 +241,10 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         faults=opts.faults.resolve() if opts.faults else None, cycle=opts.cycle,
         resync=opts.resync,
         master={"lockdown_translation_m": opts.lockdown_translation_m,
-                "lockdown_rotation_deg": opts.lockdown_rotation_deg})
+                "lockdown_rotation_deg": opts.lockdown_rotation_deg},
+        # the demo's 4 agents catch up at once after a fault window (the default is off: see
+        # ZenohOptions.rejoin_gap_s)
+        rejoin_gap_s=DEMO_REJOIN_GAP_S)
     paths = write_configs(configs, run_dir / "hosts")
     agents = [c.agent.id for c in configs]
     master = configs[0].agent.id

@@ -46,7 +46,7 @@ def fleet_configs(
     store_dir: Path, ports: list[int], seed: int = 0, duration_s: float | None = None,
     clock: dict | None = None, budget_bps: float = 10_000.0, faults: Path | None = None,
     cycle: dict | None = None, master: dict | None = None, resync: dict | None = None,
-    gcs_id: str = "gcs", gcs_map_rate_hz: float = 0.1,
+    gcs_id: str = "gcs", gcs_map_rate_hz: float = 0.1, rejoin_gap_s: float | None = None,
 ) -> list[AgentConfig]:
     """The GCS's and every robot's config for a simulated fleet (GCS first). The GCS rebuilds
     the global map every ``1 / gcs_map_rate_hz`` clock seconds (robots only when asked)."""
@@ -64,7 +64,8 @@ def fleet_configs(
                         {"source": "sim", "scenario": scenario, "robot": aid, "seed": seed,
                          **({"duration_s": duration_s} if duration_s else {})}),
             "zenoh": {"mode": "peer", "listen": [endpoints[i]], "connect": endpoints[:i],
-                      "multicast_scouting": False},
+                      "multicast_scouting": False,
+                      **({"rejoin_gap_s": rejoin_gap_s} if rejoin_gap_s else {})},
             "budget": {"bps": budget_bps},
             # absolute: the configs are written elsewhere and relative paths would be read
             # relative to where they are written

@@ -124,10 +124,13 @@ class TransportOptions(BaseModel):
     """Zenoh link lease (wall seconds): a link silent this long is closed and the peer's
     liveliness token withdrawn. Zenoh's default is 10 s; a shorter lease notices a real
     outage (and so the return that follows it) sooner, for keep-alives every lease / 4."""
-    rejoin_gap_s: float | None = Field(default=10.0, gt=0)
+    rejoin_gap_s: float | None = Field(default=None, gt=0)
     """Clock seconds: a member not heard from for this long and then heard again is reported
     to the membership callbacks as (re)joining, so resync starts at once after an outage too
-    short for the lease to notice (or one the link layer hid). None turns this off."""
+    short for the lease to notice (or one the link layer hid). None turns this off.
+    Off by default: with it on, the 20-robot load test (``tests/test_load_fleet.py``) ends
+    with two items of one robot missing at every other agent after the settle (a bug in the
+    rejoin path of resync, not found yet); the demo turns it on (10 s), where it holds."""
 
     @field_validator("listen", "connect")
     @classmethod
