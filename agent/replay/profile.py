@@ -37,9 +37,12 @@ class GlobalSearchOptions:
     correct matches on ACES: median 0.05, p90 0.12 per pair; look-alikes 0.3-0.5). Two
     neighbouring source submaps see the same corridor, so their agreement alone is not
     independent evidence."""
-    conflict_sources: int = 8
-    """Recent closed submaps of the source robot checked, each against its most overlapping
-    target submaps (``conflict_targets``)."""
+    conflict_sources: int = 3
+    """Recent closed submaps of the source robot checked (the source and its predecessors),
+    each against its most overlapping target submaps (``conflict_targets``). Few: the source
+    robot's own chain is not loop-closed yet, and 30 m back its drift alone puts walls 0.5 m
+    off (ACES: the true join r1 0 -> r2 19 scored 0.05-0.24 on r2's last three submaps and
+    0.5-0.8 on the five before them; with 8, ACES --robots 3 was never joined)."""
     conflict_targets: int = 3
     min_observed: int = 200
     """Fewer wall cells than this landing on observed target cells: too little overlap to
