@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.geometry import compose, inverse, relative, wrap_angle
+from agent.geometry import compose, relative, wrap_angle
 from agent.mapbuilder.matcher import (
     MatchValidator,
     PosePrior,
@@ -33,6 +33,7 @@ from agent.mapbuilder.matcher import (
     relative_pose_prior,
 )
 from agent.mapbuilder.matcher.candidates import Footprint, footprint, local_known_box
+from agent.mapbuilder.matcher.joins import alignment
 from agent.mapbuilder.matcher.prior import index_graph
 from agent.mapbuilder.optimizer import PoseGraph, SpaOptimizer, SpaOptions
 from agent.replay.consistency import Overlay, overlay
@@ -92,14 +93,14 @@ class ReplayResult:
 
 @dataclass
 class _Pending:
-    """A global match waiting for a second, agreeing one before two components are joined."""
+    """A match held until a second, agreeing one (from another source) confirms it: a join of
+    two components, or a large loop-closure correction. Its alignment is not stored: it is
+    recomputed from the graph whenever it is compared (``joins.alignment``)."""
 
     target: SubmapId
     source: SubmapId
     z: NDArray[np.float64]
     information: NDArray[np.float64]
-    align: NDArray[np.float64]
-    """World transform that moves the source's component onto the target's."""
 
 
 class ReplayPipeline:
@@ -302,8 +303,7 @@ class ReplayPipeline:
                 continue
             mate = None
             if self._large_correction(estimate, res.pose):
-                hyp = _Pending(target, source, res.pose, res.information,
-                               self._alignment(target, source, res.pose))
+                hyp = _Pending(target, source, res.pose, res.information)
                 mate = self._agreeing(hyp, self._loop_pending)
                 if mate is None:
                     self._loop_pending = [*self._loop_pending[-31:], hyp]
@@ -326,11 +326,6 @@ class ReplayPipeline:
         c = relative(estimate, z)
         return bool(np.hypot(c[0], c[1]) > p.confirm_beyond_m
                     or abs(wrap_angle(c[2])) > np.radians(p.confirm_beyond_deg))
-
-    def _alignment(self, target: SubmapId, source: SubmapId, z: NDArray) -> NDArray:
-        """World transform that moves ``source`` (and its side of the graph) onto the pose
-        the match ``z`` gives it relative to ``target``."""
-        return compose(compose(self.graph.pose(target), z), inverse(self.graph.pose(source)))
 
     def _validated(self, target: SubmapId, source: SubmapId, z: NDArray, info: NDArray
                    ) -> bool:
@@ -376,17 +371,16 @@ class ReplayPipeline:
             res = self._try(self.global_matcher, target, source, flat, validate=False)
             if res is None:
                 continue
-            align = self._alignment(target, source, res.pose)
-            hyp = _Pending(target, source, res.pose, res.information, align)
+            hyp = _Pending(target, source, res.pose, res.information)
             mate = self._agreeing(hyp, self._pending)
             if mate is None:
                 self._pending.append(hyp)
                 continue
-            if not self._consistent_join(source, target, align):
+            if not self._consistent_join(source, target, res.pose):
                 self.rejections.add("free_space_conflict")
                 continue
             moving, onto = self._find(source.robot), self._find(target.robot)
-            self._join(moving, onto, align)
+            self._join(moving, onto, alignment(self.graph, target, source, res.pose))
             for h in (mate, hyp):
                 self._add_match(h.target, h.source, h.z, h.information)
             self._pending = [h for h in self._pending
@@ -394,20 +388,21 @@ class ReplayPipeline:
             return 2
         return 0
 
-    def _consistent_join(self, source: SubmapId, target: SubmapId, align: NDArray) -> bool:
-        """Whether, moved by ``align``, the source robot's recent submaps put few of their
-        walls on free space of the target's component (see ``GlobalSearchOptions``)."""
+    def _consistent_join(self, source: SubmapId, target: SubmapId, z: NDArray) -> bool:
+        """Whether, moved where the match ``z`` puts ``source``, the source robot's recent
+        submaps put few of their walls on free space of the target's component (see
+        ``GlobalSearchOptions``)."""
         g = self.profile.global_search
+        align = alignment(self.graph, target, source, z)
         mine = [s for s in self.closed if s.robot == source.robot][-g.conflict_sources:]
         if source not in mine:
             mine.append(source)
-        theirs = [t for t in self.closed if self._same_component(t, target)]
+        theirs = [(t, self._footprint(t)) for t in self.closed if self._same_component(t, target)]
         total = Overlay(0, 0)
         for s in mine:
             moved = compose(align, self.graph.pose(s))
             fp = footprint(self._boxes[s], moved)
-            ranked = sorted(((fp.overlap(self._footprint(t)), t) for t in theirs),
-                            key=lambda o: -o[0])
+            ranked = sorted(((fp.overlap(tfp), t) for t, tfp in theirs), key=lambda o: -o[0])
             for ov, t in ranked[:g.conflict_targets]:
                 if ov <= 0:
                     break
@@ -446,11 +441,12 @@ class ReplayPipeline:
             # moved its submaps, and with them the transform it implies), compared where they
             # act: at the two source submaps. Compared as world transforms, a 0.01 deg
             # difference would read as metres at a component parked 10 km away.
-            held = self._alignment(h.target, h.source, h.z)
+            held = alignment(self.graph, h.target, h.source, h.z)
+            mine = alignment(self.graph, hyp.target, hyp.source, hyp.z)
             worst_m, worst_rad = 0.0, 0.0
             for sid in (h.source, hyp.source):
                 at = self.graph.pose(sid)
-                d = relative(compose(held, at), compose(hyp.align, at))
+                d = relative(compose(held, at), compose(mine, at))
                 worst_m = max(worst_m, float(np.hypot(d[0], d[1])))
                 worst_rad = max(worst_rad, abs(float(wrap_angle(d[2]))))
             if worst_m <= g.agree_m and worst_rad <= np.radians(g.agree_deg):

@@ -177,7 +177,13 @@ def components(graph, index=None) -> dict[Hashable, int]:
     return out
 
 
+def alignment(graph, target: Hashable, source: Hashable, z: NDArray[np.float64]
+              ) -> NDArray[np.float64]:
+    """The graph-frame transform that moves ``source``'s piece to where the match ``z``
+    (the source's pose in the target's frame) puts it. Shared with the replay pipeline."""
+    placed = compose(graph.pose(target), np.asarray(z, dtype=np.float64))
+    return compose(placed, inverse(graph.pose(source)))
+
+
 def _alignment(graph, cand: Candidate) -> NDArray[np.float64]:
-    """The fleet-frame transform that moves the source's piece where the match puts it."""
-    placed = compose(graph.pose(cand.target), np.asarray(cand.z, dtype=np.float64))
-    return compose(placed, inverse(graph.pose(cand.source)))
+    return alignment(graph, cand.target, cand.source, cand.z)
