@@ -42,6 +42,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import zlib
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -50,7 +51,7 @@ from typing import Any
 from agent.transport import MessageClass, Transport
 from protocol import envelope, keys
 from protocol.errors import DecodeError
-from protocol.messages import Digest, digest_hash
+from protocol.messages import Digest, bucket_hash, digest_hash
 
 log = logging.getLogger(__name__)
 
@@ -165,9 +166,10 @@ class Resync:
         self._peer_tasks: dict[str, asyncio.Task] = {}
         # peer -> (full, joined, owner_first) asked for while a round with it was running
         self._rerun: dict[str, tuple[bool, bool, bool]] = {}
-        self._last_seen: dict[tuple[str, str], str] = {}  # (peer, bucket) -> its hash last round
+        self._last_seen: dict[str, str] = {}  # bucket -> the short hash seen of it last round
         self._checked: dict[tuple[str, str], str] = {}  # (peer, bucket) -> hash compared in full
         self._round_no = 0
+        self._turn_offset = zlib.crc32(agent_id.encode())
         self._closed = False
         self._bucket_locks: dict[str, asyncio.Lock] = {}
 
@@ -218,8 +220,19 @@ class Resync:
         if not prefix.startswith(self.prefix):
             return []
         compact = params.get("compact", "") in ("1", "true")
-        body = Digest.of(self.agent_id, self.clock.now(), self._own_entries(prefix),
-                         prefix=prefix, compact=compact)
+        entries = self._own_entries(prefix)
+        if compact and params.get("buckets", "") in ("1", "true") and (
+            params.get("have") != digest_hash(entries)  # (equal: the asker needs no more)
+        ):
+            grouped: dict[str, dict[str, int]] = {}
+            for k, r in entries.items():
+                b = _bucket_of(k, self.prefix)
+                if b.startswith(prefix):
+                    grouped.setdefault(b[len(prefix):], {})[k] = r
+            body = Digest.summary(self.agent_id, self.clock.now(), grouped, prefix=prefix)
+        else:
+            body = Digest.of(self.agent_id, self.clock.now(), entries, prefix=prefix,
+                             compact=compact)
         data = envelope.encode(body, sender=self.agent_id, seq=self.store.next_seq(self.agent_id),
                                stamp=self.clock.now())
         return [(keys.agent_digest(self.fleet, self.agent_id), data)]
@@ -309,7 +322,11 @@ class Resync:
                 continue
             self._round_no += 1
             full = self.options.full_every > 0 and self._round_no % self.options.full_every == 0
-            self.request(members[self._round_no % len(members)], full=full)
+            # Each agent starts its turn at a different member (by a hash of its id): in step,
+            # every agent would ask the same peer at once, and that peer's whole budget would go
+            # to digest replies while its own grids wait.
+            turn = (self._round_no + self._turn_offset) % len(members)
+            self.request(members[turn], full=full)
 
     async def _sleep(self, dt: float) -> None:
         sleep = getattr(self.clock, "sleep", None)
@@ -347,16 +364,23 @@ class Resync:
         self.stats.rounds += 1
         own_top = self._own_entries(self.prefix)
         top = None
-        if only is None and not owner_first:
-            # (this agent was away: the top-level hashes differ for certain, so it goes straight
-            # to the buckets, one round trip sooner)
-            top = await self._digest(peer, self.prefix, compact=True)
+        summary: dict[str, tuple[int, str]] | None = None  # bucket -> (count, short hash)
+        if only is None:
+            # One query: the peer's compact digest and, where it differs from ours, its
+            # per-bucket summary (a peer that does not know summaries sends the compact form).
+            top = await self._digest(peer, self.prefix, compact=True, summary=True,
+                                     have=digest_hash(own_top))
             if top is None:
                 raise _NoAnswer(peer)
             if top.hash == digest_hash(own_top):
                 return 0
+            if top.buckets is not None:
+                summary = {self.prefix + b: v for b, v in top.buckets.items()
+                           if _is_bucket(self.prefix + b, self.prefix)}
         wanted: dict[str, dict[str, int]] = {}  # bucket -> key -> revision
         buckets = only if only is not None else self._buckets(peer, own_top)
+        if summary is not None:  # every bucket the peer holds anything in, and only those
+            buckets = sorted(summary) if only is None else [b for b in buckets if b in summary]
         own_bucket = keys.robot_prefix(self.fleet, peer)
         deferred = defer_own and own_bucket in buckets
         if deferred:  # not compared now: and so no "unknown robot" fallback this round
@@ -367,33 +391,42 @@ class Resync:
             skip = {keys.robot_prefix(self.fleet, r) for r in others}
             deferred = deferred or any(b in skip for b in buckets)
             buckets = [b for b in buckets if b not in skip]
-        # All buckets at once: on a loaded machine each answer can take a while, and a round
-        # is as slow as its slowest answer rather than the sum of them.
-        compacts = await asyncio.gather(
-            *(self._digest(peer, b, compact=True) for b in buckets)
-        )
-        if any(c is None for c in compacts) or (only is None and top is None and not compacts):
-            raise _NoAnswer(peer)
-        covered = sum(c.count for c in compacts)
+        if summary is not None:
+            compacts = [summary[b] for b in buckets]
+        else:
+            # (a peer without summaries: one compact query per bucket, all at once, so a
+            # round is as slow as its slowest answer rather than the sum of them)
+            replies = await asyncio.gather(
+                *(self._digest(peer, b, compact=True) for b in buckets)
+            )
+            if any(c is None for c in replies) or (only is None and top is None
+                                                   and not replies):
+                raise _NoAnswer(peer)
+            compacts = [(c.count, c.hash[:16]) for c in replies]
+        covered = sum(c for c, _ in compacts)
         to_compare = []
-        for bucket, compact in zip(buckets, compacts, strict=True):
+        for bucket, (count, h) in zip(buckets, compacts, strict=True):
             own = {k: v for k, v in own_top.items() if k.startswith(bucket)}
-            previous = self._last_seen.get((peer, bucket))
-            self._last_seen[(peer, bucket)] = compact.hash
-            if compact.hash == digest_hash(own) or compact.count == 0:
+            # What was seen of this bucket in the previous round, from whichever peer: up-to-date
+            # peers hold the same copy, so a difference that persists from one round to the next
+            # is not just traffic in flight. (Keyed by peer, a fleet of N agents would meet each
+            # peer once every N periods, and a periodic round would never compare anything.)
+            previous = self._last_seen.get(bucket)
+            self._last_seen[bucket] = h
+            if h == bucket_hash(own) or count == 0:
                 continue
             if not full and (
-                previous != compact.hash  # still changing: probably traffic in flight
-                or self._checked.get((peer, bucket)) == compact.hash  # compared already
+                previous != h  # still changing: probably traffic in flight
+                or self._checked.get((peer, bucket)) == h  # compared already
             ):
                 continue
-            if defer_own and compact.count <= len(own):
+            if defer_own and count <= len(own):
                 # The peer is the one coming back: what it holds of other robots is most
                 # likely a subset of ours (it missed things), and its full digest of each
                 # such bucket would take its uplink just when its own outage work must go
                 # out. Compared by the next full periodic round instead.
                 continue
-            to_compare.append((bucket, compact.hash))
+            to_compare.append((bucket, h))
         fulls = await asyncio.gather(*(self._full_digest(peer, b) for b, _ in to_compare))
         for (bucket, h), entries in zip(to_compare, fulls, strict=True):
             if entries is not None:
@@ -422,6 +455,10 @@ class Resync:
             async with self._bucket_locks.setdefault(bucket, asyncio.Lock()):
                 g, a = await self._fetch_bucket(peer, bucket, items)
             got, asked = got + g, asked + a
+            if self._still_lacking(items):
+                # Not all delivered: the bucket is not "compared already", or a later
+                # periodic round would skip it for as long as the peer's copy stays the same.
+                self._checked.pop((peer, bucket), None)
         if asked:
             log.info("%s: resync fetched %d/%d items from %s", self.agent_id, got, asked, peer)
         return got
@@ -491,10 +528,15 @@ class Resync:
     def _lacking(theirs: dict[str, int], ours: dict[str, int]) -> dict[str, int]:
         return {k: r for k, r in theirs.items() if is_item(k) and ours.get(k, -1) < r}
 
-    async def _digest(self, peer: str, prefix: str, compact: bool) -> Digest | None:
+    async def _digest(self, peer: str, prefix: str, compact: bool, summary: bool = False,
+                      have: str | None = None) -> Digest | None:
         params = {"prefix": prefix}
         if compact:
             params["compact"] = "1"
+        if summary:
+            params["buckets"] = "1"
+            if have is not None:
+                params["have"] = have
         replies = await self.transport.get(keys.agent_digest(self.fleet, peer),
                                            self.options.timeout_s, params=params)
         self.stats.digests += 1
@@ -613,6 +655,25 @@ class Resync:
     def _lacking_keys(self, keys_: list[str], items: dict[str, int]) -> list[str]:
         still = self._still_lacking({k: items[k] for k in keys_})
         return [k for k in keys_ if k in still]
+
+
+def _is_bucket(bucket: str, prefix: str) -> bool:
+    """Is ``bucket`` one of the bucket prefixes :func:`_bucket_of` makes? (A peer's summary
+    names buckets; anything else in it is ignored rather than queried.)"""
+    rest = bucket[len(prefix):] if bucket.startswith(prefix) else None
+    if rest is None or not rest.endswith("/"):
+        return False
+    parts = rest[:-1].split("/")
+    try:
+        if parts[:1] == ["robots"] and len(parts) == 2:
+            keys.check_name(parts[1], "robot")
+        elif parts[:2] == ["master", "lockdowns"] and len(parts) == 3:
+            keys.check_name(parts[2], "robot")
+        elif parts != ["operator"]:
+            return False
+    except keys.InvalidKey:
+        return False
+    return True
 
 
 def _bucket_of(key: str, prefix: str) -> str:

@@ -419,9 +419,20 @@ def digest_hash(entries: Mapping[str, int]) -> str:
     return h.hexdigest()
 
 
+def bucket_hash(entries: Mapping[str, int]) -> str:
+    """The short (64-bit, hex) form of :func:`digest_hash` a bucket summary carries: enough to
+    see that two agents' copies of one bucket differ, at a quarter of the bytes."""
+    return digest_hash(entries)[:16]
+
+
 class Digest(Message):
     """What an agent holds, for resync: the full ``key -> revision`` map, or (compact form,
-    ``entries`` None) just the count and hash, which is enough to see that nothing differs."""
+    ``entries`` None) just the count and hash, which is enough to see that nothing differs.
+
+    ``buckets`` (optional, compact form only): per resync bucket (a key prefix relative to
+    ``prefix``, e.g. ``robots/r1/``), its ``(count, bucket_hash)``. One reply then tells an
+    asker which buckets differ, instead of one compact query per bucket (a fleet of N robots
+    has 2N + 1 buckets); agents that do not know the field ignore it."""
 
     KIND: ClassVar[str] = "digest"
 
@@ -431,9 +442,20 @@ class Digest(Message):
     count: Annotated[int, Field(ge=0, le=MAX_DIGEST_ENTRIES)]
     hash: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
     entries: Annotated[dict[str, Revision], Field(max_length=MAX_DIGEST_ENTRIES)] | None = None
+    buckets: Annotated[
+        dict[Annotated[str, Field(max_length=keys.MAX_KEY_LEN)],
+             tuple[Annotated[int, Field(ge=0, le=MAX_DIGEST_ENTRIES)],
+                   Annotated[str, Field(pattern=r"^[0-9a-f]{16}$")]]],
+        Field(max_length=MAX_DIGEST_ENTRIES),
+    ] | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> Digest:
+        if self.buckets is not None:
+            if self.entries is not None:
+                raise ValueError("a bucket summary comes with the compact form only")
+            if sum(c for c, _ in self.buckets.values()) != self.count:
+                raise ValueError("bucket counts do not add up to the digest's count")
         if self.entries is None:
             return self
         if len(self.entries) != self.count:
@@ -457,6 +479,16 @@ class Digest(Message):
     def compact(self) -> Digest:
         return self.model_copy(update={"entries": None})
 
+    @classmethod
+    def summary(cls, agent: str, stamp: float, buckets: Mapping[str, Mapping[str, int]],
+                prefix: str = "") -> Digest:
+        """The compact digest of every entry in ``buckets`` (relative bucket prefix -> its
+        ``key -> revision``), with each bucket's count and short hash."""
+        entries = {k: r for b in buckets.values() for k, r in b.items()}
+        return cls(agent=agent, stamp=stamp, prefix=prefix, count=len(entries),
+                   hash=digest_hash(entries),
+                   buckets={b: (len(e), bucket_hash(e)) for b, e in buckets.items() if e})
+
 
 #: every body model by its envelope kind
 MODELS: dict[str, type[Message]] = {
@@ -477,5 +509,5 @@ def as_dict(body: Message) -> dict[str, Any]:
 __all__ = [
     "MAX_GRID_SIDE", "MAX_GRID_CELLS", "MAX_DIGEST_ENTRIES", "GridError", "Message", "SubmapMeta",
     "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "Digest", "MODELS", "constraint_id",
-    "compress_channel", "digest_hash", "revision_of", "as_dict",
+    "compress_channel", "digest_hash", "bucket_hash", "revision_of", "as_dict",
 ]

@@ -28,7 +28,7 @@ from protocol import (
 )
 from protocol.envelope import MAX_ENVELOPE_BYTES
 from protocol.examples import example_keyed, example_messages, example_submap
-from protocol.messages import MAX_GRID_SIDE, compress_channel, digest_hash
+from protocol.messages import MAX_GRID_SIDE, bucket_hash, compress_channel, digest_hash
 
 FLEET_KEY = b"0123456789abcdef-fleet-key"
 EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -294,3 +294,20 @@ def test_replay_guard_memory_is_bounded():
     for s in "abcd":
         g.accept(s, 1)
     assert g.highest("a") is None and g.highest("d") == 1
+
+
+def test_digest_bucket_summary_must_add_up():
+    buckets = {"robots/r1/": {"magicmap/f/robots/r1/submaps/0/meta": 2,
+                              "magicmap/f/robots/r1/submaps/0/grid": 2},
+               "operator/": {"magicmap/f/operator/constraints/o1": 0}, "robots/r2/": {}}
+    d = Digest.summary("a", 0.0, buckets, prefix="magicmap/f/")
+    assert d.count == 3 and d.entries is None
+    assert d.buckets == {"robots/r1/": (2, bucket_hash(buckets["robots/r1/"])),
+                         "operator/": (1, bucket_hash(buckets["operator/"]))}
+    assert d.hash == digest_hash({k: r for b in buckets.values() for k, r in b.items()})
+    # survives the envelope (msgpack turns the pairs into lists)
+    assert decode(encode(d, sender="a", seq=1, stamp=0.0)).body == d
+    for bad in [dict(count=4), dict(buckets={"robots/r1/": (3, "0" * 15)}),
+                dict(entries={}, count=0, hash=digest_hash({}))]:
+        with pytest.raises(ValidationError):
+            Digest(**{**d.model_dump(), **bad})

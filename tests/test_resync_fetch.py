@@ -279,3 +279,38 @@ def test_items_arriving_live_meanwhile_are_not_fetched_again(tmp_path):
         sb.close()
 
     asyncio.run(main())
+
+
+def test_a_round_asks_one_summary_and_only_the_differing_bucket_in_full(tmp_path):
+    """With many robots' buckets, a round costs one summary query (not one compact query per
+    bucket) plus a full digest of each bucket that differs; only what is lacking is fetched."""
+
+    async def main():
+        (a, b) = await start_fleet(["a", "b"], budget_bps=None)
+        fleet = a.fleet
+        sa, sb = Store(tmp_path / "a.sqlite"), Store(tmp_path / "b.sqlite")
+        for r in ("r1", "r2", "r3", "r4", "r5", "r6"):
+            put_items(sa, r, submap_items(fleet, r, range(3)))
+            put_items(sb, r, submap_items(fleet, r, range(3 if r != "r4" else 2)))
+        opts = ResyncOptions(period_s=1000.0, serve_digest=True, confirm_s=0.0)
+        ra = Resync(a, sa, fleet, "a", on_item=ReceivePath(sa), options=opts)
+        path = ReceivePath(sb)
+        rb = Resync(b, sb, fleet, "b", on_item=path, options=opts)  # not started: no
+        await ra.start()  # membership rounds of its own; only the explicit ones below
+        await declarations_reached(b, a)
+        before = rb.stats.digests
+        assert await rb.sync_with("a", full=True) == 2
+        assert rb.stats.digests - before == 2  # the summary, then r4's bucket in full
+        assert sorted(path.seen) == sorted([keys.submap_grid(fleet, "r4", 2),
+                                            keys.submap_meta(fleet, "r4", 2)])
+        assert items_of(sa, fleet) == items_of(sb, fleet)
+        # in step: the summary query is answered with the compact form alone
+        before = rb.stats.digests
+        assert await rb.sync_with("a", full=True) == 0
+        assert rb.stats.digests - before == 1
+        await ra.close()
+        await close_all([a, b])
+        sa.close()
+        sb.close()
+
+    asyncio.run(main())

@@ -180,7 +180,11 @@ def test_catch_up_after_a_silent_outage_starts_when_the_agent_is_heard_again(tmp
             assert b.t.members() == {"a", "c"}  # never left, as far as membership knew
             assert all(alive for js in joins.values() for _, alive in js)
             assert ("b", True) in joins["a"] and ("a", True) in joins["b"]
-            assert b.t.reheard >= 2 and a.t.reheard >= 1
+            # b heard nobody for the gap, so it was b that was cut off: every member is back at
+            # once for b (told of only the first one heard, its resync would skip the buckets
+            # of the others, expecting rounds with them that never came)
+            assert ("c", True) in joins["b"] and ("b", True) in joins["c"]
+            assert b.t.reheard >= 1 and a.t.reheard >= 1
         finally:
             await shut(agents, beats)
 

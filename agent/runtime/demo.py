@@ -242,8 +242,8 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         resync=opts.resync,
         master={"lockdown_translation_m": opts.lockdown_translation_m,
                 "lockdown_rotation_deg": opts.lockdown_rotation_deg},
-        # the demo's 4 agents catch up at once after a fault window (the default is off: see
-        # ZenohOptions.rejoin_gap_s)
+        # the demo's 4 agents catch up at once after a fault window (ZenohOptions.rejoin_gap_s,
+        # the default too; set here so the demo's figures do not move with the default)
         rejoin_gap_s=DEMO_REJOIN_GAP_S)
     paths = write_configs(configs, run_dir / "hosts")
     agents = [c.agent.id for c in configs]

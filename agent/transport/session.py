@@ -124,13 +124,12 @@ class TransportOptions(BaseModel):
     """Zenoh link lease (wall seconds): a link silent this long is closed and the peer's
     liveliness token withdrawn. Zenoh's default is 10 s; a shorter lease notices a real
     outage (and so the return that follows it) sooner, for keep-alives every lease / 4."""
-    rejoin_gap_s: float | None = Field(default=None, gt=0)
+    rejoin_gap_s: float | None = Field(default=10.0, gt=0)
     """Clock seconds: a member not heard from for this long and then heard again is reported
     to the membership callbacks as (re)joining, so resync starts at once after an outage too
     short for the lease to notice (or one the link layer hid). None turns this off.
-    Off by default: with it on, the 20-robot load test (``tests/test_load_fleet.py``) ends
-    with two items of one robot missing at every other agent after the settle (a bug in the
-    rejoin path of resync, not found yet); the demo turns it on (10 s), where it holds."""
+    (A whole fleet that falls silent, robots parked and nothing to send, also reads as an
+    outage on the first sample after it: one digest round with each member, a summary each.)"""
 
     @field_validator("listen", "connect")
     @classmethod
@@ -782,9 +781,15 @@ class Transport:
             return
         self.reheard += 1
         self.was_alone = any_last is None or now - any_last >= gap
-        self._joined_at[sender] = now
-        for cb in self._membership_cbs:
-            self._call(cb, sender, True)
+        # If it is this agent that was cut off, every member is "back" at once, as when the
+        # lease noticed the outage: each is told (resync then fetches each member's own
+        # bucket from that member; told only of the one heard first, it would skip the
+        # others' buckets expecting rounds with them that never come).
+        back = sorted(self._members) if self.was_alone else [sender]
+        for agent in back:
+            self._joined_at[agent] = now
+            for cb in self._membership_cbs:
+                self._call(cb, agent, True)
 
     def _update_members(self) -> None:
         if self._closed:

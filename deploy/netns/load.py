@@ -138,6 +138,8 @@ class LoadOptions:
     settle_s: float = 120.0
     startup_s: float = 15.0
     wall_limit_s: float = 1500.0
+    zenoh_extra: dict[str, Any] = field(default_factory=dict)
+    """More ``[zenoh]`` settings for every agent (e.g. ``rejoin_gap_s``)."""
     sample_s: float = 2.0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -187,7 +189,7 @@ def run_load(opts: LoadOptions, run_dir: Path, progress=None) -> dict[str, Any]:
             # other in at most two hops, without 200+ TCP links on one machine
             "zenoh": {"mode": "peer", "listen": [eps[i]],
                       "connect": [] if is_gcs else [eps[0], *([eps[i - 1]] if i > 1 else [])],
-                      "multicast_scouting": False},
+                      "multicast_scouting": False, **opts.zenoh_extra},
             "budget": {"bps": opts.budget_bps},
             "store": {"path": str(stores[a])},
             "clock": {"kind": "sim", "start_wall": start_wall, "scale": opts.scale},
