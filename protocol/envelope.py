@@ -39,6 +39,7 @@ from protocol.messages import (
     MODELS,
     Constraint,
     Digest,
+    GridBase,
     GridError,
     Lockdown,
     Message,
@@ -106,16 +107,63 @@ def encode(msg: Message, sender: str, seq: int, stamp: float, key: bytes | None 
     stamp = float(stamp)
     if not (math.isfinite(stamp) and abs(stamp) <= MAX_STAMP):
         raise ValueError(f"envelope stamp must be finite and within +-{MAX_STAMP:g}, got {stamp}")
-    body = msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
     head = [PROTOCOL_VERSION, msg.KIND, sender, seq, stamp]
+    return _pack(head, _body_bytes(msg), None if key is None else _check_fleet_key(key))
+
+
+def _body_bytes(msg: Message) -> bytes:
+    """The body's msgpack: every field except those at their default, which a decoder fills
+    in (old decoders included), so optional fields cost nothing when unused."""
+    return msgpack.packb(msg.model_dump(mode="python", exclude_defaults=True),
+                         use_bin_type=True)
+
+
+def _pack(head: list[Any], body: bytes, key: bytes | None, tag: bytes | None = None) -> bytes:
     out: dict[str, Any] = dict(zip("vksnt", head, strict=True))
     out["b"] = body
     if key is not None:
-        out["h"] = _tag(_check_fleet_key(key), head, body)
+        tag = _tag(key, head, body)
+    if tag is not None:
+        out["h"] = tag
     data = msgpack.packb(out, use_bin_type=True)
     if len(data) > MAX_ENVELOPE_BYTES:
         raise ValueError(f"encoded envelope is {len(data)} bytes, over {MAX_ENVELOPE_BYTES}")
     return data
+
+
+# --- delta grids --------------------------------------------------------------------------------
+
+
+def encode_delta(full_data: bytes, delta: SubmapGrid, key: bytes | None = None) -> bytes:
+    """The live form of a grid whose full envelope is ``full_data`` (what the sender stored):
+    ``delta`` (from :func:`protocol.grid_delta.make_delta`) in an envelope with the same head
+    (sender, seq, stamp), carrying the full envelope's tag in ``delta.base.tag``, so a receiver
+    can rebuild and verify the full envelope (:func:`rebuild_full`). Signed with ``key`` like
+    any envelope. Raises ``ValueError`` when the two do not belong together."""
+    outer = msgpack.unpackb(full_data, raw=False, use_list=True, strict_map_key=True)
+    head = [outer[c] for c in "vksnt"]
+    if head[1] != SubmapGrid.KIND or delta.base is None:
+        raise ValueError("encode_delta needs a full submap_grid envelope and a delta grid")
+    full = msgpack.unpackb(outer["b"], raw=False, use_list=False)
+    if (full.get("robot"), full.get("seq"), full.get("revision")) != (
+            delta.robot, delta.seq, delta.revision):
+        raise ValueError(f"delta of grid {delta.robot}/{delta.seq} revision {delta.revision} "
+                         "does not match the full envelope")
+    ref = GridBase(**{**delta.base.model_dump(), "tag": outer.get("h")})
+    body = SubmapGrid(**{**delta.model_dump(exclude={"base"}), "base": ref})
+    return _pack(head, _body_bytes(body), None if key is None else _check_fleet_key(key))
+
+
+def rebuild_full(delta_env: Envelope, full: SubmapGrid) -> bytes:
+    """The full envelope a delta stood for: ``full`` (from :func:`protocol.grid_delta.resolve`)
+    under the delta's head, with the sender's tag over it. Decode the result with the fleet
+    key to check it is exactly what the sender signed (a receiver whose zstd build compresses
+    differently gets a ``signature`` error, and resync brings the full grid)."""
+    body = delta_env.body
+    if not isinstance(body, SubmapGrid) or body.base is None or full.base is not None:
+        raise ValueError("rebuild_full needs a delta grid envelope and its resolved full grid")
+    head = [delta_env.version, delta_env.kind, delta_env.sender, delta_env.seq, delta_env.stamp]
+    return _pack(head, _body_bytes(full), None, body.base.tag)
 
 
 # --- decoding ---------------------------------------------------------------------------------
@@ -389,5 +437,5 @@ class ReplayGuard:
 
 __all__ = [
     "PROTOCOL_VERSION", "SUPPORTED_VERSIONS", "MAX_ENVELOPE_BYTES", "Envelope", "encode",
-    "decode", "check_key_agrees", "key_for", "ReplayGuard",
+    "decode", "check_key_agrees", "key_for", "ReplayGuard", "encode_delta", "rebuild_full",
 ]

@@ -21,6 +21,8 @@ REASONS: dict[str, str] = {
     "grid": "a submap grid's compressed channels do not decompress to its width x height",
     "key-mismatch": "the key the message arrived on disagrees with the body (or is not a key)",
     "replay": "the sender's sequence number was already seen or is too old",
+    "delta-rebuild": "the full grid rebuilt from a delta does not verify as what the sender "
+                     "signed: resync fetches the full grid",
     "internal": "an unexpected failure inside the decoder (a bug: please report it)",
 }
 

@@ -150,12 +150,8 @@ class SubmapMeta(Message):
                    resolution=submap.resolution, origin=submap.origin, closed=submap.closed)
 
 
-def _decompress_channel(data: bytes, expected: int, what: str) -> NDArray[np.uint8]:
-    """Decompress one zstd frame that must hold exactly ``expected`` bytes.
-
-    The frame header's declared content size is checked before decompressing: the decompressor
-    allocates what the header declares, so a header claiming gigabytes must never reach it.
-    """
+def _check_declared(data: bytes, expected: int, what: str) -> None:
+    """A frame's header must declare ``expected`` content bytes (checked without decoding)."""
     try:
         declared = zstandard.frame_content_size(data)
     except zstandard.ZstdError as exc:
@@ -163,8 +159,27 @@ def _decompress_channel(data: bytes, expected: int, what: str) -> NDArray[np.uin
     if declared != expected:
         shown = "unknown" if declared < 0 else str(declared)
         raise GridError(f"{what}: frame declares {shown} bytes, grid needs {expected}")
+
+
+def raw_dictionary(content: bytes) -> zstandard.ZstdCompressionDict:
+    """``content`` as a zstd raw-content dictionary (a prefix the frame may copy from)."""
+    return zstandard.ZstdCompressionDict(content, dict_type=zstandard.DICT_TYPE_RAWCONTENT)
+
+
+def _decompress_channel(data: bytes, expected: int, what: str,
+                        dictionary: bytes | None = None) -> NDArray[np.uint8]:
+    """Decompress one zstd frame that must hold exactly ``expected`` bytes (``dictionary``: the
+    raw content it was compressed against, for a delta grid).
+
+    The frame header's declared content size is checked before decompressing: the decompressor
+    allocates what the header declares, so a header claiming gigabytes must never reach it.
+    """
+    _check_declared(data, expected, what)
+    kwargs: dict[str, Any] = {"max_window_size": 1 << 23}
+    if dictionary is not None:
+        kwargs["dict_data"] = raw_dictionary(dictionary)
     try:
-        raw = zstandard.ZstdDecompressor(max_window_size=1 << 23).decompress(
+        raw = zstandard.ZstdDecompressor(**kwargs).decompress(
             data, max_output_size=expected, allow_extra_data=False
         )
     except zstandard.ZstdError as exc:
@@ -174,11 +189,23 @@ def _decompress_channel(data: bytes, expected: int, what: str) -> NDArray[np.uin
     return np.frombuffer(raw, dtype=np.uint8)
 
 
+def compress_bytes(data: bytes, level: int = ZSTD_LEVEL, dictionary: bytes | None = None
+                   ) -> bytes:
+    """One zstd frame with content size and checksum (against ``dictionary``, raw content,
+    when given; no dictionary id is written: the grid's ``base`` names what it was)."""
+    if dictionary is None:
+        cctx = zstandard.ZstdCompressor(level=level, write_checksum=True,
+                                        write_content_size=True)
+    else:
+        cctx = zstandard.ZstdCompressor(level=level, write_checksum=True,
+                                        write_content_size=True, write_dict_id=False,
+                                        dict_data=raw_dictionary(dictionary))
+    return cctx.compress(data)
+
+
 def compress_channel(channel: NDArray[np.uint8], level: int = ZSTD_LEVEL) -> bytes:
     """One uint8 channel (row-major) as a zstd frame with content size and checksum."""
-    arr = np.ascontiguousarray(channel, dtype=np.uint8)
-    cctx = zstandard.ZstdCompressor(level=level, write_checksum=True, write_content_size=True)
-    return cctx.compress(arr.tobytes())
+    return compress_bytes(np.ascontiguousarray(channel, dtype=np.uint8).tobytes(), level)
 
 
 #: the cell values a ``trinary2`` occupancy channel can hold, by 2-bit code (3 is invalid)
@@ -217,8 +244,29 @@ def compress_occupancy(channel: NDArray[np.uint8], level: int = ZSTD_LEVEL
     packed = pack_trinary(channel)
     if packed is None:
         return compress_channel(channel, level), "raw"
-    cctx = zstandard.ZstdCompressor(level=level, write_checksum=True, write_content_size=True)
-    return cctx.compress(packed), "trinary2"
+    return compress_bytes(packed, level), "trinary2"
+
+
+#: bytes of :attr:`GridBase.hash` (a mismatch check, not security: the envelope tag is that)
+BASE_HASH_BYTES = 8
+
+
+class GridBase(BaseModel):
+    """What a delta grid's frames were compressed against: an earlier revision of the same
+    submap the receiver should hold (see :mod:`protocol.grid_delta`).
+
+    ``hash``: BLAKE2b of the dictionaries built from that revision, so a receiver holding a
+    different grid under that revision number finds out before decompressing. ``level``: the
+    zstd level of the sender's full grid, and ``tag``: the sender's HMAC tag over the full
+    grid's envelope (None in an unsigned fleet), so a receiver can rebuild that exact envelope
+    from the cells and store it - resync then serves full grids only."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    revision: Revision
+    hash: Annotated[bytes, Field(min_length=BASE_HASH_BYTES, max_length=BASE_HASH_BYTES)]
+    level: Annotated[int, Field(ge=-7, le=22)]
+    tag: Annotated[bytes, Field(min_length=32, max_length=32)] | None = None
 
 
 class SubmapGrid(Message):
@@ -227,7 +275,14 @@ class SubmapGrid(Message):
 
     ``packing`` says how the occupancy frame holds its cells: ``raw`` (one byte a cell; what
     grids without the field hold) or ``trinary2`` (four cells a byte, see
-    :func:`pack_trinary`)."""
+    :func:`pack_trinary`).
+
+    ``base`` set makes it a *delta grid*: both frames were compressed with dictionaries built
+    from an earlier revision (:class:`GridBase`), so its cells exist only once
+    :func:`protocol.grid_delta.resolve` is given that revision. Validation checks the frames'
+    declared sizes (a zstd bomb still costs nothing) and leaves the cells unread;
+    :meth:`occupancy_array` and :meth:`to_submap` refuse a delta grid. Only live publications
+    carry deltas; stores hold (and resync serves) full grids."""
 
     KIND: ClassVar[str] = "submap_grid"
 
@@ -243,6 +298,7 @@ class SubmapGrid(Message):
     occupancy: Annotated[bytes, Field(max_length=MAX_CHANNEL_BYTES)]
     vertical: Annotated[bytes, Field(max_length=MAX_CHANNEL_BYTES)]
     packing: Literal["raw", "trinary2"] = "raw"
+    base: GridBase | None = None
 
     _r: NDArray[np.uint8] | None = PrivateAttr(default=None)
     _b: NDArray[np.uint8] | None = PrivateAttr(default=None)
@@ -251,6 +307,10 @@ class SubmapGrid(Message):
     def _channels_fit(self) -> SubmapGrid:
         n = self.width * self.height
         shape = (self.height, self.width)
+        if self.base is not None:  # a delta: its cells need the base (protocol.grid_delta)
+            _check_declared(self.occupancy, self.occupancy_bytes, "occupancy")
+            _check_declared(self.vertical, n, "vertical")
+            return self
         if self.packing == "trinary2":
             packed = _decompress_channel(self.occupancy, (n + 3) // 4, "occupancy")
             self._r = unpack_trinary(packed, n, "occupancy").reshape(shape)
@@ -273,15 +333,31 @@ class SubmapGrid(Message):
     def id(self) -> SubmapId:
         return SubmapId(self.robot, self.seq)
 
+    @property
+    def is_delta(self) -> bool:
+        """True when the frames need an earlier revision to decode (``base`` is set)."""
+        return self.base is not None
+
+    @property
+    def occupancy_bytes(self) -> int:
+        """Bytes the occupancy frame decompresses to (a quarter of the cells when packed)."""
+        n = self.width * self.height
+        return (n + 3) // 4 if self.packing == "trinary2" else n
+
+    def _cells(self, arr: NDArray[np.uint8] | None) -> NDArray[np.uint8]:
+        if arr is None:
+            raise GridError(f"grid {self.robot}/{self.seq} revision {self.revision} is a delta "
+                            f"against revision {self.base.revision if self.base else '?'}: "
+                            "resolve it (protocol.grid_delta.resolve) before reading cells")
+        return arr
+
     def occupancy_array(self) -> NDArray[np.uint8]:
         """The R channel, ``(height, width)`` uint8, read-only (decompressed once)."""
-        assert self._r is not None
-        return self._r
+        return self._cells(self._r)
 
     def vertical_array(self) -> NDArray[np.uint8]:
         """The B channel, ``(height, width)`` uint8, read-only."""
-        assert self._b is not None
-        return self._b
+        return self._cells(self._b)
 
     @classmethod
     def from_submap(cls, submap: Submap, level: int = ZSTD_LEVEL, pack: bool = True
@@ -510,4 +586,5 @@ __all__ = [
     "MAX_GRID_SIDE", "MAX_GRID_CELLS", "MAX_DIGEST_ENTRIES", "GridError", "Message", "SubmapMeta",
     "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "Digest", "MODELS", "constraint_id",
     "compress_channel", "digest_hash", "bucket_hash", "revision_of", "as_dict",
+    "GridBase", "BASE_HASH_BYTES", "compress_bytes", "raw_dictionary",
 ]

@@ -34,9 +34,9 @@ import numpy as np
 
 from agent.clock import Clock, make_clock
 from agent.config import AgentConfig
-from agent.geometry import compose
 from agent.runtime import storage
 from agent.runtime.codec import (
+    GRID_ZSTD_LEVEL,
     Outgoing,
     apply,
     event_messages,
@@ -52,7 +52,7 @@ from agent.slam.events import SubmapClosed, SubmapUpdated
 from agent.submap import SubmapId
 from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
-from protocol import envelope, keys
+from protocol import envelope, grid_delta, keys
 from protocol.errors import DecodeError
 from protocol.messages import Constraint, Lockdown, SubmapGrid
 
@@ -68,6 +68,10 @@ OPEN_REVISION_HOLD_S = 2.0
 #: an open submap's revision changing fewer cells (occupancy or vertical) than this since the
 #: last one produced is skipped (see Agent._worth_sending): 100 cells = 1 m^2 at 10 cm
 MIN_CHANGED_CELLS = 100
+#: publish a grid revision live as a zstd delta against the revision of the same submap this
+#: agent published before (see Agent._live_grid_payload and protocol.grid_delta); False sends
+#: every revision in full
+DELTA_GRIDS = True
 
 
 class Agent:
@@ -121,6 +125,13 @@ class Agent:
         self.open_revisions_unchanged = 0
         self.revision_changes: list[int] = []  # cells each later open revision changed
         self._last_cells: dict[SubmapId, Any] = {}  # the last revision produced, per open submap
+        #: per open submap, the last revision published and who was reachable then
+        self._live_grids: dict[SubmapId, tuple[Any, frozenset[str]]] = {}
+        #: delta grids: sent (count, bytes, what the full grids would have cost), why a revision
+        #: with a published base still went full, deltas received and resolved, and deltas
+        #: received without their base (left to resync, which brings the full grid)
+        self.deltas: dict[str, Any] = {"sent": 0, "bytes": 0, "full_bytes": 0,
+                                       "full": Counter(), "resolved": 0, "no_base": 0}
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -295,8 +306,55 @@ class Agent:
         return data
 
     def _publish(self, out: Outgoing, data: bytes) -> None:
+        if isinstance(out.body, SubmapGrid):
+            data = self._live_grid_payload(out.body, data)
         self.transport.publish(out.key, data, out.cls, replace=True)
         self._count_emitted(out, len(data))
+
+    def _live_grid_payload(self, grid: SubmapGrid, full_data: bytes) -> bytes:
+        """What goes on the wire for this grid revision: ``full_data`` (the stored envelope),
+        or a delta against the revision of the same submap published before it.
+
+        Why: an open submap is re-sent every few seconds and once more when it closes, each
+        revision mostly the cells of the one before; the delta sends about what changed
+        (``protocol.grid_delta``). The store keeps the full grid, so resync serves only full
+        grids, and a receiver that missed the base refuses the delta and gets the full grid
+        from resync. So a delta is sent only when the base has surely left this agent and
+        every peer reachable now was reachable then: the transport is not holding (peers are
+        reachable), no grid is waiting in its queue (a base still queued would be replaced by
+        its own delta and never arrive), and no member (re)joined since the base went out (a
+        robot back from a dropout missed it)."""
+        sid = grid.id
+        members = frozenset(self.transport.members())
+        published = self._live_grids.pop(sid, None)
+        if not grid.closed:  # a closed revision is the last: nothing will be a delta of it
+            self._live_grids[sid] = (grid.to_submap(), members)
+        if published is None or not DELTA_GRIDS:
+            return full_data
+        base, members_then = published
+        why = None
+        if self.transport.holding:
+            why = "holding"
+        elif self._grids_queued():
+            why = "queued"
+        elif not members <= members_then:
+            why = "joined"
+        delta = None if why else grid_delta.make_delta(grid, base, GRID_ZSTD_LEVEL)
+        if delta is None:
+            self.deltas["full"][why or "geometry"] += 1
+            return full_data
+        data = envelope.encode_delta(full_data, delta, key=self.security.key)
+        if len(data) >= len(full_data):
+            self.deltas["full"]["larger"] += 1
+            return full_data
+        self.deltas["sent"] += 1
+        self.deltas["bytes"] += len(data)
+        self.deltas["full_bytes"] += len(full_data)
+        return data
+
+    def _grids_queued(self) -> bool:
+        classes = self.transport.stats().get("classes", {})
+        return bool(classes.get("GRID", {}).get("queued", 0))
 
     def _emit(self, out: Outgoing) -> None:
         """Persist, then publish, then apply: the order that makes a crash lose nothing."""
@@ -368,8 +426,51 @@ class Agent:
         self._receive(key, payload, env)
 
     def _receive(self, key: str, payload: bytes, env) -> None:
+        if isinstance(env.body, SubmapGrid) and env.body.is_delta:
+            full = self._resolve_delta(key, env)
+            if full is None:
+                return
+            payload, env = full
         if storage.put(self.store, key, payload, env.revision):
             self._apply(env.body)
+
+    def _resolve_delta(self, key: str, env) -> tuple[bytes, Any] | None:
+        """A delta grid to the full envelope its sender stored (what this agent then stores,
+        so its store, like every store, holds full grids), or None.
+
+        The base is the revision the fleet graph holds. Without it (missed live) or with a
+        different one, the delta is dropped (counted as ``deltas["no_base"]`` and logged; not
+        a reject: nothing is wrong with it) and a resync round with the sender is asked for:
+        this agent's digest still lists the older revision (or none), so the round fetches the
+        full grid. A corrupt delta (reason ``grid``) or a rebuilt envelope whose signature
+        fails (``delta-rebuild``: a receiver whose zstd compresses differently, or a bug) is
+        a reject, and resync is asked the same way."""
+        body = env.body
+        held = self.graph.submaps.get(body.id)
+        if held is not None and (held.revision, held.closed) >= (body.revision, body.closed):
+            return None  # already hold this revision or a newer one: a late duplicate
+        try:
+            full = grid_delta.resolve(body, held)
+            data = envelope.rebuild_full(env, full)
+            full_env = self.security.decode_stored(data, key)
+        except grid_delta.DeltaError as err:
+            if err.reason == "delta-base":
+                self.deltas["no_base"] += 1
+                log.info("%s: %s; resync brings the full grid", self.id, err)
+            else:
+                self._reject(key, DecodeError(err.reason, str(err), key))
+            self._ask_resync(env.sender)
+            return None
+        except DecodeError as err:
+            self._reject(key, DecodeError("delta-rebuild", str(err), key))
+            self._ask_resync(env.sender)
+            return None
+        self.deltas["resolved"] += 1
+        return data, full_env
+
+    def _ask_resync(self, peer: str) -> None:
+        if self.resync is not None and peer in self.transport.members():
+            self.resync.request(peer, full=True)
 
     # --- sensors ----------------------------------------------------------------------------
 
@@ -437,10 +538,9 @@ class Agent:
         log.info("%s: sensor source finished at t=%.1f", self.id, self.sensors_done_at)
 
     def _publish_pose(self, sid: SubmapId, local: np.ndarray) -> None:
-        glob = None
-        if sid in self.graph.graph:
-            glob = compose(self.graph.graph.pose(sid), local)
-        self._emit(robot_pose_message(self.fleet, self.id, sid, local, self.clock.now(), glob))
+        # No global pose: no receiver reads it (each agent composes its own estimate of the
+        # submap's pose with ``pose``), and it was 40 of a pose message's 196 bytes.
+        self._emit(robot_pose_message(self.fleet, self.id, sid, local, self.clock.now()))
 
     # --- mapbuilder cycle -------------------------------------------------------------------
 
@@ -538,6 +638,7 @@ class Agent:
                                    "superseded": self.open_revisions_superseded,
                                    "unchanged": self.open_revisions_unchanged,
                                    "changed_cells": self.revision_changes},
+                "delta_grids": {**self.deltas, "full": dict(self.deltas["full"])},
                 "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
                             sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}

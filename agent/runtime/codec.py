@@ -106,7 +106,9 @@ def lockdown_message(fleet: str, sid: SubmapId, pose: np.ndarray, epoch: int,
 
 
 def robot_pose_message(fleet: str, robot: str, submap: SubmapId, pose: np.ndarray, now: float,
-                       global_pose: np.ndarray | None) -> Outgoing:
+                       global_pose: np.ndarray | None = None) -> Outgoing:
+    """Where ``robot`` is (its submap and the pose in it). ``global_pose`` is optional on the
+    wire and the runtime leaves it out: no receiver reads it."""
     body = RobotPose(robot=robot, submap_seq=submap.seq, pose=_pose(pose), stamp=now,
                      global_pose=None if global_pose is None else _pose(global_pose))
     return Outgoing(keys.robot_pose(fleet, robot), body, MessageClass.POSE)

@@ -1,0 +1,166 @@
+"""Delta grids between real agents over a real transport: a revision following one that went
+out travels as a delta, the receiver stores exactly the envelope the sender stored (so resync
+serves full grids from every store), and a receiver without the base refuses the delta,
+keeps lacking the item (its digest says so) and takes the full grid when resync brings it."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+
+import numpy as np
+import pytest
+from transport_helpers import ManualClock, close_all, start_fleet, wait_until
+
+from agent.config import AgentConfig
+from agent.runtime import storage
+from agent.runtime.agent import OPEN_REVISION_HOLD_S, Agent
+from agent.slam.events import SubmapClosed, SubmapUpdated
+from agent.submap import UNKNOWN, Submap, SubmapId
+from protocol import envelope, keys
+
+pytestmark = pytest.mark.timeout(60)
+
+
+class Clock(ManualClock):
+    def to_wall(self, dt: float) -> float:
+        return dt
+
+
+def revision(seq: int, rev: int, stamp: float, seen: int, closed: bool = False,
+             grow: int = 0) -> Submap:
+    """Submap ``r1/seq``: ``seen`` rows free, a wall row, and ``grow`` columns added on the
+    left (the origin moves), as the front-end's grids grow while mapping."""
+    rng = np.random.default_rng(seq)
+    occ = np.full((200, 150 + grow), UNKNOWN, np.uint8)
+    occ[:seen, grow:] = rng.choice(np.array([0, 255], np.uint8), size=(seen, 150), p=[0.7, 0.3])
+    return Submap(id=SubmapId("r1", seq), resolution=0.1, origin=(-0.1 * grow, 0.0),
+                  occupancy=occ, vertical=np.zeros_like(occ), stamp=stamp, closed=closed,
+                  revision=rev)
+
+
+def agent_for(agent_id: str, fleet: str, tmp_path, transport, clock, key_file=None) -> Agent:
+    role = "robot" if agent_id.startswith("r") else "gcs"
+    raw = {"fleet": {"name": fleet}, "agent": {"id": agent_id, "role": role},
+           "store": {"path": str(tmp_path / f"{agent_id}.sqlite")}}
+    if role == "robot":
+        raw["sensors"] = {"source": "sim", "scenario": "small", "robot": agent_id}
+    if key_file is not None:
+        raw["security"] = {"fleet_key": str(key_file)}
+    agent = Agent(AgentConfig.model_validate(raw), clock=clock)
+    agent.store = storage.open_store(agent.cfg.store.path)
+    agent.transport = transport
+    return agent
+
+
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+def test_revision_after_a_published_one_goes_as_a_delta_and_is_stored_in_full(tmp_path, signed):
+    key_file = None
+    if signed:
+        key_file = tmp_path / "fleet.key"
+        key_file.write_text(os.urandom(32).hex())
+        key_file.chmod(0o600)
+
+    async def main():
+        clock = Clock(0.0)
+        tr1, tgcs = await start_fleet(["r1", "gcs"], clock=clock, budget_bps=None)
+        fleet = tr1.fleet
+        r1 = agent_for("r1", fleet, tmp_path, tr1, clock, key_file)
+        gcs = agent_for("gcs", fleet, tmp_path, tgcs, clock, key_file)
+        live: list[bytes] = []
+
+        def on(key, payload):
+            if keys.parse(key).kind is keys.Kind.SUBMAP_GRID:
+                live.append(payload)
+            gcs._on_sample(key, payload)
+
+        tgcs.subscribe(keys.fleet_all(fleet), on)
+        grid = keys.submap_grid(fleet, "r1", 0)
+        try:
+            await asyncio.sleep(0.5)  # subscriptions known on both sides
+            clock.t = 5.0
+            r1._produce(SubmapUpdated(revision(0, 1, 5.0, 100)))
+            clock.t += OPEN_REVISION_HOLD_S + 0.1
+            r1._release_held()  # still open after the hold: rev 1 goes out, in full
+            assert await wait_until(lambda: gcs.store.get(grid) is not None)
+            assert await tr1.flush(5.0)
+            clock.t += 1.0
+            final = revision(0, 2, clock.t, 120, closed=True, grow=4)
+            r1._produce(SubmapClosed(final))
+            assert await wait_until(lambda: gcs.store.get(grid).revision == 2)
+
+            assert r1.deltas["sent"] == 1 and r1.deltas["resolved"] == 0
+            assert r1.deltas["bytes"] < 0.7 * r1.deltas["full_bytes"]
+            assert gcs.deltas["resolved"] == 1 and not gcs.rejects
+            assert envelope.decode(live[-1]).body.is_delta
+            # the receiver holds, byte for byte, the (signed) full envelope the sender stored
+            assert gcs.store.get(grid).payload == r1.store.get(grid).payload
+            held = gcs.graph.submaps[SubmapId("r1", 0)]
+            np.testing.assert_array_equal(held.occupancy, final.occupancy)
+            assert r1.stats()["delta_grids"]["sent"] == 1
+        finally:
+            storage.close(r1.store)
+            storage.close(gcs.store)
+            await close_all([tr1, tgcs])
+
+    asyncio.run(main())
+
+
+def test_receiver_without_the_base_refuses_and_resync_brings_the_full_grid(tmp_path):
+    async def main():
+        clock = Clock(0.0)
+        tr1, tgcs, tr2 = await start_fleet(["r1", "gcs", "r2"], clock=clock, budget_bps=None)
+        fleet = tr1.fleet
+        r1 = agent_for("r1", fleet, tmp_path, tr1, clock)
+        gcs = agent_for("gcs", fleet, tmp_path, tgcs, clock)
+        late = agent_for("r2", fleet, tmp_path, tr2, clock)  # missed the open revision
+        grid = keys.submap_grid(fleet, "r1", 0)
+        live: list[tuple[str, bytes]] = []
+        tgcs.subscribe(keys.fleet_all(fleet), lambda k, p: (gcs._on_sample(k, p),
+                                                            live.append((k, p))))
+        try:
+            await asyncio.sleep(0.5)
+            clock.t = 5.0
+            r1._produce(SubmapUpdated(revision(0, 1, 5.0, 100)))
+            clock.t += OPEN_REVISION_HOLD_S + 0.1
+            r1._release_held()
+            assert await wait_until(lambda: gcs.store.get(grid) is not None)
+            assert await tr1.flush(5.0)
+            r1._produce(SubmapClosed(revision(0, 2, clock.t, 120, closed=True)))
+            assert await wait_until(lambda: gcs.store.get(grid).revision == 2)
+            delta_key, delta = next((k, p) for k, p in reversed(live) if k == grid)
+            assert envelope.decode(delta).body.is_delta
+
+            late._on_sample(delta_key, delta)  # what r2 would have got live
+            assert late.deltas["no_base"] == 1 and not late.rejects  # nothing wrong with it
+            assert late.store.get(grid) is None  # not marked held: its digest lacks it
+            assert SubmapId("r1", 0) not in late.graph.submaps
+            late._on_resynced(grid, r1.store.get(grid).payload)  # resync's fetch: full
+            assert late.store.get(grid).payload == gcs.store.get(grid).payload
+            assert late.graph.submaps[SubmapId("r1", 0)].revision == 2
+        finally:
+            for a in (r1, gcs, late):
+                storage.close(a.store)
+            await close_all([tr1, tgcs, tr2])
+
+    asyncio.run(main())
+
+
+def test_no_delta_while_a_grid_is_still_queued_or_nobody_is_reachable(tmp_path):
+    async def main():
+        clock = Clock(0.0)
+        (tr1,) = await start_fleet(["r1"], clock=clock, budget_bps=None)
+        r1 = agent_for("r1", tr1.fleet, tmp_path, tr1, clock)
+        try:
+            clock.t = 5.0
+            r1._produce(SubmapUpdated(revision(0, 1, 5.0, 100)))
+            clock.t += OPEN_REVISION_HOLD_S + 0.1
+            r1._release_held()
+            r1._produce(SubmapClosed(revision(0, 2, clock.t, 120, closed=True)))
+            assert tr1.holding  # alone: the base never left, so the close goes in full
+            assert r1.deltas["sent"] == 0 and r1.deltas["full"] == {"holding": 1}
+        finally:
+            storage.close(r1.store)
+            await close_all([tr1])
+
+    asyncio.run(main())
