@@ -96,3 +96,70 @@ def test_without_anchors_only_agreement_decides() -> None:
     gate = JoinGate(JoinOptions(require_agreement=False))
     c = Candidate(SubmapId("r1", 1), SubmapId("r2", 1), z, MATCH, 0.4)
     assert gate.offer(g, c) == [c]  # r2 unanchored: nothing to contradict
+
+
+def far_pieces(x0: float = 5000.0) -> tuple[PoseGraph, dict]:
+    """r1 near the origin, r2's piece parked ``x0`` m away in its own frame (unanchored, each
+    piece's first node fixed as its gauge); returns the graph and the true poses (r2 3 m north
+    of r1, both in r1's frame)."""
+    g = PoseGraph()
+    truth = {}
+    for robot, y, park in (("r1", 0.0, 0.0), ("r2", 3.0, x0)):
+        for k in range(4):
+            sid = SubmapId(robot, k)
+            truth[sid] = np.array([4.0 * k, y, 0.0])
+            g.add_node(sid, truth[sid] + np.array([park, -y, 0.0]))
+            if k:
+                g.add_edge(SubmapId(robot, k - 1), sid, np.array([4.0, 0.0, 0.0]), ODO)
+        g.set_fixed(SubmapId(robot, 0))
+    return g, truth
+
+
+def test_agreement_is_judged_where_the_matches_act_not_at_the_graph_origin() -> None:
+    # two true joins whose headings differ by 0.3 deg (matcher noise): compared as graph-frame
+    # transforms of a piece parked 5 km away that reads as 26 m; at the sources it is 1-2 cm
+    g, truth = far_pieces()
+    gate = JoinGate(JoinOptions(fixed_nodes_anchor=False))
+    a = cand(truth, SubmapId("r1", 1), SubmapId("r2", 1))
+    b = cand(truth, SubmapId("r1", 2), SubmapId("r2", 2))
+    b = Candidate(b.target, b.source, b.z + np.array([0.0, 0.0, np.radians(0.3)]), MATCH, 0.5)
+    assert gate.offer(g, a) == []
+    assert gate.offer(g, b) == [a, b]
+
+
+def test_a_mate_matched_the_other_way_round_agrees_and_a_wrong_one_does_not() -> None:
+    g, truth = far_pieces()
+    gate = JoinGate(JoinOptions(fixed_nodes_anchor=False))
+    a = cand(truth, SubmapId("r1", 1), SubmapId("r2", 1))
+    gate.offer(g, a)
+    # r1's submap as the source, r2's as the target: it moves r1's piece, so it is inverted
+    back = cand(truth, SubmapId("r2", 3), SubmapId("r1", 3))
+    assert gate.offer(g, back) == [a, back]
+    gate = JoinGate(JoinOptions(fixed_nodes_anchor=False))
+    gate.offer(g, a)
+    wrong = cand(truth, SubmapId("r2", 3), SubmapId("r1", 3), shift=(1.0, 0.0))
+    assert gate.offer(g, wrong) == [] and len(gate.pending) == 2
+
+
+def test_fixed_gauges_are_not_anchors_when_told_so() -> None:
+    g, truth = far_pieces()
+    anchored = JoinGate()  # fixed nodes anchor: the parked piece contradicts every join
+    for k in (1, 2):
+        anchored.offer(g, cand(truth, SubmapId("r1", k), SubmapId("r2", k)))
+    assert anchored.counts.gated == 2
+    gauges = JoinGate(JoinOptions(fixed_nodes_anchor=False))
+    for k in (1, 2):
+        gauges.offer(g, cand(truth, SubmapId("r1", k), SubmapId("r2", k)))
+    assert gauges.counts.joined == 1
+
+
+def test_a_vetoed_pair_keeps_the_mate_held() -> None:
+    g, truth = far_pieces()
+    gate = JoinGate(JoinOptions(fixed_nodes_anchor=False))
+    a = cand(truth, SubmapId("r1", 1), SubmapId("r2", 1))
+    gate.offer(g, a)
+    b = cand(truth, SubmapId("r1", 2), SubmapId("r2", 2))
+    assert gate.offer(g, b, confirm=lambda mate, c: False) == []
+    assert gate.counts.vetoed == 1 and gate.pending == [a]
+    c = cand(truth, SubmapId("r1", 3), SubmapId("r2", 3))
+    assert gate.offer(g, c, confirm=lambda mate, c: mate is a) == [a, c]

@@ -33,7 +33,13 @@ from agent.mapbuilder.matcher import (
     relative_pose_prior,
 )
 from agent.mapbuilder.matcher.candidates import Footprint, footprint, local_known_box
-from agent.mapbuilder.matcher.joins import alignment
+from agent.mapbuilder.matcher.joins import (
+    Candidate,
+    JoinGate,
+    JoinOptions,
+    alignment,
+    disagreement,
+)
 from agent.mapbuilder.matcher.prior import index_graph
 from agent.mapbuilder.optimizer import PoseGraph, SpaOptimizer, SpaOptions
 from agent.replay.consistency import Overlay, overlay
@@ -91,18 +97,6 @@ class ReplayResult:
         return len(self.stamps)
 
 
-@dataclass
-class _Pending:
-    """A match held until a second, agreeing one (from another source) confirms it: a join of
-    two components, or a large loop-closure correction. Its alignment is not stored: it is
-    recomputed from the graph whenever it is compared (``joins.alignment``)."""
-
-    target: SubmapId
-    source: SubmapId
-    z: NDArray[np.float64]
-    information: NDArray[np.float64]
-
-
 class ReplayPipeline:
     """Replays robot streams through the full mapping pipeline (see the module docstring)."""
 
@@ -120,8 +114,12 @@ class ReplayPipeline:
         self.closed: list[SubmapId] = []
         self._boxes: dict[SubmapId, tuple[float, float, float, float]] = {}
         self._component: dict[str, int] = {}
-        self._pending: list[_Pending] = []
-        self._loop_pending: list[_Pending] = []
+        g = p.global_search
+        # joins of robots in unknown frames: two agreeing matches (the runtime's rule; the
+        # pieces' fixed first nodes are arbitrary gauges, not fleet-frame anchors)
+        self.joins = JoinGate(JoinOptions(agree_m=g.agree_m, agree_deg=g.agree_deg,
+                                          max_pending=g.max_pending, fixed_nodes_anchor=False))
+        self._loop_pending: list[Candidate] = []
         self._descriptors: dict[SubmapId, NDArray[np.float64]] = {}
         self._tried: set[tuple[SubmapId, SubmapId]] = set()
         self.loop_closures = 0
@@ -303,7 +301,7 @@ class ReplayPipeline:
                 continue
             mate = None
             if self._large_correction(estimate, res.pose):
-                hyp = _Pending(target, source, res.pose, res.information)
+                hyp = Candidate(target, source, res.pose, res.information, res.score)
                 mate = self._agreeing(hyp, self._loop_pending)
                 if mate is None:
                     self._loop_pending = [*self._loop_pending[-31:], hyp]
@@ -371,22 +369,24 @@ class ReplayPipeline:
             res = self._try(self.global_matcher, target, source, flat, validate=False)
             if res is None:
                 continue
-            hyp = _Pending(target, source, res.pose, res.information)
-            mate = self._agreeing(hyp, self._pending)
-            if mate is None:
-                self._pending.append(hyp)
-                continue
-            if not self._consistent_join(source, target, res.pose):
-                self.rejections.add("free_space_conflict")
+            cand = Candidate(target, source, res.pose, res.information, res.score)
+            vetoed = self.joins.counts.vetoed
+            pair = self.joins.offer(self.graph, cand, confirm=self._confirm_join)
+            if not pair:
+                if self.joins.counts.vetoed > vetoed:
+                    self.rejections.add("free_space_conflict")
                 continue
             moving, onto = self._find(source.robot), self._find(target.robot)
             self._join(moving, onto, alignment(self.graph, target, source, res.pose))
-            for h in (mate, hyp):
-                self._add_match(h.target, h.source, h.z, h.information)
-            self._pending = [h for h in self._pending
-                             if not self._same_component(h.target, h.source)]
+            for c in pair:
+                self._add_match(c.target, c.source, c.z, c.information)
             return 2
         return 0
+
+    def _confirm_join(self, mate: Candidate, cand: Candidate) -> bool:
+        """The join gate's last check on two agreeing matches: ``cand``'s alignment must not
+        put the source robot's walls on the other component's free space."""
+        return self._consistent_join(cand.source, cand.target, cand.z)
 
     def _consistent_join(self, source: SubmapId, target: SubmapId, z: NDArray) -> bool:
         """Whether, moved where the match ``z`` puts ``source``, the source robot's recent
@@ -426,30 +426,18 @@ class ReplayPipeline:
             self._descriptors[sid] = d
         return d
 
-    def _agreeing(self, hyp: _Pending, pending: list[_Pending]) -> _Pending | None:
-        """A held match from another source submap, between the same components, whose
-        alignment agrees with ``hyp``'s."""
+    def _agreeing(self, hyp: Candidate, pending: list[Candidate]) -> Candidate | None:
+        """A held loop closure from another source submap of ``hyp``'s component whose
+        correction agrees with ``hyp``'s (``joins.disagreement``: both from the current graph,
+        compared at the two source submaps, the rule the join gate applies to joins)."""
         g = self.profile.global_search
+        limit_rad = np.radians(g.agree_deg)
         for h in pending:
-            if h.source == hyp.source:
+            if h.source == hyp.source or not (self._same_component(h.source, hyp.source)
+                                              and self._same_component(h.target, hyp.source)):
                 continue
-            same = ({self._find(h.source.robot), self._find(h.target.robot)}
-                    == {self._find(hyp.source.robot), self._find(hyp.target.robot)})
-            if not same or self._find(h.source.robot) != self._find(hyp.source.robot):
-                continue
-            # both alignments from the current graph (an optimisation since ``h`` was held
-            # moved its submaps, and with them the transform it implies), compared where they
-            # act: at the two source submaps. Compared as world transforms, a 0.01 deg
-            # difference would read as metres at a component parked 10 km away.
-            held = alignment(self.graph, h.target, h.source, h.z)
-            mine = alignment(self.graph, hyp.target, hyp.source, hyp.z)
-            worst_m, worst_rad = 0.0, 0.0
-            for sid in (h.source, hyp.source):
-                at = self.graph.pose(sid)
-                d = relative(compose(held, at), compose(mine, at))
-                worst_m = max(worst_m, float(np.hypot(d[0], d[1])))
-                worst_rad = max(worst_rad, abs(float(wrap_angle(d[2]))))
-            if worst_m <= g.agree_m and worst_rad <= np.radians(g.agree_deg):
+            m, rad = disagreement(self.graph, hyp, h)
+            if m <= g.agree_m and rad <= limit_rad:
                 return h
         return None
 

@@ -45,6 +45,8 @@ class GlobalSearchOptions:
     0.5-0.8 on the five before them; with 8, ACES --robots 3 was never joined)."""
     conflict_targets: int = 3
     min_observed: int = 200
+    max_pending: int = 256
+    """Global matches held for a mate (``JoinGate``; the oldest is dropped first)."""
     """Fewer wall cells than this landing on observed target cells: too little overlap to
     judge, and the join waits for more."""
 

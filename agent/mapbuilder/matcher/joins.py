@@ -13,8 +13,15 @@ accepted only if
    the anchored estimate of their relative pose within the combined uncertainty (a chi-square
    gate on the innovation, with the graph's ``relative_covariance`` plus the match's own), and
 2. a second, independent match (another source submap) between the same two components implies
-   the same correction of one piece onto the other within ``agree_m`` / ``agree_deg``
-   (the replay pipeline's rule for joining robots, ``agent/replay/pipeline.py``).
+   the same correction of one piece onto the other within ``agree_m`` / ``agree_deg``,
+   compared where the corrections act: at the moved piece's submaps that the two matches
+   touch (``disagreement``). Compared as graph-frame transforms, a rotation difference would
+   read as a translation scaled by the distance from the graph origin (a piece parked far from
+   it turns 0.01 deg into metres, and a piece near it hides a real offset).
+
+An optional last check (``offer``'s ``confirm``) may veto an agreeing pair: the replay pipeline
+(``agent/replay/pipeline.py``) holds its joins of robots in unknown frames in this gate and
+vetoes pairs whose alignment puts the source robot's walls on space the other robot saw free.
 
 A held match waits (bounded list) for its mate; once the components are joined by anything
 else, held matches are dropped (ordinary validation then applies to new ones). Pure
@@ -24,7 +31,7 @@ computation on a pose graph: no I/O.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,13 +45,17 @@ from agent.mapbuilder.matcher.prior import index_graph
 class JoinOptions:
     """``gate_chi2``: chi-square bound (3 dof; 16.27 = 99.9 %) of rule 1; ``agree_m`` /
     ``agree_deg``: how closely two joining matches must agree (rule 2); ``max_pending``: held
-    matches kept; ``require_agreement``: rule 2 on (rule 1 always applies when anchored)."""
+    matches kept (the oldest is dropped first); ``require_agreement``: rule 2 on (rule 1 always
+    applies when anchored); ``fixed_nodes_anchor``: a fixed node anchors its piece in the fleet
+    frame (the runtime's lockdowns). Off where a fixed node is only a piece's arbitrary gauge
+    (the replay parks each robot in its own unknown frame): there is no estimate to gate on."""
 
     gate_chi2: float = 16.27
     agree_m: float = 0.5
     agree_deg: float = 3.0
     max_pending: int = 64
     require_agreement: bool = True
+    fixed_nodes_anchor: bool = True
 
     def __post_init__(self) -> None:
         if not (self.gate_chi2 > 0 and self.agree_m > 0 and self.agree_deg > 0
@@ -71,6 +82,7 @@ class JoinCounts:
     held: int = 0
     joined: int = 0
     gated: int = 0
+    vetoed: int = 0
     dropped: int = 0
 
 
@@ -82,9 +94,13 @@ class JoinGate:
     pending: list[Candidate] = field(default_factory=list)
     counts: JoinCounts = field(default_factory=JoinCounts)
 
-    def offer(self, graph, cand: Candidate) -> list[Candidate]:
+    def offer(self, graph, cand: Candidate,
+              confirm: Callable[[Candidate, Candidate], bool] | None = None
+              ) -> list[Candidate]:
         """The matches to accept now: ``[cand]`` when it joins nothing new, ``[mate, cand]``
-        when it agrees with a held one, ``[]`` when it is held or fails the gate."""
+        when it agrees with a held one (and ``confirm(mate, cand)``, if given, approves),
+        ``[]`` when it is held, fails the gate or is vetoed (a vetoed ``cand`` is dropped; its
+        mate stays held for a better partner)."""
         comp = components(graph)
         self._prune(comp)
         ct, cs = comp.get(cand.target), comp.get(cand.source)
@@ -97,20 +113,20 @@ class JoinGate:
         if not self.options.require_agreement:
             self.counts.joined += 1
             return [cand]
-        align = _alignment(graph, cand)
+        limit_rad = np.radians(self.options.agree_deg)
         for mate in self.pending:
             if mate.source == cand.source or {comp.get(mate.target), comp.get(mate.source)} != {
                     ct, cs}:
                 continue
-            other = _alignment(graph, mate)
-            if comp.get(mate.source) != cs:  # the mate moves the other piece: invert
-                other = inverse(other)
-            d = relative(other, align)
-            if (np.hypot(d[0], d[1]) <= self.options.agree_m
-                    and abs(float(wrap_angle(d[2]))) <= np.radians(self.options.agree_deg)):
-                self.pending.remove(mate)
-                self.counts.joined += 1
-                return [mate, cand]
+            m, rad = disagreement(graph, cand, mate, other_moves_back=comp[mate.source] != cs)
+            if m > self.options.agree_m or rad > limit_rad:
+                continue
+            if confirm is not None and not confirm(mate, cand):
+                self.counts.vetoed += 1
+                return []
+            self.pending.remove(mate)
+            self.counts.joined += 1
+            return [mate, cand]
         self.pending.append(cand)
         self.counts.held += 1
         if len(self.pending) > self.options.max_pending:
@@ -137,7 +153,8 @@ class JoinGate:
         index = index_graph(graph)
         comp = components(graph, index)
         anchored = {comp[k] for k in index.anchored if k in comp}
-        anchored |= {comp[k] for k in comp if graph.is_fixed(k)}
+        if self.options.fixed_nodes_anchor:
+            anchored |= {comp[k] for k in comp if graph.is_fixed(k)}
         if comp[cand.target] not in anchored or comp[cand.source] not in anchored:
             return True
         try:
@@ -185,5 +202,28 @@ def alignment(graph, target: Hashable, source: Hashable, z: NDArray[np.float64]
     return compose(placed, inverse(graph.pose(source)))
 
 
-def _alignment(graph, cand: Candidate) -> NDArray[np.float64]:
-    return alignment(graph, cand.target, cand.source, cand.z)
+def disagreement(graph, a: Candidate, b: Candidate, other_moves_back: bool = False
+                 ) -> tuple[float, float]:
+    """How far apart (m, rad; the worse of two places) the corrections that matches ``a`` and
+    ``b`` imply for ``a.source``'s piece are, measured where they act: at ``a.source`` and at
+    ``b``'s submap in that piece (``b.source``; ``b.target`` when ``other_moves_back``, i.e.
+    ``b``'s source lies in ``a.target``'s piece and ``b`` moves that one: its correction is
+    then inverted). Both corrections come from the current graph, so an optimisation since a
+    match was held is accounted for.
+
+    Why not compare the two graph-frame transforms directly: a rotation difference ``dtheta``
+    between them moves a submap at distance ``r`` from the graph origin by ``r * dtheta``, so
+    the transforms' translation difference depends on where the origin happens to be (10 km
+    away, 0.01 deg reads as 1.7 m), not on how differently the two place the piece."""
+    align_a = alignment(graph, a.target, a.source, a.z)
+    align_b = alignment(graph, b.target, b.source, b.z)
+    at_b = b.source
+    if other_moves_back:
+        align_b, at_b = inverse(align_b), b.target
+    worst_m = worst_rad = 0.0
+    for sid in (a.source, at_b):
+        at = graph.pose(sid)
+        d = relative(compose(align_a, at), compose(align_b, at))
+        worst_m = max(worst_m, float(np.hypot(d[0], d[1])))
+        worst_rad = max(worst_rad, abs(float(wrap_angle(d[2]))))
+    return worst_m, worst_rad
