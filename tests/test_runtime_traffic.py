@@ -95,3 +95,39 @@ def test_open_revisions_are_held_superseded_or_released(tmp_path):
             await close_all([r1, peer])
 
     asyncio.run(main())
+
+
+def test_a_still_robot_sends_its_pose_as_a_heartbeat_only(tmp_path):
+    from agent.runtime.agent import POSE_HEARTBEAT_S, POSE_MIN_MOVE_M
+
+    async def main():
+        clock = Clock(0.0)
+        (r1,) = await start_fleet(["r1"], clock=clock, budget_bps=None)
+        cfg = AgentConfig.model_validate({"fleet": {"name": r1.fleet},
+                                          "agent": {"id": "r1", "role": "robot"},
+                                          "sensors": {"source": "sim", "scenario": "small",
+                                                      "robot": "r1"},
+                                          "store": {"path": str(tmp_path / "r1.sqlite")}})
+        agent = Agent(cfg, clock=clock)
+        agent.store = storage.open_store(cfg.store.path)
+        agent.transport = r1
+        sid = SubmapId("r1", 0)
+        try:
+            for i in range(12):  # parked for 12 s at the 1 Hz pose rate
+                clock.t = float(i)
+                agent._publish_pose(sid, np.array([1.0, 2.0, 0.3]))
+            assert agent.emitted["RobotPose"][0] == 1 + int(11 // POSE_HEARTBEAT_S)
+            sent = agent.emitted["RobotPose"][0]
+            clock.t += 1.0
+            agent._publish_pose(sid, np.array([1.0 + 2 * POSE_MIN_MOVE_M, 2.0, 0.3]))  # moved
+            clock.t += 1.0
+            agent._publish_pose(SubmapId("r1", 1), np.array([0.0, 0.0, 0.0]))  # new submap
+            assert agent.emitted["RobotPose"][0] == sent + 2
+            assert agent.poses_skipped == 12 - (1 + int(11 // POSE_HEARTBEAT_S))
+            body = envelope.decode(agent.store.get(keys.robot_pose(r1.fleet, "r1")).payload).body
+            assert body.global_pose is None and body.submap_seq == 1
+        finally:
+            storage.close(agent.store)
+            await close_all([r1])
+
+    asyncio.run(main())

@@ -72,6 +72,12 @@ MIN_CHANGED_CELLS = 100
 #: agent published before (see Agent._live_grid_payload and protocol.grid_delta); False sends
 #: every revision in full
 DELTA_GRIDS = True
+#: a robot pose that moved less than this (metres) and turned less than POSE_MIN_TURN_RAD in
+#: the same submap since the last one sent is skipped, unless POSE_HEARTBEAT_S clock seconds
+#: passed since then: a parked robot sends its pose every 5 s, not at the pose rate
+POSE_MIN_MOVE_M = 0.05
+POSE_MIN_TURN_RAD = float(np.deg2rad(1.0))
+POSE_HEARTBEAT_S = 5.0
 
 
 class Agent:
@@ -125,6 +131,8 @@ class Agent:
         self.open_revisions_unchanged = 0
         self.revision_changes: list[int] = []  # cells each later open revision changed
         self._last_cells: dict[SubmapId, Any] = {}  # the last revision produced, per open submap
+        self._last_pose: tuple[float, SubmapId, np.ndarray] | None = None  # last one sent
+        self.poses_skipped = 0
         #: per open submap, the last revision published and who was reachable then
         self._live_grids: dict[SubmapId, tuple[Any, frozenset[str]]] = {}
         #: delta grids: sent (count, bytes, what the full grids would have cost), why a revision
@@ -538,9 +546,24 @@ class Agent:
         log.info("%s: sensor source finished at t=%.1f", self.id, self.sensors_done_at)
 
     def _publish_pose(self, sid: SubmapId, local: np.ndarray) -> None:
-        # No global pose: no receiver reads it (each agent composes its own estimate of the
-        # submap's pose with ``pose``), and it was 40 of a pose message's 196 bytes.
-        self._emit(robot_pose_message(self.fleet, self.id, sid, local, self.clock.now()))
+        """Send where the robot is, at most at the pose rate, and only if it moved (see
+        :data:`POSE_MIN_MOVE_M`) or :data:`POSE_HEARTBEAT_S` passed: in the small demo one
+        robot stands still for 53 of its 154 s, and an unchanged pose tells the fleet nothing
+        a heartbeat every few seconds does not.
+
+        No global pose: no receiver reads it (each agent composes its own estimate of the
+        submap's pose with ``pose``), and it was 40 of a pose message's 196 bytes."""
+        now = self.clock.now()
+        if self._last_pose is not None:
+            t, last_sid, last = self._last_pose
+            moved = float(np.hypot(*(local[:2] - last[:2])))
+            turned = abs(float(np.remainder(local[2] - last[2] + np.pi, 2 * np.pi) - np.pi))
+            if (last_sid == sid and moved < POSE_MIN_MOVE_M and turned < POSE_MIN_TURN_RAD
+                    and now - t < POSE_HEARTBEAT_S):
+                self.poses_skipped += 1
+                return
+        self._last_pose = (now, sid, np.array(local, dtype=np.float64))
+        self._emit(robot_pose_message(self.fleet, self.id, sid, local, now))
 
     # --- mapbuilder cycle -------------------------------------------------------------------
 
@@ -639,6 +662,7 @@ class Agent:
                                    "unchanged": self.open_revisions_unchanged,
                                    "changed_cells": self.revision_changes},
                 "delta_grids": {**self.deltas, "full": dict(self.deltas["full"])},
+                "poses_skipped": self.poses_skipped,
                 "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
                             sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}

@@ -275,7 +275,10 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                         # where the bytes went (what the keys name) and what was produced
                         "by_kind": t.get("by_kind", {}),
                         "emitted": s["stats"].get("emitted", {}),
-                        "open_revisions": s["stats"].get("open_revisions", {})}
+                        "open_revisions": s["stats"].get("open_revisions", {}),
+                        # grids sent as deltas, and poses a still robot did not send
+                        "delta_grids": s["stats"].get("delta_grids", {}),
+                        "poses_skipped": s["stats"].get("poses_skipped", 0)}
     kbps = max((traffic[r]["kbit_per_s"] for r in robots if r in traffic), default=float("nan"))
     timings = {}
     for aid, s in summaries.items():
