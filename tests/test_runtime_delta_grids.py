@@ -164,3 +164,34 @@ def test_no_delta_while_a_grid_is_still_queued_or_nobody_is_reachable(tmp_path):
             await close_all([tr1])
 
     asyncio.run(main())
+
+
+def test_a_peer_that_joined_after_the_base_gets_the_full_grid(tmp_path):
+    from transport_helpers import free_port
+
+    from agent.transport import Transport, TransportOptions
+
+    async def main():
+        clock = Clock(0.0)
+        tr1, tgcs = await start_fleet(["r1", "gcs"], clock=clock, budget_bps=None)
+        r1 = agent_for("r1", tr1.fleet, tmp_path, tr1, clock)
+        late = None
+        try:
+            clock.t = 5.0
+            r1._produce(SubmapUpdated(revision(0, 1, 5.0, 100)))
+            clock.t += OPEN_REVISION_HOLD_S + 0.1
+            r1._release_held()  # the base goes out while only the gcs can hear it
+            assert await tr1.flush(5.0)
+            r1_port = tr1.options.listen[0]
+            late = Transport(TransportOptions(listen=[f"tcp/127.0.0.1:{free_port()}"],
+                                              connect=[r1_port], multicast_scouting=False),
+                             fleet=tr1.fleet, agent_id="r2", clock=clock)
+            await late.start()
+            assert await wait_until(lambda: "r2" in tr1.members(), 10.0)
+            r1._produce(SubmapClosed(revision(0, 2, clock.t, 120, closed=True)))
+            assert r1.deltas["sent"] == 0 and r1.deltas["full"] == {"joined": 1}
+        finally:
+            storage.close(r1.store)
+            await close_all([t for t in (tr1, tgcs, late) if t is not None])
+
+    asyncio.run(main())
