@@ -148,6 +148,16 @@ def markdown(res: dict[str, Any]) -> str:
     row("open-submap revisions published / superseded while held, busiest robot", revs,
         "held 2 s (agent.runtime.agent.OPEN_REVISION_HOLD_S)")
 
+    def deltas(r):
+        d = busiest(r).get("delta_grids") or {}
+        if not d:
+            return "n/a"
+        return (f"{d.get('sent', 0)}: {_f(d.get('bytes', 0) / 1000.0, 1)} kB for "
+                f"{_f(d.get('full_bytes', 0) / 1000.0, 1)} kB")
+
+    row("grid revisions sent as deltas, busiest robot: count, bytes vs the full grids", deltas,
+        "the same revisions in full")
+
     def observer(r):
         t = r.get("traffic") or {}
         v = [x.get("observer_kbit_per_s") for a, x in t.items() if a != "gcs"]

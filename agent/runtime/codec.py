@@ -122,6 +122,8 @@ def apply(graph: FleetGraph, body: Message) -> bool:
     (operators) and removing an edge is left to the operator path.
     """
     if isinstance(body, SubmapGrid):
+        if body.is_delta:  # never stored; the receive path resolves deltas before this
+            raise ValueError(f"grid {body.id} revision {body.revision} is an unresolved delta")
         return graph.add_submap(body.to_submap())
     if isinstance(body, Constraint):
         if not body.active:
