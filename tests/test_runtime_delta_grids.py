@@ -195,3 +195,29 @@ def test_a_peer_that_joined_after_the_base_gets_the_full_grid(tmp_path):
             await close_all([t for t in (tr1, tgcs, late) if t is not None])
 
     asyncio.run(main())
+
+
+def test_a_delta_whose_rebuilt_grid_does_not_verify_is_a_reject(tmp_path):
+    from protocol.grid_delta import make_delta
+    from protocol.messages import GridBase, SubmapGrid
+
+    key_file = tmp_path / "fleet.key"
+    key_file.write_text(os.urandom(32).hex())
+    key_file.chmod(0o600)
+    gcs = agent_for("gcs", "f1", tmp_path, None, Clock(0.0), key_file)
+    fleet_key = gcs.security.key
+    try:
+        base, final = revision(0, 1, 5.0, 100), revision(0, 2, 9.0, 120, closed=True)
+        gk = keys.submap_grid("f1", "r1", 0)
+        gcs._on_sample(gk, envelope.encode(SubmapGrid.from_submap(base, level=15), "r1", 1,
+                                           5.0, key=fleet_key))
+        assert gcs.store.get(gk).revision == 1
+        delta = make_delta(SubmapGrid.from_submap(final, level=15), base, 15)
+        # signed by a fleet member, but the tag it carries is not the full grid's
+        wrong = GridBase(**{**delta.base.model_dump(), "tag": os.urandom(32)})
+        forged = SubmapGrid(**{**delta.model_dump(exclude={"base"}), "base": wrong})
+        gcs._on_sample(gk, envelope.encode(forged, "r1", 2, 9.0, key=fleet_key))
+        assert gcs.rejects["delta-rebuild"] == 1
+        assert gcs.store.get(gk).revision == 1  # still lacking revision 2: resync fetches it
+    finally:
+        storage.close(gcs.store)

@@ -347,11 +347,16 @@ class Agent:
             why = "queued"
         elif not members <= members_then:
             why = "joined"
-        delta = None if why else grid_delta.make_delta(grid, base, GRID_ZSTD_LEVEL)
+        try:
+            delta = None if why else grid_delta.make_delta(grid, base, GRID_ZSTD_LEVEL)
+            data = b"" if delta is None else envelope.encode_delta(full_data, delta,
+                                                                   key=self.security.key)
+        except Exception as err:  # noqa: BLE001 - a delta is an optimisation: never fatal
+            log.warning("%s: delta of grid %s failed, sent in full: %r", self.id, sid, err)
+            delta, why = None, "error"
         if delta is None:
             self.deltas["full"][why or "geometry"] += 1
             return full_data
-        data = envelope.encode_delta(full_data, delta, key=self.security.key)
         if len(data) >= len(full_data):
             self.deltas["full"]["larger"] += 1
             return full_data
@@ -469,7 +474,7 @@ class Agent:
                 self._reject(key, DecodeError(err.reason, str(err), key))
             self._ask_resync(env.sender)
             return None
-        except DecodeError as err:
+        except ValueError as err:  # DecodeError of the rebuilt envelope, or a bug
             self._reject(key, DecodeError("delta-rebuild", str(err), key))
             self._ask_resync(env.sender)
             return None
