@@ -1,21 +1,39 @@
 """No byte string makes the decoder raise anything but DecodeError (and never "internal").
 
 Over 10,000 generated cases: raw garbage, truncations and bit flips of real envelopes of every
-kind (signed and open), bodies with one field replaced by an arbitrary msgpack value, and
-envelopes with arbitrary header values. A case may decode only if its body passed validation.
+kind (signed and open, a delta grid among them), bodies with one field replaced by an
+arbitrary msgpack value, and envelopes with arbitrary header values. A case may decode only
+if its body passed validation.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import msgpack
+import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocol import MODELS, REASONS, DecodeError, decode, encode
-from protocol.examples import example_keyed
+from protocol import MODELS, REASONS, DecodeError, decode, encode, keys
+from protocol.examples import example_keyed, example_submap
+from protocol.grid_delta import make_delta
+from protocol.messages import SubmapGrid
 
 FLEET_KEY = b"fuzzing-fleet-key-0123456789"
-KEYED = example_keyed("f")
+
+
+def delta_example() -> tuple[str, SubmapGrid]:
+    """A delta grid (``base`` set, frames against an earlier revision): its validation checks
+    the frames' declared sizes without decoding them, a path the full grids do not take."""
+    new = example_submap()
+    old = dataclasses.replace(new, revision=new.revision - 1,
+                              occupancy=np.where(new.occupancy == 250, 128, new.occupancy))
+    delta = make_delta(SubmapGrid.from_submap(new), old, 3)
+    return keys.submap_grid("f", new.id.robot, new.id.seq), delta
+
+
+KEYED = [*example_keyed("f"), delta_example()]
 KEY_EXPRS = [k for k, _ in KEYED] + [None, "magicmap/f/robots/*/pose", "nonsense"]
 # (key_expr, fleet key used to sign or None, wire bytes)
 SEEDS = [(k, fk, encode(m, "r1", 9, 4.5, key=fk)) for k, m in KEYED for fk in (None, FLEET_KEY)]
