@@ -108,14 +108,30 @@ def encode(msg: Message, sender: str, seq: int, stamp: float, key: bytes | None 
     if not (math.isfinite(stamp) and abs(stamp) <= MAX_STAMP):
         raise ValueError(f"envelope stamp must be finite and within +-{MAX_STAMP:g}, got {stamp}")
     head = [PROTOCOL_VERSION, msg.KIND, sender, seq, stamp]
-    return _pack(head, _body_bytes(msg), None if key is None else _check_fleet_key(key))
+    return _pack(head, _body_bytes(msg, head), None if key is None else _check_fleet_key(key))
 
 
-def _body_bytes(msg: Message) -> bytes:
-    """The body's msgpack: every field except those at their default, which a decoder fills
-    in (old decoders included), so optional fields cost nothing when unused."""
-    return msgpack.packb(msg.model_dump(mode="python", exclude_defaults=True),
-                         use_bin_type=True)
+def _body_bytes(msg: Message, head: list[Any]) -> bytes:
+    """The body's msgpack: every field except those a decoder can fill in, so they cost
+    nothing: fields at their default (older decoders fill these in too), a ``stamp`` equal to
+    the envelope's ``t``, and a robot pose's ``robot`` equal to the sender (see
+    :func:`_fill_implied`)."""
+    body = msg.model_dump(mode="python", exclude_defaults=True)
+    if body.get("stamp") == head[4]:
+        del body["stamp"]
+    if isinstance(msg, RobotPose) and body.get("robot") == head[2]:
+        del body["robot"]
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _fill_implied(model: type[Message], raw_body: dict[Any, Any], head: list[Any]) -> None:
+    """Put back what :func:`_body_bytes` left out because the head carries it: the envelope's
+    stamp for a missing ``stamp``, the sender for a robot pose's missing ``robot``. (A robot
+    publishes its own pose; the key agreement check still compares the key's robot.)"""
+    if "stamp" in model.model_fields and "stamp" not in raw_body:
+        raw_body["stamp"] = float(head[4])
+    if model is RobotPose and "robot" not in raw_body:
+        raw_body["robot"] = head[2]
 
 
 def _pack(head: list[Any], body: bytes, key: bytes | None, tag: bytes | None = None) -> bytes:
@@ -151,7 +167,7 @@ def encode_delta(full_data: bytes, delta: SubmapGrid, key: bytes | None = None) 
                          "does not match the full envelope")
     ref = GridBase(**{**delta.base.model_dump(), "tag": outer.get("h")})
     body = SubmapGrid(**{**delta.model_dump(exclude={"base"}), "base": ref})
-    return _pack(head, _body_bytes(body), None if key is None else _check_fleet_key(key))
+    return _pack(head, _body_bytes(body, head), None if key is None else _check_fleet_key(key))
 
 
 def rebuild_full(delta_env: Envelope, full: SubmapGrid) -> bytes:
@@ -163,7 +179,7 @@ def rebuild_full(delta_env: Envelope, full: SubmapGrid) -> bytes:
     if not isinstance(body, SubmapGrid) or body.base is None or full.base is not None:
         raise ValueError("rebuild_full needs a delta grid envelope and its resolved full grid")
     head = [delta_env.version, delta_env.kind, delta_env.sender, delta_env.seq, delta_env.stamp]
-    return _pack(head, _body_bytes(full), None, body.base.tag)
+    return _pack(head, _body_bytes(full, head), None, body.base.tag)
 
 
 # --- decoding ---------------------------------------------------------------------------------
@@ -283,6 +299,7 @@ def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int
     if not isinstance(raw_body, dict):
         raise DecodeError("schema", f"body is a {type(raw_body).__name__}, not a map", key_expr)
     model = MODELS[head[1]]
+    _fill_implied(model, raw_body, head)
     try:
         body = model.model_validate(raw_body, strict=True)
     except ValidationError as exc:

@@ -161,7 +161,14 @@ def test_optional_fields_at_their_default_are_not_sent_and_old_bodies_still_deco
     old = msgpack.packb({"v": 1, "k": "robot_pose", "s": "r2", "n": 7, "t": 140.5, "b": body},
                         use_bin_type=True)
     assert len(slim) < len(old)
+    # robot (= the sender), stamp (= the envelope's) and the unused global pose are implied
+    sent = msgpack.unpackb(msgpack.unpackb(slim)["b"])
+    assert sorted(sent) == ["pose", "submap_seq"]
     assert decode(slim).body == decode(old).body == pose
+    # a pose whose stamp differs from the envelope's, sent by another agent, keeps both
+    other = msgpack.unpackb(msgpack.unpackb(encode(pose, "gcs", 8, 150.0))["b"])
+    assert other["stamp"] == 140.5 and other["robot"] == "r2"
+    assert decode(encode(pose, "gcs", 8, 150.0)).body == pose
     with_global = pose.model_copy(update={"global_pose": (300.0, -20.0, 1.5)})
     assert decode(encode(with_global, "r2", 8, 141.0)).body.global_pose == (300.0, -20.0, 1.5)
     assert envelope.PROTOCOL_VERSION == 1  # no version bump: old decoders read these bodies

@@ -369,10 +369,12 @@ class Agent:
         classes = self.transport.stats().get("classes", {})
         return bool(classes.get("GRID", {}).get("queued", 0))
 
-    def _emit(self, out: Outgoing) -> None:
-        """Persist, then publish, then apply: the order that makes a crash lose nothing."""
+    def _emit(self, out: Outgoing, stamp: float | None = None) -> None:
+        """Persist, then publish, then apply: the order that makes a crash lose nothing.
+        ``stamp``: the envelope's (default: now); a body stamp equal to it is not sent twice."""
         seq = storage.next_seq(self.store, self.id)
-        data = envelope.encode(out.body, sender=self.id, seq=seq, stamp=self.clock.now(),
+        data = envelope.encode(out.body, sender=self.id, seq=seq,
+                               stamp=self.clock.now() if stamp is None else stamp,
                                key=self.security.key)
         storage.put(self.store, out.key, data, self._revision(out.body, seq))
         self._publish(out, data)
@@ -568,7 +570,8 @@ class Agent:
                 self.poses_skipped += 1
                 return
         self._last_pose = (now, sid, np.array(local, dtype=np.float64))
-        self._emit(robot_pose_message(self.fleet, self.id, sid, local, now))
+        # the envelope's stamp is the pose's: the body then carries neither it nor the robot
+        self._emit(robot_pose_message(self.fleet, self.id, sid, local, now), stamp=now)
 
     # --- mapbuilder cycle -------------------------------------------------------------------
 
@@ -584,7 +587,7 @@ class Agent:
             now = self.clock.now()
             res = self.cycle.step(now, match=False)
             for sid, pose, epoch in res.lockdowns:
-                self._emit(lockdown_message(self.fleet, sid, pose, epoch, now))
+                self._emit(lockdown_message(self.fleet, sid, pose, epoch, now), stamp=now)
             if self.cycle.options.matcher and time.perf_counter() >= self._matcher_free_at:
                 await self._match_in_thread(res)
             build_s = 0.0
@@ -613,8 +616,9 @@ class Agent:
         res.match_s += spent
         res.matches_tried += tried
         for t, s, z, info, score in found:
-            self._emit(match_message(self.fleet, self.id, t, s, z, info, score,
-                                     self.clock.now()))
+            now = self.clock.now()
+            self._emit(match_message(self.fleet, self.id, t, s, z, info, score, now),
+                       stamp=now)
             res.matches.append((t, s, z, info, score))
         duty = self.cycle.options.matcher_duty
         self._matcher_free_at = time.perf_counter() + spent * (1.0 - duty) / duty
