@@ -9,7 +9,8 @@ Paths through it:
   its envelope and submap sequence numbers continuing.
 - receive: Zenoh sample -> decode and validate (bad payloads counted and logged once per key and
   reason, never applied) -> **store** (keeps the highest revision; duplicates are no-ops) ->
-  fleet graph.
+  fleet graph. A delta grid (a revision sent against the one before, ``protocol.grid_delta``)
+  is first rebuilt into the full envelope its sender stored, so every store holds full grids.
 - cycle (1 Hz of clock time by default): optimise, (master) broadcast lockdowns for submaps that
   moved, match in the time left, rebuild the map at a set rate or when queried.
 - queryables: ``agents/<id>/map`` (PNG or raw tiles), ``.../graph`` (JSON), ``.../digest``.
