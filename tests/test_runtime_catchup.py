@@ -184,7 +184,9 @@ def test_catch_up_after_a_silent_outage_starts_when_the_agent_is_heard_again(tmp
             # once for b (told of only the first one heard, its resync would skip the buckets
             # of the others, expecting rounds with them that never came)
             assert ("c", True) in joins["b"] and ("b", True) in joins["c"]
-            assert b.t.reheard >= 1 and a.t.reheard >= 1
+            # (a's report of b may come from hearing b again or, on a loaded machine, from a
+            # lease expiry and return; b's can only come from hearing the others again)
+            assert b.t.reheard >= 1
         finally:
             await shut(agents, beats)
 
