@@ -152,6 +152,11 @@ class BudgetConfig(_Section):
     """Bits per second of robot (clock) time; the paper's UGVs used about 10 kbit/s."""
     burst_bits: float | None = Field(default=None, gt=0)
     """Bucket depth; None = two seconds' worth."""
+    delta_grids: bool = True
+    """Send a grid revision live as a zstd delta against the revision of the same submap sent
+    before (about a third fewer grid bytes where open revisions go out; stores and resync
+    always hold full grids). False sends every revision in full, e.g. for a fleet that still
+    has agents of a release before delta grids, which reject them."""
 
 
 class CycleConfig(_Section):

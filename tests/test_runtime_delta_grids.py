@@ -39,10 +39,11 @@ def revision(seq: int, rev: int, stamp: float, seen: int, closed: bool = False,
                   revision=rev)
 
 
-def agent_for(agent_id: str, fleet: str, tmp_path, transport, clock, key_file=None) -> Agent:
+def agent_for(agent_id: str, fleet: str, tmp_path, transport, clock, key_file=None,
+              budget: dict | None = None) -> Agent:
     role = "robot" if agent_id.startswith("r") else "gcs"
     raw = {"fleet": {"name": fleet}, "agent": {"id": agent_id, "role": role},
-           "store": {"path": str(tmp_path / f"{agent_id}.sqlite")}}
+           "store": {"path": str(tmp_path / f"{agent_id}.sqlite")}, "budget": budget or {}}
     if role == "robot":
         raw["sensors"] = {"source": "sim", "scenario": "small", "robot": agent_id}
     if key_file is not None:
@@ -98,6 +99,46 @@ def test_revision_after_a_published_one_goes_as_a_delta_and_is_stored_in_full(tm
             held = gcs.graph.submaps[SubmapId("r1", 0)]
             np.testing.assert_array_equal(held.occupancy, final.occupancy)
             assert r1.stats()["delta_grids"]["sent"] == 1
+        finally:
+            storage.close(r1.store)
+            storage.close(gcs.store)
+            await close_all([tr1, tgcs])
+
+    asyncio.run(main())
+
+
+def test_with_delta_grids_off_every_revision_goes_in_full(tmp_path):
+    """``budget.delta_grids = false`` (a fleet with agents from before delta grids)."""
+
+    async def main():
+        clock = Clock(0.0)
+        tr1, tgcs = await start_fleet(["r1", "gcs"], clock=clock, budget_bps=None)
+        fleet = tr1.fleet
+        r1 = agent_for("r1", fleet, tmp_path, tr1, clock, budget={"delta_grids": False})
+        gcs = agent_for("gcs", fleet, tmp_path, tgcs, clock)
+        live: list[bytes] = []
+
+        def on(key, payload):
+            if keys.parse(key).kind is keys.Kind.SUBMAP_GRID:
+                live.append(payload)
+            gcs._on_sample(key, payload)
+
+        tgcs.subscribe(keys.fleet_all(fleet), on)
+        grid = keys.submap_grid(fleet, "r1", 0)
+        try:
+            await asyncio.sleep(0.5)
+            clock.t = 5.0
+            r1._produce(SubmapUpdated(revision(0, 1, 5.0, 100)))
+            clock.t += OPEN_REVISION_HOLD_S + 0.1
+            r1._release_held()
+            assert await wait_until(lambda: gcs.store.get(grid) is not None)
+            assert await tr1.flush(5.0)
+            clock.t += 1.0
+            r1._produce(SubmapClosed(revision(0, 2, clock.t, 120, closed=True, grow=4)))
+            assert await wait_until(lambda: gcs.store.get(grid).revision == 2)
+            assert r1.deltas["sent"] == 0 and len(live) == 2
+            assert not any(envelope.decode(p).body.is_delta for p in live)
+            assert gcs.store.get(grid).payload == r1.store.get(grid).payload
         finally:
             storage.close(r1.store)
             storage.close(gcs.store)

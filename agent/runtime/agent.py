@@ -69,10 +69,6 @@ OPEN_REVISION_HOLD_S = 2.0
 #: an open submap's revision changing fewer cells (occupancy or vertical) than this since the
 #: last one produced is skipped (see Agent._worth_sending): 100 cells = 1 m^2 at 10 cm
 MIN_CHANGED_CELLS = 100
-#: publish a grid revision live as a zstd delta against the revision of the same submap this
-#: agent published before (see Agent._live_grid_payload and protocol.grid_delta); False sends
-#: every revision in full
-DELTA_GRIDS = True
 #: a robot pose that moved less than this (metres) and turned less than POSE_MIN_TURN_RAD in
 #: the same submap since the last one sent is skipped, unless POSE_HEARTBEAT_S clock seconds
 #: passed since then: a parked robot sends its pose every 5 s, not at the pose rate
@@ -338,7 +334,7 @@ class Agent:
         published = self._live_grids.pop(sid, None)
         if not grid.closed:  # a closed revision is the last: nothing will be a delta of it
             self._live_grids[sid] = (grid.to_submap(), members)
-        if published is None or not DELTA_GRIDS:
+        if published is None or not self.cfg.budget.delta_grids:
             return full_data
         base, members_then = published
         why = None
