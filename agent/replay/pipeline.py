@@ -307,6 +307,12 @@ class ReplayPipeline:
                     self._loop_pending = [*self._loop_pending[-31:], hyp]
                     self.rejections.add("unconfirmed")
                     continue
+                if p.check_large_corrections and not self._consistent_join(
+                        source, target, res.pose):
+                    # two neighbouring sources see the same corridor: their agreement alone
+                    # does not tell a look-alike from real drift (ACES: 3.4 m along one)
+                    self.rejections.add("free_space_conflict")
+                    continue
             if not self._validated(target, source, res.pose, res.information):
                 continue
             self._add_match(target, source, res.pose, res.information)
@@ -391,13 +397,17 @@ class ReplayPipeline:
     def _consistent_join(self, source: SubmapId, target: SubmapId, z: NDArray) -> bool:
         """Whether, moved where the match ``z`` puts ``source``, the source robot's recent
         submaps put few of their walls on free space of the target's component (see
-        ``GlobalSearchOptions``)."""
+        ``GlobalSearchOptions``). Within one component (a large loop correction) the source
+        robot's own recent chain (``near_seq``) is left out of the target side: it moves
+        with the source."""
         g = self.profile.global_search
         align = alignment(self.graph, target, source, z)
         mine = [s for s in self.closed if s.robot == source.robot][-g.conflict_sources:]
         if source not in mine:
             mine.append(source)
-        theirs = [(t, self._footprint(t)) for t in self.closed if self._same_component(t, target)]
+        near = self.profile.near_seq
+        theirs = [(t, self._footprint(t)) for t in self.closed if self._same_component(t, target)
+                  and not (t.robot == source.robot and abs(t.seq - source.seq) <= near)]
         total = Overlay(0, 0)
         for s in mine:
             moved = compose(align, self.graph.pose(s))

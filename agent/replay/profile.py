@@ -9,6 +9,7 @@ parameters fixed between environments.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from agent.mapbuilder.matcher import CandidateOptions, MatcherOptions, ValidationOptions
@@ -75,6 +76,11 @@ class ReplayProfile:
     (within ``global_search.agree_m`` / ``agree_deg``): the front-end drifts centimetres between
     revisits, so a large correction is either real drift seen from several submaps in a row,
     or a look-alike (ACES: a corridor 8 m away) that one source alone cannot tell apart."""
+    check_large_corrections: bool = True
+    """A confirmed large correction must also pass the joins' pooled free-space check
+    (``GlobalSearchOptions.max_conflict`` over the source's last ``conflict_sources`` submaps):
+    two neighbouring source submaps see the same corridor, so their agreement alone does not
+    tell a look-alike from real drift (ACES: two sources agreed on a corridor 3.4 m along)."""
     local_max_conflict: float | None = None
     """If set, a loop-closure proposal whose source puts more than this fraction of its walls
     on the target's free space (``consistency.overlay``) is rejected. Off: one pair is a noisy
@@ -108,13 +114,30 @@ from where they belong. 5 cm is an allowance for an uncalibrated sensor, not a f
 it is the same for every real log."""
 
 
+REAL_REGISTRATION_GATE = math.inf
+"""The front-end's EKF gate (``EkfOptions.registration_gate``) is off for real robots: it
+rejects a registration that contradicts the wheel model's prediction, and a real robot's
+prediction at a scan is not good enough to judge. Its stamps are not synchronised with the
+laser's (ACES: each laser message carries a copy of the latest odometry pose, 0.05-0.18 s
+older than the scan), and turning on the spot its wheels slip: in fast spins the prediction is
+4-6 deg and 5-13 cm off while the registration is right. Checked against the relations: with
+the gate, 268 of ACES' 7374 registrations were rejected and the fast turns (20-60 deg in under
+a second) had 2.3 deg of error (0.63 deg with the gate off); on Intel, whose odometry heading
+drifts -0.7 deg/s, the rejections left that drift in the chain (front-end alone 1.76 m /
+11.2 deg -> 0.25 m / 0.96 deg). False registrations are still caught by the inlier test; on
+the simulator (exact stamps, gyro) the gate off changes the front-end's figures within noise."""
+
+
 def _carmen() -> ReplayProfile:
     slam = LocalSlamOptions()
     return ReplayProfile(
         name="carmen",
-        slam=dataclasses.replace(slam, constraint_sigma_floor=REAL_CHAIN_SIGMA_FLOOR),
+        slam=dataclasses.replace(
+            slam, constraint_sigma_floor=REAL_CHAIN_SIGMA_FLOOR,
+            ekf=dataclasses.replace(slam.ekf, registration_gate=REAL_REGISTRATION_GATE)),
         description="CARMEN laser logs: 180 deg scanner, wheel odometry, no IMU, no GPS, "
-                    "uncalibrated (5 cm chain floor); front-end and matcher defaults otherwise",
+                    "uncalibrated (5 cm chain floor, no EKF gate on registration); front-end "
+                    "and matcher defaults otherwise",
     )
 
 
