@@ -50,3 +50,31 @@ def test_two_robots_in_unknown_frames_are_joined() -> None:
         true = relative(line[0], b_starts[k])
         assert np.hypot(*(est[:2] - true[:2])) < 0.15, (k, est, true)
         assert abs(est[2] - true[2]) < np.radians(1.0), (k, est, true)
+
+
+def test_a_loop_correction_is_checked_against_the_free_space_seen_before() -> None:
+    """A robot drives a street (submaps 0-5) and comes back along it (15-17, far enough in its
+    sequence to count as a revisit): moved onto its true place the revisit's walls fall on the
+    walls seen the first time; moved 1.5 m or 20 deg off they fall on space seen free."""
+    world = make_world(seed=3)
+    start = free_start(world, np.random.default_rng(5), length_m=24.0)
+    line = straight_path(start, 24.0, spacing_m=4.0)[:6]
+    pipe = ReplayPipeline("carmen")
+    pipe.start(["a"])
+    for batch in _events(world, line, "a", 0):
+        pipe.consume(batch)
+    back = [(15 + k, line[k]) for k in range(3)]
+    info = np.diag([1e4, 1e4, 1e5])
+    prev = (5, line[5])
+    for seq, p in back:
+        sid = SubmapId("a", seq)
+        pipe.consume([OdometryConstraint(SubmapId("a", prev[0]), sid, relative(prev[1], p),
+                                         info)])
+        pipe.consume([SubmapClosed(build_submap(world, straight_path(p, 4.0), sid,
+                                                seed=50 + seq))])
+        prev = (seq, p)
+    source, target = SubmapId("a", 17), SubmapId("a", 2)
+    true = relative(line[2], line[2])
+    assert pipe._consistent_join(source, target, true)
+    for off in ([1.5, 0.0, 0.0], [0.0, 1.5, 0.0], [0.0, 0.0, np.radians(20.0)]):
+        assert not pipe._consistent_join(source, target, compose(true, np.array(off))), off
