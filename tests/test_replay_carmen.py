@@ -35,9 +35,10 @@ def test_intel_slice_error_under_bound(datasets) -> None:
     assert np.isfinite(res.poses).all()
     err = score(rep, rel)
     assert err.n >= 50
-    # Graph Mapping's whole-log figure is 0.031 m / 1.3 deg; a slice has mostly short relations
-    assert err.trans_mean < 0.05, err.summary()
-    assert err.rot_mean_deg < 1.5, err.summary()
+    # measured 0.0161 m / 0.150 deg (carmen profile, 2026-12-13); a slice has mostly short
+    # relations (Graph Mapping's whole-log figure is 0.031 m / 1.3 deg)
+    assert err.trans_mean < 0.025, err.summary()
+    assert err.rot_mean_deg < 0.3, err.summary()
 
 
 @pytest.mark.slow
@@ -53,8 +54,10 @@ def test_aces_slice_cli_outputs_and_error(datasets, tmp_path, capsys) -> None:
                 "data_s", "wall_s", "scans", "submaps", "loop_closures"):
         assert key in fig, key
     assert "scans" in captured.err  # the progress bar
-    assert fig["trans_err_mean"] < 0.06, fig
-    assert fig["rot_err_mean_deg"] < 1.5, fig
+    # measured 0.0348 m / 0.316 deg; with the EKF's registration gate on (the simulator's
+    # default, off in the carmen profile) it was 0.0380 m / 0.463 deg
+    assert fig["trans_err_mean"] < 0.045, fig
+    assert fig["rot_err_mean_deg"] < 0.4, fig
     assert fig["submaps"] >= 3
     traj = np.loadtxt(out / "trajectory.txt")
     assert traj.shape == (fig["scans"], 4)
