@@ -230,6 +230,8 @@ class Resync:
                 if b.startswith(prefix):
                     grouped.setdefault(b[len(prefix):], {})[k] = r
             body = Digest.summary(self.agent_id, self.clock.now(), grouped, prefix=prefix)
+        elif not compact and params.get("packed", "") in ("1", "true"):
+            body = Digest.packed_of(self.agent_id, self.clock.now(), entries, prefix=prefix)
         else:
             body = Digest.of(self.agent_id, self.clock.now(), entries, prefix=prefix,
                              compact=compact)
@@ -533,6 +535,8 @@ class Resync:
         params = {"prefix": prefix}
         if compact:
             params["compact"] = "1"
+        else:
+            params["packed"] = "1"  # (a peer that does not pack lists the entries instead)
         if summary:
             params["buckets"] = "1"
             if have is not None:
@@ -554,9 +558,7 @@ class Resync:
     async def _full_digest(self, peer: str, prefix: str) -> dict[str, int] | None:
         body = await self._digest(peer, prefix, compact=False)
         self.stats.full_digests += 1
-        if body is None or body.entries is None:
-            return None
-        return dict(body.entries)
+        return None if body is None else body.all_entries()
 
     async def _fetch_bucket(
         self, peer: str, bucket: str, items: dict[str, int]

@@ -18,6 +18,7 @@ import math
 from collections.abc import Mapping
 from typing import Annotated, Any, ClassVar, Literal
 
+import msgpack
 import numpy as np
 import zstandard
 from numpy.typing import NDArray
@@ -495,6 +496,38 @@ def digest_hash(entries: Mapping[str, int]) -> str:
     return h.hexdigest()
 
 
+#: most bytes a packed digest may take on the wire, and unpack to (about 80 bytes per entry)
+MAX_PACKED_DIGEST_BYTES = 4 * 1024 * 1024
+_MAX_UNPACKED_DIGEST_BYTES = 80 * MAX_DIGEST_ENTRIES
+
+
+def _unpack_entries(data: bytes, prefix: str, count: int) -> dict[str, int]:
+    """A packed digest's map (see :meth:`Digest.packed_of`), every key checked; ValueError
+    (and so a rejected body) for anything else. The declared size is bounded before the
+    decompressor allocates it."""
+    try:
+        declared = zstandard.frame_content_size(data)
+        if declared < 0 or declared > _MAX_UNPACKED_DIGEST_BYTES:
+            raise ValueError(f"packed entries declare {declared} bytes")
+        raw = zstandard.ZstdDecompressor(max_window_size=1 << 23).decompress(
+            data, max_output_size=declared, allow_extra_data=False)
+        rel = msgpack.unpackb(raw, raw=False, strict_map_key=True,
+                              max_map_len=MAX_DIGEST_ENTRIES)
+    except (zstandard.ZstdError, msgpack.ExtraData, msgpack.FormatError,
+            msgpack.StackError, ValueError, TypeError) as exc:
+        raise ValueError(f"packed entries do not unpack: {exc}") from None
+    if not isinstance(rel, dict) or len(rel) != count:
+        raise ValueError(f"packed entries: expected a map of {count} entries")
+    out: dict[str, int] = {}
+    for rk, rev in rel.items():
+        if not isinstance(rk, str) or type(rev) is not int or not 0 <= rev < 2**63:
+            raise ValueError("packed entries: each must be a key and a revision")
+        key = prefix + rk
+        keys.check_key(key)
+        out[key] = rev
+    return out
+
+
 def bucket_hash(entries: Mapping[str, int]) -> str:
     """The short (64-bit, hex) form of :func:`digest_hash` a bucket summary carries: enough to
     see that two agents' copies of one bucket differ, at a quarter of the bytes."""
@@ -518,6 +551,7 @@ class Digest(Message):
     count: Annotated[int, Field(ge=0, le=MAX_DIGEST_ENTRIES)]
     hash: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
     entries: Annotated[dict[str, Revision], Field(max_length=MAX_DIGEST_ENTRIES)] | None = None
+    packed: Annotated[bytes, Field(max_length=MAX_PACKED_DIGEST_BYTES)] | None = None
     buckets: Annotated[
         dict[Annotated[str, Field(max_length=keys.MAX_KEY_LEN)],
              tuple[Annotated[int, Field(ge=0, le=MAX_DIGEST_ENTRIES)],
@@ -525,13 +559,23 @@ class Digest(Message):
         Field(max_length=MAX_DIGEST_ENTRIES),
     ] | None = None
 
+    _unpacked: dict[str, int] | None = PrivateAttr(default=None)
+
     @model_validator(mode="after")
     def _consistent(self) -> Digest:
         if self.buckets is not None:
-            if self.entries is not None:
+            if self.entries is not None or self.packed is not None:
                 raise ValueError("a bucket summary comes with the compact form only")
             if sum(c for c, _ in self.buckets.values()) != self.count:
                 raise ValueError("bucket counts do not add up to the digest's count")
+        if self.packed is not None:
+            if self.entries is not None:
+                raise ValueError("entries are either listed or packed, not both")
+            entries = _unpack_entries(self.packed, self.prefix, self.count)
+            if digest_hash(entries) != self.hash:
+                raise ValueError("hash does not match the packed entries")
+            self._unpacked = entries
+            return self
         if self.entries is None:
             return self
         if len(self.entries) != self.count:
@@ -553,7 +597,31 @@ class Digest(Message):
                    hash=digest_hash(entries), entries=None if compact else entries)
 
     def compact(self) -> Digest:
-        return self.model_copy(update={"entries": None})
+        out = self.model_copy(update={"entries": None, "packed": None})
+        out._unpacked = None
+        return out
+
+    def all_entries(self) -> dict[str, int] | None:
+        """The ``key -> revision`` map, listed or packed; None for the compact form."""
+        if self.entries is not None:
+            return dict(self.entries)
+        return None if self._unpacked is None else dict(self._unpacked)
+
+    @classmethod
+    def packed_of(cls, agent: str, stamp: float, entries: Mapping[str, int],
+                  prefix: str = "") -> Digest:
+        """The full digest of ``entries`` with the map packed: keys relative to ``prefix``,
+        msgpack, zstd. Every key of a bucket repeats the fleet and robot prefix, so a robot's
+        bucket of 165 items is 9.6 kB listed and about 0.6 kB packed."""
+        entries = dict(entries)
+        for key in entries:
+            if not key.startswith(prefix):
+                raise ValueError(f"entry {key!r} is outside prefix {prefix!r}")
+        rel = {k[len(prefix):]: r for k, r in sorted(entries.items())}
+        data = zstandard.ZstdCompressor(level=9, write_content_size=True).compress(
+            msgpack.packb(rel, use_bin_type=True))
+        return cls(agent=agent, stamp=stamp, prefix=prefix, count=len(entries),
+                   hash=digest_hash(entries), packed=data)
 
     @classmethod
     def summary(cls, agent: str, stamp: float, buckets: Mapping[str, Mapping[str, int]],

@@ -311,3 +311,30 @@ def test_digest_bucket_summary_must_add_up():
                 dict(entries={}, count=0, hash=digest_hash({}))]:
         with pytest.raises(ValidationError):
             Digest(**{**d.model_dump(), **bad})
+
+
+def test_packed_digest_round_trips_and_rejects_what_does_not_unpack():
+    prefix = "magicmap/f/robots/r1/"
+    entries = {f"{prefix}submaps/{i}/{part}": i % 3 for i in range(60) for part in ("meta", "grid")}
+    d = Digest.packed_of("a", 0.0, entries, prefix=prefix)
+    assert d.entries is None and d.all_entries() == entries
+    listed = Digest.of("a", 0.0, entries, prefix=prefix)
+    wire = encode(d, sender="a", seq=1, stamp=0.0)
+    assert len(wire) < len(encode(listed, sender="a", seq=1, stamp=0.0)) / 4
+    back = decode(wire).body
+    assert back.all_entries() == entries and back.hash == listed.hash
+    assert back.compact().all_entries() is None
+    other = Digest.packed_of("a", 0.0, {f"{prefix}submaps/0/meta": 1}, prefix=prefix)
+    bomb = zstandard.ZstdCompressor(write_content_size=True).compress(b"\0" * (64 << 20))
+    for bad in [dict(packed=b"not zstd"), dict(count=119),  # wrong count
+                dict(hash=other.hash),  # hash of other entries
+                dict(packed=other.packed),  # entries of another digest
+                dict(packed=bomb),  # declares far more than any digest needs
+                dict(entries=entries)]:  # both forms at once
+        with pytest.raises(ValidationError):
+            Digest(**{**d.model_dump(), **bad})
+    outside = zstandard.ZstdCompressor(write_content_size=True).compress(
+        msgpack.packb({"../../x": 1}))
+    with pytest.raises(ValidationError):
+        Digest(agent="a", stamp=0.0, prefix=prefix, count=1, hash=digest_hash({}),
+               packed=outside)
