@@ -380,9 +380,10 @@ class Resync:
                 summary = {self.prefix + b: v for b, v in top.buckets.items()
                            if _is_bucket(self.prefix + b, self.prefix)}
         wanted: dict[str, dict[str, int]] = {}  # bucket -> key -> revision
-        buckets = only if only is not None else self._buckets(peer, own_top)
         if summary is not None:  # every bucket the peer holds anything in, and only those
-            buckets = sorted(summary) if only is None else [b for b in buckets if b in summary]
+            buckets = sorted(summary)
+        else:
+            buckets = only if only is not None else self._buckets(peer, own_top)
         own_bucket = keys.robot_prefix(self.fleet, peer)
         deferred = defer_own and own_bucket in buckets
         if deferred:  # not compared now: and so no "unknown robot" fallback this round
@@ -401,8 +402,7 @@ class Resync:
             replies = await asyncio.gather(
                 *(self._digest(peer, b, compact=True) for b in buckets)
             )
-            if any(c is None for c in replies) or (only is None and top is None
-                                                   and not replies):
+            if any(c is None for c in replies):
                 raise _NoAnswer(peer)
             compacts = [(c.count, c.hash[:16]) for c in replies]
         covered = sum(c for c, _ in compacts)

@@ -35,6 +35,7 @@ import numpy as np
 
 from agent.clock import Clock, make_clock
 from agent.config import AgentConfig
+from agent.geometry import wrap_angle
 from agent.runtime import storage
 from agent.runtime.codec import (
     GRID_ZSTD_LEVEL,
@@ -269,7 +270,10 @@ class Agent:
             if held is not None:
                 self.open_revisions_superseded += 1
             if not event.submap.closed and OPEN_REVISION_HOLD_S > 0:
-                pending = [(out, self._persist(out)) for out in outs]
+                pending = []
+                for out in outs:  # stored and applied now (resync serves it), published later
+                    pending.append((out, self._persist(out)))
+                    self._apply(out.body)
                 self._held[sid] = (self.clock.now() + OPEN_REVISION_HOLD_S, pending)
                 return
         for out in outs:
@@ -301,13 +305,14 @@ class Agent:
                 self._publish(out, data)
             self.open_revisions_published += 1
 
-    def _persist(self, out: Outgoing) -> bytes:
-        """Encode, store and apply ``out``; returns the wire bytes to publish."""
+    def _persist(self, out: Outgoing, stamp: float | None = None) -> bytes:
+        """Encode and store ``out`` (``stamp``: the envelope's, default now; a body stamp equal
+        to it is not sent twice); returns the stored envelope, the bytes to publish."""
         seq = storage.next_seq(self.store, self.id)
-        data = envelope.encode(out.body, sender=self.id, seq=seq, stamp=self.clock.now(),
+        data = envelope.encode(out.body, sender=self.id, seq=seq,
+                               stamp=self.clock.now() if stamp is None else stamp,
                                key=self.security.key)
         storage.put(self.store, out.key, data, self._revision(out.body, seq))
-        self._apply(out.body)
         return data
 
     def _publish(self, out: Outgoing, data: bytes) -> None:
@@ -367,14 +372,8 @@ class Agent:
         return bool(classes.get("GRID", {}).get("queued", 0))
 
     def _emit(self, out: Outgoing, stamp: float | None = None) -> None:
-        """Persist, then publish, then apply: the order that makes a crash lose nothing.
-        ``stamp``: the envelope's (default: now); a body stamp equal to it is not sent twice."""
-        seq = storage.next_seq(self.store, self.id)
-        data = envelope.encode(out.body, sender=self.id, seq=seq,
-                               stamp=self.clock.now() if stamp is None else stamp,
-                               key=self.security.key)
-        storage.put(self.store, out.key, data, self._revision(out.body, seq))
-        self._publish(out, data)
+        """Persist, then publish, then apply: the order that makes a crash lose nothing."""
+        self._publish(out, self._persist(out, stamp))
         self._apply(out.body)
 
     def _count_emitted(self, out: Outgoing, nbytes: int) -> None:
@@ -561,7 +560,7 @@ class Agent:
         if self._last_pose is not None:
             t, last_sid, last = self._last_pose
             moved = float(np.hypot(*(local[:2] - last[:2])))
-            turned = abs(float(np.remainder(local[2] - last[2] + np.pi, 2 * np.pi) - np.pi))
+            turned = abs(float(wrap_angle(local[2] - last[2])))
             if (last_sid == sid and moved < POSE_MIN_MOVE_M and turned < POSE_MIN_TURN_RAD
                     and now - t < POSE_HEARTBEAT_S):
                 self.poses_skipped += 1
