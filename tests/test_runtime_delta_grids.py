@@ -10,21 +10,16 @@ import os
 
 import numpy as np
 import pytest
-from transport_helpers import ManualClock, close_all, start_fleet, wait_until
+from runtime_helpers import Clock, agent_for
+from transport_helpers import close_all, start_fleet, wait_until
 
-from agent.config import AgentConfig
 from agent.runtime import storage
-from agent.runtime.agent import OPEN_REVISION_HOLD_S, Agent
+from agent.runtime.agent import OPEN_REVISION_HOLD_S
 from agent.slam.events import SubmapClosed, SubmapUpdated
 from agent.submap import UNKNOWN, Submap, SubmapId
 from protocol import envelope, keys
 
 pytestmark = pytest.mark.timeout(60)
-
-
-class Clock(ManualClock):
-    def to_wall(self, dt: float) -> float:
-        return dt
 
 
 def revision(seq: int, rev: int, stamp: float, seen: int, closed: bool = False,
@@ -39,19 +34,23 @@ def revision(seq: int, rev: int, stamp: float, seen: int, closed: bool = False,
                   revision=rev)
 
 
-def agent_for(agent_id: str, fleet: str, tmp_path, transport, clock, key_file=None,
-              budget: dict | None = None) -> Agent:
-    role = "robot" if agent_id.startswith("r") else "gcs"
-    raw = {"fleet": {"name": fleet}, "agent": {"id": agent_id, "role": role},
-           "store": {"path": str(tmp_path / f"{agent_id}.sqlite")}, "budget": budget or {}}
-    if role == "robot":
-        raw["sensors"] = {"source": "sim", "scenario": "small", "robot": agent_id}
-    if key_file is not None:
-        raw["security"] = {"fleet_key": str(key_file)}
-    agent = Agent(AgentConfig.model_validate(raw), clock=clock)
-    agent.store = storage.open_store(agent.cfg.store.path)
-    agent.transport = transport
-    return agent
+async def open_then_close(r1, tr1, gcs, clock, grid: str, close_after_s: float = 1.0,
+                          grow: int = 4) -> Submap:
+    """r1 publishes revision 1 of submap 0 (open, in full once the hold is over), then, after
+    ``close_after_s``, the closed revision 2 (``grow`` columns wider); returns the closed one
+    once ``gcs`` holds it."""
+    await asyncio.sleep(0.5)  # subscriptions known on both sides
+    clock.t = 5.0
+    r1._produce(SubmapUpdated(revision(0, 1, 5.0, 100)))
+    clock.t += OPEN_REVISION_HOLD_S + 0.1
+    r1._release_held()  # still open after the hold: rev 1 goes out, in full
+    assert await wait_until(lambda: gcs.store.get(grid) is not None)
+    assert await tr1.flush(5.0)
+    clock.t += close_after_s
+    final = revision(0, 2, clock.t, 120, closed=True, grow=grow)
+    r1._produce(SubmapClosed(final))
+    assert await wait_until(lambda: gcs.store.get(grid).revision == 2)
+    return final
 
 
 @pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
@@ -78,17 +77,7 @@ def test_revision_after_a_published_one_goes_as_a_delta_and_is_stored_in_full(tm
         tgcs.subscribe(keys.fleet_all(fleet), on)
         grid = keys.submap_grid(fleet, "r1", 0)
         try:
-            await asyncio.sleep(0.5)  # subscriptions known on both sides
-            clock.t = 5.0
-            r1._produce(SubmapUpdated(revision(0, 1, 5.0, 100)))
-            clock.t += OPEN_REVISION_HOLD_S + 0.1
-            r1._release_held()  # still open after the hold: rev 1 goes out, in full
-            assert await wait_until(lambda: gcs.store.get(grid) is not None)
-            assert await tr1.flush(5.0)
-            clock.t += 1.0
-            final = revision(0, 2, clock.t, 120, closed=True, grow=4)
-            r1._produce(SubmapClosed(final))
-            assert await wait_until(lambda: gcs.store.get(grid).revision == 2)
+            final = await open_then_close(r1, tr1, gcs, clock, grid)
 
             assert r1.deltas["sent"] == 1 and r1.deltas["resolved"] == 0
             assert r1.deltas["bytes"] < 0.7 * r1.deltas["full_bytes"]
@@ -126,16 +115,7 @@ def test_with_delta_grids_off_every_revision_goes_in_full(tmp_path):
         tgcs.subscribe(keys.fleet_all(fleet), on)
         grid = keys.submap_grid(fleet, "r1", 0)
         try:
-            await asyncio.sleep(0.5)
-            clock.t = 5.0
-            r1._produce(SubmapUpdated(revision(0, 1, 5.0, 100)))
-            clock.t += OPEN_REVISION_HOLD_S + 0.1
-            r1._release_held()
-            assert await wait_until(lambda: gcs.store.get(grid) is not None)
-            assert await tr1.flush(5.0)
-            clock.t += 1.0
-            r1._produce(SubmapClosed(revision(0, 2, clock.t, 120, closed=True, grow=4)))
-            assert await wait_until(lambda: gcs.store.get(grid).revision == 2)
+            await open_then_close(r1, tr1, gcs, clock, grid)
             assert r1.deltas["sent"] == 0 and len(live) == 2
             assert not any(envelope.decode(p).body.is_delta for p in live)
             assert gcs.store.get(grid).payload == r1.store.get(grid).payload
@@ -160,15 +140,7 @@ def test_receiver_without_the_base_refuses_and_resync_brings_the_full_grid(tmp_p
         tgcs.subscribe(keys.fleet_all(fleet), lambda k, p: (gcs._on_sample(k, p),
                                                             live.append((k, p))))
         try:
-            await asyncio.sleep(0.5)
-            clock.t = 5.0
-            r1._produce(SubmapUpdated(revision(0, 1, 5.0, 100)))
-            clock.t += OPEN_REVISION_HOLD_S + 0.1
-            r1._release_held()
-            assert await wait_until(lambda: gcs.store.get(grid) is not None)
-            assert await tr1.flush(5.0)
-            r1._produce(SubmapClosed(revision(0, 2, clock.t, 120, closed=True)))
-            assert await wait_until(lambda: gcs.store.get(grid).revision == 2)
+            await open_then_close(r1, tr1, gcs, clock, grid, close_after_s=0.0, grow=0)
             delta_key, delta = next((k, p) for k, p in reversed(live) if k == grid)
             assert envelope.decode(delta).body.is_delta
 

@@ -7,21 +7,16 @@ import asyncio
 
 import numpy as np
 import pytest
-from transport_helpers import ManualClock, close_all, declarations_reached, start_fleet, wait_until
+from runtime_helpers import Clock, agent_for
+from transport_helpers import close_all, declarations_reached, start_fleet, wait_until
 
-from agent.config import AgentConfig
 from agent.runtime import storage
-from agent.runtime.agent import MIN_CHANGED_CELLS, OPEN_REVISION_HOLD_S, Agent
+from agent.runtime.agent import MIN_CHANGED_CELLS, OPEN_REVISION_HOLD_S
 from agent.slam.events import SubmapClosed, SubmapUpdated
 from agent.submap import UNKNOWN, Submap, SubmapId
 from protocol import envelope, keys
 
 pytestmark = pytest.mark.timeout(60)
-
-
-class Clock(ManualClock):
-    def to_wall(self, dt: float) -> float:
-        return dt
 
 
 def revision(seq: int, rev: int, stamp: float, seen: int, closed: bool = False) -> Submap:
@@ -46,14 +41,7 @@ def test_open_revisions_are_held_superseded_or_released(tmp_path):
 
         peer.subscribe(keys.fleet_all(fleet), on)
         await declarations_reached(r1, peer)
-        cfg = AgentConfig.model_validate({"fleet": {"name": fleet},
-                                          "agent": {"id": "r1", "role": "robot"},
-                                          "sensors": {"source": "sim", "scenario": "small",
-                                                      "robot": "r1"},
-                                          "store": {"path": str(tmp_path / "r1.sqlite")}})
-        agent = Agent(cfg, clock=clock)
-        agent.store = storage.open_store(cfg.store.path)
-        agent.transport = r1
+        agent = agent_for("r1", fleet, tmp_path, r1, clock)
         grid0 = keys.submap_grid(fleet, "r1", 0)
         try:
             # submap 0: an open revision, closed within the hold: only the closed one goes out
@@ -103,14 +91,7 @@ def test_a_still_robot_sends_its_pose_as_a_heartbeat_only(tmp_path):
     async def main():
         clock = Clock(0.0)
         (r1,) = await start_fleet(["r1"], clock=clock, budget_bps=None)
-        cfg = AgentConfig.model_validate({"fleet": {"name": r1.fleet},
-                                          "agent": {"id": "r1", "role": "robot"},
-                                          "sensors": {"source": "sim", "scenario": "small",
-                                                      "robot": "r1"},
-                                          "store": {"path": str(tmp_path / "r1.sqlite")}})
-        agent = Agent(cfg, clock=clock)
-        agent.store = storage.open_store(cfg.store.path)
-        agent.transport = r1
+        agent = agent_for("r1", r1.fleet, tmp_path, r1, clock)
         sid = SubmapId("r1", 0)
         try:
             for i in range(12):  # parked for 12 s at the 1 Hz pose rate

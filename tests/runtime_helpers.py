@@ -1,0 +1,34 @@
+"""Agents of the real runtime on transports a test made (``transport_helpers.start_fleet``),
+driven by a manual clock: the pieces the runtime tests share."""
+
+from __future__ import annotations
+
+from transport_helpers import ManualClock
+
+from agent.config import AgentConfig
+from agent.runtime import storage
+from agent.runtime.agent import Agent
+
+
+class Clock(ManualClock):
+    """A manual clock whose wall time is its clock time (no scaling of waits)."""
+
+    def to_wall(self, dt: float) -> float:
+        return dt
+
+
+def agent_for(agent_id: str, fleet: str, tmp_path, transport, clock, key_file=None,
+              budget: dict | None = None) -> Agent:
+    """An :class:`Agent` (robot if the id starts with ``r``, else GCS) with its store in
+    ``tmp_path`` and ``transport`` as its session, not started: tests call its paths."""
+    role = "robot" if agent_id.startswith("r") else "gcs"
+    raw = {"fleet": {"name": fleet}, "agent": {"id": agent_id, "role": role},
+           "store": {"path": str(tmp_path / f"{agent_id}.sqlite")}, "budget": budget or {}}
+    if role == "robot":
+        raw["sensors"] = {"source": "sim", "scenario": "small", "robot": agent_id}
+    if key_file is not None:
+        raw["security"] = {"fleet_key": str(key_file)}
+    agent = Agent(AgentConfig.model_validate(raw), clock=clock)
+    agent.store = storage.open_store(agent.cfg.store.path)
+    agent.transport = transport
+    return agent
