@@ -148,3 +148,50 @@ def test_a_localised_laser_pose_is_not_taken_for_a_mount(tmp_path):
     scans = [r for r in read_carmen(_write(tmp_path, lines), rep) if isinstance(r, LaserScan)]
     assert [s.sensor_pose for s in scans] == [(0.12, 0.0, 0.0)] * 2
     assert len(rep.notes) == 1 and "robot_frontlaser_offset" in rep.notes[0]
+
+
+@pytest.mark.parametrize(("n", "step_deg"), [(180, 1.0), (181, 1.0), (360, 0.5), (361, 0.5),
+                                             (401, 0.25), (91, 2.0)])
+def test_flaser_beam_geometry_follows_the_beam_count(tmp_path, n, step_deg):
+    # CARMEN's SICK guess: the odd counts span exactly 180 deg, the even ones drop the last beam;
+    # a 361-beam scan is 0.5 deg steps, never 180/361.
+    ranges = " ".join(["2.0"] * n)
+    line = f"FLASER {n} {ranges} 0 0 0 0 0 0 1.0 nohost 0.1"
+    scan = [r for r in read_carmen(_write(tmp_path, [line])) if isinstance(r, LaserScan)][0]
+    half = 50.0 if n == 401 else 90.0  # 401 beams: the SICK's 100 deg mode
+    assert np.degrees(scan.angle_min) == pytest.approx(-half)
+    assert np.degrees(scan.angle_increment) == pytest.approx(step_deg)
+    last = np.degrees(scan.angles[-1])
+    assert last == pytest.approx(half if n % 2 else half - step_deg)
+
+
+def test_no_return_readings_become_inf_and_zero_stays_zero(tmp_path):
+    # 50 m (the default maximum), beyond it, the SICK cm- and mm-mode error codes are no
+    # returns; 8.185 m (a real distance in cm mode) and 0 (too close) are not.
+    values = [1.0, 50.0, 51.15, 81.91, 81.83, 32.767, 8.185, 0.0] + [2.0] * 172
+    line = f"FLASER 180 {' '.join(map(str, values))} 0 0 0 0 0 0 1.0 nohost 0.1"
+    scan = [r for r in read_carmen(_write(tmp_path, [line])) if isinstance(r, LaserScan)][0]
+    assert np.isinf(scan.ranges[1:6]).all()
+    assert scan.ranges[0] == 1.0 and scan.ranges[6] == pytest.approx(8.185)
+    assert scan.ranges[7] == 0.0
+    assert scan.valid_mask()[[0, 6]].all() and not scan.valid_mask()[1:6].any()
+    assert not scan.valid_mask()[7]
+
+
+def test_robotlaser_uses_its_own_geometry_and_max_range(tmp_path):
+    # 0.5 deg steps from -45 deg, maximum 8 m: 8.0 and 9.0 are no returns.
+    line = ("ROBOTLASER1 0 -0.785398 1.570796 0.0087266 8.0 0.01 0 4 1.0 7.9 8.0 9.0 0 "
+            "0.0 0.0 0.0 0.0 0.0 0.0 0.5 0.1 0.3 0.2 0.0 6.0 nohost 0.1")
+    rep = CarmenReport()
+    scan = [r for r in read_carmen(_write(tmp_path, [line]), rep) if isinstance(r, LaserScan)][0]
+    assert rep.ok, rep.summary()
+    assert scan.angle_min == pytest.approx(-np.pi / 4)
+    assert np.degrees(scan.angle_increment) == pytest.approx(0.5, rel=1e-4)
+    assert list(np.isinf(scan.ranges)) == [False, False, True, True]
+
+
+def test_neff_lines_of_the_corrected_logs_are_ignored(tmp_path):
+    rep = CarmenReport()
+    out = list(read_carmen(_write(tmp_path, ["NEFF 13.75 nohost 0", FLASER.format(t="1.0")]),
+                           rep))
+    assert rep.ok and rep.ignored == {"NEFF": 1} and len(out) == 2

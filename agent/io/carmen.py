@@ -9,7 +9,17 @@ buffer of ``reorder_window`` seconds and come out in stamp order.
 FLASER/RLASER carry the laser pose and the odometry pose of the robot at the scan; the odometry
 pose becomes an :class:`Odometry` reading with the scan's stamp (emitted just before the scan),
 and the laser's offset from the robot (``relative(odometry, laser)``) becomes the scan's
-``sensor_pose``. A FLASER of N beams covers 180 degrees: beam k points at -90 deg + k * 180/N deg.
+``sensor_pose``. FLASER/RLASER lines do not say their beam geometry; it follows from the beam count
+as CARMEN's own reader guesses it for a SICK (``beam_geometry``): 181 or 180 beams 1 deg apart,
+361 or 360 beams 0.5 deg apart, the first at -90 deg (the even counts drop the SICK's last beam);
+401 or 400 beams 0.25 deg apart from -50 deg (the 100 deg mode); any other count spreads 180 deg
+over N - 1 steps. ROBOTLASER
+and RAWLASER lines carry their own start angle and resolution, which are used as written.
+
+No-return readings: a beam at or beyond the scanner's maximum range, and a beam holding one of
+the SICK LMS error codes (the top ten values of its 13-bit cm or 15-bit mm range word, e.g.
+81.91 or 32.767 m: "no echo", "dazzled", ...), are written as ``inf``, which the front-end treats
+as missing data; zero readings stay zero (too close / invalid) and are ignored.
 
 A malformed line is recorded in the :class:`CarmenReport` with its line number and reason, and
 reading goes on; nothing is silently dropped.
@@ -34,7 +44,7 @@ log = logging.getLogger(__name__)
 
 IGNORED = frozenset({"SYNC", "TRUEPOS", "NMEA-GGA", "NMEA-RMC", "GPS-GGA", "GPS-RMC", "SONAR",
                      "BUMPER", "SCANMARK", "POSITIONLASER", "VECTORMOVE", "ROBOTVELOCITY",
-                     "IMU", "FLASER3D", "RAWLASER3D"})
+                     "IMU", "FLASER3D", "RAWLASER3D", "NEFF"})
 """Message types this reader knows and deliberately skips (counted, not errors)."""
 
 
@@ -74,6 +84,40 @@ class CarmenReport:
 
 class _Malformed(ValueError):
     pass
+
+
+_SICK_ERROR_BANDS = ((81.81, 81.915), (32.757, 32.7675))
+"""Ranges (m) that a SICK LMS writes instead of a distance: the top ten codes of its range word
+(8181-8191 cm in cm mode, 32757-32767 mm in the 32 m mm mode) mean no echo, dazzling and the
+like. The 8 m and 16 m mm modes' codes (8.181-8.191, 16.373-16.383 m) are left alone: in a cm-mode
+log those are real distances."""
+
+
+def beam_geometry(n: int) -> tuple[float, float]:
+    """``(angle_min, angle_increment)`` of a FLASER/RLASER scan of ``n`` beams (rad): CARMEN's
+    guess for a SICK (``carmen_laser_guess_angle_increment``): 1 or 0.5 deg steps for 180/181
+    and 360/361 beams, else 180 deg over ``n - 1`` steps, the first beam at -90 deg; 400/401
+    beams are the SICK's 100 deg mode (0.25 deg steps from -50 deg)."""
+    if n in (180, 181):
+        inc = math.pi / 180.0
+    elif n in (360, 361):
+        inc = math.pi / 360.0
+    elif n in (400, 401):
+        return -math.radians(50.0), math.pi / 720.0  # the SICK's 100 deg mode, centred
+    else:
+        inc = math.pi / max(n - 1, 1)
+    return -math.pi / 2, inc
+
+
+def no_returns_as_inf(ranges: np.ndarray, range_max: float) -> np.ndarray:
+    """float32 ranges with every no-return reading (at or beyond ``range_max``, or a SICK error
+    code, see ``_SICK_ERROR_BANDS``) replaced by ``inf``."""
+    r = ranges.astype(np.float32)
+    bad = r >= range_max
+    for lo, hi in _SICK_ERROR_BANDS:
+        bad |= (r >= lo) & (r <= hi)
+    r[bad] = np.inf
+    return r
 
 
 def _offset(robot: np.ndarray, laser: np.ndarray) -> tuple[float, float, float]:
@@ -157,10 +201,10 @@ class _Parser:
         # Beams span 180 deg about the laser's heading; a rear laser whose logged pose was not
         # turned round still looks backwards.
         backwards = rear and abs(mount[2]) < np.pi / 2
-        scan = LaserScan(stamp=stamp, ranges=v[1:1 + n].astype(np.float32),
-                         angle_min=np.pi / 2 if backwards else -np.pi / 2,
-                         angle_increment=np.pi / max(n, 1), range_max=range_max,
-                         sensor_pose=mount)
+        angle_min, inc = beam_geometry(n)
+        scan = LaserScan(stamp=stamp, ranges=no_returns_as_inf(v[1:1 + n], range_max),
+                         angle_min=angle_min + np.pi if backwards else angle_min,
+                         angle_increment=inc, range_max=range_max, sensor_pose=mount)
         return [Odometry(stamp=stamp, pose=tuple(poses[3:].tolist())), scan]
 
     def mount(self, what: str, odom: np.ndarray, laser: np.ndarray
@@ -201,6 +245,9 @@ class _Parser:
             raise _Malformed(f"{what}: header incomplete")
         n = _count(v, 7, f"{what} num_readings")
         m = _count(v, 8 + n, f"{what} num_remissions")
+        if not (0.0 < v[3] < math.pi / 8 and v[4] > 0.0):
+            raise _Malformed(f"{what}: implausible header (resolution {v[3]} rad, "
+                             f"max_range {v[4]} m)")
         return v[:7], v[8:8 + n], v[9 + n + m:], stamp
 
     def robotlaser(self, tokens: list[str]) -> list[SensorReading]:
@@ -208,8 +255,8 @@ class _Parser:
         what = tokens[0]
         head, ranges, rest, stamp = self._laser_body(tokens)
         _need(rest, 11, f"{what} after the remissions")
-        scan = LaserScan(stamp=stamp, ranges=ranges.astype(np.float32), angle_min=head[1],
-                         angle_increment=head[3], range_max=head[4],
+        scan = LaserScan(stamp=stamp, ranges=no_returns_as_inf(ranges, head[4]),
+                         angle_min=head[1], angle_increment=head[3], range_max=head[4],
                          sensor_pose=self.mount(what, rest[3:6], rest[:3]))
         return [Odometry(stamp=stamp, pose=tuple(rest[3:6].tolist())), scan]
 
@@ -217,8 +264,8 @@ class _Parser:
         what = tokens[0]
         head, ranges, rest, stamp = self._laser_body(tokens)
         _need(rest, 0, f"{what} after the remissions")
-        return [LaserScan(stamp=stamp, ranges=ranges.astype(np.float32), angle_min=head[1],
-                          angle_increment=head[3], range_max=head[4])]
+        return [LaserScan(stamp=stamp, ranges=no_returns_as_inf(ranges, head[4]),
+                          angle_min=head[1], angle_increment=head[3], range_max=head[4])]
 
     def param(self, tokens: list[str]) -> list[SensorReading]:
         if len(tokens) < 3:
