@@ -21,7 +21,8 @@ from agent.slam import (
     SubmapClosed,
     SubmapUpdated,
 )
-from agent.submap import OCCUPIED_THRESHOLD, UNKNOWN
+from agent.slam.options import GridOptions
+from agent.submap import FREE_THRESHOLD, OCCUPIED_THRESHOLD, UNKNOWN
 
 
 @pytest.fixture(scope="module")
@@ -187,3 +188,32 @@ def test_no_gps_without_datum_and_gps_ignored_indoors() -> None:
     assert slam.add(GpsFix(stamp=0.0, easting=1.0, northing=2.0, hdop=0.8, satellites=10)) == []
     with pytest.raises(ValueError, match="datum"):
         LocalSlam("r5", datum=(np.nan, 0.0))
+
+
+@pytest.mark.parametrize("no_return", [np.inf, 20.0, 25.0])
+def test_a_no_return_frees_at_most_the_missing_data_length_and_marks_nothing(no_return) -> None:
+    """Beams that returned nothing (inf, or at/beyond range_max) are missing data: free space up
+    to ``missing_data_ray_length`` along them, never an obstacle; returns still draw walls."""
+    length = 4.0
+    grid = GridOptions(missing_data_ray_length=length)
+    slam = LocalSlam("r6", LocalSlamOptions(grid=grid))
+    n = 181
+    ranges = np.full(n, no_return, np.float32)
+    ranges[:40] = 3.0  # a wall arc at 3 m on the right, nothing seen elsewhere
+    for k in range(6):
+        slam.add(Odometry(stamp=float(k), pose=(0.0, 0.0, 0.0)))
+        slam.add(LaserScan(stamp=float(k), ranges=ranges, angle_min=-np.pi / 2,
+                           angle_increment=np.pi / (n - 1), range_max=20.0))
+    sub = slam.render()
+    rows, cols = np.indices(sub.occupancy.shape)
+    x = sub.origin[0] + (cols + 0.5) * sub.resolution
+    y = sub.origin[1] + (rows + 0.5) * sub.resolution
+    dist, bearing = np.hypot(x, y), np.arctan2(y, x)
+    sector = bearing > np.deg2rad(-90 + 40 + 3)  # the no-return beams, away from the wall arc
+    occupied = sub.occupancy > OCCUPIED_THRESHOLD
+    free = sub.occupancy < FREE_THRESHOLD
+    assert not (occupied & sector).any()
+    assert (free & sector & (dist > length - 0.5)).any()  # free up to the set length ...
+    assert not (free & sector & (dist > length + sub.resolution * 1.5)).any()  # ... no further
+    wall = occupied & (np.abs(dist - 3.0) < 0.2) & (bearing < np.deg2rad(-55))
+    assert wall.sum() >= 10

@@ -247,7 +247,8 @@ class LocalSlam:
         no_return = ~valid & ~(np.isfinite(ranges) & (ranges <= scan.range_min))
         free = np.where(valid, r - o.grid.free_stop, 0.0)
         free = np.where(moving, r - self._mover_radius, free)
-        free = np.where(no_return, min(scan.range_max, o.grid.max_range), free)
+        missing = min(scan.range_max, o.grid.max_range, o.grid.missing_data_ray_length)
+        free = np.where(no_return, missing, free)
         ref_hit = hit & (r <= o.registration.reference_max_range)
         grid_hit = r[ref_hit] <= o.grid.max_range
         scan_data = ((sx, sy), dirs, free, ends[ref_hit], grid_hit)

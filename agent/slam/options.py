@@ -110,6 +110,12 @@ class GridOptions:
     """Laser returns and free space beyond this range (m) are not integrated: far cells are
     poorly localised and cost bandwidth (the paper's submaps are about 25 m x 25 m; 15 m plus
     the 4 m of travel keeps a submap near 400 kB raw, ~2.5 kB on the wire)."""
+    missing_data_ray_length: float = 15.0
+    """A beam that returned nothing (no echo: nothing within range, or glass, a dark or
+    specular surface) frees this many metres (m, at most ``max_range``) and never marks an
+    obstacle (Cartographer's ``missing_data_ray_length``). The default trusts the sensor up to
+    the grid's range, as the simulator's ideal laser deserves; real scanners get less
+    (``agent.replay.profile``)."""
     hit_log_odds: float = 0.85
     miss_log_odds: float = -0.4
     min_log_odds: float = -2.0
