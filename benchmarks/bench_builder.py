@@ -128,11 +128,6 @@ def _big_area(n: int, seed: int) -> dict:
 
 
 def run(argv: list[str]) -> dict:
-    misplaced = [a for a in argv if a in ("--json", "--record")]
-    if misplaced:
-        # `magicmap bench NAME --json` hands --json to the benchmark (argparse REMAINDER)
-        raise SystemExit(f"magicmap bench builder: {' '.join(misplaced)} must come before the "
-                         f"name: magicmap bench {' '.join(misplaced)} builder")
     ap = argparse.ArgumentParser(prog="magicmap bench builder")
     ap.add_argument("--submaps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
@@ -225,7 +220,8 @@ def markdown(r: dict) -> str:
          f"{b['window_m'][0]:.0f} m x {b['window_m'][1]:.0f} m, "
          f"{b['submaps_in_window']} submaps uploaded",
          f"{b['peak_mb']:.0f} MiB",
-         f"whole area at once: {b['whole_area_would_need_mb']:.0f} MiB",
+         f"computed, not measured: the whole area at once would need "
+         f"{b['whole_area_would_need_mb']:.0f} MiB",
          f"limit {b['memory_limit_mb']:.0f} MiB + submap store"),
         (f"cold first render: pipelines, {r['upload_mb']:.0f} MiB of submap cells uploaded",
          f"{r['cold_ms']:.0f} ms", "", ""),

@@ -38,8 +38,6 @@ def run(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--scale", type=float, default=None)
     ap.add_argument("--no-dropout", action="store_true")
     ap.add_argument("--no-survey", action="store_true")
-    ap.add_argument("--record", action="store_true")  # accepted after the name too
-    ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     runs: dict[str, Any] = {"machine": machine(), "scenario": args.scenario}
     variants = [("clean", None, False)]
@@ -54,12 +52,6 @@ def run(argv: list[str]) -> dict[str, Any]:
                                  surveyed_start=survey))
         runs[name] = {k: r.get(k) for k in KEYS}
         runs[name]["run_dir"] = r.get("run_dir")
-    if args.record:  # flags after the name reach the benchmark (as bench_optimizer notes)
-        from benchmarks import common
-
-        rest = [a for a in argv if a not in ("--record", "--json")]
-        common.record(ROOT, "demo", markdown(runs),
-                      " ".join(["magicmap bench demo", *rest]).strip())
     return runs
 
 
@@ -134,9 +126,9 @@ def markdown(res: dict[str, Any]) -> str:
         return _f(n * 8 / 1000.0 / secs)
 
     row("of it: submap grids / metas (kbit/s)", lambda r: f"{kinds(r, {'submap_grid'})} / "
-        f"{kinds(r, {'submap_meta'})}", "front-end's own estimate: grids 6.37, meta 0.37")
+        f"{kinds(r, {'submap_meta'})}", "")
     row("of it: constraints / robot poses (kbit/s)", lambda r: f"{kinds(r, {'constraint'})} / "
-        f"{kinds(r, {'robot_pose'})}", "front-end: constraints 0.84, poses 0.99")
+        f"{kinds(r, {'robot_pose'})}", "")
     row("of it: resync: replies to peers / own queries (kbit/s)",
         lambda r: f"{kinds(r, ITEM_AND_DIGEST, 'reply:')} / "
         f"{kinds(r, ITEM_AND_DIGEST, 'query:')}", "")

@@ -45,9 +45,6 @@ def _args(argv: list[str]) -> argparse.Namespace:
                     help="per-agent send budget of the load fleet (the synthetic routes make "
                          "~15 kbit/s of grids per robot)")
     ap.add_argument("--out", type=Path, default=None, help="keep run folders here")
-    ap.add_argument("--reuse", type=Path, default=None,
-                    help="a previous --json output: its results stand in for scenarios not "
-                         "in --only (the report says which)")
     return ap.parse_args(argv)
 
 
@@ -60,16 +57,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     out = a.out or Path(tempfile.mkdtemp(prefix="bench-faults-"))
     ok, why = available()
     res: dict[str, Any] = {"machine": machine(), "netns": ok, "netns_reason": why,
-                           "results": {}, "seconds": {}, "reused": []}
-    if a.reuse is not None:
-        import json
-
-        prev = json.loads(a.reuse.read_text())
-        for name, v in prev.get("results", {}).items():
-            if name not in only:
-                res["results"][name] = v
-                res["seconds"][name] = prev.get("seconds", {}).get(name, 0.0)
-                res["reused"].append(name)
+                           "results": {}, "seconds": {}}
     for name in only:
         if name in ("dropout", "gcs", "crash", "cap") and not ok:
             res["results"][name] = {"skipped": why}
@@ -184,6 +172,12 @@ def _f(v: Any, nd: int = 1) -> str:
     return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
 
 
+def _converged(x: dict[str, Any]) -> str:
+    """When the fleet's digests became equal, or that they never did before the settle limit."""
+    t = x.get("converged_at_s")
+    return f"{t:.0f} s" if t is not None else "**not reached** before the settle limit"
+
+
 def markdown(r: dict[str, Any]) -> str:
     how = ("real network namespaces (veth + bridge, tbf cap)" if r["netns"]
            else "skipped: " + r["netns_reason"])
@@ -241,8 +235,8 @@ def markdown(r: dict[str, Any]) -> str:
         L += [f"| load: {x['robots']} robots + GCS, {_f(x['robot_seconds'], 0)} s robot time "
               f"at {x['clock_scale']}x | nothing lost / closed submaps | {x['nothing_lost']} / "
               f"{x['closed_submaps']} | all |",
-              f"| | every agent's digest equal, robot time | {_f(x.get('converged_at_s'), 0)}"
-              f" s | after the routes end at {_f(x['robot_seconds'], 0)} s |",
+              f"| | every agent's digest equal, robot time | {_converged(x)} | after the "
+              f"routes end at {_f(x['robot_seconds'], 0)} s |",
               f"| | cycles run / expected: min, median | {_f(x['cycle_rate_min'], 2)}, "
               f"{_f(x['cycle_rate_median'], 2)} | 1.0 |",
               f"| | GCS RSS start / max / end | {_f((x['gcs_rss_mb'] or {}).get('start_mb'), 0)}"
@@ -253,9 +247,6 @@ def markdown(r: dict[str, Any]) -> str:
               f"{_f(x.get('robot_rss_growth_mb', x.get('robot_rss_growth_second_half_mb')), 0)}"
               f" MB | grows with the map only |",
               f"| | wall time | {_f(x['wall_s'], 0)} s | |"]
-    if r.get("reused"):
-        L += ["", f"Sections {', '.join(r['reused'])} are from the previous run of this "
-              "benchmark on the same machine (`--reuse`); the others were measured now."]
     L += ["", "Goodput counts each published byte once; in Zenoh's peer mesh a put travels to "
           "every subscriber over its own TCP link, so the shared link carries several times "
           "the goodput (plus framing, resync replies and TCP resends).",

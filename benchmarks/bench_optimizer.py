@@ -216,10 +216,6 @@ def run(argv: list[str]) -> dict[str, Any]:
     p.add_argument("--repeats", type=int, default=3, help="timed runs per solver and dataset")
     p.add_argument("--cycles", type=int, default=30, help="incremental cycles to time")
     p.add_argument("--only", nargs="*", default=None, help="subset of dataset names")
-    # `magicmap bench optimizer --record` hands flags after the name to the benchmark (see the
-    # report to the lead); accept them here so `make bench` works, and record ourselves.
-    p.add_argument("--record", action="store_true", help=argparse.SUPPRESS)
-    p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     root = _datasets_dir()
     out: dict[str, Any] = {"machine": machine(), "datasets": {}}
@@ -239,12 +235,6 @@ def run(argv: list[str]) -> dict[str, Any]:
     out["incremental_fixed"] = fix
     out["paper_incremental_ms"] = PAPER_INCREMENTAL_MS
     out["paper_incremental_fixed_ms"] = PAPER_INCREMENTAL_FIXED_MS
-    if args.record:
-        from benchmarks import common
-
-        rest = [a for a in argv if a not in ("--record", "--json")]
-        common.record(Path(__file__).resolve().parents[1], "optimizer", markdown(out),
-                      " ".join(["magicmap bench optimizer", *rest]).strip())
     return out
 
 

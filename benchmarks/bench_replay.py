@@ -68,31 +68,6 @@ def replay_one(log: str, robots: int, profile: str, duration: float | None,
     }
 
 
-def _from_replay_json(path: Path) -> dict[str, Any]:
-    """A run measured by ``magicmap replay LOG --json`` (the file holds its output line and
-    optionally a first line ``# <the exact command>``)."""
-    import json
-
-    text = path.read_text().splitlines()
-    command = text[0][2:] if text and text[0].startswith("# ") else ""
-    d = json.loads(text[-1])
-    log = Path(d.get("log", path.stem)).name.split(".")[0]
-    wall, cpu = d["wall_s"], d.get("cpu_s")
-    return {
-        "log": log, "robots": d.get("robots", 1), "loop_closure": True,
-        "trans_err_mean": d["trans_err_mean"], "trans_err_std": d["trans_err_std"],
-        "rot_err_mean_deg": d["rot_err_mean_deg"], "rot_err_std_deg": d["rot_err_std_deg"],
-        "relations": d.get("relations", 0), "relations_unmatched": d.get("relations_unmatched", 0),
-        "scans": d["scans"], "submaps": d["submaps"], "loop_closures": d["loop_closures"],
-        "inter_robot": d.get("inter_robot_closures", 0), "joined": d.get("joined", True),
-        "data_s": d["data_s"], "wall_s": wall, "cpu_s": cpu if cpu is not None else float("nan"),
-        "speed_wall": d["data_s"] / wall,
-        "speed_cpu": d["data_s"] / cpu if cpu else float("nan"),
-        "stage_s": d.get("stage_s", {}), "load_avg": d.get("load_avg", float("nan")),
-        "replay_command": command,
-    }
-
-
 def run(argv: list[str]) -> dict[str, Any]:
     ap = argparse.ArgumentParser(prog="bench replay")
     ap.add_argument("--logs", default="intel,aces")
@@ -102,15 +77,7 @@ def run(argv: list[str]) -> dict[str, Any]:
                     help="replay only the first S seconds of each log (quick checks)")
     ap.add_argument("--no-baseline", action="store_true",
                     help="skip the odometry-only (no loop closure) baseline replays")
-    ap.add_argument("--from", dest="from_files", default=None,
-                    help="comma-separated JSON outputs of `magicmap replay --json` to record "
-                         "instead of replaying here (e.g. full logs measured earlier)")
     a = ap.parse_args(argv)
-    if a.from_files:
-        runs = [_from_replay_json(Path(f)) for f in a.from_files.split(",")]
-        return {"machine": machine(), "profile": a.profile, "duration": a.duration,
-                "published": PUBLISHED, "runs": runs,
-                "command": "magicmap bench --record replay " + " ".join(argv)}
     runs = []
     for log in a.logs.split(","):
         if not a.no_baseline:
@@ -118,15 +85,13 @@ def run(argv: list[str]) -> dict[str, Any]:
         for n in (int(x) for x in a.robots.split(",")):
             runs.append(replay_one(log, n, a.profile, a.duration))
     return {"machine": machine(), "profile": a.profile, "duration": a.duration,
-            "published": PUBLISHED, "runs": runs,
-            "command": "magicmap bench --record replay " + " ".join(argv)}
+            "published": PUBLISHED, "runs": runs}
 
 
 def markdown(result: dict[str, Any]) -> str:
     lines = [
-        f"Command: `{result['command'].strip()}`; profile `{result['profile']}` for every log; "
-        f"machine: {result['machine']} (shared with other work; `load` = 1-minute load "
-        "average at the end of the replay).",
+        f"Profile `{result['profile']}` for every log (`load` = 1-minute load average at the "
+        "end of the replay: the machine is shared).",
         "",
         "Relations error (Kümmerle et al. 2009), mean ± std over the relations whose two scans "
         "have poses (every scan gets one); published figures from the datasets README.",
@@ -151,10 +116,6 @@ def markdown(result: dict[str, Any]) -> str:
             f"| {r['loop_closures']} ({r['inter_robot']}) | {'yes' if r['joined'] else 'NO'} "
             f"| {r['data_s']:.0f} | {r['wall_s']:.1f} ({r['speed_wall']:.1f}x) "
             f"| {r['cpu_s']:.1f} ({r['speed_cpu']:.1f}x) | {r['load_avg']:.1f} |")
-    measured = [r["replay_command"] for r in result["runs"] if r.get("replay_command")]
-    if measured:
-        lines += ["", "Rows measured by these `magicmap replay` commands (same code and profile), "
-                  "recorded with `--from`:", ""] + [f"- `{c}`" for c in measured]
     if any(not r.get("joined", True) for r in result["runs"] if "missing" not in r):
         lines += ["", "A row with joined = NO: the robots were never joined, so their components "
                   "stay parked 10 km apart in the graph's frame and the relations error across "

@@ -60,6 +60,11 @@ def run(args: argparse.Namespace) -> int:
         else:
             rest.append(arg)
     args.rest = rest
+    if args.record and rest:
+        print(f"magicmap bench: --record writes docs/BENCHMARKS.md, which holds only runs with "
+              f"default arguments (what `make bench` reproduces); drop --record to run "
+              f"{args.name} with {' '.join(rest)}", file=sys.stderr)
+        return 2
     module = importlib.import_module(f"benchmarks.bench_{args.name}")
     result = module.run(list(args.rest))
     if args.json:
@@ -67,6 +72,5 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(module.markdown(result))
     if args.record:
-        command = "magicmap bench " + " ".join([args.name, *args.rest]).strip()
-        common.record(root, args.name, module.markdown(result), command)
+        common.record(root, args.name, module.markdown(result), f"magicmap bench {args.name}")
     return 0

@@ -44,7 +44,7 @@ def dropout(run_dir: Path, opts: FleetOptions, robot: str = "r2",
         r = _end_state(f, conv)
     st = r["stores"]
     lat_all = analysis.spread_latencies(st, opts.scale)
-    others = {a: h for a, h in st.items()}
+    others = {a: h for a, h in st.items() if a != robot}  # the robots that stayed connected
     r.update({
         "down_s": down_s, "made_while_down": analysis.produced_between(st[robot], robot,
                                                                          down_wall, up_wall),
