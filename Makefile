@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed-stamp
 export XDG_RUNTIME_DIR ?= /tmp/magicmap-xdg
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test bench lint vulkan venv clean
+.PHONY: demo test bench lint vulkan iproute2 venv clean
 
 $(STAMP): pyproject.toml
 	@mkdir -p $(XDG_RUNTIME_DIR) && chmod 700 $(XDG_RUNTIME_DIR)
@@ -22,10 +22,13 @@ vulkan:
 	@bash deploy/ensure_vulkan.sh
 	@mkdir -p $(XDG_RUNTIME_DIR) && chmod 700 $(XDG_RUNTIME_DIR)
 
+iproute2:
+	@bash deploy/ensure_iproute2.sh
+
 demo: $(STAMP) vulkan
 	$(VENV)/bin/magicmap demo
 
-test: $(STAMP) vulkan
+test: $(STAMP) vulkan iproute2
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
 

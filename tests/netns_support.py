@@ -1,4 +1,4 @@
-"""Shared by the netns/hostile/auth/load tests: import the lab, skip cleanly without root.
+"""Shared by the netns/hostile/auth/load tests: import the lab; fail with the reason without it.
 
 The lab lives in ``deploy/netns`` (a source-tree tool, not part of the installed package), so the
 repository root is put on ``sys.path`` here.
@@ -19,10 +19,12 @@ from deploy.netns import NetnsLab, available  # noqa: E402
 
 
 def require_netns() -> None:
-    """Skip (with the reason) unless this process can create network namespaces."""
+    """Fail (with the reason) unless this process can create network namespaces: the netns
+    tests need root and iproute2, which ``make test`` installs (``deploy/ensure_iproute2.sh``)."""
     ok, why = available()
     if not ok:
-        pytest.skip(f"netns lab unavailable: {why}")
+        pytest.fail(f"netns lab unavailable: {why} (run the tests as root after "
+                    "`make test`'s install steps)", pytrace=False)
 
 
 __all__ = ["NetnsLab", "ROOT", "require_netns"]

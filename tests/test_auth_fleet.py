@@ -56,15 +56,27 @@ def _wait(pred, timeout_s: float = 3.0) -> bool:
 
 
 def _deliveries(listener_conf: zenoh.Config, sender_conf: zenoh.Config, fleet: str,
-                keys_to_put: list[str], settle_s: float = 1.0) -> list[str]:
-    """Keys the listener received when the sender put once on each of ``keys_to_put``."""
+                keys_to_put: list[str], settle_s: float = 1.0,
+                control_conf: zenoh.Config | None = None) -> tuple[list[str], bool]:
+    """Keys the listener received when the sender put once on each of ``keys_to_put``, and
+    whether the sender's session ever reached the listener.
+
+    With ``control_conf`` (a member's config) a control sender first proves the listener is up
+    and delivering, so an empty answer means refused, not never listening."""
     got: list[str] = []
     with zenoh.open(listener_conf) as a:
         sub = a.declare_subscriber(f"magicmap/{fleet}/**", lambda s: got.append(str(s.key_expr)))
+        if control_conf is not None:
+            control = f"magicmap/{fleet}/control"
+            with zenoh.open(control_conf) as c:
+                assert _wait(lambda: bool(list(c.info.peers_zid()))), "control never connected"
+                assert _wait(lambda: (c.put(control, b"x"), control in got)[1]), \
+                    "the listener delivered nothing from a member"
+            got.clear()
         with zenoh.open(sender_conf) as b:
             probe = f"magicmap/{fleet}/probe"
             # wait (bounded) until a session exists, then put the keys under test
-            _wait(lambda: bool(list(b.info.peers_zid())), settle_s)
+            connected = _wait(lambda: bool(list(b.info.peers_zid())), settle_s)
             for _ in range(3):
                 for k in keys_to_put:
                     b.put(k, b"x")
@@ -72,7 +84,7 @@ def _deliveries(listener_conf: zenoh.Config, sender_conf: zenoh.Config, fleet: s
             b.put(probe, b"x")
             _wait(lambda: probe in got, 0.6)
         sub.undeclare()
-    return got
+    return got, connected
 
 
 @pytest.fixture(scope="module")
@@ -120,22 +132,26 @@ def test_mtls_admits_only_certificates_of_the_fleet_ca(material):
     listen = [f"tls/127.0.0.1:{port}"]
     k = f"magicmap/{m.fleet}/robots/r1/pose"
     gcs = for_agent(m, "gcs", usrpwd=False)
-    member = _deliveries(_conf(listen, sec=gcs), _conf(connect=listen,
-                         sec=for_agent(m, "r1", usrpwd=False)), m.fleet, [k])
-    assert k in member
+    member_conf = for_agent(m, "r1", usrpwd=False)
+    member, connected = _deliveries(_conf(listen, sec=gcs), _conf(connect=listen,
+                                    sec=member_conf), m.fleet, [k])
+    assert connected and k in member
     # an outsider who trusts our CA but holds a certificate of another CA
     outsider = for_agent(other, "r1", usrpwd=False).model_copy(
         update={"ca_cert": m.path(m.ca_cert)})
     port2 = _port()
     listen2 = [f"tls/127.0.0.1:{port2}"]
-    got = _deliveries(_conf(listen2, sec=gcs), _conf(connect=listen2, sec=outsider), m.fleet, [k])
-    assert got == []
+    got, connected = _deliveries(_conf(listen2, sec=gcs), _conf(connect=listen2, sec=outsider),
+                                 m.fleet, [k], control_conf=_conf(connect=listen2,
+                                                                  sec=member_conf))
+    assert got == [] and not connected
     # and one with no TLS at all cannot speak to a tls/ endpoint
     port3 = _port()
     listen3 = [f"tls/127.0.0.1:{port3}"]
-    got = _deliveries(_conf(listen3, sec=gcs), _conf(connect=[f"tcp/127.0.0.1:{port3}"]),
-                      m.fleet, [k])
-    assert got == []
+    got, connected = _deliveries(_conf(listen3, sec=gcs),
+                                 _conf(connect=[f"tcp/127.0.0.1:{port3}"]), m.fleet, [k],
+                                 control_conf=_conf(connect=listen3, sec=member_conf))
+    assert got == [] and not connected
 
 
 @needs_openssl
@@ -149,15 +165,16 @@ def test_usrpwd_rejects_a_wrong_password_and_acl_keeps_robots_off_master_keys(ma
     pose = f"magicmap/{m.fleet}/robots/r1/pose"
     lock = f"magicmap/{m.fleet}/master/lockdowns/r2/3"
     oper = f"magicmap/{m.fleet}/operator/constraints/op1"
-    got = _deliveries(_conf(listen, sec=gcs, agents=agents), _conf(connect=listen, sec=r1),
-                      m.fleet, [pose, lock, oper])
-    assert pose in got and lock not in got and oper not in got
+    got, connected = _deliveries(_conf(listen, sec=gcs, agents=agents),
+                                 _conf(connect=listen, sec=r1), m.fleet, [pose, lock, oper])
+    assert connected and pose in got and lock not in got and oper not in got
     wrong = r1.model_copy(update={"password": "guess"})
     port2 = _port()
     listen2 = [f"tcp/127.0.0.1:{port2}"]
-    got = _deliveries(_conf(listen2, sec=gcs, agents=agents), _conf(connect=listen2, sec=wrong),
-                      m.fleet, [pose])
-    assert got == []
+    got, connected = _deliveries(_conf(listen2, sec=gcs, agents=agents),
+                                 _conf(connect=listen2, sec=wrong), m.fleet, [pose],
+                                 control_conf=_conf(connect=listen2, sec=r1))
+    assert got == [] and not connected
 
 
 @needs_openssl

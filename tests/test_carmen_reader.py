@@ -106,7 +106,7 @@ def test_out_of_order_stamps_are_reordered_within_the_window(tmp_path):
 def real_log(request, datasets):
     path = datasets / "carmen" / f"{request.param}.clf.gz"
     if not path.exists():
-        pytest.skip(f"{path} missing")
+        pytest.fail(f"dataset file missing: {path}", pytrace=False)
     rep = CarmenReport()
     arrays = read_carmen_arrays(path, rep)
     return request.param, rep, arrays

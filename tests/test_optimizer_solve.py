@@ -8,7 +8,11 @@ import pytest
 from agent.geometry import compose, relative
 from agent.mapbuilder.optimizer import Cauchy, Huber, PoseGraph, SpaOptimizer
 
-gtsam = pytest.importorskip("gtsam")
+
+def _gtsam():
+    """gtsam (a ``test`` extra), imported only by the tests that compare against it."""
+    return pytest.importorskip("gtsam")
+
 
 ODO = np.diag([50.0, 50.0, 200.0])
 LOOP = np.array([[20.0, 2.0, 1.0], [2.0, 30.0, -1.5], [1.0, -1.5, 80.0]])
@@ -43,6 +47,7 @@ def _noisy_loop_graph(seed=0, n=40, loops=15, start=(0.0, 0.0)):
 
 
 def _to_gtsam(g: PoseGraph, robust_models=None):
+    gtsam = _gtsam()
     fg = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for k, p in zip(g.keys(), g.pose_array(), strict=True):
@@ -62,11 +67,13 @@ def _to_gtsam(g: PoseGraph, robust_models=None):
 
 
 def _hold(fg, g, key):
+    gtsam = _gtsam()
     fg.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(*g.pose(key)),
                                   gtsam.noiseModel.Diagonal.Sigmas(np.full(3, 1e-8))))
 
 
 def _gtsam_lm(fg, values):
+    gtsam = _gtsam()
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(1e-10)
     params.setAbsoluteErrorTol(1e-12)
@@ -242,11 +249,12 @@ def test_all_nodes_fixed_is_a_no_op():
 
 
 def test_intel_matches_gtsam(datasets):
+    gtsam = _gtsam()
     from agent.io.posegraph_files import read_posegraph
 
     path = datasets / "posegraph/se-sync/intel.g2o"
     if not path.is_file():
-        pytest.skip(f"{path} missing")
+        pytest.fail(f"dataset file missing: {path}", pytrace=False)
     g = read_posegraph(path)
     fg, values = gtsam.readG2o(str(path), False)
     _hold(fg, g, 0)

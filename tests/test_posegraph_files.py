@@ -116,7 +116,7 @@ def test_real_files_read(datasets):
     m3500 = root / "vertigo/manhattan/originalDataset/g2o/manhattanOlson3500.g2o"
     isam = root / "isam/manhattanOlson3500.txt"
     if not (m3500.is_file() and isam.is_file()):
-        pytest.skip("M3500 files missing")
+        pytest.fail(f"dataset files missing: {m3500}, {isam}", pytrace=False)
     a, b = read_posegraph(m3500), read_posegraph(isam)
     assert len(a) == len(b) == 3500 and a.num_edges == b.num_edges == 5598
     # same measurements; iSAM's 44.72 is a square-root information entry (44.72^2 = 2000)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -121,7 +122,6 @@ def _patterns(fleet: str, robot: str) -> list[str]:
 def test_zenoh_accepts_every_key_and_agrees_on_matching(fleet, robot, other, seq, cid):
     """The real Zenoh key-expression engine accepts what we build, and ``keys.matches`` selects
     exactly what Zenoh's subscriptions would deliver."""
-    zenoh = pytest.importorskip("zenoh")
     concrete = [
         keys.submap_meta(fleet, robot, seq), keys.submap_grid(fleet, other, seq),
         keys.constraint(fleet, robot, cid), keys.robot_pose(fleet, other),
@@ -136,7 +136,6 @@ def test_zenoh_accepts_every_key_and_agrees_on_matching(fleet, robot, other, seq
 
 
 def test_decode_takes_a_zenoh_key_expr():
-    zenoh = pytest.importorskip("zenoh")
     from protocol import decode, encode
     from protocol.examples import example_keyed
 

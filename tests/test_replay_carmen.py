@@ -20,7 +20,7 @@ def _paths(datasets, name):
     log = datasets / "carmen" / f"{name}.clf.gz"
     rel = datasets / "relations" / f"{name}.relations"
     if not log.exists() or not rel.exists():
-        pytest.skip(f"{log} or {rel} missing")
+        pytest.fail(f"dataset files missing: {log} or {rel}", pytrace=False)
     return log, rel
 
 

@@ -10,6 +10,7 @@ figures are measured by ``magicmap demo`` (docs/agent.md, docs/BENCHMARKS.md).
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,9 @@ from agent.runtime.demo import DemoOptions, run_demo
 pytestmark = pytest.mark.slow
 
 BUDGET_BPS = 60_000.0  # the agents' default (docs/agent.md)
+# The busiest robot's traffic, just above what this run measures (9.3 kbit/s clean, 11.3 with
+# the dropout's catch-up, 2026-12-20): the paper's target is about 10 kbit/s per robot.
+KBIT_CLEAN, KBIT_DROPOUT = 10.5, 12.5
 
 
 def small_run(tmp_path: Path, faults: Path | None = None):
@@ -27,7 +31,7 @@ def small_run(tmp_path: Path, faults: Path | None = None):
                                 wall_limit_s=240.0, progress=lambda s: None))
 
 
-def check_end_state(r: dict) -> None:
+def check_end_state(r: dict, kbit_bound: float) -> None:
     seen = {k: r.get(k) for k in ("converged_at_s", "max_pose_disagreement_m", "submaps",
                                   "lockdowns", "closed_submaps_held", "sensors_finished_at_s",
                                   "exit_codes", "run_dir")}
@@ -37,15 +41,14 @@ def check_end_state(r: dict) -> None:
     assert len(set(held.values())) == 1 and min(held.values()) >= 6, seen
     assert r["submaps"] >= 6 and r["lockdowns"] > 0, seen
     assert r["converged_at_s"] is not None, seen
-    # the budget holds on average (a message larger than the bucket may leave it in debt)
-    assert r["kbit_per_s_per_robot"] <= 1.2 * BUDGET_BPS / 1000.0
+    assert r["kbit_per_s_per_robot"] <= kbit_bound, r["traffic"]
     assert all(code == 0 for code in r["exit_codes"].values()), r["exit_codes"]
     assert all(not rejects for rejects in r["rejected_payloads"].values())
 
 
 def test_small_fleet_reaches_the_end_state(tmp_path: Path) -> None:
     r = small_run(tmp_path)
-    check_end_state(r)
+    check_end_state(r, KBIT_CLEAN)
     run = tmp_path / "run"
     assert json.loads((run / "report.json").read_text())["submaps"] == r["submaps"]
     assert (run / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -54,7 +57,8 @@ def test_small_fleet_reaches_the_end_state(tmp_path: Path) -> None:
     # it); here the report must at least have measured it against ground truth
     # (a robot with no GPS fix yet and no loop closure is not placed by the master, so not
     # every robot need be in it after 40 s)
-    assert r["ate_m"] == r["ate_m"] and r["ate_per_robot_m"]
+    assert r["ate_m"] is not None and math.isfinite(r["ate_m"]), r["ate_m"]
+    assert r["ate_per_robot_m"] and all(math.isfinite(v) for v in r["ate_per_robot_m"].values())
     assert r["trajectory_placed_fraction"].keys() == {"r1", "r2", "r3"}
 
 
@@ -62,13 +66,10 @@ def test_small_fleet_recovers_from_a_dropout(tmp_path: Path) -> None:
     faults = tmp_path / "dropout.toml"
     faults.write_text('seed = 1\n[[link_down]]\nagent = "r2"\nstart_s = 10.0\nend_s = 25.0\n')
     r = small_run(tmp_path, faults)
-    check_end_state(r)
+    check_end_state(r, KBIT_DROPOUT)
     (rec,) = r["recovery"]
     assert rec["link_return_s"] == 25.0
-    if rec["submaps_to_catch_up"] == 0:
-        # only on a machine so loaded that no robot had closed a submap by then (the robots
-        # fall behind the clock): the end state above is still checked
-        return
+    assert rec["submaps_to_catch_up"] > 0, rec  # r2 mapped while cut off
     # Every submap r2 made while cut off reached every peer after the link returned. How long
     # that took (robot seconds, so wall-clock delays count scale-fold) is a figure of the
     # machine as much as of the system: `magicmap bench demo` measures it, this test does not.

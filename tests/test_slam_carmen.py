@@ -23,7 +23,7 @@ from agent.slam import LocalSlam, OdometryConstraint
 def test_intel_first_two_minutes(datasets) -> None:
     log = datasets / "carmen" / "intel.clf.gz"
     if not log.exists():
-        pytest.skip(f"{log} missing")
+        pytest.fail(f"dataset file missing: {log}", pytrace=False)
     readings = read_carmen(log)
     first = next(readings)
     slam = LocalSlam("intel")
