@@ -33,8 +33,8 @@ and fetching it as well would pay for it once more per peer. Conversely an agent
 alone itself fetches each peer's own bucket from that peer, all at once. Digest queries of a
 round go out together; the fetches of one bucket run one peer at a time.
 
-Digests follow ``protocol.messages.Digest`` over the same item kinds as the runtime's digest
-queryable (submap metas and grids, constraints, lockdowns, operator constraints; not poses).
+Digests follow ``protocol.messages.Digest`` over the kinds the registry marks ``resync``
+(``protocol/registry.py``: submap metas and grids, constraints, lockdowns; not poses).
 """
 
 from __future__ import annotations
@@ -52,24 +52,14 @@ from agent.transport import MessageClass, Transport
 from protocol import envelope, keys
 from protocol.errors import DecodeError
 from protocol.messages import Digest, bucket_hash, digest_hash
+from protocol.registry import is_resync_item
 
 log = logging.getLogger(__name__)
 
-#: what resync exchanges; robot poses are ephemeral and never fetched
-ITEM_KINDS = frozenset({
-    keys.Kind.SUBMAP_META, keys.Kind.SUBMAP_GRID, keys.Kind.CONSTRAINT, keys.Kind.LOCKDOWN,
-    keys.Kind.OPERATOR_CONSTRAINT,
-})
-
 ItemCallback = Callable[[str, bytes], Any]
 
-
-def is_item(key: str) -> bool:
-    """Is ``key`` something resync exchanges (a concrete item key of the key-space)?"""
-    try:
-        return keys.parse(key).kind in ITEM_KINDS
-    except keys.InvalidKey:
-        return False
+#: is a key something resync exchanges? (the registry's ``resync`` column)
+is_item = is_resync_item
 
 
 @dataclass(frozen=True)

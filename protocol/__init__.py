@@ -5,6 +5,7 @@
   RobotPose, Lockdown, Digest).
 - :mod:`protocol.envelope`: msgpack envelope with version, kind, sender, seq, stamp, optional
   fleet HMAC; ``decode`` raises only :class:`DecodeError`; :class:`ReplayGuard`.
+- :mod:`protocol.registry`: the one table of message kinds (model, key, resync, apply step).
 - :mod:`protocol.errors`: :class:`DecodeError` and its reason codes.
 
 User documentation: ``docs/protocol.md``.
@@ -22,7 +23,6 @@ from protocol.envelope import (
 )
 from protocol.errors import REASONS, DecodeError
 from protocol.messages import (
-    MODELS,
     Constraint,
     Digest,
     Lockdown,
@@ -32,6 +32,7 @@ from protocol.messages import (
     SubmapMeta,
     constraint_id,
 )
+from protocol.registry import MODELS
 
 __all__ = [
     "keys", "PROTOCOL_VERSION", "Envelope", "ReplayGuard", "check_key_agrees", "decode",

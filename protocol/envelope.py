@@ -3,7 +3,7 @@
 Wire layout (one msgpack map; short keys because every grid re-send pays for them)::
 
     {"v": 1,            protocol version (int)
-     "k": "submap_grid", body kind (a key of protocol.messages.MODELS)
+     "k": "submap_grid", body kind (a key of protocol.registry.MODELS)
      "s": "r1",         sender agent name
      "n": 42,           sender's sequence number (int, 0 .. 2**63-1, increasing per sender)
      "t": 1234.5,       sender's stamp (float seconds)
@@ -31,22 +31,17 @@ from typing import Any
 import msgpack
 from pydantic import ValidationError
 
-from protocol import keys
+from protocol import keys, registry
 from protocol.errors import DecodeError
-from protocol.keys import Kind, ParsedKey
 from protocol.messages import (
     MAX_STAMP,
-    MODELS,
-    Constraint,
-    Digest,
     GridBase,
     GridError,
-    Lockdown,
     Message,
     RobotPose,
     SubmapGrid,
-    SubmapMeta,
 )
+from protocol.registry import MODELS, key_for
 
 PROTOCOL_VERSION = 1
 SUPPORTED_VERSIONS = frozenset({PROTOCOL_VERSION})
@@ -314,81 +309,19 @@ def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int
 
 # --- key agreement ----------------------------------------------------------------------------
 
-#: which key kinds may carry which body model
-_KEY_KINDS: dict[Kind, type[Message]] = {
-    Kind.SUBMAP_META: SubmapMeta,
-    Kind.SUBMAP_GRID: SubmapGrid,
-    Kind.CONSTRAINT: Constraint,
-    Kind.OPERATOR_CONSTRAINT: Constraint,
-    Kind.ROBOT_POSE: RobotPose,
-    Kind.LOCKDOWN: Lockdown,
-    Kind.AGENT_DIGEST: Digest,
-}
-
-
-def _disagreements(parsed: ParsedKey, body: Message) -> list[str]:
-    out: list[str] = []
-
-    def same(what: str, in_key: object, in_body: object) -> None:
-        if in_key != in_body:
-            out.append(f"{what} is {in_key!r} in the key but {in_body!r} in the body")
-
-    if isinstance(body, SubmapMeta | SubmapGrid | Lockdown):
-        same("robot", parsed.robot, body.robot)
-        same("seq", parsed.seq, body.seq)
-    elif isinstance(body, RobotPose):
-        same("robot", parsed.robot, body.robot)
-    elif isinstance(body, Constraint):
-        same("constraint id", parsed.id, body.id)
-        if parsed.kind is Kind.OPERATOR_CONSTRAINT:
-            same("constraint kind", "operator", body.kind)
-        else:
-            same("robot", parsed.robot, body.frm.robot)
-            if body.kind == "operator":
-                out.append("operator constraints belong under operator/constraints/")
-    elif isinstance(body, Digest):
-        same("agent", parsed.agent, body.agent)
-        fleet = keys.fleet_prefix(parsed.fleet)
-        if body.prefix and not body.prefix.startswith(fleet):
-            out.append(f"digest prefix {body.prefix[:100]!r} is outside fleet {parsed.fleet!r}")
-        stray = next((k for k in body.entries or () if not k.startswith(fleet)), None)
-        if stray is not None:
-            out.append(f"digest lists {stray[:100]!r}, outside fleet {parsed.fleet!r}")
-    return out
-
-
 def check_key_agrees(key_expr: str, body: Message) -> None:
     """Raise ``DecodeError("key-mismatch")`` unless ``body`` belongs under ``key_expr``."""
     try:
         parsed = keys.parse(key_expr)
     except keys.InvalidKey as exc:
         raise DecodeError("key-mismatch", str(exc), key_expr[:200]) from None
-    expected = _KEY_KINDS.get(parsed.kind)
+    expected = registry.BY_KIND[parsed.kind].model
     if expected is not type(body):
         raise DecodeError("key-mismatch", f"a {parsed.kind.value} key cannot carry a "
                           f"{type(body).__name__}", key_expr)
-    problems = _disagreements(parsed, body)
+    problems = registry.disagreements(parsed, body)
     if problems:
         raise DecodeError("key-mismatch", "; ".join(problems), key_expr)
-
-
-def key_for(fleet: str, body: Message) -> str:
-    """The key ``body`` is published (and stored) under in ``fleet``."""
-    if isinstance(body, SubmapMeta):
-        return keys.submap_meta(fleet, body.robot, body.seq)
-    if isinstance(body, SubmapGrid):
-        return keys.submap_grid(fleet, body.robot, body.seq)
-    if isinstance(body, Constraint):
-        if body.kind == "operator":
-            return keys.operator_constraint(fleet, body.id)
-        return keys.constraint(fleet, body.frm.robot, body.id)
-    if isinstance(body, RobotPose):
-        return keys.robot_pose(fleet, body.robot)
-    if isinstance(body, Lockdown):
-        return keys.lockdown(fleet, body.robot, body.seq)
-    if isinstance(body, Digest):
-        return keys.agent_digest(fleet, body.agent)
-    raise ValueError(f"no key for {type(body).__name__}")
 
 
 # --- replay protection ------------------------------------------------------------------------

@@ -634,12 +634,6 @@ class Digest(Message):
                    buckets={b: (len(e), bucket_hash(e)) for b, e in buckets.items() if e})
 
 
-#: every body model by its envelope kind
-MODELS: dict[str, type[Message]] = {
-    m.KIND: m for m in (SubmapMeta, SubmapGrid, Constraint, RobotPose, Lockdown, Digest)
-}
-
-
 def revision_of(body: Message) -> int | None:
     """The revision the store orders versions of this body by (None: use the envelope seq)."""
     return body.revision_hint
@@ -652,7 +646,7 @@ def as_dict(body: Message) -> dict[str, Any]:
 
 __all__ = [
     "MAX_GRID_SIDE", "MAX_GRID_CELLS", "MAX_DIGEST_ENTRIES", "GridError", "Message", "SubmapMeta",
-    "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "Digest", "MODELS", "constraint_id",
+    "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "Digest", "constraint_id",
     "compress_channel", "digest_hash", "bucket_hash", "revision_of", "as_dict",
     "GridBase", "BASE_HASH_BYTES", "compress_bytes", "raw_dictionary",
 ]

@@ -54,9 +54,9 @@ from agent.slam.events import SubmapClosed, SubmapUpdated
 from agent.submap import SubmapId
 from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
-from protocol import envelope, grid_delta, keys
+from protocol import envelope, grid_delta, keys, registry
 from protocol.errors import DecodeError
-from protocol.messages import Constraint, Lockdown, SubmapGrid
+from protocol.messages import Lockdown, SubmapGrid
 
 log = logging.getLogger(__name__)
 
@@ -380,12 +380,7 @@ class Agent:
         """Tally what this agent produced, by cause (``grid_open``/``grid_closed``, ``meta``,
         ``constraint:<kind>``, ``pose``, ``lockdown``): with the transport's per-kind counts of
         what actually went out, the report says where the bytes go and why."""
-        body = out.body
-        name = type(body).__name__
-        if isinstance(body, SubmapGrid):
-            name = "grid_closed" if body.closed else "grid_open"
-        elif isinstance(body, Constraint):
-            name = f"constraint:{body.kind}"
+        name = registry.row_for(out.body).cause(out.body)
         row = self.emitted.setdefault(name, [0, 0])
         row[0] += 1
         row[1] += nbytes
@@ -415,9 +410,8 @@ class Agent:
         except keys.InvalidKey as err:
             self._reject(key, err)
             return
-        if parsed.kind in (keys.Kind.AGENT_LIVELINESS, keys.Kind.AGENT_MAP,
-                           keys.Kind.AGENT_GRAPH, keys.Kind.AGENT_DIGEST):
-            return
+        if parsed.kind not in registry.LIVE_KINDS:
+            return  # liveliness and queryable keys: not items of the subscription
         try:
             env = self.security.decode_live(payload, key)  # signature + replay when keyed
         except DecodeError as err:

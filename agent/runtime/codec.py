@@ -7,7 +7,9 @@ the one place that converts among them, so the three vocabularies stay apart. No
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -15,7 +17,7 @@ from agent.runtime.fleet_graph import FleetGraph, Prior, Relative
 from agent.slam.events import GpsPrior, OdometryConstraint, SubmapClosed, SubmapUpdated
 from agent.submap import Submap, SubmapId
 from agent.transport import MessageClass
-from protocol import keys
+from protocol import registry
 from protocol.messages import (
     Constraint,
     Lockdown,
@@ -54,13 +56,10 @@ def _pose(z: np.ndarray) -> tuple[float, float, float]:
 
 def submap_messages(fleet: str, submap: Submap, opened: float) -> list[Outgoing]:
     """Meta (small, CONTROL) and grid (large, GRID, replacing a queued older revision)."""
-    sid = submap.id
     meta = SubmapMeta.from_submap(submap, opened=min(opened, submap.stamp))
     grid = SubmapGrid.from_submap(submap, level=GRID_ZSTD_LEVEL)
-    return [
-        Outgoing(keys.submap_meta(fleet, sid.robot, sid.seq), meta, MessageClass.CONTROL),
-        Outgoing(keys.submap_grid(fleet, sid.robot, sid.seq), grid, MessageClass.GRID),
-    ]
+    return [Outgoing(registry.key_for(fleet, meta), meta, MessageClass.CONTROL),
+            Outgoing(registry.key_for(fleet, grid), grid, MessageClass.GRID)]
 
 
 def event_messages(fleet: str, origin: str, event: object, now: float,
@@ -76,15 +75,13 @@ def event_messages(fleet: str, origin: str, event: object, now: float,
         body = Constraint(id=cid, kind="odometry", frm=event.frm, to=event.to,
                           z=_pose(event.z), information=_sym(event.information),
                           stamp=event.stamp or now, origin=origin)
-        return [Outgoing(keys.constraint(fleet, event.frm.robot, cid), body,
-                         MessageClass.CONTROL)]
+        return [Outgoing(registry.key_for(fleet, body), body, MessageClass.CONTROL)]
     if isinstance(event, GpsPrior):
         cid = constraint_id("gps", event.submap)
         body = Constraint(id=cid, kind="gps", frm=event.submap, z=_pose(event.z),
                           information=_sym(event.information), stamp=event.stamp or now,
                           origin=origin)
-        return [Outgoing(keys.constraint(fleet, event.submap.robot, cid), body,
-                         MessageClass.CONTROL)]
+        return [Outgoing(registry.key_for(fleet, body), body, MessageClass.CONTROL)]
     raise TypeError(f"unknown front-end event {type(event).__name__}")
 
 
@@ -96,13 +93,13 @@ def match_message(fleet: str, origin: str, target: SubmapId, source: SubmapId, z
     body = Constraint(id=cid, kind="match", frm=target, to=source, z=_pose(z),
                       information=_sym(information), stamp=now, origin=origin,
                       score=float(score))
-    return Outgoing(keys.constraint(fleet, target.robot, cid), body, MessageClass.CONTROL)
+    return Outgoing(registry.key_for(fleet, body), body, MessageClass.CONTROL)
 
 
 def lockdown_message(fleet: str, sid: SubmapId, pose: np.ndarray, epoch: int,
                      now: float) -> Outgoing:
     body = Lockdown(robot=sid.robot, seq=sid.seq, pose=_pose(pose), epoch=epoch, stamp=now)
-    return Outgoing(keys.lockdown(fleet, sid.robot, sid.seq), body, MessageClass.CONTROL)
+    return Outgoing(registry.key_for(fleet, body), body, MessageClass.CONTROL)
 
 
 def robot_pose_message(fleet: str, robot: str, submap: SubmapId, pose: np.ndarray, now: float,
@@ -111,28 +108,45 @@ def robot_pose_message(fleet: str, robot: str, submap: SubmapId, pose: np.ndarra
     wire and the runtime leaves it out: no receiver reads it."""
     body = RobotPose(robot=robot, submap_seq=submap.seq, pose=_pose(pose), stamp=now,
                      global_pose=None if global_pose is None else _pose(global_pose))
-    return Outgoing(keys.robot_pose(fleet, robot), body, MessageClass.POSE)
+    return Outgoing(registry.key_for(fleet, body), body, MessageClass.POSE)
+
+
+def _apply_submap(graph: FleetGraph, body: SubmapGrid) -> bool:
+    if body.is_delta:  # never stored; the receive path resolves deltas before this
+        raise ValueError(f"grid {body.id} revision {body.revision} is an unresolved delta")
+    return graph.add_submap(body.to_submap())
+
+
+def _apply_constraint(graph: FleetGraph, body: Constraint) -> bool:
+    if not body.active:
+        return False
+    if body.unary:
+        return graph.add_prior(Prior(body.id, body.kind, body.frm, body.z_array(),
+                                     body.information_array(), stamp=body.stamp))
+    return graph.add_relative(Relative(body.id, body.kind, body.frm, body.to,  # type: ignore[arg-type]
+                                       body.z_array(), body.information_array()))
+
+
+def _apply_lockdown(graph: FleetGraph, body: Lockdown) -> bool:
+    return graph.apply_lockdown(body.id, np.asarray(body.pose), body.epoch)
+
+
+#: the receiver's apply steps, by the name the registry's ``apply`` column gives
+APPLY_STEPS: dict[str, Callable[[FleetGraph, Any], bool]] = {
+    "submap": _apply_submap, "constraint": _apply_constraint, "lockdown": _apply_lockdown,
+}
 
 
 def apply(graph: FleetGraph, body: Message) -> bool:
     """Apply a received or replayed message to the fleet graph; True if it changed anything.
 
-    Metas carry no cells and robot poses are not part of the static map: neither enters the
-    graph. A retracted constraint (``active=False``) is ignored here; retraction is rare
-    (operators) and removing an edge is left to the operator path.
+    The registry's row for the body names the step (``protocol/registry.py``). Metas carry no
+    cells and robot poses are not part of the static map: neither enters the graph. A retracted
+    constraint (``active=False``) is ignored here; retraction is rare (operators) and removing
+    an edge is left to the operator path.
     """
-    if isinstance(body, SubmapGrid):
-        if body.is_delta:  # never stored; the receive path resolves deltas before this
-            raise ValueError(f"grid {body.id} revision {body.revision} is an unresolved delta")
-        return graph.add_submap(body.to_submap())
-    if isinstance(body, Constraint):
-        if not body.active:
-            return False
-        if body.unary:
-            return graph.add_prior(Prior(body.id, body.kind, body.frm, body.z_array(),
-                                         body.information_array(), stamp=body.stamp))
-        return graph.add_relative(Relative(body.id, body.kind, body.frm, body.to,  # type: ignore[arg-type]
-                                           body.z_array(), body.information_array()))
-    if isinstance(body, Lockdown):
-        return graph.apply_lockdown(body.id, np.asarray(body.pose), body.epoch)
-    return False
+    try:
+        step = registry.row_for(body).apply
+    except ValueError:
+        return False
+    return False if step is None else APPLY_STEPS[step](graph, body)
