@@ -28,7 +28,7 @@ from agent.mapbuilder.builder.synthetic import (
     random_walk_poses,
     scan_submap,
 )
-from agent.submap import Submap, SubmapId
+from protocol.submap import Submap, SubmapId
 
 PAPER_FULL_MS = 120.0  # 1000 typical submaps on an entry-level GPU (paper, III-D-2)
 PAPER_PHASE2_MS = 87.0

@@ -39,8 +39,8 @@ from agent.mapbuilder.matcher.synthetic import (
     make_world,
 )
 from agent.mapbuilder.matcher.validation import MatchValidator, RejectionCounts
-from agent.submap import UNKNOWN, Submap, SubmapId
 from benchmarks.common import machine, median_time
+from protocol.submap import UNKNOWN, Submap, SubmapId
 
 PAPER_CORRELATIONS_PER_S = 200_000  # NVIDIA 9600 GT (paper III-D-3)
 TARGET_CORRELATIONS_PER_S = 500_000

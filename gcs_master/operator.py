@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-from agent.submap import SubmapId
 from protocol import keys
 from protocol.messages import Constraint
+from protocol.submap import SubmapId
 
 OPERATOR = "operator"
 """The sender and origin name operator input carries."""

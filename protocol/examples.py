@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.submap import UNKNOWN, Submap, SubmapId
 from protocol import keys
 from protocol.envelope import key_for
 from protocol.messages import (
@@ -21,6 +20,7 @@ from protocol.messages import (
     SubmapMeta,
     constraint_id,
 )
+from protocol.submap import UNKNOWN, Submap, SubmapId
 
 FLEET = "demo"
 

@@ -34,7 +34,6 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
-from agent.submap import Submap
 from protocol.messages import (
     BASE_HASH_BYTES,
     GridBase,
@@ -45,8 +44,9 @@ from protocol.messages import (
     compress_channel,
     pack_trinary,
 )
+from protocol.submap import Submap
 
-UNKNOWN = 128  # occupancy of a cell nothing has seen (agent.submap's convention)
+UNKNOWN = 128  # occupancy of a cell nothing has seen (protocol.submap's convention)
 _HASH_DOMAIN = b"magicmap-grid-base\0"
 #: a re-cut is exact only when the origins differ by whole cells; beyond this (in cells) the
 #: frames do not line up and no delta is made

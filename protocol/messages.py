@@ -24,8 +24,8 @@ import zstandard
 from numpy.typing import NDArray
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
-from agent.submap import Submap, SubmapId
 from protocol import keys
+from protocol.submap import Submap, SubmapId
 
 # --- bounds -----------------------------------------------------------------------------------
 

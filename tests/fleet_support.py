@@ -15,10 +15,10 @@ import numpy as np
 
 from agent.config import dump_config, parse_config
 from agent.store import Store
-from agent.submap import Submap, SubmapId
 from protocol import envelope, keys
 from protocol.examples import example_submap
 from protocol.messages import Constraint, SubmapGrid, SubmapMeta, constraint_id
+from protocol.submap import Submap, SubmapId
 
 
 def unique_fleet(tag: str = "t") -> str:

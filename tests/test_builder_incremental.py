@@ -7,7 +7,7 @@ import pytest
 
 from agent.mapbuilder.builder import BuilderOptions, MapBuilder
 from agent.mapbuilder.builder.synthetic import make_submaps, make_world
-from agent.submap import Submap
+from protocol.submap import Submap
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ from agent.mapbuilder.matcher.synthetic import (
     make_world,
     straight_path,
 )
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 # a 271-beam laser keeps the test submaps realistic and twice as quick to ray cast
 _build = partial(build_submap, laser=Laser(beams=271))

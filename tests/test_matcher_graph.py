@@ -25,7 +25,7 @@ from agent.mapbuilder.matcher.synthetic import (
 )
 from agent.mapbuilder.matcher.validation import MatchValidator
 from agent.mapbuilder.optimizer import PoseGraph
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 # a 271-beam laser keeps the test submaps realistic and twice as quick to ray cast
 _build = partial(build_submap, laser=Laser(beams=271))

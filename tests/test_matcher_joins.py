@@ -8,7 +8,7 @@ import numpy as np
 from agent.geometry import relative
 from agent.mapbuilder.matcher.joins import Candidate, JoinGate, JoinOptions, components
 from agent.mapbuilder.optimizer import PoseGraph, SpaOptimizer, SpaOptions
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 ODO = np.diag([400.0, 400.0, 2500.0])
 MATCH = np.diag([400.0, 400.0, 2500.0])

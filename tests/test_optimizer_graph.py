@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agent.mapbuilder.optimizer import GraphError, PoseGraph
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 
 def _graph() -> PoseGraph:

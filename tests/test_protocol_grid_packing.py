@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import zstandard
 
-from agent.submap import Submap, SubmapId
 from protocol.envelope import decode, encode
 from protocol.errors import DecodeError
 from protocol.messages import (
@@ -15,6 +14,7 @@ from protocol.messages import (
     pack_trinary,
     unpack_trinary,
 )
+from protocol.submap import Submap, SubmapId
 
 
 def trinary_submap(h: int, w: int, seed: int = 0) -> Submap:

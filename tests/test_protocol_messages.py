@@ -11,7 +11,6 @@ import pytest
 import zstandard
 from pydantic import ValidationError
 
-from agent.submap import SubmapId
 from protocol import (
     Constraint,
     DecodeError,
@@ -29,6 +28,7 @@ from protocol import (
 from protocol.envelope import MAX_ENVELOPE_BYTES
 from protocol.examples import example_keyed, example_messages, example_submap
 from protocol.messages import MAX_GRID_SIDE, bucket_hash, compress_channel, digest_hash
+from protocol.submap import SubmapId
 
 FLEET_KEY = b"0123456789abcdef-fleet-key"
 EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))

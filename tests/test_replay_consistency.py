@@ -9,7 +9,7 @@ import numpy as np
 from agent.geometry import compose, inverse, relative
 from agent.mapbuilder.matcher.synthetic import build_submap, free_start, make_world, straight_path
 from agent.replay.consistency import Overlay, overlay
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 
 def _pair():

@@ -11,7 +11,7 @@ from agent.geometry import compose, relative
 from agent.mapbuilder.matcher.synthetic import build_submap, free_start, make_world, straight_path
 from agent.replay import ReplayPipeline
 from agent.slam import OdometryConstraint, SubmapClosed
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 
 def _events(world, starts, robot, seed):

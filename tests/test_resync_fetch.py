@@ -19,11 +19,11 @@ from transport_helpers import (
 from agent.faults import parse_fault_plan
 from agent.resync import Resync, ResyncOptions, is_item
 from agent.store import Store
-from agent.submap import SubmapId
 from agent.transport import MessageClass, Transport, TransportOptions
 from protocol import envelope, keys
 from protocol.examples import example_submap
 from protocol.messages import Lockdown, SubmapGrid, SubmapMeta
+from protocol.submap import SubmapId
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -23,11 +23,11 @@ from transport_helpers import FastClock, close_all, declarations_reached, start_
 from agent.faults import parse_fault_plan
 from agent.resync import Resync, ResyncOptions, is_item
 from agent.store import Store
-from agent.submap import SubmapId
 from agent.transport import MessageClass
 from protocol import envelope, keys
 from protocol.examples import example_submap
 from protocol.messages import RobotPose, SubmapGrid, SubmapMeta
+from protocol.submap import SubmapId
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(90)]
 

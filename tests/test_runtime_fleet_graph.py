@@ -8,8 +8,8 @@ import numpy as np
 from agent.geometry import compose
 from agent.mapbuilder.optimizer import SpaOptimizer, SpaOptions
 from agent.runtime.fleet_graph import FleetGraph, Prior, Relative
-from agent.submap import SubmapId
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
+from protocol.submap import SubmapId
 
 ODO = np.diag([100.0, 100.0, 400.0])
 GPS = np.diag([0.04, 0.04, 0.0])
@@ -96,7 +96,7 @@ def test_lockdown_policy_locks_new_and_moved_submaps_only() -> None:
 
 
 def test_own_first_submap_without_any_fix_is_placed_at_the_origin() -> None:
-    from agent.submap import Submap
+    from protocol.submap import Submap
 
     def grid(robot: str, seq: int) -> Submap:
         z = np.full((4, 4), 128, dtype=np.uint8)

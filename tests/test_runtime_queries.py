@@ -12,7 +12,7 @@ from agent.mapbuilder.builder.outputs import decode_png
 from agent.runtime.fleet_graph import FleetGraph, Prior, Relative
 from agent.runtime.queries import crop, graph_snapshot, map_reply
 from agent.runtime.report import decode_raw_map
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 
 def gmap() -> GlobalMap:

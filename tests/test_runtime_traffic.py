@@ -13,8 +13,8 @@ from transport_helpers import close_all, declarations_reached, start_fleet, wait
 from agent.runtime import storage
 from agent.runtime.agent import MIN_CHANGED_CELLS, OPEN_REVISION_HOLD_S
 from agent.slam.events import SubmapClosed, SubmapUpdated
-from agent.submap import UNKNOWN, Submap, SubmapId
 from protocol import envelope, keys
+from protocol.submap import UNKNOWN, Submap, SubmapId
 
 pytestmark = pytest.mark.timeout(60)
 

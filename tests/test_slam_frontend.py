@@ -21,7 +21,7 @@ from agent.slam import (
     SubmapClosed,
     SubmapUpdated,
 )
-from agent.submap import OCCUPIED_THRESHOLD, UNKNOWN
+from protocol.submap import OCCUPIED_THRESHOLD, UNKNOWN
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from agent.slam.gps_filter import GpsFilter, origin_prior
 from agent.slam.grid import LogOddsGrid, vertical_cost
 from agent.slam.options import EkfOptions, GpsOptions, GridOptions, RegistrationOptions
 from agent.slam.registration import ReferenceCloud, ScanRegistration, scan_normals
-from agent.submap import FREE, OCCUPIED, UNKNOWN
+from protocol.submap import FREE, OCCUPIED, UNKNOWN
 
 ANGLES = np.deg2rad(np.arange(-135, 135.25, 0.5))
 

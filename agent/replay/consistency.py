@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from agent.geometry import transform_points
-from agent.submap import FREE_THRESHOLD, OCCUPIED_THRESHOLD, Submap
+from protocol.submap import FREE_THRESHOLD, OCCUPIED_THRESHOLD, Submap
 
 
 @dataclass(frozen=True)

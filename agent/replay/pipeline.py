@@ -46,7 +46,7 @@ from agent.replay.consistency import Overlay, overlay
 from agent.replay.profile import ReplayProfile, load_profile
 from agent.sensors import LaserScan, SensorReading
 from agent.slam import LocalSlam, OdometryConstraint, SubmapClosed, SubmapUpdated
-from agent.submap import Submap, SubmapId
+from protocol.submap import Submap, SubmapId
 
 _UNJOINED_SPACING = 10_000.0
 """Robots not yet joined to the first one are parked this far apart (m) in the graph's frame,

@@ -51,12 +51,12 @@ from agent.runtime.fleet_graph import FleetGraph
 from agent.runtime.queries import graph_snapshot, render_map
 from agent.runtime.sources import open_source
 from agent.slam.events import SubmapClosed, SubmapUpdated
-from agent.submap import SubmapId
 from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
 from protocol import envelope, grid_delta, keys, registry
 from protocol.errors import DecodeError
 from protocol.messages import Lockdown, SubmapGrid
+from protocol.submap import SubmapId
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,6 @@ import numpy as np
 
 from agent.runtime.fleet_graph import FleetGraph, Prior, Relative
 from agent.slam.events import GpsPrior, OdometryConstraint, SubmapClosed, SubmapUpdated
-from agent.submap import Submap, SubmapId
 from agent.transport import MessageClass
 from protocol import registry
 from protocol.messages import (
@@ -27,6 +26,7 @@ from protocol.messages import (
     SubmapMeta,
     constraint_id,
 )
+from protocol.submap import Submap, SubmapId
 
 #: zstd level for grids: the radio, not the CPU, is what a robot runs short of. Measured on the
 #: 74 closed grids of a small-scenario demo (301 x 286 cells, both channels): level 3 6.6 kB

@@ -25,8 +25,8 @@ import numpy as np
 
 from agent.geometry import inverse
 from agent.runtime.fleet_graph import FleetGraph
-from agent.submap import SubmapId
 from gcs_master.lockdown import LockdownPolicy
+from protocol.submap import SubmapId
 
 log = logging.getLogger(__name__)
 

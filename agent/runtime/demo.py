@@ -357,9 +357,9 @@ def publish_surveyed_starts(obs: FleetObserver, scenario, seed: int, robots: lis
     time 0 (its staging point; submap 0's origin is the robot's pose when it opened). Waits
     until the master answers, so the fleet is listening; resync delivers it to the rest."""
     from agent.sim import FleetSimulator
-    from agent.submap import SubmapId
     from gcs_master.operator import OPERATOR, fixed_pose_constraint, information
     from protocol import envelope, keys
+    from protocol.submap import SubmapId
 
     truth = FleetSimulator(scenario, seed=seed).ground_truth
     deadline = time.monotonic() + timeout_s

@@ -33,7 +33,7 @@ import numpy as np
 
 from agent.geometry import compose, inverse
 from agent.mapbuilder.optimizer import PoseGraph
-from agent.submap import Submap, SubmapId
+from protocol.submap import Submap, SubmapId
 
 GAUGE_INFORMATION = np.diag([1e-8, 1e-8, 1e-8])
 GPS_CORRELATION_S = 30.0

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.submap import Submap, SubmapId
+from protocol.submap import Submap, SubmapId
 
 
 @dataclass(frozen=True, slots=True)

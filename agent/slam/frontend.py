@@ -36,7 +36,7 @@ from agent.slam.gps_filter import GpsFilter, origin_prior
 from agent.slam.grid import LogOddsGrid, vertical_cost
 from agent.slam.options import LocalSlamOptions
 from agent.slam.registration import ReferenceCloud, ScanRegistration, scan_normals
-from agent.submap import Submap, SubmapId
+from protocol.submap import Submap, SubmapId
 
 _READING_TYPES = (LaserScan, Odometry, Imu, GpsFix, Compass, TerrainProfile, KnownMovers)
 

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.slam.options import GridOptions
-from agent.submap import FREE, OCCUPIED, UNKNOWN, Submap, SubmapId
+from protocol.submap import FREE, OCCUPIED, UNKNOWN, Submap, SubmapId
 
 
 class LogOddsGrid:

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.geometry import transform_points
-from agent.submap import OCCUPIED_THRESHOLD, Submap
+from protocol.submap import OCCUPIED_THRESHOLD, Submap
 
 
 def overlay_occupied(

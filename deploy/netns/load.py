@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from agent.geometry import relative
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 WORLD_M = (160.0, 160.0)
 

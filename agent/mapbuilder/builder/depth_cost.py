@@ -15,7 +15,7 @@ so the two agree bit for bit)::
          + age_s                           per-submap age term
 
 Cells with ``R == UNKNOWN`` take no part at all: unknown never hides known. Ties go to the
-submap that sorts first by :class:`~agent.submap.SubmapId`.
+submap that sorts first by :class:`~protocol.submap.SubmapId`.
 """
 
 from __future__ import annotations

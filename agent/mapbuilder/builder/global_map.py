@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.submap import FREE_THRESHOLD, OCCUPIED_THRESHOLD, UNKNOWN
+from protocol.submap import FREE_THRESHOLD, OCCUPIED_THRESHOLD, UNKNOWN
 
 CHANNELS = ("r", "g", "b")
 

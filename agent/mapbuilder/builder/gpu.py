@@ -17,7 +17,7 @@ from agent.gpu import GpuContext
 from agent.mapbuilder.builder.packing import Packed
 from agent.mapbuilder.builder.reference import binomial_weights
 from agent.mapbuilder.builder.tiles import TILE, SubmapTable, TileLists
-from agent.submap import OCCUPIED_THRESHOLD, Submap
+from protocol.submap import OCCUPIED_THRESHOLD, Submap
 
 FUSE_SHADER = "build_fuse.wgsl"
 BLUR_SHADER = "build_blur.wgsl"

@@ -36,7 +36,7 @@ from agent.mapbuilder.builder.tiles import (
     tile_lists,
 )
 from agent.mapbuilder.builder.window import choose_region
-from agent.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
+from protocol.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.mapbuilder.builder.global_map import GlobalMap
-from agent.submap import FREE_THRESHOLD, OCCUPIED_THRESHOLD
+from protocol.submap import FREE_THRESHOLD, OCCUPIED_THRESHOLD
 
 GRAPH_BLUE = (40, 90, 255)
 TRAJECTORY_COLOURS = [(230, 25, 75), (60, 180, 75), (245, 130, 48), (145, 30, 180),

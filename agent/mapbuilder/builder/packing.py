@@ -26,7 +26,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.submap import UNKNOWN, Submap, SubmapId
+from protocol.submap import UNKNOWN, Submap, SubmapId
 
 BLOCK = 16
 BLOCK_CELLS = BLOCK * BLOCK

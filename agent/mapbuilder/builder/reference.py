@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from agent.mapbuilder.builder import depth_cost
 from agent.mapbuilder.builder.packing import BLOCK, BLOCK_CELLS, NONE, HostSink
 from agent.mapbuilder.builder.tiles import FIXED_BITS, TILE, SubmapTable, TileLists
-from agent.submap import OCCUPIED_THRESHOLD, UNKNOWN
+from protocol.submap import OCCUPIED_THRESHOLD, UNKNOWN
 
 _DI = np.tile(np.arange(TILE, dtype=np.int64), TILE)  # column within the tile, per cell
 _DJ = np.repeat(np.arange(TILE, dtype=np.int64), TILE)  # row within the tile, per cell

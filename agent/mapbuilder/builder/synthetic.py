@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.submap import FREE, OCCUPIED, Submap, SubmapId
+from protocol.submap import FREE, OCCUPIED, Submap, SubmapId
 
 RES = 0.1
 

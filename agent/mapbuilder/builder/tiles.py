@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from agent.mapbuilder.builder import depth_cost
 from agent.mapbuilder.builder.options import BuilderOptions
 from agent.mapbuilder.builder.packing import KNOWN_SHIFT
-from agent.submap import Submap
+from protocol.submap import Submap
 
 TILE = 32
 FIXED_BITS = 16
@@ -33,7 +33,7 @@ class Region:
     """A rectangle of whole tiles of the global map, in the fleet frame.
 
     Cell ``[row, col]`` covers ``x in origin[0] + col * resolution + [0, resolution)`` and the
-    same for y with ``row`` (rows grow with y, as in :class:`~agent.submap.Submap`).
+    same for y with ``row`` (rows grow with y, as in :class:`~protocol.submap.Submap`).
     """
 
     origin: tuple[float, float]

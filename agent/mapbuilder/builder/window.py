@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from agent.mapbuilder.builder.options import BuilderOptions
 from agent.mapbuilder.builder.tiles import TILE, Region
-from agent.submap import Submap
+from protocol.submap import Submap
 
 BYTES_PER_CELL = 26
 """What one output cell costs during a render: the frame's R, G, B and the returned copy

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.submap import UNKNOWN, Submap, SubmapId
+from protocol.submap import UNKNOWN, Submap, SubmapId
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from agent.mapbuilder.matcher.prior import (
     relative_pose_prior,
 )
 from agent.mapbuilder.matcher.validation import MatchValidator, RejectionCounts, ValidationResult
-from agent.submap import Submap, SubmapId
+from protocol.submap import Submap, SubmapId
 
 
 @dataclass(frozen=True)

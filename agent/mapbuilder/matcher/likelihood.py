@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from agent.submap import Submap
+from protocol.submap import Submap
 
 LIKELIHOOD_MAX = 255
 

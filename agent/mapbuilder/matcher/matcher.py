@@ -42,7 +42,7 @@ from agent.mapbuilder.matcher.posterior import (
     posterior_stats,
 )
 from agent.mapbuilder.matcher.problem import CorrelationProblem, build_problem
-from agent.submap import Submap, SubmapId
+from protocol.submap import Submap, SubmapId
 
 
 @dataclass(frozen=True)

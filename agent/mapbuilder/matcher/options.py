@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from agent.submap import OCCUPIED_THRESHOLD
+from protocol.submap import OCCUPIED_THRESHOLD
 
 
 @dataclass(frozen=True)

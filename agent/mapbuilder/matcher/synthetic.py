@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.geometry import compose, relative
-from agent.submap import FREE, OCCUPIED, UNKNOWN, Submap, SubmapId
+from protocol.submap import FREE, OCCUPIED, UNKNOWN, Submap, SubmapId
 
 
 @dataclass(frozen=True)

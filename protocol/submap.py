@@ -1,4 +1,6 @@
-"""The in-memory submap: what the front-end produces and the matcher, builder and store share.
+"""The in-memory submap: what the front-end produces, the wire carries (``SubmapGrid``), and
+the matcher, builder and store share. It lives in ``protocol`` so the wire contract depends on
+nothing of the agent.
 
 A submap is a grid in its own local frame, whose origin is the robot's pose when the submap was
 opened. Cell ``[row, col]`` covers local coordinates
