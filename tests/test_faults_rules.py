@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from agent.faults import FaultConfigError, FaultPlan, load_fault_plan, parse_fault_plan
+from agent.transport.faults import FaultConfigError, FaultPlan, load_fault_plan, parse_fault_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 

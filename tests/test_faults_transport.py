@@ -15,8 +15,8 @@ from transport_helpers import (
     wait_until,
 )
 
-from agent.faults import parse_fault_plan
 from agent.transport import MessageClass
+from agent.transport.faults import parse_fault_plan
 
 pytestmark = pytest.mark.timeout(60)
 

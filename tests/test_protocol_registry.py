@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from agent.resync import is_item
 from agent.runtime.codec import APPLY_STEPS
+from agent.transport.resync import is_item
 from protocol import decode, encode, keys, registry
 from protocol.errors import DecodeError
 from protocol.examples import example_keyed, example_messages

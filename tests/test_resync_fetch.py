@@ -16,10 +16,10 @@ from transport_helpers import (
     wait_until,
 )
 
-from agent.faults import parse_fault_plan
-from agent.resync import Resync, ResyncOptions, is_item
 from agent.store import Store
 from agent.transport import MessageClass, Transport, TransportOptions
+from agent.transport.faults import parse_fault_plan
+from agent.transport.resync import Resync, ResyncOptions, is_item
 from protocol import envelope, keys
 from protocol.examples import example_submap
 from protocol.messages import Lockdown, SubmapGrid, SubmapMeta

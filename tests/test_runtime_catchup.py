@@ -20,10 +20,10 @@ import dataclasses
 import pytest
 from transport_helpers import FastClock, close_all, declarations_reached, start_fleet, wait_until
 
-from agent.faults import parse_fault_plan
-from agent.resync import Resync, ResyncOptions, is_item
 from agent.store import Store
 from agent.transport import MessageClass
+from agent.transport.faults import parse_fault_plan
+from agent.transport.resync import Resync, ResyncOptions, is_item
 from protocol import envelope, keys
 from protocol.examples import example_submap
 from protocol.messages import RobotPose, SubmapGrid, SubmapMeta

@@ -12,8 +12,8 @@ import time
 import uuid
 from collections.abc import Callable
 
-from agent.faults import FaultPlan
 from agent.transport import Transport, TransportOptions
+from agent.transport.faults import FaultPlan
 
 
 def free_port() -> int:

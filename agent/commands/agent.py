@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"magicmap agent: bad config\n{err}", file=sys.stderr)
         return 2
     if cfg.faults.file is not None:  # a bad rule file is a config error too: say so up front
-        from agent.faults import FaultConfigError, load_fault_plan
+        from agent.transport.faults import FaultConfigError, load_fault_plan
 
         try:
             load_fault_plan(cfg.faults.file)

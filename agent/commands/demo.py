@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"magicmap demo: fault file {args.faults} not found", file=sys.stderr)
         return 2
     if args.faults is not None:
-        from agent.faults import FaultConfigError, load_fault_plan
+        from agent.transport.faults import FaultConfigError, load_fault_plan
 
         try:
             load_fault_plan(args.faults)

@@ -196,7 +196,7 @@ class Agent:
 
         faults = None
         if self.cfg.faults.file is not None:
-            from agent.faults import load_fault_plan
+            from agent.transport.faults import load_fault_plan
 
             faults = load_fault_plan(self.cfg.faults.file)
         z = self.cfg.zenoh
@@ -210,7 +210,7 @@ class Agent:
                          faults=faults)
 
     def _make_resync(self):
-        from agent.resync import Resync, ResyncOptions
+        from agent.transport.resync import Resync, ResyncOptions
 
         opts = ResyncOptions(period_s=self.cfg.resync.period_s,
                              timeout_s=self.cfg.resync.timeout_s,

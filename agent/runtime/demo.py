@@ -88,8 +88,8 @@ DEMO_REJOIN_GAP_S = 10.0
 def store_entries(stores: dict[str, Path]) -> dict[str, dict[str, int]]:
     """``key -> revision`` of the items each (stopped) agent's store holds: the end state read
     from the source of truth itself, after the run."""
-    from agent.resync import is_item
     from agent.store import Store
+    from agent.transport.resync import is_item
 
     out = {}
     for aid, path in stores.items():
@@ -102,7 +102,7 @@ def link_return_times(faults: Path | None, duration: float) -> list[float]:
     """Clock times at which a fault window (link down, partition) ends within the run."""
     if faults is None:
         return []
-    from agent.faults import load_fault_plan
+    from agent.transport.faults import load_fault_plan
 
     plan = load_fault_plan(faults)
     ends = [r.end_s for r in (*plan.link_down, *plan.partition) if r.end_s < duration]

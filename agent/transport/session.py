@@ -14,10 +14,11 @@ Why it looks like this:
   and exactly its budget per simulated second. While no other agent is reachable the queue is
   held (``hold_when_alone``) and goes out once a peer appears: one put per item reaches every
   peer, where resync would send one reply per peer.
-* Fault rules (``agent.faults``) are applied on send (a cut-off agent sends nothing) and on
-  receive (a message from a cut-off, partitioned or randomly dropped link is discarded), and the
-  membership the runtime sees is Zenoh liveliness *and* fault reachability, so a fault-injected
-  dropout looks to the rest of the agent exactly like a real one.
+* Fault rules (``agent.transport.faults``) are applied on send (a cut-off agent sends nothing)
+  and on receive (a message from a cut-off, partitioned or randomly dropped link is
+  discarded), and the membership the runtime sees is Zenoh liveliness *and* fault
+  reachability, so a fault-injected dropout looks to the rest of the agent exactly like a real
+  one.
 
 Keys are full Zenoh keys inside the fleet's key-space (``magicmap/<fleet>/...``; see
 ``Transport.prefix``); a key outside it is refused so two fleets on one network never mix.
@@ -41,8 +42,8 @@ from typing import Any, Literal, Protocol
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from agent.faults import FaultPlan
 from agent.transport.budget import MessageClass, QueuedMessage, SendQueue, TokenBucket
+from agent.transport.faults import FaultPlan
 from agent.transport.stats import TransportStats
 from agent.transport.wire import (
     UNKNOWN_SENDER,

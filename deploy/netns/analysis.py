@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.resync import is_item
 from agent.store import Store
+from agent.transport.resync import is_item
 from protocol import envelope
 from protocol.errors import DecodeError
 from protocol.messages import SubmapGrid

@@ -48,7 +48,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from agent.transport import MessageClass, Transport
+from agent.transport.budget import MessageClass
+from agent.transport.session import Transport
 from protocol import envelope, keys
 from protocol.errors import DecodeError
 from protocol.messages import Digest, bucket_hash, digest_hash
