@@ -82,7 +82,7 @@ async def start_fleet(
         out.append(t)
     # Wait until every pair sees each other, so a test's first message is not lost to discovery.
     await wait_until(
-        lambda: all(t._liveliness_alive >= (set(ids) - {t.agent_id}) for t in out), 10.0
+        lambda: all(t.membership.announced >= (set(ids) - {t.agent_id}) for t in out), 10.0
     )
     return out
 

@@ -5,7 +5,8 @@ are pure and usable on their own. See ``docs/transport.md``.
 """
 
 from agent.transport.budget import MessageClass, SendQueue, TokenBucket
-from agent.transport.session import Transport, TransportError, TransportOptions
+from agent.transport.options import TransportOptions
+from agent.transport.session import Transport, TransportError
 from agent.transport.stats import TransportStats
 
 __all__ = [

@@ -30,20 +30,20 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import inspect
-import json
 import logging
 import threading
-import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from itertools import count
-from typing import Any, Literal, Protocol
+from typing import Any
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from agent.clock import Clock, RealClock
 from agent.transport.budget import MessageClass, QueuedMessage, SendQueue, TokenBucket
 from agent.transport.faults import FaultPlan
+from agent.transport.membership import Membership
+from agent.transport.options import TransportOptions
 from agent.transport.stats import TransportStats
 from agent.transport.wire import (
     UNKNOWN_SENDER,
@@ -65,95 +65,6 @@ MembershipCallback = Callable[[str, bool], Any]
 
 class TransportError(RuntimeError):
     """The session could not be opened (port in use, no router reachable...); says which."""
-
-
-class ClockLike(Protocol):
-    """Anything with ``now()`` in seconds (``agent.clock.Clock``); ``scale`` is optional."""
-
-    def now(self) -> float: ...
-
-
-class _WallClock:
-    """Used when no clock is given: monotonic wall seconds."""
-
-    scale = 1.0
-
-    def now(self) -> float:
-        return time.monotonic()
-
-
-class TransportOptions(BaseModel):
-    """How the session reaches the fleet and what it may send.
-
-    Defaults: peer mode with multicast scouting, as on a robot LAN. Tests and single-host fleets
-    give explicit ``tcp/127.0.0.1:<port>`` endpoints and turn scouting off so that runs side by
-    side never find each other.
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = Field(default_factory=list)
-    connect: list[str] = Field(default_factory=list)
-    multicast_scouting: bool = True
-    budget_bps: float | None = Field(default=10_000.0, gt=0)
-    """Send budget in bits per second of clock time; None = unlimited."""
-    burst_bits: float | None = Field(default=None, gt=0)
-    """Bucket depth; None = two seconds of budget (at least 8 kbit). A larger message still goes
-    whole: while it is next in line the bucket saves up to its size."""
-    max_queue_per_class: int = Field(default=10_000, gt=0)
-    max_queue_bytes_per_class: int = Field(default=64 * 1024 * 1024, gt=0)
-    hold_when_alone: bool = True
-    """While no other agent is reachable, keep what is queued (newer revisions still replacing
-    older ones) instead of sending it into the void; it goes out, once, when a peer appears.
-    A robot back from a dropout thus delivers its outage's work to every peer with one put per
-    item rather than one resync reply per peer."""
-    max_pending_rx: int = Field(default=10_000, gt=0)
-    """Samples handed to the loop but not yet handled; beyond this they are dropped, counted."""
-    membership_poll_s: float = Field(default=0.05, gt=0)
-    """Wall seconds between re-evaluations of fault rules for membership changes (only with
-    fault rules; at a 3x clock 0.2 s of wall was 0.6 s of robot time before a return was
-    noticed)."""
-    max_wait_s: float = Field(default=0.25, gt=0)
-    """Longest wall sleep of the sender before it re-reads clock and fault rules."""
-    tx_queue_batches: int = Field(default=16, ge=1, le=16)
-    """Zenoh link queue depth (batches) for the priorities we use (Zenoh's default: 2)."""
-    drop_wait_ms: float = Field(default=50.0, gt=0, le=1000)
-    """How long a put may wait for room in a full link queue before Zenoh drops it (Zenoh's
-    default, 1 ms, lost most of a burst of large grids on a loaded 2-core machine)."""
-    lease_s: float = Field(default=10.0, ge=0.5, le=3600)
-    """Zenoh link lease (wall seconds): a link silent this long is closed and the peer's
-    liveliness token withdrawn. Zenoh's default is 10 s; a shorter lease notices a real
-    outage (and so the return that follows it) sooner, for keep-alives every lease / 4."""
-    rejoin_gap_s: float | None = Field(default=10.0, gt=0)
-    """Clock seconds: a member not heard from for this long and then heard again is reported
-    to the membership callbacks as (re)joining, so resync starts at once after an outage too
-    short for the lease to notice (or one the link layer hid). None turns this off.
-    (A whole fleet that falls silent, robots parked and nothing to send, also reads as an
-    outage on the first sample after it: one digest round with each member, a summary each.)"""
-
-    @field_validator("listen", "connect")
-    @classmethod
-    def _endpoints(cls, v: list[str]) -> list[str]:
-        for i, ep in enumerate(v):
-            if "/" not in ep or any(ch.isspace() for ch in ep):
-                raise ValueError(f"endpoint [{i}] {ep!r} is not a locator like tcp/127.0.0.1:7447")
-        return v
-
-    def zenoh_config(self) -> zenoh.Config:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", json.dumps(self.mode))
-        conf.insert_json5("listen/endpoints", json.dumps(self.listen))
-        conf.insert_json5("connect/endpoints", json.dumps(self.connect))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
-        # The budget already paces what we send; Zenoh's queue only has to absorb a burst.
-        queue = "transport/link/tx/queue"
-        for prio in ("interactive_high", "data_high", "data"):
-            conf.insert_json5(f"{queue}/size/{prio}", str(self.tx_queue_batches))
-        conf.insert_json5(f"{queue}/congestion_control/drop/wait_before_drop",
-                          str(int(self.drop_wait_ms * 1000)))
-        conf.insert_json5("transport/link/tx/lease", str(int(round(self.lease_s * 1000))))
-        return conf
 
 
 _ZENOH_PRIORITY = {
@@ -180,7 +91,7 @@ class Transport:
         options: TransportOptions,
         fleet: str,
         agent_id: str,
-        clock: ClockLike | None = None,
+        clock: Clock | None = None,
         faults: FaultPlan | None = None,
     ) -> None:
         for what, v in (("fleet", fleet), ("agent_id", agent_id)):
@@ -190,7 +101,7 @@ class Transport:
         self.fleet = fleet
         self.agent_id = agent_id
         self.prefix = f"magicmap/{fleet}/"
-        self.clock: ClockLike = clock if clock is not None else _WallClock()
+        self.clock: Clock = clock if clock is not None else RealClock()
         self.faults = faults if faults is not None and not faults.empty else None
         self._rule_agents = self.faults.agents() if self.faults is not None else set()
         self._stats = TransportStats()
@@ -211,18 +122,9 @@ class Transport:
         self._closed = False
         self._started_at = 0.0
         self._bucket: TokenBucket | None = None
-        self._liveliness_alive: set[str] = set()
-        self._members: set[str] = set()
+        self.membership = Membership(agent_id, self.faults, options.rejoin_gap_s)
         self._membership_cbs: list[MembershipCallback] = []
-        self.was_alone = True
-        """Inside a membership callback: had this agent no reachable peer before this change?
-        (A join seen by an agent that was alone means *it* is the one coming back.)"""
         self._logged_errors: set[str] = set()
-        self._last_heard: dict[str, float] = {}  # sender -> clock time of its last sample
-        self._last_heard_any: float | None = None
-        self._joined_at: dict[str, float] = {}  # member -> clock time it (re)joined
-        self.reheard = 0
-        """Members reported as rejoining because they were heard again after a silence."""
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
@@ -428,7 +330,7 @@ class Transport:
         """Agents our fault rules say must not get this message (they discard it on receipt)."""
         if self.faults is None:
             return frozenset()
-        known = (self._liveliness_alive | self._rule_agents) - {self.agent_id}
+        known = (self.membership.announced | self._rule_agents) - {self.agent_id}
         return frozenset(
             a for a in known if self.faults.dropped(self.agent_id, a, message_id, now)
         )
@@ -527,7 +429,7 @@ class Transport:
         if self._closed:
             return
         if sender != UNKNOWN_SENDER:
-            self._heard(sender)
+            self._report(self.membership.heard(sender, self.clock.now()), True)
         if cls is None:
             self._stats.rx_unclassified += 1
         else:
@@ -737,17 +639,28 @@ class Transport:
         """
         self._require_started()
         self._membership_cbs.append(callback)
-        for agent in sorted(self._members):
+        for agent in sorted(self.membership.members):
             self._loop.call_soon(self._call, callback, agent, True)
 
     def members(self) -> set[str]:
         """Other agents currently reachable."""
-        return set(self._members)
+        return set(self.membership.members)
+
+    @property
+    def was_alone(self) -> bool:
+        """Inside a membership callback: had this agent no reachable peer before this change?
+        (A join seen by an agent that was alone means *it* is the one coming back.)"""
+        return self.membership.was_alone
+
+    @property
+    def reheard(self) -> int:
+        """Members reported as rejoining because they were heard again after a silence."""
+        return self.membership.reheard
 
     @property
     def holding(self) -> bool:
         """True while messages are kept back because no other agent is reachable."""
-        return self.options.hold_when_alone and not self._members
+        return self.options.hold_when_alone and not self.membership.members
 
     def _on_liveliness_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread
         agent = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -760,60 +673,22 @@ class Transport:
             pass
 
     def _liveliness_changed(self, agent: str, alive: bool) -> None:
-        if alive:
-            self._liveliness_alive.add(agent)
-        else:
-            self._liveliness_alive.discard(agent)
+        self.membership.liveliness(agent, alive)
         self._update_members()
 
-    def _heard(self, sender: str) -> None:
-        """A sample from ``sender`` arrived: after a silence of ``rejoin_gap_s`` (and no
-        leave/join in between, which membership reported already) tell the callbacks it is
-        back, so catching up starts now rather than at the next periodic round. If nobody at
-        all was heard for that long, it is this agent's own link that came back."""
-        now = self.clock.now()
-        last = self._last_heard.get(sender)
-        any_last = self._last_heard_any
-        self._last_heard[sender] = now
-        self._last_heard_any = now
-        gap = self.options.rejoin_gap_s
-        if (gap is None or last is None or now - last < gap or sender not in self._members
-                or self._joined_at.get(sender, -float("inf")) > last):
-            return
-        self.reheard += 1
-        self.was_alone = any_last is None or now - any_last >= gap
-        # If it is this agent that was cut off, every member is "back" at once, as when the
-        # lease noticed the outage: each is told (resync then fetches each member's own
-        # bucket from that member; told only of the one heard first, it would skip the
-        # others' buckets expecting rounds with them that never come).
-        back = sorted(self._members) if self.was_alone else [sender]
-        for agent in back:
-            self._joined_at[agent] = now
+    def _report(self, agents: list[str], alive: bool) -> None:
+        for agent in agents:
             for cb in self._membership_cbs:
-                self._call(cb, agent, True)
+                self._call(cb, agent, alive)
 
     def _update_members(self) -> None:
         if self._closed:
             return
-        now = self.clock.now()
-        reachable = {
-            a
-            for a in self._liveliness_alive
-            if self.faults is None or self.faults.reachable(self.agent_id, a, now)
-        }
-        joined, left = reachable - self._members, self._members - reachable
-        self.was_alone = not self._members
-        self._members = reachable
-        for agent in joined:
-            self._joined_at[agent] = now
+        left, joined = self.membership.update(self.clock.now())
         if joined and self._wake is not None:
             self._wake.set()  # held messages may go now
-        for agent in sorted(left):
-            for cb in self._membership_cbs:
-                self._call(cb, agent, False)
-        for agent in sorted(joined):
-            for cb in self._membership_cbs:
-                self._call(cb, agent, True)
+        self._report(left, False)
+        self._report(joined, True)
 
     async def _fault_watch(self) -> None:
         while True:
