@@ -33,17 +33,17 @@ import inspect
 import logging
 import threading
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
 from itertools import count
 from typing import Any
 
 import zenoh
 
 from agent.clock import Clock, RealClock
-from agent.transport.budget import MessageClass, QueuedMessage, SendQueue, TokenBucket
+from agent.transport.budget import MessageClass, QueuedMessage
 from agent.transport.faults import FaultPlan
 from agent.transport.membership import Membership
 from agent.transport.options import TransportOptions
+from agent.transport.outbox import Outbox
 from agent.transport.stats import TransportStats
 from agent.transport.wire import (
     UNKNOWN_SENDER,
@@ -74,15 +74,6 @@ _ZENOH_PRIORITY = {
 }
 
 
-@dataclass
-class _Reservation:
-    """A pseudo-message: budget taken in priority order for bytes sent other than by publish
-    (query replies, ``Transport.reserve``)."""
-
-    future: asyncio.Future
-    counted: bool = True
-
-
 class Transport:
     """The agent's one Zenoh session (see the module docstring)."""
 
@@ -105,9 +96,6 @@ class Transport:
         self.faults = faults if faults is not None and not faults.empty else None
         self._rule_agents = self.faults.agents() if self.faults is not None else set()
         self._stats = TransportStats()
-        self._queue = SendQueue(max_per_class=options.max_queue_per_class,
-                                max_bytes_per_class=options.max_queue_bytes_per_class)
-        self._reservations: dict[int, _Reservation] = {}
         self._seq = count()
         self._session: zenoh.Session | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -115,14 +103,14 @@ class Transport:
         self._token: Any = None
         self._tasks: list[asyncio.Task] = []
         self._handler_tasks: set[asyncio.Task] = set()
-        self._wake: asyncio.Event | None = None
-        self._idle: asyncio.Event | None = None
         self._pending = 0
         self._pending_lock = threading.Lock()
         self._closed = False
         self._started_at = 0.0
-        self._bucket: TokenBucket | None = None
         self.membership = Membership(agent_id, self.faults, options.rejoin_gap_s)
+        self._outbox = Outbox(options, agent_id, self.clock, self._stats, self.faults,
+                              next_seq=lambda: next(self._seq), put=self._put,
+                              excluded=self._excluded, holding=lambda: self.holding)
         self._membership_cbs: list[MembershipCallback] = []
         self._logged_errors: set[str] = set()
 
@@ -137,16 +125,9 @@ class Transport:
         if self._session is not None:
             raise RuntimeError("transport already started")
         self._loop = loop or asyncio.get_running_loop()
-        self._wake = asyncio.Event()
-        self._idle = asyncio.Event()
-        self._idle.set()
         now = self.clock.now()
         self._started_at = now
-        rate = self.options.budget_bps
-        burst = self.options.burst_bits
-        if burst is None:
-            burst = max(8_000.0, 2.0 * rate) if rate is not None else 8_000.0
-        self._bucket = TokenBucket(rate, burst, now)
+        self._outbox.start(self._loop, now)
         conf = self.options.zenoh_config()
         # Opening may take a moment (it binds listeners, dials endpoints): keep the loop free.
         try:
@@ -168,7 +149,7 @@ class Transport:
         # a peer that sees our token already routes to our subscribers, and a peer holding
         # messages for us (see hold_when_alone) does not flush them into the void.
         self._loop.call_soon(self._announce)
-        self._tasks.append(self._loop.create_task(self._sender(), name="transport-sender"))
+        self._tasks.append(self._loop.create_task(self._outbox.run(), name="transport-sender"))
         if self.faults is not None:
             self._tasks.append(self._loop.create_task(self._fault_watch(), name="transport-faults"))
 
@@ -193,9 +174,7 @@ class Transport:
                 await t
             except asyncio.CancelledError:
                 pass
-        for r in self._reservations.values():
-            if not r.future.done():
-                r.future.cancel()
+        self._outbox.cancel_reservations()
         pending = list(self._handler_tasks)
         for t in pending:
             t.cancel()
@@ -240,14 +219,7 @@ class Transport:
         # A provisional attachment sizes the message; the final one is built when it goes out.
         att = encode_attachment(self.agent_id, cls, 0)
         msg = QueuedMessage(key, bytes(payload), cls, att, enqueued_at=self.clock.now())
-        res = self._queue.push(msg, replace=replace)
-        counters = self._stats.classes[cls]
-        if res.replaced:
-            counters.replaced += 1
-        for evicted in res.evicted:
-            self._stats.classes[evicted.cls].evicted += 1
-        self._idle.clear()
-        self._wake.set()
+        self._outbox.push(msg, replace=replace)
 
     async def reserve(self, nbytes: int, cls: MessageClass = MessageClass.GRID) -> None:
         """Wait until ``nbytes`` of budget is ours, in priority order, and spend it.
@@ -256,75 +228,12 @@ class Transport:
         query replies); counted in ``stats()["reserved_bytes"]``.
         """
         self._require_started()
-        await self._wait_for_tokens(nbytes, cls, counted=True)
-
-    async def _wait_for_tokens(self, nbytes: int, cls: MessageClass, counted: bool) -> None:
-        fut = self._loop.create_future()
-        rid = next(self._seq)
-        self._reservations[rid] = _Reservation(fut, counted)
-        placeholder = QueuedMessage(
-            "", b"", MessageClass(cls), reservation=rid, reserved_bytes=max(0, int(nbytes))
-        )
-        self._queue.push(placeholder, replace=False)
-        self._idle.clear()
-        self._wake.set()
-        await fut
+        await self._outbox.wait_for_tokens(nbytes, cls, counted=True)
 
     async def flush(self, timeout_s: float | None = None) -> bool:
         """Wait until everything queued has been sent (or dropped); False on timeout."""
         self._require_started()
-        try:
-            await asyncio.wait_for(self._idle.wait(), timeout_s)
-            return True
-        except TimeoutError:
-            return False
-
-    async def _sender(self) -> None:
-        assert self._bucket is not None and self._session is not None
-        bucket = self._bucket
-        scale = float(getattr(self.clock, "scale", 1.0) or 1.0)
-        while True:
-            holding = self.holding
-            msg = self._queue.peek(reservations_only=holding)
-            if msg is None:
-                if not len(self._queue):
-                    self._idle.set()
-                self._wake.clear()
-                await self._wake.wait()
-                continue
-            now = self.clock.now()
-            if msg.reservation is None and self.faults is not None and self.faults.cut_off(
-                self.agent_id, now
-            ):
-                self._queue.remove(msg)
-                self._stats.classes[msg.cls].dropped_fault += 1
-                continue
-            bucket.set_rate(self._rate(now), now)
-            size_bits = 8.0 * msg.size_bytes
-            wait = bucket.wait_time(size_bits, now)
-            if wait > 0:
-                self._wake.clear()
-                try:
-                    await asyncio.wait_for(
-                        self._wake.wait(), min(wait / scale, self.options.max_wait_s)
-                    )
-                except TimeoutError:
-                    pass
-                continue
-            self._queue.remove(msg)
-            if msg.reservation is None:
-                seq = next(self._seq)
-                excluded = self._excluded(f"{msg.key}#{seq}", now)
-                msg.attachment = encode_attachment(self.agent_id, msg.cls, seq, excluded)
-            bucket.consume(8.0 * msg.size_bytes, now)
-            if msg.reservation is not None:
-                r = self._reservations.pop(msg.reservation, None)
-                if r is not None and r.counted:
-                    self._stats.reserved_bytes += msg.size_bytes
-                if r is not None and not r.future.done():
-                    r.future.set_result(None)
-                continue
-            self._put(msg)
+        return await self._outbox.flush(timeout_s)
 
     def _excluded(self, message_id: str, now: float) -> frozenset[str]:
         """Agents our fault rules say must not get this message (they discard it on receipt)."""
@@ -334,14 +243,6 @@ class Transport:
         return frozenset(
             a for a in known if self.faults.dropped(self.agent_id, a, message_id, now)
         )
-
-    def _rate(self, now: float) -> float | None:
-        rate = self.options.budget_bps
-        if self.faults is not None:
-            cap = self.faults.bandwidth_cap_bps(self.agent_id, now)
-            if cap is not None:
-                rate = cap if rate is None else min(rate, cap)
-        return rate
 
     def _put(self, msg: QueuedMessage) -> None:
         try:
@@ -522,7 +423,7 @@ class Transport:
             for rkey, payload in replies or ():
                 size = len(rkey) + len(payload) + 40  # attachment: a few dozen bytes
                 if budgeted:
-                    await self._wait_for_tokens(size, cls, counted=False)
+                    await self._outbox.wait_for_tokens(size, cls, counted=False)
                 now = self.clock.now()
                 if self._closed:
                     return
@@ -548,13 +449,6 @@ class Transport:
             self._stats.queries_answered += 1
         finally:
             query.drop()
-
-    def _charge_debt(self, nbytes: int, now: float) -> None:
-        """Charge bytes already sent (a query) without waiting; debt at most one bucket deep."""
-        b = self._bucket
-        b.set_rate(self._rate(now), now)
-        allowed = b.tokens(now) + b.capacity_bits
-        b.consume(min(8.0 * nbytes, max(0.0, allowed)), now)
 
     async def get(
         self,
@@ -615,7 +509,7 @@ class Transport:
         att = encode_attachment(self.agent_id, None, seq, self._excluded(f"{key}?#{seq}", now))
         self._stats.query_bytes += len(selector) + len(att)
         self._stats.count_kind(f"query:{_key_kind(key)}", len(selector) + len(att))
-        self._charge_debt(len(selector) + len(att), now)
+        self._outbox.charge_debt(len(selector) + len(att), now)
         self._session.get(
             selector,
             zenoh.handlers.Callback(on_reply, on_done, indirect=False),
@@ -685,8 +579,8 @@ class Transport:
         if self._closed:
             return
         left, joined = self.membership.update(self.clock.now())
-        if joined and self._wake is not None:
-            self._wake.set()  # held messages may go now
+        if joined:
+            self._outbox.wake()  # held messages may go now
         self._report(left, False)
         self._report(joined, True)
 
@@ -694,7 +588,7 @@ class Transport:
         while True:
             await asyncio.sleep(self.options.membership_poll_s)
             self._update_members()
-            self._wake.set()  # a cap or link window may have changed what the sender may do
+            self._outbox.wake()  # a cap or link window may have changed what the sender may do
 
     # ------------------------------------------------------------------ reporting
     def stats(self) -> dict:
@@ -705,7 +599,7 @@ class Transport:
         d["holding"] = self.holding
         d["reheard"] = self.reheard
         for c in MessageClass:
-            d["classes"][c.name]["queued"] = self._queue.depth(c)
+            d["classes"][c.name]["queued"] = self._outbox.queue.depth(c)
         return d
 
     # ------------------------------------------------------------------ helpers

@@ -1,0 +1,177 @@
+"""The budgeted send path of one transport: a token bucket on the shared clock, the priority
+queue (CONTROL > POSE > GRID, same-key replacement) and reservations, drained by one sender
+task. Why and how: ``docs/transport.md`` ("Budget").
+
+The outbox decides *when* a message may go; the session's ``put`` sends it, and the session's
+``excluded`` names the agents fault rules keep it from.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from agent.clock import Clock
+from agent.transport.budget import (
+    EnqueueResult,
+    MessageClass,
+    QueuedMessage,
+    SendQueue,
+    TokenBucket,
+)
+from agent.transport.faults import FaultPlan
+from agent.transport.options import TransportOptions
+from agent.transport.stats import TransportStats
+from agent.transport.wire import encode_attachment
+
+
+@dataclass
+class _Reservation:
+    """A pseudo-message: budget taken in priority order for bytes sent other than by publish
+    (query replies, ``Transport.reserve``)."""
+
+    future: asyncio.Future
+    counted: bool = True
+
+
+class Outbox:
+    """Queue, bucket and sender loop; every method runs on the event loop."""
+
+    def __init__(self, options: TransportOptions, agent_id: str, clock: Clock,
+                 stats: TransportStats, faults: FaultPlan | None,
+                 next_seq: Callable[[], int], put: Callable[[QueuedMessage], None],
+                 excluded: Callable[[str, float], frozenset[str]],
+                 holding: Callable[[], bool]) -> None:
+        self.options = options
+        self.agent_id = agent_id
+        self.clock = clock
+        self.stats = stats
+        self.faults = faults
+        self._next_seq = next_seq
+        self._put = put
+        self._excluded = excluded
+        self._holding = holding
+        self.queue = SendQueue(max_per_class=options.max_queue_per_class,
+                               max_bytes_per_class=options.max_queue_bytes_per_class)
+        self._reservations: dict[int, _Reservation] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._wake: asyncio.Event | None = None
+        self._idle: asyncio.Event | None = None
+        self.bucket: TokenBucket | None = None
+
+    def start(self, loop: asyncio.AbstractEventLoop, now: float) -> None:
+        """Fill the bucket (``burst_bits``, or two seconds of budget, at least 8 kbit)."""
+        self._loop = loop
+        self._wake = asyncio.Event()
+        self._idle = asyncio.Event()
+        self._idle.set()
+        rate = self.options.budget_bps
+        burst = self.options.burst_bits
+        if burst is None:
+            burst = max(8_000.0, 2.0 * rate) if rate is not None else 8_000.0
+        self.bucket = TokenBucket(rate, burst, now)
+
+    def push(self, msg: QueuedMessage, replace: bool) -> EnqueueResult:
+        res = self.queue.push(msg, replace=replace)
+        if res.replaced:
+            self.stats.classes[msg.cls].replaced += 1
+        for evicted in res.evicted:
+            self.stats.classes[evicted.cls].evicted += 1
+        self.wake(busy=True)
+        return res
+
+    def wake(self, busy: bool = False) -> None:
+        """Let the sender re-check (a message queued, a peer joined, a fault window moved)."""
+        if busy and self._idle is not None:
+            self._idle.clear()
+        if self._wake is not None:
+            self._wake.set()
+
+    async def wait_for_tokens(self, nbytes: int, cls: MessageClass, counted: bool) -> None:
+        """Wait in priority order until ``nbytes`` of budget is ours, and spend it."""
+        fut = self._loop.create_future()
+        rid = self._next_seq()
+        self._reservations[rid] = _Reservation(fut, counted)
+        placeholder = QueuedMessage(
+            "", b"", MessageClass(cls), reservation=rid, reserved_bytes=max(0, int(nbytes))
+        )
+        self.queue.push(placeholder, replace=False)
+        self.wake(busy=True)
+        await fut
+
+    async def flush(self, timeout_s: float | None = None) -> bool:
+        """Wait until everything queued has been sent (or dropped); False on timeout."""
+        try:
+            await asyncio.wait_for(self._idle.wait(), timeout_s)
+            return True
+        except TimeoutError:
+            return False
+
+    def cancel_reservations(self) -> None:
+        for r in self._reservations.values():
+            if not r.future.done():
+                r.future.cancel()
+
+    def rate(self, now: float) -> float | None:
+        """The budget now: the configured rate, or a fault rule's lower cap."""
+        rate = self.options.budget_bps
+        if self.faults is not None:
+            cap = self.faults.bandwidth_cap_bps(self.agent_id, now)
+            if cap is not None:
+                rate = cap if rate is None else min(rate, cap)
+        return rate
+
+    def charge_debt(self, nbytes: int, now: float) -> None:
+        """Charge bytes already sent (a query) without waiting; debt at most one bucket deep."""
+        b = self.bucket
+        b.set_rate(self.rate(now), now)
+        allowed = b.tokens(now) + b.capacity_bits
+        b.consume(min(8.0 * nbytes, max(0.0, allowed)), now)
+
+    async def run(self) -> None:
+        """The sender: the next message by priority, when the bucket holds its bits."""
+        assert self.bucket is not None
+        bucket = self.bucket
+        scale = float(getattr(self.clock, "scale", 1.0) or 1.0)
+        while True:
+            holding = self._holding()
+            msg = self.queue.peek(reservations_only=holding)
+            if msg is None:
+                if not len(self.queue):
+                    self._idle.set()
+                self._wake.clear()
+                await self._wake.wait()
+                continue
+            now = self.clock.now()
+            if msg.reservation is None and self.faults is not None and self.faults.cut_off(
+                self.agent_id, now
+            ):
+                self.queue.remove(msg)
+                self.stats.classes[msg.cls].dropped_fault += 1
+                continue
+            bucket.set_rate(self.rate(now), now)
+            wait = bucket.wait_time(8.0 * msg.size_bytes, now)
+            if wait > 0:
+                self._wake.clear()
+                try:
+                    await asyncio.wait_for(
+                        self._wake.wait(), min(wait / scale, self.options.max_wait_s)
+                    )
+                except TimeoutError:
+                    pass
+                continue
+            self.queue.remove(msg)
+            if msg.reservation is None:
+                seq = self._next_seq()
+                excluded = self._excluded(f"{msg.key}#{seq}", now)
+                msg.attachment = encode_attachment(self.agent_id, msg.cls, seq, excluded)
+            bucket.consume(8.0 * msg.size_bytes, now)
+            if msg.reservation is not None:
+                r = self._reservations.pop(msg.reservation, None)
+                if r is not None and r.counted:
+                    self.stats.reserved_bytes += msg.size_bytes
+                if r is not None and not r.future.done():
+                    r.future.set_result(None)
+                continue
+            self._put(msg)
