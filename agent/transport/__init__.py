@@ -1,7 +1,7 @@
-"""The agent's network layer: one Zenoh session, a send budget, fault rules, membership.
-
-``Transport`` is what the runtime uses; ``budget`` (token bucket, priority queue) and ``stats``
-are pure and usable on their own. See ``docs/transport.md``.
+"""The agent's network layer, one room: the session (``session``), its send budget
+(``budget``, ``outbox``), queries, membership, fault rules (``faults``) and resync (``resync``
+plans and fetches catch-up). ``Transport`` is what the runtime uses; ``budget``, ``faults``,
+``membership`` and ``stats`` are pure and usable on their own. See ``docs/transport.md``.
 """
 
 from agent.transport.budget import MessageClass, SendQueue, TokenBucket

@@ -1,28 +1,13 @@
-"""One agent's Zenoh session: budgeted publishing, subscriptions, queries and fleet membership.
+"""One agent's Zenoh session: publish, subscribe, query, membership (docs/transport.md).
 
-Why it looks like this:
-
-* ONE Zenoh session per agent (zenoh-python's examples open a session once and declare
-  everything on it).
-* Zenoh calls our callbacks on its own threads. They do only constant-time work: parse the
-  small attachment, apply receive-side fault rules, and hand the sample to the asyncio loop with
-  ``loop.call_soon_threadsafe``. A bounded count of samples in flight protects the loop; beyond
-  it a sample is dropped and counted (``stats()["rx_overflow"]``) - resync recovers it later.
-* Everything an agent sends goes through one token bucket (``agent.transport.budget``) in
-  priority order CONTROL > POSE > GRID, with same-key replacement. The bucket runs on the shared
-  clock, so a simulated fleet running 10x faster than real time sends 10x more per wall second
-  and exactly its budget per simulated second. While no other agent is reachable the queue is
-  held (``hold_when_alone``) and goes out once a peer appears: one put per item reaches every
-  peer, where resync would send one reply per peer.
-* Fault rules (``agent.transport.faults``) are applied on send (a cut-off agent sends nothing)
-  and on receive (a message from a cut-off, partitioned or randomly dropped link is
-  discarded), and the membership the runtime sees is Zenoh liveliness *and* fault
-  reachability, so a fault-injected dropout looks to the rest of the agent exactly like a real
-  one.
-
-Keys are full Zenoh keys inside the fleet's key-space (``magicmap/<fleet>/...``; see
-``Transport.prefix``); a key outside it is refused so two fleets on one network never mix.
-All public methods are called on the event loop.
+ONE session per agent. Zenoh calls our callbacks on its own threads; they do constant-time
+work only (parse the attachment, apply receive-side fault rules) and hand the sample to the
+asyncio loop, bounded (beyond ``max_pending_rx`` a sample is dropped and counted; resync
+recovers it). What is sent goes through the :class:`~agent.transport.outbox.Outbox` (budget,
+priorities, holding while alone); queries through :class:`~agent.transport.queries.Queries`;
+who is reachable is :class:`~agent.transport.membership.Membership` (liveliness and fault
+reachability, so a fault-injected dropout reads like a real one). Keys must lie in the fleet's
+key-space (``Transport.prefix``). All public methods are called on the event loop.
 """
 
 from __future__ import annotations
@@ -44,14 +29,17 @@ from agent.transport.faults import FaultPlan
 from agent.transport.membership import Membership
 from agent.transport.options import TransportOptions
 from agent.transport.outbox import Outbox
+from agent.transport.queries import Queries
 from agent.transport.stats import TransportStats
 from agent.transport.wire import (
     UNKNOWN_SENDER,
     Attachment,
+    bytes_or_none,
     decode_attachment,
+    direct,
     encode_attachment,
+    key_kind,
 )
-from protocol import keys
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +96,7 @@ class Transport:
         self._closed = False
         self._started_at = 0.0
         self.membership = Membership(agent_id, self.faults, options.rejoin_gap_s)
+        self._queries = Queries(self)
         self._outbox = Outbox(options, agent_id, self.clock, self._stats, self.faults,
                               next_seq=lambda: next(self._seq), put=self._put,
                               excluded=self._excluded, holding=lambda: self.holding)
@@ -141,7 +130,7 @@ class Transport:
         liveliness = self._session.liveliness()
         self._entities.append(
             liveliness.declare_subscriber(
-                self.prefix + "agents/*", _direct(self._on_liveliness_sample), history=True
+                self.prefix + "agents/*", direct(self._on_liveliness_sample), history=True
             )
         )
         # Announce this agent only once the caller has declared what it declares right after
@@ -260,7 +249,7 @@ class Transport:
         c = self._stats.classes[msg.cls]
         c.sent_messages += 1
         c.sent_bytes += msg.size_bytes
-        self._stats.count_kind(_key_kind(msg.key), msg.size_bytes)
+        self._stats.count_kind(key_kind(msg.key), msg.size_bytes)
 
     # ------------------------------------------------------------------ receiving
     def subscribe(self, key_expr: str, handler: SubscribeHandler) -> None:
@@ -271,7 +260,7 @@ class Transport:
         def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: constant time only
             if sample.kind != zenoh.SampleKind.PUT:
                 return
-            att = decode_attachment(_bytes_or_none(sample.attachment))
+            att = decode_attachment(bytes_or_none(sample.attachment))
             key = str(sample.key_expr)
             if self._rx_dropped(att, f"{key}#{att.seq}"):
                 return
@@ -280,7 +269,7 @@ class Transport:
 
         self._entities.append(
             self._session.declare_subscriber(
-                key_expr, _direct(on_sample), allowed_origin=zenoh.Locality.REMOTE
+                key_expr, direct(on_sample), allowed_origin=zenoh.Locality.REMOTE
             )
         )
 
@@ -362,167 +351,19 @@ class Transport:
         self._log_once(f"handler:{name}:{type(err).__name__}", "handler %s failed: %r", name, err)
 
     # ------------------------------------------------------------------ queries
-    def queryable(
-        self,
-        key_expr: str,
-        handler: QueryHandler,
-        cls: MessageClass = MessageClass.GRID,
-        budgeted: bool = False,
-    ) -> None:
-        """Answer queries on ``key_expr`` with ``await handler(key, params)``'s replies.
-
-        Reply bytes are always counted under ``cls`` (``reply_bytes``). With ``budgeted`` each
-        reply also waits for its tokens in priority order like a published message of class
-        ``cls``, so answering a large resync never starves this agent's CONTROL traffic nor
-        exceeds its budget; the querier's ``get`` timeout must allow for that wait (resync's
-        item queryables are budgeted). Unbudgeted (the default) suits answers a user or a test
-        waits for (map, graph, digest polls): they go at once, counted but not charged.
-        """
+    def queryable(self, key_expr: str, handler: QueryHandler,
+                  cls: MessageClass = MessageClass.GRID, budgeted: bool = False) -> None:
+        """Answer queries on ``key_expr`` (see :meth:`Queries.queryable`)."""
         self._require_started()
         self._check_key(key_expr)
+        self._queries.queryable(key_expr, handler, cls, budgeted)
 
-        def on_query(query: zenoh.Query) -> None:  # Zenoh thread
-            att = decode_attachment(_bytes_or_none(query.attachment))
-            key = str(query.key_expr)
-            if self._rx_dropped(att, f"{key}?#{att.seq}", MessageClass(cls)) or not (
-                self._hand_off(self._answer, handler, query, cls, budgeted,
-                               att.sender == UNKNOWN_SENDER)
-            ):
-                self._stats.count_query_drop()
-                query.drop()
-
-        self._entities.append(self._session.declare_queryable(key_expr, _direct(on_query)))
-
-    def _answer(
-        self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool,
-        observer: bool = False,
-    ) -> None:
-        self._done_pending()
-        if self._closed:
-            query.drop()
-            return
-        task = self._loop.create_task(
-            self._answer_async(handler, query, cls, budgeted, observer))
-        self._handler_tasks.add(task)
-        task.add_done_callback(self._handler_tasks.discard)
-
-    async def _answer_async(
-        self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool,
-        observer: bool = False,
-    ) -> None:
-        try:
-            key = str(query.key_expr)
-            params = dict(query.parameters)
-            try:
-                replies = await handler(key, params)
-            except Exception as err:
-                self._handler_error(handler, err)
-                query.reply_err(f"{type(err).__name__}: {err}".encode())
-                return
-            counters = self._stats.classes[cls]
-            for rkey, payload in replies or ():
-                size = len(rkey) + len(payload) + 40  # attachment: a few dozen bytes
-                if budgeted:
-                    await self._outbox.wait_for_tokens(size, cls, counted=False)
-                now = self.clock.now()
-                if self._closed:
-                    return
-                if self.faults is not None and self.faults.cut_off(self.agent_id, now):
-                    counters.dropped_fault += 1
-                    continue
-                seq = next(self._seq)
-                att = encode_attachment(
-                    self.agent_id, cls, seq, self._excluded(f"{rkey}!#{seq}", now)
-                )
-                try:
-                    query.reply(rkey, bytes(payload), attachment=att)
-                except zenoh.ZError as err:  # e.g. a reply key the query did not ask for
-                    self._log_once(f"reply:{key}", "reply %s to %s failed: %s", rkey, key, err)
-                    continue
-                nbytes = len(rkey) + len(payload) + len(att)
-                if observer:  # asked from outside the fleet: counted apart
-                    self._stats.observer_reply_bytes += nbytes
-                    self._stats.count_kind(f"observer:{_key_kind(rkey)}", nbytes)
-                else:
-                    counters.reply_bytes += nbytes
-                    self._stats.count_kind(f"reply:{_key_kind(rkey)}", nbytes)
-            self._stats.queries_answered += 1
-        finally:
-            query.drop()
-
-    async def get(
-        self,
-        selector: str,
-        timeout_s: float = 2.0,
-        params: dict[str, str] | None = None,
-    ) -> list[tuple[str, bytes]]:
-        """Ask every matching queryable; returns ``[(key, payload), ...]`` of the good replies.
-
-        ``timeout_s`` is wall seconds (network time, not simulated time). Replies from agents a
-        fault rule separates from us are discarded; a cut-off agent gets nothing at once.
-        """
+    async def get(self, selector: str, timeout_s: float = 2.0,
+                  params: dict[str, str] | None = None) -> list[tuple[str, bytes]]:
+        """Ask every matching queryable (see :meth:`Queries.get`)."""
         self._require_started()
         self._check_key(selector.split("?", 1)[0])
-        if self.faults is not None and self.faults.cut_off(self.agent_id, self.clock.now()):
-            return []
-        if params:
-            for k, v in params.items():
-                if not k or any(ch in f"{k}{v}" for ch in ";=#") or "?" in k:
-                    raise ValueError(f"query parameter {k!r}={v!r} must not hold ';', '=' or '#'")
-            sep = ";" if "?" in selector else "?"
-            selector += sep + ";".join(f"{k}={v}" for k, v in params.items())
-        loop = self._loop
-        done = loop.create_future()
-        replies: list[tuple[str, bytes]] = []
-
-        def collect(item: tuple[str, bytes, MessageClass | None]) -> None:
-            key, payload, cls = item
-            if cls is not None:
-                c = self._stats.classes[cls]
-                c.received_messages += 1
-                c.received_bytes += len(key) + len(payload)
-            replies.append((key, payload))
-
-        def on_reply(reply: zenoh.Reply) -> None:  # Zenoh thread
-            sample = reply.ok
-            if sample is None:
-                return
-            att = decode_attachment(_bytes_or_none(sample.attachment))
-            key = str(sample.key_expr)
-            if self._rx_dropped(att, f"{key}!#{att.seq}"):
-                return
-            try:
-                loop.call_soon_threadsafe(collect, (key, sample.payload.to_bytes(), att.cls))
-            except RuntimeError:
-                pass
-
-        def on_done() -> None:  # Zenoh thread, after the last reply
-            try:
-                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
-            except RuntimeError:
-                pass
-
-        self._stats.gets += 1
-        seq = next(self._seq)
-        key = selector.split("?", 1)[0]
-        now = self.clock.now()
-        att = encode_attachment(self.agent_id, None, seq, self._excluded(f"{key}?#{seq}", now))
-        self._stats.query_bytes += len(selector) + len(att)
-        self._stats.count_kind(f"query:{_key_kind(key)}", len(selector) + len(att))
-        self._outbox.charge_debt(len(selector) + len(att), now)
-        self._session.get(
-            selector,
-            zenoh.handlers.Callback(on_reply, on_done, indirect=False),
-            timeout=timeout_s,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            attachment=att,
-        )
-        try:
-            await asyncio.wait_for(done, timeout_s + 1.0)
-        except TimeoutError:
-            pass
-        # on_done was scheduled after every collect() call, so `replies` is complete here.
-        return replies
+        return await self._queries.get(selector, timeout_s, params)
 
     # ------------------------------------------------------------------ membership
     def on_membership(self, callback: MembershipCallback) -> None:
@@ -619,26 +460,3 @@ class Transport:
         if tag not in self._logged_errors:
             self._logged_errors.add(tag)
             log.warning(fmt + " (further occurrences only counted)", *args)
-
-
-def _key_kind(key: str) -> str:
-    """What a key names, for the per-kind counters (``other`` for keys outside the key-space,
-    e.g. a wildcard selector)."""
-    try:
-        return keys.parse(key).kind.value
-    except Exception:
-        parts = key.split("/")
-        return parts[2] if len(parts) > 2 else "other"
-
-
-def _direct(fn: Callable) -> zenoh.handlers.Callback:
-    """Run ``fn`` on Zenoh's own thread (our callbacks are constant-time hand-offs).
-
-    The default "indirect" callbacks get a Python thread of their own, which keeps the
-    interpreter from exiting while a session is open; direct ones do not.
-    """
-    return zenoh.handlers.Callback(fn, indirect=False)
-
-
-def _bytes_or_none(z: zenoh.ZBytes | None) -> bytes | None:
-    return z.to_bytes() if z is not None else None

@@ -13,9 +13,13 @@ Anything else (a plain ``z_put`` from a tool) parses as an unknown sender.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
+import zenoh
+
 from agent.transport.budget import MessageClass
+from protocol import keys
 
 UNKNOWN_SENDER = "?"
 _MAGIC = "m1"
@@ -48,3 +52,26 @@ def decode_attachment(raw: bytes | None) -> Attachment:
         return Attachment(sender, cls, int(seq), excluded)
     except (ValueError, UnicodeDecodeError):
         return Attachment(UNKNOWN_SENDER, None, -1)
+
+
+def key_kind(key: str) -> str:
+    """What a key names, for the per-kind counters (``other`` for keys outside the key-space,
+    e.g. a wildcard selector)."""
+    try:
+        return keys.parse(key).kind.value
+    except Exception:
+        parts = key.split("/")
+        return parts[2] if len(parts) > 2 else "other"
+
+
+def direct(fn: Callable) -> zenoh.handlers.Callback:
+    """Run ``fn`` on Zenoh's own thread (our callbacks are constant-time hand-offs).
+
+    The default "indirect" callbacks get a Python thread of their own, which keeps the
+    interpreter from exiting while a session is open; direct ones do not.
+    """
+    return zenoh.handlers.Callback(fn, indirect=False)
+
+
+def bytes_or_none(z: zenoh.ZBytes | None) -> bytes | None:
+    return z.to_bytes() if z is not None else None
