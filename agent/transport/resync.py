@@ -43,24 +43,29 @@ import asyncio
 import contextlib
 import logging
 import zlib
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from agent.transport.budget import MessageClass
+from agent.transport.resync_fetch import Fetcher
+from agent.transport.resync_plan import (
+    bucket_of,
+    buckets_for,
+    group_by_bucket,
+    is_bucket,
+    is_item,
+    lacking,
+    parse_item_request,
+)
 from agent.transport.session import Transport
 from protocol import envelope, keys
-from protocol.errors import DecodeError
 from protocol.messages import Digest, bucket_hash, digest_hash
-from protocol.registry import is_resync_item
 
 log = logging.getLogger(__name__)
 
 ItemCallback = Callable[[str, bytes], Any]
 
-#: is a key something resync exchanges? (the registry's ``resync`` column)
-is_item = is_resync_item
 
 
 @dataclass(frozen=True)
@@ -163,6 +168,8 @@ class Resync:
         self._turn_offset = zlib.crc32(agent_id.encode())
         self._closed = False
         self._bucket_locks: dict[str, asyncio.Lock] = {}
+        self._fetch = Fetcher(transport, store, fleet, agent_id, self.options, self.stats,
+                              callback, lambda: self._closed)
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -215,11 +222,7 @@ class Resync:
         if compact and params.get("buckets", "") in ("1", "true") and (
             params.get("have") != digest_hash(entries)  # (equal: the asker needs no more)
         ):
-            grouped: dict[str, dict[str, int]] = {}
-            for k, r in entries.items():
-                b = _bucket_of(k, self.prefix)
-                if b.startswith(prefix):
-                    grouped.setdefault(b[len(prefix):], {})[k] = r
+            grouped = group_by_bucket(entries, self.prefix, prefix)
             body = Digest.summary(self.agent_id, self.clock.now(), grouped, prefix=prefix)
         elif not compact and params.get("packed", "") in ("1", "true"):
             body = Digest.packed_of(self.agent_id, self.clock.now(), entries, prefix=prefix)
@@ -238,17 +241,9 @@ class Resync:
         holder = params.get("holder")
         if holder is not None and holder != self.agent_id:
             return []
-        wanted: list[tuple[str, int]] = []
         try:
-            if "items" in params:
-                if not key.endswith("/**") or not key.startswith(self.prefix):
-                    return []
-                base = key[:-2]
-                for entry in params["items"].split(",")[: self.options.max_items_per_query]:
-                    rel, _, rev = entry.rpartition("+")
-                    wanted.append((base + rel, int(rev)))
-            else:
-                wanted.append((key, int(params.get("min_rev", "0"))))
+            wanted = parse_item_request(key, params, self.prefix,
+                                        self.options.max_items_per_query)
         except ValueError:
             return []  # a garbled request: nothing to give
         out = []
@@ -361,7 +356,7 @@ class Resync:
         if only is None:
             # One query: the peer's compact digest and, where it differs from ours, its
             # per-bucket summary (a peer that does not know summaries sends the compact form).
-            top = await self._digest(peer, self.prefix, compact=True, summary=True,
+            top = await self._fetch.digest(peer, self.prefix, compact=True, summary=True,
                                      have=digest_hash(own_top))
             if top is None:
                 raise _NoAnswer(peer)
@@ -369,12 +364,13 @@ class Resync:
                 return 0
             if top.buckets is not None:
                 summary = {self.prefix + b: v for b, v in top.buckets.items()
-                           if _is_bucket(self.prefix + b, self.prefix)}
+                           if is_bucket(self.prefix + b, self.prefix)}
         wanted: dict[str, dict[str, int]] = {}  # bucket -> key -> revision
         if summary is not None:  # every bucket the peer holds anything in, and only those
             buckets = sorted(summary)
         else:
-            buckets = only if only is not None else self._buckets(peer, own_top)
+            buckets = only if only is not None else buckets_for(
+                self.fleet, self.agent_id, peer, self.transport.members(), own_top)
         own_bucket = keys.robot_prefix(self.fleet, peer)
         deferred = defer_own and own_bucket in buckets
         if deferred:  # not compared now: and so no "unknown robot" fallback this round
@@ -391,7 +387,7 @@ class Resync:
             # (a peer without summaries: one compact query per bucket, all at once, so a
             # round is as slow as its slowest answer rather than the sum of them)
             replies = await asyncio.gather(
-                *(self._digest(peer, b, compact=True) for b in buckets)
+                *(self._fetch.digest(peer, b, compact=True) for b in buckets)
             )
             if any(c is None for c in replies):
                 raise _NoAnswer(peer)
@@ -420,25 +416,25 @@ class Resync:
                 # out. Compared by the next full periodic round instead.
                 continue
             to_compare.append((bucket, h))
-        fulls = await asyncio.gather(*(self._full_digest(peer, b) for b, _ in to_compare))
+        fulls = await asyncio.gather(*(self._fetch.full_digest(peer, b) for b, _ in to_compare))
         for (bucket, h), entries in zip(to_compare, fulls, strict=True):
             if entries is not None:
-                wanted[bucket] = self._lacking(entries, own_top)
+                wanted[bucket] = lacking(entries, own_top)
                 self._checked[(peer, bucket)] = h
         if top is not None and not deferred and covered < top.count:  # outside every bucket
-            entries = await self._full_digest(peer, self.prefix)
+            entries = await self._fetch.full_digest(peer, self.prefix)
             if entries is not None:
                 known = {k for b in wanted.values() for k in b}
-                for k, r in self._lacking(entries, own_top).items():
+                for k, r in lacking(entries, own_top).items():
                     if k not in known:
-                        wanted.setdefault(_bucket_of(k, self.prefix), {})[k] = r
+                        wanted.setdefault(bucket_of(k, self.prefix), {})[k] = r
         if wanted and self.options.confirm_s > 0 and not owner_first:
             # (not when this agent is the one back: what it missed was sent while it was away
             # and is not on its way any more)
             # Much of what a digest shows us lacking is on its way live (the peer stores an
             # item before its budget lets it go): give it a moment, then ask only for the rest.
             await self._sleep(self.options.confirm_s)
-        wanted = {b: self._still_lacking(items) for b, items in wanted.items()}
+        wanted = {b: self._fetch.still_lacking(items) for b, items in wanted.items()}
         total = sum(len(w) for w in wanted.values())
         if not total:
             return 0
@@ -446,9 +442,9 @@ class Resync:
         for bucket, items in wanted.items():
             # One peer at a time per bucket: what one delivered, the next is not asked for.
             async with self._bucket_locks.setdefault(bucket, asyncio.Lock()):
-                g, a = await self._fetch_bucket(peer, bucket, items)
+                g, a = await self._fetch.fetch_bucket(peer, bucket, items)
             got, asked = got + g, asked + a
-            if self._still_lacking(items):
+            if self._fetch.still_lacking(items):
                 # Not all delivered: the bucket is not "compared already", or a later
                 # periodic round would skip it for as long as the peer's copy stays the same.
                 self._checked.pop((peer, bucket), None)
@@ -463,7 +459,7 @@ class Resync:
         previous = None
         try:
             while True:
-                compact = await self._digest(peer, bucket, compact=True)
+                compact = await self._fetch.digest(peer, bucket, compact=True)
                 if compact is None:
                     return
                 own = digest_hash(self._own_entries(bucket))
@@ -488,192 +484,3 @@ class Resync:
 
         task.add_done_callback(forget)
 
-    def _buckets(self, peer: str, own: dict[str, int]) -> list[str]:
-        robots = {peer} | self.transport.members() | {self.agent_id}
-        for key in own:
-            try:
-                p = keys.parse(key)
-            except keys.InvalidKey:
-                continue
-            if p.robot is not None:
-                robots.add(p.robot)
-        out = []
-        for r in sorted(robots):
-            try:
-                out.append(keys.robot_prefix(self.fleet, r))
-                out.append(f"{self.prefix}master/lockdowns/{keys.check_name(r, 'robot')}/")
-            except keys.InvalidKey:
-                continue
-        out.append(f"{self.prefix}operator/")
-        return out
-
-    def _still_lacking(self, items: dict[str, int]) -> dict[str, int]:
-        """Those of ``items`` the store still lacks at the wanted revision (live traffic and
-        earlier fetches may have brought them since the digests were compared)."""
-        out = {}
-        for k, r in items.items():
-            held = self.store.revision(k)
-            if held is None or held < r:
-                out[k] = r
-        return out
-
-    @staticmethod
-    def _lacking(theirs: dict[str, int], ours: dict[str, int]) -> dict[str, int]:
-        return {k: r for k, r in theirs.items() if is_item(k) and ours.get(k, -1) < r}
-
-    async def _digest(self, peer: str, prefix: str, compact: bool, summary: bool = False,
-                      have: str | None = None) -> Digest | None:
-        params = {"prefix": prefix}
-        if compact:
-            params["compact"] = "1"
-        else:
-            params["packed"] = "1"  # (a peer that does not pack lists the entries instead)
-        if summary:
-            params["buckets"] = "1"
-            if have is not None:
-                params["have"] = have
-        replies = await self.transport.get(keys.agent_digest(self.fleet, peer),
-                                           self.options.timeout_s, params=params)
-        self.stats.digests += 1
-        for key, payload in replies:
-            try:
-                env = envelope.decode(payload, key_expr=key)
-            except DecodeError as err:
-                log.warning("%s: bad digest from %s: %s", self.agent_id, peer, err)
-                continue
-            body = env.body
-            if isinstance(body, Digest) and body.agent == peer and body.prefix == prefix:
-                return body
-        return None
-
-    async def _full_digest(self, peer: str, prefix: str) -> dict[str, int] | None:
-        body = await self._digest(peer, prefix, compact=False)
-        self.stats.full_digests += 1
-        return None if body is None else body.all_entries()
-
-    async def _fetch_bucket(
-        self, peer: str, bucket: str, items: dict[str, int]
-    ) -> tuple[int, int]:
-        """Fetch ``items`` (all under ``bucket``) that ``peer`` listed, skipping those that
-        arrived meanwhile; returns (fetched, asked for).
-
-        Batches of ``batch`` items; more than one batch's worth is striped over the reachable
-        agents (``stripe``): batches (small items many to a query, grids two) go into one
-        queue that every holder draws from, ``inflight`` at a time, each paced by its own
-        budget, so an agent with spare uplink (the GCS, say) takes more of them than a robot
-        busy with its own grids. What a helper did not deliver goes back to ``peer``; what
-        ``peer`` did not deliver is asked again after a bounded backoff (``fetch_retries``),
-        as long as it is still a member.
-        """
-        # Metas and constraints before grids: a node (and its edges) is useful before its cells.
-        order = sorted(items, key=lambda k: (k.endswith("/grid"), k))
-        n = self.options.batch
-        holders = [peer]
-        queue: deque[list[str]] = deque()
-        if self.options.stripe and len(order) > n:
-            holders += sorted(self.transport.members() - {peer, self.agent_id})
-            # Batches sized by what they hold: the small items (metas, constraints,
-            # lockdowns) two batches' worth per query, the grids (kilobytes each) two per
-            # query, so the bytes spread evenly over the holders while the queries - which
-            # this agent sends, and pays for - stay few.
-            small = [k for k in order if not k.endswith("/grid")]
-            grids = [k for k in order if k.endswith("/grid")]
-            queue.extend(small[i : i + 2 * n] for i in range(0, len(small), 2 * n))
-            queue.extend(grids[i : i + 2] for i in range(0, len(grids), 2))
-        else:
-            queue.extend(order[i : i + n] for i in range(0, len(order), n))
-        results = await asyncio.gather(
-            *(self._fetch_share(h, bucket, queue, items) for h in holders)
-        )
-        got = sum(r[0] for r in results)
-        asked = sum(r[1] for r in results)
-        left = [k for r in results for k in r[2]]
-        backoff = self.options.fetch_backoff_s
-        attempt = 0
-        while left and not self._closed:
-            # Helpers' leftovers go to the peer at once; the peer's own after a backoff.
-            if attempt >= self.options.fetch_retries or peer not in self.transport.members():
-                break
-            if attempt > 0 or all(r[3] == peer for r in results if r[2]):
-                await asyncio.sleep(backoff)
-                backoff = min(2.0 * backoff, self.options.fetch_backoff_max_s)
-            attempt += 1
-            retry = deque(left[i : i + n] for i in range(0, len(left), n))
-            g, a, left, _ = await self._fetch_share(peer, bucket, retry, items)
-            got, asked = got + g, asked + a
-            self.stats.retried += a
-        self.stats.failed += len(self._still_lacking({k: items[k] for k in left}))
-        return got, asked
-
-    async def _fetch_share(
-        self, holder: str, bucket: str, batches: deque, items: dict[str, int]
-    ) -> tuple[int, int, list[str], str]:
-        """Ask ``holder`` for batches drawn from ``batches`` (shared with other holders),
-        ``inflight`` at a time (the next query already waits in the holder's send queue while
-        it sends the replies to the previous one, so its uplink never idles for a round trip);
-        returns (fetched, asked, still lacking, holder)."""
-        got = asked = 0
-        left: list[str] = []
-
-        async def one() -> None:
-            nonlocal got, asked
-            while batches and not self._closed:
-                batch = batches.popleft()
-                chunk = list(self._still_lacking({k: items[k] for k in batch}))
-                if not chunk:
-                    continue
-                asked += len(chunk)
-                ask = ",".join(f"{k[len(bucket):]}+{items[k]}" for k in chunk)
-                replies = await self.transport.get(
-                    bucket + "**", self.options.fetch_timeout_s,
-                    params={"holder": holder, "items": ask},
-                )
-                wanted = set(chunk)
-                for rkey, payload in replies:
-                    if rkey not in wanted:
-                        continue
-                    wanted.discard(rkey)
-                    got += 1
-                    self.stats.fetched += 1
-                    self.stats.fetched_bytes += len(payload)
-                    self.stats.per_peer[holder] = self.stats.per_peer.get(holder, 0) + 1
-                    result = self.on_item(rkey, payload)
-                    if asyncio.iscoroutine(result):
-                        await result
-                left.extend(k for k in chunk if k in wanted)
-
-        await asyncio.gather(*(one() for _ in range(max(1, self.options.inflight))))
-        return got, asked, self._lacking_keys(left, items), holder
-
-    def _lacking_keys(self, keys_: list[str], items: dict[str, int]) -> list[str]:
-        still = self._still_lacking({k: items[k] for k in keys_})
-        return [k for k in keys_ if k in still]
-
-
-def _is_bucket(bucket: str, prefix: str) -> bool:
-    """Is ``bucket`` one of the bucket prefixes :func:`_bucket_of` makes? (A peer's summary
-    names buckets; anything else in it is ignored rather than queried.)"""
-    rest = bucket[len(prefix):] if bucket.startswith(prefix) else None
-    if rest is None or not rest.endswith("/"):
-        return False
-    parts = rest[:-1].split("/")
-    try:
-        if parts[:1] == ["robots"] and len(parts) == 2:
-            keys.check_name(parts[1], "robot")
-        elif parts[:2] == ["master", "lockdowns"] and len(parts) == 3:
-            keys.check_name(parts[2], "robot")
-        elif parts != ["operator"]:
-            return False
-    except keys.InvalidKey:
-        return False
-    return True
-
-
-def _bucket_of(key: str, prefix: str) -> str:
-    """The resync bucket (a string prefix ending in '/') an item key falls in."""
-    p = keys.parse(key)
-    if p.kind is keys.Kind.LOCKDOWN:
-        return f"{prefix}master/lockdowns/{p.robot}/"
-    if p.kind is keys.Kind.OPERATOR_CONSTRAINT:
-        return f"{prefix}operator/"
-    return f"{prefix}robots/{p.robot}/"
