@@ -15,7 +15,7 @@ from agent.io.carmen import CarmenReport, read_carmen
 from agent.io.split import split_log
 from agent.replay.pipeline import ReplayPipeline, ReplayResult, RobotStream
 from agent.replay.profile import ReplayProfile, load_profile
-from agent.sensors import LaserScan
+from agent.sensors import LaserScan, SensorReading
 
 
 @dataclass
@@ -30,11 +30,15 @@ class CarmenReplay:
 
 def replay_carmen(path: str | Path, robots: int = 1, profile: ReplayProfile | str = "carmen",
                   duration: float | None = None, start: float = 0.0,
-                  progress: Callable[[int, int], None] | None = None) -> CarmenReplay:
+                  progress: Callable[[int, int], None] | None = None,
+                  transform: Callable[[list[SensorReading]], list[SensorReading]] | None = None,
+                  ) -> CarmenReplay:
     """Replay ``path`` (optionally only ``[start, start + duration)`` seconds of it).
 
     With ``robots > 1`` the log is cut into that many segments of equal duration that run side
     by side, each starting at (0, 0, 0) of its own frame; the matcher must join them.
+    ``transform`` rewrites the readings read before they are replayed (e.g. a degraded variant,
+    ``agent.io.degrade``; it must keep them in stamp order).
     ``progress(done, total)`` is called as scans are processed. Raises ValueError when the log
     has malformed lines (listed) or no laser scans.
     """
@@ -53,6 +57,8 @@ def replay_carmen(path: str | Path, robots: int = 1, profile: ReplayProfile | st
             readings.append(r)
     if not report.ok:
         raise ValueError(f"replay: {report.summary()}")
+    if transform is not None and readings:
+        readings = transform(readings)
     if not readings:
         raise ValueError(f"replay: {path} holds no readings (in the chosen time span)")
     total = sum(isinstance(r, LaserScan) for r in readings)
