@@ -1,0 +1,308 @@
+"""The wider real-data set with one profile: raw Intel and ACES, their degraded variants and
+3-robot splits, and the eleven corrected keyframe logs at two odometry-noise levels over
+several seeds (docs/replay.md, "The wider development set").
+
+Per replay: the relations error (the shared Kümmerle relations on raw logs; neighbour and loop
+pairs of the corrected poses on corrected logs), the aligned ATE (corrected logs), loop
+closures accepted and wrong (more than 0.3 m or 3 deg from the reference; ``agent.eval.closures``),
+whether all robots were joined, and data seconds per wall second. Writes one contact sheet of
+every map (seed 0 of each configuration) under ``runs/``.
+
+    magicmap bench realdata [--json] [--record] [--only NAME,...] [--seeds N]
+                            [--levels moderate,hard] [--scans K] [--duration S] [--no-sheet]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.eval.closures import judge_with_relations
+from agent.eval.relations import read_relations, relations_error
+from agent.io.corrected import read_corrected
+from agent.io.degrade import DEGRADATIONS, degrade
+from agent.replay.carmen_replay import replay_carmen
+from agent.replay.corrected_replay import replay_corrected, score_corrected
+from agent.replay.pipeline import ReplayResult
+from benchmarks.common import machine
+
+RAW = ["intel", "aces"]
+CORRECTED = ["acapulco", "aces", "belgioioso", "edmonton", "fhw", "freiburg-101",
+             "freiburg-campus", "infinite-corridor", "intel", "orebro", "seattle"]
+LEVELS = ["moderate", "hard"]
+TILE = 480
+
+
+def _datasets_dir() -> Path:
+    env = os.environ.get("MAGICMAP_DATASETS")
+    return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    name: str
+    """Log name as the tables show it: ``intel``, ``intel/drop_half``, ``orebro-corrected``."""
+    log: str
+    kind: str
+    """``raw`` or ``corrected``."""
+    level: str | None = None
+    """Odometry noise (corrected) or degradation (raw); None for the raw log as recorded."""
+    seed: int = 0
+    robots: int = 1
+
+
+def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3) -> list[Job]:
+    """Every replay of the set, in table order; ``only`` keeps the jobs whose log or name is
+    listed (``intel`` keeps the raw Intel log and its variants, ``intel-corrected`` the
+    corrected one)."""
+    out = []
+    for log in RAW:
+        out.append(Job(log, log, "raw"))
+        out += [Job(f"{log}/{d}", log, "raw", level=d) for d in DEGRADATIONS]
+        out.append(Job(f"{log}/{robots} robots", log, "raw", robots=robots))
+    for log in CORRECTED:
+        name = f"{log}-corrected"
+        out += [Job(name, log, "corrected", level=lv, seed=s) for lv in levels
+                for s in range(seeds)]
+    if only:
+        out = [j for j in out if j.name in only or (j.kind == "raw" and j.log in only)]
+    return out
+
+
+def _closure_summary(v) -> dict[str, Any]:
+    return {"closures_accepted": v.accepted, "closures_wrong": v.wrong,
+            "closures_judged": v.judged}
+
+
+def run_raw(job: Job, profile: str, duration: float | None) -> tuple[dict, ReplayResult]:
+    root = _datasets_dir()
+    path = root / "carmen" / f"{job.log}.clf.gz"
+    rel_path = root / "relations" / f"{job.log}.relations"
+    for p in (path, rel_path):
+        if not p.exists():
+            raise FileNotFoundError(f"bench realdata: {p} missing (../shared/datasets/)")
+    transform = None
+    if job.level is not None:
+        def transform(readings, level=job.level, seed=job.seed):
+            return degrade(readings, level, seed)
+    w0, c0 = time.perf_counter(), time.process_time()
+    rep = replay_carmen(path, robots=job.robots, profile=profile, duration=duration,
+                        transform=transform)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    rel = read_relations(rel_path)
+    err = relations_error(rep.result.stamps, rep.result.poses, rel)
+    closures = judge_with_relations(rep.result, rel)
+    res = rep.result
+    row = {"trans_err_mean": err.trans_mean, "trans_err_std": err.trans_std,
+           "rot_err_mean_deg": err.rot_mean_deg, "rot_err_std_deg": err.rot_std_deg,
+           "relations": err.n, "relations_unmatched": err.unmatched, "ate_aligned_m": None,
+           **_closure_summary(closures), "joined": len(res.components) == 1,
+           "data_s": rep.data_s, "wall_s": wall, "cpu_s": cpu, "scans": res.scans,
+           "submaps": len(res.submaps)}
+    return row, res
+
+
+def run_corrected(job: Job, profile: str, scans: int | None, cache: dict
+                  ) -> tuple[dict, ReplayResult]:
+    path = _datasets_dir() / "carmen_corrected" / f"{job.log}-corrected.log.gz"
+    if not path.exists():
+        raise FileNotFoundError(f"bench realdata: {path} missing (../shared/datasets/)")
+    if path not in cache:
+        cache.clear()
+        cache[path] = read_corrected(path)
+    w0, c0 = time.perf_counter(), time.process_time()
+    rep = replay_corrected(cache[path], level=job.level or "moderate", seed=job.seed,
+                           robots=job.robots, profile=profile, scans=scans)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    sc = score_corrected(rep)
+    res = rep.result
+    row = {"trans_err_mean": sc.relations.trans_mean, "trans_err_std": sc.relations.trans_std,
+           "rot_err_mean_deg": sc.relations.rot_mean_deg,
+           "rot_err_std_deg": sc.relations.rot_std_deg, "relations": sc.relations.n,
+           "relations_loops": sc.pairs.loops, "relations_unmatched": sc.relations.unmatched,
+           "ate_aligned_m": sc.ate.rmse, **_closure_summary(sc.closures),
+           "joined": len(res.components) == 1, "data_s": rep.data_s, "wall_s": wall,
+           "cpu_s": cpu, "scans": res.scans, "submaps": len(res.submaps),
+           "clock": rep.log.clock, "beams": rep.log.beams}
+    return row, res
+
+
+def thumbnail(res: ReplayResult, size: int = TILE) -> np.ndarray:
+    """The replay's fused map (paths in red) shrunk to ``size`` x ``size`` RGB, walls kept
+    (each output pixel is the darkest of its block)."""
+    from agent.mapbuilder.builder import BuilderOptions, MapBuilder
+    from agent.mapbuilder.builder.outputs import _world_to_pixel, map_image
+
+    poses = res.graph.poses()
+    xy = np.array([poses[k][:2] for k in res.submaps if k in poses])
+    span = float(np.ptp(xy, axis=0).max()) + 60.0 if len(xy) else 60.0
+    resolution = max(0.05, span / (size * 3))
+    gmap = MapBuilder(BuilderOptions(resolution=resolution, blur_sigma_m=2 * resolution,
+                                     use_gpu=True)).render(
+        res.submaps, {k: poses[k] for k in res.submaps if k in poses})
+    grey = map_image(gmap)
+    img = np.repeat(grey[:, :, None], 3, axis=2)
+    pix = _world_to_pixel(gmap, res.poses[:, :2])
+    ok = (pix[:, 0] >= 0) & (pix[:, 0] < img.shape[0]) & (pix[:, 1] >= 0) & \
+        (pix[:, 1] < img.shape[1])
+    img[pix[ok, 0], pix[ok, 1]] = (230, 25, 75)
+    known = np.abs(grey.astype(np.int16) - 127) > 20
+    if known.any():
+        rows, cols = np.flatnonzero(known.any(axis=1)), np.flatnonzero(known.any(axis=0))
+        img = img[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+    block = max(1, math.ceil(max(img.shape[:2]) / size))
+    h, w = (math.ceil(img.shape[0] / block) * block, math.ceil(img.shape[1] / block) * block)
+    pad = np.full((h, w, 3), 127, np.uint8)
+    pad[:img.shape[0], :img.shape[1]] = img
+    small = pad.reshape(h // block, block, w // block, block, 3).min(axis=(1, 3))
+    tile = np.full((size, size, 3), 127, np.uint8)
+    tile[:small.shape[0], :small.shape[1]] = small[:size, :size]
+    return tile
+
+
+def _write_tile(folder: Path, k: int, name: str, tile: np.ndarray) -> None:
+    from agent.mapbuilder.builder.outputs import encode_png
+
+    folder.mkdir(parents=True, exist_ok=True)
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+    (folder / f"{k:02d}_{safe}.png").write_bytes(encode_png(tile))
+
+
+def contact_sheet(tiles: list[np.ndarray], columns: int = 6) -> np.ndarray:
+    rows = math.ceil(len(tiles) / columns)
+    gap = 6
+    sheet = np.full((rows * (TILE + gap), columns * (TILE + gap), 3), 60, np.uint8)
+    for k, t in enumerate(tiles):
+        r, c = divmod(k, columns)
+        y, x = r * (TILE + gap), c * (TILE + gap)
+        sheet[y:y + TILE, x:x + TILE] = t
+    return sheet
+
+
+def run(argv: list[str]) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(prog="bench realdata")
+    ap.add_argument("--only", default=None,
+                    help="comma-separated logs to run (intel, aces, orebro-corrected, "
+                         "intel/drop_half, ...); default all")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds per corrected log and level")
+    ap.add_argument("--levels", default=",".join(LEVELS))
+    ap.add_argument("--profile", default="carmen")
+    ap.add_argument("--scans", type=int, default=None,
+                    help="replay only the first K keyframes of each corrected log")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="replay only the first S seconds of each raw log")
+    ap.add_argument("--no-sheet", action="store_true", help="no contact sheet")
+    ap.add_argument("--sheet", type=Path, default=Path("runs/realdata/contact_sheet.png"))
+    a = ap.parse_args(argv)
+    only = a.only.split(",") if a.only else None
+    levels = a.levels.split(",")
+    for lv in levels:
+        if lv not in LEVELS:
+            raise SystemExit(f"bench realdata: unknown level {lv!r}; have {LEVELS}")
+    todo = jobs(only, a.seeds, levels)
+    if not todo:
+        raise SystemExit(f"bench realdata: --only {a.only} selects nothing")
+    logs, tiles, names = [], [], []
+    cache: dict = {}
+    for job in todo:
+        if job.kind == "raw":
+            row, res = run_raw(job, a.profile, a.duration)
+        else:
+            row, res = run_corrected(job, a.profile, a.scans, cache)
+        row = {"name": job.name, "level": job.level, "seed": job.seed, "robots": job.robots,
+               **row, "speed": row["data_s"] / row["wall_s"],
+               "load_avg": os.getloadavg()[0]}
+        logs.append(row)
+        print(f"realdata: {job.name} {job.level or ''} seed {job.seed}: "
+              f"{row['trans_err_mean']:.4f} m {row['rot_err_mean_deg']:.3f} deg, closures "
+              f"{row['closures_accepted']} ({row['closures_wrong']} wrong), "
+              f"{row['speed']:.1f}x", flush=True)
+        if not a.no_sheet and job.seed == 0:
+            tiles.append(thumbnail(res))
+            names.append(f"{job.name} {job.level or ''}".strip())
+            _write_tile(a.sheet.parent / "tiles", len(tiles), names[-1], tiles[-1])
+        del res
+    sheet = None
+    if tiles:
+        from agent.mapbuilder.builder.outputs import encode_png
+
+        a.sheet.parent.mkdir(parents=True, exist_ok=True)
+        a.sheet.write_bytes(encode_png(contact_sheet(tiles)))
+        sheet = str(a.sheet)
+    return {"machine": machine(), "profile": a.profile, "seeds": a.seeds, "levels": levels,
+            "scans": a.scans, "duration": a.duration, "logs": logs, "sheet": sheet,
+            "sheet_tiles": names, "command": "magicmap bench realdata " + " ".join(argv)}
+
+
+def _f(v, fmt: str) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
+def markdown(result: dict[str, Any]) -> str:
+    lines = [
+        f"Command: `{result['command'].strip()}`; profile `{result['profile']}` for every "
+        f"log; machine: {result['machine']} (shared; `load` = 1-minute load average after the "
+        "replay). Corrected logs: relations = neighbour and loop pairs of the corrected poses "
+        "(loop pairs in brackets), ATE = rmse after the best rigid alignment, x real time "
+        "against the logged or nominal clock (docs/replay.md). Raw logs: the Kümmerle "
+        "relations; a closure no relation spans is not judged (judged in brackets). Wrong = "
+        "more than 0.3 m or 3 deg from the reference.",
+        "",
+    ]
+    if result.get("scans") or result.get("duration"):
+        lines += [f"Slices: first {result.get('scans')} keyframes of each corrected log, "
+                  f"first {result.get('duration')} s of each raw log.", ""]
+    groups: dict[str, list[dict]] = {}
+    for r in result["logs"]:
+        log = r["name"].split("/")[0]
+        groups.setdefault(log, []).append(r)
+    for log, rows in groups.items():
+        lines += [f"### {log}", "",
+                  "| replay | level | seed | robots | trans. (m) | rot. (deg) | relations | "
+                  "ATE (m) | closures (judged) | wrong | joined | x real time | load |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in rows:
+            rel = f"{r['relations']}" + (f" ({r['relations_loops']})" if "relations_loops" in r
+                                         else "")
+            lines.append(
+                f"| {r['name']} | {r['level'] or '-'} | {r['seed']} | {r['robots']} "
+                f"| {_f(r['trans_err_mean'], '.4f')} ± {_f(r['trans_err_std'], '.4f')} "
+                f"| {_f(r['rot_err_mean_deg'], '.3f')} ± {_f(r['rot_err_std_deg'], '.3f')} "
+                f"| {rel} | {_f(r['ate_aligned_m'], '.3f')} "
+                f"| {r['closures_accepted']} ({r['closures_judged']}) | {r['closures_wrong']} "
+                f"| {'yes' if r['joined'] else 'NO'} | {r['speed']:.1f} | {r['load_avg']:.1f} |")
+        lines.append("")
+    lines += _summary(result["logs"])
+    if result.get("sheet"):
+        lines += ["", f"Contact sheet (not committed): `{result['sheet']}`, {TILE} px tiles, "
+                  "six per row, seed 0 of each configuration, red = the estimated path: "
+                  + "; ".join(f"{k + 1} {n}" for k, n in enumerate(result["sheet_tiles"])) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def _summary(logs: list[dict]) -> list[str]:
+    """Corrected logs: mean over seeds per log and level."""
+    rows: dict[tuple[str, str], list[dict]] = {}
+    for r in logs:
+        if r["name"].endswith("-corrected"):
+            rows.setdefault((r["name"], r["level"]), []).append(r)
+    if not rows:
+        return []
+    out = ["### corrected logs, mean over seeds", "",
+           "| log | level | seeds | trans. (m) | rot. (deg) | ATE (m) | wrong closures "
+           "(of accepted) | x real time |", "|---|---|---|---|---|---|---|---|"]
+    for (name, level), rs in rows.items():
+        out.append(
+            f"| {name} | {level} | {len(rs)} | {np.mean([r['trans_err_mean'] for r in rs]):.4f} "
+            f"| {np.mean([r['rot_err_mean_deg'] for r in rs]):.3f} "
+            f"| {np.mean([r['ate_aligned_m'] for r in rs]):.3f} "
+            f"| {sum(r['closures_wrong'] for r in rs)} ({sum(r['closures_accepted'] for r in rs)}) "
+            f"| {np.mean([r['speed'] for r in rs]):.1f} |")
+    return out
