@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -200,7 +201,17 @@ def run(argv: list[str]) -> dict[str, Any]:
                     help="replay only the first S seconds of each raw log")
     ap.add_argument("--no-sheet", action="store_true", help="no contact sheet")
     ap.add_argument("--sheet", type=Path, default=Path("runs/realdata/contact_sheet.png"))
+    ap.add_argument("--rows", type=Path, default=None,
+                    help="also append each replay's row to this JSON-lines file as it ends")
+    ap.add_argument("--from", dest="from_json", type=Path, default=None,
+                    help="record the output of an earlier `bench realdata --json` run instead "
+                         "of replaying here")
     a = ap.parse_args(argv)
+    if a.from_json is not None:
+        import json
+
+        text = a.from_json.read_text()
+        return json.loads(text[text.index("{"):])
     only = a.only.split(",") if a.only else None
     levels = a.levels.split(",")
     for lv in levels:
@@ -220,10 +231,16 @@ def run(argv: list[str]) -> dict[str, Any]:
                **row, "speed": row["data_s"] / row["wall_s"],
                "load_avg": os.getloadavg()[0]}
         logs.append(row)
+        if a.rows is not None:
+            import json
+
+            a.rows.parent.mkdir(parents=True, exist_ok=True)
+            with a.rows.open("a") as f:
+                f.write(json.dumps(row, default=float) + "\n")
         print(f"realdata: {job.name} {job.level or ''} seed {job.seed}: "
               f"{row['trans_err_mean']:.4f} m {row['rot_err_mean_deg']:.3f} deg, closures "
               f"{row['closures_accepted']} ({row['closures_wrong']} wrong), "
-              f"{row['speed']:.1f}x", flush=True)
+              f"{row['speed']:.1f}x", file=sys.stderr, flush=True)
         if not a.no_sheet and job.seed == 0:
             tiles.append(thumbnail(res))
             names.append(f"{job.name} {job.level or ''}".strip())
@@ -256,9 +273,10 @@ def markdown(result: dict[str, Any]) -> str:
         "more than 0.3 m or 3 deg from the reference.",
         "",
     ]
-    if result.get("scans") or result.get("duration"):
-        lines += [f"Slices: first {result.get('scans')} keyframes of each corrected log, "
-                  f"first {result.get('duration')} s of each raw log.", ""]
+    if result.get("scans"):
+        lines += [f"Slices: the first {result['scans']} keyframes of each corrected log.", ""]
+    if result.get("duration"):
+        lines += [f"Slices: the first {result['duration']} s of each raw log.", ""]
     groups: dict[str, list[dict]] = {}
     for r in result["logs"]:
         log = r["name"].split("/")[0]
@@ -280,6 +298,10 @@ def markdown(result: dict[str, Any]) -> str:
                 f"| {'yes' if r['joined'] else 'NO'} | {r['speed']:.1f} | {r['load_avg']:.1f} |")
         lines.append("")
     lines += _summary(result["logs"])
+    if any(not r["joined"] for r in result["logs"]):
+        lines += ["", "joined = NO: some robots were never joined; their components stay parked "
+                  "10 km apart in the graph's frame, so the relations error across them is the "
+                  "parking distance, not a mapping error."]
     if result.get("sheet"):
         lines += ["", f"Contact sheet (not committed): `{result['sheet']}`, {TILE} px tiles, "
                   "six per row, seed 0 of each configuration, red = the estimated path: "
