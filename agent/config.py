@@ -209,18 +209,24 @@ class ResyncConfig(_Section):
 
 
 class SecurityConfig(_Section):
-    """Fleet authentication (docs/operations.md); the material comes from ``magicmap keys new``."""
+    """Fleet security (docs/operations.md); the material comes from ``magicmap keys new``."""
 
-    fleet_key: Path | None = None
-    """File with the fleet's HMAC key: every envelope is signed, unsigned/forged/replayed ones
-    are dropped and counted. None = an unsigned fleet."""
-    zenoh_material: Path | None = None
-    """Folder written by ``magicmap keys new``: Zenoh mTLS, user/password and ACL for this
-    agent (endpoints are switched to ``tls/``). None = plain Zenoh links."""
+    material: Path | None = None
+    """Folder with ``ca.pem``, ``roster.json`` and this agent's ``agents/<id>.pem``, ``.key``
+    and ``.sign``: every envelope is signed with the agent's key and every one received is
+    checked against the roster; Zenoh links are mutual TLS with a deny-by-default ACL. Without
+    it the agent refuses to start unless ``insecure`` is true."""
+    insecure: bool = False
+    """Run with nothing signed or checked and plain Zenoh links (a closed test bench only; the
+    agent warns at start and every minute)."""
     zenoh_tls: bool = True
-    zenoh_usrpwd: bool = True
-    masters: list[str] = Field(default_factory=lambda: ["gcs"])
-    """Agents allowed to put on ``master/**`` and ``operator/**`` (Zenoh ACL)."""
+    """Zenoh mutual TLS and ACL (endpoints become ``tls/``); false keeps plain TCP links but
+    still signs and checks every envelope."""
+    verify_name: bool = True
+    """Zenoh's ``verify_name_on_connect``: the dialled host must be named in the listener's
+    certificate (its agent id, localhost/127.0.0.1, and ``keys new --san``)."""
+    roster_poll_s: float = Field(default=2.0, gt=0.0, le=3600.0)
+    """Wall seconds between checks of ``roster.json`` for an update (revocation, rotation)."""
 
 
 class FaultsConfig(_Section):
@@ -306,8 +312,7 @@ def _resolve_paths(cfg: AgentConfig, base: Path) -> AgentConfig:
         "sensors": cfg.sensors.model_copy(update={"path": fix(cfg.sensors.path)}),
         "faults": cfg.faults.model_copy(update={"file": fix(cfg.faults.file)}),
         "security": cfg.security.model_copy(update={
-            "fleet_key": fix(cfg.security.fleet_key),
-            "zenoh_material": fix(cfg.security.zenoh_material)}),
+            "material": fix(cfg.security.material)}),
     })
 
 

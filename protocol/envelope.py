@@ -8,10 +8,14 @@ Wire layout (one msgpack map; short keys because every grid re-send pays for the
      "n": 42,           sender's sequence number (int, 0 .. 2**63-1, increasing per sender)
      "t": 1234.5,       sender's stamp (float seconds)
      "b": <bin>,        the body: msgpack of the model's fields
-     "h": <bin 32>}     optional HMAC-SHA256 tag (present when encoded with a fleet key)
+     "h": <bin 64>}     the sender's Ed25519 signature (or, in a legacy fleet-key fleet, a
+                        32-byte HMAC-SHA256 tag)
 
 The body is nested as bytes so that the tag covers exactly the bytes that were sent, and so a
-forged envelope is rejected before its body is even parsed. The tag is
+forged envelope is rejected before its body is even parsed. The signature is Ed25519 over
+:func:`signing_bytes` (``"magicmap-envelope-ed25519\\0" + msgpack([v, k, s, n, t, b])``), made by
+the sender's key and checked by the receiver's ``verifier`` against the fleet roster
+(``agent.security.signing``); the legacy tag is
 ``HMAC-SHA256(fleet_key, "magicmap-envelope\\0" + msgpack([v, k, s, n, t, b]))``.
 
 :func:`decode` accepts any byte string and either returns an :class:`Envelope` whose body passed
@@ -24,6 +28,7 @@ from __future__ import annotations
 import hmac
 import math
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from hashlib import sha256
 from typing import Any
@@ -53,7 +58,15 @@ SUPPORTED_VERSIONS = frozenset({PROTOCOL_VERSION})
 MAX_ENVELOPE_BYTES = 16 * 1024 * 1024
 MAX_ENVELOPE_SEQ = 2**63 - 1
 TAG_BYTES = 32
+SIG_BYTES = 64
 _TAG_DOMAIN = b"magicmap-envelope\0"
+_SIG_DOMAIN = b"magicmap-envelope-ed25519\0"
+
+#: ``signer(signing_bytes) -> 64-byte signature``
+Signer = Callable[[bytes], bytes]
+#: ``verifier(sender, kind, signing_bytes, signature or None, key_expr)``: returns if the
+#: envelope is authentic, raises :class:`DecodeError` if not (``agent.security.signing``)
+Verifier = Callable[[str, str, bytes, "bytes | None", "str | None"], None]
 _REQUIRED = frozenset("vksntb")
 _ALLOWED = _REQUIRED | {"h"}
 
@@ -87,14 +100,21 @@ def _tag(fleet_key: bytes, head: list[Any], body: bytes) -> bytes:
     return hmac.new(fleet_key, signed, sha256).digest()
 
 
+def signing_bytes(head: list[Any], body: bytes) -> bytes:
+    """What an Ed25519 signature covers: a domain tag and the msgpack of head and body bytes."""
+    return _SIG_DOMAIN + msgpack.packb([*head, body], use_bin_type=True)
+
+
 def _check_fleet_key(key: object) -> bytes:
     if not isinstance(key, bytes | bytearray) or len(key) < 16:
         raise ValueError("the fleet key must be at least 16 bytes")
     return bytes(key)
 
 
-def encode(msg: Message, sender: str, seq: int, stamp: float, key: bytes | None = None) -> bytes:
-    """The wire bytes of ``msg`` from ``sender``; signed when a fleet ``key`` is given.
+def encode(msg: Message, sender: str, seq: int, stamp: float, key: bytes | None = None,
+           signer: Signer | None = None) -> bytes:
+    """The wire bytes of ``msg`` from ``sender``; signed by ``signer`` (the sender's Ed25519
+    key, ``agent.security.signing.Signer``) or, legacy, tagged with a fleet ``key``.
 
     ``seq`` must increase per sender (take it from ``Store.next_seq``) so that receivers'
     :class:`ReplayGuard` accepts it. Raises ``ValueError`` on a bad argument.
@@ -108,7 +128,16 @@ def encode(msg: Message, sender: str, seq: int, stamp: float, key: bytes | None 
     if not (math.isfinite(stamp) and abs(stamp) <= MAX_STAMP):
         raise ValueError(f"envelope stamp must be finite and within +-{MAX_STAMP:g}, got {stamp}")
     head = [PROTOCOL_VERSION, msg.KIND, sender, seq, stamp]
-    return _pack(head, _body_bytes(msg, head), None if key is None else _check_fleet_key(key))
+    return _sealed(head, _body_bytes(msg, head), key, signer)
+
+
+def _sealed(head: list[Any], body: bytes, key: bytes | None, signer: Signer | None) -> bytes:
+    if signer is not None:
+        sig = signer(signing_bytes(head, body))
+        if not isinstance(sig, bytes) or len(sig) != SIG_BYTES:
+            raise ValueError(f"a signer must return {SIG_BYTES} bytes")
+        return _pack(head, body, None, sig)
+    return _pack(head, body, None if key is None else _check_fleet_key(key))
 
 
 def _body_bytes(msg: Message, head: list[Any]) -> bytes:
@@ -150,7 +179,8 @@ def _pack(head: list[Any], body: bytes, key: bytes | None, tag: bytes | None = N
 # --- delta grids --------------------------------------------------------------------------------
 
 
-def encode_delta(full_data: bytes, delta: SubmapGrid, key: bytes | None = None) -> bytes:
+def encode_delta(full_data: bytes, delta: SubmapGrid, key: bytes | None = None,
+                 signer: Signer | None = None) -> bytes:
     """The live form of a grid whose full envelope is ``full_data`` (what the sender stored):
     ``delta`` (from :func:`protocol.grid_delta.make_delta`) in an envelope with the same head
     (sender, seq, stamp), carrying the full envelope's tag in ``delta.base.tag``, so a receiver
@@ -167,7 +197,7 @@ def encode_delta(full_data: bytes, delta: SubmapGrid, key: bytes | None = None) 
                          "does not match the full envelope")
     ref = GridBase(**{**delta.base.model_dump(), "tag": outer.get("h")})
     body = SubmapGrid(**{**delta.model_dump(exclude={"base"}), "base": ref})
-    return _pack(head, _body_bytes(body, head), None if key is None else _check_fleet_key(key))
+    return _sealed(head, _body_bytes(body, head), key, signer)
 
 
 def rebuild_full(delta_env: Envelope, full: SubmapGrid) -> bytes:
@@ -239,8 +269,9 @@ def _check_head(outer: object, key_expr: str | None) -> None:
         problems.append("t is not a finite stamp")
     if not isinstance(b, bytes):
         problems.append("b is not bytes")
-    if "h" in outer and not (isinstance(outer["h"], bytes) and len(outer["h"]) == TAG_BYTES):
-        problems.append(f"h is not {TAG_BYTES} bytes")
+    if "h" in outer and not (isinstance(outer["h"], bytes)
+                             and len(outer["h"]) in (TAG_BYTES, SIG_BYTES)):
+        problems.append(f"h is not {SIG_BYTES} (or {TAG_BYTES}) bytes")
     if problems:
         raise DecodeError("envelope", "; ".join(problems), key_expr)
     if k not in MODELS:
@@ -252,21 +283,22 @@ def _check_head(outer: object, key_expr: str | None) -> None:
 
 
 def decode(data: object, key_expr: object = None, key: bytes | None = None,
-           *, max_size: int = MAX_ENVELOPE_BYTES) -> Envelope:
+           *, max_size: int = MAX_ENVELOPE_BYTES, verifier: Verifier | None = None) -> Envelope:
     """Decode and validate one envelope; raise only :class:`DecodeError`.
 
     ``key_expr``: the concrete key the payload arrived on (a ``str``, or a ``zenoh.KeyExpr``,
     which is read as its string); when given, the body must agree with it (kind, robot, seq,
     constraint id, agent). ``data`` may be ``bytes``, ``bytearray`` or ``memoryview`` (pass
     ``sample.payload.to_bytes()`` from Zenoh). ``key``: the fleet key; when given, the
-    envelope must be signed with it. Without a fleet key a tag, if present, is not checked and
-    ``Envelope.signed`` is False.
+    envelope must be signed with it. ``verifier``: checks the sender's signature (against
+    the fleet roster) before the body is parsed; it raises the reject. Without either a tag,
+    if present, is not checked and ``Envelope.signed`` is False.
     """
     fleet_key = None if key is None else _check_fleet_key(key)  # a config error: ValueError
     try:
         if key_expr is not None and not isinstance(key_expr, str):
             key_expr = str(key_expr)  # a zenoh.KeyExpr (sample.key_expr) prints as its key
-        return _decode(data, key_expr, fleet_key, max_size)
+        return _decode(data, key_expr, fleet_key, max_size, verifier)
     except DecodeError:
         raise
     except Exception as exc:  # noqa: BLE001 - the contract: nothing but DecodeError escapes
@@ -274,7 +306,8 @@ def decode(data: object, key_expr: object = None, key: bytes | None = None,
         raise DecodeError("internal", f"{type(exc).__name__}: {exc}"[:300], where) from exc
 
 
-def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int) -> Envelope:
+def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int,
+            verifier: Verifier | None = None) -> Envelope:
     if not isinstance(data, bytes | bytearray | memoryview):
         raise DecodeError("envelope", f"payload must be bytes, got {type(data).__name__}",
                           key_expr)
@@ -289,10 +322,16 @@ def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int
     head = [outer[c] for c in "vksnt"]
     body_bytes: bytes = outer["b"]
     signed = False
-    if key is not None:
+    if verifier is not None:
+        tag = outer.get("h")
+        verifier(head[2], head[1], signing_bytes(head, body_bytes),
+                 tag if tag is not None and len(tag) == SIG_BYTES else None, key_expr)
+        signed = True
+    elif key is not None:
         if "h" not in outer:
             raise DecodeError("unsigned", "the fleet requires signed envelopes", key_expr)
-        if not hmac.compare_digest(outer["h"], _tag(key, head, body_bytes)):
+        if len(outer["h"]) != TAG_BYTES or not hmac.compare_digest(
+                outer["h"], _tag(key, head, body_bytes)):
             raise DecodeError("signature", "tag does not verify under the fleet key", key_expr)
         signed = True
     raw_body = _unpack(body_bytes, "body", key_expr)
@@ -453,6 +492,7 @@ class ReplayGuard:
 
 
 __all__ = [
-    "PROTOCOL_VERSION", "SUPPORTED_VERSIONS", "MAX_ENVELOPE_BYTES", "Envelope", "encode",
+    "PROTOCOL_VERSION", "SUPPORTED_VERSIONS", "MAX_ENVELOPE_BYTES", "SIG_BYTES", "Envelope",
+    "Signer", "Verifier", "signing_bytes", "encode",
     "decode", "check_key_agrees", "key_for", "ReplayGuard", "encode_delta", "rebuild_full",
 ]

@@ -16,7 +16,11 @@ REASONS: dict[str, str] = {
     "version": "the protocol version is not one this build supports",
     "kind": "the envelope names a body kind this build does not know",
     "unsigned": "a fleet key is configured but the envelope carries no signature",
-    "signature": "the signature does not verify under the fleet key",
+    "signature": "the signature does not verify under the sender's key in the roster (or "
+                 "the legacy fleet key)",
+    "unknown-sender": "the sender is not in the fleet roster",
+    "revoked": "the sender was revoked by a roster update",
+    "unauthorised": "the sender's role may not publish on this key (agent.security.policy)",
     "schema": "the body does not satisfy its model (types, ranges, finiteness, PSD, names)",
     "grid": "a submap grid's compressed channels do not decompress to its width x height",
     "key-mismatch": "the key the message arrived on disagrees with the body (or is not a key)",

@@ -258,16 +258,17 @@ class GridBase(BaseModel):
 
     ``hash``: BLAKE2b of the dictionaries built from that revision, so a receiver holding a
     different grid under that revision number finds out before decompressing. ``level``: the
-    zstd level of the sender's full grid, and ``tag``: the sender's HMAC tag over the full
-    grid's envelope (None in an unsigned fleet), so a receiver can rebuild that exact envelope
-    from the cells and store it - resync then serves full grids only."""
+    zstd level of the sender's full grid, and ``tag``: the sender's signature over the full
+    grid's envelope (64 bytes Ed25519, 32 a legacy HMAC tag; None in an insecure fleet), so a
+    receiver can rebuild that exact envelope from the cells and store it - resync then serves
+    full grids only."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     revision: Revision
     hash: Annotated[bytes, Field(min_length=BASE_HASH_BYTES, max_length=BASE_HASH_BYTES)]
     level: Annotated[int, Field(ge=-7, le=22)]
-    tag: Annotated[bytes, Field(min_length=32, max_length=32)] | None = None
+    tag: Annotated[bytes, Field(min_length=32, max_length=64)] | None = None
 
 
 class SubmapGrid(Message):

@@ -77,6 +77,7 @@ def host_config(folder: Path, fleet: str, agent: str, listen: str, connect: list
         "store": {"path": str(folder / f"{agent}.sqlite")},
         "clock": clock or {"kind": "real"},
         "cycle": {"matcher": False, **(cycle or {})},
+        "security": {"insecure": True},
         **(extra or {}),
     }
     cfg = parse_config(data, where=agent)

@@ -17,7 +17,7 @@ class Clock(ManualClock):
         return dt
 
 
-def agent_for(agent_id: str, fleet: str, tmp_path, transport, clock, key_file=None,
+def agent_for(agent_id: str, fleet: str, tmp_path, transport, clock, material=None,
               budget: dict | None = None) -> Agent:
     """An :class:`Agent` (robot if the id starts with ``r``, else GCS) with its store in
     ``tmp_path`` and ``transport`` as its session, not started: tests call its paths."""
@@ -26,8 +26,8 @@ def agent_for(agent_id: str, fleet: str, tmp_path, transport, clock, key_file=No
            "store": {"path": str(tmp_path / f"{agent_id}.sqlite")}, "budget": budget or {}}
     if role == "robot":
         raw["sensors"] = {"source": "sim", "scenario": "small", "robot": agent_id}
-    if key_file is not None:
-        raw["security"] = {"fleet_key": str(key_file)}
+    raw["security"] = ({"material": str(material)} if material is not None
+                       else {"insecure": True})
     agent = Agent(AgentConfig.model_validate(raw), clock=clock)
     agent.store = storage.open_store(agent.cfg.store.path)
     agent.transport = transport

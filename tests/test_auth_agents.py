@@ -1,9 +1,11 @@
-"""End to end: two agents of a keyed fleet over Zenoh mTLS + user/password on loopback. A host
-holding a fleet certificate but not the fleet key gets nothing in: unsigned, forged and replayed
-envelopes are dropped and counted; a correctly signed one is stored by both."""
+"""End to end: two agent processes of a secured fleet (Zenoh mTLS + ACL, signed envelopes) on
+loopback. An operator host with a valid certificate puts constraints under a robot's key:
+unsigned, signed with its own key under the robot's name, and signed as itself - all dropped
+and counted; the robot's genuine envelope is stored by both, and its replay is dropped."""
 
 from __future__ import annotations
 
+import json
 import time
 
 import pytest
@@ -12,57 +14,55 @@ from fleet_support import host_config, seed_items, unique_fleet, wait_for, write
 
 from agent.runtime.launcher import Fleet, free_ports
 from agent.runtime.observer import FleetObserver
-from agent.security import load_fleet_key, new_fleet_material
-from agent.security.material import openssl_path
+from agent.security.material import load_signer, new_fleet_material
 from agent.security.zenoh_security import apply_security, for_agent
 from protocol import envelope
 from protocol.messages import Constraint
 
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(openssl_path() is None, reason="openssl CLI not installed")]
+pytestmark = [pytest.mark.slow]
+
+ROLES = {"gcs": "gcs", "g2": "gcs", "r1": "robot", "ops": "operator"}
 
 
-def _signed(items, key: bytes):
+def signed_items(items, signer):
     out = []
     for k, rev, data in items:
         env = envelope.decode(data, key_expr=k)
-        out.append((k, rev, envelope.encode(env.body, env.sender, env.seq, env.stamp, key=key)))
+        out.append((k, rev, envelope.encode(env.body, env.sender, env.seq, env.stamp,
+                                            signer=signer)))
     return out
 
 
-def _observer_conf(material, agent: str, eps: list[str]) -> zenoh.Config:
-    import json
-
+def observer(material, agent: str, eps: list[str]) -> FleetObserver:
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("connect/endpoints", json.dumps(eps))
     c.insert_json5("listen/endpoints", "[]")
     c.insert_json5("scouting/multicast/enabled", "false")
-    return apply_security(c, for_agent(material, agent))
+    apply_security(c, for_agent(material.root, agent, material.fleet, ROLES))
+    obs = FleetObserver.__new__(FleetObserver)
+    obs.fleet = material.fleet
+    obs.session = zenoh.open(c)
+    return obs
 
 
-def test_keyed_fleet_over_mtls_drops_unsigned_forged_and_replayed(tmp_path):
+def test_secured_fleet_drops_unsigned_forged_unauthorised_and_replayed(tmp_path):
     fleet = unique_fleet("a")
-    m = new_fleet_material(tmp_path / "keys", fleet, ["gcs", "g2", "r1", "ops"])
-    key = load_fleet_key(m.path(m.fleet_key))
+    m = new_fleet_material(tmp_path / "keys", fleet, ROLES)
+    r1, ops = load_signer(m.signing_key("r1"), "r1"), load_signer(m.signing_key("ops"), "ops")
     ids = ["gcs", "g2"]
     eps = [f"tcp/127.0.0.1:{p}" for p in free_ports(2)]
     tls_eps = ["tls/" + e[4:] for e in eps]
-    items = _signed(seed_items(fleet, "r1", n=2), key)
+    items = signed_items(seed_items(fleet, "r1", n=2), r1)
     paths = []
-    sec = {"fleet_key": str(m.path(m.fleet_key)), "zenoh_material": str(m.root),
-           "masters": ["gcs"]}
     for i, aid in enumerate(ids):
         write_store(tmp_path / f"{aid}.sqlite", items)
         paths.append(host_config(tmp_path, fleet, aid, eps[i], eps[:i],
-                                 extra={"security": sec}))
+                                 extra={"security": {"material": str(m.root)}}))
     procs = Fleet(paths, tmp_path / "logs")
     procs.start()
     try:
-        # the operator's tools are fleet hosts too: "ops" holds a certificate, not the key
-        obs = FleetObserver.__new__(FleetObserver)
-        obs.fleet = fleet
-        obs.session = zenoh.open(_observer_conf(m, "ops", tls_eps))
+        obs = observer(m, "ops", tls_eps)
         try:
             before = {a: wait_for(lambda a=a: obs.digest(a, compact=True, timeout_s=3), 60)
                       for a in ids}
@@ -72,12 +72,14 @@ def test_keyed_fleet_over_mtls_drops_unsigned_forged_and_replayed(tmp_path):
                              information=((25.0, 0, 0), (0, 25.0, 0), (0, 0, 100.0)),
                              stamp=50.0, origin="r1")
             k = envelope.key_for(fleet, gps)
-            obs.session.put(k, envelope.encode(gps, "r1", 900, 50.0))                 # unsigned
-            obs.session.put(k, envelope.encode(gps, "r1", 901, 50.0, key=b"x" * 32))  # forged
+            obs.session.put(k, envelope.encode(gps, "r1", 900, 50.0))                  # unsigned
+            obs.session.put(k, envelope.encode(gps, "r1", 901, 50.0, signer=ops))      # forged
+            mine = gps.model_copy(update={"origin": "ops"})
+            obs.session.put(k, envelope.encode(mine, "ops", 902, 50.0, signer=ops))    # not its
             time.sleep(1.0)
             mid = {a: obs.digest(a, compact=True, timeout_s=3) for a in ids}
-            assert all(mid[a].hash == before[a].hash for a in ids), "unsigned data got in"
-            good = envelope.encode(gps, "r1", 902, 50.0, key=key)
+            assert all(mid[a].hash == before[a].hash for a in ids), "forged data got in"
+            good = envelope.encode(gps, "r1", 10_000, 50.0, signer=r1)
             obs.session.put(k, good)
             assert wait_for(lambda: all(obs.digest(a, compact=True, timeout_s=3).count ==
                                         len(items) + 1 for a in ids), 10)
@@ -91,6 +93,7 @@ def test_keyed_fleet_over_mtls_drops_unsigned_forged_and_replayed(tmp_path):
         codes = procs.stop()
     for a in ids:
         rej = stats[a].get("rejects", {})
-        assert rej.get("unsigned", 0) >= 1 and rej.get("signature", 0) >= 1, (a, rej)
+        for reason in ("unsigned", "signature", "unauthorised"):
+            assert rej.get(reason, 0) >= 1, (a, reason, rej)
         assert rej.get("replay", 0) >= 3, (a, rej)
     assert all(c == 0 for c in codes.values()), codes

@@ -1,32 +1,33 @@
-"""A fleet rejects data from anyone not in it: Zenoh mTLS, user/password, ACL (real sessions on
-loopback), and the per-fleet HMAC key with replay protection (unsigned, forged, replayed)."""
+"""Zenoh's gates over real sessions on loopback: mutual TLS with certificates of the fleet CA
+(names verified on connect), and the access control list that denies by default and allows
+each certificate common name only what its role needs (put, delete, query, reply)."""
 
 from __future__ import annotations
 
 import json
-import logging
-import os
 import socket
 import time
 import uuid
-from pathlib import Path
 
 import pytest
 import zenoh
+from cryptography.hazmat.primitives import serialization
 
 from agent.rejects import RejectLog
-from agent.security import FleetAuth, FleetKeyError, load_fleet_key, new_fleet_material
-from agent.security.material import KeyMaterialError, openssl_path
+from agent.security.material import (
+    issue_certificate,
+    load_ca_certificate,
+    new_fleet_material,
+)
 from agent.security.zenoh_security import (
     SecureTransportOptions,
     ZenohSecurity,
+    acl_rules,
     apply_security,
     for_agent,
 )
-from protocol import envelope, examples, keys
-from protocol.errors import DecodeError
 
-needs_openssl = pytest.mark.skipif(openssl_path() is None, reason="openssl CLI not installed")
+ROLES = {"gcs": "master", "r1": "robot", "r2": "robot", "ops": "operator"}
 
 
 def _port() -> int:
@@ -35,14 +36,14 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _conf(listen=(), connect=(), sec: ZenohSecurity | None = None, agents=()) -> zenoh.Config:
+def _conf(listen=(), connect=(), sec: ZenohSecurity | None = None) -> zenoh.Config:
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
     if sec is not None:
-        apply_security(c, sec, agents)
+        apply_security(c, sec)
     return c
 
 
@@ -55,159 +56,135 @@ def _wait(pred, timeout_s: float = 3.0) -> bool:
     return pred()
 
 
-def _deliveries(listener_conf: zenoh.Config, sender_conf: zenoh.Config, fleet: str,
-                keys_to_put: list[str], settle_s: float = 1.0) -> list[str]:
-    """Keys the listener received when the sender put once on each of ``keys_to_put``."""
-    got: list[str] = []
-    with zenoh.open(listener_conf) as a:
-        sub = a.declare_subscriber(f"magicmap/{fleet}/**", lambda s: got.append(str(s.key_expr)))
-        with zenoh.open(sender_conf) as b:
-            probe = f"magicmap/{fleet}/probe"
-            # wait (bounded) until a session exists, then put the keys under test
-            _wait(lambda: bool(list(b.info.peers_zid())), settle_s)
-            for _ in range(3):
-                for k in keys_to_put:
+def _exchange(listener: zenoh.Config, sender: zenoh.Config, fleet: str, puts: list[str],
+              deletes: list[str] = (), query: str | None = None) -> dict:
+    """What the listener got when the sender put on ``puts``, deleted ``deletes`` and asked
+    the listener's queryable ``query``; and whether the reply came back."""
+    got: list[tuple[str, str]] = []
+    asked: list[str] = []
+    out: dict = {"puts": got, "queries": asked, "replies": [], "connected": False}
+    with zenoh.open(listener) as a:
+        sub = a.declare_subscriber(f"magicmap/{fleet}/**",
+                                   lambda s: got.append((str(s.kind), str(s.key_expr))))
+        qk = f"magicmap/{fleet}/agents/gcs/digest"
+
+        def answer(q):
+            asked.append(str(q.key_expr))
+            q.reply(qk, b"d")
+
+        qa = a.declare_queryable(qk, answer)
+        with zenoh.open(sender) as b:
+            out["connected"] = _wait(lambda: bool(list(b.info.peers_zid())), 3.0)
+            time.sleep(0.3)  # declarations reach the sender
+            for _ in range(2):
+                for k in puts:
                     b.put(k, b"x")
+                for k in deletes:
+                    b.delete(k)
                 time.sleep(0.1)
-            b.put(probe, b"x")
-            _wait(lambda: probe in got, 0.6)
+            if query is not None:
+                out["replies"] = [str(r.ok.key_expr) for r in b.get(query, timeout=2.0)
+                                  if r.ok is not None]
+            time.sleep(0.5)
+        qa.undeclare()
         sub.undeclare()
-    return got
+    return out
 
 
 @pytest.fixture(scope="module")
 def material(tmp_path_factory):
-    if openssl_path() is None:
-        pytest.skip("openssl CLI not installed")
     root = tmp_path_factory.mktemp("keys")
     fleet = "f" + uuid.uuid4().hex[:8]
-    m = new_fleet_material(root / "fleet", fleet, ["gcs", "r1", "r2"])
-    other = new_fleet_material(root / "other", "intruders", ["gcs", "r1"])
+    m = new_fleet_material(root / "fleet", fleet, ROLES)
+    other = new_fleet_material(root / "other", fleet, {"r1": "robot"})
+    # a certificate of the fleet's own CA for a name the roster does not list
+    from agent.security.material import _read_private
+
+    ca_key = _read_private(m.path(m.ca_key), "CA key")
+    key, cert = issue_certificate(ca_key, load_ca_certificate(m.path(m.ca_cert)), "stranger",
+                                  fleet)
+    (m.root / "agents/stranger.key").write_bytes(key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption()))
+    (m.root / "agents/stranger.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
     return m, other
 
 
-@needs_openssl
-def test_keys_new_writes_private_files_and_refuses_to_overwrite(material, tmp_path):
-    m, _ = material
-    for rel in [m.fleet_key, m.ca_key, m.users, *m.keys.values(), *m.passwords.values()]:
-        assert os.stat(m.path(rel)).st_mode & 0o077 == 0, rel
-    key = load_fleet_key(m.path(m.fleet_key))
-    assert len(key) == 32
-    with pytest.raises(KeyMaterialError, match="refusing"):
-        new_fleet_material(m.root, m.fleet, ["gcs"])
-    # the certificate chains to the fleet CA and names the agent
-    import subprocess
-
-    out = subprocess.run(["openssl", "verify", "-CAfile", str(m.path(m.ca_cert)),
-                          str(m.path(m.certs["r1"]))], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
-    bad = tmp_path / "k"
-    bad.write_text("zz")
-    bad.chmod(0o600)
-    with pytest.raises(FleetKeyError, match="hex"):
-        load_fleet_key(bad)
-    bad.write_text("00" * 32)
-    bad.chmod(0o644)
-    with pytest.raises(FleetKeyError, match="readable by other"):
-        load_fleet_key(bad)
+def _sec(m, agent: str, acl: bool = True) -> ZenohSecurity:
+    return for_agent(m.root, agent, m.fleet, ROLES if acl else {})
 
 
 @pytest.mark.slow
-@needs_openssl
 def test_mtls_admits_only_certificates_of_the_fleet_ca(material):
     m, other = material
-    port = _port()
-    listen = [f"tls/127.0.0.1:{port}"]
     k = f"magicmap/{m.fleet}/robots/r1/pose"
-    gcs = for_agent(m, "gcs", usrpwd=False)
-    member = _deliveries(_conf(listen, sec=gcs), _conf(connect=listen,
-                         sec=for_agent(m, "r1", usrpwd=False)), m.fleet, [k])
-    assert k in member
-    # an outsider who trusts our CA but holds a certificate of another CA
-    outsider = for_agent(other, "r1", usrpwd=False).model_copy(
+    for host in ("127.0.0.1", "localhost"):  # both named in every certificate
+        ep = [f"tls/{host}:{_port()}"]
+        got = _exchange(_conf(ep, sec=_sec(m, "gcs")), _conf(connect=ep, sec=_sec(m, "r1")),
+                        m.fleet, [k])
+        assert ("SampleKind.PUT", k) in got["puts"], (host, got)
+    # another CA's certificate that trusts ours: no session
+    outsider = for_agent(other.root, "r1", m.fleet, {}).model_copy(
         update={"ca_cert": m.path(m.ca_cert)})
-    port2 = _port()
-    listen2 = [f"tls/127.0.0.1:{port2}"]
-    got = _deliveries(_conf(listen2, sec=gcs), _conf(connect=listen2, sec=outsider), m.fleet, [k])
-    assert got == []
-    # and one with no TLS at all cannot speak to a tls/ endpoint
-    port3 = _port()
-    listen3 = [f"tls/127.0.0.1:{port3}"]
-    got = _deliveries(_conf(listen3, sec=gcs), _conf(connect=[f"tcp/127.0.0.1:{port3}"]),
-                      m.fleet, [k])
-    assert got == []
-
-
-@needs_openssl
-def test_usrpwd_rejects_a_wrong_password_and_acl_keeps_robots_off_master_keys(material):
-    m, _ = material
+    ep = [f"tls/127.0.0.1:{_port()}"]
+    got = _exchange(_conf(ep, sec=_sec(m, "gcs")), _conf(connect=ep, sec=outsider), m.fleet, [k])
+    assert got["puts"] == [] and not got["connected"]
+    # no TLS at all against a tls/ endpoint
     port = _port()
-    listen = [f"tcp/127.0.0.1:{port}"]
-    agents = m.agents
-    gcs = for_agent(m, "gcs", tls=False, masters=["gcs"])
-    r1 = for_agent(m, "r1", tls=False)  # r1's own config without ACL: a compromised robot
-    pose = f"magicmap/{m.fleet}/robots/r1/pose"
-    lock = f"magicmap/{m.fleet}/master/lockdowns/r2/3"
-    oper = f"magicmap/{m.fleet}/operator/constraints/op1"
-    got = _deliveries(_conf(listen, sec=gcs, agents=agents), _conf(connect=listen, sec=r1),
-                      m.fleet, [pose, lock, oper])
-    assert pose in got and lock not in got and oper not in got
-    wrong = r1.model_copy(update={"password": "guess"})
-    port2 = _port()
-    listen2 = [f"tcp/127.0.0.1:{port2}"]
-    got = _deliveries(_conf(listen2, sec=gcs, agents=agents), _conf(connect=listen2, sec=wrong),
-                      m.fleet, [pose])
-    assert got == []
+    got = _exchange(_conf([f"tls/127.0.0.1:{port}"], sec=_sec(m, "gcs")),
+                    _conf(connect=[f"tcp/127.0.0.1:{port}"]), m.fleet, [k])
+    assert got["puts"] == [] and not got["connected"]
 
 
-@needs_openssl
-def test_secure_transport_options_carry_the_settings_into_the_transport(material):
+@pytest.mark.slow
+def test_acl_denies_by_default_and_allows_each_role_only_its_keys(material):
     m, _ = material
+    f = f"magicmap/{m.fleet}"
+    keys_ = {"own pose": f"{f}/robots/r1/pose", "other pose": f"{f}/robots/r2/pose",
+             "own grid": f"{f}/robots/r1/submaps/3/grid",
+             "other grid": f"{f}/robots/r2/submaps/3/grid",
+             "match": f"{f}/robots/r2/constraints/match:r2:1:r1:4",
+             "lockdown": f"{f}/master/lockdowns/r2/1",
+             "operator": f"{f}/operator/constraints/op1",
+             "outside": f"{f}x/robots/r1/pose"}
+    allowed = {"r1": {"own pose", "own grid", "match"}, "gcs": {"match", "lockdown"},
+               "ops": {"match", "operator"}, "stranger": set()}
+    query = f"{f}/agents/gcs/digest"
+    for sender, want in allowed.items():
+        ep = [f"tls/127.0.0.1:{_port()}"]
+        # the sender runs without ACL of its own: a compromised host's config
+        got = _exchange(_conf(ep, sec=_sec(m, "gcs")),
+                        _conf(connect=ep, sec=_sec(m, sender, acl=False)), m.fleet,
+                        list(keys_.values()), deletes=[keys_["own pose"]], query=query)
+        delivered = {name for name, k in keys_.items() if ("SampleKind.PUT", k) in got["puts"]}
+        assert delivered == want, (sender, delivered, got)
+        assert not any(kind == "SampleKind.DELETE" for kind, _ in got["puts"]), sender
+        member = sender != "stranger"
+        assert bool(got["queries"]) == member and bool(got["replies"]) == member, (sender, got)
+
+
+def test_acl_rules_cover_every_role_and_deny_by_default():
+    acl = acl_rules("f", ROLES)
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    names = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    assert names["members"] == sorted(ROLES) and names["masters"] == ["gcs"]
+    assert names["operators"] == ["ops"] and names["robot-r1"] == ["r1"]
+    messages = {msg for r in acl["rules"] for msg in r["messages"]}
+    assert {"put", "query", "reply"} <= messages and "delete" not in messages
+    assert all(k.startswith("magicmap/f/") for r in acl["rules"] for k in r["key_exprs"])
     opts = SecureTransportOptions(mode="peer", listen=["tls/127.0.0.1:1"],
                                   multicast_scouting=False,
-                                  security=for_agent(m, "gcs", masters=["gcs"]),
-                                  acl_agents=tuple(m.agents))
+                                  security=ZenohSecurity(ca_cert="/c", cert="/a", key="/k",
+                                                         fleet="f",
+                                                         roles=tuple(ROLES.items())))
     conf = json.loads(opts.zenoh_config().get_json("transport/link/tls"))
-    assert conf["enable_mtls"] is True and conf["root_ca_certificate"].endswith("ca.pem")
-    acl = json.loads(opts.zenoh_config().get_json("access_control"))
-    assert acl["subjects"][0]["usernames"] == ["r1", "r2"]
-
-
-def test_fleet_key_drops_unsigned_forged_and_replayed_envelopes(caplog):
-    fleet = "f" + uuid.uuid4().hex[:8]
-    key, other_key = os.urandom(32), os.urandom(32)
-    ours, theirs = FleetAuth(key), FleetAuth(other_key)
-    receiver = FleetAuth(key)
-    msgs = examples.example_keyed(fleet)
-    rejects = RejectLog("gcs", interval_s=3600.0)
-    accepted = 0
-    sent: list[tuple[str, bytes]] = []
-    for i, (k, msg) in enumerate(msgs):
-        good = ours.seal(msg, "r1", seq=i + 1, stamp=float(i))
-        sent.append((k, good))
-        for data in (good,
-                     envelope.encode(msg, "r1", seq=i + 1000, stamp=0.0),      # unsigned
-                     theirs.seal(msg, "r1", seq=i + 2000, stamp=0.0),          # other fleet
-                     good[:-1] + bytes([good[-1] ^ 1]),                         # tampered tag
-                     good):                                                     # replayed
-            try:
-                receiver.open(data, k)
-                accepted += 1
-            except DecodeError as err:
-                rejects.record_error(k, err)
-    n = len(msgs)
-    assert accepted == n
-    assert rejects.totals == {"unsigned": n, "signature": 2 * n, "replay": n}
-    # a resync reply re-delivers an old envelope on purpose: verified, not replay-checked
-    k0, d0 = sent[0]
-    assert receiver.open(d0, k0, live=False).signed
-    with caplog.at_level(logging.WARNING, logger="agent.rejects"):
-        line = rejects.flush()
-    assert line is not None and "replay=" in line and rejects.lines_logged == 1
-    assert sum("rejected" in r.getMessage() for r in caplog.records) == 1
+    assert conf["enable_mtls"] is True and conf["verify_name_on_connect"] is True
+    assert json.loads(opts.zenoh_config().get_json("access_control"))["rules"]
 
 
 def test_reject_log_writes_one_line_per_interval_not_per_message(caplog):
+    import logging
+
     now = [0.0]
     rl = RejectLog("r1", interval_s=10.0, time_fn=lambda: now[0])
     with caplog.at_level(logging.WARNING, logger="agent.rejects"):
@@ -224,24 +201,3 @@ def test_reject_log_writes_one_line_per_interval_not_per_message(caplog):
     assert "schema=1" in rl.tick() and rl.tick() is None
     with pytest.raises(ValueError):
         RejectLog("r1", interval_s=0)
-
-
-def test_fleet_key_file_must_exist(tmp_path: Path):
-    with pytest.raises(FleetKeyError, match="cannot read"):
-        load_fleet_key(tmp_path / "none")
-    assert keys.fleet_prefix("f") == "magicmap/f/"
-
-
-@needs_openssl
-def test_keys_new_command_line(tmp_path, capsys):
-    from agent.cli import main
-
-    out = tmp_path / "k"
-    assert main(["keys", "new", "--out", str(out), "--fleet", "f1", "--agent", "gcs",
-                 "--agent", "r1", "--san", "IP:10.213.7.2"]) == 0
-    assert "fleet f1: material for gcs, r1" in capsys.readouterr().out
-    assert main(["keys", "new", "--out", str(out), "--agent", "gcs"]) == 2
-    assert "refusing" in capsys.readouterr().err
-    assert main(["keys", "new", "--out", str(tmp_path / "x"), "--san", "bogus"]) == 2
-    assert main(["keys", "show", str(out)]) == 0
-    assert "agents/r1.key" in capsys.readouterr().out

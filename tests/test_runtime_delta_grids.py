@@ -11,10 +11,11 @@ import os
 import numpy as np
 import pytest
 from runtime_helpers import Clock, agent_for
-from transport_helpers import close_all, start_fleet, wait_until
+from transport_helpers import close_all, start_fleet, unique_fleet, wait_until
 
 from agent.runtime import storage
 from agent.runtime.agent import OPEN_REVISION_HOLD_S
+from agent.security.material import load_signer, new_fleet_material
 from agent.slam.events import SubmapClosed, SubmapUpdated
 from agent.submap import UNKNOWN, Submap, SubmapId
 from protocol import envelope, keys
@@ -55,18 +56,19 @@ async def open_then_close(r1, tr1, gcs, clock, grid: str, close_after_s: float =
 
 @pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
 def test_revision_after_a_published_one_goes_as_a_delta_and_is_stored_in_full(tmp_path, signed):
-    key_file = None
+    fleet = unique_fleet()
+    material = None
     if signed:
-        key_file = tmp_path / "fleet.key"
-        key_file.write_text(os.urandom(32).hex())
-        key_file.chmod(0o600)
+        material = new_fleet_material(tmp_path / "keys", fleet,
+                                      {"r1": "robot", "gcs": "gcs"}).root
 
     async def main():
         clock = Clock(0.0)
-        tr1, tgcs = await start_fleet(["r1", "gcs"], clock=clock, budget_bps=None)
-        fleet = tr1.fleet
-        r1 = agent_for("r1", fleet, tmp_path, tr1, clock, key_file)
-        gcs = agent_for("gcs", fleet, tmp_path, tgcs, clock, key_file)
+        tr1, tgcs = await start_fleet(["r1", "gcs"], clock=clock, budget_bps=None,
+                                       fleet=fleet)
+        assert tr1.fleet == fleet
+        r1 = agent_for("r1", fleet, tmp_path, tr1, clock, material)
+        gcs = agent_for("gcs", fleet, tmp_path, tgcs, clock, material)
         live: list[bytes] = []
 
         def on(key, payload):
@@ -214,22 +216,20 @@ def test_a_delta_whose_rebuilt_grid_does_not_verify_is_a_reject(tmp_path):
     from protocol.grid_delta import make_delta
     from protocol.messages import GridBase, SubmapGrid
 
-    key_file = tmp_path / "fleet.key"
-    key_file.write_text(os.urandom(32).hex())
-    key_file.chmod(0o600)
-    gcs = agent_for("gcs", "f1", tmp_path, None, Clock(0.0), key_file)
-    fleet_key = gcs.security.key
+    m = new_fleet_material(tmp_path / "keys", "f1", {"r1": "robot", "gcs": "gcs"})
+    gcs = agent_for("gcs", "f1", tmp_path, None, Clock(0.0), m.root)
+    r1 = load_signer(m.signing_key("r1"), "r1")
     try:
         base, final = revision(0, 1, 5.0, 100), revision(0, 2, 9.0, 120, closed=True)
         gk = keys.submap_grid("f1", "r1", 0)
         gcs._on_sample(gk, envelope.encode(SubmapGrid.from_submap(base, level=15), "r1", 1,
-                                           5.0, key=fleet_key))
+                                           5.0, signer=r1))
         assert gcs.store.get(gk).revision == 1
         delta = make_delta(SubmapGrid.from_submap(final, level=15), base, 15)
         # signed by a fleet member, but the tag it carries is not the full grid's
-        wrong = GridBase(**{**delta.base.model_dump(), "tag": os.urandom(32)})
+        wrong = GridBase(**{**delta.base.model_dump(), "tag": os.urandom(64)})
         forged = SubmapGrid(**{**delta.model_dump(exclude={"base"}), "base": wrong})
-        gcs._on_sample(gk, envelope.encode(forged, "r1", 2, 9.0, key=fleet_key))
+        gcs._on_sample(gk, envelope.encode(forged, "r1", 2, 9.0, signer=r1))
         assert gcs.rejects["delta-rebuild"] == 1
         assert gcs.store.get(gk).revision == 1  # still lacking revision 2: resync fetches it
     finally:

@@ -36,6 +36,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"magicmap agent: bad fault file (faults.file in {args.config})\n{err}",
                   file=sys.stderr)
             return 2
+    from agent.security.runtime import AgentSecurity, SecurityError
+
+    try:  # secure by default: no fleet material, no start (unless security.insecure)
+        AgentSecurity(cfg.security, cfg.agent.id, cfg.fleet.name, cfg.agent.role,
+                      cfg.agent.master)
+    except SecurityError as err:
+        print(f"magicmap agent: {err}", file=sys.stderr)
+        return 2
     if args.check:
         from agent.config import dump_config
 

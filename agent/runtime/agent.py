@@ -110,7 +110,10 @@ class Agent:
         from agent.rejects import RejectLog
         from agent.security.runtime import AgentSecurity
 
-        self.security = AgentSecurity(cfg.security, self.id)  # fleet key, Zenoh auth
+        # signing key, roster gate, Zenoh mTLS + ACL; raises SecurityError without material
+        # unless security.insecure
+        self.security = AgentSecurity(cfg.security, self.id, self.fleet, cfg.agent.role,
+                                      cfg.agent.master)
         self.reject_log = RejectLog(self.id)  # one log line per interval, not per payload
         self.cycle_log: list[dict[str, float]] = []
         self.trajectory: list[tuple[float, str, int, float, float, float]] = []
@@ -164,8 +167,11 @@ class Agent:
         tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
         if self.cfg.agent.role == "robot":
             tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
-        log.info("agent %s (%s%s) up in fleet %s", self.id, self.cfg.agent.role,
-                 ", master" if self.is_master else "", self.fleet)
+        log.info("agent %s (%s%s) up in fleet %s%s", self.id, self.cfg.agent.role,
+                 ", master" if self.is_master else "", self.fleet,
+                 "" if self.security.roster is None else
+                 f", roster version {self.security.roster.version}")
+        self.security.warn_insecure()
         try:
             stop_wait = asyncio.create_task(self._stop.wait())
             pending = {stop_wait, *tasks}
@@ -311,7 +317,7 @@ class Agent:
         seq = storage.next_seq(self.store, self.id)
         data = envelope.encode(out.body, sender=self.id, seq=seq,
                                stamp=self.clock.now() if stamp is None else stamp,
-                               key=self.security.key)
+                               signer=self.security.signer)
         storage.put(self.store, out.key, data, self._revision(out.body, seq))
         return data
 
@@ -351,8 +357,8 @@ class Agent:
             why = "joined"
         try:
             delta = None if why else grid_delta.make_delta(grid, base, GRID_ZSTD_LEVEL)
-            data = b"" if delta is None else envelope.encode_delta(full_data, delta,
-                                                                   key=self.security.key)
+            data = b"" if delta is None else envelope.encode_delta(
+                full_data, delta, signer=self.security.signer)
         except Exception as err:  # noqa: BLE001 - a delta is an optimisation: never fatal
             log.warning("%s: delta of grid %s failed, sent in full: %r", self.id, sid, err)
             delta, why = None, "error"
@@ -419,7 +425,7 @@ class Agent:
                            keys.Kind.AGENT_GRAPH, keys.Kind.AGENT_DIGEST):
             return
         try:
-            env = self.security.decode_live(payload, key)  # signature + replay when keyed
+            env = self.security.decode_live(payload, key)  # roster, policy, replay window
         except DecodeError as err:
             self._reject(key, err)
             return
@@ -430,7 +436,7 @@ class Agent:
     def _on_resynced(self, key: str, payload: bytes) -> None:
         """An item fetched by resync (already decoded and stored by it, or not: be idempotent)."""
         try:
-            env = self.security.decode_stored(payload, key)  # resync re-delivers old ones
+            env = self.security.decode_resync(payload, key)  # no replay check: re-delivered
         except DecodeError as err:
             self._reject(key, err)
             return
@@ -463,7 +469,7 @@ class Agent:
         try:
             full = grid_delta.resolve(body, held)
             data = envelope.rebuild_full(env, full)
-            full_env = self.security.decode_stored(data, key)
+            full_env = self.security.decode_resync(data, key)  # current key, no replay check
         except grid_delta.DeltaError as err:
             if err.reason == "delta-base":
                 self.deltas["no_base"] += 1
@@ -599,6 +605,8 @@ class Agent:
                 "lockdowns": len(res.lockdowns), "nodes": len(self.graph.graph),
             })
             self.reject_log.tick()
+            self.security.poll()  # a newer roster.json: revocations and rotations at once
+            self.security.warn_insecure()
             await asyncio.sleep(0)
 
     async def _match_in_thread(self, res) -> None:

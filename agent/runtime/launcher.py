@@ -47,9 +47,11 @@ def fleet_configs(
     clock: dict | None = None, budget_bps: float = 10_000.0, faults: Path | None = None,
     cycle: dict | None = None, master: dict | None = None, resync: dict | None = None,
     gcs_id: str = "gcs", gcs_map_rate_hz: float = 0.1, rejoin_gap_s: float | None = None,
+    material: Path | None = None,
 ) -> list[AgentConfig]:
     """The GCS's and every robot's config for a simulated fleet (GCS first). The GCS rebuilds
-    the global map every ``1 / gcs_map_rate_hz`` clock seconds (robots only when asked)."""
+    the global map every ``1 / gcs_map_rate_hz`` clock seconds (robots only when asked).
+    ``material``: the fleet's identities (``magicmap keys new``); None runs it insecure."""
     ids = [gcs_id, *robots]
     if len(ports) < len(ids):
         raise ValueError(f"need {len(ids)} ports, got {len(ports)}")
@@ -73,6 +75,8 @@ def fleet_configs(
             "clock": clock or {"kind": "real"},
             "cycle": {**({"map_rate_hz": gcs_map_rate_hz} if is_gcs else {}), **(cycle or {})},
             "master": master or {},
+            "security": ({"material": str(Path(material).resolve())} if material is not None
+                         else {"insecure": True}),
             "resync": resync or {},
             "faults": {"file": str(faults)} if faults else {},
         }

@@ -1,63 +1,251 @@
-"""What the agent runtime calls for fleet security, so its own code changes by a few lines.
+"""What the agent runtime (and the operator's tools) call for fleet security.
 
-``AgentSecurity(cfg.security, agent_id)`` gives the agent:
+``AgentSecurity(cfg.security, agent_id, fleet, role)`` gives an agent:
 
-* ``key`` - the fleet key (bytes) to sign with, or None (an unsigned fleet, as before);
-* ``decode_live(data, key)`` - a live sample: signature (when keyed) and replay window checked;
-* ``decode_stored(data, key)`` - one's own store or a resync reply: signature checked, no replay
-  check (old envelopes are re-delivered on purpose; the store makes them no-ops);
-* ``transport_options(opts)`` - the transport options with Zenoh mTLS / usrpwd / ACL added when
-  ``security.zenoh_material`` names a folder from ``magicmap keys new`` (endpoints become
-  ``tls/``).
+* ``signer`` - its Ed25519 signer (``envelope.encode(..., signer=...)``), None when insecure;
+* ``open(data, key, source)`` - an incoming envelope verified against the roster, authorised
+  and (``live``) replay-checked (``agent.security.signing.FleetGate``); ``source`` is ``live``
+  (a sample), ``resync`` (a resync reply) or ``stored`` (one's own store at start);
+* ``poll()`` - re-reads ``roster.json`` when it changed (at most every ``roster_poll_s``): a
+  newer, valid roster replaces the current one at once (revocations, rotated keys; the agent's
+  own rotated ``.sign`` is loaded when the roster names its new key), no restart;
+* ``transport_options(opts)`` - the transport options with Zenoh mTLS and the deny-by-default
+  ACL (endpoints become ``tls/``).
 
-The config section (``[security]`` in a host file) is ``agent.config.SecurityConfig``.
+Secure by default: without ``security.material`` it raises :class:`SecurityError` saying how
+to make the material, unless ``security.insecure = true`` (then ``warn_insecure`` logs a
+warning at start and every minute, and nothing is signed or checked).
+
+The material folder holds (what ``magicmap keys new`` writes; a host needs only its own
+agent's files): ``ca.pem``, ``roster.json``, ``agents/<id>.pem``, ``agents/<id>.key``,
+``agents/<id>.sign``.
 """
 
 from __future__ import annotations
 
+import logging
+import os
+import time
+from pathlib import Path
 from typing import Any
 
-from agent.security.fleet_auth import FleetAuth
+from agent.security.material import KeyMaterialError, load_ca_public, load_signer
+from agent.security.roster import Roster, RosterError, load_roster
+from agent.security.signing import FleetGate, Signer, Source
 from protocol import envelope
 from protocol.envelope import Envelope
 
+log = logging.getLogger("agent.security")
+
+INSECURE_WARNING_PERIOD_S = 60.0
+
+
+class SecurityError(RuntimeError):
+    """The agent cannot start securely (no material, or material that does not fit it)."""
+
+
+def how_to_make(agent_id: str, fleet: str) -> str:
+    return (f"agent {agent_id!r} has no fleet material: make it with `magicmap keys new --out "
+            f"secrets --fleet {fleet} --master gcs --robot {agent_id} ...`, copy ca.pem, "
+            f"roster.json and agents/{agent_id}.* to this host and set [security] material = "
+            f"\"secrets\" in its config; or, on a closed test bench only, security.insecure = "
+            "true")
+
+
+def _expected_role(role: str, master: bool) -> str:
+    if role == "robot":
+        return "robot"
+    return "master" if master else "gcs"
+
+
+class Identity:
+    """One fleet identity read from a material folder: roster, signer, TLS files."""
+
+    def __init__(self, material: Path, agent_id: str, fleet: str) -> None:
+        self.root = Path(material)
+        self.agent_id = agent_id
+        self.fleet = fleet
+        try:
+            self.ca_public = load_ca_public(self.root / "ca.pem")
+            self.roster = load_roster(self.root / "roster.json", self.ca_public)
+        except (KeyMaterialError, RosterError) as err:
+            raise SecurityError(str(err)) from None
+        if self.roster.fleet != fleet:
+            raise SecurityError(f"{self.root / 'roster.json'} is fleet {self.roster.fleet!r}'s "
+                                f"roster, not {fleet!r}'s")
+        member = self.roster.member(agent_id)
+        if member is None or member.revoked:
+            state = "not in" if member is None else "revoked in"
+            raise SecurityError(f"agent {agent_id!r} is {state} the roster "
+                                f"{self.root / 'roster.json'} (version {self.roster.version})")
+        self.role = member.role
+        self.signer = self._load_signer(member.key)
+        for f in (self.cert, self.tls_key):
+            if not f.is_file():
+                raise SecurityError(f"{f}: missing (made by `magicmap keys new`)")
+
+    @property
+    def cert(self) -> Path:
+        return self.root / f"agents/{self.agent_id}.pem"
+
+    @property
+    def tls_key(self) -> Path:
+        return self.root / f"agents/{self.agent_id}.key"
+
+    def _load_signer(self, roster_key: bytes) -> Signer:
+        path = self.root / f"agents/{self.agent_id}.sign"
+        try:
+            signer = load_signer(path, self.agent_id)
+        except KeyMaterialError as err:
+            raise SecurityError(str(err)) from None
+        if signer.public != roster_key:
+            raise SecurityError(f"{path}: this signing key is not the one the roster lists for "
+                                f"{self.agent_id!r} (copy the agent's current .sign file, or "
+                                "the roster that matches it)")
+        return signer
+
 
 class AgentSecurity:
-    def __init__(self, cfg: Any, agent_id: str) -> None:
+    """An agent's signer, gate and Zenoh settings (see the module docstring)."""
+
+    def __init__(self, cfg: Any, agent_id: str, fleet: str, role: str = "gcs",
+                 master: bool = False, time_fn=time.monotonic) -> None:
         self.cfg = cfg
         self.agent_id = agent_id
-        key_file = getattr(cfg, "fleet_key", None) if cfg is not None else None
-        self.auth = FleetAuth.from_file(key_file) if key_file is not None else None
-        self.key = self.auth._key if self.auth is not None else None
+        self.fleet = fleet
+        self._time = time_fn
+        material = getattr(cfg, "material", None) if cfg is not None else None
+        self.insecure = material is None
+        self.identity: Identity | None = None
+        self.gate: FleetGate | None = None
+        self._next_warning = 0.0
+        self._next_poll = 0.0
+        self._roster_stat: tuple[int, int] | None = None
+        self.roster_updates = 0
+        if material is None:
+            if not (cfg is not None and getattr(cfg, "insecure", False)):
+                raise SecurityError(how_to_make(agent_id, fleet))
+            return
+        if not (Path(material) / "roster.json").is_file():
+            raise SecurityError(f"{material}: no roster.json there. " + how_to_make(agent_id,
+                                                                                   fleet))
+        self.identity = Identity(Path(material), agent_id, fleet)
+        want = _expected_role(role, master)
+        if self.identity.role != want:
+            raise SecurityError(f"agent {agent_id!r} is configured as a {want} but the roster "
+                                f"gives it role {self.identity.role!r}")
+        self.gate = FleetGate(self.identity.roster)
+        self._roster_stat = self._stat()
 
-    def decode_live(self, data: bytes, key_expr: str | None) -> Envelope:
-        if self.auth is None:
-            return envelope.decode(data, key_expr=key_expr)
-        return self.auth.open(data, key_expr, live=True)
+    # --- signing and opening ------------------------------------------------------------------
 
-    def decode_stored(self, data: bytes, key_expr: str | None) -> Envelope:
-        if self.auth is None:
+    @property
+    def signer(self) -> Signer | None:
+        return None if self.identity is None else self.identity.signer
+
+    @property
+    def roster(self) -> Roster | None:
+        return None if self.gate is None else self.gate.roster
+
+    def open(self, data: bytes, key_expr: str, source: Source = "live") -> Envelope:
+        if self.gate is None:
             return envelope.decode(data, key_expr=key_expr)
-        return self.auth.open(data, key_expr, live=False)
+        return self.gate.open(data, key_expr, source)
+
+    def decode_live(self, data: bytes, key_expr: str) -> Envelope:
+        return self.open(data, key_expr, "live")
+
+    def decode_resync(self, data: bytes, key_expr: str) -> Envelope:
+        return self.open(data, key_expr, "resync")
+
+    def decode_stored(self, data: bytes, key_expr: str) -> Envelope:
+        return self.open(data, key_expr, "stored")
+
+    def is_member(self, agent: str) -> bool:
+        """An active roster member (always True when insecure)."""
+        return self.gate is None or self.gate.roster.role(agent) is not None
+
+    # --- roster updates and warnings ------------------------------------------------------------
+
+    def _stat(self) -> tuple[int, int] | None:
+        try:
+            st = os.stat(self.identity.root / "roster.json")  # type: ignore[union-attr]
+        except OSError:
+            return None
+        return st.st_mtime_ns, st.st_size
+
+    def poll(self, force: bool = False) -> str | None:
+        """Reload ``roster.json`` if it changed; returns a line saying what happened, or None."""
+        if self.identity is None:
+            return None
+        now = self._time()
+        if not force and now < self._next_poll:
+            return None
+        self._next_poll = now + float(getattr(self.cfg, "roster_poll_s", 2.0))
+        st = self._stat()
+        if st is None or st == self._roster_stat:
+            return None
+        self._roster_stat = st
+        ident = self.identity
+        try:
+            new = load_roster(ident.root / "roster.json", ident.ca_public)
+            self.gate.update(new)  # type: ignore[union-attr]
+        except RosterError as err:
+            msg = f"{self.agent_id}: roster not updated: {err}"
+            log.warning(msg)
+            return msg
+        self.roster_updates += 1
+        msg = (f"{self.agent_id}: roster version {new.version}: {len(new.active())} active "
+               f"agents, revoked {sorted(a for a, m in new.members.items() if m.revoked)}")
+        me = new.member(self.agent_id)
+        if me is None or me.revoked:
+            msg += "; this agent is no longer in it: its messages are refused by every peer"
+        elif me.key != ident.signer.public:
+            try:
+                ident.signer = ident._load_signer(me.key)
+                msg += "; own signing key rotated"
+            except SecurityError as err:
+                msg += f"; own signing key NOT rotated ({err})"
+        log.warning(msg)
+        return msg
+
+    def warn_insecure(self) -> bool:
+        """Log the insecure-mode warning when due (at start, then once a minute)."""
+        if not self.insecure:
+            return False
+        now = self._time()
+        if now < self._next_warning:
+            return False
+        self._next_warning = now + INSECURE_WARNING_PERIOD_S
+        log.warning("%s: INSECURE: security.insecure = true: envelopes are neither signed nor "
+                    "checked, Zenoh links are plain TCP; anyone who can reach this host can "
+                    "write the map", self.agent_id)
+        return True
+
+    # --- Zenoh -----------------------------------------------------------------------------------
 
     def transport_options(self, opts):
-        material = getattr(self.cfg, "zenoh_material", None) if self.cfg is not None else None
-        if material is None:
+        if self.identity is None or not getattr(self.cfg, "zenoh_tls", True):
             return opts
-        from agent.security.material import load_manifest
-        from agent.security.zenoh_security import (
-            SecureTransportOptions,
-            for_agent,
-            tls_endpoints,
-        )
+        return secure_transport_options(opts, self.identity,
+                                        bool(getattr(self.cfg, "verify_name", True)))
 
-        m = load_manifest(material)
-        tls = bool(getattr(self.cfg, "zenoh_tls", True))
-        sec = for_agent(m, self.agent_id, tls=tls,
-                        usrpwd=bool(getattr(self.cfg, "zenoh_usrpwd", True)),
-                        masters=list(getattr(self.cfg, "masters", []) or []))
-        fields = opts.model_dump()
-        if tls:
-            fields["listen"] = tls_endpoints(fields["listen"])
-            fields["connect"] = tls_endpoints(fields["connect"])
-        return SecureTransportOptions(**fields, security=sec, acl_agents=tuple(m.agents))
+
+def secure_transport_options(opts, identity: Identity, verify_name: bool = True):
+    """``opts`` with mTLS (this identity's certificate) and the roster's ACL; ``tls/`` links."""
+    from agent.security.zenoh_security import SecureTransportOptions, ZenohSecurity, tls_endpoints
+
+    roster = identity.roster
+    roles = {a: roster.members[a].role for a in roster.active()}
+    sec = ZenohSecurity(ca_cert=(identity.root / "ca.pem").resolve(),
+                        cert=identity.cert.resolve(), key=identity.tls_key.resolve(),
+                        verify_name_on_connect=verify_name, fleet=identity.fleet,
+                        roles=tuple(sorted(roles.items())))
+    fields = opts.model_dump()
+    fields["listen"] = tls_endpoints(fields["listen"])
+    fields["connect"] = tls_endpoints(fields["connect"])
+    return SecureTransportOptions(**fields, security=sec)
+
+
+__all__ = ["AgentSecurity", "Identity", "SecurityError", "how_to_make",
+           "secure_transport_options"]

@@ -1,34 +1,40 @@
-"""Zenoh's own gates for a fleet: TLS with client certificates, user/password, access control.
+"""Zenoh's own gates for a fleet: mutual TLS tied to agent names, and an ACL that denies by
+default.
 
-What each one stops (zenoh-python 1.10; each tested on loopback in ``tests/test_auth_*.py``):
+* **mTLS** (``transport/link/tls``, ``enable_mtls``): a session is admitted only if both ends
+  hold a certificate of the fleet CA; ``verify_name_on_connect`` makes the connecting side check
+  that the listener's certificate names the host it dialled (every certificate carries its
+  agent id as CN and DNS SAN, plus ``localhost``/``127.0.0.1`` and the SANs given to
+  ``magicmap keys new``). Endpoints become ``tls/<host>:<port>``.
+* **access control** (``access_control``), deny by default, subjects by certificate common
+  name (the agent id): each agent lets each roster member do only what its role needs - put
+  under its own ``robots/<id>/**`` (a robot), match constraints under any robot, lockdowns (a
+  master), operator constraints (an operator); subscribe, query, reply, queryables and
+  liveliness in the fleet's key-space; ``delete`` and everything outside the fleet's
+  key-space for nobody. Enforced by every receiving peer on ingress.
 
-* **mTLS** (``transport/link/tls`` with ``enable_mtls``): a session is admitted only if its
-  certificate chains to the fleet CA, in both directions. Endpoints become ``tls/<host>:<port>``.
-  ``verify_name_on_connect`` is off by default because fleet membership is "holds a certificate
-  of our CA", not "is reachable under this DNS name"; turn it on when the certificates carry the
-  hosts' addresses (``magicmap keys new --san IP:...``).
-* **usrpwd** (``transport/auth/usrpwd``): each agent logs in as its id with its password; a
-  listener checks the fleet dictionary (``users.txt``). Works on plain TCP too.
-* **access control** (``access_control``): rules on what an authenticated peer may do; here,
-  only master agents may put lockdowns (``master/**``) and operator constraints, so a robot's
-  compromised credentials cannot re-anchor the fleet's map. Agents are named by user name.
+Zenoh's ACL is read once at session start; a revocation is enforced by the envelope signatures
+(``agent.security.signing``) at once, and by the ACL of each agent after its next restart (the
+roster then lists the agent as revoked, and it gets no rules).
 
-:func:`apply_security` writes these into a ``zenoh.Config``. :class:`SecureTransportOptions` is
-``agent.transport.TransportOptions`` with a ``security`` field, usable wherever the runtime builds
-a transport, without changing the transport itself.
+:func:`apply_security` writes these into a ``zenoh.Config``; :class:`SecureTransportOptions` is
+``agent.transport.TransportOptions`` with a ``security`` field.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import zenoh
 from pydantic import BaseModel, ConfigDict
 
-from agent.security.material import FleetMaterial, KeyMaterialError, load_manifest
 from agent.transport import TransportOptions
+
+#: every message kind Zenoh's ACL filters
+ACL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 
 
 class ZenohSecurity(BaseModel):
@@ -36,73 +42,70 @@ class ZenohSecurity(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    ca_cert: Path | None = None
-    cert: Path | None = None
-    key: Path | None = None
-    verify_name_on_connect: bool = False
-    user: str | None = None
-    password: str | None = None
-    users_file: Path | None = None
-    fleet: str | None = None
-    masters: tuple[str, ...] = ()
-    """Agent ids allowed to put on ``master/**`` and ``operator/**``; empty: no ACL."""
-
-    @property
-    def tls(self) -> bool:
-        return self.ca_cert is not None
+    ca_cert: Path
+    cert: Path
+    key: Path
+    verify_name_on_connect: bool = True
+    fleet: str
+    roles: tuple[tuple[str, str], ...] = ()
+    """(agent id, role) of every active roster member: the ACL's subjects. Empty: no ACL."""
 
 
-def for_agent(material: Path | FleetMaterial, agent: str, tls: bool = True, usrpwd: bool = True,
-              masters: Sequence[str] = ()) -> ZenohSecurity:
-    """The settings agent ``agent`` uses, from the folder ``magicmap keys new`` wrote."""
-    m = material if isinstance(material, FleetMaterial) else load_manifest(Path(material))
-    if agent not in m.agents:
-        raise KeyMaterialError(f"{m.root}: no material for agent {agent!r} (has {m.agents})")
-    kw: dict = {"fleet": m.fleet, "masters": tuple(masters)}
-    if tls:
-        kw.update(ca_cert=m.path(m.ca_cert), cert=m.path(m.certs[agent]),
-                  key=m.path(m.keys[agent]))
-    if usrpwd:
-        kw.update(user=agent, password=m.path(m.passwords[agent]).read_text().strip(),
-                  users_file=m.path(m.users))
-    return ZenohSecurity(**kw)
+def for_agent(root: Path, agent: str, fleet: str, roles: Mapping[str, str],
+              verify_name: bool = True) -> ZenohSecurity:
+    """The settings agent ``agent`` uses, from a folder laid out as ``magicmap keys new``
+    writes it (``ca.pem``, ``agents/<id>.pem``, ``agents/<id>.key``)."""
+    root = Path(root).resolve()
+    return ZenohSecurity(ca_cert=root / "ca.pem", cert=root / f"agents/{agent}.pem",
+                         key=root / f"agents/{agent}.key", verify_name_on_connect=verify_name,
+                         fleet=fleet, roles=tuple(sorted(roles.items())))
 
 
-def acl_rules(fleet: str, masters: Sequence[str], agents: Sequence[str]) -> dict:
-    """Access control: everyone may do everything except put on the master's and operator's
-    keys, which only ``masters`` may. Enforced by each receiving peer on ingress."""
-    others = [a for a in agents if a not in masters]
-    cfg: dict = {"enabled": True, "default_permission": "allow", "rules": [], "subjects": [],
-                 "policies": []}
-    if others:
-        cfg["rules"].append({
-            "id": "master-keys", "messages": ["put", "delete"], "flows": ["ingress", "egress"],
-            "permission": "deny",
-            "key_exprs": [f"magicmap/{fleet}/master/**", f"magicmap/{fleet}/operator/**"]})
-        cfg["subjects"].append({"id": "non-masters", "usernames": others})
-        cfg["policies"].append({"rules": ["master-keys"], "subjects": ["non-masters"]})
-    return cfg
+def _rule(rid: str, messages: Sequence[str], key_exprs: Sequence[str],
+          flows: Sequence[str] = ("ingress", "egress")) -> dict:
+    return {"id": rid, "messages": list(messages), "flows": list(flows),
+            "permission": "allow", "key_exprs": list(key_exprs)}
 
 
-def apply_security(conf: zenoh.Config, sec: ZenohSecurity,
-                   agents: Sequence[str] = ()) -> zenoh.Config:
-    """Write ``sec`` into ``conf`` (TLS files, usrpwd credentials, ACL); returns ``conf``."""
-    if sec.tls:
-        if sec.cert is None or sec.key is None:
-            raise ValueError("TLS needs the agent's certificate and key besides the CA")
-        tls = {"root_ca_certificate": str(sec.ca_cert), "enable_mtls": True,
-               "listen_private_key": str(sec.key), "listen_certificate": str(sec.cert),
-               "connect_private_key": str(sec.key), "connect_certificate": str(sec.cert),
-               "verify_name_on_connect": sec.verify_name_on_connect}
-        conf.insert_json5("transport/link/tls", json.dumps(tls))
-    if sec.user is not None:
-        auth: dict = {"user": sec.user, "password": sec.password or ""}
-        if sec.users_file is not None:
-            auth["dictionary_file"] = str(sec.users_file)
-        conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
-    if sec.masters and sec.fleet and sec.user is not None:
-        conf.insert_json5("access_control", json.dumps(acl_rules(sec.fleet, sec.masters,
-                                                                 agents)))
+def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
+    """The ACL every agent of ``fleet`` applies to its peers (deny by default)."""
+    f = f"magicmap/{fleet}"
+    rules = [
+        _rule("fleet-read", ["declare_subscriber", "declare_queryable", "query", "reply",
+                             "liveliness_token", "liveliness_query",
+                             "declare_liveliness_subscriber"], [f"{f}/**"]),
+        _rule("fleet-deliver", ["put"], [f"{f}/**"], flows=["egress"]),
+        _rule("put-match", ["put"], [f"{f}/robots/*/constraints/*"], flows=["ingress"]),
+        _rule("put-lockdowns", ["put"], [f"{f}/master/lockdowns/**"], flows=["ingress"]),
+        _rule("put-operator", ["put"], [f"{f}/operator/constraints/*"], flows=["ingress"]),
+    ]
+    members = sorted(roles)
+    subjects = [{"id": "members", "cert_common_names": members}] if members else []
+    policies = [{"id": "members", "rules": ["fleet-read", "fleet-deliver", "put-match"],
+                 "subjects": ["members"]}] if members else []
+    for role, rule in (("master", "put-lockdowns"), ("operator", "put-operator")):
+        names = sorted(a for a, r in roles.items() if r == role)
+        if names:
+            subjects.append({"id": role + "s", "cert_common_names": names})
+            policies.append({"id": role + "s", "rules": [rule], "subjects": [role + "s"]})
+    for a in sorted(a for a, r in roles.items() if r == "robot"):
+        rules.append(_rule(f"own-{a}", ["put"], [f"{f}/robots/{a}/**"], flows=["ingress"]))
+        subjects.append({"id": f"robot-{a}", "cert_common_names": [a]})
+        policies.append({"id": f"robot-{a}", "rules": [f"own-{a}"],
+                         "subjects": [f"robot-{a}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def apply_security(conf: zenoh.Config, sec: ZenohSecurity) -> zenoh.Config:
+    """Write ``sec`` into ``conf`` (TLS files, ACL); returns ``conf``."""
+    tls = {"root_ca_certificate": str(sec.ca_cert), "enable_mtls": True,
+           "listen_private_key": str(sec.key), "listen_certificate": str(sec.cert),
+           "connect_private_key": str(sec.key), "connect_certificate": str(sec.cert),
+           "verify_name_on_connect": sec.verify_name_on_connect}
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if sec.roles:
+        conf.insert_json5("access_control", json.dumps(acl_rules(sec.fleet, dict(sec.roles))))
     return conf
 
 
@@ -115,11 +118,13 @@ class SecureTransportOptions(TransportOptions):
     """``TransportOptions`` plus Zenoh security; ``zenoh_config()`` includes it."""
 
     security: ZenohSecurity | None = None
-    acl_agents: tuple[str, ...] = ()
-    """Every agent id of the fleet (the ACL lists the non-masters by name)."""
 
     def zenoh_config(self) -> zenoh.Config:
         conf = super().zenoh_config()
         if self.security is not None:
-            apply_security(conf, self.security, self.acl_agents)
+            apply_security(conf, self.security)
         return conf
+
+
+__all__ = ["ACL_MESSAGES", "SecureTransportOptions", "ZenohSecurity", "acl_rules",
+           "apply_security", "for_agent", "tls_endpoints"]

@@ -156,6 +156,7 @@ class NetnsFleet:
             "clock": {"kind": "sim", "start_wall": start_wall, "scale": o.scale},
             "cycle": o.cycle,
             "master": o.master,
+            "security": {"insecure": True},
         }
         cfg = parse_config(data, where=agent)
         p = self.run_dir / "hosts" / f"{agent}.toml"

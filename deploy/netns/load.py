@@ -194,6 +194,7 @@ def run_load(opts: LoadOptions, run_dir: Path, progress=None) -> dict[str, Any]:
             "store": {"path": str(stores[a])},
             "clock": {"kind": "sim", "start_wall": start_wall, "scale": opts.scale},
             "cycle": {"matcher": False, "rate_hz": opts.cycle_hz, **opts.extra},
+            "security": {"insecure": True},
         }
         p = run_dir / "hosts" / f"{a}.toml"
         p.parent.mkdir(parents=True, exist_ok=True)
