@@ -41,6 +41,9 @@ _NAME = re.compile(r"^[A-Za-z0-9_\-.:@+]{1,64}$")  # one Zenoh key chunk, as pro
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 
 
+MAX_CONFIG_BYTES = 1 << 20
+
+
 class ConfigError(ValueError):
     """A config file could not be read or holds a bad value; the message names file and field."""
 
@@ -291,13 +294,16 @@ def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) ->
     """Read and validate ``path``; ``overrides`` (``{"section": {"field": value}}``) win."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with p.open("rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as err:
         raise ConfigError(f"{p}: cannot read config: {err.strerror or err}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES} bytes: not a host config")
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from None
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as err:
+        raise ConfigError(f"{p}: not valid TOML: {str(err)[:300]}") from None
     for section, values in (overrides or {}).items():
         data.setdefault(section, {}).update(values)
     return parse_config(data, where=str(p), base_dir=p.resolve().parent)

@@ -36,6 +36,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+MAX_FAULT_FILE_BYTES = 1 << 20
+
 
 class FaultConfigError(ValueError):
     """A fault file could not be read or holds a bad value; the message names the field."""
@@ -201,9 +203,13 @@ def load_fault_plan(path: str | Path) -> FaultPlan:
     """Read and validate a fault-injection TOML file."""
     p = Path(path)
     try:
-        data = tomllib.loads(p.read_text())
+        with p.open("rb") as f:
+            raw = f.read(MAX_FAULT_FILE_BYTES + 1)
+        if len(raw) > MAX_FAULT_FILE_BYTES:
+            raise FaultConfigError(f"{p}: larger than {MAX_FAULT_FILE_BYTES} bytes")
+        data = tomllib.loads(raw.decode("utf-8"))
     except OSError as err:
         raise FaultConfigError(f"{p}: cannot read fault file: {err.strerror or err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise FaultConfigError(f"{p}: not valid TOML: {err}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as err:
+        raise FaultConfigError(f"{p}: not valid TOML: {str(err)[:300]}") from None
     return parse_fault_plan(data, str(p))

@@ -45,6 +45,20 @@ def test_png_is_north_up_and_raw_round_trips() -> None:
     np.testing.assert_array_equal(cells.reshape(raw["shape"]), m.r)
 
 
+def test_a_raw_map_reply_is_bounded_before_it_is_decompressed() -> None:
+    bomb = zstandard.ZstdCompressor(level=3).compress(bytes(256 * 1024 * 1024))
+    assert len(bomb) < 64 * 1024  # an 8 kB-class reply that would inflate to 256 MiB
+    for shape, blob, why in [([10, 10], bomb, "declares"), ([1 << 16, 1 << 16], bomb, "shape"),
+                             ([10, 10, 4], bomb, "shape"), ([0, 5], b"", "shape"),
+                             ([4, 4], b"not zstd", "corrupt")]:
+        raw = msgpack.packb({"shape": shape, "origin": [0, 0], "resolution": 0.1,
+                             "data": blob}, use_bin_type=True)
+        with pytest.raises(ValueError, match=why):
+            decode_raw_map(raw)
+    with pytest.raises(ValueError, match="malformed"):
+        decode_raw_map(b"\xc1")
+
+
 def test_graph_snapshot_lists_nodes_edges_and_counts() -> None:
     g = FleetGraph()
     a, b = SubmapId("r1", 0), SubmapId("r1", 1)

@@ -38,17 +38,45 @@ import zstandard
 
 from agent.geometry import compose
 
+#: most bytes a raw map reply may decompress to (8192 x 8192 cells x 3 channels)
+MAX_RAW_MAP_BYTES = 8192 * 8192 * 3
+
 
 def decode_raw_map(raw: bytes | None):
-    """The GlobalMap of a ``format=raw`` map reply (see ``agent.runtime.queries``)."""
+    """The GlobalMap of a ``format=raw`` map reply (see ``agent.runtime.queries``).
+
+    The reply comes from another host, so it is bounded: its shape must be 2 or 3 positive
+    sides of at most :data:`MAX_RAW_MAP_BYTES` cells, and its zstd frame must declare exactly
+    that many bytes before anything is decompressed (a bomb is refused, not inflated). Raises
+    ``ValueError`` saying why."""
     if raw is None:
         return None
     from agent.mapbuilder.builder import GlobalMap
 
-    d = msgpack.unpackb(raw, raw=False)
-    shape = tuple(d["shape"])
-    data = np.frombuffer(zstandard.ZstdDecompressor().decompress(d["data"]),
-                         dtype=np.uint8).reshape(shape)
+    try:
+        d = msgpack.unpackb(raw, raw=False, max_bin_len=MAX_RAW_MAP_BYTES,
+                            max_array_len=16, max_map_len=16)
+        shape = tuple(int(v) for v in d["shape"])
+        blob = d["data"]
+    except Exception as err:  # noqa: BLE001 - any malformed reply is one kind of error
+        raise ValueError(f"raw map reply is malformed: {type(err).__name__}: {err}"[:300]
+                         ) from None
+    n = int(np.prod(shape)) if shape else 0
+    if not (len(shape) in (2, 3) and min(shape) > 0 and n <= MAX_RAW_MAP_BYTES
+            and (len(shape) == 2 or shape[2] == 3) and isinstance(blob, bytes)):
+        raise ValueError(f"raw map reply: shape {shape[:4]} is not a map of at most "
+                         f"{MAX_RAW_MAP_BYTES} cells")
+    try:
+        declared = zstandard.frame_content_size(blob)
+        if declared != n:
+            raise ValueError(f"raw map reply: frame declares {declared} bytes, shape needs {n}")
+        cells = zstandard.ZstdDecompressor(max_window_size=1 << 23).decompress(
+            blob, max_output_size=n)
+    except zstandard.ZstdError as err:
+        raise ValueError(f"raw map reply: corrupt zstd frame ({err})") from None
+    if len(cells) != n:
+        raise ValueError(f"raw map reply: {len(cells)} bytes for a shape of {n}")
+    data = np.frombuffer(cells, dtype=np.uint8).reshape(shape)
     if data.ndim == 3:
         r, g, b = data[..., 0], data[..., 1], data[..., 2]
     else:
@@ -57,6 +85,16 @@ def decode_raw_map(raw: bytes | None):
     return GlobalMap(r=np.ascontiguousarray(r), g=np.ascontiguousarray(g),
                      b=np.ascontiguousarray(b), origin=tuple(d["origin"]),
                      resolution=float(d["resolution"]))
+
+
+def _map_or_none(raw: bytes | None):
+    try:
+        return decode_raw_map(raw)
+    except ValueError as err:  # a hostile or broken reply: the report goes on without a map
+        import logging
+
+        logging.getLogger(__name__).warning("map reply refused: %s", err)
+        return None
 
 
 def estimated_trajectories(summaries: dict[str, Any], master_graph: dict | None
@@ -234,7 +272,7 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                 for a, s in summaries.items() if s and a in robots}
     master_store = Path(run_dir) / "store" / f"{master}.sqlite"
     ate_no_loops = baseline_without_loop_closures(master_store, summaries, gt)
-    gmap = decode_raw_map(raw_map)
+    gmap = _map_or_none(raw_map)
     # completeness: equal full digests, and each agent's missing items named
     entries = held  # agent -> key -> revision, at the end state (or from the stores)
     union: dict[str, int] = {}
@@ -459,7 +497,7 @@ def write_outputs(r: dict[str, Any], run_dir: Path, scenario, summaries: dict, f
 
     (run_dir / "report.json").write_text(json.dumps(r, indent=2, default=str))
     (run_dir / "report.md").write_text(markdown(r))
-    gmap = decode_raw_map(raw_map)
+    gmap = _map_or_none(raw_map)
     if gmap is not None:
         from agent.mapbuilder.builder.outputs import write_npz
 

@@ -6,6 +6,7 @@ drawn. Images put north (+y) up, so their rows are the map's rows reversed.
 
 from __future__ import annotations
 
+import re
 import struct
 import zlib
 from collections.abc import Iterable, Mapping
@@ -173,28 +174,42 @@ def write_map_server(gmap: GlobalMap, path: str | Path) -> tuple[Path, Path]:
     return pgm, yaml
 
 
-def _read_pgm(path: Path) -> NDArray[np.uint8]:
-    data = path.read_bytes()
-    fields: list[bytes] = []
-    pos = 0
-    while len(fields) < 4:  # magic, width, height, maxval; '#' comments skipped
-        while data[pos:pos + 1].isspace():
-            pos += 1
-        if data[pos:pos + 1] == b"#":
-            pos = data.index(b"\n", pos) + 1
-            continue
-        end = pos
-        while not data[end:end + 1].isspace():
-            end += 1
-        fields.append(data[pos:end])
-        pos = end
-    if fields[0] != b"P5" or int(fields[3]) != 255:
-        raise ValueError(f"{path}: only binary 8-bit PGM (P5, maxval 255) is supported")
-    w, h = int(fields[1]), int(fields[2])
-    pix = np.frombuffer(data[pos + 1:pos + 1 + w * h], np.uint8)
+#: the largest PGM the reader accepts (cells), and the most header bytes it reads
+MAX_PGM_CELLS = 1 << 28
+_SEP = rb"(?:\s|#[^\n]*\n)+"  # one whitespace byte or one comment per step: no backtracking blow-up
+_PGM_HEADER = re.compile(rb"P5" + _SEP + rb"(\d{1,9})" + _SEP + rb"(\d{1,9})" + _SEP
+                         + rb"(\d{1,5})\s")
+
+
+def parse_pgm(data: bytes, where: str = "PGM") -> NDArray[np.uint8]:
+    """The pixels of a binary 8-bit PGM (P5, maxval 255; ``#`` comments in the header).
+
+    Anything else - another format, a truncated header or raster, sides over
+    :data:`MAX_PGM_CELLS` - raises ``ValueError`` saying where and why; no input makes it
+    loop or allocate more than the file's own size."""
+    m = _PGM_HEADER.match(data[:4096])
+    if m is None:
+        if not data.startswith(b"P5"):
+            raise ValueError(f"{where}: only binary 8-bit PGM (P5, maxval 255) is supported")
+        raise ValueError(f"{where}: truncated or malformed PGM header")
+    w, h, maxval = (int(v) for v in m.groups())
+    if maxval != 255:
+        raise ValueError(f"{where}: only binary 8-bit PGM (P5, maxval 255) is supported")
+    if not (0 < w and 0 < h and w * h <= MAX_PGM_CELLS):
+        raise ValueError(f"{where}: size {w} x {h} is outside 1..{MAX_PGM_CELLS} cells")
+    start = m.end()
+    pix = np.frombuffer(data, np.uint8, count=min(w * h, max(0, len(data) - start)),
+                        offset=min(start, len(data)))
     if pix.size != w * h:
-        raise ValueError(f"{path}: truncated: {pix.size} of {w * h} pixels")
+        raise ValueError(f"{where}: truncated: {pix.size} of {w * h} pixels")
     return pix.reshape(h, w)
+
+
+def _read_pgm(path: Path) -> NDArray[np.uint8]:
+    size = path.stat().st_size
+    if size > MAX_PGM_CELLS + 4096:
+        raise ValueError(f"{path}: {size} bytes is larger than any PGM this reads")
+    return parse_pgm(path.read_bytes(), str(path))
 
 
 def read_map_server(yaml_path: str | Path) -> tuple[NDArray[np.int8], dict]:
