@@ -57,9 +57,13 @@ def _wait(pred, timeout_s: float = 3.0) -> bool:
 
 
 def _exchange(listener: zenoh.Config, sender: zenoh.Config, fleet: str, puts: list[str],
-              deletes: list[str] = (), query: str | None = None) -> dict:
+              deletes: list[str] = (), query: str | None = None,
+              control: zenoh.Config | None = None) -> dict:
     """What the listener got when the sender put on ``puts``, deleted ``deletes`` and asked
-    the listener's queryable ``query``; and whether the reply came back."""
+    the listener's queryable ``query``; and whether the reply came back.
+
+    With ``control`` (a member's config) a control sender first proves the listener is up and
+    delivering, so an empty answer means refused, not never listening."""
     got: list[tuple[str, str]] = []
     asked: list[str] = []
     out: dict = {"puts": got, "queries": asked, "replies": [], "connected": False}
@@ -73,6 +77,13 @@ def _exchange(listener: zenoh.Config, sender: zenoh.Config, fleet: str, puts: li
             q.reply(qk, b"d")
 
         qa = a.declare_queryable(qk, answer)
+        if control is not None:
+            ck = f"magicmap/{fleet}/robots/r1/pose"
+            with zenoh.open(control) as c:
+                assert _wait(lambda: bool(list(c.info.peers_zid()))), "control never connected"
+                assert _wait(lambda: (c.put(ck, b"x"), ("SampleKind.PUT", ck) in got)[1]), \
+                    "the listener delivered nothing from a member"
+            got.clear()
         with zenoh.open(sender) as b:
             out["connected"] = _wait(lambda: bool(list(b.info.peers_zid())), 3.0)
             time.sleep(0.3)  # declarations reach the sender
@@ -127,12 +138,14 @@ def test_mtls_admits_only_certificates_of_the_fleet_ca(material):
     outsider = for_agent(other.root, "r1", m.fleet, {}).model_copy(
         update={"ca_cert": m.path(m.ca_cert)})
     ep = [f"tls/127.0.0.1:{_port()}"]
-    got = _exchange(_conf(ep, sec=_sec(m, "gcs")), _conf(connect=ep, sec=outsider), m.fleet, [k])
+    got = _exchange(_conf(ep, sec=_sec(m, "gcs")), _conf(connect=ep, sec=outsider), m.fleet, [k],
+                    control=_conf(connect=ep, sec=_sec(m, "r1")))
     assert got["puts"] == [] and not got["connected"]
     # no TLS at all against a tls/ endpoint
     port = _port()
     got = _exchange(_conf([f"tls/127.0.0.1:{port}"], sec=_sec(m, "gcs")),
-                    _conf(connect=[f"tcp/127.0.0.1:{port}"]), m.fleet, [k])
+                    _conf(connect=[f"tcp/127.0.0.1:{port}"]), m.fleet, [k],
+                    control=_conf(connect=[f"tls/127.0.0.1:{port}"], sec=_sec(m, "r1")))
     assert got["puts"] == [] and not got["connected"]
 
 
@@ -155,7 +168,9 @@ def test_acl_denies_by_default_and_allows_each_role_only_its_keys(material):
         # the sender runs without ACL of its own: a compromised host's config
         got = _exchange(_conf(ep, sec=_sec(m, "gcs")),
                         _conf(connect=ep, sec=_sec(m, sender, acl=False)), m.fleet,
-                        list(keys_.values()), deletes=[keys_["own pose"]], query=query)
+                        list(keys_.values()), deletes=[keys_["own pose"]], query=query,
+                        control=_conf(connect=ep, sec=_sec(m, "r1")))
+        assert got["connected"], sender  # a fleet certificate: admitted, then filtered
         delivered = {name for name, k in keys_.items() if ("SampleKind.PUT", k) in got["puts"]}
         assert delivered == want, (sender, delivered, got)
         assert not any(kind == "SampleKind.DELETE" for kind, _ in got["puts"]), sender
