@@ -1,6 +1,7 @@
 """``magicmap query map|graph|digest``: read any agent's global map, pose graph or holdings.
 
-    magicmap query map --agent gcs --out map.png --config deploy/small/gcs.toml
+    magicmap query map --agent gcs --out map.png --config deploy/small/gcs.toml   # grey
+    magicmap query map --agent gcs --channel rgb --out rgb.png --config deploy/small/gcs.toml
     magicmap query map --agent r1 --region 0,0,20,20 --channel r --resolution 0.2 --out r.png
     magicmap query graph --agent gcs --config deploy/small/gcs.toml [--json]
     magicmap query digest --agent r2 --config deploy/small/gcs.toml
@@ -23,8 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     m = what.add_parser("map", help="the agent's global map as PNG (or raw tiles)")
     m.add_argument("--out", type=Path, required=True, help="file to write (map.png)")
     m.add_argument("--region", help="x0,y0,x1,y1 in metres of the fleet frame (default: all)")
-    m.add_argument("--channel", default="rgb", choices=["rgb", "r", "g", "b"],
-                   help="rgb, r (occupancy), g (navigation cost) or b (vertical cost)")
+    m.add_argument("--channel", default=None, choices=["grey", "rgb", "r", "g", "b"],
+                   help="grey (PNG default: free white, unknown grey, occupied black), rgb "
+                        "(raw default: the channels), r (occupancy likelihood), g (navigation "
+                        "cost) or b (vertical cost)")
     m.add_argument("--resolution", type=float, help="metres per pixel (multiples of 0.1)")
     m.add_argument("--format", default="png", choices=["png", "raw"])
     g = what.add_parser("graph", help="the agent's pose graph: submap poses and constraints")
@@ -46,7 +49,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with obs:
         if args.what == "map":
-            params = {"format": args.format, "channel": args.channel}
+            params = {"format": args.format}
+            if args.channel:
+                params["channel"] = args.channel
             if args.region:
                 params["region"] = args.region
             if args.resolution:

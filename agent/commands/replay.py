@@ -1,9 +1,11 @@
-"""``magicmap replay LOG [--relations FILE] [--robots N] [--out DIR] [--json] [--profile NAME]``.
+"""``magicmap replay LOG|BAG [--relations FILE] [--robots N] [--out DIR] [--json] [--profile P]``.
 
 Runs the whole mapping pipeline (front-end, pose graph, loop closure with the matcher,
-optimiser, map builder) offline on a CARMEN log, as one robot or split into N robots that start
-in unknown frames. Writes the map (PNG, PGM + YAML) and the optimised trajectory (one line per
-scan), and with ``--relations`` scores it with the Kümmerle relations metric.
+optimiser, map builder) offline on a CARMEN log or a rosbag2 bag folder (sqlite3 or MCAP;
+``--scan-topic``, ``--odom-topic``, ``--tf-topic`` choose its topics), as one robot or split
+into N robots that start in unknown frames. Writes the map (PNG, PGM + YAML) and the optimised
+trajectory (one line per scan), and with ``--relations`` scores it with the Kümmerle relations
+metric.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("replay", help="map a CARMEN log end to end and score it")
-    p.add_argument("log", type=Path, help="CARMEN log (.clf or .clf.gz)")
+    p = sub.add_parser("replay", help="map a CARMEN log or rosbag2 bag end to end and score it")
+    p.add_argument("log", type=Path, help="CARMEN log (.clf or .clf.gz) or rosbag2 bag folder")
     p.add_argument("--relations", type=Path, default=None,
                    help="Kümmerle relations file: report the relations error")
     p.add_argument("--robots", type=int, default=1,
@@ -30,6 +32,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=None,
                    help="replay only the first S seconds of the log")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--scan-topic", default="/scan", help="bag: sensor_msgs/LaserScan topic")
+    p.add_argument("--odom-topic", default="/odom", help="bag: nav_msgs/Odometry topic")
+    p.add_argument("--tf-topic", default="/tf_static",
+                   help="bag: tf2_msgs/TFMessage topic with base_link -> laser")
     p.set_defaults(func=run)
 
 
@@ -59,9 +65,11 @@ class _Progress:
 def run(args: argparse.Namespace) -> int:
     from agent.replay.carmen_replay import replay_carmen, score
     from agent.replay.profile import load_profile
+    from agent.ros2.replay import is_bag
 
-    if not args.log.is_file():
-        print(f"magicmap replay: {args.log}: no such file", file=sys.stderr)
+    bag = is_bag(args.log)
+    if not (bag or args.log.is_file()):
+        print(f"magicmap replay: {args.log}: no such file or rosbag2 folder", file=sys.stderr)
         return 2
     if args.relations is not None and not args.relations.is_file():
         print(f"magicmap replay: {args.relations}: no such file", file=sys.stderr)
@@ -73,9 +81,18 @@ def run(args: argparse.Namespace) -> int:
         return 2
     start, cpu0 = time.perf_counter(), time.process_time()
     try:
-        rep = replay_carmen(args.log, robots=args.robots, profile=profile,
-                            duration=args.duration,
-                            progress=None if args.no_progress else _Progress())
+        progress = None if args.no_progress else _Progress()
+        if bag:
+            from agent.ros2.bags import BagTopics
+            from agent.ros2.replay import replay_bag
+
+            topics = BagTopics(scan=args.scan_topic, odom=args.odom_topic,
+                               tf_static=args.tf_topic)
+            rep = replay_bag(args.log, topics, robots=args.robots, profile=profile,
+                             duration=args.duration, progress=progress)
+        else:
+            rep = replay_carmen(args.log, robots=args.robots, profile=profile,
+                                duration=args.duration, progress=progress)
     except ValueError as exc:
         print(f"magicmap replay: {exc}", file=sys.stderr)
         return 2

@@ -647,14 +647,14 @@ class Agent:
             snap.pop("edges")
         else:
             snap["stats"] = self.stats()
-        return [(key, json.dumps(snap).encode())]
+        return [(key, json.dumps(snap).encode(), "application/json")]
 
     async def _q_map(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        from agent.runtime.queries import map_reply
+        from agent.runtime.queries import map_encoding, map_reply
 
         if not any(sid in self.graph.graph for sid in self.graph.submaps):
             return []  # nothing placed yet: no map to give
-        return [(key, map_reply(self.global_map(), params))]
+        return [(key, map_reply(self.global_map(), params), map_encoding(params))]
 
     # --- reporting --------------------------------------------------------------------------
 

@@ -5,9 +5,13 @@
 parameters, ``key?region=x0,y0,x1,y1;channel=r;resolution=0.2;format=png``):
 
 - ``region``: fleet-frame window in metres; default the whole map.
-- ``channel``: ``rgb`` (default), ``r`` (occupancy), ``g`` (navigation cost), ``b`` (vertical).
+- ``channel``: ``grey`` (the PNG default: occupancy as people read it, free white, unknown grey,
+  occupied black), ``rgb`` (the raw default: the three channels), ``r`` (occupancy likelihood),
+  ``g`` (navigation cost), ``b`` (vertical).
 - ``resolution``: metres per output cell, a multiple of the map's 10 cm (block-sampled).
 - ``format``: ``png`` or ``raw`` (msgpack: shape, origin, resolution, zstd channel bytes).
+
+Replies carry their Zenoh encoding (:func:`map_encoding`; the graph is ``application/json``).
 """
 
 from __future__ import annotations
@@ -57,17 +61,38 @@ def render_map(graph: FleetGraph, builder):
     return builder.render(submaps, {sid: poses[sid] for sid in submaps})
 
 
+GREY = "grey"
+
+ENCODINGS = {"png": "image/png", "raw": "application/msgpack", "json": "application/json"}
+"""The Zenoh encoding of each reply format."""
+
+
+def map_channel(params: dict[str, str]) -> str:
+    """The channel a map query asks for: ``grey`` for a PNG and ``rgb`` for raw by default."""
+    fmt = params.get("format", "png").lower()
+    return params.get("channel", GREY if fmt == "png" else "rgb").lower()
+
+
+def map_encoding(params: dict[str, str]) -> str:
+    fmt = params.get("format", "png").lower()
+    if fmt not in ("png", "raw"):
+        raise ValueError(f"format must be png or raw, got {fmt!r}")
+    return ENCODINGS[fmt]
+
+
 def _channels(gmap, channel: str) -> np.ndarray:
+    if channel == GREY:
+        return 255 - gmap.r  # free white, unknown mid-grey, occupied black
     if channel == "rgb":
         return np.stack([gmap.r, gmap.g, gmap.b], axis=-1)
     if channel in ("r", "g", "b"):
         return getattr(gmap, channel)
-    raise ValueError(f"channel must be rgb, r, g or b, got {channel!r}")
+    raise ValueError(f"channel must be grey, rgb, r, g or b, got {channel!r}")
 
 
 def crop(gmap, params: dict[str, str]) -> tuple[np.ndarray, tuple[float, float], float]:
     """The map's cells for ``params`` (region, channel, resolution) with origin and cell size."""
-    data = _channels(gmap, params.get("channel", "rgb").lower())
+    data = _channels(gmap, map_channel(params))
     res0 = float(gmap.resolution)
     ox, oy = float(gmap.origin[0]), float(gmap.origin[1])
     if "region" in params:
@@ -102,9 +127,11 @@ def map_reply(gmap, params: dict[str, str]) -> bytes:
 
         return encode_png(data[::-1])
     if fmt == "raw":
+        if map_channel(params) == GREY:
+            raise ValueError("channel grey is a picture: ask for format png, or raw r")
         z = zstandard.ZstdCompressor(level=3)
         return msgpack.packb({"shape": list(data.shape), "origin": list(origin),
                               "resolution": res, "dtype": "uint8",
-                              "channel": params.get("channel", "rgb"),
+                              "channel": map_channel(params),
                               "data": z.compress(data.tobytes())}, use_bin_type=True)
     raise ValueError(f"format must be png or raw, got {fmt!r}")

@@ -58,7 +58,8 @@ SubscribeHandler = Callable[[str, bytes], Any]
 """``handler(key, payload)``; may be a plain function or a coroutine function."""
 QueryHandler = Callable[[str, dict[str, str]], Awaitable[list[tuple[str, bytes]]]]
 """``async handler(key, params) -> [(reply_key, payload), ...]``; ``key`` is the query's key
-expression (it may hold wildcards), each ``reply_key`` a concrete key it matches."""
+expression (it may hold wildcards), each ``reply_key`` a concrete key it matches. A reply may
+carry a third item, its Zenoh encoding (``"image/png"``); without it the reply is plain bytes."""
 MembershipCallback = Callable[[str, bool], Any]
 
 
@@ -616,7 +617,7 @@ class Transport:
                 query.reply_err(f"{type(err).__name__}: {err}".encode())
                 return
             counters = self._stats.classes[cls]
-            for rkey, payload in replies or ():
+            for rkey, payload, *encoding in replies or ():
                 size = len(rkey) + len(payload) + 40  # attachment: a few dozen bytes
                 if budgeted:
                     await self._wait_for_tokens(size, cls, counted=False)
@@ -631,7 +632,8 @@ class Transport:
                     self.agent_id, cls, seq, self._excluded(f"{rkey}!#{seq}", now)
                 )
                 try:
-                    query.reply(rkey, bytes(payload), attachment=att)
+                    query.reply(rkey, bytes(payload), attachment=att,
+                                encoding=encoding[0] if encoding else None)
                 except zenoh.ZError as err:  # e.g. a reply key the query did not ask for
                     self._log_once(f"reply:{key}", "reply %s to %s failed: %s", rkey, key, err)
                     continue
