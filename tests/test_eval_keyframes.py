@@ -11,7 +11,7 @@ from agent.eval.relations import Relations, relations_error
 from agent.geometry import compose, relative
 from agent.mapbuilder.optimizer import PoseGraph
 from agent.replay.pipeline import ReplayResult
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 
 def _square_loop(laps=2, side=10, step=1.0):

@@ -15,9 +15,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agent.config import ConfigError, load_config
-from agent.faults import FaultConfigError, load_fault_plan
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.outputs import parse_pgm, read_map_server, write_map_server
+from agent.transport.faults import FaultConfigError, load_fault_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 FUZZ = settings(deadline=None, suppress_health_check=list(HealthCheck), print_blob=True)

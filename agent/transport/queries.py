@@ -86,7 +86,7 @@ class Queries:
                 query.reply_err(f"{type(err).__name__}: {err}".encode())
                 return
             counters = self.t._stats.classes[cls]
-            for rkey, payload in replies or ():
+            for rkey, payload, *encoding in replies or ():
                 size = len(rkey) + len(payload) + 40  # attachment: a few dozen bytes
                 if budgeted:
                     await self.t._outbox.wait_for_tokens(size, cls, counted=False)
@@ -101,7 +101,8 @@ class Queries:
                     self.t.agent_id, cls, seq, self.t._excluded(f"{rkey}!#{seq}", now)
                 )
                 try:
-                    query.reply(rkey, bytes(payload), attachment=att)
+                    query.reply(rkey, bytes(payload), attachment=att,
+                                encoding=encoding[0] if encoding else None)
                 except zenoh.ZError as err:  # e.g. a reply key the query did not ask for
                     self.t._log_once(f"reply:{key}", "reply %s to %s failed: %s", rkey, key, err)
                     continue

@@ -47,7 +47,8 @@ SubscribeHandler = Callable[[str, bytes], Any]
 """``handler(key, payload)``; may be a plain function or a coroutine function."""
 QueryHandler = Callable[[str, dict[str, str]], Awaitable[list[tuple[str, bytes]]]]
 """``async handler(key, params) -> [(reply_key, payload), ...]``; ``key`` is the query's key
-expression (it may hold wildcards), each ``reply_key`` a concrete key it matches."""
+expression (it may hold wildcards), each ``reply_key`` a concrete key it matches. A reply may
+carry a third item, its Zenoh encoding (``"image/png"``); without it the reply is plain bytes."""
 MembershipCallback = Callable[[str, bool], Any]
 
 
