@@ -41,6 +41,9 @@ _NAME = re.compile(r"^[A-Za-z0-9_\-.:@+]{1,64}$")  # one Zenoh key chunk, as pro
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 
 
+MAX_CONFIG_BYTES = 1 << 20
+
+
 class ConfigError(ValueError):
     """A config file could not be read or holds a bad value; the message names file and field."""
 
@@ -209,18 +212,24 @@ class ResyncConfig(_Section):
 
 
 class SecurityConfig(_Section):
-    """Fleet authentication (docs/operations.md); the material comes from ``magicmap keys new``."""
+    """Fleet security (docs/operations.md); the material comes from ``magicmap keys new``."""
 
-    fleet_key: Path | None = None
-    """File with the fleet's HMAC key: every envelope is signed, unsigned/forged/replayed ones
-    are dropped and counted. None = an unsigned fleet."""
-    zenoh_material: Path | None = None
-    """Folder written by ``magicmap keys new``: Zenoh mTLS, user/password and ACL for this
-    agent (endpoints are switched to ``tls/``). None = plain Zenoh links."""
+    material: Path | None = None
+    """Folder with ``ca.pem``, ``roster.json`` and this agent's ``agents/<id>.pem``, ``.key``
+    and ``.sign``: every envelope is signed with the agent's key and every one received is
+    checked against the roster; Zenoh links are mutual TLS with a deny-by-default ACL. Without
+    it the agent refuses to start unless ``insecure`` is true."""
+    insecure: bool = False
+    """Run with nothing signed or checked and plain Zenoh links (a closed test bench only; the
+    agent warns at start and every minute)."""
     zenoh_tls: bool = True
-    zenoh_usrpwd: bool = True
-    masters: list[str] = Field(default_factory=lambda: ["gcs"])
-    """Agents allowed to put on ``master/**`` and ``operator/**`` (Zenoh ACL)."""
+    """Zenoh mutual TLS and ACL (endpoints become ``tls/``); false keeps plain TCP links but
+    still signs and checks every envelope."""
+    verify_name: bool = True
+    """Zenoh's ``verify_name_on_connect``: the dialled host must be named in the listener's
+    certificate (its agent id, localhost/127.0.0.1, and ``keys new --san``)."""
+    roster_poll_s: float = Field(default=2.0, gt=0.0, le=3600.0)
+    """Wall seconds between checks of ``roster.json`` for an update (revocation, rotation)."""
 
 
 class FaultsConfig(_Section):
@@ -285,13 +294,16 @@ def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) ->
     """Read and validate ``path``; ``overrides`` (``{"section": {"field": value}}``) win."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with p.open("rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as err:
         raise ConfigError(f"{p}: cannot read config: {err.strerror or err}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES} bytes: not a host config")
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from None
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as err:
+        raise ConfigError(f"{p}: not valid TOML: {str(err)[:300]}") from None
     for section, values in (overrides or {}).items():
         data.setdefault(section, {}).update(values)
     return parse_config(data, where=str(p), base_dir=p.resolve().parent)
@@ -306,8 +318,7 @@ def _resolve_paths(cfg: AgentConfig, base: Path) -> AgentConfig:
         "sensors": cfg.sensors.model_copy(update={"path": fix(cfg.sensors.path)}),
         "faults": cfg.faults.model_copy(update={"file": fix(cfg.faults.file)}),
         "security": cfg.security.model_copy(update={
-            "fleet_key": fix(cfg.security.fleet_key),
-            "zenoh_material": fix(cfg.security.zenoh_material)}),
+            "material": fix(cfg.security.material)}),
     })
 
 

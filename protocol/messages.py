@@ -24,8 +24,8 @@ import zstandard
 from numpy.typing import NDArray
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
-from agent.submap import Submap, SubmapId
 from protocol import keys
+from protocol.submap import Submap, SubmapId
 
 # --- bounds -----------------------------------------------------------------------------------
 
@@ -258,16 +258,17 @@ class GridBase(BaseModel):
 
     ``hash``: BLAKE2b of the dictionaries built from that revision, so a receiver holding a
     different grid under that revision number finds out before decompressing. ``level``: the
-    zstd level of the sender's full grid, and ``tag``: the sender's HMAC tag over the full
-    grid's envelope (None in an unsigned fleet), so a receiver can rebuild that exact envelope
-    from the cells and store it - resync then serves full grids only."""
+    zstd level of the sender's full grid, and ``tag``: the sender's signature over the full
+    grid's envelope (64 bytes Ed25519, 32 a legacy HMAC tag; None in an insecure fleet), so a
+    receiver can rebuild that exact envelope from the cells and store it - resync then serves
+    full grids only."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     revision: Revision
     hash: Annotated[bytes, Field(min_length=BASE_HASH_BYTES, max_length=BASE_HASH_BYTES)]
     level: Annotated[int, Field(ge=-7, le=22)]
-    tag: Annotated[bytes, Field(min_length=32, max_length=32)] | None = None
+    tag: Annotated[bytes, Field(min_length=32, max_length=64)] | None = None
 
 
 class SubmapGrid(Message):
@@ -634,12 +635,6 @@ class Digest(Message):
                    buckets={b: (len(e), bucket_hash(e)) for b, e in buckets.items() if e})
 
 
-#: every body model by its envelope kind
-MODELS: dict[str, type[Message]] = {
-    m.KIND: m for m in (SubmapMeta, SubmapGrid, Constraint, RobotPose, Lockdown, Digest)
-}
-
-
 def revision_of(body: Message) -> int | None:
     """The revision the store orders versions of this body by (None: use the envelope seq)."""
     return body.revision_hint
@@ -652,7 +647,7 @@ def as_dict(body: Message) -> dict[str, Any]:
 
 __all__ = [
     "MAX_GRID_SIDE", "MAX_GRID_CELLS", "MAX_DIGEST_ENTRIES", "GridError", "Message", "SubmapMeta",
-    "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "Digest", "MODELS", "constraint_id",
+    "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "Digest", "constraint_id",
     "compress_channel", "digest_hash", "bucket_hash", "revision_of", "as_dict",
     "GridBase", "BASE_HASH_BYTES", "compress_bytes", "raw_dictionary",
 ]

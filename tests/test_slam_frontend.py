@@ -22,7 +22,7 @@ from agent.slam import (
     SubmapUpdated,
 )
 from agent.slam.options import GridOptions
-from agent.submap import FREE_THRESHOLD, OCCUPIED_THRESHOLD, UNKNOWN
+from protocol.submap import FREE_THRESHOLD, OCCUPIED_THRESHOLD, UNKNOWN
 
 
 @pytest.fixture(scope="module")

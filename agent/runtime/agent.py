@@ -51,12 +51,12 @@ from agent.runtime.fleet_graph import FleetGraph
 from agent.runtime.queries import graph_snapshot, render_map
 from agent.runtime.sources import open_source
 from agent.slam.events import SubmapClosed, SubmapUpdated
-from agent.submap import SubmapId
 from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
-from protocol import envelope, grid_delta, keys
+from protocol import envelope, grid_delta, keys, registry
 from protocol.errors import DecodeError
-from protocol.messages import Constraint, Lockdown, SubmapGrid
+from protocol.messages import Lockdown, SubmapGrid
+from protocol.submap import SubmapId
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +110,10 @@ class Agent:
         from agent.rejects import RejectLog
         from agent.security.runtime import AgentSecurity
 
-        self.security = AgentSecurity(cfg.security, self.id)  # fleet key, Zenoh auth
+        # signing key, roster gate, Zenoh mTLS + ACL; raises SecurityError without material
+        # unless security.insecure
+        self.security = AgentSecurity(cfg.security, self.id, self.fleet, cfg.agent.role,
+                                      cfg.agent.master)
         self.reject_log = RejectLog(self.id)  # one log line per interval, not per payload
         self.cycle_log: list[dict[str, float]] = []
         self.trajectory: list[tuple[float, str, int, float, float, float]] = []
@@ -164,8 +167,11 @@ class Agent:
         tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
         if self.cfg.agent.role == "robot":
             tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
-        log.info("agent %s (%s%s) up in fleet %s", self.id, self.cfg.agent.role,
-                 ", master" if self.is_master else "", self.fleet)
+        log.info("agent %s (%s%s) up in fleet %s%s", self.id, self.cfg.agent.role,
+                 ", master" if self.is_master else "", self.fleet,
+                 "" if self.security.roster is None else
+                 f", roster version {self.security.roster.version}")
+        self.security.warn_insecure()
         try:
             stop_wait = asyncio.create_task(self._stop.wait())
             pending = {stop_wait, *tasks}
@@ -196,7 +202,7 @@ class Agent:
 
         faults = None
         if self.cfg.faults.file is not None:
-            from agent.faults import load_fault_plan
+            from agent.transport.faults import load_fault_plan
 
             faults = load_fault_plan(self.cfg.faults.file)
         z = self.cfg.zenoh
@@ -210,7 +216,7 @@ class Agent:
                          faults=faults)
 
     def _make_resync(self):
-        from agent.resync import Resync, ResyncOptions
+        from agent.transport.resync import Resync, ResyncOptions
 
         opts = ResyncOptions(period_s=self.cfg.resync.period_s,
                              timeout_s=self.cfg.resync.timeout_s,
@@ -311,7 +317,7 @@ class Agent:
         seq = storage.next_seq(self.store, self.id)
         data = envelope.encode(out.body, sender=self.id, seq=seq,
                                stamp=self.clock.now() if stamp is None else stamp,
-                               key=self.security.key)
+                               signer=self.security.signer)
         storage.put(self.store, out.key, data, self._revision(out.body, seq))
         return data
 
@@ -351,8 +357,8 @@ class Agent:
             why = "joined"
         try:
             delta = None if why else grid_delta.make_delta(grid, base, GRID_ZSTD_LEVEL)
-            data = b"" if delta is None else envelope.encode_delta(full_data, delta,
-                                                                   key=self.security.key)
+            data = b"" if delta is None else envelope.encode_delta(
+                full_data, delta, signer=self.security.signer)
         except Exception as err:  # noqa: BLE001 - a delta is an optimisation: never fatal
             log.warning("%s: delta of grid %s failed, sent in full: %r", self.id, sid, err)
             delta, why = None, "error"
@@ -380,12 +386,7 @@ class Agent:
         """Tally what this agent produced, by cause (``grid_open``/``grid_closed``, ``meta``,
         ``constraint:<kind>``, ``pose``, ``lockdown``): with the transport's per-kind counts of
         what actually went out, the report says where the bytes go and why."""
-        body = out.body
-        name = type(body).__name__
-        if isinstance(body, SubmapGrid):
-            name = "grid_closed" if body.closed else "grid_open"
-        elif isinstance(body, Constraint):
-            name = f"constraint:{body.kind}"
+        name = registry.row_for(out.body).cause(out.body)
         row = self.emitted.setdefault(name, [0, 0])
         row[0] += 1
         row[1] += nbytes
@@ -415,11 +416,10 @@ class Agent:
         except keys.InvalidKey as err:
             self._reject(key, err)
             return
-        if parsed.kind in (keys.Kind.AGENT_LIVELINESS, keys.Kind.AGENT_MAP,
-                           keys.Kind.AGENT_GRAPH, keys.Kind.AGENT_DIGEST):
-            return
+        if parsed.kind not in registry.LIVE_KINDS:
+            return  # liveliness and queryable keys: not items of the subscription
         try:
-            env = self.security.decode_live(payload, key)  # signature + replay when keyed
+            env = self.security.decode_live(payload, key)  # roster, policy, replay window
         except DecodeError as err:
             self._reject(key, err)
             return
@@ -430,7 +430,7 @@ class Agent:
     def _on_resynced(self, key: str, payload: bytes) -> None:
         """An item fetched by resync (already decoded and stored by it, or not: be idempotent)."""
         try:
-            env = self.security.decode_stored(payload, key)  # resync re-delivers old ones
+            env = self.security.decode_resync(payload, key)  # no replay check: re-delivered
         except DecodeError as err:
             self._reject(key, err)
             return
@@ -463,7 +463,7 @@ class Agent:
         try:
             full = grid_delta.resolve(body, held)
             data = envelope.rebuild_full(env, full)
-            full_env = self.security.decode_stored(data, key)
+            full_env = self.security.decode_resync(data, key)  # current key, no replay check
         except grid_delta.DeltaError as err:
             if err.reason == "delta-base":
                 self.deltas["no_base"] += 1
@@ -599,6 +599,8 @@ class Agent:
                 "lockdowns": len(res.lockdowns), "nodes": len(self.graph.graph),
             })
             self.reject_log.tick()
+            self.security.poll()  # a newer roster.json: revocations and rotations at once
+            self.security.warn_insecure()
             await asyncio.sleep(0)
 
     async def _match_in_thread(self, res) -> None:
@@ -647,14 +649,14 @@ class Agent:
             snap.pop("edges")
         else:
             snap["stats"] = self.stats()
-        return [(key, json.dumps(snap).encode())]
+        return [(key, json.dumps(snap).encode(), "application/json")]
 
     async def _q_map(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        from agent.runtime.queries import map_reply
+        from agent.runtime.queries import map_encoding, map_reply
 
         if not any(sid in self.graph.graph for sid in self.graph.submaps):
             return []  # nothing placed yet: no map to give
-        return [(key, map_reply(self.global_map(), params))]
+        return [(key, map_reply(self.global_map(), params), map_encoding(params))]
 
     # --- reporting --------------------------------------------------------------------------
 
