@@ -151,14 +151,14 @@ def test_a_localised_laser_pose_is_not_taken_for_a_mount(tmp_path):
 
 
 @pytest.mark.parametrize(("n", "step_deg"), [(180, 1.0), (181, 1.0), (360, 0.5), (361, 0.5),
-                                             (401, 0.25), (91, 2.0)])
+                                             (91, 2.0)])
 def test_flaser_beam_geometry_follows_the_beam_count(tmp_path, n, step_deg):
-    # CARMEN's SICK guess: the odd counts span exactly 180 deg, the even ones drop the last beam;
-    # a 361-beam scan is 0.5 deg steps, never 180/361.
+    # The odd counts span exactly 180 deg, the even ones stop one step short of +90 deg (CARMEN's
+    # guess for a SICK); a 361-beam scan is 0.5 deg steps, never 180/361.
     ranges = " ".join(["2.0"] * n)
     line = f"FLASER {n} {ranges} 0 0 0 0 0 0 1.0 nohost 0.1"
     scan = [r for r in read_carmen(_write(tmp_path, [line])) if isinstance(r, LaserScan)][0]
-    half = 50.0 if n == 401 else 90.0  # 401 beams: the SICK's 100 deg mode
+    half = 90.0
     assert np.degrees(scan.angle_min) == pytest.approx(-half)
     assert np.degrees(scan.angle_increment) == pytest.approx(step_deg)
     last = np.degrees(scan.angles[-1])

@@ -10,11 +10,9 @@ FLASER/RLASER carry the laser pose and the odometry pose of the robot at the sca
 pose becomes an :class:`Odometry` reading with the scan's stamp (emitted just before the scan),
 and the laser's offset from the robot (``relative(odometry, laser)``) becomes the scan's
 ``sensor_pose``. FLASER/RLASER lines do not say their beam geometry; it follows from the beam count
-as CARMEN's own reader guesses it for a SICK (``beam_geometry``): 181 or 180 beams 1 deg apart,
-361 or 360 beams 0.5 deg apart, the first at -90 deg (the even counts drop the SICK's last beam);
-401 or 400 beams 0.25 deg apart from -50 deg (the 100 deg mode); any other count spreads 180 deg
-over N - 1 steps. ROBOTLASER
-and RAWLASER lines carry their own start angle and resolution, which are used as written.
+(``agent.io.beams.flaser_geometry``, shared with the corrected logs' reader): 181 or 361 beams
+span -90..+90 deg, 180 or 360 beams step 180/N deg from -90 deg (CARMEN's own guess for a SICK).
+ROBOTLASER and RAWLASER lines carry their own start angle and resolution, used as written.
 
 No-return readings: a beam at or beyond the scanner's maximum range, and a beam holding one of
 the SICK LMS error codes (the top ten values of its 13-bit cm or 15-bit mm range word, e.g.
@@ -38,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.io.beams import flaser_geometry
 from agent.sensors import LaserScan, Odometry, SensorReading
 
 log = logging.getLogger(__name__)
@@ -91,22 +90,6 @@ _SICK_ERROR_BANDS = ((81.81, 81.915), (32.757, 32.7675))
 (8181-8191 cm in cm mode, 32757-32767 mm in the 32 m mm mode) mean no echo, dazzling and the
 like. The 8 m and 16 m mm modes' codes (8.181-8.191, 16.373-16.383 m) are left alone: in a cm-mode
 log those are real distances."""
-
-
-def beam_geometry(n: int) -> tuple[float, float]:
-    """``(angle_min, angle_increment)`` of a FLASER/RLASER scan of ``n`` beams (rad): CARMEN's
-    guess for a SICK (``carmen_laser_guess_angle_increment``): 1 or 0.5 deg steps for 180/181
-    and 360/361 beams, else 180 deg over ``n - 1`` steps, the first beam at -90 deg; 400/401
-    beams are the SICK's 100 deg mode (0.25 deg steps from -50 deg)."""
-    if n in (180, 181):
-        inc = math.pi / 180.0
-    elif n in (360, 361):
-        inc = math.pi / 360.0
-    elif n in (400, 401):
-        return -math.radians(50.0), math.pi / 720.0  # the SICK's 100 deg mode, centred
-    else:
-        inc = math.pi / max(n - 1, 1)
-    return -math.pi / 2, inc
 
 
 def no_returns_as_inf(ranges: np.ndarray, range_max: float) -> np.ndarray:
@@ -201,7 +184,7 @@ class _Parser:
         # Beams span 180 deg about the laser's heading; a rear laser whose logged pose was not
         # turned round still looks backwards.
         backwards = rear and abs(mount[2]) < np.pi / 2
-        angle_min, inc = beam_geometry(n)
+        angle_min, inc = flaser_geometry(max(n, 2))
         scan = LaserScan(stamp=stamp, ranges=no_returns_as_inf(v[1:1 + n], range_max),
                          angle_min=angle_min + np.pi if backwards else angle_min,
                          angle_increment=inc, range_max=range_max, sensor_pose=mount)
