@@ -248,3 +248,25 @@ def test_scan_with_sensor_offset_builds_the_map_in_the_robot_frame() -> None:
                            sensor_pose=(0.3, 0.0, 0.0)))
     x = slam.render().occupied_points()[:, 0]
     assert np.all(np.abs(x - 5.0) < 0.1)
+
+
+def test_prior_search_seeds_icp_within_a_step_of_a_far_prior() -> None:
+    """A prior 0.3 m and 12 deg off with a covariance that says so: the lattice search over
+    that uncertainty lands within one step of the truth; a tight covariance searches nothing."""
+    ref = _reference(np.array([-6.0, -5.0, 0.3]))
+    truth = np.array([-5.2, -4.6, 0.3 + np.deg2rad(15)])
+    o = RegistrationOptions(prior_search=True)
+    reg = ScanRegistration(o)
+    pts = reg.prepare(_scan_points(truth, noise=0.01, seed=1))
+    wide = np.diag([0.15**2, 0.15**2, np.deg2rad(6) ** 2])
+    window = reg._search_window(wide)
+    assert window is not None
+    assert window[0] == pytest.approx(0.45) and np.degrees(window[1]) == pytest.approx(18.0)
+    for off in ([0.3, -0.2, np.deg2rad(-12)], [-0.25, 0.3, np.deg2rad(14)]):
+        seed = reg._prior_search(pts, ref, truth + off, *window)
+        assert np.hypot(*(seed[:2] - truth[:2])) < 0.15  # one 10 cm lattice step
+        assert abs(np.degrees(seed[2] - truth[2])) < 1.0
+        res = reg.register(pts, ref, truth + off, wide)
+        assert res.ok and np.hypot(*(res.pose[:2] - truth[:2])) < 0.01
+    assert reg._search_window(np.diag([0.02**2, 0.02**2, np.deg2rad(0.3) ** 2])) is None
+    assert ScanRegistration()._search_window(wide) is None  # off by default

@@ -226,7 +226,7 @@ class LocalSlam:
         hit = valid & ~moving
         if len(self.reference) and self.reference.tree is not None:
             pts = self.registration.prepare(ends[hit])
-            res = self.registration.register(pts, self.reference, self.ekf.x)
+            res = self.registration.register(pts, self.reference, self.ekf.x, self.ekf.P)
             if res.searched:
                 self.stats.searched += 1
             if res.ok:

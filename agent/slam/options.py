@@ -55,6 +55,25 @@ class RegistrationOptions:
     stronger one's information is degenerate along it (corridors, one long wall)."""
     degenerate_sigma: float = 0.5
     """Sigma (m) given to a match along its degenerate direction."""
+    prior_search: bool = False
+    """Before ICP, search a lattice of poses around the prior, as wide as the prior's own
+    uncertainty (``prior_search_sigmas`` of the EKF's predicted covariance), whenever that is
+    wider than ICP's basin (``min_correspondence`` across, ``prior_search_basin_deg`` in
+    heading); ICP then starts from the best lattice pose as well as from the prior, and the
+    result with more inliers wins. Scans far apart (keyframe logs, a slow scanner, fast turns)
+    need it: from a prior degrees off, ICP settles in a wrong local minimum that passes its
+    inlier test."""
+    prior_search_sigmas: float = 3.0
+    prior_search_basin_deg: float = 2.0
+    prior_search_max_m: float = 1.0
+    prior_search_max_deg: float = 20.0
+    """Caps on the lattice's half-widths (m, deg): a prior worse than this is lost anyway."""
+    prior_search_cell: float = 0.1
+    """Finest lattice step in translation (m), the cell of the reference's likelihood raster
+    and its Gaussian's sigma: ICP's basin (``min_correspondence``) covers half a step."""
+    prior_search_step_deg: float = 0.5
+    prior_search_points: int = 150
+    """Scan points scored per lattice pose (evenly subsampled)."""
     residual_floor: float = 0.01
     """Lower bound on the per-point residual sigma (m) used for the match's covariance, which
     keeps the EKF from trusting a single match beyond what 10 cm submaps can hold."""

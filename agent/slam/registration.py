@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from agent.geometry import wrap_angle
@@ -170,6 +171,24 @@ class ReferenceCloud:
         # two sides, a corner) cancel
         self.is_line = length >= 0.7 * self.weights
 
+    def raster(self, cell: float, box: NDArray[np.float64]
+               ) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+        """Likelihood raster of the points inside ``box`` (``[[x0, y0], [x1, y1]]``): each
+        point a Gaussian of one ``cell`` (peak 1, overlaps clipped at 1), in ``cell`` squares,
+        zero on the border; and the raster's origin."""
+        lo = np.floor(box[0] / cell) * cell - cell
+        shape = np.ceil((box[1] - lo) / cell).astype(np.int64) + 2
+        inside = np.all((self.points >= lo + cell) & (self.points < lo + (shape - 1) * cell),
+                        axis=1)
+        cols, rows = ((self.points[inside] - lo) / cell).astype(np.int64).T
+        hits = np.zeros((int(shape[1]), int(shape[0])), dtype=np.float32)
+        hits[rows, cols] = 1.0
+        values = ndimage.gaussian_filter(hits, 1.0, truncate=3.0) * np.float32(2 * np.pi)
+        np.minimum(values, 1.0, out=values)
+        values[[0, -1], :] = 0.0
+        values[:, [0, -1]] = 0.0
+        return values, lo
+
 
 @dataclass(frozen=True, slots=True)
 class RegistrationResult:
@@ -199,14 +218,25 @@ class ScanRegistration:
         return pts
 
     def register(
-        self, points: NDArray[np.float64], reference: ReferenceCloud, prior: NDArray[np.float64]
+        self, points: NDArray[np.float64], reference: ReferenceCloud, prior: NDArray[np.float64],
+        prior_covariance: NDArray[np.float64] | None = None,
     ) -> RegistrationResult:
-        """ICP from ``prior``; on failure a correlative search seeds a second ICP."""
+        """ICP from ``prior``; where ``prior_covariance`` is wider than ICP's basin (and
+        ``prior_search`` is on), also ICP from the best pose of a lattice search over the
+        prior's uncertainty, the one with more inliers kept; on failure a correlative search
+        seeds a last ICP."""
         o = self.options
         prior = np.asarray(prior, dtype=np.float64)
         if reference.tree is None or len(points) < o.min_points:
             return RegistrationResult(prior, np.eye(3), 0.0, 0, False)
         res = self._icp(points, reference, prior)
+        window = self._search_window(prior_covariance)
+        if window is not None:
+            seed = self._prior_search(points, reference, prior, *window)
+            res2 = self._icp(points, reference, seed)
+            if res2.inlier_fraction > res.inlier_fraction:
+                res = RegistrationResult(res2.pose, res2.covariance, res2.inlier_fraction,
+                                         res2.iterations, res2.ok, searched=True)
         if res.ok:
             return res
         seed = self._correlative_search(points, reference, prior)
@@ -215,6 +245,52 @@ class ScanRegistration:
             return RegistrationResult(res2.pose, res2.covariance, res2.inlier_fraction,
                                       res2.iterations, res2.ok, searched=True)
         return res
+
+    def _search_window(self, cov: NDArray[np.float64] | None) -> tuple[float, float] | None:
+        """Half-widths (m, rad) of the prior search, or None where ICP's basin covers the
+        prior's uncertainty."""
+        o = self.options
+        if not o.prior_search or cov is None:
+            return None
+        cov = np.asarray(cov, dtype=np.float64)
+        k = o.prior_search_sigmas
+        half_m = k * float(np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0)))
+        half_rad = k * float(np.sqrt(max(cov[2, 2], 0.0)))
+        if half_m <= o.min_correspondence and half_rad <= np.radians(o.prior_search_basin_deg):
+            return None
+        return (float(np.clip(half_m, o.prior_search_cell, o.prior_search_max_m)),
+                float(np.clip(half_rad, np.radians(o.prior_search_step_deg),
+                              np.radians(o.prior_search_max_deg))))
+
+    def _prior_search(
+        self, pts: NDArray[np.float64], ref: ReferenceCloud, prior: NDArray[np.float64],
+        half_m: float, half_rad: float,
+    ) -> NDArray[np.float64]:
+        """Best pose by summed raster likelihood (``ReferenceCloud.raster`` over what the scan
+        can reach) on a lattice of at most 17 x 17 translations and 41 headings around
+        ``prior`` (steps widen with the window; ICP refines)."""
+        o = self.options
+        cell = o.prior_search_cell
+        if len(pts) > o.prior_search_points:
+            pts = pts[np.linspace(0, len(pts) - 1, o.prior_search_points).round().astype(int)]
+        reach = float(np.hypot(pts[:, 0], pts[:, 1]).max()) + half_m + cell
+        values, lo = ref.raster(cell, np.array([prior[:2] - reach, prior[:2] + reach]))
+        h, w = values.shape
+        t_step = max(1, int(np.ceil(half_m / cell / 8)))
+        n_t = int(np.ceil(half_m / cell / t_step))
+        offs = np.arange(-n_t, n_t + 1) * t_step
+        a_step = max(np.radians(o.prior_search_step_deg), half_rad / 20)
+        n_a = int(np.ceil(half_rad / a_step))
+        angles = prior[2] + np.arange(-n_a, n_a + 1) * a_step
+        c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
+        u = ((prior[0] + c * pts[:, 0] - s * pts[:, 1] - lo[0]) / cell).astype(np.int64)
+        v = ((prior[1] + s * pts[:, 0] + c * pts[:, 1] - lo[1]) / cell).astype(np.int64)
+        cols = np.clip(u[:, :, None, None] + offs[None, None, :, None], 0, w - 1)
+        rows = np.clip(v[:, :, None, None] + offs[None, None, None, :], 0, h - 1)
+        score = values[rows, cols].sum(axis=1)  # (angles, dx, dy)
+        ia, ix, iy = np.unravel_index(int(np.argmax(score)), score.shape)
+        return np.array([prior[0] + offs[ix] * cell, prior[1] + offs[iy] * cell,
+                         wrap_angle(angles[ia])])
 
     def _icp(
         self, pts: NDArray[np.float64], ref: ReferenceCloud, start: NDArray[np.float64]
