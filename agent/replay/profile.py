@@ -134,6 +134,13 @@ slow scanner, fast turns on worn wheels), so the front-end searches the prior's 
 before ICP (``RegistrationOptions.prior_search``; docs/replay.md, "Registration far apart")."""
 
 
+REAL_MISSING_DATA_RAY_LENGTH = 5.0
+"""What a no-return beam of a real scanner frees (m; ``GridOptions.missing_data_ray_length``,
+simulator 15 m): a SICK says nothing also through glass, off dark or specular surfaces and at
+grazing angles, so its no-returns are missing data, not proof of free space; 15 m painted a halo
+of free space outside the walls (docs/replay.md, "Missing data")."""
+
+
 def _carmen() -> ReplayProfile:
     slam = LocalSlamOptions()
     return ReplayProfile(
@@ -141,6 +148,8 @@ def _carmen() -> ReplayProfile:
         slam=dataclasses.replace(
             slam, constraint_sigma_floor=REAL_CHAIN_SIGMA_FLOOR,
             ekf=dataclasses.replace(slam.ekf, registration_gate=REAL_REGISTRATION_GATE),
+            grid=dataclasses.replace(slam.grid,
+                                     missing_data_ray_length=REAL_MISSING_DATA_RAY_LENGTH),
             registration=dataclasses.replace(slam.registration,
                                              prior_search=REAL_PRIOR_SEARCH)),
         description="CARMEN laser logs: 180 deg scanner, wheel odometry, no IMU, no GPS, "
