@@ -128,12 +128,6 @@ drifts -0.7 deg/s, the rejections left that drift in the chain (front-end alone 
 the simulator (exact stamps, gyro) the gate off changes the front-end's figures within noise."""
 
 
-REAL_PRIOR_SEARCH = True
-"""Real logs register scans that may be far apart (keyframe logs 0.5-2 m and up to 40 deg, a
-slow scanner, fast turns on worn wheels), so the front-end searches the prior's uncertainty
-before ICP (``RegistrationOptions.prior_search``; docs/replay.md, "Registration far apart")."""
-
-
 REAL_MISSING_DATA_RAY_LENGTH = 5.0
 """What a no-return beam of a real scanner frees (m; ``GridOptions.missing_data_ray_length``,
 simulator 15 m): a SICK says nothing also through glass, off dark or specular surfaces and at
@@ -149,9 +143,7 @@ def _carmen() -> ReplayProfile:
             slam, constraint_sigma_floor=REAL_CHAIN_SIGMA_FLOOR,
             ekf=dataclasses.replace(slam.ekf, registration_gate=REAL_REGISTRATION_GATE),
             grid=dataclasses.replace(slam.grid,
-                                     missing_data_ray_length=REAL_MISSING_DATA_RAY_LENGTH),
-            registration=dataclasses.replace(slam.registration,
-                                             prior_search=REAL_PRIOR_SEARCH)),
+                                     missing_data_ray_length=REAL_MISSING_DATA_RAY_LENGTH)),
         description="CARMEN laser logs: 180 deg scanner, wheel odometry, no IMU, no GPS, "
                     "uncalibrated (5 cm chain floor, no EKF gate on registration); front-end "
                     "and matcher defaults otherwise",

@@ -60,9 +60,10 @@ class RegistrationOptions:
     uncertainty (``prior_search_sigmas`` of the EKF's predicted covariance), whenever that is
     wider than ICP's basin (``min_correspondence`` across, ``prior_search_basin_deg`` in
     heading); ICP then starts from the best lattice pose as well as from the prior, and the
-    result with more inliers wins. Scans far apart (keyframe logs, a slow scanner, fast turns)
-    need it: from a prior degrees off, ICP settles in a wrong local minimum that passes its
-    inlier test."""
+    result with more inliers wins. Meant for scans far apart (keyframe logs, a slow scanner,
+    fast turns), where ICP from a prior degrees off settles in a wrong local minimum that passes
+    its inlier test; off, because it cost loop closures at the moderate level (docs/replay.md,
+    "Registration far apart")."""
     prior_search_sigmas: float = 3.0
     prior_search_basin_deg: float = 2.0
     prior_search_max_m: float = 1.0
