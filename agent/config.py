@@ -91,7 +91,8 @@ class AgentSection(_Section):
 class SensorsConfig(_Section):
     """Where the agent's sensor readings come from."""
 
-    source: Literal["sim", "carmen", "none"] = "none"
+    source: Literal["sim", "carmen", "ros2", "none"] = "none"
+    """``ros2``: the robot's live ROS 2 topics on Zenoh (names and session in ``[ros2]``)."""
     scenario: str | None = None
     """Simulator scenario name (``small``, ``orsc``, ``phase2``, ``urban500``)."""
     robot: str | None = None
@@ -223,6 +224,67 @@ class SecurityConfig(_Section):
     """Agents allowed to put on ``master/**`` and ``operator/**`` (Zenoh ACL)."""
 
 
+class Ros2Config(_Section):
+    """The ROS 2 side (``docs/ros2.md``): a Zenoh session of its own, apart from the fleet's,
+    that reaches the ROS router; the map and fleet published as ROS topics; a robot's live
+    sensor topics when ``sensors.source = "ros2"``."""
+
+    enabled: bool = False
+    """Open the ROS side (implied by ``sensors.source = "ros2"``)."""
+    publish: bool | None = None
+    """Publish the map and fleet as ROS topics; None = on for the GCS, off on robots."""
+    domain: int = Field(default=0, ge=0, le=232)
+    """ROS_DOMAIN_ID (the first chunk of every rmw_zenoh key)."""
+    mode: Literal["peer", "client"] = "peer"
+    connect: list[str] = Field(default_factory=lambda: ["tcp/localhost:7447"])
+    """The ROS Zenoh router (``ros2 run rmw_zenoh_cpp rmw_zenohd``), as rmw_zenoh's default."""
+    listen: list[str] = Field(default_factory=list)
+    key_mapping: Literal["rmw_zenoh", "bridge"] = "rmw_zenoh"
+    """``rmw_zenoh`` keys (``<domain>/<topic>/<type>/<hash>``) or zenoh-bridge-ros2dds's (the
+    topic name alone)."""
+    namespace: str = ""
+    """The robot's ROS namespace: relative topic names below resolve under it."""
+    node: str | None = None
+    """The ROS node name; default ``magicmap_<agent id>``."""
+    publish_rate_hz: float = Field(default=1.0, gt=0, le=50)
+    map_topic: str = "/map"
+    scan_topic: str = "scan"
+    odom_topic: str = "odom"
+    imu_topic: str = "imu"
+    gps_topic: str = "fix"
+    tf_static_topic: str = "/tf_static"
+    base_frame: str = "base_link"
+    reorder_s: float = Field(default=0.2, ge=0, le=5)
+    """Live input: readings are held this long (robot time) to be put in stamp order; one
+    older than that behind the newest is late, and counted and dropped."""
+    odom_gap_s: float = Field(default=0.2, gt=0, le=5)
+    """Live input: a scan with no odometry within this of its stamp is reported and skipped."""
+    end_after_idle_s: float | None = Field(default=None, gt=0)
+    """Live input: the sensors end (the last submap closes) after this many wall seconds
+    without a sample; None = never (a robot's normal life)."""
+    max_queue: int = Field(default=10_000, ge=10, le=1_000_000)
+    """Live input: readings waiting for the front-end at most; beyond it the oldest goes
+    (counted)."""
+
+    @field_validator("connect", "listen")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for i, ep in enumerate(v):
+            if not _ENDPOINT.match(ep):
+                raise ValueError(
+                    f"endpoint [{i}] {ep!r} is not a Zenoh locator like 'tcp/localhost:7447'")
+        return v
+
+    @field_validator("map_topic", "scan_topic", "odom_topic", "imu_topic", "gps_topic",
+                     "tf_static_topic")
+    @classmethod
+    def _topic(cls, v: str) -> str:
+        from agent.ros2.keys import full_topic
+
+        full_topic("", v)  # raises with the reason
+        return v
+
+
 class FaultsConfig(_Section):
     file: Path | None = None
     """Fault-injection rules (TOML, see ``deploy/faults/``), applied inside the transport."""
@@ -243,6 +305,13 @@ class AgentConfig(_Section):
     resync: ResyncConfig = Field(default_factory=ResyncConfig)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
     security: SecurityConfig = Field(default_factory=SecurityConfig)
+    ros2: Ros2Config = Field(default_factory=Ros2Config)
+
+    def ros2_publishes(self) -> bool:
+        """Whether this agent publishes the map and fleet as ROS topics."""
+        r = self.ros2
+        on = r.enabled or self.sensors.source == "ros2"
+        return on and (r.publish if r.publish is not None else self.agent.role == "gcs")
 
     @model_validator(mode="after")
     def _roles(self) -> AgentConfig:

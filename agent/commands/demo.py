@@ -1,4 +1,4 @@
-"""``magicmap demo [--scenario small|phase2] [--faults FILE] [--json] [--duration S]``.
+"""``magicmap demo [--scenario small|phase2] [--faults FILE] [--json] [--duration S] [--ros2]``.
 
 Runs a simulated fleet as separate agent processes over loopback Zenoh on a shared simulated
 clock, and writes ``runs/<timestamp>/`` with ``map.png``, ``report.md`` and ``report.json``.
@@ -36,6 +36,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", type=Path, default=Path("runs"),
                    help="folder for run directories (default: runs/)")
     p.add_argument("--json", action="store_true", help="print report.json to stdout at the end")
+    p.add_argument("--ros2", action="store_true",
+                   help="the GCS publishes the map and fleet as ROS 2 topics (rmw_zenoh keys, "
+                        "domain 0) while the demo runs")
+    p.add_argument("--ros2-connect", default="tcp/localhost:7447",
+                   help="the ROS Zenoh router the GCS connects to (default tcp/localhost:7447)")
     p.set_defaults(func=run)
 
 
@@ -56,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
     opts = DemoOptions(scenario=args.scenario, duration_s=args.duration, scale=args.scale,
                        faults=args.faults, seed=args.seed, runs_dir=args.runs,
                        budget_bps=args.budget, settle_s=args.settle,
-                       surveyed_start=args.surveyed_start)
+                       surveyed_start=args.surveyed_start,
+                       ros2={"connect": [args.ros2_connect]} if args.ros2 else None)
     report = run_demo(opts)
     if args.json:
         print(json.dumps(report, indent=2, default=str))

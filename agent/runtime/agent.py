@@ -56,7 +56,7 @@ from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
 from protocol import envelope, grid_delta, keys
 from protocol.errors import DecodeError
-from protocol.messages import Constraint, Lockdown, SubmapGrid
+from protocol.messages import Constraint, Lockdown, RobotPose, SubmapGrid
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +118,9 @@ class Agent:
         self.sensors_done_at: float | None = None
         self.started_wall = time.time()
         self._map_cache: tuple[Any, Any] | None = None
+        self.robot_poses: dict[str, RobotPose] = {}  # the newest of each robot
+        self.ros2_output = None
+        self.ros2_source = None
         self._builder = None
         self._last_map_build = -1e18
         self.applied = 0
@@ -164,6 +167,11 @@ class Agent:
         tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
         if self.cfg.agent.role == "robot":
             tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
+        if self.cfg.ros2_publishes():
+            from agent.ros2.bridge import RosOutputLoop
+
+            self.ros2_output = RosOutputLoop(self)
+            tasks.append(asyncio.create_task(self.ros2_output.run(), name="ros2"))
         log.info("agent %s (%s%s) up in fleet %s", self.id, self.cfg.agent.role,
                  ", master" if self.is_master else "", self.fleet)
         try:
@@ -182,6 +190,9 @@ class Agent:
             for t in tasks:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await t
+            if self.ros2_source is not None:
+                with contextlib.suppress(Exception):
+                    self.ros2_source.close()
             self.reject_log.flush()
             self.write_summary()
             if self.resync is not None:
@@ -396,6 +407,10 @@ class Agent:
         return seq if hint is None else hint
 
     def _apply(self, body) -> None:
+        if isinstance(body, RobotPose):  # not part of the graph; the ROS output shows them
+            held = self.robot_poses.get(body.robot)
+            if held is None or body.stamp >= held.stamp:
+                self.robot_poses[body.robot] = body
         try:
             if apply(self.graph, body):
                 self.applied += 1
@@ -502,7 +517,14 @@ class Agent:
         return slam
 
     async def _sensor_loop(self) -> None:
-        source = open_source(self.cfg.sensors)
+        if self.cfg.sensors.source == "ros2":  # live topics: an async source
+            from agent.ros2.source import RosSensorSource
+
+            source = self.ros2_source = RosSensorSource(
+                self.cfg.ros2, idle_end_s=self.cfg.ros2.end_after_idle_s)
+            await asyncio.to_thread(source.start, asyncio.get_running_loop())
+        else:
+            source = open_source(self.cfg.sensors)
         if source is None:
             self.sensors_done = True
             return
@@ -515,7 +537,7 @@ class Agent:
         pose_period = (1.0 / self.cfg.cycle.pose_rate_hz if self.cfg.cycle.pose_rate_hz > 0
                        else np.inf)
         slice_start = time.perf_counter()
-        for reading in source:
+        async for reading in _readings(source):
             if reading.stamp < resume_after - 0.05:
                 continue  # restarted mid-run: the robot's sensors were off while it was down
             if offset is None:
@@ -541,6 +563,8 @@ class Agent:
                 if reading.stamp >= next_pose:
                     self._publish_pose(sid, np.asarray(local, dtype=np.float64))
                     next_pose = reading.stamp + pose_period
+        if self.ros2_source is not None:
+            self.ros2_source.close()
         for event in self.slam.finish():  # close the last submap: no more scans will come
             self._produce(event)
         self._release_held(force=True)
@@ -668,6 +692,8 @@ class Agent:
                                    "changed_cells": self.revision_changes},
                 "delta_grids": {**self.deltas, "full": dict(self.deltas["full"])},
                 "poses_skipped": self.poses_skipped,
+                "ros2_input": (self.ros2_source.stats.as_dict()
+                               if self.ros2_source is not None else None),
                 "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
                             sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}
@@ -725,3 +751,13 @@ def run_agent(cfg: AgentConfig, agent_class: type[Agent] = Agent) -> int:
 
     asyncio.run(main())
     return 0
+
+
+async def _readings(source):
+    """The readings of a source, sync (simulator, logs) or async (live ROS topics)."""
+    if hasattr(source, "__aiter__"):
+        async for reading in source:
+            yield reading
+    else:
+        for reading in source:
+            yield reading

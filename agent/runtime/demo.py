@@ -55,6 +55,9 @@ class DemoOptions:
     """Fix each robot's first submap at its true staging pose with an operator constraint
     (the paper's HMI "ground truth" input; 5 cm, 1 deg): a surveyed start point, an option
     beside the GPS-only headline."""
+    ros2: dict[str, Any] | None = None
+    """The GCS's ``[ros2]`` section (``magicmap demo --ros2``): it publishes the map and the
+    fleet as ROS 2 topics while the demo runs; None = no ROS side."""
     progress: Callable[[str], None] | None = None
     write_outputs: bool = True
     cycle: dict[str, Any] = field(default_factory=dict)
@@ -245,6 +248,11 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         # the demo's 4 agents catch up at once after a fault window (ZenohOptions.rejoin_gap_s,
         # the default too; set here so the demo's figures do not move with the default)
         rejoin_gap_s=DEMO_REJOIN_GAP_S)
+    if opts.ros2 is not None:
+        from agent.config import Ros2Config
+
+        configs[0] = configs[0].model_copy(
+            update={"ros2": Ros2Config.model_validate({"enabled": True, **opts.ros2})})
     paths = write_configs(configs, run_dir / "hosts")
     agents = [c.agent.id for c in configs]
     master = configs[0].agent.id

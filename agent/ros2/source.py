@@ -1,0 +1,284 @@
+"""A robot's live ROS 2 sensor topics on Zenoh as the agent's reading source
+(``[sensors] source = "ros2"``).
+
+Subscribes (rmw_zenoh or zenoh-bridge-ros2dds keys) to the robot's sensor_msgs/LaserScan,
+nav_msgs/Odometry and sensor_msgs/Imu, and to /tf_static for the laser mount
+(``base_link -> <the scan's frame_id>``), decodes CDR with rosbags, and yields readings in stamp
+order:
+
+- Readings wait in a bounded reorder buffer until every active high-rate stream (scan,
+  odometry, IMU: those heard in the last second) has passed their stamp, or until they are
+  ``reorder_s`` behind the newest stamp; a reading older than one already released is late:
+  counted and dropped, never reordered in.
+- A scan is released only with odometry at or after its stamp and at or before it within
+  ``odom_gap_s`` (so the front-end interpolates, never extrapolates); a scan with no odometry
+  that near is reported (counted, logged once a second) and skipped, never guessed.
+- A scan before its mount is known waits for /tf_static (up to ``reorder_s``), then is skipped
+  and counted.
+- A bad message (CDR that does not decode, non-finite values) is counted with its reason.
+
+``stats`` holds the counts and, per scan, the wall seconds from its sample's arrival to the
+moment the front-end asked for the next reading (it had then updated the pose).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import itertools
+import logging
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+from agent.ros2 import messages as m
+from agent.ros2.types import IMU, LASER_SCAN, ODOMETRY, TF_MESSAGE, typestore
+from agent.sensors import Imu, LaserScan, Odometry, SensorReading
+
+log = logging.getLogger(__name__)
+
+ACTIVE_S = 1.0
+"""A stream heard within this (robot seconds) holds the reorder buffer back."""
+
+
+@dataclass
+class SourceStats:
+    received: Counter = field(default_factory=Counter)
+    released: Counter = field(default_factory=Counter)
+    dropped: Counter = field(default_factory=Counter)
+    """Why readings did not reach the front-end: ``late``, ``no_odometry``, ``no_mount``,
+    ``decode:<topic>``, ``overflow``."""
+    latency_s: list[float] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"received": dict(self.received), "released": dict(self.released),
+                "dropped": dict(self.dropped), "scans_timed": len(self.latency_s)}
+
+
+class ReorderBuffer:
+    """Readings in, stamp-ordered readings out (no I/O, no threads; see the module doc)."""
+
+    def __init__(self, reorder_s: float, odom_gap_s: float, max_queue: int,
+                 stats: SourceStats | None = None) -> None:
+        self.reorder_s, self.odom_gap_s, self.max_queue = reorder_s, odom_gap_s, max_queue
+        self.stats = stats or SourceStats()
+        self._heap: list[tuple[float, int, int, SensorReading, float]] = []
+        self._seq = itertools.count()
+        self._latest: dict[str, float] = {}
+        self._released_at = -float("inf")
+        self._odom: deque[Odometry] = deque(maxlen=64)  # released and pending odometry
+        self._odom_stamps: deque[float] = deque(maxlen=4096)
+        self.newest = -float("inf")
+
+    def push(self, stream: str, reading: SensorReading, arrived: float) -> None:
+        self.stats.received[stream] += 1
+        if reading.stamp < self._released_at:
+            self.stats.dropped["late"] += 1
+            return
+        if len(self._heap) >= self.max_queue:
+            heapq.heappop(self._heap)
+            self.stats.dropped["overflow"] += 1
+        rank = 0 if isinstance(reading, Odometry) else 1
+        heapq.heappush(self._heap, (reading.stamp, rank, next(self._seq), reading, arrived))
+        self._latest[stream] = max(self._latest.get(stream, -float("inf")), reading.stamp)
+        self.newest = max(self.newest, reading.stamp)
+        if isinstance(reading, Odometry):
+            self._odom_stamps.append(reading.stamp)
+
+    def _watermark(self) -> float:
+        active = [t for t in self._latest.values() if t >= self.newest - ACTIVE_S]
+        return min(active) if active else -float("inf")
+
+    def _odometry_around(self, stamp: float) -> bool | None:
+        """True: odometry on both sides of ``stamp`` within the gap; False: never will be;
+        None: not yet known."""
+        before = any(stamp - self.odom_gap_s <= t <= stamp for t in self._odom_stamps)
+        after = any(stamp <= t <= stamp + self.odom_gap_s for t in self._odom_stamps)
+        if before and after:
+            return True
+        newest_odom = self._latest.get("odom", -float("inf"))
+        if newest_odom > stamp + self.odom_gap_s or self.newest > stamp + self.reorder_s:
+            return False
+        return None
+
+    def pop(self, final: bool = False) -> list[tuple[SensorReading, float]]:
+        """Readings now due, in stamp order, each with its sample's arrival time (``final``:
+        the stream ended, release everything)."""
+        out = []
+        mark = self._watermark()
+        while self._heap:
+            stamp, rank, _s, reading, arrived = self._heap[0]
+            due = final or stamp <= mark or stamp <= self.newest - self.reorder_s
+            if not due:
+                break
+            if isinstance(reading, LaserScan):
+                near = self._odometry_around(stamp)
+                if near is None and not final:
+                    break
+                if not near:
+                    heapq.heappop(self._heap)
+                    self.stats.dropped["no_odometry"] += 1
+                    log.info("scan at %.3f s skipped: no odometry within %.2f s of it",
+                             stamp, self.odom_gap_s)
+                    continue
+            heapq.heappop(self._heap)
+            self._released_at = stamp
+            self.stats.released[type(reading).__name__] += 1
+            out.append((reading, arrived))
+        return out
+
+
+class RosSensorSource:
+    """The live source: ``start(loop)``, then ``async for reading in source``; ``close()``."""
+
+    def __init__(self, cfg: Any, session: Any = None, idle_end_s: float | None = None) -> None:
+        self.cfg = cfg
+        self._session = session
+        self._own_session = session is None
+        self.idle_end_s = idle_end_s
+        """End the stream after this many wall seconds without a sample (tests, bags);
+        None = run until closed."""
+        self.stats = SourceStats()
+        self.buffer = ReorderBuffer(cfg.reorder_s, cfg.odom_gap_s, cfg.max_queue, self.stats)
+        self._lock = threading.Lock()
+        self._wake: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._mounts: dict[str, tuple[float, float, float]] = {}
+        self._pending_scans: list[tuple[Any, float]] = []
+        self._last_sample = time.perf_counter()
+        self._closed = False
+        self.node = None
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        from agent.ros2.node import RosNode, open_session
+
+        c = self.cfg
+        self._loop = loop
+        self._wake = asyncio.Event()
+        if self._session is None:
+            self._session = open_session(c.connect, c.listen, c.mode)
+        self.node = RosNode(self._session, c.domain, c.namespace,
+                            (c.node or "magicmap_sensors"), c.key_mapping)
+        self.node.subscribe(c.tf_static_topic, TF_MESSAGE, self._on_tf, latched=True)
+        self.node.subscribe(c.odom_topic, ODOMETRY, self._sample("odom", ODOMETRY))
+        self.node.subscribe(c.imu_topic, IMU, self._sample("imu", IMU))
+        self.node.subscribe(c.scan_topic, LASER_SCAN, self._sample("scan", LASER_SCAN))
+
+    # -------------------------------------------------------------- Zenoh threads
+    def _sample(self, stream: str, msgtype: str):
+        ts = typestore()
+
+        def on(data: bytes, _att, _key: str) -> None:
+            arrived = time.perf_counter()
+            try:
+                msg = ts.deserialize_cdr(data, msgtype)
+                if stream == "odom":
+                    reading: Any = m.odom_reading(msg)
+                elif stream == "imu":
+                    reading = m.imu_reading(msg)
+                else:
+                    reading = msg  # decoded once its mount is known
+            except Exception as exc:  # noqa: BLE001 - a bad sample is counted, never fatal
+                with self._lock:
+                    self.stats.dropped[f"decode:{stream}"] += 1
+                log.debug("bad %s sample: %s", stream, exc)
+                return
+            with self._lock:
+                self._last_sample = arrived
+                if stream == "scan":
+                    self._pending_scans.append((reading, arrived))
+                    self._scans_with_mounts()
+                else:
+                    self.buffer.push(stream, reading, arrived)
+            self._notify()
+
+        return on
+
+    def _on_tf(self, data: bytes, _att, _key: str) -> None:
+        try:
+            msg = typestore().deserialize_cdr(data, TF_MESSAGE)
+            mounts = {tf.child_frame_id: m.planar(tf) for tf in msg.transforms
+                      if tf.header.frame_id == self.cfg.base_frame}
+        except Exception:  # noqa: BLE001
+            with self._lock:
+                self.stats.dropped["decode:tf_static"] += 1
+            return
+        with self._lock:
+            self._mounts.update(mounts)
+            self._scans_with_mounts()
+        self._notify()
+
+    def _scans_with_mounts(self) -> None:
+        """Under the lock: scans whose mount is known go into the buffer; those waiting longer
+        than ``reorder_s`` of robot time for one are skipped (counted)."""
+        keep = []
+        for msg, arrived in self._pending_scans:
+            stamp = m.from_time(msg.header.stamp)
+            mount = self._mounts.get(msg.header.frame_id)
+            if msg.header.frame_id == self.cfg.base_frame:
+                mount = (0.0, 0.0, 0.0)
+            if mount is None:
+                if self.buffer.newest > stamp + self.cfg.reorder_s:
+                    self.stats.dropped["no_mount"] += 1
+                else:
+                    keep.append((msg, arrived))
+                continue
+            try:
+                scan = m.scan_reading(msg, mount)
+            except ValueError:
+                self.stats.dropped["decode:scan"] += 1
+                continue
+            self.buffer.push("scan", scan, arrived)
+        self._pending_scans = keep
+
+    def _notify(self) -> None:
+        if self._loop is not None and self._wake is not None and not self._closed:
+            self._loop.call_soon_threadsafe(self._wake.set)
+
+    # -------------------------------------------------------------- event loop
+    def __aiter__(self):
+        return self._readings()
+
+    async def _readings(self):
+        assert self._wake is not None, "start(loop) first"
+        last_scan_arrival = None
+        while not self._closed:
+            with self._lock:
+                due = self.buffer.pop()
+                idle = time.perf_counter() - self._last_sample
+            if not due:
+                if self.idle_end_s is not None and idle > self.idle_end_s:
+                    break
+                self._wake.clear()
+                try:
+                    await asyncio.wait_for(self._wake.wait(), 0.1)
+                except TimeoutError:
+                    pass
+                continue
+            for reading, arrived in due:
+                if last_scan_arrival is not None:  # the consumer finished the last scan
+                    self.stats.latency_s.append(time.perf_counter() - last_scan_arrival)
+                    last_scan_arrival = None
+                yield reading
+                if isinstance(reading, LaserScan):
+                    last_scan_arrival = arrived
+        with self._lock:
+            rest = self.buffer.pop(final=True)
+        for reading, _arrived in rest:
+            yield reading
+        if last_scan_arrival is not None:
+            self.stats.latency_s.append(time.perf_counter() - last_scan_arrival)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self.node is not None:
+            self.node.close()
+        if self._own_session and self._session is not None:
+            self._session.close()
+
+
+__all__ = ["Imu", "ReorderBuffer", "RosSensorSource", "SourceStats"]

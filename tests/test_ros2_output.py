@@ -1,0 +1,120 @@
+"""The map and fleet as ROS 2 topics over real Zenoh sessions on loopback, read the way an
+rmw_zenoh subscriber reads them (CDR through rosbags, attachment, liveliness, transient local)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from transport_helpers import free_port
+
+from agent.ros2 import liveliness as lv
+from agent.ros2.messages import ros_occupancy
+from agent.ros2.node import RosNode, open_session
+from agent.ros2.output import FleetOutput, changed_tiles
+from agent.ros2.types import GRID_UPDATE, MARKER_ARRAY, OCCUPANCY_GRID, TF_MESSAGE, typestore
+from agent.submap import UNKNOWN
+
+pytestmark = pytest.mark.timeout(120)
+
+
+class Inbox:
+    def __init__(self) -> None:
+        self.items: list = []
+        self.cv = threading.Condition()
+
+    def __call__(self, data, att, key) -> None:
+        with self.cv:
+            self.items.append((data, att, key))
+            self.cv.notify_all()
+
+    def wait(self, n: int, timeout: float = 20.0) -> list:
+        end = time.monotonic() + timeout
+        with self.cv:
+            while len(self.items) < n and time.monotonic() < end:
+                self.cv.wait(0.1)
+            return list(self.items)
+
+
+def _map(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    r = np.full((150, 210), UNKNOWN, dtype=np.uint8)
+    r[20:120, 10:200] = rng.integers(0, 256, (100, 190), dtype=np.uint8)
+    return r
+
+
+@pytest.fixture
+def sessions():
+    port = free_port()
+    a = open_session(connect=[], listen=[f"tcp/127.0.0.1:{port}"])
+    b = open_session(connect=[f"tcp/127.0.0.1:{port}"])
+    yield a, b
+    b.close()
+    a.close()
+
+
+def test_tiles_that_changed() -> None:
+    old = np.zeros((100, 130), np.int8)
+    new = old.copy()
+    new[70, 129] = 5
+    new[3, 3] = 1
+    assert changed_tiles(old, new, 64) == [(0, 0, 64, 64), (64, 128, 36, 2)]
+
+
+def test_map_tf_markers_and_a_late_subscriber(sessions) -> None:
+    pub_s, sub_s = sessions
+    out = FleetOutput(RosNode(pub_s, 0, "/", "magicmap_gcs"))
+    ts = typestore()
+    early = Inbox()
+    reader = RosNode(sub_s, 0, "/", "reader")
+    reader.subscribe("/tf", TF_MESSAGE, early)
+    markers = Inbox()
+    reader.subscribe("/magicmap/graph", MARKER_ARRAY, markers)
+    updates = Inbox()
+    reader.subscribe("/map_updates", GRID_UPDATE, updates)
+    time.sleep(1.0)  # subscriptions reach the publisher's session (discovery)
+    r1, r2 = _map(0), _map(0)
+    r2[30:40, 100:110] = 255
+    out.publish_map(r1, (-5.0, -3.0), 0.1, 100.0)
+    out.publish_map(r2, (-5.0, -3.0), 0.1, 101.0)
+    out.publish_fleet(101.0, {"r1": (np.array([1.0, 2.0, 0.5]), np.array([0.5, 0.0, 0.1]))},
+                      {"a": np.zeros(3), "b": np.array([4.0, 0.0, 0.0])},
+                      [("odometry", "a", "b")])
+    # a subscriber that joins after both maps were sent still gets the latest (the cache)
+    late = Inbox()
+    reader.subscribe("/map", OCCUPANCY_GRID, late, latched=True)
+    got = late.wait(1)
+    assert got, "the late subscriber got no /map"
+    data, att, key = got[-1]
+    assert key.startswith("0/map/nav_msgs::msg::dds_::OccupancyGrid_/RIHS01_8d348150")
+    grid = ts.deserialize_cdr(data, OCCUPANCY_GRID)
+    assert (grid.info.width, grid.info.height) == (210, 150)
+    assert grid.info.origin.position.x == -5.0 and grid.header.frame_id == "map"
+    np.testing.assert_array_equal(np.asarray(grid.data).reshape(150, 210), ros_occupancy(r2))
+    assert att is not None and att.sequence_number == 2 and len(att.source_gid) == 16
+    # the change went out as one tile update, cell for cell
+    ups = updates.wait(1)
+    assert len(ups) == 1
+    u = ts.deserialize_cdr(ups[0][0], GRID_UPDATE)
+    assert (u.x, u.y, u.width, u.height) == (64, 0, 64, 64)
+    np.testing.assert_array_equal(np.asarray(u.data).reshape(64, 64),
+                                  ros_occupancy(r2[0:64, 64:128]))
+    tf = ts.deserialize_cdr(early.wait(1)[0][0], TF_MESSAGE)
+    frames = [(t.header.frame_id, t.child_frame_id) for t in tf.transforms]
+    assert frames == [("map", "r1/odom"), ("r1/odom", "r1/base_link")]
+    assert tf.transforms[0].transform.translation.x == 1.0
+    mk = ts.deserialize_cdr(markers.wait(1)[0][0], MARKER_ARRAY)
+    assert [k.ns for k in mk.markers] == ["magicmap_submaps", "magicmap_constraints"]
+    assert len(mk.markers[1].points) == 2
+    # the graph as `ros2 topic list` sees it: the node and its publishers
+    toks = [lv.parse(str(rep.ok.key_expr))
+            for rep in sub_s.liveliness().get("@ros2_lv/0/**", timeout=5.0) if rep.ok]
+    mine = {(t.kind, t.topic, t.msgtype, t.qos) for t in toks if t.node == "magicmap_gcs"}
+    assert ("NN", None, None, None) in mine
+    assert ("MP", "/map", OCCUPANCY_GRID, lv.QOS_LATCHED) in mine
+    assert ("MP", "/r1/pose", "geometry_msgs/msg/PoseStamped", lv.QOS_DEFAULT) in mine
+    assert ("MP", "/tf", TF_MESSAGE, lv.QOS_DEFAULT) in mine
+    reader.close()
+    out.close()
