@@ -13,7 +13,7 @@ from transport_helpers import close_all, start_fleet
 from agent.mapbuilder.builder import GlobalMap
 from agent.mapbuilder.builder.outputs import decode_png
 from agent.runtime.queries import map_encoding, map_reply
-from agent.submap import UNKNOWN
+from protocol.submap import UNKNOWN
 
 
 def gmap() -> GlobalMap:

@@ -15,7 +15,7 @@ from agent.ros2.messages import ros_occupancy
 from agent.ros2.node import RosNode, open_session
 from agent.ros2.output import FleetOutput, changed_tiles
 from agent.ros2.types import GRID_UPDATE, MARKER_ARRAY, OCCUPANCY_GRID, TF_MESSAGE, typestore
-from agent.submap import UNKNOWN
+from protocol.submap import UNKNOWN
 
 pytestmark = pytest.mark.timeout(120)
 

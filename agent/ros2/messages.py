@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from agent.ros2.types import typestore
 from agent.sensors import Imu, LaserScan, Odometry
-from agent.submap import UNKNOWN
+from protocol.submap import UNKNOWN
 
 
 def _t(name: str) -> Any:

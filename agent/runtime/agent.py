@@ -51,12 +51,12 @@ from agent.runtime.fleet_graph import FleetGraph
 from agent.runtime.queries import graph_snapshot, render_map
 from agent.runtime.sources import open_source
 from agent.slam.events import SubmapClosed, SubmapUpdated
-from agent.submap import SubmapId
 from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
-from protocol import envelope, grid_delta, keys
+from protocol import envelope, grid_delta, keys, registry
 from protocol.errors import DecodeError
-from protocol.messages import Constraint, Lockdown, RobotPose, SubmapGrid
+from protocol.messages import Lockdown, RobotPose, SubmapGrid
+from protocol.submap import SubmapId
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +110,10 @@ class Agent:
         from agent.rejects import RejectLog
         from agent.security.runtime import AgentSecurity
 
-        self.security = AgentSecurity(cfg.security, self.id)  # fleet key, Zenoh auth
+        # signing key, roster gate, Zenoh mTLS + ACL; raises SecurityError without material
+        # unless security.insecure
+        self.security = AgentSecurity(cfg.security, self.id, self.fleet, cfg.agent.role,
+                                      cfg.agent.master)
         self.reject_log = RejectLog(self.id)  # one log line per interval, not per payload
         self.cycle_log: list[dict[str, float]] = []
         self.trajectory: list[tuple[float, str, int, float, float, float]] = []
@@ -172,8 +175,11 @@ class Agent:
 
             self.ros2_output = RosOutputLoop(self)
             tasks.append(asyncio.create_task(self.ros2_output.run(), name="ros2"))
-        log.info("agent %s (%s%s) up in fleet %s", self.id, self.cfg.agent.role,
-                 ", master" if self.is_master else "", self.fleet)
+        log.info("agent %s (%s%s) up in fleet %s%s", self.id, self.cfg.agent.role,
+                 ", master" if self.is_master else "", self.fleet,
+                 "" if self.security.roster is None else
+                 f", roster version {self.security.roster.version}")
+        self.security.warn_insecure()
         try:
             stop_wait = asyncio.create_task(self._stop.wait())
             pending = {stop_wait, *tasks}
@@ -207,7 +213,7 @@ class Agent:
 
         faults = None
         if self.cfg.faults.file is not None:
-            from agent.faults import load_fault_plan
+            from agent.transport.faults import load_fault_plan
 
             faults = load_fault_plan(self.cfg.faults.file)
         z = self.cfg.zenoh
@@ -221,7 +227,7 @@ class Agent:
                          faults=faults)
 
     def _make_resync(self):
-        from agent.resync import Resync, ResyncOptions
+        from agent.transport.resync import Resync, ResyncOptions
 
         opts = ResyncOptions(period_s=self.cfg.resync.period_s,
                              timeout_s=self.cfg.resync.timeout_s,
@@ -322,7 +328,7 @@ class Agent:
         seq = storage.next_seq(self.store, self.id)
         data = envelope.encode(out.body, sender=self.id, seq=seq,
                                stamp=self.clock.now() if stamp is None else stamp,
-                               key=self.security.key)
+                               signer=self.security.signer)
         storage.put(self.store, out.key, data, self._revision(out.body, seq))
         return data
 
@@ -362,8 +368,8 @@ class Agent:
             why = "joined"
         try:
             delta = None if why else grid_delta.make_delta(grid, base, GRID_ZSTD_LEVEL)
-            data = b"" if delta is None else envelope.encode_delta(full_data, delta,
-                                                                   key=self.security.key)
+            data = b"" if delta is None else envelope.encode_delta(
+                full_data, delta, signer=self.security.signer)
         except Exception as err:  # noqa: BLE001 - a delta is an optimisation: never fatal
             log.warning("%s: delta of grid %s failed, sent in full: %r", self.id, sid, err)
             delta, why = None, "error"
@@ -391,12 +397,7 @@ class Agent:
         """Tally what this agent produced, by cause (``grid_open``/``grid_closed``, ``meta``,
         ``constraint:<kind>``, ``pose``, ``lockdown``): with the transport's per-kind counts of
         what actually went out, the report says where the bytes go and why."""
-        body = out.body
-        name = type(body).__name__
-        if isinstance(body, SubmapGrid):
-            name = "grid_closed" if body.closed else "grid_open"
-        elif isinstance(body, Constraint):
-            name = f"constraint:{body.kind}"
+        name = registry.row_for(out.body).cause(out.body)
         row = self.emitted.setdefault(name, [0, 0])
         row[0] += 1
         row[1] += nbytes
@@ -430,11 +431,10 @@ class Agent:
         except keys.InvalidKey as err:
             self._reject(key, err)
             return
-        if parsed.kind in (keys.Kind.AGENT_LIVELINESS, keys.Kind.AGENT_MAP,
-                           keys.Kind.AGENT_GRAPH, keys.Kind.AGENT_DIGEST):
-            return
+        if parsed.kind not in registry.LIVE_KINDS:
+            return  # liveliness and queryable keys: not items of the subscription
         try:
-            env = self.security.decode_live(payload, key)  # signature + replay when keyed
+            env = self.security.decode_live(payload, key)  # roster, policy, replay window
         except DecodeError as err:
             self._reject(key, err)
             return
@@ -445,7 +445,7 @@ class Agent:
     def _on_resynced(self, key: str, payload: bytes) -> None:
         """An item fetched by resync (already decoded and stored by it, or not: be idempotent)."""
         try:
-            env = self.security.decode_stored(payload, key)  # resync re-delivers old ones
+            env = self.security.decode_resync(payload, key)  # no replay check: re-delivered
         except DecodeError as err:
             self._reject(key, err)
             return
@@ -478,7 +478,7 @@ class Agent:
         try:
             full = grid_delta.resolve(body, held)
             data = envelope.rebuild_full(env, full)
-            full_env = self.security.decode_stored(data, key)
+            full_env = self.security.decode_resync(data, key)  # current key, no replay check
         except grid_delta.DeltaError as err:
             if err.reason == "delta-base":
                 self.deltas["no_base"] += 1
@@ -623,6 +623,8 @@ class Agent:
                 "lockdowns": len(res.lockdowns), "nodes": len(self.graph.graph),
             })
             self.reject_log.tick()
+            self.security.poll()  # a newer roster.json: revocations and rotations at once
+            self.security.warn_insecure()
             await asyncio.sleep(0)
 
     async def _match_in_thread(self, res) -> None:
