@@ -73,6 +73,7 @@ def test_standin_robot_mapped_live_and_read_back_as_ros(datasets, tmp_path) -> N
         "ros2": {"connect": to_router, "publish": True, "end_after_idle_s": 3.0},
         "zenoh": {"listen": [f"tcp/127.0.0.1:{fleet_port}"], "multicast_scouting": False},
         "store": {"path": str(tmp_path / "r1.sqlite")},
+        "security": {"insecure": True},  # a closed test bench on loopback
     })
     agent = Agent(cfg)
     loop = asyncio.new_event_loop()
