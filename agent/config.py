@@ -270,7 +270,7 @@ class Ros2Config(_Section):
     """Live input: a scan with no odometry within this of its stamp is reported and skipped."""
     end_after_idle_s: float | None = Field(default=None, gt=0)
     """Live input: the sensors end (the last submap closes) after this many wall seconds
-    without a sample; None = never (a robot's normal life)."""
+    without a sample, once samples have come; None = never (a robot's normal life)."""
     max_queue: int = Field(default=10_000, ge=10, le=1_000_000)
     """Live input: readings waiting for the front-end at most; beyond it the oldest goes
     (counted)."""

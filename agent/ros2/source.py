@@ -138,8 +138,8 @@ class RosSensorSource:
         self._session = session
         self._own_session = session is None
         self.idle_end_s = idle_end_s
-        """End the stream after this many wall seconds without a sample (tests, bags);
-        None = run until closed."""
+        """End the stream after this many wall seconds without a sample, once samples have
+        come (tests, recordings); None = run until closed."""
         self.stats = SourceStats()
         self.buffer = ReorderBuffer(cfg.reorder_s, cfg.odom_gap_s, cfg.max_queue, self.stats)
         self._lock = threading.Lock()
@@ -243,13 +243,13 @@ class RosSensorSource:
 
     async def _readings(self):
         assert self._wake is not None, "start(loop) first"
-        last_scan_arrival = None
         while not self._closed:
             with self._lock:
                 due = self.buffer.pop()
                 idle = time.perf_counter() - self._last_sample
             if not due:
-                if self.idle_end_s is not None and idle > self.idle_end_s:
+                if (self.idle_end_s is not None and idle > self.idle_end_s
+                        and sum(self.stats.received.values())):
                     break
                 self._wake.clear()
                 try:
@@ -258,18 +258,13 @@ class RosSensorSource:
                     pass
                 continue
             for reading, arrived in due:
-                if last_scan_arrival is not None:  # the consumer finished the last scan
-                    self.stats.latency_s.append(time.perf_counter() - last_scan_arrival)
-                    last_scan_arrival = None
                 yield reading
-                if isinstance(reading, LaserScan):
-                    last_scan_arrival = arrived
+                if isinstance(reading, LaserScan):  # the consumer asks again: pose updated
+                    self.stats.latency_s.append(time.perf_counter() - arrived)
         with self._lock:
             rest = self.buffer.pop(final=True)
         for reading, _arrived in rest:
             yield reading
-        if last_scan_arrival is not None:
-            self.stats.latency_s.append(time.perf_counter() - last_scan_arrival)
 
     def close(self) -> None:
         if self._closed:

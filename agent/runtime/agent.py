@@ -537,13 +537,14 @@ class Agent:
         pose_period = (1.0 / self.cfg.cycle.pose_rate_hz if self.cfg.cycle.pose_rate_hz > 0
                        else np.inf)
         slice_start = time.perf_counter()
+        live = hasattr(source, "__aiter__")
         async for reading in _readings(source):
             if reading.stamp < resume_after - 0.05:
                 continue  # restarted mid-run: the robot's sensors were off while it was down
             if offset is None:
                 offset = self.clock.now() - reading.stamp
             due = reading.stamp + offset
-            if due > self.clock.now():
+            if not live and due > self.clock.now():  # live topics are never held to a clock
                 await self.clock.sleep_until(due)
                 slice_start = time.perf_counter()
             elif time.perf_counter() - slice_start > SLICE_S:
