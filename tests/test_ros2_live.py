@@ -70,7 +70,10 @@ def test_standin_robot_mapped_live_and_read_back_as_ros(datasets, tmp_path) -> N
     cfg = parse_config({
         "fleet": {"name": unique_fleet()}, "agent": {"id": "r1", "role": "robot"},
         "sensors": {"source": "ros2"},
-        "ros2": {"connect": to_router, "publish": True, "end_after_idle_s": 3.0},
+        # reorder_s 1 s: on a loaded 2-core CI machine a sample can trail the others by more
+        # than the default 0.2 s; the benchmark measures drops at the default
+        "ros2": {"connect": to_router, "publish": True, "end_after_idle_s": 3.0,
+                 "reorder_s": 1.0},
         "zenoh": {"listen": [f"tcp/127.0.0.1:{fleet_port}"], "multicast_scouting": False},
         "store": {"path": str(tmp_path / "r1.sqlite")},
         "security": {"insecure": True},  # a closed test bench on loopback
