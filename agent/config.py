@@ -263,6 +263,11 @@ class Ros2Config(_Section):
     gps_topic: str = "fix"
     tf_static_topic: str = "/tf_static"
     base_frame: str = "base_link"
+    utm_zone: int | None = Field(default=None, ge=1, le=60)
+    """UTM zone of the fleet datum for GPS fixes; None = each fix's own longitude's zone."""
+    compass_from_imu: bool = False
+    """The IMU's orientation is absolute (REP-145, yaw 0 = east): its yaw is also the compass
+    the GPS filter needs beside each fix."""
     reorder_s: float = Field(default=0.2, ge=0, le=5)
     """Live input: readings are held this long (robot time) to be put in stamp order; one
     older than that behind the newest is late, and counted and dropped."""

@@ -64,3 +64,38 @@ def test_a_silent_stream_stops_holding_the_others_back_and_the_queue_is_bounded(
     assert b.stats.dropped["overflow"] == 3
     # the oldest went (the IMU reading among them); odometry alone is active, so all is due
     assert stamps(b.pop()) == [1.5, 2.0, 2.5, 3.0, 3.5]
+
+
+def test_navsatfix_becomes_a_utm_fix_for_the_gps_filter() -> None:
+    from agent.ros2 import messages as m
+    from agent.ros2.types import NAV_SAT_FIX
+    from agent.ros2.utm import to_utm
+
+    # WGS84 meridian arc to 45 deg is 4,984,944.38 m; on the central meridian of zone 31
+    # northing = 0.9996 x that, easting = 500 km
+    e, n, z = to_utm(45.0, 3.0)
+    assert z == 31 and abs(e - 500000.0) < 1e-6 and abs(n - 4982950.40) < 0.01
+    cov = np.zeros(9)
+    cov[0] = cov[4] = 1.0  # 1 m sigma east and north
+    fix = m.default_msg(NAV_SAT_FIX, header=m.header(10.0, "gps"), latitude=45.0,
+                        longitude=3.0, position_covariance=cov, position_covariance_type=2)
+    g = m.gps_reading(fix, sigma_per_hdop=2.0, min_satellites=8)
+    assert g.fix and g.hdop == 0.5 and g.satellites == 8 and abs(g.northing - n) < 1e-6
+    unknown = m.default_msg(NAV_SAT_FIX, header=m.header(10.0, "gps"), latitude=45.0,
+                            longitude=3.0)
+    assert m.gps_reading(unknown, 2.0, 8).hdop == float("inf")  # rejected on quality
+    fix.status.status = -1
+    assert not m.gps_reading(fix, 2.0, 8).fix
+
+
+def test_a_slow_gps_stream_does_not_hold_scans_back() -> None:
+    from agent.sensors import GpsFix
+
+    b = ReorderBuffer(reorder_s=0.5, odom_gap_s=0.2, max_queue=100)
+    b.push("gps", GpsFix(0.0, 1.0, 2.0, 0.5, 8), 0.0)
+    for t in (0.0, 0.01, 0.02):
+        b.push("odom", odom(t), 0.0)
+    b.push("scan", scan(0.015), 0.0)
+    assert stamps(b.pop()) == [0.0, 0.0, 0.01, 0.015]
+    b.push("gps", GpsFix(0.005, 1.0, 2.0, 0.5, 8), 0.0)
+    assert b.stats.dropped["late:gps"] == 1

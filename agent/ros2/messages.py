@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.ros2.types import typestore
-from agent.sensors import Imu, LaserScan, Odometry
+from agent.sensors import Compass, GpsFix, Imu, LaserScan, Odometry
 from protocol.submap import UNKNOWN
 
 
@@ -243,3 +243,35 @@ def graph_markers(stamp: float, nodes: dict[Any, NDArray[np.float64]],
         action=0, pose=ident, scale=_t("geometry_msgs/msg/Vector3")(x=0.05, y=0.0, z=0.0),
         color=colour(r=1.0, g=1.0, b=1.0, a=1.0), points=pts, colors=cols)
     return _t("visualization_msgs/msg/MarkerArray")(markers=[spheres, lines])
+
+
+def gps_reading(msg: Any, sigma_per_hdop: float, min_satellites: int,
+                zone: int | None = None) -> GpsFix:
+    """A ``sensor_msgs/NavSatFix`` as a fix in UTM metres for the front-end's GPS filter.
+
+    NavSatFix carries neither HDOP nor a satellite count. The receiver's horizontal sigma
+    (``sqrt((var_east + var_north) / 2)`` of ``position_covariance``) becomes the HDOP that
+    the filter's own model (``sigma = hdop * sigma_per_hdop``) turns back into that sigma; a
+    fix whose covariance is unknown gets an infinite HDOP (the filter rejects it on quality).
+    A fix (status >= 0) counts as ``min_satellites``: its covariance is its quality."""
+    from agent.ros2.utm import to_utm
+
+    stamp = from_time(msg.header.stamp)
+    if int(msg.status.status) < 0 or not (math.isfinite(msg.latitude)
+                                          and math.isfinite(msg.longitude)):
+        return GpsFix(stamp, math.nan, math.nan, math.inf, 0, fix=False)
+    east, north, _ = to_utm(msg.latitude, msg.longitude, zone)
+    cov = np.asarray(msg.position_covariance, dtype=np.float64)
+    hdop = math.inf
+    if int(msg.position_covariance_type) > 0 and np.isfinite(cov[[0, 4]]).all():
+        hdop = math.sqrt(max(cov[0] + cov[4], 0.0) / 2) / sigma_per_hdop
+    return GpsFix(stamp, float(east), float(north), hdop, min_satellites, fix=True)
+
+
+def compass_reading(msg: Any) -> Compass | None:
+    """The heading of an ``sensor_msgs/Imu`` whose orientation is absolute (REP-145: yaw 0 =
+    east, counter-clockwise) and known (finite yaw variance), else None."""
+    var = float(msg.orientation_covariance[8])
+    if float(msg.orientation_covariance[0]) == -1.0 or not math.isfinite(var):
+        return None
+    return Compass(from_time(msg.header.stamp), euler(msg.orientation)[2])

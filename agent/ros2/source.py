@@ -2,14 +2,15 @@
 (``[sensors] source = "ros2"``).
 
 Subscribes (rmw_zenoh or zenoh-bridge-ros2dds keys) to the robot's sensor_msgs/LaserScan,
-nav_msgs/Odometry and sensor_msgs/Imu, and to /tf_static for the laser mount
-(``base_link -> <the scan's frame_id>``), decodes CDR with rosbags, and yields readings in stamp
-order:
+nav_msgs/Odometry, sensor_msgs/Imu and sensor_msgs/NavSatFix (to UTM, into the front-end's GPS
+filter, the simulator's; ``messages.gps_reading`` says how its covariance becomes the filter's
+HDOP), and to /tf_static for the laser mount (``base_link -> <the scan's frame_id>``), decodes
+CDR with rosbags, and yields readings in stamp order:
 
 - Readings wait in a bounded reorder buffer until every active high-rate stream (scan,
   odometry, IMU: those heard in the last second) has passed their stamp, or until they are
   ``reorder_s`` behind the newest stamp; a reading older than one already released is late:
-  counted and dropped, never reordered in.
+  counted and dropped, never reordered in (the front-end takes readings in stamp order).
 - A scan is released only with odometry at or after its stamp and at or before it within
   ``odom_gap_s`` (so the front-end interpolates, never extrapolates); a scan with no odometry
   that near is reported (counted, logged once a second) and skipped, never guessed.
@@ -34,13 +35,18 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agent.ros2 import messages as m
-from agent.ros2.types import IMU, LASER_SCAN, ODOMETRY, TF_MESSAGE, typestore
+from agent.ros2.types import IMU, LASER_SCAN, NAV_SAT_FIX, ODOMETRY, TF_MESSAGE, typestore
 from agent.sensors import Imu, LaserScan, Odometry, SensorReading
+from agent.slam.options import GpsOptions
 
 log = logging.getLogger(__name__)
 
 ACTIVE_S = 1.0
 """A stream heard within this (robot seconds) holds the reorder buffer back."""
+ORDERED_STREAMS = ("scan", "odom", "imu")
+"""The high-rate streams whose progress releases readings; a slow one (GPS at 1 Hz) would
+hold every scan back for its period, so a GPS fix that arrives after the others have passed
+its stamp is late (counted as ``late:gps``)."""
 
 
 @dataclass
@@ -75,7 +81,7 @@ class ReorderBuffer:
     def push(self, stream: str, reading: SensorReading, arrived: float) -> None:
         self.stats.received[stream] += 1
         if reading.stamp < self._released_at:
-            self.stats.dropped["late"] += 1
+            self.stats.dropped["late" if stream in ORDERED_STREAMS else f"late:{stream}"] += 1
             return
         if len(self._heap) >= self.max_queue:
             heapq.heappop(self._heap)
@@ -88,7 +94,8 @@ class ReorderBuffer:
             self._odom_stamps.append(reading.stamp)
 
     def _watermark(self) -> float:
-        active = [t for t in self._latest.values() if t >= self.newest - ACTIVE_S]
+        active = [t for k, t in self._latest.items()
+                  if k in ORDERED_STREAMS and t >= self.newest - ACTIVE_S]
         return min(active) if active else -float("inf")
 
     def _odometry_around(self, stamp: float) -> bool | None:
@@ -165,6 +172,7 @@ class RosSensorSource:
         self.node.subscribe(c.odom_topic, ODOMETRY, self._sample("odom", ODOMETRY))
         self.node.subscribe(c.imu_topic, IMU, self._sample("imu", IMU))
         self.node.subscribe(c.scan_topic, LASER_SCAN, self._sample("scan", LASER_SCAN))
+        self.node.subscribe(c.gps_topic, NAV_SAT_FIX, self._sample("gps", NAV_SAT_FIX))
 
     # -------------------------------------------------------------- Zenoh threads
     def _sample(self, stream: str, msgtype: str):
@@ -172,12 +180,18 @@ class RosSensorSource:
 
         def on(data: bytes, _att, _key: str) -> None:
             arrived = time.perf_counter()
+            heading = None
             try:
                 msg = ts.deserialize_cdr(data, msgtype)
                 if stream == "odom":
                     reading: Any = m.odom_reading(msg)
                 elif stream == "imu":
                     reading = m.imu_reading(msg)
+                    heading = m.compass_reading(msg) if self.cfg.compass_from_imu else None
+                elif stream == "gps":
+                    g = GpsOptions()
+                    reading = m.gps_reading(msg, g.sigma_per_hdop, g.min_satellites,
+                                            self.cfg.utm_zone)
                 else:
                     reading = msg  # decoded once its mount is known
             except Exception as exc:  # noqa: BLE001 - a bad sample is counted, never fatal
@@ -192,6 +206,8 @@ class RosSensorSource:
                     self._scans_with_mounts()
                 else:
                     self.buffer.push(stream, reading, arrived)
+                    if stream == "imu" and heading is not None:
+                        self.buffer.push("compass", heading, arrived)
             self._notify()
 
         return on
