@@ -251,6 +251,9 @@ class Ros2Config(_Section):
     key_mapping: Literal["rmw_zenoh", "bridge"] = "rmw_zenoh"
     """``rmw_zenoh`` keys (``<domain>/<topic>/<type>/<hash>``) or zenoh-bridge-ros2dds's (the
     topic name alone)."""
+    any_type_hash: bool = False
+    """Live input: take a topic whatever type hash its key carries (Humble's rmw_zenoh keys
+    say ``TypeHashNotSupported``); the CDR must still decode as the expected type."""
     namespace: str = ""
     """The robot's ROS namespace: relative topic names below resolve under it."""
     node: str | None = None

@@ -118,3 +118,45 @@ def test_map_tf_markers_and_a_late_subscriber(sessions) -> None:
     assert ("MP", "/tf", TF_MESSAGE, lv.QOS_DEFAULT) in mine
     reader.close()
     out.close()
+
+
+def test_live_source_takes_zenoh_bridge_ros2dds_keys(sessions) -> None:
+    """With ``key_mapping = "bridge"`` the source reads plain topic keys (``r1/scan``) with no
+    attachment, as zenoh-bridge-ros2dds forwards a DDS robot's topics."""
+    import asyncio
+
+    from agent.config import Ros2Config
+    from agent.ros2 import messages as m
+    from agent.ros2.source import RosSensorSource
+    from agent.ros2.types import LASER_SCAN, ODOMETRY
+    from agent.sensors import LaserScan, Odometry
+
+    agent_s, robot_s = sessions
+    ts = typestore()
+    cfg = Ros2Config(key_mapping="bridge", namespace="r1")
+
+    async def main() -> list:
+        src = RosSensorSource(cfg, session=agent_s, idle_end_s=1.0)
+        src.start(asyncio.get_running_loop())
+        await asyncio.sleep(1.0)
+        tf = m.tf_message([m.transform(9.0, "base_link", "laser", (0.2, 0.0, 0.0))])
+        robot_s.put("tf_static", bytes(ts.serialize_cdr(tf, TF_MESSAGE)))
+        await asyncio.sleep(0.3)
+        for k in range(5):
+            t = 10.0 + 0.1 * k
+            robot_s.put("r1/odom", bytes(ts.serialize_cdr(m.odom_msg(Odometry(t, (t, 0, 0))),
+                                                          ODOMETRY)))
+            if k in (1, 3):
+                scan = LaserScan(t + 0.01, np.ones(30, np.float32), -1.0, 0.05, 20.0)
+                robot_s.put("r1/scan", bytes(ts.serialize_cdr(m.scan_msg(scan), LASER_SCAN)))
+            await asyncio.sleep(0.02)
+        got = [r async for r in src]
+        src.close()
+        return got
+
+    got = asyncio.run(main())
+    scans = [r for r in got if isinstance(r, LaserScan)]
+    assert [round(s.stamp, 2) for s in scans] == [10.11, 10.31]
+    assert scans[0].sensor_pose == (0.2, 0.0, 0.0)
+    assert sum(isinstance(r, Odometry) for r in got) == 5
+    assert [r.stamp for r in got] == sorted(r.stamp for r in got)

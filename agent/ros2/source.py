@@ -168,11 +168,14 @@ class RosSensorSource:
             self._session = open_session(c.connect, c.listen, c.mode)
         self.node = RosNode(self._session, c.domain, c.namespace,
                             (c.node or "magicmap_sensors"), c.key_mapping)
-        self.node.subscribe(c.tf_static_topic, TF_MESSAGE, self._on_tf, latched=True)
-        self.node.subscribe(c.odom_topic, ODOMETRY, self._sample("odom", ODOMETRY))
-        self.node.subscribe(c.imu_topic, IMU, self._sample("imu", IMU))
-        self.node.subscribe(c.scan_topic, LASER_SCAN, self._sample("scan", LASER_SCAN))
-        self.node.subscribe(c.gps_topic, NAV_SAT_FIX, self._sample("gps", NAV_SAT_FIX))
+        anyh = c.any_type_hash
+        self.node.subscribe(c.tf_static_topic, TF_MESSAGE, self._on_tf, latched=True,
+                            any_hash=anyh)
+        for stream, topic, msgtype in (("odom", c.odom_topic, ODOMETRY),
+                                       ("imu", c.imu_topic, IMU),
+                                       ("scan", c.scan_topic, LASER_SCAN),
+                                       ("gps", c.gps_topic, NAV_SAT_FIX)):
+            self.node.subscribe(topic, msgtype, self._sample(stream, msgtype), any_hash=anyh)
 
     # -------------------------------------------------------------- Zenoh threads
     def _sample(self, stream: str, msgtype: str):
