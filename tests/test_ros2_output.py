@@ -160,3 +160,23 @@ def test_live_source_takes_zenoh_bridge_ros2dds_keys(sessions) -> None:
     assert scans[0].sensor_pose == (0.2, 0.0, 0.0)
     assert sum(isinstance(r, Odometry) for r in got) == 5
     assert [r.stamp for r in got] == sorted(r.stamp for r in got)
+
+
+def test_demo_ros2_turns_the_gcs_output_on(tmp_path) -> None:
+    """``magicmap demo --ros2``: the GCS's written host config publishes ROS topics; it reads
+    back from TOML as written (the demo's processes load it)."""
+    from agent.config import dump_config, load_config, parse_config
+    from agent.runtime.demo import with_ros2
+
+    gcs = parse_config({"agent": {"id": "gcs", "role": "gcs", "master": True},
+                        "security": {"insecure": True}})
+    assert not gcs.ros2_publishes()
+    on = with_ros2(gcs, {"connect": ["tcp/127.0.0.1:7447"]})
+    path = tmp_path / "gcs.toml"
+    path.write_text(dump_config(on))
+    back = load_config(path)
+    assert back.ros2_publishes() and back.ros2.connect == ["tcp/127.0.0.1:7447"]
+    assert back.ros2.domain == 0 and back.ros2.key_mapping == "rmw_zenoh"
+    robot = parse_config({"agent": {"id": "r1", "role": "robot"}, "sensors": {"source": "ros2"},
+                          "security": {"insecure": True}})
+    assert not robot.ros2_publishes()  # a robot reads its topics; the GCS publishes the map

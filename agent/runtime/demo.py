@@ -218,6 +218,13 @@ def _base36(n: int) -> str:
         if n == 0:
             return out
 
+def with_ros2(cfg, ros2: dict[str, Any]):
+    """``cfg`` (the GCS's) with its ROS side on: ``[ros2]`` from ``ros2`` plus ``enabled``."""
+    from agent.config import Ros2Config
+
+    return cfg.model_copy(update={"ros2": Ros2Config.model_validate({"enabled": True, **ros2})})
+
+
 def run_demo(opts: DemoOptions) -> dict[str, Any]:
     """Run the fleet to its end state and return the report (also written to the run dir)."""
     from agent.clock import SimClock
@@ -249,10 +256,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         # the default too; set here so the demo's figures do not move with the default)
         rejoin_gap_s=DEMO_REJOIN_GAP_S)
     if opts.ros2 is not None:
-        from agent.config import Ros2Config
-
-        configs[0] = configs[0].model_copy(
-            update={"ros2": Ros2Config.model_validate({"enabled": True, **opts.ros2})})
+        configs[0] = with_ros2(configs[0], opts.ros2)
     paths = write_configs(configs, run_dir / "hosts")
     agents = [c.agent.id for c in configs]
     master = configs[0].agent.id
