@@ -99,3 +99,25 @@ def test_a_slow_gps_stream_does_not_hold_scans_back() -> None:
     assert stamps(b.pop()) == [0.0, 0.0, 0.01, 0.015]
     b.push("gps", GpsFix(0.005, 1.0, 2.0, 0.5, 8), 0.0)
     assert b.stats.dropped["late:gps"] == 1
+
+
+def test_garbage_samples_are_counted_never_fatal() -> None:
+    """Random and truncated CDR on every live topic: each counted as a decode drop."""
+    from agent.config import Ros2Config
+    from agent.ros2 import messages as m
+    from agent.ros2.source import RosSensorSource
+    from agent.ros2.types import LASER_SCAN, ODOMETRY, typestore
+
+    src = RosSensorSource(Ros2Config())
+    rng = np.random.default_rng(0)
+    good = bytes(typestore().serialize_cdr(m.odom_msg(odom(1.0)), ODOMETRY))
+    scan_cdr = bytes(typestore().serialize_cdr(m.scan_msg(scan(1.0)), LASER_SCAN))
+    samples = [rng.bytes(int(n)) for n in rng.integers(0, 300, 40)]
+    samples += [good[:k] for k in range(0, len(good), 7)] + [scan_cdr[:-3]]
+    for stream, msgtype in (("odom", ODOMETRY), ("scan", LASER_SCAN), ("imu",
+                                                                        "sensor_msgs/msg/Imu")):
+        on = src._sample(stream, msgtype)
+        for data in samples:
+            on(data, None, "k")
+    assert sum(src.stats.dropped.values()) >= 3 * len(samples) - 3
+    assert set(src.stats.dropped) <= {"decode:odom", "decode:scan", "decode:imu"}

@@ -26,6 +26,9 @@ from agent.ros2.keys import Mapping, full_topic, topic_key
 from agent.ros2.types import typestore
 
 CDR = "application/cdr"
+MAX_SAMPLE_BYTES = 16 * 1024 * 1024
+"""Largest sample a subscription takes (a scan or an odometry message is kilobytes); larger
+ones are counted in ``oversize`` and dropped before decoding."""
 
 
 class RosPublisher:
@@ -68,14 +71,19 @@ class RosPublisher:
 class RosSubscription:
     def __init__(self, node: RosNode, topic: str, msgtype: str,
                  callback: Callable[[bytes, Attachment | None, str], None],
-                 latched: bool = False, any_hash: bool = False) -> None:
+                 latched: bool = False, any_hash: bool = False,
+                 max_bytes: int = MAX_SAMPLE_BYTES) -> None:
         self.topic, self.msgtype = topic, msgtype
         self.key = topic_key(node.mapping, node.info.domain, topic, msgtype, any_hash=any_hash)
         qos = lv.QOS_LATCHED if latched else lv.QOS_DEFAULT
         self.token_key = node.info.endpoint(node.next_id(), lv.SUBSCRIPTION, topic, msgtype, qos)
         self.bad_attachments = 0
+        self.oversize = 0
 
         def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
+            if len(sample.payload) > max_bytes:
+                self.oversize += 1
+                return
             att = None
             if sample.attachment is not None:
                 try:
