@@ -6,8 +6,8 @@ from __future__ import annotations
 from transport_helpers import ManualClock
 
 from agent.config import AgentConfig
-from agent.runtime import storage
 from agent.runtime.agent import Agent
+from agent.store import Store
 
 
 class Clock(ManualClock):
@@ -29,6 +29,6 @@ def agent_for(agent_id: str, fleet: str, tmp_path, transport, clock, key_file=No
     if key_file is not None:
         raw["security"] = {"fleet_key": str(key_file)}
     agent = Agent(AgentConfig.model_validate(raw), clock=clock)
-    agent.store = storage.open_store(agent.cfg.store.path)
+    agent.store = Store(agent.cfg.store.path)
     agent.transport = transport
     return agent

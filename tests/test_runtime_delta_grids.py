@@ -13,8 +13,7 @@ import pytest
 from runtime_helpers import Clock, agent_for
 from transport_helpers import close_all, start_fleet, wait_until
 
-from agent.runtime import storage
-from agent.runtime.agent import OPEN_REVISION_HOLD_S
+from agent.runtime.publish import OPEN_REVISION_HOLD_S
 from agent.slam.events import SubmapClosed, SubmapUpdated
 from protocol import envelope, keys
 from protocol.submap import UNKNOWN, Submap, SubmapId
@@ -89,8 +88,8 @@ def test_revision_after_a_published_one_goes_as_a_delta_and_is_stored_in_full(tm
             np.testing.assert_array_equal(held.occupancy, final.occupancy)
             assert r1.stats()["delta_grids"]["sent"] == 1
         finally:
-            storage.close(r1.store)
-            storage.close(gcs.store)
+            r1.store.close()
+            gcs.store.close()
             await close_all([tr1, tgcs])
 
     asyncio.run(main())
@@ -120,8 +119,8 @@ def test_with_delta_grids_off_every_revision_goes_in_full(tmp_path):
             assert not any(envelope.decode(p).body.is_delta for p in live)
             assert gcs.store.get(grid).payload == r1.store.get(grid).payload
         finally:
-            storage.close(r1.store)
-            storage.close(gcs.store)
+            r1.store.close()
+            gcs.store.close()
             await close_all([tr1, tgcs])
 
     asyncio.run(main())
@@ -153,7 +152,7 @@ def test_receiver_without_the_base_refuses_and_resync_brings_the_full_grid(tmp_p
             assert late.graph.submaps[SubmapId("r1", 0)].revision == 2
         finally:
             for a in (r1, gcs, late):
-                storage.close(a.store)
+                a.store.close()
             await close_all([tr1, tgcs, tr2])
 
     asyncio.run(main())
@@ -173,7 +172,7 @@ def test_no_delta_while_a_grid_is_still_queued_or_nobody_is_reachable(tmp_path):
             assert tr1.holding  # alone: the base never left, so the close goes in full
             assert r1.deltas["sent"] == 0 and r1.deltas["full"] == {"holding": 1}
         finally:
-            storage.close(r1.store)
+            r1.store.close()
             await close_all([tr1])
 
     asyncio.run(main())
@@ -204,7 +203,7 @@ def test_a_peer_that_joined_after_the_base_gets_the_full_grid(tmp_path):
             r1._produce(SubmapClosed(revision(0, 2, clock.t, 120, closed=True)))
             assert r1.deltas["sent"] == 0 and r1.deltas["full"] == {"joined": 1}
         finally:
-            storage.close(r1.store)
+            r1.store.close()
             await close_all([t for t in (tr1, tgcs, late) if t is not None])
 
     asyncio.run(main())
@@ -233,4 +232,4 @@ def test_a_delta_whose_rebuilt_grid_does_not_verify_is_a_reject(tmp_path):
         assert gcs.rejects["delta-rebuild"] == 1
         assert gcs.store.get(gk).revision == 1  # still lacking revision 2: resync fetches it
     finally:
-        storage.close(gcs.store)
+        gcs.store.close()

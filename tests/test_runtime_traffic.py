@@ -10,8 +10,7 @@ import pytest
 from runtime_helpers import Clock, agent_for
 from transport_helpers import close_all, declarations_reached, start_fleet, wait_until
 
-from agent.runtime import storage
-from agent.runtime.agent import MIN_CHANGED_CELLS, OPEN_REVISION_HOLD_S
+from agent.runtime.publish import MIN_CHANGED_CELLS, OPEN_REVISION_HOLD_S
 from agent.slam.events import SubmapClosed, SubmapUpdated
 from protocol import envelope, keys
 from protocol.submap import UNKNOWN, Submap, SubmapId
@@ -55,7 +54,7 @@ def test_open_revisions_are_held_superseded_or_released(tmp_path):
             agent._produce(SubmapClosed(final))
             assert await wait_until(lambda: len(got) == 1)
             assert got == [(grid0, 2, True)]
-            assert agent.open_revisions_superseded == 1
+            assert agent.publishing.open_revisions_superseded == 1
             assert agent.emitted["grid_closed"][0] == 1 and "grid_open" not in agent.emitted
 
             # submap 1: an open revision still open when the hold ends goes out then
@@ -69,24 +68,24 @@ def test_open_revisions_are_held_superseded_or_released(tmp_path):
             agent._release_held()
             assert await wait_until(lambda: len(got) == 2)
             assert got[1] == (grid1, 1, False)
-            assert agent.open_revisions_published == 1
+            assert agent.publishing.open_revisions_published == 1
 
             # a revision changing fewer than MIN_CHANGED_CELLS cells is not produced at all
             rows = max(1, (MIN_CHANGED_CELLS - 1) // 50)  # 50 cells a row
             agent._produce(SubmapUpdated(revision(1, 2, clock.t, 10 + rows)))
-            assert agent.open_revisions_unchanged == 1
+            assert agent.publishing.open_revisions_unchanged == 1
             assert agent.store.get(grid1).revision == 1
             agent._produce(SubmapUpdated(revision(1, 3, clock.t, 10 + rows + 10)))
             assert agent.store.get(grid1).revision == 3  # 10 more rows: 500 cells, produced
         finally:
-            storage.close(agent.store)
+            agent.store.close()
             await close_all([r1, peer])
 
     asyncio.run(main())
 
 
 def test_a_still_robot_sends_its_pose_as_a_heartbeat_only(tmp_path):
-    from agent.runtime.agent import POSE_HEARTBEAT_S, POSE_MIN_MOVE_M
+    from agent.runtime.publish import POSE_HEARTBEAT_S, POSE_MIN_MOVE_M
 
     async def main():
         clock = Clock(0.0)
@@ -104,11 +103,11 @@ def test_a_still_robot_sends_its_pose_as_a_heartbeat_only(tmp_path):
             clock.t += 1.0
             agent._publish_pose(SubmapId("r1", 1), np.array([0.0, 0.0, 0.0]))  # new submap
             assert agent.emitted["RobotPose"][0] == sent + 2
-            assert agent.poses_skipped == 12 - (1 + int(11 // POSE_HEARTBEAT_S))
+            assert agent.publishing.poses_skipped == 12 - (1 + int(11 // POSE_HEARTBEAT_S))
             body = envelope.decode(agent.store.get(keys.robot_pose(r1.fleet, "r1")).payload).body
             assert body.global_pose is None and body.submap_seq == 1
         finally:
-            storage.close(agent.store)
+            agent.store.close()
             await close_all([r1])
 
     asyncio.run(main())

@@ -27,7 +27,6 @@ import logging
 import os
 import signal
 import time
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -35,8 +34,6 @@ import numpy as np
 
 from agent.clock import Clock, make_clock
 from agent.config import AgentConfig
-from agent.geometry import wrap_angle
-from agent.runtime import storage
 from agent.runtime.codec import (
     GRID_ZSTD_LEVEL,
     Outgoing,
@@ -48,9 +45,11 @@ from agent.runtime.codec import (
 )
 from agent.runtime.cycle import CycleOptions, MapbuilderCycle
 from agent.runtime.fleet_graph import FleetGraph
+from agent.runtime.publish import PublishPolicy
 from agent.runtime.queries import graph_snapshot, render_map
 from agent.runtime.sources import open_source
 from agent.slam.events import SubmapClosed, SubmapUpdated
+from agent.store import Store
 from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
 from protocol import envelope, grid_delta, keys, registry
@@ -64,19 +63,6 @@ log = logging.getLogger(__name__)
 #: clock, so sending and receiving never starve
 SLICE_S = 0.02
 TRAJECTORY_PERIOD_S = 1.0
-#: clock seconds an open submap's revision waits before it is published (see Agent._produce);
-#: 0 publishes at once
-OPEN_REVISION_HOLD_S = 2.0
-#: an open submap's revision changing fewer cells (occupancy or vertical) than this since the
-#: last one produced is skipped (see Agent._worth_sending): 100 cells = 1 m^2 at 10 cm
-MIN_CHANGED_CELLS = 100
-#: a robot pose that moved less than this (metres) and turned less than POSE_MIN_TURN_RAD in
-#: the same submap since the last one sent is skipped, unless POSE_HEARTBEAT_S clock seconds
-#: passed since then: a parked robot sends its pose every 5 s, not at the pose rate
-POSE_MIN_MOVE_M = 0.05
-POSE_MIN_TURN_RAD = float(np.deg2rad(1.0))
-POSE_HEARTBEAT_S = 5.0
-
 
 class Agent:
     """One fleet member. ``run()`` until ``stop()`` (or SIGTERM/SIGINT via :func:`run_agent`)."""
@@ -105,8 +91,6 @@ class Agent:
         self.slam = None
         self._stop = asyncio.Event()
         self._opened: dict[SubmapId, float] = {}
-        self.rejects: Counter[str] = Counter()
-        self._logged_rejects: set[tuple[str, str]] = set()
         from agent.rejects import RejectLog
         from agent.security.runtime import AgentSecurity
 
@@ -123,21 +107,18 @@ class Agent:
         self.applied = 0
         self._matcher_free_at = 0.0
         self.emitted: dict[str, list[int]] = {}
-        self._held: dict[SubmapId, tuple[float, list[tuple[Outgoing, bytes]]]] = {}
-        self.open_revisions_superseded = 0
-        self.open_revisions_published = 0
-        self.open_revisions_unchanged = 0
-        self.revision_changes: list[int] = []  # cells each later open revision changed
-        self._last_cells: dict[SubmapId, Any] = {}  # the last revision produced, per open submap
-        self._last_pose: tuple[float, SubmapId, np.ndarray] | None = None  # last one sent
-        self.poses_skipped = 0
-        #: per open submap, the last revision published and who was reachable then
-        self._live_grids: dict[SubmapId, tuple[Any, frozenset[str]]] = {}
-        #: delta grids: sent (count, bytes, what the full grids would have cost), why a revision
-        #: with a published base still went full, deltas received and resolved, and deltas
-        #: received without their base (left to resync, which brings the full grid)
-        self.deltas: dict[str, Any] = {"sent": 0, "bytes": 0, "full_bytes": 0,
-                                       "full": Counter(), "resolved": 0, "no_base": 0}
+        self.publishing = PublishPolicy(self.id, delta_grids=cfg.budget.delta_grids,
+                                        grid_level=GRID_ZSTD_LEVEL)
+
+    @property
+    def rejects(self) -> dict[str, int]:
+        """Rejected payloads by reason (the reject log's totals)."""
+        return self.reject_log.totals
+
+    @property
+    def deltas(self) -> dict[str, Any]:
+        """Delta grids sent, resolved and refused (the publish policy's counts)."""
+        return self.publishing.deltas
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -146,7 +127,8 @@ class Agent:
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
-        self.store = storage.open_store(self.cfg.store.path)
+        Path(self.cfg.store.path).parent.mkdir(parents=True, exist_ok=True)
+        self.store = Store(self.cfg.store.path)
         self._replay_store()
         self.transport = self._make_transport()
         await self.transport.start(loop)
@@ -189,7 +171,7 @@ class Agent:
                     await self.resync.close()
             with contextlib.suppress(Exception):
                 await self.transport.close()
-            storage.close(self.store)
+            self.store.close()
 
     def _make_transport(self):
         from agent.transport import Transport, TransportOptions
@@ -224,7 +206,8 @@ class Agent:
     def _replay_store(self) -> None:
         """Rebuild the fleet graph from the store (a restart resumes where it stopped)."""
         n = 0
-        for key, data in storage.items(self.store, keys.fleet_prefix(self.fleet)):
+        for item in self.store.items(keys.fleet_prefix(self.fleet)):
+            key, data = item.key, item.payload
             try:
                 env = self.security.decode_stored(data, key)
             except DecodeError as err:  # a store written by an older build, say
@@ -245,127 +228,49 @@ class Agent:
 
     def _produce(self, event: object) -> None:
         """A front-end event to the fleet: persisted and applied at once, published at once or,
-        for a revision of a still-open submap, after :data:`OPEN_REVISION_HOLD_S`.
-
-        Why the hold: the front-end renders an open submap every 5 s (the paper's update
-        period) and most submaps close a second or two later (in the small demo 28 of the 36
-        that lived past 5 s closed within 2 s), so the open revision is mostly superseded by
-        the closed one before anyone could use it - about a third of a robot's grid bytes. A
-        held revision is in the store (resync serves it) and goes out if the submap is still
-        open when the hold ends; the close (or a newer revision) replaces it.
-        """
+        for a revision of a still-open submap, when the publish policy's hold ends
+        (``agent/runtime/publish.py``)."""
         if isinstance(event, SubmapUpdated) and event.submap.closed:
             return  # the front-end pairs the final revision with SubmapClosed: publish it once
         if (isinstance(event, SubmapUpdated) and not event.submap.closed
-                and not self._worth_sending(event.submap)):
-            self.open_revisions_unchanged += 1
+                and not self.publishing.worth_sending(event.submap)):
             return
         outs = event_messages(self.fleet, self.id, event, self.clock.now(), self._opened)
         if isinstance(event, SubmapUpdated | SubmapClosed):
-            sid = event.submap.id
-            self._last_cells[sid] = event.submap
-            if event.submap.closed:
-                self._last_cells.pop(sid, None)
-            held = self._held.pop(sid, None)
-            if held is not None:
-                self.open_revisions_superseded += 1
-            if not event.submap.closed and OPEN_REVISION_HOLD_S > 0:
+            self.publishing.produced(event.submap)
+            if self.publishing.should_hold(event.submap):
                 pending = []
                 for out in outs:  # stored and applied now (resync serves it), published later
                     pending.append((out, self._persist(out)))
                     self._apply(out.body)
-                self._held[sid] = (self.clock.now() + OPEN_REVISION_HOLD_S, pending)
+                self.publishing.hold(event.submap.id, self.clock.now(), pending)
                 return
         for out in outs:
             self._emit(out)
 
-    def _worth_sending(self, submap) -> bool:
-        """Does this open revision change enough cells since the last one produced?
-
-        A robot standing still renders the same cells every 5 s (one small-demo submap lived
-        53 s and was rendered 11 times); a revision that changes fewer than
-        :data:`MIN_CHANGED_CELLS` cells is not produced at all - not stored, not sent - since
-        the next revision or the close carries everything anyway."""
-        last = self._last_cells.get(submap.id)
-        if last is None or last.occupancy.shape != submap.occupancy.shape:
-            return True
-        changed = int(np.count_nonzero(last.occupancy != submap.occupancy)
-                      + np.count_nonzero(last.vertical != submap.vertical))
-        self.revision_changes.append(changed)
-        return changed >= MIN_CHANGED_CELLS
-
     def _release_held(self, force: bool = False) -> None:
         """Publish the held open-submap revisions whose hold is over (all with ``force``)."""
-        if not self._held:
-            return
-        now = self.clock.now()
-        for sid in [s for s, (due, _) in self._held.items() if force or due <= now]:
-            _, pending = self._held.pop(sid)
+        for pending in self.publishing.release(self.clock.now(), force):
             for out, data in pending:
                 self._publish(out, data)
-            self.open_revisions_published += 1
 
     def _persist(self, out: Outgoing, stamp: float | None = None) -> bytes:
         """Encode and store ``out`` (``stamp``: the envelope's, default now; a body stamp equal
         to it is not sent twice); returns the stored envelope, the bytes to publish."""
-        seq = storage.next_seq(self.store, self.id)
+        seq = int(self.store.next_seq(self.id))
         data = envelope.encode(out.body, sender=self.id, seq=seq,
                                stamp=self.clock.now() if stamp is None else stamp,
                                key=self.security.key)
-        storage.put(self.store, out.key, data, self._revision(out.body, seq))
+        self.store.put(out.key, self._revision(out.body, seq), data)
         return data
 
     def _publish(self, out: Outgoing, data: bytes) -> None:
         if isinstance(out.body, SubmapGrid):
-            data = self._live_grid_payload(out.body, data)
+            data = self.publishing.live_grid(out.body, data, frozenset(self.transport.members()),
+                                             self.transport.holding, self._grids_queued,
+                                             self.security.key)
         self.transport.publish(out.key, data, out.cls, replace=True)
         self._count_emitted(out, len(data))
-
-    def _live_grid_payload(self, grid: SubmapGrid, full_data: bytes) -> bytes:
-        """What goes on the wire for this grid revision: ``full_data`` (the stored envelope),
-        or a delta against the revision of the same submap published before it.
-
-        Why: an open submap is re-sent every few seconds and once more when it closes, each
-        revision mostly the cells of the one before; the delta sends about what changed
-        (``protocol.grid_delta``). The store keeps the full grid, so resync serves only full
-        grids, and a receiver that missed the base refuses the delta and gets the full grid
-        from resync. So a delta is sent only when the base has surely left this agent and
-        every peer reachable now was reachable then: the transport is not holding (peers are
-        reachable), no grid is waiting in its queue (a base still queued would be replaced by
-        its own delta and never arrive), and no member (re)joined since the base went out (a
-        robot back from a dropout missed it)."""
-        sid = grid.id
-        members = frozenset(self.transport.members())
-        published = self._live_grids.pop(sid, None)
-        if not grid.closed:  # a closed revision is the last: nothing will be a delta of it
-            self._live_grids[sid] = (grid.to_submap(), members)
-        if published is None or not self.cfg.budget.delta_grids:
-            return full_data
-        base, members_then = published
-        why = None
-        if self.transport.holding:
-            why = "holding"
-        elif self._grids_queued():
-            why = "queued"
-        elif not members <= members_then:
-            why = "joined"
-        try:
-            delta = None if why else grid_delta.make_delta(grid, base, GRID_ZSTD_LEVEL)
-            data = b"" if delta is None else envelope.encode_delta(full_data, delta,
-                                                                   key=self.security.key)
-        except Exception as err:  # noqa: BLE001 - a delta is an optimisation: never fatal
-            log.warning("%s: delta of grid %s failed, sent in full: %r", self.id, sid, err)
-            delta, why = None, "error"
-        if delta is None:
-            self.deltas["full"][why or "geometry"] += 1
-            return full_data
-        if len(data) >= len(full_data):
-            self.deltas["full"]["larger"] += 1
-            return full_data
-        self.deltas["sent"] += 1
-        self.deltas["bytes"] += len(data)
-        self.deltas["full_bytes"] += len(full_data)
-        return data
 
     def _grids_queued(self) -> bool:
         classes = self.transport.stats().get("classes", {})
@@ -400,8 +305,6 @@ class Agent:
     # --- receive path -----------------------------------------------------------------------
 
     def _reject(self, key: str, err: Exception) -> None:
-        reason = getattr(err, "reason", type(err).__name__)
-        self.rejects[reason] += 1
         self.reject_log.record_error(key, err)  # a summary line per interval, not per payload
 
     def _on_sample(self, key: str, payload: bytes) -> None:
@@ -436,7 +339,7 @@ class Agent:
             if full is None:
                 return
             payload, env = full
-        if storage.put(self.store, key, payload, env.revision):
+        if self.store.put(key, env.revision, payload):
             self._apply(env.body)
 
     def _resolve_delta(self, key: str, env) -> tuple[bytes, Any] | None:
@@ -460,7 +363,7 @@ class Agent:
             full_env = self.security.decode_stored(data, key)
         except grid_delta.DeltaError as err:
             if err.reason == "delta-base":
-                self.deltas["no_base"] += 1
+                self.publishing.deltas["no_base"] += 1
                 log.info("%s: %s; resync brings the full grid", self.id, err)
             else:
                 self._reject(key, DecodeError(err.reason, str(err), key))
@@ -470,7 +373,7 @@ class Agent:
             self._reject(key, DecodeError("delta-rebuild", str(err), key))
             self._ask_resync(env.sender)
             return None
-        self.deltas["resolved"] += 1
+        self.publishing.deltas["resolved"] += 1
         return data, full_env
 
     def _ask_resync(self, peer: str) -> None:
@@ -543,23 +446,12 @@ class Agent:
         log.info("%s: sensor source finished at t=%.1f", self.id, self.sensors_done_at)
 
     def _publish_pose(self, sid: SubmapId, local: np.ndarray) -> None:
-        """Send where the robot is, at most at the pose rate, and only if it moved (see
-        :data:`POSE_MIN_MOVE_M`) or :data:`POSE_HEARTBEAT_S` passed: in the small demo one
-        robot stands still for 53 of its 154 s, and an unchanged pose tells the fleet nothing
-        a heartbeat every few seconds does not.
-
-        No global pose: no receiver reads it (each agent composes its own estimate of the
-        submap's pose with ``pose``), and it was 40 of a pose message's 196 bytes."""
+        """Send where the robot is, when the publish policy says it is due (moved, or the
+        heartbeat). No global pose: no receiver reads it (each agent composes its own estimate
+        of the submap's pose with ``pose``)."""
         now = self.clock.now()
-        if self._last_pose is not None:
-            t, last_sid, last = self._last_pose
-            moved = float(np.hypot(*(local[:2] - last[:2])))
-            turned = abs(float(wrap_angle(local[2] - last[2])))
-            if (last_sid == sid and moved < POSE_MIN_MOVE_M and turned < POSE_MIN_TURN_RAD
-                    and now - t < POSE_HEARTBEAT_S):
-                self.poses_skipped += 1
-                return
-        self._last_pose = (now, sid, np.array(local, dtype=np.float64))
+        if not self.publishing.pose_due(sid, local, now):
+            return
         # the envelope's stamp is the pose's: the body then carries neither it nor the robot
         self._emit(robot_pose_message(self.fleet, self.id, sid, local, now), stamp=now)
 
@@ -656,12 +548,7 @@ class Agent:
         ts = self.transport.stats() if self.transport is not None else {}
         return {"transport": _jsonable(ts), "rejects": dict(self.rejects),
                 "applied": self.applied, "clock": self.clock.now(),
-                "open_revisions": {"published": self.open_revisions_published,
-                                   "superseded": self.open_revisions_superseded,
-                                   "unchanged": self.open_revisions_unchanged,
-                                   "changed_cells": self.revision_changes},
-                "delta_grids": {**self.deltas, "full": dict(self.deltas["full"])},
-                "poses_skipped": self.poses_skipped,
+                **self.publishing.stats(),
                 "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
                             sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}
