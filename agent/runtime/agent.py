@@ -1,19 +1,14 @@
-"""The agent process: every robot and the GCS run this, wiring sensors, front-end, store,
-transport, fleet graph and mapbuilder cycle together on one asyncio loop.
+"""The agent process every robot and the GCS run: sensors, front-end, store, transport, fleet
+graph and mapbuilder cycle wired on one asyncio loop (docs/agent.md).
 
-Paths through it:
-
-- produce (robots): sensor reading -> front-end events -> protocol messages -> **store** ->
-  transport publish -> fleet graph. Persisting first means a message the fleet may have seen is
-  never lost by a crash, and a restarted agent (even after SIGKILL) resumes from its store with
-  its envelope and submap sequence numbers continuing.
-- receive: Zenoh sample -> decode and validate (bad payloads counted and logged once per key and
-  reason, never applied) -> **store** (keeps the highest revision; duplicates are no-ops) ->
-  fleet graph. A delta grid (a revision sent against the one before, ``protocol.grid_delta``)
-  is first rebuilt into the full envelope its sender stored, so every store holds full grids.
-- cycle (1 Hz of clock time by default): optimise, (master) broadcast lockdowns for submaps that
-  moved, match in the time left, rebuild the map at a set rate or when queried.
-- queryables: ``agents/<id>/map`` (PNG or raw tiles), ``.../graph`` (JSON), ``.../digest``.
+- produce (robots): reading -> front-end events -> messages -> **store** -> publish (under the
+  publish policy, ``publish.py``) -> fleet graph. Persisting first means a crash (even SIGKILL)
+  loses nothing the fleet may have seen, and a restart resumes its sequence numbers.
+- receive: sample -> decode and validate (rejects counted, logged once per interval, never
+  applied) -> **store** (highest revision wins) -> fleet graph. A delta grid is first rebuilt
+  into the full envelope its sender stored, so every store holds full grids.
+- cycle (1 Hz of clock time): optimise, (master) lockdowns, match in the time left, map.
+- queryables: ``agents/<id>/map``, ``.../graph``, ``.../digest``.
 
 Slow work never runs on Zenoh's threads: the transport hands samples to this loop.
 """
@@ -46,7 +41,8 @@ from agent.runtime.codec import (
 from agent.runtime.cycle import CycleOptions, MapbuilderCycle
 from agent.runtime.fleet_graph import FleetGraph
 from agent.runtime.publish import PublishPolicy
-from agent.runtime.queries import graph_snapshot, render_map
+from agent.runtime.queries import graph_snapshot, jsonable, render_map
+from agent.runtime.sensing import SensorLoop, make_slam
 from agent.runtime.sources import open_source
 from agent.slam.events import SubmapClosed, SubmapUpdated
 from agent.store import Store
@@ -59,10 +55,6 @@ from protocol.submap import SubmapId
 
 log = logging.getLogger(__name__)
 
-#: wall seconds of sensor processing between yields to the event loop when running behind the
-#: clock, so sending and receiving never starve
-SLICE_S = 0.02
-TRAJECTORY_PERIOD_S = 1.0
 
 class Agent:
     """One fleet member. ``run()`` until ``stop()`` (or SIGTERM/SIGINT via :func:`run_agent`)."""
@@ -382,62 +374,21 @@ class Agent:
 
     # --- sensors ----------------------------------------------------------------------------
 
-    def _make_slam(self):
-        """The front-end, numbering submaps on from the highest this robot ever made (its store
-        says), so a restarted robot never reuses a submap id."""
-        from agent.slam import LocalSlam, LocalSlamOptions
-
-        slam = LocalSlam(robot=self.id, options=LocalSlamOptions(),
-                         datum=tuple(self.cfg.fleet.datum))
-        first = self._own_seq_floor + 1
-        if first > 0:
-            # LocalSlam has no first-sequence option yet; its open submap is numbered by
-            # ``_seq`` (see agent/slam/frontend.py), which nothing has used before the first
-            # reading, so renumbering here is safe. Asked the front-end owner for an option.
-            slam._seq = first
-            log.info("%s: resuming submap numbering at %d", self.id, first)
-        return slam
-
     async def _sensor_loop(self) -> None:
         source = open_source(self.cfg.sensors)
         if source is None:
             self.sensors_done = True
             return
-        self.slam = self._make_slam()
+        self.slam = make_slam(self.id, tuple(self.cfg.fleet.datum), self._own_seq_floor + 1)
+        rate = self.cfg.cycle.pose_rate_hz
         sim_paced = self.cfg.clock.kind == "sim" and self.cfg.sensors.source == "sim"
-        offset: float | None = 0.0 if sim_paced else None
-        resume_after = self.clock.now() if sim_paced else -np.inf
-        next_traj = -np.inf
-        next_pose = -np.inf
-        pose_period = (1.0 / self.cfg.cycle.pose_rate_hz if self.cfg.cycle.pose_rate_hz > 0
-                       else np.inf)
-        slice_start = time.perf_counter()
-        for reading in source:
-            if reading.stamp < resume_after - 0.05:
-                continue  # restarted mid-run: the robot's sensors were off while it was down
-            if offset is None:
-                offset = self.clock.now() - reading.stamp
-            due = reading.stamp + offset
-            if due > self.clock.now():
-                await self.clock.sleep_until(due)
-                slice_start = time.perf_counter()
-            elif time.perf_counter() - slice_start > SLICE_S:
-                await asyncio.sleep(0)  # behind the clock: still let the loop send and receive
-                slice_start = time.perf_counter()
-            if self._stop.is_set():
-                return
-            for event in self.slam.add(reading):
-                self._produce(event)
-            self._release_held()
-            if reading.stamp >= next_traj or reading.stamp >= next_pose:
-                sid, local = self.slam.current_pose()
-                if reading.stamp >= next_traj:
-                    self.trajectory.append((float(reading.stamp), sid.robot, int(sid.seq),
-                                            *map(float, local)))
-                    next_traj = reading.stamp + TRAJECTORY_PERIOD_S
-                if reading.stamp >= next_pose:
-                    self._publish_pose(sid, np.asarray(local, dtype=np.float64))
-                    next_pose = reading.stamp + pose_period
+        loop = SensorLoop(self.slam, self.clock, sim_paced=sim_paced,
+                          pose_period=1.0 / rate if rate > 0 else np.inf,
+                          produce=self._produce, after_reading=self._release_held,
+                          publish_pose=self._publish_pose, stopped=self._stop.is_set,
+                          trajectory=self.trajectory)
+        if not await loop.run(source):
+            return
         for event in self.slam.finish():  # close the last submap: no more scans will come
             self._produce(event)
         self._release_held(force=True)
@@ -546,7 +497,7 @@ class Agent:
 
     def stats(self) -> dict[str, Any]:
         ts = self.transport.stats() if self.transport is not None else {}
-        return {"transport": _jsonable(ts), "rejects": dict(self.rejects),
+        return {"transport": jsonable(ts), "rejects": dict(self.rejects),
                 "applied": self.applied, "clock": self.clock.now(),
                 **self.publishing.stats(),
                 "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
@@ -570,20 +521,6 @@ class Agent:
         tmp.write_text(json.dumps(self.summary()))
         tmp.replace(path)
         return path
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(getattr(k, "name", k)): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, int | float | str | bool) or x is None:
-        return x
-    if hasattr(x, "_asdict"):
-        return _jsonable(x._asdict())
-    if hasattr(x, "__dataclass_fields__"):
-        return _jsonable({k: getattr(x, k) for k in x.__dataclass_fields__})
-    return str(x)
 
 
 def run_agent(cfg: AgentConfig, agent_class: type[Agent] = Agent) -> int:

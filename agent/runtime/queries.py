@@ -108,3 +108,18 @@ def map_reply(gmap, params: dict[str, str]) -> bytes:
                               "channel": params.get("channel", "rgb"),
                               "data": z.compress(data.tobytes())}, use_bin_type=True)
     raise ValueError(f"format must be png or raw, got {fmt!r}")
+
+
+def jsonable(x: Any) -> Any:
+    """``x`` as plain JSON values (enum keys by name, named tuples and dataclasses as maps)."""
+    if isinstance(x, dict):
+        return {str(getattr(k, "name", k)): jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [jsonable(v) for v in x]
+    if isinstance(x, int | float | str | bool) or x is None:
+        return x
+    if hasattr(x, "_asdict"):
+        return jsonable(x._asdict())
+    if hasattr(x, "__dataclass_fields__"):
+        return jsonable({k: getattr(x, k) for k in x.__dataclass_fields__})
+    return str(x)

@@ -1,0 +1,91 @@
+"""A robot's sensor readings fed to its front-end on the agent's clock (docs/agent.md).
+
+Readings are due at their stamp plus an offset (0 for the simulator on a simulated clock, so
+every robot of a fleet runs on one time line; else the first reading's lag). Behind the clock,
+the loop still yields every :data:`SLICE_S` wall seconds so sending and receiving never
+starve. A restarted robot skips the readings of the time it was down.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.clock import Clock
+from protocol.submap import SubmapId
+
+log = logging.getLogger("agent.runtime.agent")
+
+#: wall seconds of sensor processing between yields to the event loop when running behind
+SLICE_S = 0.02
+#: robot seconds between the trajectory samples an agent records for its report
+TRAJECTORY_PERIOD_S = 1.0
+
+
+def make_slam(robot: str, datum: tuple[float, float], first_seq: int):
+    """The front-end, numbering submaps from ``first_seq`` (one past the highest this robot
+    ever made, from its store), so a restarted robot never reuses a submap id."""
+    from agent.slam import LocalSlam, LocalSlamOptions
+
+    slam = LocalSlam(robot=robot, options=LocalSlamOptions(), datum=datum)
+    if first_seq > 0:
+        # LocalSlam has no first-sequence option yet; its open submap is numbered by
+        # ``_seq`` (see agent/slam/frontend.py), which nothing has used before the first
+        # reading, so renumbering here is safe. Asked the front-end owner for an option.
+        slam._seq = first_seq
+        log.info("%s: resuming submap numbering at %d", robot, first_seq)
+    return slam
+
+
+@dataclass
+class SensorLoop:
+    """Feeds readings to ``slam``; events go to ``produce``, poses to ``publish_pose``."""
+
+    slam: object
+    clock: Clock
+    sim_paced: bool
+    pose_period: float
+    produce: Callable[[object], None]
+    after_reading: Callable[[], None]
+    publish_pose: Callable[[SubmapId, np.ndarray], None]
+    stopped: Callable[[], bool]
+    trajectory: list[tuple[float, str, int, float, float, float]] = field(default_factory=list)
+
+    async def run(self, source: Iterable) -> bool:
+        """Until the source ends (True) or ``stopped()`` (False)."""
+        offset: float | None = 0.0 if self.sim_paced else None
+        resume_after = self.clock.now() if self.sim_paced else -np.inf
+        next_traj = next_pose = -np.inf
+        slice_start = time.perf_counter()
+        for reading in source:
+            if reading.stamp < resume_after - 0.05:
+                continue  # restarted mid-run: the robot's sensors were off while it was down
+            if offset is None:
+                offset = self.clock.now() - reading.stamp
+            due = reading.stamp + offset
+            if due > self.clock.now():
+                await self.clock.sleep_until(due)
+                slice_start = time.perf_counter()
+            elif time.perf_counter() - slice_start > SLICE_S:
+                await asyncio.sleep(0)  # behind the clock: still let the loop send and receive
+                slice_start = time.perf_counter()
+            if self.stopped():
+                return False
+            for event in self.slam.add(reading):
+                self.produce(event)
+            self.after_reading()
+            if reading.stamp >= next_traj or reading.stamp >= next_pose:
+                sid, local = self.slam.current_pose()
+                if reading.stamp >= next_traj:
+                    self.trajectory.append((float(reading.stamp), sid.robot, int(sid.seq),
+                                            *map(float, local)))
+                    next_traj = reading.stamp + TRAJECTORY_PERIOD_S
+                if reading.stamp >= next_pose:
+                    self.publish_pose(sid, np.asarray(local, dtype=np.float64))
+                    next_pose = reading.stamp + self.pose_period
+        return True
