@@ -30,7 +30,7 @@ KEYS = ["wall_s", "realtime_factor", "sensors_finished_at_s", "ate_m", "ate_alig
 
 
 def run(argv: list[str]) -> dict[str, Any]:
-    from agent.runtime.demo import DemoOptions, run_demo
+    from agent.demo.demo import DemoOptions, run_demo
 
     ap = argparse.ArgumentParser(prog="magicmap bench demo")
     ap.add_argument("--scenario", default="small")

@@ -128,8 +128,8 @@ def _hostile(a, d: Path) -> dict:
     sys.path.insert(0, str(ROOT / "tests"))
     from fleet_support import host_config, seed_items, unique_fleet, wait_for, write_store
 
-    from agent.runtime.launcher import Fleet, free_ports
-    from agent.runtime.observer import FleetObserver
+    from agent.demo.launcher import Fleet, free_ports
+    from agent.demo.observer import FleetObserver
 
     fleet = unique_fleet("hb")
     ids, eps = ["gcs", "g2"], [f"tcp/127.0.0.1:{p}" for p in free_ports(2)]

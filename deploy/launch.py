@@ -11,7 +11,7 @@ docs/agent.md.
 
 import sys
 
-from agent.runtime.launcher import main
+from agent.demo.launcher import main
 
 if __name__ == "__main__":
     sys.exit(main())

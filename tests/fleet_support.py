@@ -1,6 +1,6 @@
 """Small fleets of real agent processes for the hostile, auth and load tests.
 
-Agents are started with the runtime's own launcher (``agent.runtime.launcher.Fleet``) from host
+Agents are started with the runtime's own launcher (``agent.demo.launcher.Fleet``) from host
 configs written here, on loopback TCP (or inside a namespace lab), with a unique fleet name and
 multicast scouting off so that runs side by side never meet.
 """

@@ -10,8 +10,8 @@ import pytest
 import zenoh
 from fleet_support import host_config, seed_items, unique_fleet, wait_for, write_store
 
-from agent.runtime.launcher import Fleet, free_ports
-from agent.runtime.observer import FleetObserver
+from agent.demo.launcher import Fleet, free_ports
+from agent.demo.observer import FleetObserver
 from agent.security import load_fleet_key, new_fleet_material
 from agent.security.material import openssl_path
 from agent.security.zenoh_security import apply_security, for_agent

@@ -13,8 +13,8 @@ import pytest
 from fleet_support import host_config, seed_items, unique_fleet, wait_for, write_store
 from netns_support import ROOT
 
-from agent.runtime.launcher import Fleet, free_ports
-from agent.runtime.observer import FleetObserver
+from agent.demo.launcher import Fleet, free_ports
+from agent.demo.observer import FleetObserver
 from protocol import envelope, keys
 from protocol.messages import Constraint
 

@@ -33,3 +33,12 @@ def test_no_module_of_protocol_imports_agent():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=ROOT, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_the_runtime_knows_nothing_of_the_demo_and_the_report_nothing_of_the_run():
+    runtime = {str(p.relative_to(ROOT)): sorted(m for m in _imports(p)
+                                                if m.startswith("agent.demo"))
+               for p in sorted((ROOT / "agent" / "runtime").rglob("*.py"))}
+    assert {k: v for k, v in runtime.items() if v} == {}
+    assert not any(m.startswith("agent.demo.demo")
+                   for m in _imports(ROOT / "agent" / "demo" / "report.py"))

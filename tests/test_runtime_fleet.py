@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from agent.runtime.demo import DemoOptions, run_demo
+from agent.demo.demo import DemoOptions, run_demo
 
 pytestmark = pytest.mark.slow
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from agent.cli import main
-from agent.runtime.launcher import Fleet, fleet_configs, free_ports, write_configs
+from agent.demo.launcher import Fleet, fleet_configs, free_ports, write_configs
 
 pytestmark = pytest.mark.slow
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import zstandard
 
+from agent.demo.report import decode_raw_map
 from agent.mapbuilder.builder import GlobalMap
 from agent.mapbuilder.builder.outputs import decode_png
 from agent.runtime.fleet_graph import FleetGraph, Prior, Relative
 from agent.runtime.queries import crop, graph_snapshot, map_reply
-from agent.runtime.report import decode_raw_map
 from protocol.submap import SubmapId
 
 

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from agent.config import ConfigError, parse_config
-from agent.runtime.demo import holdings_converged
-from agent.runtime.report import ate_split, gps_average_baseline
+from agent.eval.fleet import ate_split, gps_average_baseline, holdings_converged
 from agent.sensors import GpsFix
 from agent.transport import TransportOptions
 from protocol.messages import Digest

@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from agent.runtime.demo import DemoOptions, run_demo
+    from agent.demo.demo import DemoOptions, run_demo
 
     if args.faults is not None and not args.faults.is_file():
         print(f"magicmap demo: fault file {args.faults} not found", file=sys.stderr)
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, indent=2, default=str))
     else:
-        from agent.runtime.report import markdown
+        from agent.demo.report import markdown
 
         print(markdown(report))
     return 0

@@ -15,7 +15,7 @@ import sys
 import time
 
 from agent.config import ConfigError
-from agent.runtime.observer import add_connection_args, observer_from_args
+from agent.demo.observer import add_connection_args, observer_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:

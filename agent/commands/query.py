@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from agent.config import ConfigError
-from agent.runtime.observer import add_connection_args, observer_from_args
+from agent.demo.observer import add_connection_args, observer_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:

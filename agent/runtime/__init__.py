@@ -1,8 +1,8 @@
 """The agent process: configuration in, one asyncio loop wiring sensors, front-end, store,
 transport, fleet graph and mapbuilder cycle (see ``docs/agent.md``).
 
-``Agent(cfg).run()`` runs one fleet member; ``run_agent(cfg)`` does so until SIGTERM/SIGINT;
-``launcher.Fleet`` starts one process per host config.
+``Agent(cfg).run()`` runs one fleet member; ``run_agent(cfg)`` does so until SIGTERM/SIGINT.
+The demo harness (launcher, observer, report) is ``agent.demo``.
 """
 
 from agent.runtime.agent import Agent, run_agent

@@ -104,7 +104,7 @@ def percentiles(xs: list[float]) -> dict[str, float | None]:
 
 def disagreement(summaries: dict[str, dict | None], master: str) -> tuple[float, float]:
     """Largest (metres, radians) difference of any agent's submap poses from the master's."""
-    from agent.runtime.demo import max_disagreement
+    from agent.eval.fleet import max_disagreement
 
     graphs = {a: (s or {}).get("graph") for a, s in summaries.items()}
     return max_disagreement(graphs, master)

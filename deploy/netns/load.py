@@ -161,8 +161,8 @@ def run_load(opts: LoadOptions, run_dir: Path, progress=None) -> dict[str, Any]:
 
     from agent.clock import SimClock
     from agent.config import dump_config, parse_config
-    from agent.runtime.launcher import free_ports
-    from agent.runtime.observer import FleetObserver
+    from agent.demo.launcher import free_ports
+    from agent.demo.observer import FleetObserver
     from deploy.netns import analysis
     from deploy.netns.lab import repo_root
 

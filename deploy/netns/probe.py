@@ -6,7 +6,7 @@ Runs in the lab's observer host (the test process itself stays in the machine's 
 cannot reach lab addresses). Each line: wall time and, per agent, its compact digest (hash,
 count) and graph counts (submaps, closed submaps, constraints, lockdowns, sensors_done), or null
 when it did not answer. Reads nothing and declares nothing the fleet could mistake for a member
-(``agent.runtime.observer.FleetObserver``). Stops after ``--seconds`` or when stdin closes.
+(``agent.demo.observer.FleetObserver``). Stops after ``--seconds`` or when stdin closes.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-from agent.runtime.observer import FleetObserver
+from agent.demo.observer import FleetObserver
 
 
 def _agent_state(obs: FleetObserver, agent: str, timeout_s: float) -> dict | None:

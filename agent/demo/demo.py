@@ -6,7 +6,7 @@ cross-talk), starts one ``magicmap agent`` process per host, prints a progress l
 robots map, waits until every agent holds the same items and agrees with the master, reads each
 agent's end state over Zenoh (``digest`` and ``graph`` queryables; the map from the GCS), stops
 the agents (each writes its summary: traffic, cycle times, trajectory) and writes ``map.png``,
-``report.md`` and ``report.json`` (see :mod:`agent.runtime.report`).
+``report.md`` and ``report.json`` (see :mod:`agent.demo.report`).
 """
 
 from __future__ import annotations
@@ -21,8 +21,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from agent.runtime.launcher import Fleet, fleet_configs, free_ports, write_configs
-from agent.runtime.observer import FleetObserver
+from agent.demo import report as rep
+from agent.demo.launcher import Fleet, fleet_configs, free_ports, write_configs
+from agent.demo.observer import FleetObserver
+from agent.eval.fleet import holdings_converged, max_disagreement
 
 #: default real-time factors: the small fleet has 3 front-ends on 2 cores, phase2 has 7
 DEFAULT_SCALE = {"small": 3.0, "phase2": 1.0}
@@ -152,48 +154,6 @@ def make_run_dir(runs: Path) -> Path:
     return d
 
 
-def holdings_converged(first, others: list, last) -> bool:
-    """Did every other agent hold everything in the master's ``first`` full digest, and the
-    master's ``last`` (read after the others) everything any other agent held (revisions
-    included)? ``None`` (no answer) is never converged."""
-    if first is None or last is None or any(d is None for d in others):
-        return False
-    m1, m2 = dict(first.entries or {}), dict(last.entries or {})
-    for d in others:
-        e = dict(d.entries or {})
-        if any(e.get(k, -1) < r for k, r in m1.items()):
-            return False
-        if any(m2.get(k, -1) < r for k, r in e.items()):
-            return False
-    return True
-
-
-def max_disagreement(graphs: dict[str, dict | None], master: str) -> tuple[float, float]:
-    """Largest translation (m) and rotation (rad) difference between any agent's submap poses
-    and the master's, over the submaps both hold."""
-    import numpy as np
-
-    from agent.geometry import wrap_angle
-
-    ref = graphs.get(master)
-    if not ref:
-        return float("nan"), float("nan")
-    mp = {(n["robot"], n["seq"]): n["pose"] for n in ref["nodes"]}
-    worst_t, worst_r = 0.0, 0.0
-    for aid, g in graphs.items():
-        if aid == master or not g:
-            continue
-        common = [(n["pose"], mp[(n["robot"], n["seq"])]) for n in g["nodes"]
-                  if (n["robot"], n["seq"]) in mp]
-        if not common:
-            continue
-        a = np.array([c[0] for c in common])
-        b = np.array([c[1] for c in common])
-        worst_t = max(worst_t, float(np.max(np.hypot(*(a[:, :2] - b[:, :2]).T))))
-        worst_r = max(worst_r, float(np.max(np.abs(wrap_angle(a[:, 2] - b[:, 2])))))
-    return worst_t, worst_r
-
-
 def observe(obs: FleetObserver, agents: list[str], now: float, full: bool = False
             ) -> FleetState:
     """Counts (or, with ``full``, whole graphs) and compact digests of every agent."""
@@ -218,7 +178,6 @@ def _base36(n: int) -> str:
 def run_demo(opts: DemoOptions) -> dict[str, Any]:
     """Run the fleet to its end state and return the report (also written to the run dir)."""
     from agent.clock import SimClock
-    from agent.runtime import report as rep
     from agent.sim import load_scenario
 
     say = opts.progress or (lambda s: print(s, file=sys.stderr, flush=True))

@@ -36,7 +36,13 @@ import msgpack
 import numpy as np
 import zstandard
 
-from agent.geometry import compose
+from agent.eval.fleet import (
+    ate,
+    ate_split,
+    estimated_trajectories,
+    gps_average_baseline,
+    max_disagreement,
+)
 
 
 def decode_raw_map(raw: bytes | None):
@@ -57,39 +63,6 @@ def decode_raw_map(raw: bytes | None):
     return GlobalMap(r=np.ascontiguousarray(r), g=np.ascontiguousarray(g),
                      b=np.ascontiguousarray(b), origin=tuple(d["origin"]),
                      resolution=float(d["resolution"]))
-
-
-def estimated_trajectories(summaries: dict[str, Any], master_graph: dict | None
-                           ) -> dict[str, np.ndarray]:
-    """Per robot ``(n, 4)`` of ``stamp, x, y, theta`` in the fleet frame, from its own
-    trajectory log and the master's final submap poses (samples in unknown submaps dropped)."""
-    if not master_graph:
-        return {}
-    poses = {(n["robot"], n["seq"]): n["pose"] for n in master_graph["nodes"]}
-    out = {}
-    for aid, s in summaries.items():
-        if not s or not s.get("trajectory"):
-            continue
-        rows = [r for r in s["trajectory"] if (r[1], r[2]) in poses]
-        if not rows:
-            continue
-        base = np.array([poses[(r[1], r[2])] for r in rows], dtype=np.float64)
-        local = np.array([r[3:6] for r in rows], dtype=np.float64)
-        glob = compose(base, local)
-        out[aid] = np.column_stack([np.array([r[0] for r in rows]), glob])
-    return out
-
-
-def ate(est: dict[str, np.ndarray], ground_truth, align: bool = False
-        ) -> tuple[float, dict[str, float]]:
-    """Fleet ATE (RMS, m) and each robot's, via ``agent.eval.trajectory.fleet_ate``."""
-    from agent.eval.trajectory import fleet_ate
-
-    if not est:
-        return float("nan"), {}
-    whole, per = fleet_ate({r: (tr[:, 0], tr[:, 1:4]) for r, tr in est.items()},
-                           ground_truth, align=align)
-    return whole.rmse, {r: v.rmse for r, v in per.items()}
 
 
 def baseline_without_loop_closures(store_path: Path, summaries: dict, ground_truth
@@ -154,56 +127,6 @@ def simulated_truth(scenario, seed: int, duration: float, fixes: dict | None = N
     return sim.ground_truth
 
 
-def gps_average_baseline(fixes: dict, ground_truth, datum, max_hdop: float = 1.5,
-                         min_satellites: int = 8) -> dict[str, Any]:
-    """What GPS alone can do on this run's own data: a map of perfect shape (the true paths)
-    placed by the mean error of every fix that passes the front-end's quality thresholds
-    (HDOP, satellites; paper: filtered when HDOP > 1.5 or fewer than 8 satellites). Its ATE is
-    the length of that mean error: the GPS bias left after averaging all the fixes there are,
-    which no weighting of the same priors can beat on average."""
-    errs = []
-    per = {}
-    for robot, fx in fixes.items():
-        good = [f for f in fx if f.fix and f.hdop <= max_hdop and f.satellites >= min_satellites
-                and np.isfinite(f.easting) and np.isfinite(f.northing)]
-        if not good:
-            continue
-        st = np.array([f.stamp for f in good])
-        meas = np.array([[f.easting - datum[0], f.northing - datum[1]] for f in good])
-        e = meas - ground_truth.pose(robot, st)[:, :2]
-        errs.append(e)
-        per[robot] = {"fixes": len(good), "seconds": float(st.max() - st.min()),
-                      "mean_error_m": float(np.hypot(*e.mean(axis=0)))}
-    if not errs:
-        return {"ate_m": None, "robots": per}
-    mean = np.concatenate(errs).mean(axis=0)
-    return {"ate_m": float(np.hypot(*mean)), "mean_error": [float(v) for v in mean],
-            "robots": per}
-
-
-def ate_split(est: dict[str, np.ndarray], ground_truth) -> dict[str, Any]:
-    """The ATE split into a common offset (the mean position error), the rotation of the best
-    rigid fit, and what is left after removing the offset alone (rotation + per-robot error)."""
-    from agent.eval.trajectory import align_se2
-    from agent.geometry import wrap_angle
-
-    if not est:
-        return {}
-    e = np.concatenate([tr[:, 1:4] for tr in est.values()])
-    t = np.concatenate([ground_truth.pose(r, tr[:, 0]) for r, tr in est.items()])
-    d = e[:, :2] - t[:, :2]
-    off = d.mean(axis=0)
-    rigid = align_se2(e, t)
-    per = {r: [float(v) for v in (tr[:, 1:3] - ground_truth.pose(r, tr[:, 0])[:, :2]).mean(0)]
-           for r, tr in est.items()}
-    return {"offset_m": float(np.hypot(*off)), "offset": [float(v) for v in off],
-            "after_offset_m": float(np.sqrt(np.mean(np.sum((d - off) ** 2, axis=1)))),
-            "rotation_deg": float(np.rad2deg(wrap_angle(rigid[2]))),
-            "heading_error_deg": float(np.rad2deg(np.angle(np.mean(np.exp(
-                1j * wrap_angle(e[:, 2] - t[:, 2])))))),
-            "mean_error_per_robot": per}
-
-
 def _timing(values: list[float]) -> dict[str, float]:
     if not values:
         return {"median": 0.0, "p95": 0.0, "max": 0.0, "cycles": 0}
@@ -212,39 +135,21 @@ def _timing(values: list[float]) -> dict[str, float]:
             "max": float(a.max()), "cycles": len(values)}
 
 
-def build_report(*, scenario, seed: int, robots: list[str], master: str, duration: float,
-                 scale: float, wall_s: float, final, held: dict, summaries: dict,
-                 raw_map: bytes | None, faults, exit_codes: dict,
-                 converged_at: float | None, run_dir: Path,
-                 recovery: list | None = None, surveyed_start: bool = False
-                 ) -> dict[str, Any]:
-    from agent.runtime.demo import max_disagreement
-
-    fixes: dict = {}
-    gt = simulated_truth(scenario, seed, duration, fixes)
-    graphs = final.graphs
-    mg = graphs.get(master)
-    dt, dr = max_disagreement(graphs, master)
-    est = estimated_trajectories(summaries, mg)
-    ate_all, ate_per = ate(est, gt)
-    ate_aligned, _ = ate(est, gt, align=True)
-    # share of each robot's trajectory the master could place (a robot with no GPS fix and no
-    # loop closure to the rest stays unplaced, and its samples are not in the ATE)
-    coverage = {a: (len(est[a]) / len(s["trajectory"]) if a in est and s["trajectory"] else 0.0)
-                for a, s in summaries.items() if s and a in robots}
-    master_store = Path(run_dir) / "store" / f"{master}.sqlite"
-    ate_no_loops = baseline_without_loop_closures(master_store, summaries, gt)
-    gmap = decode_raw_map(raw_map)
-    # completeness: equal full digests, and each agent's missing items named
-    entries = held  # agent -> key -> revision, at the end state (or from the stores)
+def completeness(held: dict[str, dict[str, int] | None]
+                 ) -> tuple[dict[str, int], dict[str, list[str]]]:
+    """Every item any agent holds (key -> highest revision) and, per agent, what it lacks of
+    them (``held``: agent -> key -> revision at the end state, or from the stores)."""
     union: dict[str, int] = {}
-    for e in entries.values():
+    for e in held.values():
         for k, v in (e or {}).items():
             union[k] = max(v, union.get(k, -1))
     missing = {a: (sorted(k for k, v in union.items() if (e or {}).get(k, -1) < v)
-                   if e is not None else ["(no digest)"]) for a, e in entries.items()}
-    complete = all(not m for m in missing.values())
-    # traffic per robot per second of robot time, by class
+                   if e is not None else ["(no digest)"]) for a, e in held.items()}
+    return union, missing
+
+
+def traffic_per_agent(summaries: dict, duration: float) -> dict[str, dict[str, Any]]:
+    """Each agent's traffic per robot second mapped, by class, key kind and cause."""
     traffic = {}
     for aid, s in summaries.items():
         if not s:
@@ -279,7 +184,11 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                         # grids sent as deltas, and poses a still robot did not send
                         "delta_grids": s["stats"].get("delta_grids", {}),
                         "poses_skipped": s["stats"].get("poses_skipped", 0)}
-    kbps = max((traffic[r]["kbit_per_s"] for r in robots if r in traffic), default=float("nan"))
+    return traffic
+
+
+def cycle_timings(summaries: dict) -> dict[str, dict[str, Any]]:
+    """Each agent's optimiser, matcher and builder time per cycle, and what its cycles did."""
     timings = {}
     for aid, s in summaries.items():
         if not s:
@@ -293,6 +202,35 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
             "matches_accepted": sum(c["matches"] for c in cyc),
             "lockdowns_sent": sum(c["lockdowns"] for c in cyc),
         }
+    return timings
+
+
+def build_report(*, scenario, seed: int, robots: list[str], master: str, duration: float,
+                 scale: float, wall_s: float, final, held: dict, summaries: dict,
+                 raw_map: bytes | None, faults, exit_codes: dict,
+                 converged_at: float | None, run_dir: Path,
+                 recovery: list | None = None, surveyed_start: bool = False
+                 ) -> dict[str, Any]:
+    fixes: dict = {}
+    gt = simulated_truth(scenario, seed, duration, fixes)
+    graphs = final.graphs
+    mg = graphs.get(master)
+    dt, dr = max_disagreement(graphs, master)
+    est = estimated_trajectories(summaries, mg)
+    ate_all, ate_per = ate(est, gt)
+    ate_aligned, _ = ate(est, gt, align=True)
+    # share of each robot's trajectory the master could place (a robot with no GPS fix and no
+    # loop closure to the rest stays unplaced, and its samples are not in the ATE)
+    coverage = {a: (len(est[a]) / len(s["trajectory"]) if a in est and s["trajectory"] else 0.0)
+                for a, s in summaries.items() if s and a in robots}
+    master_store = Path(run_dir) / "store" / f"{master}.sqlite"
+    ate_no_loops = baseline_without_loop_closures(master_store, summaries, gt)
+    gmap = decode_raw_map(raw_map)
+    union, missing = completeness(held)
+    complete = all(not m for m in missing.values())
+    traffic = traffic_per_agent(summaries, duration)
+    kbps = max((traffic[r]["kbit_per_s"] for r in robots if r in traffic), default=float("nan"))
+    timings = cycle_timings(summaries)
     rejects = {a: s["stats"]["rejects"] for a, s in summaries.items() if s}
     # clock time at which each robot had processed its last reading: later than the run's
     # length means the machine could not keep up with the clock scale
