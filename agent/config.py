@@ -37,6 +37,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from gcs_master.lockdown import LOCKDOWN_ROTATION_DEG, LOCKDOWN_TRANSLATION_M
+
 _NAME = re.compile(r"^[A-Za-z0-9_\-.:@+]{1,64}$")  # one Zenoh key chunk, as protocol.keys
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 
@@ -191,8 +193,8 @@ class ClockConfig(_Section):
 class MasterConfig(_Section):
     """The master's lockdown policy (only read when ``agent.master`` is true)."""
 
-    lockdown_translation_m: float = Field(default=0.05, gt=0)
-    lockdown_rotation_deg: float = Field(default=0.5, gt=0)
+    lockdown_translation_m: float = Field(default=LOCKDOWN_TRANSLATION_M, gt=0)
+    lockdown_rotation_deg: float = Field(default=LOCKDOWN_ROTATION_DEG, gt=0)
 
 
 class ResyncConfig(_Section):

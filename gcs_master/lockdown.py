@@ -16,11 +16,16 @@ import numpy as np
 
 from agent.geometry import wrap_angle
 
+#: the master re-locks a submap whose pose moved more than this (the one source of these
+#: defaults: the agent config and the demo read them from here)
+LOCKDOWN_TRANSLATION_M = 0.05
+LOCKDOWN_ROTATION_DEG = 0.5
+
 
 @dataclass(frozen=True, slots=True)
 class LockdownOptions:
-    translation_m: float = 0.05
-    rotation_rad: float = float(np.deg2rad(0.5))
+    translation_m: float = LOCKDOWN_TRANSLATION_M
+    rotation_rad: float = float(np.deg2rad(LOCKDOWN_ROTATION_DEG))
 
 
 @dataclass(slots=True)

@@ -25,6 +25,7 @@ from agent.demo import report as rep
 from agent.demo.launcher import Fleet, fleet_configs, free_ports, write_configs
 from agent.demo.observer import FleetObserver
 from agent.eval.fleet import holdings_converged, max_disagreement
+from gcs_master.lockdown import LOCKDOWN_ROTATION_DEG, LOCKDOWN_TRANSLATION_M
 
 #: default real-time factors: the small fleet has 3 front-ends on 2 cores, phase2 has 7
 DEFAULT_SCALE = {"small": 3.0, "phase2": 1.0}
@@ -51,8 +52,8 @@ class DemoOptions:
     """Most clock seconds to wait, after the robots have processed their last readings, for
     every agent to hold every item."""
     wall_limit_s: float = 600.0
-    lockdown_translation_m: float = 0.05
-    lockdown_rotation_deg: float = 0.5
+    lockdown_translation_m: float = LOCKDOWN_TRANSLATION_M
+    lockdown_rotation_deg: float = LOCKDOWN_ROTATION_DEG
     surveyed_start: bool = False
     """Fix each robot's first submap at its true staging pose with an operator constraint
     (the paper's HMI "ground truth" input; 5 cm, 1 deg): a surveyed start point, an option
