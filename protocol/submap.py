@@ -25,9 +25,15 @@ from numpy.typing import NDArray
 
 FREE = 0
 UNKNOWN = 128
-OCCUPIED = 255
-OCCUPIED_THRESHOLD = 160  # R above this counts as an obstacle (p > ~0.63)
+OCCUPIED = 255  # the value an occupied cell is written with
+OCCUPIED_THRESHOLD = 160  # R above this counts as an obstacle (p > ~0.63): see is_occupied
 FREE_THRESHOLD = 96  # R below this counts as free (p < ~0.38)
+
+
+def is_occupied(occupancy: NDArray[np.uint8], threshold: int = OCCUPIED_THRESHOLD
+                ) -> NDArray[np.bool_]:
+    """The agent's obstacle rule: cells whose R exceeds ``threshold`` (strictly)."""
+    return occupancy > threshold
 
 
 class SubmapId(NamedTuple):
@@ -76,7 +82,7 @@ class Submap:
 
     def occupied_points(self, threshold: int = OCCUPIED_THRESHOLD) -> NDArray[np.float64]:
         """Local-frame centres ``(N, 2)`` of the cells whose R exceeds ``threshold``."""
-        rows, cols = np.nonzero(self.occupancy > threshold)
+        rows, cols = np.nonzero(is_occupied(self.occupancy, threshold))
         x = self.origin[0] + (cols + 0.5) * self.resolution
         y = self.origin[1] + (rows + 0.5) * self.resolution
         return np.stack([x, y], axis=-1)

@@ -22,11 +22,15 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.signal import fftconvolve
 
-OCCUPIED = 192
-"""uint8 occupancy at or above this counts as occupied (Submap: 255 occupied, 128 unknown)."""
+SCORED_OCCUPIED = 192
+"""The scoring rule: uint8 occupancy at or above this is scored as occupied. Stricter than
+the agent's obstacle rule (``protocol.submap.is_occupied``: R > 160, which the matcher and
+builder use) so that a fused cell counts as a wall only when the map is fairly sure of it;
+``protocol.submap.OCCUPIED`` (255) is the value an occupied cell is written with."""
 
 
-def occupied_mask(occupancy: NDArray, threshold: int = OCCUPIED) -> NDArray[np.bool_]:
+def scored_occupied(occupancy: NDArray, threshold: int = SCORED_OCCUPIED) -> NDArray[np.bool_]:
+    """Cells scored as occupied (a boolean array is taken as it is)."""
     a = np.asarray(occupancy)
     return a if a.dtype == bool else a >= threshold
 
@@ -69,13 +73,13 @@ class MapQuality:
 def map_quality(estimated: NDArray, origin, resolution: float, truth: NDArray,
                 truth_resolution: float = 0.1, truth_origin=(0.0, 0.0),
                 tolerance: float = 0.2, truth_mask: NDArray | None = None,
-                threshold: int = OCCUPIED) -> MapQuality:
+                threshold: int = SCORED_OCCUPIED) -> MapQuality:
     """Precision and recall of the estimated map's occupied cells (see module docstring).
 
     ``truth_mask`` (same shape as ``truth``) limits recall to those true cells, e.g. the
     simulator's ``seen`` raster."""
-    est = occupied_mask(estimated, threshold)
-    tru = occupied_mask(truth, threshold)
+    est = scored_occupied(estimated, threshold)
+    tru = scored_occupied(truth, threshold)
     if truth_mask is not None:
         if truth_mask.shape != tru.shape:
             raise ValueError(f"truth_mask shape {truth_mask.shape} != truth {tru.shape}")
@@ -125,7 +129,7 @@ def feature_errors(estimated: NDArray, origin, resolution: float, truth: NDArray
                    features: NDArray, truth_resolution: float = 0.1,
                    truth_origin=(0.0, 0.0), window: float = 2.5, search: float = 2.0,
                    min_cells: int = 12, unique: float = 0.5, ambiguity: float = 0.8,
-                   threshold: int = OCCUPIED) -> FeatureErrors:
+                   threshold: int = SCORED_OCCUPIED) -> FeatureErrors:
     """Locate each true feature ``(F, 2)`` in the estimated map (see module docstring).
 
     The estimated map is resampled onto the truth grid around each feature; a feature counts as
@@ -133,8 +137,8 @@ def feature_errors(estimated: NDArray, origin, resolution: float, truth: NDArray
     best correlation explains at least a third of the true neighbourhood, and no shift more
     than ``unique`` metres from the best scores ``ambiguity`` of it or more (a feature that
     cannot be told from its neighbour is not distinct in this map)."""
-    est = occupied_mask(estimated, threshold)
-    tru = occupied_mask(truth, threshold)
+    est = scored_occupied(estimated, threshold)
+    tru = scored_occupied(truth, threshold)
     res = truth_resolution
     w, s = int(round(window / res)), int(round(search / res))
     # Offsets of a (2(w+s)+1)^2 neighbourhood on the truth grid, shared by every feature.

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from protocol.submap import Submap
+from protocol.submap import Submap, is_occupied
 
 LIKELIHOOD_MAX = 255
 
@@ -35,7 +35,7 @@ class LikelihoodGrid:
 
 
 def occupied_mask(submap: Submap, threshold: int) -> NDArray[np.bool_]:
-    return submap.occupancy > threshold
+    return is_occupied(submap.occupancy, threshold)
 
 
 def obstacle_distance(target: Submap, threshold: int) -> NDArray[np.float64] | None:
