@@ -4,7 +4,7 @@ beside the NumPy reference, an incremental rebuild after 10 submaps move, and th
 
 Submaps: the ``phase2`` scenario's world (200 m x 160 m) scanned along its seven robots' true
 routes every 4 m (the front-end closes a submap after 4 m) by the builder's synthetic 270-degree
-20 m scanner (``agent.mapbuilder.builder.synthetic``), topped up to 1000 with random-walk
+20 m scanner (``tests.support.synthetic_maps``), topped up to 1000 with random-walk
 submaps in the same world; a synthetic world when the simulator is not there.
 
     magicmap bench [--json] [--record] builder [--submaps N] [--repeats R] [--quick]
@@ -22,13 +22,13 @@ from typing import Any
 import numpy as np
 
 from agent.mapbuilder.builder import BuilderOptions, MapBuilder
-from agent.mapbuilder.builder.synthetic import (
+from protocol.submap import Submap, SubmapId
+from tests.support.synthetic_maps import (
     World,
     make_world,
     random_walk_poses,
     scan_submap,
 )
-from protocol.submap import Submap, SubmapId
 
 PAPER_FULL_MS = 120.0  # 1000 typical submaps on an entry-level GPU (paper, III-D-2)
 PAPER_PHASE2_MS = 87.0

@@ -2,7 +2,7 @@
 
 Submap pairs come from a simulator scenario (``--scenario``, default ``phase2``; the world raster
 and every robot's true route from ``agent.sim``), cut into 4 m submaps by ray casting the laser
-into the world (``agent.mapbuilder.matcher.synthetic``), plus a corridor world for self-similar
+into the world (``tests.support.synthetic_scans``), plus a corridor world for self-similar
 pairs. Every submap sits in a pose graph with odometry constraints between consecutive submaps
 and GPS-like priors (1 m, 3 deg), like the agent's; each pair is matched with the graph's prior
 and validated against that graph.
@@ -32,15 +32,15 @@ from agent.mapbuilder.matcher.likelihood import source_points
 from agent.mapbuilder.matcher.matcher import SubmapMatcher
 from agent.mapbuilder.matcher.options import MatcherOptions
 from agent.mapbuilder.matcher.prior import index_graph, relative_pose_prior
-from agent.mapbuilder.matcher.synthetic import (
+from agent.mapbuilder.matcher.validation import MatchValidator, RejectionCounts
+from benchmarks.common import machine, median_time
+from protocol.submap import UNKNOWN, Submap, SubmapId
+from tests.support.synthetic_scans import (
     World,
     build_submap,
     make_corridor_world,
     make_world,
 )
-from agent.mapbuilder.matcher.validation import MatchValidator, RejectionCounts
-from benchmarks.common import machine, median_time
-from protocol.submap import UNKNOWN, Submap, SubmapId
 
 PAPER_CORRELATIONS_PER_S = 200_000  # NVIDIA 9600 GT (paper III-D-3)
 TARGET_CORRELATIONS_PER_S = 500_000
@@ -61,7 +61,7 @@ def _scene(name: str, seed: int) -> tuple[World, dict[str, np.ndarray], str]:
         world = make_world(seed)
         rng = np.random.default_rng(seed)
         routes = {}
-        from agent.mapbuilder.matcher.synthetic import free_start, straight_path
+        from tests.support.synthetic_scans import free_start, straight_path
         for k in range(4):
             legs = [straight_path(free_start(world, rng, length_m=12.0), 12.0, 0.1)
                     for _ in range(3)]

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from agent.mapbuilder.builder import BuilderOptions, MapBuilder
-from agent.mapbuilder.builder.synthetic import make_submaps, make_world
 from protocol.submap import Submap, SubmapId
+from tests.support.synthetic_maps import make_submaps, make_world
 
 
 @pytest.fixture(scope="module")

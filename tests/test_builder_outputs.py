@@ -18,7 +18,7 @@ from agent.mapbuilder.builder.outputs import (
     write_npz,
     write_png,
 )
-from agent.mapbuilder.builder.synthetic import make_submaps, make_world
+from tests.support.synthetic_maps import make_submaps, make_world
 
 
 @pytest.fixture(scope="module")

@@ -15,14 +15,14 @@ from agent.mapbuilder.matcher import (
     correlate_numpy,
 )
 from agent.mapbuilder.matcher.likelihood import source_points
-from agent.mapbuilder.matcher.synthetic import (
+from protocol.submap import SubmapId
+from tests.support.synthetic_scans import (
     Laser,
     build_submap,
     free_start,
     make_world,
     straight_path,
 )
-from protocol.submap import SubmapId
 
 # a 271-beam laser keeps the test submaps realistic and twice as quick to ray cast
 _build = partial(build_submap, laser=Laser(beams=271))

@@ -16,16 +16,16 @@ from agent.mapbuilder.matcher.prior import (
     path_prior,
     relative_pose_prior,
 )
-from agent.mapbuilder.matcher.synthetic import (
+from agent.mapbuilder.matcher.validation import MatchValidator
+from agent.mapbuilder.optimizer import PoseGraph
+from protocol.submap import SubmapId
+from tests.support.synthetic_scans import (
     Laser,
     build_submap,
     free_start,
     make_world,
     straight_path,
 )
-from agent.mapbuilder.matcher.validation import MatchValidator
-from agent.mapbuilder.optimizer import PoseGraph
-from protocol.submap import SubmapId
 
 # a 271-beam laser keeps the test submaps realistic and twice as quick to ray cast
 _build = partial(build_submap, laser=Laser(beams=271))

@@ -13,7 +13,8 @@ from agent.mapbuilder.matcher.branch_bound import BranchAndBound, exhaustive_bes
 from agent.mapbuilder.matcher.gaussian import PosePrior
 from agent.mapbuilder.matcher.likelihood import build_likelihood, source_points
 from agent.mapbuilder.matcher.matcher import SubmapMatcher
-from agent.mapbuilder.matcher.synthetic import (
+from protocol.submap import SubmapId
+from tests.support.synthetic_scans import (
     Laser,
     build_submap,
     free_start,
@@ -21,7 +22,6 @@ from agent.mapbuilder.matcher.synthetic import (
     make_world,
     straight_path,
 )
-from protocol.submap import SubmapId
 
 # a 271-beam laser keeps the test submaps realistic and twice as quick to ray cast
 _build = partial(build_submap, laser=Laser(beams=271))

@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 
 from agent.geometry import compose, inverse, relative
-from agent.mapbuilder.matcher.synthetic import build_submap, free_start, make_world, straight_path
 from agent.replay.consistency import Overlay, overlay
 from protocol.submap import SubmapId
+from tests.support.synthetic_scans import build_submap, free_start, make_world, straight_path
 
 
 def _pair():

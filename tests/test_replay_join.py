@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from agent.geometry import compose, relative
-from agent.mapbuilder.matcher.synthetic import build_submap, free_start, make_world, straight_path
 from agent.replay import ReplayPipeline
 from agent.slam import OdometryConstraint, SubmapClosed
 from protocol.submap import SubmapId
+from tests.support.synthetic_scans import build_submap, free_start, make_world, straight_path
 
 
 def _events(world, starts, robot, seed):

@@ -6,7 +6,7 @@ the fleet-wide pose graph and its optimiser cycle, and the master's lockdowns. S
 here is the runtime's own :class:`agent.runtime.agent.Agent` with its sensor loop replaced by a
 **synthetic route** (:class:`SyntheticRoute`): every ``submap_period_s`` it opens a submap,
 publishes an open revision half-way and the closed one at the end (ray-cast crops of a shared
-synthetic world, ``agent.mapbuilder.builder.synthetic``), an odometry constraint to the next
+synthetic world, ``tests.support.synthetic_maps``), an odometry constraint to the next
 submap and a GPS prior (true pose plus noise), and its pose once a second - the same message
 mix, sizes and rates as a robot of the ``small`` demo, at no front-end cost. The GCS is the
 unmodified agent. Everything goes over real loopback Zenoh between separate processes.
@@ -49,8 +49,8 @@ class SyntheticRoute:
 
     def events(self, duration_s: float) -> Iterator[tuple[float, object, tuple]]:
         """``(stamp, event, (sid, local_pose))`` in stamp order for ``duration_s`` seconds."""
-        from agent.mapbuilder.builder.synthetic import make_world, random_walk_poses, scan_submap
         from agent.slam.events import GpsPrior, OdometryConstraint, SubmapClosed, SubmapUpdated
+        from tests.support.synthetic_maps import make_world, random_walk_poses, scan_submap
 
         world = make_world(*WORLD_M, seed=self.world_seed)
         seed = int.from_bytes(hashlib.blake2b(self.robot.encode(), digest_size=4).digest(), "big")
