@@ -37,6 +37,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from agent.validation import format_errors
 from gcs_master.lockdown import LOCKDOWN_ROTATION_DEG, LOCKDOWN_TRANSLATION_M
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-.:@+]{1,64}$")  # one Zenoh key chunk, as protocol.keys
@@ -255,29 +256,13 @@ class AgentConfig(_Section):
         return self
 
 
-def _format_errors(where: str, err: ValidationError) -> str:
-    lines = []
-    for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown field (misspelt?)"
-        elif e["type"] == "missing":
-            msg = "required field is missing"
-        given = e.get("input")
-        if e["type"] not in ("missing", "extra_forbidden") and not isinstance(given, dict):
-            msg += f" (got {given!r})"
-        lines.append(f"{where}: {loc}: {msg}")
-    return "\n".join(lines)
-
-
 def parse_config(data: Mapping[str, Any], where: str = "<config>",
                  base_dir: Path | None = None) -> AgentConfig:
     """Validate a config mapping; relative paths are resolved against ``base_dir``."""
     try:
         cfg = AgentConfig.model_validate(dict(data))
     except ValidationError as err:
-        raise ConfigError(_format_errors(where, err)) from None
+        raise ConfigError(format_errors(where, err)) from None
     if base_dir is not None:
         cfg = _resolve_paths(cfg, base_dir)
     return cfg

@@ -36,6 +36,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from agent.validation import format_errors
+
 
 class FaultConfigError(ValueError):
     """A fault file could not be read or holds a bad value; the message names the field."""
@@ -172,29 +174,12 @@ def _unit_hash(seed: int, sender: str, receiver: str, message_id: str) -> float:
     return int.from_bytes(h, "big") / 2.0**64
 
 
-def _format_errors(where: str, err: ValidationError) -> str:
-    lines = []
-    for e in err.errors():
-        loc = ""
-        for part in e["loc"]:
-            loc += f"[{part}]" if isinstance(part, int) else (f".{part}" if loc else str(part))
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown field (misspelt?)"
-        elif e["type"] == "missing":
-            msg = "required field is missing"
-        elif not isinstance(e.get("input"), dict | list):
-            msg += f" (got {e.get('input')!r})"
-        lines.append(f"{where}: {loc or '(top level)'}: {msg}")
-    return "\n".join(lines)
-
-
 def parse_fault_plan(data: dict[str, Any], where: str = "<faults>") -> FaultPlan:
     """Validate a mapping (a parsed TOML document) into a plan."""
     try:
         return FaultPlan.model_validate(data)
     except ValidationError as err:
-        raise FaultConfigError(_format_errors(where, err)) from None
+        raise FaultConfigError(format_errors(where, err)) from None
 
 
 def load_fault_plan(path: str | Path) -> FaultPlan:

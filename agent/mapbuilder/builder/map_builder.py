@@ -24,6 +24,7 @@ from agent.mapbuilder.builder.packing import (
     PackedSubmaps,
     known_block_tables,
     min_uncertainties,
+    submap_version,
 )
 from agent.mapbuilder.builder.tiles import (
     TILE,
@@ -80,12 +81,6 @@ class RenderStats:
     extra: dict = field(default_factory=dict)
 
 
-def _version(sm: Submap) -> tuple:
-    occ = sm.occupancy
-    return (sm.revision, occ.shape, sm.origin, sm.resolution, sm.stamp, id(occ),
-            id(sm.vertical))
-
-
 class MapBuilder:
     """Renders the global map from submaps and their optimised poses (pure computation)."""
 
@@ -139,7 +134,7 @@ class MapBuilder:
         opts = self.options
         ids = sorted(k for k in submaps if k in poses)
         subs = [submaps[k] for k in ids]
-        versions = [_version(sm) for sm in subs]
+        versions = [submap_version(sm) for sm in subs]
         for k, sm, ver in zip(ids, subs, versions, strict=True):
             if self._checked.get(k) == ver:
                 continue

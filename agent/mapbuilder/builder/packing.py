@@ -142,8 +142,12 @@ def least_uncertainty(occupancy: NDArray[np.uint8]) -> int:
     return 127 - min(int(certainty), 127)
 
 
-def _version(sm: Submap) -> tuple:
-    return (sm.revision, sm.shape, id(sm.occupancy), id(sm.vertical))
+def submap_version(sm: Submap) -> tuple:
+    """What tells two states of a submap apart for the builder's caches: its revision, shape,
+    frame and stamp, and which arrays hold its cells."""
+    occ = sm.occupancy
+    return (sm.revision, occ.shape, sm.origin, sm.resolution, sm.stamp, id(occ),
+            id(sm.vertical))
 
 
 def blocks_of(sm: Submap) -> Packed:
@@ -192,7 +196,7 @@ class PackedSubmaps:
                 and self._last[1] == versions and self._last[2] == self.generation:
             return self._last[3]
         stale = [sm for sm in submaps
-                 if (slot := self.slots.get(sm.id)) is None or slot.version != _version(sm)]
+                 if (slot := self.slots.get(sm.id)) is None or slot.version != submap_version(sm)]
         if stale:
             packed = [self._pack(sm) for sm in stale]
             need = self._need(stale, packed)
@@ -236,7 +240,7 @@ class PackedSubmaps:
         self.bytes_written += sum(n * u for n, u in zip(size, self.sink.unit_bytes, strict=True))
         known = seen_table(sm.occupancy)
         min_unc = least_uncertainty(sm.occupancy)
-        self.slots[sm.id] = _Slot(offset=offset, version=_version(sm), known=known,
+        self.slots[sm.id] = _Slot(offset=offset, version=submap_version(sm), known=known,
                                   min_uncertainty=min_unc)
         self.used = [u + n for u, n in zip(self.used, size, strict=True)]
         self.generation += 1
