@@ -18,8 +18,8 @@ Durability: with ``synchronous="NORMAL"`` (default) an acknowledged item survive
 the process (SIGKILL included: WAL frames reach the OS before ``put`` returns); after a power
 loss the file is consistent but may lack the last moments, which resync brings back from the
 agents that received them. ``"FULL"`` fsyncs every commit, so items also survive power loss,
-at a few milliseconds per ``put`` (measured here: ~6 ms FULL vs ~0.3 ms NORMAL on ext4), too
-slow for an event loop that stores every received message of a fleet. Sequence numbers are
+at milliseconds per ``put`` (docs/BENCHMARKS.md, "notes"), too slow for an event loop that
+stores every received message of a fleet. Sequence numbers are
 power-loss safe in both modes: :meth:`Store.next_seq` reserves them in blocks with a synced
 write, so a number once handed out is never handed out again.
 """
@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from protocol import keys
-from protocol.messages import digest_hash
+from protocol.digest import digest_hash
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024

@@ -32,15 +32,9 @@ import msgpack
 from pydantic import ValidationError
 
 from protocol import keys, registry
+from protocol.channels import GridError
 from protocol.errors import DecodeError
-from protocol.messages import (
-    MAX_STAMP,
-    GridBase,
-    GridError,
-    Message,
-    RobotPose,
-    SubmapGrid,
-)
+from protocol.messages import MAX_STAMP, GridBase, Message, RobotPose, SubmapGrid
 from protocol.registry import MODELS, key_for
 
 PROTOCOL_VERSION = 1

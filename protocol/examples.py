@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 
 from protocol import keys
+from protocol.digest import Digest
 from protocol.envelope import key_for
 from protocol.messages import (
     Constraint,
-    Digest,
     Lockdown,
     Message,
     RobotPose,

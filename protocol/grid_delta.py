@@ -1,9 +1,8 @@
 """A submap grid revision sent as a zstd delta against an earlier revision the receiver holds.
 
 Why: an open submap is published every few seconds and then once more when it closes, and
-each revision shares most of its cells with the one before (in the small demo a closed grid of
-4.8 kB compressed to 0.7 kB against its last open revision; the 53 s submap's ten revisions
-shrank by 60% on average). Compressing the new revision with the earlier one's cells as a zstd
+each revision shares most of its cells with the one before (sizes in docs/BENCHMARKS.md,
+"notes"). Compressing the new revision with the earlier one's cells as a zstd
 raw-content dictionary sends roughly what changed, and needs no new codec: the receiver
 decompresses with the same dictionary.
 
@@ -34,16 +33,14 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
-from protocol.messages import (
-    BASE_HASH_BYTES,
-    GridBase,
+from protocol.channels import (
     GridError,
-    SubmapGrid,
     _decompress_channel,
     compress_bytes,
     compress_channel,
     pack_trinary,
 )
+from protocol.messages import BASE_HASH_BYTES, GridBase, SubmapGrid
 from protocol.submap import Submap
 
 UNKNOWN = 128  # occupancy of a cell nothing has seen (protocol.submap's convention)

@@ -13,18 +13,25 @@ tuple is declared; the wire decoder validates strictly (no string-to-number coer
 
 from __future__ import annotations
 
-import hashlib
 import math
-from collections.abc import Mapping
 from typing import Annotated, Any, ClassVar, Literal
 
-import msgpack
 import numpy as np
-import zstandard
 from numpy.typing import NDArray
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
 from protocol import keys
+from protocol.channels import (
+    ZSTD_LEVEL,
+    GridError,
+    _check_declared,
+    _decompress_channel,
+    compress_bytes,
+    compress_channel,
+    compress_occupancy,
+    raw_dictionary,
+    unpack_trinary,
+)
 from protocol.submap import Submap, SubmapId
 
 # --- bounds -----------------------------------------------------------------------------------
@@ -39,13 +46,8 @@ MAX_REVISION = 2**63 - 1
 MAX_INFORMATION = 1.0e12  # entries of an information matrix (1 / (1 um)^2)
 MAX_RESOLUTION = 100.0  # metres per cell
 MAX_DIGEST_ENTRIES = 100_000
-ZSTD_LEVEL = 3
 _SYM_RTOL = 1e-9
 _PSD_RTOL = 1e-9
-
-class GridError(ValueError):
-    """A submap grid's channels do not decompress to its size (the decoder's reason "grid")."""
-
 
 # --- field types ------------------------------------------------------------------------------
 
@@ -149,103 +151,6 @@ class SubmapMeta(Message):
         return cls(robot=submap.id.robot, seq=submap.id.seq, revision=submap.revision,
                    opened=opened, updated=submap.stamp, width=w, height=h,
                    resolution=submap.resolution, origin=submap.origin, closed=submap.closed)
-
-
-def _check_declared(data: bytes, expected: int, what: str) -> None:
-    """A frame's header must declare ``expected`` content bytes (checked without decoding)."""
-    try:
-        declared = zstandard.frame_content_size(data)
-    except zstandard.ZstdError as exc:
-        raise GridError(f"{what}: not a zstd frame ({exc})") from None
-    if declared != expected:
-        shown = "unknown" if declared < 0 else str(declared)
-        raise GridError(f"{what}: frame declares {shown} bytes, grid needs {expected}")
-
-
-def raw_dictionary(content: bytes) -> zstandard.ZstdCompressionDict:
-    """``content`` as a zstd raw-content dictionary (a prefix the frame may copy from)."""
-    return zstandard.ZstdCompressionDict(content, dict_type=zstandard.DICT_TYPE_RAWCONTENT)
-
-
-def _decompress_channel(data: bytes, expected: int, what: str,
-                        dictionary: bytes | None = None) -> NDArray[np.uint8]:
-    """Decompress one zstd frame that must hold exactly ``expected`` bytes (``dictionary``: the
-    raw content it was compressed against, for a delta grid).
-
-    The frame header's declared content size is checked before decompressing: the decompressor
-    allocates what the header declares, so a header claiming gigabytes must never reach it.
-    """
-    _check_declared(data, expected, what)
-    kwargs: dict[str, Any] = {"max_window_size": 1 << 23}
-    if dictionary is not None:
-        kwargs["dict_data"] = raw_dictionary(dictionary)
-    try:
-        raw = zstandard.ZstdDecompressor(**kwargs).decompress(
-            data, max_output_size=expected, allow_extra_data=False
-        )
-    except zstandard.ZstdError as exc:
-        raise GridError(f"{what}: corrupt zstd frame ({exc})") from None
-    if len(raw) != expected:
-        raise GridError(f"{what}: decompressed to {len(raw)} bytes, grid needs {expected}")
-    return np.frombuffer(raw, dtype=np.uint8)
-
-
-def compress_bytes(data: bytes, level: int = ZSTD_LEVEL, dictionary: bytes | None = None
-                   ) -> bytes:
-    """One zstd frame with content size and checksum (against ``dictionary``, raw content,
-    when given; no dictionary id is written: the grid's ``base`` names what it was)."""
-    if dictionary is None:
-        cctx = zstandard.ZstdCompressor(level=level, write_checksum=True,
-                                        write_content_size=True)
-    else:
-        cctx = zstandard.ZstdCompressor(level=level, write_checksum=True,
-                                        write_content_size=True, write_dict_id=False,
-                                        dict_data=raw_dictionary(dictionary))
-    return cctx.compress(data)
-
-
-def compress_channel(channel: NDArray[np.uint8], level: int = ZSTD_LEVEL) -> bytes:
-    """One uint8 channel (row-major) as a zstd frame with content size and checksum."""
-    return compress_bytes(np.ascontiguousarray(channel, dtype=np.uint8).tobytes(), level)
-
-
-#: the cell values a ``trinary2`` occupancy channel can hold, by 2-bit code (3 is invalid)
-TRINARY_VALUES = np.array([0, 128, 255], dtype=np.uint8)
-
-
-def pack_trinary(channel: NDArray[np.uint8]) -> bytes | None:
-    """Four cells a byte (first cell in the low bits; codes index :data:`TRINARY_VALUES`), or
-    None when a cell holds another value (then the channel is sent as it is).
-
-    Why: the front-end's occupancy is trinary (free / unknown / occupied), and a quarter of
-    the bytes gives zstd less to chew on: 7% fewer compressed bytes on the small demo's grids.
-    """
-    flat = np.ascontiguousarray(channel, dtype=np.uint8).ravel()
-    codes = np.searchsorted(TRINARY_VALUES, flat).astype(np.uint8)
-    if not np.array_equal(TRINARY_VALUES[np.minimum(codes, 2)], flat):
-        return None
-    quads = np.zeros((len(flat) + 3) // 4 * 4, dtype=np.uint8)
-    quads[: len(flat)] = codes
-    q = quads.reshape(-1, 4)
-    return (q[:, 0] | (q[:, 1] << 2) | (q[:, 2] << 4) | (q[:, 3] << 6)).astype(np.uint8).tobytes()
-
-
-def unpack_trinary(packed: NDArray[np.uint8], cells: int, what: str) -> NDArray[np.uint8]:
-    """The inverse of :func:`pack_trinary`; a 2-bit code of 3 is a :class:`GridError`."""
-    codes = np.stack([(packed >> s) & 3 for s in (0, 2, 4, 6)], axis=1).ravel()[:cells]
-    if (codes == 3).any():
-        raise GridError(f"{what}: trinary cell code 3 at cell {int(np.argmax(codes == 3))}")
-    return TRINARY_VALUES[codes]
-
-
-def compress_occupancy(channel: NDArray[np.uint8], level: int = ZSTD_LEVEL
-                       ) -> tuple[bytes, str]:
-    """The occupancy channel as a zstd frame, 2-bit packed when it is trinary; returns the
-    frame and its ``packing`` (``trinary2`` or ``raw``)."""
-    packed = pack_trinary(channel)
-    if packed is None:
-        return compress_channel(channel, level), "raw"
-    return compress_bytes(packed, level), "trinary2"
 
 
 #: bytes of :attr:`GridBase.hash` (a mismatch check, not security: the envelope tag is that)
@@ -484,156 +389,6 @@ class Lockdown(Message):
         return self.epoch
 
 
-# --- digests ----------------------------------------------------------------------------------
-
-
-def digest_hash(entries: Mapping[str, int]) -> str:
-    """SHA-256 (hex) over ``"<key> <revision>\\n"`` lines in key order: two agents holding the
-    same items at the same revisions get the same hash, whatever order they stored them in."""
-    h = hashlib.sha256()
-    for key in sorted(entries):
-        h.update(f"{key} {entries[key]}\n".encode())
-    return h.hexdigest()
-
-
-#: most bytes a packed digest may take on the wire, and unpack to (about 80 bytes per entry)
-MAX_PACKED_DIGEST_BYTES = 4 * 1024 * 1024
-_MAX_UNPACKED_DIGEST_BYTES = 80 * MAX_DIGEST_ENTRIES
-
-
-def _unpack_entries(data: bytes, prefix: str, count: int) -> dict[str, int]:
-    """A packed digest's map (see :meth:`Digest.packed_of`), every key checked; ValueError
-    (and so a rejected body) for anything else. The declared size is bounded before the
-    decompressor allocates it."""
-    try:
-        declared = zstandard.frame_content_size(data)
-        if declared < 0 or declared > _MAX_UNPACKED_DIGEST_BYTES:
-            raise ValueError(f"packed entries declare {declared} bytes")
-        raw = zstandard.ZstdDecompressor(max_window_size=1 << 23).decompress(
-            data, max_output_size=declared, allow_extra_data=False)
-        rel = msgpack.unpackb(raw, raw=False, strict_map_key=True,
-                              max_map_len=MAX_DIGEST_ENTRIES)
-    except (zstandard.ZstdError, msgpack.ExtraData, msgpack.FormatError,
-            msgpack.StackError, ValueError, TypeError) as exc:
-        raise ValueError(f"packed entries do not unpack: {exc}") from None
-    if not isinstance(rel, dict) or len(rel) != count:
-        raise ValueError(f"packed entries: expected a map of {count} entries")
-    out: dict[str, int] = {}
-    for rk, rev in rel.items():
-        if not isinstance(rk, str) or type(rev) is not int or not 0 <= rev < 2**63:
-            raise ValueError("packed entries: each must be a key and a revision")
-        key = prefix + rk
-        keys.check_key(key)
-        out[key] = rev
-    return out
-
-
-def bucket_hash(entries: Mapping[str, int]) -> str:
-    """The short (64-bit, hex) form of :func:`digest_hash` a bucket summary carries: enough to
-    see that two agents' copies of one bucket differ, at a quarter of the bytes."""
-    return digest_hash(entries)[:16]
-
-
-class Digest(Message):
-    """What an agent holds, for resync: the full ``key -> revision`` map, or (compact form,
-    ``entries`` None) just the count and hash, which is enough to see that nothing differs.
-
-    ``buckets`` (optional, compact form only): per resync bucket (a key prefix relative to
-    ``prefix``, e.g. ``robots/r1/``), its ``(count, bucket_hash)``. One reply then tells an
-    asker which buckets differ, instead of one compact query per bucket (a fleet of N robots
-    has 2N + 1 buckets); agents that do not know the field ignore it."""
-
-    KIND: ClassVar[str] = "digest"
-
-    agent: Name
-    stamp: Stamp
-    prefix: Annotated[str, Field(max_length=keys.MAX_KEY_LEN)] = ""
-    count: Annotated[int, Field(ge=0, le=MAX_DIGEST_ENTRIES)]
-    hash: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
-    entries: Annotated[dict[str, Revision], Field(max_length=MAX_DIGEST_ENTRIES)] | None = None
-    packed: Annotated[bytes, Field(max_length=MAX_PACKED_DIGEST_BYTES)] | None = None
-    buckets: Annotated[
-        dict[Annotated[str, Field(max_length=keys.MAX_KEY_LEN)],
-             tuple[Annotated[int, Field(ge=0, le=MAX_DIGEST_ENTRIES)],
-                   Annotated[str, Field(pattern=r"^[0-9a-f]{16}$")]]],
-        Field(max_length=MAX_DIGEST_ENTRIES),
-    ] | None = None
-
-    _unpacked: dict[str, int] | None = PrivateAttr(default=None)
-
-    @model_validator(mode="after")
-    def _consistent(self) -> Digest:
-        if self.buckets is not None:
-            if self.entries is not None or self.packed is not None:
-                raise ValueError("a bucket summary comes with the compact form only")
-            if sum(c for c, _ in self.buckets.values()) != self.count:
-                raise ValueError("bucket counts do not add up to the digest's count")
-        if self.packed is not None:
-            if self.entries is not None:
-                raise ValueError("entries are either listed or packed, not both")
-            entries = _unpack_entries(self.packed, self.prefix, self.count)
-            if digest_hash(entries) != self.hash:
-                raise ValueError("hash does not match the packed entries")
-            self._unpacked = entries
-            return self
-        if self.entries is None:
-            return self
-        if len(self.entries) != self.count:
-            raise ValueError(f"count {self.count} but {len(self.entries)} entries")
-        for key in self.entries:
-            keys.check_key(key)
-            if not key.startswith(self.prefix):
-                raise ValueError(f"entry {key!r} is outside prefix {self.prefix!r}")
-        if digest_hash(self.entries) != self.hash:
-            raise ValueError("hash does not match the entries")
-        return self
-
-    @classmethod
-    def of(cls, agent: str, stamp: float, entries: Mapping[str, int], prefix: str = "",
-           compact: bool = False) -> Digest:
-        """The digest of ``entries`` (full, or compact without them)."""
-        entries = dict(entries)
-        return cls(agent=agent, stamp=stamp, prefix=prefix, count=len(entries),
-                   hash=digest_hash(entries), entries=None if compact else entries)
-
-    def compact(self) -> Digest:
-        out = self.model_copy(update={"entries": None, "packed": None})
-        out._unpacked = None
-        return out
-
-    def all_entries(self) -> dict[str, int] | None:
-        """The ``key -> revision`` map, listed or packed; None for the compact form."""
-        if self.entries is not None:
-            return dict(self.entries)
-        return None if self._unpacked is None else dict(self._unpacked)
-
-    @classmethod
-    def packed_of(cls, agent: str, stamp: float, entries: Mapping[str, int],
-                  prefix: str = "") -> Digest:
-        """The full digest of ``entries`` with the map packed: keys relative to ``prefix``,
-        msgpack, zstd. Every key of a bucket repeats the fleet and robot prefix, so a robot's
-        bucket of 165 items is 9.6 kB listed and about 0.6 kB packed."""
-        entries = dict(entries)
-        for key in entries:
-            if not key.startswith(prefix):
-                raise ValueError(f"entry {key!r} is outside prefix {prefix!r}")
-        rel = {k[len(prefix):]: r for k, r in sorted(entries.items())}
-        data = zstandard.ZstdCompressor(level=9, write_content_size=True).compress(
-            msgpack.packb(rel, use_bin_type=True))
-        return cls(agent=agent, stamp=stamp, prefix=prefix, count=len(entries),
-                   hash=digest_hash(entries), packed=data)
-
-    @classmethod
-    def summary(cls, agent: str, stamp: float, buckets: Mapping[str, Mapping[str, int]],
-                prefix: str = "") -> Digest:
-        """The compact digest of every entry in ``buckets`` (relative bucket prefix -> its
-        ``key -> revision``), with each bucket's count and short hash."""
-        entries = {k: r for b in buckets.values() for k, r in b.items()}
-        return cls(agent=agent, stamp=stamp, prefix=prefix, count=len(entries),
-                   hash=digest_hash(entries),
-                   buckets={b: (len(e), bucket_hash(e)) for b, e in buckets.items() if e})
-
-
 def revision_of(body: Message) -> int | None:
     """The revision the store orders versions of this body by (None: use the envelope seq)."""
     return body.revision_hint
@@ -646,7 +401,7 @@ def as_dict(body: Message) -> dict[str, Any]:
 
 __all__ = [
     "MAX_GRID_SIDE", "MAX_GRID_CELLS", "MAX_DIGEST_ENTRIES", "GridError", "Message", "SubmapMeta",
-    "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "Digest", "constraint_id",
-    "compress_channel", "digest_hash", "bucket_hash", "revision_of", "as_dict",
+    "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "constraint_id",
+    "compress_channel", "revision_of", "as_dict", "ZSTD_LEVEL",
     "GridBase", "BASE_HASH_BYTES", "compress_bytes", "raw_dictionary",
 ]

@@ -16,16 +16,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from protocol import keys
+from protocol.digest import Digest
 from protocol.keys import Kind, ParsedKey
-from protocol.messages import (
-    Constraint,
-    Digest,
-    Lockdown,
-    Message,
-    RobotPose,
-    SubmapGrid,
-    SubmapMeta,
-)
+from protocol.messages import Constraint, Lockdown, Message, RobotPose, SubmapGrid, SubmapMeta
 
 
 def _no_checks(parsed: ParsedKey, body: Message) -> list[str]:

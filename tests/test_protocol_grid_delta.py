@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 from protocol import envelope
+from protocol.channels import GridError
 from protocol.envelope import decode, encode, encode_delta, rebuild_full
 from protocol.errors import DecodeError
 from protocol.grid_delta import DeltaError, make_delta, recut, resolve
-from protocol.messages import GridError, RobotPose, SubmapGrid
+from protocol.messages import RobotPose, SubmapGrid
 from protocol.submap import Submap, SubmapId
 
 KEY = b"0123456789abcdef-fleet-key"

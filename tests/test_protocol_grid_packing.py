@@ -6,14 +6,10 @@ import numpy as np
 import pytest
 import zstandard
 
+from protocol.channels import compress_channel, pack_trinary, unpack_trinary
 from protocol.envelope import decode, encode
 from protocol.errors import DecodeError
-from protocol.messages import (
-    SubmapGrid,
-    compress_channel,
-    pack_trinary,
-    unpack_trinary,
-)
+from protocol.messages import SubmapGrid
 from protocol.submap import Submap, SubmapId
 
 

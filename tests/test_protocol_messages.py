@@ -25,9 +25,11 @@ from protocol import (
     key_for,
     keys,
 )
+from protocol.channels import compress_channel
+from protocol.digest import bucket_hash, digest_hash
 from protocol.envelope import MAX_ENVELOPE_BYTES
 from protocol.examples import example_keyed, example_messages, example_submap
-from protocol.messages import MAX_GRID_SIDE, bucket_hash, compress_channel, digest_hash
+from protocol.messages import MAX_GRID_SIDE
 from protocol.submap import SubmapId
 
 FLEET_KEY = b"0123456789abcdef-fleet-key"

@@ -7,10 +7,11 @@ import pytest
 from agent.runtime.codec import APPLY_STEPS
 from agent.transport.resync import is_item
 from protocol import decode, encode, keys, registry
+from protocol.digest import Digest
 from protocol.errors import DecodeError
 from protocol.examples import example_keyed, example_messages
 from protocol.keys import Kind
-from protocol.messages import Constraint, Digest, RobotPose
+from protocol.messages import Constraint, RobotPose
 
 
 def test_every_key_kind_has_exactly_one_row():

@@ -9,7 +9,7 @@ from agent.config import ConfigError, parse_config
 from agent.eval.fleet import ate_split, gps_average_baseline, holdings_converged
 from agent.sensors import GpsFix
 from agent.transport import TransportOptions
-from protocol.messages import Digest
+from protocol.digest import Digest
 
 
 class StraightTruth:

@@ -9,7 +9,7 @@ import pytest
 
 from agent.store import SEQ_BLOCK, Store, StoreError
 from protocol import keys
-from protocol.messages import Digest, digest_hash
+from protocol.digest import Digest, digest_hash
 
 K1 = keys.submap_grid("f", "r1", 1)
 K2 = keys.submap_meta("f", "r1", 1)

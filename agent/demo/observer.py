@@ -13,7 +13,7 @@ from typing import Any
 import zenoh
 
 from protocol import envelope, keys
-from protocol.messages import Digest
+from protocol.digest import Digest
 
 
 class FleetObserver:

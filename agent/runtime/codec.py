@@ -28,10 +28,8 @@ from protocol.messages import (
 )
 from protocol.submap import Submap, SubmapId
 
-#: zstd level for grids: the radio, not the CPU, is what a robot runs short of. Measured on the
-#: 74 closed grids of a small-scenario demo (301 x 286 cells, both channels): level 3 6.6 kB
-#: in 0.5 ms, 9 5.4 kB in 2 ms, 15 4.5 kB in 16 ms, 19 4.5 kB in 74 ms. A grid is encoded
-#: every few seconds per robot, so 16 ms is ~0.5% of a core for 15% less to send.
+#: zstd level for grids: the radio, not the CPU, is what a robot runs short of (levels
+#: compared in docs/BENCHMARKS.md, "notes")
 GRID_ZSTD_LEVEL = 15
 
 

@@ -109,7 +109,7 @@ class GridOptions:
     max_range: float = 15.0
     """Laser returns and free space beyond this range (m) are not integrated: far cells are
     poorly localised and cost bandwidth (the paper's submaps are about 25 m x 25 m; 15 m plus
-    the 4 m of travel keeps a submap near 400 kB raw, ~2.5 kB on the wire)."""
+    the 4 m of travel keeps a submap small on the wire: docs/BENCHMARKS.md, "notes")."""
     hit_log_odds: float = 0.85
     miss_log_odds: float = -0.4
     min_log_odds: float = -2.0

@@ -60,7 +60,7 @@ from agent.transport.resync_plan import (
 )
 from agent.transport.session import Transport
 from protocol import envelope, keys
-from protocol.messages import Digest, bucket_hash, digest_hash
+from protocol.digest import Digest, bucket_hash, digest_hash
 
 log = logging.getLogger(__name__)
 

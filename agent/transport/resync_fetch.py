@@ -13,8 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 from agent.transport.resync_plan import fetch_batches
 from protocol import envelope, keys
+from protocol.digest import Digest
 from protocol.errors import DecodeError
-from protocol.messages import Digest
 
 if TYPE_CHECKING:
     from agent.transport.resync import ResyncOptions, ResyncStats

@@ -124,8 +124,8 @@ def _job_groups(n_jobs: int) -> tuple[int, int]:
 
 class _Reused:
     """GPU resources kept from call to call and reallocated only when a call needs more room:
-    creating (and zero-filling) textures and buffers for every render cost lavapipe ~8 ms,
-    a fifth of an incremental render."""
+    creating (and zero-filling) textures and buffers for every render cost lavapipe a fifth
+    of an incremental render (docs/BENCHMARKS.md, "notes")."""
 
     def __init__(self, ctx: GpuContext, table_bits: int) -> None:
         self.ctx = ctx
