@@ -146,7 +146,7 @@ def markdown(res: dict[str, Any]) -> str:
         return f"{o.get('published', 'n/a')} / {o.get('superseded', 'n/a')}"
 
     row("open-submap revisions published / superseded while held, busiest robot", revs,
-        "held 2 s (agent.runtime.agent.OPEN_REVISION_HOLD_S)")
+        "held 2 s (agent.runtime.publish.OPEN_REVISION_HOLD_S)")
 
     def deltas(r):
         d = busiest(r).get("delta_grids") or {}
