@@ -37,6 +37,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from agent.validation import format_errors
+from gcs_master.lockdown import LOCKDOWN_ROTATION_DEG, LOCKDOWN_TRANSLATION_M
+
 _NAME = re.compile(r"^[A-Za-z0-9_\-.:@+]{1,64}$")  # one Zenoh key chunk, as protocol.keys
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 
@@ -194,8 +197,8 @@ class ClockConfig(_Section):
 class MasterConfig(_Section):
     """The master's lockdown policy (only read when ``agent.master`` is true)."""
 
-    lockdown_translation_m: float = Field(default=0.05, gt=0)
-    lockdown_rotation_deg: float = Field(default=0.5, gt=0)
+    lockdown_translation_m: float = Field(default=LOCKDOWN_TRANSLATION_M, gt=0)
+    lockdown_rotation_deg: float = Field(default=LOCKDOWN_ROTATION_DEG, gt=0)
 
 
 class ResyncConfig(_Section):
@@ -262,29 +265,13 @@ class AgentConfig(_Section):
         return self
 
 
-def _format_errors(where: str, err: ValidationError) -> str:
-    lines = []
-    for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown field (misspelt?)"
-        elif e["type"] == "missing":
-            msg = "required field is missing"
-        given = e.get("input")
-        if e["type"] not in ("missing", "extra_forbidden") and not isinstance(given, dict):
-            msg += f" (got {given!r})"
-        lines.append(f"{where}: {loc}: {msg}")
-    return "\n".join(lines)
-
-
 def parse_config(data: Mapping[str, Any], where: str = "<config>",
                  base_dir: Path | None = None) -> AgentConfig:
     """Validate a config mapping; relative paths are resolved against ``base_dir``."""
     try:
         cfg = AgentConfig.model_validate(dict(data))
     except ValidationError as err:
-        raise ConfigError(_format_errors(where, err)) from None
+        raise ConfigError(format_errors(where, err)) from None
     if base_dir is not None:
         cfg = _resolve_paths(cfg, base_dir)
     return cfg
