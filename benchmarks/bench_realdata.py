@@ -25,9 +25,11 @@ from typing import Any
 
 import numpy as np
 
-from agent.eval.closures import judge_with_relations
+from agent.eval.closures import judge_closures
+from agent.eval.keyframe_relations import aligned_ate
 from agent.eval.relations import read_relations, relations_error
-from agent.io.corrected import read_corrected
+from agent.io.carmen import read_carmen_arrays
+from agent.io.corrected import clock_offset, read_corrected
 from agent.io.degrade import DEGRADATIONS, degrade
 from agent.replay.carmen_replay import replay_carmen
 from agent.replay.corrected_replay import replay_corrected, score_corrected
@@ -82,7 +84,24 @@ def _closure_summary(v) -> dict[str, Any]:
             "closures_judged": v.judged}
 
 
-def run_raw(job: Job, profile: str, duration: float | None) -> tuple[dict, ReplayResult]:
+def raw_reference(log: str, cache: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Reference poses for the raw log ``log``: its corrected keyframes (``{log}-corrected``)
+    at the raw scans' stamps (``clock_offset``)."""
+    if log not in cache:
+        root = _datasets_dir()
+        path = root / "carmen_corrected" / f"{log}-corrected.log.gz"
+        if not path.exists():
+            raise FileNotFoundError(f"bench realdata: {path} missing (../shared/datasets/)")
+        corr = read_corrected(path)
+        raw = np.sort(read_carmen_arrays(root / "carmen" / f"{log}.clf.gz")["scan_stamps"])
+        _, idx = clock_offset(raw, corr.logged)
+        ok = idx >= 0
+        cache[log] = (raw[idx[ok]], corr.poses[ok])
+    return cache[log]
+
+
+def run_raw(job: Job, profile: str, duration: float | None, cache: dict
+            ) -> tuple[dict, ReplayResult]:
     root = _datasets_dir()
     path = root / "carmen" / f"{job.log}.clf.gz"
     rel_path = root / "relations" / f"{job.log}.relations"
@@ -99,11 +118,14 @@ def run_raw(job: Job, profile: str, duration: float | None) -> tuple[dict, Repla
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     rel = read_relations(rel_path)
     err = relations_error(rep.result.stamps, rep.result.poses, rel)
-    closures = judge_with_relations(rep.result, rel)
+    ref_stamps, ref_poses = raw_reference(job.log, cache)
+    closures = judge_closures(rep.result, rel, ref_stamps, ref_poses)
     res = rep.result
+    in_slice = ref_stamps <= res.stamps.max() + 1e-3
+    ate = aligned_ate(res.stamps, res.poses, ref_stamps[in_slice], ref_poses[in_slice])
     row = {"trans_err_mean": err.trans_mean, "trans_err_std": err.trans_std,
            "rot_err_mean_deg": err.rot_mean_deg, "rot_err_std_deg": err.rot_std_deg,
-           "relations": err.n, "relations_unmatched": err.unmatched, "ate_aligned_m": None,
+           "relations": err.n, "relations_unmatched": err.unmatched, "ate_aligned_m": ate.rmse,
            **_closure_summary(closures), "joined": len(res.components) == 1,
            "data_s": rep.data_s, "wall_s": wall, "cpu_s": cpu, "scans": res.scans,
            "submaps": len(res.submaps)}
@@ -168,12 +190,51 @@ def thumbnail(res: ReplayResult, size: int = TILE) -> np.ndarray:
     return tile
 
 
-def _write_tile(folder: Path, k: int, name: str, tile: np.ndarray) -> None:
+def _tile_path(folder: Path, name: str) -> Path:
+    return folder / ("".join(c if c.isalnum() or c in "-_" else "_" for c in name) + ".png")
+
+
+def _write_tile(folder: Path, name: str, tile: np.ndarray) -> None:
     from agent.mapbuilder.builder.outputs import encode_png
 
     folder.mkdir(parents=True, exist_ok=True)
-    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
-    (folder / f"{k:02d}_{safe}.png").write_bytes(encode_png(tile))
+    _tile_path(folder, name).write_bytes(encode_png(tile))
+
+
+def merge(paths: list[Path], sheet: Path | None) -> dict[str, Any]:
+    """One result from the ``--json`` outputs of several runs (e.g. raw and corrected logs run
+    side by side), rows in table order; the contact sheet is rebuilt from the runs' tiles
+    (``tiles/`` beside each run's sheet) into ``sheet``."""
+    import json
+
+    from agent.mapbuilder.builder.outputs import decode_png, encode_png
+
+    parts = []
+    for p in paths:
+        text = p.read_text()
+        parts.append(json.loads(text[text.index("{"):]))
+    order = {j.name + str(j.level) + str(j.seed): k
+             for k, j in enumerate(jobs(None, max(x["seeds"] for x in parts), LEVELS))}
+    logs = sorted((r for x in parts for r in x["logs"]),
+                  key=lambda r: order.get(r["name"] + str(r["level"]) + str(r["seed"]), 1 << 30))
+    result = {**parts[0], "logs": logs, "sheet": None, "sheet_tiles": [],
+              "command": " + ".join(x["command"].strip() for x in parts)}
+    tiles = []
+    for r in logs:
+        if r["seed"] != 0:
+            continue
+        name = f"{r['name']} {r['level'] or ''}".strip()
+        for x in parts:
+            if x.get("sheet") and _tile_path(Path(x["sheet"]).parent / "tiles", name).exists():
+                tiles.append(decode_png(_tile_path(Path(x["sheet"]).parent / "tiles",
+                                                   name).read_bytes()))
+                result["sheet_tiles"].append(name)
+                break
+    if tiles and sheet is not None:
+        sheet.parent.mkdir(parents=True, exist_ok=True)
+        sheet.write_bytes(encode_png(contact_sheet(tiles)))
+        result["sheet"] = str(sheet)
+    return result
 
 
 def contact_sheet(tiles: list[np.ndarray], columns: int = 6) -> np.ndarray:
@@ -203,15 +264,12 @@ def run(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--sheet", type=Path, default=Path("runs/realdata/contact_sheet.png"))
     ap.add_argument("--rows", type=Path, default=None,
                     help="also append each replay's row to this JSON-lines file as it ends")
-    ap.add_argument("--from", dest="from_json", type=Path, default=None,
-                    help="record the output of an earlier `bench realdata --json` run instead "
-                         "of replaying here")
+    ap.add_argument("--from", dest="from_json", default=None,
+                    help="comma-separated outputs of earlier `bench realdata --json` runs to "
+                         "record (merged) instead of replaying here")
     a = ap.parse_args(argv)
     if a.from_json is not None:
-        import json
-
-        text = a.from_json.read_text()
-        return json.loads(text[text.index("{"):])
+        return merge([Path(p) for p in a.from_json.split(",")], a.sheet)
     only = a.only.split(",") if a.only else None
     levels = a.levels.split(",")
     for lv in levels:
@@ -222,9 +280,10 @@ def run(argv: list[str]) -> dict[str, Any]:
         raise SystemExit(f"bench realdata: --only {a.only} selects nothing")
     logs, tiles, names = [], [], []
     cache: dict = {}
+    raw_refs: dict = {}
     for job in todo:
         if job.kind == "raw":
-            row, res = run_raw(job, a.profile, a.duration)
+            row, res = run_raw(job, a.profile, a.duration, raw_refs)
         else:
             row, res = run_corrected(job, a.profile, a.scans, cache)
         row = {"name": job.name, "level": job.level, "seed": job.seed, "robots": job.robots,
@@ -244,7 +303,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         if not a.no_sheet and job.seed == 0:
             tiles.append(thumbnail(res))
             names.append(f"{job.name} {job.level or ''}".strip())
-            _write_tile(a.sheet.parent / "tiles", len(tiles), names[-1], tiles[-1])
+            _write_tile(a.sheet.parent / "tiles", names[-1], tiles[-1])
         del res
     sheet = None
     if tiles:
@@ -269,8 +328,9 @@ def markdown(result: dict[str, Any]) -> str:
         "replay). Corrected logs: relations = neighbour and loop pairs of the corrected poses "
         "(loop pairs in brackets), ATE = rmse after the best rigid alignment, x real time "
         "against the logged or nominal clock (docs/replay.md). Raw logs: the Kümmerle "
-        "relations; a closure no relation spans is not judged (judged in brackets). Wrong = "
-        "more than 0.3 m or 3 deg from the reference.",
+        "relations; ATE and the closures no relation spans against the corrected keyframes "
+        "of the same run (`carmen_corrected/`, on the raw clock); closures judged in "
+        "brackets. Wrong = more than 0.3 m or 3 deg from the reference.",
         "",
     ]
     if result.get("scans"):

@@ -10,7 +10,9 @@ submap (``ReplayResult.local_poses``, the front-end's estimate) and a reference 
 - **relations** (raw logs): a relation (t1, t2, delta) with t1 a scan of the target and t2 a
   scan of the source (or the other way round) gives ``local(t1) (+) delta (+) local(t2)^-1``;
   over several such relations the median error is taken. A closure that no relation spans is
-  counted as unjudged.
+  judged against reference poses when there are some (the raw Intel and ACES logs: the
+  corrected keyframes of the same run, placed on its clock by
+  ``agent.io.corrected.clock_offset``), else counted as unjudged.
 
 A closure is wrong when its error exceeds ``wrong_m`` or ``wrong_deg`` (0.3 m / 3 deg, the
 issue's bound: a correct match is a few centimetres and tenths of a degree off).
@@ -58,28 +60,46 @@ def _matches(result: ReplayResult):
     return [e for e in result.graph.edges() if e.kind == "match" and e.key_j is not None]
 
 
-def _verdicts(errors: list[NDArray | None], accepted: int, o: ClosureOptions
-              ) -> ClosureVerdicts:
+def _verdicts(errors: list[NDArray | None], o: ClosureOptions) -> ClosureVerdicts:
     judged = [e for e in errors if e is not None]
     err = np.array(judged, dtype=np.float64).reshape(-1, 3)
     t = np.hypot(err[:, 0], err[:, 1])
     r = np.abs(err[:, 2])
     wrong = int(((t > o.wrong_m) | (r > np.radians(o.wrong_deg))).sum())
-    return ClosureVerdicts(accepted=accepted, judged=len(judged), wrong=wrong, trans_err=t,
+    return ClosureVerdicts(accepted=len(errors), judged=len(judged), wrong=wrong, trans_err=t,
                            rot_err=r)
+
+
+def judge_closures(result: ReplayResult, relations: Relations | None = None,
+                   ref_stamps: NDArray | None = None, ref_poses: NDArray | None = None,
+                   options: ClosureOptions | None = None) -> ClosureVerdicts:
+    """Judge every accepted closure: against the relations that span its two submaps where
+    there are some, otherwise against reference scan poses (``ref_stamps``, ``ref_poses``)
+    where both submaps hold a scan at a reference stamp; else it stays unjudged."""
+    o = options or ClosureOptions()
+    edges = _matches(result)
+    errors: list[NDArray | None] = [None] * len(edges)
+    if relations is not None:
+        errors = _relation_errors(result, relations, edges, o)
+    if ref_stamps is not None and ref_poses is not None:
+        frames = submap_frames(result, ref_stamps, ref_poses, o.tolerance_s)
+        for k, e in enumerate(edges):
+            a, b = frames.get(e.key_i), frames.get(e.key_j)
+            if errors[k] is None and a is not None and b is not None:
+                errors[k] = relative(relative(a, b), e.z)
+    return _verdicts(errors, o)
 
 
 def judge_with_poses(result: ReplayResult, ref_stamps: NDArray, ref_poses: NDArray,
                      options: ClosureOptions | None = None) -> ClosureVerdicts:
     """Judge every accepted closure against reference scan poses (corrected logs)."""
-    o = options or ClosureOptions()
-    frames = submap_frames(result, ref_stamps, ref_poses, o.tolerance_s)
-    edges = _matches(result)
-    errors: list[NDArray | None] = []
-    for e in edges:
-        a, b = frames.get(e.key_i), frames.get(e.key_j)
-        errors.append(None if a is None or b is None else relative(relative(a, b), e.z))
-    return _verdicts(errors, len(edges), o)
+    return judge_closures(result, None, ref_stamps, ref_poses, options)
+
+
+def judge_with_relations(result: ReplayResult, relations: Relations,
+                         options: ClosureOptions | None = None) -> ClosureVerdicts:
+    """Judge every accepted closure against the relations that span its two submaps."""
+    return judge_closures(result, relations, None, None, options)
 
 
 def submap_frames(result: ReplayResult, ref_stamps: NDArray, ref_poses: NDArray,
@@ -100,12 +120,10 @@ def submap_frames(result: ReplayResult, ref_stamps: NDArray, ref_poses: NDArray,
             for sid, (s, r) in best.items()}
 
 
-def judge_with_relations(result: ReplayResult, relations: Relations,
-                         options: ClosureOptions | None = None) -> ClosureVerdicts:
-    """Judge every accepted closure against the relations that span its two submaps."""
-    o = options or ClosureOptions()
+def _relation_errors(result: ReplayResult, relations: Relations, edges: list,
+                     o: ClosureOptions) -> list[NDArray | None]:
     if result.local_poses is None:
-        raise ValueError("judge_with_relations: the replay result has no local poses")
+        raise ValueError("judge_closures: the replay result has no local poses")
     order = np.argsort(result.stamps, kind="stable")
     st = result.stamps[order]
     s1 = match_stamps(st, relations.t1, o.tolerance_s)
@@ -118,7 +136,6 @@ def judge_with_relations(result: ReplayResult, relations: Relations,
     by_pair: dict = {}
     for r, (a, b) in enumerate(zip(i1.tolist(), i2.tolist(), strict=True)):
         by_pair.setdefault((sub[a], sub[b]), []).append(r)
-    edges = _matches(result)
     errors: list[NDArray | None] = []
     for e in edges:
         cands = []
@@ -132,6 +149,5 @@ def judge_with_relations(result: ReplayResult, relations: Relations,
             continue
         err = relative(np.array(cands), e.z)
         t = np.hypot(err[:, 0], err[:, 1])
-        m = int(np.argsort(t)[len(t) // 2])          # the median by translation
-        errors.append(err[m])
-    return _verdicts(errors, len(edges), o)
+        errors.append(err[int(np.argsort(t)[len(t) // 2])])   # the median by translation
+    return errors

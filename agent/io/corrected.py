@@ -71,6 +71,8 @@ class CorrectedLog:
     range_max: float
     clock: str
     """``"logged"`` or ``"nominal"``."""
+    logged: NDArray[np.float64] | None = None
+    """(N,) the stamps as the file holds them (whatever ``clock`` says)."""
     counts: dict[str, int] = field(default_factory=dict)
     params: dict[str, str] = field(default_factory=dict)
 
@@ -155,7 +157,7 @@ def read_corrected(path: str | Path, options: CorrectedOptions | None = None) ->
         raise ValueError(f"{path}: no FLASER scans")
     r = np.array(ranges, dtype=np.float32)
     p = np.array(poses, dtype=np.float64)
-    t = np.array(stamps, dtype=np.float64)
+    t = logged = np.array(stamps, dtype=np.float64)
     clock = "logged"
     if len(t) < 2 or not (np.diff(t) > 0).all():
         t, clock = nominal_clock(p, o), "nominal"
@@ -164,7 +166,7 @@ def read_corrected(path: str | Path, options: CorrectedOptions | None = None) ->
     return CorrectedLog(path=str(path), name=name, stamps=t, poses=p, ranges=r,
                         angle_min=angle_min, angle_increment=inc,
                         range_max=no_return_range(r, o.sentinel_fraction), clock=clock,
-                        counts=counts, params=params)
+                        logged=logged, counts=counts, params=params)
 
 
 def no_return_range(ranges: NDArray, sentinel_fraction: float = 1e-4) -> float:
@@ -188,6 +190,32 @@ def nominal_clock(poses: NDArray, options: CorrectedOptions | None = None
                               np.abs(d[:, 2]) / o.turn_rps,
                               np.full(len(d), o.min_step_s)])
     return np.concatenate([[0.0], np.cumsum(step)])
+
+
+def clock_offset(log_stamps: NDArray, keyframe_stamps: NDArray, tolerance: float = 0.02,
+                 tries: int = 500) -> tuple[float, NDArray[np.int64]]:
+    """Where the keyframes of a corrected log sit in the raw log they were made from: the
+    offset ``o`` such that most ``keyframe_stamps + o`` are a stamp of ``log_stamps`` (sorted)
+    within ``tolerance`` s (ACES' corrected log counts from the raw log's first message;
+    Intel's prints six digits, so 10 ms apart; the raw scans are 0.2 s apart), and
+    for each keyframe the index of its raw scan, or -1. Tries the offsets that put the first
+    keyframe on one of the first ``tries`` raw scans."""
+    raw = np.asarray(log_stamps, dtype=np.float64)
+    key = np.asarray(keyframe_stamps, dtype=np.float64)
+    best, best_n = 0.0, -1
+    for off in raw[:tries] - key[0]:
+        n = int((_nearest(raw, key + off)[1] <= tolerance).sum())
+        if n > best_n:
+            best, best_n = float(off), n
+    idx, d = _nearest(raw, key + best)
+    return best, np.where(d <= tolerance, idx, -1)
+
+
+def _nearest(sorted_stamps: NDArray, q: NDArray) -> tuple[NDArray[np.int64], NDArray]:
+    i = np.clip(np.searchsorted(sorted_stamps, q), 1, len(sorted_stamps) - 1)
+    lo = i - 1
+    pick = np.where(np.abs(sorted_stamps[lo] - q) <= np.abs(sorted_stamps[i] - q), lo, i)
+    return pick, np.abs(sorted_stamps[pick] - q)
 
 
 def corrected_readings(log: CorrectedLog, odometry: NDArray) -> list[SensorReading]:
