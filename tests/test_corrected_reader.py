@@ -145,3 +145,15 @@ def test_hard_has_a_slow_heading_bias() -> None:
     # moderate: sqrt(2 * 299) * 0.5 deg ~ 12 deg (median |.| ~ 8); hard: 0.3 deg/m * 299 m
     assert drift["moderate"] < 20
     assert drift["hard"] > 60
+
+
+def test_corrected_keyframes_found_on_the_raw_clock(datasets) -> None:
+    from agent.io.carmen import read_carmen_arrays
+    from agent.io.corrected import clock_offset
+
+    raw = np.sort(read_carmen_arrays(datasets / "carmen" / "aces.clf.gz")["scan_stamps"])
+    log = read_corrected(corrected_path(datasets, "aces"))
+    offset, idx = clock_offset(raw, log.logged)
+    assert offset == pytest.approx(70.1797, abs=1e-3)    # the raw log's first message
+    assert (idx >= 0).all()
+    assert np.abs(raw[idx] - (log.logged + offset)).max() < 2e-3

@@ -8,7 +8,7 @@ import pytest
 from agent.eval.closures import judge_with_poses, judge_with_relations
 from agent.eval.keyframe_relations import PairOptions, aligned_ate, keyframe_pairs
 from agent.eval.relations import Relations, relations_error
-from agent.geometry import compose, relative
+from agent.geometry import compose, inverse, relative
 from agent.mapbuilder.optimizer import PoseGraph
 from agent.replay.pipeline import ReplayResult
 from agent.submap import SubmapId
@@ -129,4 +129,24 @@ def test_closures_judged_against_poses_and_relations(err, wrong) -> None:
     # no relation spans the two submaps: unjudged
     rel = Relations(t1=np.array([3.0]), t2=np.array([5.0]), delta=relative(p[3], p[5])[None])
     v = judge_with_relations(res, rel)
+    assert (v.judged, v.unjudged) == (0, 1)
+
+
+def test_closures_relations_first_then_poses() -> None:
+    from agent.eval.closures import judge_closures
+
+    p = _square_loop()
+    res, t = _result_with_closure(p, np.array([0.5, 0.0, 0.0]))
+    # a relation that says the closure is right (it is 0.5 m off the poses) wins over them
+    truth_z = res.graph.edges()[0].z
+    local = res.local_poses
+    delta = compose(compose(inverse(local[3]), truth_z), local[45])
+    rel = Relations(t1=np.array([3.0]), t2=np.array([45.0]), delta=delta[None])
+    assert judge_closures(res, rel, t, p).wrong == 0
+    # no relation spans it: the poses judge it
+    far = Relations(t1=np.array([3.0]), t2=np.array([5.0]), delta=relative(p[3], p[5])[None])
+    v = judge_closures(res, far, t, p)
+    assert (v.judged, v.wrong) == (1, 1)
+    # neither: unjudged
+    v = judge_closures(res, far, t[:0], p[:0])
     assert (v.judged, v.unjudged) == (0, 1)
