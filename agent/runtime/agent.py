@@ -50,7 +50,7 @@ from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
 from protocol import envelope, grid_delta, keys, registry
 from protocol.errors import DecodeError
-from protocol.messages import Lockdown, SubmapGrid
+from protocol.messages import Lockdown, RobotPose, SubmapGrid
 from protocol.submap import SubmapId
 
 log = logging.getLogger(__name__)
@@ -97,6 +97,9 @@ class Agent:
         self.sensors_done_at: float | None = None
         self.started_wall = time.time()
         self._map_cache: tuple[Any, Any] | None = None
+        self.robot_poses: dict[str, RobotPose] = {}  # the newest of each robot
+        self.ros2_output = None
+        self.ros2_source = None
         self._builder = None
         self._last_map_build = -1e18
         self.applied = 0
@@ -141,6 +144,11 @@ class Agent:
         tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
         if self.cfg.agent.role == "robot":
             tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
+        if self.cfg.ros2_publishes():
+            from agent.ros2.bridge import RosOutputLoop
+
+            self.ros2_output = RosOutputLoop(self)
+            tasks.append(asyncio.create_task(self.ros2_output.run(), name="ros2"))
         log.info("agent %s (%s%s) up in fleet %s%s", self.id, self.cfg.agent.role,
                  ", master" if self.is_master else "", self.fleet,
                  "" if self.security.roster is None else
@@ -162,6 +170,9 @@ class Agent:
             for t in tasks:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await t
+            if self.ros2_source is not None:
+                with contextlib.suppress(Exception):
+                    self.ros2_source.close()
             self.reject_log.flush()
             self.write_summary()
             if self.resync is not None:
@@ -294,6 +305,10 @@ class Agent:
         return seq if hint is None else hint
 
     def _apply(self, body) -> None:
+        if isinstance(body, RobotPose):  # not part of the graph; the ROS output shows them
+            held = self.robot_poses.get(body.robot)
+            if held is None or body.stamp >= held.stamp:
+                self.robot_poses[body.robot] = body
         try:
             if apply(self.graph, body):
                 self.applied += 1
@@ -381,7 +396,14 @@ class Agent:
     # --- sensors ----------------------------------------------------------------------------
 
     async def _sensor_loop(self) -> None:
-        source = open_source(self.cfg.sensors)
+        if self.cfg.sensors.source == "ros2":  # live topics: an async source
+            from agent.ros2.source import RosSensorSource
+
+            source = self.ros2_source = RosSensorSource(
+                self.cfg.ros2, idle_end_s=self.cfg.ros2.end_after_idle_s)
+            await asyncio.to_thread(source.start, asyncio.get_running_loop())
+        else:
+            source = open_source(self.cfg.sensors)
         if source is None:
             self.sensors_done = True
             return
@@ -393,7 +415,10 @@ class Agent:
                           produce=self._produce, after_reading=self._release_held,
                           publish_pose=self._publish_pose, stopped=self._stop.is_set,
                           trajectory=self.trajectory)
-        if not await loop.run(source):
+        finished = await loop.run(source)
+        if self.ros2_source is not None:
+            self.ros2_source.close()
+        if not finished:
             return
         for event in self.slam.finish():  # close the last submap: no more scans will come
             self._produce(event)
@@ -508,6 +533,8 @@ class Agent:
         return {"transport": jsonable(ts), "rejects": dict(self.rejects),
                 "applied": self.applied, "clock": self.clock.now(),
                 **self.publishing.stats(),
+                "ros2_input": (self.ros2_source.stats.as_dict()
+                               if self.ros2_source is not None else None),
                 "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
                             sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}
@@ -551,3 +578,4 @@ def run_agent(cfg: AgentConfig, agent_class: type[Agent] = Agent) -> int:
 
     asyncio.run(main())
     return 0
+

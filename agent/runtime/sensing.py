@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,19 +56,21 @@ class SensorLoop:
     stopped: Callable[[], bool]
     trajectory: list[tuple[float, str, int, float, float, float]] = field(default_factory=list)
 
-    async def run(self, source: Iterable) -> bool:
-        """Until the source ends (True) or ``stopped()`` (False)."""
+    async def run(self, source: Iterable | AsyncIterable) -> bool:
+        """Until the source ends (True) or ``stopped()`` (False). A live (async) source is
+        processed as it comes, never held to the clock."""
         offset: float | None = 0.0 if self.sim_paced else None
         resume_after = self.clock.now() if self.sim_paced else -np.inf
         next_traj = next_pose = -np.inf
         slice_start = time.perf_counter()
-        for reading in source:
+        live = hasattr(source, "__aiter__")
+        async for reading in _readings(source):
             if reading.stamp < resume_after - 0.05:
                 continue  # restarted mid-run: the robot's sensors were off while it was down
             if offset is None:
                 offset = self.clock.now() - reading.stamp
             due = reading.stamp + offset
-            if due > self.clock.now():
+            if not live and due > self.clock.now():
                 await self.clock.sleep_until(due)
                 slice_start = time.perf_counter()
             elif time.perf_counter() - slice_start > SLICE_S:
@@ -89,3 +91,13 @@ class SensorLoop:
                     self.publish_pose(sid, np.asarray(local, dtype=np.float64))
                     next_pose = reading.stamp + self.pose_period
         return True
+
+
+async def _readings(source: Iterable | AsyncIterable) -> AsyncIterator:
+    """The readings of a source, sync (simulator, logs) or async (live ROS topics)."""
+    if hasattr(source, "__aiter__"):
+        async for reading in source:
+            yield reading
+    else:
+        for reading in source:
+            yield reading
