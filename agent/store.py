@@ -26,6 +26,7 @@ write, so a number once handed out is never handed out again.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import sqlite3
@@ -89,6 +90,14 @@ class StoreDigest(NamedTuple):
         return len(self.entries)
 
 
+def _cmdline() -> str:
+    try:
+        raw = Path(f"/proc/{os.getpid()}/cmdline").read_bytes()[:400]
+    except OSError:
+        return "?"
+    return " ".join(p.decode(errors="replace") for p in raw.split(b"\0") if p)
+
+
 def _prefix_range(prefix: str) -> tuple[str, str | None]:
     """``[low, high)`` such that exactly the strings starting with ``prefix`` fall inside, so a
     prefix listing is an index range scan (no LIKE, so no escaping of ``_`` and ``%``)."""
@@ -129,9 +138,17 @@ class Store:
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            f.seek(0)
+            holder = f.read(512).decode(errors="replace").strip() or "?"
             f.close()
             raise StoreError(f"store {self.path} is in use by another live process (or another "
-                             "Store in this one); each agent needs its own store file") from None
+                             f"Store in this one): {holder}; each agent needs its own store "
+                             "file") from None
+        # who holds it, for the message above (diagnostics only: the flock is the lock)
+        with contextlib.suppress(OSError):
+            f.truncate(0)
+            f.write(f"pid {os.getpid()} ({_cmdline()})\n".encode())
+            f.flush()
         return f
 
     def _release_lock(self) -> None:

@@ -41,6 +41,31 @@ def run(args: argparse.Namespace) -> int:
 
         print(dump_config(cfg))
         return 0
+    busy = busy_ports(cfg)
+    if busy:
+        print(f"magicmap agent {cfg.agent.id}: cannot listen ({args.config}):\n{busy}",
+              file=sys.stderr)
+        return 2
     from agent.runtime import run_agent
+    from agent.store import StoreError
+    from agent.transport import TransportError
 
-    return run_agent(cfg)
+    try:
+        return run_agent(cfg)
+    except (TransportError, StoreError) as err:
+        # a listener taken in the moment since the check above still names its holder
+        print(f"magicmap agent {cfg.agent.id}: {err}\n{busy_ports(cfg)}".rstrip(),
+              file=sys.stderr)
+        return 1
+
+
+def busy_ports(cfg) -> str:
+    """One line per listen endpoint of ``cfg`` that another process holds, naming it
+    (pid, the agent's config), or '' when every one is free."""
+    from agent.port_holders import busy_endpoints
+
+    lines = []
+    for ep, holder in busy_endpoints(list(cfg.zenoh.listen)):
+        who = holder.describe() if holder else "its port is in use (holder not found)"
+        lines.append(f"  listen {ep}: {who}")
+    return "\n".join(lines)

@@ -706,7 +706,8 @@ def _jsonable(x: Any) -> Any:
 
 
 def run_agent(cfg: AgentConfig, agent_class: type[Agent] = Agent) -> int:
-    """Run one agent until SIGTERM or SIGINT; returns the process exit code.
+    """Run one agent until SIGTERM or SIGINT (or its launcher's death, ``agent.lifeline``);
+    returns the process exit code.
 
     ``agent_class`` lets a test harness run a subclass (the load fleet's synthetic robots)
     through the same start-up and signal handling."""
@@ -717,10 +718,13 @@ def run_agent(cfg: AgentConfig, agent_class: type[Agent] = Agent) -> int:
                     "deploy/launch.py --sim-start-delay)", cfg.agent.id)
 
     async def main() -> None:
+        from agent import lifeline
+
         agent = agent_class(cfg)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, agent.stop)
+        lifeline.watch(loop, agent.stop)  # started by a launcher: stop when it dies
         await agent.run()
 
     asyncio.run(main())

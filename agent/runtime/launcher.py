@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent import lifeline
 from agent.config import AgentConfig, dump_config, load_config, parse_config
 
 
@@ -108,6 +109,7 @@ class Fleet:
     clock_start: float | None = None
     extra_env: dict[str, str] = field(default_factory=dict)
     agents: dict[str, AgentProcess] = field(default_factory=dict)
+    _lifeline: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -125,14 +127,20 @@ class Fleet:
         return cmd
 
     def start(self, only: str | None = None) -> None:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.extra_env}
+        """Start the agents (or one). Each holds the read end of this process's lifeline
+        (``agent.lifeline``): should this process die without :meth:`stop`, they stop."""
+        if self._lifeline is None:
+            self._lifeline = lifeline.make()
+        read_fd = self._lifeline[0]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.extra_env,
+               **lifeline.child_env(read_fd)}
         env.setdefault("XDG_RUNTIME_DIR", "/tmp/magicmap-xdg")
         for a in self.agents.values():
             if only is not None and a.id != only:
                 continue
             with open(a.log, "ab") as log:
                 a.proc = subprocess.Popen(self._command(a), stdout=log, stderr=subprocess.STDOUT,
-                                          env=env, start_new_session=True)
+                                          env=env, start_new_session=True, pass_fds=(read_fd,))
 
     def alive(self) -> dict[str, bool]:
         return {aid: a.proc is not None and a.proc.poll() is None for aid, a in self.agents.items()}
@@ -163,6 +171,10 @@ class Fleet:
             except subprocess.TimeoutExpired:
                 a.proc.send_signal(signal.SIGKILL)
                 a.proc.wait()
+        if self._lifeline is not None:
+            for fd in self._lifeline:
+                os.close(fd)
+            self._lifeline = None
         return {aid: (a.proc.returncode if a.proc else None) for aid, a in self.agents.items()}
 
     def __enter__(self) -> Fleet:
@@ -173,8 +185,26 @@ class Fleet:
         self.stop()
 
 
+def busy_listeners(configs: list[Path]) -> list[str]:
+    """For each config whose listen endpoints another process holds, a line naming the config
+    and the holder (pid and its agent config): a second launch says who is in the way."""
+    from agent.port_holders import busy_endpoints
+
+    out = []
+    for p in configs:
+        cfg = load_config(p)
+        for ep, holder in busy_endpoints(list(cfg.zenoh.listen)):
+            who = holder.describe() if holder else "in use (holder not found)"
+            out.append(f"{cfg.agent.id} ({p}): listen {ep}: {who}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``launch.py HOST.toml...``: run the agents until Ctrl-C, then stop them cleanly."""
+    """``launch.py HOST.toml...``: run the agents until they end or until SIGTERM, SIGINT
+    (Ctrl-C) or SIGHUP, then stop them cleanly (SIGTERM, SIGKILL after ``--stop-timeout``).
+    Should the launcher itself die, its agents stop on their own (``agent.lifeline``).
+    Exit status: 0 when every agent ended cleanly, 1 when one failed or had to be killed,
+    2 when nothing was started (a bad config, a port already held)."""
     import argparse
 
     ap = argparse.ArgumentParser(description="start one magicmap agent process per host config")
@@ -182,17 +212,41 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--logs", type=Path, default=Path("var/logs"))
     ap.add_argument("--sim-start-delay", type=float, default=None,
                     help="for sim-clock configs: simulated time 0 this many wall seconds from now")
+    ap.add_argument("--stop-timeout", type=float, default=20.0,
+                    help="wall seconds agents get to stop before SIGKILL (default 20)")
     args = ap.parse_args(argv)
+    from agent.config import ConfigError
+
+    try:
+        busy = busy_listeners(args.configs)
+    except ConfigError as err:
+        print(f"launch: nothing started; bad config\n{err}", file=sys.stderr)
+        return 2
+    if busy:
+        print("launch: nothing started; another process holds these listen ports:\n  "
+              + "\n  ".join(busy), file=sys.stderr)
+        return 2
     start = time.time() + args.sim_start_delay if args.sim_start_delay is not None else None
     fleet = Fleet(args.configs, args.logs, clock_start=start)
-    fleet.start()
-    print(f"started {', '.join(fleet.agents)}; logs in {args.logs}/ (Ctrl-C stops)")
+
+    stop_signal: list[str] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop_signal.append(signal.Signals(signum).name)  # the main loop sees it within 0.5 s
+
+    old = {sig: signal.signal(sig, on_signal)
+           for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
     try:
-        while any(fleet.alive().values()):
-            time.sleep(1.0)
-        print("every agent has exited")
-    except KeyboardInterrupt:
-        print("stopping...")
-    codes = fleet.stop()
-    print("exit codes: " + ", ".join(f"{k}={v}" for k, v in codes.items()))
-    return 0
+        fleet.start()
+        pids = ", ".join(f"{aid} (pid {a.proc.pid})" for aid, a in fleet.agents.items() if a.proc)
+        print(f"started {pids}; logs in {args.logs}/ (Ctrl-C or SIGTERM stops)", flush=True)
+        while not stop_signal and any(fleet.alive().values()):
+            time.sleep(0.5)
+        print(f"{stop_signal[0]}: stopping..." if stop_signal else "every agent has exited",
+              flush=True)
+    finally:
+        codes = fleet.stop(args.stop_timeout)  # further signals only add to stop_signal
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    print("exit codes: " + ", ".join(f"{k}={v}" for k, v in codes.items()), flush=True)
+    return 0 if all(c == 0 for c in codes.values()) else 1
