@@ -293,6 +293,14 @@ def parse_config(data: Mapping[str, Any], where: str = "<config>",
 def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) -> AgentConfig:
     """Read and validate ``path``; ``overrides`` (``{"section": {"field": value}}``) win."""
     p = Path(path)
+    data = read_toml(p)
+    for section, values in (overrides or {}).items():
+        data.setdefault(section, {}).update(values)
+    return parse_config(data, where=str(p), base_dir=p.resolve().parent)
+
+
+def read_toml(p: Path) -> dict[str, Any]:
+    """A config file's TOML, bounded in size; :class:`ConfigError` naming the file if bad."""
     try:
         with p.open("rb") as f:
             raw = f.read(MAX_CONFIG_BYTES + 1)
@@ -304,9 +312,7 @@ def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) ->
         data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as err:
         raise ConfigError(f"{p}: not valid TOML: {str(err)[:300]}") from None
-    for section, values in (overrides or {}).items():
-        data.setdefault(section, {}).update(values)
-    return parse_config(data, where=str(p), base_dir=p.resolve().parent)
+    return data
 
 
 def _resolve_paths(cfg: AgentConfig, base: Path) -> AgentConfig:

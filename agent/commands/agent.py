@@ -68,12 +68,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def busy_ports(cfg) -> str:
-    """One line per listen endpoint of ``cfg`` that another process holds, naming it
-    (pid, the agent's config), or '' when every one is free."""
+    """One line per listen endpoint of ``cfg`` (an agent's or a router's config) that another
+    process holds, naming it (pid, the agent's config), or '' when every one is free."""
     from agent.port_holders import busy_endpoints
 
+    listen = cfg.listen if hasattr(cfg, "listen") else cfg.zenoh.listen
     lines = []
-    for ep, holder in busy_endpoints(list(cfg.zenoh.listen)):
+    for ep, holder in busy_endpoints(list(listen)):
         who = holder.describe() if holder else "its port is in use (holder not found)"
         lines.append(f"  listen {ep}: {who}")
     return "\n".join(lines)

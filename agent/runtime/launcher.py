@@ -102,6 +102,7 @@ class AgentProcess:
     log: Path
     proc: subprocess.Popen | None = None
     restarts: int = 0
+    kind: str = "agent"  # or "router" (``magicmap router``, agent.transport.router)
 
 
 @dataclass
@@ -117,16 +118,20 @@ class Fleet:
 
     def __post_init__(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        found = []
         for p in self.configs:
-            cfg = load_config(p)  # fail here, before anything starts, on a bad file
-            aid = cfg.agent.id
-            if aid in self.agents:
-                raise ValueError(f"two configs name agent {aid!r}: {self.agents[aid].config}, {p}")
-            self.agents[aid] = AgentProcess(Path(p), aid, self.log_dir / f"{aid}.log")
+            kind, aid, _ = read_host_config(Path(p))  # fail here, before anything starts
+            found.append(AgentProcess(Path(p), aid, self.log_dir / f"{aid}.log", kind=kind))
+        # routers first: agents in client mode wait for their router at start
+        for a in sorted(found, key=lambda a: a.kind != "router"):
+            if a.id in self.agents:
+                raise ValueError(f"two configs name {a.id!r}: {self.agents[a.id].config}, "
+                                 f"{a.config}")
+            self.agents[a.id] = a
 
     def _command(self, a: AgentProcess) -> list[str]:
-        cmd = [sys.executable, "-m", "agent.cli", "-v", "agent", "--config", str(a.config)]
-        if self.clock_start is not None:
+        cmd = [sys.executable, "-m", "agent.cli", "-v", a.kind, "--config", str(a.config)]
+        if self.clock_start is not None and a.kind == "agent":
             cmd += ["--clock-start", repr(self.clock_start)]
         return cmd
 
@@ -196,11 +201,28 @@ def busy_listeners(configs: list[Path]) -> list[str]:
 
     out = []
     for p in configs:
-        cfg = load_config(p)
-        for ep, holder in busy_endpoints(list(cfg.zenoh.listen)):
+        _, aid, listen = read_host_config(Path(p))
+        for ep, holder in busy_endpoints(listen):
             who = holder.describe() if holder else "in use (holder not found)"
-            out.append(f"{cfg.agent.id} ({p}): listen {ep}: {who}")
+            out.append(f"{aid} ({p}): listen {ep}: {who}")
     return out
+
+
+def read_host_config(path: Path) -> tuple[str, str, list[str]]:
+    """``(kind, id, listen endpoints)`` of an agent's or a router's config (``kind``:
+    ``"agent"`` or ``"router"``); a bad file raises ``ConfigError`` naming it."""
+    from agent.config import ConfigError, read_toml
+    from agent.transport.router import RouterConfigError, is_router_config, parse_router_config
+
+    data = read_toml(path)
+    if is_router_config(data):
+        try:
+            r = parse_router_config(data, where=str(path))
+        except RouterConfigError as err:
+            raise ConfigError(str(err)) from None
+        return "router", r.id, list(r.listen)
+    cfg = load_config(path)
+    return "agent", cfg.agent.id, list(cfg.zenoh.listen)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -211,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     2 when nothing was started (a bad config, a port already held)."""
     import argparse
 
-    ap = argparse.ArgumentParser(description="start one magicmap agent process per host config")
+    ap = argparse.ArgumentParser(description="start one magicmap agent process per host config "
+                                 "(and one Zenoh router per router config, first)")
     ap.add_argument("configs", nargs="+", type=Path)
     ap.add_argument("--logs", type=Path, default=Path("var/logs"))
     ap.add_argument("--sim-start-delay", type=float, default=None,

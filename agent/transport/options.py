@@ -8,6 +8,9 @@ from typing import Literal
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+#: wall seconds a client-mode session waits at start for one of its routers to answer
+CLIENT_CONNECT_TIMEOUT_S = 30.0
+
 
 class TransportOptions(BaseModel):
     """How the session reaches the fleet and what it may send.
@@ -80,4 +83,10 @@ class TransportOptions(BaseModel):
         conf.insert_json5(f"{queue}/congestion_control/drop/wait_before_drop",
                           str(int(self.drop_wait_ms * 1000)))
         conf.insert_json5("transport/link/tx/lease", str(int(round(self.lease_s * 1000))))
+        if self.mode == "client":
+            # a client needs its router: wait for one at start (a router and its site's agents
+            # coming up together) and retry it soon after losing it
+            conf.insert_json5("connect/timeout_ms", str(int(CLIENT_CONNECT_TIMEOUT_S * 1000)))
+            conf.insert_json5("connect/retry", json.dumps(
+                {"period_init_ms": 500, "period_max_ms": 2000, "period_increase_factor": 2}))
         return conf
