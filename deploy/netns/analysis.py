@@ -145,6 +145,30 @@ def catch_up_after(stores: dict[str, dict[str, Held]], up_wall: float,
     return {"submaps": len(target), "after_s": max(0.0, max([up_wall, *times]) - up_wall) * scale}
 
 
+def delivery_after_end(stores: dict[str, dict[str, Held]],
+                       scale: float) -> dict[str, float | int | None]:
+    """Robot seconds from the end (the last item's final revision first stored anywhere: the
+    fleet's last production) until every agent held every item at its final revision; None
+    when some agent never got one. The "every agent holds every item within N s of the end"
+    of the router and load targets."""
+    best: dict[str, int] = {}
+    for held in stores.values():
+        for k, h in held.items():
+            if is_item(k):
+                best[k] = max(best.get(k, -1), h.revision)
+    first, last = [], []
+    for k, rev in best.items():
+        times = [held[k].stored_at for held in stores.values()
+                 if k in held and held[k].revision == rev]
+        if len(times) < len(stores):
+            return {"items": len(best), "after_s": None}
+        first.append(min(times))
+        last.append(max(times))
+    if not best:
+        return {"items": 0, "after_s": None}
+    return {"items": len(best), "after_s": max(0.0, max(last) - max(first)) * scale}
+
+
 def lockdown_coverage(held: dict[str, Held]) -> tuple[int, int]:
     """(closed submaps, closed submaps with a master lockdown) in one agent's store."""
     closed = set(closed_grids(held))

@@ -141,7 +141,6 @@ class NetnsFleet:
     def _config(self, agent: str, start_wall: float) -> Path:
         o = self.opts
         is_gcs = agent == self.master
-        others = [self.endpoint(a) for a in self.agents if a != agent]
         data: dict[str, Any] = {
             "fleet": {"name": self.fleet, "datum": list(self.datum)},
             "agent": {"id": agent, "role": "gcs" if is_gcs else "robot", "master": is_gcs},
@@ -149,8 +148,7 @@ class NetnsFleet:
                         {"source": "sim", "scenario": o.scenario,
                          "robot": o.robot_sources.get(agent, agent), "seed": o.seed,
                          "duration_s": o.robot_durations.get(agent, o.duration_s)}),
-            "zenoh": {"mode": "peer", "listen": [self.endpoint(agent)], "connect": others,
-                      "multicast_scouting": False},
+            "zenoh": self._zenoh_section(agent),
             "budget": {"bps": o.budget_bps},
             "store": {"path": str(self.store_path(agent))},
             "clock": {"kind": "sim", "start_wall": start_wall, "scale": o.scale},
@@ -164,6 +162,15 @@ class NetnsFleet:
         p.write_text(dump_config(cfg))
         return p
 
+    def _zenoh_section(self, agent: str) -> dict[str, Any]:
+        """The ``[zenoh]`` section of ``agent``'s config: a full peer mesh on the lab."""
+        others = [self.endpoint(a) for a in self.agents if a != agent]
+        return {"mode": "peer", "listen": [self.endpoint(agent)], "connect": others,
+                "multicast_scouting": False}
+
+    def _before_agents(self) -> None:
+        """Start what the agents need first (nothing here; routers in a routed fleet)."""
+
     def start(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         (self.run_dir / "logs").mkdir(exist_ok=True)
@@ -175,6 +182,7 @@ class NetnsFleet:
             self.clock = SimClock(start_wall, self.opts.scale)
             for a in self.agents:
                 self.configs[a] = self._config(a, start_wall)
+            self._before_agents()
             for a in self.agents:
                 self._start_agent(a)
             self._start_probe()

@@ -37,12 +37,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fleet", required=True)
     ap.add_argument("--connect", action="append", required=True)
     ap.add_argument("--agent", action="append", required=True)
+    ap.add_argument("--mode", choices=["peer", "client"], default="peer",
+                    help="client: --connect names a Zenoh router")
     ap.add_argument("--interval", type=float, default=1.0)
     ap.add_argument("--timeout", type=float, default=1.5)
     ap.add_argument("--seconds", type=float, default=600.0)
     args = ap.parse_args(argv)
     end = time.monotonic() + min(args.seconds, 3600.0)
-    with FleetObserver(args.fleet, args.connect) as obs, \
+    with FleetObserver(args.fleet, args.connect, mode=args.mode) as obs, \
             ThreadPoolExecutor(max_workers=min(8, len(args.agent))) as pool:
         while time.monotonic() < end:
             t0 = time.monotonic()
