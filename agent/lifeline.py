@@ -1,6 +1,6 @@
 """The launcher's lifeline: an agent started by a launcher stops when the launcher dies.
 
-The launcher (``agent.runtime.launcher.Fleet``) makes one pipe, keeps its write end (never
+The launcher (``agent.demo.launcher.Fleet``) makes one pipe, keeps its write end (never
 inherited by anything it starts) and passes the read end to each agent it starts, naming it
 in :data:`ENV`. Nothing is ever written: when the launcher process ends, however it ends
 (SIGKILL included), the kernel closes the write end and the agent reads end-of-file. The

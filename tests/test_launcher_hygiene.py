@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from agent.runtime.launcher import Fleet, fleet_configs, free_ports, write_configs
-from agent.runtime.observer import FleetObserver
+from agent.demo.launcher import Fleet, fleet_configs, free_ports, write_configs
+from agent.demo.observer import FleetObserver
 from agent.store import Store
 from protocol import envelope, keys
 

@@ -15,6 +15,8 @@ import pytest
 from transport_helpers import free_port, unique_fleet
 
 from agent.config import parse_config
+from agent.demo.observer import FleetObserver
+from agent.demo.report import decode_raw_map
 from agent.io.carmen import read_carmen
 from agent.ros2 import liveliness as lv
 from agent.ros2.messages import ros_occupancy
@@ -22,8 +24,6 @@ from agent.ros2.node import RosNode, open_session
 from agent.ros2.player import play
 from agent.ros2.types import MARKER_ARRAY, OCCUPANCY_GRID, TF_MESSAGE, typestore
 from agent.runtime.agent import Agent
-from agent.runtime.observer import FleetObserver
-from agent.runtime.report import decode_raw_map
 from agent.sensors import LaserScan, Odometry
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]

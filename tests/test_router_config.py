@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from agent.config import ConfigError, load_config
-from agent.runtime.launcher import Fleet, read_host_config
+from agent.demo.launcher import Fleet, read_host_config
 from agent.transport.router import RouterConfigError, load_router_config
 
 ROOT = Path(__file__).resolve().parents[1]
