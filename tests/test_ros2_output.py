@@ -166,7 +166,7 @@ def test_demo_ros2_turns_the_gcs_output_on(tmp_path) -> None:
     """``magicmap demo --ros2``: the GCS's written host config publishes ROS topics; it reads
     back from TOML as written (the demo's processes load it)."""
     from agent.config import dump_config, load_config, parse_config
-    from agent.runtime.demo import with_ros2
+    from agent.demo.demo import with_ros2
 
     gcs = parse_config({"agent": {"id": "gcs", "role": "gcs", "master": True},
                         "security": {"insecure": True}})
