@@ -180,3 +180,41 @@ def test_demo_ros2_turns_the_gcs_output_on(tmp_path) -> None:
     robot = parse_config({"agent": {"id": "r1", "role": "robot"}, "sensors": {"source": "ros2"},
                           "security": {"insecure": True}})
     assert not robot.ros2_publishes()  # a robot reads its topics; the GCS publishes the map
+
+
+def test_cli_lists_the_graph_and_plays_a_bag(tmp_path, capsys) -> None:
+    """``magicmap ros2 topics`` sees a node's tokens; ``magicmap ros2 play`` publishes a bag
+    live that a subscriber decodes."""
+    from agent.cli import main
+    from agent.ros2.bags import write_bag
+    from agent.ros2.types import LASER_SCAN
+    from agent.sensors import LaserScan, Odometry
+
+    port = free_port()
+    router = open_session(connect=[], listen=[f"tcp/127.0.0.1:{port}"], mode="router")
+    s = open_session(connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        out = FleetOutput(RosNode(s, 0, "/", "magicmap_gcs"))
+        got = Inbox()
+        RosNode(s, 0, "/r9", "listener").subscribe("scan", LASER_SCAN, got)
+        time.sleep(1.0)
+        ep = ["--connect", f"tcp/127.0.0.1:{port}"]
+        assert main(["ros2", "topics", *ep]) == 0
+        text = capsys.readouterr().out
+        assert "node /magicmap_gcs" in text and "/map [nav_msgs/msg/OccupancyGrid] pub" in text
+        assert "/r9/scan [sensor_msgs/msg/LaserScan] sub" in text
+        rs = []
+        for k in range(6):
+            rs.append(Odometry(5.0 + 0.1 * k, (0.1 * k, 0.0, 0.0)))
+            rs.append(LaserScan(5.0 + 0.1 * k, np.ones(20, np.float32), -1.0, 0.1, 10.0))
+        write_bag(rs, tmp_path / "bag")
+        assert main(["ros2", "play", str(tmp_path / "bag"), "--namespace", "r9",
+                     "--speed", "5", *ep]) == 0
+        assert "scan 6" in capsys.readouterr().out
+        scans = got.wait(6)
+        assert len(scans) == 6
+        assert len(typestore().deserialize_cdr(scans[0][0], LASER_SCAN).ranges) == 20
+        out.close()
+    finally:
+        s.close()
+        router.close()
