@@ -59,14 +59,15 @@ class RosOutputLoop:
             await asyncio.to_thread(session.close)
 
     def step(self, last_version: Any) -> Any:
-        """One publication round; returns the map version now published."""
+        """One publication round; returns the map version now published (the identity of the
+        agent's cached map: ``global_map()`` renders anew only when the map changed)."""
         a = self.agent
         now = a.clock.now()
         poses = a.graph.poses()
         if any(sid in poses for sid in a.graph.submaps):
-            gmap = a.global_map()
-            version = a._map_cache[0] if a._map_cache is not None else None
-            if version != last_version:
+            gmap = a.global_map()  # the same object until the map's revision changes
+            version = gmap  # held, so it stays the one compared against
+            if version is not last_version:
                 t0 = time.perf_counter()
                 self.output.publish_map(gmap.r, gmap.origin, gmap.resolution, now)
                 self.publish_s.append(time.perf_counter() - t0)
