@@ -121,3 +121,17 @@ def test_garbage_samples_are_counted_never_fatal() -> None:
             on(data, None, "k")
     assert sum(src.stats.dropped.values()) >= 3 * len(samples) - 3
     assert set(src.stats.dropped) <= {"decode:odom", "decode:scan", "decode:imu"}
+
+
+def test_compass_only_from_an_absolute_known_imu_orientation() -> None:
+    from agent.ros2 import messages as m
+    from agent.ros2.types import IMU
+
+    cov = np.zeros(9)
+    imu = m.default_msg(IMU, header=m.header(3.0, "imu"), orientation=m.quaternion(0.7),
+                        orientation_covariance=cov)
+    c = m.compass_reading(imu)
+    assert c is not None and abs(c.heading - 0.7) < 1e-12 and c.stamp == 3.0
+    cov[0] = -1.0  # sensor_msgs/Imu: orientation unknown
+    assert m.compass_reading(m.default_msg(IMU, header=m.header(3.0, "imu"),
+                                           orientation_covariance=cov)) is None
