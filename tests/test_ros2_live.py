@@ -17,9 +17,10 @@ from transport_helpers import free_port, unique_fleet
 from agent.config import parse_config
 from agent.demo.observer import FleetObserver
 from agent.demo.report import decode_raw_map
+from agent.geometry import compose
 from agent.io.carmen import read_carmen
 from agent.ros2 import liveliness as lv
-from agent.ros2.messages import ros_occupancy
+from agent.ros2.messages import planar, ros_occupancy
 from agent.ros2.node import RosNode, open_session
 from agent.ros2.player import play
 from agent.ros2.types import MARKER_ARRAY, OCCUPANCY_GRID, TF_MESSAGE, typestore
@@ -128,9 +129,15 @@ def test_standin_robot_mapped_live_and_read_back_as_ros(datasets, tmp_path) -> N
         grid, att = got
         assert att is not None and att.sequence_number >= 1
         assert (np.asarray(grid.data) == 100).sum() > 100  # walls were mapped
-        frames = {(t.header.frame_id, t.child_frame_id)
-                  for data, _ in tf.items for t in ts.deserialize_cdr(data, TF_MESSAGE).transforms}
-        assert {("map", "r1/odom"), ("r1/odom", "r1/base_link")} <= frames
+        # the robot's own TF tree: map -> odom (its driver's frame), so that odom -> base_link
+        # composed under it puts the robot where magicmap's map has it
+        tfs = [t for data, _ in tf.items for t in ts.deserialize_cdr(data, TF_MESSAGE).transforms]
+        assert {(t.header.frame_id, t.child_frame_id) for t in tfs} == {("map", "odom")}
+        map_odom = planar(tfs[-1])
+        sid, local = agent.slam.current_pose()
+        in_map = compose(agent.graph.poses()[sid], local)
+        odo = agent.ros2_source.buffer.last_odometry
+        np.testing.assert_allclose(compose(map_odom, odo.pose), in_map, atol=1e-4)
         mk = ts.deserialize_cdr(markers.last()[0], MARKER_ARRAY)
         assert len(mk.markers[0].points) == len(agent.graph.poses())
     finally:

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from agent.geometry import compose, inverse
+
 log = logging.getLogger(__name__)
 
 
@@ -74,12 +76,20 @@ class RosOutputLoop:
                 self.published_versions += 1
                 last_version = version
         robots = {}
+        own = a.id if a.cfg.agent.role == "robot" else None
         for name, rp in getattr(a, "robot_poses", {}).items():
-            if rp.submap in poses:
+            if rp.submap in poses and name != own:
                 robots[name] = (poses[rp.submap], np.asarray(rp.pose, dtype=np.float64))
+        src = getattr(a, "ros2_source", None)
         if getattr(a, "slam", None) is not None and a.cfg.agent.role == "robot":
             sid, local = a.slam.current_pose()  # a robot publishing its own pose, live
-            if sid in poses:
+            odo = src.buffer.last_odometry if src is not None else None
+            if sid in poses and odo is not None:
+                # its own TF tree: map -> odom, under the driver's odom -> base_link
+                base = compose(poses[sid], np.asarray(local, dtype=np.float64))
+                self.output.publish_map_to_odom(now, src.odom_frame,
+                                                compose(base, inverse(np.asarray(odo.pose))))
+            elif sid in poses:
                 robots[a.id] = (poses[sid], np.asarray(local, dtype=np.float64))
         edges = [(kind, f, t) for _eid, kind, f, t in a.graph.edge_list()]
         self.output.publish_fleet(now, robots, poses, edges)

@@ -129,5 +129,12 @@ class FleetOutput:
             self.tf_pub.put(m.tf_message(tfs))
         self.markers_pub.put(m.graph_markers(stamp, nodes, edges, self.o.frame))
 
+    def publish_map_to_odom(self, stamp: float, odom_frame: str,
+                            pose: NDArray[np.float64]) -> None:
+        """On a robot: ``map -> <its odometry frame>``, the correction that puts the robot's own
+        ``odom -> base_link`` (from its driver) where magicmap's map has it."""
+        self.tf_pub.put(m.tf_message([m.transform(stamp, self.o.frame, odom_frame,
+                                                  tuple(pose))]))
+
     def close(self) -> None:
         self.node.close()

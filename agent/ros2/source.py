@@ -77,6 +77,8 @@ class ReorderBuffer:
         self._odom: deque[Odometry] = deque(maxlen=64)  # released and pending odometry
         self._odom_stamps: deque[float] = deque(maxlen=4096)
         self.newest = -float("inf")
+        self.last_odometry: Odometry | None = None
+        """The newest odometry handed to the front-end (its robot pose's odometry)."""
 
     def push(self, stream: str, reading: SensorReading, arrived: float) -> None:
         self.stats.received[stream] += 1
@@ -132,6 +134,8 @@ class ReorderBuffer:
                     continue
             heapq.heappop(self._heap)
             self._released_at = stamp
+            if isinstance(reading, Odometry):
+                self.last_odometry = reading
             self.stats.released[type(reading).__name__] += 1
             out.append((reading, arrived))
         return out
@@ -157,6 +161,8 @@ class RosSensorSource:
         self._last_sample = time.perf_counter()
         self._closed = False
         self.node = None
+        self.odom_frame = "odom"
+        """The robot's odometry frame, as its Odometry messages name it."""
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         from agent.ros2.node import RosNode, open_session
@@ -188,6 +194,7 @@ class RosSensorSource:
                 msg = ts.deserialize_cdr(data, msgtype)
                 if stream == "odom":
                     reading: Any = m.odom_reading(msg)
+                    self.odom_frame = msg.header.frame_id or "odom"
                 elif stream == "imu":
                     reading = m.imu_reading(msg)
                     heading = m.compass_reading(msg) if self.cfg.compass_from_imu else None
