@@ -44,6 +44,7 @@ from agent.runtime.publish import PublishPolicy
 from agent.runtime.queries import graph_snapshot, jsonable, render_map
 from agent.runtime.sensing import SensorLoop, make_slam
 from agent.runtime.sources import open_source
+from agent.runtime.wiring import make_resync, make_transport
 from agent.slam.events import SubmapClosed, SubmapUpdated
 from agent.store import Store
 from agent.transport import MessageClass
@@ -98,7 +99,6 @@ class Agent:
         self._last_map_build = -1e18
         self.applied = 0
         self._matcher_free_at = 0.0
-        self.emitted: dict[str, list[int]] = {}
         self.publishing = PublishPolicy(self.id, delta_grids=cfg.budget.delta_grids,
                                         grid_level=GRID_ZSTD_LEVEL)
 
@@ -106,6 +106,11 @@ class Agent:
     def rejects(self) -> dict[str, int]:
         """Rejected payloads by reason (the reject log's totals)."""
         return self.reject_log.totals
+
+    @property
+    def emitted(self) -> dict[str, list[int]]:
+        """What this agent produced, by cause: ``[messages, bytes]`` (the publish policy's)."""
+        return self.publishing.emitted
 
     @property
     def deltas(self) -> dict[str, Any]:
@@ -166,32 +171,10 @@ class Agent:
             self.store.close()
 
     def _make_transport(self):
-        from agent.transport import Transport, TransportOptions
-
-        faults = None
-        if self.cfg.faults.file is not None:
-            from agent.transport.faults import load_fault_plan
-
-            faults = load_fault_plan(self.cfg.faults.file)
-        z = self.cfg.zenoh
-        opts = TransportOptions(mode=z.mode, listen=list(z.listen), connect=list(z.connect),
-                                multicast_scouting=z.multicast_scouting,
-                                lease_s=z.lease_s, rejoin_gap_s=z.rejoin_gap_s,
-                                budget_bps=self.cfg.budget.bps,
-                                burst_bits=self.cfg.budget.burst_bits)
-        opts = self.security.transport_options(opts)  # Zenoh mTLS/usrpwd/ACL when configured
-        return Transport(opts, fleet=self.fleet, agent_id=self.id, clock=self.clock,
-                         faults=faults)
+        return make_transport(self.cfg, self.security, self.clock)
 
     def _make_resync(self):
-        from agent.transport.resync import Resync, ResyncOptions
-
-        opts = ResyncOptions(period_s=self.cfg.resync.period_s,
-                             timeout_s=self.cfg.resync.timeout_s,
-                             fetch_retries=self.cfg.resync.fetch_retries)
-        return Resync(transport=self.transport, store=self.store, fleet=self.fleet,
-                      agent_id=self.id, clock=self.clock, on_item=self._on_resynced,
-                      options=opts)
+        return make_resync(self.cfg, self.transport, self.store, self.clock, self._on_resynced)
 
     # --- persistence ------------------------------------------------------------------------
 
@@ -262,7 +245,7 @@ class Agent:
                                              self.transport.holding, self._grids_queued,
                                              self.security.key)
         self.transport.publish(out.key, data, out.cls, replace=True)
-        self._count_emitted(out, len(data))
+        self.publishing.count_sent(out.body, len(data))
 
     def _grids_queued(self) -> bool:
         classes = self.transport.stats().get("classes", {})
@@ -272,15 +255,6 @@ class Agent:
         """Persist, then publish, then apply: the order that makes a crash lose nothing."""
         self._publish(out, self._persist(out, stamp))
         self._apply(out.body)
-
-    def _count_emitted(self, out: Outgoing, nbytes: int) -> None:
-        """Tally what this agent produced, by cause (``grid_open``/``grid_closed``, ``meta``,
-        ``constraint:<kind>``, ``pose``, ``lockdown``): with the transport's per-kind counts of
-        what actually went out, the report says where the bytes go and why."""
-        name = registry.row_for(out.body).cause(out.body)
-        row = self.emitted.setdefault(name, [0, 0])
-        row[0] += 1
-        row[1] += nbytes
 
     @staticmethod
     def _revision(body, seq: int) -> int:
@@ -335,16 +309,10 @@ class Agent:
             self._apply(env.body)
 
     def _resolve_delta(self, key: str, env) -> tuple[bytes, Any] | None:
-        """A delta grid to the full envelope its sender stored (what this agent then stores,
-        so its store, like every store, holds full grids), or None.
-
-        The base is the revision the fleet graph holds. Without it (missed live) or with a
-        different one, the delta is dropped (counted as ``deltas["no_base"]`` and logged; not
-        a reject: nothing is wrong with it) and a resync round with the sender is asked for:
-        this agent's digest still lists the older revision (or none), so the round fetches the
-        full grid. A corrupt delta (reason ``grid``) or a rebuilt envelope whose signature
-        fails (``delta-rebuild``: a receiver whose zstd compresses differently, or a bug) is
-        a reject, and resync is asked the same way."""
+        """A delta grid to the full envelope its sender stored (what this agent stores), or
+        None: without its base (``deltas["no_base"]``, not a reject) or corrupt (a reject),
+        it is dropped and a resync round with the sender brings the full grid
+        (docs/protocol.md, "Delta grids")."""
         body = env.body
         held = self.graph.submaps.get(body.id)
         if held is not None and (held.revision, held.closed) >= (body.revision, body.closed):
@@ -500,8 +468,6 @@ class Agent:
         return {"transport": jsonable(ts), "rejects": dict(self.rejects),
                 "applied": self.applied, "clock": self.clock.now(),
                 **self.publishing.stats(),
-                "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
-                            sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}
 
     def summary(self) -> dict[str, Any]:

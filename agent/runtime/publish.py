@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from agent.geometry import wrap_angle
-from protocol import envelope, grid_delta
-from protocol.messages import SubmapGrid
+from protocol import envelope, grid_delta, registry
+from protocol.messages import Message, SubmapGrid
 from protocol.submap import Submap, SubmapId
 
 log = logging.getLogger("agent.runtime.agent")
@@ -62,6 +62,16 @@ class PublishPolicy:
         #: deltas received without their base (left to resync, which brings the full grid)
         self.deltas: dict[str, Any] = {"sent": 0, "bytes": 0, "full_bytes": 0,
                                        "full": Counter(), "resolved": 0, "no_base": 0}
+        #: what went out, by cause (the registry's ``cause``): ``[messages, bytes]``
+        self.emitted: dict[str, list[int]] = {}
+
+    def count_sent(self, body: Message, nbytes: int) -> None:
+        """Tally a published body by cause (``grid_open``/``grid_closed``, ``SubmapMeta``,
+        ``constraint:<kind>``, ``RobotPose``, ``Lockdown``): beside the transport's per-kind
+        counts of what went out, the report says where the bytes go and why."""
+        row = self.emitted.setdefault(registry.row_for(body).cause(body), [0, 0])
+        row[0] += 1
+        row[1] += nbytes
 
     # --- open revisions ---------------------------------------------------------------------
 
@@ -169,4 +179,6 @@ class PublishPolicy:
                                    "unchanged": self.open_revisions_unchanged,
                                    "changed_cells": self.revision_changes},
                 "delta_grids": {**self.deltas, "full": dict(self.deltas["full"])},
-                "poses_skipped": self.poses_skipped}
+                "poses_skipped": self.poses_skipped,
+                "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
+                            sorted(self.emitted.items())}}
