@@ -1,29 +1,10 @@
-"""Fault injection: rules from a TOML file that the transport applies on send and on receive.
-
-Why in the transport: a fleet on one machine (or CI) has no radio to unplug, so the same rules
-are evaluated by every agent's transport against the shared clock. Rules:
-
-* ``[[link_down]]`` - an agent is cut off from everyone for ``[start_s, end_s)``: the transport
-  drops what it would send and what it receives from/to that agent, on *both* ends, so the rule
-  holds even when only one side has the file;
-* ``[[partition]]`` - groups of agents that cannot reach each other for a window (agents in no
-  group are unaffected); enforced where a message is received (and where a query reply is
-  received), since one Zenoh put reaches every group at once;
-* ``[[drop]]`` - a fraction of messages lost on each link, optionally only for some agents and a
-  window; the decision is a seeded hash of (seed, sender, receiver, message id), so a run is
-  reproducible and both ends would agree;
-* ``[[bandwidth_cap]]`` - lowers an agent's send budget (bit/s) for a window.
-
-Times are seconds of the shared clock (``clock.now()``: simulated seconds since the fleet's
-start when the clock is simulated). Example (``deploy/faults/dropout.toml``)::
-
-    seed = 1
-    [[link_down]]
-    agent = "r2"
-    start_s = 60.0
-    end_s = 120.0
-
-A bad value is reported as ``<file>: <rule>[<i>].<field>: <why>``.
+"""Fault injection: rules from a TOML file (``[[link_down]]``, ``[[partition]]``, ``[[drop]]``,
+``[[bandwidth_cap]]``) that every agent's transport evaluates against the shared clock, on send
+and on receive, so a fault on one machine reads like a real one. Pure rules: no I/O but
+reading the file. Drop decisions are a seeded hash of (seed, sender, receiver, message id): a
+run is reproducible and both ends agree. A bad value is reported as
+``<file>: <rule>[<i>].<field>: <why>``. The rules and examples: docs/transport.md, "Fault
+injection".
 """
 
 from __future__ import annotations

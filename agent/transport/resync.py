@@ -1,40 +1,14 @@
 """Resync: agents compare digests and fetch what they lack, so nothing is lost to an outage.
 
-Live pub/sub is best effort (a cut-off robot, a dropped sample, a late joiner). The store is the
-source of truth, so after a (re)appearance and periodically each agent *pulls*:
-
-1. it asks one peer (the one that (re)appeared; periodically, each member in turn) for its
-   compact digest (count + hash of ``key -> revision``) of everything it holds; equal to ours
-   means nothing to do (the steady state costs one small reply per period);
-2. otherwise per bucket (``robots/<r>/``, ``master/lockdowns/<r>/``, ``operator/``) it compares
-   compact digests, and for a bucket that differs asks for the full ``key -> revision`` map;
-3. it fetches the items the peer holds that we lack, or hold at an older revision, with Zenoh
-   ``get``: one query per bucket and batch of 8, ``<bucket>**?holder=<peer>;items=<rel>+<rev>,...``.
-   Every agent answers such queries from its store (origin robot and GCS alike); ``holder``
-   names the agent whose digest listed the items (so one copy comes back, not one per holder)
-   and each ``rev`` the minimum revision wanted. A plain ``get`` of one item key (no
-   ``items``) is answered by every holder;
-   Between finding items lacking and fetching, a round waits ``confirm_s`` and then asks only
-   for what is still lacking (live traffic brings most in-flight items meanwhile);
-4. each fetched payload goes to ``on_item(key, payload)`` - the runtime's receive path, which
-   decodes, validates, stores and applies it exactly like a live sample (one path, one set of
-   checks).
-
-Cost: whoever sends pays. Item replies are GRID-class budgeted replies of the answering agent
-(``Transport.queryable``), so a catch-up waits behind its lockdowns, constraints and poses and
-keeps within its budget; the queries themselves are charged to the asking agent. To keep
-the periodic check cheap, a periodic round fetches a full bucket digest only for a mismatch that
-has not changed since the previous round (so it is not just traffic in flight) and that it has
-not already compared in full; every ``full_every``-th round and every (re)appearance compares
-each differing bucket in full - except, on a (re)appearance, the peer's own bucket, which is
-compared once it has stopped changing on both sides: a robot back from a dropout first sends
-what it held while alone (``TransportOptions.hold_when_alone``), one put reaching every peer,
-and fetching it as well would pay for it once more per peer. Conversely an agent that was
-alone itself fetches each peer's own bucket from that peer, all at once. Digest queries of a
-round go out together; the fetches of one bucket run one peer at a time.
-
-Digests follow ``protocol.messages.Digest`` over the kinds the registry marks ``resync``
-(``protocol/registry.py``: submap metas and grids, constraints, lockdowns; not poses).
+The store is the source of truth and live pub/sub best effort, so after a (re)appearance and
+periodically (``period_s``, one member in turn) each agent *pulls*: it compares the peer's
+compact digest with its own, then per bucket (``robots/<r>/``, ``master/lockdowns/<r>/``,
+``operator/``) the summaries and, where they differ, the full ``key -> revision`` maps, and
+fetches what it lacks with budgeted ``get`` queries every holder answers from its store. Each
+fetched payload goes to ``on_item(key, payload)``, the runtime's receive path (one path, one
+set of checks). This module runs the rounds and serves digests and items; what to ask is
+``resync_plan``, asking is ``resync_fetch``. The whole algorithm, its costs and the rules for
+a returning peer: docs/transport.md, "Resync".
 """
 
 from __future__ import annotations
