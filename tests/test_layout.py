@@ -42,3 +42,13 @@ def test_the_runtime_knows_nothing_of_the_demo_and_the_report_nothing_of_the_run
     assert {k: v for k, v in runtime.items() if v} == {}
     assert not any(m.startswith("agent.demo.demo")
                    for m in _imports(ROOT / "agent" / "demo" / "report.py"))
+
+
+#: "no module over about 500 lines" (docs/DESIGN.md): a module past this has two jobs
+MAX_MODULE_LINES = 520
+
+
+def test_no_module_of_the_package_is_much_over_500_lines():
+    sizes = {str(p.relative_to(ROOT)): len(p.read_text().splitlines())
+             for room in ("protocol", "agent", "gcs_master") for p in (ROOT / room).rglob("*.py")}
+    assert {k: n for k, n in sizes.items() if n > MAX_MODULE_LINES} == {}
