@@ -27,7 +27,7 @@ CELL_BITS = 14
 CELLS_PER_TEXEL = 4
 """Cells per texel of the cell texture (rgba16uint, R | B << 8 per channel): 4x the cells a
 2D texture holds, so that WebGPU's default 8192 x 8192 limit still fits 268 M cells (a 2D
-array texture would do too, but its fetch cost lavapipe 10 % more)."""
+array texture would do too, but fetches slower: docs/BENCHMARKS.md, "notes")."""
 TABLE_BITS = 12
 """log2 of the texels per row of the submap-table and entry textures (4096)."""
 
@@ -75,8 +75,7 @@ class GpuSink:
     (R | B << 8 each) per texel, 16384 texels per row where the device allows.
 
     Dense rather than in blocks because a cell then costs the shader one fetch, not two (the
-    block table, then the block): the whole kernel ran 1.35x faster for 2.8x the memory of
-    the seen blocks (2 bytes per cell of each grid: ~230 MiB for 1000 typical submaps)."""
+    block table, then the block), for 2 bytes per cell of each grid (docs/BENCHMARKS.md, "notes")."""
 
     unit_bytes = (2,)
     needs_blocks = False

@@ -115,8 +115,7 @@ class _Slot:
 KNOWN_BLOCK = 8
 """Side (cells) of the blocks of a submap's seen-block table. The tile lists drop a (tile,
 submap) pair when every block its tile reaches is unseen; 8 rather than the storage's 16
-drops 5 % more pairs (the shader's time falls as much) for tables 4x larger (~3 KiB per
-typical submap)."""
+drops more pairs for tables 4x larger (docs/BENCHMARKS.md, "notes")."""
 KNOWN_SHIFT = KNOWN_BLOCK.bit_length() - 1
 
 

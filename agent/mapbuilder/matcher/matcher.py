@@ -154,7 +154,8 @@ class SubmapMatcher:
 
     def _use_exhaustive(self) -> bool:
         """``auto``: the exhaustive kernel on a real GPU; on a CPU rasteriser (lavapipe) or with
-        no adapter, branch and bound, which finds the same optimum with ~0.1% of the work."""
+        no adapter, branch and bound, which finds the same optimum with a small fraction of the
+        work (docs/BENCHMARKS.md, "notes")."""
         m = self.options.method
         if m == "auto":
             corr = gpu_correlator() if self.options.use_gpu else None

@@ -51,9 +51,8 @@ class SpaOptions:
     # costs a triangular solve instead of a factorisation and usually confirms convergence.
     reuse_factorization: bool = True
     # ... but only after a full step that turned the poses by less than this RMS angle
-    # (radians) and removed less than this fraction of the cost. On M3500, Intel, city10000
-    # and the incremental cycles, stale steps failed after every step beyond these bounds
-    # (RMS 0.007-0.3 rad with gains of 75-99%, or RMS 0.017 rad) and succeeded within them.
+    # (radians) and removed less than this fraction of the cost: stale steps beyond these
+    # bounds failed, within them succeeded (docs/BENCHMARKS.md, "notes")
     chord_max_rms_rotation: float = 0.01
     chord_max_relative_gain: float = 0.5
 
