@@ -75,7 +75,8 @@ class GpuSink:
     (R | B << 8 each) per texel, 16384 texels per row where the device allows.
 
     Dense rather than in blocks because a cell then costs the shader one fetch, not two (the
-    block table, then the block), for 2 bytes per cell of each grid (docs/BENCHMARKS.md, "notes")."""
+    block table, then the block), for 2 bytes per cell of each grid
+    (docs/BENCHMARKS.md, "notes")."""
 
     unit_bytes = (2,)
     needs_blocks = False
