@@ -80,8 +80,19 @@ def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3)
 
 
 def _closure_summary(v) -> dict[str, Any]:
-    return {"closures_accepted": v.accepted, "closures_wrong": v.wrong,
-            "closures_judged": v.judged}
+    split = v.split()
+    out = {"closures_accepted": v.accepted, "closures_wrong": v.wrong,
+           "closures_judged": v.judged,
+           "closures_wrong_relations": split["wrong_relations"],
+           "closures_judged_relations": split["judged_relations"]}
+    if v.judged:
+        wrong = v.wrong_mask()
+        out["closure_err_max_m"] = float(v.trans_err.max())
+        out["closure_err_max_deg"] = float(np.degrees(v.rot_err.max()))
+        out["wrong_closure_errors"] = [[round(float(t), 3), round(float(np.degrees(r)), 2)]
+                                       for t, r in zip(v.trans_err[wrong], v.rot_err[wrong],
+                                                       strict=True)]
+    return out
 
 
 def raw_reference(log: str, cache: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -212,7 +223,14 @@ def merge(paths: list[Path], sheet: Path | None) -> dict[str, Any]:
     parts = []
     for p in paths:
         text = p.read_text()
-        parts.append(json.loads(text[text.index("{"):]))
+        if p.suffix == ".jsonl":       # the --rows of a run that did not finish
+            rows = [json.loads(line) for line in text.splitlines() if line.strip()]
+            parts.append({"logs": rows, "seeds": 1 + max(r["seed"] for r in rows),
+                          "command": f"(rows of an interrupted run: {p})",
+                          "sheet": str(p.parent / "sheet.png")})
+        else:
+            parts.append(json.loads(text[text.index("{"):]))
+    parts.sort(key=lambda x: "machine" not in x)
     order = {j.name + str(j.level) + str(j.seed): k
              for k, j in enumerate(jobs(None, max(x["seeds"] for x in parts), LEVELS))}
     logs = sorted((r for x in parts for r in x["logs"]),
@@ -329,8 +347,10 @@ def markdown(result: dict[str, Any]) -> str:
         "(loop pairs in brackets), ATE = rmse after the best rigid alignment, x real time "
         "against the logged or nominal clock (docs/replay.md). Raw logs: the Kümmerle "
         "relations; ATE and the closures no relation spans against the corrected keyframes "
-        "of the same run (`carmen_corrected/`, on the raw clock); closures judged in "
-        "brackets. Wrong = more than 0.3 m or 3 deg from the reference.",
+        "of the same run (`carmen_corrected/`, on the raw clock; those keyframes are "
+        "themselves 0.040 m / 0.66 deg from Intel's relations, so a closure they call wrong "
+        "may not be), closures judged in brackets, wrong ones as judged by the relations "
+        "in brackets. Wrong = more than 0.3 m or 3 deg from the reference.",
         "",
     ]
     if result.get("scans"):
@@ -354,7 +374,7 @@ def markdown(result: dict[str, Any]) -> str:
                 f"| {_f(r['trans_err_mean'], '.4f')} ± {_f(r['trans_err_std'], '.4f')} "
                 f"| {_f(r['rot_err_mean_deg'], '.3f')} ± {_f(r['rot_err_std_deg'], '.3f')} "
                 f"| {rel} | {_f(r['ate_aligned_m'], '.3f')} "
-                f"| {r['closures_accepted']} ({r['closures_judged']}) | {r['closures_wrong']} "
+                f"| {r['closures_accepted']} ({r['closures_judged']}) | {_wrong(r)} "
                 f"| {'yes' if r['joined'] else 'NO'} | {r['speed']:.1f} | {r['load_avg']:.1f} |")
         lines.append("")
     lines += _summary(result["logs"])
@@ -367,6 +387,15 @@ def markdown(result: dict[str, Any]) -> str:
                   "six per row, seed 0 of each configuration, red = the estimated path: "
                   + "; ".join(f"{k + 1} {n}" for k, n in enumerate(result["sheet_tiles"])) + "."]
     return "\n".join(lines) + "\n"
+
+
+def _wrong(r: dict) -> str:
+    """Wrong closures; on raw logs also how many of them the relations judged wrong (the
+    corrected keyframes are a looser reference: docs/replay.md)."""
+    if r["name"].endswith("-corrected") or "closures_wrong_relations" not in r:
+        return str(r["closures_wrong"])
+    return (f"{r['closures_wrong']} ({r['closures_wrong_relations']} of "
+            f"{r['closures_judged_relations']} by relations)")
 
 
 def _summary(logs: list[dict]) -> list[str]:

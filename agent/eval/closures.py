@@ -50,24 +50,41 @@ class ClosureVerdicts:
     """(judged,) translational error of each judged closure (m)."""
     rot_err: NDArray[np.float64]
     """(judged,) rotational error (rad)."""
+    by_relations: NDArray[np.bool_] | None = None
+    """(judged,) True where the relations judged the closure, False where reference poses did."""
 
     @property
     def unjudged(self) -> int:
         return self.accepted - self.judged
+
+    def wrong_mask(self, o: ClosureOptions | None = None) -> NDArray[np.bool_]:
+        o = o or ClosureOptions()
+        return (self.trans_err > o.wrong_m) | (self.rot_err > np.radians(o.wrong_deg))
+
+    def split(self) -> dict[str, int]:
+        """Judged and wrong closures by what judged them (relations / reference poses)."""
+        rel = self.by_relations if self.by_relations is not None else \
+            np.zeros(self.judged, bool)
+        wrong = self.wrong_mask()
+        return {"judged_relations": int(rel.sum()), "wrong_relations": int((wrong & rel).sum()),
+                "judged_poses": int((~rel).sum()), "wrong_poses": int((wrong & ~rel).sum())}
 
 
 def _matches(result: ReplayResult):
     return [e for e in result.graph.edges() if e.kind == "match" and e.key_j is not None]
 
 
-def _verdicts(errors: list[NDArray | None], o: ClosureOptions) -> ClosureVerdicts:
+def _verdicts(errors: list[NDArray | None], o: ClosureOptions,
+              by_relations: list[bool] | None = None) -> ClosureVerdicts:
     judged = [e for e in errors if e is not None]
+    rel = None if by_relations is None else np.array(
+        [b for b, e in zip(by_relations, errors, strict=True) if e is not None], dtype=bool)
     err = np.array(judged, dtype=np.float64).reshape(-1, 3)
     t = np.hypot(err[:, 0], err[:, 1])
     r = np.abs(err[:, 2])
     wrong = int(((t > o.wrong_m) | (r > np.radians(o.wrong_deg))).sum())
     return ClosureVerdicts(accepted=len(errors), judged=len(judged), wrong=wrong, trans_err=t,
-                           rot_err=r)
+                           rot_err=r, by_relations=rel)
 
 
 def judge_closures(result: ReplayResult, relations: Relations | None = None,
@@ -81,13 +98,14 @@ def judge_closures(result: ReplayResult, relations: Relations | None = None,
     errors: list[NDArray | None] = [None] * len(edges)
     if relations is not None:
         errors = _relation_errors(result, relations, edges, o)
+    by_relations = [e is not None for e in errors]
     if ref_stamps is not None and ref_poses is not None:
         frames = submap_frames(result, ref_stamps, ref_poses, o.tolerance_s)
         for k, e in enumerate(edges):
             a, b = frames.get(e.key_i), frames.get(e.key_j)
             if errors[k] is None and a is not None and b is not None:
                 errors[k] = relative(relative(a, b), e.z)
-    return _verdicts(errors, o)
+    return _verdicts(errors, o, by_relations)
 
 
 def judge_with_poses(result: ReplayResult, ref_stamps: NDArray, ref_poses: NDArray,
