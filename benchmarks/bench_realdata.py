@@ -231,6 +231,13 @@ def merge(paths: list[Path], sheet: Path | None) -> dict[str, Any]:
         else:
             parts.append(json.loads(text[text.index("{"):]))
     parts.sort(key=lambda x: "machine" not in x)
+    for x in parts:
+        for r in x["logs"]:
+            if "slice" not in r:
+                raw = not r["name"].endswith("-corrected")
+                r["slice"] = (f"first {x['duration']:g} s" if raw and x.get("duration") else
+                              f"first {x['scans']} keyframes" if not raw and x.get("scans")
+                              else None)
     order = {j.name + str(j.level) + str(j.seed): k
              for k, j in enumerate(jobs(None, max(x["seeds"] for x in parts), LEVELS))}
     logs = sorted((r for x in parts for r in x["logs"]),
@@ -304,8 +311,10 @@ def run(argv: list[str]) -> dict[str, Any]:
             row, res = run_raw(job, a.profile, a.duration, raw_refs)
         else:
             row, res = run_corrected(job, a.profile, a.scans, cache)
+        cut = (f"first {a.duration:g} s" if job.kind == "raw" and a.duration else
+               f"first {a.scans} keyframes" if job.kind == "corrected" and a.scans else None)
         row = {"name": job.name, "level": job.level, "seed": job.seed, "robots": job.robots,
-               **row, "speed": row["data_s"] / row["wall_s"],
+               "slice": cut, **row, "speed": row["data_s"] / row["wall_s"],
                "load_avg": os.getloadavg()[0]}
         logs.append(row)
         if a.rows is not None:
@@ -353,10 +362,6 @@ def markdown(result: dict[str, Any]) -> str:
         "in brackets. Wrong = more than 0.3 m or 3 deg from the reference.",
         "",
     ]
-    if result.get("scans"):
-        lines += [f"Slices: the first {result['scans']} keyframes of each corrected log.", ""]
-    if result.get("duration"):
-        lines += [f"Slices: the first {result['duration']} s of each raw log.", ""]
     groups: dict[str, list[dict]] = {}
     for r in result["logs"]:
         log = r["name"].split("/")[0]
@@ -370,7 +375,8 @@ def markdown(result: dict[str, Any]) -> str:
             rel = f"{r['relations']}" + (f" ({r['relations_loops']})" if "relations_loops" in r
                                          else "")
             lines.append(
-                f"| {r['name']} | {r['level'] or '-'} | {r['seed']} | {r['robots']} "
+                f"| {r['name']}{' (' + r['slice'] + ')' if r.get('slice') else ''} "
+                f"| {r['level'] or '-'} | {r['seed']} | {r['robots']} "
                 f"| {_f(r['trans_err_mean'], '.4f')} ± {_f(r['trans_err_std'], '.4f')} "
                 f"| {_f(r['rot_err_mean_deg'], '.3f')} ± {_f(r['rot_err_std_deg'], '.3f')} "
                 f"| {rel} | {_f(r['ate_aligned_m'], '.3f')} "
