@@ -236,6 +236,7 @@ class Agent:
             except DecodeError as err:  # a store written by an older build, say
                 self._reject(key, err)
                 continue
+            self.security.remember(env)  # a live replay of it is then refused
             self._apply(env.body)
             if isinstance(env.body, Lockdown) and self.policy is not None:
                 self.policy.restore(env.body.id, np.asarray(env.body.pose), env.body.epoch)
@@ -668,7 +669,11 @@ class Agent:
 
     def stats(self) -> dict[str, Any]:
         ts = self.transport.stats() if self.transport is not None else {}
+        sec = self.security
         return {"transport": _jsonable(ts), "rejects": dict(self.rejects),
+                "security": {"insecure": sec.insecure, "roster_updates": sec.roster_updates,
+                             "roster_version": None if sec.roster is None
+                             else sec.roster.version},
                 "applied": self.applied, "clock": self.clock.now(),
                 "open_revisions": {"published": self.open_revisions_published,
                                    "superseded": self.open_revisions_superseded,

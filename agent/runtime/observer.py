@@ -20,10 +20,20 @@ class FleetObserver:
     """``FleetObserver(fleet, connect=[...])``; use as a context manager or call ``close()``."""
 
     def __init__(self, fleet: str, connect: list[str], mode: str = "peer",
-                 multicast_scouting: bool = False) -> None:
+                 multicast_scouting: bool = False, identity=None) -> None:
+        """``identity``: an ``agent.security.runtime.Identity`` (an operator's, say) to speak
+        to a secured fleet: mutual TLS with its certificate (``tcp/`` endpoints become
+        ``tls/``) under the roster's ACL; ``self.signer`` then signs what it puts."""
         self.fleet = keys.check_name(fleet, "fleet")
+        self.signer = None if identity is None else identity.signer
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
+        if identity is not None:
+            from agent.security.runtime import zenoh_security
+            from agent.security.zenoh_security import apply_security, tls_endpoints
+
+            connect = tls_endpoints(connect)
+            apply_security(conf, zenoh_security(identity))
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         conf.insert_json5("listen/endpoints", json.dumps([]))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))

@@ -161,6 +161,12 @@ class AgentSecurity:
     def decode_stored(self, data: bytes, key_expr: str) -> Envelope:
         return self.open(data, key_expr, "stored")
 
+    def remember(self, env: Envelope) -> None:
+        """Note a stored envelope's (sender, seq) in the replay window, so a recording of it
+        played back live is refused as ``replay`` (called for each item replayed at start)."""
+        if self.gate is not None:
+            self.gate.guard.accept(env.sender, env.seq)
+
     def is_member(self, agent: str) -> bool:
         """An active roster member (always True when insecure)."""
         return self.gate is None or self.gate.roster.role(agent) is not None
@@ -231,16 +237,23 @@ class AgentSecurity:
                                         bool(getattr(self.cfg, "verify_name", True)))
 
 
-def secure_transport_options(opts, identity: Identity, verify_name: bool = True):
-    """``opts`` with mTLS (this identity's certificate) and the roster's ACL; ``tls/`` links."""
-    from agent.security.zenoh_security import SecureTransportOptions, ZenohSecurity, tls_endpoints
+def zenoh_security(identity: Identity, verify_name: bool = True):
+    """The Zenoh mTLS + ACL settings of ``identity`` (its certificate, the roster's roles)."""
+    from agent.security.zenoh_security import ZenohSecurity
 
     roster = identity.roster
     roles = {a: roster.members[a].role for a in roster.active()}
-    sec = ZenohSecurity(ca_cert=(identity.root / "ca.pem").resolve(),
-                        cert=identity.cert.resolve(), key=identity.tls_key.resolve(),
-                        verify_name_on_connect=verify_name, fleet=identity.fleet,
-                        roles=tuple(sorted(roles.items())))
+    return ZenohSecurity(ca_cert=(identity.root / "ca.pem").resolve(),
+                         cert=identity.cert.resolve(), key=identity.tls_key.resolve(),
+                         verify_name_on_connect=verify_name, fleet=identity.fleet,
+                         roles=tuple(sorted(roles.items())))
+
+
+def secure_transport_options(opts, identity: Identity, verify_name: bool = True):
+    """``opts`` with mTLS (this identity's certificate) and the roster's ACL; ``tls/`` links."""
+    from agent.security.zenoh_security import SecureTransportOptions, tls_endpoints
+
+    sec = zenoh_security(identity, verify_name)
     fields = opts.model_dump()
     fields["listen"] = tls_endpoints(fields["listen"])
     fields["connect"] = tls_endpoints(fields["connect"])
@@ -248,4 +261,4 @@ def secure_transport_options(opts, identity: Identity, verify_name: bool = True)
 
 
 __all__ = ["AgentSecurity", "Identity", "SecurityError", "how_to_make",
-           "secure_transport_options"]
+           "secure_transport_options", "zenoh_security"]
