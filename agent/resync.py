@@ -149,7 +149,13 @@ class Resync:
         options: ResyncOptions | None = None,
         *,
         on_payload: ItemCallback | None = None,
+        signer: Callable[[bytes], bytes] | None = None,
+        open_digest: Callable[[bytes, str], Any] | None = None,
     ) -> None:
+        """``signer``: signs this agent's digest replies (``agent.security.signing.Signer``);
+        ``open_digest(payload, key)``: verifies a peer's digest reply against the roster
+        (``AgentSecurity.decode_resync``); without them digests are neither signed nor
+        checked (an insecure fleet)."""
         callback = on_item or on_payload
         if callback is None:
             raise ValueError("Resync needs on_item(key, payload): the runtime's receive path")
@@ -159,6 +165,8 @@ class Resync:
         self.agent_id = agent_id
         self.clock = clock if clock is not None else transport.clock
         self.on_item = callback
+        self.signer = signer
+        self.open_digest = open_digest or (lambda data, key: envelope.decode(data, key_expr=key))
         self.options = options or ResyncOptions()
         self.prefix = keys.fleet_prefix(fleet)
         self.stats = ResyncStats()
@@ -236,7 +244,7 @@ class Resync:
             body = Digest.of(self.agent_id, self.clock.now(), entries, prefix=prefix,
                              compact=compact)
         data = envelope.encode(body, sender=self.agent_id, seq=self.store.next_seq(self.agent_id),
-                               stamp=self.clock.now())
+                               stamp=self.clock.now(), signer=self.signer)
         return [(keys.agent_digest(self.fleet, self.agent_id), data)]
 
     async def _serve_items(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
@@ -546,7 +554,7 @@ class Resync:
         self.stats.digests += 1
         for key, payload in replies:
             try:
-                env = envelope.decode(payload, key_expr=key)
+                env = self.open_digest(payload, key)  # signed by the peer, per the roster
             except DecodeError as err:
                 log.warning("%s: bad digest from %s: %s", self.agent_id, peer, err)
                 continue

@@ -12,13 +12,17 @@ import pytest
 
 from agent.cli import main
 from agent.runtime.launcher import Fleet, fleet_configs, free_ports, write_configs
+from agent.security.material import new_fleet_material
 
 pytestmark = pytest.mark.slow
 
 
 def test_operator_fixed_pose_reaches_the_gcs_graph(tmp_path: Path, capsys) -> None:
-    configs = fleet_configs(fleet=f"op-{time.time_ns() % 10**9}", scenario="small", robots=[],
-                            datum=(0.0, 0.0), store_dir=tmp_path / "store", ports=free_ports(1))
+    fleet = f"op-{time.time_ns() % 10**9}"
+    material = new_fleet_material(tmp_path / "keys", fleet, {"gcs": "master", "ops": "operator"})
+    configs = fleet_configs(fleet=fleet, scenario="small", robots=[], datum=(0.0, 0.0),
+                            store_dir=tmp_path / "store", ports=free_ports(1),
+                            material=material.root)
     paths = write_configs(configs, tmp_path / "hosts")
     host = str(paths[0])
     with Fleet(paths, tmp_path / "logs"):
@@ -53,3 +57,5 @@ def test_operator_input_errors_are_reported(capsys) -> None:
     assert "needs --z" in capsys.readouterr().err
     assert main(["query", "graph"]) == 2
     assert "which fleet" in capsys.readouterr().err
+    assert main(["query", "graph", "--fleet", "x", "--connect", "tcp/127.0.0.1:1"]) == 2
+    assert "needs an identity" in capsys.readouterr().err

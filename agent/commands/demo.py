@@ -35,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the paper's 500 kbit/s mapping budget shared by 8 agents)")
     p.add_argument("--runs", type=Path, default=Path("runs"),
                    help="folder for run directories (default: runs/)")
+    p.add_argument("--insecure", action="store_true",
+                   help="no identities: nothing signed or checked, plain Zenoh (to measure "
+                        "what security costs; the demo runs keyed by default)")
     p.add_argument("--json", action="store_true", help="print report.json to stdout at the end")
     p.set_defaults(func=run)
 
@@ -56,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     opts = DemoOptions(scenario=args.scenario, duration_s=args.duration, scale=args.scale,
                        faults=args.faults, seed=args.seed, runs_dir=args.runs,
                        budget_bps=args.budget, settle_s=args.settle,
-                       surveyed_start=args.surveyed_start)
+                       surveyed_start=args.surveyed_start, insecure=args.insecure)
     report = run_demo(opts)
     if args.json:
         print(json.dumps(report, indent=2, default=str))

@@ -67,7 +67,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"magicmap operator: {err}", file=sys.stderr)
         return 2
     key = keys.operator_constraint(obs.fleet, body.id)
-    data = envelope.encode(body, sender=OPERATOR, seq=time.time_ns() // 1000, stamp=time.time())
+    # signed by the operator's identity (a secured fleet refuses operator input from anyone
+    # else); the constraint's origin stays "operator"
+    sender = obs.signer.agent if obs.signer is not None else OPERATOR
+    data = envelope.encode(body, sender=sender, seq=time.time_ns() // 1000, stamp=time.time(),
+                           signer=obs.signer)
     with obs:
         deadline = time.monotonic() + 15.0
         while obs.digest(args.agent, compact=True, timeout_s=1.0) is None:

@@ -223,7 +223,8 @@ class Agent:
                              fetch_retries=self.cfg.resync.fetch_retries)
         return Resync(transport=self.transport, store=self.store, fleet=self.fleet,
                       agent_id=self.id, clock=self.clock, on_item=self._on_resynced,
-                      options=opts)
+                      options=opts, signer=self.security.signer,
+                      open_digest=self.security.decode_resync)
 
     # --- persistence ------------------------------------------------------------------------
 

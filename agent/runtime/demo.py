@@ -55,6 +55,9 @@ class DemoOptions:
     """Fix each robot's first submap at its true staging pose with an operator constraint
     (the paper's HMI "ground truth" input; 5 cm, 1 deg): a surveyed start point, an option
     beside the GPS-only headline."""
+    insecure: bool = False
+    """Run without identities (nothing signed or checked, plain Zenoh): only to measure what
+    security costs (``magicmap bench security``)."""
     progress: Callable[[str], None] | None = None
     write_outputs: bool = True
     cycle: dict[str, Any] = field(default_factory=dict)
@@ -232,6 +235,12 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     # it, and a 20-character name cost ~0.15 kbit/s per robot over a deployment's "small"
     fleet_name = "d" + _base36(os.getpid()) + _base36(int(time.time() * 1000) % 36**6)
     ports = free_ports(len(robots) + 1)
+    # throwaway identities for this run (secure by default: the demo runs keyed, mTLS, ACL)
+    from agent.security.material import new_fleet_material
+
+    material = None if opts.insecure else new_fleet_material(
+        run_dir / "keys", fleet_name,
+        {"gcs": "master", **{r: "robot" for r in robots}, "ops": "operator"}).root
     start_wall = time.time() + STARTUP_S
     configs = fleet_configs(
         fleet=fleet_name, scenario=opts.scenario, robots=robots, datum=tuple(sc.datum),
@@ -244,7 +253,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                 "lockdown_rotation_deg": opts.lockdown_rotation_deg},
         # the demo's 4 agents catch up at once after a fault window (ZenohOptions.rejoin_gap_s,
         # the default too; set here so the demo's figures do not move with the default)
-        rejoin_gap_s=DEMO_REJOIN_GAP_S)
+        rejoin_gap_s=DEMO_REJOIN_GAP_S, material=material)
     paths = write_configs(configs, run_dir / "hosts")
     agents = [c.agent.id for c in configs]
     master = configs[0].agent.id
@@ -260,7 +269,10 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     final: FleetState | None = None
     full: dict = {}
     try:
-        with FleetObserver(fleet_name, endpoints) as obs:
+        from agent.security.runtime import tool_identity
+
+        ops = None if material is None else tool_identity(material, fleet_name, "ops")
+        with FleetObserver(fleet_name, endpoints, identity=ops) as obs:
             if opts.surveyed_start:
                 publish_surveyed_starts(obs, sc, opts.seed, robots, master)
             done_robots: set[str] = set()
@@ -372,8 +384,9 @@ def publish_surveyed_starts(obs: FleetObserver, scenario, seed: int, robots: lis
         pose = truth.pose(robot, 0.0)
         body = fixed_pose_constraint(SubmapId(robot, 0), pose, info, time.time(),
                                      cid=f"survey-{robot}")
-        data = envelope.encode(body, sender=OPERATOR, seq=time.time_ns() // 1000 + k,
-                               stamp=time.time())
+        sender = obs.signer.agent if obs.signer is not None else OPERATOR
+        data = envelope.encode(body, sender=sender, seq=time.time_ns() // 1000 + k,
+                               stamp=time.time(), signer=obs.signer)
         obs.put(keys.operator_constraint(obs.fleet, body.id), data)
 
 

@@ -106,20 +106,39 @@ def add_connection_args(p) -> None:
                    help="Zenoh endpoint of an agent, e.g. tcp/127.0.0.1:7450 (repeatable)")
     p.add_argument("--scout", action="store_true",
                    help="find agents by multicast scouting instead of explicit endpoints")
+    p.add_argument("--material", help="fleet material folder (ca.pem, roster.json, "
+                                      "agents/<id>.*) to speak to a secured fleet (default: "
+                                      "the --config host's security.material)")
+    p.add_argument("--as", dest="identity", metavar="ID",
+                   help="the roster identity to speak as (default: the roster's one operator)")
+    p.add_argument("--insecure", action="store_true",
+                   help="plain Zenoh, nothing signed: only for a fleet run insecure")
 
 
 def observer_from_args(args) -> FleetObserver:
     """The observer the command-line arguments describe; ValueError says what is missing."""
     fleet, connect = args.fleet, list(args.connect)
+    material, insecure = args.material, args.insecure
     if args.config:
         from agent.config import load_config
 
         cfg = load_config(args.config)
         fleet = fleet or cfg.fleet.name
         connect = connect or [ep.replace("0.0.0.0", "127.0.0.1") for ep in cfg.zenoh.listen]
+        material = material or cfg.security.material
+        insecure = insecure or (material is None and cfg.security.insecure)
     if not fleet:
         raise ValueError("say which fleet: --config HOST.toml or --fleet NAME")
     if not connect and not args.scout:
         raise ValueError("say where the fleet is: --config HOST.toml, --connect ENDPOINT or "
                          "--scout")
-    return FleetObserver(fleet, connect, multicast_scouting=args.scout)
+    identity = None
+    if not insecure:
+        if material is None:
+            raise ValueError("a secured fleet needs an identity: --material DIR (and --as ID) "
+                             "or --config HOST.toml with security.material; --insecure only "
+                             "for a fleet run insecure")
+        from agent.security.runtime import tool_identity
+
+        identity = tool_identity(material, fleet, args.identity)
+    return FleetObserver(fleet, connect, multicast_scouting=args.scout, identity=identity)

@@ -237,6 +237,25 @@ class AgentSecurity:
                                         bool(getattr(self.cfg, "verify_name", True)))
 
 
+def tool_identity(material: str | Path, fleet: str, agent_id: str | None = None) -> Identity:
+    """The identity an operator's tool (``query``, ``operator``, an observer) speaks as:
+    ``agent_id``, or the roster's one ``operator``. Raises ValueError saying why not."""
+    try:
+        if agent_id is None:
+            from agent.security.material import load_ca_public
+
+            roster = load_roster(Path(material) / "roster.json",
+                                 load_ca_public(Path(material) / "ca.pem"))
+            ops = [a for a in roster.active() if roster.members[a].role == "operator"]
+            if len(ops) != 1:
+                raise ValueError(f"{material}: the roster has {len(ops)} operators "
+                                 f"({', '.join(ops)}): say which with --as ID")
+            agent_id = ops[0]
+        return Identity(Path(material), agent_id, fleet)
+    except (SecurityError, RosterError, KeyMaterialError) as err:
+        raise ValueError(str(err)) from None
+
+
 def zenoh_security(identity: Identity, verify_name: bool = True):
     """The Zenoh mTLS + ACL settings of ``identity`` (its certificate, the roster's roles)."""
     from agent.security.zenoh_security import ZenohSecurity
@@ -261,4 +280,4 @@ def secure_transport_options(opts, identity: Identity, verify_name: bool = True)
 
 
 __all__ = ["AgentSecurity", "Identity", "SecurityError", "how_to_make",
-           "secure_transport_options", "zenoh_security"]
+           "secure_transport_options", "tool_identity", "zenoh_security"]
