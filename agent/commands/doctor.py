@@ -188,15 +188,29 @@ def project_packages() -> list[dict[str, Any]]:
 
 
 def protocol_self_check() -> dict[str, Any]:
-    """Encode and decode (signed) one message of every kind, keys included."""
+    """Encode, sign (Ed25519), verify and decode one message of every kind, keys included."""
     try:
-        from protocol import decode, encode
+        from cryptography.hazmat.primitives.asymmetric.ed25519 import (
+            Ed25519PrivateKey,
+            Ed25519PublicKey,
+        )
+
+        from agent.security.signing import Signer
+        from protocol import DecodeError, decode, encode
         from protocol.examples import example_keyed
 
-        fleet_key = b"doctor-self-check-key"
+        signer = Signer("doctor", Ed25519PrivateKey.generate())
+        public = Ed25519PublicKey.from_public_bytes(signer.public)
+
+        def verifier(sender, kind, data, sig, key_expr):
+            try:
+                public.verify(sig or b"", data)
+            except Exception:  # noqa: BLE001
+                raise DecodeError("signature", "self-check signature failed", key_expr) from None
+
         n = 0
         for key, msg in example_keyed():
-            env = decode(encode(msg, "doctor", n, 0.0, key=fleet_key), key, key=fleet_key)
+            env = decode(encode(msg, "doctor", n, 0.0, signer=signer), key, verifier=verifier)
             if env.body != msg:
                 return {"ok": False, "error": f"{type(msg).__name__} changed in a round trip"}
             n += 1

@@ -1,0 +1,186 @@
+"""What security costs: time per message and bytes on the demo's wire.
+
+Figures, each beside its baseline measured in the same run:
+
+* per message kind (the demo's: submap meta, grid, constraint, pose, lockdown, digest),
+  ``sign_verify_us``: the time signing (Ed25519) plus opening against the roster
+  (signature, policy, replay window) adds to encoding plus decoding the same message unsigned,
+  median of ``--repeats`` passes over ``--n`` messages, on one core (the agent's event loop is
+  one thread); target <= 200 us. ``sign_us`` and ``verify_us`` split it.
+* ``traffic``: the busiest robot's kbit per robot second (the demo report's
+  ``kbit_per_s_per_robot``) and the whole fleet's, of ``magicmap demo`` run keyed (every
+  envelope signed, mTLS links) against the same demo run ``--insecure`` right before it;
+  target <= +5 %. Skipped with ``--no-demo``. Besides it, **computed**: the 68 bytes a
+  signature adds per envelope times the envelopes each robot published, over the insecure
+  run's bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from agent.security.material import load_fleet_roster, load_signer, new_fleet_material
+from agent.security.signing import FleetGate
+from benchmarks.common import machine
+from protocol import envelope, keys
+from protocol.examples import example_keyed
+from protocol.messages import Constraint
+
+TARGET_US = 200.0
+TARGET_TRAFFIC = 0.05
+FLEET = "b"
+
+
+def _sender(key: str, msg) -> str:
+    p = keys.parse(key)
+    if p.kind is keys.Kind.LOCKDOWN:
+        return "gcs"
+    if p.kind is keys.Kind.OPERATOR_CONSTRAINT:
+        return "ops"
+    if p.kind is keys.Kind.AGENT_DIGEST:
+        return p.agent
+    return msg.origin if isinstance(msg, Constraint) else p.robot
+
+
+def per_message(n: int, repeats: int) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix="bench-security-"))
+    msgs = example_keyed(FLEET)
+    roles = {"gcs": "master", "ops": "operator"}
+    for k, m in msgs:
+        s = _sender(k, m)
+        roles.setdefault(s, "robot")
+    mat = new_fleet_material(tmp / "keys", FLEET, roles)
+    signers = {a: load_signer(mat.signing_key(a), a) for a in roles}
+    out = {}
+    for k, msg in msgs:
+        kind = keys.parse(k).kind.value
+        if kind in out:
+            continue
+        sender = _sender(k, msg)
+        signer = signers[sender]
+        rows: dict[str, list[float]] = {f"{p}{c}": [] for p in ("enc", "dec", "sign", "open")
+                                         for c in ("", "_wall")}
+        for _ in range(repeats):
+            gate = FleetGate(load_fleet_roster(mat.root))
+            marks = [(time.process_time(), time.perf_counter())]
+            plain = [envelope.encode(msg, sender, i + 1, 1.0) for i in range(n)]
+            marks.append((time.process_time(), time.perf_counter()))
+            for data in plain:
+                envelope.decode(data, key_expr=k)
+            marks.append((time.process_time(), time.perf_counter()))
+            signed = [envelope.encode(msg, sender, i + 1, 1.0, signer=signer) for i in range(n)]
+            marks.append((time.process_time(), time.perf_counter()))
+            for data in signed:
+                gate.open(data, k, "live")
+            marks.append((time.process_time(), time.perf_counter()))
+            for i, name in enumerate(("enc", "dec", "sign", "open")):
+                rows[name].append((marks[i + 1][0] - marks[i][0]) / n * 1e6)
+                rows[name + "_wall"].append((marks[i + 1][1] - marks[i][1]) / n * 1e6)
+        med = {name: statistics.median(v) for name, v in rows.items()}
+        plain_us, secured_us = med["enc"] + med["dec"], med["sign"] + med["open"]
+        wall_added = med["sign_wall"] + med["open_wall"] - med["enc_wall"] - med["dec_wall"]
+        unsigned_len = len(envelope.encode(msg, sender, 1, 1.0))
+        signed_len = len(envelope.encode(msg, sender, 1, 1.0, signer=signer))
+        out[kind] = {"plain_us": plain_us, "secured_us": secured_us,
+                     "sign_verify_us": secured_us - plain_us,
+                     "sign_us": med["sign"] - med["enc"], "verify_us": med["open"] - med["dec"],
+                     "sign_verify_wall_us": wall_added,
+                     "bytes_unsigned": unsigned_len, "bytes_signed": signed_len}
+    return out
+
+
+def demo_traffic(duration: float | None) -> dict:
+    from agent.runtime.demo import DemoOptions, run_demo
+
+    runs = Path(tempfile.mkdtemp(prefix="bench-security-demo-"))
+    out = {}
+    for name, insecure in (("insecure", True), ("keyed", False)):
+        r = run_demo(DemoOptions(duration_s=duration, runs_dir=runs, insecure=insecure,
+                                 progress=lambda s: None))
+        robots = [a for a in r["traffic"] if a.startswith("r")]
+        fleet_kbit = sum(r["traffic"][a]["kbit_per_s"] for a in r["traffic"])
+        messages = {a: sum(v["messages"] for v in r["traffic"][a]["emitted"].values())
+                    for a in robots}
+        bytes_ = {a: r["traffic"][a]["sent_bytes"] for a in robots}
+        out[name] = {"busiest_robot_kbit_per_s": r["kbit_per_s_per_robot"],
+                     "fleet_kbit_per_s": fleet_kbit, "robot_messages": messages,
+                     "robot_sent_bytes": bytes_, "complete": r["all_agents_complete"],
+                     "rejected": r["rejected_payloads"], "wall_s": r["wall_s"]}
+    base, keyed = out["insecure"], out["keyed"]
+    out["busiest_robot_ratio"] = keyed["busiest_robot_kbit_per_s"] / base[
+        "busiest_robot_kbit_per_s"]
+    out["fleet_ratio"] = keyed["fleet_kbit_per_s"] / base["fleet_kbit_per_s"]
+    sig = len(envelope.encode(example_keyed(FLEET)[0][1], "r1", 1, 1.0, signer=_any_signer())
+              ) - len(envelope.encode(example_keyed(FLEET)[0][1], "r1", 1, 1.0))
+    out["computed_signature_share"] = {
+        a: sig * base["robot_messages"][a] / max(1, base["robot_sent_bytes"][a])
+        for a in base["robot_messages"]}
+    out["signature_bytes"] = sig
+    return out
+
+
+def _any_signer():
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from agent.security.signing import Signer
+
+    return Signer("r1", Ed25519PrivateKey.generate())
+
+
+def run(argv: list[str]) -> dict:
+    p = argparse.ArgumentParser(prog="magicmap bench security")
+    p.add_argument("--n", type=int, default=300, help="messages per kind and pass")
+    p.add_argument("--repeats", type=int, default=5, help="passes (the median is reported)")
+    p.add_argument("--no-demo", action="store_true", help="skip the two demo runs")
+    p.add_argument("--duration", type=float, default=None,
+                   help="robot seconds of each demo run (default: the full small scenario)")
+    args = p.parse_args(argv)
+    res = {"machine": machine(), "load_average": os.getloadavg()[0],
+           "per_message": per_message(args.n, args.repeats), "target_us": TARGET_US}
+    if not args.no_demo:
+        res["traffic"] = demo_traffic(args.duration)
+    res["markdown"] = markdown(res)
+    return res
+
+
+def markdown(r: dict) -> str:
+    rows = ["| message | plain encode+decode, us CPU | signed encode+open, us CPU | added, "
+            "us CPU (sign / open) | added, us wall | target | bytes unsigned -> signed |",
+            "|---|---|---|---|---|---|---|"]
+    for kind, v in r["per_message"].items():
+        rows.append(f"| {kind} | {v['plain_us']:.0f} | {v['secured_us']:.0f} | "
+                    f"**{v['sign_verify_us']:.0f}** ({v['sign_us']:.0f} / {v['verify_us']:.0f})"
+                    f" | {v['sign_verify_wall_us']:.0f} | <= {TARGET_US:.0f} | "
+                    f"{v['bytes_unsigned']} -> {v['bytes_signed']} |")
+    worst = max(v["sign_verify_us"] for v in r["per_message"].values())
+    text = [f"Signing plus opening (signature, policy, replay window) adds at most "
+            f"{worst:.0f} us of CPU time per message over the plain path (one thread), target "
+            f"{TARGET_US:.0f} us; wall time beside it (1-minute load average "
+            f"{r['load_average']:.1f} on this machine's cores: wall time includes waiting for "
+            "one).", "", *rows]
+    t = r.get("traffic")
+    if t:
+        b, k = t["insecure"], t["keyed"]
+        text += ["", "`magicmap demo` (small scenario), run insecure and then keyed in the same "
+                 "benchmark:", "",
+                 "| figure | keyed | insecure (baseline) | ratio | target |",
+                 "|---|---|---|---|---|",
+                 f"| busiest robot, kbit/s per robot second | {k['busiest_robot_kbit_per_s']:.2f} "
+                 f"| {b['busiest_robot_kbit_per_s']:.2f} | {t['busiest_robot_ratio']:.3f} | "
+                 f"<= {1 + TARGET_TRAFFIC:.2f} |",
+                 f"| whole fleet, kbit/s | {k['fleet_kbit_per_s']:.2f} | "
+                 f"{b['fleet_kbit_per_s']:.2f} | {t['fleet_ratio']:.3f} | <= "
+                 f"{1 + TARGET_TRAFFIC:.2f} |",
+                 f"| all agents complete / rejects | {k['complete']} / {k['rejected']} | "
+                 f"{b['complete']} / {b['rejected']} | | |", "",
+                 f"Computed (not measured): {t['signature_bytes']} bytes of signature per "
+                 "envelope times the envelopes each robot published is "
+                 + ", ".join(f"{a} {100 * v:.1f} %" for a, v in
+                             sorted(t["computed_signature_share"].items()))
+                 + " of its bytes in the insecure run."]
+    return "\n".join(text)
