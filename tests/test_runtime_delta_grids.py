@@ -17,8 +17,8 @@ from agent.runtime import storage
 from agent.runtime.agent import OPEN_REVISION_HOLD_S
 from agent.security.material import load_signer, new_fleet_material
 from agent.slam.events import SubmapClosed, SubmapUpdated
-from agent.submap import UNKNOWN, Submap, SubmapId
 from protocol import envelope, keys
+from protocol.submap import UNKNOWN, Submap, SubmapId
 
 pytestmark = pytest.mark.timeout(60)
 
