@@ -1,7 +1,9 @@
 """End to end: two agent processes of a secured fleet (Zenoh mTLS + ACL, signed envelopes) on
 loopback. An operator host with a valid certificate puts constraints under a robot's key:
 unsigned, signed with its own key under the robot's name, and signed as itself - all dropped
-and counted; the robot's genuine envelope is stored by both, and its replay is dropped."""
+and counted; the robot's genuine envelope is stored by both, and its replay is dropped. Then
+the robot's key is rotated: both agents take the new roster without a restart, store what the
+new key signs and refuse the retired key live."""
 
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from fleet_support import host_config, seed_items, unique_fleet, wait_for, write
 
 from agent.runtime.launcher import Fleet, free_ports
 from agent.runtime.observer import FleetObserver
-from agent.security.material import load_signer, new_fleet_material
+from agent.security.material import load_signer, new_fleet_material, update_fleet
 from agent.security.zenoh_security import apply_security, for_agent
 from protocol import envelope
 from protocol.messages import Constraint
@@ -85,6 +87,19 @@ def test_secured_fleet_drops_unsigned_forged_unauthorised_and_replayed(tmp_path)
                                         len(items) + 1 for a in ids), 10)
             for _ in range(3):
                 obs.session.put(k, good)  # replayed
+            # r1's signing key rotated: the agents take the new roster without a restart; the
+            # new key's envelopes are stored, the retired key's refused live
+            update_fleet(m.root, rotate=["r1"])
+            new = load_signer(m.signing_key("r1"), "r1")
+            assert wait_for(lambda: all(
+                (obs.graph(a, timeout_s=3) or {}).get("stats", {}).get("security", {})
+                .get("roster_version") == 2 for a in ids), 20)
+            old = gps.model_copy(update={"revision": 1})
+            obs.session.put(k, envelope.encode(old, "r1", 10_001, 51.0, signer=r1))
+            rotated = gps.model_copy(update={"revision": 2})
+            obs.session.put(k, envelope.encode(rotated, "r1", 10_002, 52.0, signer=new))
+            assert wait_for(lambda: all((obs.digest(a, timeout_s=3).entries or {}).get(k) == 2
+                                        for a in ids), 10)
             time.sleep(1.0)
             stats = {a: (obs.graph(a, timeout_s=5) or {}).get("stats", {}) for a in ids}
         finally:
@@ -93,7 +108,8 @@ def test_secured_fleet_drops_unsigned_forged_unauthorised_and_replayed(tmp_path)
         codes = procs.stop()
     for a in ids:
         rej = stats[a].get("rejects", {})
-        for reason in ("unsigned", "signature", "unauthorised"):
+        for reason in ("unsigned", "unauthorised"):
             assert rej.get(reason, 0) >= 1, (a, reason, rej)
+        assert rej.get("signature", 0) >= 2, (a, rej)  # the forged one and the retired key
         assert rej.get("replay", 0) >= 3, (a, rej)
     assert all(c == 0 for c in codes.values()), codes

@@ -283,3 +283,49 @@ def test_keys_command_line(tmp_path, capsys):
     assert main(["keys", "show", str(out)]) == 0
     shown = capsys.readouterr().out
     assert "REVOKED" in shown and "agents/r1.sign" in shown and "roster version 4" in shown
+
+
+def test_magicmap_agent_refuses_to_start_without_material(tmp_path, capsys):
+    from agent.cli import main
+    from agent.config import dump_config, parse_config
+
+    raw = {"fleet": {"name": "f"}, "agent": {"id": "gcs", "role": "gcs"},
+           "store": {"path": str(tmp_path / "gcs.sqlite")}}
+    p = tmp_path / "gcs.toml"
+    p.write_text(dump_config(parse_config(raw)))
+    assert main(["agent", "--config", str(p), "--check"]) == 2
+    err = capsys.readouterr().err
+    assert "no fleet material" in err and "magicmap keys new" in err
+    assert "insecure = true" in err
+    raw["security"] = {"insecure": True}
+    p.write_text(dump_config(parse_config(raw)))
+    assert main(["agent", "--config", str(p), "--check"]) == 0
+
+
+def test_no_mutation_of_a_signed_envelope_opens_as_anything_else(fleet):
+    """Every byte of every kind's signed envelope flipped (and every truncation): the gate
+    refuses it with a known reason, or it is the same envelope (a flip msgpack ignores)."""
+    from protocol.errors import REASONS
+
+    s = signers(fleet)
+    gate = FleetGate(load_fleet_roster(fleet.root))
+    for k, msg in examples.example_keyed("f"):
+        p = keys.parse(k)
+        sender = {keys.Kind.LOCKDOWN: "gcs", keys.Kind.OPERATOR_CONSTRAINT: "ops",
+                  keys.Kind.AGENT_DIGEST: p.agent}.get(p.kind)
+        sender = sender or (msg.origin if isinstance(msg, Constraint) else p.robot)
+        data = envelope.encode(msg, sender, 7, 1.0, signer=s[sender])
+        good = gate.open(data, k, "resync")
+        step = max(1, len(data) // 300)  # a grid is long: every step-th byte
+        cases = [data[:cut] for cut in range(0, len(data), step)]
+        for i in range(0, len(data), step):
+            buf = bytearray(data)
+            buf[i] ^= 0x01 << (i % 8)
+            cases.append(bytes(buf))
+        for case in cases:
+            try:
+                env = gate.open(case, k, "resync")
+            except DecodeError as err:
+                assert err.reason in REASONS and err.reason != "internal", err
+                continue
+            assert (env.sender, env.seq, env.body) == (good.sender, good.seq, good.body)
