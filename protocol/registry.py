@@ -56,6 +56,10 @@ class KindRow:
     apply: str | None = None
     #: what the agent's emitted tally calls a body of this row
     cause: Callable[[Message], str] = lambda body: type(body).__name__
+    #: who may publish it, by the name of a rule of ``agent.security.policy`` (``own-robot``,
+    #: ``constraint``, ``master``, ``operator``, ``self``); None: nobody (every receiver of a
+    #: secured fleet refuses it)
+    publisher: str | None = None
 
     @property
     def envelope_kind(self) -> str | None:
@@ -89,11 +93,12 @@ def _digest_checks(p: ParsedKey, b: Message) -> list[str]:
 ROWS: tuple[KindRow, ...] = (
     KindRow(Kind.SUBMAP_META, SubmapMeta,
             key=lambda f, b: keys.submap_meta(f, b.robot, b.seq),  # type: ignore[attr-defined]
-            fields=_submap_fields, resync=True, live=True),
+            fields=_submap_fields, resync=True, live=True, publisher="own-robot"),
     KindRow(Kind.SUBMAP_GRID, SubmapGrid,
             key=lambda f, b: keys.submap_grid(f, b.robot, b.seq),  # type: ignore[attr-defined]
             fields=_submap_fields, resync=True, live=True, apply="submap",
-            cause=lambda b: "grid_closed" if b.closed else "grid_open"),  # type: ignore[attr-defined]
+            cause=lambda b: "grid_closed" if b.closed else "grid_open",  # type: ignore[attr-defined]
+            publisher="own-robot"),
     KindRow(Kind.CONSTRAINT, Constraint,
             key=lambda f, b: keys.constraint(f, b.frm.robot, b.id),  # type: ignore[attr-defined]
             fields=lambda p, b: [("constraint id", p.id, b.id),  # type: ignore[attr-defined]
@@ -101,25 +106,29 @@ ROWS: tuple[KindRow, ...] = (
             checks=_constraint_checks,
             owns=lambda b: b.kind != "operator",  # type: ignore[attr-defined]
             resync=True, live=True, apply="constraint",
-            cause=lambda b: f"constraint:{b.kind}"),  # type: ignore[attr-defined]
+            cause=lambda b: f"constraint:{b.kind}",  # type: ignore[attr-defined]
+            publisher="constraint"),
     KindRow(Kind.OPERATOR_CONSTRAINT, Constraint,
             key=lambda f, b: keys.operator_constraint(f, b.id),  # type: ignore[attr-defined]
             fields=lambda p, b: [("constraint id", p.id, b.id),  # type: ignore[attr-defined]
                                  ("constraint kind", "operator", b.kind)],  # type: ignore[attr-defined]
             owns=lambda b: b.kind == "operator",  # type: ignore[attr-defined]
             resync=True, live=True, apply="constraint",
-            cause=lambda b: f"constraint:{b.kind}"),  # type: ignore[attr-defined]
+            cause=lambda b: f"constraint:{b.kind}",  # type: ignore[attr-defined]
+            publisher="operator"),
     KindRow(Kind.ROBOT_POSE, RobotPose,
             key=lambda f, b: keys.robot_pose(f, b.robot),  # type: ignore[attr-defined]
             fields=lambda p, b: [("robot", p.robot, b.robot)],  # type: ignore[attr-defined]
-            live=True),  # ephemeral: never fetched by resync
+            live=True, publisher="own-robot"),  # ephemeral: never fetched by resync
     KindRow(Kind.LOCKDOWN, Lockdown,
             key=lambda f, b: keys.lockdown(f, b.robot, b.seq),  # type: ignore[attr-defined]
-            fields=_submap_fields, resync=True, live=True, apply="lockdown"),
+            fields=_submap_fields, resync=True, live=True, apply="lockdown",
+            publisher="master"),
     KindRow(Kind.AGENT_DIGEST, Digest,
             key=lambda f, b: keys.agent_digest(f, b.agent),  # type: ignore[attr-defined]
             fields=lambda p, b: [("agent", p.agent, b.agent)],  # type: ignore[attr-defined]
-            checks=_digest_checks),  # a queryable's reply, never on the subscription
+            checks=_digest_checks,  # a queryable's reply, never on the subscription
+            publisher="self"),
     KindRow(Kind.AGENT_MAP),
     KindRow(Kind.AGENT_GRAPH),
     KindRow(Kind.AGENT_LIVELINESS),

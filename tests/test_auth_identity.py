@@ -329,3 +329,13 @@ def test_no_mutation_of_a_signed_envelope_opens_as_anything_else(fleet):
                 assert err.reason in REASONS and err.reason != "internal", err
                 continue
             assert (env.sender, env.seq, env.body) == (good.sender, good.seq, good.body)
+
+
+def test_every_message_kind_names_a_publisher_rule():
+    from agent.security.policy import RULES
+    from protocol import registry
+
+    for row in registry.ROWS:
+        assert row.publisher is None or row.publisher in RULES, row.kind
+        # every kind that carries a message says who may publish it; the rest nobody
+        assert (row.publisher is not None) == (row.model is not None), row.kind
