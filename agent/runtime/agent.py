@@ -7,10 +7,12 @@ Paths through it:
   transport publish -> fleet graph. Persisting first means a message the fleet may have seen is
   never lost by a crash, and a restarted agent (even after SIGKILL) resumes from its store with
   its envelope and submap sequence numbers continuing.
-- receive: Zenoh sample -> decode and validate (bad payloads counted and logged once per key and
-  reason, never applied) -> **store** (keeps the highest revision; duplicates are no-ops) ->
-  fleet graph. A delta grid (a revision sent against the one before, ``protocol.grid_delta``)
-  is first rebuilt into the full envelope its sender stored, so every store holds full grids.
+- receive: Zenoh sample or resync reply -> decode, verify the sender's signature against the
+  roster, authorise (``agent.security``), replay window for live samples (bad payloads counted
+  and logged once per interval, never stored or applied) -> **store** (keeps the highest
+  revision; duplicates are no-ops) -> fleet graph. A delta grid (a revision sent against the
+  one before, ``protocol.grid_delta``) is first rebuilt into the full envelope its sender
+  stored, so every store holds full grids.
 - cycle (1 Hz of clock time by default): optimise, (master) broadcast lockdowns for submaps that
   moved, match in the time left, rebuild the map at a set rate or when queried.
 - queryables: ``agents/<id>/map`` (PNG or raw tiles), ``.../graph`` (JSON), ``.../digest``.
@@ -211,7 +213,7 @@ class Agent:
                                 lease_s=z.lease_s, rejoin_gap_s=z.rejoin_gap_s,
                                 budget_bps=self.cfg.budget.bps,
                                 burst_bits=self.cfg.budget.burst_bits)
-        opts = self.security.transport_options(opts)  # Zenoh mTLS/usrpwd/ACL when configured
+        opts = self.security.transport_options(opts)  # Zenoh mTLS + deny-by-default ACL
         return Transport(opts, fleet=self.fleet, agent_id=self.id, clock=self.clock,
                          faults=faults)
 
