@@ -21,7 +21,8 @@ pytestmark = pytest.mark.slow
 
 BUDGET_BPS = 60_000.0  # the agents' default (docs/agent.md)
 # The busiest robot's traffic, just above what this run measures (9.3 kbit/s clean, 11.3 with
-# the dropout's catch-up, 2026-12-20): the paper's target is about 10 kbit/s per robot.
+# the dropout's catch-up, 2026-12-20; signed, as the demo now runs: 10.1 and 11.2, against
+# 9.1 and 10.4 insecure in the same session): the paper's target is about 10 kbit/s per robot.
 KBIT_CLEAN, KBIT_DROPOUT = 10.5, 12.5
 
 
