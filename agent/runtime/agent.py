@@ -4,9 +4,11 @@ graph and mapbuilder cycle wired on one asyncio loop (docs/agent.md).
 - produce (robots): reading -> front-end events -> messages -> **store** -> publish (under the
   publish policy, ``publish.py``) -> fleet graph. Persisting first means a crash (even SIGKILL)
   loses nothing the fleet may have seen, and a restart resumes its sequence numbers.
-- receive: sample -> decode and validate (rejects counted, logged once per interval, never
-  applied) -> **store** (highest revision wins) -> fleet graph. A delta grid is first rebuilt
-  into the full envelope its sender stored, so every store holds full grids.
+- receive: Zenoh sample or resync reply -> decode, verify the sender's signature against the
+  roster, authorise (``agent.security``), replay window for live samples (rejects counted,
+  logged once per interval, never stored or applied) -> **store** (highest revision wins) ->
+  fleet graph. A delta grid is first rebuilt into the full envelope its sender stored, so
+  every store holds full grids.
 - cycle (1 Hz of clock time): optimise, (master) lockdowns, match in the time left, map.
 - queryables: ``agents/<id>/map``, ``.../graph``, ``.../digest``.
 
@@ -191,7 +193,8 @@ class Agent:
         return make_transport(self.cfg, self.security, self.clock)
 
     def _make_resync(self):
-        return make_resync(self.cfg, self.transport, self.store, self.clock, self._on_resynced)
+        return make_resync(self.cfg, self.transport, self.store, self.clock, self._on_resynced,
+                           self.security)
 
     # --- persistence ------------------------------------------------------------------------
 
@@ -205,6 +208,7 @@ class Agent:
             except DecodeError as err:  # a store written by an older build, say
                 self._reject(key, err)
                 continue
+            self.security.remember(env)  # a live replay of it is then refused
             self._apply(env.body)
             if isinstance(env.body, Lockdown) and self.policy is not None:
                 self.policy.restore(env.body.id, np.asarray(env.body.pose), env.body.epoch)
@@ -498,7 +502,11 @@ class Agent:
 
     def stats(self) -> dict[str, Any]:
         ts = self.transport.stats() if self.transport is not None else {}
+        sec = self.security
         return {"transport": jsonable(ts), "rejects": dict(self.rejects),
+                "security": {"insecure": sec.insecure, "roster_updates": sec.roster_updates,
+                             "roster_version": None if sec.roster is None
+                             else sec.roster.version},
                 "applied": self.applied, "clock": self.clock.now(),
                 **self.publishing.stats(),
                 "ros2_input": (self.ros2_source.stats.as_dict()

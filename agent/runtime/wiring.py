@@ -30,11 +30,13 @@ def make_transport(cfg: AgentConfig, security: Any, clock: Clock):
 
 
 def make_resync(cfg: AgentConfig, transport: Any, store: Any, clock: Clock,
-                on_item: Callable[[str, bytes], Any]):
-    """The agent's :class:`~agent.transport.resync.Resync`, feeding ``on_item``."""
+                on_item: Callable[[str, bytes], Any], security: Any):
+    """The agent's :class:`~agent.transport.resync.Resync`, feeding ``on_item``; its digests
+    are signed and checked against the roster through ``security``."""
     from agent.transport.resync import Resync, ResyncOptions
 
     opts = ResyncOptions(period_s=cfg.resync.period_s, timeout_s=cfg.resync.timeout_s,
                          fetch_retries=cfg.resync.fetch_retries)
     return Resync(transport=transport, store=store, fleet=cfg.fleet.name,
-                  agent_id=cfg.agent.id, clock=clock, on_item=on_item, options=opts)
+                  agent_id=cfg.agent.id, clock=clock, on_item=on_item, options=opts,
+                  signer=security.signer, open_digest=security.decode_resync)

@@ -119,7 +119,13 @@ class Resync:
         options: ResyncOptions | None = None,
         *,
         on_payload: ItemCallback | None = None,
+        signer: Callable[[bytes], bytes] | None = None,
+        open_digest: Callable[[bytes, str], Any] | None = None,
     ) -> None:
+        """``signer``: signs this agent's digest replies (``agent.security.signing.Signer``);
+        ``open_digest(payload, key)``: verifies a peer's digest reply against the roster
+        (``AgentSecurity.decode_resync``); without them digests are neither signed nor
+        checked (an insecure fleet)."""
         callback = on_item or on_payload
         if callback is None:
             raise ValueError("Resync needs on_item(key, payload): the runtime's receive path")
@@ -129,6 +135,7 @@ class Resync:
         self.agent_id = agent_id
         self.clock = clock if clock is not None else transport.clock
         self.on_item = callback
+        self.signer = signer
         self.options = options or ResyncOptions()
         self.prefix = keys.fleet_prefix(fleet)
         self.stats = ResyncStats()
@@ -143,7 +150,7 @@ class Resync:
         self._closed = False
         self._bucket_locks: dict[str, asyncio.Lock] = {}
         self._fetch = Fetcher(transport, store, fleet, agent_id, self.options, self.stats,
-                              callback, lambda: self._closed)
+                              callback, lambda: self._closed, open_digest)
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -204,6 +211,7 @@ class Resync:
             body = Digest.of(self.agent_id, self.clock.now(), entries, prefix=prefix,
                              compact=compact)
         data = envelope.encode(body, sender=self.agent_id, seq=self.store.next_seq(self.agent_id),
+                               signer=self.signer,
                                stamp=self.clock.now())
         return [(keys.agent_digest(self.fleet, self.agent_id), data)]
 
