@@ -3,11 +3,12 @@ a network of its own), every agent a Zenoh client of its site's router, the thre
 (``magicmap router``) joined by a backbone. Each network is a namespace bridge with its own
 /24; no host routes between them, so everything crosses through the routers.
 
-1. Clean run: the end state of the peer mesh (nothing lost, the same items and closed submaps
-   everywhere, poses within 5 cm of the master's), and every agent holds every item within
-   10 s of robot time of the end.
-2. Site B's backbone link down 30 s of robot time while r2 maps, then up: r2 and its router
-   carry on alone, and once back the same end state, again within 10 s of the end.
+1. Clean run, on a peer mesh (one LAN) and through the routers: the same end state (nothing
+   lost, the same items and closed submaps everywhere, poses within 5 cm of the master's),
+   and every agent holds every item within 10 s of robot time of the end.
+2. Site B's backbone link down 60 s of robot time (past the routers' lease) while r2 maps,
+   then up: r2 and its router carry on alone, the routers link again, and once back the same
+   end state, again within 10 s of the end.
 """
 
 from __future__ import annotations
@@ -39,20 +40,23 @@ def _end_state(f, codes):
     return stores, grids, dt, end
 
 
-def test_routed_fleet_reaches_the_peer_mesh_end_state(tmp_path):
+@pytest.mark.parametrize("mesh", ["peer", "routed"])
+def test_routed_fleet_reaches_the_peer_mesh_end_state(tmp_path, mesh):
+    """The same routes and checks on a peer mesh (one LAN) and through the routers."""
     require_netns()
-    from deploy.netns.fleet import FleetOptions
+    from deploy.netns.fleet import FleetOptions, NetnsFleet
     from deploy.netns.routed import RoutedFleet
 
-    opts = FleetOptions(duration_s=30.0, robot_durations={"r1": 20.0}, scale=SCALE,
-                        budget_bps=40_000.0, cycle={"matcher": False})
-    with RoutedFleet(opts, tmp_path) as f:
+    opts = FleetOptions(robots=["r1", "r2"], duration_s=30.0, robot_durations={"r1": 20.0},
+                        scale=SCALE, budget_bps=40_000.0, cycle={"matcher": False})
+    kind = RoutedFleet if mesh == "routed" else NetnsFleet
+    with kind(opts, tmp_path) as f:
         f.wait_ready(wall_limit_s=120)
         converged = f.wait_converged(settle_s=120.0, wall_limit_s=90)
         codes = f.stop()
     assert converged is not None, f"no convergence; last probe {f.history[-1:]}"
     _, grids, dt, end = _end_state(f, codes)
-    print(f"\nrouted, clean: {len(grids['gcs'])} closed submaps, {end['items']} items at every "
+    print(f"\n{mesh}, clean: {len(grids['gcs'])} closed submaps, {end['items']} items at every "
           f"agent {end['after_s']:.1f} s (robot) after the end; disagreement {dt * 100:.2f} cm")
     assert end["after_s"] <= END_TARGET_S
 
@@ -63,8 +67,10 @@ def test_routed_fleet_site_link_down_then_back(tmp_path):
     from deploy.netns.fleet import FleetOptions
     from deploy.netns.routed import RoutedFleet
 
-    down_s = 30.0
-    opts = FleetOptions(duration_s=60.0, robot_durations={"r1": 20.0}, scale=SCALE,
+    # longer than the routers' 10 s (wall) lease at this clock scale: the link between the
+    # sites is closed, and dialled again once it is back
+    down_s = 60.0
+    opts = FleetOptions(duration_s=90.0, robot_durations={"r1": 20.0}, scale=SCALE,
                         budget_bps=40_000.0, cycle={"matcher": False})
     with RoutedFleet(opts, tmp_path) as f:
         t_down = f.wait_ready(wall_limit_s=120)
@@ -79,6 +85,9 @@ def test_routed_fleet_site_link_down_then_back(tmp_path):
     made_during = [sid for sid, t in grids["r2"].items()
                    if sid[0] == "r2" and out.down_wall <= t < out.up_wall]
     assert all(grids["gcs"][sid] >= out.up_wall for sid in made_during)
+    router_log = (tmp_path / "logs" / "router-b.log").read_text()
+    lost = router_log.index("linked to 0 router(s)")  # router B noticed, then linked again
+    assert "linked to 2 router(s)" in router_log[lost:]
     catch = analysis.catch_up_after(stores, out.up_wall, SCALE)
     assert catch["after_s"] is not None
     print(f"\nrouted, site B cut off {down_s:.0f} s (robot): r2 made {made} submaps meanwhile; "

@@ -178,11 +178,11 @@ class NetnsFleet:
         try:
             if self.opts.cap_kbit is not None:
                 self.lab.set_shared_rate(self.opts.cap_kbit * self.opts.scale)
+            self._before_agents()  # before the clock's zero: agents get all of startup_s
             start_wall = time.time() + self.opts.startup_s
             self.clock = SimClock(start_wall, self.opts.scale)
             for a in self.agents:
                 self.configs[a] = self._config(a, start_wall)
-            self._before_agents()
             for a in self.agents:
                 self._start_agent(a)
             self._start_probe()
