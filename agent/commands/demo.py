@@ -1,4 +1,4 @@
-"""``magicmap demo [--scenario small|phase2] [--faults FILE] [--json] [--duration S]``.
+"""``magicmap demo [--scenario small|phase2] [--faults FILE] [--json] [--duration S] [--ros2]``.
 
 Runs a simulated fleet as separate agent processes over loopback Zenoh on a shared simulated
 clock, and writes ``runs/<timestamp>/`` with ``map.png``, ``report.md`` and ``report.json``.
@@ -36,11 +36,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", type=Path, default=Path("runs"),
                    help="folder for run directories (default: runs/)")
     p.add_argument("--json", action="store_true", help="print report.json to stdout at the end")
+    p.add_argument("--ros2", action="store_true",
+                   help="the GCS publishes the map and fleet as ROS 2 topics (rmw_zenoh keys, "
+                        "domain 0) while the demo runs")
+    p.add_argument("--ros2-connect", default="tcp/localhost:7447",
+                   help="the ROS Zenoh router the GCS connects to (default tcp/localhost:7447)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from agent.runtime.demo import DemoOptions, run_demo
+    from agent.demo.demo import DemoOptions, run_demo
 
     if args.faults is not None and not args.faults.is_file():
         print(f"magicmap demo: fault file {args.faults} not found", file=sys.stderr)
@@ -56,12 +61,13 @@ def run(args: argparse.Namespace) -> int:
     opts = DemoOptions(scenario=args.scenario, duration_s=args.duration, scale=args.scale,
                        faults=args.faults, seed=args.seed, runs_dir=args.runs,
                        budget_bps=args.budget, settle_s=args.settle,
-                       surveyed_start=args.surveyed_start)
+                       surveyed_start=args.surveyed_start,
+                       ros2={"connect": [args.ros2_connect]} if args.ros2 else None)
     report = run_demo(opts)
     if args.json:
         print(json.dumps(report, indent=2, default=str))
     else:
-        from agent.runtime.report import markdown
+        from agent.demo.report import markdown
 
         print(markdown(report))
     return 0
