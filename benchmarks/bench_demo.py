@@ -26,7 +26,7 @@ KEYS = ["wall_s", "realtime_factor", "sensors_finished_at_s", "ate_m", "ate_alig
         "max_pose_disagreement_m", "kbit_per_s_per_robot", "all_agents_complete", "submaps",
         "constraints", "lockdowns", "map_quality", "timings_ms", "recovery", "converged_at_s",
         "robot_seconds", "clock_scale", "traffic", "ate_split", "gps_average_baseline",
-        "surveyed_start"]
+        "surveyed_start", "ate_targets"]
 
 
 def run(argv: list[str]) -> dict[str, Any]:
@@ -68,8 +68,8 @@ def _f(v: Any, nd: int = 2) -> str:
 
 def markdown(res: dict[str, Any]) -> str:
     lines = [f"Scenario `{res['scenario']}`: GCS + robots as separate processes over loopback "
-             "Zenoh, simulated clock shared by all. Targets from issue 8; paper figures from "
-             "docs/DESIGN.md.", ""]
+             "Zenoh, simulated clock shared by all. Targets from issue 8 (ATE: issue 19); "
+             "paper figures from docs/DESIGN.md.", ""]
     cols = [k for k in ("clean", "dropout", "surveyed start") if k in res]
     lines += ["| figure | " + " | ".join(cols) + " | baseline |",
               "|---|" + "---|" * len(cols) + "---|"]
@@ -84,11 +84,20 @@ def markdown(res: dict[str, Any]) -> str:
     row("robots done with their readings at (clock s)", lambda r: ", ".join(
         _f(v, 0) for v in (r.get("sensors_finished_at_s") or {}).values()),
         "= robot seconds when the machine keeps up")
-    row("ATE vs ground truth (m)", lambda r: _f(r["ate_m"]),
-        "target <= 0.5; paper 0.57 vs imagery")
+    def ate_target(r, key="ate_max_m", ok="ate_ok"):
+        tg = r.get("ate_targets") or {}
+        if tg.get(key) is None:
+            return "-"
+        return f"<= {_f(tg[key])}: {'met' if tg.get(ok) else 'not met'}"
+
+    row("ATE vs ground truth (m)", lambda r: _f(r["ate_m"]), "")
+    row("ATE target (m): 1.1 x what GPS allows; surveyed start 0.05", ate_target,
+        "issue 19 (paper 0.57 vs imagery: the long mission's target)")
     row("ATE without loop closures (m, same run)", lambda r: _f(r["ate_without_loop_closures_m"]),
         "baseline")
     row("ATE after rigid alignment (m)", lambda r: _f(r["ate_aligned_m"], 3), "")
+    row("aligned ATE target (m), GPS-only runs",
+        lambda r: ate_target(r, "aligned_max_m", "aligned_ok"), "issue 19: <= 0.02")
 
     def split(r):
         sp = r.get("ate_split") or {}

@@ -88,3 +88,19 @@ def test_the_zenoh_lease_is_configurable_and_checked() -> None:
         parse_config({"agent": gcs, "zenoh": {"lease_s": 0.01}})
     with pytest.raises(ConfigError, match="resync.fetch_retries"):
         parse_config({"agent": gcs, "resync": {"fetch_retries": -1}})
+
+
+def test_the_demo_ate_targets_are_issue_19s() -> None:
+    from agent.demo.report import ate_targets
+
+    # GPS only: within 1.1 x what GPS allows, and 2 cm after one rigid fit
+    t = ate_targets(1.39, 0.011, 1.43, surveyed_start=False)
+    assert t["ate_max_m"] == pytest.approx(1.573) and t["aligned_max_m"] == 0.02
+    assert t["ate_ok"] and t["aligned_ok"] and t["met"]
+    assert not ate_targets(1.60, 0.011, 1.43, surveyed_start=False)["met"]
+    assert not ate_targets(1.39, 0.03, 1.43, surveyed_start=False)["met"]
+    # surveyed start: 5 cm absolute, whatever GPS allows
+    s = ate_targets(0.03, 0.011, 1.43, surveyed_start=True)
+    assert s["ate_max_m"] == 0.05 and s["aligned_max_m"] is None and s["met"]
+    assert not ate_targets(0.06, 0.011, 1.43, surveyed_start=True)["met"]
+    assert ate_targets(None, None, 1.43, surveyed_start=False)["met"] is None

@@ -10,7 +10,8 @@ Figures (``report.json`` keys; ``report.md`` shows the same):
 
 - ``ate_m``: RMS position error of every robot's trajectory, each sample placed with the
   master's final pose of its submap, against the true pose at that stamp (no alignment: GPS
-  ties the fleet frame to the world). ``ate_per_robot_m`` splits it.
+  ties the fleet frame to the world). ``ate_per_robot_m`` splits it. ``ate_targets``: issue
+  19's targets and whether they were met (:func:`ate_targets`).
 - ``max_pose_disagreement_m`` / ``_deg``: the largest difference between any agent's pose of a
   submap and the master's.
 - ``kbit_per_s_per_robot``: the largest robot's sent kbit (puts, query replies to fleet
@@ -243,6 +244,39 @@ def cycle_timings(summaries: dict) -> dict[str, dict[str, Any]]:
     return timings
 
 
+#: issue 19's ATE targets for the demo (the paper's 0.57 m vs imagery is the long mission's):
+#: GPS alone, the ATE within 10 % of what GPS allows (``gps_average_baseline``) and the map
+#: consistent to 2 cm after one rigid fit; with surveyed start poses, 5 cm absolute
+ATE_OVER_GPS_BOUND = 1.1
+ATE_ALIGNED_MAX_M = 0.02
+ATE_SURVEYED_MAX_M = 0.05
+
+
+def ate_targets(ate_m: float | None, ate_aligned_m: float | None, gps_bound_m: float | None,
+                surveyed_start: bool) -> dict[str, Any]:
+    """The demo's ATE targets and whether the run met them (``None``: a figure is missing).
+    ``ate_max_m`` is 1.1 x the GPS-average bound, or 0.05 m with a surveyed start;
+    ``aligned_max_m`` is 0.02 m on the GPS-only demo (None with a surveyed start)."""
+    def within(v: float | None, bound: float | None) -> bool | None:
+        if v is None or bound is None or not np.isfinite(v):
+            return None
+        return bool(v <= bound)
+
+    if surveyed_start:
+        ate_max, aligned_max = ATE_SURVEYED_MAX_M, None
+        rule = f"surveyed start: ATE <= {ATE_SURVEYED_MAX_M} m"
+    else:
+        ate_max = None if gps_bound_m is None else ATE_OVER_GPS_BOUND * gps_bound_m
+        aligned_max = ATE_ALIGNED_MAX_M
+        rule = (f"ATE <= {ATE_OVER_GPS_BOUND} x gps_average_baseline, aligned ATE <= "
+                f"{ATE_ALIGNED_MAX_M} m")
+    ate_ok = within(ate_m, ate_max)
+    aligned_ok = within(ate_aligned_m, aligned_max) if aligned_max is not None else True
+    met = None if ate_ok is None or aligned_ok is None else bool(ate_ok and aligned_ok)
+    return {"rule": rule, "ate_max_m": ate_max, "aligned_max_m": aligned_max,
+            "ate_ok": ate_ok, "aligned_ok": aligned_ok, "met": met}
+
+
 def build_report(*, scenario, seed: int, robots: list[str], master: str, duration: float,
                  scale: float, wall_s: float, final, held: dict, summaries: dict,
                  raw_map: bytes | None, faults, exit_codes: dict,
@@ -276,6 +310,7 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                 if s and a in robots}
     # final grids each agent holds, placed in its graph or not
     held = {a: (g or {}).get("closed_submaps", 0) for a, g in graphs.items()}
+    gps_bound = gps_average_baseline(fixes, gt, scenario.datum)
     return {
         "scenario": scenario.name, "seed": seed, "agents": [master, *robots],
         "robot_seconds": duration, "clock_scale": scale,
@@ -283,7 +318,9 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         "ate_m": ate_all, "ate_per_robot_m": ate_per, "ate_aligned_m": ate_aligned,
         "ate_without_loop_closures_m": ate_no_loops,
         "ate_split": ate_split(est, gt),
-        "gps_average_baseline": gps_average_baseline(fixes, gt, scenario.datum),
+        "gps_average_baseline": gps_bound,
+        "ate_targets": ate_targets(ate_all, ate_aligned, gps_bound.get("ate_m"),
+                                   surveyed_start),
         "surveyed_start": surveyed_start,
         "trajectory_placed_fraction": coverage,
         "max_pose_disagreement_m": dt, "max_pose_disagreement_deg": float(np.rad2deg(dr)),
@@ -357,6 +394,16 @@ def markdown(r: dict[str, Any]) -> str:
     gb = r.get("gps_average_baseline") or {}
     survey = (" Surveyed start: each robot's first submap fixed at its staging pose by an "
               "operator constraint (5 cm, 1 deg)." if r.get("surveyed_start") else "")
+    tg = r.get("ate_targets") or {}
+    if r.get("surveyed_start"):
+        ate_target = f"<= {f(tg.get('ate_max_m'), 2)} m (surveyed start)"
+    else:
+        ate_target = (f"<= {f(tg.get('ate_max_m'), 2)} m = {ATE_OVER_GPS_BOUND} x what GPS "
+                      "allows (below)")
+    ate_target += f": {'met' if tg.get('ate_ok') else 'not met'}"
+    aligned_target = ("" if tg.get("aligned_max_m") is None else
+                      f"<= {f(tg['aligned_max_m'], 2)} m: "
+                      f"{'met' if tg.get('aligned_ok') else 'not met'}")
     lines = [
         f"# magicmap demo: {r['scenario']} fleet ({len(r['agents'])} agents)", "",
         f"Run directory `{r['run_dir']}`; {f(r['robot_seconds'], 0)} s of robot time at a "
@@ -367,8 +414,9 @@ def markdown(r: dict[str, Any]) -> str:
         "| robots done with their readings at (clock s) | " + ", ".join(
             f"{k} {f(v, 0)}" for k, v in r.get("sensors_finished_at_s", {}).items())
         + f" | {f(r['robot_seconds'], 0)} = keeping up |",
-        f"| ATE vs ground truth | {f(r['ate_m'])} m | <= 0.5 m (paper 0.57 m vs imagery) |",
-        f"| ATE after one rigid SE(2) alignment | {f(r['ate_aligned_m'])} m | |",
+        f"| ATE vs ground truth | {f(r['ate_m'])} m | {ate_target} |",
+        f"| ATE after one rigid SE(2) alignment | {f(r['ate_aligned_m'])} m | "
+        f"{aligned_target} |",
         f"| of the ATE: common offset / rotation / rest after the offset | "
         f"{f(sp.get('offset_m'))} m / {f(sp.get('rotation_deg'), 2)} deg / "
         f"{f(sp.get('after_offset_m'))} m | |",
