@@ -76,7 +76,7 @@ def launch(paths: list[Path], logs: Path) -> subprocess.Popen:
 def started_pids(proc: subprocess.Popen) -> dict[str, int]:
     """The agents' pids from the launcher's ``started ...`` line."""
     line = proc.stdout.readline()  # the launcher prints it at once after the Popen calls
-    pids = dict(re.findall(r"(\w+) \(pid (\d+)\)", line))
+    pids = dict(re.findall(r"([\w-]+) \(pid (\d+)\)", line))
     assert pids, line
     return {k: int(v) for k, v in pids.items()}
 
@@ -111,16 +111,21 @@ def test_launcher_signal_stops_every_agent(tmp_path: Path, sig: signal.Signals) 
 
 def test_launcher_death_leaves_no_orphans(tmp_path: Path) -> None:
     _, configs, paths = small_fleet(tmp_path, ["r1"], "hyg-kill")
+    router = tmp_path / "hosts" / "router-x.toml"  # a router process goes the same way
+    router.write_text(f'[router]\nid = "router-x"\nlisten = ["tcp/127.0.0.1:{free_ports(1)[0]}"]\n')
     logs = tmp_path / "logs"
-    proc = launch(paths, logs)
+    proc = launch([*paths, router], logs)
     pids: dict[str, int] = {}
     try:
         pids = started_pids(proc)
-        wait_for(lambda: agents_up(logs, pids), 90, "both agents up")
+        assert set(pids) == {"gcs", "r1", "router-x"}
+        wait_for(lambda: agents_up(logs, ["gcs", "r1"]) and
+                 " up (zid " in (logs / "router-x.log").read_text(), 90, "everything up")
         proc.kill()  # SIGKILL: the launcher runs no code at all
         proc.wait(10)
         wait_for(lambda: not any(alive(p) for p in pids.values()), 60,
-                 f"agents {sorted(pids)} to stop after their launcher died")
+                 f"{sorted(pids)} to stop after their launcher died")
+        assert "the launcher is gone: stopping" in (logs / "router-x.log").read_text()
         for a, cfg in zip(["gcs", "r1"], configs, strict=True):
             assert "the launcher is gone: stopping" in (logs / f"{a}.log").read_text()
             assert Path(cfg.store.path).with_suffix(".summary.json").exists()
