@@ -228,6 +228,51 @@ class FaultsConfig(_Section):
     """Fault-injection rules (TOML, see ``deploy/faults/``), applied inside the transport."""
 
 
+class WebConfig(_Section):
+    """The operator's console (``agent/web/``, docs/web.md): a page and JSON API over HTTP."""
+
+    listen: str | None = None
+    """``host:port`` to serve the console on, e.g. ``127.0.0.1:8080``; None = no console."""
+    allow_remote: bool = False
+    """Must be true to listen on anything but a loopback address: the page shows the whole
+    fleet to whoever reaches the port (actions still need the token)."""
+    token_file: Path | None = None
+    """File holding the operator's token (actions need it); None = a fresh token is made at
+    start and written beside the store as ``<store>.web-token`` (mode 0600)."""
+    status_period_s: float = Field(default=5.0, ge=0.5, le=3600)
+    """Wall seconds between asking each other agent for its figures (traffic, store, cycle
+    times), only while a page is open: each answer is ~1 kB of that agent's traffic."""
+
+    @field_validator("listen")
+    @classmethod
+    def _listen(cls, v: str | None) -> str | None:
+        if v is None:
+            return v
+        host, sep, port = v.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"listen {v!r} must be HOST:PORT, e.g. '127.0.0.1:8080'")
+        return v
+
+    def host_port(self) -> tuple[str, int]:
+        host, _, port = (self.listen or "").rpartition(":")
+        return host.strip("[]"), int(port)
+
+    @model_validator(mode="after")
+    def _loopback(self) -> WebConfig:
+        if self.listen is not None and not self.allow_remote:
+            import ipaddress
+
+            host = self.host_port()[0]
+            try:
+                loop = host == "localhost" or ipaddress.ip_address(host).is_loopback
+            except ValueError:
+                loop = False
+            if not loop:
+                raise ValueError(f"listen host {host!r} is not loopback: set "
+                                 "'allow_remote = true' to serve the console beyond this host")
+        return self
+
+
 class AgentConfig(_Section):
     """The whole host config."""
 
@@ -243,6 +288,7 @@ class AgentConfig(_Section):
     resync: ResyncConfig = Field(default_factory=ResyncConfig)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
     security: SecurityConfig = Field(default_factory=SecurityConfig)
+    web: WebConfig = Field(default_factory=WebConfig)
 
     @model_validator(mode="after")
     def _roles(self) -> AgentConfig:
@@ -308,6 +354,7 @@ def _resolve_paths(cfg: AgentConfig, base: Path) -> AgentConfig:
         "security": cfg.security.model_copy(update={
             "fleet_key": fix(cfg.security.fleet_key),
             "zenoh_material": fix(cfg.security.zenoh_material)}),
+        "web": cfg.web.model_copy(update={"token_file": fix(cfg.web.token_file)}),
     })
 
 

@@ -58,7 +58,7 @@ log = logging.getLogger(__name__)
 #: what resync exchanges; robot poses are ephemeral and never fetched
 ITEM_KINDS = frozenset({
     keys.Kind.SUBMAP_META, keys.Kind.SUBMAP_GRID, keys.Kind.CONSTRAINT, keys.Kind.LOCKDOWN,
-    keys.Kind.OPERATOR_CONSTRAINT,
+    keys.Kind.OPERATOR_CONSTRAINT, keys.Kind.OPERATOR_SWITCH,
 })
 
 ItemCallback = Callable[[str, bytes], Any]
@@ -180,7 +180,7 @@ class Resync:
         f = self.fleet
         # Catch-up replies are GRID class: they wait behind live lockdowns, constraints, poses.
         for expr in (f"{self.prefix}robots/*/**", f"{self.prefix}master/lockdowns/**",
-                     keys.operator_constraint_all(f)):
+                     keys.operator_constraint_all(f), keys.operator_switch_all(f)):
             t.queryable(expr, self._serve_items, cls=MessageClass.GRID, budgeted=True)
         if self.options.serve_digest:
             t.queryable(keys.agent_digest(f, self.agent_id), self.digest_handler,
@@ -683,6 +683,6 @@ def _bucket_of(key: str, prefix: str) -> str:
     p = keys.parse(key)
     if p.kind is keys.Kind.LOCKDOWN:
         return f"{prefix}master/lockdowns/{p.robot}/"
-    if p.kind is keys.Kind.OPERATOR_CONSTRAINT:
+    if p.kind in (keys.Kind.OPERATOR_CONSTRAINT, keys.Kind.OPERATOR_SWITCH):
         return f"{prefix}operator/"
     return f"{prefix}robots/{p.robot}/"

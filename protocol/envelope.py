@@ -38,6 +38,7 @@ from protocol.messages import (
     MAX_STAMP,
     MODELS,
     Constraint,
+    ConstraintSwitch,
     Digest,
     GridBase,
     GridError,
@@ -323,6 +324,7 @@ _KEY_KINDS: dict[Kind, type[Message]] = {
     Kind.ROBOT_POSE: RobotPose,
     Kind.LOCKDOWN: Lockdown,
     Kind.AGENT_DIGEST: Digest,
+    Kind.OPERATOR_SWITCH: ConstraintSwitch,
 }
 
 
@@ -346,6 +348,8 @@ def _disagreements(parsed: ParsedKey, body: Message) -> list[str]:
             same("robot", parsed.robot, body.frm.robot)
             if body.kind == "operator":
                 out.append("operator constraints belong under operator/constraints/")
+    elif isinstance(body, ConstraintSwitch):
+        same("constraint id", parsed.id, body.constraint)
     elif isinstance(body, Digest):
         same("agent", parsed.agent, body.agent)
         fleet = keys.fleet_prefix(parsed.fleet)
@@ -388,6 +392,8 @@ def key_for(fleet: str, body: Message) -> str:
         return keys.lockdown(fleet, body.robot, body.seq)
     if isinstance(body, Digest):
         return keys.agent_digest(fleet, body.agent)
+    if isinstance(body, ConstraintSwitch):
+        return keys.operator_switch(fleet, body.constraint)
     raise ValueError(f"no key for {type(body).__name__}")
 
 

@@ -9,6 +9,7 @@ second, silent key-space. Concrete keys (what a message is published under)::
     magicmap/<fleet>/robots/<robot>/pose                   RobotPose
     magicmap/<fleet>/master/lockdowns/<robot>/<seq>        Lockdown
     magicmap/<fleet>/operator/constraints/<id>             Constraint (kind operator)
+    magicmap/<fleet>/operator/switches/<constraint id>     ConstraintSwitch (off / on again)
     magicmap/<fleet>/agents/<agent>/map|graph|digest       queryables of every agent
     magicmap/<fleet>/agents/<agent>                        liveliness token
 
@@ -52,9 +53,11 @@ class Kind(StrEnum):
     ROBOT_POSE = "robot_pose"
     LOCKDOWN = "lockdown"
     OPERATOR_CONSTRAINT = "operator_constraint"
+    OPERATOR_SWITCH = "operator_switch"
     AGENT_MAP = "agent_map"
     AGENT_GRAPH = "agent_graph"
     AGENT_DIGEST = "agent_digest"
+    AGENT_STATUS = "agent_status"
     AGENT_LIVELINESS = "agent_liveliness"
 
 
@@ -153,6 +156,11 @@ def operator_constraint(fleet: str, constraint_id: str) -> str:
     return f"{fleet_prefix(fleet)}operator/constraints/{cid}"
 
 
+def operator_switch(fleet: str, constraint_id: str) -> str:
+    cid = check_name(constraint_id, "constraint id", MAX_ID_LEN)
+    return f"{fleet_prefix(fleet)}operator/switches/{cid}"
+
+
 def agent_liveliness(fleet: str, agent: str) -> str:
     return f"{fleet_prefix(fleet)}agents/{check_name(agent, 'agent')}"
 
@@ -167,6 +175,11 @@ def agent_graph(fleet: str, agent: str) -> str:
 
 def agent_digest(fleet: str, agent: str) -> str:
     return f"{agent_liveliness(fleet, agent)}/digest"
+
+
+def agent_status(fleet: str, agent: str) -> str:
+    """Queryable: the agent's own figures (traffic, store, cycle times) for the console."""
+    return f"{agent_liveliness(fleet, agent)}/status"
 
 
 def build(parsed: ParsedKey) -> str:
@@ -184,6 +197,8 @@ def build(parsed: ParsedKey) -> str:
         return lockdown(f, parsed.robot, parsed.seq)  # type: ignore[arg-type]
     if k is Kind.OPERATOR_CONSTRAINT:
         return operator_constraint(f, parsed.id)  # type: ignore[arg-type]
+    if k is Kind.OPERATOR_SWITCH:
+        return operator_switch(f, parsed.id)  # type: ignore[arg-type]
     if k is Kind.AGENT_LIVELINESS:
         return agent_liveliness(f, parsed.agent)  # type: ignore[arg-type]
     if k is Kind.AGENT_MAP:
@@ -192,12 +207,15 @@ def build(parsed: ParsedKey) -> str:
         return agent_graph(f, parsed.agent)  # type: ignore[arg-type]
     if k is Kind.AGENT_DIGEST:
         return agent_digest(f, parsed.agent)  # type: ignore[arg-type]
+    if k is Kind.AGENT_STATUS:
+        return agent_status(f, parsed.agent)  # type: ignore[arg-type]
     raise InvalidKey(f"unknown key kind {k!r}")
 
 
 # --- the parser -------------------------------------------------------------------------------
 
-_AGENT_LEAVES = {"map": Kind.AGENT_MAP, "graph": Kind.AGENT_GRAPH, "digest": Kind.AGENT_DIGEST}
+_AGENT_LEAVES = {"map": Kind.AGENT_MAP, "graph": Kind.AGENT_GRAPH, "digest": Kind.AGENT_DIGEST,
+                 "status": Kind.AGENT_STATUS}
 
 
 def parse(key: object) -> ParsedKey:
@@ -232,6 +250,8 @@ def parse(key: object) -> ParsedKey:
         return ParsedKey(Kind.LOCKDOWN, fleet, robot=rest[2], seq=_parse_seq(rest[3], key))
     elif head == "operator" and n == 3 and rest[1] == "constraints":
         return ParsedKey(Kind.OPERATOR_CONSTRAINT, fleet, id=rest[2])
+    elif head == "operator" and n == 3 and rest[1] == "switches":
+        return ParsedKey(Kind.OPERATOR_SWITCH, fleet, id=rest[2])
     elif head == "agents":
         if n == 2:
             return ParsedKey(Kind.AGENT_LIVELINESS, fleet, agent=rest[1])
@@ -297,6 +317,10 @@ def operator_constraint_all(fleet: str) -> str:
     return f"{ROOT}/{check_name(fleet, 'fleet')}/operator/constraints/*"
 
 
+def operator_switch_all(fleet: str) -> str:
+    return f"{ROOT}/{check_name(fleet, 'fleet')}/operator/switches/*"
+
+
 def agent_liveliness_all(fleet: str) -> str:
     """Liveliness tokens of every agent (use with ``session.liveliness().declare_subscriber``)."""
     return f"{ROOT}/{check_name(fleet, 'fleet')}/agents/*"
@@ -337,8 +361,9 @@ __all__ = [
     "check_name", "check_seq", "check_key", "parse", "build",
     "fleet_prefix", "robot_prefix",
     "submap_meta", "submap_grid", "constraint", "robot_pose", "lockdown", "operator_constraint",
-    "agent_liveliness", "agent_map", "agent_graph", "agent_digest",
+    "operator_switch", "agent_liveliness", "agent_map", "agent_graph", "agent_digest",
+    "agent_status",
     "fleet_all", "robot_all", "submap_meta_all", "submap_grid_all", "submaps_all",
     "constraint_all", "robot_pose_all", "lockdown_all", "operator_constraint_all",
-    "agent_liveliness_all", "agent_digest_all", "matches",
+    "operator_switch_all",    "agent_liveliness_all", "agent_digest_all", "matches",
 ]

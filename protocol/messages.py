@@ -443,6 +443,22 @@ class Constraint(Message):
         return np.asarray(self.information, dtype=np.float64)
 
 
+class ConstraintSwitch(Message):
+    """An operator turns constraint ``constraint`` off (``enabled=False``) or back on.
+
+    Any constraint can be switched (a wrong loop closure, an operator's own): every agent stores
+    the switch under ``operator/switches/<constraint>`` and leaves a disabled constraint out of
+    its optimisation until a switch of higher ``revision`` enables it again. The switch may
+    arrive before the constraint it names; it then applies when the constraint does."""
+
+    KIND: ClassVar[str] = "constraint_switch"
+
+    constraint: ConstraintIdStr
+    enabled: bool
+    revision: Revision
+    stamp: Stamp
+
+
 # --- poses and lockdowns ----------------------------------------------------------------------
 
 
@@ -636,7 +652,8 @@ class Digest(Message):
 
 #: every body model by its envelope kind
 MODELS: dict[str, type[Message]] = {
-    m.KIND: m for m in (SubmapMeta, SubmapGrid, Constraint, RobotPose, Lockdown, Digest)
+    m.KIND: m for m in (SubmapMeta, SubmapGrid, Constraint, RobotPose, Lockdown, Digest,
+                        ConstraintSwitch)
 }
 
 
@@ -652,7 +669,8 @@ def as_dict(body: Message) -> dict[str, Any]:
 
 __all__ = [
     "MAX_GRID_SIDE", "MAX_GRID_CELLS", "MAX_DIGEST_ENTRIES", "GridError", "Message", "SubmapMeta",
-    "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "Digest", "MODELS", "constraint_id",
+    "SubmapGrid", "Constraint", "ConstraintSwitch", "RobotPose", "Lockdown", "Digest", "MODELS",
+    "constraint_id",
     "compress_channel", "digest_hash", "bucket_hash", "revision_of", "as_dict",
     "GridBase", "BASE_HASH_BYTES", "compress_bytes", "raw_dictionary",
 ]

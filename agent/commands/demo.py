@@ -35,6 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the paper's 500 kbit/s mapping budget shared by 8 agents)")
     p.add_argument("--runs", type=Path, default=Path("runs"),
                    help="folder for run directories (default: runs/)")
+    p.add_argument("--web", type=int, default=None, metavar="PORT",
+                   help="serve the operator's console from the GCS on 127.0.0.1:PORT while the "
+                        "demo runs (the URL with the operator's token is printed)")
+    p.add_argument("--hold", type=float, default=0.0, metavar="S",
+                   help="keep the fleet (and the console) up S wall seconds after the end state")
     p.add_argument("--json", action="store_true", help="print report.json to stdout at the end")
     p.set_defaults(func=run)
 
@@ -53,10 +58,17 @@ def run(args: argparse.Namespace) -> int:
         except FaultConfigError as err:
             print(f"magicmap demo: bad fault file\n{err}", file=sys.stderr)
             return 2
+    if args.web is not None and not 0 < args.web < 65536:
+        print(f"magicmap demo: --web {args.web}: a TCP port is 1-65535", file=sys.stderr)
+        return 2
+    if not 0 <= args.hold <= 86400:
+        print(f"magicmap demo: --hold {args.hold}: 0 to 86400 seconds", file=sys.stderr)
+        return 2
     opts = DemoOptions(scenario=args.scenario, duration_s=args.duration, scale=args.scale,
                        faults=args.faults, seed=args.seed, runs_dir=args.runs,
                        budget_bps=args.budget, settle_s=args.settle,
-                       surveyed_start=args.surveyed_start)
+                       surveyed_start=args.surveyed_start, web_port=args.web,
+                       hold_s=args.hold)
     report = run_demo(opts)
     if args.json:
         print(json.dumps(report, indent=2, default=str))

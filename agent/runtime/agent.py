@@ -138,6 +138,7 @@ class Agent:
         #: received without their base (left to resync, which brings the full grid)
         self.deltas: dict[str, Any] = {"sent": 0, "bytes": 0, "full_bytes": 0,
                                        "full": Counter(), "resolved": 0, "no_base": 0}
+        self.web = None  # the operator's console (agent/web/), when [web] listen is set
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -158,9 +159,13 @@ class Agent:
                                  cls=MessageClass.CONTROL, budgeted=True)
         self.transport.queryable(keys.agent_graph(self.fleet, self.id), self._q_graph)
         self.transport.queryable(keys.agent_map(self.fleet, self.id), self._q_map)
+        from agent.web import start_console, status_handler
+
+        self.transport.queryable(keys.agent_status(self.fleet, self.id), status_handler(self))
         self.resync = self._make_resync()
         if self.resync is not None:
             await self.resync.start()
+        self.web = await start_console(self)
         tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
         if self.cfg.agent.role == "robot":
             tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
@@ -183,6 +188,9 @@ class Agent:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await t
             self.reject_log.flush()
+            if self.web is not None:
+                with contextlib.suppress(Exception):
+                    await self.web.close()
             self.write_summary()
             if self.resync is not None:
                 with contextlib.suppress(Exception):
@@ -401,6 +409,15 @@ class Agent:
                 self.applied += 1
         except ValueError as err:  # GraphError: a constraint the optimiser cannot take
             log.warning("%s: not applied (%s): %s", self.id, type(body).__name__, err)
+        if self.web is not None:
+            self.web.applied(body)
+
+    def operator_emit(self, body) -> str:
+        """Store, publish (CONTROL) and apply an operator message made by the console
+        (a ``Constraint`` of kind operator, a ``ConstraintSwitch``); returns its key."""
+        out = Outgoing(envelope.key_for(self.fleet, body), body, MessageClass.CONTROL)
+        self._emit(out)
+        return out.key
 
     # --- receive path -----------------------------------------------------------------------
 
@@ -416,7 +433,8 @@ class Agent:
             self._reject(key, err)
             return
         if parsed.kind in (keys.Kind.AGENT_LIVELINESS, keys.Kind.AGENT_MAP,
-                           keys.Kind.AGENT_GRAPH, keys.Kind.AGENT_DIGEST):
+                           keys.Kind.AGENT_GRAPH, keys.Kind.AGENT_DIGEST,
+                           keys.Kind.AGENT_STATUS):
             return
         try:
             env = self.security.decode_live(payload, key)  # signature + replay when keyed
@@ -631,6 +649,8 @@ class Agent:
 
                 self._builder = MapBuilder(BuilderOptions(), datum=tuple(self.cfg.fleet.datum))
             self._map_cache = (version, render_map(self.graph, self._builder))
+            if self.web is not None:
+                self.web.map_rebuilt(self._map_cache[1])
         return self._map_cache[1]
 
     async def _q_digest(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
@@ -676,6 +696,8 @@ class Agent:
         return {
             "agent": self.id, "role": self.cfg.agent.role, "master": self.is_master,
             "fleet": self.fleet, "clock_end": self.clock.now(), "pid": os.getpid(),
+            "cpu_s": time.process_time(),
+            "web_cpu_s": self.web.cpu_s if self.web is not None else None,
             "sensors_done_at": self.sensors_done_at,
             "stats": self.stats(), "cycles": self.cycle_log, "trajectory": self.trajectory,
             "graph": graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master),

@@ -18,6 +18,7 @@ from agent.transport import MessageClass
 from protocol import keys
 from protocol.messages import (
     Constraint,
+    ConstraintSwitch,
     Lockdown,
     Message,
     RobotPose,
@@ -119,7 +120,8 @@ def apply(graph: FleetGraph, body: Message) -> bool:
 
     Metas carry no cells and robot poses are not part of the static map: neither enters the
     graph. A retracted constraint (``active=False``) is ignored here; retraction is rare
-    (operators) and removing an edge is left to the operator path.
+    (operators) and removing an edge is left to the operator path. An operator's
+    :class:`ConstraintSwitch` turns any constraint off or back on (``FleetGraph.switch``).
     """
     if isinstance(body, SubmapGrid):
         if body.is_delta:  # never stored; the receive path resolves deltas before this
@@ -135,4 +137,6 @@ def apply(graph: FleetGraph, body: Message) -> bool:
                                            body.z_array(), body.information_array()))
     if isinstance(body, Lockdown):
         return graph.apply_lockdown(body.id, np.asarray(body.pose), body.epoch)
+    if isinstance(body, ConstraintSwitch):
+        return graph.switch(body.constraint, body.enabled, body.revision)
     return False

@@ -55,6 +55,10 @@ class DemoOptions:
     """Fix each robot's first submap at its true staging pose with an operator constraint
     (the paper's HMI "ground truth" input; 5 cm, 1 deg): a surveyed start point, an option
     beside the GPS-only headline."""
+    web_port: int | None = None
+    """Serve the operator's console from the GCS on this loopback port (``--web``)."""
+    hold_s: float = 0.0
+    """Wall seconds to keep the fleet (and the console) up after the end state (``--hold``)."""
     progress: Callable[[str], None] | None = None
     write_outputs: bool = True
     cycle: dict[str, Any] = field(default_factory=dict)
@@ -232,6 +236,14 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     # it, and a 20-character name cost ~0.15 kbit/s per robot over a deployment's "small"
     fleet_name = "d" + _base36(os.getpid()) + _base36(int(time.time() * 1000) % 36**6)
     ports = free_ports(len(robots) + 1)
+    web = None
+    if opts.web_port is not None:
+        import secrets
+
+        token_file = run_dir / "web.token"
+        token_file.write_text(secrets.token_urlsafe(24) + "\n")
+        token_file.chmod(0o600)
+        web = {"listen": f"127.0.0.1:{int(opts.web_port)}", "token_file": str(token_file)}
     start_wall = time.time() + STARTUP_S
     configs = fleet_configs(
         fleet=fleet_name, scenario=opts.scenario, robots=robots, datum=tuple(sc.datum),
@@ -244,7 +256,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                 "lockdown_rotation_deg": opts.lockdown_rotation_deg},
         # the demo's 4 agents catch up at once after a fault window (ZenohOptions.rejoin_gap_s,
         # the default too; set here so the demo's figures do not move with the default)
-        rejoin_gap_s=DEMO_REJOIN_GAP_S)
+        rejoin_gap_s=DEMO_REJOIN_GAP_S, gcs_web=web)
     paths = write_configs(configs, run_dir / "hosts")
     agents = [c.agent.id for c in configs]
     master = configs[0].agent.id
@@ -254,6 +266,9 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     wall0 = time.time()
     fleet = Fleet(paths, run_dir / "logs")
     fleet.start()
+    if web is not None:
+        token = (run_dir / "web.token").read_text().strip()
+        say(f"demo: operator's console at http://{web['listen']}/#token={token}")
     endpoints = [c.zenoh.listen[0] for c in configs]
     history: list[dict[str, Any]] = []
     converged_at: float | None = None
@@ -322,6 +337,11 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
             if final is None or converged_at is None:
                 final = observe(obs, agents, clock.now(), full=True)
             raw_map = obs.map(master, {"format": "raw", "channel": "rgb"}, timeout_s=60.0)
+        if opts.hold_s > 0:
+            say(f"demo: holding the fleet up for {opts.hold_s:g} s")
+            hold_until = time.time() + opts.hold_s
+            while time.time() < hold_until and all(fleet.alive().values()):
+                time.sleep(min(1.0, max(0.0, hold_until - time.time())))
     finally:
         codes = fleet.stop()
     wall_s = time.time() - wall0

@@ -26,13 +26,14 @@ micrometres, so agents whose first guesses differ still agree.
 from __future__ import annotations
 
 import bisect
+import contextlib
 from collections.abc import Hashable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from agent.geometry import compose, inverse
-from agent.mapbuilder.optimizer import PoseGraph
+from agent.mapbuilder.optimizer import GraphError, PoseGraph
 from agent.submap import Submap, SubmapId
 
 GAUGE_INFORMATION = np.diag([1e-8, 1e-8, 1e-8])
@@ -86,6 +87,9 @@ class FleetGraph:
     """0 = every GPS prior at its full information (independent errors)."""
     _gps_series: dict[str, list[tuple[float, str]]] = field(default_factory=dict)
     _gps_weight: dict[str, float] = field(default_factory=dict)
+    switches: dict[str, tuple[bool, int]] = field(default_factory=dict)
+    """Operator switches by constraint id: (enabled, revision). A disabled constraint stays
+    held (in ``relatives`` / ``priors``) but is not in the optimiser's graph."""
     version: int = 0
     """Bumped whenever the graph changes, so the cycle can skip an optimisation of nothing new."""
 
@@ -111,6 +115,8 @@ class FleetGraph:
         if rel.id in self.relatives:
             return False
         self.relatives[rel.id] = rel
+        if not self.enabled(rel.id):
+            return True
         self._pending[rel.id] = rel
         self._settle()
         return True
@@ -120,6 +126,8 @@ class FleetGraph:
             return False
         information = np.asarray(prior.information, dtype=np.float64)
         self.priors[prior.id] = prior
+        if not self.enabled(prior.id):
+            return True
         if prior.node not in self.graph:
             self._add_node(prior.node, np.asarray(prior.z, dtype=np.float64))
         weighted = self._weighted_gps(prior)
@@ -128,6 +136,42 @@ class FleetGraph:
                                  kind=prior.kind, edge_id=prior.id)
         self.version += 1
         self._settle()
+        return True
+
+    def enabled(self, constraint_id: str) -> bool:
+        """False while an operator switch holds the constraint off."""
+        return self.switches.get(constraint_id, (True, -1))[0]
+
+    def switch(self, constraint_id: str, enabled: bool, revision: int) -> bool:
+        """Apply an operator switch (the highest revision wins); True if it was news.
+
+        Disabling takes the constraint's edge out of the optimiser's graph (its nodes stay
+        where they are; a node that only it placed keeps its pose and the gauge prior);
+        enabling puts it back as if it had just arrived. Unknown ids are remembered and
+        apply when the constraint arrives."""
+        held = self.switches.get(constraint_id)
+        if held is not None and held[1] >= revision:
+            return False
+        was = self.enabled(constraint_id)
+        self.switches[constraint_id] = (bool(enabled), int(revision))
+        if was == bool(enabled):
+            return True
+        if not enabled:
+            with contextlib.suppress(GraphError):  # not placed yet: nothing to take out
+                self.graph.remove_edge(constraint_id)
+            self._placed_edges.discard(constraint_id)
+            self._pending.pop(constraint_id, None)
+        elif constraint_id in self.relatives:
+            self._pending[constraint_id] = self.relatives[constraint_id]
+            self._settle()
+        elif constraint_id in self.priors:
+            prior = self.priors.pop(constraint_id)
+            series = self._gps_series.get(prior.node.robot, [])
+            entry = (float(prior.stamp), prior.id) if prior.stamp is not None else None
+            if entry in series:
+                series.remove(entry)
+            self.add_prior(prior)
+        self.version += 1
         return True
 
     def gps_weight(self, prior_id: str) -> float:
@@ -150,7 +194,7 @@ class FleetGraph:
             dt = series[k][0] - series[k - 1][0] if k > 0 else np.inf
             w = float(np.clip(dt / (2.0 * tau), MIN_GPS_WEIGHT, 1.0))
             pid = series[k][1]
-            if k != i and self._gps_weight.get(pid) == w:
+            if k != i and (self._gps_weight.get(pid) == w or not self.enabled(pid)):
                 continue
             p = self.priors[pid]
             if k != i:

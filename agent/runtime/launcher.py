@@ -47,9 +47,11 @@ def fleet_configs(
     clock: dict | None = None, budget_bps: float = 10_000.0, faults: Path | None = None,
     cycle: dict | None = None, master: dict | None = None, resync: dict | None = None,
     gcs_id: str = "gcs", gcs_map_rate_hz: float = 0.1, rejoin_gap_s: float | None = None,
+    gcs_web: dict | None = None,
 ) -> list[AgentConfig]:
     """The GCS's and every robot's config for a simulated fleet (GCS first). The GCS rebuilds
-    the global map every ``1 / gcs_map_rate_hz`` clock seconds (robots only when asked)."""
+    the global map every ``1 / gcs_map_rate_hz`` clock seconds (robots only when asked);
+    ``gcs_web`` is its ``[web]`` section (the operator's console), if any."""
     ids = [gcs_id, *robots]
     if len(ports) < len(ids):
         raise ValueError(f"need {len(ids)} ports, got {len(ports)}")
@@ -75,6 +77,7 @@ def fleet_configs(
             "master": master or {},
             "resync": resync or {},
             "faults": {"file": str(faults)} if faults else {},
+            "web": (gcs_web or {}) if is_gcs else {},
         }
         out.append(parse_config(data, where=f"<fleet config {aid}>"))
     return out

@@ -821,6 +821,10 @@ class Transport:
             self._wake.set()  # a cap or link window may have changed what the sender may do
 
     # ------------------------------------------------------------------ reporting
+    def last_heard(self) -> dict[str, float]:
+        """Clock time of the last sample heard from each other agent."""
+        return dict(self._last_heard)
+
     def stats(self) -> dict:
         """Counters per class and totals; rates per second of the shared clock since start."""
         elapsed = self.clock.now() - self._started_at if self._session is not None else 0.0

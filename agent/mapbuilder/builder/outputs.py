@@ -148,21 +148,18 @@ def write_png(gmap: GlobalMap, path: str | Path,
 
 
 # ----------------------------------------------------------------------------- ROS map_server
-def write_map_server(gmap: GlobalMap, path: str | Path) -> tuple[Path, Path]:
-    """Write ``<path>.pgm`` and ``<path>.yaml`` as ROS ``map_saver`` does (trinary values
-    0 / 254 / 205, ``occupied_thresh`` 0.65, ``free_thresh`` 0.196, origin = lower-left cell)."""
-    base = Path(path)
-    if base.suffix in (".pgm", ".yaml"):
-        base = base.with_suffix("")
-    pgm, yaml = base.with_suffix(".pgm"), base.with_suffix(".yaml")
+def map_server_bytes(gmap: GlobalMap, image_name: str = "map.pgm") -> tuple[bytes, str]:
+    """The PGM bytes and YAML text ROS ``map_saver`` would write for ``gmap`` (trinary values
+    0 / 254 / 205, ``occupied_thresh`` 0.65, ``free_thresh`` 0.196, origin = lower-left cell);
+    the YAML names the image ``image_name``."""
     pix = np.full(gmap.shape, PGM_UNKNOWN, dtype=np.uint8)
     pix[gmap.r < FREE_THRESHOLD] = PGM_FREE
     pix[gmap.r > OCCUPIED_THRESHOLD] = PGM_OCCUPIED
     h, w = gmap.shape
-    pgm.write_bytes(f"P5\n# magicmap global map, {gmap.resolution} m/cell\n{w} {h}\n255\n"
-                    .encode("ascii") + pix[::-1].tobytes())
-    yaml.write_text(
-        f"image: {pgm.name}\n"
+    pgm = (f"P5\n# magicmap global map, {gmap.resolution} m/cell\n{w} {h}\n255\n"
+           .encode("ascii") + pix[::-1].tobytes())
+    yaml = (
+        f"image: {image_name}\n"
         f"mode: trinary\n"
         f"resolution: {gmap.resolution!r}\n"
         f"origin: [{gmap.origin[0]!r}, {gmap.origin[1]!r}, 0.0]\n"
@@ -170,6 +167,19 @@ def write_map_server(gmap: GlobalMap, path: str | Path) -> tuple[Path, Path]:
         f"occupied_thresh: {OCCUPIED_THRESH}\n"
         f"free_thresh: {FREE_THRESH}\n"
     )
+    return pgm, yaml
+
+
+def write_map_server(gmap: GlobalMap, path: str | Path) -> tuple[Path, Path]:
+    """Write ``<path>.pgm`` and ``<path>.yaml`` as ROS ``map_saver`` does
+    (see :func:`map_server_bytes`)."""
+    base = Path(path)
+    if base.suffix in (".pgm", ".yaml"):
+        base = base.with_suffix("")
+    pgm, yaml = base.with_suffix(".pgm"), base.with_suffix(".yaml")
+    pgm_bytes, yaml_text = map_server_bytes(gmap, pgm.name)
+    pgm.write_bytes(pgm_bytes)
+    yaml.write_text(yaml_text)
     return pgm, yaml
 
 

@@ -1,0 +1,118 @@
+"""The global map cut into world-aligned tiles, and which tiles changed since the last cut.
+
+The console sends the page only what changed: each rebuild of the agent's global map is cut
+into square tiles of ``TileOptions.size`` cells whose edges sit on multiples of the tile size
+in the fleet frame's cell grid (so a map whose region grows keeps its tiles' identities), each
+tile's R, G, B cells are hashed, and only tiles whose hash differs from the last cut are
+encoded (an RGB PNG: R occupancy, G navigation cost, B vertical cost; the page colours the
+layers). A tile that no longer overlaps the map is reported as removed. Pure computation: no
+I/O, no clocks.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.mapbuilder.builder.global_map import GlobalMap
+from agent.mapbuilder.builder.outputs import encode_png
+from agent.submap import UNKNOWN
+
+#: fill outside the map: R unknown, no navigation or vertical cost
+_FILL = np.array([UNKNOWN, 0, 0], dtype=np.uint8)
+
+
+@dataclass(frozen=True, slots=True)
+class TileOptions:
+    size: int = 256
+    """Cells per tile side (25.6 m at 10 cm): about 200 kB raw, a few kB as PNG."""
+    max_tiles: int = 4096
+    """Most tiles one map may cut into (a 16 x 16 km map at 10 cm cells); beyond, an error."""
+
+
+@dataclass(frozen=True, slots=True)
+class Tile:
+    """One tile: its index in the fleet-frame tile grid and its cells as an RGB PNG (rows
+    north up, as images are)."""
+
+    x: int
+    y: int
+    png: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class TileDiff:
+    """What changed between two cuts: new or changed tiles, and tiles no longer in the map."""
+
+    changed: list[Tile]
+    removed: list[tuple[int, int]]
+    resolution: float
+    size: int
+
+
+def cell_index(gmap: GlobalMap) -> tuple[int, int]:
+    """The fleet-frame cell index of the map's cell [0, 0] (origin / resolution, rounded)."""
+    return (int(round(gmap.origin[0] / gmap.resolution)),
+            int(round(gmap.origin[1] / gmap.resolution)))
+
+
+def tile_cells(gmap: GlobalMap, tx: int, ty: int, size: int) -> NDArray[np.uint8]:
+    """The ``(size, size, 3)`` cells of tile ``(tx, ty)``, rows growing with y; cells outside
+    the map read as unknown."""
+    cx0, cy0 = cell_index(gmap)
+    h, w = gmap.shape
+    out = np.empty((size, size, 3), dtype=np.uint8)
+    out[:] = _FILL
+    c0, r0 = tx * size - cx0, ty * size - cy0  # the tile's first column and row in the map
+    a0, a1 = max(c0, 0), min(c0 + size, w)
+    b0, b1 = max(r0, 0), min(r0 + size, h)
+    if a1 > a0 and b1 > b0:
+        for k, ch in enumerate((gmap.r, gmap.g, gmap.b)):
+            out[b0 - r0:b1 - r0, a0 - c0:a1 - c0, k] = ch[b0:b1, a0:a1]
+    return out
+
+
+def tile_range(gmap: GlobalMap, size: int) -> tuple[range, range]:
+    """Tile indices (x, y) that overlap the map."""
+    cx0, cy0 = cell_index(gmap)
+    h, w = gmap.shape
+    return (range(cx0 // size, (cx0 + w - 1) // size + 1),
+            range(cy0 // size, (cy0 + h - 1) // size + 1))
+
+
+@dataclass(slots=True)
+class TileDiffer:
+    """Remembers the hash of every tile of the last cut; :meth:`diff` reports what changed."""
+
+    options: TileOptions = field(default_factory=TileOptions)
+    hashes: dict[tuple[int, int], bytes] = field(default_factory=dict)
+    resolution: float | None = None
+
+    def diff(self, gmap: GlobalMap) -> TileDiff:
+        size = self.options.size
+        if self.resolution is not None and gmap.resolution != self.resolution:
+            self.hashes.clear()  # a new cell size: every tile is new
+        self.resolution = float(gmap.resolution)
+        xs, ys = tile_range(gmap, size)
+        if len(xs) * len(ys) > self.options.max_tiles:
+            raise ValueError(f"map of {gmap.shape} cells cuts into {len(xs) * len(ys)} tiles, "
+                             f"more than {self.options.max_tiles}")
+        seen: dict[tuple[int, int], bytes] = {}
+        changed = []
+        for ty in ys:
+            for tx in xs:
+                cells = tile_cells(gmap, tx, ty, size)
+                h = hashlib.blake2b(cells.tobytes(), digest_size=16).digest()
+                seen[(tx, ty)] = h
+                if self.hashes.get((tx, ty)) != h:
+                    changed.append(Tile(tx, ty, encode_png(cells[::-1])))
+        removed = sorted(set(self.hashes) - set(seen))
+        self.hashes = seen
+        return TileDiff(changed, removed, self.resolution, size)
+
+    def forget(self) -> None:
+        """Next :meth:`diff` reports every tile as changed."""
+        self.hashes.clear()
