@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed-stamp
 export XDG_RUNTIME_DIR ?= /tmp/magicmap-xdg
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test bench lint vulkan iproute2 venv clean
+.PHONY: demo test bench lint vulkan iproute2 chromium venv clean
 
 $(STAMP): pyproject.toml
 	@mkdir -p $(XDG_RUNTIME_DIR) && chmod 700 $(XDG_RUNTIME_DIR)
@@ -25,10 +25,13 @@ vulkan:
 iproute2:
 	@bash deploy/ensure_iproute2.sh
 
+chromium:
+	@bash deploy/ensure_chromium.sh
+
 demo: $(STAMP) vulkan
 	$(VENV)/bin/magicmap demo
 
-test: $(STAMP) vulkan iproute2
+test: $(STAMP) vulkan iproute2 chromium
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
 

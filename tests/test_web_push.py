@@ -78,6 +78,29 @@ def test_join_then_changed_tiles_robots_and_graph(tmp_path) -> None:
     asyncio.run(go())
 
 
+def test_an_outage_is_pushed_as_it_happens(tmp_path) -> None:
+    from agent.faults import FaultPlan
+
+    plan = FaultPlan.model_validate({"link_down": [{"agent": "p0", "start_s": 5.0,
+                                                    "end_s": 15.0}]})
+
+    async def go():
+        async with console_client(tmp_path, peers=1, faults=plan) as (agent, _c, client, _ts):
+            ws = await client.ws_connect("/ws")
+            faults = (await until(ws, lambda m: m["type"] == "faults"))[-1]
+            (rule,) = faults["rules"]
+            assert rule["kind"] == "link_down" and rule["active"] and rule["agents"] == ["p0"]
+            row = (await until(ws, lambda m: m["type"] == "agents"
+                               and "p0" in m["agents"]))[-1]["agents"]["p0"]
+            assert row["link"] == "cut off"
+            agent.test_clock.t = 20.0  # the window ends: the page hears it at once
+            faults = (await until(ws, lambda m: m["type"] == "faults"
+                                  and not m["rules"][0]["active"]))[-1]
+            assert faults["clock"] >= 20.0
+            await ws.close()
+    asyncio.run(go())
+
+
 async def _tiles_cut(console) -> None:
     while not console.tiles:
         await asyncio.sleep(0.01)

@@ -37,13 +37,15 @@ def gps(robot: str, seq: int, xy: tuple[float, float]) -> Constraint:
 
 
 @contextlib.asynccontextmanager
-async def console_client(tmp_path, peers: int = 0, **options):
+async def console_client(tmp_path, peers: int = 0, faults=None, **options):
     """``(agent, console, client, transports)``: a GCS agent holding two placed submaps
     (r1/0 at the origin, r1/1 4 m east), its console (updates running) behind a test client,
-    and ``peers`` more transports in the same fleet."""
+    and ``peers`` more transports in the same fleet (``faults``: the GCS's fault plan; the
+    clock stands at 10 s until the test moves it)."""
     fleet = unique_fleet()
     clock = Clock(10.0)
-    ts = await start_fleet(["gcs", *(f"p{i}" for i in range(peers))], fleet=fleet, clock=clock)
+    ts = await start_fleet(["gcs", *(f"p{i}" for i in range(peers))], fleet=fleet, clock=clock,
+                           faults={"gcs": faults})
     (tmp_path / "token").write_text(TOKEN + "\n")
     cfg = AgentConfig.model_validate({
         "fleet": {"name": fleet}, "agent": {"id": "gcs", "role": "gcs", "master": True},
@@ -63,6 +65,7 @@ async def console_client(tmp_path, peers: int = 0, **options):
     client = TestClient(TestServer(console.app()))
     await client.start_server()
     try:
+        agent.test_clock = clock
         yield agent, console, client, ts
     finally:
         await client.close()

@@ -56,7 +56,7 @@ from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
 from protocol import envelope, grid_delta, keys
 from protocol.errors import DecodeError
-from protocol.messages import Constraint, Lockdown, SubmapGrid
+from protocol.messages import Constraint, Lockdown, RobotPose, SubmapGrid
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +139,7 @@ class Agent:
         self.deltas: dict[str, Any] = {"sent": 0, "bytes": 0, "full_bytes": 0,
                                        "full": Counter(), "resolved": 0, "no_base": 0}
         self.web = None  # the operator's console (agent/web/), when [web] listen is set
+        self.robot_poses: dict[str, RobotPose] = {}  # each robot's latest pose message
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -409,6 +410,10 @@ class Agent:
                 self.applied += 1
         except ValueError as err:  # GraphError: a constraint the optimiser cannot take
             log.warning("%s: not applied (%s): %s", self.id, type(body).__name__, err)
+        if isinstance(body, RobotPose):
+            held = self.robot_poses.get(body.robot)
+            if held is None or held.stamp <= body.stamp:
+                self.robot_poses[body.robot] = body
         if self.web is not None:
             self.web.applied(body)
 
@@ -659,7 +664,8 @@ class Agent:
         return await self.resync.digest_handler(key, params)
 
     async def _q_graph(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        snap = graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master)
+        snap = graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master,
+                              self.robot_poses)
         snap["sensors_done"] = self.sensors_done
         if params.get("summary", "") in ("1", "true"):
             # counts only: cheap enough to poll without eating the agent's send budget

@@ -18,11 +18,15 @@ import msgpack
 import numpy as np
 import zstandard
 
+from agent.geometry import compose
 from agent.runtime.fleet_graph import FleetGraph
 
 
-def graph_snapshot(graph: FleetGraph, agent: str, now: float, master: bool) -> dict[str, Any]:
-    """Nodes (pose, fixed, closed, revision), edges and counts, as plain JSON values."""
+def graph_snapshot(graph: FleetGraph, agent: str, now: float, master: bool,
+                   robots: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Nodes (pose, fixed, closed, revision), edges and counts, as plain JSON values; with
+    ``robots`` (robot -> its latest ``RobotPose``), where each robot is: its submap, its pose
+    in it and, when that submap is placed, in the fleet frame."""
     g = graph.graph
     nodes = []
     for sid, pose in g.poses().items():
@@ -40,8 +44,17 @@ def graph_snapshot(graph: FleetGraph, agent: str, now: float, master: bool) -> d
         kinds[kind] = kinds.get(kind, 0) + 1
     for p in graph.priors.values():
         kinds[p.kind] = kinds.get(p.kind, 0) + 1
+    placed = g.poses()
+    where = {}
+    for robot, rp in sorted((robots or {}).items()):
+        base = placed.get(rp.submap)
+        where[robot] = {"submap": int(rp.submap_seq), "pose": [float(v) for v in rp.pose],
+                        "stamp": float(rp.stamp),
+                        "global": None if base is None else
+                        [float(v) for v in compose(np.asarray(base), np.asarray(rp.pose))]}
     return {
         "agent": agent, "master": master, "stamp": now, "nodes": nodes, "edges": edges,
+        "robots": where,
         "constraints": len(graph.relatives) + len(graph.priors), "constraint_kinds": kinds,
         "pending_edges": len(graph.pending_edges()), "lockdowns": len(graph.lockdowns),
         "submaps": len(graph.submaps),

@@ -89,6 +89,7 @@ class Console:
         self.tiles: dict[tuple[int, int], dict[str, Any]] = {}
         self.map_info: dict[str, Any] | None = None
         self.remote: dict[str, dict[str, Any]] = {}
+        self._seen: set[str] = set()  # every other agent the console has known of
         self.cpu_s = 0.0
         """CPU seconds the console spent (its own task, handlers and tile worker)."""
         self._pending_map = None
@@ -277,8 +278,10 @@ class Console:
         t = a.transport
         heard = t.last_heard() if t is not None and hasattr(t, "last_heard") else {}
         rows = {a.id: {**self.probe.status(), "link": "self", "last_heard_s": 0.0}}
-        peers = set(self.remote) | set(heard) | (t.members() if t is not None else set())
-        for p in sorted(peers - {a.id}):
+        faults = getattr(t, "faults", None)
+        self._seen |= set(self.remote) | set(heard) | (t.members() if t is not None else set())
+        self._seen |= faults.agents() if faults is not None else set()  # even if never heard
+        for p in sorted(self._seen - {a.id}):
             st = dict(self.remote.get(p, {"agent": p}))
             st["link"] = link_state(t, a.id, p, now)
             st["last_heard_s"] = (round(now - heard[p], 2) if p in heard else None)

@@ -8,7 +8,7 @@ const EDGE_COLOURS = { odometry: "#5c8ddb", loop: "#d81b9b", join: "#ff8f00", op
 
 const mm = {
   // view: fleet-frame point at the centre of the map area and pixels per metre
-  view: { cx: 0, cy: 0, scale: 6, fitted: false },
+  view: { cx: 0, cy: 0, scale: 6, fitted: false, moved: false },
   tiles: new Map(),        // "x:y" -> {canvas, png, x, y, size, res}
   graph: null, robots: {}, agents: {}, faults: [], map: null, hello: null,
   latencies: [],           // ms from the agent's rebuild to the tile drawn here (last 200)
@@ -358,7 +358,7 @@ window.addEventListener("mousemove", (ev) => {
   const dx = ev.clientX - drag.x, dy = ev.clientY - drag.y;
   if (Math.abs(dx) + Math.abs(dy) > 3) { drag.moved = true; mapEl.classList.add("dragging"); }
   if (drag.moved) {
-    mm.view.cx -= dx / mm.view.scale; mm.view.cy += dy / mm.view.scale;
+    mm.view.cx -= dx / mm.view.scale; mm.view.cy += dy / mm.view.scale; mm.view.moved = true;
     drag.x = ev.clientX; drag.y = ev.clientY; redraw();
   }
 });
@@ -372,7 +372,7 @@ mapEl.addEventListener("wheel", (ev) => {
   const [wx, wy] = mm.screenToWorld(sx, sy);
   mm.view.scale = Math.max(0.2, Math.min(200, mm.view.scale * Math.exp(-ev.deltaY * 0.0015)));
   const [nx, ny] = mm.screenToWorld(sx, sy);
-  mm.view.cx += wx - nx; mm.view.cy += wy - ny; redraw();
+  mm.view.cx += wx - nx; mm.view.cy += wy - ny; mm.view.moved = true; redraw();
 }, { passive: false });
 
 function pick(ev) {
@@ -423,7 +423,7 @@ function handle(msg) {
       $("who").textContent = `${msg.agent} · fleet ${msg.fleet}`; break;
     case "map":
       mm.map = msg;
-      if (!mm.view.fitted) { fitTo(msg.bounds); redraw(); }
+      if (!mm.view.moved) { fitTo(msg.bounds); redraw(); }  // follow the map until panned
       break;
     case "tile": onTile(msg); break;
     case "graph": mm.graph = msg; graphPanel(); redraw(); break;
