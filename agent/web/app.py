@@ -90,8 +90,8 @@ class Console:
         self.map_info: dict[str, Any] | None = None
         self.remote: dict[str, dict[str, Any]] = {}
         self._seen: set[str] = set()  # every other agent the console has known of
-        self.cpu_s = 0.0
-        """CPU seconds the console spent (its own task, handlers and tile worker)."""
+        self.own_cpu_s = 0.0
+        """CPU seconds of the console's task, handlers and tile worker (see :attr:`cpu_s`)."""
         self._pending_map = None
         self._map_busy = False
         self._graph_version = -1
@@ -102,6 +102,12 @@ class Console:
         self._runner: web.AppRunner | None = None
         self._task: asyncio.Task | None = None
         self._status_task: asyncio.Task | None = None
+
+    @property
+    def cpu_s(self) -> float:
+        """CPU seconds the console spent: its task, its HTTP handlers, the tile worker and the
+        hub's sends (timed with ``time.thread_time`` around each)."""
+        return self.own_cpu_s + self.hub.cpu_s
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -171,7 +177,7 @@ class Console:
                 gmap, stamp = self._pending_map
                 self._pending_map = None
                 diff, cpu = await asyncio.to_thread(self._diff, gmap)
-                self.cpu_s += cpu
+                self.own_cpu_s += cpu
                 self._push_tiles(diff, gmap, stamp)
         except Exception as err:  # noqa: BLE001 - the console must never take the agent down
             log.warning("%s: console map tiles failed: %r", self.agent.id, err)
@@ -188,6 +194,7 @@ class Console:
         self.map_info = {"type": "map", "stamp": stamp, "resolution": diff.resolution,
                          "size": diff.size, "bounds": [x0, y0, x1, y1],
                          "changed": len(diff.changed), "tiles": len(self.differ.hashes)}
+        self.map_info["cut_s"] = time.time() - stamp  # rebuild done -> tiles ready to send
         self.hub.publish("map", self.map_info)
         for t in diff.changed:
             msg = {"type": "tile", "x": t.x, "y": t.y, "stamp": stamp,
@@ -212,7 +219,7 @@ class Console:
                 self._tick()
             except Exception as err:  # noqa: BLE001 - never take the agent down
                 log.warning("%s: console update failed: %r", self.agent.id, err)
-            self.cpu_s += time.thread_time() - t0
+            self.own_cpu_s += time.thread_time() - t0
 
     def _due(self, what: str, period: float) -> bool:
         now = time.monotonic()
@@ -295,7 +302,7 @@ class Console:
         """A new page: everything there is now."""
         g = self.agent.graph
         if self.map_info is not None:
-            box.put("map", json.dumps(self.map_info))
+            box.put("map", json.dumps({**self.map_info, "replay": True}))
         for (x, y), msg in self.tiles.items():  # marked: not news, no latency to measure
             box.put(f"tile:{x}:{y}", json.dumps({**msg, "replay": True}))
         box.put("graph", json.dumps({"type": "graph", **graph_view(g)}))
@@ -319,7 +326,8 @@ class Console:
         try:
             resp = await handler(request)
         finally:
-            self.cpu_s += time.thread_time() - t0
+            if request.path != "/ws":  # the page's channel lives as long as the page: its
+                self.own_cpu_s += time.thread_time() - t0  # sends are timed in the hub
         resp.headers.setdefault("X-Content-Type-Options", "nosniff")
         resp.headers.setdefault("Cache-Control", "no-store")
         resp.headers.setdefault(

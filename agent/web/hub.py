@@ -51,6 +51,8 @@ class Hub:
         self.clients: dict[web.WebSocketResponse, Outbox] = {}
         self.sent_messages = 0
         self.sent_bytes = 0
+        self.cpu_s = 0.0
+        """CPU seconds spent sending (framing and writing each message)."""
         self.on_join = None  # callable(outbox): fill a new page's outbox with the current state
 
     @property
@@ -95,10 +97,13 @@ class Hub:
         while not ws.closed:
             await box.ready.wait()
             for text in box.take():
+                t0 = time.thread_time()
                 try:
                     await ws.send_str(text)
                 except (ConnectionError, RuntimeError):
                     return
+                finally:
+                    self.cpu_s += time.thread_time() - t0
                 self.sent_messages += 1
                 self.sent_bytes += len(text)
 

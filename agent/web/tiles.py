@@ -31,6 +31,9 @@ class TileOptions:
     """Cells per tile side (25.6 m at 10 cm): about 200 kB raw, a few kB as PNG."""
     max_tiles: int = 4096
     """Most tiles one map may cut into (a 16 x 16 km map at 10 cm cells); beyond, an error."""
+    png_level: int = 1
+    """zlib level of the tiles' PNGs: 1 takes a quarter of level 6's time for ~20 % more
+    bytes, on loopback or a LAN (docs/web.md)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,7 +111,8 @@ class TileDiffer:
                 h = hashlib.blake2b(cells.tobytes(), digest_size=16).digest()
                 seen[(tx, ty)] = h
                 if self.hashes.get((tx, ty)) != h:
-                    changed.append(Tile(tx, ty, encode_png(cells[::-1])))
+                    changed.append(Tile(tx, ty, encode_png(cells[::-1],
+                                                           self.options.png_level)))
         removed = sorted(set(self.hashes) - set(seen))
         self.hashes = seen
         return TileDiff(changed, removed, self.resolution, size)

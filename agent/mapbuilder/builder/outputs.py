@@ -32,8 +32,9 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
         struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
 
-def encode_png(image: NDArray[np.uint8]) -> bytes:
-    """PNG bytes of a ``(h, w)`` grey or ``(h, w, 3)`` RGB uint8 image (first row on top)."""
+def encode_png(image: NDArray[np.uint8], level: int = 6) -> bytes:
+    """PNG bytes of a ``(h, w)`` grey or ``(h, w, 3)`` RGB uint8 image (first row on top);
+    ``level``: zlib's, 1 (fastest) to 9."""
     if image.dtype != np.uint8 or image.ndim not in (2, 3) or \
             (image.ndim == 3 and image.shape[2] != 3) or image.size == 0:
         raise ValueError(f"encode_png: need a non-empty (h, w) or (h, w, 3) uint8 image, got "
@@ -44,7 +45,7 @@ def encode_png(image: NDArray[np.uint8]) -> bytes:
     raw = np.concatenate([np.zeros((h, 1), np.uint8), rows], axis=1)  # filter 0 per row
     ihdr = struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0)
     return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + \
-        _chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + _chunk(b"IEND", b"")
+        _chunk(b"IDAT", zlib.compress(raw.tobytes(), level)) + _chunk(b"IEND", b"")
 
 
 def decode_png(data: bytes) -> NDArray[np.uint8]:

@@ -12,6 +12,8 @@ const mm = {
   tiles: new Map(),        // "x:y" -> {canvas, png, x, y, size, res}
   graph: null, robots: {}, agents: {}, faults: [], map: null, hello: null,
   latencies: [],           // ms from the agent's rebuild to the tile drawn here (last 200)
+  latencyN: 0,             // how many were measured in all
+  cutMs: [],               // of that, ms the agent took to cut and encode the tiles (last 200)
   tilesDrawn: 0, messages: 0,
   selected: null, selectedTo: null, placed: null,
 };
@@ -103,7 +105,7 @@ async function paintTile(t, stamp) {
   colourise(img.data, layers());
   ctx.putImageData(img, 0, 0);
   if (stamp) {
-    mm.latencies.push(Date.now() - stamp * 1000);
+    mm.latencies.push(Date.now() - stamp * 1000); mm.latencyN++;
     if (mm.latencies.length > 200) mm.latencies.shift();
   }
   mm.tilesDrawn++;
@@ -423,6 +425,7 @@ function handle(msg) {
       $("who").textContent = `${msg.agent} · fleet ${msg.fleet}`; break;
     case "map":
       mm.map = msg;
+      if (msg.cut_s != null && !msg.replay) { mm.cutMs.push(msg.cut_s * 1000); if (mm.cutMs.length > 200) mm.cutMs.shift(); }
       if (!mm.view.moved) { fitTo(msg.bounds); redraw(); }  // follow the map until panned
       break;
     case "tile": onTile(msg); break;
