@@ -110,6 +110,10 @@ def _demo_with_page(opts, soak_s: float, sample_s: float = 5.0) -> dict[str, Any
         page = browser.new_page(viewport={"width": 1400, "height": 860})
         cdp = page.context.new_cdp_session(page)
         cdp.send("Performance.enable")
+        page.goto("about:blank")  # the baseline: the same browser's renderer with no page
+        time.sleep(2.0)
+        m = {x["name"]: x["value"] for x in cdp.send("Performance.getMetrics")["metrics"]}
+        out["blank"] = {"js_heap_mb": m["JSHeapUsedSize"] / 2**20, "pss_mb": _renderer_pss_mb()}
         for _ in range(120):  # the console comes up with the GCS, a few seconds after launch
             try:
                 page.goto(url)
@@ -185,6 +189,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     lat = b.get("latencies_all") or []
     res["B"] = {"wall_s": b["report"]["wall_s"], "gcs_cpu_s": s.get("cpu_s"),
                 "gcs_wall_s": s["stats"]["wall_s"], "console_cpu_s": s.get("web_cpu_s"),
+                "console_cpu_parts": s.get("web_cpu_parts"),
                 "converged": b["report"].get("converged_at_s"),
                 "cut_ms_median": statistics.median(b["cut_ms"]) if b.get("cut_ms") else None,
                 "latency_ms": {"n": len(lat),
@@ -192,7 +197,7 @@ def run(argv: list[str]) -> dict[str, Any]:
                                "p95": sorted(lat)[int(0.95 * (len(lat) - 1))] if lat else None,
                                "max": max(lat) if lat else None},
                 "memory": {"js_heap": _trend(b["samples"], "js_heap_mb"),
-                           "pss": _trend(b["samples"], "pss_mb")}}
+                           "pss": _trend(b["samples"], "pss_mb"), "blank": b.get("blank")}}
     if args.soak > 0:
         c = _demo_with_page(DemoOptions(scenario="small", duration_s=60.0,
                                         runs_dir=ROOT / "runs", web_port=_free_port(),
@@ -233,14 +238,21 @@ def markdown(res: dict[str, Any]) -> str:
     if b.get("console_cpu_s") is not None:
         lines.append(f"| of B's GCS CPU: the console's own (handlers, task, tile worker) | "
                      f"{_f(b['console_cpu_s'], 2)} s = "
-                     f"{_f(100 * b['console_cpu_s'] / b['gcs_cpu_s'], 2)} % | target <= 5 % |")
+                     f"{_f(100 * b['console_cpu_s'] / b['gcs_cpu_s'], 2)} % of the GCS's CPU, "
+                     f"{_f(100 * b['console_cpu_s'] / b['gcs_wall_s'], 2)} % of one core | "
+                     f"target <= 5 % |")
+        parts = b.get("console_cpu_parts") or {}
+        lines.append("| of the console's: " + ", ".join(sorted(parts)) + " (s) | "
+                     + " / ".join(_f(parts[k], 3) for k in sorted(parts)) + " | |")
     mb = b["memory"]
     lines.append(f"| page memory during run B: V8 heap used first / max / last (MB) | "
                  f"{_f(mb['js_heap']['first'], 1)} / {_f(mb['js_heap']['max'], 1)} / "
                  f"{_f(mb['js_heap']['last'], 1)} | target < 50 |")
     lines.append(f"| renderer process PSS during run B first / max / last (MB) | "
                  f"{_f(mb['pss']['first'], 1)} / {_f(mb['pss']['max'], 1)} / "
-                 f"{_f(mb['pss']['last'], 1)} | (the whole renderer) |")
+                 f"{_f(mb['pss']['last'], 1)} | about:blank in the same browser: "
+                 f"{_f((mb.get('blank') or {}).get('pss_mb'), 1)} MB PSS, "
+                 f"{_f((mb.get('blank') or {}).get('js_heap_mb'), 1)} MB heap |")
     if c:
         mc = c["memory"]
         lines.append(f"| run C, page open {_f(c['page_open_s'], 0)} s: V8 heap used max / last "

@@ -59,6 +59,7 @@ BAD = [
      422, "to"),
     (json.dumps({"type": "between", "from": "r1/0", "z": [1, 0, 0]}).encode(), 422, "to"),
     (json.dumps({**FIX, "id": "x" * 20000}).encode(), 413, None),
+    (b"[" * 5000 + b"]" * 5000, 400, None),
 ]
 
 

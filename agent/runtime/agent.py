@@ -704,6 +704,8 @@ class Agent:
             "fleet": self.fleet, "clock_end": self.clock.now(), "pid": os.getpid(),
             "cpu_s": time.process_time(),
             "web_cpu_s": self.web.cpu_s if self.web is not None else None,
+            "web_cpu_parts": ({**self.web.cpu_parts, "send": self.web.hub.cpu_s}
+                              if self.web is not None else None),
             "sensors_done_at": self.sensors_done_at,
             "stats": self.stats(), "cycles": self.cycle_log, "trajectory": self.trajectory,
             "graph": graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master),

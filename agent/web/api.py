@@ -98,6 +98,8 @@ async def read_json(request: web.Request) -> dict[str, Any]:
         data = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ApiError(400, f"body is not JSON: {err}") from None
+    except RecursionError:
+        raise ApiError(400, "body is nested too deeply") from None
     if not isinstance(data, dict):
         raise ApiError(400, "body must be a JSON object")
     return data

@@ -58,7 +58,11 @@ def load_token(cfg) -> tuple[str, Path]:
     (``<store>.web-token``, mode 0600)."""
     path = cfg.web.token_file
     if path is not None:
-        token = Path(path).read_text(encoding="utf-8").strip()
+        try:
+            token = Path(path).read_text(encoding="utf-8").strip()
+        except OSError as err:
+            raise ValueError(f"web.token_file {path}: cannot read the operator token: "
+                             f"{err.strerror or err}") from None
         if len(token) < 16:
             raise ValueError(f"{path}: the operator token must be at least 16 characters")
         return token, Path(path)
@@ -90,8 +94,9 @@ class Console:
         self.map_info: dict[str, Any] | None = None
         self.remote: dict[str, dict[str, Any]] = {}
         self._seen: set[str] = set()  # every other agent the console has known of
-        self.own_cpu_s = 0.0
-        """CPU seconds of the console's task, handlers and tile worker (see :attr:`cpu_s`)."""
+        self.cpu_parts: dict[str, float] = {}
+        """CPU seconds by part: ``tiles`` (worker), ``graph``, ``robots``, ``agents`` (the
+        console's task), ``http`` (handlers); the hub's sends are ``hub.cpu_s``."""
         self._pending_map = None
         self._map_busy = False
         self._graph_version = -1
@@ -107,7 +112,15 @@ class Console:
     def cpu_s(self) -> float:
         """CPU seconds the console spent: its task, its HTTP handlers, the tile worker and the
         hub's sends (timed with ``time.thread_time`` around each)."""
-        return self.own_cpu_s + self.hub.cpu_s
+        return sum(self.cpu_parts.values()) + self.hub.cpu_s
+
+    @contextlib.contextmanager
+    def _timed(self, part: str):
+        t0 = time.thread_time()
+        try:
+            yield
+        finally:
+            self.cpu_parts[part] = self.cpu_parts.get(part, 0.0) + time.thread_time() - t0
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -177,7 +190,7 @@ class Console:
                 gmap, stamp = self._pending_map
                 self._pending_map = None
                 diff, cpu = await asyncio.to_thread(self._diff, gmap)
-                self.own_cpu_s += cpu
+                self.cpu_parts["tiles"] = self.cpu_parts.get("tiles", 0.0) + cpu
                 self._push_tiles(diff, gmap, stamp)
         except Exception as err:  # noqa: BLE001 - the console must never take the agent down
             log.warning("%s: console map tiles failed: %r", self.agent.id, err)
@@ -214,12 +227,10 @@ class Console:
             await asyncio.sleep(self.options.tick_s)
             if not self.hub.watched:
                 continue
-            t0 = time.thread_time()
             try:
                 self._tick()
             except Exception as err:  # noqa: BLE001 - never take the agent down
                 log.warning("%s: console update failed: %r", self.agent.id, err)
-            self.own_cpu_s += time.thread_time() - t0
 
     def _due(self, what: str, period: float) -> bool:
         now = time.monotonic()
@@ -233,27 +244,35 @@ class Console:
         g = a.graph
         changed = g.version != self._graph_version or len(g.switches) != self._switches
         if changed and self._due("graph", o.graph_min_s):
-            self._graph_version, self._switches = g.version, len(g.switches)
-            self.hub.publish("graph", {"type": "graph", **graph_view(g)})
-            self._robots_dirty = True  # paths follow their submaps
+            with self._timed("graph"):
+                self._graph_version, self._switches = g.version, len(g.switches)
+                self.hub.publish("graph", {"type": "graph", **graph_view(g)})
+                self._robots_dirty = True  # paths follow their submaps
         if self._robots_dirty and self._due("robots", o.robots_min_s):
-            self._robots_dirty = False
-            self.hub.publish("robots", {"type": "robots", "robots": self.robots.view(g)})
+            with self._timed("robots"):
+                self._robots_dirty = False
+                self.hub.publish("robots", {"type": "robots", "robots": self.robots.view(g)})
         if self._due("agents", o.agents_s):
-            self.hub.publish("agents", self._agents())
-            faults = {"type": "faults", "clock": a.clock.now(),
-                      "rules": fault_view(getattr(a.transport, "faults", None), a.id,
-                                          a.clock.now())}
-            text = json.dumps(faults["rules"])
-            if text != self._faults_text or self._due("faults", 5.0):
-                self._faults_text = text
-                self.hub.publish("faults", faults)
+            with self._timed("agents"):
+                self._push_agents()
         if (a.cfg.cycle.map_rate_hz == 0 and self._due("rebuild", o.rebuild_s)
                 and any(sid in g.graph for sid in g.submaps)):
             a.global_map()  # the agent's own cached rebuild; calls map_rebuilt when it renders
         if (self._due("status", o.status_period_s)
                 and (self._status_task is None or self._status_task.done())):
             self._status_task = asyncio.create_task(self._ask_status())
+
+    def _push_agents(self) -> None:
+        """Every agent's figures, and the fault rules when one switched on or off (or 5 s
+        passed)."""
+        a = self.agent
+        self.hub.publish("agents", self._agents())
+        rules = fault_view(getattr(a.transport, "faults", None), a.id, a.clock.now())
+        text = json.dumps(rules)
+        if text != self._faults_text or self._due("faults", 5.0):
+            self._faults_text = text
+            self.hub.publish("faults", {"type": "faults", "clock": a.clock.now(),
+                                        "rules": rules})
 
     async def _ask_status(self) -> None:
         """Each other agent's figures, asked of it over Zenoh (while a page is open)."""
@@ -295,6 +314,8 @@ class Console:
             rows[p] = st
         return {"type": "agents", "clock": now, "agents": rows,
                 "console": {"cpu_s": round(self.cpu_s, 3), "pages": len(self.hub.clients),
+                            "cpu_parts": {k: round(v, 3) for k, v in self.cpu_parts.items()},
+                            "send_cpu_s": round(self.hub.cpu_s, 3),
                             "sent_messages": self.hub.sent_messages,
                             "sent_bytes": self.hub.sent_bytes}}
 
@@ -322,12 +343,11 @@ class Console:
         host = (request.host or "").rsplit(":", 1)[0].lower()
         if not self.allow_remote and host not in LOOPBACK_NAMES | {self.host}:
             raise api.ApiError(403, f"host {host!r} is not this console's")
-        t0 = time.thread_time()
-        try:
+        if request.path == "/ws":  # lives as long as the page: its sends are timed in the hub
             resp = await handler(request)
-        finally:
-            if request.path != "/ws":  # the page's channel lives as long as the page: its
-                self.own_cpu_s += time.thread_time() - t0  # sends are timed in the hub
+        else:
+            with self._timed("http"):
+                resp = await handler(request)
         resp.headers.setdefault("X-Content-Type-Options", "nosniff")
         resp.headers.setdefault("Cache-Control", "no-store")
         resp.headers.setdefault(
