@@ -46,6 +46,13 @@ def run_dir_of(runs: Path) -> Path | None:
     return dirs[0] if dirs else None
 
 
+def page_until(page, expr: str, timeout_s: float, arg=None):
+    """Poll ``expr`` (a JS function) in the page until it is truthy. (Not Playwright's
+    ``wait_for_function``: its in-page polling evaluates strings, which the console's
+    Content-Security-Policy forbids, as it should.)"""
+    return wait_for(lambda: page.evaluate(expr, arg), timeout_s, expr, step=0.25)
+
+
 def holds(obs: FleetObserver, agent: str, key: str) -> bool:
     d = obs.digest(agent, timeout_s=5.0)
     return d is not None and key in (d.entries or {})
@@ -84,9 +91,11 @@ def test_console_in_chromium_during_the_demo(tmp_path: Path) -> None:
             page = browser.new_page(viewport={"width": 1400, "height": 860})
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("console", lambda m: m.type == "error" and "Security Policy" in m.text
+                    and errors.append(m.text))
             # the page opens while the robots are still mapping
             page.goto(f"http://127.0.0.1:{port}/#token={token}")
-            page.wait_for_function("window.mm && mm.tilesDrawn > 0 && mm.graph", timeout=60_000)
+            page_until(page, "() => window.mm && mm.tilesDrawn > 0 && !!mm.graph", 60)
             assert "token=" not in page.url  # taken out of the address bar at once
 
             # the robots done and the fleet converged: the demo holds the fleet up
@@ -95,9 +104,8 @@ def test_console_in_chromium_during_the_demo(tmp_path: Path) -> None:
             snap = wait_for(lambda: (lambda g: g if g and all(
                 (g.get("robots") or {}).get(r, {}).get("global") for r in ROBOTS) else None)(
                 obs.graph("gcs", timeout_s=5.0)), 30, "the graph query's robot poses")
-            page.wait_for_function(
-                "(n) => document.querySelectorAll('#markers g.robot').length === n",
-                arg=len(ROBOTS), timeout=30_000)
+            page_until(page, "(n) => document.querySelectorAll('#markers g.robot').length === n",
+                       30, arg=len(ROBOTS))
             time.sleep(1.5)  # the last pushes (poses, graph after the last optimisation)
             snap = obs.graph("gcs", timeout_s=5.0)
             markers = page.evaluate("""() => [...document.querySelectorAll('#markers g.robot')]
