@@ -37,8 +37,14 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from agent.validation import format_errors
+from gcs_master.lockdown import LOCKDOWN_ROTATION_DEG, LOCKDOWN_TRANSLATION_M
+
 _NAME = re.compile(r"^[A-Za-z0-9_\-.:@+]{1,64}$")  # one Zenoh key chunk, as protocol.keys
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+
+
+MAX_CONFIG_BYTES = 1 << 20
 
 
 class ConfigError(ValueError):
@@ -91,7 +97,8 @@ class AgentSection(_Section):
 class SensorsConfig(_Section):
     """Where the agent's sensor readings come from."""
 
-    source: Literal["sim", "carmen", "none"] = "none"
+    source: Literal["sim", "carmen", "ros2", "none"] = "none"
+    """``ros2``: the robot's live ROS 2 topics on Zenoh (names and session in ``[ros2]``)."""
     scenario: str | None = None
     """Simulator scenario name (``small``, ``orsc``, ``phase2``, ``urban500``)."""
     robot: str | None = None
@@ -191,8 +198,8 @@ class ClockConfig(_Section):
 class MasterConfig(_Section):
     """The master's lockdown policy (only read when ``agent.master`` is true)."""
 
-    lockdown_translation_m: float = Field(default=0.05, gt=0)
-    lockdown_rotation_deg: float = Field(default=0.5, gt=0)
+    lockdown_translation_m: float = Field(default=LOCKDOWN_TRANSLATION_M, gt=0)
+    lockdown_rotation_deg: float = Field(default=LOCKDOWN_ROTATION_DEG, gt=0)
 
 
 class ResyncConfig(_Section):
@@ -209,18 +216,85 @@ class ResyncConfig(_Section):
 
 
 class SecurityConfig(_Section):
-    """Fleet authentication (docs/operations.md); the material comes from ``magicmap keys new``."""
+    """Fleet security (docs/operations.md); the material comes from ``magicmap keys new``."""
 
-    fleet_key: Path | None = None
-    """File with the fleet's HMAC key: every envelope is signed, unsigned/forged/replayed ones
-    are dropped and counted. None = an unsigned fleet."""
-    zenoh_material: Path | None = None
-    """Folder written by ``magicmap keys new``: Zenoh mTLS, user/password and ACL for this
-    agent (endpoints are switched to ``tls/``). None = plain Zenoh links."""
+    material: Path | None = None
+    """Folder with ``ca.pem``, ``roster.json`` and this agent's ``agents/<id>.pem``, ``.key``
+    and ``.sign``: every envelope is signed with the agent's key and every one received is
+    checked against the roster; Zenoh links are mutual TLS with a deny-by-default ACL. Without
+    it the agent refuses to start unless ``insecure`` is true."""
+    insecure: bool = False
+    """Run with nothing signed or checked and plain Zenoh links (a closed test bench only; the
+    agent warns at start and every minute)."""
     zenoh_tls: bool = True
-    zenoh_usrpwd: bool = True
-    masters: list[str] = Field(default_factory=lambda: ["gcs"])
-    """Agents allowed to put on ``master/**`` and ``operator/**`` (Zenoh ACL)."""
+    """Zenoh mutual TLS and ACL (endpoints become ``tls/``); false keeps plain TCP links but
+    still signs and checks every envelope."""
+    verify_name: bool = True
+    """Zenoh's ``verify_name_on_connect``: the dialled host must be named in the listener's
+    certificate (its agent id, localhost/127.0.0.1, and ``keys new --san``)."""
+    roster_poll_s: float = Field(default=2.0, gt=0.0, le=3600.0)
+    """Wall seconds between checks of ``roster.json`` for an update (revocation, rotation)."""
+
+
+class Ros2Config(_Section):
+    """The ROS 2 side (``docs/ros2.md``): a Zenoh session of its own, apart from the fleet's,
+    that reaches the ROS router; the map and fleet published as ROS topics; a robot's live
+    sensor topics when ``sensors.source = "ros2"``."""
+
+    enabled: bool = False
+    """Open the ROS side (implied by ``sensors.source = "ros2"``)."""
+    publish: bool | None = None
+    """Publish the map and fleet as ROS topics; None = on for the GCS, off on robots."""
+    domain: int = Field(default=0, ge=0, le=232)
+    """ROS_DOMAIN_ID (the first chunk of every rmw_zenoh key)."""
+    mode: Literal["peer", "client"] = "peer"
+    connect: list[str] = Field(default_factory=lambda: ["tcp/localhost:7447"])
+    """The ROS Zenoh router (``ros2 run rmw_zenoh_cpp rmw_zenohd``), as rmw_zenoh's default."""
+    listen: list[str] = Field(default_factory=list)
+    key_mapping: Literal["rmw_zenoh", "bridge"] = "rmw_zenoh"
+    """``rmw_zenoh`` keys (``<domain>/<topic>/<type>/<hash>``) or zenoh-bridge-ros2dds's (the
+    topic name alone)."""
+    namespace: str = ""
+    """The robot's ROS namespace: relative topic names below resolve under it."""
+    node: str | None = None
+    """The ROS node name; default ``magicmap_<agent id>``."""
+    publish_rate_hz: float = Field(default=1.0, gt=0, le=50)
+    map_topic: str = "/map"
+    scan_topic: str = "scan"
+    odom_topic: str = "odom"
+    imu_topic: str = "imu"
+    gps_topic: str = "fix"
+    tf_static_topic: str = "/tf_static"
+    base_frame: str = "base_link"
+    reorder_s: float = Field(default=0.2, ge=0, le=5)
+    """Live input: readings are held this long (robot time) to be put in stamp order; one
+    older than that behind the newest is late, and counted and dropped."""
+    odom_gap_s: float = Field(default=0.2, gt=0, le=5)
+    """Live input: a scan with no odometry within this of its stamp is reported and skipped."""
+    end_after_idle_s: float | None = Field(default=None, gt=0)
+    """Live input: the sensors end (the last submap closes) after this many wall seconds
+    without a sample, once samples have come; None = never (a robot's normal life)."""
+    max_queue: int = Field(default=10_000, ge=10, le=1_000_000)
+    """Live input: readings waiting for the front-end at most; beyond it the oldest goes
+    (counted)."""
+
+    @field_validator("connect", "listen")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for i, ep in enumerate(v):
+            if not _ENDPOINT.match(ep):
+                raise ValueError(
+                    f"endpoint [{i}] {ep!r} is not a Zenoh locator like 'tcp/localhost:7447'")
+        return v
+
+    @field_validator("map_topic", "scan_topic", "odom_topic", "imu_topic", "gps_topic",
+                     "tf_static_topic")
+    @classmethod
+    def _topic(cls, v: str) -> str:
+        from agent.ros2.keys import full_topic
+
+        full_topic("", v)  # raises with the reason
+        return v
 
 
 class FaultsConfig(_Section):
@@ -289,6 +363,13 @@ class AgentConfig(_Section):
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
     security: SecurityConfig = Field(default_factory=SecurityConfig)
     web: WebConfig = Field(default_factory=WebConfig)
+    ros2: Ros2Config = Field(default_factory=Ros2Config)
+
+    def ros2_publishes(self) -> bool:
+        """Whether this agent publishes the map and fleet as ROS topics."""
+        r = self.ros2
+        on = r.enabled or self.sensors.source == "ros2"
+        return on and (r.publish if r.publish is not None else self.agent.role == "gcs")
 
     @model_validator(mode="after")
     def _roles(self) -> AgentConfig:
@@ -299,29 +380,13 @@ class AgentConfig(_Section):
         return self
 
 
-def _format_errors(where: str, err: ValidationError) -> str:
-    lines = []
-    for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown field (misspelt?)"
-        elif e["type"] == "missing":
-            msg = "required field is missing"
-        given = e.get("input")
-        if e["type"] not in ("missing", "extra_forbidden") and not isinstance(given, dict):
-            msg += f" (got {given!r})"
-        lines.append(f"{where}: {loc}: {msg}")
-    return "\n".join(lines)
-
-
 def parse_config(data: Mapping[str, Any], where: str = "<config>",
                  base_dir: Path | None = None) -> AgentConfig:
     """Validate a config mapping; relative paths are resolved against ``base_dir``."""
     try:
         cfg = AgentConfig.model_validate(dict(data))
     except ValidationError as err:
-        raise ConfigError(_format_errors(where, err)) from None
+        raise ConfigError(format_errors(where, err)) from None
     if base_dir is not None:
         cfg = _resolve_paths(cfg, base_dir)
     return cfg
@@ -330,17 +395,26 @@ def parse_config(data: Mapping[str, Any], where: str = "<config>",
 def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) -> AgentConfig:
     """Read and validate ``path``; ``overrides`` (``{"section": {"field": value}}``) win."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot read config: {err.strerror or err}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from None
+    data = read_toml(p)
     for section, values in (overrides or {}).items():
         data.setdefault(section, {}).update(values)
     return parse_config(data, where=str(p), base_dir=p.resolve().parent)
+
+
+def read_toml(p: Path) -> dict[str, Any]:
+    """A config file's TOML, bounded in size; :class:`ConfigError` naming the file if bad."""
+    try:
+        with p.open("rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read config: {err.strerror or err}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES} bytes: not a host config")
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as err:
+        raise ConfigError(f"{p}: not valid TOML: {str(err)[:300]}") from None
+    return data
 
 
 def _resolve_paths(cfg: AgentConfig, base: Path) -> AgentConfig:
@@ -352,8 +426,7 @@ def _resolve_paths(cfg: AgentConfig, base: Path) -> AgentConfig:
         "sensors": cfg.sensors.model_copy(update={"path": fix(cfg.sensors.path)}),
         "faults": cfg.faults.model_copy(update={"file": fix(cfg.faults.file)}),
         "security": cfg.security.model_copy(update={
-            "fleet_key": fix(cfg.security.fleet_key),
-            "zenoh_material": fix(cfg.security.zenoh_material)}),
+            "material": fix(cfg.security.material)}),
         "web": cfg.web.model_copy(update={"token_file": fix(cfg.web.token_file)}),
     })
 

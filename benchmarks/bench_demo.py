@@ -30,7 +30,7 @@ KEYS = ["wall_s", "realtime_factor", "sensors_finished_at_s", "ate_m", "ate_alig
 
 
 def run(argv: list[str]) -> dict[str, Any]:
-    from agent.runtime.demo import DemoOptions, run_demo
+    from agent.demo.demo import DemoOptions, run_demo
 
     ap = argparse.ArgumentParser(prog="magicmap bench demo")
     ap.add_argument("--scenario", default="small")
@@ -138,7 +138,7 @@ def markdown(res: dict[str, Any]) -> str:
         return f"{o.get('published', 'n/a')} / {o.get('superseded', 'n/a')}"
 
     row("open-submap revisions published / superseded while held, busiest robot", revs,
-        "held 2 s (agent.runtime.agent.OPEN_REVISION_HOLD_S)")
+        "held 2 s (agent.runtime.publish.OPEN_REVISION_HOLD_S)")
 
     def deltas(r):
         d = busiest(r).get("delta_grids") or {}

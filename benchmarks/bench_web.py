@@ -87,7 +87,7 @@ def _demo_with_page(opts, soak_s: float, sample_s: float = 5.0) -> dict[str, Any
     until the demo ends; sample the page's memory meanwhile."""
     from playwright.sync_api import sync_playwright
 
-    from agent.runtime.demo import run_demo
+    from agent.demo.demo import run_demo
 
     lines: list[str] = []
     opts.progress = lines.append
@@ -164,7 +164,7 @@ def _trend(samples: list[dict[str, float]], key: str) -> dict[str, float | None]
 
 
 def run(argv: list[str]) -> dict[str, Any]:
-    from agent.runtime.demo import DemoOptions, run_demo
+    from agent.demo.demo import DemoOptions, run_demo
 
     ap = argparse.ArgumentParser(prog="magicmap bench web")
     ap.add_argument("--duration", type=float, default=None,

@@ -6,15 +6,11 @@ import numpy as np
 import pytest
 import zstandard
 
-from agent.submap import Submap, SubmapId
+from protocol.channels import compress_channel, pack_trinary, unpack_trinary
 from protocol.envelope import decode, encode
 from protocol.errors import DecodeError
-from protocol.messages import (
-    SubmapGrid,
-    compress_channel,
-    pack_trinary,
-    unpack_trinary,
-)
+from protocol.messages import SubmapGrid
+from protocol.submap import Submap, SubmapId
 
 
 def trinary_submap(h: int, w: int, seed: int = 0) -> Submap:

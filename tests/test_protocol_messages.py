@@ -11,9 +11,9 @@ import pytest
 import zstandard
 from pydantic import ValidationError
 
-from agent.submap import SubmapId
 from protocol import (
     Constraint,
+    ConstraintSwitch,
     DecodeError,
     Digest,
     Lockdown,
@@ -26,9 +26,12 @@ from protocol import (
     key_for,
     keys,
 )
+from protocol.channels import compress_channel
+from protocol.digest import bucket_hash, digest_hash
 from protocol.envelope import MAX_ENVELOPE_BYTES
 from protocol.examples import example_keyed, example_messages, example_submap
-from protocol.messages import MAX_GRID_SIDE, bucket_hash, compress_channel, digest_hash
+from protocol.messages import MAX_GRID_SIDE
+from protocol.submap import SubmapId
 
 FLEET_KEY = b"0123456789abcdef-fleet-key"
 EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -56,7 +59,7 @@ def test_every_message_round_trips(key_expr, msg, fleet_key):
 def test_every_model_and_constraint_kind_has_an_example():
     msgs = example_messages()
     assert {type(m) for m in msgs} == {SubmapMeta, SubmapGrid, Constraint, RobotPose, Lockdown,
-                                       Digest}
+                                       Digest, ConstraintSwitch}
     assert {m.kind for m in msgs if isinstance(m, Constraint)} == {"odometry", "gps", "match",
                                                                     "operator"}
 

@@ -9,10 +9,10 @@ import pytest
 from agent.mapbuilder.optimizer import SpaOptimizer, SpaOptions
 from agent.runtime.codec import apply
 from agent.runtime.fleet_graph import FleetGraph, Prior, Relative
-from agent.submap import SubmapId
 from protocol import envelope, keys
 from protocol.errors import DecodeError
 from protocol.messages import ConstraintSwitch
+from protocol.submap import SubmapId
 
 ODO = np.diag([100.0, 100.0, 400.0])
 A, B, C = SubmapId("r1", 0), SubmapId("r1", 1), SubmapId("r2", 0)

@@ -12,8 +12,8 @@ from transport_helpers import declarations_reached, wait_until
 from web_helpers import TOKEN, auth, console_client
 
 from agent.mapbuilder.builder.outputs import decode_png
-from agent.submap import SubmapId
 from protocol import keys
+from protocol.submap import SubmapId
 
 FIX = {"type": "fix", "submap": "r1/1", "pose": [4.2, 0.3, 5.0], "sigma_m": 0.05,
        "sigma_deg": 1.0, "id": "op-fix-1"}

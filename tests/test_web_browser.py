@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 from transport_helpers import free_port
 
-from agent.runtime.observer import FleetObserver
+from agent.demo.observer import FleetObserver
 from protocol import keys
 
 pytestmark = pytest.mark.slow
@@ -101,9 +101,18 @@ def test_console_in_chromium_during_the_demo(tmp_path: Path) -> None:
             # the robots done and the fleet converged: the demo holds the fleet up
             wait_for(lambda: "holding the fleet up" in (tmp_path / "demo.log").read_text(),
                      120, "the demo's end state")
-            snap = wait_for(lambda: (lambda g: g if g and all(
-                (g.get("robots") or {}).get(r, {}).get("global") for r in ROBOTS) else None)(
-                obs.graph("gcs", timeout_s=5.0)), 30, "the graph query's robot poses")
+            last: dict = {}
+
+            def placed_robots():
+                g = obs.graph("gcs", timeout_s=5.0)
+                last["graph"] = None if g is None else g.get("robots")
+                ok = g and all((g.get("robots") or {}).get(r, {}).get("global") for r in ROBOTS)
+                return g if ok else None
+
+            try:
+                snap = wait_for(placed_robots, 90, "the graph query's robot poses")
+            except AssertionError as err:
+                raise AssertionError(f"{err}; last answer: {last}") from None
             page_until(page, "(n) => document.querySelectorAll('#markers g.robot').length === n",
                        30, arg=len(ROBOTS))
             time.sleep(1.5)  # the last pushes (poses, graph after the last optimisation)

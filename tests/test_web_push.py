@@ -10,8 +10,8 @@ import numpy as np
 from web_helpers import console_client, submap
 
 from agent.runtime.codec import robot_pose_message, submap_messages
-from agent.submap import SubmapId
 from agent.web.hub import Outbox
+from protocol.submap import SubmapId
 
 
 async def until(ws, pred, timeout_s: float = 10.0) -> list[dict]:
@@ -79,7 +79,7 @@ def test_join_then_changed_tiles_robots_and_graph(tmp_path) -> None:
 
 
 def test_an_outage_is_pushed_as_it_happens(tmp_path) -> None:
-    from agent.faults import FaultPlan
+    from agent.transport.faults import FaultPlan
 
     plan = FaultPlan.model_validate({"link_down": [{"agent": "p0", "start_s": 5.0,
                                                     "end_s": 15.0}]})

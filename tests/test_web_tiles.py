@@ -8,8 +8,8 @@ import pytest
 
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.outputs import decode_png
-from agent.submap import UNKNOWN
 from agent.web.tiles import TileDiffer, TileOptions, tile_cells
+from protocol.submap import UNKNOWN
 
 
 def gmap(shape=(300, 520), origin=(-12.8, 0.0), seed=0) -> GlobalMap:

@@ -11,12 +11,12 @@ from runtime_helpers import Clock
 from transport_helpers import close_all, start_fleet, unique_fleet
 
 from agent.config import AgentConfig
-from agent.runtime import storage
 from agent.runtime.agent import Agent
 from agent.runtime.codec import submap_messages
-from agent.submap import Submap, SubmapId
+from agent.store import Store
 from agent.web.app import Console, ConsoleOptions
 from protocol.messages import Constraint
+from protocol.submap import Submap, SubmapId
 
 TOKEN = "test-operator-token-0123456789"
 
@@ -49,10 +49,10 @@ async def console_client(tmp_path, peers: int = 0, faults=None, **options):
     (tmp_path / "token").write_text(TOKEN + "\n")
     cfg = AgentConfig.model_validate({
         "fleet": {"name": fleet}, "agent": {"id": "gcs", "role": "gcs", "master": True},
-        "store": {"path": str(tmp_path / "gcs.sqlite")},
+        "store": {"path": str(tmp_path / "gcs.sqlite")}, "security": {"insecure": True},
         "web": {"listen": "127.0.0.1:8080", "token_file": str(tmp_path / "token")}})
     agent = Agent(cfg, clock=clock)
-    agent.store = storage.open_store(cfg.store.path)
+    agent.store = Store(cfg.store.path)
     agent.transport = ts[0]
     for seq, xy in ((0, (0.0, 0.0)), (1, (4.0, 0.0))):
         for out in submap_messages(fleet, submap("r1", seq, seed=seq), 1.0):
@@ -71,7 +71,7 @@ async def console_client(tmp_path, peers: int = 0, faults=None, **options):
         await client.close()
         await console.close()
         await close_all(ts)
-        storage.close(agent.store)
+        agent.store.close()
 
 
 def auth(token: str = TOKEN) -> dict[str, str]:

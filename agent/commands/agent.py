@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"magicmap agent: bad config\n{err}", file=sys.stderr)
         return 2
     if cfg.faults.file is not None:  # a bad rule file is a config error too: say so up front
-        from agent.faults import FaultConfigError, load_fault_plan
+        from agent.transport.faults import FaultConfigError, load_fault_plan
 
         try:
             load_fault_plan(cfg.faults.file)
@@ -36,11 +36,45 @@ def run(args: argparse.Namespace) -> int:
             print(f"magicmap agent: bad fault file (faults.file in {args.config})\n{err}",
                   file=sys.stderr)
             return 2
+    from agent.security.runtime import AgentSecurity, SecurityError
+
+    try:  # secure by default: no fleet material, no start (unless security.insecure)
+        AgentSecurity(cfg.security, cfg.agent.id, cfg.fleet.name, cfg.agent.role,
+                      cfg.agent.master)
+    except SecurityError as err:
+        print(f"magicmap agent: {err}", file=sys.stderr)
+        return 2
     if args.check:
         from agent.config import dump_config
 
         print(dump_config(cfg))
         return 0
+    busy = busy_ports(cfg)
+    if busy:
+        print(f"magicmap agent {cfg.agent.id}: cannot listen ({args.config}):\n{busy}",
+              file=sys.stderr)
+        return 2
     from agent.runtime import run_agent
+    from agent.store import StoreError
+    from agent.transport import TransportError
 
-    return run_agent(cfg)
+    try:
+        return run_agent(cfg)
+    except (TransportError, StoreError) as err:
+        # a listener taken in the moment since the check above still names its holder
+        print(f"magicmap agent {cfg.agent.id}: {err}\n{busy_ports(cfg)}".rstrip(),
+              file=sys.stderr)
+        return 1
+
+
+def busy_ports(cfg) -> str:
+    """One line per listen endpoint of ``cfg`` (an agent's or a router's config) that another
+    process holds, naming it (pid, the agent's config), or '' when every one is free."""
+    from agent.port_holders import busy_endpoints
+
+    listen = cfg.listen if hasattr(cfg, "listen") else cfg.zenoh.listen
+    lines = []
+    for ep, holder in busy_endpoints(list(listen)):
+        who = holder.describe() if holder else "its port is in use (holder not found)"
+        lines.append(f"  listen {ep}: {who}")
+    return "\n".join(lines)

@@ -1,19 +1,14 @@
-"""The agent process: every robot and the GCS run this, wiring sensors, front-end, store,
-transport, fleet graph and mapbuilder cycle together on one asyncio loop.
+"""The agent process every robot and the GCS run: sensors, front-end, store, transport, fleet
+graph and mapbuilder cycle wired on one asyncio loop (docs/agent.md).
 
-Paths through it:
-
-- produce (robots): sensor reading -> front-end events -> protocol messages -> **store** ->
-  transport publish -> fleet graph. Persisting first means a message the fleet may have seen is
-  never lost by a crash, and a restarted agent (even after SIGKILL) resumes from its store with
-  its envelope and submap sequence numbers continuing.
-- receive: Zenoh sample -> decode and validate (bad payloads counted and logged once per key and
-  reason, never applied) -> **store** (keeps the highest revision; duplicates are no-ops) ->
-  fleet graph. A delta grid (a revision sent against the one before, ``protocol.grid_delta``)
-  is first rebuilt into the full envelope its sender stored, so every store holds full grids.
-- cycle (1 Hz of clock time by default): optimise, (master) broadcast lockdowns for submaps that
-  moved, match in the time left, rebuild the map at a set rate or when queried.
-- queryables: ``agents/<id>/map`` (PNG or raw tiles), ``.../graph`` (JSON), ``.../digest``.
+- produce (robots): reading -> front-end events -> messages -> **store** -> publish (under the
+  publish policy, ``publish.py``) -> fleet graph. Persisting first means a crash (even SIGKILL)
+  loses nothing the fleet may have seen, and a restart resumes its sequence numbers.
+- receive: sample -> decode and validate (rejects counted, logged once per interval, never
+  applied) -> **store** (highest revision wins) -> fleet graph. A delta grid is first rebuilt
+  into the full envelope its sender stored, so every store holds full grids.
+- cycle (1 Hz of clock time): optimise, (master) lockdowns, match in the time left, map.
+- queryables: ``agents/<id>/map``, ``.../graph``, ``.../digest``.
 
 Slow work never runs on Zenoh's threads: the transport hands samples to this loop.
 """
@@ -27,7 +22,6 @@ import logging
 import os
 import signal
 import time
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -35,8 +29,6 @@ import numpy as np
 
 from agent.clock import Clock, make_clock
 from agent.config import AgentConfig
-from agent.geometry import wrap_angle
-from agent.runtime import storage
 from agent.runtime.codec import (
     GRID_ZSTD_LEVEL,
     Outgoing,
@@ -48,34 +40,20 @@ from agent.runtime.codec import (
 )
 from agent.runtime.cycle import CycleOptions, MapbuilderCycle
 from agent.runtime.fleet_graph import FleetGraph
-from agent.runtime.queries import graph_snapshot, render_map
+from agent.runtime.publish import PublishPolicy
+from agent.runtime.queries import graph_snapshot, jsonable, render_map
+from agent.runtime.sensing import SensorLoop, make_slam
 from agent.runtime.sources import open_source
 from agent.slam.events import SubmapClosed, SubmapUpdated
-from agent.submap import SubmapId
+from agent.store import Store
 from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
-from protocol import envelope, grid_delta, keys
+from protocol import envelope, grid_delta, keys, registry
 from protocol.errors import DecodeError
-from protocol.messages import Constraint, Lockdown, RobotPose, SubmapGrid
+from protocol.messages import Lockdown, RobotPose, SubmapGrid
+from protocol.submap import SubmapId
 
 log = logging.getLogger(__name__)
-
-#: wall seconds of sensor processing between yields to the event loop when running behind the
-#: clock, so sending and receiving never starve
-SLICE_S = 0.02
-TRAJECTORY_PERIOD_S = 1.0
-#: clock seconds an open submap's revision waits before it is published (see Agent._produce);
-#: 0 publishes at once
-OPEN_REVISION_HOLD_S = 2.0
-#: an open submap's revision changing fewer cells (occupancy or vertical) than this since the
-#: last one produced is skipped (see Agent._worth_sending): 100 cells = 1 m^2 at 10 cm
-MIN_CHANGED_CELLS = 100
-#: a robot pose that moved less than this (metres) and turned less than POSE_MIN_TURN_RAD in
-#: the same submap since the last one sent is skipped, unless POSE_HEARTBEAT_S clock seconds
-#: passed since then: a parked robot sends its pose every 5 s, not at the pose rate
-POSE_MIN_MOVE_M = 0.05
-POSE_MIN_TURN_RAD = float(np.deg2rad(1.0))
-POSE_HEARTBEAT_S = 5.0
 
 
 class Agent:
@@ -105,12 +83,13 @@ class Agent:
         self.slam = None
         self._stop = asyncio.Event()
         self._opened: dict[SubmapId, float] = {}
-        self.rejects: Counter[str] = Counter()
-        self._logged_rejects: set[tuple[str, str]] = set()
         from agent.rejects import RejectLog
         from agent.security.runtime import AgentSecurity
 
-        self.security = AgentSecurity(cfg.security, self.id)  # fleet key, Zenoh auth
+        # signing key, roster gate, Zenoh mTLS + ACL; raises SecurityError without material
+        # unless security.insecure
+        self.security = AgentSecurity(cfg.security, self.id, self.fleet, cfg.agent.role,
+                                      cfg.agent.master)
         self.reject_log = RejectLog(self.id)  # one log line per interval, not per payload
         self.cycle_log: list[dict[str, float]] = []
         self.trajectory: list[tuple[float, str, int, float, float, float]] = []
@@ -118,28 +97,27 @@ class Agent:
         self.sensors_done_at: float | None = None
         self.started_wall = time.time()
         self._map_cache: tuple[Any, Any] | None = None
+        self.robot_poses: dict[str, RobotPose] = {}  # the newest of each robot
+        self.ros2_output = None
+        self.ros2_source = None
         self._builder = None
         self._last_map_build = -1e18
         self.applied = 0
         self._matcher_free_at = 0.0
         self.emitted: dict[str, list[int]] = {}
-        self._held: dict[SubmapId, tuple[float, list[tuple[Outgoing, bytes]]]] = {}
-        self.open_revisions_superseded = 0
-        self.open_revisions_published = 0
-        self.open_revisions_unchanged = 0
-        self.revision_changes: list[int] = []  # cells each later open revision changed
-        self._last_cells: dict[SubmapId, Any] = {}  # the last revision produced, per open submap
-        self._last_pose: tuple[float, SubmapId, np.ndarray] | None = None  # last one sent
-        self.poses_skipped = 0
-        #: per open submap, the last revision published and who was reachable then
-        self._live_grids: dict[SubmapId, tuple[Any, frozenset[str]]] = {}
-        #: delta grids: sent (count, bytes, what the full grids would have cost), why a revision
-        #: with a published base still went full, deltas received and resolved, and deltas
-        #: received without their base (left to resync, which brings the full grid)
-        self.deltas: dict[str, Any] = {"sent": 0, "bytes": 0, "full_bytes": 0,
-                                       "full": Counter(), "resolved": 0, "no_base": 0}
+        self.publishing = PublishPolicy(self.id, delta_grids=cfg.budget.delta_grids,
+                                        grid_level=GRID_ZSTD_LEVEL)
         self.web = None  # the operator's console (agent/web/), when [web] listen is set
-        self.robot_poses: dict[str, RobotPose] = {}  # each robot's latest pose message
+
+    @property
+    def rejects(self) -> dict[str, int]:
+        """Rejected payloads by reason (the reject log's totals)."""
+        return self.reject_log.totals
+
+    @property
+    def deltas(self) -> dict[str, Any]:
+        """Delta grids sent, resolved and refused (the publish policy's counts)."""
+        return self.publishing.deltas
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -148,7 +126,8 @@ class Agent:
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
-        self.store = storage.open_store(self.cfg.store.path)
+        Path(self.cfg.store.path).parent.mkdir(parents=True, exist_ok=True)
+        self.store = Store(self.cfg.store.path)
         self._replay_store()
         self.transport = self._make_transport()
         await self.transport.start(loop)
@@ -170,8 +149,16 @@ class Agent:
         tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
         if self.cfg.agent.role == "robot":
             tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
-        log.info("agent %s (%s%s) up in fleet %s", self.id, self.cfg.agent.role,
-                 ", master" if self.is_master else "", self.fleet)
+        if self.cfg.ros2_publishes():
+            from agent.ros2.bridge import RosOutputLoop
+
+            self.ros2_output = RosOutputLoop(self)
+            tasks.append(asyncio.create_task(self.ros2_output.run(), name="ros2"))
+        log.info("agent %s (%s%s) up in fleet %s%s", self.id, self.cfg.agent.role,
+                 ", master" if self.is_master else "", self.fleet,
+                 "" if self.security.roster is None else
+                 f", roster version {self.security.roster.version}")
+        self.security.warn_insecure()
         try:
             stop_wait = asyncio.create_task(self._stop.wait())
             pending = {stop_wait, *tasks}
@@ -188,6 +175,9 @@ class Agent:
             for t in tasks:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await t
+            if self.ros2_source is not None:
+                with contextlib.suppress(Exception):
+                    self.ros2_source.close()
             self.reject_log.flush()
             if self.web is not None:
                 with contextlib.suppress(Exception):
@@ -198,14 +188,14 @@ class Agent:
                     await self.resync.close()
             with contextlib.suppress(Exception):
                 await self.transport.close()
-            storage.close(self.store)
+            self.store.close()
 
     def _make_transport(self):
         from agent.transport import Transport, TransportOptions
 
         faults = None
         if self.cfg.faults.file is not None:
-            from agent.faults import load_fault_plan
+            from agent.transport.faults import load_fault_plan
 
             faults = load_fault_plan(self.cfg.faults.file)
         z = self.cfg.zenoh
@@ -219,7 +209,7 @@ class Agent:
                          faults=faults)
 
     def _make_resync(self):
-        from agent.resync import Resync, ResyncOptions
+        from agent.transport.resync import Resync, ResyncOptions
 
         opts = ResyncOptions(period_s=self.cfg.resync.period_s,
                              timeout_s=self.cfg.resync.timeout_s,
@@ -233,7 +223,8 @@ class Agent:
     def _replay_store(self) -> None:
         """Rebuild the fleet graph from the store (a restart resumes where it stopped)."""
         n = 0
-        for key, data in storage.items(self.store, keys.fleet_prefix(self.fleet)):
+        for item in self.store.items(keys.fleet_prefix(self.fleet)):
+            key, data = item.key, item.payload
             try:
                 env = self.security.decode_stored(data, key)
             except DecodeError as err:  # a store written by an older build, say
@@ -254,127 +245,49 @@ class Agent:
 
     def _produce(self, event: object) -> None:
         """A front-end event to the fleet: persisted and applied at once, published at once or,
-        for a revision of a still-open submap, after :data:`OPEN_REVISION_HOLD_S`.
-
-        Why the hold: the front-end renders an open submap every 5 s (the paper's update
-        period) and most submaps close a second or two later (in the small demo 28 of the 36
-        that lived past 5 s closed within 2 s), so the open revision is mostly superseded by
-        the closed one before anyone could use it - about a third of a robot's grid bytes. A
-        held revision is in the store (resync serves it) and goes out if the submap is still
-        open when the hold ends; the close (or a newer revision) replaces it.
-        """
+        for a revision of a still-open submap, when the publish policy's hold ends
+        (``agent/runtime/publish.py``)."""
         if isinstance(event, SubmapUpdated) and event.submap.closed:
             return  # the front-end pairs the final revision with SubmapClosed: publish it once
         if (isinstance(event, SubmapUpdated) and not event.submap.closed
-                and not self._worth_sending(event.submap)):
-            self.open_revisions_unchanged += 1
+                and not self.publishing.worth_sending(event.submap)):
             return
         outs = event_messages(self.fleet, self.id, event, self.clock.now(), self._opened)
         if isinstance(event, SubmapUpdated | SubmapClosed):
-            sid = event.submap.id
-            self._last_cells[sid] = event.submap
-            if event.submap.closed:
-                self._last_cells.pop(sid, None)
-            held = self._held.pop(sid, None)
-            if held is not None:
-                self.open_revisions_superseded += 1
-            if not event.submap.closed and OPEN_REVISION_HOLD_S > 0:
+            self.publishing.produced(event.submap)
+            if self.publishing.should_hold(event.submap):
                 pending = []
                 for out in outs:  # stored and applied now (resync serves it), published later
                     pending.append((out, self._persist(out)))
                     self._apply(out.body)
-                self._held[sid] = (self.clock.now() + OPEN_REVISION_HOLD_S, pending)
+                self.publishing.hold(event.submap.id, self.clock.now(), pending)
                 return
         for out in outs:
             self._emit(out)
 
-    def _worth_sending(self, submap) -> bool:
-        """Does this open revision change enough cells since the last one produced?
-
-        A robot standing still renders the same cells every 5 s (one small-demo submap lived
-        53 s and was rendered 11 times); a revision that changes fewer than
-        :data:`MIN_CHANGED_CELLS` cells is not produced at all - not stored, not sent - since
-        the next revision or the close carries everything anyway."""
-        last = self._last_cells.get(submap.id)
-        if last is None or last.occupancy.shape != submap.occupancy.shape:
-            return True
-        changed = int(np.count_nonzero(last.occupancy != submap.occupancy)
-                      + np.count_nonzero(last.vertical != submap.vertical))
-        self.revision_changes.append(changed)
-        return changed >= MIN_CHANGED_CELLS
-
     def _release_held(self, force: bool = False) -> None:
         """Publish the held open-submap revisions whose hold is over (all with ``force``)."""
-        if not self._held:
-            return
-        now = self.clock.now()
-        for sid in [s for s, (due, _) in self._held.items() if force or due <= now]:
-            _, pending = self._held.pop(sid)
+        for pending in self.publishing.release(self.clock.now(), force):
             for out, data in pending:
                 self._publish(out, data)
-            self.open_revisions_published += 1
 
     def _persist(self, out: Outgoing, stamp: float | None = None) -> bytes:
         """Encode and store ``out`` (``stamp``: the envelope's, default now; a body stamp equal
         to it is not sent twice); returns the stored envelope, the bytes to publish."""
-        seq = storage.next_seq(self.store, self.id)
+        seq = int(self.store.next_seq(self.id))
         data = envelope.encode(out.body, sender=self.id, seq=seq,
                                stamp=self.clock.now() if stamp is None else stamp,
-                               key=self.security.key)
-        storage.put(self.store, out.key, data, self._revision(out.body, seq))
+                               signer=self.security.signer)
+        self.store.put(out.key, self._revision(out.body, seq), data)
         return data
 
     def _publish(self, out: Outgoing, data: bytes) -> None:
         if isinstance(out.body, SubmapGrid):
-            data = self._live_grid_payload(out.body, data)
+            data = self.publishing.live_grid(out.body, data, frozenset(self.transport.members()),
+                                             self.transport.holding, self._grids_queued,
+                                             self.security.signer)
         self.transport.publish(out.key, data, out.cls, replace=True)
         self._count_emitted(out, len(data))
-
-    def _live_grid_payload(self, grid: SubmapGrid, full_data: bytes) -> bytes:
-        """What goes on the wire for this grid revision: ``full_data`` (the stored envelope),
-        or a delta against the revision of the same submap published before it.
-
-        Why: an open submap is re-sent every few seconds and once more when it closes, each
-        revision mostly the cells of the one before; the delta sends about what changed
-        (``protocol.grid_delta``). The store keeps the full grid, so resync serves only full
-        grids, and a receiver that missed the base refuses the delta and gets the full grid
-        from resync. So a delta is sent only when the base has surely left this agent and
-        every peer reachable now was reachable then: the transport is not holding (peers are
-        reachable), no grid is waiting in its queue (a base still queued would be replaced by
-        its own delta and never arrive), and no member (re)joined since the base went out (a
-        robot back from a dropout missed it)."""
-        sid = grid.id
-        members = frozenset(self.transport.members())
-        published = self._live_grids.pop(sid, None)
-        if not grid.closed:  # a closed revision is the last: nothing will be a delta of it
-            self._live_grids[sid] = (grid.to_submap(), members)
-        if published is None or not self.cfg.budget.delta_grids:
-            return full_data
-        base, members_then = published
-        why = None
-        if self.transport.holding:
-            why = "holding"
-        elif self._grids_queued():
-            why = "queued"
-        elif not members <= members_then:
-            why = "joined"
-        try:
-            delta = None if why else grid_delta.make_delta(grid, base, GRID_ZSTD_LEVEL)
-            data = b"" if delta is None else envelope.encode_delta(full_data, delta,
-                                                                   key=self.security.key)
-        except Exception as err:  # noqa: BLE001 - a delta is an optimisation: never fatal
-            log.warning("%s: delta of grid %s failed, sent in full: %r", self.id, sid, err)
-            delta, why = None, "error"
-        if delta is None:
-            self.deltas["full"][why or "geometry"] += 1
-            return full_data
-        if len(data) >= len(full_data):
-            self.deltas["full"]["larger"] += 1
-            return full_data
-        self.deltas["sent"] += 1
-        self.deltas["bytes"] += len(data)
-        self.deltas["full_bytes"] += len(full_data)
-        return data
 
     def _grids_queued(self) -> bool:
         classes = self.transport.stats().get("classes", {})
@@ -389,12 +302,7 @@ class Agent:
         """Tally what this agent produced, by cause (``grid_open``/``grid_closed``, ``meta``,
         ``constraint:<kind>``, ``pose``, ``lockdown``): with the transport's per-kind counts of
         what actually went out, the report says where the bytes go and why."""
-        body = out.body
-        name = type(body).__name__
-        if isinstance(body, SubmapGrid):
-            name = "grid_closed" if body.closed else "grid_open"
-        elif isinstance(body, Constraint):
-            name = f"constraint:{body.kind}"
+        name = registry.row_for(out.body).cause(out.body)
         row = self.emitted.setdefault(name, [0, 0])
         row[0] += 1
         row[1] += nbytes
@@ -405,30 +313,28 @@ class Agent:
         return seq if hint is None else hint
 
     def _apply(self, body) -> None:
+        if isinstance(body, RobotPose):  # not part of the graph; the ROS output shows them
+            held = self.robot_poses.get(body.robot)
+            if held is None or body.stamp >= held.stamp:
+                self.robot_poses[body.robot] = body
         try:
             if apply(self.graph, body):
                 self.applied += 1
         except ValueError as err:  # GraphError: a constraint the optimiser cannot take
             log.warning("%s: not applied (%s): %s", self.id, type(body).__name__, err)
-        if isinstance(body, RobotPose):
-            held = self.robot_poses.get(body.robot)
-            if held is None or held.stamp <= body.stamp:
-                self.robot_poses[body.robot] = body
         if self.web is not None:
             self.web.applied(body)
 
     def operator_emit(self, body) -> str:
         """Store, publish (CONTROL) and apply an operator message made by the console
         (a ``Constraint`` of kind operator, a ``ConstraintSwitch``); returns its key."""
-        out = Outgoing(envelope.key_for(self.fleet, body), body, MessageClass.CONTROL)
+        out = Outgoing(registry.key_for(self.fleet, body), body, MessageClass.CONTROL)
         self._emit(out)
         return out.key
 
     # --- receive path -----------------------------------------------------------------------
 
     def _reject(self, key: str, err: Exception) -> None:
-        reason = getattr(err, "reason", type(err).__name__)
-        self.rejects[reason] += 1
         self.reject_log.record_error(key, err)  # a summary line per interval, not per payload
 
     def _on_sample(self, key: str, payload: bytes) -> None:
@@ -437,12 +343,10 @@ class Agent:
         except keys.InvalidKey as err:
             self._reject(key, err)
             return
-        if parsed.kind in (keys.Kind.AGENT_LIVELINESS, keys.Kind.AGENT_MAP,
-                           keys.Kind.AGENT_GRAPH, keys.Kind.AGENT_DIGEST,
-                           keys.Kind.AGENT_STATUS):
-            return
+        if parsed.kind not in registry.LIVE_KINDS:
+            return  # liveliness and queryable keys: not items of the subscription
         try:
-            env = self.security.decode_live(payload, key)  # signature + replay when keyed
+            env = self.security.decode_live(payload, key)  # roster, policy, replay window
         except DecodeError as err:
             self._reject(key, err)
             return
@@ -453,7 +357,7 @@ class Agent:
     def _on_resynced(self, key: str, payload: bytes) -> None:
         """An item fetched by resync (already decoded and stored by it, or not: be idempotent)."""
         try:
-            env = self.security.decode_stored(payload, key)  # resync re-delivers old ones
+            env = self.security.decode_resync(payload, key)  # no replay check: re-delivered
         except DecodeError as err:
             self._reject(key, err)
             return
@@ -465,7 +369,7 @@ class Agent:
             if full is None:
                 return
             payload, env = full
-        if storage.put(self.store, key, payload, env.revision):
+        if self.store.put(key, env.revision, payload):
             self._apply(env.body)
 
     def _resolve_delta(self, key: str, env) -> tuple[bytes, Any] | None:
@@ -486,10 +390,10 @@ class Agent:
         try:
             full = grid_delta.resolve(body, held)
             data = envelope.rebuild_full(env, full)
-            full_env = self.security.decode_stored(data, key)
+            full_env = self.security.decode_resync(data, key)  # current key, no replay check
         except grid_delta.DeltaError as err:
             if err.reason == "delta-base":
-                self.deltas["no_base"] += 1
+                self.publishing.deltas["no_base"] += 1
                 log.info("%s: %s; resync brings the full grid", self.id, err)
             else:
                 self._reject(key, DecodeError(err.reason, str(err), key))
@@ -499,7 +403,7 @@ class Agent:
             self._reject(key, DecodeError("delta-rebuild", str(err), key))
             self._ask_resync(env.sender)
             return None
-        self.deltas["resolved"] += 1
+        self.publishing.deltas["resolved"] += 1
         return data, full_env
 
     def _ask_resync(self, peer: str) -> None:
@@ -508,62 +412,31 @@ class Agent:
 
     # --- sensors ----------------------------------------------------------------------------
 
-    def _make_slam(self):
-        """The front-end, numbering submaps on from the highest this robot ever made (its store
-        says), so a restarted robot never reuses a submap id."""
-        from agent.slam import LocalSlam, LocalSlamOptions
-
-        slam = LocalSlam(robot=self.id, options=LocalSlamOptions(),
-                         datum=tuple(self.cfg.fleet.datum))
-        first = self._own_seq_floor + 1
-        if first > 0:
-            # LocalSlam has no first-sequence option yet; its open submap is numbered by
-            # ``_seq`` (see agent/slam/frontend.py), which nothing has used before the first
-            # reading, so renumbering here is safe. Asked the front-end owner for an option.
-            slam._seq = first
-            log.info("%s: resuming submap numbering at %d", self.id, first)
-        return slam
-
     async def _sensor_loop(self) -> None:
-        source = open_source(self.cfg.sensors)
+        if self.cfg.sensors.source == "ros2":  # live topics: an async source
+            from agent.ros2.source import RosSensorSource
+
+            source = self.ros2_source = RosSensorSource(
+                self.cfg.ros2, idle_end_s=self.cfg.ros2.end_after_idle_s)
+            await asyncio.to_thread(source.start, asyncio.get_running_loop())
+        else:
+            source = open_source(self.cfg.sensors)
         if source is None:
             self.sensors_done = True
             return
-        self.slam = self._make_slam()
+        self.slam = make_slam(self.id, tuple(self.cfg.fleet.datum), self._own_seq_floor + 1)
+        rate = self.cfg.cycle.pose_rate_hz
         sim_paced = self.cfg.clock.kind == "sim" and self.cfg.sensors.source == "sim"
-        offset: float | None = 0.0 if sim_paced else None
-        resume_after = self.clock.now() if sim_paced else -np.inf
-        next_traj = -np.inf
-        next_pose = -np.inf
-        pose_period = (1.0 / self.cfg.cycle.pose_rate_hz if self.cfg.cycle.pose_rate_hz > 0
-                       else np.inf)
-        slice_start = time.perf_counter()
-        for reading in source:
-            if reading.stamp < resume_after - 0.05:
-                continue  # restarted mid-run: the robot's sensors were off while it was down
-            if offset is None:
-                offset = self.clock.now() - reading.stamp
-            due = reading.stamp + offset
-            if due > self.clock.now():
-                await self.clock.sleep_until(due)
-                slice_start = time.perf_counter()
-            elif time.perf_counter() - slice_start > SLICE_S:
-                await asyncio.sleep(0)  # behind the clock: still let the loop send and receive
-                slice_start = time.perf_counter()
-            if self._stop.is_set():
-                return
-            for event in self.slam.add(reading):
-                self._produce(event)
-            self._release_held()
-            if reading.stamp >= next_traj or reading.stamp >= next_pose:
-                sid, local = self.slam.current_pose()
-                if reading.stamp >= next_traj:
-                    self.trajectory.append((float(reading.stamp), sid.robot, int(sid.seq),
-                                            *map(float, local)))
-                    next_traj = reading.stamp + TRAJECTORY_PERIOD_S
-                if reading.stamp >= next_pose:
-                    self._publish_pose(sid, np.asarray(local, dtype=np.float64))
-                    next_pose = reading.stamp + pose_period
+        loop = SensorLoop(self.slam, self.clock, sim_paced=sim_paced,
+                          pose_period=1.0 / rate if rate > 0 else np.inf,
+                          produce=self._produce, after_reading=self._release_held,
+                          publish_pose=self._publish_pose, stopped=self._stop.is_set,
+                          trajectory=self.trajectory)
+        finished = await loop.run(source)
+        if self.ros2_source is not None:
+            self.ros2_source.close()
+        if not finished:
+            return
         for event in self.slam.finish():  # close the last submap: no more scans will come
             self._produce(event)
         self._release_held(force=True)
@@ -572,23 +445,12 @@ class Agent:
         log.info("%s: sensor source finished at t=%.1f", self.id, self.sensors_done_at)
 
     def _publish_pose(self, sid: SubmapId, local: np.ndarray) -> None:
-        """Send where the robot is, at most at the pose rate, and only if it moved (see
-        :data:`POSE_MIN_MOVE_M`) or :data:`POSE_HEARTBEAT_S` passed: in the small demo one
-        robot stands still for 53 of its 154 s, and an unchanged pose tells the fleet nothing
-        a heartbeat every few seconds does not.
-
-        No global pose: no receiver reads it (each agent composes its own estimate of the
-        submap's pose with ``pose``), and it was 40 of a pose message's 196 bytes."""
+        """Send where the robot is, when the publish policy says it is due (moved, or the
+        heartbeat). No global pose: no receiver reads it (each agent composes its own estimate
+        of the submap's pose with ``pose``)."""
         now = self.clock.now()
-        if self._last_pose is not None:
-            t, last_sid, last = self._last_pose
-            moved = float(np.hypot(*(local[:2] - last[:2])))
-            turned = abs(float(wrap_angle(local[2] - last[2])))
-            if (last_sid == sid and moved < POSE_MIN_MOVE_M and turned < POSE_MIN_TURN_RAD
-                    and now - t < POSE_HEARTBEAT_S):
-                self.poses_skipped += 1
-                return
-        self._last_pose = (now, sid, np.array(local, dtype=np.float64))
+        if not self.publishing.pose_due(sid, local, now):
+            return
         # the envelope's stamp is the pose's: the body then carries neither it nor the robot
         self._emit(robot_pose_message(self.fleet, self.id, sid, local, now), stamp=now)
 
@@ -622,6 +484,8 @@ class Agent:
                 "lockdowns": len(res.lockdowns), "nodes": len(self.graph.graph),
             })
             self.reject_log.tick()
+            self.security.poll()  # a newer roster.json: revocations and rotations at once
+            self.security.warn_insecure()
             await asyncio.sleep(0)
 
     async def _match_in_thread(self, res) -> None:
@@ -673,27 +537,24 @@ class Agent:
             snap.pop("edges")
         else:
             snap["stats"] = self.stats()
-        return [(key, json.dumps(snap).encode())]
+        return [(key, json.dumps(snap).encode(), "application/json")]
 
     async def _q_map(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        from agent.runtime.queries import map_reply
+        from agent.runtime.queries import map_encoding, map_reply
 
         if not any(sid in self.graph.graph for sid in self.graph.submaps):
             return []  # nothing placed yet: no map to give
-        return [(key, map_reply(self.global_map(), params))]
+        return [(key, map_reply(self.global_map(), params), map_encoding(params))]
 
     # --- reporting --------------------------------------------------------------------------
 
     def stats(self) -> dict[str, Any]:
         ts = self.transport.stats() if self.transport is not None else {}
-        return {"transport": _jsonable(ts), "rejects": dict(self.rejects),
+        return {"transport": jsonable(ts), "rejects": dict(self.rejects),
                 "applied": self.applied, "clock": self.clock.now(),
-                "open_revisions": {"published": self.open_revisions_published,
-                                   "superseded": self.open_revisions_superseded,
-                                   "unchanged": self.open_revisions_unchanged,
-                                   "changed_cells": self.revision_changes},
-                "delta_grids": {**self.deltas, "full": dict(self.deltas["full"])},
-                "poses_skipped": self.poses_skipped,
+                **self.publishing.stats(),
+                "ros2_input": (self.ros2_source.stats.as_dict()
+                               if self.ros2_source is not None else None),
                 "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
                             sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}
@@ -721,22 +582,9 @@ class Agent:
         return path
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(getattr(k, "name", k)): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, int | float | str | bool) or x is None:
-        return x
-    if hasattr(x, "_asdict"):
-        return _jsonable(x._asdict())
-    if hasattr(x, "__dataclass_fields__"):
-        return _jsonable({k: getattr(x, k) for k in x.__dataclass_fields__})
-    return str(x)
-
-
 def run_agent(cfg: AgentConfig, agent_class: type[Agent] = Agent) -> int:
-    """Run one agent until SIGTERM or SIGINT; returns the process exit code.
+    """Run one agent until SIGTERM or SIGINT (or its launcher's death, ``agent.lifeline``);
+    returns the process exit code.
 
     ``agent_class`` lets a test harness run a subclass (the load fleet's synthetic robots)
     through the same start-up and signal handling."""
@@ -747,11 +595,15 @@ def run_agent(cfg: AgentConfig, agent_class: type[Agent] = Agent) -> int:
                     "deploy/launch.py --sim-start-delay)", cfg.agent.id)
 
     async def main() -> None:
+        from agent import lifeline
+
         agent = agent_class(cfg)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, agent.stop)
+        lifeline.watch(loop, agent.stop)  # started by a launcher: stop when it dies
         await agent.run()
 
     asyncio.run(main())
     return 0
+

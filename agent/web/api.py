@@ -27,8 +27,8 @@ import numpy as np
 from aiohttp import web
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from agent.submap import SubmapId
 from protocol import keys
+from protocol.submap import SubmapId
 
 MAX_BODY_BYTES = 16 * 1024
 MAX_M = 1.0e6

@@ -16,7 +16,7 @@ import numpy as np
 
 from agent.geometry import compose
 from agent.runtime.fleet_graph import FleetGraph
-from agent.submap import SubmapId
+from protocol.submap import SubmapId
 
 
 @dataclass(frozen=True, slots=True)

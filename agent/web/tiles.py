@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.outputs import encode_png
-from agent.submap import UNKNOWN
+from protocol.submap import UNKNOWN
 
 #: fill outside the map: R unknown, no navigation or vertical cost
 _FILL = np.array([UNKNOWN, 0, 0], dtype=np.uint8)

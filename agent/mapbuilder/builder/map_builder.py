@@ -24,6 +24,7 @@ from agent.mapbuilder.builder.packing import (
     PackedSubmaps,
     known_block_tables,
     min_uncertainties,
+    submap_version,
 )
 from agent.mapbuilder.builder.tiles import (
     TILE,
@@ -36,7 +37,7 @@ from agent.mapbuilder.builder.tiles import (
     tile_lists,
 )
 from agent.mapbuilder.builder.window import choose_region
-from agent.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
+from protocol.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
 
 log = logging.getLogger(__name__)
 
@@ -78,12 +79,6 @@ class RenderStats:
     backend: str = "numpy"
     gpu_bytes: int = 0
     extra: dict = field(default_factory=dict)
-
-
-def _version(sm: Submap) -> tuple:
-    occ = sm.occupancy
-    return (sm.revision, occ.shape, sm.origin, sm.resolution, sm.stamp, id(occ),
-            id(sm.vertical))
 
 
 class MapBuilder:
@@ -139,7 +134,7 @@ class MapBuilder:
         opts = self.options
         ids = sorted(k for k in submaps if k in poses)
         subs = [submaps[k] for k in ids]
-        versions = [_version(sm) for sm in subs]
+        versions = [submap_version(sm) for sm in subs]
         for k, sm, ver in zip(ids, subs, versions, strict=True):
             if self._checked.get(k) == ver:
                 continue
