@@ -18,7 +18,15 @@ from dataclasses import dataclass
 from protocol import keys
 from protocol.digest import Digest
 from protocol.keys import Kind, ParsedKey
-from protocol.messages import Constraint, Lockdown, Message, RobotPose, SubmapGrid, SubmapMeta
+from protocol.messages import (
+    Constraint,
+    ConstraintSwitch,
+    Lockdown,
+    Message,
+    RobotPose,
+    SubmapGrid,
+    SubmapMeta,
+)
 
 
 def _no_checks(parsed: ParsedKey, body: Message) -> list[str]:
@@ -109,6 +117,10 @@ ROWS: tuple[KindRow, ...] = (
             resync=True, live=True, apply="constraint",
             cause=lambda b: f"constraint:{b.kind}",  # type: ignore[attr-defined]
             publisher="operator"),
+    KindRow(Kind.OPERATOR_SWITCH, ConstraintSwitch,
+            key=lambda f, b: keys.operator_switch(f, b.constraint),  # type: ignore[attr-defined]
+            fields=lambda p, b: [("constraint id", p.id, b.constraint)],  # type: ignore[attr-defined]
+            resync=True, live=True, apply="switch", publisher="operator"),
     KindRow(Kind.ROBOT_POSE, RobotPose,
             key=lambda f, b: keys.robot_pose(f, b.robot),  # type: ignore[attr-defined]
             fields=lambda p, b: [("robot", p.robot, b.robot)],  # type: ignore[attr-defined]
@@ -124,6 +136,7 @@ ROWS: tuple[KindRow, ...] = (
             publisher="self"),
     KindRow(Kind.AGENT_MAP),
     KindRow(Kind.AGENT_GRAPH),
+    KindRow(Kind.AGENT_STATUS),  # the console's figures of an agent (JSON, agent/web/)
     KindRow(Kind.AGENT_LIVELINESS),
 )
 

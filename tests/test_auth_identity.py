@@ -145,7 +145,14 @@ def test_authorisation_table():
     assert "not a master" in authorise("gcs", "g2", l_key, l_body)
     o_key, o_body = ex[K.OPERATOR_CONSTRAINT]
     assert authorise("operator", o_body.origin, o_key, o_body) is None
-    assert "not an operator" in authorise("master", "gcs", o_key, o_body)
+    # the GCS's console signs operator input as the GCS (a master): allowed; others are not
+    assert authorise("master", "gcs", o_key, o_body) is None
+    assert "neither an operator nor a master" in authorise("robot", "r1", o_key, o_body)
+    assert "neither an operator nor a master" in authorise("gcs", "g2", o_key, o_body)
+    s_key, s_body = ex[K.OPERATOR_SWITCH]
+    assert authorise("operator", "ops", s_key, s_body) is None
+    assert authorise("master", "gcs", s_key, s_body) is None
+    assert "neither an operator nor a master" in authorise("robot", "r2", s_key, s_body)
     info = ((25.0, 0, 0), (0, 25.0, 0), (0, 0, 100.0))
     match = Constraint(id="match:r1:1:r2:2", kind="match", frm=("r1", 1), to=("r2", 2),
                        z=(1.0, 0.0, 0.0), information=info, stamp=1.0, origin="r2")
@@ -174,6 +181,7 @@ def test_the_gate_admits_only_what_the_roster_and_the_policy_allow(fleet):
                            .signing_key("r1"), "r1")
     for k, msg in examples.example_keyed("f"):
         sender = {keys.Kind.LOCKDOWN: "gcs", keys.Kind.OPERATOR_CONSTRAINT: "ops",
+                  keys.Kind.OPERATOR_SWITCH: "ops",
                   keys.Kind.AGENT_DIGEST: keys.parse(k).agent}.get(keys.parse(k).kind)
         sender = sender or (msg.origin if isinstance(msg, Constraint) else keys.parse(k).robot)
         good = envelope.encode(msg, sender, next(seq), 1.0, signer=s[sender])

@@ -33,7 +33,8 @@ def test_every_example_round_trips_under_its_row():
 
 def test_columns_say_what_resync_and_the_subscription_take():
     assert registry.RESYNC_KINDS == {Kind.SUBMAP_META, Kind.SUBMAP_GRID, Kind.CONSTRAINT,
-                                     Kind.OPERATOR_CONSTRAINT, Kind.LOCKDOWN}
+                                     Kind.OPERATOR_CONSTRAINT, Kind.OPERATOR_SWITCH,
+                                     Kind.LOCKDOWN}
     assert registry.LIVE_KINDS == registry.RESYNC_KINDS | {Kind.ROBOT_POSE}
     for key, msg in example_keyed("f"):
         assert is_item(key) == (registry.row_for(msg).kind in registry.RESYNC_KINDS)
@@ -47,9 +48,9 @@ def test_every_apply_step_is_one_the_agent_knows():
 
 def test_emitted_causes_name_what_was_produced():
     causes = sorted({registry.row_for(m).cause(m) for m in example_messages()})
-    assert causes == ["Digest", "Lockdown", "RobotPose", "SubmapMeta", "constraint:gps",
-                      "constraint:match", "constraint:odometry", "constraint:operator",
-                      "grid_closed"]
+    assert causes == ["ConstraintSwitch", "Digest", "Lockdown", "RobotPose", "SubmapMeta",
+                      "constraint:gps", "constraint:match", "constraint:odometry",
+                      "constraint:operator", "grid_closed"]
 
 
 def test_a_body_under_another_rows_key_is_a_key_mismatch():

@@ -48,11 +48,12 @@ def fleet_configs(
     clock: dict | None = None, budget_bps: float = 10_000.0, faults: Path | None = None,
     cycle: dict | None = None, master: dict | None = None, resync: dict | None = None,
     gcs_id: str = "gcs", gcs_map_rate_hz: float = 0.1, rejoin_gap_s: float | None = None,
-    material: Path | None = None,
+    material: Path | None = None, gcs_web: dict | None = None,
 ) -> list[AgentConfig]:
     """The GCS's and every robot's config for a simulated fleet (GCS first). The GCS rebuilds
     the global map every ``1 / gcs_map_rate_hz`` clock seconds (robots only when asked).
-    ``material``: the fleet's identities (``magicmap keys new``); None runs it insecure."""
+    ``material``: the fleet's identities (``magicmap keys new``); None runs it insecure.
+    ``gcs_web``: the GCS's ``[web]`` section (the operator's console), if any."""
     ids = [gcs_id, *robots]
     if len(ports) < len(ids):
         raise ValueError(f"need {len(ids)} ports, got {len(ports)}")
@@ -80,6 +81,7 @@ def fleet_configs(
                          else {"insecure": True}),
             "resync": resync or {},
             "faults": {"file": str(faults)} if faults else {},
+            "web": (gcs_web or {}) if is_gcs else {},
         }
         out.append(parse_config(data, where=f"<fleet config {aid}>"))
     return out

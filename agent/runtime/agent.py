@@ -36,14 +36,13 @@ from agent.runtime.codec import (
     Outgoing,
     apply,
     event_messages,
-    lockdown_message,
-    match_message,
     robot_pose_message,
 )
 from agent.runtime.cycle import CycleOptions, MapbuilderCycle
+from agent.runtime.cycle_loop import CycleLoop
 from agent.runtime.fleet_graph import FleetGraph
 from agent.runtime.publish import PublishPolicy
-from agent.runtime.queries import graph_snapshot, jsonable, render_map
+from agent.runtime.queries import Answers, graph_snapshot, jsonable, render_map
 from agent.runtime.sensing import SensorLoop, make_slam
 from agent.runtime.sources import open_source
 from agent.runtime.wiring import make_resync, make_transport
@@ -94,21 +93,22 @@ class Agent:
         self.security = AgentSecurity(cfg.security, self.id, self.fleet, cfg.agent.role,
                                       cfg.agent.master)
         self.reject_log = RejectLog(self.id)  # one log line per interval, not per payload
-        self.cycle_log: list[dict[str, float]] = []
+        self.cycle_loop = CycleLoop(self)
+        self.cycle_log = self.cycle_loop.log  # each cycle's figures (summary, console)
         self.trajectory: list[tuple[float, str, int, float, float, float]] = []
         self.sensors_done = cfg.agent.role != "robot"
         self.sensors_done_at: float | None = None
         self.started_wall = time.time()
         self._map_cache: tuple[Any, Any] | None = None
+        self._operator_seq = 0
         self.robot_poses: dict[str, RobotPose] = {}  # the newest of each robot
         self.ros2_output = None
         self.ros2_source = None
         self._builder = None
-        self._last_map_build = -1e18
         self.applied = 0
-        self._matcher_free_at = 0.0
         self.publishing = PublishPolicy(self.id, delta_grids=cfg.budget.delta_grids,
                                         grid_level=GRID_ZSTD_LEVEL)
+        self.web = None  # the operator's console (agent/web/), when [web] listen is set
 
     @property
     def rejects(self) -> dict[str, int]:
@@ -141,14 +141,19 @@ class Agent:
         # digests are mostly resync's traffic, so they are charged to the budget, as CONTROL:
         # small, and a digest stuck behind a grid backlog would stall every catch-up; map and
         # graph answers go at once (a person or a test is waiting), counted but not charged
-        self.transport.queryable(keys.agent_digest(self.fleet, self.id), self._q_digest,
+        answers = Answers(self)
+        self.transport.queryable(keys.agent_digest(self.fleet, self.id), answers.digest,
                                  cls=MessageClass.CONTROL, budgeted=True)
-        self.transport.queryable(keys.agent_graph(self.fleet, self.id), self._q_graph)
-        self.transport.queryable(keys.agent_map(self.fleet, self.id), self._q_map)
+        self.transport.queryable(keys.agent_graph(self.fleet, self.id), answers.graph)
+        self.transport.queryable(keys.agent_map(self.fleet, self.id), answers.map)
+        from agent.web import start_console, status_handler
+
+        self.transport.queryable(keys.agent_status(self.fleet, self.id), status_handler(self))
         self.resync = self._make_resync()
         if self.resync is not None:
             await self.resync.start()
-        tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
+        self.web = await start_console(self)
+        tasks = [asyncio.create_task(self.cycle_loop.run(), name="cycle")]
         if self.cfg.agent.role == "robot":
             tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
         if self.cfg.ros2_publishes():
@@ -181,6 +186,9 @@ class Agent:
                 with contextlib.suppress(Exception):
                     self.ros2_source.close()
             self.reject_log.flush()
+            if self.web is not None:
+                with contextlib.suppress(Exception):
+                    await self.web.close()
             self.write_summary()
             if self.resync is not None:
                 with contextlib.suppress(Exception):
@@ -292,6 +300,27 @@ class Agent:
                 self.applied += 1
         except ValueError as err:  # GraphError: a constraint the optimiser cannot take
             log.warning("%s: not applied (%s): %s", self.id, type(body).__name__, err)
+        if self.web is not None:
+            self.web.applied(body)
+
+    def operator_emit(self, body) -> str:
+        """Store, publish (CONTROL) and apply an operator message made by the console
+        (a ``Constraint`` of kind operator, a ``ConstraintSwitch``); returns its key. In a
+        secured fleet it is signed as the operator identity (``web.operator``, default the
+        roster's one operator): raises ``SecurityError`` when this agent's material has none."""
+        out = Outgoing(registry.key_for(self.fleet, body), body, MessageClass.CONTROL)
+        if self.security.insecure:
+            self._emit(out)
+            return out.key
+        ident = self.security.operator_identity(self.cfg.web.operator)
+        # the operator's own sequence, on the clock like `magicmap operator`'s: never reused
+        self._operator_seq = seq = max(time.time_ns() // 1000, self._operator_seq + 1)
+        data = envelope.encode(body, sender=ident.agent_id, seq=seq, stamp=self.clock.now(),
+                               signer=ident.signer)
+        self.store.put(out.key, self._revision(body, seq), data)
+        self._publish(out, data)
+        self._apply(body)
+        return out.key
 
     # --- receive path -----------------------------------------------------------------------
 
@@ -409,58 +438,6 @@ class Agent:
         # the envelope's stamp is the pose's: the body then carries neither it nor the robot
         self._emit(robot_pose_message(self.fleet, self.id, sid, local, now), stamp=now)
 
-    # --- mapbuilder cycle -------------------------------------------------------------------
-
-    async def _cycle_loop(self) -> None:
-        period = 1.0 / self.cfg.cycle.rate_hz
-        next_t = self.clock.now()
-        map_period = 1.0 / self.cfg.cycle.map_rate_hz if self.cfg.cycle.map_rate_hz > 0 else None
-        while not self._stop.is_set():
-            next_t += period
-            await self.clock.sleep_until(next_t)
-            if self.clock.now() - next_t > 5 * period:
-                next_t = self.clock.now()  # fell far behind: skip, don't burst
-            now = self.clock.now()
-            res = self.cycle.step(now, match=False)
-            for sid, pose, epoch in res.lockdowns:
-                self._emit(lockdown_message(self.fleet, sid, pose, epoch, now), stamp=now)
-            if self.cycle.options.matcher and time.perf_counter() >= self._matcher_free_at:
-                await self._match_in_thread(res)
-            build_s = 0.0
-            if map_period is not None and now - self._last_map_build >= map_period:
-                t0 = time.perf_counter()
-                self.global_map()
-                build_s = time.perf_counter() - t0
-                self._last_map_build = now
-            self.cycle_log.append({
-                "t": now, "optimize_s": res.optimize_s, "match_s": res.match_s,
-                "build_s": build_s, "iterations": res.iterations,
-                "matches_tried": res.matches_tried, "matches": len(res.matches),
-                "lockdowns": len(res.lockdowns), "nodes": len(self.graph.graph),
-            })
-            self.reject_log.tick()
-            self.security.poll()  # a newer roster.json: revocations and rotations at once
-            self.security.warn_insecure()
-            await asyncio.sleep(0)
-
-    async def _match_in_thread(self, res) -> None:
-        """Run one matching pass in a worker thread on a snapshot of the graph (the loop keeps
-        receiving and sending meanwhile), then hold the matcher off long enough to keep its
-        duty cycle."""
-        snap = self.cycle.snapshot()
-        t0 = time.perf_counter()
-        tried, found = await asyncio.to_thread(self.cycle.match, snap, self.clock.now())
-        spent = time.perf_counter() - t0
-        res.match_s += spent
-        res.matches_tried += tried
-        for t, s, z, info, score in found:
-            now = self.clock.now()
-            self._emit(match_message(self.fleet, self.id, t, s, z, info, score, now),
-                       stamp=now)
-            res.matches.append((t, s, z, info, score))
-        duty = self.cycle.options.matcher_duty
-        self._matcher_free_at = time.perf_counter() + spent * (1.0 - duty) / duty
-
     # --- queries ----------------------------------------------------------------------------
 
     def global_map(self):
@@ -473,30 +450,9 @@ class Agent:
 
                 self._builder = MapBuilder(BuilderOptions(), datum=tuple(self.cfg.fleet.datum))
             self._map_cache = (version, render_map(self.graph, self._builder))
+            if self.web is not None:
+                self.web.map_rebuilt(self._map_cache[1])
         return self._map_cache[1]
-
-    async def _q_digest(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        """What this agent holds (``?compact=1`` for count and hash only; ``?prefix=``): the
-        same digest resync compares, so users and peers see one definition of it."""
-        return await self.resync.digest_handler(key, params)
-
-    async def _q_graph(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        snap = graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master)
-        snap["sensors_done"] = self.sensors_done
-        if params.get("summary", "") in ("1", "true"):
-            # counts only: cheap enough to poll without eating the agent's send budget
-            snap.pop("nodes")
-            snap.pop("edges")
-        else:
-            snap["stats"] = self.stats()
-        return [(key, json.dumps(snap).encode(), "application/json")]
-
-    async def _q_map(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        from agent.runtime.queries import map_encoding, map_reply
-
-        if not any(sid in self.graph.graph for sid in self.graph.submaps):
-            return []  # nothing placed yet: no map to give
-        return [(key, map_reply(self.global_map(), params), map_encoding(params))]
 
     # --- reporting --------------------------------------------------------------------------
 
@@ -517,6 +473,10 @@ class Agent:
         return {
             "agent": self.id, "role": self.cfg.agent.role, "master": self.is_master,
             "fleet": self.fleet, "clock_end": self.clock.now(), "pid": os.getpid(),
+            "cpu_s": time.process_time(),
+            "web_cpu_s": self.web.cpu_s if self.web is not None else None,
+            "web_cpu_parts": ({**self.web.cpu_parts, "send": self.web.hub.cpu_s}
+                              if self.web is not None else None),
             "sensors_done_at": self.sensors_done_at,
             "stats": self.stats(), "cycles": self.cycle_log, "trajectory": self.trajectory,
             "graph": graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master),

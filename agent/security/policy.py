@@ -13,7 +13,8 @@ rule           keys (``magicmap/<fleet>/...``)             allowed sender
                                                            ``origin`` being the sender; other
                                                            kinds (odometry, GPS): robot ``r``
 ``master``     ``master/lockdowns/<r>/<seq>``              a ``master``
-``operator``   ``operator/constraints/<id>``               an ``operator``
+``operator``   ``operator/constraints/<id>``,              an ``operator``
+               ``operator/switches/<constraint id>``
 ``self``       ``agents/<a>/digest``                       agent ``a`` itself (a digest reply)
 =============  ==========================================  ===================================
 

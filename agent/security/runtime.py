@@ -117,6 +117,7 @@ class AgentSecurity:
         material = getattr(cfg, "material", None) if cfg is not None else None
         self.insecure = material is None
         self.identity: Identity | None = None
+        self._operator: Identity | None = None
         self.gate: FleetGate | None = None
         self._next_warning = 0.0
         self._next_poll = 0.0
@@ -136,6 +137,24 @@ class AgentSecurity:
                                 f"gives it role {self.identity.role!r}")
         self.gate = FleetGate(self.identity.roster)
         self._roster_stat = self._stat()
+
+    def operator_identity(self, operator: str | None) -> Identity:
+        """The operator identity this agent's console signs operator input as: ``operator``,
+        or the roster's one operator, from this agent's material (its ``agents/<id>.sign``
+        must be there). Raises :class:`SecurityError` saying why not (also when insecure)."""
+        if self.identity is None:
+            raise SecurityError("an insecure agent holds no operator identity")
+        if self._operator is not None and self._operator.agent_id in (operator, None):
+            return self._operator
+        try:
+            ident = tool_identity(self.identity.root, self.fleet, operator)
+        except ValueError as err:
+            raise SecurityError(f"no operator identity for the console: {err}") from None
+        if ident.role != "operator":
+            raise SecurityError(f"{ident.agent_id!r} is a {ident.role}, not an operator: "
+                                "operator input is signed by an operator identity")
+        self._operator = ident
+        return ident
 
     # --- signing and opening ------------------------------------------------------------------
 

@@ -159,7 +159,7 @@ class Resync:
         f = self.fleet
         # Catch-up replies are GRID class: they wait behind live lockdowns, constraints, poses.
         for expr in (f"{self.prefix}robots/*/**", f"{self.prefix}master/lockdowns/**",
-                     keys.operator_constraint_all(f)):
+                     keys.operator_constraint_all(f), keys.operator_switch_all(f)):
             t.queryable(expr, self._serve_items, cls=MessageClass.GRID, budgeted=True)
         if self.options.serve_digest:
             t.queryable(keys.agent_digest(f, self.agent_id), self.digest_handler,
