@@ -145,14 +145,15 @@ def test_authorisation_table():
     assert "not a master" in authorise("gcs", "g2", l_key, l_body)
     o_key, o_body = ex[K.OPERATOR_CONSTRAINT]
     assert authorise("operator", o_body.origin, o_key, o_body) is None
-    # the GCS's console signs operator input as the GCS (a master): allowed; others are not
-    assert authorise("master", "gcs", o_key, o_body) is None
-    assert "neither an operator nor a master" in authorise("robot", "r1", o_key, o_body)
-    assert "neither an operator nor a master" in authorise("gcs", "g2", o_key, o_body)
+    # operator input only from an operator identity: the GCS's console signs as one, never as
+    # the GCS (a master may lock submaps down, not speak for the operator)
+    assert "not an operator" in authorise("master", "gcs", o_key, o_body)
+    assert "not an operator" in authorise("robot", "r1", o_key, o_body)
+    assert "not an operator" in authorise("gcs", "g2", o_key, o_body)
     s_key, s_body = ex[K.OPERATOR_SWITCH]
     assert authorise("operator", "ops", s_key, s_body) is None
-    assert authorise("master", "gcs", s_key, s_body) is None
-    assert "neither an operator nor a master" in authorise("robot", "r2", s_key, s_body)
+    assert "not an operator" in authorise("master", "gcs", s_key, s_body)
+    assert "not an operator" in authorise("robot", "r2", s_key, s_body)
     info = ((25.0, 0, 0), (0, 25.0, 0), (0, 0, 100.0))
     match = Constraint(id="match:r1:1:r2:2", kind="match", frm=("r1", 1), to=("r2", 2),
                        z=(1.0, 0.0, 0.0), information=info, stamp=1.0, origin="r2")
@@ -320,7 +321,7 @@ def test_no_mutation_of_a_signed_envelope_opens_as_anything_else(fleet):
     for k, msg in examples.example_keyed("f"):
         p = keys.parse(k)
         sender = {keys.Kind.LOCKDOWN: "gcs", keys.Kind.OPERATOR_CONSTRAINT: "ops",
-                  keys.Kind.AGENT_DIGEST: p.agent}.get(p.kind)
+                  keys.Kind.OPERATOR_SWITCH: "ops", keys.Kind.AGENT_DIGEST: p.agent}.get(p.kind)
         sender = sender or (msg.origin if isinstance(msg, Constraint) else p.robot)
         data = envelope.encode(msg, sender, 7, 1.0, signer=s[sender])
         good = gate.open(data, k, "resync")

@@ -56,7 +56,7 @@ def _master(role: str, sender: str, key: ParsedKey, body: Message) -> str | None
 
 def _operator(role: str, sender: str, key: ParsedKey, body: Message) -> str | None:
     return (None if role == "operator"
-            else f"{role} {sender!r} is not an operator: no operator constraints")
+            else f"{role} {sender!r} is not an operator: no operator input")
 
 
 def _self(role: str, sender: str, key: ParsedKey, body: Message) -> str | None:
