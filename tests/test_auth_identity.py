@@ -145,7 +145,15 @@ def test_authorisation_table():
     assert "not a master" in authorise("gcs", "g2", l_key, l_body)
     o_key, o_body = ex[K.OPERATOR_CONSTRAINT]
     assert authorise("operator", o_body.origin, o_key, o_body) is None
+    # operator input only from an operator identity: the GCS's console signs as one, never as
+    # the GCS (a master may lock submaps down, not speak for the operator)
     assert "not an operator" in authorise("master", "gcs", o_key, o_body)
+    assert "not an operator" in authorise("robot", "r1", o_key, o_body)
+    assert "not an operator" in authorise("gcs", "g2", o_key, o_body)
+    s_key, s_body = ex[K.OPERATOR_SWITCH]
+    assert authorise("operator", "ops", s_key, s_body) is None
+    assert "not an operator" in authorise("master", "gcs", s_key, s_body)
+    assert "not an operator" in authorise("robot", "r2", s_key, s_body)
     info = ((25.0, 0, 0), (0, 25.0, 0), (0, 0, 100.0))
     match = Constraint(id="match:r1:1:r2:2", kind="match", frm=("r1", 1), to=("r2", 2),
                        z=(1.0, 0.0, 0.0), information=info, stamp=1.0, origin="r2")
@@ -174,6 +182,7 @@ def test_the_gate_admits_only_what_the_roster_and_the_policy_allow(fleet):
                            .signing_key("r1"), "r1")
     for k, msg in examples.example_keyed("f"):
         sender = {keys.Kind.LOCKDOWN: "gcs", keys.Kind.OPERATOR_CONSTRAINT: "ops",
+                  keys.Kind.OPERATOR_SWITCH: "ops",
                   keys.Kind.AGENT_DIGEST: keys.parse(k).agent}.get(keys.parse(k).kind)
         sender = sender or (msg.origin if isinstance(msg, Constraint) else keys.parse(k).robot)
         good = envelope.encode(msg, sender, next(seq), 1.0, signer=s[sender])
@@ -283,3 +292,59 @@ def test_keys_command_line(tmp_path, capsys):
     assert main(["keys", "show", str(out)]) == 0
     shown = capsys.readouterr().out
     assert "REVOKED" in shown and "agents/r1.sign" in shown and "roster version 4" in shown
+
+
+def test_magicmap_agent_refuses_to_start_without_material(tmp_path, capsys):
+    from agent.cli import main
+    from agent.config import dump_config, parse_config
+
+    raw = {"fleet": {"name": "f"}, "agent": {"id": "gcs", "role": "gcs"},
+           "store": {"path": str(tmp_path / "gcs.sqlite")}}
+    p = tmp_path / "gcs.toml"
+    p.write_text(dump_config(parse_config(raw)))
+    assert main(["agent", "--config", str(p), "--check"]) == 2
+    err = capsys.readouterr().err
+    assert "no fleet material" in err and "magicmap keys new" in err
+    assert "insecure = true" in err
+    raw["security"] = {"insecure": True}
+    p.write_text(dump_config(parse_config(raw)))
+    assert main(["agent", "--config", str(p), "--check"]) == 0
+
+
+def test_no_mutation_of_a_signed_envelope_opens_as_anything_else(fleet):
+    """Every byte of every kind's signed envelope flipped (and every truncation): the gate
+    refuses it with a known reason, or it is the same envelope (a flip msgpack ignores)."""
+    from protocol.errors import REASONS
+
+    s = signers(fleet)
+    gate = FleetGate(load_fleet_roster(fleet.root))
+    for k, msg in examples.example_keyed("f"):
+        p = keys.parse(k)
+        sender = {keys.Kind.LOCKDOWN: "gcs", keys.Kind.OPERATOR_CONSTRAINT: "ops",
+                  keys.Kind.OPERATOR_SWITCH: "ops", keys.Kind.AGENT_DIGEST: p.agent}.get(p.kind)
+        sender = sender or (msg.origin if isinstance(msg, Constraint) else p.robot)
+        data = envelope.encode(msg, sender, 7, 1.0, signer=s[sender])
+        good = gate.open(data, k, "resync")
+        step = max(1, len(data) // 300)  # a grid is long: every step-th byte
+        cases = [data[:cut] for cut in range(0, len(data), step)]
+        for i in range(0, len(data), step):
+            buf = bytearray(data)
+            buf[i] ^= 0x01 << (i % 8)
+            cases.append(bytes(buf))
+        for case in cases:
+            try:
+                env = gate.open(case, k, "resync")
+            except DecodeError as err:
+                assert err.reason in REASONS and err.reason != "internal", err
+                continue
+            assert (env.sender, env.seq, env.body) == (good.sender, good.seq, good.body)
+
+
+def test_every_message_kind_names_a_publisher_rule():
+    from agent.security.policy import RULES
+    from protocol import registry
+
+    for row in registry.ROWS:
+        assert row.publisher is None or row.publisher in RULES, row.kind
+        # every kind that carries a message says who may publish it; the rest nobody
+        assert (row.publisher is not None) == (row.model is not None), row.kind

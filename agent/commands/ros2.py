@@ -35,17 +35,28 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def graph(session, domain: int, timeout: float) -> list:
-    """The parsed liveliness tokens of ``domain`` that answer within ``timeout``."""
+    """The parsed liveliness tokens of ``domain`` that answer within ``timeout``; asked again
+    while none answer (a session just opened may not have its routes to the router yet)."""
+    import time
+
     from agent.ros2 import liveliness as lv
 
-    out = []
-    for reply in session.liveliness().get(f"{lv.ADMIN}/{domain}/**", timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            out.append(lv.parse(str(reply.ok.key_expr)))
-        except ValueError:
-            continue
+    end = time.monotonic() + timeout
+    out: list = []
+    while not out:
+        left = end - time.monotonic()
+        if left <= 0:
+            break
+        for reply in session.liveliness().get(f"{lv.ADMIN}/{domain}/**",
+                                              timeout=min(left, 1.0)):
+            if reply.ok is None:
+                continue
+            try:
+                out.append(lv.parse(str(reply.ok.key_expr)))
+            except ValueError:
+                continue
+        if not out:
+            time.sleep(0.2)
     return out
 
 

@@ -4,9 +4,11 @@ graph and mapbuilder cycle wired on one asyncio loop (docs/agent.md).
 - produce (robots): reading -> front-end events -> messages -> **store** -> publish (under the
   publish policy, ``publish.py``) -> fleet graph. Persisting first means a crash (even SIGKILL)
   loses nothing the fleet may have seen, and a restart resumes its sequence numbers.
-- receive: sample -> decode and validate (rejects counted, logged once per interval, never
-  applied) -> **store** (highest revision wins) -> fleet graph. A delta grid is first rebuilt
-  into the full envelope its sender stored, so every store holds full grids.
+- receive: Zenoh sample or resync reply -> decode, verify the sender's signature against the
+  roster, authorise (``agent.security``), replay window for live samples (rejects counted,
+  logged once per interval, never stored or applied) -> **store** (highest revision wins) ->
+  fleet graph. A delta grid is first rebuilt into the full envelope its sender stored, so
+  every store holds full grids.
 - cycle (1 Hz of clock time): optimise, (master) lockdowns, match in the time left, map.
 - queryables: ``agents/<id>/map``, ``.../graph``, ``.../digest``.
 
@@ -34,16 +36,16 @@ from agent.runtime.codec import (
     Outgoing,
     apply,
     event_messages,
-    lockdown_message,
-    match_message,
     robot_pose_message,
 )
 from agent.runtime.cycle import CycleOptions, MapbuilderCycle
+from agent.runtime.cycle_loop import CycleLoop
 from agent.runtime.fleet_graph import FleetGraph
 from agent.runtime.publish import PublishPolicy
-from agent.runtime.queries import graph_snapshot, jsonable, render_map
+from agent.runtime.queries import Answers, graph_snapshot, jsonable, render_map
 from agent.runtime.sensing import SensorLoop, make_slam
 from agent.runtime.sources import open_source
+from agent.runtime.wiring import make_resync, make_transport
 from agent.slam.events import SubmapClosed, SubmapUpdated
 from agent.store import Store
 from agent.transport import MessageClass
@@ -91,27 +93,32 @@ class Agent:
         self.security = AgentSecurity(cfg.security, self.id, self.fleet, cfg.agent.role,
                                       cfg.agent.master)
         self.reject_log = RejectLog(self.id)  # one log line per interval, not per payload
-        self.cycle_log: list[dict[str, float]] = []
+        self.cycle_loop = CycleLoop(self)
+        self.cycle_log = self.cycle_loop.log  # each cycle's figures (summary, console)
         self.trajectory: list[tuple[float, str, int, float, float, float]] = []
         self.sensors_done = cfg.agent.role != "robot"
         self.sensors_done_at: float | None = None
         self.started_wall = time.time()
         self._map_cache: tuple[Any, Any] | None = None
+        self._operator_seq = 0
         self.robot_poses: dict[str, RobotPose] = {}  # the newest of each robot
         self.ros2_output = None
         self.ros2_source = None
         self._builder = None
-        self._last_map_build = -1e18
         self.applied = 0
-        self._matcher_free_at = 0.0
-        self.emitted: dict[str, list[int]] = {}
         self.publishing = PublishPolicy(self.id, delta_grids=cfg.budget.delta_grids,
                                         grid_level=GRID_ZSTD_LEVEL)
+        self.web = None  # the operator's console (agent/web/), when [web] listen is set
 
     @property
     def rejects(self) -> dict[str, int]:
         """Rejected payloads by reason (the reject log's totals)."""
         return self.reject_log.totals
+
+    @property
+    def emitted(self) -> dict[str, list[int]]:
+        """What this agent produced, by cause: ``[messages, bytes]`` (the publish policy's)."""
+        return self.publishing.emitted
 
     @property
     def deltas(self) -> dict[str, Any]:
@@ -134,14 +141,19 @@ class Agent:
         # digests are mostly resync's traffic, so they are charged to the budget, as CONTROL:
         # small, and a digest stuck behind a grid backlog would stall every catch-up; map and
         # graph answers go at once (a person or a test is waiting), counted but not charged
-        self.transport.queryable(keys.agent_digest(self.fleet, self.id), self._q_digest,
+        answers = Answers(self)
+        self.transport.queryable(keys.agent_digest(self.fleet, self.id), answers.digest,
                                  cls=MessageClass.CONTROL, budgeted=True)
-        self.transport.queryable(keys.agent_graph(self.fleet, self.id), self._q_graph)
-        self.transport.queryable(keys.agent_map(self.fleet, self.id), self._q_map)
+        self.transport.queryable(keys.agent_graph(self.fleet, self.id), answers.graph)
+        self.transport.queryable(keys.agent_map(self.fleet, self.id), answers.map)
+        from agent.web import start_console, status_handler
+
+        self.transport.queryable(keys.agent_status(self.fleet, self.id), status_handler(self))
         self.resync = self._make_resync()
         if self.resync is not None:
             await self.resync.start()
-        tasks = [asyncio.create_task(self._cycle_loop(), name="cycle")]
+        self.web = await start_console(self)
+        tasks = [asyncio.create_task(self.cycle_loop.run(), name="cycle")]
         if self.cfg.agent.role == "robot":
             tasks.append(asyncio.create_task(self._sensor_loop(), name="sensors"))
         if self.cfg.ros2_publishes():
@@ -174,6 +186,9 @@ class Agent:
                 with contextlib.suppress(Exception):
                     self.ros2_source.close()
             self.reject_log.flush()
+            if self.web is not None:
+                with contextlib.suppress(Exception):
+                    await self.web.close()
             self.write_summary()
             if self.resync is not None:
                 with contextlib.suppress(Exception):
@@ -183,32 +198,11 @@ class Agent:
             self.store.close()
 
     def _make_transport(self):
-        from agent.transport import Transport, TransportOptions
-
-        faults = None
-        if self.cfg.faults.file is not None:
-            from agent.transport.faults import load_fault_plan
-
-            faults = load_fault_plan(self.cfg.faults.file)
-        z = self.cfg.zenoh
-        opts = TransportOptions(mode=z.mode, listen=list(z.listen), connect=list(z.connect),
-                                multicast_scouting=z.multicast_scouting,
-                                lease_s=z.lease_s, rejoin_gap_s=z.rejoin_gap_s,
-                                budget_bps=self.cfg.budget.bps,
-                                burst_bits=self.cfg.budget.burst_bits)
-        opts = self.security.transport_options(opts)  # Zenoh mTLS/usrpwd/ACL when configured
-        return Transport(opts, fleet=self.fleet, agent_id=self.id, clock=self.clock,
-                         faults=faults)
+        return make_transport(self.cfg, self.security, self.clock)
 
     def _make_resync(self):
-        from agent.transport.resync import Resync, ResyncOptions
-
-        opts = ResyncOptions(period_s=self.cfg.resync.period_s,
-                             timeout_s=self.cfg.resync.timeout_s,
-                             fetch_retries=self.cfg.resync.fetch_retries)
-        return Resync(transport=self.transport, store=self.store, fleet=self.fleet,
-                      agent_id=self.id, clock=self.clock, on_item=self._on_resynced,
-                      options=opts)
+        return make_resync(self.cfg, self.transport, self.store, self.clock, self._on_resynced,
+                           self.security)
 
     # --- persistence ------------------------------------------------------------------------
 
@@ -222,6 +216,7 @@ class Agent:
             except DecodeError as err:  # a store written by an older build, say
                 self._reject(key, err)
                 continue
+            self.security.remember(env)  # a live replay of it is then refused
             self._apply(env.body)
             if isinstance(env.body, Lockdown) and self.policy is not None:
                 self.policy.restore(env.body.id, np.asarray(env.body.pose), env.body.epoch)
@@ -279,7 +274,7 @@ class Agent:
                                              self.transport.holding, self._grids_queued,
                                              self.security.signer)
         self.transport.publish(out.key, data, out.cls, replace=True)
-        self._count_emitted(out, len(data))
+        self.publishing.count_sent(out.body, len(data))
 
     def _grids_queued(self) -> bool:
         classes = self.transport.stats().get("classes", {})
@@ -289,15 +284,6 @@ class Agent:
         """Persist, then publish, then apply: the order that makes a crash lose nothing."""
         self._publish(out, self._persist(out, stamp))
         self._apply(out.body)
-
-    def _count_emitted(self, out: Outgoing, nbytes: int) -> None:
-        """Tally what this agent produced, by cause (``grid_open``/``grid_closed``, ``meta``,
-        ``constraint:<kind>``, ``pose``, ``lockdown``): with the transport's per-kind counts of
-        what actually went out, the report says where the bytes go and why."""
-        name = registry.row_for(out.body).cause(out.body)
-        row = self.emitted.setdefault(name, [0, 0])
-        row[0] += 1
-        row[1] += nbytes
 
     @staticmethod
     def _revision(body, seq: int) -> int:
@@ -314,6 +300,27 @@ class Agent:
                 self.applied += 1
         except ValueError as err:  # GraphError: a constraint the optimiser cannot take
             log.warning("%s: not applied (%s): %s", self.id, type(body).__name__, err)
+        if self.web is not None:
+            self.web.applied(body)
+
+    def operator_emit(self, body) -> str:
+        """Store, publish (CONTROL) and apply an operator message made by the console
+        (a ``Constraint`` of kind operator, a ``ConstraintSwitch``); returns its key. In a
+        secured fleet it is signed as the operator identity (``web.operator``, default the
+        roster's one operator): raises ``SecurityError`` when this agent's material has none."""
+        out = Outgoing(registry.key_for(self.fleet, body), body, MessageClass.CONTROL)
+        if self.security.insecure:
+            self._emit(out)
+            return out.key
+        ident = self.security.operator_identity(self.cfg.web.operator)
+        # the operator's own sequence, on the clock like `magicmap operator`'s: never reused
+        self._operator_seq = seq = max(time.time_ns() // 1000, self._operator_seq + 1)
+        data = envelope.encode(body, sender=ident.agent_id, seq=seq, stamp=self.clock.now(),
+                               signer=ident.signer)
+        self.store.put(out.key, self._revision(body, seq), data)
+        self._publish(out, data)
+        self._apply(body)
+        return out.key
 
     # --- receive path -----------------------------------------------------------------------
 
@@ -356,16 +363,10 @@ class Agent:
             self._apply(env.body)
 
     def _resolve_delta(self, key: str, env) -> tuple[bytes, Any] | None:
-        """A delta grid to the full envelope its sender stored (what this agent then stores,
-        so its store, like every store, holds full grids), or None.
-
-        The base is the revision the fleet graph holds. Without it (missed live) or with a
-        different one, the delta is dropped (counted as ``deltas["no_base"]`` and logged; not
-        a reject: nothing is wrong with it) and a resync round with the sender is asked for:
-        this agent's digest still lists the older revision (or none), so the round fetches the
-        full grid. A corrupt delta (reason ``grid``) or a rebuilt envelope whose signature
-        fails (``delta-rebuild``: a receiver whose zstd compresses differently, or a bug) is
-        a reject, and resync is asked the same way."""
+        """A delta grid to the full envelope its sender stored (what this agent stores), or
+        None: without its base (``deltas["no_base"]``, not a reject) or corrupt (a reject),
+        it is dropped and a resync round with the sender brings the full grid
+        (docs/protocol.md, "Delta grids")."""
         body = env.body
         held = self.graph.submaps.get(body.id)
         if held is not None and (held.revision, held.closed) >= (body.revision, body.closed):
@@ -437,58 +438,6 @@ class Agent:
         # the envelope's stamp is the pose's: the body then carries neither it nor the robot
         self._emit(robot_pose_message(self.fleet, self.id, sid, local, now), stamp=now)
 
-    # --- mapbuilder cycle -------------------------------------------------------------------
-
-    async def _cycle_loop(self) -> None:
-        period = 1.0 / self.cfg.cycle.rate_hz
-        next_t = self.clock.now()
-        map_period = 1.0 / self.cfg.cycle.map_rate_hz if self.cfg.cycle.map_rate_hz > 0 else None
-        while not self._stop.is_set():
-            next_t += period
-            await self.clock.sleep_until(next_t)
-            if self.clock.now() - next_t > 5 * period:
-                next_t = self.clock.now()  # fell far behind: skip, don't burst
-            now = self.clock.now()
-            res = self.cycle.step(now, match=False)
-            for sid, pose, epoch in res.lockdowns:
-                self._emit(lockdown_message(self.fleet, sid, pose, epoch, now), stamp=now)
-            if self.cycle.options.matcher and time.perf_counter() >= self._matcher_free_at:
-                await self._match_in_thread(res)
-            build_s = 0.0
-            if map_period is not None and now - self._last_map_build >= map_period:
-                t0 = time.perf_counter()
-                self.global_map()
-                build_s = time.perf_counter() - t0
-                self._last_map_build = now
-            self.cycle_log.append({
-                "t": now, "optimize_s": res.optimize_s, "match_s": res.match_s,
-                "build_s": build_s, "iterations": res.iterations,
-                "matches_tried": res.matches_tried, "matches": len(res.matches),
-                "lockdowns": len(res.lockdowns), "nodes": len(self.graph.graph),
-            })
-            self.reject_log.tick()
-            self.security.poll()  # a newer roster.json: revocations and rotations at once
-            self.security.warn_insecure()
-            await asyncio.sleep(0)
-
-    async def _match_in_thread(self, res) -> None:
-        """Run one matching pass in a worker thread on a snapshot of the graph (the loop keeps
-        receiving and sending meanwhile), then hold the matcher off long enough to keep its
-        duty cycle."""
-        snap = self.cycle.snapshot()
-        t0 = time.perf_counter()
-        tried, found = await asyncio.to_thread(self.cycle.match, snap, self.clock.now())
-        spent = time.perf_counter() - t0
-        res.match_s += spent
-        res.matches_tried += tried
-        for t, s, z, info, score in found:
-            now = self.clock.now()
-            self._emit(match_message(self.fleet, self.id, t, s, z, info, score, now),
-                       stamp=now)
-            res.matches.append((t, s, z, info, score))
-        duty = self.cycle.options.matcher_duty
-        self._matcher_free_at = time.perf_counter() + spent * (1.0 - duty) / duty
-
     # --- queries ----------------------------------------------------------------------------
 
     def global_map(self):
@@ -501,48 +450,33 @@ class Agent:
 
                 self._builder = MapBuilder(BuilderOptions(), datum=tuple(self.cfg.fleet.datum))
             self._map_cache = (version, render_map(self.graph, self._builder))
+            if self.web is not None:
+                self.web.map_rebuilt(self._map_cache[1])
         return self._map_cache[1]
-
-    async def _q_digest(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        """What this agent holds (``?compact=1`` for count and hash only; ``?prefix=``): the
-        same digest resync compares, so users and peers see one definition of it."""
-        return await self.resync.digest_handler(key, params)
-
-    async def _q_graph(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        snap = graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master)
-        snap["sensors_done"] = self.sensors_done
-        if params.get("summary", "") in ("1", "true"):
-            # counts only: cheap enough to poll without eating the agent's send budget
-            snap.pop("nodes")
-            snap.pop("edges")
-        else:
-            snap["stats"] = self.stats()
-        return [(key, json.dumps(snap).encode(), "application/json")]
-
-    async def _q_map(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        from agent.runtime.queries import map_encoding, map_reply
-
-        if not any(sid in self.graph.graph for sid in self.graph.submaps):
-            return []  # nothing placed yet: no map to give
-        return [(key, map_reply(self.global_map(), params), map_encoding(params))]
 
     # --- reporting --------------------------------------------------------------------------
 
     def stats(self) -> dict[str, Any]:
         ts = self.transport.stats() if self.transport is not None else {}
+        sec = self.security
         return {"transport": jsonable(ts), "rejects": dict(self.rejects),
+                "security": {"insecure": sec.insecure, "roster_updates": sec.roster_updates,
+                             "roster_version": None if sec.roster is None
+                             else sec.roster.version},
                 "applied": self.applied, "clock": self.clock.now(),
                 **self.publishing.stats(),
                 "ros2_input": (self.ros2_source.stats.as_dict()
                                if self.ros2_source is not None else None),
-                "emitted": {k: {"messages": m, "bytes": b} for k, (m, b) in
-                            sorted(self.emitted.items())},
                 "wall_s": time.time() - self.started_wall}
 
     def summary(self) -> dict[str, Any]:
         return {
             "agent": self.id, "role": self.cfg.agent.role, "master": self.is_master,
             "fleet": self.fleet, "clock_end": self.clock.now(), "pid": os.getpid(),
+            "cpu_s": time.process_time(),
+            "web_cpu_s": self.web.cpu_s if self.web is not None else None,
+            "web_cpu_parts": ({**self.web.cpu_parts, "send": self.web.hub.cpu_s}
+                              if self.web is not None else None),
             "sensors_done_at": self.sensors_done_at,
             "stats": self.stats(), "cycles": self.cycle_log, "trajectory": self.trajectory,
             "graph": graph_snapshot(self.graph, self.id, self.clock.now(), self.is_master),

@@ -117,6 +117,7 @@ class AgentSecurity:
         material = getattr(cfg, "material", None) if cfg is not None else None
         self.insecure = material is None
         self.identity: Identity | None = None
+        self._operator: Identity | None = None
         self.gate: FleetGate | None = None
         self._next_warning = 0.0
         self._next_poll = 0.0
@@ -136,6 +137,24 @@ class AgentSecurity:
                                 f"gives it role {self.identity.role!r}")
         self.gate = FleetGate(self.identity.roster)
         self._roster_stat = self._stat()
+
+    def operator_identity(self, operator: str | None) -> Identity:
+        """The operator identity this agent's console signs operator input as: ``operator``,
+        or the roster's one operator, from this agent's material (its ``agents/<id>.sign``
+        must be there). Raises :class:`SecurityError` saying why not (also when insecure)."""
+        if self.identity is None:
+            raise SecurityError("an insecure agent holds no operator identity")
+        if self._operator is not None and self._operator.agent_id in (operator, None):
+            return self._operator
+        try:
+            ident = tool_identity(self.identity.root, self.fleet, operator)
+        except ValueError as err:
+            raise SecurityError(f"no operator identity for the console: {err}") from None
+        if ident.role != "operator":
+            raise SecurityError(f"{ident.agent_id!r} is a {ident.role}, not an operator: "
+                                "operator input is signed by an operator identity")
+        self._operator = ident
+        return ident
 
     # --- signing and opening ------------------------------------------------------------------
 
@@ -160,6 +179,12 @@ class AgentSecurity:
 
     def decode_stored(self, data: bytes, key_expr: str) -> Envelope:
         return self.open(data, key_expr, "stored")
+
+    def remember(self, env: Envelope) -> None:
+        """Note a stored envelope's (sender, seq) in the replay window, so a recording of it
+        played back live is refused as ``replay`` (called for each item replayed at start)."""
+        if self.gate is not None:
+            self.gate.guard.accept(env.sender, env.seq)
 
     def is_member(self, agent: str) -> bool:
         """An active roster member (always True when insecure)."""
@@ -231,16 +256,42 @@ class AgentSecurity:
                                         bool(getattr(self.cfg, "verify_name", True)))
 
 
-def secure_transport_options(opts, identity: Identity, verify_name: bool = True):
-    """``opts`` with mTLS (this identity's certificate) and the roster's ACL; ``tls/`` links."""
-    from agent.security.zenoh_security import SecureTransportOptions, ZenohSecurity, tls_endpoints
+def tool_identity(material: str | Path, fleet: str, agent_id: str | None = None) -> Identity:
+    """The identity an operator's tool (``query``, ``operator``, an observer) speaks as:
+    ``agent_id``, or the roster's one ``operator``. Raises ValueError saying why not."""
+    try:
+        if agent_id is None:
+            from agent.security.material import load_ca_public
+
+            roster = load_roster(Path(material) / "roster.json",
+                                 load_ca_public(Path(material) / "ca.pem"))
+            ops = [a for a in roster.active() if roster.members[a].role == "operator"]
+            if len(ops) != 1:
+                raise ValueError(f"{material}: the roster has {len(ops)} operators "
+                                 f"({', '.join(ops)}): say which with --as ID")
+            agent_id = ops[0]
+        return Identity(Path(material), agent_id, fleet)
+    except (SecurityError, RosterError, KeyMaterialError) as err:
+        raise ValueError(str(err)) from None
+
+
+def zenoh_security(identity: Identity, verify_name: bool = True):
+    """The Zenoh mTLS + ACL settings of ``identity`` (its certificate, the roster's roles)."""
+    from agent.security.zenoh_security import ZenohSecurity
 
     roster = identity.roster
     roles = {a: roster.members[a].role for a in roster.active()}
-    sec = ZenohSecurity(ca_cert=(identity.root / "ca.pem").resolve(),
-                        cert=identity.cert.resolve(), key=identity.tls_key.resolve(),
-                        verify_name_on_connect=verify_name, fleet=identity.fleet,
-                        roles=tuple(sorted(roles.items())))
+    return ZenohSecurity(ca_cert=(identity.root / "ca.pem").resolve(),
+                         cert=identity.cert.resolve(), key=identity.tls_key.resolve(),
+                         verify_name_on_connect=verify_name, fleet=identity.fleet,
+                         roles=tuple(sorted(roles.items())))
+
+
+def secure_transport_options(opts, identity: Identity, verify_name: bool = True):
+    """``opts`` with mTLS (this identity's certificate) and the roster's ACL; ``tls/`` links."""
+    from agent.security.zenoh_security import SecureTransportOptions, tls_endpoints
+
+    sec = zenoh_security(identity, verify_name)
     fields = opts.model_dump()
     fields["listen"] = tls_endpoints(fields["listen"])
     fields["connect"] = tls_endpoints(fields["connect"])
@@ -248,4 +299,4 @@ def secure_transport_options(opts, identity: Identity, verify_name: bool = True)
 
 
 __all__ = ["AgentSecurity", "Identity", "SecurityError", "how_to_make",
-           "secure_transport_options"]
+           "secure_transport_options", "tool_identity", "zenoh_security"]

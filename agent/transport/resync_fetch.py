@@ -28,7 +28,8 @@ class Fetcher:
 
     def __init__(self, transport: Transport, store: Any, fleet: str, agent_id: str,
                  options: ResyncOptions, stats: ResyncStats,
-                 on_item: Callable[[str, bytes], Any], closed: Callable[[], bool]) -> None:
+                 on_item: Callable[[str, bytes], Any], closed: Callable[[], bool],
+                 open_digest: Callable[[bytes, str], Any] | None = None) -> None:
         self.transport = transport
         self.store = store
         self.fleet = fleet
@@ -37,6 +38,8 @@ class Fetcher:
         self.stats = stats
         self.on_item = on_item
         self.closed = closed
+        # a peer's digest reply, verified against the roster in a secured fleet
+        self.open_digest = open_digest or (lambda data, key: envelope.decode(data, key_expr=key))
 
     def still_lacking(self, items: dict[str, int]) -> dict[str, int]:
         """Those of ``items`` the store still lacks at the wanted revision (live traffic and
@@ -64,7 +67,7 @@ class Fetcher:
         self.stats.digests += 1
         for key, payload in replies:
             try:
-                env = envelope.decode(payload, key_expr=key)
+                env = self.open_digest(payload, key)
             except DecodeError as err:
                 log.warning("%s: bad digest from %s: %s", self.agent_id, peer, err)
                 continue
