@@ -18,8 +18,8 @@ Durability: with ``synchronous="NORMAL"`` (default) an acknowledged item survive
 the process (SIGKILL included: WAL frames reach the OS before ``put`` returns); after a power
 loss the file is consistent but may lack the last moments, which resync brings back from the
 agents that received them. ``"FULL"`` fsyncs every commit, so items also survive power loss,
-at milliseconds per ``put`` (docs/BENCHMARKS.md, "notes"), too slow for an event loop that
-stores every received message of a fleet. Sequence numbers are
+at milliseconds per ``put`` (docs/BENCHMARKS.md, "choices"), too slow for an event loop
+that stores every received message of a fleet. Sequence numbers are
 power-loss safe in both modes: :meth:`Store.next_seq` reserves them in blocks with a synced
 write, so a number once handed out is never handed out again.
 """

@@ -85,7 +85,7 @@ def pack_trinary(channel: NDArray[np.uint8]) -> bytes | None:
     None when a cell holds another value (then the channel is sent as it is).
 
     Why: the front-end's occupancy is trinary (free / unknown / occupied), and a quarter of
-    the bytes gives zstd less to chew on (docs/BENCHMARKS.md, "notes").
+    the bytes gives zstd less to chew on (docs/BENCHMARKS.md, "choices").
     """
     flat = np.ascontiguousarray(channel, dtype=np.uint8).ravel()
     codes = np.searchsorted(TRINARY_VALUES, flat).astype(np.uint8)

@@ -141,7 +141,7 @@ class Digest(Message):
                   prefix: str = "") -> Digest:
         """The full digest of ``entries`` with the map packed: keys relative to ``prefix``,
         msgpack, zstd: every key of a bucket repeats the fleet and robot prefix, which packing
-        all but removes (docs/BENCHMARKS.md, "notes")."""
+        all but removes (docs/BENCHMARKS.md, "choices")."""
         entries = dict(entries)
         for key in entries:
             if not key.startswith(prefix):

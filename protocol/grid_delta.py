@@ -2,7 +2,7 @@
 
 Why: an open submap is published every few seconds and then once more when it closes, and
 each revision shares most of its cells with the one before (sizes in docs/BENCHMARKS.md,
-"notes"). Compressing the new revision with the earlier one's cells as a zstd
+section "choices"). Compressing the new revision with the earlier one's cells as a zstd
 raw-content dictionary sends roughly what changed, and needs no new codec: the receiver
 decompresses with the same dictionary.
 

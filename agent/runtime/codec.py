@@ -30,7 +30,7 @@ from protocol.messages import (
 from protocol.submap import Submap, SubmapId
 
 #: zstd level for grids: the radio, not the CPU, is what a robot runs short of (levels
-#: compared in docs/BENCHMARKS.md, "notes")
+#: compared in docs/BENCHMARKS.md, "choices")
 GRID_ZSTD_LEVEL = 15
 
 

@@ -109,7 +109,7 @@ class GridOptions:
     max_range: float = 15.0
     """Laser returns and free space beyond this range (m) are not integrated: far cells are
     poorly localised and cost bandwidth (the paper's submaps are about 25 m x 25 m; 15 m plus
-    the 4 m of travel keeps a submap small on the wire: docs/BENCHMARKS.md, "notes")."""
+    the 4 m of travel keeps a submap small on the wire: docs/choices.md)."""
     missing_data_ray_length: float = 15.0
     """A beam that returned nothing (no echo: nothing within range, or glass, a dark or
     specular surface) frees this many metres (m, at most ``max_range``) and never marks an

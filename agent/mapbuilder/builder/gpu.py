@@ -27,7 +27,7 @@ CELL_BITS = 14
 CELLS_PER_TEXEL = 4
 """Cells per texel of the cell texture (rgba16uint, R | B << 8 per channel): 4x the cells a
 2D texture holds, so that WebGPU's default 8192 x 8192 limit still fits 268 M cells (a 2D
-array texture would do too, but fetches slower: docs/BENCHMARKS.md, "notes")."""
+array texture would do too, but fetches slower: docs/choices.md)."""
 TABLE_BITS = 12
 """log2 of the texels per row of the submap-table and entry textures (4096)."""
 
@@ -76,7 +76,7 @@ class GpuSink:
 
     Dense rather than in blocks because a cell then costs the shader one fetch, not two (the
     block table, then the block), for 2 bytes per cell of each grid
-    (docs/BENCHMARKS.md, "notes")."""
+    (docs/choices.md)."""
 
     unit_bytes = (2,)
     needs_blocks = False
@@ -125,7 +125,7 @@ def _job_groups(n_jobs: int) -> tuple[int, int]:
 class _Reused:
     """GPU resources kept from call to call and reallocated only when a call needs more room:
     creating (and zero-filling) textures and buffers for every render cost lavapipe a fifth
-    of an incremental render (docs/BENCHMARKS.md, "notes")."""
+    of an incremental render (docs/choices.md)."""
 
     def __init__(self, ctx: GpuContext, table_bits: int) -> None:
         self.ctx = ctx

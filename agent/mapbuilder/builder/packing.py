@@ -115,7 +115,7 @@ class _Slot:
 KNOWN_BLOCK = 8
 """Side (cells) of the blocks of a submap's seen-block table. The tile lists drop a (tile,
 submap) pair when every block its tile reaches is unseen; 8 rather than the storage's 16
-drops more pairs for tables 4x larger (docs/BENCHMARKS.md, "notes")."""
+drops more pairs for tables 4x larger (docs/choices.md)."""
 KNOWN_SHIFT = KNOWN_BLOCK.bit_length() - 1
 
 

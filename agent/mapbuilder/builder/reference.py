@@ -177,7 +177,7 @@ def _pairwise_sums(a: NDArray[np.unsignedinteger], passes: int, axis: int, top: 
                    ) -> NDArray[np.unsignedinteger]:
     """``passes`` rounds of ``a[k] + a[k + 1]`` along ``axis`` (each one element shorter),
     in the narrowest unsigned type that holds the sums (``top`` is the largest value of
-    ``a``): the passes are memory-bound, so narrow sums are faster (docs/BENCHMARKS.md, "notes")."""
+    ``a``): the passes are memory-bound, so narrow sums are faster (docs/choices.md)."""
     for _ in range(passes):
         top *= 2
         if top > np.iinfo(a.dtype).max:

@@ -155,7 +155,7 @@ class SubmapMatcher:
     def _use_exhaustive(self) -> bool:
         """``auto``: the exhaustive kernel on a real GPU; on a CPU rasteriser (lavapipe) or with
         no adapter, branch and bound, which finds the same optimum with a small fraction of the
-        work (docs/BENCHMARKS.md, "notes")."""
+        work (docs/choices.md)."""
         m = self.options.method
         if m == "auto":
             corr = gpu_correlator() if self.options.use_gpu else None

@@ -52,7 +52,7 @@ class SpaOptions:
     reuse_factorization: bool = True
     # ... but only after a full step that turned the poses by less than this RMS angle
     # (radians) and removed less than this fraction of the cost: stale steps beyond these
-    # bounds failed, within them succeeded (docs/BENCHMARKS.md, "notes")
+    # bounds failed, within them succeeded (docs/choices.md)
     chord_max_rms_rotation: float = 0.01
     chord_max_relative_gain: float = 0.5
 

@@ -315,6 +315,6 @@ def matrix(pat: SystemPattern, data: NDArray) -> sp.csc_matrix:
 
 def factorize(pat: SystemPattern, data: NDArray):
     """Sparse LU of the (already fill-reduced) SPD matrix, without pivoting or reordering."""
-    # relax=1, panel_size=4: the fastest for these 3x3-block systems (docs/BENCHMARKS.md, "notes")
+    # relax=1, panel_size=4: the fastest for these 3x3-block systems (docs/choices.md)
     return splu(matrix(pat, data), permc_spec="NATURAL", diag_pivot_thresh=0.0,
                 options={"SymmetricMode": True}, relax=1, panel_size=4)
