@@ -289,12 +289,13 @@ def run(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--sheet", type=Path, default=Path("runs/realdata/contact_sheet.png"))
     ap.add_argument("--rows", type=Path, default=None,
                     help="also append each replay's row to this JSON-lines file as it ends")
+    ap.add_argument("--note", default=None, help="a sentence recorded with the tables")
     ap.add_argument("--from", dest="from_json", default=None,
                     help="comma-separated outputs of earlier `bench realdata --json` runs to "
                          "record (merged) instead of replaying here")
     a = ap.parse_args(argv)
     if a.from_json is not None:
-        return merge([Path(p) for p in a.from_json.split(",")], a.sheet)
+        return {**merge([Path(p) for p in a.from_json.split(",")], a.sheet), "note": a.note}
     only = a.only.split(",") if a.only else None
     levels = a.levels.split(",")
     for lv in levels:
@@ -341,7 +342,8 @@ def run(argv: list[str]) -> dict[str, Any]:
         sheet = str(a.sheet)
     return {"machine": machine(), "profile": a.profile, "seeds": a.seeds, "levels": levels,
             "scans": a.scans, "duration": a.duration, "logs": logs, "sheet": sheet,
-            "sheet_tiles": names, "command": "magicmap bench realdata " + " ".join(argv)}
+            "sheet_tiles": names, "command": "magicmap bench realdata " + " ".join(argv),
+            "note": a.note}
 
 
 def _f(v, fmt: str) -> str:
@@ -362,6 +364,13 @@ def markdown(result: dict[str, Any]) -> str:
         "in brackets. Wrong = more than 0.3 m or 3 deg from the reference.",
         "",
     ]
+    if result.get("note"):
+        lines += [result["note"], ""]
+    loads = [r["load_avg"] for r in result["logs"]]
+    if loads and max(loads) > 3:
+        lines += [f"The machine's load average was {min(loads):.1f}-{max(loads):.1f} during "
+                  "these replays (2 cores shared by several engineers): the x real time "
+                  "figures are those of a crowded machine, not of the code.", ""]
     groups: dict[str, list[dict]] = {}
     for r in result["logs"]:
         log = r["name"].split("/")[0]
