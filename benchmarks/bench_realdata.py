@@ -61,7 +61,8 @@ class Job:
     robots: int = 1
 
 
-def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3) -> list[Job]:
+def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3,
+         first_seed: int = 0) -> list[Job]:
     """Every replay of the set, in table order; ``only`` keeps the jobs whose log or name is
     listed (``intel`` keeps the raw Intel log and its variants, ``intel-corrected`` the
     corrected one)."""
@@ -73,7 +74,7 @@ def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3)
     for log in CORRECTED:
         name = f"{log}-corrected"
         out += [Job(name, log, "corrected", level=lv, seed=s) for lv in levels
-                for s in range(seeds)]
+                for s in range(first_seed, first_seed + seeds)]
     if only:
         out = [j for j in out if j.name in only or (j.kind == "raw" and j.log in only)]
     return out
@@ -238,8 +239,9 @@ def merge(paths: list[Path], sheet: Path | None) -> dict[str, Any]:
                 r["slice"] = (f"first {x['duration']:g} s" if raw and x.get("duration") else
                               f"first {x['scans']} keyframes" if not raw and x.get("scans")
                               else None)
+    seeds = 1 + max(r["seed"] for x in parts for r in x["logs"])
     order = {j.name + str(j.level) + str(j.seed): k
-             for k, j in enumerate(jobs(None, max(x["seeds"] for x in parts), LEVELS))}
+             for k, j in enumerate(jobs(None, seeds, LEVELS))}
     logs = sorted((r for x in parts for r in x["logs"]),
                   key=lambda r: order.get(r["name"] + str(r["level"]) + str(r["seed"]), 1 << 30))
     result = {**parts[0], "logs": logs, "sheet": None, "sheet_tiles": [],
@@ -279,6 +281,8 @@ def run(argv: list[str]) -> dict[str, Any]:
                     help="comma-separated logs to run (intel, aces, orebro-corrected, "
                          "intel/drop_half, ...); default all")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per corrected log and level")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="corrected logs use seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--levels", default=",".join(LEVELS))
     ap.add_argument("--profile", default="carmen")
     ap.add_argument("--scans", type=int, default=None,
@@ -301,7 +305,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     for lv in levels:
         if lv not in LEVELS:
             raise SystemExit(f"bench realdata: unknown level {lv!r}; have {LEVELS}")
-    todo = jobs(only, a.seeds, levels)
+    todo = jobs(only, a.seeds, levels, first_seed=a.first_seed)
     if not todo:
         raise SystemExit(f"bench realdata: --only {a.only} selects nothing")
     logs, tiles, names = [], [], []
