@@ -11,7 +11,7 @@ from agent.config import AgentConfig
 
 def make_transport(cfg: AgentConfig, security: Any, clock: Clock):
     """The agent's :class:`~agent.transport.Transport`: Zenoh settings, send budget, fault
-    plan (``[faults] file``) and, through ``security``, Zenoh mTLS/usrpwd/ACL."""
+    plan (``[faults] file``) and, through ``security``, Zenoh mTLS and the deny-by-default ACL."""
     from agent.transport import Transport, TransportOptions
 
     faults = None
