@@ -216,3 +216,48 @@ def test_reject_log_writes_one_line_per_interval_not_per_message(caplog):
     assert "schema=1" in rl.tick() and rl.tick() is None
     with pytest.raises(ValueError):
         RejectLog("r1", interval_s=0)
+
+
+@pytest.mark.slow
+def test_a_router_with_fleet_material_enforces_the_acl_on_its_clients(tmp_path):
+    """Sites joined by a router: with its own certificate and the roster's ACL, the router
+    relays a robot's own puts to the GCS behind it and drops the robot's puts on another
+    robot's, the master's and the operator's keys; queries and replies cross it."""
+    from agent.transport.router import RouterOptions
+
+    fleet = "f" + uuid.uuid4().hex[:8]
+    roles = {"gcs": "master", "r1": "robot", "r2": "robot", "rt": "router"}
+    m = new_fleet_material(tmp_path / "keys", fleet, roles)
+    port = _port()
+    router = RouterOptions(id="rt", listen=[f"tcp/127.0.0.1:{port}"], material=m.root)
+    ep = [f"tls/127.0.0.1:{port}"]
+
+    def client(agent: str, acl: bool) -> zenoh.Config:
+        c = _conf(connect=ep, sec=for_agent(m.root, agent, fleet, roles if acl else {}))
+        c.insert_json5("mode", '"client"')
+        return c
+
+    f = f"magicmap/{fleet}"
+    puts = {"own pose": f"{f}/robots/r1/pose", "other pose": f"{f}/robots/r2/pose",
+            "lockdown": f"{f}/master/lockdowns/r2/1", "operator": f"{f}/operator/constraints/o",
+            "match": f"{f}/robots/r2/constraints/match:r2:1:r1:4"}
+    got: list[str] = []
+    with zenoh.open(router.zenoh_config()) as _r:
+        with zenoh.open(client("gcs", acl=True)) as gcs:
+            gcs.declare_subscriber(f"{f}/**", lambda s: got.append(str(s.key_expr)))
+            with zenoh.open(client("r1", acl=False)) as r1:  # a compromised robot's config
+                qk = f"{f}/agents/r1/digest"
+                r1.declare_queryable(qk, lambda q: q.reply(qk, b"d"))
+                assert _wait(lambda: bool(list(r1.info.routers_zid())), 5.0)
+                assert _wait(lambda: (r1.put(puts["own pose"], b"x"),
+                                      puts["own pose"] in got)[1], 5.0), "nothing relayed"
+                got.clear()
+                for _ in range(2):
+                    for k in puts.values():
+                        r1.put(k, b"x")
+                    time.sleep(0.2)
+                replies = [r for r in gcs.get(qk, timeout=3.0) if r.ok is not None]
+                time.sleep(0.5)
+    delivered = {name for name, k in puts.items() if k in got}
+    assert delivered == {"own pose", "match"}, (delivered, got)
+    assert replies, "a query through the router got no reply"

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 _ROLE_FLAGS = (("--robot", "robot"), ("--gcs", "gcs"), ("--master", "master"),
-               ("--operator", "operator"))
+               ("--operator", "operator"), ("--router", "router"))
 
 
 def _role_args(p: argparse.ArgumentParser) -> None:
@@ -26,7 +26,7 @@ def _role_args(p: argparse.ArgumentParser) -> None:
                        help=f"an agent with role {role} (repeat)")
     p.add_argument("--agent", action="append", default=[], metavar="ID[:ROLE]",
                    dest="agent_role", help="an agent and its role (robot, gcs, master, "
-                   "operator; default robot)")
+                   "operator, router; default robot)")
 
 
 def _roles(args: argparse.Namespace) -> dict[str, str]:

@@ -38,11 +38,12 @@ MAX_ROSTER_BYTES = 1 << 20
 MAX_AGENTS = 4096
 MAX_RETIRED = 8
 MAX_VERSION = 2**53
-ROLES = ("robot", "gcs", "master", "operator")
+ROLES = ("robot", "gcs", "master", "operator", "router")
 """``robot``: publishes its own submaps, constraints and pose; ``gcs``: a ground station (match
 constraints, digests); ``master``: a GCS that may also send lockdowns; ``operator``: a person's
 tools (``magicmap operator``, ``query``, the demo's observer), the only source of operator
-constraints."""
+constraints; ``router``: a Zenoh router joining sites (``magicmap router``): it relays, and
+publishes nothing of its own."""
 _KEY_HEX = 64
 _TOP = frozenset({"format", "schema", "fleet", "version", "issued", "agents", "signature"})
 _ENTRY = frozenset({"id", "role", "key", "retired", "revoked"})

@@ -268,6 +268,31 @@ def zenoh_security(identity: Identity, verify_name: bool = True):
                          roles=tuple(sorted(roles.items())))
 
 
+def router_security(material: str | Path, router_id: str, verify_name: bool = True):
+    """The Zenoh mTLS + ACL settings of router ``router_id`` (role ``router`` in the roster of
+    ``material``); SecurityError says why not."""
+    from agent.security.zenoh_security import ZenohSecurity
+
+    root = Path(material)
+    try:
+        ca = load_ca_public(root / "ca.pem")
+        roster = load_roster(root / "roster.json", ca)
+    except (KeyMaterialError, RosterError) as err:
+        raise SecurityError(str(err)) from None
+    if roster.role(router_id) != "router":
+        raise SecurityError(f"{router_id!r} is not an active router of the roster "
+                            f"{root / 'roster.json'} (make it with keys new/add --router)")
+    for f in (root / f"agents/{router_id}.pem", root / f"agents/{router_id}.key"):
+        if not f.is_file():
+            raise SecurityError(f"{f}: missing (made by `magicmap keys new --router`)")
+    roles = {a: roster.members[a].role for a in roster.active()}
+    return ZenohSecurity(ca_cert=(root / "ca.pem").resolve(),
+                         cert=(root / f"agents/{router_id}.pem").resolve(),
+                         key=(root / f"agents/{router_id}.key").resolve(),
+                         verify_name_on_connect=verify_name, fleet=roster.fleet,
+                         roles=tuple(sorted(roles.items())))
+
+
 def secure_transport_options(opts, identity: Identity, verify_name: bool = True):
     """``opts`` with mTLS (this identity's certificate) and the roster's ACL; ``tls/`` links."""
     from agent.security.zenoh_security import SecureTransportOptions, tls_endpoints
@@ -279,5 +304,5 @@ def secure_transport_options(opts, identity: Identity, verify_name: bool = True)
     return SecureTransportOptions(**fields, security=sec)
 
 
-__all__ = ["AgentSecurity", "Identity", "SecurityError", "how_to_make",
+__all__ = ["AgentSecurity", "Identity", "SecurityError", "how_to_make", "router_security",
            "secure_transport_options", "tool_identity", "zenoh_security"]

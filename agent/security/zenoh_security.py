@@ -11,7 +11,9 @@ default.
   under its own ``robots/<id>/**`` (a robot), match constraints under any robot, lockdowns (a
   master), operator constraints (an operator); subscribe, query, reply, queryables and
   liveliness in the fleet's key-space; ``delete`` and everything outside the fleet's
-  key-space for nobody. Enforced by every receiving peer on ingress.
+  key-space for nobody. Enforced by every receiving peer on ingress. A ``router`` (between
+  sites) relays every put in the key-space: it enforces the same rules on its own clients'
+  ingress, so a put enters the fleet only through a hop that checked its sender's name.
 
 Zenoh's ACL is read once at session start; a revocation is enforced by the envelope signatures
 (``agent.security.signing``) at once, and by the ACL of each agent after its next restart (the
@@ -78,12 +80,14 @@ def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
         _rule("put-match", ["put"], [f"{f}/robots/*/constraints/*"], flows=["ingress"]),
         _rule("put-lockdowns", ["put"], [f"{f}/master/lockdowns/**"], flows=["ingress"]),
         _rule("put-operator", ["put"], [f"{f}/operator/constraints/*"], flows=["ingress"]),
+        _rule("relay", ["put"], [f"{f}/**"], flows=["ingress"]),
     ]
     members = sorted(roles)
     subjects = [{"id": "members", "cert_common_names": members}] if members else []
     policies = [{"id": "members", "rules": ["fleet-read", "fleet-deliver", "put-match"],
                  "subjects": ["members"]}] if members else []
-    for role, rule in (("master", "put-lockdowns"), ("operator", "put-operator")):
+    for role, rule in (("master", "put-lockdowns"), ("operator", "put-operator"),
+                       ("router", "relay")):
         names = sorted(a for a, r in roles.items() if r == role)
         if names:
             subjects.append({"id": role + "s", "cert_common_names": names})

@@ -17,6 +17,7 @@ Router config (TOML)::
     listen = ["tcp/10.1.0.1:7447"]       # where this site's agents and other routers dial in
     connect = ["tcp/10.3.0.1:7447"]      # other sites' routers (retried until reachable)
     lease_s = 10.0                        # a silent link is closed after this (wall seconds)
+    material = "secrets"                  # optional: its identity (role router): mTLS + ACL
 """
 
 from __future__ import annotations
@@ -56,6 +57,12 @@ class RouterOptions(BaseModel):
     tx_queue_batches: int = Field(default=16, ge=1, le=16)
     """Zenoh link queue depth (batches); a router forwards a whole site's traffic."""
     drop_wait_ms: float = Field(default=50.0, gt=0, le=1000)
+    material: Path | None = None
+    """Fleet material (``magicmap keys new ... --router <id>``): the router's links become mutual
+    TLS with its certificate (``tcp/`` locators switch to ``tls/``) under the roster's
+    deny-by-default ACL, which it enforces on its clients. None: plain links (the agents then
+    run ``security.zenoh_tls = false``; envelopes are signed end to end either way)."""
+    verify_name: bool = True
 
     @field_validator("listen", "connect")
     @classmethod
@@ -68,8 +75,15 @@ class RouterOptions(BaseModel):
     def zenoh_config(self) -> zenoh.Config:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps("router"))
-        conf.insert_json5("listen/endpoints", json.dumps(self.listen))
-        conf.insert_json5("connect/endpoints", json.dumps(self.connect))
+        listen, connect = self.listen, self.connect
+        if self.material is not None:
+            from agent.security.runtime import router_security
+            from agent.security.zenoh_security import apply_security, tls_endpoints
+
+            listen, connect = tls_endpoints(listen), tls_endpoints(connect)
+            apply_security(conf, router_security(self.material, self.id, self.verify_name))
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         conf.insert_json5("connect/retry", json.dumps(
             {"period_init_ms": int(min(0.5, self.retry_max_s) * 1000),
@@ -120,7 +134,17 @@ def load_router_config(path: str | Path) -> RouterOptions:
         data = read_toml(p)
     except ConfigError as err:
         raise RouterConfigError(str(err)) from None
-    return parse_router_config(data, where=str(p))
+    opts = parse_router_config(data, where=str(p))
+    if opts.material is not None and not opts.material.is_absolute():
+        opts = opts.model_copy(update={"material": p.resolve().parent / opts.material})
+    if opts.material is not None:  # refuse bad material before the router starts
+        from agent.security.runtime import SecurityError, router_security
+
+        try:
+            router_security(opts.material, opts.id, opts.verify_name)
+        except SecurityError as err:
+            raise RouterConfigError(f"{p}: router.material: {err}") from None
+    return opts
 
 
 def _links(session: zenoh.Session) -> tuple[set[str], set[str]]:
