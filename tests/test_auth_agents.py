@@ -7,17 +7,15 @@ new key signs and refuse the retired key live."""
 
 from __future__ import annotations
 
-import json
 import time
 
 import pytest
-import zenoh
 from fleet_support import host_config, seed_items, unique_fleet, wait_for, write_store
 
 from agent.demo.launcher import Fleet, free_ports
 from agent.demo.observer import FleetObserver
 from agent.security.material import load_signer, new_fleet_material, update_fleet
-from agent.security.zenoh_security import apply_security, for_agent
+from agent.security.runtime import Identity
 from protocol import envelope
 from protocol.messages import Constraint
 
@@ -36,16 +34,9 @@ def signed_items(items, signer):
 
 
 def observer(material, agent: str, eps: list[str]) -> FleetObserver:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("connect/endpoints", json.dumps(eps))
-    c.insert_json5("listen/endpoints", "[]")
-    c.insert_json5("scouting/multicast/enabled", "false")
-    apply_security(c, for_agent(material.root, agent, material.fleet, ROLES))
-    obs = FleetObserver.__new__(FleetObserver)
-    obs.fleet = material.fleet
-    obs.session = zenoh.open(c)
-    return obs
+    """The operator's observer of a secured fleet (mTLS as ``agent``, digests verified)."""
+    return FleetObserver(material.fleet, eps, identity=Identity(material.root, agent,
+                                                               material.fleet))
 
 
 def test_secured_fleet_drops_unsigned_forged_unauthorised_and_replayed(tmp_path):
@@ -54,7 +45,6 @@ def test_secured_fleet_drops_unsigned_forged_unauthorised_and_replayed(tmp_path)
     r1, ops = load_signer(m.signing_key("r1"), "r1"), load_signer(m.signing_key("ops"), "ops")
     ids = ["gcs", "g2"]
     eps = [f"tcp/127.0.0.1:{p}" for p in free_ports(2)]
-    tls_eps = ["tls/" + e[4:] for e in eps]
     items = signed_items(seed_items(fleet, "r1", n=2), r1)
     paths = []
     for i, aid in enumerate(ids):
@@ -64,7 +54,7 @@ def test_secured_fleet_drops_unsigned_forged_unauthorised_and_replayed(tmp_path)
     procs = Fleet(paths, tmp_path / "logs")
     procs.start()
     try:
-        obs = observer(m, "ops", tls_eps)
+        obs = observer(m, "ops", eps)
         try:
             before = {a: wait_for(lambda a=a: obs.digest(a, compact=True, timeout_s=3), 60)
                       for a in ids}

@@ -178,12 +178,31 @@ def test_acl_denies_by_default_and_allows_each_role_only_its_keys(material):
         assert bool(got["queries"]) == member and bool(got["replies"]) == member, (sender, got)
 
 
+@pytest.mark.slow
+def test_acl_lets_only_an_agent_answer_for_itself(material):
+    """A member declaring queryables for another agent's map/graph/digest is not asked."""
+    m, _ = material
+    f = f"magicmap/{m.fleet}"
+    ep = [f"tls/127.0.0.1:{_port()}"]
+    with zenoh.open(_conf(ep, sec=_sec(m, "gcs"))) as gcs:
+        with zenoh.open(_conf(connect=ep, sec=_sec(m, "r1", acl=False))) as r1:
+            for agent in ("r1", "r2"):
+                k = f"{f}/agents/{agent}/graph"
+                r1.declare_queryable(k, lambda q, k=k: q.reply(k, b"{}"))
+            assert _wait(lambda: bool(list(gcs.info.peers_zid())))
+            time.sleep(0.5)
+            own = [r for r in gcs.get(f"{f}/agents/r1/graph", timeout=2.0) if r.ok is not None]
+            other = [r for r in gcs.get(f"{f}/agents/r2/graph", timeout=2.0)
+                     if r.ok is not None]
+    assert own and not other, (len(own), len(other))
+
+
 def test_acl_rules_cover_every_role_and_deny_by_default():
     acl = acl_rules("f", ROLES)
     assert acl["enabled"] and acl["default_permission"] == "deny"
     names = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     assert names["members"] == sorted(ROLES) and names["masters"] == ["gcs"]
-    assert names["operators"] == ["ops"] and names["robot-r1"] == ["r1"]
+    assert names["operators"] == ["ops"] and names["agent-r1"] == ["r1"]
     messages = {msg for r in acl["rules"] for msg in r["messages"]}
     assert {"put", "query", "reply"} <= messages and "delete" not in messages
     assert all(k.startswith("magicmap/f/") for r in acl["rules"] for k in r["key_exprs"])

@@ -20,10 +20,13 @@ from agent.demo.demo import DemoOptions, run_demo
 pytestmark = pytest.mark.slow
 
 BUDGET_BPS = 60_000.0  # the agents' default (docs/agent.md)
-# The busiest robot's traffic, just above what this run measures (9.3 kbit/s clean, 11.3 with
-# the dropout's catch-up, 2026-12-20; signed, as the demo now runs: 10.1 and 11.2, against
-# 9.1 and 10.4 insecure in the same session): the paper's target is about 10 kbit/s per robot.
-KBIT_CLEAN, KBIT_DROPOUT = 10.5, 12.5
+# The busiest robot's traffic, just above what this run measures: 9.3 kbit/s clean, 11.3 with
+# the dropout's catch-up unsigned (2026-12-20); signed, as the demo now runs, 10.1 and 11.2
+# against 9.1 and 10.4 insecure in the same session (68 bytes of signature per envelope, ~10 %),
+# and one signed clean run read over 10.5 on a machine at load 15: the bounds leave that
+# margin. The paper's target is about 10 kbit/s per robot (met unsigned, not signed: see
+# docs/agent.md).
+KBIT_CLEAN, KBIT_DROPOUT = 11.0, 13.0
 
 
 def small_run(tmp_path: Path, faults: Path | None = None):

@@ -14,6 +14,10 @@ import zenoh
 
 from protocol import envelope, keys
 from protocol.digest import Digest
+from protocol.errors import DecodeError
+
+#: the largest graph reply (JSON) an observer parses
+MAX_GRAPH_REPLY_BYTES = 64 * 1024 * 1024
 
 
 class FleetObserver:
@@ -26,6 +30,11 @@ class FleetObserver:
         ``tls/``) under the roster's ACL; ``self.signer`` then signs what it puts."""
         self.fleet = keys.check_name(fleet, "fleet")
         self.signer = None if identity is None else identity.signer
+        self.gate = None
+        if identity is not None:
+            from agent.security.signing import FleetGate
+
+            self.gate = FleetGate(identity.roster)
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
         if identity is not None:
@@ -65,15 +74,26 @@ class FleetObserver:
         asks for the counts only (no nodes and edges), which costs the agent little budget."""
         params = {"summary": "1"} if summary else None
         for _key, data in self._get(keys.agent_graph(self.fleet, agent), params, timeout_s):
-            return json.loads(data)
+            if len(data) > MAX_GRAPH_REPLY_BYTES:
+                continue  # from outside: bounded (a fleet of thousands of submaps is ~10 MB)
+            try:
+                snap = json.loads(data)
+            except (ValueError, RecursionError):
+                continue
+            if isinstance(snap, dict):
+                return snap
         return None
 
     def digest(self, agent: str, compact: bool = False,
                timeout_s: float = 5.0) -> Digest | None:
         params = {"compact": "1"} if compact else None
         for key, data in self._get(keys.agent_digest(self.fleet, agent), params, timeout_s):
-            body = envelope.decode(data, key_expr=key).body
-            if isinstance(body, Digest):
+            try:  # signed by the agent, checked against the roster when secured
+                body = (self.gate.open(data, key, "resync") if self.gate is not None
+                        else envelope.decode(data, key_expr=key)).body
+            except DecodeError:
+                continue
+            if isinstance(body, Digest) and body.agent == agent:
                 return body
         return None
 

@@ -9,8 +9,9 @@ default.
 * **access control** (``access_control``), deny by default, subjects by certificate common
   name (the agent id): each agent lets each roster member do only what its role needs - put
   under its own ``robots/<id>/**`` (a robot), match constraints under any robot, lockdowns (a
-  master), operator constraints (an operator); subscribe, query, reply, queryables and
-  liveliness in the fleet's key-space; ``delete`` and everything outside the fleet's
+  master), operator constraints (an operator); subscribe and query in the fleet's key-space;
+  answer (queryables, replies) resync's item fetches, and for ``agents/<id>/...`` (its map,
+  graph, digest; its liveliness token) only as itself; ``delete`` and everything outside the fleet's
   key-space for nobody. Enforced by every receiving peer on ingress. A ``router`` (between
   sites) relays every put in the key-space: it enforces the same rules on its own clients'
   ingress, so a put enters the fleet only through a hop that checked its sender's name.
@@ -70,21 +71,29 @@ def _rule(rid: str, messages: Sequence[str], key_exprs: Sequence[str],
 
 
 def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
-    """The ACL every agent of ``fleet`` applies to its peers (deny by default)."""
+    """The ACL every agent (and router) of ``fleet`` applies to its peers (deny by default).
+
+    Ingress is what a peer may send here; egress what this node may send to a peer (broad:
+    the fleet's own key-space, the peer's ingress rules narrow it)."""
     f = f"magicmap/{fleet}"
+    items = [f"{f}/robots/**", f"{f}/master/**", f"{f}/operator/**"]
     rules = [
-        _rule("fleet-read", ["declare_subscriber", "declare_queryable", "query", "reply",
-                             "liveliness_token", "liveliness_query",
+        _rule("fleet-read", ["declare_subscriber", "query", "liveliness_query",
                              "declare_liveliness_subscriber"], [f"{f}/**"]),
-        _rule("fleet-deliver", ["put"], [f"{f}/**"], flows=["egress"]),
+        _rule("fleet-deliver", ["put", "reply", "declare_queryable", "liveliness_token"],
+              [f"{f}/**"], flows=["egress"]),
+        # any member serves resync's item fetches (signed items, relayed by whoever holds them)
+        _rule("serve-items", ["declare_queryable", "reply"], items, flows=["ingress"]),
         _rule("put-match", ["put"], [f"{f}/robots/*/constraints/*"], flows=["ingress"]),
         _rule("put-lockdowns", ["put"], [f"{f}/master/lockdowns/**"], flows=["ingress"]),
         _rule("put-operator", ["put"], [f"{f}/operator/constraints/*"], flows=["ingress"]),
-        _rule("relay", ["put"], [f"{f}/**"], flows=["ingress"]),
+        _rule("relay", ["put", "reply", "declare_queryable", "liveliness_token"], [f"{f}/**"],
+              flows=["ingress"]),
     ]
     members = sorted(roles)
     subjects = [{"id": "members", "cert_common_names": members}] if members else []
-    policies = [{"id": "members", "rules": ["fleet-read", "fleet-deliver", "put-match"],
+    policies = [{"id": "members", "rules": ["fleet-read", "fleet-deliver", "serve-items",
+                                            "put-match"],
                  "subjects": ["members"]}] if members else []
     for role, rule in (("master", "put-lockdowns"), ("operator", "put-operator"),
                        ("router", "relay")):
@@ -92,11 +101,18 @@ def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
         if names:
             subjects.append({"id": role + "s", "cert_common_names": names})
             policies.append({"id": role + "s", "rules": [rule], "subjects": [role + "s"]})
-    for a in sorted(a for a, r in roles.items() if r == "robot"):
-        rules.append(_rule(f"own-{a}", ["put"], [f"{f}/robots/{a}/**"], flows=["ingress"]))
-        subjects.append({"id": f"robot-{a}", "cert_common_names": [a]})
-        policies.append({"id": f"robot-{a}", "rules": [f"own-{a}"],
-                         "subjects": [f"robot-{a}"]})
+    for a in members:
+        # only agent a answers for agents/<a>/... (its map, graph, digest) and holds its token
+        own = [_rule(f"agent-{a}", ["declare_queryable", "reply"], [f"{f}/agents/{a}/**"],
+                     flows=["ingress"]),
+               _rule(f"token-{a}", ["liveliness_token"], [f"{f}/agents/{a}"],
+                     flows=["ingress"])]
+        if roles[a] == "robot":
+            own.append(_rule(f"own-{a}", ["put"], [f"{f}/robots/{a}/**"], flows=["ingress"]))
+        rules.extend(own)
+        subjects.append({"id": f"agent-{a}", "cert_common_names": [a]})
+        policies.append({"id": f"agent-{a}", "rules": [r["id"] for r in own],
+                         "subjects": [f"agent-{a}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
 
