@@ -26,6 +26,7 @@ from protocol.envelope import (
 from protocol.errors import REASONS, DecodeError
 from protocol.messages import (
     Constraint,
+    ConstraintSwitch,
     Lockdown,
     Message,
     RobotPose,
@@ -37,6 +38,7 @@ from protocol.registry import MODELS
 
 __all__ = [
     "keys", "PROTOCOL_VERSION", "Envelope", "ReplayGuard", "check_key_agrees", "decode",
-    "encode", "key_for", "REASONS", "DecodeError", "MODELS", "Constraint", "Digest", "Lockdown",
+    "encode", "key_for", "REASONS", "DecodeError", "MODELS", "Constraint", "ConstraintSwitch",
+    "Digest", "Lockdown",
     "Message", "RobotPose", "SubmapGrid", "SubmapMeta", "constraint_id",
 ]

@@ -13,6 +13,7 @@ from pydantic import ValidationError
 
 from protocol import (
     Constraint,
+    ConstraintSwitch,
     DecodeError,
     Digest,
     Lockdown,
@@ -58,7 +59,7 @@ def test_every_message_round_trips(key_expr, msg, fleet_key):
 def test_every_model_and_constraint_kind_has_an_example():
     msgs = example_messages()
     assert {type(m) for m in msgs} == {SubmapMeta, SubmapGrid, Constraint, RobotPose, Lockdown,
-                                       Digest}
+                                       Digest, ConstraintSwitch}
     assert {m.kind for m in msgs if isinstance(m, Constraint)} == {"odometry", "gps", "match",
                                                                     "operator"}
 

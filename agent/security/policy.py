@@ -13,7 +13,8 @@ rule           keys (``magicmap/<fleet>/...``)             allowed sender
                                                            ``origin`` being the sender; other
                                                            kinds (odometry, GPS): robot ``r``
 ``master``     ``master/lockdowns/<r>/<seq>``              a ``master``
-``operator``   ``operator/constraints/<id>``               an ``operator``
+``operator``   ``operator/constraints/<id>``,              an ``operator``
+               ``operator/switches/<constraint id>``
 ``self``       ``agents/<a>/digest``                       agent ``a`` itself (a digest reply)
 =============  ==========================================  ===================================
 
@@ -55,7 +56,7 @@ def _master(role: str, sender: str, key: ParsedKey, body: Message) -> str | None
 
 def _operator(role: str, sender: str, key: ParsedKey, body: Message) -> str | None:
     return (None if role == "operator"
-            else f"{role} {sender!r} is not an operator: no operator constraints")
+            else f"{role} {sender!r} is not an operator: no operator input")
 
 
 def _self(role: str, sender: str, key: ParsedKey, body: Message) -> str | None:
