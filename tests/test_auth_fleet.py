@@ -178,12 +178,31 @@ def test_acl_denies_by_default_and_allows_each_role_only_its_keys(material):
         assert bool(got["queries"]) == member and bool(got["replies"]) == member, (sender, got)
 
 
+@pytest.mark.slow
+def test_acl_lets_only_an_agent_answer_for_itself(material):
+    """A member declaring queryables for another agent's map/graph/digest is not asked."""
+    m, _ = material
+    f = f"magicmap/{m.fleet}"
+    ep = [f"tls/127.0.0.1:{_port()}"]
+    with zenoh.open(_conf(ep, sec=_sec(m, "gcs"))) as gcs:
+        with zenoh.open(_conf(connect=ep, sec=_sec(m, "r1", acl=False))) as r1:
+            for agent in ("r1", "r2"):
+                k = f"{f}/agents/{agent}/graph"
+                r1.declare_queryable(k, lambda q, k=k: q.reply(k, b"{}"))
+            assert _wait(lambda: bool(list(gcs.info.peers_zid())))
+            time.sleep(0.5)
+            own = [r for r in gcs.get(f"{f}/agents/r1/graph", timeout=2.0) if r.ok is not None]
+            other = [r for r in gcs.get(f"{f}/agents/r2/graph", timeout=2.0)
+                     if r.ok is not None]
+    assert own and not other, (len(own), len(other))
+
+
 def test_acl_rules_cover_every_role_and_deny_by_default():
     acl = acl_rules("f", ROLES)
     assert acl["enabled"] and acl["default_permission"] == "deny"
     names = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     assert names["members"] == sorted(ROLES) and names["masters"] == ["gcs"]
-    assert names["operators"] == ["ops"] and names["robot-r1"] == ["r1"]
+    assert names["operators"] == ["ops"] and names["agent-r1"] == ["r1"]
     messages = {msg for r in acl["rules"] for msg in r["messages"]}
     assert {"put", "query", "reply"} <= messages and "delete" not in messages
     assert all(k.startswith("magicmap/f/") for r in acl["rules"] for k in r["key_exprs"])
@@ -216,3 +235,48 @@ def test_reject_log_writes_one_line_per_interval_not_per_message(caplog):
     assert "schema=1" in rl.tick() and rl.tick() is None
     with pytest.raises(ValueError):
         RejectLog("r1", interval_s=0)
+
+
+@pytest.mark.slow
+def test_a_router_with_fleet_material_enforces_the_acl_on_its_clients(tmp_path):
+    """Sites joined by a router: with its own certificate and the roster's ACL, the router
+    relays a robot's own puts to the GCS behind it and drops the robot's puts on another
+    robot's, the master's and the operator's keys; queries and replies cross it."""
+    from agent.transport.router import RouterOptions
+
+    fleet = "f" + uuid.uuid4().hex[:8]
+    roles = {"gcs": "master", "r1": "robot", "r2": "robot", "rt": "router"}
+    m = new_fleet_material(tmp_path / "keys", fleet, roles)
+    port = _port()
+    router = RouterOptions(id="rt", listen=[f"tcp/127.0.0.1:{port}"], material=m.root)
+    ep = [f"tls/127.0.0.1:{port}"]
+
+    def client(agent: str, acl: bool) -> zenoh.Config:
+        c = _conf(connect=ep, sec=for_agent(m.root, agent, fleet, roles if acl else {}))
+        c.insert_json5("mode", '"client"')
+        return c
+
+    f = f"magicmap/{fleet}"
+    puts = {"own pose": f"{f}/robots/r1/pose", "other pose": f"{f}/robots/r2/pose",
+            "lockdown": f"{f}/master/lockdowns/r2/1", "operator": f"{f}/operator/constraints/o",
+            "match": f"{f}/robots/r2/constraints/match:r2:1:r1:4"}
+    got: list[str] = []
+    with zenoh.open(router.zenoh_config()) as _r:
+        with zenoh.open(client("gcs", acl=True)) as gcs:
+            gcs.declare_subscriber(f"{f}/**", lambda s: got.append(str(s.key_expr)))
+            with zenoh.open(client("r1", acl=False)) as r1:  # a compromised robot's config
+                qk = f"{f}/agents/r1/digest"
+                r1.declare_queryable(qk, lambda q: q.reply(qk, b"d"))
+                assert _wait(lambda: bool(list(r1.info.routers_zid())), 5.0)
+                assert _wait(lambda: (r1.put(puts["own pose"], b"x"),
+                                      puts["own pose"] in got)[1], 5.0), "nothing relayed"
+                got.clear()
+                for _ in range(2):
+                    for k in puts.values():
+                        r1.put(k, b"x")
+                    time.sleep(0.2)
+                replies = [r for r in gcs.get(qk, timeout=3.0) if r.ok is not None]
+                time.sleep(0.5)
+    delivered = {name for name, k in puts.items() if k in got}
+    assert delivered == {"own pose", "match"}, (delivered, got)
+    assert replies, "a query through the router got no reply"
