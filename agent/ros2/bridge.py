@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from agent.geometry import compose, inverse
+
 log = logging.getLogger(__name__)
 
 
@@ -59,26 +61,35 @@ class RosOutputLoop:
             await asyncio.to_thread(session.close)
 
     def step(self, last_version: Any) -> Any:
-        """One publication round; returns the map version now published."""
+        """One publication round; returns the map version now published (the identity of the
+        agent's cached map: ``global_map()`` renders anew only when the map changed)."""
         a = self.agent
         now = a.clock.now()
         poses = a.graph.poses()
         if any(sid in poses for sid in a.graph.submaps):
-            gmap = a.global_map()
-            version = a._map_cache[0] if a._map_cache is not None else None
-            if version != last_version:
+            gmap = a.global_map()  # the same object until the map's revision changes
+            version = gmap  # held, so it stays the one compared against
+            if version is not last_version:
                 t0 = time.perf_counter()
                 self.output.publish_map(gmap.r, gmap.origin, gmap.resolution, now)
                 self.publish_s.append(time.perf_counter() - t0)
                 self.published_versions += 1
                 last_version = version
         robots = {}
+        own = a.id if a.cfg.agent.role == "robot" else None
         for name, rp in getattr(a, "robot_poses", {}).items():
-            if rp.submap in poses:
+            if rp.submap in poses and name != own:
                 robots[name] = (poses[rp.submap], np.asarray(rp.pose, dtype=np.float64))
+        src = getattr(a, "ros2_source", None)
         if getattr(a, "slam", None) is not None and a.cfg.agent.role == "robot":
             sid, local = a.slam.current_pose()  # a robot publishing its own pose, live
-            if sid in poses:
+            odo = src.buffer.last_odometry if src is not None else None
+            if sid in poses and odo is not None:
+                # its own TF tree: map -> odom, under the driver's odom -> base_link
+                base = compose(poses[sid], np.asarray(local, dtype=np.float64))
+                self.output.publish_map_to_odom(now, src.odom_frame,
+                                                compose(base, inverse(np.asarray(odo.pose))))
+            elif sid in poses:
                 robots[a.id] = (poses[sid], np.asarray(local, dtype=np.float64))
         edges = [(kind, f, t) for _eid, kind, f, t in a.graph.edge_list()]
         self.output.publish_fleet(now, robots, poses, edges)
