@@ -9,9 +9,13 @@ a network of its own), every agent a Zenoh client of its site's router, the thre
 2. Site B's backbone link down 60 s of robot time (past the routers' lease) while r2 maps,
    then up: r2 and its router carry on alone, the routers link again, and once back the same
    end state, again within 10 s of the end.
+3. Site A's router SIGKILLed while r1 maps, started again: r1's client session reconnects by
+   itself, the same end state.
 """
 
 from __future__ import annotations
+
+import time
 
 import pytest
 from netns_support import require_netns
@@ -94,4 +98,36 @@ def test_routed_fleet_site_link_down_then_back(tmp_path):
           f"every agent held every earlier submap {catch['after_s']:.1f} s after link up; "
           f"{end['items']} items at every agent {end['after_s']:.1f} s after the end; "
           f"{len(grids['gcs'])} closed submaps; disagreement {dt * 100:.2f} cm")
+    assert end["after_s"] <= END_TARGET_S
+
+
+def test_routed_fleet_site_router_killed_and_restarted(tmp_path):
+    """Site A's router SIGKILLed (r1 loses its only link) and started again 20 s of robot
+    time later: the clients reconnect by themselves and the fleet reaches the same end state."""
+    require_netns()
+    from deploy.netns.fleet import FleetOptions
+    from deploy.netns.routed import RoutedFleet
+
+    opts = FleetOptions(duration_s=70.0, robot_durations={"r2": 20.0}, scale=SCALE,
+                        budget_bps=40_000.0, cycle={"matcher": False})
+    with RoutedFleet(opts, tmp_path) as f:
+        t_kill = f.wait_ready(wall_limit_s=120)
+        f.kill_router("router-a")
+        kill_wall = time.time()
+        f.wait_until(t_kill + 20.0, wall_limit_s=30)
+        back_wall = time.time()  # from here on the router may route again
+        f.restart_router("router-a")
+        t_back = f.now()
+        converged = f.wait_converged(settle_s=120.0, wall_limit_s=90)
+        codes = f.stop()
+    assert converged is not None, f"no convergence; last probe {f.history[-1:]}"
+    _, grids, dt, end = _end_state(f, codes)
+    made_during = [sid for sid, t in grids["r1"].items()
+                   if sid[0] == "r1" and kill_wall <= t < back_wall]
+    assert made_during, "r1 made nothing while its router was down"
+    assert all(grids["gcs"][sid] >= back_wall for sid in made_during)  # the cut was real
+    print(f"\nrouted, router-a SIGKILLed for {t_back - t_kill:.0f} s (robot): same items "
+          f"everywhere at +{converged - t_back:.1f} s after its restart; {end['items']} items "
+          f"at every agent {end['after_s']:.1f} s after the end; {len(grids['gcs'])} closed "
+          f"submaps; disagreement {dt * 100:.2f} cm")
     assert end["after_s"] <= END_TARGET_S

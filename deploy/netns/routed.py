@@ -12,6 +12,7 @@ its router. ``cut_backbone(router, ...)`` takes one site's link to the others do
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import subprocess
 import sys
@@ -99,13 +100,13 @@ class RoutedFleet(NetnsFleet):
 
     def __init__(self, opts: FleetOptions, run_dir: Path, topology: Path = ROUTERS_DIR) -> None:
         self.topo = Topology(topology)
-        opts.robots = self.topo.robots()
-        opts.gcs_id = self.topo.master()
+        opts = dataclasses.replace(opts, robots=self.topo.robots(), gcs_id=self.topo.master())
         super().__init__(opts, run_dir)
         gcs_router = self.topo.site_router[self.master]
         self.lab = SitesLab(self.topo.sites({gcs_router: ["obs"]}),
                             backbone=[_host(r) for r in self.topo.routers])
         self.router_procs: dict[str, Any] = {}
+        self.killed_routers: set[str] = set()  # killed on purpose, not yet restarted
 
     # --- configs ----------------------------------------------------------------------------
 
@@ -134,19 +135,31 @@ class RoutedFleet(NetnsFleet):
     # --- processes --------------------------------------------------------------------------
 
     def _before_agents(self) -> None:
-        env = ["env", "PYTHONUNBUFFERED=1", f"PYTHONPATH={repo_root()}"]
-        logs = {}
         for rid in self.topo.routers:
-            cfg = self._router_config(rid)
-            logs[rid] = self.run_dir / "logs" / f"{rid}.log"
-            with open(logs[rid], "ab") as log:
-                self.router_procs[rid] = self.lab.popen(
-                    _host(rid), [*env, sys.executable, "-m", "agent.cli", "router", "--config",
-                                 str(cfg)], stdout=log, stderr=log, cwd=repo_root())
+            self._start_router(rid)
+        self._wait_routers_up({rid: 1 for rid in self.topo.routers})
+
+    def _router_log(self, rid: str) -> Path:
+        return self.run_dir / "logs" / f"{rid}.log"
+
+    def _times_up(self, rid: str) -> int:
+        log = self._router_log(rid)
+        return log.read_text().count(" up (zid ") if log.exists() else 0
+
+    def _start_router(self, rid: str) -> None:
+        env = ["env", "PYTHONUNBUFFERED=1", f"PYTHONPATH={repo_root()}"]
+        cfg = self._router_config(rid)
+        with open(self._router_log(rid), "ab") as log:
+            self.router_procs[rid] = self.lab.popen(
+                _host(rid), [*env, sys.executable, "-m", "agent.cli", "router", "--config",
+                             str(cfg)], stdout=log, stderr=log, cwd=repo_root())
+
+    def _wait_routers_up(self, need: dict[str, int]) -> None:
+        """Until each router's log says it is up ``need[router]`` times (bounded)."""
         end = time.monotonic() + ROUTER_UP_S
         while time.monotonic() < end:
             self.check_alive()
-            if all(" up (zid " in p.read_text() for p in logs.values()):
+            if all(self._times_up(r) >= n for r, n in need.items()):
                 return
             time.sleep(0.2)
         raise TimeoutError(f"routers not up after {ROUTER_UP_S} s; see {self.run_dir}/logs")
@@ -165,7 +178,8 @@ class RoutedFleet(NetnsFleet):
         threading.Thread(target=self._read_probe, daemon=True).start()
 
     def check_alive(self) -> None:
-        dead = [r for r, p in self.router_procs.items() if p.poll() is not None]
+        dead = [r for r, p in self.router_procs.items()
+                if p.poll() is not None and r not in self.killed_routers]
         if dead:
             raise RuntimeError(f"router(s) {dead} exited; see {self.run_dir}/logs/")
         super().check_alive()
@@ -182,3 +196,18 @@ class RoutedFleet(NetnsFleet):
         self.lab.link_up(_host(rid), BACKBONE)
         self.events.append((self.now(), "backbone_up", rid))
         return Outage(down_wall=down_wall, up_wall=time.time(), up_clock=self.now())
+
+    def kill_router(self, rid: str) -> None:
+        """SIGKILL router ``rid`` (by its pid): its site's agents lose their only link."""
+        p = self.router_procs[rid]
+        self.killed_routers.add(rid)
+        p.kill()
+        p.wait(10)
+        self.events.append((self.now(), "router_kill", rid))
+
+    def restart_router(self, rid: str) -> None:
+        before = self._times_up(rid)
+        self._start_router(rid)
+        self.killed_routers.discard(rid)
+        self._wait_routers_up({rid: before + 1})
+        self.events.append((self.now(), "router_restart", rid))
