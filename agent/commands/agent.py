@@ -62,7 +62,10 @@ def run(args: argparse.Namespace) -> int:
         return run_agent(cfg)
     except (TransportError, StoreError) as err:
         # a listener taken in the moment since the check above still names its holder
-        print(f"magicmap agent {cfg.agent.id}: {err}\n{busy_ports(cfg)}".rstrip(),
+        hint = ("\n  (client mode: is a router running at "
+                f"{', '.join(cfg.zenoh.connect)}? `magicmap router --config ...`)"
+                if cfg.zenoh.mode == "client" and isinstance(err, TransportError) else "")
+        print(f"magicmap agent {cfg.agent.id}: {err}{hint}\n{busy_ports(cfg)}".rstrip(),
               file=sys.stderr)
         return 1
 
