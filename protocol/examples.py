@@ -13,6 +13,7 @@ from protocol.digest import Digest
 from protocol.envelope import key_for
 from protocol.messages import (
     Constraint,
+    ConstraintSwitch,
     Lockdown,
     Message,
     RobotPose,
@@ -66,6 +67,8 @@ def example_messages(fleet: str = FLEET) -> list[Message]:
                   global_pose=(300.0, -20.0, 1.5)),
         RobotPose(robot="r1", submap_seq=4, pose=(0.0, 0.0, 0.0), stamp=141.0),
         Lockdown(robot="r1", seq=3, pose=(510.0, -87.0, 1.21), epoch=2, stamp=150.0),
+        ConstraintSwitch(constraint=constraint_id("match", a, c), enabled=False,
+                         revision=1797763578827, stamp=151.0),
         Digest.of("gcs", 160.0, digest_entries, prefix=keys.fleet_prefix(fleet)),
         Digest.of("r2", 161.0, digest_entries, compact=True),
     ]

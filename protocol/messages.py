@@ -390,6 +390,22 @@ class Lockdown(Message):
         return self.epoch
 
 
+class ConstraintSwitch(Message):
+    """An operator turns constraint ``constraint`` off (``enabled=False``) or back on.
+
+    Any constraint can be switched (a wrong loop closure, an operator's own): every agent stores
+    the switch under ``operator/switches/<constraint>`` and leaves a disabled constraint out of
+    its optimisation until a switch of higher ``revision`` enables it again. The switch may
+    arrive before the constraint it names; it then applies when the constraint does."""
+
+    KIND: ClassVar[str] = "constraint_switch"
+
+    constraint: ConstraintIdStr
+    enabled: bool
+    revision: Revision
+    stamp: Stamp
+
+
 def revision_of(body: Message) -> int | None:
     """The revision the store orders versions of this body by (None: use the envelope seq)."""
     return body.revision_hint
@@ -402,7 +418,7 @@ def as_dict(body: Message) -> dict[str, Any]:
 
 __all__ = [
     "MAX_GRID_SIDE", "MAX_GRID_CELLS", "MAX_DIGEST_ENTRIES", "GridError", "Message", "SubmapMeta",
-    "SubmapGrid", "Constraint", "RobotPose", "Lockdown", "constraint_id",
+    "SubmapGrid", "Constraint", "ConstraintSwitch", "RobotPose", "Lockdown", "constraint_id",
     "compress_channel", "revision_of", "as_dict", "ZSTD_LEVEL",
     "GridBase", "BASE_HASH_BYTES", "compress_bytes", "raw_dictionary",
 ]

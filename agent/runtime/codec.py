@@ -19,6 +19,7 @@ from agent.transport import MessageClass
 from protocol import registry
 from protocol.messages import (
     Constraint,
+    ConstraintSwitch,
     Lockdown,
     Message,
     RobotPose,
@@ -129,9 +130,15 @@ def _apply_lockdown(graph: FleetGraph, body: Lockdown) -> bool:
     return graph.apply_lockdown(body.id, np.asarray(body.pose), body.epoch)
 
 
+def _apply_switch(graph: FleetGraph, body: ConstraintSwitch) -> bool:
+    """An operator turns a constraint off or back on (``FleetGraph.switch``)."""
+    return graph.switch(body.constraint, body.enabled, body.revision)
+
+
 #: the receiver's apply steps, by the name the registry's ``apply`` column gives
 APPLY_STEPS: dict[str, Callable[[FleetGraph, Any], bool]] = {
     "submap": _apply_submap, "constraint": _apply_constraint, "lockdown": _apply_lockdown,
+    "switch": _apply_switch,
 }
 
 

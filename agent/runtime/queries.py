@@ -16,17 +16,22 @@ Replies carry their Zenoh encoding (:func:`map_encoding`; the graph is ``applica
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import msgpack
 import numpy as np
 import zstandard
 
+from agent.geometry import compose
 from agent.runtime.fleet_graph import FleetGraph
 
 
-def graph_snapshot(graph: FleetGraph, agent: str, now: float, master: bool) -> dict[str, Any]:
-    """Nodes (pose, fixed, closed, revision), edges and counts, as plain JSON values."""
+def graph_snapshot(graph: FleetGraph, agent: str, now: float, master: bool,
+                   robots: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Nodes (pose, fixed, closed, revision), edges and counts, as plain JSON values; with
+    ``robots`` (robot -> its latest ``RobotPose``), where each robot is: its submap, its pose
+    in it and, when that submap is placed, in the fleet frame."""
     g = graph.graph
     nodes = []
     for sid, pose in g.poses().items():
@@ -44,8 +49,17 @@ def graph_snapshot(graph: FleetGraph, agent: str, now: float, master: bool) -> d
         kinds[kind] = kinds.get(kind, 0) + 1
     for p in graph.priors.values():
         kinds[p.kind] = kinds.get(p.kind, 0) + 1
+    placed = g.poses()
+    where = {}
+    for robot, rp in sorted((robots or {}).items()):
+        base = placed.get(rp.submap)
+        where[robot] = {"submap": int(rp.submap_seq), "pose": [float(v) for v in rp.pose],
+                        "stamp": float(rp.stamp),
+                        "global": None if base is None else
+                        [float(v) for v in compose(np.asarray(base), np.asarray(rp.pose))]}
     return {
         "agent": agent, "master": master, "stamp": now, "nodes": nodes, "edges": edges,
+        "robots": where,
         "constraints": len(graph.relatives) + len(graph.priors), "constraint_kinds": kinds,
         "pending_edges": len(graph.pending_edges()), "lockdowns": len(graph.lockdowns),
         "submaps": len(graph.submaps),
@@ -150,3 +164,34 @@ def jsonable(x: Any) -> Any:
     if hasattr(x, "__dataclass_fields__"):
         return jsonable({k: getattr(x, k) for k in x.__dataclass_fields__})
     return str(x)
+
+
+class Answers:
+    """An agent's queryable handlers: ``digest`` (what it holds, resync's definition),
+    ``graph`` (JSON; ``?summary=1`` for counts only) and ``map`` (see the module docstring)."""
+
+    def __init__(self, agent: Any) -> None:
+        self.agent = agent
+
+    async def digest(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        """``?compact=1`` for count and hash only; ``?prefix=``: the digest resync compares,
+        so users and peers see one definition of it."""
+        return await self.agent.resync.digest_handler(key, params)
+
+    async def graph(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes, str]]:
+        a = self.agent
+        snap = graph_snapshot(a.graph, a.id, a.clock.now(), a.is_master, a.robot_poses)
+        snap["sensors_done"] = a.sensors_done
+        if params.get("summary", "") in ("1", "true"):
+            # counts only: cheap enough to poll without eating the agent's send budget
+            snap.pop("nodes")
+            snap.pop("edges")
+        else:
+            snap["stats"] = a.stats()
+        return [(key, json.dumps(snap).encode(), ENCODINGS["json"])]
+
+    async def map(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes, str]]:
+        g = self.agent.graph
+        if not any(sid in g.graph for sid in g.submaps):
+            return []  # nothing placed yet: no map to give
+        return [(key, map_reply(self.agent.global_map(), params), map_encoding(params))]

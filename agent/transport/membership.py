@@ -49,6 +49,10 @@ class Membership:
         """Members reported as rejoining because they were heard again after a silence."""
         return self._reheard
 
+    def last_heard(self) -> dict[str, float]:
+        """Clock time of the last sample heard from each other agent."""
+        return dict(self._last_heard)
+
     def liveliness(self, agent: str, alive: bool) -> None:
         """A liveliness token appeared or went (call :meth:`update` after)."""
         if alive:

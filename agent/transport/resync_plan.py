@@ -110,6 +110,6 @@ def bucket_of(key: str, prefix: str) -> str:
     p = keys.parse(key)
     if p.kind is keys.Kind.LOCKDOWN:
         return f"{prefix}master/lockdowns/{p.robot}/"
-    if p.kind is keys.Kind.OPERATOR_CONSTRAINT:
+    if p.kind in (keys.Kind.OPERATOR_CONSTRAINT, keys.Kind.OPERATOR_SWITCH):
         return f"{prefix}operator/"
     return f"{prefix}robots/{p.robot}/"
