@@ -75,9 +75,15 @@ def busy_ports(cfg) -> str:
     process holds, naming it (pid, the agent's config), or '' when every one is free."""
     from agent.port_holders import busy_endpoints
 
-    listen = cfg.listen if hasattr(cfg, "listen") else cfg.zenoh.listen
+    listen = list(cfg.listen) if hasattr(cfg, "listen") else listen_endpoints(cfg)
     lines = []
     for ep, holder in busy_endpoints(list(listen)):
         who = holder.describe() if holder else "its port is in use (holder not found)"
         lines.append(f"  listen {ep}: {who}")
     return "\n".join(lines)
+
+
+def listen_endpoints(cfg) -> list[str]:
+    """Every TCP endpoint an agent's config listens on: Zenoh's, and its web console's."""
+    web = getattr(getattr(cfg, "web", None), "listen", None)
+    return [*cfg.zenoh.listen, *([f"tcp/{web}"] if web else [])]

@@ -223,8 +223,10 @@ def read_host_config(path: Path) -> tuple[str, str, list[str]]:
         except RouterConfigError as err:
             raise ConfigError(str(err)) from None
         return "router", r.id, list(r.listen)
+    from agent.commands.agent import listen_endpoints
+
     cfg = load_config(path)
-    return "agent", cfg.agent.id, list(cfg.zenoh.listen)
+    return "agent", cfg.agent.id, listen_endpoints(cfg)
 
 
 def main(argv: list[str] | None = None) -> int:
