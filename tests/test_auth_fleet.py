@@ -159,9 +159,12 @@ def test_acl_denies_by_default_and_allows_each_role_only_its_keys(material):
              "match": f"{f}/robots/r2/constraints/match:r2:1:r1:4",
              "lockdown": f"{f}/master/lockdowns/r2/1",
              "operator": f"{f}/operator/constraints/op1",
+             "switch": f"{f}/operator/switches/match:r2:1:r1:4",
              "outside": f"{f}x/robots/r1/pose"}
-    allowed = {"r1": {"own pose", "own grid", "match"}, "gcs": {"match", "lockdown"},
-               "ops": {"match", "operator"}, "stranger": set()}
+    # the GCS (a master) puts operator input too: its console acts as the GCS (agent/web/)
+    allowed = {"r1": {"own pose", "own grid", "match"},
+               "gcs": {"match", "lockdown", "operator", "switch"},
+               "ops": {"match", "operator", "switch"}, "stranger": set()}
     query = f"{f}/agents/gcs/digest"
     for sender, want in allowed.items():
         ep = [f"tls/127.0.0.1:{_port()}"]

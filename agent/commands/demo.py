@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "demo runs (the URL with the operator's token is printed)")
     p.add_argument("--hold", type=float, default=0.0, metavar="S",
                    help="keep the fleet (and the console) up S wall seconds after the end state")
+    p.add_argument("--insecure", action="store_true",
+                   help="no identities: nothing signed or checked, plain Zenoh (to measure "
+                        "what security costs; the demo runs keyed by default)")
     p.add_argument("--json", action="store_true", help="print report.json to stdout at the end")
     p.add_argument("--ros2", action="store_true",
                    help="the GCS publishes the map and fleet as ROS 2 topics (rmw_zenoh keys, "
@@ -72,8 +75,8 @@ def run(args: argparse.Namespace) -> int:
     opts = DemoOptions(scenario=args.scenario, duration_s=args.duration, scale=args.scale,
                        faults=args.faults, seed=args.seed, runs_dir=args.runs,
                        budget_bps=args.budget, settle_s=args.settle,
-                       surveyed_start=args.surveyed_start, web_port=args.web,
-                       hold_s=args.hold,
+                       surveyed_start=args.surveyed_start, insecure=args.insecure,
+                       web_port=args.web, hold_s=args.hold,
                        ros2={"connect": [args.ros2_connect]} if args.ros2 else None)
     report = run_demo(opts)
     if args.json:

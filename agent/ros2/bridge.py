@@ -77,9 +77,9 @@ class RosOutputLoop:
             if rp.submap in poses:
                 robots[name] = (poses[rp.submap], np.asarray(rp.pose, dtype=np.float64))
         if getattr(a, "slam", None) is not None and a.cfg.agent.role == "robot":
-            own = a._last_pose
-            if own is not None and own[1] in poses:
-                robots[a.id] = (poses[own[1]], np.asarray(own[2], dtype=np.float64))
+            sid, local = a.slam.current_pose()  # a robot publishing its own pose, live
+            if sid in poses:
+                robots[a.id] = (poses[sid], np.asarray(local, dtype=np.float64))
         edges = [(kind, f, t) for _eid, kind, f, t in a.graph.edge_list()]
         self.output.publish_fleet(now, robots, poses, edges)
         return last_version

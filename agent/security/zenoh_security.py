@@ -77,17 +77,20 @@ def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
         _rule("fleet-deliver", ["put"], [f"{f}/**"], flows=["egress"]),
         _rule("put-match", ["put"], [f"{f}/robots/*/constraints/*"], flows=["ingress"]),
         _rule("put-lockdowns", ["put"], [f"{f}/master/lockdowns/**"], flows=["ingress"]),
-        _rule("put-operator", ["put"], [f"{f}/operator/constraints/*"], flows=["ingress"]),
+        _rule("put-operator", ["put"], [f"{f}/operator/constraints/*",
+                                        f"{f}/operator/switches/*"], flows=["ingress"]),
     ]
     members = sorted(roles)
     subjects = [{"id": "members", "cert_common_names": members}] if members else []
     policies = [{"id": "members", "rules": ["fleet-read", "fleet-deliver", "put-match"],
                  "subjects": ["members"]}] if members else []
-    for role, rule in (("master", "put-lockdowns"), ("operator", "put-operator")):
+    # a master also puts operator input: the GCS's console (agent/web/) acts as the GCS
+    for role, granted in (("master", ["put-lockdowns", "put-operator"]),
+                          ("operator", ["put-operator"])):
         names = sorted(a for a, r in roles.items() if r == role)
         if names:
             subjects.append({"id": role + "s", "cert_common_names": names})
-            policies.append({"id": role + "s", "rules": [rule], "subjects": [role + "s"]})
+            policies.append({"id": role + "s", "rules": granted, "subjects": [role + "s"]})
     for a in sorted(a for a, r in roles.items() if r == "robot"):
         rules.append(_rule(f"own-{a}", ["put"], [f"{f}/robots/{a}/**"], flows=["ingress"]))
         subjects.append({"id": f"robot-{a}", "cert_common_names": [a]})
