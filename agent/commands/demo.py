@@ -35,14 +35,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the paper's 500 kbit/s mapping budget shared by 8 agents)")
     p.add_argument("--runs", type=Path, default=Path("runs"),
                    help="folder for run directories (default: runs/)")
-    p.add_argument("--insecure", action="store_true",
-                   help="no identities: nothing signed or checked, plain Zenoh (to measure "
-                        "what security costs; the demo runs keyed by default)")
     p.add_argument("--web", type=int, default=None, metavar="PORT",
                    help="serve the operator's console from the GCS on 127.0.0.1:PORT while the "
                         "demo runs (the URL with the operator's token is printed)")
     p.add_argument("--hold", type=float, default=0.0, metavar="S",
                    help="keep the fleet (and the console) up S wall seconds after the end state")
+    p.add_argument("--insecure", action="store_true",
+                   help="no identities: nothing signed or checked, plain Zenoh (to measure "
+                        "what security costs; the demo runs keyed by default)")
     p.add_argument("--json", action="store_true", help="print report.json to stdout at the end")
     p.add_argument("--ros2", action="store_true",
                    help="the GCS publishes the map and fleet as ROS 2 topics (rmw_zenoh keys, "

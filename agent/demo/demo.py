@@ -209,12 +209,6 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     # it, and a 20-character name cost ~0.15 kbit/s per robot over a deployment's "small"
     fleet_name = "d" + _base36(os.getpid()) + _base36(int(time.time() * 1000) % 36**6)
     ports = free_ports(len(robots) + 1)
-    # throwaway identities for this run (secure by default: the demo runs keyed, mTLS, ACL)
-    from agent.security.material import new_fleet_material
-
-    material = None if opts.insecure else new_fleet_material(
-        run_dir / "keys", fleet_name,
-        {"gcs": "master", **{r: "robot" for r in robots}, "ops": "operator"}).root
     web = None
     if opts.web_port is not None:
         import secrets
@@ -223,6 +217,12 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         token_file.write_text(secrets.token_urlsafe(24) + "\n")
         token_file.chmod(0o600)
         web = {"listen": f"127.0.0.1:{int(opts.web_port)}", "token_file": str(token_file)}
+    # throwaway identities for this run (secure by default: the demo runs keyed, mTLS, ACL)
+    from agent.security.material import new_fleet_material
+
+    material = None if opts.insecure else new_fleet_material(
+        run_dir / "keys", fleet_name,
+        {"gcs": "master", **{r: "robot" for r in robots}, "ops": "operator"}).root
     start_wall = time.time() + STARTUP_S
     configs = fleet_configs(
         fleet=fleet_name, scenario=opts.scenario, robots=robots, datum=tuple(sc.datum),

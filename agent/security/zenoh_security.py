@@ -86,7 +86,8 @@ def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
         _rule("serve-items", ["declare_queryable", "reply"], items, flows=["ingress"]),
         _rule("put-match", ["put"], [f"{f}/robots/*/constraints/*"], flows=["ingress"]),
         _rule("put-lockdowns", ["put"], [f"{f}/master/lockdowns/**"], flows=["ingress"]),
-        _rule("put-operator", ["put"], [f"{f}/operator/constraints/*"], flows=["ingress"]),
+        _rule("put-operator", ["put"], [f"{f}/operator/constraints/*",
+                                        f"{f}/operator/switches/*"], flows=["ingress"]),
         _rule("relay", ["put", "reply", "declare_queryable", "liveliness_token"], [f"{f}/**"],
               flows=["ingress"]),
     ]
@@ -95,12 +96,14 @@ def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
     policies = [{"id": "members", "rules": ["fleet-read", "fleet-deliver", "serve-items",
                                             "put-match"],
                  "subjects": ["members"]}] if members else []
-    for role, rule in (("master", "put-lockdowns"), ("operator", "put-operator"),
-                       ("router", "relay")):
+    # the GCS's link also carries operator input: its console (agent/web/) sends what the
+    # operator identity signed; the envelope's signature, not the link, says who that is
+    for role, granted in (("master", ["put-lockdowns", "put-operator"]),
+                          ("operator", ["put-operator"]), ("router", ["relay"])):
         names = sorted(a for a, r in roles.items() if r == role)
         if names:
             subjects.append({"id": role + "s", "cert_common_names": names})
-            policies.append({"id": role + "s", "rules": [rule], "subjects": [role + "s"]})
+            policies.append({"id": role + "s", "rules": granted, "subjects": [role + "s"]})
     for a in members:
         # only agent a answers for agents/<a>/... (its map, graph, digest) and holds its token
         own = [_rule(f"agent-{a}", ["declare_queryable", "reply"], [f"{f}/agents/{a}/**"],
