@@ -26,7 +26,7 @@ KEYS = ["wall_s", "realtime_factor", "sensors_finished_at_s", "ate_m", "ate_alig
         "max_pose_disagreement_m", "kbit_per_s_per_robot", "all_agents_complete", "submaps",
         "constraints", "lockdowns", "map_quality", "timings_ms", "recovery", "converged_at_s",
         "robot_seconds", "clock_scale", "traffic", "ate_split", "gps_average_baseline",
-        "surveyed_start", "ate_targets"]
+        "surveyed_start", "ate_targets", "disagreement_after_robots", "converged_after_robots_s"]
 
 
 def run(argv: list[str]) -> dict[str, Any]:
@@ -108,8 +108,18 @@ def markdown(res: dict[str, Any]) -> str:
     row("perfect map placed by the mean of all usable GPS fixes (m, same data)",
         lambda r: _f((r.get("gps_average_baseline") or {}).get("ate_m")),
         "what GPS allows")
-    row("largest pose disagreement with master (cm)",
-        lambda r: _f(100 * r["max_pose_disagreement_m"]), "target <= 5")
+    row("largest pose disagreement with master at the stop (cm)",
+        lambda r: _f(100 * r["max_pose_disagreement_m"]),
+        "the stopping rule's: it waits for <= 5")
+
+    def fixed(r):
+        d = r.get("disagreement_after_robots") or {}
+        return f"{_f(100 * d['max_m'])} (at {_f(d['after_robots_s'], 0)} s)" if d else "n/a"
+
+    row("the same measured 30 s of robot time after the robots finished (cm)", fixed,
+        "target <= 5")
+    row("end state reached after the robots finished (robot s)",
+        lambda r: _f(r.get("converged_after_robots_s"), 0), "")
     def until_stop(r):
         t = r.get("traffic") or {}
         v = [x.get("kbit_per_s_until_stop") for a, x in t.items() if a != "gcs"]

@@ -30,6 +30,10 @@ from gcs_master.lockdown import LOCKDOWN_ROTATION_DEG, LOCKDOWN_TRANSLATION_M
 #: default real-time factors: the small fleet has 3 front-ends on 2 cores, phase2 has 7
 DEFAULT_SCALE = {"small": 3.0, "phase2": 1.0}
 POLL_S = 2.0
+#: robot seconds after the last robot finished at which the largest pose disagreement is
+#: measured, apart from the stopping rule (which ends the demo once it is under the lockdown
+#: threshold, so the disagreement at the stop is that rule's, not a measurement)
+DISAGREEMENT_AFTER_S = 30.0
 """Wall seconds between the demo's looks at the fleet."""
 STARTUP_S = 6.0
 """Wall seconds from launch to simulated time 0: every process imports, opens its store and
@@ -253,6 +257,8 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     endpoints = [c.zenoh.listen[0] for c in configs]
     history: list[dict[str, Any]] = []
     converged_at: float | None = None
+    all_done_at: float | None = None
+    fixed: dict[str, float] | None = None
     final: FleetState | None = None
     full: dict = {}
     try:
@@ -263,7 +269,6 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
             if opts.surveyed_start:
                 publish_surveyed_starts(obs, sc, opts.seed, robots, master)
             done_robots: set[str] = set()
-            all_done_at: float | None = None
             while True:
                 time.sleep(POLL_S)
                 now = clock.now()
@@ -285,6 +290,9 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     for a in agents:
                         d = obs.digest(a, compact=True, timeout_s=3.0)
                         hashes[a] = d.hash if d is not None else None
+                if fixed is None and all_done_at is not None and \
+                        now >= all_done_at + DISAGREEMENT_AFTER_S:
+                    fixed = _disagreement_now(obs, agents, master, clock, all_done_at)
                 state = FleetState(now, graphs, hashes)
                 history.append(_snapshot(state, master))
                 say(_progress_line(state, master, duration, len(done_robots), len(robots)))
@@ -320,6 +328,11 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     break
             if final is None or converged_at is None:
                 final = observe(obs, agents, clock.now(), full=True)
+            if fixed is None and all_done_at is not None:  # converged sooner: wait for it
+                at = all_done_at + DISAGREEMENT_AFTER_S
+                while clock.now() < at and time.time() - wall0 < opts.wall_limit_s:
+                    time.sleep(min(POLL_S, max(0.05, clock.to_wall(at - clock.now()))))
+                fixed = _disagreement_now(obs, agents, master, clock, all_done_at)
             raw_map = obs.map(master, {"format": "raw", "channel": "rgb"}, timeout_s=60.0)
         if opts.hold_s > 0:
             say(f"demo: holding the fleet up for {opts.hold_s:g} s")
@@ -344,11 +357,24 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         scale=scale, wall_s=wall_s, final=final, held=held, summaries=summaries,
         raw_map=raw_map, faults=opts.faults, exit_codes=codes,
         converged_at=converged_at, run_dir=run_dir, recovery=recovery,
-        surveyed_start=opts.surveyed_start)
+        surveyed_start=opts.surveyed_start, robots_done_at=all_done_at,
+        disagreement_after_robots=fixed)
     if opts.write_outputs:
         rep.write_outputs(result, run_dir, sc, summaries, final, raw_map, master)
         (run_dir / "progress.json").write_text(json.dumps(history))
     return result
+
+
+def _disagreement_now(obs: FleetObserver, agents: list[str], master: str, clock,
+                      robots_done_at: float) -> dict[str, float]:
+    """The largest pose disagreement with the master now, and how long after the last robot
+    finished (robot seconds) it was measured."""
+    import math
+
+    state = observe(obs, agents, clock.now(), full=True)
+    dt, dr = max_disagreement(state.graphs, master)
+    return {"after_robots_s": state.t - robots_done_at, "max_m": dt,
+            "max_deg": math.degrees(dr)}
 
 
 SURVEY_SIGMA_M = 0.05

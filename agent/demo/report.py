@@ -13,7 +13,10 @@ Figures (``report.json`` keys; ``report.md`` shows the same):
   ties the fleet frame to the world). ``ate_per_robot_m`` splits it. ``ate_targets``: issue
   19's targets and whether they were met (:func:`ate_targets`).
 - ``max_pose_disagreement_m`` / ``_deg``: the largest difference between any agent's pose of a
-  submap and the master's.
+  submap and the master's at the stop, which the demo's stopping rule holds under the lockdown
+  threshold; ``disagreement_after_robots``: the same measured at a fixed time (``after_robots_s``,
+  30 s of robot time) after the last robot finished; ``converged_after_robots_s``: how long
+  after that the stopping rule was met.
 - ``kbit_per_s_per_robot``: the largest robot's sent kbit (puts, query replies to fleet
   members and its own queries, all classes, from time 0 until it stopped) per robot second
   mapped (the run's ``robot_seconds``); ``traffic`` splits by class and by key kind
@@ -281,8 +284,9 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
                  scale: float, wall_s: float, final, held: dict, summaries: dict,
                  raw_map: bytes | None, faults, exit_codes: dict,
                  converged_at: float | None, run_dir: Path,
-                 recovery: list | None = None, surveyed_start: bool = False
-                 ) -> dict[str, Any]:
+                 recovery: list | None = None, surveyed_start: bool = False,
+                 robots_done_at: float | None = None,
+                 disagreement_after_robots: dict | None = None) -> dict[str, Any]:
     fixes: dict = {}
     gt = simulated_truth(scenario, seed, duration, fixes)
     graphs = final.graphs
@@ -341,6 +345,10 @@ def build_report(*, scenario, seed: int, robots: list[str], master: str, duratio
         "faults": str(faults) if faults else None,
         "recovery": recovery or [],
         "converged_at_s": converged_at,
+        "robots_done_at_s": robots_done_at,
+        "converged_after_robots_s": (None if converged_at is None or robots_done_at is None
+                                     else converged_at - robots_done_at),
+        "disagreement_after_robots": disagreement_after_robots,
         "exit_codes": exit_codes,
         "sensors_finished_at_s": finished,
         "run_dir": str(run_dir),
@@ -392,6 +400,7 @@ def markdown(r: dict[str, Any]) -> str:
 
     sp = r.get("ate_split") or {}
     gb = r.get("gps_average_baseline") or {}
+    fx = r.get("disagreement_after_robots") or {}
     survey = (" Surveyed start: each robot's first submap fixed at its staging pose by an "
               "operator constraint (5 cm, 1 deg)." if r.get("surveyed_start") else "")
     tg = r.get("ate_targets") or {}
@@ -424,8 +433,13 @@ def markdown(r: dict[str, Any]) -> str:
         f"{f(gb.get('ate_m'))} m | what GPS allows |",
         f"| baseline: ATE without loop closures (same run) | "
         f"{f(r['ate_without_loop_closures_m'])} m | |",
-        f"| largest pose disagreement with master | {f(r['max_pose_disagreement_m'] * 100, 2)}"
-        f" cm / {f(r['max_pose_disagreement_deg'], 3)} deg | <= 5 cm |",
+        f"| largest pose disagreement with master, at the stop (the stopping rule) | "
+        f"{f(r['max_pose_disagreement_m'] * 100, 2)} cm / {f(r['max_pose_disagreement_deg'], 3)}"
+        f" deg | <= 5 cm |",
+        f"| the same, {f(fx.get('after_robots_s'), 0)} s after the robots finished | "
+        f"{f(fx.get('max_m', float('nan')) * 100, 2)} cm | <= 5 cm |",
+        f"| end state reached after the robots finished | "
+        f"{f(r['converged_after_robots_s'], 0)} s of robot time | |",
         f"| traffic, largest robot (per robot second mapped) | "
         f"{f(r['kbit_per_s_per_robot'], 2)} kbit/s | <= 10 kbit/s (paper ~10) |",
         f"| every agent holds every item | {r['all_agents_complete']} ({r['items']} items) | "
