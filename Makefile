@@ -35,7 +35,7 @@ test: $(STAMP) vulkan iproute2 chromium
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
 
-bench: $(STAMP) vulkan
+bench: $(STAMP) vulkan iproute2 chromium
 	$(PY) -m benchmarks.run_all
 
 lint: $(STAMP)

@@ -54,8 +54,9 @@ PAPER_KBIT_S = 10.0
 def _parse(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="magicmap bench frontend")
     p.add_argument("--scenario", default="phase2")
-    p.add_argument("--robots", default="r1,r2", help="comma-separated robot names")
-    p.add_argument("--duration", type=float, default=150.0, help="seconds of robot time")
+    p.add_argument("--robots", default="all",
+                   help="comma-separated robot names, or all (every robot of the scenario)")
+    p.add_argument("--duration", type=float, default=100.0, help="seconds of robot time")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pose-rate", type=float, default=1.0,
                    help="RobotPose messages per second counted in the bandwidth")
@@ -195,7 +196,8 @@ def run(argv: list[str]) -> dict[str, Any]:
     args = _parse(argv)
     sc = load_scenario(args.scenario, seed=args.seed)
     sim = FleetSimulator(sc, seed=args.seed)
-    robots = [r.strip() for r in args.robots.split(",") if r.strip()]
+    robots = (sc.robot_names if args.robots == "all" else
+              [r.strip() for r in args.robots.split(",") if r.strip()])
     runs = [_run_robot(sim, r, args, sc.datum) for r in robots]
 
     e = np.array([x for r in runs for x in r["errs"]])
