@@ -160,7 +160,8 @@ def test_acl_denies_by_default_and_allows_each_role_only_its_keys(material):
              "lockdown": f"{f}/master/lockdowns/r2/1",
              "operator": f"{f}/operator/constraints/op1",
              "outside": f"{f}x/robots/r1/pose"}
-    allowed = {"r1": {"own pose", "own grid", "match"}, "gcs": {"match", "lockdown"},
+    allowed = {"r1": {"own pose", "own grid", "match"},
+               "gcs": {"match", "lockdown", "operator"},  # (the console runs on the GCS)
                "ops": {"match", "operator"}, "stranger": set()}
     query = f"{f}/agents/gcs/digest"
     for sender, want in allowed.items():
@@ -202,7 +203,7 @@ def test_acl_rules_cover_every_role_and_deny_by_default():
     assert acl["enabled"] and acl["default_permission"] == "deny"
     names = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     assert names["members"] == sorted(ROLES) and names["masters"] == ["gcs"]
-    assert names["operators"] == ["ops"] and names["agent-r1"] == ["r1"]
+    assert names["operators"] == ["gcs", "ops"] and names["agent-r1"] == ["r1"]
     messages = {msg for r in acl["rules"] for msg in r["messages"]}
     assert {"put", "query", "reply"} <= messages and "delete" not in messages
     assert all(k.startswith("magicmap/f/") for r in acl["rules"] for k in r["key_exprs"])

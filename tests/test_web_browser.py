@@ -85,7 +85,11 @@ def test_console_in_chromium_during_the_demo(tmp_path: Path) -> None:
         fleet = hosts[0]["fleet"]["name"]
         endpoints = [h["zenoh"]["listen"][0] for h in hosts]
         agents = [h["agent"]["id"] for h in hosts]
-        with sync_playwright() as pw, FleetObserver(fleet, endpoints) as obs:
+        # the demo runs secured: the observer speaks as the run's operator identity
+        from agent.security.runtime import tool_identity
+
+        ops = tool_identity(run_dir / "keys", fleet, "ops")
+        with sync_playwright() as pw, FleetObserver(fleet, endpoints, identity=ops) as obs:
             browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
                                          args=["--no-sandbox", "--disable-gpu"])
             page = browser.new_page(viewport={"width": 1400, "height": 860})

@@ -9,7 +9,8 @@ default.
 * **access control** (``access_control``), deny by default, subjects by certificate common
   name (the agent id): each agent lets each roster member do only what its role needs - put
   under its own ``robots/<id>/**`` (a robot), match constraints under any robot, lockdowns (a
-  master), operator constraints (an operator); subscribe and query in the fleet's key-space;
+  master), operator input (an operator, or a ground station running the operator's console);
+  subscribe and query in the fleet's key-space;
   answer (queryables, replies) resync's item fetches, and for ``agents/<id>/...`` (its map,
   graph, digest; its liveliness token) only as itself; ``delete`` and everything outside the fleet's
   key-space for nobody. Enforced by every receiving peer on ingress. A ``router`` (between
@@ -86,7 +87,10 @@ def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
         _rule("serve-items", ["declare_queryable", "reply"], items, flows=["ingress"]),
         _rule("put-match", ["put"], [f"{f}/robots/*/constraints/*"], flows=["ingress"]),
         _rule("put-lockdowns", ["put"], [f"{f}/master/lockdowns/**"], flows=["ingress"]),
-        _rule("put-operator", ["put"], [f"{f}/operator/constraints/*"], flows=["ingress"]),
+        # operator input (constraints, switches): from an operator's host, or a ground
+        # station running the operator's console (agent/web/); the operator's signature is
+        # what authorises it (agent.security.policy)
+        _rule("put-operator", ["put"], [f"{f}/operator/**"], flows=["ingress"]),
         _rule("relay", ["put", "reply", "declare_queryable", "liveliness_token"], [f"{f}/**"],
               flows=["ingress"]),
     ]
@@ -95,12 +99,13 @@ def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
     policies = [{"id": "members", "rules": ["fleet-read", "fleet-deliver", "serve-items",
                                             "put-match"],
                  "subjects": ["members"]}] if members else []
-    for role, rule in (("master", "put-lockdowns"), ("operator", "put-operator"),
-                       ("router", "relay")):
-        names = sorted(a for a, r in roles.items() if r == role)
+    for group, allowed, rule in (("masters", ("master",), "put-lockdowns"),
+                                 ("operators", ("operator", "master", "gcs"), "put-operator"),
+                                 ("routers", ("router",), "relay")):
+        names = sorted(a for a, r in roles.items() if r in allowed)
         if names:
-            subjects.append({"id": role + "s", "cert_common_names": names})
-            policies.append({"id": role + "s", "rules": [rule], "subjects": [role + "s"]})
+            subjects.append({"id": group, "cert_common_names": names})
+            policies.append({"id": group, "rules": [rule], "subjects": [group]})
     for a in members:
         # only agent a answers for agents/<a>/... (its map, graph, digest) and holds its token
         own = [_rule(f"agent-{a}", ["declare_queryable", "reply"], [f"{f}/agents/{a}/**"],
