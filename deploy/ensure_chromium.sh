@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Make sure Debian's Chromium is installed for the console's browser test (tests/test_web_browser.py
+# Make sure Debian's Chromium is installed for the console's browser test (tests/web/test_web_browser.py
 # drives /usr/bin/chromium with Playwright; Playwright's own browser download is never used).
 # Idempotent; does nothing when /usr/bin/chromium runs.
 set -euo pipefail

@@ -1,5 +1,5 @@
 """The fault scenarios as functions returning their figures (``benchmarks/bench_faults.py``
-runs them at benchmark size; ``tests/test_netns_*.py`` run CI-sized versions and assert).
+runs them at benchmark size; ``tests/netns/`` run CI-sized versions and assert).
 
 Each builds a :class:`~deploy.netns.fleet.NetnsFleet` (one namespace per host), applies its
 fault for real (``ip link set down``, SIGKILL, a ``tbf`` cap), waits until every agent holds the

@@ -1,0 +1,78 @@
+"""Replays of slices of several corrected environments (not only Intel and ACES), scored
+against the corrected poses; and the realdata bench's command on a tiny slice.
+
+Bounds sit just above the figures measured on 2026-12-20 (carmen profile, seed 0); the whole
+logs' figures are the benchmark's (``magicmap bench realdata``, docs/BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from agent.cli import main
+from agent.replay.corrected_replay import corrected_streams, replay_corrected, score_corrected
+from agent.sensors import LaserScan, Odometry
+from tests.support.datasets import corrected_path
+
+# name, level, keyframes, measured (trans m, rot deg, ATE m), bound (trans, rot, ATE)
+SLICES = [
+    ("seattle", "moderate", 120, (0.0314, 0.265, 0.162), (0.035, 0.30, 0.18)),
+    ("freiburg-101", "moderate", 120, (0.0259, 0.263, 0.040), (0.029, 0.30, 0.045)),
+    ("belgioioso", "moderate", 150, (0.0297, 1.038, 0.120), (0.033, 1.15, 0.135)),
+    ("acapulco", "moderate", 150, (0.0434, 0.407, 0.127), (0.048, 0.45, 0.14)),
+    ("edmonton", "moderate", 120, (0.0548, 0.526, 0.477), (0.060, 0.58, 0.53)),
+    ("fhw", "hard", 120, (0.0548, 1.025, 3.003), (0.060, 1.13, 3.3)),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,level,scans,measured,bound", SLICES,
+                         ids=[f"{s[0]}-{s[1]}" for s in SLICES])
+def test_corrected_slice_under_bound(datasets, name, level, scans, measured, bound) -> None:
+    rep = replay_corrected(corrected_path(datasets, name), level=level, seed=0, scans=scans)
+    res = rep.result
+    assert res.scans == scans and np.isfinite(res.poses).all()
+    sc = score_corrected(rep)
+    assert sc.relations.n == len(sc.pairs) >= scans - 1
+    assert sc.relations.trans_mean < bound[0], sc.relations.summary()
+    assert sc.relations.rot_mean_deg < bound[1], sc.relations.summary()
+    assert sc.ate.rmse < bound[2], sc.ate.summary()
+    assert sc.closures.wrong == 0, (sc.closures.trans_err, sc.closures.rot_err)
+
+
+def test_streams_split_into_robots_in_their_own_frames(datasets) -> None:
+    from agent.io.corrected import read_corrected
+    from agent.replay.corrected_replay import cut
+
+    log = cut(read_corrected(corrected_path(datasets, "orebro")), 90)
+    one = corrected_streams(log, "moderate", 5)
+    again = corrected_streams(log, "moderate", 5)
+    assert [r.pose for r in one[0].readings if isinstance(r, Odometry)] == \
+        [r.pose for r in again[0].readings if isinstance(r, Odometry)]
+    three = corrected_streams(log, "moderate", 5, robots=3)
+    assert [s.robot for s in three] == ["r1", "r2", "r3"]
+    for s in three:
+        first = next(r for r in s.readings if isinstance(r, Odometry))
+        assert np.allclose(first.pose, 0.0, atol=1e-9)
+    assert sum(isinstance(r, LaserScan) for s in three for r in s.readings) == 90
+
+
+@pytest.mark.slow
+def test_bench_realdata_command_json(datasets, capsys, tmp_path) -> None:
+    corrected_path(datasets, "orebro")
+    rc = main(["bench", "realdata", "--json", "--only", "orebro-corrected", "--seeds", "1",
+               "--levels", "moderate", "--scans", "40", "--sheet",
+               str(tmp_path / "sheet.png")])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    (row,) = out["logs"]
+    for key in ("name", "level", "seed", "robots", "trans_err_mean", "rot_err_mean_deg",
+                "ate_aligned_m", "closures_accepted", "closures_wrong", "joined", "speed"):
+        assert key in row, key
+    assert (row["name"], row["level"], row["seed"], row["robots"]) == \
+        ("orebro-corrected", "moderate", 0, 1)
+    assert row["trans_err_mean"] > 0 and row["ate_aligned_m"] > 0 and row["speed"] > 0
+    assert (tmp_path / "sheet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,0 +1,131 @@
+"""rosbag2 bags: CARMEN logs written as bags (MCAP and sqlite3) and replayed like the log."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from agent.cli import main
+from agent.io.carmen import read_carmen
+from agent.replay.carmen_replay import score
+from agent.replay.pipeline import ReplayPipeline, RobotStream
+from agent.replay.profile import load_profile
+from agent.ros2.bags import BagReport, BagTopics, read_bag, write_bag
+from agent.ros2.replay import replay_bag
+from agent.ros2.types import typestore
+from agent.sensors import LaserScan, Odometry
+
+
+def _readings(n: int = 20) -> list:
+    out = []
+    for k in range(n):
+        t = 1_000_000_000.0 + 0.1 * k
+        out.append(Odometry(t, (0.05 * k, 0.01 * k, 0.02 * k)))
+        mount = (0.1, 0.0, 0.0) if k < n // 2 else (0.2, 0.0, np.pi)
+        out.append(LaserScan(t, np.linspace(1.0, 5.0, 90, dtype=np.float32), -np.pi / 2,
+                             np.pi / 90, 30.0, sensor_pose=mount))
+    return out
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_bag_round_trip_keeps_every_reading(tmp_path, storage) -> None:
+    src = _readings()
+    counts = write_bag(src, tmp_path / "bag", storage=storage)
+    assert counts == {"/scan": 20, "/odom": 20, "/tf_static": 2}  # the mount changed once
+    report = BagReport()
+    back = list(read_bag(tmp_path / "bag", report=report))
+    assert report.ok and report.counts == counts
+    assert [type(r) for r in back] == [type(r) for r in src]
+    for a, b in zip(src, back, strict=True):
+        assert abs(a.stamp - b.stamp) < 1e-6
+        if isinstance(a, LaserScan):
+            assert np.array_equal(a.ranges, b.ranges)
+            assert np.allclose(a.sensor_pose, b.sensor_pose, atol=1e-12)
+            assert b.range_max == a.range_max
+        else:
+            assert np.allclose(a.pose, b.pose, atol=1e-12)
+
+
+def test_bag_topic_options_and_clear_errors(tmp_path) -> None:
+    t = BagTopics(scan="/r1/scan", odom="/r1/odom")
+    write_bag(_readings(4), tmp_path / "bag", topics=t)
+    with pytest.raises(ValueError, match="needs /scan"):
+        list(read_bag(tmp_path / "bag"))
+    assert len(list(read_bag(tmp_path / "bag", t))) == 8
+    with pytest.raises(ValueError, match="not a readable rosbag2 folder"):
+        list(read_bag(tmp_path))
+
+
+def test_bad_message_is_reported_and_reading_goes_on(tmp_path) -> None:
+    """A corrupt scan is listed with its topic and number; the other readings still come."""
+    from rosbags.rosbag2 import Writer
+
+    ts = typestore()
+    good = write_bag(_readings(3), tmp_path / "ok")
+    assert good["/scan"] == 3
+    with Writer(tmp_path / "bad", version=9) as w:
+        c = w.add_connection("/scan", "sensor_msgs/msg/LaserScan", typestore=ts)
+        o = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
+        from agent.ros2 import messages as m
+
+        w.write(o, 1, ts.serialize_cdr(m.odom_msg(Odometry(1.0, (0, 0, 0))),
+                                       "nav_msgs/msg/Odometry"))
+        w.write(c, 2, b"\x00\x01\x00\x00\xff\xff")  # truncated CDR
+    report = BagReport()
+    back = list(read_bag(tmp_path / "bad", report=report))
+    assert len(back) == 1 and isinstance(back[0], Odometry)
+    assert not report.ok and "/scan message 1" in report.errors[0]
+    assert main(["replay", str(tmp_path / "bad")]) == 2
+
+
+@pytest.mark.slow
+def test_intel_slice_bag_matches_carmen_path(datasets, tmp_path, capsys) -> None:
+    """Intel's first 120 s through ``convert`` to MCAP, replayed: the log's readings, and the
+    relations error of the CARMEN path given the same float32 scan angles (sensor_msgs/
+    LaserScan's type) within the issue's 2 %. The float64 CARMEN path differs by the pipeline's
+    sensitivity to a 4e-8 rad change of the beam angles (docs/ros2.md, measured there)."""
+    log = datasets / "carmen" / "intel.clf.gz"
+    rel = datasets / "relations" / "intel.relations"
+    bag = tmp_path / "intel"
+    assert main(["convert", str(log), "--to-rosbag2", str(bag), "--duration", "120"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    first = None
+    direct = []
+    for r in read_carmen(log):
+        first = r.stamp if first is None else first
+        if r.stamp >= first + 120:
+            break
+        direct.append(r)
+    from_bag = list(read_bag(bag))
+    assert len(from_bag) == len(direct)
+    for a, b in zip(direct, from_bag, strict=True):
+        assert type(a) is type(b) and abs(a.stamp - b.stamp) < 1e-6
+        if isinstance(a, LaserScan):
+            assert np.array_equal(a.ranges, b.ranges) and a.sensor_pose == b.sensor_pose
+            assert b.angle_min == float(np.float32(a.angle_min))
+            assert b.angle_increment == float(np.float32(a.angle_increment))
+        else:
+            assert np.allclose(a.pose, b.pose, rtol=0, atol=1e-9)
+    as_ros = [dataclasses.replace(r, angle_min=float(np.float32(r.angle_min)),
+                                  angle_increment=float(np.float32(r.angle_increment)))
+              if isinstance(r, LaserScan) else r for r in direct]
+    via_log = score(_Replayed(ReplayPipeline(load_profile("carmen")).run(
+        [RobotStream("r1", as_ros)])), rel)
+    rep = replay_bag(bag)
+    via_bag = score(rep, rel)
+    assert rep.report.ok and via_bag.n == via_log.n >= 30
+    assert abs(via_bag.trans_mean - via_log.trans_mean) <= 0.02 * via_log.trans_mean
+    assert abs(via_bag.rot_mean_deg - via_log.rot_mean_deg) <= 0.02 * via_log.rot_mean_deg
+    assert via_bag.trans_mean < 0.025  # the CARMEN slice's bound (replay/test_replay_carmen.py)
+    assert main(["replay", str(bag), "--relations", str(rel), "--json", "--no-progress"]) == 0
+    fig = json.loads(capsys.readouterr().out)
+    assert fig["scans"] == rep.log_scans
+    assert fig["trans_err_mean"] == pytest.approx(via_bag.trans_mean)
+
+
+class _Replayed:
+    def __init__(self, result) -> None:
+        self.result = result
