@@ -50,11 +50,13 @@ def test_join_then_changed_tiles_robots_and_graph(tmp_path) -> None:
             for out in submap_messages(agent.fleet, new, 1.0):
                 agent._apply(out.body)
             agent.global_map()
-            msgs = await until(ws, lambda m: m["type"] == "tile")
-            info = next(m for m in msgs if m["type"] == "map")
-            assert 1 <= info["changed"] < n_tiles or n_tiles == 1
-            assert not msgs[-1].get("replay")
-            assert msgs[-1]["stamp"] == info["stamp"] and msgs[-1]["png"]
+            msgs = await until(ws, lambda m: m["type"] == "map")  # after its tiles
+            info = msgs[-1]
+            tiles = [m for m in msgs if m["type"] == "tile"]
+            assert 1 <= info["changed"] == len(tiles) and (info["changed"] < n_tiles
+                                                           or n_tiles == 1)
+            assert all(not m.get("replay") and m["stamp"] == info["stamp"] and m["png"]
+                       for m in tiles)
 
             # a robot pose: the robot appears, placed with its submap's pose
             out = robot_pose_message(agent.fleet, "r1", SubmapId("r1", 1),
@@ -102,7 +104,7 @@ def test_an_outage_is_pushed_as_it_happens(tmp_path) -> None:
 
 
 async def _tiles_cut(console) -> None:
-    while not console.tiles:
+    while console.map_info is None:  # the whole cut done (tiles go out one by one before)
         await asyncio.sleep(0.01)
 
 

@@ -45,6 +45,9 @@ class ConsoleOptions:
     graph_min_s: float = 1.0
     """Least wall seconds between two graph pushes."""
     robots_min_s: float = 0.5
+    paths_min_s: float = 3.0
+    """Least wall seconds between two pushes of the robots' paths (their poses go at
+    ``robots_min_s``): a path is most of a robots message and changes little in 3 s."""
     agents_s: float = 1.0
     rebuild_s: float = 5.0
     """While a page is open on an agent that rebuilds its map only when asked
@@ -189,32 +192,40 @@ class Console:
             while self._pending_map is not None:
                 gmap, stamp = self._pending_map
                 self._pending_map = None
-                diff, cpu = await asyncio.to_thread(self._diff, gmap)
+                diff, cpu = await asyncio.to_thread(self._diff, gmap, stamp,
+                                                    asyncio.get_running_loop())
                 self.cpu_parts["tiles"] = self.cpu_parts.get("tiles", 0.0) + cpu
-                self._push_tiles(diff, gmap, stamp)
+                self._push_map(diff, gmap, stamp)
         except Exception as err:  # noqa: BLE001 - the console must never take the agent down
             log.warning("%s: console map tiles failed: %r", self.agent.id, err)
         finally:
             self._map_busy = False
 
-    def _diff(self, gmap) -> tuple[TileDiff, float]:
+    def _diff(self, gmap, stamp: float, loop) -> tuple[TileDiff, float]:
+        """(worker thread) Cut the map; each changed tile goes to the loop as soon as it is
+        encoded, so the first reaches the page before the last is made."""
         t0 = time.thread_time()
-        diff = self.differ.diff(gmap)
+        res, size = float(gmap.resolution), self.differ.options.size
+
+        def send(t) -> None:
+            msg = {"type": "tile", "x": t.x, "y": t.y, "stamp": stamp, "resolution": res,
+                   "size": size, "png": base64.b64encode(t.png).decode("ascii")}
+            loop.call_soon_threadsafe(self._push_tile, msg)
+
+        diff = self.differ.diff(gmap, on_tile=send)
         return diff, time.thread_time() - t0
 
-    def _push_tiles(self, diff: TileDiff, gmap, stamp: float) -> None:
+    def _push_tile(self, msg: dict[str, Any]) -> None:
+        self.tiles[(msg["x"], msg["y"])] = msg
+        self.hub.publish(f"tile:{msg['x']}:{msg['y']}", msg)
+
+    def _push_map(self, diff: TileDiff, gmap, stamp: float) -> None:
         x0, y0, x1, y1 = gmap.bounds()
         self.map_info = {"type": "map", "stamp": stamp, "resolution": diff.resolution,
                          "size": diff.size, "bounds": [x0, y0, x1, y1],
                          "changed": len(diff.changed), "tiles": len(self.differ.hashes)}
-        self.map_info["cut_s"] = time.time() - stamp  # rebuild done -> tiles ready to send
+        self.map_info["cut_s"] = time.time() - stamp  # rebuild done -> every tile sent off
         self.hub.publish("map", self.map_info)
-        for t in diff.changed:
-            msg = {"type": "tile", "x": t.x, "y": t.y, "stamp": stamp,
-                   "resolution": diff.resolution, "size": diff.size,
-                   "png": base64.b64encode(t.png).decode("ascii")}
-            self.tiles[(t.x, t.y)] = msg
-            self.hub.publish(f"tile:{t.x}:{t.y}", msg)
         for x, y in diff.removed:
             self.tiles.pop((x, y), None)
             self.hub.publish(f"tile:{x}:{y}", {"type": "tile", "x": x, "y": y, "stamp": stamp,
@@ -251,7 +262,9 @@ class Console:
         if self._robots_dirty and self._due("robots", o.robots_min_s):
             with self._timed("robots"):
                 self._robots_dirty = False
-                self.hub.publish("robots", {"type": "robots", "robots": self.robots.view(g)})
+                paths = self._due("paths", o.paths_min_s)
+                self.hub.publish("robots", {"type": "robots",
+                                            "robots": self.robots.view(g, paths=paths)})
         if self._due("agents", o.agents_s):
             with self._timed("agents"):
                 self._push_agents()

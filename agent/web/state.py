@@ -106,12 +106,20 @@ class Robots:
             return  # late or duplicate
         q.append((int(seq), float(local[0]), float(local[1]), float(local[2]), float(stamp)))
 
-    def view(self, graph: FleetGraph) -> dict[str, Any]:
+    def view(self, graph: FleetGraph, paths: bool = True) -> dict[str, Any]:
         """Per robot: current fleet-frame pose (None until its submap is placed), stamp, and
-        the path in the fleet frame, each sample placed with its submap's current pose."""
+        (with ``paths``) the path in the fleet frame, each sample placed with its submap's
+        current pose."""
         poses = graph.poses()
         out = {}
         for robot, q in self._samples.items():
+            if not paths:  # the newest sample only
+                seq, x, y, t, stamp = q[-1]
+                p = poses.get(SubmapId(robot, seq))
+                pose = (None if p is None else [round(float(v), 4) for v in compose(
+                    np.asarray(p, dtype=np.float64), np.array([x, y, t]))])
+                out[robot] = {"pose": pose, "submap": f"{robot}/{seq}", "stamp": stamp}
+                continue
             a = np.asarray(q, dtype=np.float64)
             seqs = a[:, 0].astype(np.int64)
             world = np.full((len(a), 3), np.nan)

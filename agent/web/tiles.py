@@ -12,6 +12,7 @@ I/O, no clocks.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,7 +95,9 @@ class TileDiffer:
     hashes: dict[tuple[int, int], bytes] = field(default_factory=dict)
     resolution: float | None = None
 
-    def diff(self, gmap: GlobalMap) -> TileDiff:
+    def diff(self, gmap: GlobalMap, on_tile: Callable[[Tile], None] | None = None) -> TileDiff:
+        """The tiles that changed since the last cut (``on_tile`` is called with each as soon
+        as it is encoded, so a caller can send the first before the last is made)."""
         size = self.options.size
         if self.resolution is not None and gmap.resolution != self.resolution:
             self.hashes.clear()  # a new cell size: every tile is new
@@ -113,6 +116,8 @@ class TileDiffer:
                 if self.hashes.get((tx, ty)) != h:
                     changed.append(Tile(tx, ty, encode_png(cells[::-1],
                                                            self.options.png_level)))
+                    if on_tile is not None:
+                        on_tile(changed[-1])
         removed = sorted(set(self.hashes) - set(seen))
         self.hashes = seen
         return TileDiff(changed, removed, self.resolution, size)

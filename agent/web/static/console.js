@@ -430,7 +430,11 @@ function handle(msg) {
       break;
     case "tile": onTile(msg); break;
     case "graph": mm.graph = msg; graphPanel(); redraw(); break;
-    case "robots": mm.robots = msg.robots; robotsTable(); redraw(); break;
+    case "robots":  // poses often; paths with some of them (a robot without one keeps its own)
+      for (const [r, v] of Object.entries(msg.robots)) {
+        if (!v.path && mm.robots[r]) v.path = mm.robots[r].path;
+      }
+      mm.robots = msg.robots; robotsTable(); redraw(); break;
     case "agents": mm.agents = msg.agents; mm.console = msg.console; agentsTable(); break;
     case "faults": faultsList(msg); break;
   }
