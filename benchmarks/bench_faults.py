@@ -113,11 +113,15 @@ def _hostile(a, d: Path) -> dict:
     import json
     import subprocess
 
-    sys.path.insert(0, str(ROOT / "tests"))
-    from fleet_support import host_config, seed_items, unique_fleet, wait_for, write_store
-
     from agent.demo.launcher import Fleet, free_ports
     from agent.demo.observer import FleetObserver
+    from tests.support.fleet_support import (
+        host_config,
+        seed_items,
+        unique_fleet,
+        wait_for,
+        write_store,
+    )
 
     fleet = unique_fleet("hb")
     ids, eps = ["gcs", "g2"], [f"tcp/127.0.0.1:{p}" for p in free_ports(2)]

@@ -113,7 +113,7 @@ def test_cleanup_removes_labs_of_dead_processes():
     code = ("import os,sys,signal\nsys.path.insert(0, sys.argv[1])\n"
             "from deploy.netns import NetnsLab\nlab = NetnsLab(['q']).start()\n"
             "print(lab.prefix, flush=True)\nos.kill(os.getpid(), signal.SIGKILL)\n")
-    from netns_support import ROOT
+    from tests.support.netns_support import ROOT
 
     r = subprocess.run([sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True,
                        timeout=30)

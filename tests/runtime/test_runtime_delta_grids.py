@@ -181,9 +181,8 @@ def test_no_delta_while_a_grid_is_still_queued_or_nobody_is_reachable(tmp_path):
 
 
 def test_a_peer_that_joined_after_the_base_gets_the_full_grid(tmp_path):
-    from transport_helpers import free_port
-
     from agent.transport import Transport, TransportOptions
+    from tests.support.transport_helpers import free_port
 
     async def main():
         clock = Clock(0.0)
