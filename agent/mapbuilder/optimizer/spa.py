@@ -28,7 +28,7 @@ from agent.mapbuilder.optimizer.system import (
     assemble_hessian,
     build_pattern,
     curvature,
-    factorize,
+    factorize_spd,
     weighted_jacobians,
 )
 
@@ -263,7 +263,7 @@ class SpaOptimizer:
                 damped = data.copy()
                 damped[diag] = d + lam * d_floor
                 try:
-                    lu = factorize(pat, damped)
+                    lu = factorize_spd(pat, damped)
                     solves += 1
                 except RuntimeError:  # singular factor: damp harder
                     lu = None

@@ -12,9 +12,10 @@ their rows and columns are dropped, which holds them exactly and shrinks the sys
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+import qdldl
 import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.sparse.csgraph import connected_components
@@ -125,6 +126,10 @@ class SystemPattern:
     shrinks: int = 0  # the graph's count of removals and unfixes when this was built
     n_edges: int = 0
     n_priors: int = 0
+    # LDL^T factor of this pattern's matrices (``factorize_spd``): ordering and symbolic
+    # analysis are done on the first call and reused by every later one
+    upper: tuple[NDArray, NDArray, NDArray] | None = field(default=None, repr=False)
+    ldl: object | None = field(default=None, repr=False)
 
     @property
     def size(self) -> int:
@@ -318,3 +323,38 @@ def factorize(pat: SystemPattern, data: NDArray):
     # relax=1, panel_size=4: the fastest for these 3x3-block systems (docs/choices.md)
     return splu(matrix(pat, data), permc_spec="NATURAL", diag_pivot_thresh=0.0,
                 options={"SymmetricMode": True}, relax=1, panel_size=4)
+
+
+def _upper_layout(pat: SystemPattern) -> tuple[NDArray, NDArray, NDArray]:
+    """Data positions, row indices and column pointers of the upper triangle (row <= col)."""
+    if pat.upper is None:
+        n = pat.size
+        cols = np.repeat(np.arange(n, dtype=np.int32), np.diff(pat.indptr))
+        keep = pat.indices <= cols
+        counts = np.bincount(cols[keep], minlength=n)
+        indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        pat.upper = (np.flatnonzero(keep), pat.indices[keep].copy(), indptr)
+    return pat.upper
+
+
+def factorize_spd(pat: SystemPattern, data: NDArray):
+    """Sparse LDL^T of an SPD matrix in the pattern's layout; ``.solve(b)`` gives ``A^-1 b``.
+
+    qdldl (no pivoting, AMD order) factorises only the upper triangle, about half the work of
+    an LU, and its ordering and elimination tree are computed once per pattern: later calls
+    (every Levenberg-Marquardt iteration) are numeric refactorisations only. The returned
+    object is refactored in place by the next call on the same pattern. Raises RuntimeError
+    when a pivot vanishes (the matrix is singular).
+    """
+    keep, rows, indptr = _upper_layout(pat)
+    n = pat.size
+    upper = sp.csc_matrix((data[keep], rows, indptr), shape=(n, n))
+    try:
+        if pat.ldl is None:
+            pat.ldl = qdldl.Solver(upper, upper=True)
+        else:
+            pat.ldl.update(upper, upper=True)
+    except (RuntimeError, ValueError) as exc:
+        pat.ldl = None  # the factor's state is unknown after a failure: start afresh next time
+        raise RuntimeError(str(exc)) from None
+    return pat.ldl
