@@ -374,7 +374,9 @@ def markdown(result: dict[str, Any]) -> str:
     if loads and max(loads) > 3:
         lines += [f"The machine's load average was {min(loads):.1f}-{max(loads):.1f} during "
                   "these replays (2 cores shared by several engineers): the x real time "
-                  "figures are those of a crowded machine, not of the code.", ""]
+                  "figures are those of a crowded machine, not of the code; the CPU figure "
+                  "(data seconds per CPU second of the replay's process) is the one that does "
+                  "not depend on the others' load.", ""]
     groups: dict[str, list[dict]] = {}
     for r in result["logs"]:
         log = r["name"].split("/")[0]
@@ -382,7 +384,8 @@ def markdown(result: dict[str, Any]) -> str:
     for log, rows in groups.items():
         lines += [f"### {log}", "",
                   "| replay | level | seed | robots | trans. (m) | rot. (deg) | relations | "
-                  "ATE (m) | closures (judged) | wrong | joined | x real time | load |",
+                  "ATE (m) | closures (judged) | wrong | joined | x real time (wall / CPU) "
+                  "| load |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             rel = f"{r['relations']}" + (f" ({r['relations_loops']})" if "relations_loops" in r
@@ -394,7 +397,8 @@ def markdown(result: dict[str, Any]) -> str:
                 f"| {_f(r['rot_err_mean_deg'], '.3f')} ± {_f(r['rot_err_std_deg'], '.3f')} "
                 f"| {rel} | {_f(r['ate_aligned_m'], '.3f')} "
                 f"| {r['closures_accepted']} ({r['closures_judged']}) | {_wrong(r)} "
-                f"| {'yes' if r['joined'] else 'NO'} | {r['speed']:.1f} | {r['load_avg']:.1f} |")
+                f"| {'yes' if r['joined'] else 'NO'} | {r['speed']:.1f} / "
+                f"{r['data_s'] / max(r['cpu_s'], 1e-9):.1f} | {r['load_avg']:.1f} |")
         lines.append("")
     lines += _summary(result["logs"])
     if any(not r["joined"] for r in result["logs"]):
@@ -427,12 +431,12 @@ def _summary(logs: list[dict]) -> list[str]:
         return []
     out = ["### corrected logs, mean over seeds", "",
            "| log | level | seeds | trans. (m) | rot. (deg) | ATE (m) | wrong closures "
-           "(of accepted) | x real time |", "|---|---|---|---|---|---|---|---|"]
+           "(of accepted) | x real time (CPU) |", "|---|---|---|---|---|---|---|---|"]
     for (name, level), rs in rows.items():
         out.append(
             f"| {name} | {level} | {len(rs)} | {np.mean([r['trans_err_mean'] for r in rs]):.4f} "
             f"| {np.mean([r['rot_err_mean_deg'] for r in rs]):.3f} "
             f"| {np.mean([r['ate_aligned_m'] for r in rs]):.3f} "
             f"| {sum(r['closures_wrong'] for r in rs)} ({sum(r['closures_accepted'] for r in rs)}) "
-            f"| {np.mean([r['speed'] for r in rs]):.1f} |")
+            f"| {np.mean([r['data_s'] / max(r['cpu_s'], 1e-9) for r in rs]):.1f} |")
     return out
