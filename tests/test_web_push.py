@@ -29,10 +29,11 @@ async def until(ws, pred, timeout_s: float = 10.0) -> list[dict]:
 def test_join_then_changed_tiles_robots_and_graph(tmp_path) -> None:
     async def go():
         async with console_client(tmp_path) as (agent, console, client, _ts):
-            agent.global_map()  # a rebuild before the page opens: the page gets it on joining
-            await asyncio.wait_for(_tiles_cut(console), 10)
+            agent.global_map()  # a rebuild before any page opens: kept, cut when one does
+            await asyncio.sleep(0.2)
+            assert console.map_info is None and not console.tiles  # no page: no work
             ws = await client.ws_connect("/ws")
-            first = await until(ws, lambda m: m["type"] == "faults")
+            first = await until(ws, lambda m: m["type"] == "map")
             kinds = [m["type"] for m in first]
             assert kinds[0] == "hello" and first[0]["agent"] == "gcs"
             tiles = [m for m in first if m["type"] == "tile"]

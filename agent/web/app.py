@@ -171,9 +171,14 @@ class Console:
 
     def map_rebuilt(self, gmap) -> None:
         """The agent rebuilt its global map: cut the changed tiles (in a worker thread) and
-        push them, stamped with this moment."""
-        self._pending_map = (gmap, time.time())
-        if not self._map_busy:
+        push them, stamped with this moment. While no page is open the map is only kept, and
+        cut when a page opens."""
+        self._pending_map = (gmap, time.time(), not self.hub.watched)
+        if self.hub.watched:
+            self._cut_pending()
+
+    def _cut_pending(self) -> None:
+        if self._pending_map is not None and not self._map_busy:
             self._map_busy = True
             asyncio.get_running_loop().create_task(self._cut_tiles())
 
@@ -190,10 +195,10 @@ class Console:
     async def _cut_tiles(self) -> None:
         try:
             while self._pending_map is not None:
-                gmap, stamp = self._pending_map
+                gmap, stamp, unwatched = self._pending_map
                 self._pending_map = None
                 diff, cpu = await asyncio.to_thread(self._diff, gmap, stamp,
-                                                    asyncio.get_running_loop())
+                                                    asyncio.get_running_loop(), unwatched)
                 self.cpu_parts["tiles"] = self.cpu_parts.get("tiles", 0.0) + cpu
                 self._push_map(diff, gmap, stamp)
         except Exception as err:  # noqa: BLE001 - the console must never take the agent down
@@ -201,15 +206,18 @@ class Console:
         finally:
             self._map_busy = False
 
-    def _diff(self, gmap, stamp: float, loop) -> tuple[TileDiff, float]:
+    def _diff(self, gmap, stamp: float, loop, replay: bool = False) -> tuple[TileDiff, float]:
         """(worker thread) Cut the map; each changed tile goes to the loop as soon as it is
-        encoded, so the first reaches the page before the last is made."""
+        encoded, so the first reaches the page before the last is made. ``replay``: the map
+        was rebuilt while no page was open (not news: no latency to measure)."""
         t0 = time.thread_time()
         res, size = float(gmap.resolution), self.differ.options.size
 
         def send(t) -> None:
             msg = {"type": "tile", "x": t.x, "y": t.y, "stamp": stamp, "resolution": res,
                    "size": size, "png": base64.b64encode(t.png).decode("ascii")}
+            if replay:
+                msg["replay"] = True
             loop.call_soon_threadsafe(self._push_tile, msg)
 
         diff = self.differ.diff(gmap, on_tile=send)
@@ -333,8 +341,10 @@ class Console:
                             "sent_bytes": self.hub.sent_bytes}}
 
     def _fill(self, box: Outbox) -> None:
-        """A new page: everything there is now."""
+        """A new page: everything there is now (and the map rebuilt while nobody watched,
+        cut now: its changed tiles follow)."""
         g = self.agent.graph
+        self._cut_pending()
         if self.map_info is not None:
             box.put("map", json.dumps({**self.map_info, "replay": True}))
         for (x, y), msg in self.tiles.items():  # marked: not news, no latency to measure
