@@ -321,6 +321,10 @@ class WebConfig(_Section):
     token_file: Path | None = None
     """File holding the operator's token (actions need it); None = a fresh token is made at
     start and written beside the store as ``<store>.web-token`` (mode 0600)."""
+    operator: str | None = Field(default=None, max_length=64)
+    """The roster's operator identity the console's actions are signed as, in a secured fleet
+    (its ``agents/<id>.sign`` must be in this agent's ``security.material``); None = the
+    roster's one operator."""
     status_period_s: float = Field(default=5.0, ge=0.5, le=3600)
     """Wall seconds between asking each other agent for its figures (traffic, store, cycle
     times), only while a page is open: each answer is ~1 kB of that agent's traffic."""

@@ -13,9 +13,8 @@ rule           keys (``magicmap/<fleet>/...``)             allowed sender
                                                            ``origin`` being the sender; other
                                                            kinds (odometry, GPS): robot ``r``
 ``master``     ``master/lockdowns/<r>/<seq>``              a ``master``
-``operator``   ``operator/constraints/<id>``,              an ``operator``, or a ``master``
-               ``operator/switches/<constraint id>``       (the GCS's console, agent/web/,
-                                                           signs as its agent)
+``operator``   ``operator/constraints/<id>``,              an ``operator``
+               ``operator/switches/<constraint id>``
 ``self``       ``agents/<a>/digest``                       agent ``a`` itself (a digest reply)
 =============  ==========================================  ===================================
 
@@ -56,10 +55,8 @@ def _master(role: str, sender: str, key: ParsedKey, body: Message) -> str | None
 
 
 def _operator(role: str, sender: str, key: ParsedKey, body: Message) -> str | None:
-    # a master may already fix any submap's pose (lockdowns): operator input from the GCS's
-    # console, signed by the GCS, widens nothing
-    return (None if role in ("operator", "master")
-            else f"{role} {sender!r} is neither an operator nor a master: no operator input")
+    return (None if role == "operator"
+            else f"{role} {sender!r} is not an operator: no operator input")
 
 
 def _self(role: str, sender: str, key: ParsedKey, body: Message) -> str | None:

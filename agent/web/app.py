@@ -404,7 +404,7 @@ class Console:
         api.check_token(request, self.token)
         req = api.parse_request(await api.read_json(request))
         body = api.build_constraint(req, self.agent.graph, self.agent.clock.now())
-        key = self.agent.operator_emit(body)
+        key = self._operator_emit(body)
         return web.json_response({"id": body.id, "key": key}, status=201)
 
     async def _switch(self, request: web.Request) -> web.Response:
@@ -414,9 +414,17 @@ class Console:
             raise api.ApiError(404, f"no action {action!r}: enable or disable")
         body = api.switch_message(self.agent.graph, request.match_info["cid"],
                                   action == "enable")
-        key = self.agent.operator_emit(body)
+        key = self._operator_emit(body)
         return web.json_response({"constraint": body.constraint, "enabled": body.enabled,
                                   "revision": body.revision, "key": key})
+
+    def _operator_emit(self, body) -> str:
+        from agent.security.runtime import SecurityError
+
+        try:
+            return self.agent.operator_emit(body)
+        except SecurityError as err:  # no operator identity on this host: nothing was sent
+            raise api.ApiError(409, str(err)) from None
 
     def _gmap(self):
         g = self.agent.graph
