@@ -61,7 +61,8 @@ class Job:
     robots: int = 1
 
 
-def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3) -> list[Job]:
+def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3,
+         first_seed: int = 0) -> list[Job]:
     """Every replay of the set, in table order; ``only`` keeps the jobs whose log or name is
     listed (``intel`` keeps the raw Intel log and its variants, ``intel-corrected`` the
     corrected one)."""
@@ -73,7 +74,7 @@ def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3)
     for log in CORRECTED:
         name = f"{log}-corrected"
         out += [Job(name, log, "corrected", level=lv, seed=s) for lv in levels
-                for s in range(seeds)]
+                for s in range(first_seed, first_seed + seeds)]
     if only:
         out = [j for j in out if j.name in only or (j.kind == "raw" and j.log in only)]
     return out
@@ -238,8 +239,9 @@ def merge(paths: list[Path], sheet: Path | None) -> dict[str, Any]:
                 r["slice"] = (f"first {x['duration']:g} s" if raw and x.get("duration") else
                               f"first {x['scans']} keyframes" if not raw and x.get("scans")
                               else None)
+    seeds = 1 + max(r["seed"] for x in parts for r in x["logs"])
     order = {j.name + str(j.level) + str(j.seed): k
-             for k, j in enumerate(jobs(None, max(x["seeds"] for x in parts), LEVELS))}
+             for k, j in enumerate(jobs(None, seeds, LEVELS))}
     logs = sorted((r for x in parts for r in x["logs"]),
                   key=lambda r: order.get(r["name"] + str(r["level"]) + str(r["seed"]), 1 << 30))
     result = {**parts[0], "logs": logs, "sheet": None, "sheet_tiles": [],
@@ -279,6 +281,8 @@ def run(argv: list[str]) -> dict[str, Any]:
                     help="comma-separated logs to run (intel, aces, orebro-corrected, "
                          "intel/drop_half, ...); default all")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per corrected log and level")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="corrected logs use seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--levels", default=",".join(LEVELS))
     ap.add_argument("--profile", default="carmen")
     ap.add_argument("--scans", type=int, default=None,
@@ -289,18 +293,19 @@ def run(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--sheet", type=Path, default=Path("runs/realdata/contact_sheet.png"))
     ap.add_argument("--rows", type=Path, default=None,
                     help="also append each replay's row to this JSON-lines file as it ends")
+    ap.add_argument("--note", default=None, help="a sentence recorded with the tables")
     ap.add_argument("--from", dest="from_json", default=None,
                     help="comma-separated outputs of earlier `bench realdata --json` runs to "
                          "record (merged) instead of replaying here")
     a = ap.parse_args(argv)
     if a.from_json is not None:
-        return merge([Path(p) for p in a.from_json.split(",")], a.sheet)
+        return {**merge([Path(p) for p in a.from_json.split(",")], a.sheet), "note": a.note}
     only = a.only.split(",") if a.only else None
     levels = a.levels.split(",")
     for lv in levels:
         if lv not in LEVELS:
             raise SystemExit(f"bench realdata: unknown level {lv!r}; have {LEVELS}")
-    todo = jobs(only, a.seeds, levels)
+    todo = jobs(only, a.seeds, levels, first_seed=a.first_seed)
     if not todo:
         raise SystemExit(f"bench realdata: --only {a.only} selects nothing")
     logs, tiles, names = [], [], []
@@ -341,7 +346,8 @@ def run(argv: list[str]) -> dict[str, Any]:
         sheet = str(a.sheet)
     return {"machine": machine(), "profile": a.profile, "seeds": a.seeds, "levels": levels,
             "scans": a.scans, "duration": a.duration, "logs": logs, "sheet": sheet,
-            "sheet_tiles": names, "command": "magicmap bench realdata " + " ".join(argv)}
+            "sheet_tiles": names, "command": "magicmap bench realdata " + " ".join(argv),
+            "note": a.note}
 
 
 def _f(v, fmt: str) -> str:
@@ -362,6 +368,15 @@ def markdown(result: dict[str, Any]) -> str:
         "in brackets. Wrong = more than 0.3 m or 3 deg from the reference.",
         "",
     ]
+    if result.get("note"):
+        lines += [result["note"], ""]
+    loads = [r["load_avg"] for r in result["logs"]]
+    if loads and max(loads) > 3:
+        lines += [f"The machine's load average was {min(loads):.1f}-{max(loads):.1f} during "
+                  "these replays (2 cores shared by several engineers): the x real time "
+                  "figures are those of a crowded machine, not of the code; the CPU figure "
+                  "(data seconds per CPU second of the replay's process) is the one that does "
+                  "not depend on the others' load.", ""]
     groups: dict[str, list[dict]] = {}
     for r in result["logs"]:
         log = r["name"].split("/")[0]
@@ -369,7 +384,8 @@ def markdown(result: dict[str, Any]) -> str:
     for log, rows in groups.items():
         lines += [f"### {log}", "",
                   "| replay | level | seed | robots | trans. (m) | rot. (deg) | relations | "
-                  "ATE (m) | closures (judged) | wrong | joined | x real time | load |",
+                  "ATE (m) | closures (judged) | wrong | joined | x real time (wall / CPU) "
+                  "| load |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             rel = f"{r['relations']}" + (f" ({r['relations_loops']})" if "relations_loops" in r
@@ -381,7 +397,8 @@ def markdown(result: dict[str, Any]) -> str:
                 f"| {_f(r['rot_err_mean_deg'], '.3f')} ± {_f(r['rot_err_std_deg'], '.3f')} "
                 f"| {rel} | {_f(r['ate_aligned_m'], '.3f')} "
                 f"| {r['closures_accepted']} ({r['closures_judged']}) | {_wrong(r)} "
-                f"| {'yes' if r['joined'] else 'NO'} | {r['speed']:.1f} | {r['load_avg']:.1f} |")
+                f"| {'yes' if r['joined'] else 'NO'} | {r['speed']:.1f} / "
+                f"{r['data_s'] / max(r['cpu_s'], 1e-9):.1f} | {r['load_avg']:.1f} |")
         lines.append("")
     lines += _summary(result["logs"])
     if any(not r["joined"] for r in result["logs"]):
@@ -414,12 +431,12 @@ def _summary(logs: list[dict]) -> list[str]:
         return []
     out = ["### corrected logs, mean over seeds", "",
            "| log | level | seeds | trans. (m) | rot. (deg) | ATE (m) | wrong closures "
-           "(of accepted) | x real time |", "|---|---|---|---|---|---|---|---|"]
+           "(of accepted) | x real time (CPU) |", "|---|---|---|---|---|---|---|---|"]
     for (name, level), rs in rows.items():
         out.append(
             f"| {name} | {level} | {len(rs)} | {np.mean([r['trans_err_mean'] for r in rs]):.4f} "
             f"| {np.mean([r['rot_err_mean_deg'] for r in rs]):.3f} "
             f"| {np.mean([r['ate_aligned_m'] for r in rs]):.3f} "
             f"| {sum(r['closures_wrong'] for r in rs)} ({sum(r['closures_accepted'] for r in rs)}) "
-            f"| {np.mean([r['speed'] for r in rs]):.1f} |")
+            f"| {np.mean([r['data_s'] / max(r['cpu_s'], 1e-9) for r in rs]):.1f} |")
     return out

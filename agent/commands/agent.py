@@ -62,7 +62,10 @@ def run(args: argparse.Namespace) -> int:
         return run_agent(cfg)
     except (TransportError, StoreError) as err:
         # a listener taken in the moment since the check above still names its holder
-        print(f"magicmap agent {cfg.agent.id}: {err}\n{busy_ports(cfg)}".rstrip(),
+        hint = ("\n  (client mode: is a router running at "
+                f"{', '.join(cfg.zenoh.connect)}? `magicmap router --config ...`)"
+                if cfg.zenoh.mode == "client" and isinstance(err, TransportError) else "")
+        print(f"magicmap agent {cfg.agent.id}: {err}{hint}\n{busy_ports(cfg)}".rstrip(),
               file=sys.stderr)
         return 1
 
@@ -72,9 +75,15 @@ def busy_ports(cfg) -> str:
     process holds, naming it (pid, the agent's config), or '' when every one is free."""
     from agent.port_holders import busy_endpoints
 
-    listen = cfg.listen if hasattr(cfg, "listen") else cfg.zenoh.listen
+    listen = list(cfg.listen) if hasattr(cfg, "listen") else listen_endpoints(cfg)
     lines = []
     for ep, holder in busy_endpoints(list(listen)):
         who = holder.describe() if holder else "its port is in use (holder not found)"
         lines.append(f"  listen {ep}: {who}")
     return "\n".join(lines)
+
+
+def listen_endpoints(cfg) -> list[str]:
+    """Every TCP endpoint an agent's config listens on: Zenoh's, and its web console's."""
+    web = getattr(getattr(cfg, "web", None), "listen", None)
+    return [*cfg.zenoh.listen, *([f"tcp/{web}"] if web else [])]

@@ -45,6 +45,9 @@ class ConsoleOptions:
     graph_min_s: float = 1.0
     """Least wall seconds between two graph pushes."""
     robots_min_s: float = 0.5
+    paths_min_s: float = 3.0
+    """Least wall seconds between two pushes of the robots' paths (their poses go at
+    ``robots_min_s``): a path is most of a robots message and changes little in 3 s."""
     agents_s: float = 1.0
     rebuild_s: float = 5.0
     """While a page is open on an agent that rebuilds its map only when asked
@@ -168,9 +171,14 @@ class Console:
 
     def map_rebuilt(self, gmap) -> None:
         """The agent rebuilt its global map: cut the changed tiles (in a worker thread) and
-        push them, stamped with this moment."""
-        self._pending_map = (gmap, time.time())
-        if not self._map_busy:
+        push them, stamped with this moment. While no page is open the map is only kept, and
+        cut when a page opens."""
+        self._pending_map = (gmap, time.time(), not self.hub.watched)
+        if self.hub.watched:
+            self._cut_pending()
+
+    def _cut_pending(self) -> None:
+        if self._pending_map is not None and not self._map_busy:
             self._map_busy = True
             asyncio.get_running_loop().create_task(self._cut_tiles())
 
@@ -187,34 +195,45 @@ class Console:
     async def _cut_tiles(self) -> None:
         try:
             while self._pending_map is not None:
-                gmap, stamp = self._pending_map
+                gmap, stamp, unwatched = self._pending_map
                 self._pending_map = None
-                diff, cpu = await asyncio.to_thread(self._diff, gmap)
+                diff, cpu = await asyncio.to_thread(self._diff, gmap, stamp,
+                                                    asyncio.get_running_loop(), unwatched)
                 self.cpu_parts["tiles"] = self.cpu_parts.get("tiles", 0.0) + cpu
-                self._push_tiles(diff, gmap, stamp)
+                self._push_map(diff, gmap, stamp)
         except Exception as err:  # noqa: BLE001 - the console must never take the agent down
             log.warning("%s: console map tiles failed: %r", self.agent.id, err)
         finally:
             self._map_busy = False
 
-    def _diff(self, gmap) -> tuple[TileDiff, float]:
+    def _diff(self, gmap, stamp: float, loop, replay: bool = False) -> tuple[TileDiff, float]:
+        """(worker thread) Cut the map; each changed tile goes to the loop as soon as it is
+        encoded, so the first reaches the page before the last is made. ``replay``: the map
+        was rebuilt while no page was open (not news: no latency to measure)."""
         t0 = time.thread_time()
-        diff = self.differ.diff(gmap)
+        res, size = float(gmap.resolution), self.differ.options.size
+
+        def send(t) -> None:
+            msg = {"type": "tile", "x": t.x, "y": t.y, "stamp": stamp, "resolution": res,
+                   "size": size, "png": base64.b64encode(t.png).decode("ascii")}
+            if replay:
+                msg["replay"] = True
+            loop.call_soon_threadsafe(self._push_tile, msg)
+
+        diff = self.differ.diff(gmap, on_tile=send)
         return diff, time.thread_time() - t0
 
-    def _push_tiles(self, diff: TileDiff, gmap, stamp: float) -> None:
+    def _push_tile(self, msg: dict[str, Any]) -> None:
+        self.tiles[(msg["x"], msg["y"])] = msg
+        self.hub.publish(f"tile:{msg['x']}:{msg['y']}", msg)
+
+    def _push_map(self, diff: TileDiff, gmap, stamp: float) -> None:
         x0, y0, x1, y1 = gmap.bounds()
         self.map_info = {"type": "map", "stamp": stamp, "resolution": diff.resolution,
                          "size": diff.size, "bounds": [x0, y0, x1, y1],
                          "changed": len(diff.changed), "tiles": len(self.differ.hashes)}
-        self.map_info["cut_s"] = time.time() - stamp  # rebuild done -> tiles ready to send
+        self.map_info["cut_s"] = time.time() - stamp  # rebuild done -> every tile sent off
         self.hub.publish("map", self.map_info)
-        for t in diff.changed:
-            msg = {"type": "tile", "x": t.x, "y": t.y, "stamp": stamp,
-                   "resolution": diff.resolution, "size": diff.size,
-                   "png": base64.b64encode(t.png).decode("ascii")}
-            self.tiles[(t.x, t.y)] = msg
-            self.hub.publish(f"tile:{t.x}:{t.y}", msg)
         for x, y in diff.removed:
             self.tiles.pop((x, y), None)
             self.hub.publish(f"tile:{x}:{y}", {"type": "tile", "x": x, "y": y, "stamp": stamp,
@@ -251,7 +270,9 @@ class Console:
         if self._robots_dirty and self._due("robots", o.robots_min_s):
             with self._timed("robots"):
                 self._robots_dirty = False
-                self.hub.publish("robots", {"type": "robots", "robots": self.robots.view(g)})
+                paths = self._due("paths", o.paths_min_s)
+                self.hub.publish("robots", {"type": "robots",
+                                            "robots": self.robots.view(g, paths=paths)})
         if self._due("agents", o.agents_s):
             with self._timed("agents"):
                 self._push_agents()
@@ -320,8 +341,10 @@ class Console:
                             "sent_bytes": self.hub.sent_bytes}}
 
     def _fill(self, box: Outbox) -> None:
-        """A new page: everything there is now."""
+        """A new page: everything there is now (and the map rebuilt while nobody watched,
+        cut now: its changed tiles follow)."""
         g = self.agent.graph
+        self._cut_pending()
         if self.map_info is not None:
             box.put("map", json.dumps({**self.map_info, "replay": True}))
         for (x, y), msg in self.tiles.items():  # marked: not news, no latency to measure
