@@ -15,6 +15,7 @@ every map (seed 0 of each configuration) under ``runs/``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import os
@@ -213,57 +214,6 @@ def _write_tile(folder: Path, name: str, tile: np.ndarray) -> None:
     _tile_path(folder, name).write_bytes(encode_png(tile))
 
 
-def merge(paths: list[Path], sheet: Path | None) -> dict[str, Any]:
-    """One result from the ``--json`` outputs of several runs (e.g. raw and corrected logs run
-    side by side), rows in table order; the contact sheet is rebuilt from the runs' tiles
-    (``tiles/`` beside each run's sheet) into ``sheet``."""
-    import json
-
-    from agent.mapbuilder.builder.outputs import decode_png, encode_png
-
-    parts = []
-    for p in paths:
-        text = p.read_text()
-        if p.suffix == ".jsonl":       # the --rows of a run that did not finish
-            rows = [json.loads(line) for line in text.splitlines() if line.strip()]
-            parts.append({"logs": rows, "seeds": 1 + max(r["seed"] for r in rows),
-                          "command": f"(rows of an interrupted run: {p})",
-                          "sheet": str(p.parent / "sheet.png")})
-        else:
-            parts.append(json.loads(text[text.index("{"):]))
-    parts.sort(key=lambda x: "machine" not in x)
-    for x in parts:
-        for r in x["logs"]:
-            if "slice" not in r:
-                raw = not r["name"].endswith("-corrected")
-                r["slice"] = (f"first {x['duration']:g} s" if raw and x.get("duration") else
-                              f"first {x['scans']} keyframes" if not raw and x.get("scans")
-                              else None)
-    seeds = 1 + max(r["seed"] for x in parts for r in x["logs"])
-    order = {j.name + str(j.level) + str(j.seed): k
-             for k, j in enumerate(jobs(None, seeds, LEVELS))}
-    logs = sorted((r for x in parts for r in x["logs"]),
-                  key=lambda r: order.get(r["name"] + str(r["level"]) + str(r["seed"]), 1 << 30))
-    result = {**parts[0], "logs": logs, "sheet": None, "sheet_tiles": [],
-              "command": " + ".join(x["command"].strip() for x in parts)}
-    tiles = []
-    for r in logs:
-        if r["seed"] != 0:
-            continue
-        name = f"{r['name']} {r['level'] or ''}".strip()
-        for x in parts:
-            if x.get("sheet") and _tile_path(Path(x["sheet"]).parent / "tiles", name).exists():
-                tiles.append(decode_png(_tile_path(Path(x["sheet"]).parent / "tiles",
-                                                   name).read_bytes()))
-                result["sheet_tiles"].append(name)
-                break
-    if tiles and sheet is not None:
-        sheet.parent.mkdir(parents=True, exist_ok=True)
-        sheet.write_bytes(encode_png(contact_sheet(tiles)))
-        result["sheet"] = str(sheet)
-    return result
-
-
 def contact_sheet(tiles: list[np.ndarray], columns: int = 6) -> np.ndarray:
     rows = math.ceil(len(tiles) / columns)
     gap = 6
@@ -273,6 +223,39 @@ def contact_sheet(tiles: list[np.ndarray], columns: int = 6) -> np.ndarray:
         y, x = r * (TILE + gap), c * (TILE + gap)
         sheet[y:y + TILE, x:x + TILE] = t
     return sheet
+
+
+_CACHE: dict = {}
+"""Per process: the raw logs' reference keyframes and the corrected logs read once."""
+
+
+def _replay_job(job: Job, settings: tuple) -> tuple[dict, np.ndarray | None]:
+    """One replay of the set (in a worker process): its table row and, for seed 0, the
+    contact sheet's tile."""
+    profile, duration, scans, sheet = settings
+    if job.kind == "raw":
+        row, res = run_raw(job, profile, duration, _CACHE.setdefault("raw", {}))
+    else:
+        row, res = run_corrected(job, profile, scans, _CACHE.setdefault("corrected", {}))
+    cut = (f"first {duration:g} s" if job.kind == "raw" and duration else
+           f"first {scans} keyframes" if job.kind == "corrected" and scans else None)
+    row = {"name": job.name, "level": job.level, "seed": job.seed, "robots": job.robots,
+           "slice": cut, **row, "speed": row["data_s"] / row["wall_s"],
+           "load_avg": os.getloadavg()[0]}
+    return row, (thumbnail(res) if sheet and job.seed == 0 else None)
+
+
+@contextlib.contextmanager
+def _pool(jobs: int):
+    """A process pool of ``jobs`` workers (None for one: everything in this process)."""
+    if jobs <= 1:
+        yield None
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield pool
 
 
 def run(argv: list[str]) -> dict[str, Any]:
@@ -293,13 +276,9 @@ def run(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--sheet", type=Path, default=Path("runs/realdata/contact_sheet.png"))
     ap.add_argument("--rows", type=Path, default=None,
                     help="also append each replay's row to this JSON-lines file as it ends")
-    ap.add_argument("--note", default=None, help="a sentence recorded with the tables")
-    ap.add_argument("--from", dest="from_json", default=None,
-                    help="comma-separated outputs of earlier `bench realdata --json` runs to "
-                         "record (merged) instead of replaying here")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                    help="replays run side by side, one process each (default: one per core)")
     a = ap.parse_args(argv)
-    if a.from_json is not None:
-        return {**merge([Path(p) for p in a.from_json.split(",")], a.sheet), "note": a.note}
     only = a.only.split(",") if a.only else None
     levels = a.levels.split(",")
     for lv in levels:
@@ -309,34 +288,26 @@ def run(argv: list[str]) -> dict[str, Any]:
     if not todo:
         raise SystemExit(f"bench realdata: --only {a.only} selects nothing")
     logs, tiles, names = [], [], []
-    cache: dict = {}
-    raw_refs: dict = {}
-    for job in todo:
-        if job.kind == "raw":
-            row, res = run_raw(job, a.profile, a.duration, raw_refs)
-        else:
-            row, res = run_corrected(job, a.profile, a.scans, cache)
-        cut = (f"first {a.duration:g} s" if job.kind == "raw" and a.duration else
-               f"first {a.scans} keyframes" if job.kind == "corrected" and a.scans else None)
-        row = {"name": job.name, "level": job.level, "seed": job.seed, "robots": job.robots,
-               "slice": cut, **row, "speed": row["data_s"] / row["wall_s"],
-               "load_avg": os.getloadavg()[0]}
-        logs.append(row)
-        if a.rows is not None:
-            import json
+    settings = (a.profile, a.duration, a.scans, not a.no_sheet)
+    with _pool(a.jobs) as pool:
+        results = (pool.map(_replay_job, todo, [settings] * len(todo)) if pool is not None
+                   else (_replay_job(job, settings) for job in todo))
+        for job, (row, tile) in zip(todo, results, strict=True):
+            logs.append(row)
+            if a.rows is not None:
+                import json
 
-            a.rows.parent.mkdir(parents=True, exist_ok=True)
-            with a.rows.open("a") as f:
-                f.write(json.dumps(row, default=float) + "\n")
-        print(f"realdata: {job.name} {job.level or ''} seed {job.seed}: "
-              f"{row['trans_err_mean']:.4f} m {row['rot_err_mean_deg']:.3f} deg, closures "
-              f"{row['closures_accepted']} ({row['closures_wrong']} wrong), "
-              f"{row['speed']:.1f}x", file=sys.stderr, flush=True)
-        if not a.no_sheet and job.seed == 0:
-            tiles.append(thumbnail(res))
-            names.append(f"{job.name} {job.level or ''}".strip())
-            _write_tile(a.sheet.parent / "tiles", names[-1], tiles[-1])
-        del res
+                a.rows.parent.mkdir(parents=True, exist_ok=True)
+                with a.rows.open("a") as f:
+                    f.write(json.dumps(row, default=float) + "\n")
+            print(f"realdata: {job.name} {job.level or ''} seed {job.seed}: "
+                  f"{row['trans_err_mean']:.4f} m {row['rot_err_mean_deg']:.3f} deg, closures "
+                  f"{row['closures_accepted']} ({row['closures_wrong']} wrong), "
+                  f"{row['speed']:.1f}x", file=sys.stderr, flush=True)
+            if tile is not None:
+                tiles.append(tile)
+                names.append(f"{job.name} {job.level or ''}".strip())
+                _write_tile(a.sheet.parent / "tiles", names[-1], tiles[-1])
     sheet = None
     if tiles:
         from agent.mapbuilder.builder.outputs import encode_png
@@ -346,8 +317,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         sheet = str(a.sheet)
     return {"machine": machine(), "profile": a.profile, "seeds": a.seeds, "levels": levels,
             "scans": a.scans, "duration": a.duration, "logs": logs, "sheet": sheet,
-            "sheet_tiles": names, "command": "magicmap bench realdata " + " ".join(argv),
-            "note": a.note}
+            "sheet_tiles": names, "jobs": a.jobs}
 
 
 def _f(v, fmt: str) -> str:
@@ -356,9 +326,9 @@ def _f(v, fmt: str) -> str:
 
 def markdown(result: dict[str, Any]) -> str:
     lines = [
-        f"Command: `{result['command'].strip()}`; profile `{result['profile']}` for every "
-        f"log; machine: {result['machine']} (shared; `load` = 1-minute load average after the "
-        "replay). Corrected logs: relations = neighbour and loop pairs of the corrected poses "
+        f"Profile `{result['profile']}` for every log, {result.get('jobs', 1)} replays side "
+        "by side (one process each; `load` = 1-minute load average after the replay). "
+        "Corrected logs: relations = neighbour and loop pairs of the corrected poses "
         "(loop pairs in brackets), ATE = rmse after the best rigid alignment, x real time "
         "against the logged or nominal clock (docs/replay.md). Raw logs: the Kümmerle "
         "relations; ATE and the closures no relation spans against the corrected keyframes "
@@ -368,8 +338,6 @@ def markdown(result: dict[str, Any]) -> str:
         "in brackets. Wrong = more than 0.3 m or 3 deg from the reference.",
         "",
     ]
-    if result.get("note"):
-        lines += [result["note"], ""]
     loads = [r["load_avg"] for r in result["logs"]]
     if loads and max(loads) > 3:
         lines += [f"The machine's load average was {min(loads):.1f}-{max(loads):.1f} during "
