@@ -366,11 +366,9 @@ class Console:
         host = (request.host or "").rsplit(":", 1)[0].lower()
         if not self.allow_remote and host not in LOOPBACK_NAMES | {self.host}:
             raise api.ApiError(403, f"host {host!r} is not this console's")
-        if request.path == "/ws":  # lives as long as the page: its sends are timed in the hub
-            resp = await handler(request)
-        else:
-            with self._timed("http"):
-                resp = await handler(request)
+        # not timed here: time across an await would count whatever else the loop ran
+        # meanwhile; the handlers time their own work (``http``), the hub its sends
+        resp = await handler(request)
         resp.headers.setdefault("X-Content-Type-Options", "nosniff")
         resp.headers.setdefault("Cache-Control", "no-store")
         resp.headers.setdefault(
@@ -383,6 +381,10 @@ class Console:
         return web.FileResponse(STATIC / "index.html")
 
     async def _state(self, request: web.Request) -> web.Response:
+        with self._timed("http"):
+            return self._state_response()
+
+    def _state_response(self) -> web.Response:
         g = self.agent.graph
         return web.json_response({
             "agent": self.agent.id, "fleet": self.agent.fleet, "map": self.map_info,
@@ -392,6 +394,10 @@ class Console:
                                  self.agent.clock.now())})
 
     async def _list_constraints(self, request: web.Request) -> web.Response:
+        with self._timed("http"):
+            return self._constraints_response()
+
+    def _constraints_response(self) -> web.Response:
         g = self.agent.graph
         ops = [{"id": r.id, "from": f"{r.frm.robot}/{r.frm.seq}", "to": f"{r.to.robot}/{r.to.seq}",
                 "enabled": g.enabled(r.id)} for r in g.relatives.values() if r.kind == "operator"]
@@ -402,9 +408,11 @@ class Console:
 
     async def _add_constraint(self, request: web.Request) -> web.Response:
         api.check_token(request, self.token)
-        req = api.parse_request(await api.read_json(request))
-        body = api.build_constraint(req, self.agent.graph, self.agent.clock.now())
-        key = self._operator_emit(body)
+        data = await api.read_json(request)
+        with self._timed("http"):
+            req = api.parse_request(data)
+            body = api.build_constraint(req, self.agent.graph, self.agent.clock.now())
+            key = self._operator_emit(body)
         return web.json_response({"id": body.id, "key": key}, status=201)
 
     async def _switch(self, request: web.Request) -> web.Response:
@@ -412,9 +420,10 @@ class Console:
         action = request.match_info["action"]
         if action not in ("enable", "disable"):
             raise api.ApiError(404, f"no action {action!r}: enable or disable")
-        body = api.switch_message(self.agent.graph, request.match_info["cid"],
-                                  action == "enable")
-        key = self._operator_emit(body)
+        with self._timed("http"):
+            body = api.switch_message(self.agent.graph, request.match_info["cid"],
+                                      action == "enable")
+            key = self._operator_emit(body)
         return web.json_response({"constraint": body.constraint, "enabled": body.enabled,
                                   "revision": body.revision, "key": key})
 
@@ -439,20 +448,23 @@ class Console:
         if channel not in ("rgb", "r", "g", "b"):
             raise api.ApiError(422, f"channel must be rgb, r, g or b, got {channel[:20]!r}",
                                "channel")
-        data = map_reply(self._gmap(), {"channel": channel, "format": "png"})
+        with self._timed("http"):
+            data = map_reply(self._gmap(), {"channel": channel, "format": "png"})
         return web.Response(body=data, content_type="image/png", headers={
             "Content-Disposition": f'attachment; filename="map-{channel}.png"'})
 
     async def _map_pgm(self, request: web.Request) -> web.Response:
         from agent.mapbuilder.builder.outputs import map_server_bytes
 
-        pgm, _ = map_server_bytes(self._gmap())
+        with self._timed("http"):
+            pgm, _ = map_server_bytes(self._gmap())
         return web.Response(body=pgm, content_type="image/x-portable-graymap", headers={
             "Content-Disposition": 'attachment; filename="map.pgm"'})
 
     async def _map_yaml(self, request: web.Request) -> web.Response:
         from agent.mapbuilder.builder.outputs import map_server_bytes
 
-        _, yaml = map_server_bytes(self._gmap())
+        with self._timed("http"):
+            _, yaml = map_server_bytes(self._gmap())
         return web.Response(text=yaml, content_type="application/x-yaml", headers={
             "Content-Disposition": 'attachment; filename="map.yaml"'})
