@@ -26,11 +26,11 @@ KEYS = ["wall_s", "realtime_factor", "sensors_finished_at_s", "ate_m", "ate_alig
         "max_pose_disagreement_m", "kbit_per_s_per_robot", "all_agents_complete", "submaps",
         "constraints", "lockdowns", "map_quality", "timings_ms", "recovery", "converged_at_s",
         "robot_seconds", "clock_scale", "traffic", "ate_split", "gps_average_baseline",
-        "surveyed_start"]
+        "surveyed_start", "ate_targets", "disagreement_after_robots", "converged_after_robots_s"]
 
 
 def run(argv: list[str]) -> dict[str, Any]:
-    from agent.runtime.demo import DemoOptions, run_demo
+    from agent.demo.demo import DemoOptions, run_demo
 
     ap = argparse.ArgumentParser(prog="magicmap bench demo")
     ap.add_argument("--scenario", default="small")
@@ -68,8 +68,8 @@ def _f(v: Any, nd: int = 2) -> str:
 
 def markdown(res: dict[str, Any]) -> str:
     lines = [f"Scenario `{res['scenario']}`: GCS + robots as separate processes over loopback "
-             "Zenoh, simulated clock shared by all. Targets from issue 8; paper figures from "
-             "docs/DESIGN.md.", ""]
+             "Zenoh, simulated clock shared by all. Targets from issue 8 (ATE: issue 19); "
+             "paper figures from docs/DESIGN.md.", ""]
     cols = [k for k in ("clean", "dropout", "surveyed start") if k in res]
     lines += ["| figure | " + " | ".join(cols) + " | baseline |",
               "|---|" + "---|" * len(cols) + "---|"]
@@ -84,11 +84,20 @@ def markdown(res: dict[str, Any]) -> str:
     row("robots done with their readings at (clock s)", lambda r: ", ".join(
         _f(v, 0) for v in (r.get("sensors_finished_at_s") or {}).values()),
         "= robot seconds when the machine keeps up")
-    row("ATE vs ground truth (m)", lambda r: _f(r["ate_m"]),
-        "target <= 0.5; paper 0.57 vs imagery")
+    def ate_target(r, key="ate_max_m", ok="ate_ok"):
+        tg = r.get("ate_targets") or {}
+        if tg.get(key) is None:
+            return "-"
+        return f"<= {_f(tg[key])}: {'met' if tg.get(ok) else 'not met'}"
+
+    row("ATE vs ground truth (m)", lambda r: _f(r["ate_m"]), "")
+    row("ATE target (m): 1.1 x what GPS allows; surveyed start 0.05", ate_target,
+        "issue 19 (paper 0.57 vs imagery: the long mission's target)")
     row("ATE without loop closures (m, same run)", lambda r: _f(r["ate_without_loop_closures_m"]),
         "baseline")
     row("ATE after rigid alignment (m)", lambda r: _f(r["ate_aligned_m"], 3), "")
+    row("aligned ATE target (m), GPS-only runs",
+        lambda r: ate_target(r, "aligned_max_m", "aligned_ok"), "issue 19: <= 0.02")
 
     def split(r):
         sp = r.get("ate_split") or {}
@@ -99,8 +108,18 @@ def markdown(res: dict[str, Any]) -> str:
     row("perfect map placed by the mean of all usable GPS fixes (m, same data)",
         lambda r: _f((r.get("gps_average_baseline") or {}).get("ate_m")),
         "what GPS allows")
-    row("largest pose disagreement with master (cm)",
-        lambda r: _f(100 * r["max_pose_disagreement_m"]), "target <= 5")
+    row("largest pose disagreement with master at the stop (cm)",
+        lambda r: _f(100 * r["max_pose_disagreement_m"]),
+        "the stopping rule's: it waits for <= 5")
+
+    def fixed(r):
+        d = r.get("disagreement_after_robots") or {}
+        return f"{_f(100 * d['max_m'])} (at {_f(d['after_robots_s'], 0)} s)" if d else "n/a"
+
+    row("the same measured 30 s of robot time after the robots finished (cm)", fixed,
+        "target <= 5")
+    row("end state reached after the robots finished (robot s)",
+        lambda r: _f(r.get("converged_after_robots_s"), 0), "")
     def until_stop(r):
         t = r.get("traffic") or {}
         v = [x.get("kbit_per_s_until_stop") for a, x in t.items() if a != "gcs"]
@@ -138,7 +157,7 @@ def markdown(res: dict[str, Any]) -> str:
         return f"{o.get('published', 'n/a')} / {o.get('superseded', 'n/a')}"
 
     row("open-submap revisions published / superseded while held, busiest robot", revs,
-        "held 2 s (agent.runtime.agent.OPEN_REVISION_HOLD_S)")
+        "held 2 s (agent.runtime.publish.OPEN_REVISION_HOLD_S)")
 
     def deltas(r):
         d = busiest(r).get("delta_grids") or {}

@@ -15,6 +15,7 @@ every map (seed 0 of each configuration) under ``runs/``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import os
@@ -25,9 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from agent.eval.closures import judge_with_relations
+from agent.eval.closures import judge_closures
+from agent.eval.keyframe_relations import aligned_ate
 from agent.eval.relations import read_relations, relations_error
-from agent.io.corrected import read_corrected
+from agent.io.carmen import read_carmen_arrays
+from agent.io.corrected import clock_offset, read_corrected
 from agent.io.degrade import DEGRADATIONS, degrade
 from agent.replay.carmen_replay import replay_carmen
 from agent.replay.corrected_replay import replay_corrected, score_corrected
@@ -59,7 +62,8 @@ class Job:
     robots: int = 1
 
 
-def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3) -> list[Job]:
+def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3,
+         first_seed: int = 0) -> list[Job]:
     """Every replay of the set, in table order; ``only`` keeps the jobs whose log or name is
     listed (``intel`` keeps the raw Intel log and its variants, ``intel-corrected`` the
     corrected one)."""
@@ -71,18 +75,46 @@ def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3)
     for log in CORRECTED:
         name = f"{log}-corrected"
         out += [Job(name, log, "corrected", level=lv, seed=s) for lv in levels
-                for s in range(seeds)]
+                for s in range(first_seed, first_seed + seeds)]
     if only:
         out = [j for j in out if j.name in only or (j.kind == "raw" and j.log in only)]
     return out
 
 
 def _closure_summary(v) -> dict[str, Any]:
-    return {"closures_accepted": v.accepted, "closures_wrong": v.wrong,
-            "closures_judged": v.judged}
+    split = v.split()
+    out = {"closures_accepted": v.accepted, "closures_wrong": v.wrong,
+           "closures_judged": v.judged,
+           "closures_wrong_relations": split["wrong_relations"],
+           "closures_judged_relations": split["judged_relations"]}
+    if v.judged:
+        wrong = v.wrong_mask()
+        out["closure_err_max_m"] = float(v.trans_err.max())
+        out["closure_err_max_deg"] = float(np.degrees(v.rot_err.max()))
+        out["wrong_closure_errors"] = [[round(float(t), 3), round(float(np.degrees(r)), 2)]
+                                       for t, r in zip(v.trans_err[wrong], v.rot_err[wrong],
+                                                       strict=True)]
+    return out
 
 
-def run_raw(job: Job, profile: str, duration: float | None) -> tuple[dict, ReplayResult]:
+def raw_reference(log: str, cache: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Reference poses for the raw log ``log``: its corrected keyframes (``{log}-corrected``)
+    at the raw scans' stamps (``clock_offset``)."""
+    if log not in cache:
+        root = _datasets_dir()
+        path = root / "carmen_corrected" / f"{log}-corrected.log.gz"
+        if not path.exists():
+            raise FileNotFoundError(f"bench realdata: {path} missing (../shared/datasets/)")
+        corr = read_corrected(path)
+        raw = np.sort(read_carmen_arrays(root / "carmen" / f"{log}.clf.gz")["scan_stamps"])
+        _, idx = clock_offset(raw, corr.logged)
+        ok = idx >= 0
+        cache[log] = (raw[idx[ok]], corr.poses[ok])
+    return cache[log]
+
+
+def run_raw(job: Job, profile: str, duration: float | None, cache: dict
+            ) -> tuple[dict, ReplayResult]:
     root = _datasets_dir()
     path = root / "carmen" / f"{job.log}.clf.gz"
     rel_path = root / "relations" / f"{job.log}.relations"
@@ -99,11 +131,14 @@ def run_raw(job: Job, profile: str, duration: float | None) -> tuple[dict, Repla
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     rel = read_relations(rel_path)
     err = relations_error(rep.result.stamps, rep.result.poses, rel)
-    closures = judge_with_relations(rep.result, rel)
+    ref_stamps, ref_poses = raw_reference(job.log, cache)
+    closures = judge_closures(rep.result, rel, ref_stamps, ref_poses)
     res = rep.result
+    in_slice = ref_stamps <= res.stamps.max() + 1e-3
+    ate = aligned_ate(res.stamps, res.poses, ref_stamps[in_slice], ref_poses[in_slice])
     row = {"trans_err_mean": err.trans_mean, "trans_err_std": err.trans_std,
            "rot_err_mean_deg": err.rot_mean_deg, "rot_err_std_deg": err.rot_std_deg,
-           "relations": err.n, "relations_unmatched": err.unmatched, "ate_aligned_m": None,
+           "relations": err.n, "relations_unmatched": err.unmatched, "ate_aligned_m": ate.rmse,
            **_closure_summary(closures), "joined": len(res.components) == 1,
            "data_s": rep.data_s, "wall_s": wall, "cpu_s": cpu, "scans": res.scans,
            "submaps": len(res.submaps)}
@@ -168,12 +203,15 @@ def thumbnail(res: ReplayResult, size: int = TILE) -> np.ndarray:
     return tile
 
 
-def _write_tile(folder: Path, k: int, name: str, tile: np.ndarray) -> None:
+def _tile_path(folder: Path, name: str) -> Path:
+    return folder / ("".join(c if c.isalnum() or c in "-_" else "_" for c in name) + ".png")
+
+
+def _write_tile(folder: Path, name: str, tile: np.ndarray) -> None:
     from agent.mapbuilder.builder.outputs import encode_png
 
     folder.mkdir(parents=True, exist_ok=True)
-    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
-    (folder / f"{k:02d}_{safe}.png").write_bytes(encode_png(tile))
+    _tile_path(folder, name).write_bytes(encode_png(tile))
 
 
 def contact_sheet(tiles: list[np.ndarray], columns: int = 6) -> np.ndarray:
@@ -187,12 +225,47 @@ def contact_sheet(tiles: list[np.ndarray], columns: int = 6) -> np.ndarray:
     return sheet
 
 
+_CACHE: dict = {}
+"""Per process: the raw logs' reference keyframes and the corrected logs read once."""
+
+
+def _replay_job(job: Job, settings: tuple) -> tuple[dict, np.ndarray | None]:
+    """One replay of the set (in a worker process): its table row and, for seed 0, the
+    contact sheet's tile."""
+    profile, duration, scans, sheet = settings
+    if job.kind == "raw":
+        row, res = run_raw(job, profile, duration, _CACHE.setdefault("raw", {}))
+    else:
+        row, res = run_corrected(job, profile, scans, _CACHE.setdefault("corrected", {}))
+    cut = (f"first {duration:g} s" if job.kind == "raw" and duration else
+           f"first {scans} keyframes" if job.kind == "corrected" and scans else None)
+    row = {"name": job.name, "level": job.level, "seed": job.seed, "robots": job.robots,
+           "slice": cut, **row, "speed": row["data_s"] / row["wall_s"],
+           "load_avg": os.getloadavg()[0]}
+    return row, (thumbnail(res) if sheet and job.seed == 0 else None)
+
+
+@contextlib.contextmanager
+def _pool(jobs: int):
+    """A process pool of ``jobs`` workers (None for one: everything in this process)."""
+    if jobs <= 1:
+        yield None
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield pool
+
+
 def run(argv: list[str]) -> dict[str, Any]:
     ap = argparse.ArgumentParser(prog="bench realdata")
     ap.add_argument("--only", default=None,
                     help="comma-separated logs to run (intel, aces, orebro-corrected, "
                          "intel/drop_half, ...); default all")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per corrected log and level")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="corrected logs use seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--levels", default=",".join(LEVELS))
     ap.add_argument("--profile", default="carmen")
     ap.add_argument("--scans", type=int, default=None,
@@ -203,49 +276,38 @@ def run(argv: list[str]) -> dict[str, Any]:
     ap.add_argument("--sheet", type=Path, default=Path("runs/realdata/contact_sheet.png"))
     ap.add_argument("--rows", type=Path, default=None,
                     help="also append each replay's row to this JSON-lines file as it ends")
-    ap.add_argument("--from", dest="from_json", type=Path, default=None,
-                    help="record the output of an earlier `bench realdata --json` run instead "
-                         "of replaying here")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                    help="replays run side by side, one process each (default: one per core)")
     a = ap.parse_args(argv)
-    if a.from_json is not None:
-        import json
-
-        text = a.from_json.read_text()
-        return json.loads(text[text.index("{"):])
     only = a.only.split(",") if a.only else None
     levels = a.levels.split(",")
     for lv in levels:
         if lv not in LEVELS:
             raise SystemExit(f"bench realdata: unknown level {lv!r}; have {LEVELS}")
-    todo = jobs(only, a.seeds, levels)
+    todo = jobs(only, a.seeds, levels, first_seed=a.first_seed)
     if not todo:
         raise SystemExit(f"bench realdata: --only {a.only} selects nothing")
     logs, tiles, names = [], [], []
-    cache: dict = {}
-    for job in todo:
-        if job.kind == "raw":
-            row, res = run_raw(job, a.profile, a.duration)
-        else:
-            row, res = run_corrected(job, a.profile, a.scans, cache)
-        row = {"name": job.name, "level": job.level, "seed": job.seed, "robots": job.robots,
-               **row, "speed": row["data_s"] / row["wall_s"],
-               "load_avg": os.getloadavg()[0]}
-        logs.append(row)
-        if a.rows is not None:
-            import json
+    settings = (a.profile, a.duration, a.scans, not a.no_sheet)
+    with _pool(a.jobs) as pool:
+        results = (pool.map(_replay_job, todo, [settings] * len(todo)) if pool is not None
+                   else (_replay_job(job, settings) for job in todo))
+        for job, (row, tile) in zip(todo, results, strict=True):
+            logs.append(row)
+            if a.rows is not None:
+                import json
 
-            a.rows.parent.mkdir(parents=True, exist_ok=True)
-            with a.rows.open("a") as f:
-                f.write(json.dumps(row, default=float) + "\n")
-        print(f"realdata: {job.name} {job.level or ''} seed {job.seed}: "
-              f"{row['trans_err_mean']:.4f} m {row['rot_err_mean_deg']:.3f} deg, closures "
-              f"{row['closures_accepted']} ({row['closures_wrong']} wrong), "
-              f"{row['speed']:.1f}x", file=sys.stderr, flush=True)
-        if not a.no_sheet and job.seed == 0:
-            tiles.append(thumbnail(res))
-            names.append(f"{job.name} {job.level or ''}".strip())
-            _write_tile(a.sheet.parent / "tiles", len(tiles), names[-1], tiles[-1])
-        del res
+                a.rows.parent.mkdir(parents=True, exist_ok=True)
+                with a.rows.open("a") as f:
+                    f.write(json.dumps(row, default=float) + "\n")
+            print(f"realdata: {job.name} {job.level or ''} seed {job.seed}: "
+                  f"{row['trans_err_mean']:.4f} m {row['rot_err_mean_deg']:.3f} deg, closures "
+                  f"{row['closures_accepted']} ({row['closures_wrong']} wrong), "
+                  f"{row['speed']:.1f}x", file=sys.stderr, flush=True)
+            if tile is not None:
+                tiles.append(tile)
+                names.append(f"{job.name} {job.level or ''}".strip())
+                _write_tile(a.sheet.parent / "tiles", names[-1], tiles[-1])
     sheet = None
     if tiles:
         from agent.mapbuilder.builder.outputs import encode_png
@@ -255,7 +317,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         sheet = str(a.sheet)
     return {"machine": machine(), "profile": a.profile, "seeds": a.seeds, "levels": levels,
             "scans": a.scans, "duration": a.duration, "logs": logs, "sheet": sheet,
-            "sheet_tiles": names, "command": "magicmap bench realdata " + " ".join(argv)}
+            "sheet_tiles": names, "jobs": a.jobs}
 
 
 def _f(v, fmt: str) -> str:
@@ -264,19 +326,25 @@ def _f(v, fmt: str) -> str:
 
 def markdown(result: dict[str, Any]) -> str:
     lines = [
-        f"Command: `{result['command'].strip()}`; profile `{result['profile']}` for every "
-        f"log; machine: {result['machine']} (shared; `load` = 1-minute load average after the "
-        "replay). Corrected logs: relations = neighbour and loop pairs of the corrected poses "
+        f"Profile `{result['profile']}` for every log, {result.get('jobs', 1)} replays side "
+        "by side (one process each; `load` = 1-minute load average after the replay). "
+        "Corrected logs: relations = neighbour and loop pairs of the corrected poses "
         "(loop pairs in brackets), ATE = rmse after the best rigid alignment, x real time "
         "against the logged or nominal clock (docs/replay.md). Raw logs: the Kümmerle "
-        "relations; a closure no relation spans is not judged (judged in brackets). Wrong = "
-        "more than 0.3 m or 3 deg from the reference.",
+        "relations; ATE and the closures no relation spans against the corrected keyframes "
+        "of the same run (`carmen_corrected/`, on the raw clock; those keyframes are "
+        "themselves 0.040 m / 0.66 deg from Intel's relations, so a closure they call wrong "
+        "may not be), closures judged in brackets, wrong ones as judged by the relations "
+        "in brackets. Wrong = more than 0.3 m or 3 deg from the reference.",
         "",
     ]
-    if result.get("scans"):
-        lines += [f"Slices: the first {result['scans']} keyframes of each corrected log.", ""]
-    if result.get("duration"):
-        lines += [f"Slices: the first {result['duration']} s of each raw log.", ""]
+    loads = [r["load_avg"] for r in result["logs"]]
+    if loads and max(loads) > 3:
+        lines += [f"The machine's load average was {min(loads):.1f}-{max(loads):.1f} during "
+                  "these replays (2 cores shared by several engineers): the x real time "
+                  "figures are those of a crowded machine, not of the code; the CPU figure "
+                  "(data seconds per CPU second of the replay's process) is the one that does "
+                  "not depend on the others' load.", ""]
     groups: dict[str, list[dict]] = {}
     for r in result["logs"]:
         log = r["name"].split("/")[0]
@@ -284,18 +352,21 @@ def markdown(result: dict[str, Any]) -> str:
     for log, rows in groups.items():
         lines += [f"### {log}", "",
                   "| replay | level | seed | robots | trans. (m) | rot. (deg) | relations | "
-                  "ATE (m) | closures (judged) | wrong | joined | x real time | load |",
+                  "ATE (m) | closures (judged) | wrong | joined | x real time (wall / CPU) "
+                  "| load |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             rel = f"{r['relations']}" + (f" ({r['relations_loops']})" if "relations_loops" in r
                                          else "")
             lines.append(
-                f"| {r['name']} | {r['level'] or '-'} | {r['seed']} | {r['robots']} "
+                f"| {r['name']}{' (' + r['slice'] + ')' if r.get('slice') else ''} "
+                f"| {r['level'] or '-'} | {r['seed']} | {r['robots']} "
                 f"| {_f(r['trans_err_mean'], '.4f')} ± {_f(r['trans_err_std'], '.4f')} "
                 f"| {_f(r['rot_err_mean_deg'], '.3f')} ± {_f(r['rot_err_std_deg'], '.3f')} "
                 f"| {rel} | {_f(r['ate_aligned_m'], '.3f')} "
-                f"| {r['closures_accepted']} ({r['closures_judged']}) | {r['closures_wrong']} "
-                f"| {'yes' if r['joined'] else 'NO'} | {r['speed']:.1f} | {r['load_avg']:.1f} |")
+                f"| {r['closures_accepted']} ({r['closures_judged']}) | {_wrong(r)} "
+                f"| {'yes' if r['joined'] else 'NO'} | {r['speed']:.1f} / "
+                f"{r['data_s'] / max(r['cpu_s'], 1e-9):.1f} | {r['load_avg']:.1f} |")
         lines.append("")
     lines += _summary(result["logs"])
     if any(not r["joined"] for r in result["logs"]):
@@ -309,6 +380,15 @@ def markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _wrong(r: dict) -> str:
+    """Wrong closures; on raw logs also how many of them the relations judged wrong (the
+    corrected keyframes are a looser reference: docs/replay.md)."""
+    if r["name"].endswith("-corrected") or "closures_wrong_relations" not in r:
+        return str(r["closures_wrong"])
+    return (f"{r['closures_wrong']} ({r['closures_wrong_relations']} of "
+            f"{r['closures_judged_relations']} by relations)")
+
+
 def _summary(logs: list[dict]) -> list[str]:
     """Corrected logs: mean over seeds per log and level."""
     rows: dict[tuple[str, str], list[dict]] = {}
@@ -319,12 +399,12 @@ def _summary(logs: list[dict]) -> list[str]:
         return []
     out = ["### corrected logs, mean over seeds", "",
            "| log | level | seeds | trans. (m) | rot. (deg) | ATE (m) | wrong closures "
-           "(of accepted) | x real time |", "|---|---|---|---|---|---|---|---|"]
+           "(of accepted) | x real time (CPU) |", "|---|---|---|---|---|---|---|---|"]
     for (name, level), rs in rows.items():
         out.append(
             f"| {name} | {level} | {len(rs)} | {np.mean([r['trans_err_mean'] for r in rs]):.4f} "
             f"| {np.mean([r['rot_err_mean_deg'] for r in rs]):.3f} "
             f"| {np.mean([r['ate_aligned_m'] for r in rs]):.3f} "
             f"| {sum(r['closures_wrong'] for r in rs)} ({sum(r['closures_accepted'] for r in rs)}) "
-            f"| {np.mean([r['speed'] for r in rs]):.1f} |")
+            f"| {np.mean([r['data_s'] / max(r['cpu_s'], 1e-9) for r in rs]):.1f} |")
     return out

@@ -49,6 +49,41 @@ def run(args: argparse.Namespace) -> int:
 
         print(dump_config(cfg))
         return 0
+    busy = busy_ports(cfg)
+    if busy:
+        print(f"magicmap agent {cfg.agent.id}: cannot listen ({args.config}):\n{busy}",
+              file=sys.stderr)
+        return 2
     from agent.runtime import run_agent
+    from agent.store import StoreError
+    from agent.transport import TransportError
 
-    return run_agent(cfg)
+    try:
+        return run_agent(cfg)
+    except (TransportError, StoreError) as err:
+        # a listener taken in the moment since the check above still names its holder
+        hint = ("\n  (client mode: is a router running at "
+                f"{', '.join(cfg.zenoh.connect)}? `magicmap router --config ...`)"
+                if cfg.zenoh.mode == "client" and isinstance(err, TransportError) else "")
+        print(f"magicmap agent {cfg.agent.id}: {err}{hint}\n{busy_ports(cfg)}".rstrip(),
+              file=sys.stderr)
+        return 1
+
+
+def busy_ports(cfg) -> str:
+    """One line per listen endpoint of ``cfg`` (an agent's or a router's config) that another
+    process holds, naming it (pid, the agent's config), or '' when every one is free."""
+    from agent.port_holders import busy_endpoints
+
+    listen = list(cfg.listen) if hasattr(cfg, "listen") else listen_endpoints(cfg)
+    lines = []
+    for ep, holder in busy_endpoints(list(listen)):
+        who = holder.describe() if holder else "its port is in use (holder not found)"
+        lines.append(f"  listen {ep}: {who}")
+    return "\n".join(lines)
+
+
+def listen_endpoints(cfg) -> list[str]:
+    """Every TCP endpoint an agent's config listens on: Zenoh's, and its web console's."""
+    web = getattr(getattr(cfg, "web", None), "listen", None)
+    return [*cfg.zenoh.listen, *([f"tcp/{web}"] if web else [])]

@@ -19,6 +19,7 @@ from agent.transport import MessageClass
 from protocol import registry
 from protocol.messages import (
     Constraint,
+    ConstraintSwitch,
     Lockdown,
     Message,
     RobotPose,
@@ -28,10 +29,8 @@ from protocol.messages import (
 )
 from protocol.submap import Submap, SubmapId
 
-#: zstd level for grids: the radio, not the CPU, is what a robot runs short of. Measured on the
-#: 74 closed grids of a small-scenario demo (301 x 286 cells, both channels): level 3 6.6 kB
-#: in 0.5 ms, 9 5.4 kB in 2 ms, 15 4.5 kB in 16 ms, 19 4.5 kB in 74 ms. A grid is encoded
-#: every few seconds per robot, so 16 ms is ~0.5% of a core for 15% less to send.
+#: zstd level for grids: the radio, not the CPU, is what a robot runs short of (levels
+#: compared in docs/BENCHMARKS.md, "choices")
 GRID_ZSTD_LEVEL = 15
 
 
@@ -131,9 +130,15 @@ def _apply_lockdown(graph: FleetGraph, body: Lockdown) -> bool:
     return graph.apply_lockdown(body.id, np.asarray(body.pose), body.epoch)
 
 
+def _apply_switch(graph: FleetGraph, body: ConstraintSwitch) -> bool:
+    """An operator turns a constraint off or back on (``FleetGraph.switch``)."""
+    return graph.switch(body.constraint, body.enabled, body.revision)
+
+
 #: the receiver's apply steps, by the name the registry's ``apply`` column gives
 APPLY_STEPS: dict[str, Callable[[FleetGraph, Any], bool]] = {
     "submap": _apply_submap, "constraint": _apply_constraint, "lockdown": _apply_lockdown,
+    "switch": _apply_switch,
 }
 
 

@@ -33,8 +33,9 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
         struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
 
-def encode_png(image: NDArray[np.uint8]) -> bytes:
-    """PNG bytes of a ``(h, w)`` grey or ``(h, w, 3)`` RGB uint8 image (first row on top)."""
+def encode_png(image: NDArray[np.uint8], level: int = 6) -> bytes:
+    """PNG bytes of a ``(h, w)`` grey or ``(h, w, 3)`` RGB uint8 image (first row on top);
+    ``level``: zlib's, 1 (fastest) to 9."""
     if image.dtype != np.uint8 or image.ndim not in (2, 3) or \
             (image.ndim == 3 and image.shape[2] != 3) or image.size == 0:
         raise ValueError(f"encode_png: need a non-empty (h, w) or (h, w, 3) uint8 image, got "
@@ -45,7 +46,7 @@ def encode_png(image: NDArray[np.uint8]) -> bytes:
     raw = np.concatenate([np.zeros((h, 1), np.uint8), rows], axis=1)  # filter 0 per row
     ihdr = struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0)
     return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + \
-        _chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + _chunk(b"IEND", b"")
+        _chunk(b"IDAT", zlib.compress(raw.tobytes(), level)) + _chunk(b"IEND", b"")
 
 
 def decode_png(data: bytes) -> NDArray[np.uint8]:
@@ -149,21 +150,18 @@ def write_png(gmap: GlobalMap, path: str | Path,
 
 
 # ----------------------------------------------------------------------------- ROS map_server
-def write_map_server(gmap: GlobalMap, path: str | Path) -> tuple[Path, Path]:
-    """Write ``<path>.pgm`` and ``<path>.yaml`` as ROS ``map_saver`` does (trinary values
-    0 / 254 / 205, ``occupied_thresh`` 0.65, ``free_thresh`` 0.196, origin = lower-left cell)."""
-    base = Path(path)
-    if base.suffix in (".pgm", ".yaml"):
-        base = base.with_suffix("")
-    pgm, yaml = base.with_suffix(".pgm"), base.with_suffix(".yaml")
+def map_server_bytes(gmap: GlobalMap, image_name: str = "map.pgm") -> tuple[bytes, str]:
+    """The PGM bytes and YAML text ROS ``map_saver`` would write for ``gmap`` (trinary values
+    0 / 254 / 205, ``occupied_thresh`` 0.65, ``free_thresh`` 0.196, origin = lower-left cell);
+    the YAML names the image ``image_name``."""
     pix = np.full(gmap.shape, PGM_UNKNOWN, dtype=np.uint8)
     pix[gmap.r < FREE_THRESHOLD] = PGM_FREE
     pix[gmap.r > OCCUPIED_THRESHOLD] = PGM_OCCUPIED
     h, w = gmap.shape
-    pgm.write_bytes(f"P5\n# magicmap global map, {gmap.resolution} m/cell\n{w} {h}\n255\n"
-                    .encode("ascii") + pix[::-1].tobytes())
-    yaml.write_text(
-        f"image: {pgm.name}\n"
+    pgm = (f"P5\n# magicmap global map, {gmap.resolution} m/cell\n{w} {h}\n255\n"
+           .encode("ascii") + pix[::-1].tobytes())
+    yaml = (
+        f"image: {image_name}\n"
         f"mode: trinary\n"
         f"resolution: {gmap.resolution!r}\n"
         f"origin: [{gmap.origin[0]!r}, {gmap.origin[1]!r}, 0.0]\n"
@@ -171,6 +169,19 @@ def write_map_server(gmap: GlobalMap, path: str | Path) -> tuple[Path, Path]:
         f"occupied_thresh: {OCCUPIED_THRESH}\n"
         f"free_thresh: {FREE_THRESH}\n"
     )
+    return pgm, yaml
+
+
+def write_map_server(gmap: GlobalMap, path: str | Path) -> tuple[Path, Path]:
+    """Write ``<path>.pgm`` and ``<path>.yaml`` as ROS ``map_saver`` does
+    (see :func:`map_server_bytes`)."""
+    base = Path(path)
+    if base.suffix in (".pgm", ".yaml"):
+        base = base.with_suffix("")
+    pgm, yaml = base.with_suffix(".pgm"), base.with_suffix(".yaml")
+    pgm_bytes, yaml_text = map_server_bytes(gmap, pgm.name)
+    pgm.write_bytes(pgm_bytes)
+    yaml.write_text(yaml_text)
     return pgm, yaml
 
 
