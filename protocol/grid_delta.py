@@ -12,7 +12,8 @@ The rule (see ``docs/protocol.md``, "Delta grids"):
 - the dictionaries are the base revision's occupancy and vertical channels *re-cut to the new
   revision's grid* (a submap's grid grows as the robot maps: the base is shifted by the
   integral cell offset between the origins and padded with unknown / zero), the occupancy
-  packed like the new one's (``trinary2`` or ``raw``), so equal cells sit at equal offsets;
+  packed like the new one's (``trinary2`` or ``raw``; a ``trinary-ctx`` grid's delta carries
+  ``trinary2`` content and is re-sorted when resolved), so equal cells sit at equal offsets;
 - the delta carries :class:`~protocol.messages.GridBase`: the base revision, a hash of the two
   dictionaries (a receiver holding another grid under that revision number refuses before
   decompressing), the zstd level of the full grid and the sender's tag over the full grid's
@@ -33,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
+from protocol import trinary_ctx
 from protocol.channels import (
     GridError,
     _decompress_channel,
@@ -95,7 +97,7 @@ def dictionaries(base: Submap, grid: SubmapGrid) -> tuple[bytes, bytes] | None:
     ver = recut(base.vertical, base.origin, grid.origin, grid.resolution, shape, 0)
     if occ is None or ver is None:
         return None
-    occ_dict = pack_trinary(occ) if grid.packing == "trinary2" else None
+    occ_dict = pack_trinary(occ) if grid.packing != "raw" else None
     return (occ_dict if occ_dict is not None else occ.tobytes()), ver.tobytes()
 
 
@@ -118,7 +120,7 @@ def make_delta(full: SubmapGrid, base: Submap, level: int) -> SubmapGrid | None:
     if dicts is None:
         return None
     occ_dict, ver_dict = dicts
-    if full.packing == "trinary2":
+    if full.packing != "raw":  # trinary2, or trinary-ctx: its delta carries trinary2 content
         occ_raw = pack_trinary(full.occupancy_array())
         if occ_raw is None:  # cannot happen for a trinary2 grid; be safe, send it full
             return None
@@ -159,7 +161,11 @@ def resolve(delta: SubmapGrid, base: Submap | None) -> SubmapGrid:
     except GridError as exc:
         raise DeltaError("grid", f"{where}: {exc}") from None
     # the sender's full frames, rebuilt: same bytes, same level, same zstd parameters
-    occ_frame = compress_bytes(occ_raw.tobytes(), ref.level)
+    if delta.packing == "trinary-ctx":
+        occ_frame = trinary_ctx.recompress(occ_raw.tobytes(), delta.height, delta.width,
+                                           ref.level)
+    else:
+        occ_frame = compress_bytes(occ_raw.tobytes(), ref.level)
     fields = delta.model_dump(exclude={"base", "occupancy", "vertical"})
     try:  # validating the rebuilt grid also refuses a trinary cell code 3
         return SubmapGrid(**fields, occupancy=occ_frame,

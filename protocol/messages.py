@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
-from protocol import keys
+from protocol import keys, trinary_ctx
 from protocol.channels import (
     ZSTD_LEVEL,
     GridError,
@@ -204,7 +204,7 @@ class SubmapGrid(Message):
     origin: Point
     occupancy: Annotated[bytes, Field(max_length=MAX_CHANNEL_BYTES)]
     vertical: Annotated[bytes, Field(max_length=MAX_CHANNEL_BYTES)]
-    packing: Literal["raw", "trinary2"] = "raw"
+    packing: Literal["raw", "trinary2", "trinary-ctx"] = "raw"
     base: GridBase | None = None
 
     _r: NDArray[np.uint8] | None = PrivateAttr(default=None)
@@ -218,7 +218,9 @@ class SubmapGrid(Message):
             _check_declared(self.occupancy, self.occupancy_bytes, "occupancy")
             _check_declared(self.vertical, n, "vertical")
             return self
-        if self.packing == "trinary2":
+        if self.packing == "trinary-ctx":
+            self._r = trinary_ctx.decode(self.occupancy, self.height, self.width)
+        elif self.packing == "trinary2":
             packed = _decompress_channel(self.occupancy, (n + 3) // 4, "occupancy")
             self._r = unpack_trinary(packed, n, "occupancy").reshape(shape)
         else:
@@ -247,9 +249,12 @@ class SubmapGrid(Message):
 
     @property
     def occupancy_bytes(self) -> int:
-        """Bytes the occupancy frame decompresses to (a quarter of the cells when packed)."""
+        """Bytes the occupancy frame decompresses to (a quarter of the cells when packed; a
+        ``trinary-ctx`` delta carries ``trinary2`` content, see :mod:`protocol.grid_delta`)."""
         n = self.width * self.height
-        return (n + 3) // 4 if self.packing == "trinary2" else n
+        if self.packing == "trinary-ctx" and self.base is None:
+            return trinary_ctx.content_bytes(n)
+        return (n + 3) // 4 if self.packing != "raw" else n
 
     def _cells(self, arr: NDArray[np.uint8] | None) -> NDArray[np.uint8]:
         if arr is None:
@@ -267,12 +272,17 @@ class SubmapGrid(Message):
         return self._cells(self._b)
 
     @classmethod
-    def from_submap(cls, submap: Submap, level: int = ZSTD_LEVEL, pack: bool = True
-                    ) -> SubmapGrid:
-        """``pack=False`` always sends the occupancy raw (what older builds wrote)."""
+    def from_submap(cls, submap: Submap, level: int = ZSTD_LEVEL, pack: bool = True,
+                    ctx: bool = True) -> SubmapGrid:
+        """``pack=False`` always sends the occupancy raw (what older builds wrote); ``ctx=False``
+        never uses ``trinary-ctx`` (what builds before it wrote). A trinary grid goes as the
+        smaller of ``trinary-ctx`` and ``trinary2``."""
         h, w = submap.shape
         if pack:
             occupancy, packing = compress_occupancy(submap.occupancy, level)
+            sorted_frame = trinary_ctx.encode(submap.occupancy, level) if ctx else None
+            if sorted_frame is not None and len(sorted_frame) < len(occupancy):
+                occupancy, packing = sorted_frame, "trinary-ctx"
         else:
             occupancy, packing = compress_channel(submap.occupancy, level), "raw"
         return cls(robot=submap.id.robot, seq=submap.id.seq, revision=submap.revision,

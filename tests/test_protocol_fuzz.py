@@ -15,7 +15,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocol import MODELS, REASONS, DecodeError, decode, encode, keys
+from protocol import MODELS, REASONS, DecodeError, decode, encode, keys, trinary_ctx
 from protocol.examples import example_keyed, example_submap
 from protocol.grid_delta import make_delta
 from protocol.messages import SubmapGrid
@@ -33,7 +33,17 @@ def delta_example() -> tuple[str, SubmapGrid]:
     return keys.submap_grid("f", new.id.robot, new.id.seq), delta
 
 
-KEYED = [*example_keyed("f"), delta_example()]
+def ctx_example() -> tuple[str, SubmapGrid]:
+    """A ``trinary-ctx`` grid (cells sorted by context): its decoder draws cells per context."""
+    sm = example_submap()
+    occ = np.where(sm.occupancy == 250, 255, sm.occupancy)
+    occ = np.where((occ != 0) & (occ != 255), 128, occ).astype(np.uint8)
+    grid = SubmapGrid(**{**SubmapGrid.from_submap(sm).model_dump(), "packing": "trinary-ctx",
+                         "occupancy": trinary_ctx.encode(occ, 3)})
+    return keys.submap_grid("f", sm.id.robot, sm.id.seq), grid
+
+
+KEYED = [*example_keyed("f"), delta_example(), ctx_example()]
 KEY_EXPRS = [k for k, _ in KEYED] + [None, "magicmap/f/robots/*/pose", "nonsense"]
 # (key_expr, fleet key used to sign or None, wire bytes)
 SEEDS = [(k, fk, encode(m, "r1", 9, 4.5, key=fk)) for k, m in KEYED for fk in (None, FLEET_KEY)]
