@@ -162,8 +162,11 @@ def resolve(delta: SubmapGrid, base: Submap | None) -> SubmapGrid:
         raise DeltaError("grid", f"{where}: {exc}") from None
     # the sender's full frames, rebuilt: same bytes, same level, same zstd parameters
     if delta.packing == "trinary-ctx":
-        occ_frame = trinary_ctx.recompress(occ_raw.tobytes(), delta.height, delta.width,
-                                           ref.level)
+        try:  # a cell code 3 in the delta's content is refused here
+            occ_frame = trinary_ctx.recompress(occ_raw.tobytes(), delta.height, delta.width,
+                                               ref.level)
+        except GridError as exc:
+            raise DeltaError("grid", f"{where}: {exc}") from None
     else:
         occ_frame = compress_bytes(occ_raw.tobytes(), ref.level)
     fields = delta.model_dump(exclude={"base", "occupancy", "vertical"})

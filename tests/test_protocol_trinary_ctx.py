@@ -13,7 +13,7 @@ from protocol import trinary_ctx
 from protocol.channels import GridError, compress_bytes
 from protocol.envelope import decode, encode, encode_delta, rebuild_full
 from protocol.errors import DecodeError
-from protocol.grid_delta import make_delta, resolve
+from protocol.grid_delta import DeltaError, dictionaries, make_delta, resolve
 from protocol.messages import SubmapGrid
 
 
@@ -58,6 +58,12 @@ def test_a_delta_of_a_ctx_grid_rebuilds_the_stored_envelope(frontend_revisions):
     key = f"magicmap/f/robots/r1/submaps/{new.id.seq}/grid"
     env = decode(encode_delta(stored, delta), key_expr=key)
     assert rebuild_full(env, resolve(env.body, base)) == stored
+    n = new.shape[0] * new.shape[1]
+    bad = delta.model_copy(update={"occupancy": compress_bytes(b"\xff" * ((n + 3) // 4), 15,
+                                                               dictionaries(base, delta)[0])})
+    with pytest.raises(DeltaError, match="code 3") as err:
+        resolve(bad, base)
+    assert err.value.reason == "grid"
 
 
 def test_odd_shapes_round_trip():
