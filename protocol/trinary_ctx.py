@@ -111,27 +111,28 @@ def decode(data: bytes, height: int, width: int, what: str = "occupancy") -> NDA
         raise GridError(f"{what}: trinary cell code 3 at sorted cell {int(np.argmax(sym == 3))}")
     ends = np.cumsum(counts)
     ptr = ends - counts
-    p = np.full((height + 1, width + 2), _UNKNOWN_CODE, dtype=np.int64)
-    ys_all = np.arange(height)
-    for t in range(width + 2 * (height - 1)):
-        lo = max(0, (t - width + 2) // 2)
-        ys = ys_all[lo: min(height - 1, t // 2) + 1]
-        if len(ys) == 0:
-            continue
-        xs = t - 2 * ys
-        r, c = ys + 1, xs + 1
-        k = ((p[r, c - 1] * 3 + p[r - 1, c - 1]) * 3 + p[r - 1, c]) * 3 + p[r - 1, c + 1]
+    w2 = width + 2
+    p = np.full((height + 1) * w2, _UNKNOWN_CODE, dtype=np.int64)  # padded, flat
+    yy, xx = np.indices((height, width))
+    step = (xx + 2 * yy).ravel()
+    order = np.lexsort((yy.ravel(), step))  # cells by wavefront step, then row
+    at = ((yy.ravel() + 1) * w2 + xx.ravel() + 1)[order]  # their flat index in ``p``
+    bounds = np.searchsorted(step[order], np.arange(width + 2 * (height - 1) + 1))
+    offsets = np.array([-1, -w2 - 1, -w2, -w2 + 1])
+    weights = np.array([27, 9, 3, 1])
+    last = n - 1
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        idx = at[a:b]
+        k = p[idx[:, None] + offsets] @ weights
         o = np.argsort(k, kind="stable")
         ks = k[o]
-        src = ptr[ks] + np.arange(len(ks)) - np.searchsorted(ks, ks, side="left")
-        if (src >= ends[ks]).any():
-            raise GridError(f"{what}: a context holds fewer cells than the grid draws from it")
-        vals = np.empty(len(ks), dtype=np.int64)
-        vals[o] = sym[src]
-        p[r, c] = vals
+        src = ptr[ks] + np.arange(b - a) - np.searchsorted(ks, ks, side="left")
+        p[idx[o]] = sym[np.minimum(src, last)]
         ptr += np.bincount(k, minlength=CONTEXTS)
-    # counts add up to n and none was overdrawn, so each was drawn exactly
-    return _remember((bytes(data), height, width), TRINARY_VALUES[p[1:, 1:-1]])
+    if not np.array_equal(ptr, ends):  # an overdrawn context took cells of the next one
+        raise GridError(f"{what}: a context holds fewer cells than the grid draws from it")
+    cells = TRINARY_VALUES[p.reshape(height + 1, w2)[1:, 1:-1]]
+    return _remember((bytes(data), height, width), cells)
 
 
 def recompress(packed2: bytes, height: int, width: int, level: int) -> bytes:
