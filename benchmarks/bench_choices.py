@@ -7,8 +7,8 @@ front-end), each beside the alternative it was chosen over, in the same run:
 - 2-bit trinary packing of the occupancy (``protocol.channels.pack_trinary``) vs raw;
 - delta grids (``protocol.grid_delta``): each revision after the first of a submap as a delta
   against the one before, vs the same revisions in full;
-- occupancy codings (``protocol.trinary_ctx`` chosen), bytes per revision and per known cell,
-  encode / decode ms: ``trinary2`` + zstd (the previous default), ``trinary-ctx``, LZMA on one
+- occupancy codings (``trinary2`` the default), bytes per revision and per known cell,
+  encode / decode ms: ``trinary2`` + zstd, ``trinary-ctx``, LZMA on one
   code a byte (its literal coder is context-modelled), bz2, zstd with a dictionary trained on
   the first half of the revisions (measured on the second half, both rows), and the adaptive
   context-model bound (computed: what an arithmetic coder with the same 81 contexts reaches);
@@ -135,9 +135,10 @@ def _codings(revisions) -> dict[str, Any]:
                       "encode_ms": enc_ms, "decode_ms": dec_ms}
 
     dz = zstandard.ZstdDecompressor()
-    row("trinary2 + zstd (previous)", lambda o: compress_bytes(pack_trinary(o), GRID_ZSTD_LEVEL),
+    row("trinary2 + zstd (the default)",
+        lambda o: compress_bytes(pack_trinary(o), GRID_ZSTD_LEVEL),
         lambda fo: dz.decompress(fo[0]))
-    row("trinary-ctx (chosen)", lambda o: trinary_ctx.encode(o, GRID_ZSTD_LEVEL),
+    row("trinary-ctx (decoded, not sent by default)", lambda o: trinary_ctx.encode(o, GRID_ZSTD_LEVEL),
         lambda fo: trinary_ctx.decode(fo[0], *fo[1].shape))
     row("LZMA2, one code a byte", lambda o: lzma.compress(
         _CODE[o].tobytes(), format=lzma.FORMAT_RAW, filters=_LZMA),
@@ -277,7 +278,7 @@ def markdown(r: dict[str, Any]) -> str:
         f"`FULL` {st['FULL']:.2f} ms per put |",
     ]
     lines += ["", f"Occupancy codings, {r['codings']['known_cells']} known cells in all "
-              "(`protocol.trinary_ctx` chosen):", "",
+              "(`trinary2` the default):", "",
               "| coding | bytes per revision | bits per known cell | encode ms | decode ms |",
               "|---|---|---|---|---|"]
     def ms(v):

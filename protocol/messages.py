@@ -273,10 +273,11 @@ class SubmapGrid(Message):
 
     @classmethod
     def from_submap(cls, submap: Submap, level: int = ZSTD_LEVEL, pack: bool = True,
-                    ctx: bool = True) -> SubmapGrid:
-        """``pack=False`` always sends the occupancy raw (what older builds wrote); ``ctx=False``
-        never uses ``trinary-ctx`` (what builds before it wrote). A trinary grid goes as the
-        smaller of ``trinary-ctx`` and ``trinary2``."""
+                    ctx: bool = False) -> SubmapGrid:
+        """``pack=False`` always sends the occupancy raw (what older builds wrote); ``ctx=True``
+        sends a trinary grid as the smaller of ``trinary-ctx`` and ``trinary2`` (off by
+        default: its decoder costs every receiver far more CPU than the 9 % it saves on the
+        wire, docs/protocol.md "Grid coding")."""
         h, w = submap.shape
         if pack:
             occupancy, packing = compress_occupancy(submap.occupancy, level)

@@ -33,7 +33,7 @@ def frontend_revisions():
 def test_real_grids_round_trip_exactly_and_shrink(frontend_revisions):
     ctx_total = t2_total = 0
     for sm in frontend_revisions:
-        grid = SubmapGrid.from_submap(sm, level=15)
+        grid = SubmapGrid.from_submap(sm, level=15, ctx=True)
         assert grid.packing == "trinary-ctx"
         back = decode(encode(grid, "r1", 1, 0.0)).body
         np.testing.assert_array_equal(back.occupancy_array(), sm.occupancy)
@@ -43,14 +43,14 @@ def test_real_grids_round_trip_exactly_and_shrink(frontend_revisions):
     assert ctx_total < t2_total
 
 
-def test_ctx_false_writes_trinary2(frontend_revisions):
-    assert SubmapGrid.from_submap(frontend_revisions[0], ctx=False).packing == "trinary2"
+def test_the_default_writes_trinary2(frontend_revisions):
+    assert SubmapGrid.from_submap(frontend_revisions[0]).packing == "trinary2"
 
 
 def test_a_delta_of_a_ctx_grid_rebuilds_the_stored_envelope(frontend_revisions):
     pairs = zip(frontend_revisions[:-1], frontend_revisions[1:], strict=True)
     base, new = next((a, b) for a, b in pairs if a.id == b.id and a.revision < b.revision)
-    full = SubmapGrid.from_submap(new, level=15)
+    full = SubmapGrid.from_submap(new, level=15, ctx=True)
     assert full.packing == "trinary-ctx"
     stored = encode(full, "r1", 7, 3.0)
     delta = make_delta(full, base, 15)
