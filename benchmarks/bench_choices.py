@@ -138,7 +138,8 @@ def _codings(revisions) -> dict[str, Any]:
     row("trinary2 + zstd (the default)",
         lambda o: compress_bytes(pack_trinary(o), GRID_ZSTD_LEVEL),
         lambda fo: dz.decompress(fo[0]))
-    row("trinary-ctx (decoded, not sent by default)", lambda o: trinary_ctx.encode(o, GRID_ZSTD_LEVEL),
+    row("trinary-ctx (decoded, not sent by default)",
+        lambda o: trinary_ctx.encode(o, GRID_ZSTD_LEVEL),
         lambda fo: trinary_ctx.decode(fo[0], *fo[1].shape))
     row("LZMA2, one code a byte", lambda o: lzma.compress(
         _CODE[o].tobytes(), format=lzma.FORMAT_RAW, filters=_LZMA),
