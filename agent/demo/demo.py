@@ -53,6 +53,10 @@ class DemoOptions:
     run_dir: Path | None = None
     budget_bps: float = 60_000.0
     settle_s: float = 210.0
+    disagreement_after_s: float | None = DISAGREEMENT_AFTER_S
+    """Robot seconds after the last robot finished at which the disagreement is measured apart
+    from the stopping rule; None = not measured (the fleet stops at its end state, so nothing
+    but mapping is in the traffic figures: the short CI fleet)."""
     """Most clock seconds to wait, after the robots have processed their last readings, for
     every agent to hold every item."""
     wall_limit_s: float = 600.0
@@ -259,6 +263,7 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     converged_at: float | None = None
     all_done_at: float | None = None
     fixed: dict[str, float] | None = None
+    after = opts.disagreement_after_s
     final: FleetState | None = None
     full: dict = {}
     try:
@@ -290,8 +295,8 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     for a in agents:
                         d = obs.digest(a, compact=True, timeout_s=3.0)
                         hashes[a] = d.hash if d is not None else None
-                if fixed is None and all_done_at is not None and \
-                        now >= all_done_at + DISAGREEMENT_AFTER_S:
+                if fixed is None and all_done_at is not None and after is not None and \
+                        now >= all_done_at + after:
                     fixed = _disagreement_now(obs, agents, master, clock, all_done_at)
                 state = FleetState(now, graphs, hashes)
                 history.append(_snapshot(state, master))
@@ -328,8 +333,8 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     break
             if final is None or converged_at is None:
                 final = observe(obs, agents, clock.now(), full=True)
-            if fixed is None and all_done_at is not None:  # converged sooner: wait for it
-                at = all_done_at + DISAGREEMENT_AFTER_S
+            if fixed is None and all_done_at is not None and after is not None:
+                at = all_done_at + after  # converged sooner: wait for it
                 while clock.now() < at and time.time() - wall0 < opts.wall_limit_s:
                     time.sleep(min(POLL_S, max(0.05, clock.to_wall(at - clock.now()))))
                 fixed = _disagreement_now(obs, agents, master, clock, all_done_at)
