@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from agent.geometry import compose, relative
 from agent.mapbuilder.optimizer import (
@@ -110,7 +109,7 @@ def test_relative_covariance_matches_dense_propagation():
 
 
 def test_marginal_covariance_matches_gtsam_marginals():
-    gtsam = pytest.importorskip("gtsam")
+    import gtsam  # a `test` extra: a missing install fails, never skips
     g = _graph(seed=3)
     fg = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()

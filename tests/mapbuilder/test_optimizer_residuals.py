@@ -14,7 +14,7 @@ def _random_poses(rng, m, spread=np.pi):
 
 
 def test_between_error_is_gtsams_logmap():
-    gtsam = pytest.importorskip("gtsam")  # a `test` extra
+    import gtsam  # a `test` extra: a missing install fails, never skips
     rng = np.random.default_rng(1)
     xi, xj, z = (_random_poses(rng, 40) for _ in range(3))
     err, _, _ = between_linearize(xi.T, xj.T, z.T, jacobians=False)
@@ -28,7 +28,7 @@ def test_between_error_is_gtsams_logmap():
 
 
 def test_prior_error_is_gtsams():
-    gtsam = pytest.importorskip("gtsam")  # a `test` extra
+    import gtsam  # a `test` extra: a missing install fails, never skips
     rng = np.random.default_rng(2)
     x, z = _random_poses(rng, 30), _random_poses(rng, 30)
     err, _ = prior_linearize(x.T, z.T, jacobians=False)

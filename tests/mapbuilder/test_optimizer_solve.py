@@ -11,7 +11,9 @@ from agent.mapbuilder.optimizer import Cauchy, Huber, PoseGraph, SpaOptimizer
 
 def _gtsam():
     """gtsam (a ``test`` extra), imported only by the tests that compare against it."""
-    return pytest.importorskip("gtsam")
+    import gtsam  # a `test` extra: a missing install fails, never skips
+
+    return gtsam
 
 
 ODO = np.diag([50.0, 50.0, 200.0])
