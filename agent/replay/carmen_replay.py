@@ -6,7 +6,7 @@ Reading the log, cutting it and scoring the result are here; the mapping itself 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,21 +46,41 @@ def replay_carmen(path: str | Path, robots: int = 1, profile: ReplayProfile | st
         raise ValueError(f"replay: --robots must be >= 1, got {robots}")
     prof = load_profile(profile) if isinstance(profile, str) else profile
     report = CarmenReport()
-    readings = []
-    first = None
-    for r in read_carmen(path, report):  # stamp order: a slice stops reading at its end
-        if first is None:
-            first = r.stamp
-        if duration is not None and r.stamp >= first + start + duration:
-            break
-        if r.stamp >= first + start:
-            readings.append(r)
+    # stamp order: a slice stops reading at its end
+    readings = time_window(read_carmen(path, report), start, duration)
     if not report.ok:
         raise ValueError(f"replay: {report.summary()}")
     if transform is not None and readings:
         readings = transform(readings)
     if not readings:
         raise ValueError(f"replay: {path} holds no readings (in the chosen time span)")
+    result, data_s, total = run_readings(readings, path, robots, prof, progress)
+    return CarmenReplay(result=result, report=report, data_s=float(data_s), log_scans=total)
+
+
+def time_window(readings: Iterable[SensorReading], start: float, duration: float | None
+                ) -> list[SensorReading]:
+    """The readings of ``[first + start, first + start + duration)`` (all after ``start``
+    without ``duration``), ``first`` being the first reading's stamp; stops reading at the
+    window's end, so ``readings`` must come in stamp order."""
+    out: list[SensorReading] = []
+    first = None
+    for r in readings:
+        if first is None:
+            first = r.stamp
+        if duration is not None and r.stamp >= first + start + duration:
+            break
+        if r.stamp >= first + start:
+            out.append(r)
+    return out
+
+
+def run_readings(readings: list[SensorReading], path: str | Path, robots: int,
+                 profile: ReplayProfile, progress: Callable[[int, int], None] | None
+                 ) -> tuple[ReplayResult, float, int]:
+    """Map a recording's readings as one robot or ``robots`` side by side (consecutive
+    segments, each in its own frame): the result, the data's duration and its laser scans.
+    Raises ValueError when there is no scan."""
     total = sum(isinstance(r, LaserScan) for r in readings)
     if total == 0:
         raise ValueError(f"replay: no laser scans in {path} (in the chosen time span)")
@@ -71,8 +91,7 @@ def replay_carmen(path: str | Path, robots: int = 1, profile: ReplayProfile | st
         segs = split_log(readings, robots, concurrent=True, prefix="r")
         streams = [RobotStream(s.robot, s.readings, s.stamp_offset) for s in segs]
     cb = None if progress is None else (lambda done: progress(done, total))
-    result = ReplayPipeline(prof).run(streams, progress=cb)
-    return CarmenReplay(result=result, report=report, data_s=float(data_s), log_scans=total)
+    return ReplayPipeline(profile).run(streams, progress=cb), float(data_s), total
 
 
 def score(replay: CarmenReplay, relations_path: str | Path) -> RelationsResult:

@@ -11,11 +11,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from agent.io.split import split_log
-from agent.replay.pipeline import ReplayPipeline, ReplayResult, RobotStream
+from agent.replay.carmen_replay import run_readings, time_window
+from agent.replay.pipeline import ReplayResult
 from agent.replay.profile import ReplayProfile, load_profile
 from agent.ros2.bags import BagReport, BagTopics, read_bag
-from agent.sensors import LaserScan
 
 
 @dataclass
@@ -37,28 +36,10 @@ def replay_bag(path: str | Path, topics: BagTopics | None = None, robots: int = 
         raise ValueError(f"replay: --robots must be >= 1, got {robots}")
     prof = load_profile(profile) if isinstance(profile, str) else profile
     report = BagReport()
-    readings = []
-    first = None
-    for r in read_bag(path, topics, report):
-        if first is None:
-            first = r.stamp
-        if duration is not None and r.stamp >= first + start + duration:
-            break
-        if r.stamp >= first + start:
-            readings.append(r)
+    readings = time_window(read_bag(path, topics, report), start, duration)
     if not report.ok:
         raise ValueError(f"replay: {report.summary()}")
-    total = sum(isinstance(r, LaserScan) for r in readings)
-    if total == 0:
-        raise ValueError(f"replay: no laser scans in {path} (in the chosen time span)")
-    data_s = readings[-1].stamp - readings[0].stamp
-    if robots == 1:
-        streams = [RobotStream("r1", readings)]
-    else:
-        segs = split_log(readings, robots, concurrent=True, prefix="r")
-        streams = [RobotStream(s.robot, s.readings, s.stamp_offset) for s in segs]
-    cb = None if progress is None else (lambda done: progress(done, total))
-    result = ReplayPipeline(prof).run(streams, progress=cb)
+    result, data_s, total = run_readings(readings, path, robots, prof, progress)
     return BagReplay(result=result, report=report, data_s=float(data_s), log_scans=total)
 
 
