@@ -65,10 +65,7 @@ class TransportOptions(BaseModel):
     @field_validator("listen", "connect")
     @classmethod
     def _endpoints(cls, v: list[str]) -> list[str]:
-        for i, ep in enumerate(v):
-            if "/" not in ep or any(ch.isspace() for ch in ep):
-                raise ValueError(f"endpoint [{i}] {ep!r} is not a locator like tcp/127.0.0.1:7447")
-        return v
+        return check_endpoints(v, "tcp/127.0.0.1:7447")
 
     def zenoh_config(self) -> zenoh.Config:
         conf = zenoh.Config()
@@ -90,3 +87,12 @@ class TransportOptions(BaseModel):
             conf.insert_json5("connect/retry", json.dumps(
                 {"period_init_ms": 500, "period_max_ms": 2000, "period_increase_factor": 2}))
         return conf
+
+
+def check_endpoints(v: list[str], example: str) -> list[str]:
+    """``v`` unchanged if every item looks like a Zenoh locator (``proto/address``, no
+    whitespace); else ValueError naming the first bad one, with ``example`` as a hint."""
+    for i, ep in enumerate(v):
+        if "/" not in ep or any(ch.isspace() for ch in ep):
+            raise ValueError(f"endpoint [{i}] {ep!r} is not a locator like {example}")
+    return v

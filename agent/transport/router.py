@@ -32,6 +32,8 @@ from typing import Any
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from agent.transport.options import check_endpoints
+
 log = logging.getLogger(__name__)
 
 #: wall seconds between checks of which routers and clients this router is linked to (logged
@@ -67,10 +69,7 @@ class RouterOptions(BaseModel):
     @field_validator("listen", "connect")
     @classmethod
     def _endpoints(cls, v: list[str]) -> list[str]:
-        for i, ep in enumerate(v):
-            if "/" not in ep or any(ch.isspace() for ch in ep):
-                raise ValueError(f"endpoint [{i}] {ep!r} is not a locator like tcp/10.1.0.1:7447")
-        return v
+        return check_endpoints(v, "tcp/10.1.0.1:7447")
 
     def zenoh_config(self) -> zenoh.Config:
         conf = zenoh.Config()
