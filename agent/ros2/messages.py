@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.io.beams import exact_angle
 from agent.ros2.types import typestore
 from agent.sensors import Compass, GpsFix, Imu, LaserScan, Odometry
 from protocol.submap import UNKNOWN
@@ -114,7 +115,8 @@ def scan_reading(msg: Any, sensor_pose: tuple[float, float, float]) -> LaserScan
     if not msg.range_max > 0:
         raise ValueError(f"LaserScan range_max {msg.range_max} is not positive")
     return LaserScan(stamp=from_time(msg.header.stamp), ranges=ranges,
-                     angle_min=float(msg.angle_min), angle_increment=float(msg.angle_increment),
+                     angle_min=exact_angle(msg.angle_min),
+                     angle_increment=exact_angle(msg.angle_increment),
                      range_max=float(msg.range_max), range_min=float(msg.range_min),
                      sensor_pose=sensor_pose)
 

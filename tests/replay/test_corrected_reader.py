@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agent.geometry import compose, relative, wrap_angle
-from agent.io.beams import flaser_geometry
+from agent.io.beams import exact_angle, flaser_geometry
 from agent.io.corrected import corrected_readings, no_return_range, read_corrected
 from agent.io.odometry_noise import LEVELS, chain, motion_parts, noise_level, noisy_odometry
 from agent.sensors import LaserScan, Odometry
@@ -28,6 +28,24 @@ def test_beam_geometry_by_count() -> None:
         assert a0 + (n - 1) * inc == pytest.approx(np.pi / 2)  # both ends
     with pytest.raises(ValueError):
         flaser_geometry(1)
+
+
+def test_float32_scan_angles_restored_to_their_geometry() -> None:
+    """sensor_msgs/LaserScan holds float32 angles: the float64 geometry they rounded comes
+    back exactly; any other value is left as it is, and nothing moves by a float32 step."""
+    f32 = lambda v: float(np.float32(v))  # noqa: E731
+    for n in (180, 181, 360, 361):
+        for v in flaser_geometry(n):
+            assert f32(v) != v and exact_angle(f32(v)) == v
+    for v in (np.radians(0.25), np.pi / 512, -3 * np.pi / 4, np.radians(135)):
+        assert exact_angle(f32(v)) == v
+    rng = np.random.default_rng(0)
+    for v in rng.uniform(-np.pi, np.pi, 200):
+        got = exact_angle(f32(v))
+        assert f32(got) == f32(v)                       # never beyond the float32 rounding
+    assert exact_angle(0.0123456) == 0.0123456          # a float64 value is no float32 rounding
+    assert exact_angle(0.0) == 0.0 and np.isnan(exact_angle(float("nan")))
+    assert exact_angle(1e30) == 1e30
 
 
 def test_no_return_value_from_the_readings() -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -83,10 +82,10 @@ def test_bad_message_is_reported_and_reading_goes_on(tmp_path) -> None:
 
 @pytest.mark.slow
 def test_intel_slice_bag_matches_carmen_path(datasets, tmp_path, capsys) -> None:
-    """Intel's first 120 s through ``convert`` to MCAP, replayed: the log's readings, and the
-    relations error of the CARMEN path given the same float32 scan angles (sensor_msgs/
-    LaserScan's type) within the issue's 2 %. The float64 CARMEN path differs by the pipeline's
-    sensitivity to a 4e-8 rad change of the beam angles (docs/ros2.md, measured there)."""
+    """Intel's first 120 s through ``convert`` to MCAP, replayed: the log's readings (the scan
+    angles, float32 in sensor_msgs/LaserScan, restored to the log's float64 geometry by
+    ``agent.io.beams.exact_angle``) and the CARMEN path's relations error within the issue's
+    2 %."""
     log = datasets / "carmen" / "intel.clf.gz"
     rel = datasets / "relations" / "intel.relations"
     bag = tmp_path / "intel"
@@ -105,15 +104,11 @@ def test_intel_slice_bag_matches_carmen_path(datasets, tmp_path, capsys) -> None
         assert type(a) is type(b) and abs(a.stamp - b.stamp) < 1e-6
         if isinstance(a, LaserScan):
             assert np.array_equal(a.ranges, b.ranges) and a.sensor_pose == b.sensor_pose
-            assert b.angle_min == float(np.float32(a.angle_min))
-            assert b.angle_increment == float(np.float32(a.angle_increment))
+            assert b.angle_min == a.angle_min and b.angle_increment == a.angle_increment
         else:
             assert np.allclose(a.pose, b.pose, rtol=0, atol=1e-9)
-    as_ros = [dataclasses.replace(r, angle_min=float(np.float32(r.angle_min)),
-                                  angle_increment=float(np.float32(r.angle_increment)))
-              if isinstance(r, LaserScan) else r for r in direct]
     via_log = score(_Replayed(ReplayPipeline(load_profile("carmen")).run(
-        [RobotStream("r1", as_ros)])), rel)
+        [RobotStream("r1", direct)])), rel)
     rep = replay_bag(bag)
     via_bag = score(rep, rel)
     assert rep.report.ok and via_bag.n == via_log.n >= 30
