@@ -1,8 +1,9 @@
 """ROS 2 interoperability (issue 18): bags, map output and live input, each beside a baseline
 measured in the same run.
 
-- ``bag``: Intel converted to MCAP and replayed, beside the CARMEN path (float64 angles, the
-  baseline) and the CARMEN path given float32 angles (what sensor_msgs/LaserScan carries).
+- ``bag``: Intel converted to MCAP and replayed (its float32 angles restored by
+  ``exact_angle``), beside the CARMEN path (float64 angles, the baseline) and the CARMEN path
+  given the raw float32 angles (the control: how much that rounding alone moves the figures).
 - ``map``: a 200 m x 160 m map at 10 cm (2000 x 1600 cells) published on ``/map``
   (OccupancyGrid conversion, CDR, Zenoh put, tile updates), beside the agent's own raw map
   reply of the same map (``magicmap query map --format raw``); and a subscriber's receipt.
@@ -361,14 +362,14 @@ def markdown(r: dict[str, Any]) -> str:
                   "| path | trans. (m) | rot. (deg) | relations | closures | x real time "
                   "(wall / CPU) |", "|---|---|---|---|---|---|"]
         for key, name in (("carmen", "CARMEN log (baseline, float64 angles)"),
-                          ("bag", "MCAP bag (sensor_msgs/LaserScan: float32 angles)"),
-                          ("carmen_f32", "CARMEN log with float32 angles (control)")):
+                          ("bag", "MCAP bag (float32 angles restored, exact_angle)"),
+                          ("carmen_f32", "CARMEN log with raw float32 angles (control: the sensitivity)")):
             v = b[key]
             lines.append(f"| {name} | {v['trans']:.4f} | {v['rot_deg']:.3f} | {v['relations']} "
                          f"| {v['closures']} | {v['speed_wall']:.1f} / {v['speed_cpu']:.1f} |")
         c, g = b["carmen"], b["bag"]
         lines += ["", f"Bag vs CARMEN path: trans. {100 * (g['trans'] / c['trans'] - 1):+.1f} %,"
                   f" rot. {100 * (g['rot_deg'] / c['rot_deg'] - 1):+.1f} % (computed); bag vs "
-                  f"the float32 control: trans. "
+                  f"the raw float32 control: trans. "
                   f"{100 * (g['trans'] / b['carmen_f32']['trans'] - 1):+.2f} %.", ""]
     return "\n".join(lines)
