@@ -363,7 +363,7 @@ def markdown(r: dict[str, Any]) -> str:
                   "(wall / CPU) |", "|---|---|---|---|---|---|"]
         for key, name in (("carmen", "CARMEN log (baseline, float64 angles)"),
                           ("bag", "MCAP bag (float32 angles restored, exact_angle)"),
-                          ("carmen_f32", "CARMEN log with raw float32 angles (control: the sensitivity)")):
+                          ("carmen_f32", "CARMEN log, raw float32 angles (control)")):
             v = b[key]
             lines.append(f"| {name} | {v['trans']:.4f} | {v['rot_deg']:.3f} | {v['relations']} "
                          f"| {v['closures']} | {v['speed_wall']:.1f} / {v['speed_cpu']:.1f} |")
