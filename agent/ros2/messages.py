@@ -9,6 +9,7 @@ match scans to 1 ms).
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 from typing import Any
 
 import numpy as np
@@ -26,16 +27,20 @@ def _t(name: str) -> Any:
 
 def to_time(stamp: float) -> Any:
     """Float seconds to ``builtin_interfaces/Time`` (rounded to the nanosecond)."""
-    ns = int(round(stamp * 1e9))
+    ns = to_ns(stamp)
     return _t("builtin_interfaces/msg/Time")(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
 def to_ns(stamp: float) -> int:
-    return int(round(stamp * 1e9))
+    """Float seconds to integer nanoseconds, rounded from the float's exact value (``stamp *
+    1e9`` in floats would be up to 128 ns off at today's Unix stamps)."""
+    return round(Fraction(stamp) * 1_000_000_000)
 
 
 def from_time(t: Any) -> float:
-    return float(t.sec) + float(t.nanosec) * 1e-9
+    """``builtin_interfaces/Time`` to float seconds, correctly rounded (integer division), so
+    a float stamp written by :func:`to_time` reads back as the same float."""
+    return (int(t.sec) * 1_000_000_000 + int(t.nanosec)) / 1_000_000_000
 
 
 def header(stamp: float, frame: str) -> Any:

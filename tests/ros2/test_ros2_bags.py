@@ -84,8 +84,8 @@ def test_bad_message_is_reported_and_reading_goes_on(tmp_path) -> None:
 def test_intel_slice_bag_matches_carmen_path(datasets, tmp_path, capsys) -> None:
     """Intel's first 120 s through ``convert`` to MCAP, replayed: the log's readings (the scan
     angles, float32 in sensor_msgs/LaserScan, restored to the log's float64 geometry by
-    ``agent.io.beams.exact_angle``) and the CARMEN path's relations error within the issue's
-    2 %."""
+    ``agent.io.beams.exact_angle``; the stamps, integer nanoseconds, back to the same floats)
+    and so exactly the CARMEN path's relations error (the issue asks within 2 %)."""
     log = datasets / "carmen" / "intel.clf.gz"
     rel = datasets / "relations" / "intel.relations"
     bag = tmp_path / "intel"
@@ -101,7 +101,7 @@ def test_intel_slice_bag_matches_carmen_path(datasets, tmp_path, capsys) -> None
     from_bag = list(read_bag(bag))
     assert len(from_bag) == len(direct)
     for a, b in zip(direct, from_bag, strict=True):
-        assert type(a) is type(b) and abs(a.stamp - b.stamp) < 1e-6
+        assert type(a) is type(b) and a.stamp == b.stamp  # ns in the bag: Unix stamps exact
         if isinstance(a, LaserScan):
             assert np.array_equal(a.ranges, b.ranges) and a.sensor_pose == b.sensor_pose
             assert b.angle_min == a.angle_min and b.angle_increment == a.angle_increment
@@ -112,8 +112,9 @@ def test_intel_slice_bag_matches_carmen_path(datasets, tmp_path, capsys) -> None
     rep = replay_bag(bag)
     via_bag = score(rep, rel)
     assert rep.report.ok and via_bag.n == via_log.n >= 30
-    assert abs(via_bag.trans_mean - via_log.trans_mean) <= 0.02 * via_log.trans_mean
-    assert abs(via_bag.rot_mean_deg - via_log.rot_mean_deg) <= 0.02 * via_log.rot_mean_deg
+    # the same readings (odometry yaw through a quaternion: within 1e-15 rad), the same replay
+    assert via_bag.trans_mean == pytest.approx(via_log.trans_mean, rel=1e-9)
+    assert via_bag.rot_mean_deg == pytest.approx(via_log.rot_mean_deg, rel=1e-9)
     assert via_bag.trans_mean < 0.025  # the CARMEN slice's bound (replay/test_replay_carmen.py)
     assert main(["replay", str(bag), "--relations", str(rel), "--json", "--no-progress"]) == 0
     fig = json.loads(capsys.readouterr().out)
