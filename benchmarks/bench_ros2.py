@@ -61,8 +61,9 @@ def bench_bag(duration: float | None) -> dict[str, Any]:
     from agent.replay.pipeline import ReplayPipeline, RobotStream
     from agent.replay.profile import load_profile
     from agent.ros2.bags import write_bag
+    from agent.ros2.messages import euler, quaternion
     from agent.ros2.replay import replay_bag
-    from agent.sensors import LaserScan
+    from agent.sensors import LaserScan, Odometry
 
     log = _datasets() / "carmen" / "intel.clf.gz"
     rel = _datasets() / "relations" / "intel.relations"
@@ -98,6 +99,18 @@ def bench_bag(duration: float | None) -> dict[str, Any]:
                 self.data_s = readings[-1].stamp - readings[0].stamp
 
         out["carmen_f32"] = scored(_Rep)
+        # the bag's one remaining difference: odometry yaw through a quaternion and back
+        quat = [dataclasses.replace(r, pose=(r.pose[0], r.pose[1],
+                                             euler(quaternion(r.pose[2]))[2]))
+                if isinstance(r, Odometry) else r for r in readings]
+
+        class _RepQuat:
+            def __init__(self) -> None:
+                self.result = ReplayPipeline(load_profile("carmen")).run(
+                    [RobotStream("r1", quat)])
+                self.data_s = readings[-1].stamp - readings[0].stamp
+
+        out["carmen_quat"] = scored(_RepQuat)
     return out
 
 
@@ -363,8 +376,12 @@ def markdown(r: dict[str, Any]) -> str:
                   "(wall / CPU) |", "|---|---|---|---|---|---|"]
         for key, name in (("carmen", "CARMEN log (baseline, float64 angles)"),
                           ("bag", "MCAP bag (float32 angles restored, exact_angle)"),
+                          ("carmen_quat", "CARMEN log, odometry yaw through a quaternion "
+                                          "(control)"),
                           ("carmen_f32", "CARMEN log, raw float32 angles (control)")):
-            v = b[key]
+            v = b.get(key)
+            if v is None:
+                continue
             lines.append(f"| {name} | {v['trans']:.4f} | {v['rot_deg']:.3f} | {v['relations']} "
                          f"| {v['closures']} | {v['speed_wall']:.1f} / {v['speed_cpu']:.1f} |")
         c, g = b["carmen"], b["bag"]
@@ -372,4 +389,12 @@ def markdown(r: dict[str, Any]) -> str:
                   f" rot. {100 * (g['rot_deg'] / c['rot_deg'] - 1):+.1f} % (computed); bag vs "
                   f"the raw float32 control: trans. "
                   f"{100 * (g['trans'] / b['carmen_f32']['trans'] - 1):+.2f} %.", ""]
+        if "carmen_quat" in b:
+            q = b["carmen_quat"]
+            lines += [f"Bag vs the quaternion control (the same readings as the bag, odometry "
+                      f"yaw within 1e-15 rad of the log's): trans. "
+                      f"{100 * (g['trans'] / q['trans'] - 1):+.2f} %, rot. "
+                      f"{100 * (g['rot_deg'] / q['rot_deg'] - 1):+.2f} % (computed): what is "
+                      "left between bag and log is the pipeline's sensitivity to a 1e-15 rad "
+                      "change of the odometry (docs/ros2.md).", ""]
     return "\n".join(lines)
