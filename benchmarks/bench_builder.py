@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from agent.mapbuilder.builder import BuilderOptions, MapBuilder
+from benchmarks.common import hotspot_table, hotspots
 from protocol.submap import Submap, SubmapId
 from tests.support.synthetic_maps import (
     World,
@@ -32,8 +33,8 @@ from tests.support.synthetic_maps import (
 
 PAPER_FULL_MS = 120.0  # 1000 typical submaps on an entry-level GPU (paper, III-D-2)
 PAPER_PHASE2_MS = 87.0
-TARGET_FULL_MS = 300.0
-TARGET_INCREMENTAL_MS = 30.0
+TARGET_FULL_MS = 120.0  # issue 20: the paper's GPU figure, on 2 cores
+TARGET_INCREMENTAL_MS = 10.0  # issue 20
 
 
 def _phase2_world() -> tuple[World, dict[str, np.ndarray], str] | None:
@@ -184,6 +185,17 @@ def run(argv: list[str]) -> dict:
     result["incremental_tiles"] = int(np.median(fused))
     result["moved_submaps"] = len(keys)
 
+    # where the time goes, measured in this run (printed where a target is missed)
+    def full_render() -> None:
+        gpu.invalidate()
+        gpu.render(submaps, poses, window)
+
+    result["profile_full"] = hotspots(full_render)
+    flip = {k: poses[k] + np.array([0.3, 0.2, 0.01]) for k in keys}
+    gpu.render(submaps, poses, window)
+    result["profile_incremental"] = hotspots(lambda: gpu.render(submaps, {**poses, **flip},
+                                                                 window))
+
     # the NumPy reference, same inputs, one full render
     ref = MapBuilder(BuilderOptions(), use_gpu=False)
     ref_map, numpy_ms, numpy_cpu = _timed_cpu(lambda: ref.render(submaps, poses, window))
@@ -212,10 +224,11 @@ def markdown(r: dict) -> str:
          f"{r['full_ms']:.0f} ms",
          f"NumPy reference `numpy_ms` {r['numpy_ms']:.0f} ms "
          f"({r['numpy_ms'] / r['full_ms']:.1f}x the shader's time)",
-         f"target 300 ms on 2 cores; paper {r['paper_full_ms']:.0f} ms on a GPU"),
+         f"target {r['target_full_ms']:.0f} ms on 2 cores (the paper's GPU figure)"),
         (f"`incremental_ms`: {r['moved_submaps']} submaps moved, "
          f"{r['incremental_tiles']} tiles redrawn",
-         f"{r['incremental_ms']:.0f} ms", f"full render {r['full_ms']:.0f} ms", "target 30 ms"),
+         f"{r['incremental_ms']:.0f} ms", f"full render {r['full_ms']:.0f} ms",
+         f"target {r['target_incremental_ms']:.0f} ms"),
         (f"`peak_mb`: 800 m x 800 m area, {b['submaps']} submaps, window "
          f"{b['window_m'][0]:.0f} m x {b['window_m'][1]:.0f} m, "
          f"{b['submaps_in_window']} submaps uploaded",
@@ -248,4 +261,32 @@ traced peak during the render
 and the render's GPU tables and buffers ({b['gpu_transient_mb']:.0f} MiB); that render took
 {b['render_ms']:.0f} ms. The 2 CPU cores are shared with other work (1-minute load average
 {r['load_avg_1m']:.1f} at the end of the run): read the ratios.
-"""
+{_misses(r)}"""
+
+
+def _misses(r: dict) -> str:
+    """Each missed target with this run's profile and the next step (written from the
+    profile of the run that recorded this section; the table shows this run's)."""
+    out = []
+    if r["full_ms"] > r["target_full_ms"]:
+        out += ["", f"**Missed: full render {r['full_ms']:.0f} ms > "
+                f"{r['target_full_ms']:.0f} ms.**",
+                "", hotspot_table(r["profile_full"], "one full render"), "",
+                "Next step: `proxy_func` is wgpu-py's call into the device, where the render "
+                "waits for lavapipe to run the fuse shader on the same 2 cores (about half the "
+                "render); `tile_lists` builds every busy tile's list of submap entries in "
+                "NumPy (about a fifth) and `_pairwise_sums` / `blur_window` are the blur, "
+                "done in NumPy on a CPU adapter. Keep the tile lists between renders and "
+                "rebuild only those of submaps that moved or changed; the shader's share is "
+                "what a real GPU removes (the paper's 120 ms is a GPU's figure; no device was "
+                "lent to measure it)."]
+    if r["incremental_ms"] > r["target_incremental_ms"]:
+        out += ["", f"**Missed: incremental {r['incremental_ms']:.0f} ms > "
+                f"{r['target_incremental_ms']:.0f} ms.**", "",
+                hotspot_table(r["profile_incremental"],
+                              f"one incremental render ({r['moved_submaps']} submaps moved)"),
+                "", "Next step: `ndarray.copy` is the render handing out a copy of the whole "
+                "map's channels (3.2 M cells each) however few tiles changed; hand out the "
+                "redrawn tiles (or a copy-on-write view) instead, then the per-call overhead "
+                "of the wgpu calls (`proxy_func`, wgpu-py's struct building) of one render."]
+    return "\n".join(out) + ("\n" if out else "")

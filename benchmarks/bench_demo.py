@@ -20,6 +20,7 @@ from typing import Any
 from benchmarks.common import machine
 
 ROOT = Path(__file__).resolve().parents[1]
+TARGET_KBIT_PER_S = 5.0  # issue 20: busiest robot, default demo, at equal map quality
 
 KEYS = ["wall_s", "realtime_factor", "sensors_finished_at_s", "ate_m", "ate_aligned_m",
         "ate_without_loop_closures_m",
@@ -127,7 +128,8 @@ def markdown(res: dict[str, Any]) -> str:
         return _f(max(v)) if v else "n/a"
 
     row("traffic, busiest robot (kbit/s per robot second mapped)",
-        lambda r: _f(r["kbit_per_s_per_robot"]), "target <= 10; paper ~10")
+        lambda r: _f(r["kbit_per_s_per_robot"]), f"target <= {TARGET_KBIT_PER_S:.0f} (issue 20); "
+        "paper ~10")
     row("the same bytes per clock second until the agents stopped (kbit/s)", until_stop,
         "earlier definition")
 
@@ -199,4 +201,42 @@ def markdown(res: dict[str, Any]) -> str:
         return ", ".join(_f(x["recovered_after_s"], 1) for x in items) or "-"
 
     row("catch-up after link return (robot s)", rec, "target <= 10")
-    return "\n".join(lines)
+    return "\n".join(lines + _bandwidth(res))
+
+
+def _bandwidth(res: dict[str, Any]) -> list[str]:
+    """The clean run's busiest robot against the bandwidth target: its bytes by key kind (the
+    profile of a missed target) and the next step."""
+    r = res.get("clean")
+    if not r or r.get("kbit_per_s_per_robot") is None:
+        return []
+    rate = float(r["kbit_per_s_per_robot"])
+    if rate <= TARGET_KBIT_PER_S:
+        return ["", f"Bandwidth target met: busiest robot {rate:.2f} kbit/s <= "
+                f"{TARGET_KBIT_PER_S:.0f}."]
+    robots = {a: x for a, x in (r.get("traffic") or {}).items() if a != "gcs"}
+    if not robots:
+        return []
+    name, b = max(robots.items(), key=lambda kv: kv[1].get("kbit_per_s", 0.0))
+    by_kind = b.get("by_kind") or {}
+    total = max(sum(v["bytes"] for v in by_kind.values()), 1)
+    secs = max(float(r.get("robot_seconds") or 0.0), 1e-9)
+    lines = ["", f"**Missed: busiest robot ({name}) {rate:.2f} kbit/s > "
+             f"{TARGET_KBIT_PER_S:.0f} kbit/s** (clean run). Its bytes by key kind, this run:",
+             "", "| kind | kB | kbit/s | share | messages |", "|---|---|---|---|---|"]
+    for kind, v in sorted(by_kind.items(), key=lambda kv: -kv[1]["bytes"])[:8]:
+        lines.append(f"| `{kind}` | {v['bytes'] / 1000:.1f} | {v['bytes'] * 8 / 1000 / secs:.2f} "
+                     f"| {100 * v['bytes'] / total:.0f} % | {v.get('messages', 'n/a')} |")
+    grids = by_kind.get("submap_grid", {}).get("bytes", 0) * 8 / 1000 / secs
+    rest = rate - grids
+    need = TARGET_KBIT_PER_S - rest
+    lines += ["", f"Computed from this run: everything but the grids is {rest:.2f} kbit/s, so "
+              + (f"the grids ({grids:.2f} kbit/s) would have to come down to {need:.2f} kbit/s "
+                 f"({100 * need / max(grids, 1e-9):.0f} % of today's) to reach the target."
+                 if need > 0 else "the other kinds alone are over the target."),
+              "", "Next step: the grids' coding, first: the trinary context coder measured in "
+              "the choices section codes them smaller and is not sent by default for its "
+              "decode time; then fewer open-submap revisions (each closed submap is sent once, "
+              "its open revisions as deltas); then compact fixed-point poses and constraints "
+              "for the rest."]
+    return lines

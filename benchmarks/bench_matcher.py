@@ -19,6 +19,7 @@ Figures, each beside its baseline from the same run:
 from __future__ import annotations
 
 import argparse
+import os
 import time
 import zlib
 from typing import Any
@@ -33,7 +34,7 @@ from agent.mapbuilder.matcher.matcher import SubmapMatcher
 from agent.mapbuilder.matcher.options import MatcherOptions
 from agent.mapbuilder.matcher.prior import index_graph, relative_pose_prior
 from agent.mapbuilder.matcher.validation import MatchValidator, RejectionCounts
-from benchmarks.common import machine, median_time
+from benchmarks.common import hotspot_table, hotspots, machine, median_time
 from protocol.submap import UNKNOWN, Submap, SubmapId
 from tests.support.synthetic_scans import (
     World,
@@ -44,6 +45,8 @@ from tests.support.synthetic_scans import (
 
 PAPER_CORRELATIONS_PER_S = 200_000  # NVIDIA 9600 GT (paper III-D-3)
 TARGET_CORRELATIONS_PER_S = 500_000
+TARGET_SHADER_OVER_NUMPY = 2.0  # issue 20: the shader at least twice the NumPy path
+TARGET_FULL_WINDOW_MS = 5.0  # issue 20: one exhaustive full-window correlation
 ODOM_SIGMA = (0.03, 0.03, np.radians(0.3))
 GPS_SIGMA = (1.0, 1.0, np.radians(3.0))
 
@@ -217,16 +220,21 @@ def run(argv: list[str]) -> dict[str, Any]:
     correlate_numpy(problem)
     if gpu is not None:
         assert np.array_equal(gpu.correlate(problem), correlate_numpy(problem))
+    cpu_numpy_all, cpu_gpu_all = [], []  # process CPU time: lavapipe's threads included
     for _ in range(max(args.repeats, 1)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         correlate_numpy(problem)
         t_numpy_all.append(time.perf_counter() - t0)
+        cpu_numpy_all.append(time.process_time() - c0)
         if gpu is not None:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             gpu.correlate(problem)
             t_gpu_all.append(time.perf_counter() - t0)
+            cpu_gpu_all.append(time.process_time() - c0)
     t_numpy = float(np.median(t_numpy_all))
     t_gpu = float(np.median(t_gpu_all)) if t_gpu_all else None
+    profile_gpu = hotspots(lambda: gpu.correlate(problem)) if gpu is not None else None
+    profile_numpy = hotspots(lambda: correlate_numpy(problem))
     bb_times, bb_fraction = [], []
     for a, b, _ in all_pairs[:10]:  # branch and bound on ten pairs, 3 repeats each
         pts = source_points(subs[b], options.occupied_threshold, options.max_points)
@@ -262,6 +270,12 @@ def run(argv: list[str]) -> dict[str, Any]:
         "target_correlations_per_s": TARGET_CORRELATIONS_PER_S,
         "exhaustive_gpu_ms": 1e3 * t_gpu if t_gpu else None,
         "exhaustive_numpy_ms": 1e3 * t_numpy,
+        "profile_gpu": profile_gpu, "profile_numpy": profile_numpy,
+        "exhaustive_gpu_cpu_ms": 1e3 * float(np.median(cpu_gpu_all)) if cpu_gpu_all else None,
+        "exhaustive_numpy_cpu_ms": 1e3 * float(np.median(cpu_numpy_all)),
+        "cores": os.cpu_count(),
+        "target_shader_over_numpy": TARGET_SHADER_OVER_NUMPY,
+        "target_full_window_ms": TARGET_FULL_WINDOW_MS,
         "match_ms": 1e3 * float(np.median(bb_times)),
         "match_ms_max": 1e3 * float(np.max(bb_times)),
         "full_match_ms": float(np.median([r["match_ms"] for r in rows])),
@@ -318,4 +332,36 @@ def markdown(result: dict[str, Any]) -> str:
         f"{100 * r['median_err_m_accepted']:.1f} cm, {r['median_err_deg_accepted']:.2f} deg. "
         f"Low-overlap pairs (0.2-0.5) in the set: {r['pairs_low_overlap']}.",
     ]
-    return "\n".join(lines)
+    return "\n".join(lines + _misses(r))
+
+
+def _misses(r: dict[str, Any]) -> list[str]:
+    """The shader's targets (issue 20), and where one is missed this run's profiles and the
+    next step."""
+    gpu_ms, np_ms = r["exhaustive_gpu_ms"], r["exhaustive_numpy_ms"]
+    if gpu_ms is None:
+        return ["", "No GPU adapter: the shader's targets were not measured."]
+    ratio = np_ms / gpu_ms
+    lines = ["", f"Shader targets: >= {r['target_shader_over_numpy']:.0f}x the NumPy path "
+             f"(measured {ratio:.2f}x, computed from the medians above), full window <= "
+             f"{r['target_full_window_ms']:.0f} ms (measured {gpu_ms:.0f} ms)."]
+    if ratio >= r["target_shader_over_numpy"] and gpu_ms <= r["target_full_window_ms"]:
+        return lines
+    lines += ["", f"**Missed on {r['device']}.**", "",
+              hotspot_table(r["profile_gpu"], "one WGSL correlation"), "",
+              hotspot_table(r["profile_numpy"], "one NumPy correlation"), "",
+              f"Why, measured: one correlation costs the process "
+              f"{r['exhaustive_gpu_cpu_ms']:.0f} CPU ms through lavapipe (its rasteriser "
+              f"threads included) against {r['exhaustive_numpy_cpu_ms']:.0f} CPU ms through "
+              f"NumPy (one thread). lavapipe runs the shader on the same {r['cores']} cores, so "
+              f"its best wall time is its CPU time over {r['cores']}, "
+              f"{r['exhaustive_gpu_cpu_ms'] / r['cores']:.0f} ms, "
+              f"{np_ms / max(r['exhaustive_gpu_cpu_ms'] / r['cores'], 1e-9):.2f}x the NumPy "
+              "path's wall time at most (computed): "
+              + ("below the target whatever the kernel's schedule, on this machine. "
+                 if np_ms / max(r['exhaustive_gpu_cpu_ms'] / r['cores'], 1e-9)
+                 < r["target_shader_over_numpy"] else "the target is within reach here. ")
+              + "Next step: the kernel's figure on a real GPU, from a device run (none was lent "
+              "to this task); on a CPU the matcher uses branch and bound (`match_ms` above), "
+              "not the exhaustive kernel."]
+    return lines

@@ -22,7 +22,10 @@ from typing import Any
 
 from agent.replay.carmen_replay import replay_carmen, score
 from agent.replay.profile import load_profile
-from benchmarks.common import machine
+from benchmarks.common import hotspot_table, hotspots, machine
+
+TARGET_SPEED = 40.0  # issue 20: data seconds per wall second on the raw logs, 2 cores
+PROFILE_SLICE_S = 300.0  # seconds of Intel replayed under the profiler
 
 PUBLISHED = {
     # dataset: (Cartographer trans, rot deg, GM trans, rot deg, Cartographer data s / wall s)
@@ -84,8 +87,14 @@ def run(argv: list[str]) -> dict[str, Any]:
             runs.append(replay_one(log, 1, a.profile, a.duration, loop_closure=False))
         for n in (int(x) for x in a.robots.split(",")):
             runs.append(replay_one(log, n, a.profile, a.duration))
-    return {"machine": machine(), "profile": a.profile, "duration": a.duration,
-            "published": PUBLISHED, "runs": runs}
+    out = {"machine": machine(), "profile": a.profile, "duration": a.duration,
+           "published": PUBLISHED, "runs": runs, "target_speed": TARGET_SPEED}
+    intel = _datasets_dir() / "carmen" / "intel.clf.gz"
+    if intel.exists():
+        out["profile_slice_s"] = PROFILE_SLICE_S
+        out["hotspots"] = hotspots(lambda: replay_carmen(intel, profile=load_profile(a.profile),
+                                                         duration=PROFILE_SLICE_S), top=8)
+    return out
 
 
 def markdown(result: dict[str, Any]) -> str:
@@ -122,4 +131,41 @@ def markdown(result: dict[str, Any]) -> str:
                   "them is meaningless (it is the parking distance, not a mapping error)."]
     lines += ["", "Scan matching alone (Kümmerle 2009): Intel 0.220 m, Aces 0.173 m. "
               "Cartographer's speed: Intel 15x, Aces 33x real time on 6 cores."]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _speed(result)) + "\n"
+
+
+def _speed(result: dict[str, Any]) -> list[str]:
+    """Where a replay's time goes (stages, then functions), against the speed target."""
+    runs = [r for r in result["runs"] if "missing" not in r and r["loop_closure"]]
+    if not runs:
+        return []
+    lines = ["", f"Speed target: >= {result['target_speed']:.0f}x real time (wall) on the raw "
+             "logs. Where each replay's time went (the pipeline's own stage clocks, share of "
+             "its total):", "", "| log | robots | x real time (wall / CPU) | front-end | "
+             "matching | optimising |", "|---|---|---|---|---|---|"]
+    for r in runs:
+        st = r["stage_s"]
+        total = max(st.get("total", 0.0), 1e-9)
+        lines.append(f"| {r['log']} | {r['robots']} | {r['speed_wall']:.1f} / "
+                     f"{r['speed_cpu']:.1f} | " + " | ".join(
+                         f"{100 * st.get(k, 0.0) / total:.0f} %"
+                         for k in ("frontend", "matching", "optimizing")) + " |")
+    slow = [r for r in runs if r["speed_wall"] < result["target_speed"]]
+    if slow and "hotspots" in result:
+        lines += ["", f"**Missed on {len(slow)} of {len(runs)} replays** (wall; the CPU "
+                  "figure is the one that does not depend on the machine's other load).", "",
+                  hotspot_table(result["hotspots"],
+                                f"Intel's first {result['profile_slice_s']:.0f} s"), "",
+                  "Next step (from this profile): no single hotspot. The front-end (most of "
+                  "the time, the stage table) is the ICP's correspondence queries, residual "
+                  "rows and normal equations, the reference cloud's rebuilds and normals and "
+                  "the grid insertion: some fifteen NumPy calls per scan on a few hundred "
+                  "points each, where per-call overhead is much of the cost, so fewer and "
+                  "larger calls per scan (one correspondence search per two Gauss-Newton "
+                  "steps is already there; the normals and the grid insertion vectorised "
+                  "over a batch of scans) is the first step. The matching share runs on the "
+                  "same core as the front-end: a worker process for it, as the agent's own "
+                  "matching cycle is apart from its front-end, would use the second core. "
+                  "(`c_lexer` / `c_parser` are cffi reading wgpu's C header once, the GPU "
+                  "context the matcher opens.)"]
+    return lines

@@ -74,3 +74,38 @@ def regenerate(root: Path) -> None:
     sections = sorted((root / "docs" / "benchmarks").glob("*.md"))
     text = HEADER + "".join("\n" + p.read_text() for p in sections)
     (root / "docs" / "BENCHMARKS.md").write_text(text)
+
+
+def hotspots(fn: Callable[[], Any], top: int = 6) -> dict[str, Any]:
+    """Run ``fn()`` once under cProfile: its wall seconds and the ``top`` functions by own time
+    (``function``, ``own_s``, ``calls``), the profile a benchmark prints beside a missed
+    target. Time spent in other threads (lavapipe's rasteriser) shows as the Python call that
+    waited for it."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    try:
+        fn()
+    finally:
+        prof.disable()
+    wall = time.perf_counter() - t0
+    stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
+    rows = sorted(((v[2], v[1], k) for k, v in stats.items()), key=lambda t: -t[0])[:top]
+    return {"wall_s": wall, "top": [
+        {"function": f"{Path(k[0]).name}:{k[1]} {k[2]}" if k[0] != "~" else k[2],
+         "own_s": own, "calls": calls} for own, calls, k in rows]}
+
+
+def hotspot_table(profile: dict[str, Any], what: str) -> str:
+    """Markdown table of :func:`hotspots`' result."""
+    wall = profile["wall_s"]
+    lines = [f"Profile of {what} (cProfile, one run, {1e3 * wall:.0f} ms under the profiler; "
+             "own time per function):", "", "| function | own ms | share | calls |",
+             "|---|---|---|---|"]
+    for row in profile["top"]:
+        lines.append(f"| `{row['function']}` | {1e3 * row['own_s']:.1f} | "
+                     f"{100 * row['own_s'] / wall:.0f} % | {row['calls']} |")
+    return "\n".join(lines)
