@@ -135,6 +135,15 @@ grazing angles, so its no-returns are missing data, not proof of free space; 15 
 of free space outside the walls (docs/replay.md, "Missing data")."""
 
 
+REAL_PRIOR_SEARCH = True
+"""Real robots' scans are registered with the lattice search over the prior's uncertainty
+(``RegistrationOptions.prior_search``; the simulator's calibrated odometry and gyro never open
+it): a real robot turns fast on slipping wheels, a slow scanner or a keyframe log puts scans
+0.5-2 m and tens of degrees apart, and from a prior degrees off ICP settles short of the right
+heading. Chosen on the whole development set, both noise levels, two seeds each, and the raw
+Intel and ACES logs (docs/replay.md, "Registration far apart"), not on one log."""
+
+
 def _carmen() -> ReplayProfile:
     slam = LocalSlamOptions()
     return ReplayProfile(
@@ -142,11 +151,14 @@ def _carmen() -> ReplayProfile:
         slam=dataclasses.replace(
             slam, constraint_sigma_floor=REAL_CHAIN_SIGMA_FLOOR,
             ekf=dataclasses.replace(slam.ekf, registration_gate=REAL_REGISTRATION_GATE),
+            registration=dataclasses.replace(slam.registration,
+                                             prior_search=REAL_PRIOR_SEARCH),
             grid=dataclasses.replace(slam.grid,
                                      missing_data_ray_length=REAL_MISSING_DATA_RAY_LENGTH)),
         description="CARMEN laser logs: 180 deg scanner, wheel odometry, no IMU, no GPS, "
-                    "uncalibrated (5 cm chain floor, no EKF gate on registration); front-end "
-                    "and matcher defaults otherwise",
+                    "uncalibrated (5 cm chain floor, no EKF gate on registration, lattice "
+                    "search over the prior's uncertainty); front-end and matcher defaults "
+                    "otherwise",
     )
 
 

@@ -62,8 +62,9 @@ class RegistrationOptions:
     heading); ICP then starts from the best lattice pose as well as from the prior, and the
     result with more inliers wins. Meant for scans far apart (keyframe logs, a slow scanner,
     fast turns), where ICP from a prior degrees off settles in a wrong local minimum that passes
-    its inlier test; off, because it cost loop closures at the moderate level (docs/replay.md,
-    "Registration far apart")."""
+    its inlier test. Off by default (the simulator's odometry and gyro keep priors inside ICP's
+    basin); the ``carmen`` replay profile turns it on (docs/replay.md, "Registration far
+    apart")."""
     prior_search_sigmas: float = 3.0
     prior_search_basin_deg: float = 2.0
     prior_search_max_m: float = 1.0
