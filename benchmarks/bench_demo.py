@@ -218,11 +218,14 @@ def _bandwidth(res: dict[str, Any]) -> list[str]:
     if not robots:
         return []
     name, b = max(robots.items(), key=lambda kv: kv[1].get("kbit_per_s", 0.0))
-    by_kind = b.get("by_kind") or {}
+    # fleet traffic only: the answers to the demo's own polls (observer:) are not the robot's
+    by_kind = {k: v for k, v in (b.get("by_kind") or {}).items()
+               if not k.startswith("observer:")}
     total = max(sum(v["bytes"] for v in by_kind.values()), 1)
     secs = max(float(r.get("robot_seconds") or 0.0), 1e-9)
     lines = ["", f"**Missed: busiest robot ({name}) {rate:.2f} kbit/s > "
-             f"{TARGET_KBIT_PER_S:.0f} kbit/s** (clean run). Its bytes by key kind, this run:",
+             f"{TARGET_KBIT_PER_S:.0f} kbit/s** (clean run). Its fleet bytes by key kind, "
+             "this run (the answers to the demo's own polls left out):",
              "", "| kind | kB | kbit/s | share | messages |", "|---|---|---|---|---|"]
     for kind, v in sorted(by_kind.items(), key=lambda kv: -kv[1]["bytes"])[:8]:
         lines.append(f"| `{kind}` | {v['bytes'] / 1000:.1f} | {v['bytes'] * 8 / 1000 / secs:.2f} "
