@@ -21,6 +21,7 @@ from benchmarks.common import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_KBIT_PER_S = 5.0  # issue 20: busiest robot, default demo, at equal map quality
+SIGNATURE_BYTES = 68  # an envelope's Ed25519 signature with its framing (docs/protocol.md)
 
 KEYS = ["wall_s", "realtime_factor", "sensors_finished_at_s", "ate_m", "ate_aligned_m",
         "ate_without_loop_closures_m",
@@ -231,12 +232,16 @@ def _bandwidth(res: dict[str, Any]) -> list[str]:
         lines.append(f"| `{kind}` | {v['bytes'] / 1000:.1f} | {v['bytes'] * 8 / 1000 / secs:.2f} "
                      f"| {100 * v['bytes'] / total:.0f} % | {v.get('messages', 'n/a')} |")
     grids = by_kind.get("submap_grid", {}).get("bytes", 0) * 8 / 1000 / secs
+    n_msgs = sum(v.get("messages", 0) for v in by_kind.values())
     rest = rate - grids
     need = TARGET_KBIT_PER_S - rest
     lines += ["", f"Computed from this run: everything but the grids is {rest:.2f} kbit/s, so "
               + (f"the grids ({grids:.2f} kbit/s) would have to come down to {need:.2f} kbit/s "
                  f"({100 * need / max(grids, 1e-9):.0f} % of today's) to reach the target."
                  if need > 0 else "the other kinds alone are over the target."),
+              f"The envelopes' signatures are part of every kind: {n_msgs} fleet messages x "
+              f"{SIGNATURE_BYTES} B = {n_msgs * SIGNATURE_BYTES * 8 / 1000 / secs:.2f} kbit/s "
+              "(computed; issue 17).",
               "", "Next step: the grids' coding, first: the trinary context coder measured in "
               "the choices section codes them smaller and is not sent by default for its "
               "decode time; then fewer open-submap revisions (each closed submap is sent once, "
