@@ -25,13 +25,14 @@ import numpy as np
 from agent.geometry import compose, relative
 from agent.io.posegraph_files import read_posegraph
 from agent.mapbuilder.optimizer import PoseGraph, SpaOptimizer
-from benchmarks.common import machine
+from benchmarks.common import hotspot_table, hotspots, machine
 
 DATASETS = {
     "M3500": "posegraph/vertigo/manhattan/originalDataset/g2o/manhattanOlson3500.g2o",
     "intel": "posegraph/se-sync/intel.g2o",
     "city10000": "posegraph/vertigo/city10000/originalDataset/city10000.g2o",
 }
+TARGET_RATIO = 0.5  # issue 20: our full solve at most half of gtsam LM's wall time
 PAPER_INCREMENTAL_MS = 21.0
 PAPER_INCREMENTAL_FIXED_MS = 5.0
 
@@ -227,6 +228,11 @@ def run(argv: list[str]) -> dict[str, Any]:
             out["datasets"][name] = {"missing": str(path)}
             continue
         out["datasets"][name] = bench_dataset(path, args.repeats)
+        if out["datasets"][name]["time_ratio"] > TARGET_RATIO:  # where the time goes
+            g = read_posegraph(path)
+            g.set_fixed(g.keys()[0])
+            out["datasets"][name]["hotspots"] = hotspots(lambda g=g: SpaOptimizer().optimize(g))
+    out["target_ratio"] = TARGET_RATIO
     inc = bench_incremental(0.0, args.cycles)
     fix = bench_incremental(0.9, args.cycles)
     out["incremental_ms"] = inc["median_ms"]
@@ -277,4 +283,19 @@ def markdown(result: dict[str, Any]) -> str:
         "The paper's figures are from its own hardware (2010); ours from the machine above, "
         "which is shared: CPU time is less affected by other load than wall time.",
     ]
+    target = result.get("target_ratio", TARGET_RATIO)
+    lines += ["", f"Target: ours at most {target:.1f}x gtsam's wall time on each dataset."]
+    for name, d in result["datasets"].items():
+        if "hotspots" not in d:
+            continue
+        lines += ["", f"**Missed on {name}: {d['time_ratio']:.2f}x** (CPU "
+                  f"{d['ours_cpu_s'] / d['gtsam_cpu_s']:.2f}x, computed).", "",
+                  hotspot_table(d["hotspots"], f"one solve of {name}"), "",
+                  "Next step: the numeric LDL^T factorisation of each iteration (`qdldl."
+                  "update`) and the first, symbolic one (`factorize_spd`) are most of a solve "
+                  "(profile of the run that recorded this section; the table is this run's), "
+                  "and both are set by the fill the elimination order leaves: a better "
+                  "fill-reducing ordering than the current one is the first step, then a "
+                  "supernodal Cholesky (CHOLMOD) where it can be installed (gtsam's solve is a "
+                  "multifrontal Cholesky in C++); the assembly is a small share."]
     return "\n".join(lines)
