@@ -292,9 +292,9 @@ def markdown(result: dict[str, Any]) -> str:
                   f"{d['ours_cpu_s'] / d['gtsam_cpu_s']:.2f}x, computed).", "",
                   hotspot_table(d["hotspots"], f"one solve of {name}"), "",
                   "Next step: the numeric LDL^T factorisation of each iteration (`qdldl."
-                  "update`) and the first, symbolic one (`factorize_spd`) are most of a solve "
-                  "(profile of the run that recorded this section; the table is this run's), "
-                  "and both are set by the fill the elimination order leaves: a better "
+                  "update`) and the first, symbolic one (`factorize_spd`) were most of a "
+                  "solve when this was written (2026-12-23), and both are set by the fill "
+                  "the elimination order leaves: a better "
                   "fill-reducing ordering than the current one is the first step, then a "
                   "supernodal Cholesky (CHOLMOD) where it can be installed (gtsam's solve is a "
                   "multifrontal Cholesky in C++); the assembly is a small share."]
