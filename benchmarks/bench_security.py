@@ -40,7 +40,7 @@ def _sender(key: str, msg) -> str:
     p = keys.parse(key)
     if p.kind is keys.Kind.LOCKDOWN:
         return "gcs"
-    if p.kind is keys.Kind.OPERATOR_CONSTRAINT:
+    if p.kind in (keys.Kind.OPERATOR_CONSTRAINT, keys.Kind.OPERATOR_SWITCH):
         return "ops"
     if p.kind is keys.Kind.AGENT_DIGEST:
         return p.agent
