@@ -35,6 +35,7 @@ PAPER_FULL_MS = 120.0  # 1000 typical submaps on an entry-level GPU (paper, III-
 PAPER_PHASE2_MS = 87.0
 TARGET_FULL_MS = 120.0  # issue 20: the paper's GPU figure, on 2 cores
 TARGET_INCREMENTAL_MS = 10.0  # issue 20
+LOOP_SHIFT = np.array([0.3, 0.2, 0.01])  # what a loop closure moves the incremental case's submaps
 
 
 def _phase2_world() -> tuple[World, dict[str, np.ndarray], str] | None:
@@ -174,7 +175,7 @@ def run(argv: list[str]) -> dict:
     for rep in range(max(args.repeats, 2)):
         sign = 1.0 if rep % 2 == 0 else -1.0
         for k in keys:
-            moved[k] = poses[k] + sign * np.array([0.3, 0.2, 0.01])
+            moved[k] = poses[k] + sign * LOOP_SHIFT
         inc_map, ms, cpu = _timed_cpu(lambda: gpu.render(submaps, moved, window))
         incs.append(ms)
         inc_cpu.append(cpu)
@@ -191,7 +192,7 @@ def run(argv: list[str]) -> dict:
         gpu.render(submaps, poses, window)
 
     result["profile_full"] = hotspots(full_render)
-    flip = {k: poses[k] + np.array([0.3, 0.2, 0.01]) for k in keys}
+    flip = {k: poses[k] + LOOP_SHIFT for k in keys}
     gpu.render(submaps, poses, window)
     result["profile_incremental"] = hotspots(lambda: gpu.render(submaps, {**poses, **flip},
                                                                  window))
@@ -265,8 +266,8 @@ and the render's GPU tables and buffers ({b['gpu_transient_mb']:.0f} MiB); that 
 
 
 def _misses(r: dict) -> str:
-    """Each missed target with this run's profile and the next step (written from the
-    profile of the run that recorded this section; the table shows this run's)."""
+    """Each missed target with this run's profile and the next step (the step written from
+    the profile of 2026-12-23)."""
     out = []
     if r["full_ms"] > r["target_full_ms"]:
         out += ["", f"**Missed: full render {r['full_ms']:.0f} ms > "

@@ -90,7 +90,8 @@ def run(argv: list[str]) -> dict[str, Any]:
     out = {"machine": machine(), "profile": a.profile, "duration": a.duration,
            "published": PUBLISHED, "runs": runs, "target_speed": TARGET_SPEED}
     intel = _datasets_dir() / "carmen" / "intel.clf.gz"
-    if intel.exists():
+    slow = any(r.get("loop_closure") and r["speed_wall"] < TARGET_SPEED for r in runs)
+    if slow and intel.exists():  # the profile is printed only beside a missed target
         out["profile_slice_s"] = PROFILE_SLICE_S
         out["hotspots"] = hotspots(lambda: replay_carmen(intel, profile=load_profile(a.profile),
                                                          duration=PROFILE_SLICE_S), top=8)

@@ -28,6 +28,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -88,29 +89,22 @@ def bench_bag(duration: float | None) -> dict[str, Any]:
 
         out["carmen"] = scored(lambda: replay_carmen(log, duration=duration))
         out["bag"] = scored(lambda: replay_bag(Path(tmp) / "intel"))
+        data_s = readings[-1].stamp - readings[0].stamp
+
+        def replayed(changed: list) -> Any:
+            """The CARMEN readings, changed, through the same pipeline as the bag."""
+            result = ReplayPipeline(load_profile("carmen")).run([RobotStream("r1", changed)])
+            return SimpleNamespace(result=result, data_s=data_s)
+
         f32 = [dataclasses.replace(r, angle_min=float(np.float32(r.angle_min)),
                                    angle_increment=float(np.float32(r.angle_increment)))
                if isinstance(r, LaserScan) else r for r in readings]
-
-        class _Rep:
-            def __init__(self) -> None:
-                self.result = ReplayPipeline(load_profile("carmen")).run(
-                    [RobotStream("r1", f32)])
-                self.data_s = readings[-1].stamp - readings[0].stamp
-
-        out["carmen_f32"] = scored(_Rep)
+        out["carmen_f32"] = scored(lambda: replayed(f32))
         # the bag's one remaining difference: odometry yaw through a quaternion and back
         quat = [dataclasses.replace(r, pose=(r.pose[0], r.pose[1],
                                              euler(quaternion(r.pose[2]))[2]))
                 if isinstance(r, Odometry) else r for r in readings]
-
-        class _RepQuat:
-            def __init__(self) -> None:
-                self.result = ReplayPipeline(load_profile("carmen")).run(
-                    [RobotStream("r1", quat)])
-                self.data_s = readings[-1].stamp - readings[0].stamp
-
-        out["carmen_quat"] = scored(_RepQuat)
+        out["carmen_quat"] = scored(lambda: replayed(quat))
     return out
 
 
@@ -379,9 +373,7 @@ def markdown(r: dict[str, Any]) -> str:
                           ("carmen_quat", "CARMEN log, odometry yaw through a quaternion "
                                           "(control)"),
                           ("carmen_f32", "CARMEN log, raw float32 angles (control)")):
-            v = b.get(key)
-            if v is None:
-                continue
+            v = b[key]
             lines.append(f"| {name} | {v['trans']:.4f} | {v['rot_deg']:.3f} | {v['relations']} "
                          f"| {v['closures']} | {v['speed_wall']:.1f} / {v['speed_cpu']:.1f} |")
         c, g = b["carmen"], b["bag"]
@@ -389,12 +381,11 @@ def markdown(r: dict[str, Any]) -> str:
                   f" rot. {100 * (g['rot_deg'] / c['rot_deg'] - 1):+.1f} % (computed); bag vs "
                   f"the raw float32 control: trans. "
                   f"{100 * (g['trans'] / b['carmen_f32']['trans'] - 1):+.2f} %.", ""]
-        if "carmen_quat" in b:
-            q = b["carmen_quat"]
-            lines += [f"Bag vs the quaternion control (the same readings as the bag, odometry "
-                      f"yaw within 1e-15 rad of the log's): trans. "
-                      f"{100 * (g['trans'] / q['trans'] - 1):+.2f} %, rot. "
-                      f"{100 * (g['rot_deg'] / q['rot_deg'] - 1):+.2f} % (computed): what is "
-                      "left between bag and log is the pipeline's sensitivity to a 1e-15 rad "
-                      "change of the odometry (docs/ros2.md).", ""]
+        q = b["carmen_quat"]
+        lines += [f"Bag vs the quaternion control (the same readings as the bag, odometry "
+                  f"yaw within 1e-15 rad of the log's): trans. "
+                  f"{100 * (g['trans'] / q['trans'] - 1):+.2f} %, rot. "
+                  f"{100 * (g['rot_deg'] / q['rot_deg'] - 1):+.2f} % (computed): what is "
+                  "left between bag and log is the pipeline's sensitivity to a 1e-15 rad "
+                  "change of the odometry (docs/ros2.md).", ""]
     return "\n".join(lines)
