@@ -89,10 +89,15 @@ def bench_dataset(path: Path, repeats: int) -> dict[str, Any]:
         gt_cpu.append(time.process_time() - c0)
         gt_t.append(dt)
     ours_s, gtsam_s = statistics.median(ours_t), statistics.median(gt_t)
+    profile = None
+    if ours_s / gtsam_s > TARGET_RATIO:  # where the time goes, printed beside the miss
+        fresh = base.copy()
+        profile = hotspots(lambda: SpaOptimizer().optimize(fresh))
     ours_cost = float(graph.error(_gtsam_values(g)))
     gtsam_cost = float(graph.error(gt_res))
     return {
         "ours_s": ours_s, "gtsam_s": gtsam_s, "time_ratio": ours_s / gtsam_s,
+        **({"hotspots": profile} if profile is not None else {}),
         "ours_cpu_s": statistics.median(ours_cpu), "gtsam_cpu_s": statistics.median(gt_cpu),
         "ours_cost": ours_cost, "gtsam_cost": gtsam_cost,
         "cost_rel_diff": (ours_cost - gtsam_cost) / gtsam_cost,
@@ -228,10 +233,6 @@ def run(argv: list[str]) -> dict[str, Any]:
             out["datasets"][name] = {"missing": str(path)}
             continue
         out["datasets"][name] = bench_dataset(path, args.repeats)
-        if out["datasets"][name]["time_ratio"] > TARGET_RATIO:  # where the time goes
-            g = read_posegraph(path)
-            g.set_fixed(g.keys()[0])
-            out["datasets"][name]["hotspots"] = hotspots(lambda g=g: SpaOptimizer().optimize(g))
     out["target_ratio"] = TARGET_RATIO
     inc = bench_incremental(0.0, args.cycles)
     fix = bench_incremental(0.9, args.cycles)
