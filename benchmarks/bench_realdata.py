@@ -1,6 +1,7 @@
 """The wider real-data set with one profile: raw Intel and ACES, their degraded variants and
 3-robot splits, and the eleven corrected keyframe logs at two odometry-noise levels over
-several seeds (docs/replay.md, "The wider development set").
+several seeds, each also split into 3 robots (first level, first seed; docs/replay.md, "The
+wider development set").
 
 Per replay: the relations error (the shared Kümmerle relations on raw logs; neighbour and loop
 pairs of the corrected poses on corrected logs), the aligned ATE (corrected logs), loop
@@ -76,8 +77,13 @@ def jobs(only: list[str] | None, seeds: int, levels: list[str], robots: int = 3,
         name = f"{log}-corrected"
         out += [Job(name, log, "corrected", level=lv, seed=s) for lv in levels
                 for s in range(first_seed, first_seed + seeds)]
+        # joins beyond Intel and ACES: each environment cut into robots (first seed, the
+        # first level)
+        out.append(Job(f"{name}/{robots} robots", log, "corrected", level=levels[0],
+                       seed=first_seed, robots=robots))
     if only:
-        out = [j for j in out if j.name in only or (j.kind == "raw" and j.log in only)]
+        out = [j for j in out if j.name in only or j.name.split("/")[0] in only
+               or (j.kind == "raw" and j.log in only)]
     return out
 
 

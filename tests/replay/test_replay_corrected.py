@@ -70,11 +70,14 @@ def test_bench_realdata_command_json(datasets, capsys, tmp_path) -> None:
                str(tmp_path / "sheet.png")])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
-    (row,) = out["logs"]
-    for key in ("name", "level", "seed", "robots", "trans_err_mean", "rot_err_mean_deg",
-                "ate_aligned_m", "closures_accepted", "closures_wrong", "joined", "speed"):
-        assert key in row, key
+    row, split = out["logs"]
+    for r in (row, split):
+        for key in ("name", "level", "seed", "robots", "trans_err_mean", "rot_err_mean_deg",
+                    "ate_aligned_m", "closures_accepted", "closures_wrong", "joined", "speed"):
+            assert key in r, key
+        assert r["trans_err_mean"] > 0 and r["ate_aligned_m"] > 0 and r["speed"] > 0
     assert (row["name"], row["level"], row["seed"], row["robots"]) == \
         ("orebro-corrected", "moderate", 0, 1)
-    assert row["trans_err_mean"] > 0 and row["ate_aligned_m"] > 0 and row["speed"] > 0
+    assert (split["name"], split["level"], split["seed"], split["robots"]) == \
+        ("orebro-corrected/3 robots", "moderate", 0, 3)
     assert (tmp_path / "sheet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
