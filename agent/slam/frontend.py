@@ -14,6 +14,7 @@ current submap's origin (at most one per submap).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,8 +80,7 @@ class LocalSlam:
         self._chain_origin = np.zeros(3)  # current submap origin in the dead-reckoned chain
         self._travelled_total = 0.0
         self._last_stamp = -np.inf
-        self._odom: Odometry | None = None
-        self._odom_prev: Odometry | None = None
+        self._odom_history: deque[Odometry] = deque()
         self._anchor: tuple[float, NDArray[np.float64]] | None = None
         self._imu: Imu | None = None
         self._gyro_accum = 0.0
@@ -158,7 +158,11 @@ class LocalSlam:
         pose = np.asarray(odo.pose, dtype=np.float64)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)):
             raise ValueError(f"Odometry at {odo.stamp:.6f} s has a bad pose {odo.pose!r}")
-        self._odom_prev, self._odom = self._odom, odo
+        history = self._odom_history
+        history.append(odo)
+        baseline = self.options.velocity_baseline
+        while len(history) >= 2 and history[1].stamp <= odo.stamp - baseline:
+            history.popleft()  # keep the newest reading at least ``baseline`` old, and newer
         anchor = self._anchor
         self._anchor = (odo.stamp, pose)
         if anchor is None:
@@ -173,20 +177,23 @@ class LocalSlam:
         self.ekf.predict(self.motion.increment(delta, gyro, dt, self._slip))
 
     def _advance_to(self, stamp: float) -> None:
-        """Predict up to a scan's stamp by extrapolating the last odometry velocity.
+        """Predict up to a scan's stamp by extrapolating the odometry's velocity (measured over
+        at least ``velocity_baseline``).
 
         Odometry and laser run on their own clocks (CARMEN logs: 5-10 Hz odometry). The scan
         must be registered from the pose at its own stamp, and the next odometry increment must
         then start from that same instant, or the part of it before the scan would be counted
         twice. The anchor remembers which odometry pose the EKF state corresponds to.
         """
-        anchor, prev, last = self._anchor, self._odom_prev, self._odom
-        if anchor is None or prev is None or last is None:
+        anchor, history = self._anchor, self._odom_history
+        if anchor is None or len(history) < 2:
             return
+        prev, last = history[0], history[-1]
         dt = stamp - anchor[0]
         span = last.stamp - prev.stamp
-        if not (0.0 < dt <= self.options.max_odometry_extrapolation) or span <= 1e-6:
-            return
+        if not (0.0 < dt <= self.options.max_odometry_extrapolation) or \
+                prev.stamp > last.stamp - self.options.velocity_baseline:
+            return  # (the same comparison as the history's, so float rounding agrees)
         rate = relative(np.asarray(prev.pose, dtype=np.float64),
                         np.asarray(last.pose, dtype=np.float64)) / span
         delta = rate * dt

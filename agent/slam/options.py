@@ -199,6 +199,12 @@ class LocalSlamOptions:
     max_odometry_extrapolation: float = 0.3
     """A scan up to this long (s) after the last odometry reading is predicted to its own stamp
     with the odometry's last velocity; older gaps are left to registration."""
+    velocity_baseline: float = 0.1
+    """That velocity is measured between the newest odometry reading and one at least this much
+    older (s). Two readings a fraction of a millisecond apart give no velocity: a robot with two
+    odometry sources, or jittered stamps (the Intel log's ODOM and FLASER poses 0.2 ms apart
+    differ by centimetres: hundreds of m/s), would extrapolate a scan's prior metres away
+    (docs/frontend.md, "Extrapolating to a scan's stamp")."""
     mover_timeout: float = 0.5
     """KnownMovers older than this (s) no longer mask scans."""
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)

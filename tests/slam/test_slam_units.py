@@ -270,3 +270,23 @@ def test_prior_search_seeds_icp_within_a_step_of_a_far_prior() -> None:
         assert res.ok and np.hypot(*(res.pose[:2] - truth[:2])) < 0.01
     assert reg._search_window(np.diag([0.02**2, 0.02**2, np.deg2rad(0.3) ** 2])) is None
     assert ScanRegistration()._search_window(wide) is None  # off by default
+
+
+@pytest.mark.parametrize("second_source", [False, True])
+def test_a_scan_between_odometry_readings_is_predicted_with_the_measured_velocity(
+        second_source: bool) -> None:
+    """A scan 0.1 s after the last odometry reading is extrapolated at the robot's velocity
+    (1 m/s here); a second odometry source 0.2 ms after the first and 2 cm off (the Intel log's
+    ODOM beside its FLASER poses) must not read as 100 m/s."""
+    slam = LocalSlam("r1")
+    readings = [Odometry(stamp=0.1 * k, pose=(0.1 * k, 0.0, 0.0)) for k in range(11)]
+    if second_source:
+        readings.append(Odometry(stamp=1.0002, pose=(1.02, 0.0, 0.0)))
+    for r in readings:
+        slam.add(r)
+    ranges = np.full(181, 5.0, dtype=np.float32)
+    slam.add(LaserScan(stamp=1.1, ranges=ranges, angle_min=-np.pi / 2,
+                       angle_increment=np.pi / 180, range_max=30.0))
+    _, pose = slam.current_pose()
+    assert pose[0] == pytest.approx(1.1, abs=0.05)
+    assert abs(pose[1]) < 1e-9 and abs(pose[2]) < 1e-9
