@@ -118,7 +118,8 @@ class ReplayPipeline:
         # joins of robots in unknown frames: two agreeing matches (the runtime's rule; the
         # pieces' fixed first nodes are arbitrary gauges, not fleet-frame anchors)
         self.joins = JoinGate(JoinOptions(agree_m=g.agree_m, agree_deg=g.agree_deg,
-                                          max_pending=g.max_pending, fixed_nodes_anchor=False))
+                                          max_pending=g.max_pending, fixed_nodes_anchor=False,
+                                          min_evidence=g.min_join_evidence))
         self._loop_pending: list[Candidate] = []
         self._descriptors: dict[SubmapId, NDArray[np.float64]] = {}
         self._tried: set[tuple[SubmapId, SubmapId]] = set()

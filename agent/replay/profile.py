@@ -46,10 +46,18 @@ class GlobalSearchOptions:
     0.5-0.8 on the five before them; with 8, ACES --robots 3 was never joined)."""
     conflict_targets: int = 3
     min_observed: int = 200
-    max_pending: int = 256
-    """Global matches held for a mate (``JoinGate``; the oldest is dropped first)."""
     """Fewer wall cells than this landing on observed target cells: too little overlap to
     judge, and the join waits for more."""
+    max_pending: int = 256
+    """Global matches held for a mate (``JoinGate``; the oldest is dropped first)."""
+    min_join_evidence: float = 0.3
+    """Agreeing matches join two robots only when their scores sum to at least this
+    (``JoinOptions.min_evidence``); weaker pairs wait for another agreeing match. A join moves a
+    whole robot's map and is never undone: on 3-robot splits of the development set (raw Intel
+    and ACES; six corrected environments at ``moderate``, seed 0) every right join's pair
+    summed 0.40-1.22, the one wrong join that passed the free-space check (raw ACES, a 180 deg
+    look-alike 44 m away) 0.25
+    (docs/replay.md, "Joins that need more evidence")."""
 
 
 @dataclass(frozen=True)

@@ -52,6 +52,23 @@ def test_a_first_join_waits_for_a_second_agreeing_match() -> None:
     assert gate2.offer(g, cand(truth, SubmapId("r1", 2), SubmapId("r2", 1))) == []
 
 
+def test_weak_agreeing_matches_wait_for_more_evidence() -> None:
+    g, truth = two_robots()
+    gate = JoinGate(JoinOptions(min_evidence=0.3))
+    weak = [Candidate(c.target, c.source, c.z, c.information, 0.1) for c in (
+        cand(truth, SubmapId("r1", k), SubmapId("r2", k)) for k in (1, 2, 3))]
+    assert gate.offer(g, weak[0]) == [] and gate.offer(g, weak[1]) == []  # 0.2 < 0.3
+    assert len(gate.pending) == 2 and gate.counts.joined == 0
+    # a third agreeing match tops the evidence up (0.3): all three join the pieces
+    joined = gate.offer(g, weak[2])
+    assert {c.source for c in joined} == {SubmapId("r2", k) for k in (1, 2, 3)}
+    assert joined[-1] is weak[2] and not gate.pending
+    # two strong ones need no third
+    gate2 = JoinGate(JoinOptions(min_evidence=0.3))
+    a, b = (cand(truth, SubmapId("r1", k), SubmapId("r2", k)) for k in (1, 2))
+    assert gate2.offer(g, a) == [] and gate2.offer(g, b) == [a, b]
+
+
 def test_disagreeing_matches_are_held_not_joined() -> None:
     g, truth = two_robots()
     gate = JoinGate()

@@ -13,7 +13,9 @@ accepted only if
    the anchored estimate of their relative pose within the combined uncertainty (a chi-square
    gate on the innovation, with the graph's ``relative_covariance`` plus the match's own), and
 2. a second, independent match (another source submap) between the same two components implies
-   the same correction of one piece onto the other within ``agree_m`` / ``agree_deg``,
+   the same correction of one piece onto the other within ``agree_m`` / ``agree_deg`` (and,
+   with ``min_evidence``, the agreeing matches' scores sum to at least that: a pair of weak
+   matches waits for a third),
    compared where the corrections act: at the moved piece's submaps that the two matches
    touch (``disagreement``). Compared as graph-frame transforms, a rotation difference would
    read as a translation scaled by the distance from the graph origin (a piece parked far from
@@ -56,11 +58,15 @@ class JoinOptions:
     max_pending: int = 64
     require_agreement: bool = True
     fixed_nodes_anchor: bool = True
+    min_evidence: float = 0.0
+    """Rule 2 also needs the agreeing matches' scores to sum to at least this: agreeing matches
+    whose sum falls short are all held until another agreeing one tops them up (0: any two)."""
 
     def __post_init__(self) -> None:
         if not (self.gate_chi2 > 0 and self.agree_m > 0 and self.agree_deg > 0
-                and self.max_pending >= 1):
-            raise ValueError("JoinOptions: gate_chi2, agree_m, agree_deg > 0; max_pending >= 1")
+                and self.max_pending >= 1 and self.min_evidence >= 0):
+            raise ValueError("JoinOptions: gate_chi2, agree_m, agree_deg > 0; max_pending >= 1; "
+                             "min_evidence >= 0")
 
 
 @dataclass(frozen=True)
@@ -98,9 +104,10 @@ class JoinGate:
               confirm: Callable[[Candidate, Candidate], bool] | None = None
               ) -> list[Candidate]:
         """The matches to accept now: ``[cand]`` when it joins nothing new, ``[mate, cand]``
-        when it agrees with a held one (and ``confirm(mate, cand)``, if given, approves),
-        ``[]`` when it is held, fails the gate or is vetoed (a vetoed ``cand`` is dropped; its
-        mate stays held for a better partner)."""
+        when it agrees with a held one (``[*mates, cand]`` with every agreeing one where
+        ``min_evidence`` is set and their scores reach it; ``confirm(best mate, cand)``, if
+        given, must approve), ``[]`` when it is held, fails the gate or is vetoed (a vetoed
+        ``cand`` is dropped; its mates stay held for a better partner)."""
         comp = components(graph)
         self._prune(comp)
         ct, cs = comp.get(cand.target), comp.get(cand.source)
@@ -113,26 +120,39 @@ class JoinGate:
         if not self.options.require_agreement:
             self.counts.joined += 1
             return [cand]
-        limit_rad = np.radians(self.options.agree_deg)
-        for mate in self.pending:
-            if mate.source == cand.source or {comp.get(mate.target), comp.get(mate.source)} != {
-                    ct, cs}:
-                continue
-            m, rad = disagreement(graph, cand, mate, other_moves_back=comp[mate.source] != cs)
-            if m > self.options.agree_m or rad > limit_rad:
-                continue
-            if confirm is not None and not confirm(mate, cand):
+        mates = self._agreeing(graph, cand, comp, ct, cs)
+        if mates and cand.score + sum(m.score for m in mates) >= self.options.min_evidence:
+            if confirm is not None and not confirm(mates[0], cand):
                 self.counts.vetoed += 1
                 return []
-            self.pending.remove(mate)
+            for mate in mates:
+                self.pending.remove(mate)
             self.counts.joined += 1
-            return [mate, cand]
+            return [*mates, cand]
         self.pending.append(cand)
         self.counts.held += 1
         if len(self.pending) > self.options.max_pending:
             self.pending.pop(0)
             self.counts.dropped += 1
         return []
+
+    def _agreeing(self, graph, cand: Candidate, comp: dict[Hashable, int], ct: int, cs: int
+                  ) -> list[Candidate]:
+        """Held matches from other sources between the same two pieces that agree with
+        ``cand`` (``disagreement`` within ``agree_m`` / ``agree_deg``): the first one, or, with
+        ``min_evidence``, every one, best score first."""
+        limit_rad = np.radians(self.options.agree_deg)
+        out = []
+        for mate in self.pending:
+            if mate.source == cand.source or {comp.get(mate.target), comp.get(mate.source)} != {
+                    ct, cs}:
+                continue
+            m, rad = disagreement(graph, cand, mate, other_moves_back=comp[mate.source] != cs)
+            if m <= self.options.agree_m and rad <= limit_rad:
+                out.append(mate)
+                if self.options.min_evidence <= 0:
+                    break
+        return sorted(out, key=lambda c: -c.score)
 
     def _prune(self, comp: dict[Hashable, int]) -> None:
         """Forget held matches whose pieces were joined meanwhile (or left the graph)."""
