@@ -115,6 +115,9 @@ class Store:
         self.path = Path(path)
         self.synchronous = synchronous
         self._seqs: dict[str, list[int]] = {}  # counter -> [last handed out, reserved up to]
+        self.changes = 0
+        """Items stored (new or newer) through this object: equal values mean the holdings
+        have not changed, so what is derived from them (resync's digests) may be reused."""
         self._lock_file = self._take_lock()
         try:
             self._db = sqlite3.connect(self.path, isolation_level=None, timeout=10.0)
@@ -212,7 +215,9 @@ class Store:
         held. True when it was stored (new or newer); once this returns, it is on disk."""
         self._check(key, revision, payload)
         cur = self._conn().execute(_UPSERT, (key, revision, bytes(payload), time.time()))
-        return cur.rowcount == 1
+        stored = cur.rowcount == 1
+        self.changes += stored
+        return stored
 
     def put_many(self, items: Iterable[tuple[str, int, bytes]]) -> list[bool]:
         """:meth:`put` of each ``(key, revision, payload)`` in one transaction (all or none):
@@ -232,6 +237,7 @@ class Store:
         except BaseException:
             db.execute("ROLLBACK")
             raise
+        self.changes += sum(stored)
         return stored
 
     def get(self, key: str) -> StoredItem | None:

@@ -78,6 +78,9 @@ class DemoOptions:
     security costs (``magicmap bench security``)."""
     progress: Callable[[str], None] | None = None
     write_outputs: bool = True
+    snapshot_every_s: float | None = None
+    """Read the master's whole graph every this many clock seconds while the fleet runs (the
+    map as it stood then: ``result["snapshots"]``, for ATE over time); None = never."""
     cycle: dict[str, Any] = field(default_factory=dict)
     resync: dict[str, Any] = field(default_factory=lambda: {"period_s": 15.0, "timeout_s": 15.0})
     """Resync every 15 robot seconds with 15 s reply timeouts: replies wait for their origin's
@@ -266,6 +269,8 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
     after = opts.disagreement_after_s
     final: FleetState | None = None
     full: dict = {}
+    snapshots: list[dict[str, Any]] = []
+    next_snapshot = opts.snapshot_every_s
     try:
         from agent.security.runtime import tool_identity
 
@@ -282,6 +287,9 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     raise RuntimeError(f"agent(s) {dead} exited early; see {run_dir}/logs/")
                 if now < 0:
                     continue
+                if next_snapshot is not None and now >= next_snapshot:
+                    snapshots.append(graph_snapshot(obs.graph(master, timeout_s=10.0), now))
+                    next_snapshot = now + float(opts.snapshot_every_s or 0.0)
                 # While the robots map, ask only the master (the progress line): query replies
                 # are sent traffic too, and the demo must not be what fills the robots' radios.
                 ask = [master] if now < duration else \
@@ -364,10 +372,21 @@ def run_demo(opts: DemoOptions) -> dict[str, Any]:
         converged_at=converged_at, run_dir=run_dir, recovery=recovery,
         surveyed_start=opts.surveyed_start, robots_done_at=all_done_at,
         disagreement_after_robots=fixed)
+    if snapshots:
+        snapshots.append(graph_snapshot(final.graphs.get(master), final.t))
+        result["snapshots"] = snapshots
     if opts.write_outputs:
         rep.write_outputs(result, run_dir, sc, summaries, final, raw_map, master)
         (run_dir / "progress.json").write_text(json.dumps(history))
     return result
+
+
+def graph_snapshot(graph: dict | None, t: float) -> dict[str, Any]:
+    """``{"t": t, "nodes": [[robot, seq, x, y, theta], ...]}``: the submap poses of a graph
+    reply (the master's, read at clock time ``t``)."""
+    nodes = [[n["robot"], int(n["seq"]), *(float(v) for v in n["pose"])]
+             for n in (graph or {}).get("nodes") or []]
+    return {"t": float(t), "nodes": nodes}
 
 
 def _disagreement_now(obs: FleetObserver, agents: list[str], master: str, clock,

@@ -26,7 +26,6 @@ from agent.transport.resync_fetch import Fetcher
 from agent.transport.resync_plan import (
     bucket_of,
     buckets_for,
-    group_by_bucket,
     is_bucket,
     is_item,
     lacking,
@@ -39,6 +38,9 @@ from protocol.digest import Digest, bucket_hash, digest_hash
 log = logging.getLogger(__name__)
 
 ItemCallback = Callable[[str, bytes], Any]
+MAX_KEYS_CACHED = 1_000_000
+"""Keys whose bucket is remembered (a bound: the memo is rebuilt when it is full)."""
+MAX_PREFIXES_CACHED = 64
 
 
 
@@ -149,6 +151,8 @@ class Resync:
         self._turn_offset = zlib.crc32(agent_id.encode())
         self._closed = False
         self._bucket_locks: dict[str, asyncio.Lock] = {}
+        self._buckets: dict[str, str | None] = {}  # key -> its bucket (None: not an item)
+        self._cache: dict[str, tuple[int, Any]] = {}  # prefix -> (store.changes, _derived)
         self._fetch = Fetcher(transport, store, fleet, agent_id, self.options, self.stats,
                               callback, lambda: self._closed, open_digest)
 
@@ -191,7 +195,35 @@ class Resync:
 
     # ------------------------------------------------------------------ serving
     def _own_entries(self, prefix: str) -> dict[str, int]:
-        return {k: v for k, v in self.store.revisions(prefix).items() if is_item(k)}
+        """``key -> revision`` of the items held under ``prefix`` (read-only: it is cached)."""
+        return self._derived(prefix)[0]
+
+    def _derived(self, prefix: str) -> tuple[dict[str, int], str, dict[str, dict[str, int]]]:
+        """The held items under ``prefix``, their digest hash and their bucket grouping,
+        computed once per change of the store: every peer's round and every digest query
+        asks for them, and parsing each key each time was most of a loaded agent's CPU."""
+        changes = getattr(self.store, "changes", None)
+        hit = self._cache.get(prefix)
+        if hit is not None and changes is not None and hit[0] == changes:
+            return hit[1]
+        revs = self.store.revisions(prefix)
+        for k in revs.keys() - self._buckets.keys():
+            if len(self._buckets) >= MAX_KEYS_CACHED:
+                self._buckets.clear()
+            self._buckets[k] = bucket_of(k, self.prefix) if is_item(k) else None
+        buckets = self._buckets
+        entries = {k: v for k, v in revs.items() if buckets.get(k, "") is not None}
+        grouped: dict[str, dict[str, int]] = {}
+        for k, r in entries.items():
+            b = buckets.get(k) or bucket_of(k, self.prefix)
+            if b.startswith(prefix):
+                grouped.setdefault(b[len(prefix):], {})[k] = r
+        out = (entries, digest_hash(entries), grouped)
+        if changes is not None:
+            if len(self._cache) >= MAX_PREFIXES_CACHED:
+                self._cache.clear()
+            self._cache[prefix] = (changes, out)
+        return out
 
     async def digest_handler(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
         """Answer ``agents/<id>/digest[?prefix=...;compact=1]`` with a ``Digest`` envelope."""
@@ -199,11 +231,10 @@ class Resync:
         if not prefix.startswith(self.prefix):
             return []
         compact = params.get("compact", "") in ("1", "true")
-        entries = self._own_entries(prefix)
+        entries, entries_hash, grouped = self._derived(prefix)
         if compact and params.get("buckets", "") in ("1", "true") and (
-            params.get("have") != digest_hash(entries)  # (equal: the asker needs no more)
+            params.get("have") != entries_hash  # (equal: the asker needs no more)
         ):
-            grouped = group_by_bucket(entries, self.prefix, prefix)
             body = Digest.summary(self.agent_id, self.clock.now(), grouped, prefix=prefix)
         elif not compact and params.get("packed", "") in ("1", "true"):
             body = Digest.packed_of(self.agent_id, self.clock.now(), entries, prefix=prefix)
@@ -332,17 +363,17 @@ class Resync:
         owner_first: bool = False,
     ) -> int:
         self.stats.rounds += 1
-        own_top = self._own_entries(self.prefix)
+        own_top, own_hash, _ = self._derived(self.prefix)
         top = None
         summary: dict[str, tuple[int, str]] | None = None  # bucket -> (count, short hash)
         if only is None:
             # One query: the peer's compact digest and, where it differs from ours, its
             # per-bucket summary (a peer that does not know summaries sends the compact form).
             top = await self._fetch.digest(peer, self.prefix, compact=True, summary=True,
-                                     have=digest_hash(own_top))
+                                     have=own_hash)
             if top is None:
                 raise _NoAnswer(peer)
-            if top.hash == digest_hash(own_top):
+            if top.hash == own_hash:
                 return 0
             if top.buckets is not None:
                 summary = {self.prefix + b: v for b, v in top.buckets.items()
@@ -444,7 +475,7 @@ class Resync:
                 compact = await self._fetch.digest(peer, bucket, compact=True)
                 if compact is None:
                     return
-                own = digest_hash(self._own_entries(bucket))
+                own = self._derived(bucket)[1]
                 if compact.hash == own:
                     return
                 state = (compact.hash, own)

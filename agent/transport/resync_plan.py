@@ -75,17 +75,6 @@ def parse_item_request(key: str, params: dict[str, str], prefix: str,
     return wanted
 
 
-def group_by_bucket(entries: dict[str, int], fleet_prefix: str,
-                    prefix: str) -> dict[str, dict[str, int]]:
-    """``entries`` under ``prefix`` grouped by bucket (relative to ``prefix``), for a summary."""
-    grouped: dict[str, dict[str, int]] = {}
-    for k, r in entries.items():
-        b = bucket_of(k, fleet_prefix)
-        if b.startswith(prefix):
-            grouped.setdefault(b[len(prefix):], {})[k] = r
-    return grouped
-
-
 def is_bucket(bucket: str, prefix: str) -> bool:
     """Is ``bucket`` one of the bucket prefixes :func:`bucket_of` makes? (A peer's summary
     names buckets; anything else in it is ignored rather than queried.)"""

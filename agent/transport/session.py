@@ -139,9 +139,18 @@ class Transport:
         # a peer that sees our token already routes to our subscribers, and a peer holding
         # messages for us (see hold_when_alone) does not flush them into the void.
         self._loop.call_soon(self._announce)
-        self._tasks.append(self._loop.create_task(self._outbox.run(), name="transport-sender"))
+        sender = self._loop.create_task(self._outbox.run(), name="transport-sender")
+        sender.add_done_callback(self._sender_ended)
+        self._tasks.append(sender)
         if self.faults is not None:
             self._tasks.append(self._loop.create_task(self._fault_watch(), name="transport-faults"))
+
+    def _sender_ended(self, task: asyncio.Task) -> None:
+        """The sender never ends before ``close``: if it does, say so loudly (nothing would be
+        sent again, and every budgeted reply would wait for ever)."""
+        if not task.cancelled() and task.exception() is not None:
+            log.error("%s: the transport's sender stopped: %r", self.agent_id, task.exception(),
+                      exc_info=task.exception())
 
     def _announce(self) -> None:
         if not self._closed and self._session is not None and self._token is None:

@@ -116,7 +116,7 @@ def test_scenario_sizes_and_fleets():
     assert sc.world.indoor_mask.any() and not sc.world.indoor_mask.all()
     orsc = load_scenario("orsc")
     assert len(orsc.robots) == 5
-    assert set(SCENARIOS) == {"small", "orsc", "phase2", "urban500"}
+    assert set(SCENARIOS) == {"small", "orsc", "phase2", "phase2long", "urban500"}
     with pytest.raises(ValueError, match="unknown scenario"):
         load_scenario("mars")
 

@@ -6,7 +6,7 @@ import importlib
 
 from agent.sim.scenario import Scenario
 
-SCENARIOS = ("small", "orsc", "phase2", "urban500")
+SCENARIOS = ("small", "orsc", "phase2", "phase2long", "urban500")
 
 
 def load_scenario(name: str, seed: int = 0) -> Scenario:
