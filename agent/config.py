@@ -129,6 +129,10 @@ class ZenohConfig(_Section):
     """Zenoh link lease (wall seconds): a peer whose link has been silent this long is taken
     as gone, so its liveliness token (and its membership) drops. Zenoh's default is 10 s;
     shorter notices a real outage sooner, at the cost of keep-alives every lease/4."""
+    shared_memory: bool = True
+    """Zenoh's shared-memory transport between processes of one host (large payloads pass
+    through /dev/shm, not the link). Off where one machine stands in for several hosts (the
+    netns lab): there it took every grid off the links whose bytes and caps are measured."""
     rejoin_gap_s: float | None = Field(default=10.0, gt=0)
     """Clock seconds of silence from a member after which hearing from it again counts as a
     return (digest exchange at once), for outages shorter than the lease; None = off.

@@ -55,6 +55,8 @@ class TransportOptions(BaseModel):
     """Zenoh link lease (wall seconds): a link silent this long is closed and the peer's
     liveliness token withdrawn. Zenoh's default is 10 s; a shorter lease notices a real
     outage (and so the return that follows it) sooner, for keep-alives every lease / 4."""
+    shared_memory: bool = True
+    """Zenoh's shared-memory transport between processes of one host (``[zenoh]``)."""
     rejoin_gap_s: float | None = Field(default=10.0, gt=0)
     """Clock seconds: a member not heard from for this long and then heard again is reported
     to the membership callbacks as (re)joining, so resync starts at once after an outage too
@@ -80,6 +82,7 @@ class TransportOptions(BaseModel):
         conf.insert_json5(f"{queue}/congestion_control/drop/wait_before_drop",
                           str(int(self.drop_wait_ms * 1000)))
         conf.insert_json5("transport/link/tx/lease", str(int(round(self.lease_s * 1000))))
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
         if self.mode == "client":
             # a client needs its router: wait for one at start (a router and its site's agents
             # coming up together) and retry it soon after losing it

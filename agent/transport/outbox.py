@@ -59,6 +59,8 @@ class Outbox:
         self._wake: asyncio.Event | None = None
         self._idle: asyncio.Event | None = None
         self.bucket: TokenBucket | None = None
+        self.waiting = "not started"
+        """What the sender waits for: ``work``, ``tokens`` (and for which head) or ``sending``."""
 
     def start(self, loop: asyncio.AbstractEventLoop, now: float) -> None:
         """Fill the bucket (``burst_bits``, or two seconds of budget, at least 8 kbit)."""
@@ -94,7 +96,8 @@ class Outbox:
         rid = self._next_seq()
         self._reservations[rid] = _Reservation(fut, counted)
         placeholder = QueuedMessage(
-            "", b"", MessageClass(cls), reservation=rid, reserved_bytes=max(0, int(nbytes))
+            "", b"", MessageClass(cls), reservation=rid, reserved_bytes=max(0, int(nbytes)),
+            enqueued_at=self.clock.now(),
         )
         self.queue.push(placeholder, replace=False)
         self.wake(busy=True)
@@ -129,6 +132,19 @@ class Outbox:
         allowed = b.tokens(now) + b.capacity_bits
         b.consume(min(8.0 * nbytes, max(0.0, allowed)), now)
 
+    def state(self) -> dict:
+        """What the sender is doing now and what is at the head of its queue (diagnostics)."""
+        head = self.queue.peek()
+        now = self.clock.now()
+        out: dict = {"waiting": self.waiting, "reservations": self.queue.reservations()}
+        if self.bucket is not None:
+            out["tokens_bits"] = self.bucket.tokens(now)
+        if head is not None:
+            out["head"] = {"class": head.cls.name, "bytes": head.size_bytes,
+                           "reservation": head.reservation is not None,
+                           "queued_s": now - head.enqueued_at if head.enqueued_at else None}
+        return out
+
     async def run(self) -> None:
         """The sender: the next message by priority, when the bucket holds its bits."""
         assert self.bucket is not None
@@ -141,6 +157,7 @@ class Outbox:
                 if not len(self.queue):
                     self._idle.set()
                 self._wake.clear()
+                self.waiting = "held" if len(self.queue) else "work"
                 await self._wake.wait()
                 continue
             now = self.clock.now()
@@ -153,6 +170,7 @@ class Outbox:
             bucket.set_rate(self.rate(now), now)
             wait = bucket.wait_time(8.0 * msg.size_bytes, now)
             if wait > 0:
+                self.waiting = "tokens"
                 self._wake.clear()
                 try:
                     await asyncio.wait_for(
@@ -161,6 +179,7 @@ class Outbox:
                 except TimeoutError:
                     pass
                 continue
+            self.waiting = "sending"
             self.queue.remove(msg)
             if msg.reservation is None:
                 seq = self._next_seq()

@@ -455,6 +455,7 @@ class Transport:
         d["reheard"] = self.reheard
         for c in MessageClass:
             d["classes"][c.name]["queued"] = self._outbox.queue.depth(c)
+        d["sender"] = self._outbox.state()
         return d
 
     # ------------------------------------------------------------------ helpers

@@ -166,7 +166,7 @@ class NetnsFleet:
         """The ``[zenoh]`` section of ``agent``'s config: a full peer mesh on the lab."""
         others = [self.endpoint(a) for a in self.agents if a != agent]
         return {"mode": "peer", "listen": [self.endpoint(agent)], "connect": others,
-                "multicast_scouting": False}
+                "multicast_scouting": False, "shared_memory": False}
 
     def _before_agents(self) -> None:
         """Start what the agents need first (nothing here; routers in a routed fleet)."""

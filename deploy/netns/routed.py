@@ -116,7 +116,7 @@ class RoutedFleet(NetnsFleet):
 
     def _zenoh_section(self, agent: str) -> dict[str, Any]:
         return {"mode": "client", "connect": [self.router_endpoint(self.topo.site_router[agent])],
-                "multicast_scouting": False}
+                "multicast_scouting": False, "shared_memory": False}
 
     def _router_config(self, rid: str) -> Path:
         r = self.topo.routers[rid]
