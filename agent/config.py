@@ -163,6 +163,10 @@ class BudgetConfig(_Section):
     """Bits per second of robot (clock) time; the paper's UGVs used about 10 kbit/s."""
     burst_bits: float | None = Field(default=None, gt=0)
     """Bucket depth; None = two seconds' worth."""
+    shared_link: bool = False
+    """The budget is this agent's share of one link all agents share (the paper's radio):
+    each published message costs one copy per reachable member, since in a peer mesh a put
+    crosses the link once per subscriber. False: the budget counts each message once."""
     delta_grids: bool = True
     """Send a grid revision live as a zstd delta against the revision of the same submap sent
     before (about a third fewer grid bytes where open revisions go out; stores and resync

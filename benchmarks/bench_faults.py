@@ -101,10 +101,16 @@ def _cap(a, d: Path) -> dict:
     from deploy.netns.fleet import FleetOptions
 
     out = {}
-    for label, cap in (("capped", a.cap_kbit), ("uncapped", None)):
+    agents = 8  # the GCS and phase2's 7 robots
+    # capped: each agent's own budget (a.cap_budget), unaware that each of its puts crosses
+    # the shared link once per subscriber; shared: each agent's budget is its share of the
+    # link (cap / agents), every put charged once per reachable member (budget.shared_link)
+    for label, cap, shared in (("capped", a.cap_kbit, False), ("shared", a.cap_kbit, True),
+                               ("uncapped", None, False)):
+        budget = 1000.0 * a.cap_kbit / agents if shared else a.cap_budget
         opts = FleetOptions(scenario="phase2", duration_s=a.cap_duration, scale=1.0,
-                            budget_bps=a.cap_budget, cap_kbit=cap, startup_s=20.0,
-                            cycle={"matcher": False})
+                            budget_bps=budget, cap_kbit=cap, startup_s=20.0,
+                            cycle={"matcher": False}, shared_link=shared)
         out[label] = scenarios.capped(d / label, opts)
     return out
 
@@ -226,6 +232,15 @@ def markdown(r: dict[str, Any]) -> str:
               f"{_f(c['spread']['median'])} / {_f(c['spread']['p95'])} s (n={c['spread']['n']})"
               f" | uncapped {_f(u['spread']['median'])} / {_f(u['spread']['p95'])} s |",
               f"| | nothing lost | {c['nothing_lost']} | uncapped {u['nothing_lost']} |"]
+        s = R["cap"].get("shared")
+        if s:
+            L += [f"| 4b the same, each agent's budget its share of the link (500 / 8 kbit/s, "
+                  f"every put charged once per member: `budget.shared_link`) | link carried / "
+                  f"drops | {_f(s['link_kbit'])} kbit/s / {s['link_drops']} | cap 500 |",
+                  f"| | closed submap reaches every agent: median / p95 | "
+                  f"{_f(s['spread']['median'])} / {_f(s['spread']['p95'])} s (n="
+                  f"{s['spread']['n']}) | target p95 <= 10 s |",
+                  f"| | nothing lost | {s['nothing_lost']} | all |"]
     if "hostile" in R:
         x = R["hostile"]
         L += [f"| hostile publisher, 2 agents | payloads sent ({_f(x['sent']['rate'], 0)}/s, "

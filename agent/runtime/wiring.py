@@ -24,7 +24,8 @@ def make_transport(cfg: AgentConfig, security: Any, clock: Clock):
                             multicast_scouting=z.multicast_scouting,
                             lease_s=z.lease_s, rejoin_gap_s=z.rejoin_gap_s,
                             shared_memory=z.shared_memory,
-                            budget_bps=cfg.budget.bps, burst_bits=cfg.budget.burst_bits)
+                            budget_bps=cfg.budget.bps, burst_bits=cfg.budget.burst_bits,
+                            shared_link=cfg.budget.shared_link)
     opts = security.transport_options(opts)
     return Transport(opts, fleet=cfg.fleet.name, agent_id=cfg.agent.id, clock=clock,
                      faults=faults)

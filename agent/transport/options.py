@@ -29,6 +29,8 @@ class TransportOptions(BaseModel):
     budget_bps: float | None = Field(default=10_000.0, gt=0)
     """Send budget in bits per second of clock time; None = unlimited."""
     burst_bits: float | None = Field(default=None, gt=0)
+    shared_link: bool = False
+    """A published message costs one copy per reachable member (``budget.shared_link``)."""
     """Bucket depth; None = two seconds of budget (at least 8 kbit). A larger message still goes
     whole: while it is next in line the bucket saves up to its size."""
     max_queue_per_class: int = Field(default=10_000, gt=0)

@@ -42,7 +42,7 @@ class Outbox:
                  stats: TransportStats, faults: FaultPlan | None,
                  next_seq: Callable[[], int], put: Callable[[QueuedMessage], None],
                  excluded: Callable[[str, float], frozenset[str]],
-                 holding: Callable[[], bool]) -> None:
+                 holding: Callable[[], bool], copies: Callable[[], int] = lambda: 1) -> None:
         self.options = options
         self.agent_id = agent_id
         self.clock = clock
@@ -52,6 +52,7 @@ class Outbox:
         self._put = put
         self._excluded = excluded
         self._holding = holding
+        self._copies = copies if options.shared_link else (lambda: 1)
         self.queue = SendQueue(max_per_class=options.max_queue_per_class,
                                max_bytes_per_class=options.max_queue_bytes_per_class)
         self._reservations: dict[int, _Reservation] = {}
@@ -168,7 +169,9 @@ class Outbox:
                 self.stats.classes[msg.cls].dropped_fault += 1
                 continue
             bucket.set_rate(self.rate(now), now)
-            wait = bucket.wait_time(8.0 * msg.size_bytes, now)
+            # on a shared link a put crosses it once per subscriber; a reply goes to one asker
+            bits = 8.0 * msg.size_bytes * (1 if msg.reservation is not None else self._copies())
+            wait = bucket.wait_time(bits, now)
             if wait > 0:
                 self.waiting = "tokens"
                 self._wake.clear()
@@ -185,7 +188,7 @@ class Outbox:
                 seq = self._next_seq()
                 excluded = self._excluded(f"{msg.key}#{seq}", now)
                 msg.attachment = encode_attachment(self.agent_id, msg.cls, seq, excluded)
-            bucket.consume(8.0 * msg.size_bytes, now)
+            bucket.consume(bits, now)
             if msg.reservation is not None:
                 r = self._reservations.pop(msg.reservation, None)
                 if r is not None and r.counted:

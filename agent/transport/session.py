@@ -100,7 +100,8 @@ class Transport:
         self._queries = Queries(self)
         self._outbox = Outbox(options, agent_id, self.clock, self._stats, self.faults,
                               next_seq=lambda: next(self._seq), put=self._put,
-                              excluded=self._excluded, holding=lambda: self.holding)
+                              excluded=self._excluded, holding=lambda: self.holding,
+                              copies=lambda: max(1, len(self.membership.members)))
         self._membership_cbs: list[MembershipCallback] = []
         self._logged_errors: set[str] = set()
 

@@ -52,6 +52,8 @@ class FleetOptions:
     budget_bps: float = 40_000.0
     cap_kbit: float | None = None
     """Shared cap for the whole fleet in kbit/s of robot time (None: uncapped)."""
+    shared_link: bool = False
+    """Each agent's budget is its share of the shared link (``budget.shared_link``)."""
     cycle: dict[str, Any] = field(default_factory=dict)
     master: dict[str, Any] = field(default_factory=dict)
     startup_s: float = 10.0
@@ -149,7 +151,7 @@ class NetnsFleet:
                          "robot": o.robot_sources.get(agent, agent), "seed": o.seed,
                          "duration_s": o.robot_durations.get(agent, o.duration_s)}),
             "zenoh": self._zenoh_section(agent),
-            "budget": {"bps": o.budget_bps},
+            "budget": {"bps": o.budget_bps, "shared_link": o.shared_link},
             "store": {"path": str(self.store_path(agent))},
             "clock": {"kind": "sim", "start_wall": start_wall, "scale": o.scale},
             "cycle": o.cycle,

@@ -140,6 +140,32 @@ def test_long_run_rate_matches_the_budget_in_clock_time():
     run(main())
 
 
+def test_shared_link_budget_charges_a_put_once_per_member():
+    async def main():
+        clock = FastClock(scale=50.0)
+        budget = 16_000.0
+        a, b, c = await start_fleet(["a", "b", "c"], clock=clock, budget_bps=budget,
+                                    burst_bits=8000.0, shared_link=True)
+        got = {"b": 0, "c": 0}
+        for t in (b, c):
+            t.subscribe(t.prefix + "**", lambda k, p, who=t.agent_id: got.__setitem__(
+                who, got[who] + 1))
+        for t in (b, c):
+            await declarations_reached(a, t)
+        t0 = clock.now()
+        for i in range(20):
+            a.publish(a.prefix + f"robots/a/submaps/{i}/grid", b"x" * 2500, MessageClass.GRID)
+        assert await a.flush(30.0)
+        elapsed = clock.now() - t0
+        sent_bits = 8 * a.stats()["classes"]["GRID"]["sent_bytes"]
+        # two members: each put crosses the shared link twice, and is paid for twice
+        assert elapsed >= (2 * sent_bits - 8000.0 - 2 * 8 * 2600) / budget
+        await wait_until(lambda: got == {"b": 20, "c": 20}, 10.0)
+        await close_all([a, b, c])
+
+    run(main())
+
+
 def test_reserve_waits_its_turn_and_is_counted():
     async def main():
         clock = FastClock(scale=20.0)
