@@ -256,6 +256,10 @@ def markdown(r: dict[str, Any]) -> str:
               f"{x['closed_submaps']} | all |",
               f"| | every agent's digest equal, robot time | {_converged(x)} | after the "
               f"routes end at {_f(x['robot_seconds'], 0)} s |",
+              f"| | ... after the routes ended | {_f(x.get('converged_after_routes_s'), 0)} s "
+              f"| target <= 30 s |",
+              f"| | largest RSS growth after the routes ended | "
+              f"{_f(x.get('rss_after_routes_growth_mb'), 0)} MB | flat |",
               f"| | cycles run / expected: min, median | {_f(x['cycle_rate_min'], 2)}, "
               f"{_f(x['cycle_rate_median'], 2)} | 1.0 |",
               f"| | GCS RSS start / max / end | {_f((x['gcs_rss_mb'] or {}).get('start_mb'), 0)}"

@@ -115,7 +115,7 @@ class NetnsFleet:
         self.master = opts.gcs_id
         self.agents = [self.master, *self.robots]
         self.fleet = "nf" + uuid.uuid4().hex[:10]
-        self.lab = NetnsLab([*self.agents, "obs"])
+        self.lab = NetnsLab([*self.agents, "obs"], uncapped=("obs",))
         self.clock: SimClock | None = None
         self.procs: dict[str, subprocess.Popen] = {}
         self.restarts: dict[str, int] = {}

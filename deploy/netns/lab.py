@@ -165,7 +165,8 @@ class NetnsLab:
 
     ``shared_rate_kbit``: one cap for everything crossing the bridge (wall-clock kbit/s);
     ``host_rate_kbit``: a cap on each host's own uplink. Either may be changed later with
-    :meth:`set_shared_rate` / :meth:`set_host_rate`.
+    :meth:`set_shared_rate` / :meth:`set_host_rate`. ``uncapped``: hosts whose traffic, to
+    and from them, bypasses the shared cap (a test's observer is no part of the radio).
     """
 
     hosts: Sequence[str]
@@ -173,6 +174,7 @@ class NetnsLab:
     shared_rate_kbit: float | None = None
     host_rate_kbit: float | None = None
     prefix: str = ""
+    uncapped: Sequence[str] = ()
     _hosts: dict[str, Host] = field(default_factory=dict, init=False)
     _procs: list[_Proc] = field(default_factory=list, init=False)
     _created: list[str] = field(default_factory=list, init=False)
@@ -333,12 +335,19 @@ class NetnsLab:
         _run(["ip", "-n", br, "link", "add", "ifb0", "type", "ifb"])
         _run(["ip", "-n", br, "link", "set", "ifb0", "up"])
         self._tbf(br, "ifb0", kbit, "add")
+        free = [self.host(n).address for n in self.uncapped]
         for h in self._hosts.values():
+            if h.name in self.uncapped:
+                continue  # what it sends is not capped
             tc = ["ip", "netns", "exec", br, "tc"]
             _run([*tc, "qdisc", "add", "dev", h.port, "handle", "ffff:", "ingress"])
-            _run([*tc, "filter", "add", "dev", h.port, "parent", "ffff:", "protocol", "all",
-                  "u32", "match", "u32", "0", "0", "action", "mirred", "egress", "redirect",
-                  "dev", "ifb0"])
+            for addr in free:  # nor what is sent to it (checked first: pref 1)
+                _run([*tc, "filter", "add", "dev", h.port, "parent", "ffff:", "pref", "1",
+                      "protocol", "ip", "u32", "match", "ip", "dst", f"{addr}/32",
+                      "flowid", "ffff:1"])
+            _run([*tc, "filter", "add", "dev", h.port, "parent", "ffff:", "pref", "2",
+                  "protocol", "all", "u32", "match", "u32", "0", "0", "action", "mirred",
+                  "egress", "redirect", "dev", "ifb0"])
         self.shared_rate_kbit = kbit
 
     def set_shared_rate(self, kbit: float) -> None:

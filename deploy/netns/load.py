@@ -285,13 +285,18 @@ def summarise(opts: LoadOptions, ids: list[str], rss, summaries, missing, held,
         # to the end; the first half of the routes would still count the interpreter start
         steady = np.flatnonzero(ts >= 0.5 * opts.duration_s)
         base = kb[steady[0]] if steady.size else kb[0]
+        after = np.flatnonzero(ts >= opts.duration_s)  # the routes have ended
         mem[a] = {"start_mb": kb[0] / 1024, "max_mb": kb.max() / 1024, "end_mb": kb[-1] / 1024,
-                  "running_growth_mb": (kb[-1] - base) / 1024}
+                  "running_growth_mb": (kb[-1] - base) / 1024,
+                  "after_routes_growth_mb": (kb[-1] - kb[after[0]]) / 1024 if after.size
+                  else None}
     robots = [a for a in ids if a != "gcs"]
     ratio = [cyc[a]["cycles"] / max(cyc[a]["expected"], 1) for a in ids]
     return {
         "robots": opts.robots, "robot_seconds": opts.duration_s, "clock_scale": opts.scale,
         "wall_s": wall_s, "converged_at_s": converged_at,
+        "converged_after_routes_s": (None if converged_at is None
+                                     else max(0.0, converged_at - opts.duration_s)),
         "items": len(held.get("gcs", {})), "missing": {a: len(m) for a, m in missing.items()},
         # every agent's store holds every item at the end (checked on the files)
         "nothing_lost": not any(missing.values()),
@@ -303,6 +308,9 @@ def summarise(opts: LoadOptions, ids: list[str], rss, summaries, missing, held,
         "robot_rss_max_mb": max((mem[a]["max_mb"] for a in robots if a in mem), default=None),
         "robot_rss_growth_mb": max(
             (mem[a]["running_growth_mb"] for a in robots if a in mem), default=None),
+        "rss_after_routes_growth_mb": max(
+            (m["after_routes_growth_mb"] for m in mem.values()
+             if m["after_routes_growth_mb"] is not None), default=None),
         "memory": mem,
     }
 
