@@ -12,6 +12,7 @@ from typing import Any
 
 import zenoh
 
+from agent.transport.queries import WAIT_PARAM
 from protocol import envelope, keys
 from protocol.digest import Digest
 from protocol.errors import DecodeError
@@ -59,9 +60,10 @@ class FleetObserver:
 
     def _get(self, key: str, params: dict[str, str] | None = None,
              timeout_s: float = 5.0) -> list[tuple[str, bytes]]:
-        selector = key
-        if params:
-            selector += "?" + ";".join(f"{k}={v}" for k, v in params.items())
+        # ``wait``: how long we wait (wall s); an agent whose budget would hold the reply
+        # longer drops it rather than pay for an answer nobody reads
+        params = {**(params or {}), WAIT_PARAM: f"{timeout_s:g}"}
+        selector = key + "?" + ";".join(f"{k}={v}" for k, v in params.items())
         out = []
         for reply in self.session.get(selector, timeout=timeout_s):
             if reply.ok is not None:

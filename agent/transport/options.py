@@ -46,6 +46,9 @@ class TransportOptions(BaseModel):
     """Wall seconds between re-evaluations of fault rules for membership changes (only with
     fault rules; at a 3x clock 0.2 s of wall was 0.6 s of robot time before a return was
     noticed)."""
+    max_reply_wait_s: float = Field(default=30.0, gt=0)
+    """Wall seconds a budgeted reply may wait for its tokens, at most (less when the query says
+    its asker waits less, ``wait=``): past that nobody reads it, and it is dropped unpaid."""
     max_wait_s: float = Field(default=0.25, gt=0)
     """Longest wall sleep of the sender before it re-reads clock and fault rules."""
     tx_queue_batches: int = Field(default=16, ge=1, le=16)

@@ -102,7 +102,15 @@ class Outbox:
         )
         self.queue.push(placeholder, replace=False)
         self.wake(busy=True)
-        await fut
+        try:
+            await fut
+        except asyncio.CancelledError:
+            # given up before its turn (the asker stopped waiting): it must not spend tokens
+            # nor keep the messages behind it waiting
+            if not fut.done() or fut.cancelled():
+                self.queue.remove(placeholder)
+                self._reservations.pop(rid, None)
+            raise
 
     async def flush(self, timeout_s: float | None = None) -> bool:
         """Wait until everything queued has been sent (or dropped); False on timeout."""

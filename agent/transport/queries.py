@@ -23,6 +23,9 @@ from agent.transport.wire import (
 if TYPE_CHECKING:
     from agent.transport.session import QueryHandler, Transport
 
+WAIT_PARAM = "wait"
+"""Query parameter: wall seconds the asker waits for the answer (every ``get`` sends it)."""
+
 
 class Queries:
     """The query side of one :class:`~agent.transport.session.Transport` (started, open)."""
@@ -72,13 +75,27 @@ class Queries:
         self.t._handler_tasks.add(task)
         task.add_done_callback(self.t._handler_tasks.discard)
 
+    def _reply_deadline(self, params: dict[str, str], arrived: float) -> float:
+        """Loop time after which a budgeted reply is not worth its bytes: the asker's ``wait``
+        (wall s it waits, sent by every ``get``) or ``max_reply_wait_s``, the smaller."""
+        limit = self.t.options.max_reply_wait_s
+        try:
+            asked = float(params.get(WAIT_PARAM, "inf"))
+        except ValueError:
+            asked = limit
+        if not asked >= 0:  # NaN or negative: the option's bound
+            asked = limit
+        return arrived + min(limit, asked)
+
     async def _answer_async(
         self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool,
         observer: bool = False,
     ) -> None:
+        arrived = self.t._loop.time()
         try:
             key = str(query.key_expr)
             params = dict(query.parameters)
+            deadline = self._reply_deadline(params, arrived)
             try:
                 replies = await handler(key, params)
             except Exception as err:
@@ -89,7 +106,17 @@ class Queries:
             for rkey, payload, *encoding in replies or ():
                 size = len(rkey) + len(payload) + 40  # attachment: a few dozen bytes
                 if budgeted:
-                    await self.t._outbox.wait_for_tokens(size, cls, counted=False)
+                    left = deadline - self.t._loop.time()
+                    try:
+                        if left <= 0:
+                            raise TimeoutError
+                        await asyncio.wait_for(
+                            self.t._outbox.wait_for_tokens(size, cls, counted=False), left)
+                    except TimeoutError:
+                        # the asker has given up: its budget is not spent on it (the rest of
+                        # this answer neither)
+                        self.t._stats.replies_abandoned += 1
+                        return
                 now = self.t.clock.now()
                 if self.t._closed:
                     return
@@ -130,12 +157,12 @@ class Queries:
         """
         if self.t.faults is not None and self.t.faults.cut_off(self.t.agent_id, self.t.clock.now()):
             return []
-        if params:
-            for k, v in params.items():
-                if not k or any(ch in f"{k}{v}" for ch in ";=#") or "?" in k:
-                    raise ValueError(f"query parameter {k!r}={v!r} must not hold ';', '=' or '#'")
-            sep = ";" if "?" in selector else "?"
-            selector += sep + ";".join(f"{k}={v}" for k, v in params.items())
+        for k, v in (params or {}).items():
+            if not k or any(ch in f"{k}{v}" for ch in ";=#") or "?" in k:
+                raise ValueError(f"query parameter {k!r}={v!r} must not hold ';', '=' or '#'")
+        params = {**(params or {}), WAIT_PARAM: f"{timeout_s:g}"}
+        sep = ";" if "?" in selector else "?"
+        selector += sep + ";".join(f"{k}={v}" for k, v in params.items())
         loop = self.t._loop
         done = loop.create_future()
         replies: list[tuple[str, bytes]] = []

@@ -48,6 +48,8 @@ class TransportStats:
     """Exceptions raised by subscriber / queryable handlers (logged, never fatal)."""
     queries_answered: int = 0
     queries_dropped: int = 0
+    replies_abandoned: int = 0
+    """Budgeted replies dropped unsent: the asker had stopped waiting before their turn."""
     gets: int = 0
     query_bytes: int = 0
     """Bytes of the queries this agent sent (selector + attachment), charged to the bucket."""
@@ -97,6 +99,7 @@ class TransportStats:
                 "handler_errors": self.handler_errors,
                 "queries_answered": self.queries_answered,
                 "queries_dropped": self.queries_dropped,
+                "replies_abandoned": self.replies_abandoned,
                 "gets": self.gets,
                 "query_bytes": self.query_bytes,
                 "reserved_bytes": self.reserved_bytes,

@@ -347,6 +347,32 @@ def test_query_replies_are_paid_from_the_answering_agents_budget():
     run(main())
 
 
+def test_a_reply_nobody_waits_for_is_dropped_unpaid_and_blocks_nothing():
+    async def main():
+        # real clock: the asker's wait is wall seconds. b: 8 kbit/s, 1 kB bucket; a 40 kB
+        # answer would hold b's CONTROL line for ~40 s
+        a, b = await start_fleet(["a", "b"], budget_bps=8000.0, burst_bits=8000.0)
+
+        async def big(_key, params):
+            return [(b.prefix + "agents/b/digest", b"x" * 40_000)]
+
+        b.queryable(b.prefix + "agents/b/digest", big, cls=MessageClass.CONTROL, budgeted=True)
+        got = []
+        a.subscribe(a.prefix + "**", lambda k, p: got.append(k))
+        await declarations_reached(a, b)
+        await declarations_reached(b, a)
+        assert await a.get(b.prefix + "agents/b/digest", 0.5) == []  # a gives up after 0.5 s
+        await wait_until(lambda: b.stats()["replies_abandoned"] == 1, 5.0)
+        assert b.stats()["sender"]["reservations"] == 0
+        # what b publishes next goes at once, not after the abandoned answer's 40 s
+        b.publish(b.prefix + "master/lockdowns/r1/0", b"l" * 100, MessageClass.CONTROL)
+        await wait_until(lambda: got, 5.0)
+        assert b.stats()["classes"]["CONTROL"]["reply_bytes"] == 0
+        await close_all([a, b])
+
+    run(main())
+
+
 def test_alone_an_agent_holds_its_messages_until_a_peer_appears():
     async def main():
         fleet = unique_fleet()
