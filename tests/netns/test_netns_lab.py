@@ -97,6 +97,20 @@ def test_shared_cap_limits_all_hosts_together():
     assert stats["bytes"] > 0
 
 
+@pytest.mark.slow
+def test_an_uncapped_host_talks_around_the_shared_cap():
+    require_netns()
+    with NetnsLab(["a", "b", "obs"], shared_rate_kbit=800, uncapped=("obs",)) as lab:
+        before = lab.shared_cap_stats()["bytes"]
+        to_obs = _transfer(lab, "a", "obs", 1.0) * 8 / 1000
+        around = lab.shared_cap_stats()["bytes"] - before
+        to_b = _transfer(lab, "a", "b", 1.0) * 8 / 1000
+        through = lab.shared_cap_stats()["bytes"] - before - around
+    # to and from the observer: neither limited nor counted; between the others: both
+    assert to_obs > 5 * 800 and around < 20_000, (to_obs, around)
+    assert to_b < 900 and through > 50_000, (to_b, through)
+
+
 def test_lab_is_removed_when_the_test_body_fails():
     require_netns()
     with pytest.raises(RuntimeError, match="boom"), NetnsLab(["x", "y"]) as lab:
