@@ -100,7 +100,7 @@ class SensorsConfig(_Section):
     source: Literal["sim", "carmen", "ros2", "none"] = "none"
     """``ros2``: the robot's live ROS 2 topics on Zenoh (names and session in ``[ros2]``)."""
     scenario: str | None = None
-    """Simulator scenario name (``small``, ``orsc``, ``phase2``, ``urban500``)."""
+    """Simulator scenario name (``small``, ``orsc``, ``phase2``, ``phase2long``, ``urban500``)."""
     robot: str | None = None
     """Which of the scenario's robots this host is."""
     seed: int = 0

@@ -10,7 +10,7 @@ import time
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="simulate a fleet scenario and write a sensor log")
     p.add_argument("--scenario", default="small",
-                   help="small | orsc | phase2 | urban500 (default small)")
+                   help="small | orsc | phase2 | phase2long | urban500 (default small)")
     p.add_argument("--duration", type=float, default=None,
                    help="simulated seconds (default: until every robot finishes its route)")
     p.add_argument("--seed", type=int, default=0, help="random seed (world details and noise)")
