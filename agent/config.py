@@ -100,7 +100,7 @@ class SensorsConfig(_Section):
     source: Literal["sim", "carmen", "ros2", "none"] = "none"
     """``ros2``: the robot's live ROS 2 topics on Zenoh (names and session in ``[ros2]``)."""
     scenario: str | None = None
-    """Simulator scenario name (``small``, ``orsc``, ``phase2``, ``urban500``)."""
+    """Simulator scenario name (``small``, ``orsc``, ``phase2``, ``phase2long``, ``urban500``)."""
     robot: str | None = None
     """Which of the scenario's robots this host is."""
     seed: int = 0
@@ -129,6 +129,10 @@ class ZenohConfig(_Section):
     """Zenoh link lease (wall seconds): a peer whose link has been silent this long is taken
     as gone, so its liveliness token (and its membership) drops. Zenoh's default is 10 s;
     shorter notices a real outage sooner, at the cost of keep-alives every lease/4."""
+    shared_memory: bool = True
+    """Zenoh's shared-memory transport between processes of one host (large payloads pass
+    through /dev/shm, not the link). Off where one machine stands in for several hosts (the
+    netns lab): there it took every grid off the links whose bytes and caps are measured."""
     rejoin_gap_s: float | None = Field(default=10.0, gt=0)
     """Clock seconds of silence from a member after which hearing from it again counts as a
     return (digest exchange at once), for outages shorter than the lease; None = off.
@@ -159,6 +163,10 @@ class BudgetConfig(_Section):
     """Bits per second of robot (clock) time; the paper's UGVs used about 10 kbit/s."""
     burst_bits: float | None = Field(default=None, gt=0)
     """Bucket depth; None = two seconds' worth."""
+    shared_link: bool = False
+    """The budget is this agent's share of one link all agents share (the paper's radio):
+    each published message costs one copy per reachable member, since in a peer mesh a put
+    crosses the link once per subscriber. False: the budget counts each message once."""
     delta_grids: bool = True
     """Send a grid revision live as a zstd delta against the revision of the same submap sent
     before (about a third fewer grid bytes where open revisions go out; stores and resync

@@ -29,6 +29,8 @@ class TransportOptions(BaseModel):
     budget_bps: float | None = Field(default=10_000.0, gt=0)
     """Send budget in bits per second of clock time; None = unlimited."""
     burst_bits: float | None = Field(default=None, gt=0)
+    shared_link: bool = False
+    """A published message costs one copy per reachable member (``budget.shared_link``)."""
     """Bucket depth; None = two seconds of budget (at least 8 kbit). A larger message still goes
     whole: while it is next in line the bucket saves up to its size."""
     max_queue_per_class: int = Field(default=10_000, gt=0)
@@ -44,6 +46,9 @@ class TransportOptions(BaseModel):
     """Wall seconds between re-evaluations of fault rules for membership changes (only with
     fault rules; at a 3x clock 0.2 s of wall was 0.6 s of robot time before a return was
     noticed)."""
+    max_reply_wait_s: float = Field(default=30.0, gt=0)
+    """Wall seconds a budgeted reply may wait for its tokens, at most (less when the query says
+    its asker waits less, ``wait=``): past that nobody reads it, and it is dropped unpaid."""
     max_wait_s: float = Field(default=0.25, gt=0)
     """Longest wall sleep of the sender before it re-reads clock and fault rules."""
     tx_queue_batches: int = Field(default=16, ge=1, le=16)
@@ -55,6 +60,8 @@ class TransportOptions(BaseModel):
     """Zenoh link lease (wall seconds): a link silent this long is closed and the peer's
     liveliness token withdrawn. Zenoh's default is 10 s; a shorter lease notices a real
     outage (and so the return that follows it) sooner, for keep-alives every lease / 4."""
+    shared_memory: bool = True
+    """Zenoh's shared-memory transport between processes of one host (``[zenoh]``)."""
     rejoin_gap_s: float | None = Field(default=10.0, gt=0)
     """Clock seconds: a member not heard from for this long and then heard again is reported
     to the membership callbacks as (re)joining, so resync starts at once after an outage too
@@ -80,6 +87,7 @@ class TransportOptions(BaseModel):
         conf.insert_json5(f"{queue}/congestion_control/drop/wait_before_drop",
                           str(int(self.drop_wait_ms * 1000)))
         conf.insert_json5("transport/link/tx/lease", str(int(round(self.lease_s * 1000))))
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
         if self.mode == "client":
             # a client needs its router: wait for one at start (a router and its site's agents
             # coming up together) and retry it soon after losing it

@@ -42,7 +42,7 @@ class Outbox:
                  stats: TransportStats, faults: FaultPlan | None,
                  next_seq: Callable[[], int], put: Callable[[QueuedMessage], None],
                  excluded: Callable[[str, float], frozenset[str]],
-                 holding: Callable[[], bool]) -> None:
+                 holding: Callable[[], bool], copies: Callable[[], int] = lambda: 1) -> None:
         self.options = options
         self.agent_id = agent_id
         self.clock = clock
@@ -52,6 +52,7 @@ class Outbox:
         self._put = put
         self._excluded = excluded
         self._holding = holding
+        self._copies = copies if options.shared_link else (lambda: 1)
         self.queue = SendQueue(max_per_class=options.max_queue_per_class,
                                max_bytes_per_class=options.max_queue_bytes_per_class)
         self._reservations: dict[int, _Reservation] = {}
@@ -59,6 +60,8 @@ class Outbox:
         self._wake: asyncio.Event | None = None
         self._idle: asyncio.Event | None = None
         self.bucket: TokenBucket | None = None
+        self.waiting = "not started"
+        """What the sender waits for: ``work``, ``tokens`` (and for which head) or ``sending``."""
 
     def start(self, loop: asyncio.AbstractEventLoop, now: float) -> None:
         """Fill the bucket (``burst_bits``, or two seconds of budget, at least 8 kbit)."""
@@ -94,11 +97,20 @@ class Outbox:
         rid = self._next_seq()
         self._reservations[rid] = _Reservation(fut, counted)
         placeholder = QueuedMessage(
-            "", b"", MessageClass(cls), reservation=rid, reserved_bytes=max(0, int(nbytes))
+            "", b"", MessageClass(cls), reservation=rid, reserved_bytes=max(0, int(nbytes)),
+            enqueued_at=self.clock.now(),
         )
         self.queue.push(placeholder, replace=False)
         self.wake(busy=True)
-        await fut
+        try:
+            await fut
+        except asyncio.CancelledError:
+            # given up before its turn (the asker stopped waiting): it must not spend tokens
+            # nor keep the messages behind it waiting
+            if not fut.done() or fut.cancelled():
+                self.queue.remove(placeholder)
+                self._reservations.pop(rid, None)
+            raise
 
     async def flush(self, timeout_s: float | None = None) -> bool:
         """Wait until everything queued has been sent (or dropped); False on timeout."""
@@ -129,6 +141,19 @@ class Outbox:
         allowed = b.tokens(now) + b.capacity_bits
         b.consume(min(8.0 * nbytes, max(0.0, allowed)), now)
 
+    def state(self) -> dict:
+        """What the sender is doing now and what is at the head of its queue (diagnostics)."""
+        head = self.queue.peek()
+        now = self.clock.now()
+        out: dict = {"waiting": self.waiting, "reservations": self.queue.reservations()}
+        if self.bucket is not None:
+            out["tokens_bits"] = self.bucket.tokens(now)
+        if head is not None:
+            out["head"] = {"class": head.cls.name, "bytes": head.size_bytes,
+                           "reservation": head.reservation is not None,
+                           "queued_s": now - head.enqueued_at if head.enqueued_at else None}
+        return out
+
     async def run(self) -> None:
         """The sender: the next message by priority, when the bucket holds its bits."""
         assert self.bucket is not None
@@ -141,6 +166,7 @@ class Outbox:
                 if not len(self.queue):
                     self._idle.set()
                 self._wake.clear()
+                self.waiting = "held" if len(self.queue) else "work"
                 await self._wake.wait()
                 continue
             now = self.clock.now()
@@ -151,8 +177,11 @@ class Outbox:
                 self.stats.classes[msg.cls].dropped_fault += 1
                 continue
             bucket.set_rate(self.rate(now), now)
-            wait = bucket.wait_time(8.0 * msg.size_bytes, now)
+            # on a shared link a put crosses it once per subscriber; a reply goes to one asker
+            bits = 8.0 * msg.size_bytes * (1 if msg.reservation is not None else self._copies())
+            wait = bucket.wait_time(bits, now)
             if wait > 0:
+                self.waiting = "tokens"
                 self._wake.clear()
                 try:
                     await asyncio.wait_for(
@@ -161,12 +190,13 @@ class Outbox:
                 except TimeoutError:
                     pass
                 continue
+            self.waiting = "sending"
             self.queue.remove(msg)
             if msg.reservation is None:
                 seq = self._next_seq()
                 excluded = self._excluded(f"{msg.key}#{seq}", now)
                 msg.attachment = encode_attachment(self.agent_id, msg.cls, seq, excluded)
-            bucket.consume(8.0 * msg.size_bytes, now)
+            bucket.consume(bits, now)
             if msg.reservation is not None:
                 r = self._reservations.pop(msg.reservation, None)
                 if r is not None and r.counted:

@@ -100,7 +100,8 @@ class Transport:
         self._queries = Queries(self)
         self._outbox = Outbox(options, agent_id, self.clock, self._stats, self.faults,
                               next_seq=lambda: next(self._seq), put=self._put,
-                              excluded=self._excluded, holding=lambda: self.holding)
+                              excluded=self._excluded, holding=lambda: self.holding,
+                              copies=lambda: max(1, len(self.membership.members)))
         self._membership_cbs: list[MembershipCallback] = []
         self._logged_errors: set[str] = set()
 
@@ -139,9 +140,18 @@ class Transport:
         # a peer that sees our token already routes to our subscribers, and a peer holding
         # messages for us (see hold_when_alone) does not flush them into the void.
         self._loop.call_soon(self._announce)
-        self._tasks.append(self._loop.create_task(self._outbox.run(), name="transport-sender"))
+        sender = self._loop.create_task(self._outbox.run(), name="transport-sender")
+        sender.add_done_callback(self._sender_ended)
+        self._tasks.append(sender)
         if self.faults is not None:
             self._tasks.append(self._loop.create_task(self._fault_watch(), name="transport-faults"))
+
+    def _sender_ended(self, task: asyncio.Task) -> None:
+        """The sender never ends before ``close``: if it does, say so loudly (nothing would be
+        sent again, and every budgeted reply would wait for ever)."""
+        if not task.cancelled() and task.exception() is not None:
+            log.error("%s: the transport's sender stopped: %r", self.agent_id, task.exception(),
+                      exc_info=task.exception())
 
     def _announce(self) -> None:
         if not self._closed and self._session is not None and self._token is None:
@@ -446,6 +456,7 @@ class Transport:
         d["reheard"] = self.reheard
         for c in MessageClass:
             d["classes"][c.name]["queued"] = self._outbox.queue.depth(c)
+        d["sender"] = self._outbox.state()
         return d
 
     # ------------------------------------------------------------------ helpers

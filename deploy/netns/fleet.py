@@ -52,6 +52,8 @@ class FleetOptions:
     budget_bps: float = 40_000.0
     cap_kbit: float | None = None
     """Shared cap for the whole fleet in kbit/s of robot time (None: uncapped)."""
+    shared_link: bool = False
+    """Each agent's budget is its share of the shared link (``budget.shared_link``)."""
     cycle: dict[str, Any] = field(default_factory=dict)
     master: dict[str, Any] = field(default_factory=dict)
     startup_s: float = 10.0
@@ -113,7 +115,7 @@ class NetnsFleet:
         self.master = opts.gcs_id
         self.agents = [self.master, *self.robots]
         self.fleet = "nf" + uuid.uuid4().hex[:10]
-        self.lab = NetnsLab([*self.agents, "obs"])
+        self.lab = NetnsLab([*self.agents, "obs"], uncapped=("obs",))
         self.clock: SimClock | None = None
         self.procs: dict[str, subprocess.Popen] = {}
         self.restarts: dict[str, int] = {}
@@ -149,7 +151,7 @@ class NetnsFleet:
                          "robot": o.robot_sources.get(agent, agent), "seed": o.seed,
                          "duration_s": o.robot_durations.get(agent, o.duration_s)}),
             "zenoh": self._zenoh_section(agent),
-            "budget": {"bps": o.budget_bps},
+            "budget": {"bps": o.budget_bps, "shared_link": o.shared_link},
             "store": {"path": str(self.store_path(agent))},
             "clock": {"kind": "sim", "start_wall": start_wall, "scale": o.scale},
             "cycle": o.cycle,
@@ -166,7 +168,7 @@ class NetnsFleet:
         """The ``[zenoh]`` section of ``agent``'s config: a full peer mesh on the lab."""
         others = [self.endpoint(a) for a in self.agents if a != agent]
         return {"mode": "peer", "listen": [self.endpoint(agent)], "connect": others,
-                "multicast_scouting": False}
+                "multicast_scouting": False, "shared_memory": False}
 
     def _before_agents(self) -> None:
         """Start what the agents need first (nothing here; routers in a routed fleet)."""

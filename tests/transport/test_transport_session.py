@@ -140,6 +140,32 @@ def test_long_run_rate_matches_the_budget_in_clock_time():
     run(main())
 
 
+def test_shared_link_budget_charges_a_put_once_per_member():
+    async def main():
+        clock = FastClock(scale=50.0)
+        budget = 16_000.0
+        a, b, c = await start_fleet(["a", "b", "c"], clock=clock, budget_bps=budget,
+                                    burst_bits=8000.0, shared_link=True)
+        got = {"b": 0, "c": 0}
+        for t in (b, c):
+            t.subscribe(t.prefix + "**", lambda k, p, who=t.agent_id: got.__setitem__(
+                who, got[who] + 1))
+        for t in (b, c):
+            await declarations_reached(a, t)
+        t0 = clock.now()
+        for i in range(20):
+            a.publish(a.prefix + f"robots/a/submaps/{i}/grid", b"x" * 2500, MessageClass.GRID)
+        assert await a.flush(30.0)
+        elapsed = clock.now() - t0
+        sent_bits = 8 * a.stats()["classes"]["GRID"]["sent_bytes"]
+        # two members: each put crosses the shared link twice, and is paid for twice
+        assert elapsed >= (2 * sent_bits - 8000.0 - 2 * 8 * 2600) / budget
+        await wait_until(lambda: got == {"b": 20, "c": 20}, 10.0)
+        await close_all([a, b, c])
+
+    run(main())
+
+
 def test_reserve_waits_its_turn_and_is_counted():
     async def main():
         clock = FastClock(scale=20.0)
@@ -316,6 +342,32 @@ def test_query_replies_are_paid_from_the_answering_agents_budget():
         assert len(await a.get(free, 10.0)) == 3  # counted, not charged
         cls = b.stats()["classes"]["GRID"]
         assert cls["reply_bytes"] > 6000 and b.stats()["reserved_bytes"] == 0
+        await close_all([a, b])
+
+    run(main())
+
+
+def test_a_reply_nobody_waits_for_is_dropped_unpaid_and_blocks_nothing():
+    async def main():
+        # real clock: the asker's wait is wall seconds. b: 8 kbit/s, 1 kB bucket; a 40 kB
+        # answer would hold b's CONTROL line for ~40 s
+        a, b = await start_fleet(["a", "b"], budget_bps=8000.0, burst_bits=8000.0)
+
+        async def big(_key, params):
+            return [(b.prefix + "agents/b/digest", b"x" * 40_000)]
+
+        b.queryable(b.prefix + "agents/b/digest", big, cls=MessageClass.CONTROL, budgeted=True)
+        got = []
+        a.subscribe(a.prefix + "**", lambda k, p: got.append(k))
+        await declarations_reached(a, b)
+        await declarations_reached(b, a)
+        assert await a.get(b.prefix + "agents/b/digest", 0.5) == []  # a gives up after 0.5 s
+        await wait_until(lambda: b.stats()["replies_abandoned"] == 1, 5.0)
+        assert b.stats()["sender"]["reservations"] == 0
+        # what b publishes next goes at once, not after the abandoned answer's 40 s
+        b.publish(b.prefix + "master/lockdowns/r1/0", b"l" * 100, MessageClass.CONTROL)
+        await wait_until(lambda: got, 5.0)
+        assert b.stats()["classes"]["CONTROL"]["reply_bytes"] == 0
         await close_all([a, b])
 
     run(main())
