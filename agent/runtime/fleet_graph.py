@@ -34,6 +34,7 @@ import numpy as np
 
 from agent.geometry import compose, inverse
 from agent.mapbuilder.optimizer import GraphError, PoseGraph
+from agent.runtime.packed_submaps import pack
 from protocol.submap import Submap, SubmapId
 
 GAUGE_INFORMATION = np.diag([1e-8, 1e-8, 1e-8])
@@ -90,6 +91,9 @@ class FleetGraph:
     switches: dict[str, tuple[bool, int]] = field(default_factory=dict)
     """Operator switches by constraint id: (enabled, revision). A disabled constraint stays
     held (in ``relatives`` / ``priors``) but is not in the optimiser's graph."""
+    pack_closed: bool = True
+    """Hold closed submaps' cells compressed (``agent.runtime.packed_submaps``: lossless, decoded
+    on access through a bounded cache), so memory grows with the compressed map."""
     version: int = 0
     """Bumped whenever the graph changes, so the cycle can skip an optimisation of nothing new."""
 
@@ -100,7 +104,7 @@ class FleetGraph:
         old = self.submaps.get(submap.id)
         if old is not None and (old.revision, old.closed) >= (submap.revision, submap.closed):
             return False
-        self.submaps[submap.id] = submap
+        self.submaps[submap.id] = pack(submap) if self.pack_closed else submap
         if (submap.id.seq == 0 and submap.id.robot == self.own_robot
                 and submap.id not in self.graph):
             # The robot's own first submap with nothing placing it yet (no GPS fix so far, as

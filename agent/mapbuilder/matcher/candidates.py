@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.mapbuilder.matcher.spatial import overlapping_pairs
 from protocol.submap import UNKNOWN, Submap, SubmapId
 
 
@@ -128,18 +129,10 @@ class CandidateSelector:
         if not keys:
             return []
         boxes = np.array([footprints[k].box for k in keys])
-        # all-pairs box intersection, vectorised (footprints number in the hundreds)
-        w = np.minimum(boxes[:, None, 2], boxes[None, :, 2]) - np.maximum(boxes[:, None, 0],
-                                                                          boxes[None, :, 0])
-        h = np.minimum(boxes[:, None, 3], boxes[None, :, 3]) - np.maximum(boxes[:, None, 1],
-                                                                          boxes[None, :, 1])
-        area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-        small = np.minimum(area[:, None], area[None, :])
-        ov = np.where((w > 0) & (h > 0), np.clip(w, 0, None) * np.clip(h, 0, None) /
-                      np.maximum(small, 1e-12), 0.0)
-        ii, jj = np.nonzero(np.triu(ov >= self.options.min_overlap, k=1))
+        # overlapping pairs from a spatial index, not all pairs (thousands of footprints)
+        ii, jj, ovs = overlapping_pairs(boxes, self.options.min_overlap)
         out = []
-        for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
+        for i, j, ov in zip(ii.tolist(), jj.tolist(), ovs.tolist(), strict=True):
             a, b = keys[i], keys[j]
             if not self._eligible(a, b, jset):
                 continue
@@ -148,6 +141,6 @@ class CandidateSelector:
                 continue
             # the older submap is the target, the newer the source
             target, source = (a, b) if (a.robot, a.seq) <= (b.robot, b.seq) else (b, a)
-            out.append((-np.inf if last is None else last, -ov[i, j], target, source))
+            out.append((-np.inf if last is None else last, -ov, target, source))
         out.sort(key=lambda t: (t[0], t[1]))
         return [(t, s) for _, _, t, s in out]
