@@ -36,6 +36,9 @@ if str(ROOT) not in sys.path:
 TARGETS = {"optimizer_ms_p95": 20.0, "matches_per_cycle": 7.0, "builder_incremental_ms": 30.0,
            "builder_full_ms": 1000.0, "gcs_rss_mb_max": 400.0}
 AT_SUBMAPS = 3000
+WINDOW = ("opt_ms", "opt_wall_ms", "opt_full_ms", "match_s", "match_cpu_s", "tried", "accepted",
+          "build_ms", "build_wall_ms", "feed_ms")
+"""Per-cycle samples collected between checkpoints."""
 
 
 def _args(argv: list[str]) -> argparse.Namespace:
@@ -113,6 +116,10 @@ def _row(agent, win: dict[str, list[float]], full: tuple[float, float], store: P
         "constraints": len(g.relatives) + len(g.priors), "items": fed,
         "optimizer_ms_p50": _p(win["opt_ms"], 50), "optimizer_ms_p95": _p(win["opt_ms"], 95),
         "optimizer_wall_ms_p50": _p(win["opt_wall_ms"], 50),
+        "optimizer_ms_max": _p(win["opt_ms"], 100),
+        "optimizer_full_ms_p50": _p(win["opt_full_ms"], 50),
+        "full_solves": len(win["opt_full_ms"]),
+        "solves": len(win["opt_ms"]),
         "matcher_ms_per_pass": 1e3 * match_s / max(len(win["match_s"]), 1),
         # searches per cycle at 1x clock when the matcher takes its duty share of each second
         # (per CPU second of matcher time: the wall time of a shared machine is not its own)
@@ -158,10 +165,8 @@ def run(argv: list[str]) -> dict[str, Any]:
     rss_start, load_start = rss_mb(), os.getloadavg()
     records = scale_fleet.read(path)
     pending = next(records, None)
-    win: dict[str, list[float]] = {k: [] for k in ("opt_ms", "opt_wall_ms", "match_s",
-                                                   "match_cpu_s", "tried", "accepted",
-                                                   "build_ms", "build_wall_ms", "feed_ms")}
-    rows, t, fed, next_check = [], [], 0.0, 0, a.checkpoint
+    win: dict[str, list[float]] = {k: [] for k in WINDOW}
+    rows, t, fed, next_check = [], 0.0, 0, a.checkpoint
     end = rec["robot_s"] + 5.0
     t_wall = time.perf_counter()
     cycle = 0
@@ -179,6 +184,8 @@ def run(argv: list[str]) -> dict[str, Any]:
         if res.optimized:  # CPU time of the step (optimise + lockdowns); wall beside it
             win["opt_ms"].append(1e3 * (time.process_time() - c0))
             win["opt_wall_ms"].append(1e3 * res.optimize_s)
+            if not res.local:
+                win["opt_full_ms"].append(win["opt_ms"][-1])
         for sid, pose, epoch in res.lockdowns:
             agent._emit(lockdown_message(agent.fleet, sid, pose, epoch, t), stamp=t)
         if cycle % a.match_every == 0:

@@ -41,12 +41,19 @@ class CycleOptions:
       it): searches are expensive on a CPU rasteriser, and the front-end and transport must
       keep up with the clock.
     - ``robot_policy``: True on robots (recent own submaps), False on the GCS (any pair).
+    - ``local_above``: on a graph of more nodes than this, a cycle re-solves only the
+      neighbourhood (``local_depth`` edges) of what changed since the last solve, with the rest
+      held (``SpaOptimizer.optimize_local``), and a full solve every ``full_every`` cycles
+      that optimise (docs/agent.md, "Scale"); smaller graphs are solved whole every time.
     """
 
     match_budget_s: float = 0.5
     matcher: bool = True
     matcher_duty: float = 0.2
     robot_policy: bool = True
+    local_above: int = 1000
+    local_depth: int = 4
+    full_every: int = 30
 
 
 @dataclass(slots=True)
@@ -58,6 +65,8 @@ class CycleResult:
     build_s: float = 0.0
     iterations: int = 0
     optimized: bool = False
+    local: bool = False
+    """The optimisation re-solved a neighbourhood only (see ``CycleOptions.local_above``)."""
     matches_tried: int = 0
     matches: list[tuple[SubmapId, SubmapId, np.ndarray, np.ndarray, float]] = field(
         default_factory=list)
@@ -98,6 +107,7 @@ class MapbuilderCycle:
         self.policy = lockdown_policy
         self.optimizer = SpaOptimizer(SpaOptions())
         self._optimized_version = -1
+        self._since_full = 0
         self._matching = None
 
     def _matching_cycle(self):
@@ -131,6 +141,19 @@ class MapbuilderCycle:
             found.append((t, s, z, info, float(mc.score)))
         return len(report.tried), found
 
+    def _optimize(self):
+        """A full solve, or (on a large graph, between full ones) a local one around what
+        changed; returns the optimiser's result and whether it was local."""
+        g, opt = self.graph.graph, self.options
+        touched = self.graph.take_touched()
+        if (len(g) <= opt.local_above or touched is None or not touched
+                or self._since_full + 1 >= opt.full_every):
+            self._since_full = 0
+            return self.optimizer.optimize(g), False
+        self._since_full += 1
+        keys = [k for k in touched if k in g]
+        return self.optimizer.optimize_local(g, keys, depth=opt.local_depth), True
+
     def step(self, now: float, match: bool = True) -> CycleResult:
         """Optimise if the graph changed, choose lockdowns (master), then (``match``) run one
         matching pass inline. The agent passes ``match=False`` and runs :meth:`match` in a
@@ -138,7 +161,7 @@ class MapbuilderCycle:
         result = CycleResult()
         start = time.perf_counter()
         if self.graph.version != self._optimized_version and len(self.graph.graph) > 0:
-            res = self.optimizer.optimize(self.graph.graph)
+            res, result.local = self._optimize()
             result.optimize_s = time.perf_counter() - start
             result.iterations = int(res.iterations)
             result.optimized = True

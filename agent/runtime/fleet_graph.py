@@ -96,6 +96,8 @@ class FleetGraph:
     on access through a bounded cache), so memory grows with the compressed map."""
     version: int = 0
     """Bumped whenever the graph changes, so the cycle can skip an optimisation of nothing new."""
+    _touched: set = field(default_factory=set)
+    _touched_all: bool = False
 
     # --- inputs ---------------------------------------------------------------------------
 
@@ -134,6 +136,7 @@ class FleetGraph:
             return True
         if prior.node not in self.graph:
             self._add_node(prior.node, np.asarray(prior.z, dtype=np.float64))
+        self._touched.add(prior.node)
         weighted = self._weighted_gps(prior)
         if not weighted:
             self.graph.add_prior(prior.node, np.asarray(prior.z, dtype=np.float64), information,
@@ -201,6 +204,7 @@ class FleetGraph:
             if k != i and (self._gps_weight.get(pid) == w or not self.enabled(pid)):
                 continue
             p = self.priors[pid]
+            self._touched.add(p.node)
             if k != i:
                 self.graph.remove_edge(pid)
             self.graph.add_prior(p.node, np.asarray(p.z, dtype=np.float64),
@@ -220,6 +224,7 @@ class FleetGraph:
             if node not in self.graph:
                 self._add_node(node, pose)
             self.graph.set_fixed(node, pose)
+            self._touched.add(node)
             self.version += 1
             self._settle()
         return True
@@ -231,6 +236,14 @@ class FleetGraph:
 
     def nodes(self) -> list[SubmapId]:
         return list(self.graph.poses())
+
+    def take_touched(self) -> set | None:
+        """The nodes placed, constrained or fixed since the last call (what a local update must
+        re-solve around), or None after a change that needs a full solve (an operator switch);
+        the record starts afresh."""
+        touched = None if self._touched_all else self._touched
+        self._touched, self._touched_all = set(), False
+        return touched
 
     def pending_edges(self) -> list[str]:
         """Edges still waiting for one of their submaps to be placed."""
@@ -246,6 +259,7 @@ class FleetGraph:
     def _add_node(self, key: Hashable, pose: np.ndarray) -> None:
         self.graph.add_node(key, pose)
         self.graph.add_prior(key, pose, GAUGE_INFORMATION, kind="gauge", edge_id=f"gauge:{key}")
+        self._touched.add(key)
         held = self.lockdowns.get(key)  # type: ignore[arg-type]
         if held is not None and self.honour_lockdowns:
             self.graph.set_fixed(key, held[0])
@@ -274,6 +288,7 @@ class FleetGraph:
                                     np.asarray(rel.information, dtype=np.float64),
                                     kind=rel.kind, edge_id=eid)
                 self._placed_edges.add(eid)
+                self._touched.update((rel.frm, rel.to))
                 del self._pending[eid]
                 self.version += 1
                 progress = True
