@@ -62,6 +62,16 @@ class PackedSubmap(Submap):
         self._b = _pack(self, cells)
 
     @property
+    def shape(self) -> tuple[int, int]:  # without decoding
+        return self._shape
+
+    @property
+    def cells_key(self) -> tuple[str, int]:
+        """Names these cells for caches keyed by cell arrays (the builder's): decoding makes
+        new arrays of the same cells each time one is evicted."""
+        return ("packed", self._key)
+
+    @property
     def packed_bytes(self) -> int:
         return len(self._r) + len(self._b)
 
@@ -77,7 +87,9 @@ def _pack(sm: PackedSubmap, cells: NDArray[np.uint8]) -> bytes:
         sm._shape = a.shape
         sm._key = next(_ids)
     _drop(sm._key)
-    return zstandard.ZstdCompressor(level=LEVEL).compress(np.ascontiguousarray(a).tobytes())
+    frame = zstandard.ZstdCompressor(level=LEVEL).compress(np.ascontiguousarray(a).tobytes())
+    # the returned object keeps the worst-case buffer it was written into: copy it to its size
+    return bytes(bytearray(frame))
 
 
 def _drop(key: int) -> None:

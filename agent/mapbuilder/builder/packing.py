@@ -143,7 +143,11 @@ def least_uncertainty(occupancy: NDArray[np.uint8]) -> int:
 
 def submap_version(sm: Submap) -> tuple:
     """What tells two states of a submap apart for the builder's caches: its revision, shape,
-    frame and stamp, and which arrays hold its cells."""
+    frame and stamp, and which arrays hold its cells (for a submap held compressed,
+    ``agent.runtime.packed_submaps``, the key of its packed cells: decoding makes new arrays)."""
+    packed = getattr(sm, "cells_key", None)
+    if packed is not None:
+        return (sm.revision, sm.shape, sm.origin, sm.resolution, sm.stamp, packed)
     occ = sm.occupancy
     return (sm.revision, occ.shape, sm.origin, sm.resolution, sm.stamp, id(occ),
             id(sm.vertical))

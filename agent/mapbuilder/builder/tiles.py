@@ -138,7 +138,7 @@ class SubmapFacts:
 
     @staticmethod
     def of(submaps: list[Submap]) -> SubmapFacts:
-        shapes = np.array([s.occupancy.shape for s in submaps], dtype=np.int64).reshape(-1, 2)
+        shapes = np.array([s.shape for s in submaps], dtype=np.int64).reshape(-1, 2)
         origins = np.array([s.origin for s in submaps], dtype=np.float64).reshape(-1, 2)
         return SubmapFacts(submaps=list(submaps),
                            res=np.array([s.resolution for s in submaps], dtype=np.float64),
