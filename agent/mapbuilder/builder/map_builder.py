@@ -36,7 +36,7 @@ from agent.mapbuilder.builder.tiles import (
     footprint_tiles,
     tile_lists,
 )
-from agent.mapbuilder.builder.window import choose_region
+from agent.mapbuilder.builder.window import choose_region, store_fits
 from protocol.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
 
 log = logging.getLogger(__name__)
@@ -153,9 +153,16 @@ class MapBuilder:
         # only the submaps whose footprint reaches the region take part (and are uploaded)
         if self._facts is None or self._facts[0] != versions:
             self._facts = (versions, SubmapFacts.of(subs))
-        full_table = self._facts[1].table(pose_arr, region, opts)
-        rng = footprint_tiles(full_table, region)
-        reach = (rng[:, 2] >= rng[:, 0]) & (rng[:, 3] >= rng[:, 1])
+        while True:
+            full_table = self._facts[1].table(pose_arr, region, opts)
+            rng = footprint_tiles(full_table, region)
+            reach = (rng[:, 2] >= rng[:, 0]) & (rng[:, 3] >= rng[:, 1])
+            cells = region.width * region.height
+            if window is not None or cells <= 64 * TILE * TILE or store_fits(subs, reach, opts):
+                break
+            # the grids this region needs would overflow the submap store: a smaller window
+            # (centred on the newest submap, as for the memory limit)
+            region, windowed = choose_region(subs, pose_arr, None, opts, int(cells * 0.7))
         if reach.all():
             table = full_table
         else:

@@ -38,10 +38,11 @@ def world_bounds(submaps: list[Submap], poses: NDArray[np.float64]
 
 def choose_region(submaps: list[Submap], poses: NDArray[np.float64],
                   window: tuple[float, float, float, float] | None,
-                  options: BuilderOptions) -> tuple[Region, bool]:
-    """The region to render and whether it is a window of a larger area."""
+                  options: BuilderOptions, limit: int | None = None) -> tuple[Region, bool]:
+    """The region to render and whether it is a window of a larger area; ``limit``: at most
+    this many cells (default what ``memory_limit_mb`` allows), for an automatic region."""
     res = options.resolution
-    limit = max_cells(options)
+    limit = max_cells(options) if limit is None or window is not None else limit
     if window is not None:
         region = Region.covering(tuple(float(v) for v in window), res, 1)
         cells = region.width * region.height
@@ -70,3 +71,13 @@ def choose_region(submaps: list[Submap], poses: NDArray[np.float64],
     cy = min(max(cy, 0), (region.height - h) // chunk)
     origin = (region.origin[0] + cx * step, region.origin[1] + cy * step)
     return Region(origin=origin, resolution=res, tiles_x=w // TILE, tiles_y=h // TILE), True
+
+
+def store_fits(submaps: list[Submap], reach: NDArray[np.bool_], options: BuilderOptions
+               ) -> bool:
+    """Whether the grids of the submaps that reach a region fit the submap store
+    (``store_limit_mb``) with the store's growth margin, at 2 bytes a cell (the shader's
+    texture; the NumPy pools of seen blocks take no more)."""
+    cells = sum(sm.shape[0] * sm.shape[1] for sm, r in zip(submaps, reach.tolist(),
+                                                             strict=True) if r)
+    return 2 * cells * 1.25 <= options.store_limit_mb * 2**20
