@@ -17,7 +17,6 @@ from agent.mapbuilder.matcher.candidates import (
     CandidateSelector,
     Footprint,
     Pair,
-    footprint,
     local_known_box,
 )
 from agent.mapbuilder.matcher.joins import Candidate, JoinGate
@@ -53,8 +52,11 @@ class CycleReport:
 
 
 def joined_pairs(graph) -> set[frozenset]:
-    """Pairs already joined directly by a constraint (odometry, match, operator)."""
-    return {frozenset((e.key_i, e.key_j)) for e in graph.edges() if e.key_j is not None}
+    """Pairs already joined directly by a constraint (odometry, match, operator), read from
+    the graph's edge arrays (no per-edge objects: thousands of constraints every cycle)."""
+    a, keys = graph.arrays(), graph.keys()
+    return {frozenset((keys[i], keys[j])) for i, j in zip(a["ei"].tolist(), a["ej"].tolist(),
+                                                          strict=True)}
 
 
 class MatchingCycle:
@@ -77,7 +79,10 @@ class MatchingCycle:
         self._boxes: dict[SubmapId, tuple[int, tuple[float, float, float, float]]] = {}
 
     def footprints(self, graph, submaps: Mapping[SubmapId, Submap]) -> dict[SubmapId, Footprint]:
-        out = {}
+        """World boxes of the placed submaps' known cells at their current poses: the local
+        boxes cached per revision, moved by the poses in one vectorised pass (the same
+        arithmetic as :func:`footprint`, per submap)."""
+        sids, boxes = [], []
         for sid, sm in submaps.items():
             if sid not in graph:
                 continue
@@ -85,8 +90,19 @@ class MatchingCycle:
             if cached is None or cached[0] != sm.revision:
                 cached = (sm.revision, local_known_box(sm))
                 self._boxes[sid] = cached
-            out[sid] = footprint(cached[1], graph.pose(sid))
-        return out
+            sids.append(sid)
+            boxes.append(cached[1])
+        if not sids:
+            return {}
+        poses = np.array([graph.pose(sid) for sid in sids], dtype=np.float64)
+        b = np.array(boxes, dtype=np.float64)
+        cx = b[:, [0, 2, 0, 2]]  # corners as footprint() orders them
+        cy = b[:, [1, 1, 3, 3]]
+        c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+        wx = poses[:, 0:1] + c * cx - s * cy
+        wy = poses[:, 1:2] + s * cx + c * cy
+        world = np.stack([wx.min(1), wy.min(1), wx.max(1), wy.max(1)], axis=1).tolist()
+        return {sid: Footprint(tuple(w)) for sid, w in zip(sids, world, strict=True)}
 
     def try_pair(self, graph, submaps: Mapping[SubmapId, Submap], pair: Pair,
                  index: GraphIndex | None = None

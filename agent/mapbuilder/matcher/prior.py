@@ -60,8 +60,30 @@ class GraphIndex:
 
 
 def index_graph(graph) -> GraphIndex:
-    edges = graph.edges()
-    return GraphIndex(_adjacency(graph, edges), {e.key_i for e in edges if e.key_j is None})
+    """The index of ``graph``, from its edge arrays in one vectorised pass (thousands of
+    constraints every matching cycle); the same values as :func:`_adjacency` per edge."""
+    a = graph.arrays()
+    keys = graph.keys()
+    anchored = {keys[i] for i in set(a["pi"].tolist())}
+    ei, ej = a["ei"].tolist(), a["ej"].tolist()
+    z, info = np.array(a["ez"], dtype=np.float64), np.array(a["einfo"], dtype=np.float64)
+    try:
+        cov = np.linalg.inv(info) if len(ei) else info
+    except np.linalg.LinAlgError:  # a singular information: the per-edge path skips it
+        return GraphIndex(_adjacency(graph), anchored)
+    c, s = np.cos(z[:, 2]), np.sin(z[:, 2])
+    x, y = z[:, 0], z[:, 1]
+    j = np.zeros((len(ei), 3, 3))
+    j[:, 0, 0], j[:, 0, 1], j[:, 0, 2] = -c, -s, s * x - c * y
+    j[:, 1, 0], j[:, 1, 1], j[:, 1, 2] = s, -c, c * x + s * y
+    j[:, 2, 2] = -1.0
+    ci = j @ cov @ j.transpose(0, 2, 1)
+    zi = inverse(z) if len(ei) else z
+    adj: dict[Hashable, list] = {k: [] for k in keys}
+    for k, (u, v) in enumerate(zip(ei, ej, strict=True)):
+        adj[keys[u]].append((keys[v], z[k], cov[k]))
+        adj[keys[v]].append((keys[u], zi[k], ci[k]))
+    return GraphIndex(adj, anchored)
 
 
 def _adjacency(graph, edges=None) -> dict[Hashable, list]:
