@@ -43,3 +43,40 @@ def test_gcs_candidates_use_every_overlapping_pair():
            SubmapId("r4", 0): Footprint((101.0, 101.0, 109.0, 109.0))}
     pairs = CandidateSelector().gcs_candidates(fps)
     assert pairs == [(SubmapId("r3", 0), SubmapId("r4", 0))]  # r1/r2 overlap only 0.25
+
+
+def _reference_gcs_candidates(sel: CandidateSelector, footprints, joined, now):
+    """The per-pair selection the vectorised one replaced."""
+    keys = sorted(footprints)
+    boxes = np.array([footprints[k].box for k in keys])
+    ii, jj, ovs = _all_pairs(boxes, sel.options.min_overlap)
+    out = []
+    for i, j, ov in zip(ii.tolist(), jj.tolist(), ovs.tolist(), strict=True):
+        a, b = keys[i], keys[j]
+        if not sel._eligible(a, b, set(joined)):
+            continue
+        last = sel.last_tried.get(frozenset((a, b)))
+        if last is not None and now - last < sel.options.retry_after_s:
+            continue
+        target, source = (a, b) if (a.robot, a.seq) <= (b.robot, b.seq) else (b, a)
+        out.append((-np.inf if last is None else last, -ov, target, source))
+    out.sort(key=lambda t: (t[0], t[1]))
+    return [(t, s) for _, _, t, s in out]
+
+
+def test_gcs_candidates_equal_the_per_pair_selection():
+    rng = np.random.default_rng(11)
+    fps = {}
+    for r in range(4):
+        xy = np.cumsum(rng.normal(0, 3.0, (40, 2)), axis=0)
+        for k, (x, y) in enumerate(xy):
+            w, h = rng.uniform(8, 30, 2)
+            fps[SubmapId(f"r{r}", k)] = Footprint((x, y, x + w, y + h))
+    keys = sorted(fps)
+    joined = {frozenset((keys[k], keys[k + 1])) for k in range(0, len(keys) - 1, 3)}
+    sel = CandidateSelector()
+    for n, pair in enumerate(sel.gcs_candidates(fps, joined, now=0.0)[:50]):
+        sel.mark_tried(pair, float(n % 7))  # some tried recently, some long ago
+    for now in (5.0, 31.0, 100.0):
+        want = _reference_gcs_candidates(sel, fps, joined, now)
+        assert sel.gcs_candidates(fps, joined, now) == want and want

@@ -129,18 +129,25 @@ class CandidateSelector:
         if not keys:
             return []
         boxes = np.array([footprints[k].box for k in keys])
-        # overlapping pairs from a spatial index, not all pairs (thousands of footprints)
-        ii, jj, ovs = overlapping_pairs(boxes, self.options.min_overlap)
-        out = []
-        for i, j, ov in zip(ii.tolist(), jj.tolist(), ovs.tolist(), strict=True):
-            a, b = keys[i], keys[j]
-            if not self._eligible(a, b, jset):
-                continue
-            last = self.last_tried.get(_pairkey(a, b))
-            if last is not None and now - last < self.options.retry_after_s:
-                continue
-            # the older submap is the target, the newer the source
-            target, source = (a, b) if (a.robot, a.seq) <= (b.robot, b.seq) else (b, a)
-            out.append((-np.inf if last is None else last, -ov, target, source))
-        out.sort(key=lambda t: (t[0], t[1]))
-        return [(t, s) for _, _, t, s in out]
+        # overlapping pairs from a spatial index, not all pairs (thousands of footprints),
+        # then the eligibility rules and the order as arrays (keys are sorted, so the first of
+        # a pair is the older: the target)
+        ii, jj, ov = overlapping_pairs(boxes, self.options.min_overlap)
+        robot = np.unique([k.robot for k in keys], return_inverse=True)[1]
+        seq = np.array([k.seq for k in keys], dtype=np.int64)
+        ok = ~((robot[ii] == robot[jj])
+               & (np.abs(seq[ii] - seq[jj]) <= self.options.exclude_neighbours))
+        if jset:
+            index = {k: n for n, k in enumerate(keys)}
+            codes = [index[u] * len(keys) + index[v] for u, v in
+                     (sorted(p) for p in jset if len(p) == 2) if u in index and v in index]
+            ok &= ~np.isin(ii * len(keys) + jj, np.array(codes, dtype=np.int64))
+        ii, jj, ov = ii[ok], jj[ok], ov[ok]
+        last = np.array([self.last_tried.get(_pairkey(keys[i], keys[j]), -np.inf)
+                         for i, j in zip(ii.tolist(), jj.tolist(), strict=True)]
+                        if self.last_tried else np.full(len(ii), -np.inf))
+        due = ~(now - last < self.options.retry_after_s)
+        ii, jj, ov, last = ii[due], jj[due], ov[due], last[due]
+        order = np.lexsort((-ov, last))  # never tried first, then least recently; most overlap
+        return [(keys[i], keys[j]) for i, j in zip(ii[order].tolist(), jj[order].tolist(),
+                                                   strict=True)]
