@@ -329,7 +329,7 @@ def markdown(r: dict[str, Any]) -> str:
           "incremental ms, dark, and full ms / 10, light; RSS MB; x = submaps).",
           f"RSS at start (agent built, nothing fed) {r['gcs_rss_mb_start']:.0f} MB. "
           "Matches per cycle = searches tried per second of matcher time x its duty share (the "
-          "searches a 1 Hz cycle at 1x clock gets), computed. See docs/operations.md "
+          "searches a 1 Hz cycle at 1x clock gets), computed. See docs/agent.md "
           "(\"Scale\") for the design these figures measure."]
     missed = [k for k, ok in checks if not ok]
     if missed:
