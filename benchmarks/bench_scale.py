@@ -304,16 +304,26 @@ def markdown(r: dict[str, Any]) -> str:
          f"recording ({rec['robot_matches']} of them robot-side loop closures stood in from "
          f"truth + noise), {rec['records']} envelopes, {rec['bytes'] / 2**20:.1f} MiB "
          f"(`benchmarks/scale_fleet.py`). Fed to one GCS agent as fast as it takes them: "
-         f"{r['robot_s']:.0f} s of robot time in {r['wall_s']:.0f} s wall.", "",
-         "| submaps | constraints | optimiser p50 / p95 ms | matcher ms per pass | matches "
-         "per cycle (accepted in window) | builder incremental p50 / p95 ms | builder full ms |"
-         " RSS MB | store MB |", "|---|---|---|---|---|---|---|---|---|"]
+         f"{r['robot_s']:.0f} s of robot time in {r['wall_s']:.0f} s wall, "
+         f"{r.get('cpu_s', 0):.0f} s CPU (1-minute load average {r['load_start'][0]:.1f} at the "
+         f"start, {r['load_end'][0]:.1f} at the end, on {os.cpu_count()} cores).", "",
+         "CPU ms of the agent's process (wall ms in brackets; the machine is shared):", "",
+         "| submaps | constraints | optimiser p50 / p95 / max (full solves: p50, count) | "
+         "matcher ms per pass | matches per cycle (accepted in window) | builder incremental "
+         "p50 / p95 | builder full | RSS MB | store MB |",
+         "|---|---|---|---|---|---|---|---|---|"]
     for x in r["rows"]:
         L.append(f"| {x['submaps']} | {x['constraints']} | {_f(x['optimizer_ms_p50'])} / "
-                 f"{_f(x['optimizer_ms_p95'])} | {_f(x['matcher_ms_per_pass'], 0)} | "
+                 f"{_f(x['optimizer_ms_p95'])} / {_f(x.get('optimizer_ms_max'))} "
+                 f"({_f(x.get('optimizer_wall_ms_p50'))}) (full: "
+                 f"{_f(x.get('optimizer_full_ms_p50'))}, {x.get('full_solves')} of "
+                 f"{x.get('solves')}) | {_f(x['matcher_ms_per_pass'], 0)} "
+                 f"({_f(x.get('matcher_wall_ms_per_pass'), 0)}) | "
                  f"{_f(x['matches_per_cycle'])} ({x['matches_accepted']}) | "
-                 f"{_f(x['builder_incremental_ms'])} / {_f(x['builder_incremental_ms_p95'])} | "
-                 f"{_f(x['builder_full_ms'], 0)} | {x['rss_mb']:.0f} | {x['store_mb']:.0f} |")
+                 f"{_f(x['builder_incremental_ms'])} / {_f(x['builder_incremental_ms_p95'])} "
+                 f"({_f(x.get('builder_incremental_wall_ms'))}) | "
+                 f"{_f(x['builder_full_ms'], 0)} ({_f(x.get('builder_full_wall_ms'), 0)}) | "
+                 f"{x['rss_mb']:.0f} | {x['store_mb']:.0f} |")
     g = r["per_1000_submaps"]
     L += ["", "Growth per 1000 submaps (least-squares slope over the checkpoints, computed): " +
           ", ".join(f"{k} {_f(v, 2)}" for k, v in g.items()) + ".", "",

@@ -232,18 +232,25 @@ class PackedSubmaps:
         self.cap = tuple(min(lim, int(n * 1.25) + 64)
                          for n, lim in zip(need, self.limits, strict=True))
         self.sink.allocate(self.cap)
+        old = dict(self.slots)
         self.slots.clear()
         self.used = [0] * len(self.limits)
         for sm, p in zip(submaps, packed, strict=True):
-            self._put(sm, p)
+            self._put(sm, p, old.get(sm.id))
 
-    def _put(self, sm: Submap, p: Packed | None) -> None:
+    def _put(self, sm: Submap, p: Packed | None, old: _Slot | None = None) -> None:
+        """Write ``sm``'s cells at the end of the pools; ``old``: its slot before a rebuild,
+        whose tables are reused when its grid is the same (a rebuild moves every submap)."""
         size = self.sink.sizes(sm, p)
         offset = self.sink.write(tuple(self.used), sm, p)
         self.bytes_written += sum(n * u for n, u in zip(size, self.sink.unit_bytes, strict=True))
-        known = seen_table(sm.occupancy)
-        min_unc = least_uncertainty(sm.occupancy)
-        self.slots[sm.id] = _Slot(offset=offset, version=submap_version(sm), known=known,
+        version = submap_version(sm)
+        if old is not None and old.version == version:
+            known, min_unc = old.known, old.min_uncertainty
+        else:
+            known = seen_table(sm.occupancy)
+            min_unc = least_uncertainty(sm.occupancy)
+        self.slots[sm.id] = _Slot(offset=offset, version=version, known=known,
                                   min_uncertainty=min_unc)
         self.used = [u + n for u, n in zip(self.used, size, strict=True)]
         self.generation += 1
