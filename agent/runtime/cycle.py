@@ -107,7 +107,7 @@ class MapbuilderCycle:
         self.policy = lockdown_policy
         self.optimizer = SpaOptimizer(SpaOptions())
         self._optimized_version = -1
-        self._since_full = 0
+        self._since_full: int | None = None  # None: no full solve yet (the first one is)
         self._matching = None
 
     def _matching_cycle(self):
@@ -147,7 +147,7 @@ class MapbuilderCycle:
         g, opt = self.graph.graph, self.options
         touched = self.graph.take_touched()
         if (len(g) <= opt.local_above or touched is None or not touched
-                or self._since_full + 1 >= opt.full_every):
+                or self._since_full is None or self._since_full + 1 >= opt.full_every):
             self._since_full = 0
             return self.optimizer.optimize(g), False
         self._since_full += 1
