@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.mapbuilder.matcher.spatial import overlapping_pairs
 from protocol.submap import UNKNOWN, Submap, SubmapId
 
 
@@ -128,26 +129,25 @@ class CandidateSelector:
         if not keys:
             return []
         boxes = np.array([footprints[k].box for k in keys])
-        # all-pairs box intersection, vectorised (footprints number in the hundreds)
-        w = np.minimum(boxes[:, None, 2], boxes[None, :, 2]) - np.maximum(boxes[:, None, 0],
-                                                                          boxes[None, :, 0])
-        h = np.minimum(boxes[:, None, 3], boxes[None, :, 3]) - np.maximum(boxes[:, None, 1],
-                                                                          boxes[None, :, 1])
-        area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-        small = np.minimum(area[:, None], area[None, :])
-        ov = np.where((w > 0) & (h > 0), np.clip(w, 0, None) * np.clip(h, 0, None) /
-                      np.maximum(small, 1e-12), 0.0)
-        ii, jj = np.nonzero(np.triu(ov >= self.options.min_overlap, k=1))
-        out = []
-        for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
-            a, b = keys[i], keys[j]
-            if not self._eligible(a, b, jset):
-                continue
-            last = self.last_tried.get(_pairkey(a, b))
-            if last is not None and now - last < self.options.retry_after_s:
-                continue
-            # the older submap is the target, the newer the source
-            target, source = (a, b) if (a.robot, a.seq) <= (b.robot, b.seq) else (b, a)
-            out.append((-np.inf if last is None else last, -ov[i, j], target, source))
-        out.sort(key=lambda t: (t[0], t[1]))
-        return [(t, s) for _, _, t, s in out]
+        # overlapping pairs from a spatial index, not all pairs (thousands of footprints),
+        # then the eligibility rules and the order as arrays (keys are sorted, so the first of
+        # a pair is the older: the target)
+        ii, jj, ov = overlapping_pairs(boxes, self.options.min_overlap)
+        robot = np.unique([k.robot for k in keys], return_inverse=True)[1]
+        seq = np.array([k.seq for k in keys], dtype=np.int64)
+        ok = ~((robot[ii] == robot[jj])
+               & (np.abs(seq[ii] - seq[jj]) <= self.options.exclude_neighbours))
+        if jset:
+            index = {k: n for n, k in enumerate(keys)}
+            codes = [index[u] * len(keys) + index[v] for u, v in
+                     (sorted(p) for p in jset if len(p) == 2) if u in index and v in index]
+            ok &= ~np.isin(ii * len(keys) + jj, np.array(codes, dtype=np.int64))
+        ii, jj, ov = ii[ok], jj[ok], ov[ok]
+        last = np.array([self.last_tried.get(_pairkey(keys[i], keys[j]), -np.inf)
+                         for i, j in zip(ii.tolist(), jj.tolist(), strict=True)]
+                        if self.last_tried else np.full(len(ii), -np.inf))
+        due = ~(now - last < self.options.retry_after_s)
+        ii, jj, ov, last = ii[due], jj[due], ov[due], last[due]
+        order = np.lexsort((-ov, last))  # never tried first, then least recently; most overlap
+        return [(keys[i], keys[j]) for i, j in zip(ii[order].tolist(), jj[order].tolist(),
+                                                   strict=True)]
