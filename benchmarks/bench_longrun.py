@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import machine
+from benchmarks.common import draw_series, machine, write_png
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_ATE_M = 0.57  # the paper (against aerial imagery), issue 19: after 20 minutes
@@ -114,8 +114,6 @@ def draw_plot(series: list[dict], path: Path) -> Path:
     red) across, a vertical red line at 20 minutes, a light grid line every 0.5 m and every
     5 minutes. x from 0 to the last reading, y from 0 to the largest value (at least 1 m).
     No text: the caption in the markdown names the lines."""
-    from agent.mapbuilder.builder.outputs import encode_png
-
     w, h, pad = 640, 320, 12
     img = np.full((h + 2 * pad, w + 2 * pad, 3), 255, np.uint8)
     pts = [(x["t"], x["ate_m"], x["gps_average_baseline"]) for x in series]
@@ -136,15 +134,8 @@ def draw_plot(series: list[dict], path: Path) -> Path:
     img[pad:pad + h, px(np.array([TARGET_AFTER_S]), np.zeros(1))[0][0]] = (220, 40, 40)
     for k, colour in ((2, (150, 150, 150)), (1, (30, 60, 200))):
         xy = np.array([(p[0], p[k]) for p in pts if p[k] is not None], float).reshape(-1, 2)
-        if len(xy) < 1:
-            continue
-        ti = np.linspace(xy[0, 0], xy[-1, 0], 4 * w) if len(xy) > 1 else xy[:, 0]
-        cx, cy = px(ti, np.interp(ti, xy[:, 0], xy[:, 1]))
-        for d in (-1, 0, 1):
-            img[np.clip(cy + d, 0, img.shape[0] - 1), cx] = colour
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(encode_png(img))
-    return path
+        draw_series(img, (pad, pad), (w, h), xy[:, 0], xy[:, 1], t_max, y_max, colour)
+    return write_png(img, path)
 
 
 def _f(v: Any, nd: int = 2) -> str:

@@ -263,7 +263,7 @@ def plot(rows: list[dict], path: Path) -> Path:
     """Four panels side by side (no text: the caption in the markdown names them): optimiser
     p95 ms, matches per cycle, builder incremental (dark) and full / 10 (light) ms, RSS MB;
     x from 0 to the last checkpoint's submaps, y from 0 to each panel's maximum."""
-    from agent.mapbuilder.builder.outputs import encode_png
+    from benchmarks.common import draw_series, write_png
 
     w, h, pad = 240, 160, 10
     img = np.full((h + 2 * pad, 4 * (w + pad) + pad, 3), 255, np.uint8)
@@ -279,16 +279,8 @@ def plot(rows: list[dict], path: Path) -> Path:
         top = max([max((r.get(k) or 0) * s for r in rows) for k, s, _ in panel] + [1e-9])
         for k, s, colour in panel:
             ys = np.array([(r.get(k) or 0) * s for r in rows], float)
-            u = np.linspace(0, 1, 4 * w)
-            xi = u * xs.max() if xs.max() > 0 else u
-            yi = np.interp(xi, xs, ys)
-            cx = (x0 + xi / max(xs.max(), 1) * (w - 1)).astype(int)
-            cy = (pad + h - 1 - yi / top * (h - 1)).astype(int)
-            for dy in (-1, 0, 1):
-                img[np.clip(cy + dy, 0, img.shape[0] - 1), cx] = colour
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(encode_png(img))
-    return path
+            draw_series(img, (x0, pad), (w, h), xs, ys, max(xs.max(), 1), top, colour)
+    return write_png(img, path)
 
 
 def _f(v: Any, nd: int = 1) -> str:

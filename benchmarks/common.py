@@ -109,3 +109,30 @@ def hotspot_table(profile: dict[str, Any], what: str) -> str:
         lines.append(f"| `{row['function']}` | {1e3 * row['own_s']:.1f} | "
                      f"{100 * row['own_s'] / wall:.0f} % | {row['calls']} |")
     return "\n".join(lines)
+
+
+def draw_series(img: np.ndarray, origin: tuple[int, int], size: tuple[int, int],
+                xs: np.ndarray, ys: np.ndarray, x_max: float, y_max: float,
+                colour: tuple[int, int, int]) -> None:
+    """Draw ``ys`` against ``xs`` (linearly interpolated, 3 px thick) into the panel of ``size``
+    (w, h) whose top-left pixel is ``origin`` (x, y); the panel's axes run from 0 to ``x_max``
+    and ``y_max``, and what lies beyond is drawn on its edge. Plots without a plotting library."""
+    xs, ys = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
+    if len(xs) == 0:
+        return
+    (ox, oy), (w, h) = origin, size
+    xi = np.linspace(xs[0], xs[-1], 4 * w) if len(xs) > 1 else xs
+    yi = np.interp(xi, xs, ys)
+    cx = np.clip(ox + xi / max(x_max, 1e-12) * (w - 1), ox, ox + w - 1).astype(int)
+    cy = np.clip(oy + h - 1 - yi / max(y_max, 1e-12) * (h - 1), oy, oy + h - 1).astype(int)
+    for d in (-1, 0, 1):
+        img[np.clip(cy + d, 0, img.shape[0] - 1), cx] = colour
+
+
+def write_png(img: np.ndarray, path: Path) -> Path:
+    """``img`` (h, w, 3 uint8) as a PNG at ``path`` (folders made)."""
+    from agent.mapbuilder.builder.outputs import encode_png
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(encode_png(img))
+    return path
