@@ -72,6 +72,7 @@ class Envelope:
     body: Message
     signed: bool = False  # True only when the tag was verified against a fleet key
     key_expr: str | None = None
+    parsed: keys.ParsedKey | None = None  # key_expr parsed (decode checked the body agrees)
 
     @property
     def revision(self) -> int:
@@ -333,17 +334,17 @@ def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int
     except ValidationError as exc:
         raise DecodeError(_schema_reason(exc), f"{model.__name__}: {_describe(exc)}",
                           key_expr) from None
-    env = Envelope(version=head[0], kind=head[1], sender=head[2], seq=head[3],
-                   stamp=float(head[4]), body=body, signed=signed, key_expr=key_expr)
-    if key_expr is not None:
-        check_key_agrees(key_expr, body)
-    return env
+    parsed = None if key_expr is None else check_key_agrees(key_expr, body)
+    return Envelope(version=head[0], kind=head[1], sender=head[2], seq=head[3],
+                    stamp=float(head[4]), body=body, signed=signed, key_expr=key_expr,
+                    parsed=parsed)
 
 
 # --- key agreement ----------------------------------------------------------------------------
 
-def check_key_agrees(key_expr: str, body: Message) -> None:
-    """Raise ``DecodeError("key-mismatch")`` unless ``body`` belongs under ``key_expr``."""
+def check_key_agrees(key_expr: str, body: Message) -> keys.ParsedKey:
+    """``key_expr`` parsed; raise ``DecodeError("key-mismatch")`` unless ``body`` belongs
+    under it."""
     try:
         parsed = keys.parse(key_expr)
     except keys.InvalidKey as exc:
@@ -355,6 +356,7 @@ def check_key_agrees(key_expr: str, body: Message) -> None:
     problems = registry.disagreements(parsed, body)
     if problems:
         raise DecodeError("key-mismatch", "; ".join(problems), key_expr)
+    return parsed
 
 
 # --- replay protection ------------------------------------------------------------------------
@@ -379,6 +381,7 @@ class ReplayGuard:
             raise ValueError("window and max_senders must be positive")
         self.window = window
         self.max_senders = max_senders
+        self._mask = (1 << window) - 1
         self._state: OrderedDict[str, tuple[int, int]] = OrderedDict()  # sender -> (high, bits)
 
     def accept(self, sender: str, seq: int) -> bool:
@@ -393,7 +396,7 @@ class ReplayGuard:
         self._state.move_to_end(sender)
         if seq > high:
             shift = seq - high
-            bits = ((bits << shift) | 1) & ((1 << self.window) - 1) if shift < self.window else 1
+            bits = ((bits << shift) | 1) & self._mask if shift < self.window else 1
             self._state[sender] = (seq, bits)
             return True
         age = high - seq

@@ -458,11 +458,8 @@ class Agent:
 
     def stats(self) -> dict[str, Any]:
         ts = self.transport.stats() if self.transport is not None else {}
-        sec = self.security
         return {"transport": jsonable(ts), "rejects": dict(self.rejects),
-                "security": {"insecure": sec.insecure, "roster_updates": sec.roster_updates,
-                             "roster_version": None if sec.roster is None
-                             else sec.roster.version},
+                "security": self.security.stats(),
                 "applied": self.applied, "clock": self.clock.now(),
                 **self.publishing.stats(),
                 "ros2_input": (self.ros2_source.stats.as_dict()

@@ -54,7 +54,8 @@ class CycleLoop:
                 "lockdowns": len(res.lockdowns), "nodes": len(a.graph.graph),
             })
             a.reject_log.tick()
-            a.security.poll()  # a newer roster.json: revocations and rotations at once
+            a.security.poll()  # a newer roster.json: revocations and rotations at once,
+            await a.security.apply_roster(a.transport)  # and the Zenoh ACL (if it changed)
             a.security.warn_insecure()
             await asyncio.sleep(0)
 

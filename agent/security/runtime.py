@@ -10,7 +10,9 @@
   newer, valid roster replaces the current one at once (revocations, rotated keys; the agent's
   own rotated ``.sign`` is loaded when the roster names its new key), no restart;
 * ``transport_options(opts)`` - the transport options with Zenoh mTLS and the deny-by-default
-  ACL (endpoints become ``tls/``).
+  ACL (endpoints become ``tls/``); ``apply_roster(transport)`` - after a roster update that
+  changed who is active (a revocation), the Zenoh session reopened with the new ACL (Zenoh
+  reads its ACL when a session opens), the agent running on.
 
 Secure by default: without ``security.material`` it raises :class:`SecurityError` saying how
 to make the material, unless ``security.insecure = true`` (then ``warn_insecure`` logs a
@@ -123,6 +125,8 @@ class AgentSecurity:
         self._next_poll = 0.0
         self._roster_stat: tuple[int, int] | None = None
         self.roster_updates = 0
+        self._acl_version: int | None = None
+        self.acl_reopens = 0
         if material is None:
             if not (cfg is not None and getattr(cfg, "insecure", False)):
                 raise SecurityError(how_to_make(agent_id, fleet))
@@ -137,6 +141,7 @@ class AgentSecurity:
                                 f"gives it role {self.identity.role!r}")
         self.gate = FleetGate(self.identity.roster)
         self._roster_stat = self._stat()
+        self._acl_version = self.identity.roster.version  # the ACL the session opens with
 
     def operator_identity(self, operator: str | None) -> Identity:
         """The operator identity this agent's console signs operator input as: ``operator``,
@@ -234,6 +239,13 @@ class AgentSecurity:
         log.warning(msg)
         return msg
 
+    def stats(self) -> dict[str, Any]:
+        """What the agent reports: insecure or not, roster updates taken, the roster version in
+        force, and the roster version whose ACL its Zenoh session runs (``acl_version``)."""
+        return {"insecure": self.insecure, "roster_updates": self.roster_updates,
+                "roster_version": None if self.roster is None else self.roster.version,
+                "acl_version": self._acl_version, "acl_reopens": self.acl_reopens}
+
     def warn_insecure(self) -> bool:
         """Log the insecure-mode warning when due (at start, then once a minute)."""
         if not self.insecure:
@@ -253,7 +265,35 @@ class AgentSecurity:
         if self.identity is None or not getattr(self.cfg, "zenoh_tls", True):
             return opts
         return secure_transport_options(opts, self.identity,
-                                        bool(getattr(self.cfg, "verify_name", True)))
+                                        bool(getattr(self.cfg, "verify_name", True)),
+                                        roster=self.roster)
+
+    async def apply_roster(self, transport) -> bool:
+        """Bring ``transport``'s Zenoh ACL up to the current roster: when the roster's active
+        members or roles differ from those its session was opened with (a revocation, an
+        added agent), reopen the session (``Transport.reopen``) with the new rules; the
+        agent's certificate and key files are read again too. True when it reopened. Call it
+        once a cycle: it does nothing until :meth:`poll` took a newer roster; a reopen that
+        fails is tried again on the next call."""
+        roster = self.roster
+        sec = getattr(getattr(transport, "options", None), "security", None)
+        if sec is None or roster is None or roster.version == self._acl_version:
+            return False
+        want = zenoh_security(self.identity, sec.verify_name_on_connect, roster)
+        if want != sec:
+            from agent.transport import TransportError
+
+            try:
+                await transport.reopen(self.transport_options(transport.options))
+            except TransportError as err:
+                log.error("%s: Zenoh ACL not updated (tried again next cycle): %s",
+                          self.agent_id, err)
+                return False
+            self.acl_reopens += 1
+            log.warning("%s: Zenoh session reopened with roster version %d's access control",
+                        self.agent_id, roster.version)
+        self._acl_version = roster.version
+        return want != sec
 
 
 def tool_identity(material: str | Path, fleet: str, agent_id: str | None = None) -> Identity:
@@ -275,11 +315,13 @@ def tool_identity(material: str | Path, fleet: str, agent_id: str | None = None)
         raise ValueError(str(err)) from None
 
 
-def zenoh_security(identity: Identity, verify_name: bool = True):
-    """The Zenoh mTLS + ACL settings of ``identity`` (its certificate, the roster's roles)."""
+def zenoh_security(identity: Identity, verify_name: bool = True,
+                   roster: Roster | None = None):
+    """The Zenoh mTLS + ACL settings of ``identity`` (its certificate, the roles of
+    ``roster``, by default the one it was loaded with)."""
     from agent.security.zenoh_security import ZenohSecurity
 
-    roster = identity.roster
+    roster = identity.roster if roster is None else roster
     roles = {a: roster.members[a].role for a in roster.active()}
     return ZenohSecurity(ca_cert=(identity.root / "ca.pem").resolve(),
                          cert=identity.cert.resolve(), key=identity.tls_key.resolve(),
@@ -312,12 +354,15 @@ def router_security(material: str | Path, router_id: str, verify_name: bool = Tr
                          roles=tuple(sorted(roles.items())))
 
 
-def secure_transport_options(opts, identity: Identity, verify_name: bool = True):
-    """``opts`` with mTLS (this identity's certificate) and the roster's ACL; ``tls/`` links."""
+def secure_transport_options(opts, identity: Identity, verify_name: bool = True,
+                             roster: Roster | None = None):
+    """``opts`` with mTLS (this identity's certificate) and the ACL of ``roster`` (default:
+    the identity's); ``tls/`` links. ``opts`` may already be secure (its security replaced)."""
     from agent.security.zenoh_security import SecureTransportOptions, tls_endpoints
 
-    sec = zenoh_security(identity, verify_name)
+    sec = zenoh_security(identity, verify_name, roster)
     fields = opts.model_dump()
+    fields.pop("security", None)
     fields["listen"] = tls_endpoints(fields["listen"])
     fields["connect"] = tls_endpoints(fields["connect"])
     return SecureTransportOptions(**fields, security=sec)

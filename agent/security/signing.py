@@ -111,8 +111,8 @@ class FleetGate:
         """The envelope, if authentic and allowed; else raise :class:`DecodeError`."""
         env = envelope.decode(data, key_expr=key_expr, verifier=self._verifiers[source])
         member = self.roster.member(env.sender)  # (the verifier found it)
-        why = authorise(member.role if member else "?", env.sender, keys.parse(key_expr),
-                        env.body)
+        parsed = env.parsed if env.parsed is not None else keys.parse(key_expr)
+        why = authorise(member.role if member else "?", env.sender, parsed, env.body)
         if why is not None:
             raise DecodeError("unauthorised", why, key_expr)
         if source == "live":

@@ -17,9 +17,9 @@ default.
   sites) relays every put in the key-space: it enforces the same rules on its own clients'
   ingress, so a put enters the fleet only through a hop that checked its sender's name.
 
-Zenoh's ACL is read once at session start; a revocation is enforced by the envelope signatures
-(``agent.security.signing``) at once, and by the ACL of each agent after its next restart (the
-roster then lists the agent as revoked, and it gets no rules).
+Zenoh reads the ACL when a session opens; a revocation is enforced by the envelope signatures
+(``agent.security.signing``) at once, and by the ACL once the agent has reopened its session on
+the new roster (``AgentSecurity.apply_roster``, the same cycle: a revoked agent gets no rules).
 
 :func:`apply_security` writes these into a ``zenoh.Config``; :class:`SecureTransportOptions` is
 ``agent.transport.TransportOptions`` with a ``security`` field.

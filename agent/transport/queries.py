@@ -57,7 +57,7 @@ class Queries:
                 self.t._stats.count_query_drop()
                 query.drop()
 
-        self.t._entities.append(self.t._session.declare_queryable(key_expr, direct(on_query)))
+        self.t._declare(lambda s: s.declare_queryable(key_expr, direct(on_query)))
 
     def _answer(
         self, handler: QueryHandler, query: zenoh.Query, cls: MessageClass, budgeted: bool,
@@ -128,8 +128,9 @@ class Queries:
         ``timeout_s`` is wall seconds (network time, not simulated time). Replies from agents a
         fault rule separates from us are discarded; a cut-off agent gets nothing at once.
         """
-        if self.t.faults is not None and self.t.faults.cut_off(self.t.agent_id, self.t.clock.now()):
-            return []
+        if self.t._reopening or (self.t.faults is not None
+                                 and self.t.faults.cut_off(self.t.agent_id, self.t.clock.now())):
+            return []  # no session to ask through (being replaced), or cut off
         if params:
             for k, v in params.items():
                 if not k or any(ch in f"{k}{v}" for ch in ";=#") or "?" in k:

@@ -89,6 +89,8 @@ class Transport:
         self._session: zenoh.Session | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._entities: list[Any] = []
+        self._declare_fns: list[Callable[[zenoh.Session], Any]] = []  # to re-declare them
+        self._reopening = False
         self._token: Any = None
         self._tasks: list[asyncio.Task] = []
         self._handler_tasks: set[asyncio.Task] = set()
@@ -128,12 +130,8 @@ class Transport:
                 f"agent {self.agent_id}: cannot open the Zenoh session ({self.options.mode}, "
                 f"listen {self.options.listen}, connect {self.options.connect}): {first}"
             ) from None
-        liveliness = self._session.liveliness()
-        self._entities.append(
-            liveliness.declare_subscriber(
-                self.prefix + "agents/*", direct(self._on_liveliness_sample), history=True
-            )
-        )
+        self._declare(lambda s: s.liveliness().declare_subscriber(
+            self.prefix + "agents/*", direct(self._on_liveliness_sample), history=True))
         # Announce this agent only once the caller has declared what it declares right after
         # start() (subscribers, queryables): Zenoh keeps declarations in order on each link, so
         # a peer that sees our token already routes to our subscribers, and a peer holding
@@ -142,6 +140,45 @@ class Transport:
         self._tasks.append(self._loop.create_task(self._outbox.run(), name="transport-sender"))
         if self.faults is not None:
             self._tasks.append(self._loop.create_task(self._fault_watch(), name="transport-faults"))
+
+    def _declare(self, fn: Callable[[zenoh.Session], Any]) -> None:
+        """Declare an entity now (``fn(session)``) and again on each :meth:`reopen`."""
+        self._declare_fns.append(fn)
+        self._entities.append(fn(self._session))
+
+    async def reopen(self, options: TransportOptions) -> None:
+        """Replace the Zenoh session by one opened with ``options`` (a new roster's ACL and
+        certificates), with every subscriber, queryable and the liveliness token declared
+        again; the agent keeps running. Sending is held meanwhile (the outbox keeps what is
+        queued); samples and queries that arrive between the two sessions are missed, as on
+        any link outage, and resync brings what they carried. Raises :class:`TransportError`
+        when the new session cannot be opened (the agent is then without a session: the
+        caller decides, as at start)."""
+        self._require_started()
+        old, token, entities = self._session, self._token, self._entities
+        self._reopening = True
+        try:
+            self._token, self._entities = None, []
+
+            def _shutdown() -> None:
+                if token is not None:
+                    token.undeclare()
+                for e in entities:
+                    e.undeclare()
+                old.close()
+
+            await asyncio.to_thread(_shutdown)
+            self.options = options
+            try:
+                self._session = await asyncio.to_thread(zenoh.open, options.zenoh_config())
+            except zenoh.ZError as err:
+                raise TransportError(f"agent {self.agent_id}: cannot reopen the Zenoh session: "
+                                     f"{str(err).split(' at /', 1)[0]}") from None
+            self._entities = [fn(self._session) for fn in self._declare_fns]
+            self._announce()
+        finally:
+            self._reopening = False
+            self._outbox.wake()
 
     def _announce(self) -> None:
         if not self._closed and self._session is not None and self._token is None:
@@ -268,11 +305,8 @@ class Transport:
             self._hand_off(self._deliver, handler, key, sample.payload.to_bytes(), att.cls,
                            att.sender)
 
-        self._entities.append(
-            self._session.declare_subscriber(
-                key_expr, direct(on_sample), allowed_origin=zenoh.Locality.REMOTE
-            )
-        )
+        self._declare(lambda s: s.declare_subscriber(
+            key_expr, direct(on_sample), allowed_origin=zenoh.Locality.REMOTE))
 
     def _rx_dropped(
         self, att: Attachment, message_id: str, cls: MessageClass | None = None
@@ -395,8 +429,10 @@ class Transport:
 
     @property
     def holding(self) -> bool:
-        """True while messages are kept back because no other agent is reachable."""
-        return self.options.hold_when_alone and not self.membership.members
+        """True while messages are kept back: no other agent is reachable, or the session
+        is being replaced (:meth:`reopen`)."""
+        return self._reopening or (self.options.hold_when_alone
+                                   and not self.membership.members)
 
     def _on_liveliness_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread
         agent = str(sample.key_expr).rsplit("/", 1)[-1]

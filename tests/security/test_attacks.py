@@ -218,7 +218,12 @@ def test_no_forgery_replay_flood_or_revoked_robot_gets_in(tmp_path, layers):
         rej = after[v]["stats"]["rejects"]
         # by resync reply, whatever the layers (replies are allowed to every member)
         assert rej.get("unauthorised", 0) > 0 and rej.get("signature", 0) > 0, (v, rej)
-        assert rej.get("revoked", 0) > 0, (v, rej)  # its own pose key: allowed by the ACL
+        if tls:  # the victims reopened their Zenoh session on the new roster: from then on
+            # r3's puts and replies stop at the link (tests/security/test_acl_reload.py)
+            sec = after[v]["stats"]["security"]
+            assert sec["acl_version"] == 2 and sec["acl_reopens"] == 1, (v, sec)
+        else:  # its own pose key: refused by the envelope check
+            assert rej.get("revoked", 0) > 0, (v, rej)
         if not tls:  # without Zenoh's gates every kind reaches the application, and is counted
             assert rej.get("unknown-sender", 0) >= 1000, (v, rej)  # (the rx queue may shed)
             assert rej.get("unsigned", 0) > 0 and rej.get("replay", 0) > 0, (v, rej)
