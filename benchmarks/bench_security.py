@@ -81,6 +81,19 @@ def per_message(n: int, repeats: int) -> dict:
             for i, name in enumerate(("enc", "dec", "sign", "open")):
                 rows[name].append((marks[i + 1][0] - marks[i][0]) / n * 1e6)
                 rows[name + "_wall"].append((marks[i + 1][1] - marks[i][1]) / n * 1e6)
+            # the floor: the Ed25519 primitives alone on the same bytes (OpenSSL, via
+            # cryptography): what no change above them can take away
+            sb = envelope.signing_bytes([1, kind, sender, 1, 1.0], plain[0])
+            pub, sig = signer._key.public_key(), signer(sb)
+            t0 = time.process_time()
+            for _ in range(n):
+                signer(sb)
+            t1 = time.process_time()
+            for _ in range(n):
+                pub.verify(sig, sb)
+            t2 = time.process_time()
+            rows.setdefault("raw_sign", []).append((t1 - t0) / n * 1e6)
+            rows.setdefault("raw_verify", []).append((t2 - t1) / n * 1e6)
         med = {name: statistics.median(v) for name, v in rows.items()}
         plain_us, secured_us = med["enc"] + med["dec"], med["sign"] + med["open"]
         wall_added = med["sign_wall"] + med["open_wall"] - med["enc_wall"] - med["dec_wall"]
@@ -90,6 +103,8 @@ def per_message(n: int, repeats: int) -> dict:
                      "sign_verify_us": secured_us - plain_us,
                      "sign_us": med["sign"] - med["enc"], "verify_us": med["open"] - med["dec"],
                      "sign_verify_wall_us": wall_added,
+                     "ed25519_us": med["raw_sign"] + med["raw_verify"],
+                     "ed25519_sign_us": med["raw_sign"], "ed25519_verify_us": med["raw_verify"],
                      "bytes_unsigned": unsigned_len, "bytes_signed": signed_len}
     return out
 
@@ -150,12 +165,15 @@ def run(argv: list[str]) -> dict:
 
 def markdown(r: dict) -> str:
     rows = ["| message | plain encode+decode, us CPU | signed encode+open, us CPU | added, "
-            "us CPU (sign / open) | added, us wall | target | bytes unsigned -> signed |",
-            "|---|---|---|---|---|---|---|"]
+            "us CPU (sign / open) | of it: Ed25519 sign + verify alone, us CPU | added, us wall "
+            "| target | bytes unsigned -> signed |",
+            "|---|---|---|---|---|---|---|---|"]
     for kind, v in r["per_message"].items():
         rows.append(f"| {kind} | {v['plain_us']:.0f} | {v['secured_us']:.0f} | "
                     f"**{v['sign_verify_us']:.0f}** ({v['sign_us']:.0f} / {v['verify_us']:.0f})"
-                    f" | {v['sign_verify_wall_us']:.0f} | <= {TARGET_US:.0f} | "
+                    f" | {v['ed25519_us']:.0f} ({v['ed25519_sign_us']:.0f} / "
+                    f"{v['ed25519_verify_us']:.0f}) | {v['sign_verify_wall_us']:.0f} | "
+                    f"<= {TARGET_US:.0f} | "
                     f"{v['bytes_unsigned']} -> {v['bytes_signed']} |")
     worst = max(v["sign_verify_us"] for v in r["per_message"].values())
     text = [f"Signing plus opening (signature, policy, replay window) adds at most "

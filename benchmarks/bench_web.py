@@ -9,9 +9,16 @@ Three demo runs of the small scenario in one benchmark run, on the same machine:
   by Playwright) the whole run: the GCS's CPU against A's, the console's own CPU (what its
   handlers, task and tile worker spent, ``web_cpu_s``), the page's tile latencies (from the
   moment the agent finished a rebuild to the tile drawn in the page, same machine clock);
-- **C** a shorter demo held up ``--soak`` seconds with the page open: the page's memory
-  (V8 heap used, by the DevTools protocol, and the renderer process's PSS) sampled every
-  5 s, and its trend.
+- **C** a shorter demo held up ``--soak`` seconds with the page open (by default long enough
+  for the page to be open 10 minutes): the page's memory sampled every 5 s, and its trend.
+
+**The page's memory** is measured as the Chromium renderer processes' PSS with the console
+open minus their PSS with an empty page of the console's own origin (``/static/blank.html``)
+in the same tab just before: what the console's page holds (its JS heap, DOM, layout, canvas
+backing stores, decoded tiles) beyond what any document of that origin costs the renderer
+(~25-30 MB over ``about:blank``, which is shown too). Beside it, from inside the page, the V8
+heap used (DevTools protocol) and the bytes of the page's canvases (width x height x 4 of
+the map canvas and every tile's, **computed**).
 
     magicmap bench web [--duration S] [--soak S] [--no-baseline]
 """
@@ -77,6 +84,12 @@ def _renderer_pss_mb() -> float | None:
     return total / 1024.0 if found else None
 
 
+#: bytes of the page's canvases: the map canvas and each tile's (computed: w x h x 4)
+_CANVAS_BYTES = ("[...document.querySelectorAll('canvas')].concat([...mm.tiles.values()]"
+                 ".map(t => t.canvas).filter(Boolean)).reduce((n, c) => n + 4 * c.width * "
+                 "c.height, 0)")
+
+
 def _gcs_summary(report: dict[str, Any]) -> dict[str, Any]:
     p = Path(report["run_dir"]) / "store" / "gcs.summary.json"
     return json.loads(p.read_text())
@@ -110,25 +123,32 @@ def _demo_with_page(opts, soak_s: float, sample_s: float = 5.0) -> dict[str, Any
         page = browser.new_page(viewport={"width": 1400, "height": 860})
         cdp = page.context.new_cdp_session(page)
         cdp.send("Performance.enable")
-        page.goto("about:blank")  # the baseline: the same browser's renderer with no page
+        page.goto("about:blank")  # the same browser's renderer with no document
         time.sleep(2.0)
-        m = {x["name"]: x["value"] for x in cdp.send("Performance.getMetrics")["metrics"]}
-        out["blank"] = {"js_heap_mb": m["JSHeapUsedSize"] / 2**20, "pss_mb": _renderer_pss_mb()}
+        out["about_blank"] = {"pss_mb": _renderer_pss_mb()}
         for _ in range(120):  # the console comes up with the GCS, a few seconds after launch
-            try:
-                page.goto(url)
+            try:  # the baseline: an empty document of the console's origin, same tab
+                page.goto(url.rstrip("/") + "/static/blank.html")
                 break
             except Exception:  # noqa: BLE001 - not listening yet
                 time.sleep(0.5)
+        time.sleep(3.0)
+        m = {x["name"]: x["value"] for x in cdp.send("Performance.getMetrics")["metrics"]}
+        out["blank"] = {"js_heap_mb": m["JSHeapUsedSize"] / 2**20, "pss_mb": _renderer_pss_mb()}
+        page.goto(url)
         opened = time.time()
         while th.is_alive():
             time.sleep(sample_s)
             try:
                 m = {x["name"]: x["value"] for x in cdp.send("Performance.getMetrics")["metrics"]}
+                pss = _renderer_pss_mb()
                 samples.append({"t_s": round(time.time() - opened, 1),
                                 "js_heap_mb": m["JSHeapUsedSize"] / 2**20,
                                 "dom_nodes": m.get("Nodes", 0),
-                                "pss_mb": _renderer_pss_mb() or float("nan"),
+                                "pss_mb": pss or float("nan"),
+                                "page_mb": (pss - out["blank"]["pss_mb"]
+                                            if pss and out["blank"]["pss_mb"] else float("nan")),
+                                "canvas_mb": page.evaluate(_CANVAS_BYTES) / 2**20,
                                 "tiles": page.evaluate("mm.tiles.size"),
                                 "messages": page.evaluate("mm.messages")})
                 n, lat = page.evaluate("[mm.latencyN, mm.latencies.slice()]")
@@ -169,8 +189,9 @@ def run(argv: list[str]) -> dict[str, Any]:
     ap = argparse.ArgumentParser(prog="magicmap bench web")
     ap.add_argument("--duration", type=float, default=None,
                     help="robot seconds of runs A and B (default the scenario's 154)")
-    ap.add_argument("--soak", type=float, default=240.0,
-                    help="wall seconds run C holds the fleet up with the page open")
+    ap.add_argument("--soak", type=float, default=560.0,
+                    help="wall seconds run C holds the fleet up after its 60 s demo, with "
+                    "the page open (default: the page is open 10 minutes)")
     ap.add_argument("--no-baseline", action="store_true", help="skip run A")
     args = ap.parse_args(argv)
     res: dict[str, Any] = {"machine": machine(), "duration": args.duration, "soak_s": args.soak}
@@ -197,7 +218,10 @@ def run(argv: list[str]) -> dict[str, Any]:
                                "p95": sorted(lat)[int(0.95 * (len(lat) - 1))] if lat else None,
                                "max": max(lat) if lat else None},
                 "memory": {"js_heap": _trend(b["samples"], "js_heap_mb"),
-                           "pss": _trend(b["samples"], "pss_mb"), "blank": b.get("blank")}}
+                           "pss": _trend(b["samples"], "pss_mb"),
+                           "page": _trend(b["samples"], "page_mb"),
+                           "canvas": _trend(b["samples"], "canvas_mb"),
+                           "blank": b.get("blank"), "about_blank": b.get("about_blank")}}
     if args.soak > 0:
         c = _demo_with_page(DemoOptions(scenario="small", duration_s=60.0,
                                         runs_dir=ROOT / "runs", web_port=_free_port(),
@@ -205,7 +229,10 @@ def run(argv: list[str]) -> dict[str, Any]:
         res["C"] = {"page_open_s": c["samples"][-1]["t_s"] if c["samples"] else 0.0,
                     "samples": c["samples"],
                     "memory": {"js_heap": _trend(c["samples"], "js_heap_mb"),
-                               "pss": _trend(c["samples"], "pss_mb")}}
+                               "pss": _trend(c["samples"], "pss_mb"),
+                               "page": _trend(c["samples"], "page_mb"),
+                               "canvas": _trend(c["samples"], "canvas_mb"),
+                               "blank": c.get("blank")}}
     return res
 
 
@@ -245,26 +272,31 @@ def markdown(res: dict[str, Any]) -> str:
         lines.append("| of the console's: " + ", ".join(sorted(parts)) + " (s) | "
                      + " / ".join(_f(parts[k], 3) for k in sorted(parts)) + " | |")
     mb = b["memory"]
-    lines.append(f"| page memory during run B: V8 heap used first / max / last (MB) | "
-                 f"{_f(mb['js_heap']['first'], 1)} / {_f(mb['js_heap']['max'], 1)} / "
-                 f"{_f(mb['js_heap']['last'], 1)} | target < 50 |")
-    lines.append(f"| renderer process PSS during run B first / max / last (MB) | "
+    blank = mb.get("blank") or {}
+    lines.append(f"| **the page's memory** during run B: renderer PSS over an empty page of the "
+                 f"console's origin, first / max / last (MB) | {_f(mb['page']['first'], 1)} / "
+                 f"**{_f(mb['page']['max'], 1)}** / {_f(mb['page']['last'], 1)} | target < 50 |")
+    lines.append(f"| of it, inside the page: V8 heap used / canvases (computed) max (MB) | "
+                 f"{_f(mb['js_heap']['max'], 1)} / {_f(mb['canvas']['max'], 1)} | |")
+    lines.append(f"| renderer PSS during run B first / max / last (MB) | "
                  f"{_f(mb['pss']['first'], 1)} / {_f(mb['pss']['max'], 1)} / "
-                 f"{_f(mb['pss']['last'], 1)} | about:blank in the same browser: "
-                 f"{_f((mb.get('blank') or {}).get('pss_mb'), 1)} MB PSS, "
-                 f"{_f((mb.get('blank') or {}).get('js_heap_mb'), 1)} MB heap |")
+                 f"{_f(mb['pss']['last'], 1)} | the baseline: empty page of the origin "
+                 f"{_f(blank.get('pss_mb'), 1)} MB; about:blank "
+                 f"{_f((mb.get('about_blank') or {}).get('pss_mb'), 1)} MB |")
     if c:
         mc = c["memory"]
-        lines.append(f"| run C, page open {_f(c['page_open_s'], 0)} s: V8 heap used max / last "
-                     f"(MB), trend over the second half (MB/min) | {_f(mc['js_heap']['max'], 1)}"
-                     f" / {_f(mc['js_heap']['last'], 1)}, "
-                     f"{_f(mc['js_heap']['slope_mb_per_min'], 3)} | target < 50 over 10 min |")
-        lines.append(f"| run C: at 10 minutes, computed from that trend (MB) | "
-                     f"{_f(mc['js_heap']['at_10_min_mb'], 1)} (heap), "
-                     f"{_f(mc['pss']['at_10_min_mb'], 1)} (PSS) | computed, not measured |")
+        lines.append(f"| run C, page open {_f(c['page_open_s'], 0)} s: **the page's memory** "
+                     f"max / last (MB), trend over the second half (MB/min) | "
+                     f"**{_f(mc['page']['max'], 1)}** / {_f(mc['page']['last'], 1)}, "
+                     f"{_f(mc['page']['slope_mb_per_min'], 3)} | target < 50 over 10 min |")
+        lines.append(f"| run C: V8 heap used max / last (MB), trend (MB/min); canvases max (MB, "
+                     f"computed) | {_f(mc['js_heap']['max'], 1)} / {_f(mc['js_heap']['last'], 1)}"
+                     f", {_f(mc['js_heap']['slope_mb_per_min'], 3)}; "
+                     f"{_f(mc['canvas']['max'], 1)} | |")
         lines.append(f"| run C: renderer PSS max / last (MB), trend (MB/min) | "
                      f"{_f(mc['pss']['max'], 1)} / {_f(mc['pss']['last'], 1)}, "
-                     f"{_f(mc['pss']['slope_mb_per_min'], 3)} | |")
+                     f"{_f(mc['pss']['slope_mb_per_min'], 3)} | baseline "
+                     f"{_f((mc.get('blank') or {}).get('pss_mb'), 1)} MB |")
     lines += ["", "A and B are one run each on a shared 2-core machine: their CPU difference "
               "is within the run-to-run noise of the demo itself (the robots' front-ends and "
               "the matcher share the same cores); the console's own CPU, measured inside the "

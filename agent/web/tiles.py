@@ -3,7 +3,8 @@
 The console sends the page only what changed: each rebuild of the agent's global map is cut
 into square tiles of ``TileOptions.size`` cells whose edges sit on multiples of the tile size
 in the fleet frame's cell grid (so a map whose region grows keeps its tiles' identities), each
-tile's R, G, B cells are hashed, and only tiles whose hash differs from the last cut are
+tile's R, G, B planes are hashed (plain slices of the map's planes: no interleaving for a tile
+that did not change), and only tiles whose hash differs from the last cut are interleaved and
 encoded (an RGB PNG: R occupancy, G navigation cost, B vertical cost; the page colours the
 layers). A tile that no longer overlaps the map is reported as removed. Pure computation: no
 I/O, no clocks.
@@ -63,20 +64,32 @@ def cell_index(gmap: GlobalMap) -> tuple[int, int]:
             int(round(gmap.origin[1] / gmap.resolution)))
 
 
-def tile_cells(gmap: GlobalMap, tx: int, ty: int, size: int) -> NDArray[np.uint8]:
-    """The ``(size, size, 3)`` cells of tile ``(tx, ty)``, rows growing with y; cells outside
-    the map read as unknown."""
+def tile_planes(gmap: GlobalMap, tx: int, ty: int, size: int
+                ) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint8]]:
+    """The R, G, B ``(size, size)`` planes of tile ``(tx, ty)``, rows growing with y; cells
+    outside the map read as unknown. A tile inside the map is three contiguous copies of the
+    map's slices (no interleaving: what :meth:`TileDiffer.diff` hashes for every tile)."""
     cx0, cy0 = cell_index(gmap)
     h, w = gmap.shape
-    out = np.empty((size, size, 3), dtype=np.uint8)
-    out[:] = _FILL
     c0, r0 = tx * size - cx0, ty * size - cy0  # the tile's first column and row in the map
     a0, a1 = max(c0, 0), min(c0 + size, w)
     b0, b1 = max(r0, 0), min(r0 + size, h)
-    if a1 > a0 and b1 > b0:
-        for k, ch in enumerate((gmap.r, gmap.g, gmap.b)):
-            out[b0 - r0:b1 - r0, a0 - c0:a1 - c0, k] = ch[b0:b1, a0:a1]
-    return out
+    chans = (gmap.r, gmap.g, gmap.b)
+    if (a0, a1, b0, b1) == (c0, c0 + size, r0, r0 + size):
+        return tuple(np.ascontiguousarray(ch[b0:b1, a0:a1]) for ch in chans)  # type: ignore
+    out = []
+    for ch, fill in zip(chans, _FILL, strict=True):
+        plane = np.full((size, size), fill, dtype=np.uint8)
+        if a1 > a0 and b1 > b0:
+            plane[b0 - r0:b1 - r0, a0 - c0:a1 - c0] = ch[b0:b1, a0:a1]
+        out.append(plane)
+    return tuple(out)  # type: ignore[return-value]
+
+
+def tile_cells(gmap: GlobalMap, tx: int, ty: int, size: int) -> NDArray[np.uint8]:
+    """The ``(size, size, 3)`` cells of tile ``(tx, ty)``, rows growing with y; cells outside
+    the map read as unknown."""
+    return np.stack(tile_planes(gmap, tx, ty, size), axis=-1)
 
 
 def tile_range(gmap: GlobalMap, size: int) -> tuple[range, range]:
@@ -110,10 +123,13 @@ class TileDiffer:
         changed = []
         for ty in ys:
             for tx in xs:
-                cells = tile_cells(gmap, tx, ty, size)
-                h = hashlib.blake2b(cells.tobytes(), digest_size=16).digest()
-                seen[(tx, ty)] = h
-                if self.hashes.get((tx, ty)) != h:
+                planes = tile_planes(gmap, tx, ty, size)
+                hasher = hashlib.sha1(usedforsecurity=False)  # change detection (SHA-NI: fast)
+                for plane in planes:
+                    hasher.update(plane.data)
+                h = seen[(tx, ty)] = hasher.digest()
+                if self.hashes.get((tx, ty)) != h:  # interleaved and encoded only if changed
+                    cells = np.stack(planes, axis=-1)
                     changed.append(Tile(tx, ty, encode_png(cells[::-1],
                                                            self.options.png_level)))
                     if on_tile is not None:

@@ -20,7 +20,9 @@ const mm = {
 window.mm = mm;
 
 const $ = (id) => document.getElementById(id);
-const mapEl = $("map"), tileCanvas = $("tiles"), overlay = $("overlay"), svg = $("markers");
+// one canvas for the tiles and the graph drawn over them: each full-size canvas is a backing
+// store of its own (~5 MB at 1400 x 860), and both are redrawn together anyway
+const mapEl = $("map"), canvas = $("tiles"), svg = $("markers");
 let robotColour = {};
 
 // ---------------------------------------------------------------- view transform
@@ -59,12 +61,13 @@ function resizeCanvas(c) {
 }
 
 function drawAll() {
-  drawTiles(); drawOverlay(); drawRobots();
+  const ctx = resizeCanvas(canvas);
+  drawTiles(ctx); drawOverlay(ctx); drawRobots();
 }
 
 // ---------------------------------------------------------------- map tiles
-function drawTiles() {
-  const ctx = resizeCanvas(tileCanvas), [w, h] = size();
+function drawTiles(ctx) {
+  const [w, h] = size();
   ctx.fillStyle = "#c8c8c8"; ctx.fillRect(0, 0, w, h);
   ctx.imageSmoothingEnabled = mm.view.scale * 0.1 < 2;
   for (const t of mm.tiles.values()) {
@@ -140,9 +143,7 @@ function drawPaths(ctx) {
   }
 }
 
-function drawOverlay() {
-  const ctx = resizeCanvas(overlay), [w, h] = size();
-  ctx.clearRect(0, 0, w, h);
+function drawOverlay(ctx) {  // over the tiles just drawn
   const g = mm.graph;
   if (!g || !$("layer-graph").checked) { drawPaths(ctx); return; }
   const pts = g.nodes.map((n) => mm.worldToScreen(n.pose[0], n.pose[1]));
