@@ -97,11 +97,38 @@ function colourise(rgba, L) {
   }
 }
 
+// Tiles are painted one at a time from a queue (newest request per tile): a page that joins
+// gets every tile at once, and painting them all concurrently would hold every tile's decoded
+// bitmap and pixel copy alive together (~0.75 MB each) until the next garbage collection.
+const paintQueue = new Map();   // "x:y" -> {t, stamp}
+let painting = false;
+
+function queuePaint(t, stamp) {
+  const k = t.x + ":" + t.y, prev = paintQueue.get(k);
+  paintQueue.delete(k);         // re-queued at the end, keeping the older stamp to measure from
+  paintQueue.set(k, { t, stamp: prev && prev.stamp ? prev.stamp : stamp });
+  if (!painting) drainPaints();
+}
+
+async function drainPaints() {
+  painting = true;
+  try {
+    while (paintQueue.size) {
+      const [k, job] = paintQueue.entries().next().value;
+      paintQueue.delete(k);
+      if (mm.tiles.get(k) !== job.t || !job.t.png) continue;   // removed meanwhile
+      try { await paintTile(job.t, job.stamp); } catch (e) { console.warn("tile", k, e); }
+    }
+  } finally { painting = false; }
+}
+
 async function paintTile(t, stamp) {
   const bytes = Uint8Array.from(atob(t.png), (c) => c.charCodeAt(0));
   const bmp = await createImageBitmap(new Blob([bytes], { type: "image/png" }));
   if (!t.canvas) { t.canvas = document.createElement("canvas"); }
-  t.canvas.width = bmp.width; t.canvas.height = bmp.height;
+  if (t.canvas.width !== bmp.width || t.canvas.height !== bmp.height) {
+    t.canvas.width = bmp.width; t.canvas.height = bmp.height;
+  }
   const ctx = t.canvas.getContext("2d", { willReadFrequently: true });
   ctx.drawImage(bmp, 0, 0); bmp.close();
   const img = ctx.getImageData(0, 0, t.canvas.width, t.canvas.height);
@@ -121,10 +148,10 @@ function onTile(msg) {
   let t = mm.tiles.get(k);
   if (!t) { t = { x: msg.x, y: msg.y }; mm.tiles.set(k, t); }
   t.png = msg.png; t.size = msg.size; t.res = msg.resolution;
-  paintTile(t, msg.replay ? null : msg.stamp);
+  queuePaint(t, msg.replay ? null : msg.stamp);
 }
 
-function recolourAll() { for (const t of mm.tiles.values()) if (t.png) paintTile(t, null); }
+function recolourAll() { for (const t of mm.tiles.values()) if (t.png) queuePaint(t, null); }
 
 // ---------------------------------------------------------------- graph and paths
 function colourOf(robot) {
