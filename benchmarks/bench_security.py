@@ -200,5 +200,11 @@ def markdown(r: dict) -> str:
                  "envelope times the envelopes each robot published is "
                  + ", ".join(f"{a} {100 * v:.1f} %" for a, v in
                              sorted(t["computed_signature_share"].items()))
-                 + " of its bytes in the insecure run."]
+                 + " of its bytes in the insecure run. That is the floor of any signature per "
+                 f"envelope: for it to add <= {100 * TARGET_TRAFFIC:.0f} % a robot's envelopes "
+                 f"would have to average >= {t['signature_bytes'] / TARGET_TRAFFIC:.0f} bytes; "
+                 "they average " + ", ".join(
+                     f"{a} {b['robot_sent_bytes'][a] / max(1, b['robot_messages'][a]):.0f}"
+                     for a in sorted(b["robot_messages"])) + " bytes (computed, same run): "
+                 "fewer, larger envelopes, not a cheaper signature, is what would meet it."]
     return "\n".join(text)
