@@ -122,14 +122,24 @@ def demo_traffic(duration: float | None) -> dict:
         messages = {a: sum(v["messages"] for v in r["traffic"][a]["emitted"].values())
                     for a in robots}
         bytes_ = {a: r["traffic"][a]["sent_bytes"] for a in robots}
+        # what went out by put (key kinds without a "reply:"/"query:"/"observer:" prefix): the
+        # same data in both runs, where resync's rounds follow the wall clock
+        puts = {a: sum(v["bytes"] for k, v in r["traffic"][a].get("by_kind", {}).items()
+                       if ":" not in k)
+                for a in r["traffic"]}
         out[name] = {"busiest_robot_kbit_per_s": r["kbit_per_s_per_robot"],
                      "fleet_kbit_per_s": fleet_kbit, "robot_messages": messages,
-                     "robot_sent_bytes": bytes_, "complete": r["all_agents_complete"],
+                     "robot_sent_bytes": bytes_, "put_bytes": puts,
+                     "complete": r["all_agents_complete"],
                      "rejected": r["rejected_payloads"], "wall_s": r["wall_s"]}
     base, keyed = out["insecure"], out["keyed"]
     out["busiest_robot_ratio"] = keyed["busiest_robot_kbit_per_s"] / base[
         "busiest_robot_kbit_per_s"]
     out["fleet_ratio"] = keyed["fleet_kbit_per_s"] / base["fleet_kbit_per_s"]
+    robots = [a for a in base["put_bytes"] if a.startswith("r")]
+    out["put_busiest"] = {m: max(out[m]["put_bytes"][a] for a in robots)
+                          for m in ("insecure", "keyed")}
+    out["put_fleet"] = {m: sum(out[m]["put_bytes"].values()) for m in ("insecure", "keyed")}
     sig = len(envelope.encode(example_keyed(FLEET)[0][1], "r1", 1, 1.0, signer=_any_signer())
               ) - len(envelope.encode(example_keyed(FLEET)[0][1], "r1", 1, 1.0))
     out["computed_signature_share"] = {
@@ -194,8 +204,19 @@ def markdown(r: dict) -> str:
                  f"| whole fleet, kbit/s | {k['fleet_kbit_per_s']:.2f} | "
                  f"{b['fleet_kbit_per_s']:.2f} | {t['fleet_ratio']:.3f} | <= "
                  f"{1 + TARGET_TRAFFIC:.2f} |",
+                 f"| busiest robot, kB sent by put (no resync answers or queries) | "
+                 f"{t['put_busiest']['keyed'] / 1e3:.1f} | {t['put_busiest']['insecure'] / 1e3:.1f}"
+                 f" | {t['put_busiest']['keyed'] / max(1, t['put_busiest']['insecure']):.3f} | |",
+                 f"| whole fleet, kB sent by put | {t['put_fleet']['keyed'] / 1e3:.1f} | "
+                 f"{t['put_fleet']['insecure'] / 1e3:.1f} | "
+                 f"{t['put_fleet']['keyed'] / max(1, t['put_fleet']['insecure']):.3f} | |",
                  f"| all agents complete / rejects | {k['complete']} / {k['rejected']} | "
                  f"{b['complete']} / {b['rejected']} | | |", "",
+                 "One demo run each: resync's digest rounds follow the wall clock, so the "
+                 "totals vary from run to run by several % (a machine under load stretches one "
+                 "run more than the other, and a ratio below 1 is that noise); the puts carry "
+                 "the same data in both runs and isolate what signing adds, and the computed "
+                 "figure is the floor.", "",
                  f"Computed (not measured): {t['signature_bytes']} bytes of signature per "
                  "envelope times the envelopes each robot published is "
                  + ", ".join(f"{a} {100 * v:.1f} %" for a, v in
