@@ -44,11 +44,15 @@ class ConsoleOptions:
     """Wall seconds between the console's looks at the agent's state."""
     graph_min_s: float = 1.0
     """Least wall seconds between two graph pushes."""
-    robots_min_s: float = 0.5
+    robots_min_s: float = 1.0
+    """Least wall seconds between two pushes of the robots' poses (a robot sends one a
+    second of its clock)."""
     paths_min_s: float = 3.0
     """Least wall seconds between two pushes of the robots' paths (their poses go at
     ``robots_min_s``): a path is most of a robots message and changes little in 3 s."""
-    agents_s: float = 1.0
+    agents_s: float = 2.0
+    """Wall seconds between two pushes of every agent's figures (most of the console's CPU
+    that does not scale with the map: it is paid every second a page is open)."""
     rebuild_s: float = 5.0
     """While a page is open on an agent that rebuilds its map only when asked
     (``cycle.map_rate_hz = 0``), ask for a rebuild this often (wall seconds)."""
