@@ -5,8 +5,8 @@ The agent calls three hooks (and nothing else of this package): :meth:`Console.s
 its transport is up, :meth:`Console.map_rebuilt` after each global-map rebuild and
 :meth:`Console.applied` for each message it applies. Everything else runs in the console's
 own task on the agent's event loop, reading the agent's state there (so no locks): the graph
-view when the graph changed, robots at most twice a second, each agent's figures every
-second, fault rules as they switch on and off. Map tiles are cut and encoded in a worker
+view when the graph changed, robots at most once a second, each agent's figures every
+2 s, fault rules as they switch on and off. Map tiles are cut and encoded in a worker
 thread. While no page is open the console does no work beyond keeping robot pose samples.
 """
 
