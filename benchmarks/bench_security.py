@@ -81,6 +81,19 @@ def per_message(n: int, repeats: int) -> dict:
             for i, name in enumerate(("enc", "dec", "sign", "open")):
                 rows[name].append((marks[i + 1][0] - marks[i][0]) / n * 1e6)
                 rows[name + "_wall"].append((marks[i + 1][1] - marks[i][1]) / n * 1e6)
+            # the floor: the Ed25519 primitives alone on the same bytes (OpenSSL, via
+            # cryptography): what no change above them can take away
+            sb = envelope.signing_bytes([1, kind, sender, 1, 1.0], plain[0])
+            pub, sig = signer._key.public_key(), signer(sb)
+            t0 = time.process_time()
+            for _ in range(n):
+                signer(sb)
+            t1 = time.process_time()
+            for _ in range(n):
+                pub.verify(sig, sb)
+            t2 = time.process_time()
+            rows.setdefault("raw_sign", []).append((t1 - t0) / n * 1e6)
+            rows.setdefault("raw_verify", []).append((t2 - t1) / n * 1e6)
         med = {name: statistics.median(v) for name, v in rows.items()}
         plain_us, secured_us = med["enc"] + med["dec"], med["sign"] + med["open"]
         wall_added = med["sign_wall"] + med["open_wall"] - med["enc_wall"] - med["dec_wall"]
@@ -90,6 +103,8 @@ def per_message(n: int, repeats: int) -> dict:
                      "sign_verify_us": secured_us - plain_us,
                      "sign_us": med["sign"] - med["enc"], "verify_us": med["open"] - med["dec"],
                      "sign_verify_wall_us": wall_added,
+                     "ed25519_us": med["raw_sign"] + med["raw_verify"],
+                     "ed25519_sign_us": med["raw_sign"], "ed25519_verify_us": med["raw_verify"],
                      "bytes_unsigned": unsigned_len, "bytes_signed": signed_len}
     return out
 
@@ -107,14 +122,24 @@ def demo_traffic(duration: float | None) -> dict:
         messages = {a: sum(v["messages"] for v in r["traffic"][a]["emitted"].values())
                     for a in robots}
         bytes_ = {a: r["traffic"][a]["sent_bytes"] for a in robots}
+        # what went out by put (key kinds without a "reply:"/"query:"/"observer:" prefix): the
+        # same data in both runs, where resync's rounds follow the wall clock
+        puts = {a: sum(v["bytes"] for k, v in r["traffic"][a].get("by_kind", {}).items()
+                       if ":" not in k)
+                for a in r["traffic"]}
         out[name] = {"busiest_robot_kbit_per_s": r["kbit_per_s_per_robot"],
                      "fleet_kbit_per_s": fleet_kbit, "robot_messages": messages,
-                     "robot_sent_bytes": bytes_, "complete": r["all_agents_complete"],
+                     "robot_sent_bytes": bytes_, "put_bytes": puts,
+                     "complete": r["all_agents_complete"],
                      "rejected": r["rejected_payloads"], "wall_s": r["wall_s"]}
     base, keyed = out["insecure"], out["keyed"]
     out["busiest_robot_ratio"] = keyed["busiest_robot_kbit_per_s"] / base[
         "busiest_robot_kbit_per_s"]
     out["fleet_ratio"] = keyed["fleet_kbit_per_s"] / base["fleet_kbit_per_s"]
+    robots = [a for a in base["put_bytes"] if a.startswith("r")]
+    out["put_busiest"] = {m: max(out[m]["put_bytes"][a] for a in robots)
+                          for m in ("insecure", "keyed")}
+    out["put_fleet"] = {m: sum(out[m]["put_bytes"].values()) for m in ("insecure", "keyed")}
     sig = len(envelope.encode(example_keyed(FLEET)[0][1], "r1", 1, 1.0, signer=_any_signer())
               ) - len(envelope.encode(example_keyed(FLEET)[0][1], "r1", 1, 1.0))
     out["computed_signature_share"] = {
@@ -150,12 +175,15 @@ def run(argv: list[str]) -> dict:
 
 def markdown(r: dict) -> str:
     rows = ["| message | plain encode+decode, us CPU | signed encode+open, us CPU | added, "
-            "us CPU (sign / open) | added, us wall | target | bytes unsigned -> signed |",
-            "|---|---|---|---|---|---|---|"]
+            "us CPU (sign / open) | of it: Ed25519 sign + verify alone, us CPU | added, us wall "
+            "| target | bytes unsigned -> signed |",
+            "|---|---|---|---|---|---|---|---|"]
     for kind, v in r["per_message"].items():
         rows.append(f"| {kind} | {v['plain_us']:.0f} | {v['secured_us']:.0f} | "
                     f"**{v['sign_verify_us']:.0f}** ({v['sign_us']:.0f} / {v['verify_us']:.0f})"
-                    f" | {v['sign_verify_wall_us']:.0f} | <= {TARGET_US:.0f} | "
+                    f" | {v['ed25519_us']:.0f} ({v['ed25519_sign_us']:.0f} / "
+                    f"{v['ed25519_verify_us']:.0f}) | {v['sign_verify_wall_us']:.0f} | "
+                    f"<= {TARGET_US:.0f} | "
                     f"{v['bytes_unsigned']} -> {v['bytes_signed']} |")
     worst = max(v["sign_verify_us"] for v in r["per_message"].values())
     text = [f"Signing plus opening (signature, policy, replay window) adds at most "
@@ -176,11 +204,28 @@ def markdown(r: dict) -> str:
                  f"| whole fleet, kbit/s | {k['fleet_kbit_per_s']:.2f} | "
                  f"{b['fleet_kbit_per_s']:.2f} | {t['fleet_ratio']:.3f} | <= "
                  f"{1 + TARGET_TRAFFIC:.2f} |",
+                 f"| busiest robot, kB sent by put (no resync answers or queries) | "
+                 f"{t['put_busiest']['keyed'] / 1e3:.1f} | {t['put_busiest']['insecure'] / 1e3:.1f}"
+                 f" | {t['put_busiest']['keyed'] / max(1, t['put_busiest']['insecure']):.3f} | |",
+                 f"| whole fleet, kB sent by put | {t['put_fleet']['keyed'] / 1e3:.1f} | "
+                 f"{t['put_fleet']['insecure'] / 1e3:.1f} | "
+                 f"{t['put_fleet']['keyed'] / max(1, t['put_fleet']['insecure']):.3f} | |",
                  f"| all agents complete / rejects | {k['complete']} / {k['rejected']} | "
                  f"{b['complete']} / {b['rejected']} | | |", "",
+                 "One demo run each: resync's digest rounds follow the wall clock, so the "
+                 "totals vary from run to run by several % (a machine under load stretches one "
+                 "run more than the other, and a ratio below 1 is that noise); the puts carry "
+                 "the same data in both runs and isolate what signing adds, and the computed "
+                 "figure is the floor.", "",
                  f"Computed (not measured): {t['signature_bytes']} bytes of signature per "
                  "envelope times the envelopes each robot published is "
                  + ", ".join(f"{a} {100 * v:.1f} %" for a, v in
                              sorted(t["computed_signature_share"].items()))
-                 + " of its bytes in the insecure run."]
+                 + " of its bytes in the insecure run. That is the floor of any signature per "
+                 f"envelope: for it to add <= {100 * TARGET_TRAFFIC:.0f} % a robot's envelopes "
+                 f"would have to average >= {t['signature_bytes'] / TARGET_TRAFFIC:.0f} bytes; "
+                 "they average " + ", ".join(
+                     f"{a} {b['robot_sent_bytes'][a] / max(1, b['robot_messages'][a]):.0f}"
+                     for a in sorted(b["robot_messages"])) + " bytes (computed, same run): "
+                 "fewer, larger envelopes, not a cheaper signature, is what would meet it."]
     return "\n".join(text)

@@ -5,8 +5,8 @@ The agent calls three hooks (and nothing else of this package): :meth:`Console.s
 its transport is up, :meth:`Console.map_rebuilt` after each global-map rebuild and
 :meth:`Console.applied` for each message it applies. Everything else runs in the console's
 own task on the agent's event loop, reading the agent's state there (so no locks): the graph
-view when the graph changed, robots at most twice a second, each agent's figures every
-second, fault rules as they switch on and off. Map tiles are cut and encoded in a worker
+view when the graph changed, robots at most once a second, each agent's figures every
+2 s, fault rules as they switch on and off. Map tiles are cut and encoded in a worker
 thread. While no page is open the console does no work beyond keeping robot pose samples.
 """
 
@@ -44,11 +44,15 @@ class ConsoleOptions:
     """Wall seconds between the console's looks at the agent's state."""
     graph_min_s: float = 1.0
     """Least wall seconds between two graph pushes."""
-    robots_min_s: float = 0.5
+    robots_min_s: float = 1.0
+    """Least wall seconds between two pushes of the robots' poses (a robot sends one a
+    second of its clock)."""
     paths_min_s: float = 3.0
     """Least wall seconds between two pushes of the robots' paths (their poses go at
     ``robots_min_s``): a path is most of a robots message and changes little in 3 s."""
-    agents_s: float = 1.0
+    agents_s: float = 2.0
+    """Wall seconds between two pushes of every agent's figures (most of the console's CPU
+    that does not scale with the map: it is paid every second a page is open)."""
     rebuild_s: float = 5.0
     """While a page is open on an agent that rebuilds its map only when asked
     (``cycle.map_rate_hz = 0``), ask for a rebuild this often (wall seconds)."""
