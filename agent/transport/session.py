@@ -165,19 +165,9 @@ class Transport:
         when the new session cannot be opened (the agent is then without a session: the
         caller decides, as at start)."""
         self._require_started()
-        old, token, entities = self._session, self._token, self._entities
         self._reopening = True
         try:
-            self._token, self._entities = None, []
-
-            def _shutdown() -> None:
-                if token is not None:
-                    token.undeclare()
-                for e in entities:
-                    e.undeclare()
-                old.close()
-
-            await asyncio.to_thread(_shutdown)
+            await self._close_session()
             self.options = options
             try:
                 self._session = await asyncio.to_thread(zenoh.open, options.zenoh_config())
@@ -219,18 +209,23 @@ class Transport:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
         if self._session is not None:
-            session = self._session
-            token, entities = self._token, self._entities
-            self._token, self._entities = None, []
+            await self._close_session()
 
-            def _shutdown() -> None:
-                if token is not None:
-                    token.undeclare()
-                for e in entities:
-                    e.undeclare()
-                session.close()
+    async def _close_session(self) -> None:
+        """Withdraw the liveliness token and every declared entity, then close the session
+        (in a thread: Zenoh's calls block); the transport holds neither token nor entities
+        after."""
+        session, token, entities = self._session, self._token, self._entities
+        self._token, self._entities = None, []
 
-            await asyncio.to_thread(_shutdown)
+        def _shutdown() -> None:
+            if token is not None:
+                token.undeclare()
+            for e in entities:
+                e.undeclare()
+            session.close()
+
+        await asyncio.to_thread(_shutdown)
 
     async def __aenter__(self) -> Transport:
         await self.start()
