@@ -17,7 +17,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import machine
+from benchmarks.common import fmt, machine
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_KBIT_PER_S = 5.0  # issue 20: busiest robot, default demo, at equal map quality
@@ -63,9 +63,7 @@ ITEM_AND_DIGEST = {"agent_digest", "submap_grid", "submap_meta", "constraint", "
 
 
 def _f(v: Any, nd: int = 2) -> str:
-    if v is None:
-        return "n/a"
-    return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+    return fmt(v, nd)
 
 
 def markdown(res: dict[str, Any]) -> str:

@@ -177,9 +177,9 @@ def _load(a, d: Path) -> dict:
 
 
 def _f(v: Any, nd: int = 1) -> str:
-    if v is None:
-        return "n/a"
-    return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+    from benchmarks.common import fmt
+
+    return fmt(v, nd)
 
 
 def _converged(x: dict[str, Any]) -> str:

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import draw_series, machine, write_png
+from benchmarks.common import draw_series, fmt, machine, write_png
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_ATE_M = 0.57  # the paper (against aerial imagery), issue 19: after 20 minutes
@@ -139,9 +139,7 @@ def draw_plot(series: list[dict], path: Path) -> Path:
 
 
 def _f(v: Any, nd: int = 2) -> str:
-    if v is None:
-        return "n/a"
-    return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+    return fmt(v, nd)
 
 
 def markdown(r: dict[str, Any]) -> str:

@@ -284,9 +284,9 @@ def plot(rows: list[dict], path: Path) -> Path:
 
 
 def _f(v: Any, nd: int = 1) -> str:
-    if v is None:
-        return "n/a"
-    return f"{v:,.{nd}f}" if isinstance(v, float) else str(v)
+    from benchmarks.common import fmt
+
+    return fmt(v, nd, thousands=True)
 
 
 def markdown(r: dict[str, Any]) -> str:

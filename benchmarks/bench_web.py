@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import machine
+from benchmarks.common import fmt, machine
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
@@ -237,7 +237,7 @@ def run(argv: list[str]) -> dict[str, Any]:
 
 
 def _f(v: Any, nd: int = 2) -> str:
-    return "n/a" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+    return fmt(v, nd)
 
 
 def markdown(res: dict[str, Any]) -> str:

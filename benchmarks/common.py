@@ -136,3 +136,13 @@ def write_png(img: np.ndarray, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(encode_png(img))
     return path
+
+
+def fmt(v: Any, nd: int, thousands: bool = False) -> str:
+    """A figure for a markdown table: floats with ``nd`` decimals (and ``,`` between
+    thousands), None as ``n/a``, anything else as ``str``."""
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:,.{nd}f}" if thousands else f"{v:.{nd}f}"
+    return str(v)
