@@ -35,7 +35,7 @@ from agent.mapbuilder.matcher.likelihood import (
     obstacle_distance,
     source_points,
 )
-from agent.mapbuilder.matcher.options import MatcherOptions
+from agent.mapbuilder.matcher.options import MatcherOptions, SearchWindow
 from agent.mapbuilder.matcher.posterior import (
     eigen_ratio,
     floor_covariance,
@@ -124,11 +124,13 @@ class SubmapMatcher:
         return grid
 
     def coarse_problem(self, points: NDArray[np.float64], target: Submap,
-                       center: NDArray[np.float64]) -> CorrelationProblem:
+                       center: NDArray[np.float64], window: SearchWindow | None = None
+                       ) -> CorrelationProblem:
         o = self.options
-        th = center[2] + np.array(o.window.angle_offsets())
+        w = window or o.window
+        th = center[2] + np.array(w.angle_offsets())
         tr = np.stack([np.zeros_like(th), np.zeros_like(th), th], axis=-1)
-        hx, hy = o.window.half_cells(target.resolution)
+        hx, hy = w.half_cells(target.resolution)
         return build_problem(points, self.likelihood(target, o.blur_sigma_m), center[:2], tr,
                              hx, hy)
 
@@ -164,9 +166,11 @@ class SubmapMatcher:
 
     # -- the match ----------------------------------------------------------------------------
     def match(self, source: Submap, target: Submap,
-              prior: PosePrior | ArrayLike | None = None) -> MatchResult:
+              prior: PosePrior | ArrayLike | None = None,
+              window: SearchWindow | None = None) -> MatchResult:
         """Match ``source`` against ``target``; ``prior`` is a :class:`PosePrior`, an initial
-        guess ``(3,)`` of ``relative(x_target, x_source)``, or ``None`` (identity guess)."""
+        guess ``(3,)`` of ``relative(x_target, x_source)``, or ``None`` (identity guess);
+        ``window`` replaces the options' coarse window for this search."""
         if abs(source.resolution - target.resolution) > 1e-9:
             raise ValueError(f"cannot match {source.id} ({source.resolution} m cells) against "
                              f"{target.id} ({target.resolution} m cells)")
@@ -184,7 +188,7 @@ class SubmapMatcher:
                                time.perf_counter() - start, pr, False,
                                f"too_few_points ({len(points)} < {o.min_points})")
 
-        coarse = self.coarse_problem(points, target, pr.mean)
+        coarse = self.coarse_problem(points, target, pr.mean, window)
         best, sums = self._search(coarse, pr, exhaustive)
         lookups = best.lookups
         coarse_pose = coarse.pose_of(best.t, best.j, best.i)
