@@ -29,6 +29,7 @@ from agent.mapbuilder.matcher import (
     MatchValidator,
     PosePrior,
     RejectionCounts,
+    SearchWindow,
     SubmapMatcher,
     relative_pose_prior,
 )
@@ -41,7 +42,14 @@ from agent.mapbuilder.matcher.joins import (
     disagreement,
 )
 from agent.mapbuilder.matcher.prior import index_graph
-from agent.mapbuilder.optimizer import PoseGraph, SpaOptimizer, SpaOptions
+from agent.mapbuilder.matcher.window import uncertainty_window
+from agent.mapbuilder.optimizer import (
+    GraphError,
+    PoseGraph,
+    SpaOptimizer,
+    SpaOptions,
+    relative_covariance,
+)
 from agent.replay.consistency import Overlay, overlay
 from agent.replay.profile import ReplayProfile, load_profile
 from agent.sensors import LaserScan, SensorReading
@@ -292,7 +300,9 @@ class ReplayPipeline:
                 prior = PosePrior(estimate, source="poses")
             else:
                 prior = relative_pose_prior(self.graph, target, source, index=index)
-            res = self._try(self.matcher, target, source, prior, validate=False)
+            near = target.robot == source.robot and abs(target.seq - source.seq) <= p.near_seq
+            window = None if near else self._loop_window(target, source)
+            res = self._try(self.matcher, target, source, prior, validate=False, window=window)
             if res is None:
                 continue
             if p.local_max_conflict is not None and overlay(
@@ -338,11 +348,23 @@ class ReplayPipeline:
         self.rejections.add(check.reason)
         return check.accepted
 
+    def _loop_window(self, target: SubmapId, source: SubmapId) -> SearchWindow | None:
+        """The matcher's window widened to the graph's uncertainty of ``target -> source``
+        (``ReplayProfile.loop_window``; ``None``: the matcher's own window)."""
+        opts = self.profile.loop_window
+        if opts is None:
+            return None
+        try:
+            cov = relative_covariance(self.graph, target, source)
+        except GraphError:
+            return None
+        return uncertainty_window(self.matcher.options.window, cov, opts)
+
     def _try(self, matcher: SubmapMatcher, target: SubmapId, source: SubmapId,
-             prior: PosePrior, validate: bool = True):
+             prior: PosePrior, validate: bool = True, window: SearchWindow | None = None):
         self.match_tries += 1
         self._tried.add((target, source))
-        res = matcher.match(self.submaps[source], self.submaps[target], prior)
+        res = matcher.match(self.submaps[source], self.submaps[target], prior, window)
         if not res.proposed:
             self.rejections.add(res.reason)
             return None
@@ -392,7 +414,12 @@ class ReplayPipeline:
 
     def _confirm_join(self, mate: Candidate, cand: Candidate) -> bool:
         """The join gate's last check on two agreeing matches: ``cand``'s alignment must not
-        put the source robot's walls on the other component's free space."""
+        put the source robot's walls on the other component's free space, judged over the
+        full ``conflict_sources`` of its closed submaps (a robot that has mapped fewer waits:
+        its first two submaps see one place, and a look-alike of that place fits them both)."""
+        g = self.profile.global_search
+        if sum(1 for s in self.closed if s.robot == cand.source.robot) < g.conflict_sources:
+            return False
         return self._consistent_join(cand.source, cand.target, cand.z)
 
     def _consistent_join(self, source: SubmapId, target: SubmapId, z: NDArray) -> bool:

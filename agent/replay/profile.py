@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 from agent.mapbuilder.matcher import CandidateOptions, MatcherOptions, ValidationOptions
 from agent.mapbuilder.matcher.options import SearchWindow
+from agent.mapbuilder.matcher.window import UncertaintyWindowOptions
 from agent.slam import LocalSlamOptions
 
 
@@ -104,6 +105,10 @@ class ReplayProfile:
     """Same-robot targets within this many submaps of the source (about 30 m of travel) are
     tried only after the distant ones: they overlap most but the odometry chain already ties
     them, while a revisit after a loop is what corrects the drift."""
+    loop_window: UncertaintyWindowOptions | None = None
+    """If set, a loop closure to a submap beyond ``near_seq`` searches a window widened to the
+    graph's uncertainty of the relative pose (``matcher.window.uncertainty_window``): after a
+    long excursion the revisit lies metres outside the fixed window. ``None``: the fixed one."""
     covered_neighbours: int = 2
     """After a match to target T, T's neighbours within this many submaps are skipped for the
     same source (they would add nearly the same information)."""

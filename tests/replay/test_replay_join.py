@@ -39,12 +39,18 @@ def test_two_robots_in_unknown_frames_are_joined() -> None:
     pipe.start(["a", "b"])
     for batch in _events(world, line, "a", 0):
         pipe.consume(batch)
-    for batch in _events(world, b_starts, "b", 100):
+    joined_at = None
+    for k, batch in enumerate(_events(world, b_starts, "b", 100)):
         pipe.consume(batch)
+        if joined_at is None and len(pipe.components()) == 1:
+            joined_at = k
     pipe.finish()
     g = pipe.graph
     assert pipe.inter_robot >= 2
     assert pipe.components() == [["a", "b"]]
+    # b's first submaps see one place: the join waits until the free-space check can pool
+    # over the full count of b's closed submaps it is designed for
+    assert joined_at is not None and joined_at >= pipe.profile.global_search.conflict_sources
     for k in range(6):
         est = relative(g.pose(SubmapId("a", 0)), g.pose(SubmapId("b", k)))
         true = relative(line[0], b_starts[k])

@@ -69,9 +69,10 @@ class JoinOptions:
                              "min_evidence >= 0")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Candidate:
-    """A validated match ``target -> source`` (``z`` in the target's frame)."""
+    """A validated match ``target -> source`` (``z`` in the target's frame); equal only to
+    itself (two tries of one pair are two candidates)."""
 
     target: Hashable
     source: Hashable
