@@ -44,7 +44,12 @@ class GlobalSearchOptions:
     each against its most overlapping target submaps (``conflict_targets``). Few: the source
     robot's own chain is not loop-closed yet, and 30 m back its drift alone puts walls 0.5 m
     off (ACES: the true join r1 0 -> r2 19 scored 0.05-0.24 on r2's last three submaps and
-    0.5-0.8 on the five before them; with 8, ACES --robots 3 was never joined)."""
+    0.5-0.8 on the five before them; with 8, ACES --robots 3 was never joined). A join also
+    waits until the source robot has closed this many submaps before the source, so the check
+    always pools over the full count: a robot's first two submaps see one place, and a
+    look-alike of it fits both (Seattle in 3 robots: joined 90 deg and 8-10 m off on its
+    second submap, with a pair summing 0.81; docs/replay.md, "Joins that need more
+    evidence")."""
     conflict_targets: int = 3
     min_observed: int = 200
     """Fewer wall cells than this landing on observed target cells: too little overlap to
@@ -157,10 +162,23 @@ heading. Chosen on the whole development set, both noise levels, two seeds each,
 Intel and ACES logs (docs/replay.md, "Registration far apart"), not on one log."""
 
 
+REAL_LOOP_WINDOW = UncertaintyWindowOptions(sigmas=3.0, cap=SearchWindow(
+    half_x_m=12.0, half_y_m=12.0, half_theta_deg=60.0, angles=17))
+"""Loop closures of real robots search 3 sigmas of the graph's relative uncertainty (at least
+the matcher's +-5 m / +-30 deg, at most the global search's +-12 m and +-60 deg, 7.5 deg steps):
+after a long excursion a real robot's drift puts the revisit metres outside the fixed window
+(Freiburg campus, seed 0: 7-11 m and 4 deg at its first return, every try there failed). The
+graph's covariance is no better than a factor of a few either way (campus: drift 0.2-0.7 sigma;
+Infinite Corridor: 1-3 sigma), hence the cap. Chosen on the whole corrected set, three seeds
+at `moderate` and two at `hard`, and the raw Intel and ACES logs (docs/replay.md, "Loops after a
+long excursion"), not on one log."""
+
+
 def _carmen() -> ReplayProfile:
     slam = LocalSlamOptions()
     return ReplayProfile(
         name="carmen",
+        loop_window=REAL_LOOP_WINDOW,
         slam=dataclasses.replace(
             slam, constraint_sigma_floor=REAL_CHAIN_SIGMA_FLOOR,
             ekf=dataclasses.replace(slam.ekf, registration_gate=REAL_REGISTRATION_GATE),
@@ -170,7 +188,8 @@ def _carmen() -> ReplayProfile:
                                      missing_data_ray_length=REAL_MISSING_DATA_RAY_LENGTH)),
         description="CARMEN laser logs: 180 deg scanner, wheel odometry, no IMU, no GPS, "
                     "uncalibrated (5 cm chain floor, no EKF gate on registration, lattice "
-                    "search over the prior's uncertainty); front-end and matcher defaults "
+                    "search over the prior's uncertainty, loop windows over the graph's); "
+                    "front-end and matcher defaults "
                     "otherwise",
     )
 
