@@ -329,17 +329,18 @@ def zenoh_security(identity: Identity, verify_name: bool = True,
                          roles=tuple(sorted(roles.items())))
 
 
-def router_security(material: str | Path, router_id: str, verify_name: bool = True):
-    """The Zenoh mTLS + ACL settings of router ``router_id`` (role ``router`` in the roster of
-    ``material``); SecurityError says why not."""
+def router_security(material: str | Path, router_id: str, verify_name: bool = True,
+                    roster: Roster | None = None):
+    """The Zenoh mTLS + ACL settings of router ``router_id`` (role ``router`` in ``roster``,
+    by default the one of ``material``); SecurityError says why not."""
     from agent.security.zenoh_security import ZenohSecurity
 
     root = Path(material)
-    try:
-        ca = load_ca_public(root / "ca.pem")
-        roster = load_roster(root / "roster.json", ca)
-    except (KeyMaterialError, RosterError) as err:
-        raise SecurityError(str(err)) from None
+    if roster is None:
+        try:
+            roster = load_roster(root / "roster.json", load_ca_public(root / "ca.pem"))
+        except (KeyMaterialError, RosterError) as err:
+            raise SecurityError(str(err)) from None
     if roster.role(router_id) != "router":
         raise SecurityError(f"{router_id!r} is not an active router of the roster "
                             f"{root / 'roster.json'} (make it with keys new/add --router)")

@@ -18,6 +18,9 @@ Router config (TOML)::
     connect = ["tcp/10.3.0.1:7447"]      # other sites' routers (retried until reachable)
     lease_s = 10.0                        # a silent link is closed after this (wall seconds)
     material = "secrets"                  # optional: its identity (role router): mTLS + ACL
+
+With material the router follows ``roster.json``: a newer roster that changes who is active
+reopens its session under the new ACL (:func:`serve`), as agents do.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import asyncio
 import json
 import logging
 import signal
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +75,9 @@ class RouterOptions(BaseModel):
     def _endpoints(cls, v: list[str]) -> list[str]:
         return check_endpoints(v, "tcp/10.1.0.1:7447")
 
-    def zenoh_config(self) -> zenoh.Config:
+    def zenoh_config(self, security=None) -> zenoh.Config:
+        """The router's Zenoh config; ``security`` (a ``ZenohSecurity``): the mTLS and ACL
+        settings to run, by default those of ``material``'s roster now."""
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps("router"))
         listen, connect = self.listen, self.connect
@@ -80,7 +86,9 @@ class RouterOptions(BaseModel):
             from agent.security.zenoh_security import apply_security, tls_endpoints
 
             listen, connect = tls_endpoints(listen), tls_endpoints(connect)
-            apply_security(conf, router_security(self.material, self.id, self.verify_name))
+            if security is None:
+                security = router_security(self.material, self.id, self.verify_name)
+            apply_security(conf, security)
         conf.insert_json5("listen/endpoints", json.dumps(listen))
         conf.insert_json5("connect/endpoints", json.dumps(connect))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
@@ -151,32 +159,77 @@ def _links(session: zenoh.Session) -> tuple[set[str], set[str]]:
     return {str(z) for z in info.routers_zid()}, {str(z) for z in info.peers_zid()}
 
 
-async def serve(opts: RouterOptions, stop: asyncio.Event) -> None:
-    """Run the router until ``stop`` is set; logs each change of its router links."""
+@dataclass
+class RouterState:
+    """What a running router reports: its session reopens on roster updates, and the roster
+    version whose ACL it runs (None without material)."""
+
+    reopens: int = 0
+    roster_version: int | None = None
+
+
+async def _open(opts: RouterOptions, security=None) -> zenoh.Session:
     try:
-        session = await asyncio.to_thread(zenoh.open, opts.zenoh_config())
+        return await asyncio.to_thread(zenoh.open, opts.zenoh_config(security))
     except zenoh.ZError as err:
         first = str(err).split(" at /", 1)[0]
         from agent.transport.session import TransportError
 
         raise TransportError(f"router {opts.id}: cannot open (listen {opts.listen}, connect "
                              f"{opts.connect}): {first}") from None
+
+
+async def serve(opts: RouterOptions, stop: asyncio.Event,
+                state: RouterState | None = None) -> None:
+    """Run the router until ``stop`` is set; logs each change of its router links. With
+    fleet material it follows the roster: ``roster.json`` is checked each
+    :data:`LINK_POLL_S`, and a newer roster that changes who is active (a revocation, an added
+    agent) reopens the session under its ACL (Zenoh reads the ACL when a session opens; every
+    link is dropped and the agents' and other routers' retries bring them back, a revoked
+    agent's under rules that give it nothing). A reopen that fails is tried again next poll."""
+    state = state if state is not None else RouterState()
+    watch = None
+    if opts.material is not None:
+        from agent.security.roster_watch import RosterWatch
+
+        watch = RosterWatch(opts.material, opts.id, opts.verify_name)
+        state.roster_version = watch.roster.version
+    session: zenoh.Session | None = await _open(opts, None if watch is None else watch.security)
     log.warning("router %s up (zid %s): listening on %s, connecting to %s", opts.id,
                 session.info.zid(), ", ".join(opts.listen), ", ".join(opts.connect) or "-")
     last: set[str] | None = None
+    pending = None  # settings of a roster update whose reopen has not succeeded yet
     try:
         while not stop.is_set():
-            routers, _ = _links(session)
-            if routers != last:
-                log.warning("router %s: linked to %d router(s): %s", opts.id, len(routers),
-                            ", ".join(sorted(routers)) or "-")
-                last = routers
+            if watch is not None:
+                pending = watch.poll() or pending
+            if pending is not None:
+                if session is not None:
+                    await asyncio.to_thread(session.close)
+                    session = None
+                try:
+                    session = await _open(opts, pending)
+                except Exception as err:  # noqa: BLE001 - TransportError; keep trying
+                    log.error("router %s: reopen failed (tried again): %s", opts.id, err)
+                else:
+                    pending = None
+                    state.reopens += 1
+                    state.roster_version = watch.roster.version
+                    log.warning("router %s: session reopened with roster version %d's access "
+                                "control", opts.id, watch.roster.version)
+            if session is not None:
+                routers, _ = _links(session)
+                if routers != last:
+                    log.warning("router %s: linked to %d router(s): %s", opts.id, len(routers),
+                                ", ".join(sorted(routers)) or "-")
+                    last = routers
             try:
                 await asyncio.wait_for(stop.wait(), LINK_POLL_S)
             except TimeoutError:
                 pass
     finally:
-        await asyncio.to_thread(session.close)
+        if session is not None:
+            await asyncio.to_thread(session.close)
         log.warning("router %s stopped", opts.id)
 
 
