@@ -6,7 +6,9 @@ Figures, each beside its baseline measured in the same run:
   ``sign_verify_us``: the time signing (Ed25519) plus opening against the roster
   (signature, policy, replay window) adds to encoding plus decoding the same message unsigned,
   median of ``--repeats`` passes over ``--n`` messages, on one core (the agent's event loop is
-  one thread); target <= 200 us. ``sign_us`` and ``verify_us`` split it.
+  one thread); target <= 200 us. ``sign_us`` and ``verify_us`` split it. Measured with the
+  Ed25519 backend agents use (libsodium, PyNaCl) and, as the baseline in the same run, with
+  OpenSSL's (``cryptography``); beside each, the backend's sign and verify calls alone.
 * ``traffic``: the busiest robot's kbit per robot second (the demo report's
   ``kbit_per_s_per_robot``) and the whole fleet's, of ``magicmap demo`` run keyed (every
   envelope signed, mTLS links) against the same demo run ``--insecure`` right before it;
@@ -25,13 +27,16 @@ import time
 from pathlib import Path
 
 from agent.security.material import load_fleet_roster, load_signer, new_fleet_material
-from agent.security.signing import FleetGate
+from agent.security.signing import FleetGate, Signer
 from benchmarks.common import machine
 from protocol import envelope, keys
 from protocol.examples import example_keyed
 from protocol.messages import Constraint
 
 TARGET_US = 200.0
+#: the Ed25519 backends measured: OpenSSL (``cryptography``, the baseline) and libsodium
+#: (PyNaCl), which agents use
+BACKENDS = ("openssl", "libsodium")
 TARGET_TRAFFIC = 0.05
 FLEET = "b"
 
@@ -47,7 +52,43 @@ def _sender(key: str, msg) -> str:
     return msg.origin if isinstance(msg, Constraint) else p.robot
 
 
+def _timed(n: int, msg, key: str, sender: str, signer, gate) -> dict[str, tuple[float, float]]:
+    """CPU and wall us per message of: plain encode, plain decode, signed encode, open."""
+    marks = [(time.process_time(), time.perf_counter())]
+    plain = [envelope.encode(msg, sender, i + 1, 1.0) for i in range(n)]
+    marks.append((time.process_time(), time.perf_counter()))
+    for data in plain:
+        envelope.decode(data, key_expr=key)
+    marks.append((time.process_time(), time.perf_counter()))
+    signed = [envelope.encode(msg, sender, i + 1, 1.0, signer=signer) for i in range(n)]
+    marks.append((time.process_time(), time.perf_counter()))
+    for data in signed:
+        gate.open(data, key, "live")
+    marks.append((time.process_time(), time.perf_counter()))
+    return {name: ((marks[i + 1][0] - marks[i][0]) / n * 1e6,
+                   (marks[i + 1][1] - marks[i][1]) / n * 1e6)
+            for i, name in enumerate(("enc", "dec", "sign", "open"))}
+
+
+def _raw(n: int, signer, data: bytes) -> tuple[float, float]:
+    """The floor: the backend's Ed25519 sign and verify alone on ``data`` (us CPU each)."""
+    from agent.security.signing import _verify_fn
+
+    verify = _verify_fn(signer.public, signer.backend)
+    sig = signer(data)
+    t0 = time.process_time()
+    for _ in range(n):
+        signer(data)
+    t1 = time.process_time()
+    for _ in range(n):
+        verify(sig, data)
+    t2 = time.process_time()
+    return (t1 - t0) / n * 1e6, (t2 - t1) / n * 1e6
+
+
 def per_message(n: int, repeats: int) -> dict:
+    """Per kind and backend (``BACKENDS``: OpenSSL, the baseline, and libsodium, what agents
+    use), the medians over ``repeats`` passes, the passes of the two interleaved."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-security-"))
     msgs = example_keyed(FLEET)
     roles = {"gcs": "master", "ops": "operator"}
@@ -55,57 +96,42 @@ def per_message(n: int, repeats: int) -> dict:
         s = _sender(k, m)
         roles.setdefault(s, "robot")
     mat = new_fleet_material(tmp / "keys", FLEET, roles)
-    signers = {a: load_signer(mat.signing_key(a), a) for a in roles}
-    out = {}
+    keys_ = {a: load_signer(mat.signing_key(a), a)._key for a in roles}
+    out: dict[str, dict] = {}
     for k, msg in msgs:
         kind = keys.parse(k).kind.value
         if kind in out:
             continue
         sender = _sender(k, msg)
-        signer = signers[sender]
-        rows: dict[str, list[float]] = {f"{p}{c}": [] for p in ("enc", "dec", "sign", "open")
-                                         for c in ("", "_wall")}
+        rows: dict[str, dict[str, list[float]]] = {b: {} for b in BACKENDS}
         for _ in range(repeats):
-            gate = FleetGate(load_fleet_roster(mat.root))
-            marks = [(time.process_time(), time.perf_counter())]
-            plain = [envelope.encode(msg, sender, i + 1, 1.0) for i in range(n)]
-            marks.append((time.process_time(), time.perf_counter()))
-            for data in plain:
-                envelope.decode(data, key_expr=k)
-            marks.append((time.process_time(), time.perf_counter()))
-            signed = [envelope.encode(msg, sender, i + 1, 1.0, signer=signer) for i in range(n)]
-            marks.append((time.process_time(), time.perf_counter()))
-            for data in signed:
-                gate.open(data, k, "live")
-            marks.append((time.process_time(), time.perf_counter()))
-            for i, name in enumerate(("enc", "dec", "sign", "open")):
-                rows[name].append((marks[i + 1][0] - marks[i][0]) / n * 1e6)
-                rows[name + "_wall"].append((marks[i + 1][1] - marks[i][1]) / n * 1e6)
-            # the floor: the Ed25519 primitives alone on the same bytes (OpenSSL, via
-            # cryptography): what no change above them can take away
-            sb = envelope.signing_bytes([1, kind, sender, 1, 1.0], plain[0])
-            pub, sig = signer._key.public_key(), signer(sb)
-            t0 = time.process_time()
-            for _ in range(n):
-                signer(sb)
-            t1 = time.process_time()
-            for _ in range(n):
-                pub.verify(sig, sb)
-            t2 = time.process_time()
-            rows.setdefault("raw_sign", []).append((t1 - t0) / n * 1e6)
-            rows.setdefault("raw_verify", []).append((t2 - t1) / n * 1e6)
-        med = {name: statistics.median(v) for name, v in rows.items()}
-        plain_us, secured_us = med["enc"] + med["dec"], med["sign"] + med["open"]
-        wall_added = med["sign_wall"] + med["open_wall"] - med["enc_wall"] - med["dec_wall"]
-        unsigned_len = len(envelope.encode(msg, sender, 1, 1.0))
-        signed_len = len(envelope.encode(msg, sender, 1, 1.0, signer=signer))
-        out[kind] = {"plain_us": plain_us, "secured_us": secured_us,
-                     "sign_verify_us": secured_us - plain_us,
-                     "sign_us": med["sign"] - med["enc"], "verify_us": med["open"] - med["dec"],
-                     "sign_verify_wall_us": wall_added,
-                     "ed25519_us": med["raw_sign"] + med["raw_verify"],
-                     "ed25519_sign_us": med["raw_sign"], "ed25519_verify_us": med["raw_verify"],
-                     "bytes_unsigned": unsigned_len, "bytes_signed": signed_len}
+            for backend in BACKENDS:
+                signer = Signer(sender, keys_[sender], backend=backend)
+                gate = FleetGate(load_fleet_roster(mat.root), backend=backend)
+                r = rows[backend]
+                for name, (cpu, wall) in _timed(n, msg, k, sender, signer, gate).items():
+                    r.setdefault(name, []).append(cpu)
+                    r.setdefault(name + "_wall", []).append(wall)
+                sb = envelope.signing_bytes([1, kind, sender, 1, 1.0],
+                                            envelope.encode(msg, sender, 1, 1.0))
+                raw_sign, raw_verify = _raw(n, signer, sb)
+                r.setdefault("raw_sign", []).append(raw_sign)
+                r.setdefault("raw_verify", []).append(raw_verify)
+        signer = Signer(sender, keys_[sender])
+        entry = {"bytes_unsigned": len(envelope.encode(msg, sender, 1, 1.0)),
+                 "bytes_signed": len(envelope.encode(msg, sender, 1, 1.0, signer=signer))}
+        for backend in BACKENDS:
+            med = {name: statistics.median(v) for name, v in rows[backend].items()}
+            plain_us, secured_us = med["enc"] + med["dec"], med["sign"] + med["open"]
+            entry[backend] = {
+                "plain_us": plain_us, "secured_us": secured_us,
+                "sign_verify_us": secured_us - plain_us,
+                "sign_us": med["sign"] - med["enc"], "verify_us": med["open"] - med["dec"],
+                "sign_verify_wall_us": (med["sign_wall"] + med["open_wall"]
+                                        - med["enc_wall"] - med["dec_wall"]),
+                "ed25519_us": med["raw_sign"] + med["raw_verify"],
+                "ed25519_sign_us": med["raw_sign"], "ed25519_verify_us": med["raw_verify"]}
+        out[kind] = entry
     return out
 
 
@@ -176,19 +202,25 @@ def run(argv: list[str]) -> dict:
 def markdown(r: dict) -> str:
     rows = ["| message | plain encode+decode, us CPU | signed encode+open, us CPU | added, "
             "us CPU (sign / open) | of it: Ed25519 sign + verify alone, us CPU | added, us wall "
-            "| target | bytes unsigned -> signed |",
-            "|---|---|---|---|---|---|---|---|"]
-    for kind, v in r["per_message"].items():
+            "| added with OpenSSL's Ed25519 (baseline), us CPU | of it: OpenSSL sign + verify "
+            "alone | target | bytes unsigned -> signed |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for kind, e in r["per_message"].items():
+        v, o = e["libsodium"], e["openssl"]
         rows.append(f"| {kind} | {v['plain_us']:.0f} | {v['secured_us']:.0f} | "
                     f"**{v['sign_verify_us']:.0f}** ({v['sign_us']:.0f} / {v['verify_us']:.0f})"
                     f" | {v['ed25519_us']:.0f} ({v['ed25519_sign_us']:.0f} / "
                     f"{v['ed25519_verify_us']:.0f}) | {v['sign_verify_wall_us']:.0f} | "
-                    f"<= {TARGET_US:.0f} | "
-                    f"{v['bytes_unsigned']} -> {v['bytes_signed']} |")
-    worst = max(v["sign_verify_us"] for v in r["per_message"].values())
+                    f"{o['sign_verify_us']:.0f} ({o['sign_us']:.0f} / {o['verify_us']:.0f}) | "
+                    f"{o['ed25519_us']:.0f} | <= {TARGET_US:.0f} | "
+                    f"{e['bytes_unsigned']} -> {e['bytes_signed']} |")
+    worst = max(e["libsodium"]["sign_verify_us"] for e in r["per_message"].values())
+    worst_o = max(e["openssl"]["sign_verify_us"] for e in r["per_message"].values())
     text = [f"Signing plus opening (signature, policy, replay window) adds at most "
             f"{worst:.0f} us of CPU time per message over the plain path (one thread), target "
-            f"{TARGET_US:.0f} us; wall time beside it (1-minute load average "
+            f"{TARGET_US:.0f} us, with libsodium's Ed25519 (PyNaCl), which agents use; with "
+            f"OpenSSL's (`cryptography`), measured in the same run as the baseline, at most "
+            f"{worst_o:.0f} us. Wall time beside it (1-minute load average "
             f"{r['load_average']:.1f} on this machine's cores: wall time includes waiting for "
             "one).", "", *rows]
     t = r.get("traffic")

@@ -15,6 +15,11 @@
 
 A roster update (:meth:`FleetGate.update`) takes effect on the next envelope: a revoked sender's
 next message is refused, a rotated key verifies at once.
+
+The Ed25519 primitives are libsodium's (PyNaCl), about twice as fast as OpenSSL's on the
+per-envelope path (measured: ``magicmap bench security``); the keys and signatures are the same
+RFC 8032 Ed25519 either way (keys are made and stored through ``cryptography``), and without
+PyNaCl installed the OpenSSL ones (``cryptography``) are used.
 """
 
 from __future__ import annotations
@@ -26,7 +31,12 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import (
     Ed25519PrivateKey,
     Ed25519PublicKey,
 )
-from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
+from cryptography.hazmat.primitives.serialization import (
+    Encoding,
+    NoEncryption,
+    PrivateFormat,
+    PublicFormat,
+)
 
 from agent.security.policy import authorise
 from agent.security.roster import Roster, accept_update
@@ -36,26 +46,70 @@ from protocol.errors import DecodeError
 
 Source = Literal["live", "resync", "stored"]
 
+try:  # libsodium's Ed25519: the same signatures, about twice as fast as OpenSSL's here
+    from nacl.bindings import crypto_sign, crypto_sign_open, crypto_sign_seed_keypair
+    from nacl.exceptions import BadSignatureError as _BadNaclSignature
+
+    BACKEND = "libsodium"
+except ImportError:  # pragma: no cover - PyNaCl is a dependency; OpenSSL still works
+    crypto_sign = crypto_sign_open = crypto_sign_seed_keypair = None
+    BACKEND = "openssl"
+
+
+def _sign_fn(key: Ed25519PrivateKey, backend: str):
+    """``data -> 64-byte signature`` with ``key``, by ``backend``."""
+    if backend == "openssl" or crypto_sign is None:
+        return key.sign
+    seed = key.private_bytes(Encoding.Raw, PrivateFormat.Raw, NoEncryption())
+    _, secret = crypto_sign_seed_keypair(seed)
+    return lambda data: crypto_sign(data, secret)[:64]
+
+
+def _verify_fn(public: bytes, backend: str):
+    """``(sig, data) -> bool``: does ``sig`` verify ``data`` under raw public key ``public``."""
+    if backend == "openssl" or crypto_sign_open is None:
+        pub = Ed25519PublicKey.from_public_bytes(public)
+
+        def verify(sig: bytes, data: bytes) -> bool:
+            try:
+                pub.verify(sig, data)
+                return True
+            except InvalidSignature:
+                return False
+        return verify
+    Ed25519PublicKey.from_public_bytes(public)  # a malformed key fails here, as before
+
+    def verify(sig: bytes, data: bytes) -> bool:
+        try:
+            crypto_sign_open(sig + data, public)
+            return True
+        except _BadNaclSignature:
+            return False
+    return verify
+
 
 class Signer:
-    """Signs as ``agent`` with its Ed25519 private key (callable: bytes -> 64-byte signature)."""
+    """Signs as ``agent`` with its Ed25519 private key (callable: bytes -> 64-byte signature).
+    ``backend``: ``libsodium`` (default when installed) or ``openssl``."""
 
-    def __init__(self, agent: str, key: Ed25519PrivateKey) -> None:
+    def __init__(self, agent: str, key: Ed25519PrivateKey, backend: str = BACKEND) -> None:
         self.agent = keys.check_name(agent, "agent")
         self._key = key
         self.public = key.public_key().public_bytes(Encoding.Raw, PublicFormat.Raw)
+        self.backend = backend
+        self._sign = _sign_fn(key, backend)
 
     def __call__(self, data: bytes) -> bytes:
-        return self._key.sign(data)
+        return self._sign(data)
 
 
 class Verifier:
     """``envelope.decode``'s verifier for one roster and one kind of source."""
 
-    def __init__(self, roster: Roster, source: Source = "live") -> None:
+    def __init__(self, roster: Roster, source: Source = "live", backend: str = BACKEND) -> None:
         self.roster = roster
         self.source = source
-        self._keys: dict[str, tuple[Ed25519PublicKey, ...]] = {}
+        self._keys: dict[str, tuple] = {}  # sender -> its keys' verify functions (parsed once)
         for m in roster.members.values():
             if source == "stored":
                 raw = (m.key, *m.retired)
@@ -63,7 +117,7 @@ class Verifier:
                 continue
             else:
                 raw = (m.key,)
-            self._keys[m.id] = tuple(Ed25519PublicKey.from_public_bytes(k) for k in raw)
+            self._keys[m.id] = tuple(_verify_fn(k, backend) for k in raw)
 
     def __call__(self, sender: str, kind: str, data: bytes, sig: bytes | None,
                  key_expr: str | None) -> None:
@@ -78,12 +132,9 @@ class Verifier:
         if sig is None:
             raise DecodeError("unsigned", f"{kind} from {sender!r} carries no signature",
                               key_expr)
-        for pub in pubs:
-            try:
-                pub.verify(sig, data)
+        for verify in pubs:
+            if verify(sig, data):
                 return
-            except InvalidSignature:
-                continue
         raise DecodeError("signature", f"{kind} claims to be from {sender!r} but is not "
                           "signed by its key", key_expr)
 
@@ -93,14 +144,17 @@ class FleetGate:
 
     Not thread-safe (the agent's asyncio thread only)."""
 
-    def __init__(self, roster: Roster, replay_window: int = 1024) -> None:
+    def __init__(self, roster: Roster, replay_window: int = 1024,
+                 backend: str = BACKEND) -> None:
         self.guard = ReplayGuard(window=replay_window,
                                  max_senders=max(64, 2 * len(roster.members)))
+        self.backend = backend
         self._set(roster)
 
     def _set(self, roster: Roster) -> None:
         self.roster = roster
-        self._verifiers = {s: Verifier(roster, s) for s in ("live", "resync", "stored")}
+        self._verifiers = {s: Verifier(roster, s, self.backend)
+                           for s in ("live", "resync", "stored")}
 
     def update(self, roster: Roster) -> Roster:
         """Replace the roster by a newer one (``roster.accept_update`` rules, RosterError)."""
@@ -120,4 +174,4 @@ class FleetGate:
         return env
 
 
-__all__ = ["FleetGate", "Signer", "Source", "Verifier"]
+__all__ = ["BACKEND", "FleetGate", "Signer", "Source", "Verifier"]
