@@ -10,6 +10,9 @@ Wire layout (one msgpack map; short keys because every grid re-send pays for the
      "b": <bin>,        the body: msgpack of the model's fields
      "h": <bin 64>}     the sender's Ed25519 signature (or, in a legacy fleet-key fleet, a
                         32-byte HMAC-SHA256 tag)
+     or "p": [<bin 64>, <bin 16 x m>, i]: a frame proof instead of "h" (protocol.frames):
+                        the sender's signature over the digests of the m envelopes it sent
+                        in one frame, this one's at index i
 
 The body is nested as bytes so that the tag covers exactly the bytes that were sent, and so a
 forged envelope is rejected before its body is even parsed. The signature is Ed25519 over
@@ -50,6 +53,10 @@ TAG_BYTES = 32
 SIG_BYTES = 64
 _TAG_DOMAIN = b"magicmap-envelope\0"
 _SIG_DOMAIN = b"magicmap-envelope-ed25519\0"
+_FRAME_DOMAIN = b"magicmap-frame-ed25519\0"
+_ENTRY_DOMAIN = b"magicmap-frame-entry\0"
+DIGEST_BYTES = 16
+MAX_PROOF_ENTRIES = 32
 
 #: ``signer(signing_bytes) -> 64-byte signature``
 Signer = Callable[[bytes], bytes]
@@ -57,7 +64,7 @@ Signer = Callable[[bytes], bytes]
 #: envelope is authentic, raises :class:`DecodeError` if not (``agent.security.signing``)
 Verifier = Callable[[str, str, bytes, "bytes | None", "str | None"], None]
 _REQUIRED = frozenset("vksntb")
-_ALLOWED = _REQUIRED | {"h"}
+_ALLOWED = _REQUIRED | {"h", "p"}
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,6 +100,16 @@ def _tag(fleet_key: bytes, head: list[Any], body: bytes) -> bytes:
 def signing_bytes(head: list[Any], body: bytes) -> bytes:
     """What an Ed25519 signature covers: a domain tag and the msgpack of head and body bytes."""
     return _SIG_DOMAIN + msgpack.packb([*head, body], use_bin_type=True)
+
+
+def entry_digest(signed: bytes) -> bytes:
+    """An envelope's digest in a frame (``protocol.frames``), from its :func:`signing_bytes`."""
+    return sha256(_ENTRY_DOMAIN + signed).digest()[:DIGEST_BYTES]
+
+
+def frame_signing_bytes(sender: str, digests: bytes) -> bytes:
+    """What a frame's signature covers: domain, sender, and its envelopes' digests in order."""
+    return _FRAME_DOMAIN + sender.encode() + b"\0" + digests
 
 
 def _check_fleet_key(key: object) -> bytes:
@@ -262,6 +279,16 @@ def _check_head(outer: object, key_expr: str | None) -> None:
     if "h" in outer and not (isinstance(outer["h"], bytes)
                              and len(outer["h"]) in (TAG_BYTES, SIG_BYTES)):
         problems.append(f"h is not {SIG_BYTES} (or {TAG_BYTES}) bytes")
+    if "p" in outer:
+        p = outer["p"]
+        if "h" in outer:
+            problems.append("both h and p")
+        elif not (isinstance(p, tuple) and len(p) == 3 and isinstance(p[0], bytes)
+                  and len(p[0]) == SIG_BYTES and isinstance(p[1], bytes)
+                  and 0 < len(p[1]) <= MAX_PROOF_ENTRIES * DIGEST_BYTES
+                  and len(p[1]) % DIGEST_BYTES == 0 and _is_int(p[2])
+                  and 0 <= p[2] < len(p[1]) // DIGEST_BYTES):
+            problems.append(f"p is not [signature, digests (up to {MAX_PROOF_ENTRIES}), index]")
     if problems:
         raise DecodeError("envelope", "; ".join(problems), key_expr)
     if k not in MODELS:
@@ -313,9 +340,17 @@ def _decode(data: object, key_expr: str | None, key: bytes | None, max_size: int
     body_bytes: bytes = outer["b"]
     signed = False
     if verifier is not None:
-        tag = outer.get("h")
-        verifier(head[2], head[1], signing_bytes(head, body_bytes),
-                 tag if tag is not None and len(tag) == SIG_BYTES else None, key_expr)
+        tag, proof = outer.get("h"), outer.get("p")
+        signed_bytes = signing_bytes(head, body_bytes)
+        if proof is not None:  # signed as one of a frame: its digest must be where it says
+            sig, digests, i = proof
+            if digests[i * DIGEST_BYTES:(i + 1) * DIGEST_BYTES] != entry_digest(signed_bytes):
+                raise DecodeError("signature", "the envelope is not the one its frame proof "
+                                  "covers", key_expr)
+            verifier(head[2], head[1], frame_signing_bytes(head[2], digests), sig, key_expr)
+        else:
+            verifier(head[2], head[1], signed_bytes,
+                     tag if tag is not None and len(tag) == SIG_BYTES else None, key_expr)
         signed = True
     elif key is not None:
         if "h" not in outer:
@@ -423,6 +458,6 @@ class ReplayGuard:
 
 __all__ = [
     "PROTOCOL_VERSION", "SUPPORTED_VERSIONS", "MAX_ENVELOPE_BYTES", "SIG_BYTES", "Envelope",
-    "Signer", "Verifier", "signing_bytes", "encode",
+    "Signer", "Verifier", "signing_bytes", "encode", "entry_digest", "frame_signing_bytes",
     "decode", "check_key_agrees", "key_for", "ReplayGuard", "encode_delta", "rebuild_full",
 ]

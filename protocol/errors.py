@@ -15,6 +15,7 @@ REASONS: dict[str, str] = {
     "envelope": "the msgpack value is not an envelope (missing, extra or mistyped fields)",
     "version": "the protocol version is not one this build supports",
     "kind": "the envelope names a body kind this build does not know",
+    "frame": "a frame (several envelopes of one sender, protocol.frames) is malformed",
     "unsigned": "a fleet key is configured but the envelope carries no signature",
     "signature": "the signature does not verify under the sender's key in the roster (or "
                  "the legacy fleet key)",

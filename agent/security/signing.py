@@ -24,6 +24,7 @@ PyNaCl installed the OpenSSL ones (``cryptography``) are used.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Literal
 
 from cryptography.exceptions import InvalidSignature
@@ -45,6 +46,9 @@ from protocol.envelope import Envelope, ReplayGuard
 from protocol.errors import DecodeError
 
 Source = Literal["live", "resync", "stored"]
+#: how many verified frame signatures a verifier remembers (one per frame, of any sender)
+FRAMES_REMEMBERED = 256
+FRAME_DOMAIN = envelope.frame_signing_bytes("", b"").removesuffix(b"\0")
 
 try:  # libsodium's Ed25519: the same signatures, about twice as fast as OpenSSL's here
     from nacl.bindings import crypto_sign, crypto_sign_open, crypto_sign_seed_keypair
@@ -118,6 +122,8 @@ class Verifier:
             else:
                 raw = (m.key,)
             self._keys[m.id] = tuple(_verify_fn(k, backend) for k in raw)
+        # frames verified already: the other envelopes of a frame cost no Ed25519 verify
+        self._frames: OrderedDict[tuple[str, bytes, bytes], None] = OrderedDict()
 
     def __call__(self, sender: str, kind: str, data: bytes, sig: bytes | None,
                  key_expr: str | None) -> None:
@@ -132,8 +138,16 @@ class Verifier:
         if sig is None:
             raise DecodeError("unsigned", f"{kind} from {sender!r} carries no signature",
                               key_expr)
+        frame = data.startswith(FRAME_DOMAIN)
+        if frame and (sender, sig, data) in self._frames:
+            self._frames.move_to_end((sender, sig, data))
+            return
         for verify in pubs:
             if verify(sig, data):
+                if frame:
+                    self._frames[(sender, sig, data)] = None
+                    if len(self._frames) > FRAMES_REMEMBERED:
+                        self._frames.popitem(last=False)
                 return
         raise DecodeError("signature", f"{kind} claims to be from {sender!r} but is not "
                           "signed by its key", key_expr)
