@@ -25,10 +25,11 @@ def make_transport(cfg: AgentConfig, security: Any, clock: Clock):
                             lease_s=z.lease_s, rejoin_gap_s=z.rejoin_gap_s,
                             shared_memory=z.shared_memory,
                             budget_bps=cfg.budget.bps, burst_bits=cfg.budget.burst_bits,
-                            shared_link=cfg.budget.shared_link)
+                            shared_link=cfg.budget.shared_link,
+                            frame_linger_s=cfg.budget.frame_linger_s)
     opts = security.transport_options(opts)
     return Transport(opts, fleet=cfg.fleet.name, agent_id=cfg.agent.id, clock=clock,
-                     faults=faults)
+                     faults=faults, signer=lambda: security.signer)
 
 
 def make_resync(cfg: AgentConfig, transport: Any, store: Any, clock: Clock,

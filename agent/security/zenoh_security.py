@@ -12,7 +12,8 @@ default.
   master), operator input (an operator, or a ground station running the operator's console);
   subscribe and query in the fleet's key-space;
   answer (queryables, replies) resync's item fetches, and for ``agents/<id>/...`` (its map,
-  graph, digest; its liveliness token) only as itself; ``delete`` and everything outside the fleet's
+  graph, digest; its liveliness token) and ``frames/<id>`` (its frames: the ACL cannot see
+  inside one, the envelope checks do) only as itself; ``delete`` and everything outside the fleet's
   key-space for nobody. Enforced by every receiving peer on ingress. A ``router`` (between
   sites) relays every put in the key-space: it enforces the same rules on its own clients'
   ingress, so a put enters the fleet only through a hop that checked its sender's name.
@@ -110,6 +111,8 @@ def acl_rules(fleet: str, roles: Mapping[str, str]) -> dict:
         # only agent a answers for agents/<a>/... (its map, graph, digest) and holds its token
         own = [_rule(f"agent-{a}", ["declare_queryable", "reply"], [f"{f}/agents/{a}/**"],
                      flows=["ingress"]),
+               # its frames (protocol.frames): each envelope in one is checked as if put alone
+               _rule(f"frames-{a}", ["put"], [f"{f}/frames/{a}"], flows=["ingress"]),
                _rule(f"token-{a}", ["liveliness_token"], [f"{f}/agents/{a}"],
                      flows=["ingress"])]
         if roles[a] == "robot":

@@ -69,6 +69,15 @@ class TransportOptions(BaseModel):
     (A whole fleet that falls silent, robots parked and nothing to send, also reads as an
     outage on the first sample after it: one digest round with each member, a summary each.)"""
 
+    frame_linger_s: float = Field(default=0.0, ge=0, le=10)
+    """Clock seconds a sent message may wait for others of this agent to share one Zenoh put
+    (a frame, ``protocol.frames``: one signature for all, where each would carry its own);
+    0 puts each message alone. A frame goes when the first message in it has waited this
+    long, or it holds ``frame_max_messages`` or ``frame_max_bytes``; a message alone goes as
+    a plain put."""
+    frame_max_messages: int = Field(default=32, ge=2, le=32)
+    frame_max_bytes: int = Field(default=64 * 1024, ge=1024, le=1024 * 1024)
+
     @field_validator("listen", "connect")
     @classmethod
     def _endpoints(cls, v: list[str]) -> list[str]:

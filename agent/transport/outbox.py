@@ -9,6 +9,7 @@ The outbox decides *when* a message may go; the session's ``put`` sends it, and 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -42,7 +43,8 @@ class Outbox:
                  stats: TransportStats, faults: FaultPlan | None,
                  next_seq: Callable[[], int], put: Callable[[QueuedMessage], None],
                  excluded: Callable[[str, float], frozenset[str]],
-                 holding: Callable[[], bool], copies: Callable[[], int] = lambda: 1) -> None:
+                 holding: Callable[[], bool], copies: Callable[[], int] = lambda: 1,
+                 put_frame: Callable[[list[QueuedMessage]], None] | None = None) -> None:
         self.options = options
         self.agent_id = agent_id
         self.clock = clock
@@ -50,6 +52,10 @@ class Outbox:
         self.faults = faults
         self._next_seq = next_seq
         self._put = put
+        self._put_frame = put_frame
+        self._frame: list[QueuedMessage] = []  # sent (paid for), waiting to share one put
+        self._frame_bytes = 0
+        self._frame_due = 0.0
         self._excluded = excluded
         self._holding = holding
         self._copies = copies if options.shared_link else (lambda: 1)
@@ -112,6 +118,28 @@ class Outbox:
                 self._reservations.pop(rid, None)
             raise
 
+    def send_frame(self) -> None:
+        """Put the messages waiting for a frame now (one alone goes as a plain put)."""
+        batch, self._frame, self._frame_bytes = self._frame, [], 0
+        if len(batch) == 1 or (batch and self._put_frame is None):
+            for m in batch:
+                self._put(m)
+        elif batch:
+            self._put_frame(batch)
+
+    def _add_to_frame(self, msg: QueuedMessage, now: float) -> None:
+        if not self._frame:
+            self._frame_due = now + self.options.frame_linger_s
+        self._frame.append(msg)
+        self._frame_bytes += msg.size_bytes
+        if (len(self._frame) >= self.options.frame_max_messages
+                or self._frame_bytes >= self.options.frame_max_bytes):
+            self.send_frame()
+
+    def _frame_wait(self, now: float, scale: float) -> float | None:
+        """Wall seconds until the waiting frame is due (None: no frame waits)."""
+        return max(0.0, (self._frame_due - now) / scale) if self._frame else None
+
     async def flush(self, timeout_s: float | None = None) -> bool:
         """Wait until everything queued has been sent (or dropped); False on timeout."""
         try:
@@ -161,13 +189,20 @@ class Outbox:
         scale = float(getattr(self.clock, "scale", 1.0) or 1.0)
         while True:
             holding = self._holding()
+            if self._frame and not holding and self.clock.now() >= self._frame_due:
+                self.send_frame()
             msg = self.queue.peek(reservations_only=holding)
             if msg is None:
-                if not len(self.queue):
+                frame_wait = None if holding else self._frame_wait(self.clock.now(), scale)
+                if not len(self.queue) and not self._frame:
                     self._idle.set()
                 self._wake.clear()
                 self.waiting = "held" if len(self.queue) else "work"
-                await self._wake.wait()
+                if frame_wait is None:
+                    await self._wake.wait()
+                else:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._wake.wait(), frame_wait)
                 continue
             now = self.clock.now()
             if msg.reservation is None and self.faults is not None and self.faults.cut_off(
@@ -183,9 +218,11 @@ class Outbox:
             if wait > 0:
                 self.waiting = "tokens"
                 self._wake.clear()
+                frame_wait = self._frame_wait(now, scale)
                 try:
                     await asyncio.wait_for(
-                        self._wake.wait(), min(wait / scale, self.options.max_wait_s)
+                        self._wake.wait(), min(wait / scale, self.options.max_wait_s,
+                                               frame_wait if frame_wait is not None else 1e9)
                     )
                 except TimeoutError:
                     pass
@@ -204,4 +241,7 @@ class Outbox:
                 if r is not None and not r.future.done():
                     r.future.set_result(None)
                 continue
-            self._put(msg)
+            if self.options.frame_linger_s > 0 and self._put_frame is not None:
+                self._add_to_frame(msg, now)
+            else:
+                self._put(msg)

@@ -26,6 +26,8 @@ import zenoh
 from agent.clock import Clock, RealClock
 from agent.transport.budget import MessageClass, QueuedMessage
 from agent.transport.faults import FaultPlan
+from agent.transport.framing import ZENOH_PRIORITY as _ZENOH_PRIORITY
+from agent.transport.framing import Frames
 from agent.transport.membership import Membership
 from agent.transport.options import TransportOptions
 from agent.transport.outbox import Outbox
@@ -56,11 +58,6 @@ class TransportError(RuntimeError):
     """The session could not be opened (port in use, no router reachable...); says which."""
 
 
-_ZENOH_PRIORITY = {
-    MessageClass.CONTROL: zenoh.Priority.INTERACTIVE_HIGH,
-    MessageClass.POSE: zenoh.Priority.DATA_HIGH,
-    MessageClass.GRID: zenoh.Priority.DATA,
-}
 
 
 class Transport:
@@ -73,7 +70,8 @@ class Transport:
         agent_id: str,
         clock: Clock | None = None,
         faults: FaultPlan | None = None,
-    ) -> None:
+        signer: Callable[[], Callable[[bytes], bytes] | None] | None = None,
+    ) -> None:  # signer(): the envelope signer now (it may rotate), for frames; None: unsigned
         for what, v in (("fleet", fleet), ("agent_id", agent_id)):
             if not v or any(ch in v for ch in "/*$?#; \t\n"):
                 raise ValueError(f"{what} {v!r} must be a non-empty Zenoh key chunk")
@@ -100,10 +98,13 @@ class Transport:
         self._started_at = 0.0
         self.membership = Membership(agent_id, self.faults, options.rejoin_gap_s)
         self._queries = Queries(self)
+        self._subs: list[tuple[zenoh.KeyExpr, SubscribeHandler]] = []
+        self._frames = Frames(self, signer or (lambda: None))
         self._outbox = Outbox(options, agent_id, self.clock, self._stats, self.faults,
                               next_seq=lambda: next(self._seq), put=self._put,
                               excluded=self._excluded, holding=lambda: self.holding,
-                              copies=lambda: max(1, len(self.membership.members)))
+                              copies=lambda: max(1, len(self.membership.members)),
+                              put_frame=lambda msgs: self._frames.put(msgs))
         self._membership_cbs: list[MembershipCallback] = []
         self._logged_errors: set[str] = set()
 
@@ -193,6 +194,8 @@ class Transport:
             return
         if self._session is not None and flush_timeout_s > 0 and not self.holding:
             await self.flush(flush_timeout_s)
+        if self._session is not None and not self.holding:
+            self._outbox.send_frame()  # what waits for a frame goes now
         self._closed = True
         for t in self._tasks:
             t.cancel()
@@ -296,16 +299,21 @@ class Transport:
 
     # ------------------------------------------------------------------ receiving
     def subscribe(self, key_expr: str, handler: SubscribeHandler) -> None:
-        """Call ``handler(key, payload)`` on the loop for every remote sample on ``key_expr``."""
+        """Call ``handler(key, payload)`` on the loop for every remote sample on ``key_expr``,
+        and for every envelope under it that arrives in a frame (``protocol.frames``)."""
         self._require_started()
         self._check_key(key_expr)
+        if not self._subs:  # one subscriber for every frame, its envelopes handed out below
+            self._declare(lambda s: s.declare_subscriber(self._frames.prefix + "*", direct(
+                self._frames.on_sample), allowed_origin=zenoh.Locality.REMOTE))
+        self._subs.append((zenoh.KeyExpr(key_expr), handler))
 
         def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: constant time only
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             att = decode_attachment(bytes_or_none(sample.attachment))
             key = str(sample.key_expr)
-            if self._rx_dropped(att, f"{key}#{att.seq}"):
+            if key.startswith(self._frames.prefix) or self._rx_dropped(att, f"{key}#{att.seq}"):
                 return
             self._hand_off(self._deliver, handler, key, sample.payload.to_bytes(), att.cls,
                            att.sender)

@@ -44,6 +44,13 @@ class TransportStats:
     """Samples dropped because the hand-off queue to the event loop was full."""
     rx_unclassified: int = 0
     """Samples received without a magicmap attachment (foreign publishers)."""
+    frames_sent: int = 0
+    """Frames put (``protocol.frames``: several sent messages in one put, one signature)."""
+    framed_messages: int = 0
+    """Messages that went in those frames (counted in their classes too)."""
+    frames_received: int = 0
+    rx_bad_frames: int = 0
+    """Frames dropped unopened: malformed, or not from the agent their key names."""
     handler_errors: int = 0
     """Exceptions raised by subscriber / queryable handlers (logged, never fatal)."""
     queries_answered: int = 0
@@ -97,6 +104,8 @@ class TransportStats:
                 "rx_overflow": self.rx_overflow,
                 "rx_unclassified": self.rx_unclassified,
                 "handler_errors": self.handler_errors,
+                "frames_sent": self.frames_sent, "framed_messages": self.framed_messages,
+                "frames_received": self.frames_received, "rx_bad_frames": self.rx_bad_frames,
                 "queries_answered": self.queries_answered,
                 "queries_dropped": self.queries_dropped,
                 "replies_abandoned": self.replies_abandoned,
