@@ -3,7 +3,8 @@
 * a robot with its own valid identity (``r3``) forging lockdowns, other robots' submaps and
   constraints, and operator constraints - by put, by resync reply (its own agent process
   serves a doctored store through the real resync protocol), and by replaying recorded
-  genuine traffic;
+  genuine traffic, each alone and in frames (``protocol.frames``: r3's own, in others'
+  names, a genuine frame replayed);
 * an outsider with no identity flooding items of 2,000 made-up robots;
 * ``r3`` again after a roster update revoked it, publishing on.
 
@@ -21,6 +22,7 @@ from __future__ import annotations
 import json
 import time
 
+import msgpack
 import pytest
 import zenoh
 
@@ -29,7 +31,7 @@ from agent.demo.observer import FleetObserver
 from agent.security.material import load_signer, new_fleet_material, update_fleet
 from agent.security.runtime import Identity
 from agent.security.zenoh_security import apply_security, for_agent, tls_endpoints
-from protocol import envelope, keys
+from protocol import envelope, frames, keys
 from protocol.messages import Constraint, Lockdown, SubmapMeta
 from tests.support.fleet_support import host_config, seed_items, unique_fleet, wait_for, write_store
 
@@ -173,10 +175,28 @@ def test_no_forgery_replay_flood_or_revoked_robot_gets_in(tmp_path, layers):
                 for _ in range(3):
                     for k, _, data in forged:
                         attacker.put(k, data)
-                # 3. replays of recorded genuine traffic (the master's lockdown included)
+                # 2b. the same in frames (protocol.frames, one signature for several): r3's
+                # own frame of what it may not publish, and frames in others' names that r3
+                # signed (on their frame keys, and on its own)
+                sealed: dict[str, list] = {}
+                for k, _, data in forged:
+                    env = msgpack.unpackb(data, raw=False)
+                    if "h" in env:
+                        sealed.setdefault(env["s"], []).append((k, data))
+                prefix = keys.fleet_prefix(fleet)
+                for _ in range(3):
+                    for name, entries in sealed.items():
+                        frame = frames.seal(name, prefix, entries, s["r3"])
+                        attacker.put(frames.frame_key(fleet, name), frame)
+                        attacker.put(frames.frame_key(fleet, "r3"), frame)
+                # 3. replays of recorded genuine traffic (the master's lockdown included),
+                # alone and as a genuine frame of r1's items
+                r1_items = [(k, d) for k, _, d in genuine if msgpack.unpackb(d)["s"] == "r1"]
                 for _ in range(3):
                     for k, _, data in genuine:
                         attacker.put(k, data)
+                    attacker.put(frames.frame_key(fleet, "r1"),
+                                 frames.seal("r1", prefix, r1_items, s["r1"]))
                 # 4. an outsider floods 2,000 robots (no identity: unsigned, or self-made)
                 own = load_signer(new_fleet_material(tmp_path / "outsider", fleet,
                                                      {"x0": "robot"}).signing_key("x0"), "x0")
