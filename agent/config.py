@@ -172,11 +172,13 @@ class BudgetConfig(_Section):
     before (about a third fewer grid bytes where open revisions go out; stores and resync
     always hold full grids). False sends every revision in full, e.g. for a fleet that still
     has agents of a release before delta grids, which reject them."""
-    frame_linger_s: float = Field(default=1.0, ge=0, le=10)
+    frame_linger_s: float = Field(default=1.5, ge=0, le=10)
     """Clock seconds a message may wait for others of this agent to go in one frame, one
     Zenoh put under one signature (``protocol.frames``): what keeps signatures at a few % of
-    a robot's bytes. 0 sends each message alone, at once (and to agents of a release before
-    frames, which do not read them)."""
+    a robot's bytes. Longer than the 1 s between a robot's poses, so that a frame holds two
+    poses at least (at 1.0 one pose's frame closed just as the next came). 0 sends each
+    message alone, at once (and to agents of a release before frames, which do not read
+    them)."""
 
 
 class CycleConfig(_Section):

@@ -14,7 +14,8 @@ Figures, each beside its baseline measured in the same run:
   envelope signed, mTLS links) against the same demo run ``--insecure`` right before it;
   target <= +5 %. Skipped with ``--no-demo``. Besides it, **computed**: the 68 bytes a
   signature adds per envelope times the envelopes each robot published, over the insecure
-  run's bytes.
+  run's bytes, and the same with frames (``protocol.frames``: one 66-byte signature per frame,
+  68 per message sent alone), from the keyed run's frame counts.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ TARGET_US = 200.0
 #: (PyNaCl), which agents use
 BACKENDS = ("openssl", "libsodium")
 TARGET_TRAFFIC = 0.05
+#: what a signature adds to a frame (protocol.frames): 64 bytes and a 2-byte bin header
+SIG_ON_FRAME = 66
 FLEET = "b"
 
 
@@ -153,7 +156,8 @@ def demo_traffic(duration: float | None) -> dict:
         puts = {a: sum(v["bytes"] for k, v in r["traffic"][a].get("by_kind", {}).items()
                        if ":" not in k)
                 for a in r["traffic"]}
-        out[name] = {"busiest_robot_kbit_per_s": r["kbit_per_s_per_robot"],
+        frames = {a: r["traffic"][a].get("frames", {"sent": 0, "messages": 0}) for a in robots}
+        out[name] = {"frames": frames, "busiest_robot_kbit_per_s": r["kbit_per_s_per_robot"],
                      "fleet_kbit_per_s": fleet_kbit, "robot_messages": messages,
                      "robot_sent_bytes": bytes_, "put_bytes": puts,
                      "complete": r["all_agents_complete"],
@@ -172,6 +176,12 @@ def demo_traffic(duration: float | None) -> dict:
         a: sig * base["robot_messages"][a] / max(1, base["robot_sent_bytes"][a])
         for a in base["robot_messages"]}
     out["signature_bytes"] = sig
+    # with frames: one signature per frame, one per message that went alone
+    kf = out["keyed"]["frames"]
+    out["computed_framed_share"] = {
+        a: (SIG_ON_FRAME * kf[a]["sent"] + sig * (out["keyed"]["robot_messages"][a]
+                                                  - kf[a]["messages"]))
+        / max(1, base["robot_sent_bytes"][a]) for a in base["robot_messages"]}
     return out
 
 
@@ -250,14 +260,17 @@ def markdown(r: dict) -> str:
                  "the same data in both runs and isolate what signing adds, and the computed "
                  "figure is the floor.", "",
                  f"Computed (not measured): {t['signature_bytes']} bytes of signature per "
-                 "envelope times the envelopes each robot published is "
+                 "envelope times the envelopes each robot published would be "
                  + ", ".join(f"{a} {100 * v:.1f} %" for a, v in
                              sorted(t["computed_signature_share"].items()))
-                 + " of its bytes in the insecure run. That is the floor of any signature per "
-                 f"envelope: for it to add <= {100 * TARGET_TRAFFIC:.0f} % a robot's envelopes "
-                 f"would have to average >= {t['signature_bytes'] / TARGET_TRAFFIC:.0f} bytes; "
-                 "they average " + ", ".join(
-                     f"{a} {b['robot_sent_bytes'][a] / max(1, b['robot_messages'][a]):.0f}"
-                     for a in sorted(b["robot_messages"])) + " bytes (computed, same run): "
-                 "fewer, larger envelopes, not a cheaper signature, is what would meet it."]
+                 + " of its bytes in the insecure run (envelopes of "
+                 + ", ".join(f"{a} {b['robot_sent_bytes'][a] / max(1, b['robot_messages'][a]):.0f}"
+                             for a in sorted(b["robot_messages"]))
+                 + " bytes on average); in frames (`protocol.frames`, one signature of "
+                 f"{SIG_ON_FRAME} bytes per frame: "
+                 + ", ".join(f"{a} {f['messages']} messages in {f['sent']} frames"
+                             for a, f in sorted(k["frames"].items()))
+                 + ", the rest alone with their own) it is "
+                 + ", ".join(f"{a} {100 * v:.1f} %" for a, v in
+                             sorted(t["computed_framed_share"].items())) + "."]
     return "\n".join(text)

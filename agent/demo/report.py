@@ -225,7 +225,10 @@ def traffic_per_agent(summaries: dict, duration: float) -> dict[str, dict[str, A
                         "open_revisions": s["stats"].get("open_revisions", {}),
                         # grids sent as deltas, and poses a still robot did not send
                         "delta_grids": s["stats"].get("delta_grids", {}),
-                        "poses_skipped": s["stats"].get("poses_skipped", 0)}
+                        "poses_skipped": s["stats"].get("poses_skipped", 0),
+                        # messages that shared a put under one signature (protocol.frames)
+                        "frames": {"sent": t.get("frames_sent", 0),
+                                   "messages": t.get("framed_messages", 0)}}
     return traffic
 
 
