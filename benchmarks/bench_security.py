@@ -41,6 +41,8 @@ BACKENDS = ("openssl", "libsodium")
 TARGET_TRAFFIC = 0.05
 #: what a signature adds to a frame (protocol.frames): 64 bytes and a 2-byte bin header
 SIG_ON_FRAME = 66
+#: envelopes per frame in the frame-path timing: about the demo robots' mean
+FRAME_OF = 3
 FLEET = "b"
 
 
@@ -87,6 +89,41 @@ def _raw(n: int, signer, data: bytes) -> tuple[float, float]:
         verify(sig, data)
     t2 = time.process_time()
     return (t1 - t0) / n * 1e6, (t2 - t1) / n * 1e6
+
+
+def framed(n: int, repeats: int) -> dict:
+    """The frame path (``protocol.frames``) per envelope: each envelope signed (what the
+    sender stores), sealed ``FRAME_OF`` at a time under one more signature, opened and each
+    envelope checked by the receiver's gate; beside the plain path (encode, decode) of the
+    same envelopes, median of ``repeats`` passes over ``n`` frames, libsodium."""
+    from protocol import frames
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-security-frames-"))
+    mat = new_fleet_material(tmp / "keys", FLEET, {"r1": "robot"})
+    signer = load_signer(mat.signing_key("r1"), "r1")
+    mix = [(k, m) for k, m in example_keyed(FLEET) if _sender(k, m) == "r1"][:FRAME_OF]
+    prefix = keys.fleet_prefix(FLEET)
+    plain_t, framed_t = [], []
+    for _ in range(repeats):
+        gate = FleetGate(load_fleet_roster(mat.root))
+        t0 = time.process_time()
+        for i in range(n):
+            for j, (k, msg) in enumerate(mix):
+                envelope.decode(envelope.encode(msg, "r1", i * len(mix) + j + 1, 1.0),
+                                key_expr=k)
+        t1 = time.process_time()
+        for i in range(n):
+            entries = [(k, envelope.encode(msg, "r1", i * len(mix) + j + 1, 1.0,
+                                           signer=signer)) for j, (k, msg) in enumerate(mix)]
+            for k, data in frames.open_frame(frames.seal("r1", prefix, entries, signer),
+                                             prefix)[1]:
+                gate.open(data, k, "live")
+        t2 = time.process_time()
+        plain_t.append((t1 - t0) / (n * len(mix)) * 1e6)
+        framed_t.append((t2 - t1) / (n * len(mix)) * 1e6)
+    plain_us, framed_us = statistics.median(plain_t), statistics.median(framed_t)
+    return {"kinds": [keys.parse(k).kind.value for k, _ in mix], "plain_us": plain_us,
+            "framed_us": framed_us, "sign_verify_us": framed_us - plain_us}
 
 
 def per_message(n: int, repeats: int) -> dict:
@@ -202,7 +239,8 @@ def run(argv: list[str]) -> dict:
                    help="robot seconds of each demo run (default: the full small scenario)")
     args = p.parse_args(argv)
     res = {"machine": machine(), "load_average": os.getloadavg()[0],
-           "per_message": per_message(args.n, args.repeats), "target_us": TARGET_US}
+           "per_message": per_message(args.n, args.repeats),
+           "framed": framed(args.n, args.repeats), "target_us": TARGET_US}
     if not args.no_demo:
         res["traffic"] = demo_traffic(args.duration)
     res["markdown"] = markdown(res)
@@ -233,6 +271,14 @@ def markdown(r: dict) -> str:
             f"{worst_o:.0f} us. Wall time beside it (1-minute load average "
             f"{r['load_average']:.1f} on this machine's cores: wall time includes waiting for "
             "one).", "", *rows]
+    f = r.get("framed")
+    if f:
+        text += ["", f"In frames of {len(f['kinds'])} ({', '.join(f['kinds'])}; the sender "
+                 "signs each envelope, which it stores, and the frame; the receiver opens the "
+                 "frame and checks each envelope with its frame proof, one Ed25519 verify per "
+                 f"frame): **{f['sign_verify_us']:.0f} us** of CPU per envelope over the plain "
+                 f"path's {f['plain_us']:.0f} us ({f['framed_us']:.0f} us in all), target "
+                 f"{TARGET_US:.0f} us."]
     t = r.get("traffic")
     if t:
         b, k = t["insecure"], t["keyed"]
