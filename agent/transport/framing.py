@@ -52,13 +52,18 @@ class Frames:
         a frame (another sender's envelope: operator input the GCS signs as the operator) go
         as plain puts."""
         t = self.t
+        signer = self.signer()
         try:
             frame = frames.seal(t.agent_id, t.prefix, [(m.key, m.payload) for m in msgs],
-                                self.signer())
-        except Exception as err:  # noqa: BLE001 - ValueError: not all ours; never fatal
-            t._log_once("frame:seal", "messages sent one by one, not in a frame: %r", err)
+                                signer)
+        except Exception:  # noqa: BLE001 - ValueError: not all ours; never fatal
+            ours = [m for m in msgs if self._sealable(m, signer)]
+            framed = {id(m) for m in ours} if len(ours) > 1 else set()
             for m in msgs:
-                t._put(m)
+                if id(m) not in framed:
+                    t._put(m)
+            if len(ours) > 1:
+                self.put(ours)
             return
         cls = min(m.cls for m in msgs)  # the most urgent class in it sets the priority
         seq = next(t._seq)
@@ -83,6 +88,14 @@ class Frames:
             t._stats.count_kind(key_kind(m.key), share)
         t._stats.frames_sent += 1
         t._stats.framed_messages += len(msgs)
+
+    def _sealable(self, m: QueuedMessage, signer) -> bool:
+        try:
+            frames.seal(self.t.agent_id, self.t.prefix, [(m.key, m.payload)], signer)
+            return True
+        except Exception as err:  # noqa: BLE001 - ValueError: another sender's envelope
+            self.t._log_once("frame:seal", "a message sent alone, not in a frame: %r", err)
+            return False
 
     def on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread: constant time only
         if sample.kind != zenoh.SampleKind.PUT:

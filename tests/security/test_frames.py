@@ -114,3 +114,21 @@ def test_malformed_frames_raise_a_frame_error(bad):
     with pytest.raises(DecodeError) as e:
         frames.open_frame(bad, PREFIX)
     assert e.value.reason == "frame"
+
+
+@pytest.mark.parametrize("proof", [
+    "x", [b"s" * 64, b"d" * 16], [b"s" * 63, b"d" * 16, 0], [b"s" * 64, b"d" * 15, 0],
+    [b"s" * 64, b"", 0], [b"s" * 64, b"d" * 16 * 33, 0], [b"s" * 64, b"d" * 16, -1],
+    [b"s" * 64, b"d" * 16, True], [b"s" * 64, b"d" * 32, 2],
+])
+def test_a_malformed_frame_proof_is_an_envelope_error(fleet, proof):
+    m, s = fleet
+    k, msg = _own("r1")[0]
+    outer = msgpack.unpackb(envelope.encode(msg, "r1", 900, 1.0), raw=False)
+    outer["p"] = proof
+    assert _reject(FleetGate(load_fleet_roster(m.root)), k,
+                   msgpack.packb(outer, use_bin_type=True)) == "envelope"
+    outer["h"] = b"s" * 64  # both a signature and a proof
+    outer["p"] = [b"s" * 64, b"d" * 16, 0]
+    assert _reject(FleetGate(load_fleet_roster(m.root)), k,
+                   msgpack.packb(outer, use_bin_type=True)) == "envelope"

@@ -100,3 +100,34 @@ def test_unsigned_frames_in_an_insecure_fleet():
         await close_all([a, b])
 
     asyncio.run(main())
+
+
+def test_another_senders_envelope_goes_alone_and_the_rest_in_a_frame(tmp_path):
+    """The GCS signs operator input as the operator: that envelope cannot share the GCS's
+    frame; it goes as a plain put, signature and all, and the GCS's own share one."""
+    fleet = unique_fleet()
+    m = new_fleet_material(tmp_path / "keys", fleet, {"r1": "robot", "gcs": "master",
+                                                      "ops": "operator"})
+    r1, ops = (load_signer(m.signing_key(a), a) for a in ("r1", "ops"))
+
+    async def main():
+        a, b = await start_fleet(["r1", "gcs"], fleet=fleet, budget_bps=None,
+                                 frame_linger_s=0.3)
+        a._frames.signer = lambda: r1
+        got: list[tuple[str, bytes]] = []
+        b.subscribe(b.prefix + "**", lambda k, p: got.append((k, p)))
+        await declarations_reached(a, b)
+        msgs = _r1_messages(fleet)
+        sent = [(k, envelope.encode(msg, "r1", i + 1, 1.0, signer=r1))
+                for i, (k, msg) in enumerate(msgs)]
+        foreign = (sent[0][0], envelope.encode(msgs[0][1], "ops", 7, 1.0, signer=ops))
+        for k, data in [sent[0], foreign, *sent[1:]]:
+            a.publish(k, data, MessageClass.CONTROL, replace=False)
+        assert await a.flush(5.0)
+        assert await wait_until(lambda: len(got) == len(sent) + 1)
+        assert foreign in got  # as it was put, its own signature on it
+        s = a.stats()
+        assert (s["frames_sent"], s["framed_messages"]) == (1, len(sent))
+        await close_all([a, b])
+
+    asyncio.run(main())
