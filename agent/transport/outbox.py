@@ -3,7 +3,9 @@ queue (CONTROL > POSE > GRID, same-key replacement) and reservations, drained by
 task. Why and how: ``docs/transport.md`` ("Budget").
 
 The outbox decides *when* a message may go; the session's ``put`` sends it, and the session's
-``excluded`` names the agents fault rules keep it from.
+``excluded`` names the agents fault rules keep it from. With ``frame_linger_s`` a message
+that may go (its tokens paid) waits up to that long for others to share one put, a frame
+(``put_frame``: ``agent.transport.framing``).
 """
 
 from __future__ import annotations

@@ -58,8 +58,6 @@ class TransportError(RuntimeError):
     """The session could not be opened (port in use, no router reachable...); says which."""
 
 
-
-
 class Transport:
     """The agent's one Zenoh session (see the module docstring)."""
 
