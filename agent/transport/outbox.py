@@ -27,6 +27,7 @@ from agent.transport.faults import FaultPlan
 from agent.transport.options import TransportOptions
 from agent.transport.stats import TransportStats
 from agent.transport.wire import encode_attachment
+from protocol import keys
 
 
 @dataclass
@@ -57,6 +58,7 @@ class Outbox:
         self._put_frame = put_frame
         self._frame: list[QueuedMessage] = []  # sent (paid for), waiting to share one put
         self._frame_bytes = 0
+        self._frame_urgent = False  # a lockdown or operator input waits in the frame
         self._frame_due = 0.0
         self._excluded = excluded
         self._holding = holding
@@ -123,6 +125,7 @@ class Outbox:
     def send_frame(self) -> None:
         """Put the messages waiting for a frame now (one alone goes as a plain put)."""
         batch, self._frame, self._frame_bytes = self._frame, [], 0
+        self._frame_urgent = False
         if len(batch) == 1 or (batch and self._put_frame is None):
             for m in batch:
                 self._put(m)
@@ -134,6 +137,7 @@ class Outbox:
             self._frame_due = now + self.options.frame_linger_s
         self._frame.append(msg)
         self._frame_bytes += msg.size_bytes
+        self._frame_urgent = self._frame_urgent or _urgent(msg.key)
         if (len(self._frame) >= self.options.frame_max_messages
                 or self._frame_bytes >= self.options.frame_max_bytes):
             self.send_frame()
@@ -194,6 +198,9 @@ class Outbox:
             if self._frame and not holding and self.clock.now() >= self._frame_due:
                 self.send_frame()
             msg = self.queue.peek(reservations_only=holding)
+            if msg is None and self._frame and self._frame_urgent and not holding:
+                self.send_frame()  # a lockdown waits for what is queued with it, no longer
+                continue
             if msg is None:
                 frame_wait = None if holding else self._frame_wait(self.clock.now(), scale)
                 if not len(self.queue) and not self._frame:
@@ -247,3 +254,18 @@ class Outbox:
                 self._add_to_frame(msg, now)
             else:
                 self._put(msg)
+
+
+_URGENT_KINDS = frozenset({keys.Kind.LOCKDOWN, keys.Kind.OPERATOR_CONSTRAINT,
+                           keys.Kind.OPERATOR_SWITCH})
+
+
+def _urgent(key: str) -> bool:
+    """Lockdowns and operator input close the waiting frame as soon as nothing else is ready
+    to send: what fixes or switches the fleet's map does not wait ``frame_linger_s`` for
+    company, while a burst of them still shares one frame (a key that does not parse is not
+    one of them)."""
+    try:
+        return keys.parse(key).kind in _URGENT_KINDS
+    except ValueError:
+        return False
