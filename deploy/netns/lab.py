@@ -159,8 +159,63 @@ class _Proc:
     popen: subprocess.Popen
 
 
+class NamespaceLifecycle:
+    """What every lab does with its namespaces: ``start`` builds (``_build``, the subclass's)
+    and on any failure removes what was made; ``close`` ends the lab's processes
+    (``_end_process``) and deletes every namespace it made, once; a started lab is closed at
+    interpreter exit if nobody closed it. Needs ``_created``, ``_procs`` and ``_closed``."""
+
+    _created: list[str]
+    _procs: list
+    _closed: bool
+
+    def _build(self) -> None:
+        raise NotImplementedError
+
+    def _end_process(self, proc) -> None:
+        raise NotImplementedError
+
+    def start(self):
+        """Create every namespace, link and qdisc; on any failure, remove what was made."""
+        ok, why = available()
+        if not ok:
+            raise NetnsError(why)
+        _LIVE.add(self)
+        try:
+            self._build()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _ns_add(self, ns: str) -> None:
+        _run(["ip", "netns", "add", ns])
+        self._created.append(ns)
+        _run(["ip", "-n", ns, "link", "set", "lo", "up"])
+
+    def close(self) -> None:
+        """End the lab's processes, delete every namespace it made (and with them every link
+        and qdisc)."""
+        if self._closed:
+            return
+        self._closed = True
+        for p in self._procs:
+            self._end_process(p)
+        self._procs.clear()
+        for ns in reversed(self._created):
+            _delete_namespace(ns)
+        self._created.clear()
+        _LIVE.discard(self)
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 @dataclass(eq=False)
-class NetnsLab:
+class NetnsLab(NamespaceLifecycle):
     """``with NetnsLab(["gcs", "r1", "r2"], shared_rate_kbit=500) as lab: ...``.
 
     ``shared_rate_kbit``: one cap for everything crossing the bridge (wall-clock kbit/s);
@@ -207,24 +262,6 @@ class NetnsLab:
 
     # --- lifecycle --------------------------------------------------------------------------
 
-    def start(self) -> NetnsLab:
-        """Create every namespace, link and qdisc; on any failure, remove what was made."""
-        ok, why = available()
-        if not ok:
-            raise NetnsError(why)
-        _LIVE.add(self)
-        try:
-            self._build()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def _ns_add(self, ns: str) -> None:
-        _run(["ip", "netns", "add", ns])
-        self._created.append(ns)
-        _run(["ip", "-n", ns, "link", "set", "lo", "up"])
-
     def _build(self) -> None:
         br = self.bridge_ns
         self._ns_add(br)
@@ -247,24 +284,8 @@ class NetnsLab:
             for h in self._hosts.values():
                 self._tbf(h.netns, "eth0", self.host_rate_kbit, "add")
 
-    def close(self) -> None:
-        """End lab processes, delete every namespace (and with them every link and qdisc)."""
-        if self._closed:
-            return
-        self._closed = True
-        for p in self._procs:
-            _end(p.popen)
-        self._procs.clear()
-        for ns in reversed(self._created):
-            _delete_namespace(ns)
-        self._created.clear()
-        _LIVE.discard(self)
-
-    def __enter__(self) -> NetnsLab:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _end_process(self, proc: _Proc) -> None:
+        _end(proc.popen)
 
     # --- hosts and processes ----------------------------------------------------------------
 
@@ -402,7 +423,7 @@ def _end(p: subprocess.Popen, grace_s: float = 3.0) -> None:
 
 
 #: labs started and not yet closed (strong references: a forgotten lab is still cleaned up)
-_LIVE: set[NetnsLab] = set()
+_LIVE: set[NamespaceLifecycle] = set()
 
 
 @atexit.register

@@ -15,7 +15,6 @@ up, as when the radio relay between two sites fails).
 
 from __future__ import annotations
 
-import atexit
 import ipaddress
 import os
 import secrets
@@ -42,7 +41,7 @@ class _Segment:
 
 
 @dataclass(eq=False)
-class SitesLab:
+class SitesLab(_lab.NamespaceLifecycle):
     """``with SitesLab({"a": ["router_a", "r1"], "g": ["router_g", "gcs"]},
     backbone=["router_a", "router_g"]) as lab: lab.address("r1")``."""
 
@@ -90,23 +89,6 @@ class SitesLab:
 
     # --- lifecycle --------------------------------------------------------------------------
 
-    def start(self) -> SitesLab:
-        ok, why = _lab.available()
-        if not ok:
-            raise NetnsError(why)
-        _LIVE.add(self)
-        try:
-            self._build()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def _ns_add(self, ns: str) -> None:
-        _run(["ip", "netns", "add", ns])
-        self._created.append(ns)
-        _run(["ip", "-n", ns, "link", "set", "lo", "up"])
-
     def _build(self) -> None:
         for h in self._host_site:
             self._ns_add(self.netns(h))
@@ -126,24 +108,8 @@ class SitesLab:
                       f"{seg.addresses[h]}/{seg.net.prefixlen}", "dev", dev])
                 _run(["ip", "-n", self.netns(h), "link", "set", dev, "up"])
 
-    def close(self) -> None:
-        """End the lab's processes (by pid), delete every namespace it made."""
-        if self._closed:
-            return
-        self._closed = True
-        for p in self._procs:
-            _lab._end(p)
-        self._procs.clear()
-        for ns in reversed(self._created):
-            _lab._delete_namespace(ns)
-        self._created.clear()
-        _LIVE.discard(self)
-
-    def __enter__(self) -> SitesLab:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _end_process(self, proc: subprocess.Popen) -> None:
+        _lab._end(proc)
 
     # --- hosts ------------------------------------------------------------------------------
 
@@ -189,16 +155,3 @@ class SitesLab:
 
     def set_shared_rate(self, kbit: float) -> None:
         raise NetnsError("a sites lab has no shared cap (use deploy.netns.lab.NetnsLab)")
-
-
-#: labs started and not yet closed; closed at interpreter exit
-_LIVE: set[SitesLab] = set()
-
-
-@atexit.register
-def _close_all() -> None:
-    for lab in list(_LIVE):
-        try:
-            lab.close()
-        except Exception:  # noqa: BLE001 - best effort at interpreter exit, keep going
-            pass
