@@ -58,7 +58,7 @@ class Outbox:
         self._put_frame = put_frame
         self._frame: list[QueuedMessage] = []  # sent (paid for), waiting to share one put
         self._frame_bytes = 0
-        self._frame_urgent = False  # a lockdown or operator input waits in the frame
+        self._frame_urgent = False  # operator input waits in the frame
         self._frame_due = 0.0
         self._excluded = excluded
         self._holding = holding
@@ -199,7 +199,7 @@ class Outbox:
                 self.send_frame()
             msg = self.queue.peek(reservations_only=holding)
             if msg is None and self._frame and self._frame_urgent and not holding:
-                self.send_frame()  # a lockdown waits for what is queued with it, no longer
+                self.send_frame()  # operator input waits for what is queued with it, no longer
                 continue
             if msg is None:
                 frame_wait = None if holding else self._frame_wait(self.clock.now(), scale)
@@ -256,15 +256,15 @@ class Outbox:
                 self._put(msg)
 
 
-_URGENT_KINDS = frozenset({keys.Kind.LOCKDOWN, keys.Kind.OPERATOR_CONSTRAINT,
-                           keys.Kind.OPERATOR_SWITCH})
+_URGENT_KINDS = frozenset({keys.Kind.OPERATOR_CONSTRAINT, keys.Kind.OPERATOR_SWITCH})
 
 
 def _urgent(key: str) -> bool:
-    """Lockdowns and operator input close the waiting frame as soon as nothing else is ready
-    to send: what fixes or switches the fleet's map does not wait ``frame_linger_s`` for
-    company, while a burst of them still shares one frame (a key that does not parse is not
-    one of them)."""
+    """Operator input closes the waiting frame as soon as nothing else is ready to send: a
+    person's edit of the map does not wait ``frame_linger_s`` for company, and it is rare
+    enough to cost no traffic. Lockdowns wait like the rest: a third of the GCS's envelopes,
+    and flushing on each cost some 1.5 % of the fleet's bytes in the demo (a key that does not
+    parse is not urgent)."""
     try:
         return keys.parse(key).kind in _URGENT_KINDS
     except ValueError:

@@ -133,9 +133,9 @@ def test_another_senders_envelope_goes_alone_and_the_rest_in_a_frame(tmp_path):
     asyncio.run(main())
 
 
-def test_a_lockdown_closes_the_waiting_frame_at_once():
-    """Poses wait up to the linger for company; a lockdown joining them sends the frame now
-    (with a 9 s linger, the messages arrive long before it would have ended)."""
+def test_operator_input_closes_the_waiting_frame_at_once():
+    """Poses wait up to the linger for company; an operator constraint joining them sends the
+    frame now (with a 9 s linger, the messages arrive long before it would have ended)."""
     async def main():
         a, b = await start_fleet(["a", "b"], budget_bps=None, frame_linger_s=9.0)
         got: list[str] = []
@@ -145,10 +145,10 @@ def test_a_lockdown_closes_the_waiting_frame_at_once():
         a.publish(pose, b"p" * 40, MessageClass.POSE)
         await asyncio.sleep(0.5)
         assert got == []  # waiting for company
-        lock = keys.lockdown(a.fleet, "a", 3)
-        a.publish(lock, b"l" * 40, MessageClass.CONTROL, replace=False)
+        edit = keys.operator_constraint(a.fleet, "c1")
+        a.publish(edit, b"o" * 40, MessageClass.CONTROL, replace=False)
         assert await wait_until(lambda: len(got) == 2, timeout_s=4.0)
-        assert set(got) == {pose, lock} and a.stats()["frames_sent"] == 1
+        assert set(got) == {pose, edit} and a.stats()["frames_sent"] == 1
         await close_all([a, b])
 
     asyncio.run(main())
