@@ -102,6 +102,8 @@ class MapBuilder:
         sink = self._kernels.sink if self._kernels is not None else HostSink()
         self._store = PackedSubmaps(sink, store_limit)
         self._frame: _Frame | None = None
+        self._region: Region | None = None
+        """The region of the frame :meth:`invalidate` dropped (where a window stays)."""
         self._checked: dict[SubmapId, tuple] = {}
         self._facts: tuple[list[tuple], SubmapFacts] | None = None
         """The per-submap arrays of the last render's submaps, with their versions."""
@@ -118,7 +120,10 @@ class MapBuilder:
         return "wgpu" if self._kernels is not None else "numpy"
 
     def invalidate(self) -> None:
-        """Forget the cached frame: the next render draws every tile."""
+        """Forget the cached frame: the next render draws every tile (of the same region: a
+        sliding window stays where it was)."""
+        if self._frame is not None:
+            self._region = self._frame.region
         self._frame = None
 
     # ------------------------------------------------------------------ render
@@ -129,7 +134,9 @@ class MapBuilder:
         Submaps without a pose are left out (not yet in the graph). ``window`` is
         ``(xmin, ymin, xmax, ymax)`` in metres; it must fit ``memory_limit_mb``. Without one the
         map covers every submap, or, when that would exceed the limit, a sliding window of the
-        largest size that fits, centred on the newest submap (``GlobalMap.windowed``).
+        largest size that fits, centred on the fleet's recent activity and kept from one render
+        to the next while that stays within a chunk (``window.choose_region``;
+        ``GlobalMap.windowed``).
         """
         opts = self.options
         ids = sorted(k for k in submaps if k in poses)
@@ -149,7 +156,8 @@ class MapBuilder:
         drawn = _as_drawn(self._frame, ids, versions) if self._frame is not None else None
         pose_arr = self._drawn_poses(drawn, pose_arr)
 
-        region, windowed = choose_region(subs, pose_arr, window, opts)
+        previous = self._frame.region if self._frame is not None else self._region
+        region, windowed = choose_region(subs, pose_arr, window, opts, previous=previous)
         # only the submaps whose footprint reaches the region take part (and are uploaded)
         if self._facts is None or self._facts[0] != versions:
             self._facts = (versions, SubmapFacts.of(subs))
@@ -161,8 +169,9 @@ class MapBuilder:
             if window is not None or cells <= 64 * TILE * TILE or store_fits(subs, reach, opts):
                 break
             # the grids this region needs would overflow the submap store: a smaller window
-            # (centred on the newest submap, as for the memory limit)
-            region, windowed = choose_region(subs, pose_arr, None, opts, int(cells * 0.7))
+            # (centred on the newest submap: the fleet's middle would reach the most)
+            region, windowed = choose_region(subs, pose_arr, None, opts, int(cells * 0.7),
+                                             previous=previous, follow_newest=True)
         if reach.all():
             table = full_table
         else:

@@ -18,6 +18,12 @@ BYTES_PER_CELL = 26
 padded R (1), rounded up."""
 
 
+RECENT_S = 120.0
+"""Submaps stamped this long before the newest count as the fleet's recent activity."""
+WINDOW_SLACK_CHUNKS = 1
+"""How far (chunks, per axis) the activity centre may stray before the window follows."""
+
+
 def max_cells(options: BuilderOptions) -> int:
     return int(options.memory_limit_mb * 2**20 // BYTES_PER_CELL)
 
@@ -36,11 +42,29 @@ def world_bounds(submaps: list[Submap], poses: NDArray[np.float64]
     return float(gx.min()), float(gy.min()), float(gx.max()), float(gy.max())
 
 
+def activity_centre(submaps: list[Submap], poses: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Mean position of the submaps stamped within ``RECENT_S`` of the newest: where the fleet
+    has been mapping lately (one robot: just behind it; a fleet: a point that drifts slowly,
+    not one that jumps to whichever robot closed the last submap)."""
+    stamps = np.array([sm.stamp for sm in submaps], dtype=np.float64)
+    recent = stamps >= stamps.max() - RECENT_S
+    return poses[recent, :2].mean(axis=0)
+
+
 def choose_region(submaps: list[Submap], poses: NDArray[np.float64],
                   window: tuple[float, float, float, float] | None,
-                  options: BuilderOptions, limit: int | None = None) -> tuple[Region, bool]:
+                  options: BuilderOptions, limit: int | None = None,
+                  previous: Region | None = None, follow_newest: bool = False
+                  ) -> tuple[Region, bool]:
     """The region to render and whether it is a window of a larger area; ``limit``: at most
-    this many cells (default what ``memory_limit_mb`` allows), for an automatic region."""
+    this many cells (default what ``memory_limit_mb`` allows), for an automatic region.
+
+    A sliding window is centred on :func:`activity_centre` in whole chunks; ``previous`` (the
+    last render's region) is kept while it has the same size and the centre is within
+    ``WINDOW_SLACK_CHUNKS`` chunks of where it would put the window, so that consecutive renders
+    share their region and cached tiles. ``follow_newest``: centre on the newest submap
+    instead (a window shrunk to fit the submap store: the fleet's middle reaches the most
+    submaps, an edge where a robot is mapping fewer)."""
     res = options.resolution
     limit = max_cells(options) if limit is None or window is not None else limit
     if window is not None:
@@ -57,16 +81,23 @@ def choose_region(submaps: list[Submap], poses: NDArray[np.float64],
     region = Region.covering(bounds, res, options.chunk_tiles)
     if region.width * region.height <= limit:
         return region, False
-    # sliding window: the largest rectangle that fits, centred on the newest submap, moving
-    # in whole chunks so that consecutive frames share their region (and cached tiles)
+    # sliding window: the largest rectangle that fits, centred on the fleet's recent
+    # activity, moving in whole chunks and only beyond a slack, so that consecutive frames
+    # share their region (and cached tiles)
     chunk = TILE * options.chunk_tiles
     side_cells = int(math.isqrt(limit))
     w = min(region.width, max(chunk, side_cells // chunk * chunk))
     h = min(region.height, max(chunk, (limit // w) // chunk * chunk))
-    newest = int(np.argmax([sm.stamp for sm in submaps]))
+    centre = poses[int(np.argmax([sm.stamp for sm in submaps])), :2] if follow_newest \
+        else activity_centre(submaps, poses)
     step = chunk * res
-    cx = round((poses[newest, 0] - w * res / 2 - region.origin[0]) / step)
-    cy = round((poses[newest, 1] - h * res / 2 - region.origin[1]) / step)
+    cx = round((centre[0] - w * res / 2 - region.origin[0]) / step)
+    cy = round((centre[1] - h * res / 2 - region.origin[1]) / step)
+    if previous is not None and (previous.width, previous.height) == (w, h):
+        px = round((previous.origin[0] - region.origin[0]) / step)
+        py = round((previous.origin[1] - region.origin[1]) / step)
+        if abs(px - cx) <= WINDOW_SLACK_CHUNKS and abs(py - cy) <= WINDOW_SLACK_CHUNKS:
+            cx, cy = px, py
     cx = min(max(cx, 0), (region.width - w) // chunk)
     cy = min(max(cy, 0), (region.height - h) // chunk)
     origin = (region.origin[0] + cx * step, region.origin[1] + cy * step)
