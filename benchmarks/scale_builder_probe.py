@@ -48,6 +48,8 @@ def main(argv: list[str]) -> dict:
     ap.add_argument("--match-every", type=int, default=20)
     ap.add_argument("--old", type=Path, default=None)
     ap.add_argument("--profile", type=Path, default=None)
+    ap.add_argument("--dump", type=Path, default=None,
+                    help="pickle each build's (submaps, poses) here, for --replay")
     ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "scale")
     a = ap.parse_args(argv)
     path, rec = scale_fleet.recorded(scale_fleet.FleetOptions(), a.cache)
@@ -63,6 +65,7 @@ def main(argv: list[str]) -> dict:
     times: dict[str, list[float]] = {k: [] for k in builders}
     fused: dict[str, list[int]] = {k: [] for k in builders}
     prof = None
+    states: list = []
     t0 = time.perf_counter()
     while builds <= a.builds and pending is not None:
         t += 1.0
@@ -84,6 +87,8 @@ def main(argv: list[str]) -> dict:
             from pyinstrument import Profiler
 
             prof = Profiler()
+        if a.dump is not None:
+            states.append(_inputs(agent.graph))
         for name, b in builders.items():
             if prof is not None and name == "new":
                 prof.start()
@@ -94,6 +99,10 @@ def main(argv: list[str]) -> dict:
                 times[name].append(ms)
                 fused[name].append(b.stats.tiles_fused)
         builds += 1
+    if a.dump is not None:
+        import pickle
+
+        a.dump.write_bytes(pickle.dumps(states))
     if prof is not None:
         a.profile.write_text(prof.output_text(unicode=False, show_all=False))
     out = {"submaps": len(agent.graph.submaps), "robot_s": t, "wall_s": time.perf_counter() - t0,

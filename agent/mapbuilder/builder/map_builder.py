@@ -156,11 +156,13 @@ class MapBuilder:
         drawn = _as_drawn(self._frame, ids, versions) if self._frame is not None else None
         pose_arr = self._drawn_poses(drawn, pose_arr)
 
-        previous = self._frame.region if self._frame is not None else self._region
-        region, windowed = choose_region(subs, pose_arr, window, opts, previous=previous)
-        # only the submaps whose footprint reaches the region take part (and are uploaded)
         if self._facts is None or self._facts[0] != versions:
             self._facts = (versions, SubmapFacts.of(subs))
+        facts = self._facts[1]
+        previous = self._frame.region if self._frame is not None else self._region
+        region, windowed = choose_region(subs, pose_arr, window, opts, previous=previous,
+                                         facts=facts)
+        # only the submaps whose footprint reaches the region take part (and are uploaded)
         while True:
             full_table = self._facts[1].table(pose_arr, region, opts)
             rng = footprint_tiles(full_table, region)
@@ -171,7 +173,8 @@ class MapBuilder:
             # the grids this region needs would overflow the submap store: a smaller window
             # (centred on the newest submap: the fleet's middle would reach the most)
             region, windowed = choose_region(subs, pose_arr, None, opts, int(cells * 0.7),
-                                             previous=previous, follow_newest=True)
+                                             previous=previous, follow_newest=True,
+                                             facts=facts)
         if reach.all():
             table = full_table
         else:

@@ -198,8 +198,10 @@ class PackedSubmaps:
         if versions is not None and self._last is not None and self._last[0] == ids \
                 and self._last[1] == versions and self._last[2] == self.generation:
             return self._last[3]
-        stale = [sm for sm in submaps
-                 if (slot := self.slots.get(sm.id)) is None or slot.version != submap_version(sm)]
+        vers = versions if versions is not None else [submap_version(sm) for sm in submaps]
+        slots = self.slots
+        stale = [sm for sm, v in zip(submaps, vers, strict=True)
+                 if (slot := slots.get(sm.id)) is None or slot.version != v]
         if stale:
             packed = [self._pack(sm) for sm in stale]
             need = self._need(stale, packed)
@@ -208,7 +210,7 @@ class PackedSubmaps:
             else:
                 for sm, p in zip(stale, packed, strict=True):
                     self._put(sm, p)
-        offsets = np.array([self.slots[sm.id].offset for sm in submaps], dtype=np.int64)
+        offsets = np.array([slots[k].offset for k in ids], dtype=np.int64)
         if versions is not None:
             self._last = (ids, list(versions), self.generation, offsets)
         return offsets

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.mapbuilder.builder.options import BuilderOptions
-from agent.mapbuilder.builder.tiles import TILE, Region
+from agent.mapbuilder.builder.tiles import TILE, Region, SubmapFacts
 from protocol.submap import Submap
 
 BYTES_PER_CELL = 26
@@ -28,12 +28,17 @@ def max_cells(options: BuilderOptions) -> int:
     return int(options.memory_limit_mb * 2**20 // BYTES_PER_CELL)
 
 
-def world_bounds(submaps: list[Submap], poses: NDArray[np.float64]
-                 ) -> tuple[float, float, float, float] | None:
-    """Fleet-frame bounding box of every submap's grid at its pose (None when empty)."""
+def world_bounds(submaps: list[Submap], poses: NDArray[np.float64],
+                 facts: SubmapFacts | None = None) -> tuple[float, float, float, float] | None:
+    """Fleet-frame bounding box of every submap's grid at its pose (None when empty);
+    ``facts``: the submaps' :class:`SubmapFacts`, read instead of the submaps when given."""
     if not submaps:
         return None
-    ext = np.array([sm.extent() for sm in submaps], dtype=np.float64)  # local x0 y0 x1 y1
+    if facts is not None:  # local x0 y0 x1 y1
+        ext = np.stack([facts.ox, facts.oy, facts.ox + facts.w * facts.res,
+                        facts.oy + facts.h * facts.res], axis=-1)
+    else:
+        ext = np.array([sm.extent() for sm in submaps], dtype=np.float64)
     lx = ext[:, [0, 2, 2, 0]]
     ly = ext[:, [1, 1, 3, 3]]
     c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
@@ -42,11 +47,11 @@ def world_bounds(submaps: list[Submap], poses: NDArray[np.float64]
     return float(gx.min()), float(gy.min()), float(gx.max()), float(gy.max())
 
 
-def activity_centre(submaps: list[Submap], poses: NDArray[np.float64]) -> NDArray[np.float64]:
+def activity_centre(stamps: NDArray[np.float64], poses: NDArray[np.float64]
+                    ) -> NDArray[np.float64]:
     """Mean position of the submaps stamped within ``RECENT_S`` of the newest: where the fleet
     has been mapping lately (one robot: just behind it; a fleet: a point that drifts slowly,
     not one that jumps to whichever robot closed the last submap)."""
-    stamps = np.array([sm.stamp for sm in submaps], dtype=np.float64)
     recent = stamps >= stamps.max() - RECENT_S
     return poses[recent, :2].mean(axis=0)
 
@@ -54,8 +59,8 @@ def activity_centre(submaps: list[Submap], poses: NDArray[np.float64]) -> NDArra
 def choose_region(submaps: list[Submap], poses: NDArray[np.float64],
                   window: tuple[float, float, float, float] | None,
                   options: BuilderOptions, limit: int | None = None,
-                  previous: Region | None = None, follow_newest: bool = False
-                  ) -> tuple[Region, bool]:
+                  previous: Region | None = None, follow_newest: bool = False,
+                  facts: SubmapFacts | None = None) -> tuple[Region, bool]:
     """The region to render and whether it is a window of a larger area; ``limit``: at most
     this many cells (default what ``memory_limit_mb`` allows), for an automatic region.
 
@@ -75,7 +80,7 @@ def choose_region(submaps: list[Submap], poses: NDArray[np.float64],
                              f"({cells * BYTES_PER_CELL / 2**20:.0f} MiB), over "
                              f"memory_limit_mb={options.memory_limit_mb}")
         return region, True
-    bounds = world_bounds(submaps, poses)
+    bounds = world_bounds(submaps, poses, facts)
     if bounds is None:
         return Region(origin=(0.0, 0.0), resolution=res, tiles_x=1, tiles_y=1), False
     region = Region.covering(bounds, res, options.chunk_tiles)
@@ -88,8 +93,10 @@ def choose_region(submaps: list[Submap], poses: NDArray[np.float64],
     side_cells = int(math.isqrt(limit))
     w = min(region.width, max(chunk, side_cells // chunk * chunk))
     h = min(region.height, max(chunk, (limit // w) // chunk * chunk))
-    centre = poses[int(np.argmax([sm.stamp for sm in submaps])), :2] if follow_newest \
-        else activity_centre(submaps, poses)
+    stamps = facts.stamps if facts is not None else \
+        np.array([sm.stamp for sm in submaps], dtype=np.float64)
+    centre = poses[int(np.argmax(stamps)), :2] if follow_newest \
+        else activity_centre(stamps, poses)
     step = chunk * res
     cx = round((centre[0] - w * res / 2 - region.origin[0]) / step)
     cy = round((centre[1] - h * res / 2 - region.origin[1]) / step)
