@@ -44,6 +44,9 @@ log = logging.getLogger(__name__)
 BLUR_BAND_TILES = 8
 """Tile rows the host blur handles at once (256 cells): bounds its temporaries to a few MiB
 per band whatever the map's size, at no measurable cost in time."""
+BLUR_GAP_TILES = 2
+"""Columns of tiles not to blur that split a band's blurred tiles into separate boxes: a
+box's context costs 2n cells a side, so a gap of a tile or two is cheaper to blur through."""
 
 
 @dataclass(slots=True)
@@ -251,16 +254,18 @@ class MapBuilder:
     def _blur(self, region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
               dirty: NDArray[np.bool_], stats: RenderStats) -> None:
         """Recompute G on the tiles within one tile of a redrawn one; tiles with no occupied
-        cell within one tile are 0 without asking a kernel. Only the bounding box of those
-        tiles (plus the kernel's reach) is read, so an incremental render touches no more."""
+        cell within one tile are 0 without asking a kernel. Only those tiles and their
+        neighbours are read, so an incremental render touches no more."""
         n = self.options.blur_taps_half
         near = _dilate(dirty, region)
-        ty0, ty1, tx0, tx1 = _tile_box(near, region, margin=1)
-        sub_r = r_map[ty0 * TILE:ty1 * TILE, tx0 * TILE:tx1 * TILE]
-        occ = (sub_r > OCCUPIED_THRESHOLD).reshape(ty1 - ty0, TILE, tx1 - tx0, TILE)
-        has_occ = np.zeros((region.tiles_y, region.tiles_x), dtype=bool)
-        has_occ[ty0:ty1, tx0:tx1] = occ.any(axis=(1, 3))
-        has_occ = _dilate(has_occ.reshape(-1), region)
+        # which tiles hold an occupied cell, read only where it matters (near or next to it)
+        ask = np.flatnonzero(_dilate(near, region))
+        view = r_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
+        has_occ = np.zeros(region.n_tiles, dtype=bool)
+        if ask.size:
+            block = view[ask // region.tiles_x, :, ask % region.tiles_x, :]
+            has_occ[ask] = (block.reshape(ask.size, -1).max(axis=1) > OCCUPIED_THRESHOLD)
+        has_occ = _dilate(has_occ, region)
         bt = np.flatnonzero(near & has_occ)
         _put_tiles(g_map, region, np.flatnonzero(near & ~has_occ), np.uint8(0))
         stats.tiles_blurred = int(bt.size)
@@ -275,26 +280,39 @@ class MapBuilder:
             _put_tiles(g_map, region, bt, g_t)
             return
         # host blur in bands of BLUR_BAND_TILES tile rows (bounded temporaries), each over the
-        # bounding box of its blurred tiles with n cells of context around it
+        # bounding boxes of its runs of blurred tile columns (split at gaps of more than
+        # BLUR_GAP_TILES: an incremental render's tiles lie scattered over the map) with n
+        # cells of context around them
         bty = bt // region.tiles_x
         for band in range(int(bty.min()), int(bty.max()) + 1, BLUR_BAND_TILES):
             in_band = (bty >= band) & (bty < band + BLUR_BAND_TILES)
             if not in_band.any():
                 continue
-            tiles = bt[in_band]
-            btx = tiles % region.tiles_x
-            bx0, bx1 = int(btx.min()), int(btx.max()) + 1
-            by0, by1 = band, min(int(bty[in_band].max()) + 1, region.tiles_y)
-            y0, y1, x0, x1 = by0 * TILE, by1 * TILE, bx0 * TILE, bx1 * TILE
-            r_win = np.zeros((y1 - y0 + 2 * n, x1 - x0 + 2 * n), dtype=np.uint8)
-            sy0, sy1 = max(y0 - n, 0), min(y1 + n, region.height)
-            sx0, sx1 = max(x0 - n, 0), min(x1 + n, region.width)
-            r_win[sy0 - (y0 - n):sy1 - (y0 - n), sx0 - (x0 - n):sx1 - (x0 - n)] = \
-                r_map[sy0:sy1, sx0:sx1]
-            g_win = reference.blur_window(r_win, n)
-            lx, ly = tiles % region.tiles_x - bx0, tiles // region.tiles_x - by0
-            _put_tiles(g_map, region, tiles,
-                       g_win.reshape(by1 - by0, TILE, bx1 - bx0, TILE)[ly, :, lx, :])
+            band_tiles = bt[in_band]
+            cols = np.unique(band_tiles % region.tiles_x)
+            cuts = cols[1:][np.diff(cols) > BLUR_GAP_TILES + 1]
+            run = np.searchsorted(cuts, band_tiles % region.tiles_x, side="right")
+            for j in range(cuts.size + 1):
+                self._blur_box(region, r_map, g_map, band_tiles[run == j], n)
+
+    @staticmethod
+    def _blur_box(region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
+                  tiles: NDArray[np.int64], n: int) -> None:
+        """Host blur of ``tiles`` (one band's run) over their bounding box."""
+        btx = tiles % region.tiles_x
+        bx0, bx1 = int(btx.min()), int(btx.max()) + 1
+        bty = tiles // region.tiles_x
+        by0, by1 = int(bty.min()), int(bty.max()) + 1
+        y0, y1, x0, x1 = by0 * TILE, by1 * TILE, bx0 * TILE, bx1 * TILE
+        r_win = np.zeros((y1 - y0 + 2 * n, x1 - x0 + 2 * n), dtype=np.uint8)
+        sy0, sy1 = max(y0 - n, 0), min(y1 + n, region.height)
+        sx0, sx1 = max(x0 - n, 0), min(x1 + n, region.width)
+        r_win[sy0 - (y0 - n):sy1 - (y0 - n), sx0 - (x0 - n):sx1 - (x0 - n)] = \
+            r_map[sy0:sy1, sx0:sx1]
+        g_win = reference.blur_window(r_win, n)
+        lx, ly = tiles % region.tiles_x - bx0, tiles // region.tiles_x - by0
+        _put_tiles(g_map, region, tiles,
+                   g_win.reshape(by1 - by0, TILE, bx1 - bx0, TILE)[ly, :, lx, :])
 
     def _drawn_poses(self, drawn: tuple[NDArray[np.bool_], NDArray[np.float64]] | None,
                      poses: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -415,19 +433,6 @@ def _put_tiles(dst: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64],
         return
     view = dst.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
     view[tiles // region.tiles_x, :, tiles % region.tiles_x, :] = data
-
-
-def _tile_box(mask: NDArray[np.bool_], region: Region, margin: int
-              ) -> tuple[int, int, int, int]:
-    """``ty0, ty1, tx0, tx1`` (half-open) of the marked tiles, grown by ``margin`` tiles and
-    clipped to the region."""
-    m = mask.reshape(region.tiles_y, region.tiles_x)
-    rows = np.flatnonzero(m.any(axis=1))
-    cols = np.flatnonzero(m.any(axis=0))
-    if rows.size == 0:
-        return 0, 0, 0, 0
-    return (max(int(rows[0]) - margin, 0), min(int(rows[-1]) + 1 + margin, region.tiles_y),
-            max(int(cols[0]) - margin, 0), min(int(cols[-1]) + 1 + margin, region.tiles_x))
 
 
 def _dilate(mask: NDArray[np.bool_], region: Region) -> NDArray[np.bool_]:
