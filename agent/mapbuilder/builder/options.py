@@ -35,7 +35,8 @@ class BuilderOptions:
     memory_limit_mb: float = 192.0
     """Upper bound on what one render holds (output arrays, GPU raster, readback). A map whose
     area needs more is rendered as a sliding window of the largest size that fits, centred on
-    the newest submap, unless an explicit window is asked for (which must fit)."""
+    the fleet's recent activity (``window.choose_region``), unless an explicit window is asked
+    for (which must fit)."""
     store_limit_mb: float = 480.0
     """What the resident submaps may take: on the GPU their grids, 2 bytes per cell (one
     texture, also bounded by the device's largest), so about 2000 typical submaps of 120 000
