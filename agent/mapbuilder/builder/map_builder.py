@@ -222,9 +222,12 @@ class MapBuilder:
             b_map = np.zeros(region.shape, dtype=np.uint8)
 
         if dirty.any():
+            incremental = frame is not None and frame.region == region
             # a full render's lists are already in the order _lists would sort them into
-            lists = full_lists if frame is None or frame.region != region \
-                else self._lists(e, table, region, dirty)
+            lists = self._lists(e, table, region, dirty) if incremental else full_lists
+            # G depends only on which cells are occupied: redrawn tiles whose occupied
+            # cells stay the same need no blur (nor do their neighbours)
+            occ_before = _occupied(r_map, region, lists.tiles) if incremental else None
             stats.entries = int(lists.sub.size)
             # tiles no submap reaches are unknown without asking a kernel
             empty = lists.count == 0
@@ -240,6 +243,10 @@ class MapBuilder:
                     r_t, b_t = reference.fuse(busy, table, self._store.sink, offsets, self._wc)
                 _put_tiles(r_map, region, busy.tiles, r_t)
                 _put_tiles(b_map, region, busy.tiles, b_t)
+            if occ_before is not None:
+                same = (occ_before == _occupied(r_map, region, lists.tiles)).all(axis=(1, 2))
+                dirty = np.zeros_like(dirty)
+                dirty[lists.tiles[~same]] = True
             self._blur(region, r_map, g_map, dirty, stats)
         self._frame = _Frame(region=region, r=r_map, g=g_map, b=b_map, ids=ids,
                              drawn_at={k: i for i, k in enumerate(ids)},
@@ -433,6 +440,13 @@ def _put_tiles(dst: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64],
         return
     view = dst.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
     view[tiles // region.tiles_x, :, tiles % region.tiles_x, :] = data
+
+
+def _occupied(r_map: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64]
+              ) -> NDArray[np.bool_]:
+    """``(m, 32, 32)`` occupied cells of ``tiles``."""
+    view = r_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
+    return view[tiles // region.tiles_x, :, tiles % region.tiles_x, :] > OCCUPIED_THRESHOLD
 
 
 def _dilate(mask: NDArray[np.bool_], region: Region) -> NDArray[np.bool_]:
