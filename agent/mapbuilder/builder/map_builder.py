@@ -166,17 +166,24 @@ class MapBuilder:
         region, windowed = choose_region(subs, pose_arr, window, opts, previous=previous,
                                          facts=facts)
         # only the submaps whose footprint reaches the region take part (and are uploaded)
+        newest = False
         while True:
             full_table = self._facts[1].table(pose_arr, region, opts)
             rng = footprint_tiles(full_table, region)
             reach = (rng[:, 2] >= rng[:, 0]) & (rng[:, 3] >= rng[:, 1])
             cells = region.width * region.height
-            if window is not None or cells <= 64 * TILE * TILE or store_fits(subs, reach, opts):
+            if window is not None or store_fits(subs, reach, opts):
                 break
-            # the grids this region needs would overflow the submap store: a smaller window
-            # (centred on the newest submap: the fleet's middle would reach the most)
-            region, windowed = choose_region(subs, pose_arr, None, opts, int(cells * 0.7),
-                                             previous=previous, follow_newest=True,
+            smallest = cells <= 64 * TILE * TILE
+            if smallest and newest:
+                break
+            # the grids this region needs would overflow the submap store: a smaller window,
+            # placed as for the memory limit; at the smallest size, one centred on the
+            # newest submap instead (the fleet's middle reaches the most submaps)
+            newest = smallest
+            region, windowed = choose_region(subs, pose_arr, None, opts,
+                                             cells if smallest else int(cells * 0.7),
+                                             previous=previous, follow_newest=newest,
                                              facts=facts)
         if reach.all():
             table = full_table

@@ -68,8 +68,8 @@ def choose_region(submaps: list[Submap], poses: NDArray[np.float64],
     last render's region) is kept while it has the same size and the centre is within
     ``WINDOW_SLACK_CHUNKS`` chunks of where it would put the window, so that consecutive renders
     share their region and cached tiles. ``follow_newest``: centre on the newest submap
-    instead (a window shrunk to fit the submap store: the fleet's middle reaches the most
-    submaps, an edge where a robot is mapping fewer)."""
+    instead (the smallest window, when the fleet's middle reaches more submaps than the store
+    holds: an edge where a robot is mapping reaches fewer)."""
     res = options.resolution
     limit = max_cells(options) if limit is None or window is not None else limit
     if window is not None:
