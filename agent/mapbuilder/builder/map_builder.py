@@ -44,6 +44,9 @@ log = logging.getLogger(__name__)
 BLUR_BAND_TILES = 8
 """Tile rows the host blur handles at once (256 cells): bounds its temporaries to a few MiB
 per band whatever the map's size, at no measurable cost in time."""
+BLUR_GAP_TILES = 2
+"""Columns of tiles not to blur that split a band's blurred tiles into separate boxes: a
+box's context costs 2n cells a side, so a gap of a tile or two is cheaper to blur through."""
 
 
 @dataclass(slots=True)
@@ -102,6 +105,8 @@ class MapBuilder:
         sink = self._kernels.sink if self._kernels is not None else HostSink()
         self._store = PackedSubmaps(sink, store_limit)
         self._frame: _Frame | None = None
+        self._region: Region | None = None
+        """The region of the frame :meth:`invalidate` dropped (where a window stays)."""
         self._checked: dict[SubmapId, tuple] = {}
         self._facts: tuple[list[tuple], SubmapFacts] | None = None
         """The per-submap arrays of the last render's submaps, with their versions."""
@@ -118,7 +123,10 @@ class MapBuilder:
         return "wgpu" if self._kernels is not None else "numpy"
 
     def invalidate(self) -> None:
-        """Forget the cached frame: the next render draws every tile."""
+        """Forget the cached frame: the next render draws every tile (of the same region: a
+        sliding window stays where it was)."""
+        if self._frame is not None:
+            self._region = self._frame.region
         self._frame = None
 
     # ------------------------------------------------------------------ render
@@ -129,7 +137,9 @@ class MapBuilder:
         Submaps without a pose are left out (not yet in the graph). ``window`` is
         ``(xmin, ymin, xmax, ymax)`` in metres; it must fit ``memory_limit_mb``. Without one the
         map covers every submap, or, when that would exceed the limit, a sliding window of the
-        largest size that fits, centred on the newest submap (``GlobalMap.windowed``).
+        largest size that fits, centred on the fleet's recent activity and kept from one render
+        to the next while that stays within a chunk (``window.choose_region``;
+        ``GlobalMap.windowed``).
         """
         opts = self.options
         ids = sorted(k for k in submaps if k in poses)
@@ -149,20 +159,32 @@ class MapBuilder:
         drawn = _as_drawn(self._frame, ids, versions) if self._frame is not None else None
         pose_arr = self._drawn_poses(drawn, pose_arr)
 
-        region, windowed = choose_region(subs, pose_arr, window, opts)
-        # only the submaps whose footprint reaches the region take part (and are uploaded)
         if self._facts is None or self._facts[0] != versions:
             self._facts = (versions, SubmapFacts.of(subs))
+        facts = self._facts[1]
+        previous = self._frame.region if self._frame is not None else self._region
+        region, windowed = choose_region(subs, pose_arr, window, opts, previous=previous,
+                                         facts=facts)
+        # only the submaps whose footprint reaches the region take part (and are uploaded)
+        newest = False
         while True:
             full_table = self._facts[1].table(pose_arr, region, opts)
             rng = footprint_tiles(full_table, region)
             reach = (rng[:, 2] >= rng[:, 0]) & (rng[:, 3] >= rng[:, 1])
             cells = region.width * region.height
-            if window is not None or cells <= 64 * TILE * TILE or store_fits(subs, reach, opts):
+            if window is not None or store_fits(subs, reach, opts):
                 break
-            # the grids this region needs would overflow the submap store: a smaller window
-            # (centred on the newest submap, as for the memory limit)
-            region, windowed = choose_region(subs, pose_arr, None, opts, int(cells * 0.7))
+            smallest = cells <= 64 * TILE * TILE
+            if smallest and newest:
+                break
+            # the grids this region needs would overflow the submap store: a smaller window,
+            # placed as for the memory limit; at the smallest size, one centred on the
+            # newest submap instead (the fleet's middle reaches the most submaps)
+            newest = smallest
+            region, windowed = choose_region(subs, pose_arr, None, opts,
+                                             cells if smallest else int(cells * 0.7),
+                                             previous=previous, follow_newest=newest,
+                                             facts=facts)
         if reach.all():
             table = full_table
         else:
@@ -207,9 +229,12 @@ class MapBuilder:
             b_map = np.zeros(region.shape, dtype=np.uint8)
 
         if dirty.any():
+            incremental = frame is not None and frame.region == region
             # a full render's lists are already in the order _lists would sort them into
-            lists = full_lists if frame is None or frame.region != region \
-                else self._lists(e, table, region, dirty)
+            lists = self._lists(e, table, region, dirty) if incremental else full_lists
+            # G depends only on which cells are occupied: redrawn tiles whose occupied
+            # cells stay the same need no blur (nor do their neighbours)
+            occ_before = _occupied(r_map, region, lists.tiles) if incremental else None
             stats.entries = int(lists.sub.size)
             # tiles no submap reaches are unknown without asking a kernel
             empty = lists.count == 0
@@ -225,6 +250,10 @@ class MapBuilder:
                     r_t, b_t = reference.fuse(busy, table, self._store.sink, offsets, self._wc)
                 _put_tiles(r_map, region, busy.tiles, r_t)
                 _put_tiles(b_map, region, busy.tiles, b_t)
+            if occ_before is not None:
+                same = (occ_before == _occupied(r_map, region, lists.tiles)).all(axis=(1, 2))
+                dirty = np.zeros_like(dirty)
+                dirty[lists.tiles[~same]] = True
             self._blur(region, r_map, g_map, dirty, stats)
         self._frame = _Frame(region=region, r=r_map, g=g_map, b=b_map, ids=ids,
                              drawn_at={k: i for i, k in enumerate(ids)},
@@ -239,16 +268,18 @@ class MapBuilder:
     def _blur(self, region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
               dirty: NDArray[np.bool_], stats: RenderStats) -> None:
         """Recompute G on the tiles within one tile of a redrawn one; tiles with no occupied
-        cell within one tile are 0 without asking a kernel. Only the bounding box of those
-        tiles (plus the kernel's reach) is read, so an incremental render touches no more."""
+        cell within one tile are 0 without asking a kernel. Only those tiles and their
+        neighbours are read, so an incremental render touches no more."""
         n = self.options.blur_taps_half
         near = _dilate(dirty, region)
-        ty0, ty1, tx0, tx1 = _tile_box(near, region, margin=1)
-        sub_r = r_map[ty0 * TILE:ty1 * TILE, tx0 * TILE:tx1 * TILE]
-        occ = (sub_r > OCCUPIED_THRESHOLD).reshape(ty1 - ty0, TILE, tx1 - tx0, TILE)
-        has_occ = np.zeros((region.tiles_y, region.tiles_x), dtype=bool)
-        has_occ[ty0:ty1, tx0:tx1] = occ.any(axis=(1, 3))
-        has_occ = _dilate(has_occ.reshape(-1), region)
+        # which tiles hold an occupied cell, read only where it matters (near or next to it)
+        ask = np.flatnonzero(_dilate(near, region))
+        view = r_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
+        has_occ = np.zeros(region.n_tiles, dtype=bool)
+        if ask.size:
+            block = view[ask // region.tiles_x, :, ask % region.tiles_x, :]
+            has_occ[ask] = (block.reshape(ask.size, -1).max(axis=1) > OCCUPIED_THRESHOLD)
+        has_occ = _dilate(has_occ, region)
         bt = np.flatnonzero(near & has_occ)
         _put_tiles(g_map, region, np.flatnonzero(near & ~has_occ), np.uint8(0))
         stats.tiles_blurred = int(bt.size)
@@ -263,26 +294,39 @@ class MapBuilder:
             _put_tiles(g_map, region, bt, g_t)
             return
         # host blur in bands of BLUR_BAND_TILES tile rows (bounded temporaries), each over the
-        # bounding box of its blurred tiles with n cells of context around it
+        # bounding boxes of its runs of blurred tile columns (split at gaps of more than
+        # BLUR_GAP_TILES: an incremental render's tiles lie scattered over the map) with n
+        # cells of context around them
         bty = bt // region.tiles_x
         for band in range(int(bty.min()), int(bty.max()) + 1, BLUR_BAND_TILES):
             in_band = (bty >= band) & (bty < band + BLUR_BAND_TILES)
             if not in_band.any():
                 continue
-            tiles = bt[in_band]
-            btx = tiles % region.tiles_x
-            bx0, bx1 = int(btx.min()), int(btx.max()) + 1
-            by0, by1 = band, min(int(bty[in_band].max()) + 1, region.tiles_y)
-            y0, y1, x0, x1 = by0 * TILE, by1 * TILE, bx0 * TILE, bx1 * TILE
-            r_win = np.zeros((y1 - y0 + 2 * n, x1 - x0 + 2 * n), dtype=np.uint8)
-            sy0, sy1 = max(y0 - n, 0), min(y1 + n, region.height)
-            sx0, sx1 = max(x0 - n, 0), min(x1 + n, region.width)
-            r_win[sy0 - (y0 - n):sy1 - (y0 - n), sx0 - (x0 - n):sx1 - (x0 - n)] = \
-                r_map[sy0:sy1, sx0:sx1]
-            g_win = reference.blur_window(r_win, n)
-            lx, ly = tiles % region.tiles_x - bx0, tiles // region.tiles_x - by0
-            _put_tiles(g_map, region, tiles,
-                       g_win.reshape(by1 - by0, TILE, bx1 - bx0, TILE)[ly, :, lx, :])
+            band_tiles = bt[in_band]
+            cols = np.unique(band_tiles % region.tiles_x)
+            cuts = cols[1:][np.diff(cols) > BLUR_GAP_TILES + 1]
+            run = np.searchsorted(cuts, band_tiles % region.tiles_x, side="right")
+            for j in range(cuts.size + 1):
+                self._blur_box(region, r_map, g_map, band_tiles[run == j], n)
+
+    @staticmethod
+    def _blur_box(region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
+                  tiles: NDArray[np.int64], n: int) -> None:
+        """Host blur of ``tiles`` (one band's run) over their bounding box."""
+        btx = tiles % region.tiles_x
+        bx0, bx1 = int(btx.min()), int(btx.max()) + 1
+        bty = tiles // region.tiles_x
+        by0, by1 = int(bty.min()), int(bty.max()) + 1
+        y0, y1, x0, x1 = by0 * TILE, by1 * TILE, bx0 * TILE, bx1 * TILE
+        r_win = np.zeros((y1 - y0 + 2 * n, x1 - x0 + 2 * n), dtype=np.uint8)
+        sy0, sy1 = max(y0 - n, 0), min(y1 + n, region.height)
+        sx0, sx1 = max(x0 - n, 0), min(x1 + n, region.width)
+        r_win[sy0 - (y0 - n):sy1 - (y0 - n), sx0 - (x0 - n):sx1 - (x0 - n)] = \
+            r_map[sy0:sy1, sx0:sx1]
+        g_win = reference.blur_window(r_win, n)
+        lx, ly = tiles % region.tiles_x - bx0, tiles // region.tiles_x - by0
+        _put_tiles(g_map, region, tiles,
+                   g_win.reshape(by1 - by0, TILE, bx1 - bx0, TILE)[ly, :, lx, :])
 
     def _drawn_poses(self, drawn: tuple[NDArray[np.bool_], NDArray[np.float64]] | None,
                      poses: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -405,17 +449,11 @@ def _put_tiles(dst: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64],
     view[tiles // region.tiles_x, :, tiles % region.tiles_x, :] = data
 
 
-def _tile_box(mask: NDArray[np.bool_], region: Region, margin: int
-              ) -> tuple[int, int, int, int]:
-    """``ty0, ty1, tx0, tx1`` (half-open) of the marked tiles, grown by ``margin`` tiles and
-    clipped to the region."""
-    m = mask.reshape(region.tiles_y, region.tiles_x)
-    rows = np.flatnonzero(m.any(axis=1))
-    cols = np.flatnonzero(m.any(axis=0))
-    if rows.size == 0:
-        return 0, 0, 0, 0
-    return (max(int(rows[0]) - margin, 0), min(int(rows[-1]) + 1 + margin, region.tiles_y),
-            max(int(cols[0]) - margin, 0), min(int(cols[-1]) + 1 + margin, region.tiles_x))
+def _occupied(r_map: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64]
+              ) -> NDArray[np.bool_]:
+    """``(m, 32, 32)`` occupied cells of ``tiles``."""
+    view = r_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
+    return view[tiles // region.tiles_x, :, tiles % region.tiles_x, :] > OCCUPIED_THRESHOLD
 
 
 def _dilate(mask: NDArray[np.bool_], region: Region) -> NDArray[np.bool_]:
