@@ -127,12 +127,7 @@ class Frames:
         if sender != UNKNOWN_SENDER:
             t._report(t.membership.heard(sender, t.clock.now()), True)
         for k, data, ke in targets:
-            if cls is None:
-                t._stats.rx_unclassified += 1
-            else:
-                c = t._stats.classes[cls]
-                c.received_messages += 1
-                c.received_bytes += len(k) + len(data)
+            t._count_received(cls, k, data)
             for sub, handler in t._subs:
                 if sub.intersects(ke):
                     t._call(handler, k, data)

@@ -366,13 +366,17 @@ class Transport:
             return
         if sender != UNKNOWN_SENDER:
             self._report(self.membership.heard(sender, self.clock.now()), True)
+        self._count_received(cls, key, payload)
+        self._call(handler, key, payload)
+
+    def _count_received(self, cls: MessageClass | None, key: str, payload: bytes) -> None:
+        """One received message in its class's counters (``rx_unclassified`` without one)."""
         if cls is None:
             self._stats.rx_unclassified += 1
         else:
             c = self._stats.classes[cls]
             c.received_messages += 1
             c.received_bytes += len(key) + len(payload)
-        self._call(handler, key, payload)
 
     def _call(self, fn: Callable, *args: Any) -> None:
         """Run a handler; a coroutine becomes a tracked task; errors are counted and logged."""
