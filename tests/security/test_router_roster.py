@@ -17,6 +17,7 @@ import zenoh
 from agent.security.material import new_fleet_material, update_fleet
 from agent.security.zenoh_security import apply_security, for_agent
 from agent.transport.router import RouterOptions, RouterState, serve
+from tests.support.fleet_support import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -25,15 +26,6 @@ def _port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _wait(pred, timeout_s: float) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
 
 
 def _client(ep: str, m, agent: str) -> zenoh.Session:
@@ -73,7 +65,7 @@ def test_the_router_cuts_a_revoked_robot_after_a_roster_update(tmp_path):
     k1, k2 = f"{f}/robots/r1/pose", f"{f}/robots/r2/pose"
     got: list[str] = []
     try:
-        assert _wait(lambda: state.roster_version == 1 or failed, 10.0) and not failed, failed
+        assert wait_for(lambda: state.roster_version == 1 or failed, 10.0) and not failed, failed
         with (_client(ep, m, "gcs") as gcs, _client(ep, m, "r1") as r1,
               _client(ep, m, "r2") as r2):
             gcs.declare_subscriber(f"{f}/**", lambda s: got.append(str(s.key_expr)))
@@ -83,9 +75,9 @@ def test_the_router_cuts_a_revoked_robot_after_a_roster_update(tmp_path):
                 r2.put(k2, b"x")
                 return k1 in got and k2 in got
 
-            assert _wait(both_heard, 10.0), f"the router relayed only {set(got)}"
+            assert wait_for(both_heard, 10.0), f"the router relayed only {set(got)}"
             update_fleet(m.root, revoke=["r2"])
-            assert _wait(lambda: state.reopens == 1, 10.0), "the router did not reopen"
+            assert wait_for(lambda: state.reopens == 1, 10.0), "the router did not reopen"
             assert state.roster_version == 2
             got.clear()
 
@@ -94,8 +86,8 @@ def test_the_router_cuts_a_revoked_robot_after_a_roster_update(tmp_path):
                 r2.put(k2, b"x")
                 return k1 in got
 
-            assert _wait(r1_heard_again, 15.0), "r1 was not relayed after the reopen"
-            assert _wait(lambda: bool(list(r2.info.routers_zid())), 10.0), "r2 not relinked"
+            assert wait_for(r1_heard_again, 15.0), "r1 was not relayed after the reopen"
+            assert wait_for(lambda: bool(list(r2.info.routers_zid())), 10.0), "r2 not relinked"
             for _ in range(5):  # r2 keeps publishing, its link up again
                 r2.put(k2, b"x")
                 r1.put(k1, b"x")
