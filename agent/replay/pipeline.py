@@ -288,7 +288,7 @@ class ReplayPipeline:
         accepted = 0
         covered: list[SubmapId] = []
         tries = 0
-        for _, _, target in scored:
+        for near, _, target in scored:
             if tries >= p.max_local_tries:
                 break
             if any(c.robot == target.robot and abs(c.seq - target.seq) <= p.covered_neighbours
@@ -300,7 +300,6 @@ class ReplayPipeline:
                 prior = PosePrior(estimate, source="poses")
             else:
                 prior = relative_pose_prior(self.graph, target, source, index=index)
-            near = target.robot == source.robot and abs(target.seq - source.seq) <= p.near_seq
             window = None if near else self._loop_window(target, source)
             res = self._try(self.matcher, target, source, prior, validate=False, window=window)
             if res is None:

@@ -162,8 +162,7 @@ heading. Chosen on the whole development set, both noise levels, two seeds each,
 Intel and ACES logs (docs/replay.md, "Registration far apart"), not on one log."""
 
 
-REAL_LOOP_WINDOW = UncertaintyWindowOptions(sigmas=3.0, cap=SearchWindow(
-    half_x_m=12.0, half_y_m=12.0, half_theta_deg=60.0, angles=17))
+REAL_LOOP_WINDOW = UncertaintyWindowOptions()
 """Loop closures of real robots search 3 sigmas of the graph's relative uncertainty (at least
 the matcher's +-5 m / +-30 deg, at most the global search's +-12 m and +-60 deg, 7.5 deg steps):
 after a long excursion a real robot's drift puts the revisit metres outside the fixed window
