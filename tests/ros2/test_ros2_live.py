@@ -71,10 +71,12 @@ def test_standin_robot_mapped_live_and_read_back_as_ros(datasets, tmp_path) -> N
     cfg = parse_config({
         "fleet": {"name": unique_fleet()}, "agent": {"id": "r1", "role": "robot"},
         "sensors": {"source": "ros2"},
-        # reorder_s 1 s: on a loaded 2-core CI machine a sample can trail the others by more
-        # than the default 0.2 s; the benchmark measures drops at the default
+        # reorder_s 3 s of robot time, 0.75 wall s at the stand-in's 4x: a scan decoded on a
+        # starved Zenoh thread of a loaded 2-core CI machine trailed its odometry by more than
+        # the 0.25 wall s that 1 s gave (one "late" of 460 scans); the benchmark measures
+        # drops at the default 0.2 s and 1x
         "ros2": {"connect": to_router, "publish": True, "end_after_idle_s": 3.0,
-                 "reorder_s": 1.0},
+                 "reorder_s": 3.0},
         "zenoh": {"listen": [f"tcp/127.0.0.1:{fleet_port}"], "multicast_scouting": False},
         "store": {"path": str(tmp_path / "r1.sqlite")},
         "security": {"insecure": True},  # a closed test bench on loopback

@@ -77,6 +77,11 @@ def test_secured_fleet_drops_unsigned_forged_unauthorised_and_replayed(tmp_path)
                                         len(items) + 1 for a in ids), 10)
             for _ in range(3):
                 obs.session.put(k, good)  # replayed
+            # counted as replays under the old roster before the key changes (once rotated,
+            # a late replay would be refused for its retired key instead)
+            assert wait_for(lambda: all(
+                (obs.graph(a, timeout_s=3) or {}).get("stats", {}).get("rejects", {})
+                .get("replay", 0) >= 3 for a in ids), 20)
             # r1's signing key rotated: the agents take the new roster without a restart; the
             # new key's envelopes are stored, the retired key's refused live
             update_fleet(m.root, rotate=["r1"])
