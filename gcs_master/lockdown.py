@@ -35,11 +35,17 @@ class LockdownPolicy:
     options: LockdownOptions = field(default_factory=LockdownOptions)
     locked: dict[Hashable, np.ndarray] = field(default_factory=dict)
     revisions: dict[Hashable, int] = field(default_factory=dict)
+    _order: list = field(default_factory=list, repr=False, compare=False)
+    """Keys of the last :meth:`select_array` call, aligned with ``_old``."""
+    _old: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False,
+                             compare=False)
+    """Last locked pose of each key of ``_order`` (NaN: never locked)."""
 
     def restore(self, key: Hashable, pose: np.ndarray, revision: int) -> None:
         """Seed from a lockdown already in the store (after a restart)."""
         self.locked[key] = np.asarray(pose, dtype=np.float64).copy()
         self.revisions[key] = max(revision, self.revisions.get(key, -1))
+        self._order = []  # the aligned copy is rebuilt from ``locked`` on the next call
 
     def select(
         self, poses: Mapping[Hashable, np.ndarray], eligible: Iterable[Hashable] | None = None
@@ -51,17 +57,41 @@ class LockdownPolicy:
         second call with the same poses returns nothing.
         """
         keys = list(poses) if eligible is None else [k for k in eligible if k in poses]
+        new = np.array([poses[k] for k in keys], dtype=np.float64).reshape(-1, 3)
+        return self.select_array(keys, new)
+
+    def select_array(self, keys: list[Hashable], poses: np.ndarray
+                     ) -> list[tuple[Hashable, np.ndarray, int]]:
+        """:meth:`select` for ``keys`` and their poses as an ``(n, 3)`` array (the pose graph's
+        own order and array: no per-key work but for the lockdowns chosen).
+
+        The last locked poses are kept aligned with the keys of the previous call; a call
+        whose keys extend those (the pose graph only appends nodes) looks up only the new
+        keys, any other call rebuilds the alignment from ``locked``.
+        """
+        new = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+        if len(keys) != len(new):
+            raise ValueError(f"select_array: {len(keys)} keys but {len(new)} poses")
         if not keys:
             return []
-        new = np.array([poses[k] for k in keys], dtype=np.float64).reshape(-1, 3)
-        old = np.array([self.locked.get(k, (np.nan, np.nan, np.nan)) for k in keys],
-                       dtype=np.float64).reshape(-1, 3)
+        n0 = len(self._order)
+        if len(keys) < n0 or keys[:n0] != self._order:
+            n0 = 0
+        old = np.full((len(keys), 3), np.nan)
+        old[:n0] = self._old[:n0]
+        for i in range(n0, len(keys)):
+            held = self.locked.get(keys[i])
+            if held is not None:
+                old[i] = held
         never = np.isnan(old[:, 0])
         dxy = np.hypot(new[:, 0] - old[:, 0], new[:, 1] - old[:, 1])
         dth = np.abs(wrap_angle(new[:, 2] - old[:, 2]))
         moved = never | (dxy > self.options.translation_m) | (dth > self.options.rotation_rad)
+        chosen = np.flatnonzero(moved)
+        old[chosen] = new[chosen]
+        self._order, self._old = list(keys), old
         out = []
-        for i in np.flatnonzero(moved):
+        for i in chosen.tolist():
             k = keys[i]
             rev = self.revisions.get(k, -1) + 1
             self.revisions[k] = rev

@@ -167,7 +167,8 @@ class MapbuilderCycle:
             result.optimized = True
             self._optimized_version = self.graph.version
         if self.policy is not None:
-            result.lockdowns = self.policy.select(self.graph.poses())
+            g = self.graph.graph  # the graph's own order and array: no per-pose dict
+            result.lockdowns = self.policy.select_array(g.keys(), g.pose_array())
         if self.options.matcher and match:
             t0 = time.perf_counter()
             tried, found = self.match(self.snapshot(), now)

@@ -95,6 +95,31 @@ def test_lockdown_policy_locks_new_and_moved_submaps_only() -> None:
     assert [k for k, _, _ in pol.select(poses)] == [a]
 
 
+def test_lockdown_select_array_agrees_with_select_as_the_graph_grows() -> None:
+    """The array path (aligned with the graph's appended keys) chooses what the mapping path
+    chooses, with the same revisions, across growth, a restore and a reordered call."""
+    rng = np.random.default_rng(3)
+    by_map, by_array = LockdownPolicy(), LockdownPolicy()
+    keys: list = []
+    poses = np.zeros((0, 3))
+    for step in range(12):
+        new = [SubmapId(f"r{step % 3}", step * 10 + k) for k in range(int(rng.integers(0, 4)))]
+        keys += new
+        poses = np.vstack([poses, rng.normal(0, 5, (len(new), 3))])
+        poses += rng.normal(0, 0.04, poses.shape) * (rng.random((len(poses), 1)) < 0.5)
+        if step == 6:  # a lockdown found in the store after a restart
+            for pol in (by_map, by_array):
+                pol.restore(keys[0], poses[0] + 1.0, 7)
+        order = keys[::-1] if step == 9 else keys  # not an extension: realigned from scratch
+        arr = np.array([poses[keys.index(k)] for k in order]).reshape(-1, 3)
+        a = by_map.select(dict(zip(order, arr, strict=True)))
+        b = by_array.select_array(list(order), arr)
+        assert [(k, rev) for k, _, rev in a] == [(k, rev) for k, _, rev in b]
+        assert all(np.array_equal(p, q) for (_, p, _), (_, q, _) in zip(a, b, strict=True))
+    assert by_map.revisions == by_array.revisions
+    assert by_array.revisions[keys[0]] >= 8  # the restored revision was carried on
+
+
 def test_own_first_submap_without_any_fix_is_placed_at_the_origin() -> None:
     from protocol.submap import Submap
 
