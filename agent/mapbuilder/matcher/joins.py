@@ -32,7 +32,6 @@ computation on a pose graph: no I/O.
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
 
@@ -40,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.geometry import compose, inverse, relative, wrap_angle
-from agent.mapbuilder.matcher.prior import index_graph
+from agent.mapbuilder.matcher.prior import components_of
 
 
 @dataclass(frozen=True)
@@ -171,12 +170,11 @@ class JoinGate:
         (a piece with no prior and no fixed node has no estimate to contradict)."""
         from agent.mapbuilder.optimizer import GraphError, relative_covariance
 
-        index = index_graph(graph)
-        comp = components(graph, index)
-        anchored = {comp[k] for k in index.anchored if k in comp}
-        if self.options.fixed_nodes_anchor:
-            anchored |= {comp[k] for k in comp if graph.is_fixed(k)}
-        if comp[cand.target] not in anchored or comp[cand.source] not in anchored:
+        comp = components_of(graph)
+        anchored = comp.by_prior | (comp.by_fixed if self.options.fixed_nodes_anchor else False)
+        ct = comp.label[graph._idx(cand.target, "join")]
+        cs = comp.label[graph._idx(cand.source, "join")]
+        if not (anchored[ct] and anchored[cs]):
             return True
         try:
             cov = relative_covariance(graph, cand.target, cand.source)
@@ -196,23 +194,9 @@ class JoinGate:
 
 def components(graph, index=None) -> dict[Hashable, int]:
     """Component number of every node over the relative constraints (unary priors join
-    nothing)."""
-    adj = (index or index_graph(graph)).adjacency
-    out: dict[Hashable, int] = {}
-    n = 0
-    for start in adj:
-        if start in out:
-            continue
-        out[start] = n
-        queue = deque([start])
-        while queue:
-            u = queue.popleft()
-            for v, _, _ in adj[u]:
-                if v not in out:
-                    out[v] = n
-                    queue.append(v)
-        n += 1
-    return out
+    nothing), numbered in the order of each component's first node (``components_of``,
+    vectorised and kept while the graph's structure is unchanged; ``index`` is not needed)."""
+    return components_of(graph).of(graph)
 
 
 def alignment(graph, target: Hashable, source: Hashable, z: NDArray[np.float64]

@@ -13,12 +13,14 @@ then searches its whole window with no preference.
 
 from __future__ import annotations
 
-from collections import deque
+import weakref
 from collections.abc import Hashable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.sparse.csgraph import connected_components
 
 from agent.geometry import compose, inverse, relative
 from agent.mapbuilder.matcher.gaussian import PosePrior
@@ -146,31 +148,57 @@ def _floored(cov: NDArray, opt: PriorOptions) -> NDArray:
                           np.radians(opt.min_sigma_deg) ** 2])
 
 
+@dataclass(frozen=True)
+class Components:
+    """The pieces of a graph over its relative constraints (unary priors join nothing):
+    ``label[i]`` of node ``i`` (numbered in the order of each piece's first node), and which
+    pieces hold a unary prior (``by_prior``) or a fixed node (``by_fixed``)."""
+
+    version: int
+    label: NDArray[np.int64]
+    by_prior: NDArray[np.bool_]
+    by_fixed: NDArray[np.bool_]
+
+    def of(self, graph) -> dict[Hashable, int]:
+        return dict(zip(graph.keys(), self.label.tolist(), strict=True))
+
+
+_COMPONENTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def components_of(graph) -> Components:
+    """:class:`Components` of ``graph``, from its edge arrays in one vectorised pass, kept
+    (weakly) while the graph's structure is unchanged: a matching pass asks for every pair."""
+    cached = _COMPONENTS.get(graph)
+    if cached is not None and cached.version == graph.structure_version:
+        return cached
+    a, n = graph.arrays(), len(graph)
+    adj = sp.coo_matrix((np.ones(len(a["ei"])), (a["ei"], a["ej"])), shape=(n, n))
+    ncomp, label = connected_components(adj, directed=False)
+    first = np.full(ncomp, n, dtype=np.int64)
+    np.minimum.at(first, label, np.arange(n))
+    rank = np.empty(ncomp, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(ncomp)
+    label = rank[label].astype(np.int64)
+    by_prior = np.zeros(ncomp, dtype=bool)
+    by_prior[label[a["pi"]]] = True
+    by_fixed = np.zeros(ncomp, dtype=bool)
+    by_fixed[label[a["fixed"]]] = True
+    out = Components(graph.structure_version, label, by_prior, by_fixed)
+    _COMPONENTS[graph] = out
+    return out
+
+
 def joined(graph, a: Hashable, b: Hashable, index: GraphIndex | None = None) -> bool:
     """True when the graph fixes the relative pose of a and b: one component, or both
-    components anchored (a unary prior or a fixed node in each)."""
-    index = index or index_graph(graph)
-    adj = index.adjacency
-
-    def component(start):
-        seen, queue = {start}, deque([start])
-        while queue:
-            u = queue.popleft()
-            for v, _, _ in adj[u]:
-                if v not in seen:
-                    seen.add(v)
-                    queue.append(v)
-        return seen
-
-    ca = component(a)
-    if b in ca:
+    components anchored (a unary prior or a fixed node in each). ``index`` is not needed (the
+    components come from :func:`components_of`); it is accepted for existing callers."""
+    comp = components_of(graph)
+    ca, cb = comp.label[graph._idx(a, "joined")], comp.label[graph._idx(b, "joined")]
+    if ca == cb:
         return True
-    anchored = index.anchored
-
-    def is_anchored(comp):
-        return any(k in anchored or graph.is_fixed(k) for k in comp)
-
-    return is_anchored(ca) and is_anchored(component(b))
+    anchored = comp.by_prior | comp.by_fixed
+    return bool(anchored[ca] and anchored[cb])
 
 
 def graph_prior(graph, target: Hashable, source: Hashable,
