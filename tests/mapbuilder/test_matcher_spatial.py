@@ -80,3 +80,63 @@ def test_gcs_candidates_equal_the_per_pair_selection():
     for now in (5.0, 31.0, 100.0):
         want = _reference_gcs_candidates(sel, fps, joined, now)
         assert sel.gcs_candidates(fps, joined, now) == want and want
+
+
+def test_pair_cache_holds_every_intersecting_pair_as_boxes_move_appear_and_go():
+    """Across passes where some boxes creep (under the slack), some jump, some appear or
+    leave and once nearly all move, the kept pairs hold every intersecting pair of the
+    current boxes (the all-pairs computation), with the incremental path really taken."""
+    from agent.mapbuilder.matcher.pair_cache import PairCache
+
+    rng = np.random.default_rng(5)
+    n = 300
+    xy = rng.uniform(0, 400, (n, 2))
+    wh = rng.uniform(5, 40, (n, 2))
+    cache = PairCache(slack_m=1.0)
+    present = np.ones(n, dtype=bool)
+    for step in range(14):
+        if step:
+            creep = rng.random(n) < 0.5
+            xy[creep] += rng.uniform(-0.3, 0.3, (int(creep.sum()), 2))
+            jump = rng.random(n) < 0.03
+            xy[jump] += rng.uniform(-20, 20, (int(jump.sum()), 2))
+            present ^= rng.random(n) < 0.02
+        if step == 9:
+            xy += 5.0  # a loop closure moves the whole map: rebuilt
+        ids = np.flatnonzero(present)
+        boxes = np.c_[xy[ids], xy[ids] + wh[ids]]
+        a, b = cache.pairs(ids, boxes)
+        got = set(zip(a.tolist(), b.tolist(), strict=True))
+        assert len(got) == len(a)  # no pair twice
+        ii, jj, _ = _all_pairs(boxes, 1e-9)
+        want = set(zip(ids[ii].tolist(), ids[jj].tolist(), strict=True))
+        assert want <= got and all(u in present.nonzero()[0] for p in got for u in p)
+    assert 1 < cache.rebuilds < 5 and cache.entered < 4 * n
+
+
+def test_gcs_candidates_kept_between_passes_equal_a_fresh_selection():
+    """A selector that keeps its pairs between passes proposes what a fresh one proposes
+    after the footprints moved a little, a lot, or were joined."""
+    rng = np.random.default_rng(2)
+    fps = {}
+    for r in range(3):
+        xy = np.cumsum(rng.normal(0, 3.0, (50, 2)), axis=0)
+        for k, (x, y) in enumerate(xy):
+            w, h = rng.uniform(8, 30, 2)
+            fps[SubmapId(f"r{r}", k)] = Footprint((x, y, x + w, y + h))
+    kept = CandidateSelector()
+    for step in range(6):
+        moved = {}
+        for k, fp in fps.items():
+            d = rng.normal(0, 0.2 if step % 2 else 3.0) if rng.random() < 0.3 else 0.0
+            moved[k] = Footprint(tuple(np.add(fp.box, d).tolist()))
+        fps = moved
+        fresh = CandidateSelector()
+        fresh.last_tried = dict(kept.last_tried)
+        for pair, t in kept.last_tried.items():
+            fresh.mark_tried(tuple(pair), t)
+        want = fresh.gcs_candidates(fps, now=10.0 * step)
+        got = kept.gcs_candidates(fps, now=10.0 * step)
+        assert got == want and got
+        for pair in got[:5]:
+            kept.mark_tried(pair, 10.0 * step)

@@ -115,6 +115,28 @@ def test_copy_is_independent():
     assert h.cost() != g.cost()
 
 
+def test_copy_holds_the_same_graph_and_edits_like_it():
+    """The copy (rows copied as they are, not re-added) has every array, id, kind, kernel and
+    fixed flag of the original, and a removal or a growth acts on it as on the original."""
+    g = _graph()
+    g.add_edge(SubmapId("r1", 1), SubmapId("r2", 0), (1, 0, 0.1), np.eye(3), robust="cauchy",
+               edge_id="rb")
+    g.set_fixed(SubmapId("r2", 0))
+    h = g.copy()
+    for k, v in g.arrays().items():
+        assert np.array_equal(np.asarray(v), np.asarray(h.arrays()[k])), k
+    assert h.keys() == g.keys() and h.edges() != [] and [
+        (e.edge_id, e.kind, e.robust) for e in h.edges()] == [
+        (e.edge_id, e.kind, e.robust) for e in g.edges()]
+    assert all(set(h.edges_of(k)) == set(g.edges_of(k)) for k in g.keys())
+    for graph in (g, h):
+        graph.remove_edge("gps")
+        graph.add_node(SubmapId("r3", 0), (1.0, 2.0, 0.0))
+        graph.add_edge(SubmapId("r2", 0), SubmapId("r3", 0), (0, 1, 0), np.eye(3), edge_id="n")
+    assert h.keys() == g.keys() and h.cost() == g.cost()
+    assert set(h.edge_errors()) == set(g.edge_errors())
+
+
 def test_neighbourhood_carries_ids_priors_kernels_and_fixes_the_boundary():
     g = PoseGraph()
     for k in range(6):

@@ -12,13 +12,14 @@ the selection costs nothing like a match.
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Iterable, Mapping
+from collections.abc import Hashable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.mapbuilder.matcher.spatial import overlapping_pairs
+from agent.mapbuilder.matcher.pair_cache import PairCache
+from agent.mapbuilder.matcher.spatial import _overlap
 from protocol.submap import UNKNOWN, Submap, SubmapId
 
 
@@ -89,14 +90,49 @@ def _pairkey(a: Hashable, b: Hashable) -> frozenset:
 
 
 class CandidateSelector:
-    """Remembers when each pair was last tried; proposes the pairs to try next."""
+    """Remembers when each pair was last tried; proposes the pairs to try next.
+
+    The GCS policy keeps its overlapping pairs between calls (:class:`PairCache`) and works on
+    integer ids it gives each submap on first sight, so a pass over thousands of footprints is
+    array work plus a lookup of what changed."""
 
     def __init__(self, options: CandidateOptions | None = None) -> None:
         self.options = options or CandidateOptions()
         self.last_tried: dict[frozenset, float] = {}
+        self._ids: dict[SubmapId, int] = {}
+        self._keys: list[SubmapId] = []
+        self._robots: dict[str, int] = {}
+        self._robot = np.zeros(0, dtype=np.int64)  # robot number of each id
+        self._seq = np.zeros(0, dtype=np.int64)
+        self._tried: dict[int, float] = {}  # last_tried by pair code (see _code)
+        self._pairs = PairCache()
+
+    def _id(self, key: SubmapId) -> int:
+        n = self._ids.get(key)
+        if n is None:
+            n = self._ids[key] = len(self._keys)
+            self._keys.append(key)
+            r = self._robots.setdefault(key.robot, len(self._robots))
+            if n >= len(self._seq):
+                self._seq = np.concatenate([self._seq, np.zeros(n + 64, dtype=np.int64)])
+                self._robot = np.concatenate([self._robot, np.zeros(n + 64, dtype=np.int64)])
+            self._seq[n], self._robot[n] = key.seq, r
+        return n
+
+    def _ids_of(self, keys: Sequence[SubmapId]) -> NDArray[np.int64]:
+        get = self._ids.get
+        return np.array([n if (n := get(k)) is not None else self._id(k) for k in keys],
+                        dtype=np.int64)
+
+    @staticmethod
+    def _code(a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[np.int64]:
+        """One integer per unordered pair of ids."""
+        return np.minimum(a, b) * (1 << 31) + np.maximum(a, b)
 
     def mark_tried(self, pair: Pair, now: float) -> None:
         self.last_tried[_pairkey(*pair)] = now
+        a, b = self._id(pair[0]), self._id(pair[1])
+        self._tried[int(min(a, b)) * (1 << 31) + int(max(a, b))] = now
 
     def _eligible(self, a: SubmapId, b: SubmapId, joined: set[frozenset]) -> bool:
         if a == b or _pairkey(a, b) in joined:
@@ -124,30 +160,62 @@ class CandidateSelector:
     def gcs_candidates(self, footprints: Mapping[SubmapId, Footprint],
                        joined: Iterable[frozenset] = (), now: float = 0.0) -> list[Pair]:
         """Overlapping, not yet joined pairs: never tried first, then least recently tried."""
-        jset = set(joined)
-        keys = sorted(footprints)
-        if not keys:
-            return []
-        boxes = np.array([footprints[k].box for k in keys])
-        # overlapping pairs from a spatial index, not all pairs (thousands of footprints),
-        # then the eligibility rules and the order as arrays (keys are sorted, so the first of
-        # a pair is the older: the target)
-        ii, jj, ov = overlapping_pairs(boxes, self.options.min_overlap)
-        robot = np.unique([k.robot for k in keys], return_inverse=True)[1]
-        seq = np.array([k.seq for k in keys], dtype=np.int64)
-        ok = ~((robot[ii] == robot[jj])
-               & (np.abs(seq[ii] - seq[jj]) <= self.options.exclude_neighbours))
-        if jset:
-            index = {k: n for n, k in enumerate(keys)}
-            codes = [index[u] * len(keys) + index[v] for u, v in
-                     (sorted(p) for p in jset if len(p) == 2) if u in index and v in index]
-            ok &= ~np.isin(ii * len(keys) + jj, np.array(codes, dtype=np.int64))
-        ii, jj, ov = ii[ok], jj[ok], ov[ok]
-        last = np.array([self.last_tried.get(_pairkey(keys[i], keys[j]), -np.inf)
-                         for i, j in zip(ii.tolist(), jj.tolist(), strict=True)]
-                        if self.last_tried else np.full(len(ii), -np.inf))
+        keys = list(footprints)
+        boxes = np.array([footprints[k].box for k in keys], dtype=np.float64).reshape(-1, 4)
+        pairs = [tuple(p) for p in joined if len(p) == 2]
+        edges = (self._ids_of([p[0] for p in pairs]), self._ids_of([p[1] for p in pairs]))
+        return list(self.gcs_pairs(keys, boxes, now, edges))
+
+    def gcs_pairs(self, keys: Sequence[SubmapId], boxes: NDArray[np.float64], now: float,
+                  edges: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
+                  ) -> Iterator[Pair]:
+        """:meth:`gcs_candidates` for footprints given as ``keys`` and their world boxes
+        ``(n, 4)``, with the joined pairs as two arrays of ids (:meth:`ids_of`), yielded in
+        order as they are consumed (a pass tries a few dozen of thousands)."""
+        if len(keys) == 0:
+            return iter(())
+        ids = self._ids_of(keys)
+        box = np.zeros((len(self._keys), 4))
+        box[ids] = boxes
+        a, b = self._pairs.pairs(ids, boxes)
+        ov = _overlap(box, a, b)
+        ok = ov >= self.options.min_overlap
+        ok &= ~((self._robot[a] == self._robot[b])
+                & (np.abs(self._seq[a] - self._seq[b]) <= self.options.exclude_neighbours))
+        code = self._code(a, b)
+        if edges is not None and len(edges[0]):
+            ok &= ~np.isin(code, self._code(*edges))
+        a, b, ov, code = a[ok], b[ok], ov[ok], code[ok]
+        last = np.full(len(a), -np.inf)
+        if self._tried and len(a):
+            tc = np.fromiter(self._tried.keys(), dtype=np.int64, count=len(self._tried))
+            tt = np.fromiter(self._tried.values(), dtype=np.float64, count=len(self._tried))
+            order = np.argsort(tc)
+            tc, tt = tc[order], tt[order]
+            at = np.minimum(np.searchsorted(tc, code), len(tc) - 1)
+            hit = tc[at] == code
+            last[hit] = tt[at[hit]]
         due = ~(now - last < self.options.retry_after_s)
-        ii, jj, ov, last = ii[due], jj[due], ov[due], last[due]
-        order = np.lexsort((-ov, last))  # never tried first, then least recently; most overlap
-        return [(keys[i], keys[j]) for i, j in zip(ii[order].tolist(), jj[order].tolist(),
-                                                   strict=True)]
+        a, b, ov, last = a[due], b[due], ov[due], last[due]
+        # the older (sorted first) submap of a pair is its target; ties in (last, overlap)
+        # fall to the sorted order of (target, source), as a sorted key list gives
+        robots = sorted(self._robots)
+        robot_rank = np.empty(len(robots), dtype=np.int64)
+        robot_rank[[self._robots[r] for r in robots]] = np.arange(len(robots))
+        rank = np.empty(len(self._keys), dtype=np.int64)
+        rank[np.lexsort((self._seq[: len(self._keys)],
+                         robot_rank[self._robot[: len(self._keys)]]))] = np.arange(len(rank))
+        first = rank[a] < rank[b]
+        t, s = np.where(first, a, b), np.where(first, b, a)
+        order = np.lexsort((rank[s], rank[t], -ov, last))
+        return self._yield(t[order], s[order])
+
+    def ids_of(self, keys: Sequence[SubmapId]) -> NDArray[np.int64]:
+        """The selector's integer id of each key (given on first sight)."""
+        return self._ids_of(keys)
+
+    def _yield(self, t: NDArray[np.int64], s: NDArray[np.int64]) -> Iterator[Pair]:
+        keys = self._keys
+        for k in range(0, len(t), 64):
+            for i, j in zip(t[k:k + 64].tolist(), s[k:k + 64].tolist(), strict=True):
+                yield keys[i], keys[j]

@@ -78,31 +78,39 @@ class MatchingCycle:
         # local known-cell box per submap, with the revision it was computed for
         self._boxes: dict[SubmapId, tuple[int, tuple[float, float, float, float]]] = {}
 
-    def footprints(self, graph, submaps: Mapping[SubmapId, Submap]) -> dict[SubmapId, Footprint]:
-        """World boxes of the placed submaps' known cells at their current poses: the local
-        boxes cached per revision, moved by the poses in one vectorised pass (the same
-        arithmetic as :func:`footprint`, per submap)."""
-        sids, boxes = [], []
+    def footprint_arrays(self, graph, submaps: Mapping[SubmapId, Submap]
+                         ) -> tuple[list[SubmapId], NDArray[np.float64]]:
+        """The placed submaps and the world boxes ``(n, 4)`` of their known cells at their
+        current poses: the local boxes cached per revision, moved by the poses in one
+        vectorised pass (the same arithmetic as :func:`footprint`, per submap)."""
+        index = graph._index
+        sids, rows, boxes = [], [], []
         for sid, sm in submaps.items():
-            if sid not in graph:
+            row = index.get(sid)
+            if row is None:
                 continue
             cached = self._boxes.get(sid)
             if cached is None or cached[0] != sm.revision:
                 cached = (sm.revision, local_known_box(sm))
                 self._boxes[sid] = cached
             sids.append(sid)
+            rows.append(row)
             boxes.append(cached[1])
         if not sids:
-            return {}
-        poses = np.array([graph.pose(sid) for sid in sids], dtype=np.float64)
+            return [], np.zeros((0, 4))
+        poses = graph.arrays()["poses"][np.array(rows, dtype=np.int64)]
         b = np.array(boxes, dtype=np.float64)
         cx = b[:, [0, 2, 0, 2]]  # corners as footprint() orders them
         cy = b[:, [1, 1, 3, 3]]
         c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
         wx = poses[:, 0:1] + c * cx - s * cy
         wy = poses[:, 1:2] + s * cx + c * cy
-        world = np.stack([wx.min(1), wy.min(1), wx.max(1), wy.max(1)], axis=1).tolist()
-        return {sid: Footprint(tuple(w)) for sid, w in zip(sids, world, strict=True)}
+        return sids, np.stack([wx.min(1), wy.min(1), wx.max(1), wy.max(1)], axis=1)
+
+    def footprints(self, graph, submaps: Mapping[SubmapId, Submap]) -> dict[SubmapId, Footprint]:
+        """:meth:`footprint_arrays` as :class:`Footprint` objects by submap."""
+        sids, world = self.footprint_arrays(graph, submaps)
+        return {sid: Footprint(tuple(w)) for sid, w in zip(sids, world.tolist(), strict=True)}
 
     def try_pair(self, graph, submaps: Mapping[SubmapId, Submap], pair: Pair,
                  index: GraphIndex | None = None
@@ -122,15 +130,21 @@ class MatchingCycle:
         """Try candidates until the budget is spent; ``robot`` selects the robot-side policy,
         ``None`` the GCS policy. Accepted constraints are returned, not added to ``graph``."""
         start = time.perf_counter()
-        fps = self.footprints(graph, submaps)
-        joined = joined_pairs(graph)
-        pairs = (self.selector.robot_candidates(robot, fps, joined) if robot is not None
-                 else self.selector.gcs_candidates(fps, joined, now))
+        if robot is not None:
+            pairs = self.selector.robot_candidates(robot, self.footprints(graph, submaps),
+                                                   joined_pairs(graph))
+        else:  # thousands of footprints: arrays, and the pairs kept between passes
+            sids, boxes = self.footprint_arrays(graph, submaps)
+            a = graph.arrays()
+            ids = self.selector.ids_of(graph.keys())
+            pairs = self.selector.gcs_pairs(sids, boxes, now, (ids[a["ei"]], ids[a["ej"]]))
         report = CycleReport()
-        index = index_graph(graph) if pairs else None
+        index = None
         for pair in pairs:
             if time.perf_counter() - start > self.budget_s:
                 break
+            if index is None:
+                index = index_graph(graph)
             self.selector.mark_tried(pair, now)
             result, check = self.try_pair(graph, submaps, pair, index)
             report.tried.append((pair, result, check))

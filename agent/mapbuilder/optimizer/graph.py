@@ -438,16 +438,16 @@ class PoseGraph:
         return sub
 
     def copy(self) -> PoseGraph:
-        """A deep copy (poses, fixed flags, constraints and ids)."""
+        """A deep copy (poses, fixed flags, constraints and ids). The rows were validated when
+        they were added, so they are copied as they are (a matching pass copies thousands)."""
         sub = PoseGraph()
-        sub.add_nodes(list(self._keys), self._poses[: len(self._keys)])
-        sub._fixed[: len(self._keys)] = self._fixed[: len(self._keys)]
-        for table, target in ((self._edges, sub._edges), (self._priors, sub._priors)):
-            rows = target.append(list(table.ids), table.i[: table.n], table.j[: table.n],
-                                 table.z[: table.n], table.info[: table.n], list(table.kinds),
-                                 list(table.kernels))
-            for eid, slot in zip(table.ids, rows, strict=True):
-                sub._slot[eid] = (table is self._priors, slot)
+        sub._keys = list(self._keys)
+        sub._index = dict(self._index)
+        sub._poses = self._poses.copy()
+        sub._fixed = self._fixed.copy()
+        sub._edges = self._edges.copy()
+        sub._priors = self._priors.copy()
+        sub._slot = dict(self._slot)
         sub._adj = [set(s) for s in self._adj]
         sub._next_auto = self._next_auto
         sub.structure_version = next(_VERSIONS)

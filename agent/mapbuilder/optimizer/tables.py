@@ -60,6 +60,15 @@ class _Table:
         self.n += k
         return range(start, self.n)
 
+    def copy(self) -> _Table:
+        """A deep copy (the rows are already validated: nothing is checked again)."""
+        out = _Table.__new__(_Table)
+        out.n = self.n
+        for name in self._COLUMNS:
+            setattr(out, name, getattr(self, name).copy())
+        out.ids, out.kinds, out.kernels = list(self.ids), list(self.kinds), list(self.kernels)
+        return out
+
     def remove(self, slot: int) -> Hashable | None:
         """Remove row ``slot``; return the id of the row moved into it (None if it was last)."""
         last = self.n - 1
