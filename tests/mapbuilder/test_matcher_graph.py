@@ -65,6 +65,64 @@ def test_covariance_propagation_matches_monte_carlo():
     close(inverse(sa), ci)
 
 
+def _numpy_path_prior(index, target, source, max_depth, budget):
+    """The search :func:`path_prior` runs on floats, with NumPy's matrices (the reference)."""
+    best, left = None, [budget]
+
+    def visit(node, z, cov, depth, seen):
+        nonlocal best
+        if left[0] <= 0:
+            return
+        left[0] -= 1
+        if node == source:
+            if best is None or np.linalg.det(cov) < best[0]:
+                best = (np.linalg.det(cov), z, cov)
+            return
+        if depth == max_depth:
+            return
+        for other, ze, ce in index.adjacency[node]:
+            if other not in seen:
+                z2, c2 = compose_with_covariance(z, cov, ze, ce)
+                if best is None or np.linalg.det(c2) < best[0]:
+                    seen.add(other)
+                    visit(other, z2, c2, depth + 1, seen)
+                    seen.discard(other)
+
+    visit(target, np.zeros(3), np.zeros((3, 3)), 0, {target})
+    return best
+
+
+@pytest.mark.parametrize("budget", [40, 5000])
+def test_path_prior_on_floats_equals_the_matrix_search(budget):
+    """On a graph with loops (several paths, the budget cutting some searches short) the
+    written-out search picks the path the matrix one picks, with the same mean and covariance
+    (bar the floor both add)."""
+    from agent.mapbuilder.matcher.prior import PriorOptions, _floored, index_graph
+
+    rng = np.random.default_rng(4)
+    g = PoseGraph()
+    for k in range(30):
+        g.add_node(k, (k * 2.0, rng.normal(0, 3), rng.normal(0, 1)))
+    for k in range(29):
+        g.add_edge(k, k + 1, rng.normal(0, 2, 3), np.diag(rng.uniform(5, 400, 3)))
+    for _ in range(25):
+        i, j = rng.choice(30, 2, replace=False)
+        info = rng.normal(0, 1, (3, 3))
+        g.add_edge(int(i), int(j), rng.normal(0, 2, 3), info @ info.T + np.eye(3))
+    index, opt = index_graph(g), PriorOptions(max_expansions=budget)
+    found = 0
+    for t, s in [(0, 5), (3, 17), (10, 2), (29, 0), (7, 8)]:
+        p = path_prior(g, t, s, opt, index)
+        ref = _numpy_path_prior(index, t, s, opt.max_depth, budget)
+        assert (p is None) == (ref is None)
+        if p is not None:
+            found += 1
+            np.testing.assert_allclose(p.mean, ref[1], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(p.covariance, _floored(ref[2], opt), rtol=1e-9,
+                                       atol=1e-12)
+    assert found >= 3
+
+
 def test_path_prior_composes_the_chain_and_respects_depth():
     g = _chain()
     a, b = SubmapId("r1", 0), SubmapId("r1", 4)

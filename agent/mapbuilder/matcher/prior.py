@@ -13,9 +13,10 @@ then searches its whole window with no preference.
 
 from __future__ import annotations
 
+import math
 import weakref
 from collections.abc import Hashable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -59,6 +60,19 @@ class GraphIndex:
 
     adjacency: dict[Hashable, list]
     anchored: set
+    _flat: dict[Hashable, list] | None = field(default=None, repr=False, compare=False)
+
+    def flat(self) -> dict[Hashable, list]:
+        """The adjacency with plain floats, ``(other, (x, y, theta), (c00, c01, c02, c11,
+        c12, c22))``, for the path search's scalar arithmetic (made once per index)."""
+        if self._flat is None:
+            u = [0, 0, 0, 1, 1, 2]
+            v = [0, 1, 2, 1, 2, 2]
+            self._flat = {
+                k: [(o, tuple(np.asarray(z, dtype=float).tolist()),
+                     tuple(np.asarray(c, dtype=float)[u, v].tolist())) for o, z, c in lst]
+                for k, lst in self.adjacency.items()}
+        return self._flat
 
 
 def index_graph(graph) -> GraphIndex:
@@ -104,43 +118,74 @@ def _adjacency(graph, edges=None) -> dict[Hashable, list]:
     return adj
 
 
+def _compose_cov(a: tuple, ca: tuple, b: tuple, cb: tuple) -> tuple[tuple, tuple]:
+    """:func:`compose_with_covariance` on plain floats (poses ``(x, y, theta)``, symmetric
+    covariances as their upper triangles ``(c00, c01, c02, c11, c12, c22)``): the same
+    first-order propagation, written out, for the path search's thousands of small steps."""
+    ax, ay, at = a
+    bx, by, bt = b
+    c, s = math.cos(at), math.sin(at)
+    t = at + bt
+    z = (ax + c * bx - s * by, ay + s * bx + c * by, math.pi - (math.pi - t) % (2 * math.pi))
+    a00, a01, a02, a11, a12, a22 = ca
+    b00, b01, b02, b11, b12, b22 = cb
+    p, q = -s * bx - c * by, c * bx - s * by
+    cc, ss, cs = c * c, s * s, c * s
+    return z, (a00 + 2 * p * a02 + p * p * a22 + cc * b00 - 2 * cs * b01 + ss * b11,
+               a01 + p * a12 + q * a02 + p * q * a22 + cs * b00 + (cc - ss) * b01 - cs * b11,
+               a02 + p * a22 + c * b02 - s * b12,
+               a11 + 2 * q * a12 + q * q * a22 + ss * b00 + 2 * cs * b01 + cc * b11,
+               a12 + q * a22 + s * b02 + c * b12,
+               a22 + b22)
+
+
+def _det(m: tuple) -> float:
+    m00, m01, m02, m11, m12, m22 = m
+    return (m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02)
+            + m02 * (m01 * m12 - m11 * m02))
+
+
 def path_prior(graph, target: Hashable, source: Hashable, options: PriorOptions | None = None,
                index: GraphIndex | None = None) -> PosePrior | None:
     """The most certain composition of constraints along a path target -> ... -> source of at
-    most ``max_depth`` constraints (``None`` if no such path)."""
+    most ``max_depth`` constraints (``None`` if no such path). A depth-first search bounded by
+    ``max_expansions``, on plain floats (:func:`_compose_cov`)."""
     opt = options or PriorOptions()
-    adj = (index or index_graph(graph)).adjacency
+    adj = (index or index_graph(graph)).flat()
     if target not in adj or source not in adj:
         return None
-    best: tuple[float, NDArray, NDArray] | None = None
-    budget = [opt.max_expansions]
+    best: tuple[float, tuple, tuple] | None = None
+    budget = opt.max_expansions
+    max_depth = opt.max_depth
 
     def visit(node, z, cov, depth, seen):
-        nonlocal best
-        if budget[0] <= 0:
+        nonlocal best, budget
+        if budget <= 0:
             return
-        budget[0] -= 1
+        budget -= 1
         if node == source:
-            det = float(np.linalg.det(cov))
+            det = _det(cov)
             if best is None or det < best[0]:
                 best = (det, z, cov)
             return
-        if depth == opt.max_depth:
+        if depth == max_depth:
             return
         for other, ze, ce in adj[node]:
             if other in seen:
                 continue
-            z2, c2 = compose_with_covariance(z, cov, ze, ce)
-            if best is not None and np.linalg.det(c2) >= best[0]:
+            z2, c2 = _compose_cov(z, cov, ze, ce)
+            if best is not None and _det(c2) >= best[0]:
                 continue  # covariance only grows along a path
             seen.add(other)
             visit(other, z2, c2, depth + 1, seen)
             seen.discard(other)
 
-    visit(target, np.zeros(3), np.zeros((3, 3)), 0, {target})
+    visit(target, (0.0, 0.0, 0.0), (0.0,) * 6, 0, {target})
     if best is None:
         return None
-    return PosePrior(best[1], _floored(best[2], opt), source="path")
+    c00, c01, c02, c11, c12, c22 = best[2]
+    cov = np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]])
+    return PosePrior(np.array(best[1]), _floored(cov, opt), source="path")
 
 
 def _floored(cov: NDArray, opt: PriorOptions) -> NDArray:
