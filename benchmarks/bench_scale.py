@@ -7,10 +7,10 @@ its transport replaced by a sink (nothing leaves the process): every recorded en
 the agent's live receive path (decode, store, fleet graph), and every second of robot time the
 agent's own cycle runs (``MapbuilderCycle.step``: optimise, lockdowns, emitted through the
 agent's persist-publish-apply path). Every ``--match-every`` cycles one matching pass runs on a
-snapshot with the agent's own budget; every ``--build-every`` cycles the agent's map is rebuilt
-(incremental, the agent's builder and tile cache); at each checkpoint (every ``--checkpoint``
-submaps) a full rebuild (tile cache dropped), the RSS and the store's size are taken. The
-recording (``benchmarks/scale_fleet.py``) is cached under ``runs/scale/``.
+snapshot with the agent's own budget (counted in CPU time); every ``--build-every`` cycles the
+agent's map is rebuilt (incremental, the agent's builder and tile cache); at each checkpoint
+(every ``--checkpoint`` submaps) a full rebuild (tile cache dropped), the RSS and the store's
+size are taken. The recording (``benchmarks/scale_fleet.py``) is cached under ``runs/scale/``.
 
 Figures are reported against submap count (a table, ``runs/scale/scale.png``) with the growth
 per 1000 submaps fitted over the checkpoints (least squares, computed).
@@ -162,6 +162,9 @@ def run(argv: list[str]) -> dict[str, Any]:
     tmp = Path(tempfile.mkdtemp(prefix="bench-scale-"))
     store = tmp / "gcs.sqlite"
     agent = gcs_agent(store, rec["fleet"])
+    # the passes' budget in CPU time of the process, as every figure here: counted in the wall
+    # time of a shared machine, other people's load would eat it (and with it the searches)
+    agent.cycle._matching_cycle().clock = time.process_time
     rss_start, load_start = rss_mb(), os.getloadavg()
     records = scale_fleet.read(path)
     pending = next(records, None)
@@ -339,7 +342,8 @@ def markdown(r: dict[str, Any]) -> str:
           "incremental ms, dark, and full ms / 10, light; RSS MB; x = submaps).",
           f"RSS at start (agent built, nothing fed) {r['gcs_rss_mb_start']:.0f} MB. "
           "Matches per cycle = searches tried per second of matcher time x its duty share (the "
-          "searches a 1 Hz cycle at 1x clock gets), computed. See docs/agent.md "
+          "searches a 1 Hz cycle at 1x clock gets), computed; each pass's budget is counted in "
+          "CPU time of the process. See docs/agent.md "
           "(\"Scale\") for the design these figures measure."]
     missed = [k for k, ok in checks if not ok]
     if missed:

@@ -7,7 +7,7 @@ constraints for the runtime to publish and add to the graph. It never touches th
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,16 +64,19 @@ class MatchingCycle:
                  validator: MatchValidator | None = None,
                  selector: CandidateSelector | None = None,
                  prior_options: PriorOptions | None = None, budget_s: float = 0.5,
-                 joins: JoinGate | None = None) -> None:
+                 joins: JoinGate | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
         """``joins``: when given, a match that would join two pieces of the graph not yet
         joined by relative constraints needs the extra evidence of :mod:`.joins` (the agent
-        runtime passes one; None keeps plain validation)."""
+        runtime passes one; None keeps plain validation). ``clock``: what ``budget_s`` is
+        counted in (wall seconds; a benchmark on a shared machine may pass CPU time)."""
         self.matcher = matcher or SubmapMatcher()
         self.joins = joins
         self.validator = validator or MatchValidator()
         self.selector = selector or CandidateSelector()
         self.prior_options = prior_options or PriorOptions()
         self.budget_s = budget_s
+        self.clock = clock
         self.rejections = RejectionCounts()
         # local known-cell box per submap, with the revision it was computed for
         self._boxes: dict[SubmapId, tuple[int, tuple[float, float, float, float]]] = {}
@@ -129,7 +132,7 @@ class MatchingCycle:
             now: float = 0.0) -> CycleReport:
         """Try candidates until the budget is spent; ``robot`` selects the robot-side policy,
         ``None`` the GCS policy. Accepted constraints are returned, not added to ``graph``."""
-        start = time.perf_counter()
+        start, budget_start = time.perf_counter(), self.clock()
         if robot is not None:
             pairs = self.selector.robot_candidates(robot, self.footprints(graph, submaps),
                                                    joined_pairs(graph))
@@ -141,7 +144,7 @@ class MatchingCycle:
         report = CycleReport()
         index = None
         for pair in pairs:
-            if time.perf_counter() - start > self.budget_s:
+            if self.clock() - budget_start > self.budget_s:
                 break
             if index is None:
                 index = index_graph(graph)

@@ -96,10 +96,17 @@ def index_graph(graph) -> GraphIndex:
     ci = j @ cov @ j.transpose(0, 2, 1)
     zi = inverse(z) if len(ei) else z
     adj: dict[Hashable, list] = {k: [] for k in keys}
-    for k, (u, v) in enumerate(zip(ei, ej, strict=True)):
-        adj[keys[u]].append((keys[v], z[k], cov[k]))
-        adj[keys[v]].append((keys[u], zi[k], ci[k]))
-    return GraphIndex(adj, anchored)
+    flat: dict[Hashable, list] = {k: [] for k in keys}
+    up = (slice(None), [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
+    zl, zil = map(tuple, z.tolist()), map(tuple, zi.tolist())
+    cl, cil = map(tuple, cov[up].tolist()), map(tuple, ci[up].tolist())
+    for k, (u, v, zk, zik, ck, cik) in enumerate(zip(ei, ej, zl, zil, cl, cil, strict=True)):
+        ku, kv = keys[u], keys[v]
+        adj[ku].append((kv, z[k], cov[k]))
+        adj[kv].append((ku, zi[k], ci[k]))
+        flat[ku].append((kv, zk, ck))
+        flat[kv].append((ku, zik, cik))
+    return GraphIndex(adj, anchored, flat)
 
 
 def _adjacency(graph, edges=None) -> dict[Hashable, list]:
