@@ -51,3 +51,25 @@ def test_footprints_equal_the_per_submap_ones():
     fps = MatchingCycle().footprints(g, submaps)
     assert fps == {sid: footprint(local_known_box(sm), g.pose(sid))
                    for sid, sm in submaps.items() if sid in g}
+
+
+def test_index_grown_from_the_last_one_equals_a_fresh_index():
+    """An index updated from the previous pass's (new nodes, new constraints, new priors)
+    equals one built afresh; a graph that is not a growth of the indexed one (a constraint
+    removed, or different measurements under the same ids) is indexed afresh."""
+    g = _graph()
+    prev = index_graph(g)
+    g.add_node(("r", 30), (1.0, 2.0, 0.3))
+    g.add_edge(("r", 20), ("r", 30), (0.5, 0.1, 0.2), np.diag([50.0, 60.0, 70.0]))
+    g.add_edge(("r", 2), ("r", 30), (0.1, 0.1, 0.0), np.eye(3))
+    g.add_prior(("r", 30), np.zeros(3), np.eye(3))
+    snap = g.copy()  # the matcher indexes a fresh copy each pass
+    grown = index_graph(snap, prev)
+    assert grown._edge_ids is not None and _same(grown, index_graph(snap))
+    assert grown.flat() == index_graph(snap).flat()
+    other = _graph()
+    other.remove_edge(other.edge_ids()[0])
+    assert _same(index_graph(other, index_graph(snap)), index_graph(other))
+    changed = _graph()
+    changed._edges.z[0] += 1.0  # same ids and nodes, another measurement
+    assert _same(index_graph(changed, index_graph(_graph())), index_graph(changed))

@@ -106,6 +106,7 @@ class CandidateSelector:
         self._seq = np.zeros(0, dtype=np.int64)
         self._tried: dict[int, float] = {}  # last_tried by pair code (see _code)
         self._pairs = PairCache()
+        self._recent: list[tuple[list, NDArray[np.int64]]] = []  # the last two _ids_of calls
 
     def _id(self, key: SubmapId) -> int:
         n = self._ids.get(key)
@@ -120,9 +121,21 @@ class CandidateSelector:
         return n
 
     def _ids_of(self, keys: Sequence[SubmapId]) -> NDArray[np.int64]:
+        """Ids of ``keys``; a list that extends one asked about before (the graph's nodes,
+        the submap table: both only grow) costs a comparison and the new keys' lookups."""
+        keys = list(keys)
         get = self._ids.get
-        return np.array([n if (n := get(k)) is not None else self._id(k) for k in keys],
-                        dtype=np.int64)
+        for known, ids in self._recent:
+            n0 = len(known)
+            if len(keys) >= n0 and keys[:n0] == known:
+                new = [n if (n := get(k)) is not None else self._id(k) for k in keys[n0:]]
+                out = np.concatenate([ids, np.array(new, dtype=np.int64)])
+                break
+        else:
+            out = np.array([n if (n := get(k)) is not None else self._id(k) for k in keys],
+                           dtype=np.int64)
+        self._recent = [(keys, out), *self._recent[:1]]
+        return out
 
     @staticmethod
     def _code(a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -180,8 +193,9 @@ class CandidateSelector:
         a, b = self._pairs.pairs(ids, boxes)
         ov = _overlap(box, a, b)
         ok = ov >= self.options.min_overlap
-        ok &= ~((self._robot[a] == self._robot[b])
-                & (np.abs(self._seq[a] - self._seq[b]) <= self.options.exclude_neighbours))
+        a, b, ov = a[ok], b[ok], ov[ok]
+        ok = ~((self._robot[a] == self._robot[b])
+               & (np.abs(self._seq[a] - self._seq[b]) <= self.options.exclude_neighbours))
         code = self._code(a, b)
         if edges is not None and len(edges[0]):
             ok &= ~np.isin(code, self._code(*edges))

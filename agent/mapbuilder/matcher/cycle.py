@@ -77,6 +77,7 @@ class MatchingCycle:
         self.prior_options = prior_options or PriorOptions()
         self.budget_s = budget_s
         self.clock = clock
+        self._index: GraphIndex | None = None
         self.rejections = RejectionCounts()
         # local known-cell box per submap, with the revision it was computed for
         self._boxes: dict[SubmapId, tuple[int, tuple[float, float, float, float]]] = {}
@@ -146,8 +147,8 @@ class MatchingCycle:
         for pair in pairs:
             if self.clock() - budget_start > self.budget_s:
                 break
-            if index is None:
-                index = index_graph(graph)
+            if index is None:  # the last pass's index, grown by what is new
+                index = self._index = index_graph(graph, self._index)
             self.selector.mark_tried(pair, now)
             result, check = self.try_pair(graph, submaps, pair, index)
             report.tried.append((pair, result, check))

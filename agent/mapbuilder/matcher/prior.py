@@ -61,6 +61,10 @@ class GraphIndex:
     adjacency: dict[Hashable, list]
     anchored: set
     _flat: dict[Hashable, list] | None = field(default=None, repr=False, compare=False)
+    _edge_ids: list | None = field(default=None, repr=False, compare=False)
+    _keys: list | None = field(default=None, repr=False, compare=False)
+    _rows: dict | None = field(default=None, repr=False, compare=False)
+    """What was indexed (for ``index_graph``'s incremental update): edge ids, nodes, rows."""
 
     def flat(self) -> dict[Hashable, list]:
         """The adjacency with plain floats, ``(other, (x, y, theta), (c00, c01, c02, c11,
@@ -75,14 +79,28 @@ class GraphIndex:
         return self._flat
 
 
-def index_graph(graph) -> GraphIndex:
+def index_graph(graph, previous: GraphIndex | None = None) -> GraphIndex:
     """The index of ``graph``, from its edge arrays in one vectorised pass (thousands of
-    constraints every matching cycle); the same values as :func:`_adjacency` per edge."""
+    constraints every matching cycle); the same values as :func:`_adjacency` per edge.
+
+    ``previous``: the index of an earlier state of the same graph (the last matching pass's
+    snapshot). When the graph only grew since (its nodes and relative constraints start with
+    the ones indexed then), only the new constraints are indexed, into ``previous``'s lists,
+    which then belong to the new index (do not use ``previous`` again)."""
     a = graph.arrays()
     keys = graph.keys()
-    anchored = {keys[i] for i in set(a["pi"].tolist())}
-    ei, ej = a["ei"].tolist(), a["ej"].tolist()
-    z, info = np.array(a["ez"], dtype=np.float64), np.array(a["einfo"], dtype=np.float64)
+    anchored = {keys[i] for i in np.unique(a["pi"]).tolist()}
+    ids = graph.edge_ids()
+    m0 = n0 = 0
+    if previous is not None and previous._edge_ids is not None and previous._flat is not None:
+        m0, n0 = len(previous._edge_ids), len(previous._keys)
+        if not (m0 <= len(ids) and n0 <= len(keys) and ids[:m0] == previous._edge_ids
+                and keys[:n0] == previous._keys
+                and all(np.array_equal(a[k][:m0], v) for k, v in previous._rows.items())):
+            m0 = n0 = 0
+    ei, ej = a["ei"][m0:].tolist(), a["ej"][m0:].tolist()
+    z = np.array(a["ez"][m0:], dtype=np.float64)
+    info = np.array(a["einfo"][m0:], dtype=np.float64)
     try:
         cov = np.linalg.inv(info) if len(ei) else info
     except np.linalg.LinAlgError:  # a singular information: the per-edge path skips it
@@ -95,8 +113,13 @@ def index_graph(graph) -> GraphIndex:
     j[:, 2, 2] = -1.0
     ci = j @ cov @ j.transpose(0, 2, 1)
     zi = inverse(z) if len(ei) else z
-    adj: dict[Hashable, list] = {k: [] for k in keys}
-    flat: dict[Hashable, list] = {k: [] for k in keys}
+    if m0 or n0:
+        adj, flat = previous.adjacency, previous._flat
+        for k in keys[n0:]:
+            adj[k], flat[k] = [], []
+    else:
+        adj = {k: [] for k in keys}
+        flat = {k: [] for k in keys}
     up = (slice(None), [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
     zl, zil = map(tuple, z.tolist()), map(tuple, zi.tolist())
     cl, cil = map(tuple, cov[up].tolist()), map(tuple, ci[up].tolist())
@@ -106,7 +129,8 @@ def index_graph(graph) -> GraphIndex:
         adj[kv].append((ku, zi[k], ci[k]))
         flat[ku].append((kv, zk, ck))
         flat[kv].append((ku, zik, cik))
-    return GraphIndex(adj, anchored, flat)
+    rows = {k: a[k].copy() for k in ("ei", "ej", "ez", "einfo")}
+    return GraphIndex(adj, anchored, flat, ids, keys, rows)
 
 
 def _adjacency(graph, edges=None) -> dict[Hashable, list]:

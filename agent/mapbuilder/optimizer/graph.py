@@ -323,6 +323,10 @@ class PoseGraph:
         """Every relative constraint, then every prior."""
         return [self.edge(e) for e in self._edges.ids + self._priors.ids]
 
+    def edge_ids(self) -> list[Hashable]:
+        """Ids of the relative constraints in table order (the order of ``arrays()``)."""
+        return list(self._edges.ids)
+
     def edges_of(self, key: Key) -> list[Hashable]:
         """Ids of every constraint (relative or prior) touching ``key``."""
         return list(self._adj[self._idx(key, "edges_of")])
