@@ -295,3 +295,57 @@ def test_bad_initial_guess_still_reaches_gtsams_minimum(seed):
     expected = fg.error(_gtsam_lm(fg, values))
     assert res.converged
     assert res.cost_after <= expected * (1 + 1e-6)
+
+
+def test_natural_and_minimum_degree_patterns_give_the_same_step():
+    """The optimiser's patterns leave the free nodes in their natural order (qdldl orders the
+    matrix itself): the Gauss-Newton step per node equals the one of a minimum-degree pattern."""
+    from agent.mapbuilder.optimizer.spa import _Objective
+    from agent.mapbuilder.optimizer.system import build_pattern, factorize_spd
+
+    g, _ = _noisy_loop_graph(seed=5, n=80, loops=30)
+    g.set_fixed(0)
+    a = g.arrays()
+    x = np.ascontiguousarray(a["poses"].T)
+    steps = []
+    for order in (True, False):
+        pat = build_pattern(a, g.structure_version, order=order)
+        lin = _Objective(a, pat.e_act, pat.p_act).linearize(pat, x)
+        step = factorize_spd(pat, lin.hessian).solve(-lin.g).reshape(-1, 3)
+        free = np.flatnonzero(pat.pos >= 0)
+        per_node = np.zeros((len(g), 3))
+        per_node[free] = step[pat.pos[free]]
+        steps.append(per_node)
+    assert not np.array_equal(*(build_pattern(a, 0, order=o).pos for o in (True, False)))
+    np.testing.assert_allclose(steps[0], steps[1], rtol=1e-8, atol=1e-10)
+    assert np.abs(steps[0]).max() > 1e-3
+
+
+def test_incremental_solves_reach_the_fresh_solve_of_the_same_graph():
+    """Growth step by step with one optimiser (its pattern, order and held-edge chunks reused,
+    local re-solves between) ends where a fresh optimiser ends on the same graph built from
+    the same first guesses and solved once."""
+    g, _ = _noisy_loop_graph(seed=9, n=60, loops=20)
+    g.set_fixed(0)
+    ref = g.copy()
+    opt = SpaOptimizer()
+    opt.optimize(g)
+    rng = np.random.default_rng(3)
+    for step in range(12):
+        new, last = 2000 + step, g.keys()[-1]
+        z = np.array([1.0, 0.0, 0.05])
+        other = int(rng.integers(0, 55))
+        guess = compose(g.pose(last), z + rng.normal(0, 0.05, 3))
+        zo = relative(g.pose(other), guess) + rng.normal(0, 0.05, 3)
+        for graph in (g, ref):
+            graph.add_node(new, guess)
+            graph.add_edge(last, new, z, ODO)
+            graph.add_edge(other, new, zo, LOOP)
+        if step % 3 == 2:
+            opt.optimize(g)
+        else:
+            opt.optimize_local(g, [last, new, other], depth=3)
+    opt.optimize(g)
+    assert SpaOptimizer().optimize(ref).converged
+    np.testing.assert_allclose(g.pose_array(), ref.pose_array(), atol=1e-5)
+    assert g.cost() == pytest.approx(ref.cost(), rel=1e-6)

@@ -188,7 +188,8 @@ class SpaOptimizer:
             if self._cache[1].version == graph.structure_version:
                 return self._cache[1], self._cache[2]
             previous = self._cache[1]
-        pat = build_pattern(arrays, graph.structure_version, previous)
+        # natural order: factorize_spd's qdldl orders the system itself (AMD)
+        pat = build_pattern(arrays, graph.structure_version, previous, order=False)
         obj = _Objective(arrays, pat.e_act, pat.p_act)
         if pat.grown and previous is not None and len(self._const) < 16:
             # Held nodes kept their status: old constant edges stay constant; add the new ones

@@ -168,12 +168,16 @@ def _reuse_order(prev: SystemPattern | None, held: NDArray, m: int) -> NDArray |
 
 
 def build_pattern(
-    arrays: dict[str, NDArray], version: int, previous: SystemPattern | None = None
+    arrays: dict[str, NDArray], version: int, previous: SystemPattern | None = None,
+    order: bool = True,
 ) -> SystemPattern:
     """Compute the pattern, ordering and assembly maps for the graph's current structure.
 
     ``previous`` (the pattern of the same graph before its latest change) lets a graph that
-    only grew keep its fill-reducing order; see ``_reuse_order``.
+    only grew keep its fill-reducing order; see ``_reuse_order``. ``order=False`` leaves the
+    free nodes in their natural order: for systems only ever solved by ``factorize_spd``,
+    whose qdldl orders the matrix itself (AMD), the minimum-degree pass would be paid for
+    nothing (the covariances' SuperLU factor, with no ordering of its own, needs it).
     """
     n = len(arrays["poses"])
     ei, ej, pi = arrays["ei"], arrays["ej"], arrays["pi"]
@@ -192,12 +196,12 @@ def build_pattern(
     natural = np.full(n, -1, dtype=np.int64)
     natural[free_nodes] = np.arange(nf)
     both = fi & fj
-    rank = _reuse_order(previous, held, len(ei))
+    rank = _reuse_order(previous, held, len(ei)) if order else np.arange(nf)
     if rank is None:
         rank = fill_reducing_order(nf, natural[ei[both]], natural[ej[both]])
         order_base = (n, len(ei))
     else:
-        order_base = previous.order_base
+        order_base = previous.order_base if order and previous is not None else (n, len(ei))
     pos = np.full(n, -1, dtype=np.int64)
     pos[free_nodes] = rank
 
