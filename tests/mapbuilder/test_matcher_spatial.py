@@ -64,14 +64,20 @@ def _reference_gcs_candidates(sel: CandidateSelector, footprints, joined, now):
     return [(t, s) for _, _, t, s in out]
 
 
-def test_gcs_candidates_equal_the_per_pair_selection():
-    rng = np.random.default_rng(11)
+def _walks(rng, robots: int, n: int) -> dict:
+    """Footprints of ``robots`` random walks of ``n`` submaps each (8-30 m boxes)."""
     fps = {}
-    for r in range(4):
-        xy = np.cumsum(rng.normal(0, 3.0, (40, 2)), axis=0)
+    for r in range(robots):
+        xy = np.cumsum(rng.normal(0, 3.0, (n, 2)), axis=0)
         for k, (x, y) in enumerate(xy):
             w, h = rng.uniform(8, 30, 2)
             fps[SubmapId(f"r{r}", k)] = Footprint((x, y, x + w, y + h))
+    return fps
+
+
+def test_gcs_candidates_equal_the_per_pair_selection():
+    rng = np.random.default_rng(11)
+    fps = _walks(rng, 4, 40)
     keys = sorted(fps)
     joined = {frozenset((keys[k], keys[k + 1])) for k in range(0, len(keys) - 1, 3)}
     sel = CandidateSelector()
@@ -118,12 +124,8 @@ def test_gcs_candidates_kept_between_passes_equal_a_fresh_selection():
     """A selector that keeps its pairs between passes proposes what a fresh one proposes
     after the footprints moved a little, a lot, or were joined."""
     rng = np.random.default_rng(2)
-    fps = {}
-    for r in range(3):
-        xy = np.cumsum(rng.normal(0, 3.0, (50, 2)), axis=0)
-        for k, (x, y) in enumerate(xy):
-            w, h = rng.uniform(8, 30, 2)
-            fps[SubmapId(f"r{r}", k)] = Footprint((x, y, x + w, y + h))
+    fps = _walks(rng, 3, 50)
+    keys = sorted(fps)
     kept = CandidateSelector()
     for step in range(6):
         moved = {}
@@ -135,8 +137,10 @@ def test_gcs_candidates_kept_between_passes_equal_a_fresh_selection():
         fresh.last_tried = dict(kept.last_tried)
         for pair, t in kept.last_tried.items():
             fresh.mark_tried(tuple(pair), t)
-        want = fresh.gcs_candidates(fps, now=10.0 * step)
-        got = kept.gcs_candidates(fps, now=10.0 * step)
+        # pairs the kept selection proposed are joined meanwhile (a match was accepted)
+        joined = {frozenset(p) for p in kept.gcs_candidates(fps, now=-1e9)[:3 * step]}
+        want = fresh.gcs_candidates(fps, joined, now=10.0 * step)
+        got = kept.gcs_candidates(fps, joined, now=10.0 * step)
         assert got == want and got
         for pair in got[:5]:
             kept.mark_tried(pair, 10.0 * step)
