@@ -125,7 +125,6 @@ def test_gcs_candidates_kept_between_passes_equal_a_fresh_selection():
     after the footprints moved a little, a lot, or were joined."""
     rng = np.random.default_rng(2)
     fps = _walks(rng, 3, 50)
-    keys = sorted(fps)
     kept = CandidateSelector()
     for step in range(6):
         moved = {}
