@@ -99,7 +99,8 @@ def _as_prior(prior: PosePrior | ArrayLike | None) -> PosePrior:
 
 
 class SubmapMatcher:
-    """Matches submap pairs; holds a small cache of target likelihoods (reused across sources)."""
+    """Matches submap pairs; holds a small cache of target likelihoods (reused across sources):
+    at most ``cache_size`` entries, a target's grids and the distance map they come from."""
 
     def __init__(self, options: MatcherOptions | None = None, cache_size: int = 64) -> None:
         self.options = options or MatcherOptions()
@@ -117,7 +118,7 @@ class SubmapMatcher:
             grid = build_likelihood(target, sigma_m, self.options.occupied_threshold,
                                     self._cache[dkey])
             self._cache[key] = grid
-            if len(self._cache) > self._cache_size:
+            while len(self._cache) > self._cache_size:  # a new target adds two entries
                 self._cache.popitem(last=False)
         else:
             self._cache.move_to_end(key)
