@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.mapbuilder.builder import depth_cost, reference
+from agent.mapbuilder.builder.batches import entry_submaps, tile_batches
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.options import BuilderOptions
 from agent.mapbuilder.builder.packing import (
@@ -103,7 +104,8 @@ class MapBuilder:
 
                 self._kernels = GpuKernels(ctx)
         sink = self._kernels.sink if self._kernels is not None else HostSink()
-        self._store = PackedSubmaps(sink, store_limit)
+        self._store = PackedSubmaps(sink, store_limit,
+                                    int(self.options.resident_limit_mb * 2**20))
         self._frame: _Frame | None = None
         self._region: Region | None = None
         """The region of the frame :meth:`invalidate` dropped (where a window stays)."""
@@ -185,6 +187,7 @@ class MapBuilder:
                                              cells if smallest else int(cells * 0.7),
                                              previous=previous, follow_newest=newest,
                                              facts=facts)
+        cells = self._facts[1].h * self._facts[1].w
         if reach.all():
             table = full_table
         else:
@@ -193,12 +196,18 @@ class MapBuilder:
             subs = [subs[i] for i in inside]
             versions = [versions[i] for i in inside]
             pose_arr = pose_arr[inside]
+            cells = cells[inside]
             if drawn is not None:
                 drawn = (drawn[0][inside], drawn[1][inside])
             table = full_table.subset(inside)
             # ages count from the newest submap taking part, as for any render of these
             table.age = depth_cost.age_costs(self._facts[1].stamps[inside], opts)
-        offsets = self._store.sync(subs, versions)
+        if window is not None and 2 * int(cells.sum()) > self._store.limit_bytes:
+            raise ValueError(f"MapBuilder: the {len(subs)} submaps this render needs take "
+                             f"{2 * int(cells.sum()) / 2**20:.1f} MiB of grids, over the "
+                             f"{self._store.limit_bytes / 2**20:.1f} MiB of store_limit_mb; "
+                             "render a smaller window")
+        self._store.note(subs, versions)
         known, floors = self._store.derived(subs, _block_facts)
         table.floor = floors * self._wc
 
@@ -243,11 +252,7 @@ class MapBuilder:
             busy = _select(lists, ~empty)
             stats.tiles_fused = int(busy.tiles.size)
             if busy.tiles.size:
-                if self._kernels is not None:
-                    r_t, b_t = self._kernels.fuse(busy, table, offsets, self._wc)
-                    stats.gpu_bytes = self._kernels.gpu_bytes
-                else:
-                    r_t, b_t = reference.fuse(busy, table, self._store.sink, offsets, self._wc)
+                r_t, b_t = self._fuse(busy, table, region, subs, versions, cells, stats)
                 _put_tiles(r_map, region, busy.tiles, r_t)
                 _put_tiles(b_map, region, busy.tiles, b_t)
             if occ_before is not None:
@@ -265,6 +270,39 @@ class MapBuilder:
                          submaps=len(subs))
 
     # ------------------------------------------------------------------ helpers
+    def _fuse(self, lists: TileLists, table: SubmapTable, region: Region, subs: list[Submap],
+              versions: list[tuple], cells: NDArray[np.int64], stats: RenderStats
+              ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+        """R and B of the listed tiles, fused in batches whose grids fit the resident store
+        (``resident_limit_mb``; one batch when they all do), each uploading what it lacks."""
+        cost = 2 * (-(-cells // 4) * 4)  # the dense store's bytes (the block pools take less)
+        parts = tile_batches(lists, region, cost, self._store.resident_bytes)
+        stats.extra["batches"] = len(parts)
+        if len(parts) == 1:
+            return self._fuse_part(lists, table, subs, versions, stats)
+        m = lists.tiles.size
+        r_t = np.empty((m, TILE, TILE), dtype=np.uint8)
+        b_t = np.empty((m, TILE, TILE), dtype=np.uint8)
+        for part in parts:
+            r_t[part], b_t[part] = self._fuse_part(_select(lists, part), table, subs, versions,
+                                                   stats)
+        return r_t, b_t
+
+    def _fuse_part(self, lists: TileLists, table: SubmapTable, subs: list[Submap],
+                   versions: list[tuple], stats: RenderStats
+                   ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+        """One batch: the grids its lists name made resident, then the kernel."""
+        named = np.zeros(len(subs), dtype=bool)
+        named[entry_submaps(lists)[0]] = True
+        used = np.flatnonzero(named)
+        offsets = np.zeros(len(subs), dtype=np.int64)  # unnamed submaps are never read
+        offsets[used] = self._store.sync([subs[i] for i in used], [versions[i] for i in used])
+        if self._kernels is not None:
+            out = self._kernels.fuse(lists, table, offsets, self._wc)
+            stats.gpu_bytes = max(stats.gpu_bytes, self._kernels.gpu_bytes)
+            return out
+        return reference.fuse(lists, table, self._store.sink, offsets, self._wc)
+
     def _blur(self, region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
               dirty: NDArray[np.bool_], stats: RenderStats) -> None:
         """Recompute G on the tiles within one tile of a redrawn one; tiles with no occupied
@@ -430,8 +468,8 @@ def _as_drawn(frame: _Frame, ids: list[SubmapId], versions: list[tuple]
     return same, old
 
 
-def _select(lists: TileLists, keep: NDArray[np.bool_]) -> TileLists:
-    """The lists of the tiles marked in ``keep`` (entries are shared, not copied)."""
+def _select(lists: TileLists, keep: NDArray[np.bool_] | NDArray[np.int64]) -> TileLists:
+    """The lists of the tiles marked in (or indexed by) ``keep`` (entries are shared)."""
     return TileLists(tiles=lists.tiles[keep], start=lists.start[keep], count=lists.count[keep],
                      sub=lists.sub, lb=lists.lb, bu=lists.bu, bv=lists.bv)
 

@@ -38,11 +38,19 @@ class BuilderOptions:
     the fleet's recent activity (``window.choose_region``), unless an explicit window is asked
     for (which must fit)."""
     store_limit_mb: float = 480.0
-    """What the resident submaps may take: on the GPU their grids, 2 bytes per cell (one
-    texture, also bounded by the device's largest), so about 2000 typical submaps of 120 000
-    cells; in the NumPy path each of its pools (seen 16 x 16 blocks of R, of B). The store
-    holds what the render needs plus a quarter, not the limit. A render that needs more must
-    use a smaller window."""
+    """What the grids of one render's submaps may take, 2 bytes per cell (about 2000 typical
+    submaps of 120 000 cells): the automatic window shrinks until they fit, an asked-for
+    window over it is refused. It bounds a render's work (a full render uploads them, in
+    batches), and is the store's hard bound: the store holds ``resident_limit_mb``, more only
+    for a single tile whose lists need more (in the NumPy path: each of its pools of seen
+    16 x 16 blocks of R, of B; on the GPU: one texture, also bounded by the device's
+    largest)."""
+    resident_limit_mb: float = 48.0
+    """What the submap store holds resident (on the GPU their grids, 2 bytes per cell): the
+    grids a render's tiles read, up to this; a render reading more draws its tiles in
+    batches that each fit, uploading each batch's grids (``batches.tile_batches``). So the
+    builder's memory is a working set, not the map's grids (``store_limit_mb`` bounds those of
+    one render: the window)."""
     chunk_tiles: int = 8
     """The full-map region is snapped outward to multiples of this many tiles, so that a map
     growing by a few cells keeps its region (and its cached tiles)."""
@@ -59,6 +67,7 @@ class BuilderOptions:
             "turn_threshold_rad": self.turn_threshold_rad >= 0,
             "memory_limit_mb": self.memory_limit_mb > 0,
             "store_limit_mb": 0 < self.store_limit_mb <= 4096,
+            "resident_limit_mb": 0 < self.resident_limit_mb <= 4096,
             "chunk_tiles": self.chunk_tiles >= 1,
         }
         for name, ok in checks.items():

@@ -1,10 +1,12 @@
 """Submaps resident in pools (host arrays or GPU textures), rewritten only where they changed.
 
-The paper keeps every submap resident as a texture; here a *sink* holds them so that a render
-uploads nothing that has not changed. :class:`PackedSubmaps` decides what is stale, appends new
-submaps and new revisions, and compacts (rebuilds from the submaps of the current render only)
-when a pool is full; that rebuild also keeps a sliding window's memory bounded: only the
-submaps it needs are packed. Each sink chooses its own layout:
+The paper keeps every submap resident as a texture; here a *sink* holds the ones a render
+draws, so that a render uploads nothing that has not changed. :class:`PackedSubmaps` decides
+what is stale, appends new submaps and new revisions, and compacts (rebuilds from the submaps
+asked for only) when a pool is full. Its pools are bounded (``resident_bytes``): a render
+whose tiles read more grids than that draws them in batches that each fit
+(:mod:`.batches`), so the store holds a working set, not the map. Each sink chooses its own
+layout:
 
 - :class:`HostSink` (the NumPy reference) cuts each submap into 16 x 16 blocks and stores only
   the blocks that hold anything (about half of a laser submap's bounding box is unseen):
@@ -103,7 +105,16 @@ class HostSink:
 
 @dataclass(slots=True)
 class _Slot:
+    """Where a resident submap's cells are, and which grid they are."""
+
     offset: int
+    version: tuple
+
+
+@dataclass(slots=True)
+class _Facts:
+    """What the tile lists need of a submap (resident or not), from its grid."""
+
     version: tuple
     known: NDArray[np.int32]
     """:func:`seen_table` of the submap's grid."""
@@ -170,22 +181,57 @@ def blocks_of(sm: Submap) -> Packed:
     return Packed(r=rb[r_keep], b=bb[b_keep], r_local=r_local, b_local=b_local)
 
 
-class PackedSubmaps:
-    """Keeps a sink's pools equal to the submaps asked for, rewriting only what changed."""
+def _pow2(n: int) -> int:
+    return 1 << max(int(n) - 1, 1).bit_length()
 
-    def __init__(self, sink: Sink, limit_bytes: int) -> None:
+
+class PackedSubmaps:
+    """Keeps a sink's pools holding the submaps asked for, rewriting only what changed, and
+    the per-submap facts (seen blocks, least uncertainty) of the submaps noted.
+
+    ``limit_bytes`` is the hard bound of a pool (a render needing more is refused);
+    ``resident_bytes`` (default: the same) is what the pools are sized within: a rebuild
+    sizes them to a power of two at least a quarter above the submaps asked for, at most that
+    (or what the submaps asked for need, when more): so the sink's allocations, and the memory
+    a GPU allocator keeps of the freed ones, stay within about twice that bound."""
+
+    def __init__(self, sink: Sink, limit_bytes: int, resident_bytes: int | None = None) -> None:
         self.sink = sink
         self.limit_bytes = int(limit_bytes)
         self.limits = sink.limits(self.limit_bytes)
+        self.resident_bytes = self.limit_bytes if resident_bytes is None \
+            else min(int(resident_bytes), self.limit_bytes)
+        self.soft = sink.limits(self.resident_bytes)
         n = len(self.limits)
         self.cap = (0,) * n
         self.used = [0] * n
         self.slots: dict[SubmapId, _Slot] = {}
+        self.facts: dict[SubmapId, _Facts] = {}
         self.bytes_written = 0
         self.generation = 0
-        """Counts changes of ``slots``, so that tables derived from them can be cached."""
+        """Counts changes of ``facts``, so that tables derived from them can be cached."""
         self._tables: tuple | None = None
         self._last: tuple[list[SubmapId], list[tuple], int, NDArray[np.int64]] | None = None
+        self._synced = 0
+        """Counts changes of ``slots`` (for ``sync``'s shortcut)."""
+
+    def note(self, submaps: list[Submap], versions: list[tuple], keep_only: bool = True
+             ) -> None:
+        """Compute the facts of ``submaps`` whose grid is new; ``keep_only``: forget the
+        facts of every other submap (they are bounded by the submaps of one render)."""
+        facts = self.facts
+        for sm, v in zip(submaps, versions, strict=True):
+            f = facts.get(sm.id)
+            if f is None or f.version != v:
+                occ = sm.occupancy
+                facts[sm.id] = _Facts(version=v, known=seen_table(occ),
+                                      min_uncertainty=least_uncertainty(occ))
+                self.generation += 1
+        if keep_only and len(facts) > len(submaps):
+            wanted = {sm.id for sm in submaps}
+            for k in [k for k in facts if k not in wanted]:
+                del facts[k]
+            self.generation += 1
 
     def sync(self, submaps: list[Submap], versions: list[tuple] | None = None
              ) -> NDArray[np.int64]:
@@ -196,9 +242,10 @@ class PackedSubmaps:
         as the last call's, nothing can be stale and the offsets are returned at once."""
         ids = [sm.id for sm in submaps]
         if versions is not None and self._last is not None and self._last[0] == ids \
-                and self._last[1] == versions and self._last[2] == self.generation:
+                and self._last[1] == versions and self._last[2] == self._synced:
             return self._last[3]
         vers = versions if versions is not None else [submap_version(sm) for sm in submaps]
+        self.note(submaps, vers, keep_only=False)
         slots = self.slots
         stale = [sm for sm, v in zip(submaps, vers, strict=True)
                  if (slot := slots.get(sm.id)) is None or slot.version != v]
@@ -212,7 +259,7 @@ class PackedSubmaps:
                     self._put(sm, p)
         offsets = np.array([slots[k].offset for k in ids], dtype=np.int64)
         if versions is not None:
-            self._last = (ids, list(versions), self.generation, offsets)
+            self._last = (ids, list(versions), self._synced, offsets)
         return offsets
 
     def _pack(self, sm: Submap) -> Packed | None:
@@ -231,34 +278,34 @@ class PackedSubmaps:
                                  f"take {n * unit / 2**20:.1f} MiB of a submap pool, over the "
                                  f"{lim * unit / 2**20:.1f} MiB the store may use "
                                  f"(store_limit_mb); render a smaller window")
-        self.cap = tuple(min(lim, int(n * 1.25) + 64)
-                         for n, lim in zip(need, self.limits, strict=True))
-        self.sink.allocate(self.cap)
-        old = dict(self.slots)
+        # powers of two within the resident bound: few reallocations, and the sizes a GPU
+        # allocator has to place stay few (its blocks keep what they once held resident)
+        cap = tuple(min(lim, max(soft, n), _pow2(int(n * 1.25) + 64))
+                    for n, lim, soft in zip(need, self.limits, self.soft, strict=True))
+        if cap != self.cap:
+            self.cap = cap
+            self.sink.allocate(cap)
         self.slots.clear()
         self.used = [0] * len(self.limits)
         for sm, p in zip(submaps, packed, strict=True):
-            self._put(sm, p, old.get(sm.id))
+            self._put(sm, p)
 
-    def _put(self, sm: Submap, p: Packed | None, old: _Slot | None = None) -> None:
-        """Write ``sm``'s cells at the end of the pools; ``old``: its slot before a rebuild,
-        whose tables are reused when its grid is the same (a rebuild moves every submap)."""
+    def _put(self, sm: Submap, p: Packed | None) -> None:
+        """Write ``sm``'s cells at the end of the pools."""
         size = self.sink.sizes(sm, p)
         offset = self.sink.write(tuple(self.used), sm, p)
         self.bytes_written += sum(n * u for n, u in zip(size, self.sink.unit_bytes, strict=True))
-        version = submap_version(sm)
-        if old is not None and old.version == version:
-            known, min_unc = old.known, old.min_uncertainty
-        else:
-            known = seen_table(sm.occupancy)
-            min_unc = least_uncertainty(sm.occupancy)
-        self.slots[sm.id] = _Slot(offset=offset, version=version, known=known,
-                                  min_uncertainty=min_unc)
+        self.slots[sm.id] = _Slot(offset=offset, version=submap_version(sm))
         self.used = [u + n for u, n in zip(self.used, size, strict=True)]
-        self.generation += 1
+        self._synced += 1
+
+    @property
+    def held_bytes(self) -> int:
+        """Bytes of the pools allocated now (what the store holds, in use or not)."""
+        return sum(c * u for c, u in zip(self.cap, self.sink.unit_bytes, strict=True))
 
     def derived(self, submaps: list[Submap], make):  # noqa: ANN001, ANN201
-        """``make(self, submaps)``, reused while the same submaps are asked for and no slot
+        """``make(self, submaps)``, reused while the same submaps are asked for and no fact
         changed (poses move every render, grids rarely: this keeps per-submap table
         building off the incremental path)."""
         key = (make, self.generation, tuple(sm.id for sm in submaps))
@@ -268,7 +315,7 @@ class PackedSubmaps:
 
 
 def min_uncertainties(store: PackedSubmaps, submaps: list[Submap]) -> NDArray[np.int64]:
-    return np.array([store.slots[sm.id].min_uncertainty for sm in submaps], dtype=np.int64)
+    return np.array([store.facts[sm.id].min_uncertainty for sm in submaps], dtype=np.int64)
 
 
 def known_block_tables(store: PackedSubmaps, submaps: list[Submap]
@@ -276,7 +323,7 @@ def known_block_tables(store: PackedSubmaps, submaps: list[Submap]
     """The submaps' seen-block summed-area tables (:func:`seen_table`, blocks of KNOWN_BLOCK
     cells), flattened: ``(flat, base, pitch)`` so that table ``i`` entry ``[r, c]`` is
     ``flat[base[i] + r * pitch[i] + c]``."""
-    tables = [store.slots[sm.id].known for sm in submaps]
+    tables = [store.facts[sm.id].known for sm in submaps]
     sizes = np.array([t.size for t in tables], dtype=np.int64)
     base = np.cumsum(sizes) - sizes
     pitch = np.array([t.shape[1] for t in tables], dtype=np.int64)

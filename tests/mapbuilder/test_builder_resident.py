@@ -1,0 +1,72 @@
+"""The builder's submap store holds a bounded working set: a render whose tiles read more
+grids than ``resident_limit_mb`` draws them in batches, and the map is the same as with the
+whole map resident (docs/builder.md, "Windows and memory")."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.mapbuilder.builder import BuilderOptions, MapBuilder
+from agent.mapbuilder.builder.batches import morton
+from tests.support.synthetic_maps import make_submaps, make_world
+
+
+@pytest.fixture(scope="module")
+def fleet():
+    world = make_world(240.0, 240.0, seed=3)
+    return make_submaps(world, 60, robots=6, seed=3)
+
+
+def _pools_held(builder: MapBuilder) -> list[int]:
+    """Bytes of each bounded pool of the builder's store (the index pairs apart)."""
+    store = builder._store  # noqa: SLF001
+    return [c * u for c, u, lim in zip(store.cap, store.sink.unit_bytes, store.soft,
+                                      strict=True) if lim < 1 << 40]
+
+
+def _same(a, b) -> None:
+    for c in "rgb":
+        np.testing.assert_array_equal(a.channel(c), b.channel(c), err_msg=c)
+
+
+def _check(use_gpu: bool, submaps, poses) -> None:
+    ids = sorted(submaps)
+    cells = sum(sm.shape[0] * sm.shape[1] for sm in submaps.values())
+    limit_mb = 2 * cells / 3 / 2**20  # a third of the grids the map reads
+    small = MapBuilder(BuilderOptions(resident_limit_mb=limit_mb), use_gpu=use_gpu)
+    whole = MapBuilder(use_gpu=use_gpu)
+    bound = limit_mb * 2**20
+    # the fleet's submaps arrive a few at a time: every incremental frame equals the one of a
+    # builder holding every grid, and the store never holds more than its bound
+    for n in range(10, len(ids) + 1, 10):
+        have = {k: submaps[k] for k in ids[:n]}
+        _same(small.render(have, poses), whole.render(have, poses))
+        assert max(_pools_held(small)) <= bound
+    # a full render (frame dropped) is drawn in batches, and equals the whole-store one
+    small.invalidate()
+    whole.invalidate()
+    _same(small.render(submaps, poses), whole.render(submaps, poses))
+    assert small.stats.extra["batches"] > 2
+    assert whole.stats.extra["batches"] == 1
+    assert max(_pools_held(small)) <= bound
+    # and a loop closure moving half the map redraws through the bounded store as well
+    moved = {k: p + (np.array([0.3, -0.2, 0.01]) if i % 2 else 0) for i, (k, p) in
+             enumerate(sorted(poses.items()))}
+    _same(small.render(submaps, moved), whole.render(submaps, moved))
+    assert max(_pools_held(small)) <= bound
+
+
+def test_bounded_store_numpy(fleet):
+    _check(False, *fleet)
+
+
+@pytest.mark.gpu
+def test_bounded_store_shader(gpu, fleet):
+    _check(True, *fleet)
+
+
+def test_morton_keys_interleave_bits():
+    x = np.array([0, 1, 0, 1, 2, 3, 65535])
+    y = np.array([0, 0, 1, 1, 0, 3, 65535])
+    assert morton(x, y).tolist() == [0, 1, 2, 3, 4, 15, 2**32 - 1]
