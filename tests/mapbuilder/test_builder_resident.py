@@ -70,3 +70,33 @@ def test_morton_keys_interleave_bits():
     x = np.array([0, 1, 0, 1, 2, 3, 65535])
     y = np.array([0, 0, 1, 1, 0, 3, 65535])
     assert morton(x, y).tolist() == [0, 1, 2, 3, 4, 15, 2**32 - 1]
+
+
+def test_a_new_submap_uploads_only_its_own_grid(fleet):
+    # the store keeps what it drew: the next render writes the new grid into free room (or
+    # the room of the least recently drawn), not the working set again
+    submaps, poses = fleet
+    ids = sorted(submaps)
+    b = MapBuilder(BuilderOptions(use_gpu=False))
+    b.render({k: submaps[k] for k in ids[:-1]}, poses)
+    store = b._store  # noqa: SLF001
+    written, rebuilds = store.bytes_written, store.rebuilds
+    b.render(submaps, poses)
+    assert store.rebuilds == rebuilds
+    new = store.slots[ids[-1]]
+    assert store.bytes_written - written == sum(
+        n * u for n, u in zip(new.size, store.sink.unit_bytes, strict=True))
+
+
+def test_free_ranges_take_first_fit_and_merge():
+    from agent.mapbuilder.builder.ranges import FreeRanges
+
+    f = FreeRanges(100)
+    a, b, c = f.take(30), f.take(30), f.take(30)
+    assert (a, b, c, f.take(20)) == (0, 30, 60, None)
+    f.give(b, 30)
+    assert f.take(40) is None and f.take(10) == 30
+    f.give(30, 10)
+    f.give(a, 30)
+    f.give(c, 30)  # all merged back with the tail
+    assert (f.starts, f.lengths) == ([0], [100])

@@ -22,12 +22,14 @@ seen, the least uncertainty) are computed here, from the grid.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.mapbuilder.builder.ranges import FreeRanges
 from protocol.submap import UNKNOWN, Submap, SubmapId
 
 BLOCK = 16
@@ -109,6 +111,9 @@ class _Slot:
 
     offset: int
     version: tuple
+    at: tuple[int, ...]
+    """First unit of each pool it takes."""
+    size: tuple[int, ...]
 
 
 @dataclass(slots=True)
@@ -185,15 +190,21 @@ def _pow2(n: int) -> int:
     return 1 << max(int(n) - 1, 1).bit_length()
 
 
-class PackedSubmaps:
-    """Keeps a sink's pools holding the submaps asked for, rewriting only what changed, and
-    the per-submap facts (seen blocks, least uncertainty) of the submaps noted.
+SMALL_BYTES = 8 * 2**20
+"""A store whose submaps need less than this grows in powers of two; past it the store is
+allocated at its resident bound at once and kept: every size a GPU allocator places in its
+blocks stays resident once written, so few sizes, and none given back."""
 
-    ``limit_bytes`` is the hard bound of a pool (a render needing more is refused);
-    ``resident_bytes`` (default: the same) is what the pools are sized within: a rebuild
-    sizes them to a power of two at least a quarter above the submaps asked for, at most that
-    (or what the submaps asked for need, when more): so the sink's allocations, and the memory
-    a GPU allocator keeps of the freed ones, stay within about twice that bound."""
+
+class PackedSubmaps:
+    """Keeps the submaps asked for resident in a sink's pools, uploading only those new to it,
+    and the per-submap facts (seen blocks, least uncertainty) of the submaps noted.
+
+    The pools hold ``resident_bytes`` (default ``limit_bytes``) of grids: a grid that finds
+    no free range evicts the submaps least recently asked for (never one asked for in the same
+    call) and takes their room; only when no room can be made that way (fragmented, or the
+    call asks for more) are the pools rebuilt from the submaps asked for. ``limit_bytes`` is
+    the hard bound: one call asking for more is refused."""
 
     def __init__(self, sink: Sink, limit_bytes: int, resident_bytes: int | None = None) -> None:
         self.sink = sink
@@ -202,12 +213,15 @@ class PackedSubmaps:
         self.resident_bytes = self.limit_bytes if resident_bytes is None \
             else min(int(resident_bytes), self.limit_bytes)
         self.soft = sink.limits(self.resident_bytes)
+        self._small = sink.limits(SMALL_BYTES)
         n = len(self.limits)
         self.cap = (0,) * n
-        self.used = [0] * n
-        self.slots: dict[SubmapId, _Slot] = {}
+        self.free = [FreeRanges(0) for _ in range(n)]
+        self.slots: OrderedDict[SubmapId, _Slot] = OrderedDict()
+        """Resident submaps, least recently asked for first."""
         self.facts: dict[SubmapId, _Facts] = {}
         self.bytes_written = 0
+        self.rebuilds = 0
         self.generation = 0
         """Counts changes of ``facts``, so that tables derived from them can be cached."""
         self._tables: tuple | None = None
@@ -247,20 +261,50 @@ class PackedSubmaps:
         vers = versions if versions is not None else [submap_version(sm) for sm in submaps]
         self.note(submaps, vers, keep_only=False)
         slots = self.slots
-        stale = [sm for sm, v in zip(submaps, vers, strict=True)
-                 if (slot := slots.get(sm.id)) is None or slot.version != v]
+        stale = []
+        for sm, v in zip(submaps, vers, strict=True):
+            slot = slots.get(sm.id)
+            if slot is not None and slot.version == v:
+                slots.move_to_end(sm.id)
+            else:
+                if slot is not None:
+                    self._evict(sm.id)
+                stale.append(sm)
         if stale:
             packed = [self._pack(sm) for sm in stale]
-            need = self._need(stale, packed)
-            if any(u + n > c for u, n, c in zip(self.used, need, self.cap, strict=True)):
-                self._rebuild(submaps, dict(zip([s.id for s in stale], packed, strict=True)))
-            else:
-                for sm, p in zip(stale, packed, strict=True):
-                    self._put(sm, p)
+            asked = set(ids)
+            for i, (sm, p) in enumerate(zip(stale, packed, strict=True)):
+                at = self._room(self.sink.sizes(sm, p), asked)
+                if at is None:
+                    self._rebuild(submaps, dict(zip([s.id for s in stale[i:]], packed[i:],
+                                                    strict=True)))
+                    break
+                self._put(sm, p, at)
         offsets = np.array([slots[k].offset for k in ids], dtype=np.int64)
         if versions is not None:
             self._last = (ids, list(versions), self._synced, offsets)
         return offsets
+
+    def _room(self, size: tuple[int, ...], keep: set[SubmapId]) -> tuple[int, ...] | None:
+        """Units to write a grid of ``size`` at, evicting the least recently asked for
+        submaps outside ``keep`` until every pool has a range for it (None: it cannot)."""
+        while True:
+            at = [f.take(n) for f, n in zip(self.free, size, strict=True)]
+            if all(a is not None for a in at):
+                return tuple(at)  # type: ignore[arg-type]
+            for f, a, n in zip(self.free, at, size, strict=True):
+                if a is not None:
+                    f.give(a, n)
+            victim = next((k for k in self.slots if k not in keep), None)
+            if victim is None:
+                return None
+            self._evict(victim)
+
+    def _evict(self, key: SubmapId) -> None:
+        slot = self.slots.pop(key)
+        for f, a, n in zip(self.free, slot.at, slot.size, strict=True):
+            f.give(a, n)
+        self._synced += 1
 
     def _pack(self, sm: Submap) -> Packed | None:
         return blocks_of(sm) if self.sink.needs_blocks else None
@@ -268,6 +312,17 @@ class PackedSubmaps:
     def _need(self, submaps: list[Submap], packed: list[Packed | None]) -> list[int]:
         sizes = [self.sink.sizes(sm, p) for sm, p in zip(submaps, packed, strict=True)]
         return [sum(s[i] for s in sizes) for i in range(len(self.limits))]
+
+    def _caps(self, need: list[int]) -> tuple[int, ...]:
+        """Pool sizes for ``need`` units: powers of two while small, then the resident bound
+        (or the need, when more), never less than now."""
+        out = []
+        for n, lim, soft, small, now in zip(need, self.limits, self.soft, self._small,
+                                            self.cap, strict=True):
+            bound = max(soft, n)
+            want = _pow2(int(n * 1.25) + 64)
+            out.append(min(lim, max(min(want if want <= small else bound, bound), now)))
+        return tuple(out)
 
     def _rebuild(self, submaps: list[Submap], fresh: dict[SubmapId, Packed | None]) -> None:
         packed = [fresh[sm.id] if sm.id in fresh else self._pack(sm) for sm in submaps]
@@ -278,25 +333,23 @@ class PackedSubmaps:
                                  f"take {n * unit / 2**20:.1f} MiB of a submap pool, over the "
                                  f"{lim * unit / 2**20:.1f} MiB the store may use "
                                  f"(store_limit_mb); render a smaller window")
-        # powers of two within the resident bound: few reallocations, and the sizes a GPU
-        # allocator has to place stay few (its blocks keep what they once held resident)
-        cap = tuple(min(lim, max(soft, n), _pow2(int(n * 1.25) + 64))
-                    for n, lim, soft in zip(need, self.limits, self.soft, strict=True))
+        cap = self._caps(need)
         if cap != self.cap:
             self.cap = cap
             self.sink.allocate(cap)
+        self.rebuilds += 1
         self.slots.clear()
-        self.used = [0] * len(self.limits)
+        self.free = [FreeRanges(c) for c in cap]
         for sm, p in zip(submaps, packed, strict=True):
-            self._put(sm, p)
+            at = tuple(f.take(n) for f, n in zip(self.free, self.sink.sizes(sm, p), strict=True))
+            self._put(sm, p, at)  # type: ignore[arg-type]
 
-    def _put(self, sm: Submap, p: Packed | None) -> None:
-        """Write ``sm``'s cells at the end of the pools."""
+    def _put(self, sm: Submap, p: Packed | None, at: tuple[int, ...]) -> None:
+        """Write ``sm``'s cells at units ``at`` (taken from the free ranges)."""
         size = self.sink.sizes(sm, p)
-        offset = self.sink.write(tuple(self.used), sm, p)
+        offset = self.sink.write(at, sm, p)
         self.bytes_written += sum(n * u for n, u in zip(size, self.sink.unit_bytes, strict=True))
-        self.slots[sm.id] = _Slot(offset=offset, version=submap_version(sm))
-        self.used = [u + n for u, n in zip(self.used, size, strict=True)]
+        self.slots[sm.id] = _Slot(offset=offset, version=submap_version(sm), at=at, size=size)
         self._synced += 1
 
     @property
