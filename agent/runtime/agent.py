@@ -449,6 +449,8 @@ class Agent:
                 from agent.mapbuilder.builder import BuilderOptions, MapBuilder
 
                 self._builder = MapBuilder(BuilderOptions(), datum=tuple(self.cfg.fleet.datum))
+            # dropped first: the builder redraws its frame in place when no one holds it
+            self._map_cache = None
             self._map_cache = (version, render_map(self.graph, self._builder))
             if self.web is not None:
                 self.web.map_rebuilt(self._map_cache[1])

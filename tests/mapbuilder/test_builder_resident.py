@@ -100,3 +100,21 @@ def test_free_ranges_take_first_fit_and_merge():
     f.give(a, 30)
     f.give(c, 30)  # all merged back with the tail
     assert (f.starts, f.lengths) == ([0], [100])
+
+
+def test_a_held_map_never_changes_and_a_dropped_one_is_redrawn_in_place(fleet):
+    submaps, poses = fleet
+    b = MapBuilder(BuilderOptions(use_gpu=False))
+    held = b.render(submaps, poses)
+    before = held.r.copy()
+    with pytest.raises(ValueError):
+        held.r[0, 0] = 1  # handed out read-only: the frame's own raster
+    moved = {k: p + np.array([0.3, 0.0, 0.0]) for k, p in poses.items()}
+    b.render(submaps, moved)
+    np.testing.assert_array_equal(held.r, before)  # held: the render drew into a copy
+    frame_r = b._frame.r  # noqa: SLF001
+    del held
+    raster_id = id(frame_r)
+    del frame_r
+    b.render(submaps, poses)  # nothing holds the last map: redrawn in place, no copy
+    assert id(b._frame.r) == raster_id  # noqa: SLF001

@@ -11,6 +11,7 @@ frame always equals a full render at those "drawn" poses.
 from __future__ import annotations
 
 import logging
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -228,7 +229,7 @@ class MapBuilder:
             new = self._entries(table, region, np.flatnonzero(changed), known)
             dirty[new[1]] = True  # new footprints
             e = [np.concatenate([a, b]) for a, b in zip(e, new, strict=True)]
-            r_map, g_map, b_map = frame.r, frame.g, frame.b
+            r_map, g_map, b_map = _writable(frame)
         else:
             dirty = np.ones(region.n_tiles, dtype=bool)
             full_lists = tile_lists(table, region, None, None, known)
@@ -265,7 +266,9 @@ class MapBuilder:
                              drawn_poses=pose_arr.copy(), drawn_versions=versions,
                              e_sub=e[0], e_tile=e[1], e_lbd=e[2], e_bu=e[3], e_bv=e[4])
         self.stats = stats
-        return GlobalMap(r=r_map.copy(), g=g_map.copy(), b=b_map.copy(), origin=region.origin,
+        for raster in (r_map, g_map, b_map):  # handed out as they are: read-only
+            raster.setflags(write=False)
+        return GlobalMap(r=r_map, g=g_map, b=b_map, origin=region.origin,
                          resolution=region.resolution, datum=self.datum, windowed=windowed,
                          submaps=len(subs))
 
@@ -466,6 +469,25 @@ def _as_drawn(frame: _Frame, ids: list[SubmapId], versions: list[tuple]
     old = np.full((len(ids), 3), np.nan)
     old[same] = frame.drawn_poses[at[same]]
     return same, old
+
+
+def _writable(frame: _Frame) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint8]]:
+    """The frame's rasters to redraw in place, or copies of those something still holds.
+
+    A render hands its frame's rasters out read-only (no copy); the next one writes into them
+    only when nothing refers to them any more (the map it returned was dropped: any view of
+    them holds its base, which ``sys.getrefcount`` counts), so a map someone keeps never
+    changes under them, and an agent that drops its last map before rendering holds one
+    raster of each channel, not two."""
+    out = []
+    for name in ("r", "g", "b"):
+        raster = getattr(frame, name)
+        if sys.getrefcount(raster) > 3:  # the frame's slot, ``raster`` and the argument
+            raster = raster.copy()
+        else:
+            raster.setflags(write=True)
+        out.append(raster)
+    return out[0], out[1], out[2]
 
 
 def _select(lists: TileLists, keep: NDArray[np.bool_] | NDArray[np.int64]) -> TileLists:
