@@ -64,7 +64,7 @@ def _write_rows(ctx: GpuContext, texture: Any, at: int, texels: NDArray, bits: i
             size = (count, 1, 1)
         chunk = np.ascontiguousarray(texels[done:done + count])
         ctx.device.queue.write_texture(
-            {"texture": texture, "mip_level": 0, "origin": (col, row, 0)}, chunk.tobytes(),
+            {"texture": texture, "mip_level": 0, "origin": (col, row, 0)}, chunk,
             {"offset": 0, "bytes_per_row": size[0] * per, "rows_per_image": size[1]}, size)
         done += count
 
@@ -97,7 +97,8 @@ class GpuSink:
         return (min(limit_bytes // 2, self.width * self.max_rows * CELLS_PER_TEXEL),)
 
     def sizes(self, sm: Submap, p: Packed | None) -> tuple[int, ...]:
-        return (-(-sm.occupancy.size // CELLS_PER_TEXEL) * CELLS_PER_TEXEL,)
+        h, w = sm.shape  # not its cells: a submap held compressed would decode
+        return (-(-(h * w) // CELLS_PER_TEXEL) * CELLS_PER_TEXEL,)
 
     def allocate(self, caps: tuple[int, ...]) -> None:
         import wgpu
@@ -110,9 +111,11 @@ class GpuSink:
 
     def write(self, at: tuple[int, ...], sm: Submap, p: Packed | None) -> int:
         n = self.sizes(sm, p)[0]
-        rb = np.zeros(n, dtype=np.uint16)
-        rb[:sm.occupancy.size] = sm.occupancy.reshape(-1) | \
-            (sm.vertical.reshape(-1).astype(np.uint16) << 8)
+        rb = np.empty(n, dtype=np.uint16)
+        cells = rb[:sm.shape[0] * sm.shape[1]]
+        rb[cells.size:] = 0
+        np.left_shift(sm.vertical.reshape(-1), 8, out=cells, dtype=np.uint16)
+        np.bitwise_or(cells, sm.occupancy.reshape(-1), out=cells)
         _write_rows(self.ctx, self.texture, at[0] // CELLS_PER_TEXEL,
                     rb.view(np.uint8).reshape(-1, 2 * CELLS_PER_TEXEL), self.bits)
         return at[0]

@@ -272,6 +272,11 @@ class PackedSubmaps:
                 stale.append(sm)
         if stale:
             packed = [self._pack(sm) for sm in stale]
+            if any(2 * n > c for n, c in zip(self._need(stale, packed), self.cap, strict=True)):
+                # most of the store changes (a batch of a full render): one compacted upload
+                # of what is asked for, not evictions that fragment it, then a rebuild anyway
+                self._rebuild(submaps, dict(zip([s.id for s in stale], packed, strict=True)))
+                stale, packed = [], []
             asked = set(ids)
             for i, (sm, p) in enumerate(zip(stale, packed, strict=True)):
                 at = self._room(self.sink.sizes(sm, p), asked)
