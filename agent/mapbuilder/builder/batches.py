@@ -11,10 +11,17 @@ grows for it, up to ``store_limit_mb``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.mapbuilder.builder.tiles import Region, TileLists
+from agent.mapbuilder.builder.packing import PackedSubmaps
+from agent.mapbuilder.builder.tiles import TILE, Region, TileLists
+from protocol.submap import Submap
+
+Kernel = Callable[[TileLists, NDArray[np.int64]], tuple[NDArray[np.uint8], NDArray[np.uint8]]]
+"""Fuses the listed tiles given every submap's offset in the store (R, B per tile)."""
 
 
 def morton(x: NDArray[np.int64], y: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -67,3 +74,33 @@ def tile_batches(lists: TileLists, region: Region, cost: NDArray[np.int64], budg
         out.append(perm[a:b])
         a = b
     return out
+
+
+def fuse_in_batches(lists: TileLists, region: Region, store: PackedSubmaps, subs: list[Submap],
+                    versions: list[tuple], cells: NDArray[np.int64], kernel: Kernel
+                    ) -> tuple[NDArray[np.uint8], NDArray[np.uint8], int]:
+    """R and B of the listed tiles and the number of batches: each batch's named grids made
+    resident in ``store`` (``cells`` per submap; the dense store's 2 bytes a cell are the
+    cost, which the block pools never exceed), then ``kernel`` on its tiles."""
+    cost = 2 * (-(-cells // 4) * 4)
+    parts = tile_batches(lists, region, cost, store.resident_bytes)
+
+    def one(part: TileLists) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+        named = np.zeros(len(subs), dtype=bool)
+        named[entry_submaps(part)[0]] = True
+        used = np.flatnonzero(named)
+        offsets = np.zeros(len(subs), dtype=np.int64)  # unnamed submaps are never read
+        offsets[used] = store.sync([subs[i] for i in used], [versions[i] for i in used])
+        return kernel(part, offsets)
+
+    if len(parts) == 1:
+        return (*one(lists), 1)
+    m = lists.tiles.size
+    r_t = np.empty((m, TILE, TILE), dtype=np.uint8)
+    b_t = np.empty((m, TILE, TILE), dtype=np.uint8)
+    for idx in parts:
+        part = TileLists(tiles=lists.tiles[idx], start=lists.start[idx],
+                         count=lists.count[idx], sub=lists.sub, lb=lists.lb, bu=lists.bu,
+                         bv=lists.bv)
+        r_t[idx], b_t[idx] = one(part)
+    return r_t, b_t, len(parts)

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.mapbuilder.builder import depth_cost, reference
-from agent.mapbuilder.builder.batches import entry_submaps, tile_batches
+from agent.mapbuilder.builder.batches import fuse_in_batches
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.options import BuilderOptions
 from agent.mapbuilder.builder.packing import (
@@ -276,35 +276,18 @@ class MapBuilder:
     def _fuse(self, lists: TileLists, table: SubmapTable, region: Region, subs: list[Submap],
               versions: list[tuple], cells: NDArray[np.int64], stats: RenderStats
               ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-        """R and B of the listed tiles, fused in batches whose grids fit the resident store
-        (``resident_limit_mb``; one batch when they all do), each uploading what it lacks."""
-        cost = 2 * (-(-cells // 4) * 4)  # the dense store's bytes (the block pools take less)
-        parts = tile_batches(lists, region, cost, self._store.resident_bytes)
-        stats.extra["batches"] = len(parts)
-        if len(parts) == 1:
-            return self._fuse_part(lists, table, subs, versions, stats)
-        m = lists.tiles.size
-        r_t = np.empty((m, TILE, TILE), dtype=np.uint8)
-        b_t = np.empty((m, TILE, TILE), dtype=np.uint8)
-        for part in parts:
-            r_t[part], b_t[part] = self._fuse_part(_select(lists, part), table, subs, versions,
-                                                   stats)
-        return r_t, b_t
-
-    def _fuse_part(self, lists: TileLists, table: SubmapTable, subs: list[Submap],
-                   versions: list[tuple], stats: RenderStats
+        """R and B of the listed tiles, in batches that fit the resident store."""
+        def kernel(part: TileLists, offsets: NDArray[np.int64]
                    ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-        """One batch: the grids its lists name made resident, then the kernel."""
-        named = np.zeros(len(subs), dtype=bool)
-        named[entry_submaps(lists)[0]] = True
-        used = np.flatnonzero(named)
-        offsets = np.zeros(len(subs), dtype=np.int64)  # unnamed submaps are never read
-        offsets[used] = self._store.sync([subs[i] for i in used], [versions[i] for i in used])
-        if self._kernels is not None:
-            out = self._kernels.fuse(lists, table, offsets, self._wc)
-            stats.gpu_bytes = max(stats.gpu_bytes, self._kernels.gpu_bytes)
-            return out
-        return reference.fuse(lists, table, self._store.sink, offsets, self._wc)
+            if self._kernels is not None:
+                out = self._kernels.fuse(part, table, offsets, self._wc)
+                stats.gpu_bytes = max(stats.gpu_bytes, self._kernels.gpu_bytes)
+                return out
+            return reference.fuse(part, table, self._store.sink, offsets, self._wc)
+
+        r_t, b_t, stats.extra["batches"] = fuse_in_batches(
+            lists, region, self._store, subs, versions, cells, kernel)
+        return r_t, b_t
 
     def _blur(self, region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
               dirty: NDArray[np.bool_], stats: RenderStats) -> None:
@@ -490,8 +473,8 @@ def _writable(frame: _Frame) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDAr
     return out[0], out[1], out[2]
 
 
-def _select(lists: TileLists, keep: NDArray[np.bool_] | NDArray[np.int64]) -> TileLists:
-    """The lists of the tiles marked in (or indexed by) ``keep`` (entries are shared)."""
+def _select(lists: TileLists, keep: NDArray[np.bool_]) -> TileLists:
+    """The lists of the tiles marked in ``keep`` (entries are shared, not copied)."""
     return TileLists(tiles=lists.tiles[keep], start=lists.start[keep], count=lists.count[keep],
                      sub=lists.sub, lb=lists.lb, bu=lists.bu, bv=lists.bv)
 
