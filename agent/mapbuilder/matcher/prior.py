@@ -13,12 +13,15 @@ then searches its whole window with no preference.
 
 from __future__ import annotations
 
-from collections import deque
+import math
+import weakref
 from collections.abc import Hashable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.sparse.csgraph import connected_components
 
 from agent.geometry import compose, inverse, relative
 from agent.mapbuilder.matcher.gaussian import PosePrior
@@ -57,16 +60,47 @@ class GraphIndex:
 
     adjacency: dict[Hashable, list]
     anchored: set
+    _flat: dict[Hashable, list] | None = field(default=None, repr=False, compare=False)
+    _edge_ids: list | None = field(default=None, repr=False, compare=False)
+    _keys: list | None = field(default=None, repr=False, compare=False)
+    _rows: dict | None = field(default=None, repr=False, compare=False)
+    """What was indexed (for ``index_graph``'s incremental update): edge ids, nodes, rows."""
+
+    def flat(self) -> dict[Hashable, list]:
+        """The adjacency with plain floats, ``(other, (x, y, theta), (c00, c01, c02, c11,
+        c12, c22))``, for the path search's scalar arithmetic (made once per index)."""
+        if self._flat is None:
+            u = [0, 0, 0, 1, 1, 2]
+            v = [0, 1, 2, 1, 2, 2]
+            self._flat = {
+                k: [(o, tuple(np.asarray(z, dtype=float).tolist()),
+                     tuple(np.asarray(c, dtype=float)[u, v].tolist())) for o, z, c in lst]
+                for k, lst in self.adjacency.items()}
+        return self._flat
 
 
-def index_graph(graph) -> GraphIndex:
+def index_graph(graph, previous: GraphIndex | None = None) -> GraphIndex:
     """The index of ``graph``, from its edge arrays in one vectorised pass (thousands of
-    constraints every matching cycle); the same values as :func:`_adjacency` per edge."""
+    constraints every matching cycle); the same values as :func:`_adjacency` per edge.
+
+    ``previous``: the index of an earlier state of the same graph (the last matching pass's
+    snapshot). When the graph only grew since (its nodes and relative constraints start with
+    the ones indexed then), only the new constraints are indexed, into ``previous``'s lists,
+    which then belong to the new index (do not use ``previous`` again)."""
     a = graph.arrays()
     keys = graph.keys()
-    anchored = {keys[i] for i in set(a["pi"].tolist())}
-    ei, ej = a["ei"].tolist(), a["ej"].tolist()
-    z, info = np.array(a["ez"], dtype=np.float64), np.array(a["einfo"], dtype=np.float64)
+    anchored = {keys[i] for i in np.unique(a["pi"]).tolist()}
+    ids = graph.edge_ids()
+    m0 = n0 = 0
+    if previous is not None and previous._edge_ids is not None and previous._flat is not None:
+        m0, n0 = len(previous._edge_ids), len(previous._keys)
+        if not (m0 <= len(ids) and n0 <= len(keys) and ids[:m0] == previous._edge_ids
+                and keys[:n0] == previous._keys
+                and all(np.array_equal(a[k][:m0], v) for k, v in previous._rows.items())):
+            m0 = n0 = 0
+    ei, ej = a["ei"][m0:].tolist(), a["ej"][m0:].tolist()
+    z = np.array(a["ez"][m0:], dtype=np.float64)
+    info = np.array(a["einfo"][m0:], dtype=np.float64)
     try:
         cov = np.linalg.inv(info) if len(ei) else info
     except np.linalg.LinAlgError:  # a singular information: the per-edge path skips it
@@ -79,11 +113,24 @@ def index_graph(graph) -> GraphIndex:
     j[:, 2, 2] = -1.0
     ci = j @ cov @ j.transpose(0, 2, 1)
     zi = inverse(z) if len(ei) else z
-    adj: dict[Hashable, list] = {k: [] for k in keys}
-    for k, (u, v) in enumerate(zip(ei, ej, strict=True)):
-        adj[keys[u]].append((keys[v], z[k], cov[k]))
-        adj[keys[v]].append((keys[u], zi[k], ci[k]))
-    return GraphIndex(adj, anchored)
+    if m0 or n0:
+        adj, flat = previous.adjacency, previous._flat
+        for k in keys[n0:]:
+            adj[k], flat[k] = [], []
+    else:
+        adj = {k: [] for k in keys}
+        flat = {k: [] for k in keys}
+    up = (slice(None), [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
+    zl, zil = map(tuple, z.tolist()), map(tuple, zi.tolist())
+    cl, cil = map(tuple, cov[up].tolist()), map(tuple, ci[up].tolist())
+    for k, (u, v, zk, zik, ck, cik) in enumerate(zip(ei, ej, zl, zil, cl, cil, strict=True)):
+        ku, kv = keys[u], keys[v]
+        adj[ku].append((kv, z[k], cov[k]))
+        adj[kv].append((ku, zi[k], ci[k]))
+        flat[ku].append((kv, zk, ck))
+        flat[kv].append((ku, zik, cik))
+    rows = {k: a[k].copy() for k in ("ei", "ej", "ez", "einfo")}
+    return GraphIndex(adj, anchored, flat, ids, keys, rows)
 
 
 def _adjacency(graph, edges=None) -> dict[Hashable, list]:
@@ -102,43 +149,74 @@ def _adjacency(graph, edges=None) -> dict[Hashable, list]:
     return adj
 
 
+def _compose_cov(a: tuple, ca: tuple, b: tuple, cb: tuple) -> tuple[tuple, tuple]:
+    """:func:`compose_with_covariance` on plain floats (poses ``(x, y, theta)``, symmetric
+    covariances as their upper triangles ``(c00, c01, c02, c11, c12, c22)``): the same
+    first-order propagation, written out, for the path search's thousands of small steps."""
+    ax, ay, at = a
+    bx, by, bt = b
+    c, s = math.cos(at), math.sin(at)
+    t = at + bt
+    z = (ax + c * bx - s * by, ay + s * bx + c * by, math.pi - (math.pi - t) % (2 * math.pi))
+    a00, a01, a02, a11, a12, a22 = ca
+    b00, b01, b02, b11, b12, b22 = cb
+    p, q = -s * bx - c * by, c * bx - s * by
+    cc, ss, cs = c * c, s * s, c * s
+    return z, (a00 + 2 * p * a02 + p * p * a22 + cc * b00 - 2 * cs * b01 + ss * b11,
+               a01 + p * a12 + q * a02 + p * q * a22 + cs * b00 + (cc - ss) * b01 - cs * b11,
+               a02 + p * a22 + c * b02 - s * b12,
+               a11 + 2 * q * a12 + q * q * a22 + ss * b00 + 2 * cs * b01 + cc * b11,
+               a12 + q * a22 + s * b02 + c * b12,
+               a22 + b22)
+
+
+def _det(m: tuple) -> float:
+    m00, m01, m02, m11, m12, m22 = m
+    return (m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02)
+            + m02 * (m01 * m12 - m11 * m02))
+
+
 def path_prior(graph, target: Hashable, source: Hashable, options: PriorOptions | None = None,
                index: GraphIndex | None = None) -> PosePrior | None:
     """The most certain composition of constraints along a path target -> ... -> source of at
-    most ``max_depth`` constraints (``None`` if no such path)."""
+    most ``max_depth`` constraints (``None`` if no such path). A depth-first search bounded by
+    ``max_expansions``, on plain floats (:func:`_compose_cov`)."""
     opt = options or PriorOptions()
-    adj = (index or index_graph(graph)).adjacency
+    adj = (index or index_graph(graph)).flat()
     if target not in adj or source not in adj:
         return None
-    best: tuple[float, NDArray, NDArray] | None = None
-    budget = [opt.max_expansions]
+    best: tuple[float, tuple, tuple] | None = None
+    budget = opt.max_expansions
+    max_depth = opt.max_depth
 
     def visit(node, z, cov, depth, seen):
-        nonlocal best
-        if budget[0] <= 0:
+        nonlocal best, budget
+        if budget <= 0:
             return
-        budget[0] -= 1
+        budget -= 1
         if node == source:
-            det = float(np.linalg.det(cov))
+            det = _det(cov)
             if best is None or det < best[0]:
                 best = (det, z, cov)
             return
-        if depth == opt.max_depth:
+        if depth == max_depth:
             return
         for other, ze, ce in adj[node]:
             if other in seen:
                 continue
-            z2, c2 = compose_with_covariance(z, cov, ze, ce)
-            if best is not None and np.linalg.det(c2) >= best[0]:
+            z2, c2 = _compose_cov(z, cov, ze, ce)
+            if best is not None and _det(c2) >= best[0]:
                 continue  # covariance only grows along a path
             seen.add(other)
             visit(other, z2, c2, depth + 1, seen)
             seen.discard(other)
 
-    visit(target, np.zeros(3), np.zeros((3, 3)), 0, {target})
+    visit(target, (0.0, 0.0, 0.0), (0.0,) * 6, 0, {target})
     if best is None:
         return None
-    return PosePrior(best[1], _floored(best[2], opt), source="path")
+    c00, c01, c02, c11, c12, c22 = best[2]
+    cov = np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]])
+    return PosePrior(np.array(best[1]), _floored(cov, opt), source="path")
 
 
 def _floored(cov: NDArray, opt: PriorOptions) -> NDArray:
@@ -146,31 +224,57 @@ def _floored(cov: NDArray, opt: PriorOptions) -> NDArray:
                           np.radians(opt.min_sigma_deg) ** 2])
 
 
+@dataclass(frozen=True)
+class Components:
+    """The pieces of a graph over its relative constraints (unary priors join nothing):
+    ``label[i]`` of node ``i`` (numbered in the order of each piece's first node), and which
+    pieces hold a unary prior (``by_prior``) or a fixed node (``by_fixed``)."""
+
+    version: int
+    label: NDArray[np.int64]
+    by_prior: NDArray[np.bool_]
+    by_fixed: NDArray[np.bool_]
+
+    def of(self, graph) -> dict[Hashable, int]:
+        return dict(zip(graph.keys(), self.label.tolist(), strict=True))
+
+
+_COMPONENTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def components_of(graph) -> Components:
+    """:class:`Components` of ``graph``, from its edge arrays in one vectorised pass, kept
+    (weakly) while the graph's structure is unchanged: a matching pass asks for every pair."""
+    cached = _COMPONENTS.get(graph)
+    if cached is not None and cached.version == graph.structure_version:
+        return cached
+    a, n = graph.arrays(), len(graph)
+    adj = sp.coo_matrix((np.ones(len(a["ei"])), (a["ei"], a["ej"])), shape=(n, n))
+    ncomp, label = connected_components(adj, directed=False)
+    first = np.full(ncomp, n, dtype=np.int64)
+    np.minimum.at(first, label, np.arange(n))
+    rank = np.empty(ncomp, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(ncomp)
+    label = rank[label].astype(np.int64)
+    by_prior = np.zeros(ncomp, dtype=bool)
+    by_prior[label[a["pi"]]] = True
+    by_fixed = np.zeros(ncomp, dtype=bool)
+    by_fixed[label[a["fixed"]]] = True
+    out = Components(graph.structure_version, label, by_prior, by_fixed)
+    _COMPONENTS[graph] = out
+    return out
+
+
 def joined(graph, a: Hashable, b: Hashable, index: GraphIndex | None = None) -> bool:
     """True when the graph fixes the relative pose of a and b: one component, or both
-    components anchored (a unary prior or a fixed node in each)."""
-    index = index or index_graph(graph)
-    adj = index.adjacency
-
-    def component(start):
-        seen, queue = {start}, deque([start])
-        while queue:
-            u = queue.popleft()
-            for v, _, _ in adj[u]:
-                if v not in seen:
-                    seen.add(v)
-                    queue.append(v)
-        return seen
-
-    ca = component(a)
-    if b in ca:
+    components anchored (a unary prior or a fixed node in each). ``index`` is not needed (the
+    components come from :func:`components_of`); it is accepted for existing callers."""
+    comp = components_of(graph)
+    ca, cb = comp.label[graph._idx(a, "joined")], comp.label[graph._idx(b, "joined")]
+    if ca == cb:
         return True
-    anchored = index.anchored
-
-    def is_anchored(comp):
-        return any(k in anchored or graph.is_fixed(k) for k in comp)
-
-    return is_anchored(ca) and is_anchored(component(b))
+    anchored = comp.by_prior | comp.by_fixed
+    return bool(anchored[ca] and anchored[cb])
 
 
 def graph_prior(graph, target: Hashable, source: Hashable,
