@@ -11,12 +11,14 @@ frame always equals a full render at those "drawn" poses.
 from __future__ import annotations
 
 import logging
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agent.mapbuilder.builder import depth_cost, reference
+from agent.mapbuilder.builder.batches import fuse_in_batches
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.options import BuilderOptions
 from agent.mapbuilder.builder.packing import (
@@ -103,7 +105,8 @@ class MapBuilder:
 
                 self._kernels = GpuKernels(ctx)
         sink = self._kernels.sink if self._kernels is not None else HostSink()
-        self._store = PackedSubmaps(sink, store_limit)
+        self._store = PackedSubmaps(sink, store_limit,
+                                    int(self.options.resident_limit_mb * 2**20))
         self._frame: _Frame | None = None
         self._region: Region | None = None
         """The region of the frame :meth:`invalidate` dropped (where a window stays)."""
@@ -185,6 +188,7 @@ class MapBuilder:
                                              cells if smallest else int(cells * 0.7),
                                              previous=previous, follow_newest=newest,
                                              facts=facts)
+        cells = self._facts[1].h * self._facts[1].w
         if reach.all():
             table = full_table
         else:
@@ -193,12 +197,18 @@ class MapBuilder:
             subs = [subs[i] for i in inside]
             versions = [versions[i] for i in inside]
             pose_arr = pose_arr[inside]
+            cells = cells[inside]
             if drawn is not None:
                 drawn = (drawn[0][inside], drawn[1][inside])
             table = full_table.subset(inside)
             # ages count from the newest submap taking part, as for any render of these
             table.age = depth_cost.age_costs(self._facts[1].stamps[inside], opts)
-        offsets = self._store.sync(subs, versions)
+        if window is not None and 2 * int(cells.sum()) > self._store.limit_bytes:
+            raise ValueError(f"MapBuilder: the {len(subs)} submaps this render needs take "
+                             f"{2 * int(cells.sum()) / 2**20:.1f} MiB of grids, over the "
+                             f"{self._store.limit_bytes / 2**20:.1f} MiB of store_limit_mb; "
+                             "render a smaller window")
+        self._store.note(subs, versions)
         known, floors = self._store.derived(subs, _block_facts)
         table.floor = floors * self._wc
 
@@ -219,7 +229,7 @@ class MapBuilder:
             new = self._entries(table, region, np.flatnonzero(changed), known)
             dirty[new[1]] = True  # new footprints
             e = [np.concatenate([a, b]) for a, b in zip(e, new, strict=True)]
-            r_map, g_map, b_map = frame.r, frame.g, frame.b
+            r_map, g_map, b_map = _writable(frame)
         else:
             dirty = np.ones(region.n_tiles, dtype=bool)
             full_lists = tile_lists(table, region, None, None, known)
@@ -243,11 +253,7 @@ class MapBuilder:
             busy = _select(lists, ~empty)
             stats.tiles_fused = int(busy.tiles.size)
             if busy.tiles.size:
-                if self._kernels is not None:
-                    r_t, b_t = self._kernels.fuse(busy, table, offsets, self._wc)
-                    stats.gpu_bytes = self._kernels.gpu_bytes
-                else:
-                    r_t, b_t = reference.fuse(busy, table, self._store.sink, offsets, self._wc)
+                r_t, b_t = self._fuse(busy, table, region, subs, versions, cells, stats)
                 _put_tiles(r_map, region, busy.tiles, r_t)
                 _put_tiles(b_map, region, busy.tiles, b_t)
             if occ_before is not None:
@@ -260,11 +266,29 @@ class MapBuilder:
                              drawn_poses=pose_arr.copy(), drawn_versions=versions,
                              e_sub=e[0], e_tile=e[1], e_lbd=e[2], e_bu=e[3], e_bv=e[4])
         self.stats = stats
-        return GlobalMap(r=r_map.copy(), g=g_map.copy(), b=b_map.copy(), origin=region.origin,
+        for raster in (r_map, g_map, b_map):  # handed out as they are: read-only
+            raster.setflags(write=False)
+        return GlobalMap(r=r_map, g=g_map, b=b_map, origin=region.origin,
                          resolution=region.resolution, datum=self.datum, windowed=windowed,
                          submaps=len(subs))
 
     # ------------------------------------------------------------------ helpers
+    def _fuse(self, lists: TileLists, table: SubmapTable, region: Region, subs: list[Submap],
+              versions: list[tuple], cells: NDArray[np.int64], stats: RenderStats
+              ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+        """R and B of the listed tiles, in batches that fit the resident store."""
+        def kernel(part: TileLists, offsets: NDArray[np.int64]
+                   ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+            if self._kernels is not None:
+                out = self._kernels.fuse(part, table, offsets, self._wc)
+                stats.gpu_bytes = max(stats.gpu_bytes, self._kernels.gpu_bytes)
+                return out
+            return reference.fuse(part, table, self._store.sink, offsets, self._wc)
+
+        r_t, b_t, stats.extra["batches"] = fuse_in_batches(
+            lists, region, self._store, subs, versions, cells, kernel)
+        return r_t, b_t
+
     def _blur(self, region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
               dirty: NDArray[np.bool_], stats: RenderStats) -> None:
         """Recompute G on the tiles within one tile of a redrawn one; tiles with no occupied
@@ -428,6 +452,25 @@ def _as_drawn(frame: _Frame, ids: list[SubmapId], versions: list[tuple]
     old = np.full((len(ids), 3), np.nan)
     old[same] = frame.drawn_poses[at[same]]
     return same, old
+
+
+def _writable(frame: _Frame) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint8]]:
+    """The frame's rasters to redraw in place, or copies of those something still holds.
+
+    A render hands its frame's rasters out read-only (no copy); the next one writes into them
+    only when nothing refers to them any more (the map it returned was dropped: any view of
+    them holds its base, which ``sys.getrefcount`` counts), so a map someone keeps never
+    changes under them, and an agent that drops its last map before rendering holds one
+    raster of each channel, not two."""
+    out = []
+    for name in ("r", "g", "b"):
+        raster = getattr(frame, name)
+        if sys.getrefcount(raster) > 3:  # the frame's slot, ``raster`` and the argument
+            raster = raster.copy()
+        else:
+            raster.setflags(write=True)
+        out.append(raster)
+    return out[0], out[1], out[2]
 
 
 def _select(lists: TileLists, keep: NDArray[np.bool_]) -> TileLists:

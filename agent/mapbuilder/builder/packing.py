@@ -1,10 +1,12 @@
 """Submaps resident in pools (host arrays or GPU textures), rewritten only where they changed.
 
-The paper keeps every submap resident as a texture; here a *sink* holds them so that a render
-uploads nothing that has not changed. :class:`PackedSubmaps` decides what is stale, appends new
-submaps and new revisions, and compacts (rebuilds from the submaps of the current render only)
-when a pool is full; that rebuild also keeps a sliding window's memory bounded: only the
-submaps it needs are packed. Each sink chooses its own layout:
+The paper keeps every submap resident as a texture; here a *sink* holds the ones a render
+draws, so that a render uploads nothing that has not changed. :class:`PackedSubmaps` decides
+what is stale, appends new submaps and new revisions, and compacts (rebuilds from the submaps
+asked for only) when a pool is full. Its pools are bounded (``resident_bytes``): a render
+whose tiles read more grids than that draws them in batches that each fit
+(:mod:`.batches`), so the store holds a working set, not the map. Each sink chooses its own
+layout:
 
 - :class:`HostSink` (the NumPy reference) cuts each submap into 16 x 16 blocks and stores only
   the blocks that hold anything (about half of a laser submap's bounding box is unseen):
@@ -20,12 +22,14 @@ seen, the least uncertainty) are computed here, from the grid.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.mapbuilder.builder.ranges import FreeRanges
 from protocol.submap import UNKNOWN, Submap, SubmapId
 
 BLOCK = 16
@@ -103,7 +107,19 @@ class HostSink:
 
 @dataclass(slots=True)
 class _Slot:
+    """Where a resident submap's cells are, and which grid they are."""
+
     offset: int
+    version: tuple
+    at: tuple[int, ...]
+    """First unit of each pool it takes."""
+    size: tuple[int, ...]
+
+
+@dataclass(slots=True)
+class _Facts:
+    """What the tile lists need of a submap (resident or not), from its grid."""
+
     version: tuple
     known: NDArray[np.int32]
     """:func:`seen_table` of the submap's grid."""
@@ -170,22 +186,66 @@ def blocks_of(sm: Submap) -> Packed:
     return Packed(r=rb[r_keep], b=bb[b_keep], r_local=r_local, b_local=b_local)
 
 
-class PackedSubmaps:
-    """Keeps a sink's pools equal to the submaps asked for, rewriting only what changed."""
+def _pow2(n: int) -> int:
+    return 1 << max(int(n) - 1, 1).bit_length()
 
-    def __init__(self, sink: Sink, limit_bytes: int) -> None:
+
+SMALL_BYTES = 8 * 2**20
+"""A store whose submaps need less than this grows in powers of two; past it the store is
+allocated at its resident bound at once and kept: every size a GPU allocator places in its
+blocks stays resident once written, so few sizes, and none given back."""
+
+
+class PackedSubmaps:
+    """Keeps the submaps asked for resident in a sink's pools, uploading only those new to it,
+    and the per-submap facts (seen blocks, least uncertainty) of the submaps noted.
+
+    The pools hold ``resident_bytes`` (default ``limit_bytes``) of grids: a grid that finds
+    no free range evicts the submaps least recently asked for (never one asked for in the same
+    call) and takes their room; only when no room can be made that way (fragmented, or the
+    call asks for more) are the pools rebuilt from the submaps asked for. ``limit_bytes`` is
+    the hard bound: one call asking for more is refused."""
+
+    def __init__(self, sink: Sink, limit_bytes: int, resident_bytes: int | None = None) -> None:
         self.sink = sink
         self.limit_bytes = int(limit_bytes)
         self.limits = sink.limits(self.limit_bytes)
+        self.resident_bytes = self.limit_bytes if resident_bytes is None \
+            else min(int(resident_bytes), self.limit_bytes)
+        self.soft = sink.limits(self.resident_bytes)
+        self._small = sink.limits(SMALL_BYTES)
         n = len(self.limits)
         self.cap = (0,) * n
-        self.used = [0] * n
-        self.slots: dict[SubmapId, _Slot] = {}
+        self.free = [FreeRanges(0) for _ in range(n)]
+        self.slots: OrderedDict[SubmapId, _Slot] = OrderedDict()
+        """Resident submaps, least recently asked for first."""
+        self.facts: dict[SubmapId, _Facts] = {}
         self.bytes_written = 0
+        self.rebuilds = 0
         self.generation = 0
-        """Counts changes of ``slots``, so that tables derived from them can be cached."""
+        """Counts changes of ``facts``, so that tables derived from them can be cached."""
         self._tables: tuple | None = None
         self._last: tuple[list[SubmapId], list[tuple], int, NDArray[np.int64]] | None = None
+        self._synced = 0
+        """Counts changes of ``slots`` (for ``sync``'s shortcut)."""
+
+    def note(self, submaps: list[Submap], versions: list[tuple], keep_only: bool = True
+             ) -> None:
+        """Compute the facts of ``submaps`` whose grid is new; ``keep_only``: forget the
+        facts of every other submap (they are bounded by the submaps of one render)."""
+        facts = self.facts
+        for sm, v in zip(submaps, versions, strict=True):
+            f = facts.get(sm.id)
+            if f is None or f.version != v:
+                occ = sm.occupancy
+                facts[sm.id] = _Facts(version=v, known=seen_table(occ),
+                                      min_uncertainty=least_uncertainty(occ))
+                self.generation += 1
+        if keep_only and len(facts) > len(submaps):
+            wanted = {sm.id for sm in submaps}
+            for k in [k for k in facts if k not in wanted]:
+                del facts[k]
+            self.generation += 1
 
     def sync(self, submaps: list[Submap], versions: list[tuple] | None = None
              ) -> NDArray[np.int64]:
@@ -196,24 +256,60 @@ class PackedSubmaps:
         as the last call's, nothing can be stale and the offsets are returned at once."""
         ids = [sm.id for sm in submaps]
         if versions is not None and self._last is not None and self._last[0] == ids \
-                and self._last[1] == versions and self._last[2] == self.generation:
+                and self._last[1] == versions and self._last[2] == self._synced:
             return self._last[3]
         vers = versions if versions is not None else [submap_version(sm) for sm in submaps]
+        self.note(submaps, vers, keep_only=False)
         slots = self.slots
-        stale = [sm for sm, v in zip(submaps, vers, strict=True)
-                 if (slot := slots.get(sm.id)) is None or slot.version != v]
+        stale = []
+        for sm, v in zip(submaps, vers, strict=True):
+            slot = slots.get(sm.id)
+            if slot is not None and slot.version == v:
+                slots.move_to_end(sm.id)
+            else:
+                if slot is not None:
+                    self._evict(sm.id)
+                stale.append(sm)
         if stale:
             packed = [self._pack(sm) for sm in stale]
-            need = self._need(stale, packed)
-            if any(u + n > c for u, n, c in zip(self.used, need, self.cap, strict=True)):
+            if any(2 * n > c for n, c in zip(self._need(stale, packed), self.cap, strict=True)):
+                # most of the store changes (a batch of a full render): one compacted upload
+                # of what is asked for, not evictions that fragment it, then a rebuild anyway
                 self._rebuild(submaps, dict(zip([s.id for s in stale], packed, strict=True)))
-            else:
-                for sm, p in zip(stale, packed, strict=True):
-                    self._put(sm, p)
+                stale, packed = [], []
+            asked = set(ids)
+            for i, (sm, p) in enumerate(zip(stale, packed, strict=True)):
+                at = self._room(self.sink.sizes(sm, p), asked)
+                if at is None:
+                    self._rebuild(submaps, dict(zip([s.id for s in stale[i:]], packed[i:],
+                                                    strict=True)))
+                    break
+                self._put(sm, p, at)
         offsets = np.array([slots[k].offset for k in ids], dtype=np.int64)
         if versions is not None:
-            self._last = (ids, list(versions), self.generation, offsets)
+            self._last = (ids, list(versions), self._synced, offsets)
         return offsets
+
+    def _room(self, size: tuple[int, ...], keep: set[SubmapId]) -> tuple[int, ...] | None:
+        """Units to write a grid of ``size`` at, evicting the least recently asked for
+        submaps outside ``keep`` until every pool has a range for it (None: it cannot)."""
+        while True:
+            at = [f.take(n) for f, n in zip(self.free, size, strict=True)]
+            if all(a is not None for a in at):
+                return tuple(at)  # type: ignore[arg-type]
+            for f, a, n in zip(self.free, at, size, strict=True):
+                if a is not None:
+                    f.give(a, n)
+            victim = next((k for k in self.slots if k not in keep), None)
+            if victim is None:
+                return None
+            self._evict(victim)
+
+    def _evict(self, key: SubmapId) -> None:
+        slot = self.slots.pop(key)
+        for f, a, n in zip(self.free, slot.at, slot.size, strict=True):
+            f.give(a, n)
+        self._synced += 1
 
     def _pack(self, sm: Submap) -> Packed | None:
         return blocks_of(sm) if self.sink.needs_blocks else None
@@ -221,6 +317,17 @@ class PackedSubmaps:
     def _need(self, submaps: list[Submap], packed: list[Packed | None]) -> list[int]:
         sizes = [self.sink.sizes(sm, p) for sm, p in zip(submaps, packed, strict=True)]
         return [sum(s[i] for s in sizes) for i in range(len(self.limits))]
+
+    def _caps(self, need: list[int]) -> tuple[int, ...]:
+        """Pool sizes for ``need`` units: powers of two while small, then the resident bound
+        (or the need, when more), never less than now."""
+        out = []
+        for n, lim, soft, small, now in zip(need, self.limits, self.soft, self._small,
+                                            self.cap, strict=True):
+            bound = max(soft, n)
+            want = _pow2(int(n * 1.25) + 64)
+            out.append(min(lim, max(min(want if want <= small else bound, bound), now)))
+        return tuple(out)
 
     def _rebuild(self, submaps: list[Submap], fresh: dict[SubmapId, Packed | None]) -> None:
         packed = [fresh[sm.id] if sm.id in fresh else self._pack(sm) for sm in submaps]
@@ -231,34 +338,32 @@ class PackedSubmaps:
                                  f"take {n * unit / 2**20:.1f} MiB of a submap pool, over the "
                                  f"{lim * unit / 2**20:.1f} MiB the store may use "
                                  f"(store_limit_mb); render a smaller window")
-        self.cap = tuple(min(lim, int(n * 1.25) + 64)
-                         for n, lim in zip(need, self.limits, strict=True))
-        self.sink.allocate(self.cap)
-        old = dict(self.slots)
+        cap = self._caps(need)
+        if cap != self.cap:
+            self.cap = cap
+            self.sink.allocate(cap)
+        self.rebuilds += 1
         self.slots.clear()
-        self.used = [0] * len(self.limits)
+        self.free = [FreeRanges(c) for c in cap]
         for sm, p in zip(submaps, packed, strict=True):
-            self._put(sm, p, old.get(sm.id))
+            at = tuple(f.take(n) for f, n in zip(self.free, self.sink.sizes(sm, p), strict=True))
+            self._put(sm, p, at)  # type: ignore[arg-type]
 
-    def _put(self, sm: Submap, p: Packed | None, old: _Slot | None = None) -> None:
-        """Write ``sm``'s cells at the end of the pools; ``old``: its slot before a rebuild,
-        whose tables are reused when its grid is the same (a rebuild moves every submap)."""
+    def _put(self, sm: Submap, p: Packed | None, at: tuple[int, ...]) -> None:
+        """Write ``sm``'s cells at units ``at`` (taken from the free ranges)."""
         size = self.sink.sizes(sm, p)
-        offset = self.sink.write(tuple(self.used), sm, p)
+        offset = self.sink.write(at, sm, p)
         self.bytes_written += sum(n * u for n, u in zip(size, self.sink.unit_bytes, strict=True))
-        version = submap_version(sm)
-        if old is not None and old.version == version:
-            known, min_unc = old.known, old.min_uncertainty
-        else:
-            known = seen_table(sm.occupancy)
-            min_unc = least_uncertainty(sm.occupancy)
-        self.slots[sm.id] = _Slot(offset=offset, version=version, known=known,
-                                  min_uncertainty=min_unc)
-        self.used = [u + n for u, n in zip(self.used, size, strict=True)]
-        self.generation += 1
+        self.slots[sm.id] = _Slot(offset=offset, version=submap_version(sm), at=at, size=size)
+        self._synced += 1
+
+    @property
+    def held_bytes(self) -> int:
+        """Bytes of the pools allocated now (what the store holds, in use or not)."""
+        return sum(c * u for c, u in zip(self.cap, self.sink.unit_bytes, strict=True))
 
     def derived(self, submaps: list[Submap], make):  # noqa: ANN001, ANN201
-        """``make(self, submaps)``, reused while the same submaps are asked for and no slot
+        """``make(self, submaps)``, reused while the same submaps are asked for and no fact
         changed (poses move every render, grids rarely: this keeps per-submap table
         building off the incremental path)."""
         key = (make, self.generation, tuple(sm.id for sm in submaps))
@@ -268,7 +373,7 @@ class PackedSubmaps:
 
 
 def min_uncertainties(store: PackedSubmaps, submaps: list[Submap]) -> NDArray[np.int64]:
-    return np.array([store.slots[sm.id].min_uncertainty for sm in submaps], dtype=np.int64)
+    return np.array([store.facts[sm.id].min_uncertainty for sm in submaps], dtype=np.int64)
 
 
 def known_block_tables(store: PackedSubmaps, submaps: list[Submap]
@@ -276,7 +381,7 @@ def known_block_tables(store: PackedSubmaps, submaps: list[Submap]
     """The submaps' seen-block summed-area tables (:func:`seen_table`, blocks of KNOWN_BLOCK
     cells), flattened: ``(flat, base, pitch)`` so that table ``i`` entry ``[r, c]`` is
     ``flat[base[i] + r * pitch[i] + c]``."""
-    tables = [store.slots[sm.id].known for sm in submaps]
+    tables = [store.facts[sm.id].known for sm in submaps]
     sizes = np.array([t.size for t in tables], dtype=np.int64)
     base = np.cumsum(sizes) - sizes
     pitch = np.array([t.shape[1] for t in tables], dtype=np.int64)
