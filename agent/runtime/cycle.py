@@ -122,8 +122,19 @@ class MapbuilderCycle:
         return self._matching
 
     def snapshot(self):
-        """A copy of the graph and the submap table for :meth:`match` to read in a thread."""
-        return self.graph.graph.copy(), dict(self.graph.submaps)
+        """A copy of the graph and the submap table for :meth:`match` to read in a thread.
+
+        The copy holds no lockdown fixed: a lockdown is the fleet's agreement on coordinates
+        (what every optimiser holds still), not a measurement. Fixed, two locked submaps would
+        have a relative covariance of zero, so the matcher's prior (floored at a few cm) and
+        the validation's held boundary would pin every loop closure to the current estimate,
+        even where that estimate is metres off (docs/agent.md, "Lockdowns and loop closures").
+        Unfixed, at the same poses, their uncertainty is what the constraints say."""
+        g = self.graph.graph.copy()
+        for key in self.graph.lockdowns:
+            if key in g:
+                g.unfix(key)
+        return g, dict(self.graph.submaps)
 
     def match(self, snapshot, now: float) -> tuple[int, list]:
         """One matching pass on ``snapshot``: ``(searches tried, accepted loop closures)``.
