@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import draw_series, fmt, machine, write_png
+from benchmarks.common import draw_series, fmt, machine, shown_path, write_png
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_ATE_M = 0.57  # the paper (against aerial imagery), issue 19: after 20 minutes
@@ -172,6 +172,7 @@ def markdown(r: dict[str, Any]) -> str:
           "| robots done with their readings at (clock s) | " + ", ".join(
               _f(v, 0) for v in (r.get("sensors_finished_at_s") or {}).values())
           + " | = the routes' ends when the machine keeps up |",
-          "", f"Plot: `{r['plot']}` (blue: ATE; grey: the GPS-average bound; red: the "
+          "", f"Plot: `{shown_path(r['plot'], ROOT)}` (blue: ATE; grey: the GPS-average bound; "
+          "red: the "
           f"{TARGET_ATE_M} m target and 20 minutes; light grid every 0.5 m and 5 minutes)."]
     return "\n".join(L)

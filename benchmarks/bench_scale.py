@@ -259,14 +259,6 @@ def growth(rows: list[dict]) -> dict[str, float | None]:
     return out
 
 
-def _shown(path: str) -> str:
-    """A path under the repository as written from its root (a report names no checkout)."""
-    try:
-        return str(Path(path).resolve().relative_to(ROOT.resolve()))
-    except ValueError:
-        return path
-
-
 def plot(rows: list[dict], path: Path) -> Path:
     """Four panels side by side (no text: the caption in the markdown names them): optimiser
     p95 ms, matches per cycle, builder incremental (dark) and full / 10 (light) ms, RSS MB;
@@ -298,6 +290,8 @@ def _f(v: Any, nd: int = 1) -> str:
 
 
 def markdown(r: dict[str, Any]) -> str:
+    from benchmarks.common import shown_path
+
     rec, at = r["recording"], r["at_3000"]
     L = [f"Recorded fleet: `urban500`, {rec['robots']} robots, {rec['robot_s'] / 60:.0f} min of "
          f"robot time: {rec['submaps']} submaps, {rec['constraints']} constraints in the "
@@ -335,7 +329,8 @@ def markdown(r: dict[str, Any]) -> str:
         checks.append((k, ok))
         L.append(f"| `{k}` | {_f(v)} | {'>=' if k == 'matches_per_cycle' else '<='} {target:g}"
                  f"{'' if ok else ' **missed**'} |")
-    L += ["", f"Plot: `{_shown(r['plot'])}` (panels: optimiser p95 ms; matches per cycle; builder "
+    L += ["", f"Plot: `{shown_path(r['plot'], ROOT)}` (panels: optimiser p95 ms; matches per "
+          "cycle; builder "
           "incremental ms, dark, and full ms / 10, light; RSS MB; x = submaps).",
           f"RSS at start (agent built, nothing fed) {r['gcs_rss_mb_start']:.0f} MB. "
           "Matches per cycle = searches tried per second of matcher time x its duty share (the "

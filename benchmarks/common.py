@@ -138,6 +138,15 @@ def write_png(img: np.ndarray, path: Path) -> Path:
     return path
 
 
+def shown_path(path: str | Path, root: Path) -> str:
+    """``path`` as written from the repository ``root`` when it lies under it (a recorded
+    section names no checkout), else as given."""
+    try:
+        return str(Path(path).resolve().relative_to(root.resolve()))
+    except ValueError:
+        return str(path)
+
+
 def fmt(v: Any, nd: int, thousands: bool = False) -> str:
     """A figure for a markdown table: floats with ``nd`` decimals (and ``,`` between
     thousands), None as ``n/a``, anything else as ``str``."""
