@@ -10,6 +10,7 @@ match confirms that estimate however wrong it is (the long mission's bent map, d
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from agent.geometry import compose, relative
 from agent.mapbuilder.matcher.prior import relative_pose_prior
@@ -55,6 +56,7 @@ def _robot_graph(seed: int = 3):
     return g, ids, truth
 
 
+@pytest.mark.slow  # a real matching pass on the CPU: seconds
 def test_a_robot_matches_locked_submaps_against_what_the_constraints_know():
     g, ids, truth = _robot_graph()
     cycle = MapbuilderCycle(g, "r1", CycleOptions(match_budget_s=30.0))
