@@ -145,7 +145,7 @@ class CandidateSelector:
     def mark_tried(self, pair: Pair, now: float) -> None:
         self.last_tried[_pairkey(*pair)] = now
         a, b = self._id(pair[0]), self._id(pair[1])
-        self._tried[int(min(a, b)) * (1 << 31) + int(max(a, b))] = now
+        self._tried[int(self._code(np.int64(a), np.int64(b)))] = now
 
     def _eligible(self, a: SubmapId, b: SubmapId, joined: set[frozenset]) -> bool:
         if a == b or _pairkey(a, b) in joined:

@@ -192,10 +192,10 @@ class JoinGate:
         return bool(np.isfinite(chi2) and chi2 <= self.options.gate_chi2)
 
 
-def components(graph, index=None) -> dict[Hashable, int]:
+def components(graph) -> dict[Hashable, int]:
     """Component number of every node over the relative constraints (unary priors join
     nothing), numbered in the order of each component's first node (``components_of``,
-    vectorised and kept while the graph's structure is unchanged; ``index`` is not needed)."""
+    vectorised and kept while the graph's structure is unchanged)."""
     return components_of(graph).of(graph)
 
 
