@@ -22,6 +22,7 @@ class CycleLoop:
     agent: Any
     log: list[dict[str, float]] = field(default_factory=list)
     _matcher_free_at: float = 0.0
+    _matcher_warm: bool = False  # a pass has searched: the GPU device and pipelines exist
     _last_map_build: float = -1e18
 
     async def run(self) -> None:
@@ -61,7 +62,8 @@ class CycleLoop:
 
     async def _match_in_thread(self, res) -> None:
         """One matching pass in a worker thread on a snapshot of the graph (the loop keeps
-        receiving and sending meanwhile), then the matcher held off to keep its duty share."""
+        receiving and sending meanwhile), then the matcher held off to keep its duty share
+        (from the second pass that searched on: the first one's time is mostly set-up)."""
         a = self.agent
         snap = a.cycle.snapshot()
         t0 = time.perf_counter()
@@ -73,5 +75,11 @@ class CycleLoop:
             now = a.clock.now()
             a._emit(match_message(a.fleet, a.id, t, s, z, info, score, now), stamp=now)
             res.matches.append((t, s, z, info, score))
+        if not self._matcher_warm:
+            # the first search also opens the GPU device and builds its pipelines (seconds on
+            # lavapipe, once): held off for that, a robot's matcher sat out most of a short
+            # mission, and whether it matched at all depended on the machine's load
+            self._matcher_warm = tried > 0
+            return
         duty = a.cycle.options.matcher_duty
         self._matcher_free_at = time.perf_counter() + spent * (1.0 - duty) / duty

@@ -193,6 +193,49 @@ def test_robot_candidates_are_recent_and_overlapping():
     assert any(o == SubmapId("r2", 0) for o, _ in pairs)
 
 
+def test_robot_candidates_skip_the_neighbours_of_a_submap_already_joined():
+    fp = {SubmapId("r1", k): Footprint((0, 0, 20, 20)) for k in range(4)}
+    fp |= {SubmapId("r2", k): Footprint((1.0 * k, 0, 1.0 * k + 20, 20)) for k in range(8)}
+    mine = SubmapId("r1", 3)
+    joined = [frozenset((mine, SubmapId("r2", 4)))]
+    pairs = CandidateSelector().robot_candidates("r1", fp, joined)
+    others = {o for o, m in pairs if m == mine and o.robot == "r2"}
+    # r2:2..6 are within two of r2:4 (r2:4 itself is joined); the rest are still tried
+    assert others == {SubmapId("r2", k) for k in (0, 1, 7)}
+    # the other robot's submaps are tried against my other submaps as before
+    assert {o for o, m in pairs if m == SubmapId("r1", 2) and o.robot == "r2"} == {
+        SubmapId("r2", k) for k in range(8)}
+
+
+def test_robot_candidates_leave_out_a_submap_of_mine_with_its_closures():
+    fp = {SubmapId("r1", k): Footprint((0, 0, 20, 20)) for k in range(4)}
+    fp |= {SubmapId(r, 0): Footprint((0, 0, 20, 20)) for r in ("r2", "r3", "r4")}
+    mine = SubmapId("r1", 3)
+    one = [frozenset((mine, SubmapId("r2", 0)))]
+    two = [*one, frozenset((mine, SubmapId("r3", 0)))]
+    sel = CandidateSelector()
+    assert {o for o, m in sel.robot_candidates("r1", fp, one) if m == mine} == {
+        SubmapId("r1", 0), SubmapId("r3", 0), SubmapId("r4", 0)}
+    assert not [p for p in sel.robot_candidates("r1", fp, two) if p[1] == mine]
+
+
+def test_gcs_candidates_skip_the_neighbours_of_a_submap_already_joined():
+    fp = {SubmapId(r, k): Footprint((1.0 * k, 0, 1.0 * k + 20, 20))
+          for r in ("r1", "r2") for k in range(8)}
+    odometry = [frozenset((SubmapId(r, k), SubmapId(r, k + 1))) for r in ("r1", "r2")
+                for k in range(7)]
+    closure = frozenset((SubmapId("r1", 3), SubmapId("r2", 4)))
+    sel = CandidateSelector()
+    before = {frozenset(p) for p in sel.gcs_candidates(fp, odometry)}
+    after = {frozenset(p) for p in sel.gcs_candidates(fp, [*odometry, closure])}
+    covered = ({frozenset((SubmapId("r1", 3), SubmapId("r2", k))) for k in (2, 3, 5, 6)}
+               | {frozenset((SubmapId("r1", k), SubmapId("r2", 4))) for k in (1, 2, 4, 5)})
+    assert covered <= before and closure in before
+    assert after == before - covered - {closure}
+    # odometry covers nothing: a robot's own distant submaps are still tried
+    assert frozenset((SubmapId("r1", 0), SubmapId("r1", 5))) in after
+
+
 @pytest.mark.slow
 def test_cycle_joins_two_robots_with_a_correct_constraint():
     world = make_world(2)
@@ -220,6 +263,44 @@ def test_cycle_joins_two_robots_with_a_correct_constraint():
     truth = relative(p, q) if c.target == a else relative(q, p)
     assert np.hypot(*(c.z[:2] - truth[:2])) < 0.1
     assert cycle.rejections.as_dict() == {"accepted": 1}
+
+
+@pytest.mark.slow
+def test_cycle_accepts_one_closure_per_neighbourhood_in_a_pass():
+    """Two consecutive submaps of r2 both overlap r1's: the pass tries both pairs, accepts
+    the first and leaves the second, a neighbour of the first's partner, out."""
+    world = make_world(2)
+    rng = np.random.default_rng(4)
+    p = free_start(world, rng)
+    q0 = compose(p, [1.0, 0.8, 0.2])
+    q1 = compose(q0, [0.5, 0.0, 0.0])
+    a, b0, b1 = SubmapId("r1", 0), SubmapId("r2", 0), SubmapId("r2", 1)
+    subs = {a: _build(world, straight_path(p, spacing_m=0.5), a, seed=1),
+            b0: _build(world, straight_path(q0, spacing_m=0.5, turn_rad=0.3), b0, seed=2),
+            b1: _build(world, straight_path(q1, spacing_m=0.5, turn_rad=0.3), b1, seed=3)}
+    g = PoseGraph()
+    noise = np.array([1.2, -0.9, 0.08])
+    info = np.diag([1 / 1.5**2, 1 / 1.5**2, 1 / 0.1**2])
+    g.add_node(a, p)
+    g.add_prior(a, p, info, kind="gps")
+    g.add_node(b0, q0 + noise)
+    g.add_prior(b0, q0 + noise, info, kind="gps")
+    g.add_node(b1, compose(q0 + noise, relative(q0, q1)))
+    g.add_edge(b0, b1, relative(q0, q1), np.diag([1e4, 1e4, 1e5]))
+    from agent.mapbuilder.matcher import MatcherOptions
+    from agent.mapbuilder.matcher.candidates import CandidateOptions
+    from agent.mapbuilder.matcher.matcher import SubmapMatcher
+
+    def run(covered: int) -> list:
+        cycle = MatchingCycle(SubmapMatcher(MatcherOptions(method="branch_bound",
+                                                           use_gpu=False)),
+                              selector=CandidateSelector(CandidateOptions(
+                                  covered_neighbours=covered)), budget_s=60.0)
+        return cycle.run(g, subs).accepted
+
+    assert len(run(0)) == 2  # both pairs are right: without the rule both are sent
+    (c,) = run(2)
+    assert {c.target, c.source} & {b0, b1} and a in (c.target, c.source)
 
 
 def test_cycle_respects_its_time_budget_and_counts_skips():

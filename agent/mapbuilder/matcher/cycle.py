@@ -134,9 +134,12 @@ class MatchingCycle:
         """Try candidates until the budget is spent; ``robot`` selects the robot-side policy,
         ``None`` the GCS policy. Accepted constraints are returned, not added to ``graph``."""
         start, budget_start = time.perf_counter(), self.clock()
+        covered: dict[SubmapId, list[SubmapId]] = {}  # loop closures so far, by each end
         if robot is not None:
+            joined = joined_pairs(graph)
             pairs = self.selector.robot_candidates(robot, self.footprints(graph, submaps),
-                                                   joined_pairs(graph))
+                                                   joined)
+            covered = {m: self.selector.closures_of(m, joined) for m in {p[1] for p in pairs}}
         else:  # thousands of footprints: arrays, and the pairs kept between passes
             sids, boxes = self.footprint_arrays(graph, submaps)
             a = graph.arrays()
@@ -144,9 +147,15 @@ class MatchingCycle:
             pairs = self.selector.gcs_pairs(sids, boxes, now, (ids[a["ei"]], ids[a["ej"]]))
         report = CycleReport()
         index = None
+        cap = self.selector.options.robot_closures if robot is not None else None
         for pair in pairs:
             if self.clock() - budget_start > self.budget_s:
                 break
+            if cap is not None and len(covered.get(pair[1], ())) >= cap:
+                continue  # this submap of mine has its closures (robot policy)
+            if (self.selector.is_covered(pair[0], covered.get(pair[1], ()))
+                    or self.selector.is_covered(pair[1], covered.get(pair[0], ()))):
+                continue  # a closure already ties one end to a neighbour of the other
             if index is None:  # the last pass's index, grown by what is new
                 index = self._index = index_graph(graph, self._index)
             self.selector.mark_tried(pair, now)
@@ -158,5 +167,7 @@ class MatchingCycle:
                 for c in (self.joins.offer(graph, cand) if self.joins is not None else [cand]):
                     report.accepted.append(MatchConstraint(c.target, c.source, c.z,
                                                            c.information, c.score))
+                    covered.setdefault(c.target, []).append(c.source)
+                    covered.setdefault(c.source, []).append(c.target)
         report.seconds = time.perf_counter() - start
         return report
