@@ -20,6 +20,10 @@ DOWN_AT, DOWN_S = 15.0, 120.0
 # machine and through most of it on a loaded one, where the front-end, not the clock, sets the
 # pace (measured ~2 robot s per wall s with 8 engineers on 2 cores)
 DURATION, SCALE = 40.0, 8.0
+# Long enough for one lost fetch reply: resync waits ``fetch_timeout_s`` (30 s) of *wall* time
+# for a batch whatever the clock's scale, 240 robot s here. (A run on a loaded machine lacked
+# r1's last submap on r2 when the window was 240 robot s.)
+SETTLE_S = 600.0
 
 
 def test_robot_link_down_two_minutes_then_everyone_converges(tmp_path):
@@ -36,7 +40,7 @@ def test_robot_link_down_two_minutes_then_everyone_converges(tmp_path):
         f.wait_until(t_down)
         out = f.cut_off("r2", t_down + DOWN_S, wall_limit_s=60)
         down_wall, up_wall, t_up = out.down_wall, out.up_wall, out.up_clock
-        converged = f.wait_converged(settle_s=240.0, wall_limit_s=60)
+        converged = f.wait_converged(settle_s=SETTLE_S, wall_limit_s=SETTLE_S / SCALE + 15)
         codes = f.stop()
         summaries = f.summaries()
         stores = analysis.read_stores({a: f.store_path(a) for a in f.agents})

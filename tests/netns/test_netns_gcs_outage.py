@@ -24,7 +24,7 @@ def test_gcs_down_robots_carry_on_then_relock(tmp_path):
         t_down = f.wait_ready()
         out = f.cut_off("gcs", t_down + DOWN_S, wall_limit_s=60)
         down_wall, up_wall, t_up = out.down_wall, out.up_wall, out.up_clock
-        converged = f.wait_converged(settle_s=200.0, wall_limit_s=60)
+        converged = f.wait_converged(settle_s=600.0, wall_limit_s=90)  # see test_netns_dropout
         codes = f.stop()
         summaries = f.summaries()
         stores = analysis.read_stores({a: f.store_path(a) for a in f.agents})
