@@ -22,7 +22,10 @@ pytestmark = pytest.mark.slow
 BUDGET_BPS = 60_000.0  # the agents' default (docs/agent.md)
 # Two bounds per robot, so that neither can grow unseen (kbit per robot second mapped):
 # - what it publishes (grids, metas, constraints, poses): the paper's ~10 kbit/s per robot.
-#   Measured 7.8-9.0 clean and 5.2-8.5 with the dropout (2026-12-24, signed, frames, load 2-22).
+#   Measured 8.8-9.5 clean and 8.4-9.7 with the dropout (2026-12-24, load 2-7), the robots'
+#   matchers searching from their first pass on. (7.8-9.0 before: a robot's matcher was held
+#   off for 4x its first pass, the GPU set-up, and often sat the whole run out; where it did
+#   not, its redundant closures took r1 to 10.03 in CI and r3 to 11.2 here.)
 # - resync (digest and item queries it sends, replies it serves): the catch-up after the
 #   dropout plus digest rounds while the fleet settles, which runs longer on a loaded machine.
 #   Measured 0.71-1.62 clean and 1.2-4.1 with the dropout (the catch-up served within a
