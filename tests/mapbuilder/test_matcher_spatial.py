@@ -55,7 +55,7 @@ def _reference_gcs_candidates(sel: CandidateSelector, footprints, joined, now):
         a, b = keys[i], keys[j]
         if not sel._eligible(a, b, set(joined)):
             continue
-        last = sel.last_tried.get(frozenset((a, b)))
+        last = sel.tried_at(a, b)
         if last is not None and now - last < sel.options.retry_after_s:
             continue
         target, source = (a, b) if (a.robot, a.seq) <= (b.robot, b.seq) else (b, a)
@@ -133,9 +133,8 @@ def test_gcs_candidates_kept_between_passes_equal_a_fresh_selection():
             moved[k] = Footprint(tuple(np.add(fp.box, d).tolist()))
         fps = moved
         fresh = CandidateSelector()
-        fresh.last_tried = dict(kept.last_tried)
-        for pair, t in kept.last_tried.items():
-            fresh.mark_tried(tuple(pair), t)
+        for pair, t in kept.tried():
+            fresh.mark_tried(pair, t)
         # pairs the kept selection proposed are joined meanwhile (a match was accepted)
         joined = {frozenset(p) for p in kept.gcs_candidates(fps, now=-1e9)[:3 * step]}
         want = fresh.gcs_candidates(fps, joined, now=10.0 * step)

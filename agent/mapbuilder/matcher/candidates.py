@@ -107,13 +107,12 @@ class CandidateSelector:
 
     def __init__(self, options: CandidateOptions | None = None) -> None:
         self.options = options or CandidateOptions()
-        self.last_tried: dict[frozenset, float] = {}
         self._ids: dict[SubmapId, int] = {}
         self._keys: list[SubmapId] = []
         self._robots: dict[str, int] = {}
         self._robot = np.zeros(0, dtype=np.int64)  # robot number of each id
         self._seq = np.zeros(0, dtype=np.int64)
-        self._tried: dict[int, float] = {}  # last_tried by pair code (see _code)
+        self._tried: dict[int, float] = {}  # when each pair was last tried, by pair code
         self._pairs = PairCache()
         self._recent: list[tuple[list, NDArray[np.int64]]] = []  # the last two _ids_of calls
 
@@ -152,9 +151,20 @@ class CandidateSelector:
         return np.minimum(a, b) * (1 << 31) + np.maximum(a, b)
 
     def mark_tried(self, pair: Pair, now: float) -> None:
-        self.last_tried[_pairkey(*pair)] = now
         a, b = self._id(pair[0]), self._id(pair[1])
         self._tried[int(self._code(np.int64(a), np.int64(b)))] = now
+
+    def tried_at(self, a: SubmapId, b: SubmapId) -> float | None:
+        """When the pair ``{a, b}`` was last tried (None: never)."""
+        ia, ib = self._ids.get(a), self._ids.get(b)
+        if ia is None or ib is None:
+            return None
+        return self._tried.get(int(self._code(np.int64(ia), np.int64(ib))))
+
+    def tried(self) -> Iterator[tuple[Pair, float]]:
+        """Every pair tried, ``(lower id, higher id)`` order, with when it was last tried."""
+        for code, t in self._tried.items():
+            yield (self._keys[code >> 31], self._keys[code & ((1 << 31) - 1)]), t
 
     def _eligible(self, a: SubmapId, b: SubmapId, joined: set[frozenset]) -> bool:
         if a == b or _pairkey(a, b) in joined:
