@@ -219,7 +219,9 @@ def test_robot_candidates_leave_out_a_submap_of_mine_with_its_closures():
     assert not [p for p in sel.robot_candidates("r1", fp, two) if p[1] == mine]
 
 
-def test_gcs_candidates_skip_the_neighbours_of_a_submap_already_joined():
+def test_gcs_candidates_still_try_the_neighbours_of_a_submap_already_joined():
+    """The GCS's closures are what outvote a robot's wrong one: it leaves nothing out for
+    being near a closure (a robot does, to spare its radio)."""
     fp = {SubmapId(r, k): Footprint((1.0 * k, 0, 1.0 * k + 20, 20))
           for r in ("r1", "r2") for k in range(8)}
     odometry = [frozenset((SubmapId(r, k), SubmapId(r, k + 1))) for r in ("r1", "r2")
@@ -228,12 +230,7 @@ def test_gcs_candidates_skip_the_neighbours_of_a_submap_already_joined():
     sel = CandidateSelector()
     before = {frozenset(p) for p in sel.gcs_candidates(fp, odometry)}
     after = {frozenset(p) for p in sel.gcs_candidates(fp, [*odometry, closure])}
-    covered = ({frozenset((SubmapId("r1", 3), SubmapId("r2", k))) for k in (2, 3, 5, 6)}
-               | {frozenset((SubmapId("r1", k), SubmapId("r2", 4))) for k in (1, 2, 4, 5)})
-    assert covered <= before and closure in before
-    assert after == before - covered - {closure}
-    # odometry covers nothing: a robot's own distant submaps are still tried
-    assert frozenset((SubmapId("r1", 0), SubmapId("r1", 5))) in after
+    assert after == before - {closure}
 
 
 @pytest.mark.slow
@@ -266,9 +263,9 @@ def test_cycle_joins_two_robots_with_a_correct_constraint():
 
 
 @pytest.mark.slow
-def test_cycle_accepts_one_closure_per_neighbourhood_in_a_pass():
-    """Two consecutive submaps of r2 both overlap r1's: the pass tries both pairs, accepts
-    the first and leaves the second, a neighbour of the first's partner, out."""
+def test_a_robot_pass_accepts_one_closure_per_neighbourhood():
+    """Two consecutive submaps of r2 both overlap r1's: r2's pass accepts the first pair and
+    leaves the second, a neighbour of the first's partner, out (the GCS's takes both)."""
     world = make_world(2)
     rng = np.random.default_rng(4)
     p = free_start(world, rng)
@@ -291,16 +288,17 @@ def test_cycle_accepts_one_closure_per_neighbourhood_in_a_pass():
     from agent.mapbuilder.matcher.candidates import CandidateOptions
     from agent.mapbuilder.matcher.matcher import SubmapMatcher
 
-    def run(covered: int) -> list:
+    def run(robot: str | None, covered: int = 2) -> list:
         cycle = MatchingCycle(SubmapMatcher(MatcherOptions(method="branch_bound",
                                                            use_gpu=False)),
                               selector=CandidateSelector(CandidateOptions(
                                   covered_neighbours=covered)), budget_s=60.0)
-        return cycle.run(g, subs).accepted
+        return cycle.run(g, subs, robot=robot).accepted
 
-    assert len(run(0)) == 2  # both pairs are right: without the rule both are sent
-    (c,) = run(2)
-    assert {c.target, c.source} & {b0, b1} and a in (c.target, c.source)
+    assert len(run(None)) == 2  # both pairs are right: the GCS sends both
+    assert len(run("r2", covered=0)) == 2  # and so would the robot without the rule
+    (c,) = run("r2")
+    assert c.target == a and c.source in (b0, b1)
 
 
 def test_cycle_respects_its_time_budget_and_counts_skips():

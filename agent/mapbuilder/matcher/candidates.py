@@ -4,8 +4,10 @@
   footprints are nearby, nearest first.
 - On the GCS: any pair whose optimised footprints overlap, not yet joined by a constraint, least
   recently tried first (then most overlapping), so every pair gets its turn.
-- Both leave out a pair whose one submap is already joined by a loop closure to a close
-  neighbour (in sequence) of the other: it would say nearly the same again, one more message.
+- A robot leaves out a pair whose one submap is already joined by a loop closure to a close
+  neighbour (in sequence) of the other (it would say nearly the same again, one more message
+  on its radio), and a submap of its own that has two loop closures. The GCS does not: its
+  closures are what outvote a robot's wrong one (docs/matcher.md).
 
 Both feed :class:`agent.mapbuilder.matcher.cycle.MatchingCycle`, which spends a per-cycle time
 budget on them. Footprints are the world-frame bounding boxes of each submap's known cells, so
@@ -82,9 +84,9 @@ class CandidateOptions:
     min_overlap: float = 0.3  # footprint overlap (of the smaller box) to be worth a try
     exclude_neighbours: int = 2  # same robot: skip submaps this close in sequence (odometry)
     retry_after_s: float = 30.0  # GCS: a tried pair waits this long before another try
-    # once a submap is joined to another robot's submap (or a distant one of its own), that
-    # submap's neighbours within this many in sequence are not tried against it (nearly the
-    # same information, and each loop closure is a message on the radio)
+    # robot side: once a submap of mine is joined to another robot's submap (or a distant one
+    # of mine), that submap's neighbours within this many in sequence are not tried against it
+    # (nearly the same information, and each loop closure is a message on the radio)
     covered_neighbours: int = 2
     # robot side: a submap of mine with this many loop closures is not tried again (the GCS
     # goes on trying every overlapping pair; a robot's own search is for its local map)
@@ -239,7 +241,6 @@ class CandidateSelector:
         code = self._code(a, b)
         if edges is not None and len(edges[0]):
             ok &= ~np.isin(code, self._code(*edges))
-            ok &= ~np.isin(code, self._covered_codes(*edges))
         a, b, ov, code = a[ok], b[ok], ov[ok], code[ok]
         last = np.full(len(a), -np.inf)
         if self._tried and len(a):
@@ -264,35 +265,6 @@ class CandidateSelector:
         t, s = np.where(first, a, b), np.where(first, b, a)
         order = np.lexsort((rank[s], rank[t], -ov, last))
         return self._yield(t[order], s[order])
-
-    def _covered_codes(self, ei: NDArray[np.int64], ej: NDArray[np.int64]) -> NDArray[np.int64]:
-        """Codes of the pairs a loop closure already covers: for each edge ``(i, j)`` that is
-        not odometry, ``i`` with ``j``'s neighbours within ``covered_neighbours`` in sequence,
-        and ``j`` with ``i``'s."""
-        n = self.options.covered_neighbours
-        ei, ej = np.asarray(ei, dtype=np.int64), np.asarray(ej, dtype=np.int64)
-        cross = ~((self._robot[ei] == self._robot[ej])
-                  & (np.abs(self._seq[ei] - self._seq[ej]) <= self.options.exclude_neighbours))
-        ei, ej = ei[cross], ej[cross]
-        if n <= 0 or len(ei) == 0:
-            return np.zeros(0, dtype=np.int64)
-        count = len(self._keys)
-        place = self._robot[:count] * (1 << 31) + self._seq[:count]  # (robot, seq) per id
-        order = np.argsort(place)
-        sorted_place = place[order]
-        offsets = np.array([d for d in range(-n, n + 1) if d != 0], dtype=np.int64)
-
-        def neighbours(x: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-            # (edge row, neighbour id) for every neighbour of x[row] that exists
-            want = (place[x][:, None] + offsets[None, :]).ravel()
-            at = np.minimum(np.searchsorted(sorted_place, want), count - 1)
-            hit = sorted_place[at] == want
-            rows = np.repeat(np.arange(len(x)), len(offsets))
-            return rows[hit], order[at[hit]]
-
-        ri, ni = neighbours(ei)
-        rj, nj = neighbours(ej)
-        return np.concatenate([self._code(ni, ej[ri]), self._code(ei[rj], nj)])
 
     def ids_of(self, keys: Sequence[SubmapId]) -> NDArray[np.int64]:
         """The selector's integer id of each key (given on first sight)."""

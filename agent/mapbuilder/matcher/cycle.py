@@ -129,12 +129,22 @@ class MatchingCycle:
         self.rejections.add(check.reason)
         return result, check
 
+    def _left_out(self, pair: Pair, covered: Mapping[SubmapId, list[SubmapId]]) -> bool:
+        """Robot policy, with the closures found so far (this pass's too): my submap has its
+        ``robot_closures``, or a closure already ties one end to a neighbour of the other."""
+        other, mine = pair
+        if len(covered.get(mine, ())) >= self.selector.options.robot_closures:
+            return True
+        return (self.selector.is_covered(other, covered.get(mine, ()))
+                or self.selector.is_covered(mine, covered.get(other, ())))
+
     def run(self, graph, submaps: Mapping[SubmapId, Submap], robot: str | None = None,
             now: float = 0.0) -> CycleReport:
         """Try candidates until the budget is spent; ``robot`` selects the robot-side policy,
         ``None`` the GCS policy. Accepted constraints are returned, not added to ``graph``."""
         start, budget_start = time.perf_counter(), self.clock()
-        covered: dict[SubmapId, list[SubmapId]] = {}  # loop closures so far, by each end
+        # robot policy: the loop closures so far, by each end
+        covered: dict[SubmapId, list[SubmapId]] = {}
         if robot is not None:
             joined = joined_pairs(graph)
             pairs = self.selector.robot_candidates(robot, self.footprints(graph, submaps),
@@ -147,15 +157,11 @@ class MatchingCycle:
             pairs = self.selector.gcs_pairs(sids, boxes, now, (ids[a["ei"]], ids[a["ej"]]))
         report = CycleReport()
         index = None
-        cap = self.selector.options.robot_closures if robot is not None else None
         for pair in pairs:
             if self.clock() - budget_start > self.budget_s:
                 break
-            if cap is not None and len(covered.get(pair[1], ())) >= cap:
-                continue  # this submap of mine has its closures (robot policy)
-            if (self.selector.is_covered(pair[0], covered.get(pair[1], ()))
-                    or self.selector.is_covered(pair[1], covered.get(pair[0], ()))):
-                continue  # a closure already ties one end to a neighbour of the other
+            if robot is not None and self._left_out(pair, covered):
+                continue
             if index is None:  # the last pass's index, grown by what is new
                 index = self._index = index_graph(graph, self._index)
             self.selector.mark_tried(pair, now)
@@ -167,7 +173,8 @@ class MatchingCycle:
                 for c in (self.joins.offer(graph, cand) if self.joins is not None else [cand]):
                     report.accepted.append(MatchConstraint(c.target, c.source, c.z,
                                                            c.information, c.score))
-                    covered.setdefault(c.target, []).append(c.source)
-                    covered.setdefault(c.source, []).append(c.target)
+                    if robot is not None:
+                        covered.setdefault(c.target, []).append(c.source)
+                        covered.setdefault(c.source, []).append(c.target)
         report.seconds = time.perf_counter() - start
         return report
