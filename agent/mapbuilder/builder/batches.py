@@ -99,8 +99,5 @@ def fuse_in_batches(lists: TileLists, region: Region, store: PackedSubmaps, subs
     r_t = np.empty((m, TILE, TILE), dtype=np.uint8)
     b_t = np.empty((m, TILE, TILE), dtype=np.uint8)
     for idx in parts:
-        part = TileLists(tiles=lists.tiles[idx], start=lists.start[idx],
-                         count=lists.count[idx], sub=lists.sub, lb=lists.lb, bu=lists.bu,
-                         bv=lists.bv)
-        r_t[idx], b_t[idx] = one(part)
+        r_t[idx], b_t[idx] = one(lists.select(idx))
     return r_t, b_t, len(parts)

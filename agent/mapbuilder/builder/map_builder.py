@@ -250,7 +250,7 @@ class MapBuilder:
             empty = lists.count == 0
             _put_tiles(r_map, region, lists.tiles[empty], np.uint8(128))
             _put_tiles(b_map, region, lists.tiles[empty], np.uint8(0))
-            busy = _select(lists, ~empty)
+            busy = lists.select(~empty)
             stats.tiles_fused = int(busy.tiles.size)
             if busy.tiles.size:
                 r_t, b_t = self._fuse(busy, table, region, subs, versions, cells, stats)
@@ -471,12 +471,6 @@ def _writable(frame: _Frame) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDAr
             raster.setflags(write=True)
         out.append(raster)
     return out[0], out[1], out[2]
-
-
-def _select(lists: TileLists, keep: NDArray[np.bool_]) -> TileLists:
-    """The lists of the tiles marked in ``keep`` (entries are shared, not copied)."""
-    return TileLists(tiles=lists.tiles[keep], start=lists.start[keep], count=lists.count[keep],
-                     sub=lists.sub, lb=lists.lb, bu=lists.bu, bv=lists.bv)
 
 
 def _put_tiles(dst: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64],

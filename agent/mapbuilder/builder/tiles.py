@@ -228,6 +228,13 @@ class TileLists:
     bu: NDArray[np.int64]
     bv: NDArray[np.int64]
 
+    def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> TileLists:
+        """The lists of the tiles marked in (or indexed by) ``keep`` (entries are shared,
+        not copied)."""
+        return TileLists(tiles=self.tiles[keep], start=self.start[keep],
+                         count=self.count[keep], sub=self.sub, lb=self.lb, bu=self.bu,
+                         bv=self.bv)
+
 
 def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | None = None,
                subset: NDArray[np.int64] | None = None,
