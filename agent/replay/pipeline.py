@@ -33,7 +33,12 @@ from agent.mapbuilder.matcher import (
     SubmapMatcher,
     relative_pose_prior,
 )
-from agent.mapbuilder.matcher.candidates import Footprint, footprint, local_known_box
+from agent.mapbuilder.matcher.candidates import (
+    Footprint,
+    footprint,
+    local_known_box,
+    near_any,
+)
 from agent.mapbuilder.matcher.joins import (
     Candidate,
     JoinGate,
@@ -291,8 +296,7 @@ class ReplayPipeline:
         for near, _, target in scored:
             if tries >= p.max_local_tries:
                 break
-            if any(c.robot == target.robot and abs(c.seq - target.seq) <= p.covered_neighbours
-                   for c in covered):
+            if near_any(target, covered, p.covered_neighbours):
                 continue  # a constraint to a neighbour of this target already exists
             tries += 1
             estimate = relative(self.graph.pose(target), self.graph.pose(source))

@@ -100,6 +100,12 @@ def _pairkey(a: Hashable, b: Hashable) -> frozenset:
     return frozenset((a, b))
 
 
+def near_any(key: SubmapId, others: Iterable[SubmapId], n: int) -> bool:
+    """Whether ``key`` is within ``n`` in sequence of one of ``others`` of its robot (a loop
+    closure to one of them says nearly what one to ``key`` would)."""
+    return any(o.robot == key.robot and abs(o.seq - key.seq) <= n for o in others)
+
+
 class CandidateSelector:
     """Remembers when each pair was last tried; proposes the pairs to try next.
 
@@ -116,7 +122,7 @@ class CandidateSelector:
         self._seq = np.zeros(0, dtype=np.int64)
         self._tried: dict[int, float] = {}  # when each pair was last tried, by pair code
         self._pairs = PairCache()
-        self._recent: list[tuple[list, NDArray[np.int64]]] = []  # the last two _ids_of calls
+        self._recent: list[tuple[list, NDArray[np.int64]]] = []  # the last two ids_of calls
 
     def _id(self, key: SubmapId) -> int:
         n = self._ids.get(key)
@@ -130,9 +136,10 @@ class CandidateSelector:
             self._seq[n], self._robot[n] = key.seq, r
         return n
 
-    def _ids_of(self, keys: Sequence[SubmapId]) -> NDArray[np.int64]:
-        """Ids of ``keys``; a list that extends one asked about before (the graph's nodes,
-        the submap table: both only grow) costs a comparison and the new keys' lookups."""
+    def ids_of(self, keys: Sequence[SubmapId]) -> NDArray[np.int64]:
+        """The selector's integer id of each key (given on first sight); a list that extends
+        one asked about before (the graph's nodes, the submap table: both only grow) costs a
+        comparison and the new keys' lookups."""
         keys = list(keys)
         get = self._ids.get
         for known, ids in self._recent:
@@ -173,34 +180,42 @@ class CandidateSelector:
             return False
         return not (a.robot == b.robot and abs(a.seq - b.seq) <= self.options.exclude_neighbours)
 
-    def closures_of(self, mine: SubmapId, joined: set[frozenset]) -> list[SubmapId]:
-        """The submaps ``mine`` is joined to other than by its own odometry chain."""
-        out = []
+    def closures(self, robot: str, joined: Iterable[frozenset]
+                 ) -> dict[SubmapId, list[SubmapId]]:
+        """For each submap of ``robot`` joined other than by its own odometry chain, the
+        submaps it is joined to (one pass over ``joined``)."""
+        out: dict[SubmapId, list[SubmapId]] = {}
         for p in joined:
-            if mine in p and len(p) == 2:
-                (other,) = p - {mine}
-                if self._eligible(other, mine, set()):
-                    out.append(other)
+            if len(p) != 2:
+                continue
+            a, b = p
+            if self._eligible(a, b, set()):
+                for mine, other in ((a, b), (b, a)):
+                    if mine.robot == robot:
+                        out.setdefault(mine, []).append(other)
         return out
 
     def is_covered(self, other: SubmapId, covered: Iterable[SubmapId]) -> bool:
         """Whether ``other`` is within ``covered_neighbours`` in sequence of one of ``covered``
         (the submaps its partner is already joined to)."""
-        n = self.options.covered_neighbours
-        return any(c.robot == other.robot and abs(c.seq - other.seq) <= n for c in covered)
+        return near_any(other, covered, self.options.covered_neighbours)
 
     def robot_candidates(self, robot: str, footprints: Mapping[SubmapId, Footprint],
-                         joined: Iterable[frozenset] = ()) -> list[Pair]:
+                         joined: Iterable[frozenset] = (),
+                         closures: Mapping[SubmapId, list[SubmapId]] | None = None
+                         ) -> list[Pair]:
         """``(other, mine)`` pairs: my current and recent submaps against overlapping others,
         most overlapping first; an other within ``covered_neighbours`` of a submap mine is
         already joined to is left out, and so is a submap of mine with ``robot_closures``
-        loop closures."""
+        loop closures (``closures``: :meth:`closures` of ``joined``, when the caller has it)."""
         jset = set(joined)
+        if closures is None:
+            closures = self.closures(robot, jset)
         mine = sorted((k for k in footprints if k.robot == robot), key=lambda k: k.seq)
         mine = mine[-(self.options.recent + 1):]
         scored = []
         for m in mine:
-            covered = self.closures_of(m, jset)
+            covered = closures.get(m, ())
             if len(covered) >= self.options.robot_closures:
                 continue
             for other, fp in footprints.items():
@@ -218,7 +233,7 @@ class CandidateSelector:
         keys = list(footprints)
         boxes = np.array([footprints[k].box for k in keys], dtype=np.float64).reshape(-1, 4)
         pairs = [tuple(p) for p in joined if len(p) == 2]
-        edges = (self._ids_of([p[0] for p in pairs]), self._ids_of([p[1] for p in pairs]))
+        edges = (self.ids_of([p[0] for p in pairs]), self.ids_of([p[1] for p in pairs]))
         return list(self.gcs_pairs(keys, boxes, now, edges))
 
     def gcs_pairs(self, keys: Sequence[SubmapId], boxes: NDArray[np.float64], now: float,
@@ -229,7 +244,7 @@ class CandidateSelector:
         order as they are consumed (a pass tries a few dozen of thousands)."""
         if len(keys) == 0:
             return iter(())
-        ids = self._ids_of(keys)
+        ids = self.ids_of(keys)
         box = np.zeros((len(self._keys), 4))
         box[ids] = boxes
         a, b = self._pairs.pairs(ids, boxes)
@@ -265,10 +280,6 @@ class CandidateSelector:
         t, s = np.where(first, a, b), np.where(first, b, a)
         order = np.lexsort((rank[s], rank[t], -ov, last))
         return self._yield(t[order], s[order])
-
-    def ids_of(self, keys: Sequence[SubmapId]) -> NDArray[np.int64]:
-        """The selector's integer id of each key (given on first sight)."""
-        return self._ids_of(keys)
 
     def _yield(self, t: NDArray[np.int64], s: NDArray[np.int64]) -> Iterator[Pair]:
         keys = self._keys

@@ -147,9 +147,10 @@ class MatchingCycle:
         covered: dict[SubmapId, list[SubmapId]] = {}
         if robot is not None:
             joined = joined_pairs(graph)
+            closures = self.selector.closures(robot, joined)
             pairs = self.selector.robot_candidates(robot, self.footprints(graph, submaps),
-                                                   joined)
-            covered = {m: self.selector.closures_of(m, joined) for m in {p[1] for p in pairs}}
+                                                   joined, closures)
+            covered = {m: list(closures.get(m, ())) for m in {p[1] for p in pairs}}
         else:  # thousands of footprints: arrays, and the pairs kept between passes
             sids, boxes = self.footprint_arrays(graph, submaps)
             a = graph.arrays()

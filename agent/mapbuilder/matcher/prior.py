@@ -265,10 +265,9 @@ def components_of(graph) -> Components:
     return out
 
 
-def joined(graph, a: Hashable, b: Hashable, index: GraphIndex | None = None) -> bool:
+def joined(graph, a: Hashable, b: Hashable) -> bool:
     """True when the graph fixes the relative pose of a and b: one component, or both
-    components anchored (a unary prior or a fixed node in each). ``index`` is not needed (the
-    components come from :func:`components_of`); it is accepted for existing callers."""
+    components anchored (a unary prior or a fixed node in each; :func:`components_of`)."""
     comp = components_of(graph)
     ca, cb = comp.label[graph._idx(a, "joined")], comp.label[graph._idx(b, "joined")]
     if ca == cb:
@@ -278,14 +277,13 @@ def joined(graph, a: Hashable, b: Hashable, index: GraphIndex | None = None) -> 
 
 
 def graph_prior(graph, target: Hashable, source: Hashable,
-                options: PriorOptions | None = None, index: GraphIndex | None = None
-                ) -> PosePrior | None:
+                options: PriorOptions | None = None) -> PosePrior | None:
     """The optimiser's estimate: relative pose of the current poses and ``relative_covariance``
     (``None`` when the graph does not join the two)."""
     from agent.mapbuilder.optimizer import GraphError, relative_covariance
 
     opt = options or PriorOptions()
-    if not joined(graph, target, source, index):
+    if not joined(graph, target, source):
         return None
     try:
         cov = relative_covariance(graph, target, source)
@@ -304,7 +302,7 @@ def relative_pose_prior(graph, target: Hashable, source: Hashable,
     pass ``index`` (:func:`index_graph`) when asking about many pairs of one graph."""
     index = index or index_graph(graph)
     found = [p for p in (path_prior(graph, target, source, options, index),
-                         graph_prior(graph, target, source, options, index)) if p is not None]
+                         graph_prior(graph, target, source, options)) if p is not None]
     if not found:
         return PosePrior(relative(graph.pose(target), graph.pose(source)), None, source="poses")
     return min(found, key=lambda p: float(np.linalg.det(p.covariance)))
