@@ -2,8 +2,9 @@
 measured in the same run.
 
 - ``bag``: Intel converted to MCAP and replayed (its float32 angles restored by
-  ``exact_angle``), beside the CARMEN path (float64 angles, the baseline) and the CARMEN path
-  given the raw float32 angles (the control: how much that rounding alone moves the figures).
+  ``exact_angle``, its odometry yaw by ``exact_yaw``), beside the CARMEN path (the baseline)
+  and two controls, the CARMEN path given the raw float32 angles or its odometry yaw through a
+  quaternion unrestored (how much each rounding alone moves the figures).
 - ``map``: a 200 m x 160 m map at 10 cm (2000 x 1600 cells) published on ``/map``
   (OccupancyGrid conversion, CDR, Zenoh put, tile updates), beside the agent's own raw map
   reply of the same map (``magicmap query map --format raw``); and a subscriber's receipt.
@@ -56,12 +57,22 @@ def _pct(xs: list[float], q: float) -> float:
 
 
 # ---------------------------------------------------------------- bag
+def _same_reading(a: Any, b: Any) -> bool:
+    """Two readings equal field for field (arrays element for element)."""
+    if type(a) is not type(b):
+        return False
+    fa, fb = dataclasses.asdict(a), dataclasses.asdict(b)
+    return fa.keys() == fb.keys() and all(
+        np.array_equal(fa[k], fb[k]) if isinstance(fa[k], np.ndarray) else fa[k] == fb[k]
+        for k in fa)
+
+
 def bench_bag(duration: float | None) -> dict[str, Any]:
     from agent.io.carmen import read_carmen
     from agent.replay.carmen_replay import replay_carmen, score
     from agent.replay.pipeline import ReplayPipeline, RobotStream
     from agent.replay.profile import load_profile
-    from agent.ros2.bags import write_bag
+    from agent.ros2.bags import read_bag, write_bag
     from agent.ros2.messages import euler, quaternion
     from agent.ros2.replay import replay_bag
     from agent.sensors import LaserScan, Odometry
@@ -76,6 +87,10 @@ def bench_bag(duration: float | None) -> dict[str, Any]:
         t0 = time.perf_counter()
         write_bag(readings, Path(tmp) / "intel", storage="mcap")
         out["convert_s"] = time.perf_counter() - t0
+        back = list(read_bag(Path(tmp) / "intel"))
+        out["readings"] = len(readings)
+        out["readings_equal"] = sum(_same_reading(a, b)
+                                    for a, b in zip(readings, back, strict=False))
 
         def scored(fn) -> dict[str, Any]:
             w0, c0 = time.perf_counter(), time.process_time()
@@ -369,23 +384,25 @@ def markdown(r: dict[str, Any]) -> str:
                   "| path | trans. (m) | rot. (deg) | relations | closures | x real time "
                   "(wall / CPU) |", "|---|---|---|---|---|---|"]
         for key, name in (("carmen", "CARMEN log (baseline, float64 angles)"),
-                          ("bag", "MCAP bag (float32 angles restored, exact_angle)"),
-                          ("carmen_quat", "CARMEN log, odometry yaw through a quaternion "
-                                          "(control)"),
+                          ("bag", "MCAP bag (angles restored by exact_angle, odometry yaw by "
+                                  "exact_yaw)"),
+                          ("carmen_quat", "CARMEN log, odometry yaw through a quaternion, "
+                                          "unrestored (control)"),
                           ("carmen_f32", "CARMEN log, raw float32 angles (control)")):
             v = b[key]
             lines.append(f"| {name} | {v['trans']:.4f} | {v['rot_deg']:.3f} | {v['relations']} "
                          f"| {v['closures']} | {v['speed_wall']:.1f} / {v['speed_cpu']:.1f} |")
         c, g = b["carmen"], b["bag"]
-        lines += ["", f"Bag vs CARMEN path: trans. {100 * (g['trans'] / c['trans'] - 1):+.1f} %,"
+        lines += ["", f"Readings read back from the bag equal to the log's, field for field: "
+                  f"{b['readings_equal']} of {b['readings']}.", "",
+                  f"Bag vs CARMEN path: trans. {100 * (g['trans'] / c['trans'] - 1):+.1f} %,"
                   f" rot. {100 * (g['rot_deg'] / c['rot_deg'] - 1):+.1f} % (computed); bag vs "
                   f"the raw float32 control: trans. "
                   f"{100 * (g['trans'] / b['carmen_f32']['trans'] - 1):+.2f} %.", ""]
         q = b["carmen_quat"]
-        lines += [f"Bag vs the quaternion control (the same readings as the bag, odometry "
-                  f"yaw within 1e-15 rad of the log's): trans. "
-                  f"{100 * (g['trans'] / q['trans'] - 1):+.2f} %, rot. "
-                  f"{100 * (g['rot_deg'] / q['rot_deg'] - 1):+.2f} % (computed): what is "
-                  "left between bag and log is the pipeline's sensitivity to a 1e-15 rad "
-                  "change of the odometry (docs/ros2.md).", ""]
+        lines += [f"Bag vs the unrestored quaternion control (odometry yaw within 1e-15 rad "
+                  f"of the log's): trans. {100 * (g['trans'] / q['trans'] - 1):+.2f} %, rot. "
+                  f"{100 * (g['rot_deg'] / q['rot_deg'] - 1):+.2f} % (computed): the "
+                  "pipeline's sensitivity to a 1e-15 rad change of the odometry, which "
+                  "exact_yaw keeps out of the bag path (docs/ros2.md).", ""]
     return "\n".join(lines)

@@ -139,12 +139,38 @@ def odom_msg(odom: Odometry, frame: str = "odom", child: str = "base_link") -> A
             covariance=cov.copy()))
 
 
+YAW_DECIMALS = 9
+"""Most digits after the point of a yaw :func:`exact_yaw` restores (text logs print 6)."""
+
+
+def exact_yaw(value: float) -> float:
+    """The shortest decimal (at most ``YAW_DECIMALS`` digits after the point) within a
+    quaternion round trip's rounding of ``value`` (8 ulp; the trip is off by at most 2), else
+    ``value`` itself.
+
+    A yaw written as a quaternion and read back with :func:`euler` is off by a few ulp; where
+    it was a short decimal (a CARMEN log's ``%.6f``), this restores the float the log parses
+    to, so a log converted to a bag replays bit for bit as the log does. It never moves a yaw
+    by more than 8 ulp (2e-15 rad)."""
+    v = float(value)
+    if not math.isfinite(v):
+        return v
+    tolerance = 8 * math.ulp(max(abs(v), 1.0))
+    for digits in range(YAW_DECIMALS + 1):
+        candidate = round(v, digits)
+        if abs(candidate - v) <= tolerance:
+            return candidate
+    return v
+
+
 def odom_reading(msg: Any) -> Odometry:
+    """The planar pose of a ``nav_msgs/Odometry``; its yaw through :func:`exact_yaw`."""
     p = msg.pose.pose
     x, y = float(p.position.x), float(p.position.y)
     if not (math.isfinite(x) and math.isfinite(y)):
         raise ValueError("Odometry position is not finite")
-    return Odometry(stamp=from_time(msg.header.stamp), pose=(x, y, euler(p.orientation)[2]))
+    yaw = exact_yaw(euler(p.orientation)[2])
+    return Odometry(stamp=from_time(msg.header.stamp), pose=(x, y, yaw))
 
 
 def imu_reading(msg: Any) -> Imu:

@@ -13,6 +13,7 @@ from agent.replay.carmen_replay import score
 from agent.replay.pipeline import ReplayPipeline, RobotStream
 from agent.replay.profile import load_profile
 from agent.ros2.bags import BagReport, BagTopics, read_bag, write_bag
+from agent.ros2.messages import euler, exact_yaw, quaternion
 from agent.ros2.replay import replay_bag
 from agent.ros2.types import typestore
 from agent.sensors import LaserScan, Odometry
@@ -84,8 +85,9 @@ def test_bad_message_is_reported_and_reading_goes_on(tmp_path) -> None:
 def test_intel_slice_bag_matches_carmen_path(datasets, tmp_path, capsys) -> None:
     """Intel's first 120 s through ``convert`` to MCAP, replayed: the log's readings (the scan
     angles, float32 in sensor_msgs/LaserScan, restored to the log's float64 geometry by
-    ``agent.io.beams.exact_angle``; the stamps, integer nanoseconds, back to the same floats)
-    and so exactly the CARMEN path's relations error (the issue asks within 2 %)."""
+    ``agent.io.beams.exact_angle``; the odometry yaw, a quaternion in nav_msgs/Odometry,
+    restored to the log's decimal by ``exact_yaw``; the stamps, integer nanoseconds, back to the
+    same floats) and so exactly the CARMEN path's relations error (the issue asks within 2 %)."""
     log = datasets / "carmen" / "intel.clf.gz"
     rel = datasets / "relations" / "intel.relations"
     bag = tmp_path / "intel"
@@ -106,13 +108,13 @@ def test_intel_slice_bag_matches_carmen_path(datasets, tmp_path, capsys) -> None
             assert np.array_equal(a.ranges, b.ranges) and a.sensor_pose == b.sensor_pose
             assert b.angle_min == a.angle_min and b.angle_increment == a.angle_increment
         else:
-            assert np.allclose(a.pose, b.pose, rtol=0, atol=1e-9)
+            assert a.pose == b.pose  # yaw through a quaternion, restored by exact_yaw
     via_log = score(_Replayed(ReplayPipeline(load_profile("carmen")).run(
         [RobotStream("r1", direct)])), rel)
     rep = replay_bag(bag)
     via_bag = score(rep, rel)
     assert rep.report.ok and via_bag.n == via_log.n >= 30
-    # the same readings (odometry yaw through a quaternion: within 1e-15 rad), the same replay
+    # the same readings, the same replay
     assert via_bag.trans_mean == pytest.approx(via_log.trans_mean, rel=1e-9)
     assert via_bag.rot_mean_deg == pytest.approx(via_log.rot_mean_deg, rel=1e-9)
     assert via_bag.trans_mean < 0.025  # the CARMEN slice's bound (replay/test_replay_carmen.py)
@@ -125,3 +127,20 @@ def test_intel_slice_bag_matches_carmen_path(datasets, tmp_path, capsys) -> None
 class _Replayed:
     def __init__(self, result) -> None:
         self.result = result
+
+
+def test_exact_yaw_restores_log_decimals_and_leaves_other_yaws() -> None:
+    """A yaw printed with 6 (or up to 9) decimals comes back from its quaternion as the float
+    the text parses to; a yaw that is no short decimal is never moved beyond 8 ulp, and one
+    that is not near a short decimal is kept as it is."""
+    rng = np.random.default_rng(3)
+    texts = [f"{v:.6f}" for v in rng.uniform(-np.pi, np.pi, 2000)] + ["0.000000", "-0.002458",
+                                                                       "3.141592", "1e-09"]
+    tripped = [(float(t), euler(quaternion(float(t)))[2]) for t in texts]
+    assert any(back != logged for logged, back in tripped)  # the trip does move some
+    assert all(exact_yaw(back) == logged for logged, back in tripped)
+    for v in rng.uniform(-np.pi, np.pi, 2000):
+        assert exact_yaw(float(v)) == float(v)
+        back = euler(quaternion(float(v)))[2]
+        assert abs(exact_yaw(back) - back) <= 8 * np.spacing(max(abs(back), 1.0))
+    assert np.isnan(exact_yaw(float("nan")))
