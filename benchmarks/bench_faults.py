@@ -40,7 +40,9 @@ def _args(argv: list[str]) -> argparse.Namespace:
                     help="per-agent send budget in the cap scenario (bit/s of robot time)")
     ap.add_argument("--load-robots", type=int, default=20)
     ap.add_argument("--load-duration", type=float, default=600.0)
-    ap.add_argument("--load-scale", type=float, default=1.5)
+    ap.add_argument("--load-scale", type=float, default=1.0,
+                    help="clock scale of the load fleet: 21 agents on 2 cores keep their cycle "
+                         "rate at 1x, not at 1.5x (docs/operations.md)")
     ap.add_argument("--load-budget", type=float, default=20_000.0,
                     help="per-agent send budget of the load fleet (the synthetic routes make "
                          "~15 kbit/s of grids per robot)")
@@ -257,7 +259,10 @@ def markdown(r: dict[str, Any]) -> str:
               f"| | every agent's digest equal, robot time | {_converged(x)} | after the "
               f"routes end at {_f(x['robot_seconds'], 0)} s |",
               f"| | ... after the routes ended | {_f(x.get('converged_after_routes_s'), 0)} s "
-              f"| target <= 30 s |",
+              f"| |",
+              f"| | every agent's store holds every item at its last revision, robot s after "
+              f"the fleet's last item was first stored (store stamps) | "
+              f"{_f(x.get('delivery_after_end_s'), 1)} s | target <= 30 s |",
               f"| | largest RSS growth after the routes ended | "
               f"{_f(x.get('rss_after_routes_growth_mb'), 0)} MB | flat |",
               f"| | cycles run / expected: min, median | {_f(x['cycle_rate_min'], 2)}, "

@@ -254,7 +254,9 @@ def run_load(opts: LoadOptions, run_dir: Path, progress=None) -> dict[str, Any]:
         summaries[a] = json.loads(sp.read_text()) if sp.exists() else None
     held = analysis.read_stores(stores)
     missing = analysis.missing_items(held)
-    return summarise(opts, ids, rss, summaries, missing, held, converged_at, wall_s)
+    out = summarise(opts, ids, rss, summaries, missing, held, converged_at, wall_s)
+    out["delivery_after_end_s"] = analysis.delivery_after_end(held, opts.scale)["after_s"]
+    return out
 
 
 def summarise(opts: LoadOptions, ids: list[str], rss, summaries, missing, held,

@@ -22,6 +22,8 @@ def test_twenty_robots_and_gcs_keep_up(tmp_path):
     r = run_load(opts, tmp_path)
     assert r["nothing_lost"], r["missing"]
     assert r["same_items_seen_live"]  # every agent's digest matched before the settle ran out
+    # every store holds every item at its last revision within the 30 s of the end
+    assert r["delivery_after_end_s"] is not None and r["delivery_after_end_s"] <= 30.0, r
     assert r["closed_submaps"] >= 20 * 2
     assert r["cycle_rate_min"] >= 0.7, {a: c for a, c in r["cycles"].items()
                                         if c["cycles"] < 0.7 * c["expected"]}
