@@ -34,4 +34,5 @@ def test_twenty_robots_and_gcs_keep_up(tmp_path):
     print(f"\nload (CI): {r['robots']} robots + gcs, {r['robot_seconds']:.0f} s robot time in "
           f"{r['wall_s']:.0f} s wall; {r['closed_submaps']} closed submaps, nothing lost; "
           f"cycle rate min {r['cycle_rate_min']:.2f}; gcs RSS max {r['gcs_rss_mb']['max_mb']:.0f}"
-          f" MB, robots max {r['robot_rss_max_mb']:.0f} MB")
+          f" MB, robots max {r['robot_rss_max_mb']:.0f} MB; every store complete "
+          f"{r['delivery_after_end_s']:.1f} s after the end")
