@@ -147,34 +147,42 @@ def get_context() -> GpuContext | None:
     with _lock:
         if _probed:
             return _context
-        _probed = True
-        if os.environ.get("MAGICMAP_GPU", "").lower() in {"off", "0", "no", "numpy"}:
-            log.warning("GPU disabled by MAGICMAP_GPU; using the NumPy paths")
-            return None
-        os.environ.setdefault("XDG_RUNTIME_DIR", "/tmp")
         try:
-            import wgpu
-
-            adapter = wgpu.gpu.request_adapter_sync(power_preference="high-performance")
-            if adapter is None:
-                raise RuntimeError("no wgpu adapter")
-            limits = adapter.limits
-            wanted = {
-                k: limits[k]
-                for k in (
-                    "max-storage-buffer-binding-size",
-                    "max-buffer-size",
-                    "max-compute-workgroup-storage-size",
-                    "max-compute-invocations-per-workgroup",
-                    "max-storage-buffers-per-shader-stage",
-                )
-                if k in limits
-            }
-            device = adapter.request_device_sync(required_limits=wanted)
-            info = dict(adapter.info)
-        except Exception as exc:  # noqa: BLE001 - any failure means "no GPU", said once
-            log.warning("no usable GPU adapter (%s); using the NumPy paths", exc)
-            return None
-        _context = GpuContext(device=device, adapter_info=info)
-        log.info("GPU: %s", _context.description)
+            _context = _open_context()
+        finally:
+            # set last: a thread that sees it set outside the lock reads the finished result
+            _probed = True
         return _context
+
+
+def _open_context() -> GpuContext | None:
+    if os.environ.get("MAGICMAP_GPU", "").lower() in {"off", "0", "no", "numpy"}:
+        log.warning("GPU disabled by MAGICMAP_GPU; using the NumPy paths")
+        return None
+    os.environ.setdefault("XDG_RUNTIME_DIR", "/tmp")
+    try:
+        import wgpu
+
+        adapter = wgpu.gpu.request_adapter_sync(power_preference="high-performance")
+        if adapter is None:
+            raise RuntimeError("no wgpu adapter")
+        limits = adapter.limits
+        wanted = {
+            k: limits[k]
+            for k in (
+                "max-storage-buffer-binding-size",
+                "max-buffer-size",
+                "max-compute-workgroup-storage-size",
+                "max-compute-invocations-per-workgroup",
+                "max-storage-buffers-per-shader-stage",
+            )
+            if k in limits
+        }
+        device = adapter.request_device_sync(required_limits=wanted)
+        info = dict(adapter.info)
+    except Exception as exc:  # noqa: BLE001 - any failure means "no GPU", said once
+        log.warning("no usable GPU adapter (%s); using the NumPy paths", exc)
+        return None
+    context = GpuContext(device=device, adapter_info=info)
+    log.info("GPU: %s", context.description)
+    return context

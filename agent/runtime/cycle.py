@@ -121,6 +121,14 @@ class MapbuilderCycle:
                                            joins=JoinGate())
         return self._matching
 
+    def open_matcher_gpu(self) -> None:
+        """Open the GPU device and correlation pipeline the matcher will use (seconds on
+        lavapipe, once per process), so that its first pass does not pay for them."""
+        if self._matching_cycle().matcher.options.use_gpu:
+            from agent.mapbuilder.matcher.exhaustive import gpu_correlator
+
+            gpu_correlator()
+
     def snapshot(self):
         """A copy of the graph and the submap table for :meth:`match` to read in a thread.
 

@@ -108,3 +108,16 @@ def test_bad_points_are_refused():
     like = LikelihoodGrid(np.zeros((4, 4), np.uint8), (0.0, 0.0), 0.1, 0.1)
     with pytest.raises(ValueError, match="finite"):
         build_problem(np.array([[np.nan, 0.0]]), like, (0.0, 0.0), np.zeros((1, 3)), 1, 1)
+
+
+def test_one_correlator_however_many_threads_ask_first(gpu, monkeypatch):
+    """A live robot opens the correlator before its scans flow while its first matching pass
+    may already ask for it in a worker thread: both get one correlator, built once."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from agent.mapbuilder.matcher import exhaustive
+
+    monkeypatch.setattr(exhaustive, "_correlator", None)
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda _: exhaustive.gpu_correlator(), range(4)))
+    assert got[0] is not None and all(g is got[0] for g in got)

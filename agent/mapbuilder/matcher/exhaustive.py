@@ -7,6 +7,8 @@ source points of the target's uint8 likelihood at the point's moved cell. Multip
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
@@ -106,16 +108,20 @@ class GpuCorrelator:
 
 
 _correlator: GpuCorrelator | None = None
+_correlator_lock = threading.Lock()
 
 
 def gpu_correlator() -> GpuCorrelator | None:
-    """The process's GPU correlator, or ``None`` without an adapter."""
+    """The process's GPU correlator, or ``None`` without an adapter; built once, whichever
+    thread asks first (a robot opens it before its scans flow, a pass may ask meanwhile)."""
     global _correlator
     if _correlator is None:
-        ctx = get_context()
-        if ctx is None:
-            return None
-        _correlator = GpuCorrelator(ctx)
+        with _correlator_lock:
+            if _correlator is None:
+                ctx = get_context()
+                if ctx is None:
+                    return None
+                _correlator = GpuCorrelator(ctx)
     return _correlator
 
 
