@@ -400,10 +400,8 @@ class Agent:
         if self.cfg.sensors.source == "ros2":  # live topics: an async source
             from agent.ros2.source import RosSensorSource
 
-            if self.cfg.cycle.matcher:
-                # before the robot's scans flow: in the matcher's first pass the device's
-                # set-up would hold them up for as long (docs/ros2.md, "Robot side")
-                await asyncio.to_thread(self.cycle.open_matcher_gpu)
+            # before scans flow, not in the first matching pass (docs/ros2.md, "Robot side")
+            await asyncio.to_thread(self.cycle.open_matcher_gpu)
             source = self.ros2_source = RosSensorSource(
                 self.cfg.ros2, idle_end_s=self.cfg.ros2.end_after_idle_s)
             await asyncio.to_thread(source.start, asyncio.get_running_loop())

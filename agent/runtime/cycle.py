@@ -123,8 +123,9 @@ class MapbuilderCycle:
 
     def open_matcher_gpu(self) -> None:
         """Open the GPU device and correlation pipeline the matcher will use (seconds on
-        lavapipe, once per process), so that its first pass does not pay for them."""
-        if self._matching_cycle().matcher.options.use_gpu:
+        lavapipe, once per process), so that its first pass does not pay for them; nothing
+        when the agent does not match or its matcher does not use the GPU."""
+        if self.options.matcher and self._matching_cycle().matcher.options.use_gpu:
             from agent.mapbuilder.matcher.exhaustive import gpu_correlator
 
             gpu_correlator()
