@@ -230,7 +230,9 @@ def test_gcs_candidates_still_try_the_neighbours_of_a_submap_already_joined():
     sel = CandidateSelector()
     before = {frozenset(p) for p in sel.gcs_candidates(fp, odometry)}
     after = {frozenset(p) for p in sel.gcs_candidates(fp, [*odometry, closure])}
-    assert after == before - {closure}
+    assert closure in before and after == before - {closure}
+    # odometry covers nothing either: a robot's own distant submaps are still tried
+    assert frozenset((SubmapId("r1", 0), SubmapId("r1", 5))) in after
 
 
 @pytest.mark.slow
