@@ -8,14 +8,16 @@ HDOP), and to /tf_static for the laser mount (``base_link -> <the scan's frame_i
 CDR with rosbags, and yields readings in stamp order:
 
 - Readings wait in a bounded reorder buffer until every active high-rate stream (scan,
-  odometry, IMU: those heard in the last second) has passed their stamp, or until they are
-  ``reorder_s`` behind the newest stamp; a reading older than one already released is late:
-  counted and dropped, never reordered in (the front-end takes readings in stamp order).
+  odometry, IMU: those heard in the last second, or the last ``reorder_s`` if longer) has
+  passed their stamp, or until they are ``reorder_s`` behind the newest stamp; a reading
+  older than one already released is late: counted and dropped, never reordered in (the
+  front-end takes readings in stamp order). Nothing is released before scans and odometry
+  have both been heard or ``reorder_s`` of stamps have passed.
 - A scan is released only with odometry at or after its stamp and at or before it within
   ``odom_gap_s`` (so the front-end interpolates, never extrapolates); a scan with no odometry
   that near is reported (counted, logged once a second) and skipped, never guessed.
-- A scan before its mount is known waits for /tf_static (up to ``reorder_s``), then is skipped
-  and counted.
+- A scan before its mount is known waits for /tf_static (up to ``reorder_s``; the readings
+  after it wait with it), then is skipped and counted.
 - A bad message (CDR that does not decode, non-finite values) is counted with its reason.
 
 ``stats`` holds the counts and, per scan, the wall seconds from its sample's arrival to the
@@ -42,11 +44,16 @@ from agent.slam.options import GpsOptions
 log = logging.getLogger(__name__)
 
 ACTIVE_S = 1.0
-"""A stream heard within this (robot seconds) holds the reorder buffer back."""
+"""A stream heard within this (robot seconds), or within ``reorder_s`` where that is longer,
+holds the reorder buffer back: a stream that trails the others by less than the window the
+user allows must not be passed by them and then dropped as late."""
 ORDERED_STREAMS = ("scan", "odom", "imu")
 """The high-rate streams whose progress releases readings; a slow one (GPS at 1 Hz) would
 hold every scan back for its period, so a GPS fix that arrives after the others have passed
 its stamp is late (counted as ``late:gps``)."""
+STARTING_STREAMS = {"scan", "odom"}
+"""Until both have been heard (or ``reorder_s`` of stamps have passed) nothing is released:
+one subscription's first sample can trail another's, and it would be late on arrival."""
 
 
 @dataclass
@@ -77,6 +84,7 @@ class ReorderBuffer:
         self._odom: deque[Odometry] = deque(maxlen=64)  # released and pending odometry
         self._odom_stamps: deque[float] = deque(maxlen=4096)
         self.newest = -float("inf")
+        self._first = float("inf")
         self.last_odometry: Odometry | None = None
         """The newest odometry handed to the front-end (its robot pose's odometry)."""
 
@@ -90,14 +98,23 @@ class ReorderBuffer:
             self.stats.dropped["overflow"] += 1
         rank = 0 if isinstance(reading, Odometry) else 1
         heapq.heappush(self._heap, (reading.stamp, rank, next(self._seq), reading, arrived))
-        self._latest[stream] = max(self._latest.get(stream, -float("inf")), reading.stamp)
-        self.newest = max(self.newest, reading.stamp)
+        self.heard(stream, reading.stamp)
         if isinstance(reading, Odometry):
             self._odom_stamps.append(reading.stamp)
 
+    def heard(self, stream: str, stamp: float) -> None:
+        """``stream`` has a reading at ``stamp`` (pushed, or held outside until it can be)."""
+        self._latest[stream] = max(self._latest.get(stream, -float("inf")), stamp)
+        self.newest = max(self.newest, stamp)
+        self._first = min(self._first, stamp)
+
     def _watermark(self) -> float:
+        if (not STARTING_STREAMS <= self._latest.keys()
+                and self.newest < self._first + self.reorder_s):
+            return -float("inf")  # starting: a stream not heard yet may be on its way
+        heard_since = self.newest - max(ACTIVE_S, self.reorder_s)
         active = [t for k, t in self._latest.items()
-                  if k in ORDERED_STREAMS and t >= self.newest - ACTIVE_S]
+                  if k in ORDERED_STREAMS and t >= heard_since]
         return min(active) if active else -float("inf")
 
     def _odometry_around(self, stamp: float) -> bool | None:
@@ -250,6 +267,7 @@ class RosSensorSource:
                     self.stats.dropped["no_mount"] += 1
                 else:
                     keep.append((msg, arrived))
+                    self.buffer.heard("scan", stamp)  # the others wait for it
                 continue
             try:
                 scan = m.scan_reading(msg, mount)

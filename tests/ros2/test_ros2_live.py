@@ -71,10 +71,9 @@ def test_standin_robot_mapped_live_and_read_back_as_ros(datasets, tmp_path) -> N
     cfg = parse_config({
         "fleet": {"name": unique_fleet()}, "agent": {"id": "r1", "role": "robot"},
         "sensors": {"source": "ros2"},
-        # reorder_s 3 s of robot time, 0.75 wall s at the stand-in's 4x: a scan decoded on a
-        # starved Zenoh thread of a loaded 2-core CI machine trailed its odometry by more than
-        # the 0.25 wall s that 1 s gave (one "late" of 460 scans); the benchmark measures
-        # drops at the default 0.2 s and 1x
+        # reorder_s 3 s (the player stamps with wall time): on a loaded 2-core CI machine the
+        # Zenoh threads that decode the samples can trail by a second; the benchmark measures
+        # drops at the default 0.2 s
         "ros2": {"connect": to_router, "publish": True, "end_after_idle_s": 3.0,
                  "reorder_s": 3.0},
         "zenoh": {"listen": [f"tcp/127.0.0.1:{fleet_port}"], "multicast_scouting": False},
@@ -133,15 +132,30 @@ def test_standin_robot_mapped_live_and_read_back_as_ros(datasets, tmp_path) -> N
         assert (np.asarray(grid.data) == 100).sum() > 100  # walls were mapped
         # the robot's own TF tree: map -> odom (its driver's frame), so that odom -> base_link
         # composed under it puts the robot where magicmap's map has it
-        tfs = [t for data, _ in tf.items for t in ts.deserialize_cdr(data, TF_MESSAGE).transforms]
-        assert {(t.header.frame_id, t.child_frame_id) for t in tfs} == {("map", "odom")}
-        map_odom = planar(tfs[-1])
-        sid, local = agent.slam.current_pose()
-        in_map = compose(agent.graph.poses()[sid], local)
-        odo = agent.ros2_source.buffer.last_odometry
-        np.testing.assert_allclose(compose(map_odom, odo.pose), in_map, atol=1e-4)
-        mk = ts.deserialize_cdr(markers.last()[0], MARKER_ARRAY)
-        assert len(mk.markers[0].points) == len(agent.graph.poses())
+        def map_odom_agrees():
+            """The last /tf agrees with the agent's pose now (the output loop publishes at its
+            rate: an optimisation after one round shows in the next)."""
+            with tf.lock:
+                received = list(tf.items)
+            tfs = [t for data, _ in received
+                   for t in ts.deserialize_cdr(data, TF_MESSAGE).transforms]
+            frames = {(t.header.frame_id, t.child_frame_id) for t in tfs}
+            assert frames <= {("map", "odom")}, frames
+            if not tfs:
+                return None
+            sid, local = agent.slam.current_pose()
+            in_map = compose(agent.graph.poses()[sid], local)
+            odo = agent.ros2_source.buffer.last_odometry
+            return bool(np.abs(compose(planar(tfs[-1]), odo.pose) - in_map).max() <= 1e-4)
+
+        assert _until(map_odom_agrees, 30.0, step=0.5), \
+            "map -> odom composed with odometry never put the robot where the agent's map has it"
+
+        def markers_cover_the_graph():
+            mk = ts.deserialize_cdr(markers.last()[0], MARKER_ARRAY)
+            return len(mk.markers[0].points) == len(agent.graph.poses())
+
+        assert _until(markers_cover_the_graph, 30.0, step=0.5)
     finally:
         loop.call_soon_threadsafe(agent.stop)
         runner.join(30)

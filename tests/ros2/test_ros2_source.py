@@ -66,6 +66,37 @@ def test_a_silent_stream_stops_holding_the_others_back_and_the_queue_is_bounded(
     assert stamps(b.pop()) == [1.5, 2.0, 2.5, 3.0, 3.5]
 
 
+def test_the_first_scan_may_arrive_after_later_odometry() -> None:
+    """At start a subscription's first sample can trail another's: odometry is not released
+    before scans have been heard (or ``reorder_s`` of stamps have passed)."""
+    b = ReorderBuffer(reorder_s=0.5, odom_gap_s=0.2, max_queue=100)
+    for t in (0.0, 0.05, 0.1):
+        b.push("odom", odom(t), 0.0)
+    assert b.pop() == []
+    b.push("scan", scan(0.03), 0.0)
+    assert stamps(b.pop()) == [0.0, 0.03]
+    assert b.stats.dropped == {}
+    lone = ReorderBuffer(reorder_s=0.5, odom_gap_s=0.2, max_queue=100)
+    for k in range(12):                           # a robot whose scans never come
+        lone.push("odom", odom(k * 0.05), 0.0)
+    assert stamps(lone.pop()) == [k * 0.05 for k in range(12)]
+
+
+def test_a_stream_trailing_within_the_reorder_window_is_waited_for_not_dropped() -> None:
+    """Scans decoded late (a starved thread) trail odometry by 2 s, inside a 3 s window: the
+    buffer holds odometry back for them instead of passing them and dropping them as late."""
+    b = ReorderBuffer(reorder_s=3.0, odom_gap_s=0.2, max_queue=1000)
+    for k in range(0, 41):
+        b.push("odom", odom(k * 0.05), 0.0)      # odometry up to 2.0 s
+    b.push("scan", scan(0.025), 0.0)             # the scan stream is 1.975 s behind
+    out = b.pop()
+    assert stamps(out)[-1] == 0.025
+    for t in (0.075, 0.125):
+        b.push("scan", scan(t), 0.0)
+    assert stamps(b.pop()) == [0.05, 0.075, 0.1, 0.125]
+    assert b.stats.dropped == {}
+
+
 def test_navsatfix_becomes_a_utm_fix_for_the_gps_filter() -> None:
     from agent.ros2 import messages as m
     from agent.ros2.types import NAV_SAT_FIX
@@ -121,6 +152,30 @@ def test_garbage_samples_are_counted_never_fatal() -> None:
             on(data, None, "k")
     assert sum(src.stats.dropped.values()) >= 3 * len(samples) - 3
     assert set(src.stats.dropped) <= {"decode:odom", "decode:scan", "decode:imu"}
+
+
+def test_scans_before_their_mount_hold_odometry_back_and_are_not_dropped_as_late() -> None:
+    """/tf_static (latched) can reach a loaded robot after its first scans: odometry must wait
+    for them, not be released past them so that they turn late when the mount comes."""
+    from agent.config import Ros2Config
+    from agent.ros2 import messages as m
+    from agent.ros2.source import RosSensorSource
+    from agent.ros2.types import LASER_SCAN, ODOMETRY, TF_MESSAGE, typestore
+
+    ts = typestore()
+    src = RosSensorSource(Ros2Config(reorder_s=0.5))
+    on_odom, on_scan = src._sample("odom", ODOMETRY), src._sample("scan", LASER_SCAN)
+    for t in (0.0, 0.05, 0.1):
+        on_odom(bytes(ts.serialize_cdr(m.odom_msg(odom(t)), ODOMETRY)), None, "k")
+    on_scan(bytes(ts.serialize_cdr(m.scan_msg(scan(0.07), "laser"), LASER_SCAN)), None, "k")
+    for t in (0.15, 0.2):
+        on_odom(bytes(ts.serialize_cdr(m.odom_msg(odom(t)), ODOMETRY)), None, "k")
+    assert stamps(src.buffer.pop()) == [0.0, 0.05]   # held at the waiting scan
+    mount = m.tf_message([m.transform(0.0, "base_link", "laser", (0.1, 0.0, 0.0))])
+    src._on_tf(bytes(ts.serialize_cdr(mount, TF_MESSAGE)), None, "k")
+    on_scan(bytes(ts.serialize_cdr(m.scan_msg(scan(0.17), "laser"), LASER_SCAN)), None, "k")
+    assert stamps(src.buffer.pop()) == [0.07, 0.1, 0.15, 0.17]
+    assert src.stats.dropped == {}
 
 
 def test_compass_only_from_an_absolute_known_imu_orientation() -> None:
