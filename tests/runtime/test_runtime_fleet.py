@@ -26,14 +26,29 @@ BUDGET_BPS = 60_000.0  # the agents' default (docs/agent.md)
 #   matchers searching from their first pass on. (7.8-9.0 before: a robot's matcher was held
 #   off for 4x its first pass, the GPU set-up, and often sat the whole run out; where it did
 #   not, its redundant closures took r1 to 10.03 in CI and r3 to 11.2 here.)
-# - resync (digest and item queries it sends, replies it serves): the catch-up after the
-#   dropout plus digest rounds while the fleet settles, which runs longer on a loaded machine.
-#   Measured 0.71-1.62 clean and 1.2-4.1 with the dropout (the catch-up served within a
-#   fast settle), the same runs and four more after the #19 merges.
+# - resync (digest and item queries it sends, replies it serves): digest rounds while the
+#   fleet settles (longer on a loaded machine), plus, after a dropout, the catch-up: each agent
+#   that missed a robot's items fetches each of them once, so a robot serves at most what it
+#   published while cut off (the dropped one: to every peer; the others: to the dropped one).
+#   Measured 0.71-1.62 clean; with the dropout 1.2-4.1 (runs of 2026-12-23/24) and 7.25 for
+#   r2 in CI on 2026-12-24 (a 53 s recovery: 42 digest replies, 3.0, and the catch-up's
+#   grids, constraints and metas, 3.4), where its bound below is 10.9.
 # The report's headline (their sum, docs/agent.md) had one bound for both: the loaded
 # machine's longer settle read as 11+ kbit/s of "traffic" with the same bytes published.
 PUBLISHED_KBIT = 10.0
-RESYNC_KBIT_CLEAN, RESYNC_KBIT_DROPOUT = 2.5, 6.0
+RESYNC_KBIT_SETTLE = 2.5
+DROPOUT = ("r2", 10.0, 25.0)
+
+
+def resync_bound(r: dict, aid: str, dropout: tuple[str, float, float] | None) -> float:
+    """Settle digests plus one copy per agent that missed them of what ``aid`` published
+    while the link was down (kbit per robot second mapped)."""
+    if dropout is None:
+        return RESYNC_KBIT_SETTLE
+    dropped, start_s, end_s = dropout
+    copies = len(r["agents"]) - 1 if aid == dropped else 1
+    fraction = (end_s - start_s) / r["robot_seconds"]
+    return RESYNC_KBIT_SETTLE + copies * r["traffic"][aid]["published_kbit_per_s"] * fraction
 
 
 def small_run(tmp_path: Path, faults: Path | None = None):
@@ -43,7 +58,7 @@ def small_run(tmp_path: Path, faults: Path | None = None):
                                 disagreement_after_s=None))
 
 
-def check_end_state(r: dict, resync_bound: float) -> None:
+def check_end_state(r: dict, dropout: tuple[str, float, float] | None = None) -> None:
     seen = {k: r.get(k) for k in ("converged_at_s", "max_pose_disagreement_m", "submaps",
                                   "lockdowns", "closed_submaps_held", "sensors_finished_at_s",
                                   "exit_codes", "run_dir")}
@@ -57,14 +72,14 @@ def check_end_state(r: dict, resync_bound: float) -> None:
         t = r["traffic"][aid]
         assert t["published_kbit_per_s"] <= PUBLISHED_KBIT, (aid, t)
         resync = t["answered_kbit_per_s"] + t["query_kbit_per_s"]
-        assert resync <= resync_bound, (aid, resync, t)
+        assert resync <= resync_bound(r, aid, dropout), (aid, resync, t)
     assert all(code == 0 for code in r["exit_codes"].values()), r["exit_codes"]
     assert all(not rejects for rejects in r["rejected_payloads"].values())
 
 
 def test_small_fleet_reaches_the_end_state(tmp_path: Path) -> None:
     r = small_run(tmp_path)
-    check_end_state(r, RESYNC_KBIT_CLEAN)
+    check_end_state(r)
     run = tmp_path / "run"
     assert json.loads((run / "report.json").read_text())["submaps"] == r["submaps"]
     assert (run / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -80,9 +95,11 @@ def test_small_fleet_reaches_the_end_state(tmp_path: Path) -> None:
 
 def test_small_fleet_recovers_from_a_dropout(tmp_path: Path) -> None:
     faults = tmp_path / "dropout.toml"
-    faults.write_text('seed = 1\n[[link_down]]\nagent = "r2"\nstart_s = 10.0\nend_s = 25.0\n')
+    agent, start_s, end_s = DROPOUT
+    faults.write_text(f'seed = 1\n[[link_down]]\nagent = "{agent}"\nstart_s = {start_s}\n'
+                      f'end_s = {end_s}\n')
     r = small_run(tmp_path, faults)
-    check_end_state(r, RESYNC_KBIT_DROPOUT)
+    check_end_state(r, DROPOUT)
     (rec,) = r["recovery"]
     assert rec["link_return_s"] == 25.0
     assert rec["submaps_to_catch_up"] > 0, rec  # r2 mapped while cut off
