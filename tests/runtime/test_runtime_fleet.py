@@ -101,7 +101,7 @@ def test_small_fleet_recovers_from_a_dropout(tmp_path: Path) -> None:
     r = small_run(tmp_path, faults)
     check_end_state(r, DROPOUT)
     (rec,) = r["recovery"]
-    assert rec["link_return_s"] == 25.0
+    assert rec["link_return_s"] == end_s
     assert rec["submaps_to_catch_up"] > 0, rec  # r2 mapped while cut off
     # Every submap r2 made while cut off reached every peer after the link returned. How long
     # that took (robot seconds, so wall-clock delays count scale-fold) is a figure of the
