@@ -179,6 +179,10 @@ class BudgetConfig(_Section):
     poses at least (at 1.0 one pose's frame closed just as the next came). 0 sends each
     message alone, at once (and to agents of a release before frames, which do not read
     them)."""
+    frame_zstd: bool = True
+    """Compress each frame with zstd where that makes it smaller: a burst of the master's
+    lockdowns takes about a third of the bytes. False for a fleet that still has agents of a
+    release before compressed frames (they drop such frames as malformed)."""
 
 
 class CycleConfig(_Section):

@@ -15,6 +15,13 @@ the sender, ``\\0``, then for each envelope in order the 16-byte :func:`entry_di
 SHA-256 of ``"magicmap-frame-entry\\0"`` and the envelope's ``signing_bytes``, truncated).
 Without a signature (an insecure fleet) the envelopes go as they are.
 
+Compressed (``seal(..., compress=True)``): the same msgpack as one zstd frame (with its
+content size), sent only where it is smaller. A burst of lockdowns or poses repeats the key
+prefix, the head's field names and the sender in every entry: 32 lockdowns take ~45 bytes
+each instead of ~128 (docs/transport.md, "Frames"). A receiver tells the two apart by the
+zstd magic number (msgpack's array never starts with it) and checks the declared size
+against ``MAX_ENVELOPE_BYTES`` before it decompresses anything.
+
 A receiver does not need the frame to check an envelope: :func:`open_frame` gives each
 envelope back with a *frame proof* ``p = [sig, digests, index]`` in place of ``h``. That
 envelope is self-contained (it is what stores hold and resync replies carry):
@@ -32,6 +39,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import msgpack
+import zstandard
 
 from protocol import keys
 from protocol.envelope import (
@@ -46,6 +54,8 @@ from protocol.errors import DecodeError
 
 FRAME_FORMAT = 1
 MAX_FRAME_ENTRIES = 32
+FRAME_ZSTD_LEVEL = 3
+_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 
 
 def frame_key(fleet: str, sender: str) -> str:
@@ -57,10 +67,11 @@ def _head_and_body(outer: dict) -> tuple[list[Any], bytes]:
 
 
 def seal(sender: str, prefix: str, entries: Sequence[tuple[str, bytes]],
-         signer: Callable[[bytes], bytes] | None) -> bytes:
+         signer: Callable[[bytes], bytes] | None, compress: bool = False) -> bytes:
     """The frame of ``entries`` (``(key, envelope)``, every key under ``prefix``, every
     envelope from ``sender`` and, with ``signer``, signed by it: its ``h`` is dropped and the
-    frame signed instead). Raises ValueError on an entry that does not belong in it."""
+    frame signed instead); with ``compress``, zstd-compressed where that is smaller. Raises
+    ValueError on an entry that does not belong in it."""
     if not 0 < len(entries) <= MAX_FRAME_ENTRIES:
         raise ValueError(f"a frame holds 1 to {MAX_FRAME_ENTRIES} envelopes, not {len(entries)}")
     out, digests = [], []
@@ -81,7 +92,25 @@ def seal(sender: str, prefix: str, entries: Sequence[tuple[str, bytes]],
     data = msgpack.packb([FRAME_FORMAT, sender, sig, out], use_bin_type=True)
     if len(data) > MAX_ENVELOPE_BYTES:
         raise ValueError(f"frame of {len(data)} bytes, over {MAX_ENVELOPE_BYTES}")
+    if compress:
+        packed = zstandard.ZstdCompressor(level=FRAME_ZSTD_LEVEL,
+                                          write_content_size=True).compress(data)
+        if len(packed) < len(data):
+            return packed
     return data
+
+
+def _inflate(data: bytes, key_expr: str | None) -> bytes:
+    """A compressed frame's msgpack; its declared size is bounded before anything is
+    decompressed (a zstd bomb costs nothing)."""
+    try:
+        declared = zstandard.frame_content_size(data)
+        if not 0 < declared <= MAX_ENVELOPE_BYTES:
+            raise ValueError(f"declares {declared} bytes, not 1 to {MAX_ENVELOPE_BYTES}")
+        return zstandard.ZstdDecompressor(max_window_size=1 << 23).decompress(
+            data, max_output_size=declared, allow_extra_data=False)
+    except (zstandard.ZstdError, ValueError) as exc:
+        raise _bad(f"compressed frame: {exc}"[:300], key_expr) from None
 
 
 def _bad(what: str, key_expr: str | None) -> DecodeError:
@@ -95,6 +124,8 @@ def open_frame(data: bytes, prefix: str, key_expr: str | None = None
     per envelope). Raises :class:`DecodeError` (``frame``)."""
     if not isinstance(data, bytes) or not 0 < len(data) <= MAX_ENVELOPE_BYTES:
         raise _bad("a frame is 1 byte to 16 MiB", key_expr)
+    if data.startswith(_ZSTD_MAGIC):
+        data = _inflate(data, key_expr)
     try:
         frame = msgpack.unpackb(data, raw=False, use_list=False, strict_map_key=True,
                                 max_array_len=MAX_FRAME_ENTRIES + 4)
@@ -143,5 +174,5 @@ def open_frame(data: bytes, prefix: str, key_expr: str | None = None
     return sender, out
 
 
-__all__ = ["DIGEST_BYTES", "FRAME_FORMAT", "MAX_FRAME_ENTRIES", "entry_digest", "frame_key",
-           "frame_signing_bytes", "open_frame", "seal"]
+__all__ = ["DIGEST_BYTES", "FRAME_FORMAT", "FRAME_ZSTD_LEVEL", "MAX_FRAME_ENTRIES",
+           "entry_digest", "frame_key", "frame_signing_bytes", "open_frame", "seal"]

@@ -26,7 +26,8 @@ def make_transport(cfg: AgentConfig, security: Any, clock: Clock):
                             shared_memory=z.shared_memory,
                             budget_bps=cfg.budget.bps, burst_bits=cfg.budget.burst_bits,
                             shared_link=cfg.budget.shared_link,
-                            frame_linger_s=cfg.budget.frame_linger_s)
+                            frame_linger_s=cfg.budget.frame_linger_s,
+                            frame_zstd=cfg.budget.frame_zstd)
     opts = security.transport_options(opts)
     return Transport(opts, fleet=cfg.fleet.name, agent_id=cfg.agent.id, clock=clock,
                      faults=faults, signer=lambda: security.signer)

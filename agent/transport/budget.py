@@ -90,6 +90,14 @@ class TokenBucket:
             return 0.0
         return deficit / self.rate_bps
 
+    def refund(self, size_bits: float, now: float) -> None:
+        """Give back ``size_bits`` charged for bytes that did not go on the wire (a frame is
+        smaller than its messages alone), never above the bucket's depth."""
+        self._refill(now)
+        if self.rate_bps is not None and size_bits > 0:
+            top = max(self.capacity_bits, self._awaited)
+            self._tokens = max(self._tokens, min(top, self._tokens + size_bits))
+
     def consume(self, size_bits: float, now: float) -> None:
         """Take ``size_bits`` (after ``wait_time`` said 0; or a sent query's few bytes, which
         may leave the bucket briefly in debt)."""
@@ -116,6 +124,9 @@ class QueuedMessage:
     reservation: int | None = None
     """Set for a bandwidth reservation (nothing is sent; ``reserved_bytes`` is its cost)."""
     reserved_bytes: int = 0
+    charged_bits: float = 0.0
+    """What the bucket took for it when it went (its size times the copies a shared link
+    carries)."""
     order: int = 0
     """Queue position (set by :meth:`SendQueue.push`; kept when a newer payload replaces it)."""
 

@@ -47,15 +47,17 @@ class Frames:
         self.key = transport.prefix + f"frames/{transport.agent_id}"
         self.prefix = transport.prefix + "frames/"
 
-    def put(self, msgs: list[QueuedMessage]) -> None:
-        """One put for ``msgs`` (already paid for), signed once; messages that cannot share
-        a frame (another sender's envelope: operator input the GCS signs as the operator) go
-        as plain puts."""
+    def put(self, msgs: list[QueuedMessage]) -> int | None:
+        """One put for ``msgs`` (already paid for), signed once, compressed where that is
+        smaller (``TransportOptions.frame_zstd``); messages that cannot share a frame (another
+        sender's envelope: operator input the GCS signs as the operator) go as plain puts.
+        Returns the bytes the frame put carried (key, frame, attachment), None when none
+        went as one frame."""
         t = self.t
         signer = self.signer()
         try:
             frame = frames.seal(t.agent_id, t.prefix, [(m.key, m.payload) for m in msgs],
-                                signer)
+                                signer, compress=t.options.frame_zstd)
         except Exception:  # noqa: BLE001 - ValueError: not all ours; never fatal
             ours = [m for m in msgs if self._sealable(m, signer)]
             framed = {id(m) for m in ours} if len(ours) > 1 else set()
@@ -64,7 +66,7 @@ class Frames:
                     t._put(m)
             if len(ours) > 1:
                 self.put(ours)
-            return
+            return None
         cls = min(m.cls for m in msgs)  # the most urgent class in it sets the priority
         seq = next(t._seq)
         att = encode_attachment(t.agent_id, cls, seq,
@@ -75,7 +77,7 @@ class Frames:
                            express=cls == MessageClass.CONTROL)
         except zenoh.ZError as err:
             t._log_once("put:frame", "put of a frame failed: %s", err)
-            return
+            return None
         total = len(self.key) + len(frame) + len(att)
         weights = [m.size_bytes for m in msgs]
         left = total
@@ -88,6 +90,7 @@ class Frames:
             t._stats.count_kind(key_kind(m.key), share)
         t._stats.frames_sent += 1
         t._stats.framed_messages += len(msgs)
+        return total
 
     def _sealable(self, m: QueuedMessage, signer) -> bool:
         try:

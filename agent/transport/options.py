@@ -75,6 +75,9 @@ class TransportOptions(BaseModel):
     0 puts each message alone. A frame goes when the first message in it has waited this
     long, or it holds ``frame_max_messages`` or ``frame_max_bytes``; a message alone goes as
     a plain put."""
+    frame_zstd: bool = True
+    """Compress each frame with zstd where that makes it smaller (``protocol.frames``); the
+    budget is charged the frame's bytes on the wire, not its messages' sizes alone."""
     frame_max_messages: int = Field(default=32, ge=2, le=32)
     frame_max_bytes: int = Field(default=64 * 1024, ge=1024, le=1024 * 1024)
 

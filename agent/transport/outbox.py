@@ -47,7 +47,8 @@ class Outbox:
                  next_seq: Callable[[], int], put: Callable[[QueuedMessage], None],
                  excluded: Callable[[str, float], frozenset[str]],
                  holding: Callable[[], bool], copies: Callable[[], int] = lambda: 1,
-                 put_frame: Callable[[list[QueuedMessage]], None] | None = None) -> None:
+                 put_frame: Callable[[list[QueuedMessage]], int | None] | None = None
+                 ) -> None:
         self.options = options
         self.agent_id = agent_id
         self.clock = clock
@@ -123,14 +124,22 @@ class Outbox:
             raise
 
     def send_frame(self) -> None:
-        """Put the messages waiting for a frame now (one alone goes as a plain put)."""
+        """Put the messages waiting for a frame now (one alone goes as a plain put). Each
+        was charged its own size; what the frame saved (one signature for all, zstd) goes
+        back to the bucket, so the budget paces the bytes on the wire."""
         batch, self._frame, self._frame_bytes = self._frame, [], 0
         self._frame_urgent = False
         if len(batch) == 1 or (batch and self._put_frame is None):
             for m in batch:
                 self._put(m)
         elif batch:
-            self._put_frame(batch)
+            sent = self._put_frame(batch)
+            alone = sum(m.size_bytes for m in batch)
+            if sent is not None and 0 <= sent < alone and self.bucket is not None:
+                charged = sum(m.charged_bits for m in batch)
+                refund = charged * (1.0 - sent / alone)
+                self.bucket.refund(refund, self.clock.now())
+                self.stats.refunded_bits += refund
 
     def _add_to_frame(self, msg: QueuedMessage, now: float) -> None:
         if not self._frame:
@@ -243,6 +252,7 @@ class Outbox:
                 excluded = self._excluded(f"{msg.key}#{seq}", now)
                 msg.attachment = encode_attachment(self.agent_id, msg.cls, seq, excluded)
             bucket.consume(bits, now)
+            msg.charged_bits = bits
             if msg.reservation is not None:
                 r = self._reservations.pop(msg.reservation, None)
                 if r is not None and r.counted:

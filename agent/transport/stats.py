@@ -48,6 +48,8 @@ class TransportStats:
     """Frames put (``protocol.frames``: several sent messages in one put, one signature)."""
     framed_messages: int = 0
     """Messages that went in those frames (counted in their classes too)."""
+    refunded_bits: float = 0.0
+    """Budget given back because frames were smaller than their messages alone."""
     frames_received: int = 0
     rx_bad_frames: int = 0
     """Frames dropped unopened: malformed, or not from the agent their key names."""
@@ -105,6 +107,7 @@ class TransportStats:
                 "rx_unclassified": self.rx_unclassified,
                 "handler_errors": self.handler_errors,
                 "frames_sent": self.frames_sent, "framed_messages": self.framed_messages,
+                "refunded_bytes": int(self.refunded_bits // 8),
                 "frames_received": self.frames_received, "rx_bad_frames": self.rx_bad_frames,
                 "queries_answered": self.queries_answered,
                 "queries_dropped": self.queries_dropped,

@@ -4,7 +4,9 @@ authorised alone against the roster; forged, swapped, re-signed or mixed-up fram
 from __future__ import annotations
 
 import msgpack
+import numpy as np
 import pytest
+import zstandard
 
 from agent.security.material import load_fleet_roster, load_signer, new_fleet_material
 from agent.security.signing import FleetGate
@@ -53,6 +55,47 @@ def test_a_signed_frame_opens_into_envelopes_that_verify_alone(fleet):
         assert env.body == envelope.decode(original, key_expr=k).body and env.signed
         # self-contained: a store holding it serves it, and a fresh receiver checks it alone
         assert FleetGate(load_fleet_roster(m.root)).open(proofed, k, "resync").sender == "r1"
+
+
+def _lockdowns(signer, n: int):
+    lock = next(m for k, m in example_keyed(FLEET) if keys.parse(k).kind is keys.Kind.LOCKDOWN)
+    out = []
+    for i in range(n):
+        body = lock.model_copy(update={"seq": i, "pose": (100.0 + i / 7, -3.0 * i, i / 11)})
+        k = keys.lockdown(FLEET, body.robot, i)
+        out.append((k, envelope.encode(body, signer.agent, 1000 + i, 1.0, signer=signer)))
+    return out
+
+
+def test_a_compressed_frame_opens_as_the_same_envelopes(fleet):
+    m, s = fleet
+    entries = _lockdowns(s["gcs"], 32)
+    plain = frames.seal("gcs", PREFIX, entries, s["gcs"])
+    packed = frames.seal("gcs", PREFIX, entries, s["gcs"], compress=True)
+    # a burst of lockdowns repeats everything but the poses: well under half the bytes
+    assert len(packed) < 0.5 * len(plain)
+    assert frames.open_frame(packed, PREFIX) == frames.open_frame(plain, PREFIX)
+    gate = FleetGate(load_fleet_roster(m.root))
+    for (k, proofed), (_, original) in zip(frames.open_frame(packed, PREFIX)[1], entries,
+                                           strict=True):
+        assert gate.open(proofed, k, "live").body == envelope.decode(original, key_expr=k).body
+    # what zstd cannot shrink (already-compressed cells) goes as it is
+    noise = [(PREFIX + "robots/r1/submaps/0/grid", np.random.default_rng(0).bytes(4000))]
+    assert frames.seal("r1", PREFIX, noise, None, compress=True) == frames.seal(
+        "r1", PREFIX, noise, None)
+
+
+def test_a_compressed_frame_is_bounded_before_it_is_decompressed(fleet):
+    _, s = fleet
+    packed = frames.seal("gcs", PREFIX, _lockdowns(s["gcs"], 8), s["gcs"], compress=True)
+    bomb = zstandard.ZstdCompressor(write_content_size=True).compress(b"\x00" * (17 << 20))
+    unsized = zstandard.ZstdCompressor(write_content_size=False).compress(
+        msgpack.packb([1, "gcs", None, [["k", b"x"]]]))
+    twice = zstandard.ZstdCompressor(write_content_size=True).compress(packed)
+    for bad in (bomb, unsized, packed[:-5], packed + b"\x00", twice):
+        with pytest.raises(DecodeError) as e:
+            frames.open_frame(bad, PREFIX)
+        assert e.value.reason == "frame"
 
 
 def test_an_unsigned_frame_carries_envelopes_as_they_are(fleet):

@@ -1,12 +1,18 @@
-"""The token bucket and the priority queue on their own (pure: no Zenoh, explicit times)."""
+"""The token bucket and the priority queue on their own (pure: no Zenoh, explicit times), and
+the outbox charging a frame its bytes on the wire."""
 
 from __future__ import annotations
 
+import asyncio
 import math
 
 import pytest
 
+from agent.clock import RealClock
 from agent.transport.budget import MessageClass, QueuedMessage, SendQueue, TokenBucket
+from agent.transport.options import TransportOptions
+from agent.transport.outbox import Outbox
+from agent.transport.stats import TransportStats
 
 
 def test_bucket_refills_at_rate_up_to_its_depth():
@@ -100,3 +106,48 @@ def test_reservations_wait_in_line_and_can_pass_held_messages():
     # Replacing keeps the place in line and the byte count right.
     q.push(_m("g/2", MessageClass.GRID, b"longer"))
     assert q.queued_bytes(MessageClass.GRID) == len("g/2") + len("longer")
+
+
+def test_bucket_refund_gives_back_at_most_its_depth():
+    b = TokenBucket(1000.0, 2000.0, now=0.0)
+    b.consume(1500, 0.0)
+    b.refund(1000, 0.0)
+    assert math.isclose(b.tokens(0.0), 1500.0)
+    b.refund(5000, 0.0)
+    assert b.tokens(0.0) == 2000.0  # never above the depth
+    b.refund(-500, 0.0)
+    assert b.tokens(0.0) == 2000.0  # a negative refund takes nothing
+
+
+def test_a_frame_is_charged_its_bytes_on_the_wire_not_its_messages_alone():
+    """32 messages of 200 bytes against a bucket that holds 10 of them and barely refills:
+    sent in frames a quarter of their size, all of them go (without the refund, 10 would)."""
+    opts = TransportOptions(budget_bps=1.0, burst_bits=16_000.0, frame_linger_s=0.05,
+                            frame_max_messages=4)
+    framed: list[int] = []
+
+    def put_frame(msgs: list[QueuedMessage]) -> int:
+        framed.append(len(msgs))
+        return sum(m.size_bytes for m in msgs) // 4
+
+    async def main() -> TransportStats:
+        stats = TransportStats()
+        seq = iter(range(1, 10_000))
+        box = Outbox(opts, "gcs", RealClock(), stats, None, next_seq=lambda: next(seq),
+                     put=lambda m: framed.append(1), excluded=lambda k, t: frozenset(),
+                     holding=lambda: False, put_frame=put_frame)
+        box.start(asyncio.get_running_loop(), RealClock().now())
+        task = asyncio.create_task(box.run())
+        for i in range(32):
+            box.push(QueuedMessage(f"magicmap/f/master/lockdowns/r1/{i}", bytes(160),
+                                   MessageClass.CONTROL), replace=False)
+        done = await box.flush(20.0)
+        task.cancel()
+        assert done, f"only {sum(framed)} of 32 messages went"
+        return stats
+
+    stats = asyncio.run(main())
+    assert sum(framed) == 32 and framed.count(4) >= 7
+    # each frame gave back three quarters of what its messages were charged
+    charged = 8.0 * 32 * (len("magicmap/f/master/lockdowns/r1/00") + 160 + 3)
+    assert 0.5 * charged < stats.refunded_bits < 0.8 * charged
