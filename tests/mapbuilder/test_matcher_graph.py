@@ -92,8 +92,9 @@ def _numpy_path_prior(index, target, source, max_depth, budget):
     return best
 
 
-@pytest.mark.parametrize("budget", [40, 5000])
-def test_path_prior_on_floats_equals_the_matrix_search(budget):
+@pytest.mark.parametrize(("budget", "depth"), [(40, 6), (5000, 6), (1, 6), (2, 6), (7, 6),
+                                               (5000, 1), (5000, 2), (300, 3)])
+def test_path_prior_on_floats_equals_the_matrix_search(budget, depth):
     """On a graph with loops (several paths, the budget cutting some searches short) the
     written-out search picks the path the matrix one picks, with the same mean and covariance
     (bar the floor both add)."""
@@ -109,7 +110,7 @@ def test_path_prior_on_floats_equals_the_matrix_search(budget):
         i, j = rng.choice(30, 2, replace=False)
         info = rng.normal(0, 1, (3, 3))
         g.add_edge(int(i), int(j), rng.normal(0, 2, 3), info @ info.T + np.eye(3))
-    index, opt = index_graph(g), PriorOptions(max_expansions=budget)
+    index, opt = index_graph(g), PriorOptions(max_expansions=budget, max_depth=depth)
     found = 0
     for t, s in [(0, 5), (3, 17), (10, 2), (29, 0), (7, 8)]:
         p = path_prior(g, t, s, opt, index)
@@ -120,7 +121,7 @@ def test_path_prior_on_floats_equals_the_matrix_search(budget):
             np.testing.assert_allclose(p.mean, ref[1], rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(p.covariance, _floored(ref[2], opt), rtol=1e-9,
                                        atol=1e-12)
-    assert found >= 3
+    assert found >= (3 if budget >= 40 and depth >= 6 else 0)
 
 
 def test_path_prior_composes_the_chain_and_respects_depth():

@@ -149,74 +149,87 @@ def _adjacency(graph, edges=None) -> dict[Hashable, list]:
     return adj
 
 
-def _compose_cov(a: tuple, ca: tuple, b: tuple, cb: tuple) -> tuple[tuple, tuple]:
-    """:func:`compose_with_covariance` on plain floats (poses ``(x, y, theta)``, symmetric
-    covariances as their upper triangles ``(c00, c01, c02, c11, c12, c22)``): the same
-    first-order propagation, written out, for the path search's thousands of small steps."""
-    ax, ay, at = a
-    bx, by, bt = b
-    c, s = math.cos(at), math.sin(at)
-    t = at + bt
-    z = (ax + c * bx - s * by, ay + s * bx + c * by, math.pi - (math.pi - t) % (2 * math.pi))
-    a00, a01, a02, a11, a12, a22 = ca
-    b00, b01, b02, b11, b12, b22 = cb
-    p, q = -s * bx - c * by, c * bx - s * by
-    cc, ss, cs = c * c, s * s, c * s
-    return z, (a00 + 2 * p * a02 + p * p * a22 + cc * b00 - 2 * cs * b01 + ss * b11,
-               a01 + p * a12 + q * a02 + p * q * a22 + cs * b00 + (cc - ss) * b01 - cs * b11,
-               a02 + p * a22 + c * b02 - s * b12,
-               a11 + 2 * q * a12 + q * q * a22 + ss * b00 + 2 * cs * b01 + cc * b11,
-               a12 + q * a22 + s * b02 + c * b12,
-               a22 + b22)
-
-
-def _det(m: tuple) -> float:
-    m00, m01, m02, m11, m12, m22 = m
-    return (m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02)
-            + m02 * (m01 * m12 - m11 * m02))
-
-
 def path_prior(graph, target: Hashable, source: Hashable, options: PriorOptions | None = None,
                index: GraphIndex | None = None) -> PosePrior | None:
     """The most certain composition of constraints along a path target -> ... -> source of at
     most ``max_depth`` constraints (``None`` if no such path). A depth-first search bounded by
-    ``max_expansions``, on plain floats (:func:`_compose_cov`)."""
+    ``max_expansions`` visits, on plain floats (:func:`_search_paths`): neighbours in
+    adjacency order, a branch cut where its covariance is already no more certain than the
+    best path."""
     opt = options or PriorOptions()
     adj = (index or index_graph(graph)).flat()
-    if target not in adj or source not in adj:
+    if target not in adj or source not in adj or opt.max_expansions <= 0:
         return None
-    best: tuple[float, tuple, tuple] | None = None
-    budget = opt.max_expansions
-    max_depth = opt.max_depth
-
-    def visit(node, z, cov, depth, seen):
-        nonlocal best, budget
-        if budget <= 0:
-            return
-        budget -= 1
-        if node == source:
-            det = _det(cov)
-            if best is None or det < best[0]:
-                best = (det, z, cov)
-            return
-        if depth == max_depth:
-            return
-        for other, ze, ce in adj[node]:
-            if other in seen:
-                continue
-            z2, c2 = _compose_cov(z, cov, ze, ce)
-            if best is not None and _det(c2) >= best[0]:
-                continue  # covariance only grows along a path
-            seen.add(other)
-            visit(other, z2, c2, depth + 1, seen)
-            seen.discard(other)
-
-    visit(target, (0.0, 0.0, 0.0), (0.0,) * 6, 0, {target})
+    if target == source:
+        best = (0.0, (0.0, 0.0, 0.0), (0.0,) * 6)
+    else:
+        best = _search_paths(adj, target, source, opt.max_depth, opt.max_expansions - 1)
     if best is None:
         return None
     c00, c01, c02, c11, c12, c22 = best[2]
     cov = np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]])
     return PosePrior(np.array(best[1]), _floored(cov, opt), source="path")
+
+
+def _search_paths(adj: dict, target: Hashable, source: Hashable, max_depth: int, budget: int
+                  ) -> tuple[float, tuple, tuple] | None:
+    """The search of :func:`path_prior` from ``target`` (already visited), with an explicit
+    stack instead of recursion: ``budget`` more visits, each reaching a node (the source, a
+    node at ``max_depth``, or one whose neighbours are then tried in order).
+
+    Poses are ``(x, y, theta)`` and symmetric covariances their upper triangles ``(c00, c01,
+    c02, c11, c12, c22)``: each step is :func:`compose_with_covariance`'s first-order
+    propagation and the determinant written out on floats, since these thousands of small
+    steps are the search's time (3x3 NumPy products cost several times more)."""
+    if max_depth <= 0:
+        return None
+    best: tuple[float, tuple, tuple] | None = None
+    seen = {target}
+    stack = [(iter(adj[target]), (0.0, 0.0, 0.0), (0.0,) * 6)]
+    path = [target]
+    pi, tau = math.pi, 2.0 * math.pi
+    cos, sin = math.cos, math.sin
+    while stack:
+        it, z, cov = stack[-1]
+        ax, ay, at = z
+        a00, a01, a02, a11, a12, a22 = cov
+        c, s = cos(at), sin(at)
+        cc, ss, cs = c * c, s * s, c * s
+        for other, ze, ce in it:
+            if other in seen:
+                continue
+            bx, by, bt = ze
+            b00, b01, b02, b11, b12, b22 = ce
+            p, q = -s * bx - c * by, c * bx - s * by
+            m00 = a00 + 2 * p * a02 + p * p * a22 + cc * b00 - 2 * cs * b01 + ss * b11
+            m01 = a01 + p * a12 + q * a02 + p * q * a22 + cs * b00 + (cc - ss) * b01 - cs * b11
+            m02 = a02 + p * a22 + c * b02 - s * b12
+            m11 = a11 + 2 * q * a12 + q * q * a22 + ss * b00 + 2 * cs * b01 + cc * b11
+            m12 = a12 + q * a22 + s * b02 + c * b12
+            m22 = a22 + b22
+            d2 = (m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02)
+                  + m02 * (m01 * m12 - m11 * m02))
+            if best is not None and d2 >= best[0]:
+                continue  # covariance only grows along a path
+            z2 = (ax + c * bx - s * by, ay + s * bx + c * by, pi - (pi - (at + bt)) % tau)
+            c2 = (m00, m01, m02, m11, m12, m22)
+            if budget <= 0:
+                return best  # no visit is left: nothing can change the best any more
+            budget -= 1
+            if other == source:
+                if best is None or d2 < best[0]:
+                    best = (d2, z2, c2)
+                continue
+            if len(stack) == max_depth:
+                continue
+            seen.add(other)
+            path.append(other)
+            stack.append((iter(adj[other]), z2, c2))
+            break
+        else:
+            stack.pop()
+            seen.discard(path.pop())
+    return best
 
 
 def _floored(cov: NDArray, opt: PriorOptions) -> NDArray:
