@@ -71,6 +71,21 @@ def compress_bytes(data: bytes, level: int = ZSTD_LEVEL, dictionary: bytes | Non
     return cctx.compress(data)
 
 
+def decompress_bounded(data: bytes, max_bytes: int) -> bytes:
+    """One zstd frame that declares its content size, at most ``max_bytes``: the declared size
+    is checked before the decompressor allocates it (a zstd bomb costs nothing), and nothing
+    may follow the frame. Raises ValueError (with the zstd error's text) otherwise."""
+    try:
+        declared = zstandard.frame_content_size(data)
+        if not 0 <= declared <= max_bytes:
+            shown = "unknown" if declared < 0 else str(declared)
+            raise ValueError(f"declares {shown} bytes, not 0 to {max_bytes}")
+        return zstandard.ZstdDecompressor(max_window_size=1 << 23).decompress(
+            data, max_output_size=declared, allow_extra_data=False)
+    except zstandard.ZstdError as exc:
+        raise ValueError(f"corrupt zstd frame ({exc})") from None
+
+
 def compress_channel(channel: NDArray[np.uint8], level: int = ZSTD_LEVEL) -> bytes:
     """One uint8 channel (row-major) as a zstd frame with content size and checksum."""
     return compress_bytes(np.ascontiguousarray(channel, dtype=np.uint8).tobytes(), level)

@@ -13,6 +13,7 @@ import zstandard
 from pydantic import Field, PrivateAttr, model_validator
 
 from protocol import keys
+from protocol.channels import decompress_bounded
 from protocol.messages import MAX_DIGEST_ENTRIES, Message, Name, Revision, Stamp
 
 
@@ -35,15 +36,11 @@ def _unpack_entries(data: bytes, prefix: str, count: int) -> dict[str, int]:
     (and so a rejected body) for anything else. The declared size is bounded before the
     decompressor allocates it."""
     try:
-        declared = zstandard.frame_content_size(data)
-        if declared < 0 or declared > _MAX_UNPACKED_DIGEST_BYTES:
-            raise ValueError(f"packed entries declare {declared} bytes")
-        raw = zstandard.ZstdDecompressor(max_window_size=1 << 23).decompress(
-            data, max_output_size=declared, allow_extra_data=False)
+        raw = decompress_bounded(data, _MAX_UNPACKED_DIGEST_BYTES)
         rel = msgpack.unpackb(raw, raw=False, strict_map_key=True,
                               max_map_len=MAX_DIGEST_ENTRIES)
-    except (zstandard.ZstdError, msgpack.ExtraData, msgpack.FormatError,
-            msgpack.StackError, ValueError, TypeError) as exc:
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
+            TypeError) as exc:
         raise ValueError(f"packed entries do not unpack: {exc}") from None
     if not isinstance(rel, dict) or len(rel) != count:
         raise ValueError(f"packed entries: expected a map of {count} entries")

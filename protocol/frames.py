@@ -42,6 +42,7 @@ import msgpack
 import zstandard
 
 from protocol import keys
+from protocol.channels import decompress_bounded
 from protocol.envelope import (
     DIGEST_BYTES,
     MAX_ENVELOPE_BYTES,
@@ -101,15 +102,11 @@ def seal(sender: str, prefix: str, entries: Sequence[tuple[str, bytes]],
 
 
 def _inflate(data: bytes, key_expr: str | None) -> bytes:
-    """A compressed frame's msgpack; its declared size is bounded before anything is
-    decompressed (a zstd bomb costs nothing)."""
+    """A compressed frame's msgpack, at most ``MAX_ENVELOPE_BYTES`` (bounded before anything
+    is decompressed: :func:`protocol.channels.decompress_bounded`)."""
     try:
-        declared = zstandard.frame_content_size(data)
-        if not 0 < declared <= MAX_ENVELOPE_BYTES:
-            raise ValueError(f"declares {declared} bytes, not 1 to {MAX_ENVELOPE_BYTES}")
-        return zstandard.ZstdDecompressor(max_window_size=1 << 23).decompress(
-            data, max_output_size=declared, allow_extra_data=False)
-    except (zstandard.ZstdError, ValueError) as exc:
+        return decompress_bounded(data, MAX_ENVELOPE_BYTES)
+    except ValueError as exc:
         raise _bad(f"compressed frame: {exc}"[:300], key_expr) from None
 
 
