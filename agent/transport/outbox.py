@@ -135,7 +135,7 @@ class Outbox:
         elif batch:
             sent = self._put_frame(batch)
             alone = sum(m.size_bytes for m in batch)
-            if sent is not None and 0 <= sent < alone and self.bucket is not None:
+            if sent is not None and sent < alone and self.bucket is not None:
                 charged = sum(m.charged_bits for m in batch)
                 refund = charged * (1.0 - sent / alone)
                 self.bucket.refund(refund, self.clock.now())
