@@ -100,29 +100,35 @@ def _as_prior(prior: PosePrior | ArrayLike | None) -> PosePrior:
 
 class SubmapMatcher:
     """Matches submap pairs; holds a small cache of target likelihoods (reused across sources):
-    at most ``cache_size`` entries, a target's grids and the distance map they come from."""
+    at most ``cache_size`` targets, each with its grids for the matcher's two sigmas.
 
-    def __init__(self, options: MatcherOptions | None = None, cache_size: int = 64) -> None:
+    A target's grids are built together from one distance map, which is then dropped: a
+    distance map takes 8 bytes a cell where a grid takes one, and a GCS meets most targets
+    only a few times in a mission, so holding grids of more targets saves more than holding
+    distance maps for later sigmas would (docs/matcher.md, "Likelihood cache")."""
+
+    def __init__(self, options: MatcherOptions | None = None, cache_size: int = 32) -> None:
         self.options = options or MatcherOptions()
-        self._cache: OrderedDict[tuple, LikelihoodGrid] = OrderedDict()
+        self._cache: OrderedDict[tuple, dict[float, LikelihoodGrid]] = OrderedDict()
         self._cache_size = cache_size
 
     # -- pieces -------------------------------------------------------------------------------
     def likelihood(self, target: Submap, sigma_m: float) -> LikelihoodGrid:
-        key = (target.id, target.revision, target.shape, sigma_m)
-        grid = self._cache.get(key)
-        if grid is None:
-            dkey = (target.id, target.revision, target.shape, "distance")
-            if dkey not in self._cache:
-                self._cache[dkey] = obstacle_distance(target, self.options.occupied_threshold)
-            grid = build_likelihood(target, sigma_m, self.options.occupied_threshold,
-                                    self._cache[dkey])
-            self._cache[key] = grid
-            while len(self._cache) > self._cache_size:  # a new target adds two entries
-                self._cache.popitem(last=False)
-        else:
+        key = (target.id, target.revision, target.shape)
+        grids = self._cache.get(key)
+        if grids is not None and sigma_m in grids:
             self._cache.move_to_end(key)
-        return grid
+            return grids[sigma_m]
+        o = self.options
+        sigmas = {sigma_m} if grids is not None else {o.blur_sigma_m, o.refine_sigma_m, sigma_m}
+        distance = obstacle_distance(target, o.occupied_threshold)
+        built = {s: build_likelihood(target, s, o.occupied_threshold, distance) for s in sigmas}
+        grids = {**(grids or {}), **built}
+        self._cache[key] = grids
+        self._cache.move_to_end(key)
+        while len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return grids[sigma_m]
 
     def coarse_problem(self, points: NDArray[np.float64], target: Submap,
                        center: NDArray[np.float64], window: SearchWindow | None = None
