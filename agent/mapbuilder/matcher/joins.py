@@ -108,7 +108,7 @@ class JoinGate:
         ``min_evidence`` is set and their scores reach it; ``confirm(best mate, cand)``, if
         given, must approve), ``[]`` when it is held, fails the gate or is vetoed (a vetoed
         ``cand`` is dropped; its mates stay held for a better partner)."""
-        comp = components(graph)
+        comp = _Pieces(graph)
         self._prune(comp)
         ct, cs = comp.get(cand.target), comp.get(cand.source)
         if ct is None or cs is None or ct == cs:
@@ -136,7 +136,7 @@ class JoinGate:
             self.counts.dropped += 1
         return []
 
-    def _agreeing(self, graph, cand: Candidate, comp: dict[Hashable, int], ct: int, cs: int
+    def _agreeing(self, graph, cand: Candidate, comp: _Pieces, ct: int, cs: int
                   ) -> list[Candidate]:
         """Held matches from other sources between the same two pieces that agree with
         ``cand`` (``disagreement`` within ``agree_m`` / ``agree_deg``): the first one, or, with
@@ -147,14 +147,15 @@ class JoinGate:
             if mate.source == cand.source or {comp.get(mate.target), comp.get(mate.source)} != {
                     ct, cs}:
                 continue
-            m, rad = disagreement(graph, cand, mate, other_moves_back=comp[mate.source] != cs)
+            m, rad = disagreement(graph, cand, mate,
+                                  other_moves_back=comp.get(mate.source) != cs)
             if m <= self.options.agree_m and rad <= limit_rad:
                 out.append(mate)
                 if self.options.min_evidence <= 0:
                     break
         return sorted(out, key=lambda c: -c.score)
 
-    def _prune(self, comp: dict[Hashable, int]) -> None:
+    def _prune(self, comp: _Pieces) -> None:
         """Forget held matches whose pieces were joined meanwhile (or left the graph)."""
         keep = []
         for c in self.pending:
@@ -190,6 +191,19 @@ class JoinGate:
         except np.linalg.LinAlgError:
             return True
         return bool(np.isfinite(chi2) and chi2 <= self.options.gate_chi2)
+
+
+class _Pieces:
+    """The component of a node by its key, read from :func:`components_of`'s labels (one
+    lookup per question: a GCS's graph has thousands of nodes, an offer asks about a few)."""
+
+    def __init__(self, graph) -> None:
+        self._rows = graph._index
+        self._label = components_of(graph).label
+
+    def get(self, key: Hashable) -> int | None:
+        row = self._rows.get(key)
+        return None if row is None else int(self._label[row])
 
 
 def components(graph) -> dict[Hashable, int]:
