@@ -105,11 +105,6 @@ def _p(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
-def _rss_peak(r: dict) -> float:
-    return max((x.get("rss_after_full_build_mb", x["rss_mb"]) for x in r["rows"]),
-               default=float("nan"))
-
-
 def _row(agent, win: dict[str, list[float]], full: tuple[float, float], store: Path,
          fed: int) -> dict:
     g = agent.graph
@@ -152,7 +147,6 @@ def _full_build(agent) -> tuple[float, float]:
 
 def run(argv: list[str]) -> dict[str, Any]:
     from agent.runtime.codec import lockdown_message, match_message
-    from agent.runtime.memory import release_free_memory
     from benchmarks import scale_fleet
     from benchmarks.common import machine
 
@@ -212,16 +206,11 @@ def run(argv: list[str]) -> dict[str, Any]:
             agent.global_map()
             win["build_ms"].append(1e3 * (time.process_time() - bc0))
             win["build_wall_ms"].append(1e3 * (time.perf_counter() - b0))
-        release_free_memory()  # as the agent's cycle loop does once a cycle
         closed = len(agent.graph.submaps)
         last_row = rows[-1]["submaps"] if rows else -1
         if closed >= next_check or (t + 1.0 >= end and closed != last_row):
             gc.collect()
-            full = _full_build(agent)
-            peak = rss_mb()
-            release_free_memory()  # the RSS between cycles, as the agent's loop leaves it
-            rows.append(_row(agent, win, full, store, fed))
-            rows[-1]["rss_after_full_build_mb"] = peak
+            rows.append(_row(agent, win, _full_build(agent), store, fed))
             rows[-1]["robot_s"] = t
             rows[-1]["wall_s"] = time.perf_counter() - t_wall
             say(f"t={t:.0f} s: {_brief(rows[-1])}")
@@ -346,10 +335,7 @@ def markdown(r: dict[str, Any]) -> str:
     L += ["", f"Plot: `{shown_path(r['plot'], ROOT)}` (panels: optimiser p95 ms; matches per "
           "cycle; builder "
           "incremental ms, dark, and full ms / 10, light; RSS MB; x = submaps).",
-          f"RSS at start (agent built, nothing fed) {r['gcs_rss_mb_start']:.0f} MB. RSS is "
-          "taken as the agent's cycle loop leaves it, after its once-a-cycle release of free "
-          "heap (`agent.runtime.memory`); right after each checkpoint's full build, before "
-          f"that release, it was at most {_rss_peak(r):.0f} MB. "
+          f"RSS at start (agent built, nothing fed) {r['gcs_rss_mb_start']:.0f} MB. "
           "Matches per cycle = searches tried per second of matcher time x its duty share (the "
           "searches a 1 Hz cycle at 1x clock gets), computed; each pass's budget is counted in "
           "CPU time of the process. See docs/agent.md "

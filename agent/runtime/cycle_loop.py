@@ -1,8 +1,7 @@
 """An agent's mapbuilder cycle on its clock (docs/agent.md, "The cycle"): every period it
 optimises (the master also decides lockdowns), matches in a worker thread within the matcher's
 duty share, rebuilds the global map at its own rate, and does the once-a-cycle housekeeping
-(reject-log summary, roster poll, the insecure warning, the heap's free pages handed back:
-``agent.runtime.memory``). Each cycle's figures go to ``log``.
+(reject-log summary, roster poll, the insecure warning). Each cycle's figures go to ``log``.
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agent.runtime.codec import lockdown_message, match_message
-from agent.runtime.memory import release_free_memory
 
 
 @dataclass
@@ -60,7 +58,6 @@ class CycleLoop:
             a.security.poll()  # a newer roster.json: revocations and rotations at once,
             await a.security.apply_roster(a.transport)  # and the Zenoh ACL (if it changed)
             a.security.warn_insecure()
-            release_free_memory()  # what the cycle's build and pass freed, past a cushion
             await asyncio.sleep(0)
 
     async def _match_in_thread(self, res) -> None:

@@ -25,10 +25,8 @@ from numpy.typing import NDArray
 from protocol.submap import Submap
 
 LEVEL = 1
-CACHE_BYTES = 16 * 2**20
-"""Decoded cells kept at once (both channels), process-wide: the matcher's repeated reads of
-a pair hit it; the builder's uploads mostly miss at any size that fits in memory (at 3000
-submaps the map's working set is ~1200 grids), so more would hold memory for little."""
+CACHE_BYTES = 48 * 2**20
+"""Decoded cells kept at once (both channels), process-wide."""
 
 _ids = itertools.count()
 _lock = threading.Lock()
