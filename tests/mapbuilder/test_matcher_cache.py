@@ -1,6 +1,6 @@
 """The matcher's cache of target likelihoods stays within its bound of targets however many
-it meets (a GCS matches thousands of submaps over a mission), holds no distance maps, and
-gives the grids an uncached build gives."""
+it meets (a GCS matches thousands of submaps over a mission), keeps only the last few
+distance maps, and gives the grids an uncached build gives."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ def test_likelihood_cache_stays_within_its_bound():
         assert len(matcher._cache) <= 8  # noqa: SLF001
     held = [g for grids in matcher._cache.values() for g in grids.values()]  # noqa: SLF001
     assert len(held) == 2 * 8 and all(g.values.dtype == np.uint8 for g in held)
+    assert len(matcher._distances) <= SubmapMatcher.DISTANCE_MAPS  # noqa: SLF001
     # the same values as a grid built alone from its own distance map
     sm = list(submaps.values())[3]
     for sigma in (opts.blur_sigma_m, opts.refine_sigma_m, 0.5):

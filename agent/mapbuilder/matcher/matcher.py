@@ -100,35 +100,44 @@ def _as_prior(prior: PosePrior | ArrayLike | None) -> PosePrior:
 
 class SubmapMatcher:
     """Matches submap pairs; holds a small cache of target likelihoods (reused across sources):
-    at most ``cache_size`` targets, each with its grids for the matcher's two sigmas.
+    the grids of at most ``cache_size`` targets, and the distance maps of the last
+    ``DISTANCE_MAPS`` targets only.
 
-    A target's grids are built together from one distance map, which is then dropped: a
-    distance map takes 8 bytes a cell where a grid takes one, and a GCS meets most targets
-    only a few times in a mission, so holding grids of more targets saves more than holding
-    distance maps for later sigmas would (docs/matcher.md, "Likelihood cache")."""
+    A distance map takes 8 bytes a cell where a grid takes one, and it is needed again only
+    for a target's second sigma, which the refinement asks for right after the coarse search:
+    a GCS meets most targets only a few times in a mission, so holding more targets' grids
+    saves more than holding their distance maps would (docs/matcher.md, "Likelihood
+    cache")."""
+
+    DISTANCE_MAPS = 4
 
     def __init__(self, options: MatcherOptions | None = None, cache_size: int = 32) -> None:
         self.options = options or MatcherOptions()
         self._cache: OrderedDict[tuple, dict[float, LikelihoodGrid]] = OrderedDict()
+        self._distances: OrderedDict[tuple, NDArray[np.float64] | None] = OrderedDict()
         self._cache_size = cache_size
 
     # -- pieces -------------------------------------------------------------------------------
     def likelihood(self, target: Submap, sigma_m: float) -> LikelihoodGrid:
         key = (target.id, target.revision, target.shape)
         grids = self._cache.get(key)
-        if grids is not None and sigma_m in grids:
-            self._cache.move_to_end(key)
-            return grids[sigma_m]
-        o = self.options
-        sigmas = {sigma_m} if grids is not None else {o.blur_sigma_m, o.refine_sigma_m, sigma_m}
-        distance = obstacle_distance(target, o.occupied_threshold)
-        built = {s: build_likelihood(target, s, o.occupied_threshold, distance) for s in sigmas}
-        grids = {**(grids or {}), **built}
-        self._cache[key] = grids
+        if grids is None:
+            grids = self._cache[key] = {}
+            while len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
         self._cache.move_to_end(key)
-        while len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
-        return grids[sigma_m]
+        grid = grids.get(sigma_m)
+        if grid is None:
+            if key in self._distances:
+                self._distances.move_to_end(key)
+            else:
+                self._distances[key] = obstacle_distance(target, self.options.occupied_threshold)
+                while len(self._distances) > self.DISTANCE_MAPS:
+                    self._distances.popitem(last=False)
+            grid = grids[sigma_m] = build_likelihood(target, sigma_m,
+                                                     self.options.occupied_threshold,
+                                                     self._distances[key])
+        return grid
 
     def coarse_problem(self, points: NDArray[np.float64], target: Submap,
                        center: NDArray[np.float64], window: SearchWindow | None = None
