@@ -127,14 +127,14 @@ class Outbox:
         """Put the messages waiting for a frame now (one alone goes as a plain put). Each
         was charged its own size; what the frame saved (one signature for all, zstd) goes
         back to the bucket, so the budget paces the bytes on the wire."""
-        batch, self._frame, self._frame_bytes = self._frame, [], 0
+        batch, alone = self._frame, self._frame_bytes  # the messages' sizes alone
+        self._frame, self._frame_bytes = [], 0
         self._frame_urgent = False
         if len(batch) == 1 or (batch and self._put_frame is None):
             for m in batch:
                 self._put(m)
         elif batch:
             sent = self._put_frame(batch)
-            alone = sum(m.size_bytes for m in batch)
             if sent is not None and sent < alone and self.bucket is not None:
                 charged = sum(m.charged_bits for m in batch)
                 refund = charged * (1.0 - sent / alone)
