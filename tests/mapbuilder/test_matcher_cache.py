@@ -16,7 +16,7 @@ def test_likelihood_cache_stays_within_its_bound():
     submaps, _ = make_submaps(world, 24, robots=3, seed=5)
     opts = MatcherOptions()
     matcher = SubmapMatcher(opts, cache_size=8)
-    for sm in submaps.values():  # each new target adds its grids for both sigmas
+    for sm in submaps.values():  # asked for both sigmas: each new target adds two grids
         for sigma in (opts.blur_sigma_m, opts.refine_sigma_m):
             matcher.likelihood(sm, sigma)
         assert len(matcher._cache) <= 8  # noqa: SLF001
