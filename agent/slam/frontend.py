@@ -284,9 +284,16 @@ class LocalSlam:
         self.grid.insert_scan(origin, dirs_robot @ rot.T, free, hits[grid_hit])
         normals, is_line, supported = scan_normals(hits, origin, self.options.registration)
         self.reference.add(hits[supported], normals[supported], is_line[supported])
-        if self.reference.needs_rebuild():
+        if self.reference.needs_rebuild() or self._moved_since_rebuild(pose):
             keep = ~self.grid.is_seen_through(self.reference.points)
             self.reference.rebuild(keep)
+            self._rebuilt_at = pose.copy()
+
+    def _moved_since_rebuild(self, pose: NDArray[np.float64]) -> bool:
+        """Whether ``pose`` is more than ``RegistrationOptions.rebuild_distance`` from the
+        pose of the last reference rebuild."""
+        step = self._rebuilt_at[:2] - pose[:2]
+        return bool(np.hypot(step[0], step[1]) > self.options.registration.rebuild_distance)
 
     def _mover_mask(self, ends_robot: NDArray[np.float64], stamp: float) -> NDArray[np.bool_]:
         if len(self._movers) == 0 or stamp - self._mover_stamp > self.options.mover_timeout:
@@ -332,6 +339,7 @@ class LocalSlam:
             self.options.registration)
         self.ekf.reset()
         self._scan_pose = np.zeros(3)
+        self._rebuilt_at = np.zeros(3)
         self._travelled = 0.0
         self._turned = 0.0
         self._revision = 0

@@ -25,7 +25,13 @@ class RegistrationOptions:
     reference_voxel: float = 0.03
     """The submap's reference cloud keeps one mean point per ``reference_voxel`` square (m)."""
     rebuild_every: int = 3
-    """Rebuild the reference KD-tree (and its normals) after this many integrated scans."""
+    """Rebuild the reference KD-tree (and its normals) after this many integrated scans ..."""
+    rebuild_distance: float = 0.3
+    """... or as soon as the scans integrated since the last rebuild have moved this far (m)
+    from where it was: the next scan then matches the newest scan's points, the ones that
+    overlap it most. Keyframe logs register scans 0.5-2 m apart, and a reference three of them
+    behind had bent their submaps (docs/replay.md, "A reference that keeps up"); at a raw
+    log's 5-10 cm per scan three scans rarely add up to it."""
     normal_neighbours: int = 7
     """Beams (centred on a point) used to fit its line by local PCA."""
     normal_radius: float = 0.3

@@ -125,6 +125,11 @@ class ReferenceCloud:
             self._pending.append((np.asarray(points, dtype=np.float64), normals, is_line))
         self._since_rebuild += 1
 
+    @property
+    def queued(self) -> int:
+        """Scans added since the last rebuild (their points are not matched yet)."""
+        return self._since_rebuild
+
     def needs_rebuild(self) -> bool:
         return self.tree is None or self._since_rebuild >= self.options.rebuild_every
 

@@ -1,8 +1,8 @@
 """Replays of slices of several corrected environments (not only Intel and ACES), scored
 against the corrected poses; and the realdata bench's command on a tiny slice.
 
-Bounds sit just above the figures measured on 2026-12-23 (carmen profile, seed 0; the lattice
-search of ``prior_search`` on); wrong closures may not exceed what was measured then. The whole
+Bounds sit just above the figures measured on 2026-12-24 (carmen profile, seed 0; the lattice
+search of ``prior_search`` on, the reference rebuilt after ``rebuild_distance``); wrong closures may not exceed what was measured then. The whole
 logs' figures are the benchmark's (``magicmap bench realdata``, docs/BENCHMARKS.md).
 """
 
@@ -21,12 +21,12 @@ from tests.support.datasets import corrected_path
 # name, level, keyframes, measured (trans m, rot deg, ATE m, wrong closures),
 # bound (trans, rot, ATE)
 SLICES = [
-    ("seattle", "moderate", 120, (0.0319, 0.270, 0.171, 0), (0.035, 0.30, 0.19)),
-    ("freiburg-101", "moderate", 120, (0.0272, 0.254, 0.030, 0), (0.030, 0.28, 0.035)),
-    ("belgioioso", "moderate", 150, (0.0264, 0.364, 0.104, 0), (0.029, 0.40, 0.115)),
-    ("acapulco", "moderate", 150, (0.0460, 0.354, 0.192, 1), (0.051, 0.39, 0.21)),
-    ("edmonton", "moderate", 120, (0.0567, 0.560, 0.500, 4), (0.062, 0.62, 0.55)),
-    ("fhw", "hard", 120, (0.0594, 0.986, 0.879, 0), (0.065, 1.09, 0.97)),
+    ("seattle", "moderate", 120, (0.0199, 0.215, 0.049, 0), (0.022, 0.24, 0.055)),
+    ("freiburg-101", "moderate", 120, (0.0262, 0.231, 0.031, 0), (0.029, 0.26, 0.035)),
+    ("belgioioso", "moderate", 150, (0.0242, 0.328, 0.055, 0), (0.027, 0.36, 0.061)),
+    ("acapulco", "moderate", 150, (0.0384, 0.354, 0.139, 0), (0.043, 0.39, 0.153)),
+    ("edmonton", "moderate", 120, (0.0479, 0.424, 0.233, 0), (0.053, 0.47, 0.26)),
+    ("fhw", "hard", 120, (0.0552, 0.529, 0.244, 0), (0.061, 0.59, 0.27)),
 ]
 
 

@@ -290,3 +290,22 @@ def test_a_scan_between_odometry_readings_is_predicted_with_the_measured_velocit
     _, pose = slam.current_pose()
     assert pose[0] == pytest.approx(1.1, abs=0.05)
     assert abs(pose[1]) < 1e-9 and abs(pose[2]) < 1e-9
+
+
+@pytest.mark.parametrize("step", [0.05, 0.5])
+def test_the_reference_keeps_up_with_scans_far_apart(step: float) -> None:
+    """Scans 5 cm apart join the matched reference every ``rebuild_every`` scans; scans 0.5 m
+    apart (a keyframe log) each join it at once, so the next scan matches the newest one."""
+    slam = LocalSlam("rk")
+    start = np.array([-6.0, -5.0, 0.3])
+    queued = []
+    for k in range(6):
+        pose = compose(start, np.array([step * k, 0.0, 0.0]))
+        slam.add(Odometry(stamp=0.1 * k, pose=(step * k, 0.0, 0.0)))
+        r = raycast(pose[:2], pose[2] + ANGLES, segments(), 20.0).astype(np.float32)
+        slam.add(LaserScan(stamp=0.1 * k + 0.001, ranges=r, angle_min=float(ANGLES[0]),
+                           angle_increment=float(np.deg2rad(0.5)), range_max=20.0))
+        queued.append(slam.reference.queued)
+    assert queued == ([0, 1, 2, 0, 1, 2] if step < 0.15 else [0] * 6)
+    _, est = slam.current_pose()
+    assert np.hypot(*(est[:2] - [5 * step, 0.0])) < 0.05
