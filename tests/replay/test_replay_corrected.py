@@ -2,8 +2,9 @@
 against the corrected poses; and the realdata bench's command on a tiny slice.
 
 Bounds sit just above the figures measured on 2026-12-24 (carmen profile, seed 0; the lattice
-search of ``prior_search`` on, the reference rebuilt after ``rebuild_distance``); wrong closures may not exceed what was measured then. The whole
-logs' figures are the benchmark's (``magicmap bench realdata``, docs/BENCHMARKS.md).
+search of ``prior_search`` on, the reference rebuilt after ``rebuild_distance``); wrong
+closures may not exceed what was measured then. The whole logs' figures are the benchmark's
+(``magicmap bench realdata``, docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
