@@ -418,22 +418,24 @@ class ReplayPipeline:
     def _confirm_join(self, mate: Candidate, cand: Candidate) -> bool:
         """The join gate's last check on two agreeing matches: ``cand``'s alignment must not
         put the source robot's walls on the other component's free space, judged over the
-        full ``conflict_sources`` of its closed submaps (a robot that has mapped fewer waits:
-        its first two submaps see one place, and a look-alike of that place fits them both)."""
+        full ``join_sources`` of its closed submaps (a robot that has mapped fewer waits: its
+        first submaps see one place, and a look-alike of that place fits them all)."""
         g = self.profile.global_search
-        if sum(1 for s in self.closed if s.robot == cand.source.robot) < g.conflict_sources:
+        if sum(1 for s in self.closed if s.robot == cand.source.robot) < g.join_sources:
             return False
-        return self._consistent_join(cand.source, cand.target, cand.z)
+        return self._consistent_join(cand.source, cand.target, cand.z, g.join_sources)
 
-    def _consistent_join(self, source: SubmapId, target: SubmapId, z: NDArray) -> bool:
-        """Whether, moved where the match ``z`` puts ``source``, the source robot's recent
-        submaps put few of their walls on free space of the target's component (see
-        ``GlobalSearchOptions``). Within one component (a large loop correction) the source
-        robot's own recent chain (``near_seq``) is left out of the target side: it moves
-        with the source."""
+    def _consistent_join(self, source: SubmapId, target: SubmapId, z: NDArray,
+                         sources: int | None = None) -> bool:
+        """Whether, moved where the match ``z`` puts ``source``, the source robot's last
+        ``sources`` (default ``conflict_sources``) submaps put few of their walls on free
+        space of the target's component (see ``GlobalSearchOptions``). Within one component
+        (a large loop correction) the source robot's own recent chain (``near_seq``) is left
+        out of the target side: it moves with the source."""
         g = self.profile.global_search
         align = alignment(self.graph, target, source, z)
-        mine = [s for s in self.closed if s.robot == source.robot][-g.conflict_sources:]
+        count = g.conflict_sources if sources is None else sources
+        mine = [s for s in self.closed if s.robot == source.robot][-count:]
         if source not in mine:
             mine.append(source)
         near = self.profile.near_seq

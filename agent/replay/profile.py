@@ -44,12 +44,18 @@ class GlobalSearchOptions:
     each against its most overlapping target submaps (``conflict_targets``). Few: the source
     robot's own chain is not loop-closed yet, and 30 m back its drift alone puts walls 0.5 m
     off (ACES: the true join r1 0 -> r2 19 scored 0.05-0.24 on r2's last three submaps and
-    0.5-0.8 on the five before them; with 8, ACES --robots 3 was never joined). A join also
-    waits until the source robot has closed this many submaps before the source, so the check
-    always pools over the full count: a robot's first two submaps see one place, and a
-    look-alike of it fits both (Seattle in 3 robots: joined 90 deg and 8-10 m off on its
-    second submap, with a pair summing 0.81; docs/replay.md, "Joins that need more
-    evidence")."""
+    0.5-0.8 on the five before them; with 8, ACES --robots 3 was never joined). This count
+    checks confirmed large loop corrections; joins use ``join_sources``."""
+    join_sources: int = 5
+    """The same check for a join of two robots pools over the source robot's last this many
+    closed submaps, and a join waits until the source robot has closed as many, so the check
+    always pools over the full count: a robot's first submaps see one place, and a look-alike
+    of it fits them all (Seattle in 3 robots: joined 90 deg and 8-10 m off on its second
+    submap, with a pair summing 0.81). A join moves a whole robot's map and is never
+    undone, and on 3-robot splits three submaps let a
+    look-alike through that five do not (Intel-corrected: r3 joined 90 deg and ~20 m off on a
+    pair summing 0.79; docs/replay.md, "Joins that need more evidence"). Large loop
+    corrections within one robot keep ``conflict_sources`` (five not measured there)."""
     conflict_targets: int = 3
     min_observed: int = 200
     """Fewer wall cells than this landing on observed target cells: too little overlap to

@@ -50,7 +50,7 @@ def test_two_robots_in_unknown_frames_are_joined() -> None:
     assert pipe.components() == [["a", "b"]]
     # b's first submaps see one place: the join waits until the free-space check can pool
     # over the full count of b's closed submaps it is designed for
-    assert joined_at is not None and joined_at >= pipe.profile.global_search.conflict_sources
+    assert joined_at is not None and joined_at >= pipe.profile.global_search.join_sources
     for k in range(6):
         est = relative(g.pose(SubmapId("a", 0)), g.pose(SubmapId("b", k)))
         true = relative(line[0], b_starts[k])
