@@ -322,7 +322,7 @@ class ReplayPipeline:
                     self.rejections.add("unconfirmed")
                     continue
                 if p.check_large_corrections and not self._consistent_join(
-                        source, target, res.pose):
+                        source, target, res.pose, p.global_search.conflict_sources):
                     # two neighbouring sources see the same corridor: their agreement alone
                     # does not tell a look-alike from real drift (ACES: 3.4 m along one)
                     self.rejections.add("free_space_conflict")
@@ -426,16 +426,15 @@ class ReplayPipeline:
         return self._consistent_join(cand.source, cand.target, cand.z, g.join_sources)
 
     def _consistent_join(self, source: SubmapId, target: SubmapId, z: NDArray,
-                         sources: int | None = None) -> bool:
+                         sources: int) -> bool:
         """Whether, moved where the match ``z`` puts ``source``, the source robot's last
-        ``sources`` (default ``conflict_sources``) submaps put few of their walls on free
-        space of the target's component (see ``GlobalSearchOptions``). Within one component
-        (a large loop correction) the source robot's own recent chain (``near_seq``) is left
-        out of the target side: it moves with the source."""
+        ``sources`` submaps put few of their walls on free space of the target's component
+        (see ``GlobalSearchOptions``). Within one component (a large loop correction) the
+        source robot's own recent chain (``near_seq``) is left out of the target side: it
+        moves with the source."""
         g = self.profile.global_search
         align = alignment(self.graph, target, source, z)
-        count = g.conflict_sources if sources is None else sources
-        mine = [s for s in self.closed if s.robot == source.robot][-count:]
+        mine = [s for s in self.closed if s.robot == source.robot][-sources:]
         if source not in mine:
             mine.append(source)
         near = self.profile.near_seq

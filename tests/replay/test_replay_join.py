@@ -81,6 +81,8 @@ def test_a_loop_correction_is_checked_against_the_free_space_seen_before() -> No
         prev = (seq, p)
     source, target = SubmapId("a", 17), SubmapId("a", 2)
     true = relative(line[2], line[2])
-    assert pipe._consistent_join(source, target, true)
+    count = pipe.profile.global_search.conflict_sources  # as the loop-correction path asks
+    assert pipe._consistent_join(source, target, true, count)
     for off in ([1.5, 0.0, 0.0], [0.0, 1.5, 0.0], [0.0, 0.0, np.radians(20.0)]):
-        assert not pipe._consistent_join(source, target, compose(true, np.array(off))), off
+        assert not pipe._consistent_join(source, target, compose(true, np.array(off)),
+                                         count), off
