@@ -25,16 +25,17 @@ struct Params {
     table_bits: u32,  // the table textures have 2**table_bits texels per row
 }
 
-// per submap, 2 texels: (a11, a12, width | height << 16, first cell) and (origin col,
-// origin row, age cost, distance scale k_s); the affine is a rotation and scale in 16.16
+// per submap, 2 texels: (a11, a12, width | height << 16, first unit | R only) and (origin
+// col, origin row, age cost, distance scale k_s); the affine is a rotation and scale in 16.16
 // fixed point, so a21 = -a12 and a22 = a11
 @group(0) @binding(0) var subs: texture_2d<i32>;
 // per entry: (submap, lower bound, bu, bv)
 @group(0) @binding(1) var entries: texture_2d<i32>;
 // per job (tile): (first entry, entry count)
 @group(0) @binding(2) var<storage, read> jobs: array<vec2<u32>>;
-// every submap's grid, row-major from its first cell (a multiple of 4): R | B << 8 per cell,
-// four cells per rgba16uint texel
+// every submap's grid, row-major from its first unit (a multiple of 4), four 16-bit units per
+// rgba16uint texel: R | B << 8 per cell, or for an R-only grid (B all 0: bit 0 of the first
+// unit's field set) two cells' R per unit, the even cell in the low byte
 @group(0) @binding(3) var cells: texture_2d<u32>;
 // per job 32 x 32 cells, two cells of a column per word: R | B << 8 of row 2p in the low
 // half, of row 2p + 1 in the high half; word p * 32 + column
@@ -48,14 +49,17 @@ fn table_at(i: u32) -> vec2<u32> {
     return vec2<u32>(i & ((1u << params.table_bits) - 1u), i >> params.table_bits);
 }
 
-// (R, B) of linear cell i of the cell texture (four cells per texel)
-fn cell_rb(i: u32) -> vec2<u32> {
+// (R, B) of cell j of the grid whose first-unit field is `first` (branch-free: h is 1 for
+// an R-only grid, 0 for R | B)
+fn cell_rb(first: u32, j: u32) -> vec2<u32> {
+    let h = first & 1u;
+    let i = (first & ~3u) + (j >> h);
     let t = i >> 2u;
     let q = textureLoad(cells, vec2<u32>(t & ((1u << params.cell_bits) - 1u),
                                          t >> params.cell_bits), 0);
     let c = i & 3u;
-    let rb = select(select(q.x, q.y, c == 1u), select(q.z, q.w, c == 3u), c >= 2u);
-    return vec2<u32>(rb & 0xffu, rb >> 8u);
+    let unit = select(select(q.x, q.y, c == 1u), select(q.z, q.w, c == 3u), c >= 2u);
+    return vec2<u32>((unit >> ((j & h) * 8u)) & 0xffu, (unit >> 8u) * (1u - h));
 }
 
 // The best candidate of one output cell so far: its cost (NONE while no submap knows it),
@@ -76,7 +80,7 @@ fn visit(cell: ptr<function, Cell>, u_fx: i32, v_fx: i32, s0: vec4<i32>, s1: vec
     if (u < 0 || v < 0 || u >= w || v >= (s0.z >> 16u)) {
         return;
     }
-    let rb = cell_rb(u32(s0.w + v * w + u));
+    let rb = cell_rb(u32(s0.w), u32(v * w + u));
     if (rb.x == 128u) {
         return;
     }

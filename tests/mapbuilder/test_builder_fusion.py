@@ -129,17 +129,26 @@ def test_shader_equals_reference(gpu, scene):
     poses = dict(poses)
     extra = _square("z", 0, 250, size=50, origin=(-2.5, -2.5), res=0.2, stamp=1e4)
     dup = _square("z", 1, 250, size=50, origin=(-2.5, -2.5), res=0.2, stamp=1e4)
-    submaps = dict(submaps) | {extra.id: extra, dup.id: dup}
+    # and a grid of an odd number of cells with B all 0 (stored R only, two cells a unit)
+    odd = _square("y", 0, 230, size=51, origin=(-2.5, -2.5), stamp=5e3)
+    submaps = dict(submaps) | {extra.id: extra, dup.id: dup, odd.id: odd}
     poses[extra.id] = poses[dup.id] = np.array([10.0, 10.0, 0.7])
+    poses[odd.id] = np.array([2.0, 9.0, 1.1])
     ref = MapBuilder(use_gpu=False).render(submaps, poses)
     builder = MapBuilder(use_gpu=True)
     shd = builder.render(submaps, poses)
-    # the grids lie in the cell texture row after row: some of them wrap onto the next row
+    # the grids lie in the cell texture row after row: some of them wrap onto the next row;
+    # R-only grids (offset's bit 0) and R | B ones both take part
     from agent.mapbuilder.builder.gpu import CELLS_PER_TEXEL
 
     width = builder._kernels.sink.width * CELLS_PER_TEXEL  # noqa: SLF001
-    first = np.array([builder._store.slots[k].offset for k in sorted(submaps)])  # noqa: SLF001
-    end = first + np.array([submaps[k].occupancy.size for k in sorted(submaps)]) - 1
+    offset = np.array([builder._store.slots[k].offset for k in sorted(submaps)])  # noqa: SLF001
+    r_only = (offset & 1) == 1
+    assert r_only.any() and not r_only.all()
+    assert all(r_only[i] == (not submaps[k].vertical.any()) for i, k in enumerate(sorted(submaps)))
+    cells = np.array([submaps[k].occupancy.size for k in sorted(submaps)])
+    first = offset & ~3
+    end = first + np.where(r_only, -(-cells // 2), cells) - 1
     assert np.any(first // width != end // width)
     for c in "rgb":
         np.testing.assert_array_equal(ref.channel(c), shd.channel(c), err_msg=c)

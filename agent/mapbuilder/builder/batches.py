@@ -80,9 +80,9 @@ def fuse_in_batches(lists: TileLists, region: Region, store: PackedSubmaps, subs
                     versions: list[tuple], cells: NDArray[np.int64], kernel: Kernel
                     ) -> tuple[NDArray[np.uint8], NDArray[np.uint8], int]:
     """R and B of the listed tiles and the number of batches: each batch's named grids made
-    resident in ``store`` (``cells`` per submap; the dense store's 2 bytes a cell are the
-    cost, which the block pools never exceed), then ``kernel`` on its tiles."""
-    cost = 2 * (-(-cells // 4) * 4)
+    resident in ``store`` (``cells`` per submap, costed as the dense store holds them:
+    ``PackedSubmaps.dense_bytes``), then ``kernel`` on its tiles."""
+    cost = store.dense_bytes(subs, cells)
     parts = tile_batches(lists, region, cost, store.resident_bytes)
 
     def one(part: TileLists) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:

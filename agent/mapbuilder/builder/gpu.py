@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.gpu import GpuContext
-from agent.mapbuilder.builder.packing import Packed
+from agent.mapbuilder.builder.packing import Dense
 from agent.mapbuilder.builder.reference import binomial_weights
 from agent.mapbuilder.builder.tiles import TILE, SubmapTable, TileLists
 from protocol.submap import OCCUPIED_THRESHOLD, Submap
@@ -30,6 +30,11 @@ CELLS_PER_TEXEL = 4
 array texture would do too, but fetches slower: docs/choices.md)."""
 TABLE_BITS = 12
 """log2 of the texels per row of the submap-table and entry textures (4096)."""
+FLUSH_BYTES = 4 * 2**20
+"""Grid bytes written to the cell texture between two flushes of the queue. wgpu stages
+every texture write in memory of its own until the next submit: flushed every few MiB, that
+memory is reused while still mapped, and an upload costs lavapipe about 2.5x less than with
+one submit per batch of grids (docs/builder.md, "Uploads")."""
 
 
 def texture_bits(ctx: GpuContext) -> int:
@@ -70,12 +75,14 @@ def _write_rows(ctx: GpuContext, texture: Any, at: int, texels: NDArray, bits: i
 
 
 class GpuSink:
-    """Every submap's grid, densely: cell ``(row, col)`` of a submap whose first cell is ``f``
-    (a multiple of 4) is cell ``f + row * width + col`` of one rgba16uint texture, four cells
-    (R | B << 8 each) per texel, 16384 texels per row where the device allows.
+    """Every submap's grid, densely, in one rgba16uint texture of 2-byte units, four per
+    texel, 16384 texels per row where the device allows. Cell ``j = row * width + col`` of a
+    submap whose first unit is ``f`` (a multiple of 4) is unit ``f + j``, R | B << 8; of an
+    R-only grid (:class:`Dense`: B all 0), byte ``j % 2`` of unit ``f + j // 2``. The offset the
+    kernels get is ``f``, plus 1 for an R-only grid.
 
     Dense rather than in blocks because a cell then costs the shader one fetch, not two (the
-    block table, then the block), for 2 bytes per cell of each grid
+    block table, then the block), for 2 bytes per cell of each grid, 1 for R only
     (docs/choices.md)."""
 
     unit_bytes = (2,)
@@ -88,6 +95,8 @@ class GpuSink:
         self.max_rows = int(ctx.device.limits.get("max-texture-dimension-2d", 8192))
         self.texture: Any = None
         self.cells = 0
+        self._unflushed = 0
+        """Bytes written since the queue was last flushed (``FLUSH_BYTES``)."""
 
     @property
     def nbytes(self) -> int:
@@ -96,9 +105,10 @@ class GpuSink:
     def limits(self, limit_bytes: int) -> tuple[int, ...]:
         return (min(limit_bytes // 2, self.width * self.max_rows * CELLS_PER_TEXEL),)
 
-    def sizes(self, sm: Submap, p: Packed | None) -> tuple[int, ...]:
+    def sizes(self, sm: Submap, p: Dense) -> tuple[int, ...]:
         h, w = sm.shape  # not its cells: a submap held compressed would decode
-        return (-(-(h * w) // CELLS_PER_TEXEL) * CELLS_PER_TEXEL,)
+        units = -(-(h * w) // 2) if p.r_only else h * w
+        return (-(-units // CELLS_PER_TEXEL) * CELLS_PER_TEXEL,)
 
     def allocate(self, caps: tuple[int, ...]) -> None:
         import wgpu
@@ -109,16 +119,25 @@ class GpuSink:
         self.texture = _texture(self.ctx, self.width, rows, wgpu.TextureFormat.rgba16uint)
         self.cells = rows * self.width * CELLS_PER_TEXEL
 
-    def write(self, at: tuple[int, ...], sm: Submap, p: Packed | None) -> int:
+    def write(self, at: tuple[int, ...], sm: Submap, p: Dense) -> int:
         n = self.sizes(sm, p)[0]
         rb = np.empty(n, dtype=np.uint16)
-        cells = rb[:sm.shape[0] * sm.shape[1]]
-        rb[cells.size:] = 0
-        np.left_shift(sm.vertical.reshape(-1), 8, out=cells, dtype=np.uint16)
-        np.bitwise_or(cells, sm.occupancy.reshape(-1), out=cells)
+        if p.r_only:
+            r = rb.view(np.uint8)  # little-endian units: cell 2k is the low byte of unit k
+            r[:sm.shape[0] * sm.shape[1]] = sm.occupancy.reshape(-1)
+            r[sm.shape[0] * sm.shape[1]:] = 0
+        else:
+            cells = rb[:sm.shape[0] * sm.shape[1]]
+            rb[cells.size:] = 0
+            np.left_shift(sm.vertical.reshape(-1), 8, out=cells, dtype=np.uint16)
+            np.bitwise_or(cells, sm.occupancy.reshape(-1), out=cells)
         _write_rows(self.ctx, self.texture, at[0] // CELLS_PER_TEXEL,
                     rb.view(np.uint8).reshape(-1, 2 * CELLS_PER_TEXEL), self.bits)
-        return at[0]
+        self._unflushed += rb.nbytes
+        if self._unflushed >= FLUSH_BYTES:
+            self.ctx.device.queue.submit([])
+            self._unflushed = 0
+        return at[0] + int(p.r_only)
 
 
 def _job_groups(n_jobs: int) -> tuple[int, int]:

@@ -47,6 +47,14 @@ class Packed:
     b_local: NDArray[np.int64]
 
 
+@dataclass(frozen=True, slots=True)
+class Dense:
+    """How a dense sink (the GPU's) stores a grid: R only, two cells per 2-byte unit, when its
+    B channel is all 0 (no vertical structure seen: every laser-only submap), else R and B."""
+
+    r_only: bool
+
+
 class Sink(Protocol):
     """Where submaps go. Pools are counted in the sink's own units (blocks, cells...)."""
 
@@ -54,13 +62,13 @@ class Sink(Protocol):
     """Bytes per unit of each pool (for the memory figures and messages)."""
     needs_blocks: bool
     """Whether :meth:`sizes` and :meth:`write` read the :class:`Packed` blocks (else they get
-    None and use the submap's grid)."""
+    a :class:`Dense` and use the submap's grid)."""
 
     def limits(self, limit_bytes: int) -> tuple[int, ...]:
         """Units each pool may hold under a store limit of ``limit_bytes``."""
         ...
 
-    def sizes(self, sm: Submap, p: Packed | None) -> tuple[int, ...]:
+    def sizes(self, sm: Submap, p: Packed | Dense) -> tuple[int, ...]:
         """Units of each pool that ``sm`` takes."""
         ...
 
@@ -68,7 +76,7 @@ class Sink(Protocol):
         """Drop everything and make room for ``caps`` units per pool."""
         ...
 
-    def write(self, at: tuple[int, ...], sm: Submap, p: Packed | None) -> int:
+    def write(self, at: tuple[int, ...], sm: Submap, p: Packed | Dense) -> int:
         """Store ``sm`` at units ``at``; returns the offset the kernels address it by."""
         ...
 
@@ -126,6 +134,8 @@ class _Facts:
     min_uncertainty: int
     """The smallest ``127 - min(|R - 128|, 127)`` of the submap's known cells: no cell of it
     can cost less than that much uncertainty, which tightens the shader's lower bounds."""
+    b_empty: bool
+    """Whether every B cell is 0 (a dense sink then stores R only: :class:`Dense`)."""
 
 
 KNOWN_BLOCK = 8
@@ -239,7 +249,8 @@ class PackedSubmaps:
             if f is None or f.version != v:
                 occ = sm.occupancy
                 facts[sm.id] = _Facts(version=v, known=seen_table(occ),
-                                      min_uncertainty=least_uncertainty(occ))
+                                      min_uncertainty=least_uncertainty(occ),
+                                      b_empty=not sm.vertical.any())
                 self.generation += 1
         if keep_only and len(facts) > len(submaps):
             wanted = {sm.id for sm in submaps}
@@ -272,12 +283,16 @@ class PackedSubmaps:
                 stale.append(sm)
         if stale:
             packed = [self._pack(sm) for sm in stale]
-            if any(2 * n > c for n, c in zip(self._need(stale, packed), self.cap, strict=True)):
-                # most of the store changes (a batch of a full render): one compacted upload
-                # of what is asked for, not evictions that fragment it, then a rebuild anyway
-                self._rebuild(submaps, dict(zip([s.id for s in stale], packed, strict=True)))
-                stale, packed = [], []
             asked = set(ids)
+            if any(2 * n > c for n, c in zip(self._need(stale, packed), self.cap, strict=True)):
+                # most of the store changes (a batch of a render): the grids asked for that
+                # are resident stay where they are and everything else leaves at once, not
+                # one eviction at a time that fragments the pools; only when the stale grids
+                # do not fit the room that makes is the store rebuilt, compacted
+                if not self._replace(stale, packed, asked):
+                    self._rebuild(submaps, dict(zip([s.id for s in stale], packed,
+                                                    strict=True)))
+                stale, packed = [], []
             for i, (sm, p) in enumerate(zip(stale, packed, strict=True)):
                 at = self._room(self.sink.sizes(sm, p), asked)
                 if at is None:
@@ -289,6 +304,33 @@ class PackedSubmaps:
         if versions is not None:
             self._last = (ids, list(versions), self._synced, offsets)
         return offsets
+
+    def _replace(self, stale: list[Submap], packed: list[Packed | Dense],
+                 asked: set[SubmapId]) -> bool:
+        """Evict every submap not ``asked`` for and write ``stale`` into the room that frees,
+        largest first; False (nothing written) when the pools would have to grow or the room
+        is too fragmented for them (the caller then rebuilds)."""
+        sizes = [self.sink.sizes(sm, p) for sm, p in zip(stale, packed, strict=True)]
+        kept = [slot.size for k, slot in self.slots.items() if k in asked]
+        need = [sum(s[i] for s in sizes + kept) for i in range(len(self.limits))]
+        if self._caps(need) != self.cap:
+            return False
+        for k in [k for k in self.slots if k not in asked]:
+            self._evict(k)
+        free = [FreeRanges(0) for _ in self.free]  # a trial on copies: the pools untouched
+        for f, c in zip(free, self.free, strict=True):
+            f.starts, f.lengths = list(c.starts), list(c.lengths)
+        order = sorted(range(len(stale)), key=lambda i: sizes[i], reverse=True)
+        at: dict[int, tuple[int, ...]] = {}
+        for i in order:
+            taken = [f.take(n) for f, n in zip(free, sizes[i], strict=True)]
+            if any(a is None for a in taken):
+                return False
+            at[i] = tuple(taken)  # type: ignore[arg-type]
+        self.free = free
+        for i in order:
+            self._put(stale[i], packed[i], at[i])
+        return True
 
     def _room(self, size: tuple[int, ...], keep: set[SubmapId]) -> tuple[int, ...] | None:
         """Units to write a grid of ``size`` at, evicting the least recently asked for
@@ -311,10 +353,22 @@ class PackedSubmaps:
             f.give(a, n)
         self._synced += 1
 
-    def _pack(self, sm: Submap) -> Packed | None:
-        return blocks_of(sm) if self.sink.needs_blocks else None
+    def _pack(self, sm: Submap) -> Packed | Dense:
+        if self.sink.needs_blocks:
+            return blocks_of(sm)
+        return Dense(r_only=self.facts[sm.id].b_empty)
 
-    def _need(self, submaps: list[Submap], packed: list[Packed | None]) -> list[int]:
+    def dense_bytes(self, submaps: list[Submap], cells: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Bytes each submap (noted, ``cells`` cells) takes in a dense store: what a batch of
+        tiles is budgeted by. 2 a cell, 1 for an R-only grid when the sink stores those (the
+        block pools of the host sink take less than 2 a cell either way)."""
+        units = cells
+        if not self.sink.needs_blocks:
+            half = np.array([self.facts[sm.id].b_empty for sm in submaps], dtype=bool)
+            units = np.where(half, -(-cells // 2), cells)
+        return 2 * (-(-units // 4) * 4)
+
+    def _need(self, submaps: list[Submap], packed: list[Packed | Dense]) -> list[int]:
         sizes = [self.sink.sizes(sm, p) for sm, p in zip(submaps, packed, strict=True)]
         return [sum(s[i] for s in sizes) for i in range(len(self.limits))]
 
@@ -329,7 +383,7 @@ class PackedSubmaps:
             out.append(min(lim, max(min(want if want <= small else bound, bound), now)))
         return tuple(out)
 
-    def _rebuild(self, submaps: list[Submap], fresh: dict[SubmapId, Packed | None]) -> None:
+    def _rebuild(self, submaps: list[Submap], fresh: dict[SubmapId, Packed | Dense]) -> None:
         packed = [fresh[sm.id] if sm.id in fresh else self._pack(sm) for sm in submaps]
         need = self._need(submaps, packed)
         for n, lim, unit in zip(need, self.limits, self.sink.unit_bytes, strict=True):
@@ -349,7 +403,7 @@ class PackedSubmaps:
             at = tuple(f.take(n) for f, n in zip(self.free, self.sink.sizes(sm, p), strict=True))
             self._put(sm, p, at)  # type: ignore[arg-type]
 
-    def _put(self, sm: Submap, p: Packed | None, at: tuple[int, ...]) -> None:
+    def _put(self, sm: Submap, p: Packed | Dense, at: tuple[int, ...]) -> None:
         """Write ``sm``'s cells at units ``at`` (taken from the free ranges)."""
         size = self.sink.sizes(sm, p)
         offset = self.sink.write(at, sm, p)
