@@ -118,3 +118,44 @@ def test_a_held_map_never_changes_and_a_dropped_one_is_redrawn_in_place(fleet):
     del frame_r
     b.render(submaps, poses)  # nothing holds the last map: redrawn in place, no copy
     assert id(b._frame.r) == raster_id  # noqa: SLF001
+
+
+
+def test_a_batch_that_replaces_most_of_the_store_keeps_the_grids_it_shares(fleet):
+    # a batch naming mostly new grids evicts what it does not name at once and writes only
+    # its new grids into the room that frees; the grids it shares stay where they are
+    from agent.mapbuilder.builder.packing import HostSink, PackedSubmaps
+
+    submaps, _ = fleet
+    subs = [submaps[k] for k in sorted(submaps)]
+    store = PackedSubmaps(HostSink(), 64 * 2**20)
+    store.sync(subs[:30])
+    shared = {sm.id: store.slots[sm.id].offset for sm in subs[15:30]}
+    written, rebuilds, cap = store.bytes_written, store.rebuilds, store.cap
+    stale = subs[30:45]
+    asked = {sm.id for sm in subs[15:45]}
+    assert store._replace(stale, [store._pack(sm) for sm in stale], asked)  # noqa: SLF001
+    assert (store.rebuilds, store.cap) == (rebuilds, cap)
+    assert set(store.slots) == asked
+    assert {k: store.slots[k].offset for k in shared} == shared
+    assert store.bytes_written - written == sum(
+        n * u for sm in stale
+        for n, u in zip(store.slots[sm.id].size, store.sink.unit_bytes, strict=True))
+    # the new grids took the evicted room: no two resident grids overlap in any pool
+    for pool in range(len(cap)):
+        spans = sorted((s.at[pool], s.at[pool] + s.size[pool]) for s in store.slots.values()
+                       if s.size[pool])
+        assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:], strict=False))
+        assert spans[-1][1] <= cap[pool]
+    # a batch that needs the pools to grow is refused untouched (the caller rebuilds)
+    more = subs[45:] + subs[:15]
+    packed = [store._pack(sm) for sm in more]  # noqa: SLF001
+    whole = [*subs[15:45], *more]
+    assert store._caps(store._need(whole, [store._pack(sm) for sm in whole])) != cap  # noqa: SLF001
+    slots = dict(store.slots)
+    assert not store._replace(more, packed, {sm.id for sm in subs})  # noqa: SLF001
+    assert store.slots == slots
+    # and through sync: the same batch again uploads nothing
+    written = store.bytes_written
+    store.sync(subs[15:45])
+    assert store.bytes_written == written
