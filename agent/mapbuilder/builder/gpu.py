@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.gpu import GpuContext
-from agent.mapbuilder.builder.packing import Dense
+from agent.mapbuilder.builder.packing import TEXEL_UNITS, Dense, dense_units
 from agent.mapbuilder.builder.reference import binomial_weights
 from agent.mapbuilder.builder.tiles import TILE, SubmapTable, TileLists
 from protocol.submap import OCCUPIED_THRESHOLD, Submap
@@ -24,10 +24,11 @@ BLUR_SHADER = "build_blur.wgsl"
 _MAX_GROUPS = 65535
 CELL_BITS = 14
 """log2 of the texels per row of the cell texture, where the device allows (16384)."""
-CELLS_PER_TEXEL = 4
-"""Cells per texel of the cell texture (rgba16uint, R | B << 8 per channel): 4x the cells a
-2D texture holds, so that WebGPU's default 8192 x 8192 limit still fits 268 M cells (a 2D
-array texture would do too, but fetches slower: docs/choices.md)."""
+CELLS_PER_TEXEL = TEXEL_UNITS
+"""2-byte units (R | B << 8 of a cell, or two cells' R) per texel of the cell texture
+(rgba16uint): 4x the units a 2D texture holds, so that WebGPU's default 8192 x 8192 limit
+still fits 268 M of them (a 2D array texture would do too, but fetches slower:
+docs/choices.md)."""
 TABLE_BITS = 12
 """log2 of the texels per row of the submap-table and entry textures (4096)."""
 FLUSH_BYTES = 4 * 2**20
@@ -107,8 +108,7 @@ class GpuSink:
 
     def sizes(self, sm: Submap, p: Dense) -> tuple[int, ...]:
         h, w = sm.shape  # not its cells: a submap held compressed would decode
-        units = -(-(h * w) // 2) if p.r_only else h * w
-        return (-(-units // CELLS_PER_TEXEL) * CELLS_PER_TEXEL,)
+        return (dense_units(h * w, p.r_only),)
 
     def allocate(self, caps: tuple[int, ...]) -> None:
         import wgpu

@@ -55,6 +55,19 @@ class Dense:
     r_only: bool
 
 
+TEXEL_UNITS = 4
+"""2-byte units per texel of a dense sink's texture (rgba16uint)."""
+
+
+def dense_units(cells: int | NDArray[np.int64], r_only: bool | NDArray[np.bool_]
+                ) -> int | NDArray[np.int64]:
+    """2-byte units a dense sink gives a grid of ``cells`` cells: one a cell, one per two for
+    R only (:class:`Dense`), rounded up to whole texels (so the offsets' two low bits are
+    free for the layout flag). Elementwise on arrays."""
+    units = -(-cells // (1 + r_only))
+    return -(-units // TEXEL_UNITS) * TEXEL_UNITS
+
+
 class Sink(Protocol):
     """Where submaps go. Pools are counted in the sink's own units (blocks, cells...)."""
 
@@ -362,11 +375,10 @@ class PackedSubmaps:
         """Bytes each submap (noted, ``cells`` cells) takes in a dense store: what a batch of
         tiles is budgeted by. 2 a cell, 1 for an R-only grid when the sink stores those (the
         block pools of the host sink take less than 2 a cell either way)."""
-        units = cells
-        if not self.sink.needs_blocks:
-            half = np.array([self.facts[sm.id].b_empty for sm in submaps], dtype=bool)
-            units = np.where(half, -(-cells // 2), cells)
-        return 2 * (-(-units // 4) * 4)
+        if self.sink.needs_blocks:
+            return 2 * dense_units(cells, False)
+        half = np.array([self.facts[sm.id].b_empty for sm in submaps], dtype=bool)
+        return 2 * dense_units(cells, half)
 
     def _need(self, submaps: list[Submap], packed: list[Packed | Dense]) -> list[int]:
         sizes = [self.sink.sizes(sm, p) for sm, p in zip(submaps, packed, strict=True)]
