@@ -100,6 +100,9 @@ def test_free_ranges_take_first_fit_and_merge():
     f.give(a, 30)
     f.give(c, 30)  # all merged back with the tail
     assert (f.starts, f.lengths) == ([0], [100])
+    trial = f.copy()  # taken from without touching the original
+    assert trial.take(100) == 0 and trial.take(1) is None
+    assert (f.starts, f.lengths) == ([0], [100])
 
 
 def test_a_held_map_never_changes_and_a_dropped_one_is_redrawn_in_place(fleet):
@@ -118,7 +121,6 @@ def test_a_held_map_never_changes_and_a_dropped_one_is_redrawn_in_place(fleet):
     del frame_r
     b.render(submaps, poses)  # nothing holds the last map: redrawn in place, no copy
     assert id(b._frame.r) == raster_id  # noqa: SLF001
-
 
 
 def test_a_batch_that_replaces_most_of_the_store_keeps_the_grids_it_shares(fleet):

@@ -321,8 +321,9 @@ class PackedSubmaps:
     def _replace(self, stale: list[Submap], packed: list[Packed | Dense],
                  asked: set[SubmapId]) -> bool:
         """Evict every submap not ``asked`` for and write ``stale`` into the room that frees,
-        largest first; False (nothing written) when the pools would have to grow or the room
-        is too fragmented for them (the caller then rebuilds)."""
+        largest first. False, with nothing written, when the pools would have to grow (nothing
+        evicted either) or the room is too fragmented for them (the evictions stand): the
+        caller then rebuilds."""
         sizes = [self.sink.sizes(sm, p) for sm, p in zip(stale, packed, strict=True)]
         kept = [slot.size for k, slot in self.slots.items() if k in asked]
         need = [sum(s[i] for s in sizes + kept) for i in range(len(self.limits))]
@@ -330,9 +331,7 @@ class PackedSubmaps:
             return False
         for k in [k for k in self.slots if k not in asked]:
             self._evict(k)
-        free = [FreeRanges(0) for _ in self.free]  # a trial on copies: the pools untouched
-        for f, c in zip(free, self.free, strict=True):
-            f.starts, f.lengths = list(c.starts), list(c.lengths)
+        free = [f.copy() for f in self.free]  # a trial on copies: the pools untouched
         order = sorted(range(len(stale)), key=lambda i: sizes[i], reverse=True)
         at: dict[int, tuple[int, ...]] = {}
         for i in order:

@@ -51,6 +51,12 @@ class FreeRanges:
             self.lengths[i] += self.lengths[i + 1]
             del self.starts[i + 1], self.lengths[i + 1]
 
+    def copy(self) -> FreeRanges:
+        """The same ranges, to take from without touching these."""
+        out = FreeRanges(0)
+        out.starts, out.lengths = list(self.starts), list(self.lengths)
+        return out
+
     @property
     def free(self) -> int:
         return sum(self.lengths)
