@@ -173,7 +173,7 @@ def _load(a, d: Path) -> dict:
     from deploy.netns.load import LoadOptions, run_load
 
     opts = LoadOptions(robots=a.load_robots, duration_s=a.load_duration, scale=a.load_scale,
-                       budget_bps=a.load_budget, startup_s=20.0, settle_s=300.0,
+                       budget_bps=a.load_budget, settle_s=300.0,
                        wall_limit_s=a.load_duration / a.load_scale + 600)
     return run_load(opts, d)
 

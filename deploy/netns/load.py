@@ -136,7 +136,9 @@ class LoadOptions:
     budget_bps: float = 20_000.0
     cycle_hz: float = 1.0
     settle_s: float = 120.0
-    startup_s: float = 15.0
+    startup_s: float = 30.0
+    """Wall seconds from launch to the clock's zero: 21 agents starting at once on 2 cores take
+    ~14 s; one still starting when the routes begin takes the others' CPU."""
     wall_limit_s: float = 1500.0
     zenoh_extra: dict[str, Any] = field(default_factory=dict)
     """More ``[zenoh]`` settings for every agent (e.g. ``rejoin_gap_s``)."""
@@ -272,7 +274,9 @@ def summarise(opts: LoadOptions, ids: list[str], rss, summaries, missing, held,
         # counted from the agent's first cycle: on a busy machine 21 processes come up at
         # different times, and a cycle cannot run before its process does
         first = cs[0]["t"] if cs else 0.0
+        all_cs = (summaries.get(a) or {}).get("cycles", [])
         cyc[a] = {"cycles": len(cs), "expected": int((opts.duration_s - first) / period) + 1,
+                  "first_cycle_t": all_cs[0]["t"] if all_cs else None,
                   "optimize_p95_s": float(np.percentile(opt_s, 95)),
                   "optimize_max_s": float(opt_s.max()),
                   "nodes_end": cs[-1]["nodes"] if cs else 0}
@@ -306,6 +310,10 @@ def summarise(opts: LoadOptions, ids: list[str], rss, summaries, missing, held,
         "closed_submaps": len(analysis.closed_grids(held.get("gcs", {}))),
         "cycle_rate_min": float(min(ratio)), "cycle_rate_median": float(np.median(ratio)),
         "cycles": cyc,
+        # agents whose first cycle came after the routes began (their start-up overlapped
+        # the others' routes: ``startup_s`` was too short for this machine), with that time
+        "started_late": {a: c["first_cycle_t"] for a, c in cyc.items()
+                         if c["first_cycle_t"] is None or c["first_cycle_t"] > period},
         "gcs_rss_mb": mem.get("gcs"),
         "robot_rss_max_mb": max((mem[a]["max_mb"] for a in robots if a in mem), default=None),
         "robot_rss_growth_mb": max(

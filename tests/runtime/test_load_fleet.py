@@ -16,10 +16,11 @@ def test_twenty_robots_and_gcs_keep_up(tmp_path):
     from deploy.netns.load import LoadOptions, run_load
 
     # 40 kbit/s per agent: the grids drain within seconds of the routes' end (the 10-minute
-    # benchmark runs the routes' own ~15 kbit/s at 20 kbit/s)
+    # benchmark runs the routes' own ~15 kbit/s at 20 kbit/s); the default 30 s to start
     opts = LoadOptions(robots=20, duration_s=20.0, scale=1.0, budget_bps=40_000.0,
-                       startup_s=15.0, settle_s=120.0, wall_limit_s=150.0)
+                       settle_s=120.0, wall_limit_s=175.0)
     r = run_load(opts, tmp_path)
+    assert not r["started_late"], f"agents up after the routes began: {r['started_late']}"
     assert r["nothing_lost"], r["missing"]
     assert r["same_items_seen_live"]  # every agent's digest matched before the settle ran out
     # every store holds every item at its last revision within the issue's 30 s of the end
