@@ -116,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
                    joined=len(res.components) == 1, components=res.components,
                    match_tries=res.match_tries, rejections=res.rejections,
                    stage_s={k: round(v, 2) for k, v in res.seconds.items()},
+                   odometry_offset_s={r: c[-1][1] for r, c in res.odometry_offsets.items()
+                                      if c},
                    profile=profile.name)
     if args.out is not None:
         from agent.replay.outputs import write_map, write_trajectory
@@ -133,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.log.name}: {res.scans} scans ({rep.data_s:.0f} s of data), "
               f"{len(res.submaps)} submaps, {res.loop_closures} loop closures "
               f"({res.inter_robot} between robots), robots joined: {figures['joined']}")
+        for robot, offset in figures["odometry_offset_s"].items():
+            print(f"{robot}: odometry stamped {offset:+.3f} s against the laser, re-stamped")
         if args.relations is not None:
             print(f"relations: {err.summary()}")
         print(f"wall {figures['wall_s']} s ({rep.data_s / figures['wall_s']:.1f}x real time)")

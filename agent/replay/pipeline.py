@@ -1,6 +1,8 @@
 """The offline mapping pipeline: front-end per robot, pose graph, loop closure, optimisation.
 
-Readings of one or more robots are merged in stamp order. Each robot's ``LocalSlam`` makes
+Readings of one or more robots are merged in stamp order (each robot's odometry first
+re-stamped by the offset its turns show against the laser's, where the profile's
+``odometry_offset`` is on). Each robot's ``LocalSlam`` makes
 submaps and odometry constraints; every closed submap becomes a source for matching against the
 closed submaps of its own connected component whose optimised footprints overlap (the prior
 comes from the graph: path search or optimiser covariance), and accepted, validated matches join
@@ -59,6 +61,7 @@ from agent.replay.consistency import Overlay, overlay
 from agent.replay.profile import ReplayProfile, load_profile
 from agent.sensors import LaserScan, SensorReading
 from agent.slam import LocalSlam, OdometryConstraint, SubmapClosed, SubmapUpdated
+from agent.slam.odometry_offset import OdometryRestamper
 from protocol.submap import Submap, SubmapId
 
 _UNJOINED_SPACING = 10_000.0
@@ -104,6 +107,8 @@ class ReplayResult:
     """The submap each scan belongs to (its pose is that submap's pose (+) its local pose)."""
     local_poses: NDArray[np.float64] | None = None
     """(N, 3) each scan's pose in its submap's frame, as the front-end reported it."""
+    odometry_offsets: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+    """Per robot, each change of its odometry's estimated offset: (scan stamp, seconds)."""
 
     @property
     def scans(self) -> int:
@@ -154,6 +159,12 @@ class ReplayPipeline:
         self.start(names)
         slams = {s.robot: LocalSlam(s.robot, self.profile.slam) for s in streams}
         offsets = {s.robot: s.stamp_offset for s in streams}
+        restampers: dict[str, OdometryRestamper] = {}
+        if self.profile.odometry_offset.enabled:
+            restampers = {s.robot: OdometryRestamper(self.profile.odometry_offset)
+                          for s in streams}
+            streams = [dataclasses.replace(s, readings=restampers[s.robot].restamp(s.readings))
+                       for s in streams]
         merged = heapq.merge(*(_tagged(s, k) for k, s in enumerate(streams)),
                              key=lambda t: t[0])
         scan_robot: list[str] = []
@@ -187,7 +198,8 @@ class ReplayPipeline:
             inter_robot=self.inter_robot, components=self.components(),
             rejections=self.rejections.as_dict(), match_tries=self.match_tries,
             seconds=dict(self._t), scan_submaps=scan_sid,
-            local_poses=np.array(scan_local).reshape(-1, 3))
+            local_poses=np.array(scan_local).reshape(-1, 3),
+            odometry_offsets={r: list(x.changes) for r, x in restampers.items()})
 
     def start(self, robots: list[str]) -> None:
         """Give each robot its first submap's node, fixed as its component's gauge; robots

@@ -16,6 +16,7 @@ from agent.mapbuilder.matcher import CandidateOptions, MatcherOptions, Validatio
 from agent.mapbuilder.matcher.options import SearchWindow
 from agent.mapbuilder.matcher.window import UncertaintyWindowOptions
 from agent.slam import LocalSlamOptions
+from agent.slam.options import OdometryOffsetOptions
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,8 @@ class GlobalSearchOptions:
 class ReplayProfile:
     name: str
     slam: LocalSlamOptions = field(default_factory=LocalSlamOptions)
+    odometry_offset: OdometryOffsetOptions = field(default_factory=OdometryOffsetOptions)
+    """Odometry re-stamped by an offset found from the scans before the front-end."""
     matcher: MatcherOptions = field(default_factory=MatcherOptions)
     validation: ValidationOptions = field(default_factory=ValidationOptions)
     candidates: CandidateOptions = field(default_factory=CandidateOptions)
@@ -184,6 +187,7 @@ def _carmen() -> ReplayProfile:
     return ReplayProfile(
         name="carmen",
         loop_window=REAL_LOOP_WINDOW,
+        odometry_offset=OdometryOffsetOptions(enabled=True),
         slam=dataclasses.replace(
             slam, constraint_sigma_floor=REAL_CHAIN_SIGMA_FLOOR,
             ekf=dataclasses.replace(slam.ekf, registration_gate=REAL_REGISTRATION_GATE),
@@ -193,7 +197,8 @@ def _carmen() -> ReplayProfile:
                                      missing_data_ray_length=REAL_MISSING_DATA_RAY_LENGTH)),
         description="CARMEN laser logs: 180 deg scanner, wheel odometry, no IMU, no GPS, "
                     "uncalibrated (5 cm chain floor, no EKF gate on registration, lattice "
-                    "search over the prior's uncertainty, loop windows over the graph's); "
+                    "search over the prior's uncertainty, loop windows over the graph's, "
+                    "odometry re-stamped by the offset its turns show against the laser's); "
                     "front-end and matcher defaults "
                     "otherwise",
     )

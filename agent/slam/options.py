@@ -129,6 +129,46 @@ class EkfOptions:
 
 
 @dataclass(frozen=True, slots=True)
+class OdometryOffsetOptions:
+    """Odometry re-stamped by an offset found from the scans (``agent.slam.odometry_offset``,
+    docs/replay.md, "Odometry on another clock")."""
+
+    enabled: bool = False
+    """Off by default (the simulator's clocks agree); the ``carmen`` replay profile turns it
+    on."""
+    max_offset_s: float = 0.5
+    """Candidates from minus to plus this (s) ..."""
+    step_s: float = 0.005
+    """... in steps of this (s)."""
+    window_scans: int = 500
+    """The latest this many scans are compared ..."""
+    every_scans: int = 100
+    """... every this many scans ..."""
+    min_scans: int = 100
+    """... once at least this many consecutive pairs have a laser turn."""
+    decisive_ratio: float = 0.7
+    """A candidate replaces the offset in use only where its mean residual is at most this
+    fraction of the one in use: where the robot hardly turned, or where two odometry streams
+    on two clocks blur every candidate, none is clearly better and nothing changes."""
+    residual_clip_deg: float = 3.0
+    """A pair's turn residual counts at most this much (a scan whose histogram matched the
+    wrong way)."""
+    histogram_bins: int = 720
+    """Bins of the wall-direction histogram (0.5 deg)."""
+    max_turn_deg: float = 45.0
+    """Turns between consecutive scans searched up to this much either way."""
+    max_range: float = 30.0
+    """Returns further than this (m) are left out of the histogram."""
+    neighbour_gap_m: float = 0.3
+    """A return is on a wall where its neighbours in beam order are closer than this (m) ...
+    """
+    max_bend_deg: float = 10.0
+    """... and the two steps to them bend by at most this much."""
+    min_line_points: int = 20
+    """A scan with fewer valid returns, or returns on walls, has no turn."""
+
+
+@dataclass(frozen=True, slots=True)
 class GridOptions:
     """The 10 cm log-odds grid of a submap."""
 
