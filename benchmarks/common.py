@@ -34,6 +34,24 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
+LIBRARIES = ("numpy", "scipy", "wgpu", "eclipse-zenoh")
+"""The packages whose versions a section records: the replays' figures move with numpy's and
+scipy's numerics (the requirements are lower bounds, so a fresh install may differ)."""
+
+
+def libraries() -> str:
+    """``name version`` of each of ``LIBRARIES`` installed, comma-separated."""
+    from importlib import metadata
+
+    out = []
+    for name in LIBRARIES:
+        try:
+            out.append(f"{name} {metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            out.append(f"{name} missing")
+    return ", ".join(out)
+
+
 def json_default(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
@@ -61,7 +79,8 @@ def record(root: Path, name: str, markdown: str, command: str) -> Path:
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     body = (
         f"## {name}\n\n"
-        f"Command: `{command}`  \nMachine: {machine()}  \nRecorded: {stamp}\n\n"
+        f"Command: `{command}`  \nMachine: {machine()}  \nLibraries: {libraries()}  \n"
+        f"Recorded: {stamp}\n\n"
         f"{markdown.strip()}\n"
     )
     path = section_dir / f"{name}.md"

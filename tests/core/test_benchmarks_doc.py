@@ -41,3 +41,15 @@ def test_record_refuses_non_default_arguments(capsys):
     assert cli_main(["bench", "sim", "--record", "--duration", "1"]) == 2
     assert "default arguments" in capsys.readouterr().err
     assert {p: p.stat().st_mtime_ns for p in SECTIONS.glob("*.md")} == before
+
+
+def test_a_recorded_section_names_the_numeric_libraries(tmp_path):
+    from importlib import metadata
+
+    (tmp_path / "docs").mkdir()
+    path = common.record(tmp_path, "probe", "| a |\n", "magicmap bench probe")
+    text = path.read_text()
+    line = next(x for x in text.splitlines() if x.startswith("Libraries: "))
+    for name in ("numpy", "scipy", "wgpu"):
+        assert f"{name} {metadata.version(name)}" in line, line
+    assert (tmp_path / "docs" / "BENCHMARKS.md").read_text().endswith(text)
