@@ -108,6 +108,11 @@ class SensorsConfig(_Section):
     """Robot seconds of readings to produce; None = the scenario's own length."""
     path: Path | None = None
     """CARMEN log (``.clf`` or ``.clf.gz``) when ``source = "carmen"``."""
+    profile: Literal["carmen", "default"] | None = None
+    """The front-end's profile (``agent/replay/profile.py``, the one ``magicmap replay``
+    uses): ``carmen`` for a real laser and wheel odometry (its front-end options, odometry
+    re-stamped by the offset its turns show against the laser's), ``default`` the simulator's.
+    None picks ``default`` for ``source = "sim"`` and ``carmen`` for real sensors."""
 
     @model_validator(mode="after")
     def _complete(self) -> SensorsConfig:
@@ -116,6 +121,12 @@ class SensorsConfig(_Section):
         if self.source == "carmen" and self.path is None:
             raise ValueError("source 'carmen' needs 'path' (a .clf or .clf.gz log)")
         return self
+
+    def front_end_profile(self) -> str:
+        """The profile name the front-end runs with (``profile``, or the source's own)."""
+        if self.profile is not None:
+            return self.profile
+        return "default" if self.source == "sim" else "carmen"
 
 
 class ZenohConfig(_Section):

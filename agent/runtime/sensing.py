@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.clock import Clock
+from agent.slam.odometry_offset import OdometryRestamper
+from agent.slam.options import LocalSlamOptions
 from protocol.submap import SubmapId
 
 log = logging.getLogger("agent.runtime.agent")
@@ -27,12 +29,14 @@ SLICE_S = 0.02
 TRAJECTORY_PERIOD_S = 1.0
 
 
-def make_slam(robot: str, datum: tuple[float, float], first_seq: int):
-    """The front-end, numbering submaps from ``first_seq`` (one past the highest this robot
-    ever made, from its store), so a restarted robot never reuses a submap id."""
-    from agent.slam import LocalSlam, LocalSlamOptions
+def make_slam(robot: str, datum: tuple[float, float], first_seq: int,
+              options: LocalSlamOptions | None = None):
+    """The front-end (``options``, default the simulator's), numbering submaps from
+    ``first_seq`` (one past the highest this robot ever made, from its store), so a restarted
+    robot never reuses a submap id."""
+    from agent.slam import LocalSlam
 
-    slam = LocalSlam(robot=robot, options=LocalSlamOptions(), datum=datum)
+    slam = LocalSlam(robot=robot, options=options or LocalSlamOptions(), datum=datum)
     if first_seq > 0:
         # LocalSlam has no first-sequence option yet; its open submap is numbered by
         # ``_seq`` (see agent/slam/frontend.py), which nothing has used before the first
@@ -91,6 +95,23 @@ class SensorLoop:
                     self.publish_pose(sid, np.asarray(local, dtype=np.float64))
                     next_pose = reading.stamp + self.pose_period
         return True
+
+
+def restamped(source: Iterable | AsyncIterable, restamper: OdometryRestamper
+              ) -> Iterable | AsyncIterable:
+    """``source`` with its odometry re-stamped by ``restamper`` (sync stays sync, so a log
+    is still paced to the clock; a live source stays live)."""
+    if not hasattr(source, "__aiter__"):
+        return restamper.restamp(source)
+
+    async def live() -> AsyncIterator:
+        async for reading in source:
+            for r in restamper.push(reading):
+                yield r
+        for r in restamper.flush():
+            yield r
+
+    return live()
 
 
 async def _readings(source: Iterable | AsyncIterable) -> AsyncIterator:

@@ -161,8 +161,9 @@ class OdometryOffsetEstimator:
 
 
 class OdometryRestamper:
-    """One robot's readings with each odometry stamp moved by the estimated offset: yields
-    them in (new) stamp order; everything but odometry keeps its stamp."""
+    """One robot's readings with each odometry stamp moved by the estimated offset, in (new)
+    stamp order; everything but odometry keeps its stamp. ``restamp`` for a log, ``push``
+    and ``flush`` for a live source: the same readings in the same order."""
 
     def __init__(self, options: OdometryOffsetOptions | None = None) -> None:
         self.options = options or OdometryOffsetOptions()
@@ -175,45 +176,55 @@ class OdometryRestamper:
         self.dropped = 0
         """Odometry readings left out because a change moved them behind what was already
         passed on (once per change, at most the change's length of odometry)."""
+        self._held: list[tuple[float, int, int, SensorReading]] = []
+        self._order = itertools.count()
+        self._passed = -math.inf
 
     def restamp(self, readings: Iterable[SensorReading]) -> Iterator[SensorReading]:
         """Re-stamp ``readings`` (stamp order) lazily; a scan is passed on once no odometry
         reading still to come can be older than it."""
-        held: list[tuple[float, int, int, SensorReading]] = []
-        order = itertools.count()
-        passed = -math.inf
         for r in readings:
-            raw = float(r.stamp)
-            if not math.isfinite(raw):  # passed on where it is, for the front-end to report
-                yield r
-                continue
-            if isinstance(r, Odometry):
-                self.estimator.add_odometry(raw, float(r.pose[2]))
-                if self.offset:
-                    r = dataclasses.replace(r, stamp=raw - self.offset)
-                if r.stamp < passed:
-                    self.dropped += 1
-                    continue
-                if not held and not self.offset:
-                    passed = raw
-                    yield r
-                    continue
-                heapq.heappush(held, (float(r.stamp), 0, next(order), r))
-            else:
-                if isinstance(r, LaserScan):
-                    self._on_scan(r)
-                if not held and not self.offset:  # nothing to reorder: straight through
-                    passed = raw
-                    yield r
-                    continue
-                # odometry first among equal stamps, as a log writes a laser line's own pose
-                heapq.heappush(held, (raw, 1, next(order), r))
-            limit = raw - max(self.offset, 0.0)
-            while held and held[0][0] <= limit:
-                passed = held[0][0]
-                yield heapq.heappop(held)[3]
-        while held:
-            yield heapq.heappop(held)[3]
+            yield from self.push(r)
+        yield from self.flush()
+
+    def push(self, r: SensorReading) -> list[SensorReading]:
+        """One reading in (stamp order), the readings now due out (for a live source; a scan
+        is held while odometry stamped before it may still arrive, at most the offset)."""
+        raw = float(r.stamp)
+        if not math.isfinite(raw):  # passed on where it is, for the front-end to report
+            return [r]
+        if isinstance(r, Odometry):
+            self.estimator.add_odometry(raw, float(r.pose[2]))
+            if self.offset:
+                r = dataclasses.replace(r, stamp=raw - self.offset)
+            if r.stamp < self._passed:
+                self.dropped += 1
+                return []
+            if not self._held and not self.offset:
+                self._passed = raw
+                return [r]
+            heapq.heappush(self._held, (float(r.stamp), 0, next(self._order), r))
+        else:
+            if isinstance(r, LaserScan):
+                self._on_scan(r)
+            if not self._held and not self.offset:  # nothing to reorder: straight through
+                self._passed = raw
+                return [r]
+            # odometry first among equal stamps, as a log writes a laser line's own pose
+            heapq.heappush(self._held, (raw, 1, next(self._order), r))
+        limit = raw - max(self.offset, 0.0)
+        out = []
+        while self._held and self._held[0][0] <= limit:
+            self._passed = self._held[0][0]
+            out.append(heapq.heappop(self._held)[3])
+        return out
+
+    def flush(self) -> list[SensorReading]:
+        """The readings still held, in order (the source ended)."""
+        out = [heapq.heappop(self._held)[3] for _ in range(len(self._held))]
+        if out:
+            self._passed = max(self._passed, float(out[-1].stamp))
+        return out
 
     def _on_scan(self, scan: LaserScan) -> None:
         self.estimator.add_scan(scan.stamp, self.turns.turn(scan))

@@ -18,6 +18,7 @@ from agent.demo.observer import FleetObserver
 from agent.demo.report import decode_raw_map
 from agent.geometry import compose
 from agent.io.carmen import read_carmen
+from agent.replay.profile import load_profile
 from agent.ros2 import liveliness as lv
 from agent.ros2.messages import planar, ros_occupancy
 from agent.ros2.node import RosNode, open_session
@@ -110,6 +111,8 @@ def test_standin_robot_mapped_live_and_read_back_as_ros(datasets, tmp_path) -> N
         assert stats.released["LaserScan"] == sent["scan"]
         assert stats.released["Odometry"] == sum(isinstance(r, Odometry) for r in readings)
         assert len(agent.graph.submaps) >= 2
+        # a real robot's agent runs the real-data front-end, as `magicmap replay` does
+        assert agent.slam.options == load_profile("carmen").slam
         # a late subscriber gets the latest map; it equals the agent's map query, cell for cell
         viewer.subscribe("/map", OCCUPANCY_GRID, maps, latched=True)
         ts = typestore()

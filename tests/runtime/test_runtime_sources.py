@@ -6,6 +6,8 @@ from itertools import islice
 from pathlib import Path
 
 import numpy as np
+import pytest
+from pydantic import ValidationError
 
 from agent.config import SensorsConfig
 from agent.runtime.sources import open_source
@@ -30,3 +32,13 @@ def test_carmen_log_source(datasets: Path) -> None:
 
 def test_gcs_has_no_source() -> None:
     assert open_source(SensorsConfig()) is None
+
+
+def test_real_sensors_run_the_carmen_front_end_and_the_simulator_its_own() -> None:
+    sim = SensorsConfig(source="sim", scenario="small", robot="r2")
+    assert sim.front_end_profile() == "default"
+    assert SensorsConfig(source="ros2").front_end_profile() == "carmen"
+    assert SensorsConfig(source="carmen", path="x.clf").front_end_profile() == "carmen"
+    assert SensorsConfig(source="ros2", profile="default").front_end_profile() == "default"
+    with pytest.raises(ValidationError, match="profile"):
+        SensorsConfig(source="ros2", profile="intel")

@@ -87,3 +87,27 @@ def test_bad_readings_reach_the_front_end_and_do_not_poison_the_estimate(dataset
     assert any(r is bad_stamp for r in out)
     assert any(isinstance(r, Odometry) and math.isnan(r.pose[2]) for r in out)
     assert rs.estimator.scores is not None and np.all(np.isfinite(rs.estimator.scores))
+
+
+def test_a_live_source_pushed_one_reading_at_a_time_comes_out_as_a_log_does(datasets) -> None:
+    import asyncio
+
+    from agent.runtime.sensing import restamped
+
+    lagged = degrade(_intel(datasets, 150.0), "time_offset")
+    whole = OdometryRestamper(OPTIONS)
+    expected = list(whole.restamp(lagged))
+
+    async def live():
+        for r in lagged:
+            yield r
+
+    async def drain(source):
+        return [r async for r in source]
+
+    pushed = OdometryRestamper(OPTIONS)
+    got = asyncio.run(drain(restamped(live(), pushed)))
+    assert got == expected
+    assert pushed.changes == whole.changes != [] and pushed.dropped == whole.dropped
+    # a log stays a plain iterator (the agent paces it to its clock)
+    assert not hasattr(restamped(iter(lagged), OdometryRestamper(OPTIONS)), "__aiter__")
