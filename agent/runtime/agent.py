@@ -31,7 +31,6 @@ import numpy as np
 
 from agent.clock import Clock, make_clock
 from agent.config import AgentConfig
-from agent.replay.profile import load_profile
 from agent.runtime.codec import (
     GRID_ZSTD_LEVEL,
     Outgoing,
@@ -44,11 +43,10 @@ from agent.runtime.cycle_loop import CycleLoop
 from agent.runtime.fleet_graph import FleetGraph
 from agent.runtime.publish import PublishPolicy
 from agent.runtime.queries import Answers, graph_snapshot, jsonable, render_map
-from agent.runtime.sensing import SensorLoop, make_slam, restamped
+from agent.runtime.sensing import SensorLoop, make_front_end
 from agent.runtime.sources import open_source
 from agent.runtime.wiring import make_resync, make_transport
 from agent.slam.events import SubmapClosed, SubmapUpdated
-from agent.slam.odometry_offset import OdometryRestamper
 from agent.store import Store
 from agent.transport import MessageClass
 from gcs_master.lockdown import LockdownOptions, LockdownPolicy
@@ -412,25 +410,15 @@ class Agent:
         if source is None:
             self.sensors_done = True
             return
-        profile = load_profile(self.cfg.sensors.front_end_profile())
-        self.slam = make_slam(self.id, tuple(self.cfg.fleet.datum), self._own_seq_floor + 1,
-                              profile.slam)
-        restamper = None
-        if profile.odometry_offset.enabled:
-            restamper = OdometryRestamper(profile.odometry_offset)
-            source = restamped(source, restamper)
+        self.slam, restamper = make_front_end(self.cfg, self._own_seq_floor + 1)
         rate = self.cfg.cycle.pose_rate_hz
         sim_paced = self.cfg.clock.kind == "sim" and self.cfg.sensors.source == "sim"
         loop = SensorLoop(self.slam, self.clock, sim_paced=sim_paced,
                           pose_period=1.0 / rate if rate > 0 else np.inf,
                           produce=self._produce, after_reading=self._release_held,
                           publish_pose=self._publish_pose, stopped=self._stop.is_set,
-                          trajectory=self.trajectory)
+                          trajectory=self.trajectory, restamper=restamper)
         finished = await loop.run(source)
-        if restamper is not None and restamper.changes:
-            log.info("%s: odometry re-stamped %+.3f s against the laser (%d changes, %d "
-                     "odometry readings dropped at them)", self.id, restamper.offset,
-                     len(restamper.changes), restamper.dropped)
         if self.ros2_source is not None:
             self.ros2_source.close()
         if not finished:

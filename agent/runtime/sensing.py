@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.clock import Clock
+from agent.config import AgentConfig
 from agent.slam.odometry_offset import OdometryRestamper
 from agent.slam.options import LocalSlamOptions
 from protocol.submap import SubmapId
@@ -46,6 +47,19 @@ def make_slam(robot: str, datum: tuple[float, float], first_seq: int,
     return slam
 
 
+def make_front_end(cfg: AgentConfig, first_seq: int
+                   ) -> tuple[object, OdometryRestamper | None]:
+    """The front-end of a host's sensors (``cfg.sensors.front_end_profile()``; see
+    :func:`make_slam`) and, where that profile re-stamps odometry, the re-stamper."""
+    from agent.replay.profile import load_profile
+
+    profile = load_profile(cfg.sensors.front_end_profile())
+    restamper = (OdometryRestamper(profile.odometry_offset)
+                 if profile.odometry_offset.enabled else None)
+    slam = make_slam(cfg.agent.id, tuple(cfg.fleet.datum), first_seq, profile.slam)
+    return slam, restamper
+
+
 @dataclass
 class SensorLoop:
     """Feeds readings to ``slam``; events go to ``produce``, poses to ``publish_pose``."""
@@ -59,6 +73,8 @@ class SensorLoop:
     publish_pose: Callable[[SubmapId, np.ndarray], None]
     stopped: Callable[[], bool]
     trajectory: list[tuple[float, str, int, float, float, float]] = field(default_factory=list)
+    restamper: OdometryRestamper | None = None
+    """Re-stamps the source's odometry before ``slam`` sees it (:func:`restamped`)."""
 
     async def run(self, source: Iterable | AsyncIterable) -> bool:
         """Until the source ends (True) or ``stopped()`` (False). A live (async) source is
@@ -68,6 +84,8 @@ class SensorLoop:
         next_traj = next_pose = -np.inf
         slice_start = time.perf_counter()
         live = hasattr(source, "__aiter__")
+        if self.restamper is not None:
+            source = restamped(source, self.restamper)
         async for reading in _readings(source):
             if reading.stamp < resume_after - 0.05:
                 continue  # restarted mid-run: the robot's sensors were off while it was down
@@ -94,6 +112,11 @@ class SensorLoop:
                 if reading.stamp >= next_pose:
                     self.publish_pose(sid, np.asarray(local, dtype=np.float64))
                     next_pose = reading.stamp + self.pose_period
+        rs = self.restamper
+        if rs is not None and rs.changes:
+            log.info("%s: odometry re-stamped %+.3f s against the laser (%d changes, %d "
+                     "odometry readings dropped at them)", self.slam.robot, rs.offset,
+                     len(rs.changes), rs.dropped)
         return True
 
 
