@@ -263,18 +263,10 @@ def bench_live(seconds: float, scan_hz: float) -> dict[str, Any]:
     from agent.ros2.node import RosNode, open_session
     from agent.ros2.player import play
     from agent.runtime.agent import Agent
+    from agent.runtime.sensing import make_front_end
     from agent.sensors import LaserScan
-    from agent.slam import LocalSlam, LocalSlamOptions
 
     readings = live_stream(seconds, scan_hz)
-    # baseline: the front-end alone, offline, on the same readings
-    slam = LocalSlam(robot="r1", options=LocalSlamOptions(), datum=(0.0, 0.0))
-    per_scan = []
-    for rd in readings:
-        t0 = time.perf_counter()
-        slam.add(rd)
-        if isinstance(rd, LaserScan):
-            per_scan.append(time.perf_counter() - t0)
     router_port, fleet_port = _free_port(), _free_port()
     router = open_session(connect=[], listen=[f"tcp/127.0.0.1:{router_port}"], mode="router")
     to_router = [f"tcp/127.0.0.1:{router_port}"]
@@ -285,6 +277,16 @@ def bench_live(seconds: float, scan_hz: float) -> dict[str, Any]:
         "ros2": {"connect": to_router, "end_after_idle_s": 2.0},
         "zenoh": {"listen": [f"tcp/127.0.0.1:{fleet_port}"], "multicast_scouting": False},
         "store": {"path": str(Path(tmp.name) / "r1.sqlite")}})
+    # baseline: the agent's own front-end (its profile, re-stamper included), offline, on the
+    # same readings
+    slam, restamper = make_front_end(cfg, 0)
+    per_scan = []
+    for rd in readings:
+        t0 = time.perf_counter()
+        for r in restamper.push(rd) if restamper is not None else [rd]:
+            slam.add(r)
+        if isinstance(rd, LaserScan):
+            per_scan.append(time.perf_counter() - t0)
     agent = Agent(cfg)
     loop = asyncio.new_event_loop()
     runner = threading.Thread(target=lambda: loop.run_until_complete(agent.run()), daemon=True)
