@@ -31,13 +31,13 @@ TRAJECTORY_PERIOD_S = 1.0
 
 
 def make_slam(robot: str, datum: tuple[float, float], first_seq: int,
-              options: LocalSlamOptions | None = None):
-    """The front-end (``options``, default the simulator's), numbering submaps from
-    ``first_seq`` (one past the highest this robot ever made, from its store), so a restarted
-    robot never reuses a submap id."""
+              options: LocalSlamOptions):
+    """The front-end with ``options``, numbering submaps from ``first_seq`` (one past the
+    highest this robot ever made, from its store), so a restarted robot never reuses a
+    submap id."""
     from agent.slam import LocalSlam
 
-    slam = LocalSlam(robot=robot, options=options or LocalSlamOptions(), datum=datum)
+    slam = LocalSlam(robot=robot, options=options, datum=datum)
     if first_seq > 0:
         # LocalSlam has no first-sequence option yet; its open submap is numbered by
         # ``_seq`` (see agent/slam/frontend.py), which nothing has used before the first
