@@ -3,18 +3,20 @@
 The motion between consecutive poses is split as in the odometry motion model of Thrun et al.
 (Probabilistic Robotics, 2005, 5.4): a turn ``rot1`` towards the direction of travel, a straight
 ``trans`` and a turn ``rot2`` (a backward step turns towards its reverse and has a negative
-``trans``). Each part is corrupted with zero-mean Gaussian noise whose standard deviation grows
-with the motion:
+``trans``). The split only places the motion; the noise follows what the wheels did, the
+step's whole turn ``turn = rot1 + rot2`` and its travel:
 
-    sigma_rot1 = a_rr |rot1| + a_rt |trans|        sigma_rot2 = a_rr |rot2| + a_rt |trans|
-    sigma_trans = a_tt |trans| + a_tr (|rot1| + |rot2|)
+    sigma_turn = a_rr |turn| + a_rt |trans|        sigma_trans = a_tt |trans| + a_tr |turn|
 
-then scaled by the systematic ``trans_scale`` / ``rot_scale`` (a wheel radius or wheel base
-that is not the one the robot assumes) and, at ``hard``, turned by a heading bias per metre
-travelled (a slow drift, as a gyro-less robot's: its rate is ``bias_deg_per_m`` with a sign
-drawn per seed, plus a random walk over distance). The noisy increments are chained from
-(0, 0, 0). Same ``seed`` and level: the same odometry, bit for bit. The numbers and why:
-docs/replay.md, "Odometry noise".
+The turn's error turns the direction of travel by half of it (as on an arc). Thrun's model
+gives ``rot1`` and ``rot2`` noise of their own, which an in-place turn of a pose point off the
+axle (``rot1`` near 90 deg across a chord of a few cm) makes many times the turn's: that is
+not what wheels do (docs/replay.md, "Odometry noise").
+Then the systematic ``trans_scale`` / ``rot_scale`` (a wheel radius or wheel base that is not
+the one the robot assumes) and, at ``hard``, a heading bias per metre travelled (a slow drift,
+as a gyro-less robot's: its rate is ``bias_deg_per_m`` with a sign drawn per seed, plus a
+random walk over distance). The noisy increments are chained from (0, 0, 0). Same ``seed`` and
+level: the same odometry, bit for bit. The numbers and why: docs/replay.md, "Odometry noise".
 """
 
 from __future__ import annotations
@@ -97,13 +99,14 @@ def noisy_odometry(poses: NDArray, noise: OdometryNoise | str, seed: int
     rng = np.random.default_rng(seed)
     rot1, trans, rot2 = parts.T
     at = np.abs(trans)
-    s_rot1 = n.a_rr * np.abs(rot1) + n.a_rt * at
-    s_rot2 = n.a_rr * np.abs(rot2) + n.a_rt * at
-    s_trans = n.a_tt * at + n.a_tr * (np.abs(rot1) + np.abs(rot2))
-    eps = rng.standard_normal((len(parts), 3))
-    rot1 = (rot1 + s_rot1 * eps[:, 0]) * n.rot_scale
+    turn = wrap_angle(rot1 + rot2)
+    s_turn = n.a_rr * np.abs(turn) + n.a_rt * at
+    s_trans = n.a_tt * at + n.a_tr * np.abs(turn)
+    eps = rng.standard_normal((len(parts), 2))
+    turn_error = (turn + s_turn * eps[:, 0]) * n.rot_scale - turn
+    rot1 = rot1 + 0.5 * turn_error
+    rot2 = turn + turn_error - rot1
     trans = (trans + s_trans * eps[:, 1]) * n.trans_scale
-    rot2 = (rot2 + s_rot2 * eps[:, 2]) * n.rot_scale
     if n.bias_deg_per_m or n.bias_walk_deg_per_m:
         sign = 1.0 if rng.random() < 0.5 else -1.0
         # the rate's random walk over distance: variance grows as travelled / 100 m

@@ -140,9 +140,28 @@ def test_noise_proportional_to_motion() -> None:
     parts_true, parts_noisy = motion_parts(p), motion_parts(o)
     d = np.abs(parts_noisy[:, 1] - parts_true[:, 1])
     # the translational error scales with the step: 5 % of it (plus 1 cm per rad turned)
-    ratio = d / (0.05 * np.abs(parts_true[:, 1]) + 0.01 * (np.abs(parts_true[:, 0])
-                                                          + np.abs(parts_true[:, 2])))
+    turn = np.abs(wrap_angle(parts_true[:, 0] + parts_true[:, 2]))
+    ratio = d / (0.05 * np.abs(parts_true[:, 1]) + 0.01 * turn)
     assert 0.6 < np.median(ratio) < 0.8                  # median |N(0, 1)| = 0.674
+
+
+def test_turn_on_the_spot_errs_by_its_turn_not_its_chord() -> None:
+    # a pose point 0.2 m ahead of the axle turning 30 deg on the spot moves 10 cm nearly
+    # sideways (|rot1| 75 deg, towards the reverse): the heading error is 5 % of the 30 deg
+    # turn, as the wheels'
+    rng = np.random.default_rng(4)
+    out, pose = [np.zeros(3)], np.zeros(3)
+    lever = np.array([0.2, 0.0, 0.0])
+    for sign in rng.choice([-1.0, 1.0], 400):
+        axle = compose(pose, -lever)
+        pose = compose(compose(axle, np.array([0.0, 0.0, sign * np.radians(30)])), lever)
+        out.append(pose)
+    p = np.array(out)
+    assert np.median(np.abs(np.degrees(motion_parts(p)[:, 0]))) > 60
+    o = noisy_odometry(p, "moderate", 3)
+    e = np.degrees(wrap_angle(relative(o[:-1], o[1:])[:, 2] - relative(p[:-1], p[1:])[:, 2]))
+    # sigma = 0.05 * 30 deg + 0.5 deg/m * 0.1 m = 1.55 deg; median |.| = 0.674 sigma
+    assert 0.8 < np.median(np.abs(e)) < 1.3
 
 
 def test_hard_has_a_slow_heading_bias() -> None:
@@ -154,7 +173,7 @@ def test_hard_has_a_slow_heading_bias() -> None:
     for level in LEVELS:
         ends = [np.degrees(noisy_odometry(p, level, s)[-1, 2]) for s in range(20)]
         drift[level] = np.median(np.abs(ends))
-    # moderate: sqrt(2 * 299) * 0.5 deg ~ 12 deg (median |.| ~ 8); hard: 0.3 deg/m * 299 m
+    # moderate: sqrt(299) * 0.5 deg ~ 9 deg (median |.| ~ 6); hard: 0.3 deg/m * 299 m
     assert drift["moderate"] < 20
     assert drift["hard"] > 60
 

@@ -1,8 +1,9 @@
 """Replays of slices of several corrected environments (not only Intel and ACES), scored
 against the corrected poses; and the realdata bench's command on a tiny slice.
 
-Bounds sit just above the figures measured on 2026-12-24 (carmen profile, seed 0; the lattice
-search of ``prior_search`` on, the reference rebuilt after ``rebuild_distance``); wrong
+Bounds sit just above the figures measured on 2026-12-25 (carmen profile, seed 0; the lattice
+search of ``prior_search`` on, the reference rebuilt after ``rebuild_distance``; the odometry
+noise of a turn following the turn, not its chord); wrong
 closures may not exceed what was measured then. The whole logs' figures are the benchmark's
 (``magicmap bench realdata``, docs/BENCHMARKS.md).
 """
@@ -22,12 +23,12 @@ from tests.support.datasets import corrected_path
 # name, level, keyframes, measured (trans m, rot deg, ATE m, wrong closures),
 # bound (trans, rot, ATE)
 SLICES = [
-    ("seattle", "moderate", 120, (0.0199, 0.215, 0.049, 0), (0.022, 0.24, 0.055)),
-    ("freiburg-101", "moderate", 120, (0.0262, 0.231, 0.031, 0), (0.029, 0.26, 0.035)),
-    ("belgioioso", "moderate", 150, (0.0242, 0.328, 0.055, 0), (0.027, 0.36, 0.061)),
-    ("acapulco", "moderate", 150, (0.0384, 0.354, 0.139, 0), (0.043, 0.39, 0.153)),
-    ("edmonton", "moderate", 120, (0.0479, 0.424, 0.233, 0), (0.053, 0.47, 0.26)),
-    ("fhw", "hard", 120, (0.0552, 0.529, 0.244, 0), (0.061, 0.59, 0.27)),
+    ("seattle", "moderate", 120, (0.0198, 0.211, 0.050, 0), (0.022, 0.24, 0.055)),
+    ("freiburg-101", "moderate", 120, (0.0261, 0.230, 0.030, 0), (0.029, 0.26, 0.034)),
+    ("belgioioso", "moderate", 150, (0.0228, 0.300, 0.055, 0), (0.026, 0.33, 0.061)),
+    ("acapulco", "moderate", 150, (0.0385, 0.306, 0.118, 0), (0.043, 0.34, 0.131)),
+    ("edmonton", "moderate", 120, (0.0459, 0.375, 0.207, 0), (0.051, 0.42, 0.23)),
+    ("fhw", "hard", 120, (0.0542, 0.709, 0.259, 0), (0.060, 0.78, 0.29)),
 ]
 
 
