@@ -159,12 +159,10 @@ class ReplayPipeline:
         self.start(names)
         slams = {s.robot: LocalSlam(s.robot, self.profile.slam) for s in streams}
         offsets = {s.robot: s.stamp_offset for s in streams}
-        restampers: dict[str, OdometryRestamper] = {}
-        if self.profile.odometry_offset.enabled:
-            restampers = {s.robot: OdometryRestamper(self.profile.odometry_offset)
-                          for s in streams}
-            streams = [dataclasses.replace(s, readings=restampers[s.robot].restamp(s.readings))
-                       for s in streams]
+        restampers: dict[str, OdometryRestamper] = {
+            s.robot: rs for s in streams if (rs := self.profile.restamper()) is not None}
+        streams = [dataclasses.replace(s, readings=restampers[s.robot].restamp(s.readings))
+                   if s.robot in restampers else s for s in streams]
         merged = heapq.merge(*(_tagged(s, k) for k, s in enumerate(streams)),
                              key=lambda t: t[0])
         scan_robot: list[str] = []

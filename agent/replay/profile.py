@@ -16,6 +16,7 @@ from agent.mapbuilder.matcher import CandidateOptions, MatcherOptions, Validatio
 from agent.mapbuilder.matcher.options import SearchWindow
 from agent.mapbuilder.matcher.window import UncertaintyWindowOptions
 from agent.slam import LocalSlamOptions
+from agent.slam.odometry_offset import OdometryRestamper
 from agent.slam.options import OdometryOffsetOptions
 
 
@@ -128,6 +129,12 @@ class ReplayProfile:
     same source (they would add nearly the same information)."""
     map_resolution: float = 0.05
     """Output map cell (m)."""
+
+    def restamper(self) -> OdometryRestamper | None:
+        """A new re-stamper for one robot's readings, where ``odometry_offset`` is enabled."""
+        if not self.odometry_offset.enabled:
+            return None
+        return OdometryRestamper(self.odometry_offset)
     description: str = ""
 
 

@@ -54,10 +54,8 @@ def make_front_end(cfg: AgentConfig, first_seq: int
     from agent.replay.profile import load_profile
 
     profile = load_profile(cfg.sensors.front_end_profile())
-    restamper = (OdometryRestamper(profile.odometry_offset)
-                 if profile.odometry_offset.enabled else None)
     slam = make_slam(cfg.agent.id, tuple(cfg.fleet.datum), first_seq, profile.slam)
-    return slam, restamper
+    return slam, profile.restamper()
 
 
 @dataclass
