@@ -99,8 +99,9 @@ class ReferenceCloud:
     """The submap's points to register against, with a KD-tree and per-point line normals.
 
     Points arrive with their scan-order normals; per voxel the points are averaged and the
-    (sensor-facing) normals summed, so a voxel is a line only where its scans agree on the
-    direction of the surface.
+    (sensor-facing) normals of line points summed, so a voxel is a line only where its scans
+    agree on the direction of the surface, and a voxel of non-line points only has a zero
+    normal.
     """
 
     def __init__(self, options: RegistrationOptions | None = None) -> None:
@@ -367,7 +368,9 @@ class ScanRegistration:
         dist, j = ref.tree.query(w, distance_upper_bound=radius)
         v = dist < np.inf
         j = j[v]
-        # a line partner constrains only across the line; a non-line one in both directions
+        # a line partner constrains only across the line; a voxel whose line points disagree
+        # in both directions; one that no line point reached has a zero normal: it counts as
+        # an inlier and constrains nothing (docs/replay.md, "Corners and isolated returns")
         along = np.where(ref.is_line[j], 0.0, 1.0)
         return pts[v], ref.points[j], ref.normals[j], along
 

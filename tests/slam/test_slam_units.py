@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_slam_world import raycast, segments
 
-from agent.geometry import compose, transform_points
+from agent.geometry import compose, inverse, transform_points
 from agent.sensors import Compass, GpsFix, Imu, LaserScan, Odometry, TerrainProfile
 from agent.slam import LocalSlam, LocalSlamOptions
 from agent.slam.ekf import MotionModel, PoseEkf
@@ -123,6 +123,30 @@ def test_registration_falls_back_to_a_search_when_icp_is_lost() -> None:
     pts = reg.prepare(_scan_points(truth, noise=0.005))
     res = reg.register(pts, ref, truth + [0.35, -0.3, 0.12])
     assert res.ok and np.hypot(*(res.pose[:2] - truth[:2])) < 0.02
+
+
+def test_a_voxel_no_line_reached_explains_a_point_but_does_not_pull() -> None:
+    """Corners and clutter count a scan point as matched and pull on nothing (as
+    point-to-point partners they broke the raw logs: docs/replay.md, "Corners and isolated
+    returns as partners"); a wall pulls the same scan into place."""
+    rng = np.random.default_rng(3)
+    posts = rng.uniform(-8.0, 8.0, (120, 2))
+    ref = ReferenceCloud()
+    ref.add(posts, np.zeros_like(posts), np.zeros(len(posts), dtype=bool))
+    ref.rebuild()
+    assert not ref.is_line.any() and np.allclose(ref.normals, 0.0)
+    truth = np.array([0.3, -0.2, 0.05])
+    prior = truth + [0.05, -0.04, 0.01]
+    res = ScanRegistration().register(transform_points(inverse(truth), posts), ref, prior)
+    assert res.ok and res.inlier_fraction > 0.9
+    assert np.allclose(res.pose, prior)
+    # the same check with a wall, which does pull across itself
+    wall = np.stack([np.linspace(-8, 8, 161), np.full(161, 2.0)], axis=-1)
+    ref = ReferenceCloud()
+    ref.add(wall, np.tile([0.0, -1.0], (len(wall), 1)), np.ones(len(wall), dtype=bool))
+    ref.rebuild()
+    res = ScanRegistration().register(transform_points(inverse(truth), wall), ref, prior)
+    assert abs(res.pose[1] - truth[1]) < 0.005 < abs(prior[1] - truth[1])
 
 
 def test_registration_without_reference_reports_failure() -> None:
