@@ -264,6 +264,16 @@ def _pool(jobs: int):
         yield pool
 
 
+def parse_levels(text: str, prog: str) -> list[str]:
+    """The comma-separated noise levels of a ``--levels`` argument; SystemExit (naming
+    ``prog``) on an unknown one."""
+    levels = text.split(",")
+    for lv in levels:
+        if lv not in LEVELS:
+            raise SystemExit(f"{prog}: unknown level {lv!r}; have {LEVELS}")
+    return levels
+
+
 def run(argv: list[str]) -> dict[str, Any]:
     ap = argparse.ArgumentParser(prog="bench realdata")
     ap.add_argument("--only", default=None,
@@ -286,10 +296,7 @@ def run(argv: list[str]) -> dict[str, Any]:
                     help="replays run side by side, one process each (default: one per core)")
     a = ap.parse_args(argv)
     only = a.only.split(",") if a.only else None
-    levels = a.levels.split(",")
-    for lv in levels:
-        if lv not in LEVELS:
-            raise SystemExit(f"bench realdata: unknown level {lv!r}; have {LEVELS}")
+    levels = parse_levels(a.levels, "bench realdata")
     todo = jobs(only, a.seeds, levels, first_seed=a.first_seed)
     if not todo:
         raise SystemExit(f"bench realdata: --only {a.only} selects nothing")
