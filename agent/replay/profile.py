@@ -145,7 +145,9 @@ The simulator's sensors are calibrated exactly, and its front-end's 4 m-mark err
 shorter than the ground-truth relations' (every front-end and scan matcher we tried, and the
 raw odometry, agree on it), 20 cm per 4 m submap, and a 1 cm chain holds loop closures 30 cm
 from where they belong. 5 cm is an allowance for an uncalibrated sensor, not a fit to a log:
-it is the same for every real log."""
+it is the same for every real log, about the median step error the front-end makes on the
+corrected logs (`bench keyframes`: 4.5 cm and 0.35 deg per submap step), and on the whole
+development set 2 cm and 10 cm were no better (docs/replay.md, "The chain's sigma floor")."""
 
 
 REAL_REGISTRATION_GATE = math.inf
