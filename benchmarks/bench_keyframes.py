@@ -31,7 +31,7 @@ from agent.io.corrected import read_corrected
 from agent.io.odometry_noise import noisy_odometry
 from agent.replay.corrected_replay import cut, replay_corrected
 from agent.replay.profile import load_profile
-from benchmarks.bench_realdata import CORRECTED, LEVELS, _datasets_dir, _pool, parse_levels
+from benchmarks.bench_realdata import CORRECTED, LEVELS, datasets_dir, parse_levels, process_pool
 from benchmarks.common import machine
 
 
@@ -64,7 +64,7 @@ def submap_steps(scan_index: np.ndarray, scan_submaps: list) -> np.ndarray:
 
 def run_one(log_name: str, level: str, seed: int, scans: int | None) -> dict[str, Any]:
     """One front-end-alone replay and its row."""
-    path = _datasets_dir() / "carmen_corrected" / f"{log_name}-corrected.log.gz"
+    path = datasets_dir() / "carmen_corrected" / f"{log_name}-corrected.log.gz"
     if not path.exists():
         raise FileNotFoundError(f"bench keyframes: {path} missing (../shared/datasets/)")
     log = cut(read_corrected(path), scans)
@@ -109,7 +109,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         if name not in CORRECTED:
             raise SystemExit(f"bench keyframes: unknown log {name!r}; have {CORRECTED}")
     todo = [(name, lv, s, a.scans) for name in logs for lv in levels for s in range(a.seeds)]
-    with _pool(min(a.jobs, len(todo))) as pool:
+    with process_pool(min(a.jobs, len(todo))) as pool:
         rows = list(pool.map(_job, todo) if pool is not None else map(_job, todo))
     return {"machine": machine(), "seeds": a.seeds, "levels": levels, "scans": a.scans,
             "rows": rows, "summary": summary(rows)}

@@ -45,7 +45,7 @@ LEVELS = ["moderate", "hard"]
 TILE = 480
 
 
-def _datasets_dir() -> Path:
+def datasets_dir() -> Path:
     env = os.environ.get("MAGICMAP_DATASETS")
     return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
 
@@ -107,7 +107,7 @@ def raw_reference(log: str, cache: dict) -> tuple[np.ndarray, np.ndarray]:
     """Reference poses for the raw log ``log``: its corrected keyframes (``{log}-corrected``)
     at the raw scans' stamps (``clock_offset``)."""
     if log not in cache:
-        root = _datasets_dir()
+        root = datasets_dir()
         path = root / "carmen_corrected" / f"{log}-corrected.log.gz"
         if not path.exists():
             raise FileNotFoundError(f"bench realdata: {path} missing (../shared/datasets/)")
@@ -121,7 +121,7 @@ def raw_reference(log: str, cache: dict) -> tuple[np.ndarray, np.ndarray]:
 
 def run_raw(job: Job, profile: str, duration: float | None, cache: dict
             ) -> tuple[dict, ReplayResult]:
-    root = _datasets_dir()
+    root = datasets_dir()
     path = root / "carmen" / f"{job.log}.clf.gz"
     rel_path = root / "relations" / f"{job.log}.relations"
     for p in (path, rel_path):
@@ -153,7 +153,7 @@ def run_raw(job: Job, profile: str, duration: float | None, cache: dict
 
 def run_corrected(job: Job, profile: str, scans: int | None, cache: dict
                   ) -> tuple[dict, ReplayResult]:
-    path = _datasets_dir() / "carmen_corrected" / f"{job.log}-corrected.log.gz"
+    path = datasets_dir() / "carmen_corrected" / f"{job.log}-corrected.log.gz"
     if not path.exists():
         raise FileNotFoundError(f"bench realdata: {path} missing (../shared/datasets/)")
     if path not in cache:
@@ -252,7 +252,7 @@ def _replay_job(job: Job, settings: tuple) -> tuple[dict, np.ndarray | None]:
 
 
 @contextlib.contextmanager
-def _pool(jobs: int):
+def process_pool(jobs: int):
     """A process pool of ``jobs`` workers (None for one: everything in this process)."""
     if jobs <= 1:
         yield None
@@ -302,7 +302,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         raise SystemExit(f"bench realdata: --only {a.only} selects nothing")
     logs, tiles, names = [], [], []
     settings = (a.profile, a.duration, a.scans, not a.no_sheet)
-    with _pool(a.jobs) as pool:
+    with process_pool(a.jobs) as pool:
         results = (pool.map(_replay_job, todo, [settings] * len(todo)) if pool is not None
                    else (_replay_job(job, settings) for job in todo))
         for job, (row, tile) in zip(todo, results, strict=True):
