@@ -129,13 +129,13 @@ class ReplayProfile:
     same source (they would add nearly the same information)."""
     map_resolution: float = 0.05
     """Output map cell (m)."""
+    description: str = ""
 
     def restamper(self) -> OdometryRestamper | None:
         """A new re-stamper for one robot's readings, where ``odometry_offset`` is enabled."""
         if not self.odometry_offset.enabled:
             return None
         return OdometryRestamper(self.odometry_offset)
-    description: str = ""
 
 
 REAL_CHAIN_SIGMA_FLOOR = (0.05, 0.005)
