@@ -31,7 +31,13 @@ from agent.io.corrected import read_corrected
 from agent.io.odometry_noise import noisy_odometry
 from agent.replay.corrected_replay import cut, replay_corrected
 from agent.replay.profile import load_profile
-from benchmarks.bench_realdata import CORRECTED, LEVELS, datasets_dir, parse_levels, process_pool
+from benchmarks.bench_realdata import (
+    CORRECTED,
+    LEVELS,
+    corrected_log_path,
+    parse_levels,
+    process_pool,
+)
 from benchmarks.common import machine
 
 
@@ -64,10 +70,7 @@ def submap_steps(scan_index: np.ndarray, scan_submaps: list) -> np.ndarray:
 
 def run_one(log_name: str, level: str, seed: int, scans: int | None) -> dict[str, Any]:
     """One front-end-alone replay and its row."""
-    path = datasets_dir() / "carmen_corrected" / f"{log_name}-corrected.log.gz"
-    if not path.exists():
-        raise FileNotFoundError(f"bench keyframes: {path} missing (../shared/datasets/)")
-    log = cut(read_corrected(path), scans)
+    log = cut(read_corrected(corrected_log_path(log_name, "bench keyframes")), scans)
     profile = dataclasses.replace(load_profile("carmen"), max_local_tries=0)
     c0 = time.process_time()
     res = replay_corrected(log, level=level, seed=seed, profile=profile).result

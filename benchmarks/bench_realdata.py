@@ -50,6 +50,15 @@ def datasets_dir() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
 
 
+def corrected_log_path(log: str, prog: str = "bench realdata") -> Path:
+    """The corrected keyframe log of ``log`` (``acapulco``, ``intel``, ...); FileNotFoundError
+    (naming ``prog``) where the shared datasets lack it."""
+    path = datasets_dir() / "carmen_corrected" / f"{log}-corrected.log.gz"
+    if not path.exists():
+        raise FileNotFoundError(f"{prog}: {path} missing (../shared/datasets/)")
+    return path
+
+
 @dataclasses.dataclass(frozen=True)
 class Job:
     name: str
@@ -107,12 +116,9 @@ def raw_reference(log: str, cache: dict) -> tuple[np.ndarray, np.ndarray]:
     """Reference poses for the raw log ``log``: its corrected keyframes (``{log}-corrected``)
     at the raw scans' stamps (``clock_offset``)."""
     if log not in cache:
-        root = datasets_dir()
-        path = root / "carmen_corrected" / f"{log}-corrected.log.gz"
-        if not path.exists():
-            raise FileNotFoundError(f"bench realdata: {path} missing (../shared/datasets/)")
-        corr = read_corrected(path)
-        raw = np.sort(read_carmen_arrays(root / "carmen" / f"{log}.clf.gz")["scan_stamps"])
+        corr = read_corrected(corrected_log_path(log))
+        raw = np.sort(read_carmen_arrays(datasets_dir() / "carmen" / f"{log}.clf.gz")
+                      ["scan_stamps"])
         _, idx = clock_offset(raw, corr.logged)
         ok = idx >= 0
         cache[log] = (raw[idx[ok]], corr.poses[ok])
@@ -153,9 +159,7 @@ def run_raw(job: Job, profile: str, duration: float | None, cache: dict
 
 def run_corrected(job: Job, profile: str, scans: int | None, cache: dict
                   ) -> tuple[dict, ReplayResult]:
-    path = datasets_dir() / "carmen_corrected" / f"{job.log}-corrected.log.gz"
-    if not path.exists():
-        raise FileNotFoundError(f"bench realdata: {path} missing (../shared/datasets/)")
+    path = corrected_log_path(job.log)
     if path not in cache:
         cache.clear()
         cache[path] = read_corrected(path)
