@@ -8,6 +8,13 @@
 // (tiles.py). The NumPy reference (agent/mapbuilder/builder/reference.py) computes the same
 // integers.
 //
+// A job may start from the last frame (an incremental render, docs/builder.md "Walking only
+// what changed"): its cells' words in `result` then hold the R | B << 8 the last frame drew
+// and, in the high half, where in the job's list of the tile's entries the submap that won
+// the cell sits (0xffff: none did). Each cell starts from that winner's cost, computed from
+// its entry and the drawn R without reading its grid, and the walk visits only the job's
+// entries of submaps that changed; the minimum is the same as over the whole list.
+//
 // Why it is laid out like this (measured on lavapipe, Mesa's CPU Vulkan, where the shader
 // runs 8 invocations per SIMD vector and predicates every branch):
 // - Every table is a texture read with textureLoad: a storage-buffer load with a different
@@ -31,14 +38,16 @@ struct Params {
 @group(0) @binding(0) var subs: texture_2d<i32>;
 // per entry: (submap, lower bound, bu, bv)
 @group(0) @binding(1) var entries: texture_2d<i32>;
-// per job (tile): (first entry, entry count)
-@group(0) @binding(2) var<storage, read> jobs: array<vec2<u32>>;
+// per job (tile): (first entry, entry count, first entry of its winners' list, 1 when it
+// starts from the last frame's words in `result`, else 0)
+@group(0) @binding(2) var<storage, read> jobs: array<vec4<u32>>;
 // every submap's grid, row-major from its first unit (a multiple of 4), four 16-bit units per
 // rgba16uint texel: R | B << 8 per cell, or for an R-only grid (B all 0: bit 0 of the first
 // unit's field set) two cells' R per unit, the even cell in the low byte
 @group(0) @binding(3) var cells: texture_2d<u32>;
-// per job 32 x 32 cells, two cells of a column per word: R | B << 8 of row 2p in the low
-// half, of row 2p + 1 in the high half; word p * 32 + column
+// per job 32 x 32 cells, one word per cell (word row * 32 + column): R | B << 8 in the low
+// half, the number of the submap it came from in the high half (0xffff: none); on input, for
+// a job that starts from the last frame, the high half is a position in its winners' list
 @group(0) @binding(4) var<storage, read_write> result: array<u32>;
 @group(0) @binding(5) var<uniform> params: Params;
 
@@ -93,6 +102,28 @@ fn visit(cell: ptr<function, Cell>, u_fx: i32, v_fx: i32, s0: vec4<i32>, s1: vec
     }
 }
 
+// The cell at column `di`, row `row` of the job as the last frame drew it: `word` is its
+// R | B << 8 and the position of its winner in the winners' list from `first` (0xffff: none).
+fn drawn(word: u32, first: u32, di: i32, row: i32) -> Cell {
+    let at = word >> 16u;
+    if (at == 0xffffu) {
+        return Cell(NONE, NONE, 128u);
+    }
+    let e = textureLoad(entries, table_at(first + at), 0);
+    let sub = u32(e.x);
+    let s0 = textureLoad(subs, table_at(2u * sub), 0);
+    let s1 = textureLoad(subs, table_at(2u * sub + 1u), 0);
+    // as in `visit`: the cell's submap coordinates, its distance and certainty terms
+    let u = (e.z + s0.x * di + s0.y * row) >> 16u;
+    let v = (e.w - s0.y * di + s0.x * row) >> 16u;
+    let r = word & 0xffu;
+    let dc = u - s1.x;
+    let dr = v - s1.y;
+    let cost = u32(dc * dc + dr * dr) * u32(s1.w) + u32(s1.z)
+        + (127u - min(u32(abs(i32(r) - 128)), 127u)) * params.wc;
+    return Cell(cost, sub, word & 0xffffu);
+}
+
 @compute @workgroup_size(32, 1)
 fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
     let job = wid.y + wid.z * 65535u;
@@ -102,6 +133,7 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     let di = i32(lid.x);
     let span = jobs[job];
     let last = span.x + span.y;
+    let base = job * 1024u + u32(di);
     for (var c0 = 0; c0 < 32; c0 = c0 + RUN) {
         var q0 = Cell(NONE, NONE, 128u);
         var q1 = q0;
@@ -111,13 +143,31 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         var q5 = q0;
         var q6 = q0;
         var q7 = q0;
-        var worst = NONE;  // the largest best cost of the run (NONE while a cell is open)
+        let at = base + u32(c0) * 32u;
+        if (span.w == 1u) {
+            q0 = drawn(result[at], span.z, di, c0);
+            q1 = drawn(result[at + 32u], span.z, di, c0 + 1);
+            q2 = drawn(result[at + 64u], span.z, di, c0 + 2);
+            q3 = drawn(result[at + 96u], span.z, di, c0 + 3);
+            q4 = drawn(result[at + 128u], span.z, di, c0 + 4);
+            q5 = drawn(result[at + 160u], span.z, di, c0 + 5);
+            q6 = drawn(result[at + 192u], span.z, di, c0 + 6);
+            q7 = drawn(result[at + 224u], span.z, di, c0 + 7);
+        }
+        // the largest best cost of the run (NONE while a cell is open)
+        var worst = max(max(max(q0.cost, q1.cost), max(q2.cost, q3.cost)),
+                        max(max(q4.cost, q5.cost), max(q6.cost, q7.cost)));
         // The stop test comes at the end of an iteration, on the next entry: lavapipe runs a
         // loop's body predicated until the end of the iteration in which every lane broke, so
         // a test at the top would cost one more (masked) pass of the eight visits.
         var k = span.x;
-        if (k < last) {
-            var e = textureLoad(entries, table_at(k), 0);
+        var e = vec4<i32>(0, 0, 0, 0);
+        var walk = k < last;
+        if (walk) {
+            e = textureLoad(entries, table_at(k), 0);
+            walk = u32(e.y) <= worst;
+        }
+        if (walk) {
             loop {
                 let sub = u32(e.x);
                 let s0 = textureLoad(subs, table_at(2u * sub), 0);
@@ -147,10 +197,13 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
                 }
             }
         }
-        let at = job * 512u + u32(c0 / 2) * 32u + u32(di);
-        result[at] = q0.rb | (q1.rb << 16u);
-        result[at + 32u] = q2.rb | (q3.rb << 16u);
-        result[at + 64u] = q4.rb | (q5.rb << 16u);
-        result[at + 96u] = q6.rb | (q7.rb << 16u);
+        result[at] = q0.rb | (q0.sub << 16u);
+        result[at + 32u] = q1.rb | (q1.sub << 16u);
+        result[at + 64u] = q2.rb | (q2.sub << 16u);
+        result[at + 96u] = q3.rb | (q3.sub << 16u);
+        result[at + 128u] = q4.rb | (q4.sub << 16u);
+        result[at + 160u] = q5.rb | (q5.sub << 16u);
+        result[at + 192u] = q6.rb | (q6.sub << 16u);
+        result[at + 224u] = q7.rb | (q7.sub << 16u);
     }
 }

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agent.mapbuilder.builder import BuilderOptions, MapBuilder
-from protocol.submap import Submap
+from protocol.submap import Submap, SubmapId
 from tests.support.synthetic_maps import make_submaps, make_world
 
 
@@ -83,3 +83,68 @@ def test_sliding_window_bounded_and_consistent(scene):
         b.render(submaps, poses, window=(0, 0, 500, 500))
     part = b.render(submaps, poses, window=(10.0, 10.0, 20.0, 15.0))
     assert part.windowed and part.bounds()[0] <= 10.0 and part.bounds()[2] >= 20.0
+
+
+def _equal_to_full(inc, submaps, poses, options=None):
+    full = MapBuilder(options, use_gpu=True).render(submaps, poses)
+    for c in "rgb":
+        np.testing.assert_array_equal(inc.channel(c), full.channel(c), err_msg=c)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("age_weight", [None, 2.0])  # the default, and age deciding often
+def test_shader_walks_only_what_changed(gpu, scene, age_weight):
+    # new submaps: every redrawn tile starts from the frame and walks only the new entries
+    submaps, poses = scene
+    keys = sorted(submaps)
+    opts = BuilderOptions() if age_weight is None else \
+        BuilderOptions(age_weight_m2_per_s=age_weight)
+    b = MapBuilder(opts, use_gpu=True)
+    first = {k: submaps[k] for k in keys[:-2]}
+    b.render(first, poses)
+    inc = b.render(submaps, poses)
+    assert b.stats.extra["from_frame"] == b.stats.tiles_fused > 0
+    _equal_to_full(inc, submaps, poses, opts)
+    # a submap moved far: tiles it had won walk their whole lists, the rest only its entries
+    moved = _moved(poses, [keys[-1]], 3.0)
+    inc = b.render(submaps, moved)
+    assert 0 < b.stats.extra["from_frame"] < b.stats.tiles_fused
+    _equal_to_full(inc, submaps, moved, opts)
+    # taken away and put back, and a new revision of another
+    del first[keys[1]]
+    inc = b.render(first, moved)
+    _equal_to_full(inc, first, moved, opts)
+    k = keys[2]
+    sm = submaps[k]
+    rev = Submap(id=k, resolution=sm.resolution, origin=sm.origin,
+                 occupancy=np.where(sm.occupancy == 255, 0, sm.occupancy).astype(np.uint8),
+                 vertical=sm.vertical, stamp=sm.stamp, revision=sm.revision + 1)
+    again = dict(submaps) | {k: rev}
+    inc = b.render(again, moved)
+    _equal_to_full(inc, again, moved, opts)
+
+
+@pytest.mark.gpu
+def test_shader_walk_from_the_frame_keeps_ties_to_the_lower_id(gpu, scene):
+    # copies of one submap under other ids cost exactly the same everywhere: the lowest id
+    # wins, also when it arrives after the frame was drawn from a higher one (which renumbers
+    # every submap after it)
+    submaps, poses = scene
+    base = submaps[sorted(submaps)[4]]
+    pose = poses[base.id]
+
+    def copy(robot: str, seq: int, value: int) -> Submap:
+        occ = np.where(base.occupancy != 128, value, 128).astype(np.uint8)
+        return Submap(id=SubmapId(robot, seq), resolution=base.resolution, origin=base.origin,
+                      occupancy=occ, vertical=base.vertical, stamp=base.stamp)
+
+    late, early = copy("r9", 5, 251), copy("r0", 1, 5)  # |R - 128| alike: equal costs
+    both = {late.id: late, early.id: early}
+    at = {k: pose for k in both}
+    for drawn_first in (late, early):
+        b = MapBuilder(use_gpu=True)
+        b.render({drawn_first.id: drawn_first}, {drawn_first.id: pose})
+        inc = b.render(both, at)
+        assert b.stats.extra["from_frame"] == b.stats.tiles_fused > 0
+        assert set(np.unique(inc.r)) == {5, 128}  # every known cell is the early copy's
+        _equal_to_full(inc, both, at)

@@ -20,8 +20,10 @@ from agent.mapbuilder.builder.packing import PackedSubmaps
 from agent.mapbuilder.builder.tiles import TILE, Region, TileLists
 from protocol.submap import Submap
 
-Kernel = Callable[[TileLists, NDArray[np.int64]], tuple[NDArray[np.uint8], NDArray[np.uint8]]]
-"""Fuses the listed tiles given every submap's offset in the store (R, B per tile)."""
+Fused = tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint16] | None]
+"""R, B and (shader only, else None) each cell's winning submap, ``(m, 32, 32)`` each."""
+Kernel = Callable[[TileLists, NDArray[np.int64]], Fused]
+"""Fuses the listed tiles given every submap's offset in the store."""
 
 
 def morton(x: NDArray[np.int64], y: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -78,14 +80,14 @@ def tile_batches(lists: TileLists, region: Region, cost: NDArray[np.int64], budg
 
 def fuse_in_batches(lists: TileLists, region: Region, store: PackedSubmaps, subs: list[Submap],
                     versions: list[tuple], cells: NDArray[np.int64], kernel: Kernel
-                    ) -> tuple[NDArray[np.uint8], NDArray[np.uint8], int]:
-    """R and B of the listed tiles and the number of batches: each batch's named grids made
-    resident in ``store`` (``cells`` per submap, costed as the dense store holds them:
-    ``PackedSubmaps.dense_bytes``), then ``kernel`` on its tiles."""
+                    ) -> tuple[Fused, int]:
+    """What ``kernel`` makes of the listed tiles, and the number of batches: each batch's
+    named grids made resident in ``store`` (``cells`` per submap, costed as the dense store
+    holds them: ``PackedSubmaps.dense_bytes``), then ``kernel`` on its tiles."""
     cost = store.dense_bytes(subs, cells)
     parts = tile_batches(lists, region, cost, store.resident_bytes)
 
-    def one(part: TileLists) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    def one(part: TileLists) -> Fused:
         named = np.zeros(len(subs), dtype=bool)
         named[entry_submaps(part)[0]] = True
         used = np.flatnonzero(named)
@@ -94,10 +96,15 @@ def fuse_in_batches(lists: TileLists, region: Region, store: PackedSubmaps, subs
         return kernel(part, offsets)
 
     if len(parts) == 1:
-        return (*one(lists), 1)
+        return one(lists), 1
     m = lists.tiles.size
     r_t = np.empty((m, TILE, TILE), dtype=np.uint8)
     b_t = np.empty((m, TILE, TILE), dtype=np.uint8)
+    w_t: NDArray[np.uint16] | None = None
     for idx in parts:
-        r_t[idx], b_t[idx] = one(lists.select(idx))
-    return r_t, b_t, len(parts)
+        r_t[idx], b_t[idx], w = one(lists.select(idx))
+        if w is not None:
+            if w_t is None:
+                w_t = np.empty((m, TILE, TILE), dtype=np.uint16)
+            w_t[idx] = w
+    return (r_t, b_t, w_t), len(parts)

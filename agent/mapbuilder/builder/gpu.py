@@ -250,32 +250,54 @@ class GpuKernels:
         store apart; for the memory figure)."""
 
     def fuse(self, lists: TileLists, table: SubmapTable, offsets: NDArray[np.int64], wc: int
-             ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-        """R and B of each listed tile, ``(m, 32, 32)`` each (row = dj, column = di)."""
+             ) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint16]]:
+        """R and B of each listed tile, ``(m, 32, 32)`` each (row = dj, column = di), and the
+        number of the submap each cell came from (``NO_WINNER`` where none did; meaningful
+        only while the table holds fewer than ``NO_WINNER`` submaps).
+
+        Tiles that ``lists.start_from`` marks start from the last frame (see
+        :class:`~.tiles.FrameStart`): their lists hold only the entries of changed submaps."""
         m = lists.tiles.size
         if m == 0:
             empty = np.zeros((0, TILE, TILE), dtype=np.uint8)
-            return empty, empty
-        # entries of the listed tiles, gathered in job order
+            return empty, empty, np.zeros((0, TILE, TILE), dtype=np.uint16)
+        start = lists.start_from
+        # entries of the listed tiles, gathered in job order, then the winners' lists of the
+        # tiles that start from the last frame
         total = int(lists.count.sum())
         order = np.repeat(lists.start - (np.cumsum(lists.count) - lists.count), lists.count) \
             + np.arange(total)
-        entries = np.empty((max(total, 1), 4), dtype=np.int32)
+        w_total = 0 if start is None else int(start.w_count.sum())
+        entries = np.empty((max(total + w_total, 1), 4), dtype=np.int32)
         if total:
             entries[:total, 0] = lists.sub[order]
             entries[:total, 1] = np.minimum(lists.lb[order], 2**31 - 1)
             entries[:total, 2] = lists.bu[order]
             entries[:total, 3] = lists.bv[order]
-        jobs = np.empty((m, 2), dtype=np.uint32)
+        jobs = np.zeros((m, 4), dtype=np.uint32)
         jobs[:, 0] = np.cumsum(lists.count) - lists.count
         jobs[:, 1] = lists.count
+        if start is not None:
+            w_order = np.repeat(start.w_start - (np.cumsum(start.w_count) - start.w_count),
+                                start.w_count) + np.arange(w_total)
+            w = entries[total:total + w_total]
+            w[:, 0] = start.w_sub[w_order]
+            w[:, 1] = 0
+            w[:, 2] = start.w_bu[w_order]
+            w[:, 3] = start.w_bv[w_order]
+            jobs[:, 2] = total + np.cumsum(start.w_count) - start.w_count
+            jobs[:, 3] = start.from_frame
         ctx = self.ctx
         res = self._reused
         subs_tex = res.texture("subs", submap_texels(table, offsets))
         entries_tex = res.texture("entries", entries)
         jobs_buf = res.buffer("jobs", jobs.nbytes)
-        out = res.buffer("out", m * TILE * TILE * 2, readable=True)
+        out_bytes = m * TILE * TILE * 4
+        out = res.buffer("out", out_bytes, readable=True)
         ctx.device.queue.write_buffer(jobs_buf, 0, jobs.tobytes())
+        if start is not None and start.from_frame.any():
+            ctx.device.queue.write_buffer(out, 0, np.ascontiguousarray(
+                start.words, dtype=np.uint32).tobytes())
         params = self._params
         ctx.device.queue.write_buffer(params, 0, np.array(
             [wc, m, self.sink.bits, self.table_bits], dtype=np.uint32).tobytes())
@@ -285,12 +307,11 @@ class GpuKernels:
         self.gpu_bytes = res.nbytes
         gy, gz = _job_groups(m)
         ctx.dispatch(pipe, group, (1, gy, gz))
-        raw = np.frombuffer(ctx.device.queue.read_buffer(out, 0, m * TILE * TILE * 2),
-                            dtype=np.uint8)
-        # word p * 32 + column holds rows 2p and 2p + 1 of that column, R | B << 8 each
-        cells = raw.reshape(m, TILE // 2, TILE, 2, 2).transpose(4, 0, 1, 3, 2) \
-            .reshape(2, m, TILE, TILE)
-        return cells[0], cells[1]
+        raw = ctx.device.queue.read_buffer(out, 0, out_bytes)
+        # word row * 32 + column: R, B, then the winner (little-endian 16 bits)
+        cells = np.frombuffer(raw, dtype=np.uint8).reshape(m, TILE, TILE, 4)
+        winners = np.frombuffer(raw, dtype=np.uint16).reshape(m, TILE, TILE, 2)
+        return cells[..., 0], cells[..., 1], winners[..., 1]
 
     def blur(self, r_padded: NDArray[np.uint8], n: int, tiles_xy: NDArray[np.int64]
              ) -> NDArray[np.uint8]:

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.mapbuilder.builder import depth_cost, reference
-from agent.mapbuilder.builder.batches import fuse_in_batches
+from agent.mapbuilder.builder.batches import Fused, fuse_in_batches
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.options import BuilderOptions
 from agent.mapbuilder.builder.packing import (
@@ -29,7 +29,9 @@ from agent.mapbuilder.builder.packing import (
     submap_version,
 )
 from agent.mapbuilder.builder.tiles import (
+    NO_WINNER,
     TILE,
+    FrameStart,
     Region,
     SubmapFacts,
     SubmapTable,
@@ -42,6 +44,13 @@ from agent.mapbuilder.builder.window import choose_region, store_fits
 from protocol.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
 
 log = logging.getLogger(__name__)
+
+LOOKUP_CELLS = 1 << 22
+"""Bounds the table (tiles x submaps, 2 bytes each) that looks an incremental render's cells'
+winners up in their tiles' lists: 8 MiB."""
+NOT_LISTED = NO_WINNER - 1
+"""Marks, while an incremental render looks its cells' winners up, one its tile no longer
+lists (the tile then walks its whole list)."""
 
 BLUR_BAND_TILES = 8
 """Tile rows the host blur handles at once (256 cells): bounds its temporaries to a few MiB
@@ -70,6 +79,9 @@ class _Frame:
     e_lbd: NDArray[np.int64]
     e_bu: NDArray[np.int64]
     e_bv: NDArray[np.int64]
+    winners: NDArray[np.uint16] | None = None
+    """``(n_tiles, 1024)`` per cell (row * 32 + column) the ordinal (``MapBuilder._ordinals``)
+    of the submap it was drawn from, ``NO_WINNER`` for none; None without the shader."""
 
 
 @dataclass(slots=True)
@@ -113,6 +125,9 @@ class MapBuilder:
         self._checked: dict[SubmapId, tuple] = {}
         self._facts: tuple[list[tuple], SubmapFacts] | None = None
         """The per-submap arrays of the last render's submaps, with their versions."""
+        self._ordinals: dict[SubmapId, int] = {}
+        """A number per submap that stays the same from render to render (the frame's
+        winners are recorded by it), renumbered at each full render."""
         self._wc = depth_cost.certainty_weight(self.options)
         if 127 * self._wc >= 2**30:
             raise ValueError("BuilderOptions.certainty_weight_m2="
@@ -215,6 +230,9 @@ class MapBuilder:
         frame = self._frame
         stats = RenderStats(tiles_total=region.n_tiles, submaps_in_region=len(subs),
                             backend=self.backend)
+        if frame is not None and frame.winners is not None and \
+                len(self._ordinals) + len(ids) >= NO_WINNER:
+            frame = None  # the ordinals would overflow: a full render numbers them afresh
         if frame is not None and frame.region == region:
             dirty, changed, keep = self._dirty_tiles(frame, ids, drawn, pose_arr, region)
             if ids == frame.ids:
@@ -230,13 +248,24 @@ class MapBuilder:
             dirty[new[1]] = True  # new footprints
             e = [np.concatenate([a, b]) for a, b in zip(e, new, strict=True)]
             r_map, g_map, b_map = _writable(frame)
+            winners = frame.winners
+            if winners is not None:
+                for i in np.flatnonzero(changed).tolist():
+                    self._ordinals.setdefault(ids[i], len(self._ordinals))
         else:
+            changed = np.ones(len(ids), dtype=bool)
             dirty = np.ones(region.n_tiles, dtype=bool)
             full_lists = tile_lists(table, region, None, None, known)
             e = list(self._entries_of(full_lists, table))
             r_map = np.full(region.shape, 128, dtype=np.uint8)
             g_map = np.zeros(region.shape, dtype=np.uint8)
             b_map = np.zeros(region.shape, dtype=np.uint8)
+            winners = None
+            if self._kernels is not None and len(ids) < NO_WINNER:
+                self._ordinals = {k: i for i, k in enumerate(ids)}
+                winners = np.full((region.n_tiles, TILE * TILE), NO_WINNER, dtype=np.uint16)
+        ordinals = None if winners is None else \
+            np.array([self._ordinals[k] for k in ids], dtype=np.uint16)
 
         if dirty.any():
             incremental = frame is not None and frame.region == region
@@ -251,11 +280,20 @@ class MapBuilder:
             _put_tiles(r_map, region, lists.tiles[empty], np.uint8(128))
             _put_tiles(b_map, region, lists.tiles[empty], np.uint8(0))
             busy = lists.select(~empty)
+            if winners is not None:
+                winners[lists.tiles[empty]] = NO_WINNER
+                if incremental:
+                    busy = _start_from_frame(busy, winners, ordinals, changed, r_map, b_map,
+                                             region, stats)
             stats.tiles_fused = int(busy.tiles.size)
             if busy.tiles.size:
-                r_t, b_t = self._fuse(busy, table, region, subs, versions, cells, stats)
+                r_t, b_t, w_t = self._fuse(busy, table, region, subs, versions, cells, stats)
                 _put_tiles(r_map, region, busy.tiles, r_t)
                 _put_tiles(b_map, region, busy.tiles, b_t)
+                if winners is not None:
+                    lut = np.full(NO_WINNER + 1, NO_WINNER, dtype=np.uint16)
+                    lut[:ordinals.size] = ordinals
+                    winners[busy.tiles] = lut[w_t].reshape(-1, TILE * TILE)
             if occ_before is not None:
                 same = (occ_before == _occupied(r_map, region, lists.tiles)).all(axis=(1, 2))
                 dirty = np.zeros_like(dirty)
@@ -264,7 +302,8 @@ class MapBuilder:
         self._frame = _Frame(region=region, r=r_map, g=g_map, b=b_map, ids=ids,
                              drawn_at={k: i for i, k in enumerate(ids)},
                              drawn_poses=pose_arr.copy(), drawn_versions=versions,
-                             e_sub=e[0], e_tile=e[1], e_lbd=e[2], e_bu=e[3], e_bv=e[4])
+                             e_sub=e[0], e_tile=e[1], e_lbd=e[2], e_bu=e[3], e_bv=e[4],
+                             winners=winners)
         self.stats = stats
         for raster in (r_map, g_map, b_map):  # handed out as they are: read-only
             raster.setflags(write=False)
@@ -274,20 +313,20 @@ class MapBuilder:
 
     # ------------------------------------------------------------------ helpers
     def _fuse(self, lists: TileLists, table: SubmapTable, region: Region, subs: list[Submap],
-              versions: list[tuple], cells: NDArray[np.int64], stats: RenderStats
-              ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-        """R and B of the listed tiles, in batches that fit the resident store."""
-        def kernel(part: TileLists, offsets: NDArray[np.int64]
-                   ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+              versions: list[tuple], cells: NDArray[np.int64], stats: RenderStats) -> Fused:
+        """R, B and (shader only) winners of the listed tiles, in batches that fit the
+        resident store."""
+        def kernel(part: TileLists, offsets: NDArray[np.int64]) -> Fused:
             if self._kernels is not None:
                 out = self._kernels.fuse(part, table, offsets, self._wc)
                 stats.gpu_bytes = max(stats.gpu_bytes, self._kernels.gpu_bytes)
                 return out
-            return reference.fuse(part, table, self._store.sink, offsets, self._wc)
+            r_t, b_t = reference.fuse(part, table, self._store.sink, offsets, self._wc)
+            return r_t, b_t, None
 
-        r_t, b_t, stats.extra["batches"] = fuse_in_batches(
+        fused, stats.extra["batches"] = fuse_in_batches(
             lists, region, self._store, subs, versions, cells, kernel)
-        return r_t, b_t
+        return fused
 
     def _blur(self, region: Region, r_map: NDArray[np.uint8], g_map: NDArray[np.uint8],
               dirty: NDArray[np.bool_], stats: RenderStats) -> None:
@@ -415,6 +454,86 @@ class MapBuilder:
         end = np.searchsorted(tile, tiles, side="right")
         return TileLists(tiles=tiles, start=start, count=end - start, sub=sub, lb=lb, bu=bu,
                          bv=bv)
+
+
+def _start_from_frame(busy: TileLists, winners: NDArray[np.uint16],
+                      ordinals: NDArray[np.uint16], changed: NDArray[np.bool_],
+                      r_map: NDArray[np.uint8], b_map: NDArray[np.uint8], region: Region,
+                      stats: RenderStats) -> TileLists:
+    """The lists to fuse of an incremental render's busy tiles: a tile none of whose cells was
+    drawn from a submap that changed since (moved, new grid, gone) starts from the frame and
+    walks only the entries of the changed submaps, and is left as drawn when it has none; the
+    others walk their whole lists (docs/builder.md, "Walking only what changed").
+
+    ``winners`` and ``ordinals`` as in :class:`_Frame` and ``MapBuilder._ordinals`` (this
+    render's submaps'), ``changed`` per submap of this render."""
+    m = busy.tiles.size
+    n = ordinals.size
+    if m == 0:
+        return busy
+    # each cell's winner in this render's numbering, n for none, n + 1 for changed or gone
+    to_now = np.full(NO_WINNER + 1, n + 1, dtype=np.int32)
+    to_now[NO_WINNER] = n
+    kept = np.flatnonzero(~changed)
+    to_now[ordinals[kept]] = kept
+    now = to_now[winners[busy.tiles]]
+    from_frame = (now.max(axis=1) <= n) & (busy.count < NOT_LISTED)
+    ff = np.flatnonzero(from_frame)
+    # every entry of the tiles in order, and the tile it belongs to
+    total = int(busy.count.sum())
+    pos = np.repeat(np.arange(m), busy.count)
+    ent = np.repeat(busy.start - (np.cumsum(busy.count) - busy.count), busy.count) \
+        + np.arange(total)
+    words = np.zeros((m, TILE * TILE), dtype=np.uint32)
+    if ff.size:
+        # where in its tile's list each cell's winner is: a table per tile over the submaps
+        # its list names (compact numbers), a column for none and one for not listed
+        row_of = np.full(m, -1, dtype=np.int64)
+        row_of[ff] = np.arange(ff.size)
+        mine = from_frame[pos]
+        e_row, e_sub = row_of[pos[mine]], busy.sub[ent[mine]]
+        named = np.unique(e_sub)
+        col_of = np.full(n + 2, named.size + 1, dtype=np.int64)  # not listed
+        col_of[n] = named.size  # none
+        col_of[named] = np.arange(named.size)
+        e_col, e_place = col_of[e_sub], ent[mine] - busy.start[pos[mine]]
+        place = np.empty((ff.size, TILE * TILE), dtype=np.uint16)
+        step = max(1, LOOKUP_CELLS // (named.size + 2))
+        for r0 in range(0, ff.size, step):  # bounded tables, usually one
+            r1 = min(r0 + step, ff.size)
+            table = np.full((r1 - r0, named.size + 2), NOT_LISTED, dtype=np.uint16)
+            table[:, named.size] = NO_WINNER
+            sel = (e_row >= r0) & (e_row < r1)
+            table[e_row[sel] - r0, e_col[sel]] = e_place[sel]
+            place[r0:r1] = table[np.arange(r1 - r0)[:, None], col_of[now[ff[r0:r1]]]]
+        lost = (place == NOT_LISTED).any(axis=1)
+        if lost.any():  # a winner without an entry here: that tile walks its whole list
+            from_frame[ff[lost]] = False
+            ff, place = ff[~lost], place[~lost]
+        tx, ty = busy.tiles[ff] % region.tiles_x, busy.tiles[ff] // region.tiles_x
+        r_t = r_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)[ty, :, tx, :]
+        b_t = b_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)[ty, :, tx, :]
+        w = words[ff]
+        w[...] = place
+        w <<= 16
+        w |= r_t.reshape(ff.size, -1)
+        w |= b_t.reshape(ff.size, -1).astype(np.uint32) << 8
+        words[ff] = w
+    # the walk: every entry of a tile that starts afresh, the changed submaps' of the others
+    walk = ~from_frame[pos] | changed[busy.sub[ent]]
+    count = np.bincount(pos[walk], minlength=m).astype(np.int64)
+    picked = ent[walk]
+    lists = TileLists(tiles=busy.tiles, start=np.cumsum(count) - count, count=count,
+                      sub=busy.sub[picked], lb=busy.lb[picked], bu=busy.bu[picked],
+                      bv=busy.bv[picked],
+                      start_from=FrameStart(from_frame=from_frame, words=words,
+                                            w_start=busy.start,
+                                            w_count=np.where(from_frame, busy.count, 0),
+                                            w_sub=busy.sub, w_bu=busy.bu, w_bv=busy.bv))
+    as_drawn = from_frame & (count == 0)
+    stats.extra["from_frame"] = int((from_frame & ~as_drawn).sum())
+    stats.extra["left_as_drawn"] = int(as_drawn.sum())
+    return lists.select(~as_drawn)
 
 
 def _pose_array(ids: list[SubmapId], poses: dict[SubmapId, NDArray[np.float64]]

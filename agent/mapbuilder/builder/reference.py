@@ -56,6 +56,9 @@ def fuse(lists: TileLists, table: SubmapTable, store: HostSink, offsets: NDArray
     cost, like the shader; ``exhaustive`` takes the plain minimum over every entry instead
     (slow; the tests use it to show that the early stop loses nothing).
     """
+    if lists.start_from is not None:
+        raise ValueError("reference.fuse: lists that start from the last frame are the "
+                         "shader's; the reference walks whole lists")
     r_pool, b_pool, index = store.r, store.b, store.index.astype(np.int64)
     if not exhaustive:
         return _fuse_rounds(lists, table, r_pool, b_pool, index, offsets, wc)

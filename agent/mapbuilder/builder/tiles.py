@@ -208,6 +208,36 @@ def footprint_tiles(table: SubmapTable, region: Region) -> NDArray[np.int64]:
     return out.astype(np.int64)
 
 
+NO_WINNER = 0xFFFF
+"""The winner recorded for a cell no submap knows (and the most submaps one render numbers)."""
+
+
+@dataclass(slots=True)
+class FrameStart:
+    """Where listed tiles start from the last frame instead of from nothing (the shader's
+    incremental walk: docs/builder.md, "Walking only what changed"), per listed tile.
+
+    ``from_frame``: ``(m,)`` whether the tile starts from the frame (its list then holds only
+    the entries of submaps that changed). ``words``: ``(m, 1024)`` per cell (row * 32 +
+    column) the R | B << 8 the frame drew, and in the high half the position of the cell's
+    winner in the tile's winners' list (``NO_WINNER``: none). The winners' lists, in CSR form
+    like :class:`TileLists`' entries: ``w_start``/``w_count`` per tile into the shared
+    ``w_sub``/``w_bu``/``w_bv`` (the winners' entries of the tile, unchanged since drawn)."""
+
+    from_frame: NDArray[np.bool_]
+    words: NDArray[np.uint32]
+    w_start: NDArray[np.int64]
+    w_count: NDArray[np.int64]
+    w_sub: NDArray[np.int64]
+    w_bu: NDArray[np.int64]
+    w_bv: NDArray[np.int64]
+
+    def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> FrameStart:
+        return FrameStart(from_frame=self.from_frame[keep], words=self.words[keep],
+                          w_start=self.w_start[keep], w_count=self.w_count[keep],
+                          w_sub=self.w_sub, w_bu=self.w_bu, w_bv=self.w_bv)
+
+
 @dataclass(slots=True)
 class TileLists:
     """Per-tile submap lists for the tiles to render, in CSR form.
@@ -217,7 +247,8 @@ class TileLists:
     Entries (sorted by tile, then lower bound, then submap): ``sub`` submap number, ``lb`` a
     lower bound of the cost of any of the submap's cells in the tile (the shader stops once it
     exceeds the best cost found), ``bu``/``bv`` fixed-point submap coordinates of the tile's
-    first cell.
+    first cell. ``start_from``: where tiles start from the last frame (shader only), else
+    None.
     """
 
     tiles: NDArray[np.int64]
@@ -227,13 +258,15 @@ class TileLists:
     lb: NDArray[np.int64]
     bu: NDArray[np.int64]
     bv: NDArray[np.int64]
+    start_from: FrameStart | None = None
 
     def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> TileLists:
         """The lists of the tiles marked in (or indexed by) ``keep`` (entries are shared,
         not copied)."""
         return TileLists(tiles=self.tiles[keep], start=self.start[keep],
                          count=self.count[keep], sub=self.sub, lb=self.lb, bu=self.bu,
-                         bv=self.bv)
+                         bv=self.bv, start_from=None if self.start_from is None
+                         else self.start_from.select(keep))
 
 
 def tile_lists(table: SubmapTable, region: Region, dirty: NDArray[np.bool_] | None = None,
