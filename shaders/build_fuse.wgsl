@@ -8,8 +8,8 @@
 // (tiles.py). The NumPy reference (agent/mapbuilder/builder/reference.py) computes the same
 // integers.
 //
-// A job may start from the last frame (an incremental render, docs/builder.md "Walking only
-// what changed"): its cells' words in `result` then hold the R | B << 8 the last frame drew
+// `fuse_from_frame` starts from the last frame (an incremental render, docs/builder.md
+// "Walking only what changed"): its jobs' cells' words in `result` then hold the R | B << 8 the last frame drew
 // and, in the high half, where in the job's list of the tile's entries the submap that won
 // the cell sits (0xffff: none did). Each cell starts from that winner's cost, computed from
 // its entry and the drawn R without reading its grid, and the walk visits only the job's
@@ -38,8 +38,8 @@ struct Params {
 @group(0) @binding(0) var subs: texture_2d<i32>;
 // per entry: (submap, lower bound, bu, bv)
 @group(0) @binding(1) var entries: texture_2d<i32>;
-// per job (tile): (first entry, entry count, first entry of its winners' list, 1 when it
-// starts from the last frame's words in `result`, else 0)
+// per job (tile): (first entry, entry count, first entry of its winners' list (only read by
+// `fuse_from_frame`), unused)
 @group(0) @binding(2) var<storage, read> jobs: array<vec4<u32>>;
 // every submap's grid, row-major from its first unit (a multiple of 4), four 16-bit units per
 // rgba16uint texel: R | B << 8 per cell, or for an R-only grid (B all 0: bit 0 of the first
@@ -124,13 +124,24 @@ fn drawn(word: u32, first: u32, di: i32, row: i32) -> Cell {
     return Cell(cost, sub, word & 0xffffu);
 }
 
+// Two entry points of one body: `fuse` walks whole lists, `fuse_from_frame` starts each cell
+// from the last frame. `from_frame` is a constant in each, so the compiler drops the other's
+// code (lavapipe runs an `if` whose lanes all skip it at full cost).
 @compute @workgroup_size(32, 1)
 fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let job = wid.y + wid.z * 65535u;
+    fuse_job(wid.y + wid.z * 65535u, i32(lid.x), false);
+}
+
+@compute @workgroup_size(32, 1)
+fn fuse_from_frame(@builtin(workgroup_id) wid: vec3<u32>,
+                   @builtin(local_invocation_id) lid: vec3<u32>) {
+    fuse_job(wid.y + wid.z * 65535u, i32(lid.x), true);
+}
+
+fn fuse_job(job: u32, di: i32, from_frame: bool) {
     if (job >= params.n_jobs) {
         return;
     }
-    let di = i32(lid.x);
     let span = jobs[job];
     let last = span.x + span.y;
     let base = job * 1024u + u32(di);
@@ -144,7 +155,7 @@ fn fuse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         var q6 = q0;
         var q7 = q0;
         let at = base + u32(c0) * 32u;
-        if (span.w == 1u) {
+        if (from_frame) {
             q0 = drawn(result[at], span.z, di, c0);
             q1 = drawn(result[at + 32u], span.z, di, c0 + 1);
             q2 = drawn(result[at + 64u], span.z, di, c0 + 2);

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from agent.gpu import GpuContext
 from agent.mapbuilder.builder.packing import TEXEL_UNITS, Dense, dense_units
 from agent.mapbuilder.builder.reference import binomial_weights
-from agent.mapbuilder.builder.tiles import TILE, SubmapTable, TileLists
+from agent.mapbuilder.builder.tiles import TILE, FrameStart, SubmapTable, TileLists
 from protocol.submap import OCCUPIED_THRESHOLD, Submap
 
 FUSE_SHADER = "build_fuse.wgsl"
@@ -240,6 +240,7 @@ class GpuKernels:
     def __init__(self, ctx: GpuContext) -> None:
         self.ctx = ctx
         self.fuse_pipe = ctx.pipeline(FUSE_SHADER, "fuse")
+        self.fuse_from_frame_pipe = ctx.pipeline(FUSE_SHADER, "fuse_from_frame")
         self.blur_pipe = ctx.pipeline(BLUR_SHADER, "blur")
         self.sink = GpuSink(ctx)
         self.table_bits = min(TABLE_BITS, self.sink.bits)
@@ -262,6 +263,26 @@ class GpuKernels:
             empty = np.zeros((0, TILE, TILE), dtype=np.uint8)
             return empty, empty, np.zeros((0, TILE, TILE), dtype=np.uint16)
         start = lists.start_from
+        if start is None or not start.from_frame.any():
+            return self._fuse(lists, table, offsets, wc, None)
+        if start.from_frame.all():
+            return self._fuse(lists, table, offsets, wc, start)
+        # one dispatch of each entry point
+        r_t = np.empty((m, TILE, TILE), dtype=np.uint8)
+        b_t = np.empty((m, TILE, TILE), dtype=np.uint8)
+        w_t = np.empty((m, TILE, TILE), dtype=np.uint16)
+        for part in (~start.from_frame, start.from_frame):
+            one = lists.select(part)
+            r_t[part], b_t[part], w_t[part] = self._fuse(
+                one, table, offsets, wc, one.start_from if part is start.from_frame else None)
+        return r_t, b_t, w_t
+
+    def _fuse(self, lists: TileLists, table: SubmapTable, offsets: NDArray[np.int64], wc: int,
+              start: FrameStart | None
+              ) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint16]]:
+        """One dispatch: every listed tile walks its whole list, or (``start``) every one
+        starts from the last frame."""
+        m = lists.tiles.size
         # entries of the listed tiles, gathered in job order, then the winners' lists of the
         # tiles that start from the last frame
         total = int(lists.count.sum())
@@ -286,7 +307,6 @@ class GpuKernels:
             w[:, 2] = start.w_bu[w_order]
             w[:, 3] = start.w_bv[w_order]
             jobs[:, 2] = total + np.cumsum(start.w_count) - start.w_count
-            jobs[:, 3] = start.from_frame
         ctx = self.ctx
         res = self._reused
         subs_tex = res.texture("subs", submap_texels(table, offsets))
@@ -295,13 +315,13 @@ class GpuKernels:
         out_bytes = m * TILE * TILE * 4
         out = res.buffer("out", out_bytes, readable=True)
         ctx.device.queue.write_buffer(jobs_buf, 0, jobs.tobytes())
-        if start is not None and start.from_frame.any():
+        if start is not None:
             ctx.device.queue.write_buffer(out, 0, np.ascontiguousarray(
                 start.words, dtype=np.uint32).tobytes())
         params = self._params
         ctx.device.queue.write_buffer(params, 0, np.array(
             [wc, m, self.sink.bits, self.table_bits], dtype=np.uint32).tobytes())
-        pipe = self.fuse_pipe
+        pipe = self.fuse_pipe if start is None else self.fuse_from_frame_pipe
         group = res.bind_group(pipe, [subs_tex, entries_tex, jobs_buf, self.sink.texture, out,
                                       params])
         self.gpu_bytes = res.nbytes

@@ -290,7 +290,9 @@ class MapBuilder:
                 r_t, b_t, w_t = self._fuse(busy, table, region, subs, versions, cells, stats)
                 _put_tiles(r_map, region, busy.tiles, r_t)
                 _put_tiles(b_map, region, busy.tiles, b_t)
-                if winners is not None:
+                if winners is not None and not incremental:  # numbered as the ordinals
+                    winners[busy.tiles] = w_t.reshape(-1, TILE * TILE)
+                elif winners is not None:
                     lut = np.full(NO_WINNER + 1, NO_WINNER, dtype=np.uint16)
                     lut[:ordinals.size] = ordinals
                     winners[busy.tiles] = lut[w_t].reshape(-1, TILE * TILE)

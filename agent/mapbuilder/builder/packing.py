@@ -142,13 +142,19 @@ class _Facts:
     """What the tile lists need of a submap (resident or not), from its grid."""
 
     version: tuple
-    known: NDArray[np.int32]
-    """:func:`seen_table` of the submap's grid."""
+    known_shape: tuple[int, int]
+    """Shape of the :func:`seen_table` of the submap's grid, held in the store's flat array
+    of tables from ``known_at`` (``PackedSubmaps.known_flat``)."""
     min_uncertainty: int
     """The smallest ``127 - min(|R - 128|, 127)`` of the submap's known cells: no cell of it
     can cost less than that much uncertainty, which tightens the shader's lower bounds."""
     b_empty: bool
     """Whether every B cell is 0 (a dense sink then stores R only: :class:`Dense`)."""
+    known_at: int = -1
+
+    @property
+    def known_size(self) -> int:
+        return self.known_shape[0] * self.known_shape[1]
 
 
 KNOWN_BLOCK = 8
@@ -251,6 +257,11 @@ class PackedSubmaps:
         self._last: tuple[list[SubmapId], list[tuple], int, NDArray[np.int64]] | None = None
         self._synced = 0
         """Counts changes of ``slots`` (for ``sync``'s shortcut)."""
+        self._known = np.zeros(1 << 16, dtype=np.int32)
+        """Every noted submap's seen-block table, one after the other from 0 to
+        ``_known_used`` (``_Facts.known_at``); tables of forgotten facts stay until the array
+        is compacted."""
+        self._known_used = 0
 
     def note(self, submaps: list[Submap], versions: list[tuple], keep_only: bool = True
              ) -> None:
@@ -261,15 +272,41 @@ class PackedSubmaps:
             f = facts.get(sm.id)
             if f is None or f.version != v:
                 occ = sm.occupancy
-                facts[sm.id] = _Facts(version=v, known=seen_table(occ),
+                known = seen_table(occ)
+                if f is not None:
+                    del facts[sm.id]  # its old table is not worth keeping through a compaction
+                facts[sm.id] = _Facts(version=v, known_shape=known.shape,
                                       min_uncertainty=least_uncertainty(occ),
-                                      b_empty=not sm.vertical.any())
+                                      b_empty=not sm.vertical.any(),
+                                      known_at=self._keep_known(known))
                 self.generation += 1
         if keep_only and len(facts) > len(submaps):
             wanted = {sm.id for sm in submaps}
             for k in [k for k in facts if k not in wanted]:
                 del facts[k]
             self.generation += 1
+
+    def _keep_known(self, known: NDArray[np.int32]) -> int:
+        """Append a seen-block table to the flat array: when it is full, the live tables are
+        moved to its start (into a new array a quarter larger than they need, if they
+        would fill more than four fifths of it)."""
+        n = known.size
+        if self._known_used + n > self._known.size:
+            live = sum(f.known_size for f in self.facts.values()) + n
+            old = self._known
+            new = old if 5 * live <= 4 * old.size else np.zeros(live + live // 4, np.int32)
+            at = 0
+            for f in sorted(self.facts.values(), key=lambda f: f.known_at):
+                new[at:at + f.known_size] = old[f.known_at:f.known_at + f.known_size]
+                f.known_at = at
+                at += f.known_size
+            self._known = new
+            self._known_used = at
+            self.generation += 1
+        at = self._known_used
+        self._known[at:at + n] = known.reshape(-1)
+        self._known_used += n
+        return at
 
     def sync(self, submaps: list[Submap], versions: list[tuple] | None = None
              ) -> NDArray[np.int64]:
@@ -423,6 +460,11 @@ class PackedSubmaps:
         self._synced += 1
 
     @property
+    def known_flat(self) -> NDArray[np.int32]:
+        """The noted submaps' seen-block tables, flattened (``_Facts.known_at``)."""
+        return self._known[:self._known_used]
+
+    @property
     def held_bytes(self) -> int:
         """Bytes of the pools allocated now (what the store holds, in use or not)."""
         return sum(c * u for c, u in zip(self.cap, self.sink.unit_bytes, strict=True))
@@ -446,10 +488,7 @@ def known_block_tables(store: PackedSubmaps, submaps: list[Submap]
     """The submaps' seen-block summed-area tables (:func:`seen_table`, blocks of KNOWN_BLOCK
     cells), flattened: ``(flat, base, pitch)`` so that table ``i`` entry ``[r, c]`` is
     ``flat[base[i] + r * pitch[i] + c]``."""
-    tables = [store.facts[sm.id].known for sm in submaps]
-    sizes = np.array([t.size for t in tables], dtype=np.int64)
-    base = np.cumsum(sizes) - sizes
-    pitch = np.array([t.shape[1] for t in tables], dtype=np.int64)
-    flat = np.concatenate([t.reshape(-1) for t in tables]) if tables \
-        else np.zeros(0, dtype=np.int32)
-    return flat, base, pitch
+    facts = [store.facts[sm.id] for sm in submaps]
+    base = np.array([f.known_at for f in facts], dtype=np.int64)
+    pitch = np.array([f.known_shape[1] for f in facts], dtype=np.int64)
+    return store.known_flat, base, pitch
