@@ -14,8 +14,9 @@ from protocol.submap import Submap
 
 BYTES_PER_CELL = 26
 """What one output cell costs during a render: the frame's R, G, B and the returned copy
-(6), the fuse readback and its copy (8), the blur raster, readback and copy (10), and the
-padded R (1), rounded up."""
+(6), the frame's winner per cell (2), the fuse readback (R, B and winner: 4) and the winners
+renumbered from it (2), the blur raster, readback and copy (10), and the padded R (1),
+rounded up."""
 
 
 RECENT_S = 120.0
