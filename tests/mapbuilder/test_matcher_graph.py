@@ -12,6 +12,7 @@ from agent.mapbuilder.matcher.candidates import CandidateSelector, Footprint
 from agent.mapbuilder.matcher.cycle import MatchingCycle
 from agent.mapbuilder.matcher.prior import (
     compose_with_covariance,
+    index_graph,
     inverse_with_covariance,
     path_prior,
     relative_pose_prior,
@@ -322,3 +323,19 @@ def test_cycle_respects_its_time_budget_and_counts_skips():
     report = cycle.run(g, {a: subs[a], b: empty})
     assert len(report.tried) == 1 and not report.accepted
     assert cycle.rejections.as_dict() == {"too_few_points": 1}
+
+
+def test_graph_prior_is_taken_and_never_wider_than_a_path():
+    # where the graph joins two submaps its marginal covariance uses every constraint: no
+    # single path's composition is more certain, so the path search is skipped
+    g = _chain(7)
+    info = np.diag([400.0, 400.0, 4000.0])
+    ends = SubmapId("r1", 1), SubmapId("r1", 6)
+    g.add_edge(*ends, relative(g.pose(ends[0]), g.pose(ends[1])), info, kind="match")
+    index = index_graph(g)
+    for t, s in [(0, 3), (1, 6), (2, 5), (6, 0)]:
+        t, s = SubmapId("r1", t), SubmapId("r1", s)
+        p = relative_pose_prior(g, t, s, index=index)
+        path = path_prior(g, t, s, index=index)
+        assert p.source == "graph"
+        assert np.linalg.det(p.covariance) <= np.linalg.det(path.covariance) * (1 + 1e-9)

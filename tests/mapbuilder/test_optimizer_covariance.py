@@ -140,3 +140,19 @@ def test_cached_factor_follows_pose_and_structure_changes():
     g.add_prior(6, g.pose(6), np.eye(3) * 100.0)
     np.testing.assert_allclose(marginal_covariance(g, 6), marginal_covariance(g.copy(), 6))
     assert np.trace(marginal_covariance(g, 6)) < 0.1 * np.trace(first)
+
+
+def test_many_pairs_sharing_a_node_match_the_dense_inverse():
+    # a matching pass asks for one node against many: the factor keeps solved node columns
+    # (and drops the oldest past COLUMNS_KEPT), every pair still exact
+    from agent.mapbuilder.optimizer import covariance
+
+    g = _graph(seed=4, n=30)
+    dense = _dense_covariance(g, held=[])
+    pairs = [(5, j) for j in range(6, 30)] + [(j, 29) for j in range(0, 29, 3)]
+    assert len({n for p in pairs for n in p}) > covariance.COLUMNS_KEPT
+    for i, j in pairs:
+        got = covariance._joint_covariance(g, [i, j])  # noqa: SLF001
+        idx = list(range(3 * i, 3 * i + 3)) + list(range(3 * j, 3 * j + 3))
+        np.testing.assert_allclose(got, dense[np.ix_(idx, idx)], rtol=1e-4, atol=1e-9)
+    assert len(covariance._factor_for(g).columns) == covariance.COLUMNS_KEPT  # noqa: SLF001

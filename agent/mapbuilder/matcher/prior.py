@@ -1,14 +1,19 @@
 """The Gaussian prior on a relative pose, from what the pose graph already knows.
 
-Two sources, the more certain (smaller covariance determinant) wins:
+Two sources:
 
-- a depth-limited recursive search through the existing constraints from the target to the
-  source, composing relative poses and propagating covariances along each path (paper III-D-3);
 - where the graph joins the two submaps (one component, or both anchored in the fleet frame by
-  priors or fixed nodes), the optimiser's current poses and ``relative_covariance``.
+  priors or fixed nodes), the optimiser's current poses and ``relative_covariance``;
+- else a depth-limited recursive search through the existing constraints from the target to
+  the source, composing relative poses and propagating covariances along each path (paper
+  III-D-3).
 
-With neither, the prior is flat around the relative pose of the current estimates: the matcher
-then searches its whole window with no preference.
+The graph's is taken whenever there is one: its covariance is the marginal over every
+constraint, never wider than one path's (on `bench scale`'s fleet at 1000 and 3000 submaps it
+was the more certain of the two for each of the 63 pairs that had both, its determinant 2-8x
+smaller), so the path search is not paid for (docs/matcher.md). With neither, the prior is
+flat around the relative pose of the current estimates: the matcher then searches its whole
+window with no preference.
 """
 
 from __future__ import annotations
@@ -313,9 +318,9 @@ def relative_pose_prior(graph, target: Hashable, source: Hashable,
                         index: GraphIndex | None = None) -> PosePrior:
     """The matcher's prior on ``relative(x_target, x_source)`` (see the module docstring);
     pass ``index`` (:func:`index_graph`) when asking about many pairs of one graph."""
-    index = index or index_graph(graph)
-    found = [p for p in (path_prior(graph, target, source, options, index),
-                         graph_prior(graph, target, source, options)) if p is not None]
-    if not found:
+    found = graph_prior(graph, target, source, options)
+    if found is None:
+        found = path_prior(graph, target, source, options, index or index_graph(graph))
+    if found is None:
         return PosePrior(relative(graph.pose(target), graph.pose(source)), None, source="poses")
-    return min(found, key=lambda p: float(np.linalg.det(p.covariance)))
+    return found

@@ -12,6 +12,7 @@ them.
 from __future__ import annotations
 
 import weakref
+from collections import OrderedDict
 from collections.abc import Hashable
 
 import numpy as np
@@ -33,16 +34,35 @@ class _Factor:
         obj = _Objective(arrays, self.pat.e_act, self.pat.p_act)
         data = obj.linearize(self.pat, np.ascontiguousarray(self.poses.T)).hessian
         self.lu = None
+        self.columns: OrderedDict[int, NDArray[np.float64]] = OrderedDict()
+        """Solved columns of H^-1 by free node block (``COLUMNS_KEPT`` most recent)."""
         if self.pat.nf:
             try:
                 self.lu = factorize(self.pat, data)
             except RuntimeError as exc:
                 raise GraphError(f"covariance: the Hessian is singular ({exc})") from None
 
+    def column(self, block: int) -> NDArray[np.float64]:
+        """The ``(size, 3)`` columns of H^-1 of free node block ``block``."""
+        col = self.columns.get(block)
+        if col is None:
+            rhs = np.zeros((self.pat.size, 3))
+            rhs[3 * block + np.arange(3), np.arange(3)] = 1.0
+            col = self.columns[block] = self.lu.solve(rhs)
+            if len(self.columns) > COLUMNS_KEPT:
+                self.columns.popitem(last=False)
+        else:
+            self.columns.move_to_end(block)
+        return col
+
     def current(self, graph: PoseGraph) -> bool:
         return (self.version == graph.structure_version
                 and np.array_equal(self.poses, graph.arrays()["poses"]))
 
+
+COLUMNS_KEPT = 16
+"""Solved node columns a factor keeps: a matching pass asks about pairs that share a node (a
+new submap against many), and a pair then costs one node's solve instead of two."""
 
 # The matcher asks for many pairs of one graph between optimisations: keep the last factor of
 # each graph (weakly, so graphs are not kept alive) and reuse it while structure and poses are
@@ -67,9 +87,7 @@ def _joint_covariance(graph: PoseGraph, keys: list[Hashable]) -> NDArray:
     if len(live) == 0:
         return out
     cols = (3 * blocks[live][:, None] + np.arange(3)[None, :]).reshape(-1)
-    rhs = np.zeros((f.pat.size, len(cols)))
-    rhs[cols, np.arange(len(cols))] = 1.0
-    sol = f.lu.solve(rhs)[cols]
+    sol = np.concatenate([f.column(int(b)) for b in blocks[live]], axis=1)[cols]
     sel = (3 * live[:, None] + np.arange(3)[None, :]).reshape(-1)
     out[np.ix_(sel, sel)] = 0.5 * (sol + sol.T)
     return out
