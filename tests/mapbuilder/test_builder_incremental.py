@@ -23,6 +23,13 @@ def _moved(poses, keys, dx):
     return out
 
 
+def _revised(sm: Submap, old: int, new: int) -> Submap:
+    """The next revision of ``sm`` with its cells of value ``old`` set to ``new``."""
+    return Submap(id=sm.id, resolution=sm.resolution, origin=sm.origin,
+                  occupancy=np.where(sm.occupancy == old, new, sm.occupancy).astype(np.uint8),
+                  vertical=sm.vertical, stamp=sm.stamp, revision=sm.revision + 1)
+
+
 def _check_incremental(use_gpu: bool, submaps, poses):
     b = MapBuilder(use_gpu=use_gpu)
     b.render(submaps, poses)
@@ -41,11 +48,7 @@ def _check_incremental(use_gpu: bool, submaps, poses):
     np.testing.assert_array_equal(again.r, inc.r)
     # a new revision of a grid, and a submap taken away
     k = keys[1]
-    sm = submaps[k]
-    rev = Submap(id=k, resolution=sm.resolution, origin=sm.origin,
-                 occupancy=np.where(sm.occupancy == 0, 250, sm.occupancy).astype(np.uint8),
-                 vertical=sm.vertical, stamp=sm.stamp, revision=sm.revision + 1)
-    changed = dict(submaps) | {k: rev}
+    changed = dict(submaps) | {k: _revised(submaps[k], 0, 250)}
     del changed[sorted(submaps)[0]]
     inc = b.render(changed, moved)
     full = MapBuilder(use_gpu=use_gpu).render(changed, moved)
@@ -115,11 +118,7 @@ def test_shader_walks_only_what_changed(gpu, scene, age_weight):
     inc = b.render(first, moved)
     _equal_to_full(inc, first, moved, opts)
     k = keys[2]
-    sm = submaps[k]
-    rev = Submap(id=k, resolution=sm.resolution, origin=sm.origin,
-                 occupancy=np.where(sm.occupancy == 255, 0, sm.occupancy).astype(np.uint8),
-                 vertical=sm.vertical, stamp=sm.stamp, revision=sm.revision + 1)
-    again = dict(submaps) | {k: rev}
+    again = dict(submaps) | {k: _revised(submaps[k], 255, 0)}
     inc = b.render(again, moved)
     _equal_to_full(inc, again, moved, opts)
 
