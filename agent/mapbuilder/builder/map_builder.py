@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from agent.mapbuilder.builder import depth_cost, reference
 from agent.mapbuilder.builder.batches import Fused, fuse_in_batches
+from agent.mapbuilder.builder.frame_start import start_from_frame
 from agent.mapbuilder.builder.global_map import GlobalMap
 from agent.mapbuilder.builder.options import BuilderOptions
 from agent.mapbuilder.builder.packing import (
@@ -28,10 +29,10 @@ from agent.mapbuilder.builder.packing import (
     min_uncertainties,
     submap_version,
 )
+from agent.mapbuilder.builder.tile_raster import dilate, occupied, put_tiles
 from agent.mapbuilder.builder.tiles import (
     NO_WINNER,
     TILE,
-    FrameStart,
     Region,
     SubmapFacts,
     SubmapTable,
@@ -44,13 +45,6 @@ from agent.mapbuilder.builder.window import choose_region, store_fits
 from protocol.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
 
 log = logging.getLogger(__name__)
-
-LOOKUP_CELLS = 1 << 22
-"""Bounds the table (tiles x submaps, 2 bytes each) that looks an incremental render's cells'
-winners up in their tiles' lists: 8 MiB."""
-NOT_LISTED = NO_WINNER - 1
-"""Marks, while an incremental render looks its cells' winners up, one its tile no longer
-lists (the tile then walks its whole list)."""
 
 BLUR_BAND_TILES = 8
 """Tile rows the host blur handles at once (256 cells): bounds its temporaries to a few MiB
@@ -273,23 +267,23 @@ class MapBuilder:
             lists = self._lists(e, table, region, dirty) if incremental else full_lists
             # G depends only on which cells are occupied: redrawn tiles whose occupied
             # cells stay the same need no blur (nor do their neighbours)
-            occ_before = _occupied(r_map, region, lists.tiles) if incremental else None
+            occ_before = occupied(r_map, region, lists.tiles) if incremental else None
             stats.entries = int(lists.sub.size)
             # tiles no submap reaches are unknown without asking a kernel
             empty = lists.count == 0
-            _put_tiles(r_map, region, lists.tiles[empty], np.uint8(128))
-            _put_tiles(b_map, region, lists.tiles[empty], np.uint8(0))
+            put_tiles(r_map, region, lists.tiles[empty], np.uint8(128))
+            put_tiles(b_map, region, lists.tiles[empty], np.uint8(0))
             busy = lists.select(~empty)
             if winners is not None:
                 winners[lists.tiles[empty]] = NO_WINNER
                 if incremental:
-                    busy = _start_from_frame(busy, winners, ordinals, changed, r_map, b_map,
-                                             region, stats)
+                    busy = start_from_frame(busy, winners, ordinals, changed, r_map, b_map,
+                                            region, stats.extra)
             stats.tiles_fused = int(busy.tiles.size)
             if busy.tiles.size:
                 r_t, b_t, w_t = self._fuse(busy, table, region, subs, versions, cells, stats)
-                _put_tiles(r_map, region, busy.tiles, r_t)
-                _put_tiles(b_map, region, busy.tiles, b_t)
+                put_tiles(r_map, region, busy.tiles, r_t)
+                put_tiles(b_map, region, busy.tiles, b_t)
                 if winners is not None and not incremental:  # numbered as the ordinals
                     winners[busy.tiles] = w_t.reshape(-1, TILE * TILE)
                 elif winners is not None:
@@ -297,7 +291,7 @@ class MapBuilder:
                     lut[:ordinals.size] = ordinals
                     winners[busy.tiles] = lut[w_t].reshape(-1, TILE * TILE)
             if occ_before is not None:
-                same = (occ_before == _occupied(r_map, region, lists.tiles)).all(axis=(1, 2))
+                same = (occ_before == occupied(r_map, region, lists.tiles)).all(axis=(1, 2))
                 dirty = np.zeros_like(dirty)
                 dirty[lists.tiles[~same]] = True
             self._blur(region, r_map, g_map, dirty, stats)
@@ -336,17 +330,17 @@ class MapBuilder:
         cell within one tile are 0 without asking a kernel. Only those tiles and their
         neighbours are read, so an incremental render touches no more."""
         n = self.options.blur_taps_half
-        near = _dilate(dirty, region)
+        near = dilate(dirty, region)
         # which tiles hold an occupied cell, read only where it matters (near or next to it)
-        ask = np.flatnonzero(_dilate(near, region))
+        ask = np.flatnonzero(dilate(near, region))
         view = r_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
         has_occ = np.zeros(region.n_tiles, dtype=bool)
         if ask.size:
             block = view[ask // region.tiles_x, :, ask % region.tiles_x, :]
             has_occ[ask] = (block.reshape(ask.size, -1).max(axis=1) > OCCUPIED_THRESHOLD)
-        has_occ = _dilate(has_occ, region)
+        has_occ = dilate(has_occ, region)
         bt = np.flatnonzero(near & has_occ)
-        _put_tiles(g_map, region, np.flatnonzero(near & ~has_occ), np.uint8(0))
+        put_tiles(g_map, region, np.flatnonzero(near & ~has_occ), np.uint8(0))
         stats.tiles_blurred = int(bt.size)
         if bt.size == 0:
             return
@@ -356,7 +350,7 @@ class MapBuilder:
             txy = np.stack([bt % region.tiles_x, bt // region.tiles_x], axis=-1)
             g_t = kernels.blur(r_pad, n, txy)
             stats.gpu_bytes = kernels.gpu_bytes
-            _put_tiles(g_map, region, bt, g_t)
+            put_tiles(g_map, region, bt, g_t)
             return
         # host blur in bands of BLUR_BAND_TILES tile rows (bounded temporaries), each over the
         # bounding boxes of its runs of blurred tile columns (split at gaps of more than
@@ -390,7 +384,7 @@ class MapBuilder:
             r_map[sy0:sy1, sx0:sx1]
         g_win = reference.blur_window(r_win, n)
         lx, ly = tiles % region.tiles_x - bx0, tiles // region.tiles_x - by0
-        _put_tiles(g_map, region, tiles,
+        put_tiles(g_map, region, tiles,
                    g_win.reshape(by1 - by0, TILE, bx1 - bx0, TILE)[ly, :, lx, :])
 
     def _drawn_poses(self, drawn: tuple[NDArray[np.bool_], NDArray[np.float64]] | None,
@@ -458,86 +452,6 @@ class MapBuilder:
                          bv=bv)
 
 
-def _start_from_frame(busy: TileLists, winners: NDArray[np.uint16],
-                      ordinals: NDArray[np.uint16], changed: NDArray[np.bool_],
-                      r_map: NDArray[np.uint8], b_map: NDArray[np.uint8], region: Region,
-                      stats: RenderStats) -> TileLists:
-    """The lists to fuse of an incremental render's busy tiles: a tile none of whose cells was
-    drawn from a submap that changed since (moved, new grid, gone) starts from the frame and
-    walks only the entries of the changed submaps, and is left as drawn when it has none; the
-    others walk their whole lists (docs/builder.md, "Walking only what changed").
-
-    ``winners`` and ``ordinals`` as in :class:`_Frame` and ``MapBuilder._ordinals`` (this
-    render's submaps'), ``changed`` per submap of this render."""
-    m = busy.tiles.size
-    n = ordinals.size
-    if m == 0:
-        return busy
-    # each cell's winner in this render's numbering, n for none, n + 1 for changed or gone
-    to_now = np.full(NO_WINNER + 1, n + 1, dtype=np.int32)
-    to_now[NO_WINNER] = n
-    kept = np.flatnonzero(~changed)
-    to_now[ordinals[kept]] = kept
-    now = to_now[winners[busy.tiles]]
-    from_frame = (now.max(axis=1) <= n) & (busy.count < NOT_LISTED)
-    ff = np.flatnonzero(from_frame)
-    # every entry of the tiles in order, and the tile it belongs to
-    total = int(busy.count.sum())
-    pos = np.repeat(np.arange(m), busy.count)
-    ent = np.repeat(busy.start - (np.cumsum(busy.count) - busy.count), busy.count) \
-        + np.arange(total)
-    words = np.zeros((m, TILE * TILE), dtype=np.uint32)
-    if ff.size:
-        # where in its tile's list each cell's winner is: a table per tile over the submaps
-        # its list names (compact numbers), a column for none and one for not listed
-        row_of = np.full(m, -1, dtype=np.int64)
-        row_of[ff] = np.arange(ff.size)
-        mine = from_frame[pos]
-        e_row, e_sub = row_of[pos[mine]], busy.sub[ent[mine]]
-        named = np.unique(e_sub)
-        col_of = np.full(n + 2, named.size + 1, dtype=np.int64)  # not listed
-        col_of[n] = named.size  # none
-        col_of[named] = np.arange(named.size)
-        e_col, e_place = col_of[e_sub], ent[mine] - busy.start[pos[mine]]
-        place = np.empty((ff.size, TILE * TILE), dtype=np.uint16)
-        step = max(1, LOOKUP_CELLS // (named.size + 2))
-        for r0 in range(0, ff.size, step):  # bounded tables, usually one
-            r1 = min(r0 + step, ff.size)
-            table = np.full((r1 - r0, named.size + 2), NOT_LISTED, dtype=np.uint16)
-            table[:, named.size] = NO_WINNER
-            sel = (e_row >= r0) & (e_row < r1)
-            table[e_row[sel] - r0, e_col[sel]] = e_place[sel]
-            place[r0:r1] = table[np.arange(r1 - r0)[:, None], col_of[now[ff[r0:r1]]]]
-        lost = (place == NOT_LISTED).any(axis=1)
-        if lost.any():  # a winner without an entry here: that tile walks its whole list
-            from_frame[ff[lost]] = False
-            ff, place = ff[~lost], place[~lost]
-        tx, ty = busy.tiles[ff] % region.tiles_x, busy.tiles[ff] // region.tiles_x
-        r_t = r_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)[ty, :, tx, :]
-        b_t = b_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)[ty, :, tx, :]
-        w = words[ff]
-        w[...] = place
-        w <<= 16
-        w |= r_t.reshape(ff.size, -1)
-        w |= b_t.reshape(ff.size, -1).astype(np.uint32) << 8
-        words[ff] = w
-    # the walk: every entry of a tile that starts afresh, the changed submaps' of the others
-    walk = ~from_frame[pos] | changed[busy.sub[ent]]
-    count = np.bincount(pos[walk], minlength=m).astype(np.int64)
-    picked = ent[walk]
-    lists = TileLists(tiles=busy.tiles, start=np.cumsum(count) - count, count=count,
-                      sub=busy.sub[picked], lb=busy.lb[picked], bu=busy.bu[picked],
-                      bv=busy.bv[picked],
-                      start_from=FrameStart(from_frame=from_frame, words=words,
-                                            w_start=busy.start,
-                                            w_count=np.where(from_frame, busy.count, 0),
-                                            w_sub=busy.sub, w_bu=busy.bu, w_bv=busy.bv))
-    as_drawn = from_frame & (count == 0)
-    stats.extra["from_frame"] = int((from_frame & ~as_drawn).sum())
-    stats.extra["left_as_drawn"] = int(as_drawn.sum())
-    return lists.select(~as_drawn)
-
-
 def _pose_array(ids: list[SubmapId], poses: dict[SubmapId, NDArray[np.float64]]
                 ) -> NDArray[np.float64]:
     """The ``(n, 3)`` poses of ``ids`` at once; one at a time only to name a malformed one."""
@@ -592,35 +506,3 @@ def _writable(frame: _Frame) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDAr
             raster.setflags(write=True)
         out.append(raster)
     return out[0], out[1], out[2]
-
-
-def _put_tiles(dst: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64],
-               data: NDArray[np.uint8] | np.uint8) -> None:
-    """Write ``(m, 32, 32)`` tile blocks (or one value) into the region raster."""
-    if tiles.size == 0:
-        return
-    if tiles.size == region.n_tiles and np.ndim(data) == 3:
-        dst[...] = data.reshape(region.tiles_y, region.tiles_x, TILE, TILE) \
-            .transpose(0, 2, 1, 3).reshape(region.shape)
-        return
-    view = dst.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
-    view[tiles // region.tiles_x, :, tiles % region.tiles_x, :] = data
-
-
-def _occupied(r_map: NDArray[np.uint8], region: Region, tiles: NDArray[np.int64]
-              ) -> NDArray[np.bool_]:
-    """``(m, 32, 32)`` occupied cells of ``tiles``."""
-    view = r_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
-    return view[tiles // region.tiles_x, :, tiles % region.tiles_x, :] > OCCUPIED_THRESHOLD
-
-
-def _dilate(mask: NDArray[np.bool_], region: Region) -> NDArray[np.bool_]:
-    """Tiles within one tile of a marked tile (the blur reaches less than a tile)."""
-    m = mask.reshape(region.tiles_y, region.tiles_x)
-    p = np.pad(m, 1)
-    out = np.zeros_like(m)
-    for dy in (0, 1, 2):
-        for dx in (0, 1, 2):
-            out |= p[dy:dy + m.shape[0], dx:dx + m.shape[1]]
-    return out.reshape(-1)
-
