@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.mapbuilder.builder.packing import PackedSubmaps
-from agent.mapbuilder.builder.tiles import TILE, Region, TileLists
+from agent.mapbuilder.builder.tiles import TILE, Region, TileLists, entry_order
 from protocol.submap import Submap
 
 Fused = tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint16] | None]
@@ -40,9 +40,7 @@ def morton(x: NDArray[np.int64], y: NDArray[np.int64]) -> NDArray[np.int64]:
 def entry_submaps(lists: TileLists) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """The submap of every entry of the listed tiles in tile order, and the listed tile (its
     position in ``lists.tiles``) each belongs to."""
-    total = int(lists.count.sum())
-    order = np.repeat(lists.start - (np.cumsum(lists.count) - lists.count), lists.count) \
-        + np.arange(total)
+    order = entry_order(lists.start, lists.count)
     return lists.sub[order], np.repeat(np.arange(lists.tiles.size), lists.count)
 
 

@@ -12,7 +12,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.mapbuilder.builder.tile_raster import tile_blocks
-from agent.mapbuilder.builder.tiles import NO_WINNER, TILE, FrameStart, Region, TileLists
+from agent.mapbuilder.builder.tiles import (
+    NO_WINNER,
+    TILE,
+    FrameStart,
+    Region,
+    TileLists,
+    entry_order,
+)
 
 LOOKUP_CELLS = 1 << 22
 """Bounds the table (tiles x submaps, 2 bytes each) that looks an incremental render's cells'
@@ -48,10 +55,8 @@ def start_from_frame(busy: TileLists, winners: NDArray[np.uint16],
     from_frame = (now.max(axis=1) <= n) & (busy.count < NOT_LISTED)
     ff = np.flatnonzero(from_frame)
     # every entry of the tiles in order, and the tile it belongs to
-    total = int(busy.count.sum())
     pos = np.repeat(np.arange(m), busy.count)
-    ent = np.repeat(busy.start - (np.cumsum(busy.count) - busy.count), busy.count) \
-        + np.arange(total)
+    ent = entry_order(busy.start, busy.count)
     words = np.zeros((m, TILE * TILE), dtype=np.uint32)
     if ff.size:
         # where in its tile's list each cell's winner is: a table per tile over the submaps
@@ -80,12 +85,8 @@ def start_from_frame(busy: TileLists, winners: NDArray[np.uint16],
             ff, place = ff[~lost], place[~lost]
         r_t = tile_blocks(r_map, region, busy.tiles[ff])
         b_t = tile_blocks(b_map, region, busy.tiles[ff])
-        w = words[ff]
-        w[...] = place
-        w <<= 16
-        w |= r_t.reshape(ff.size, -1)
-        w |= b_t.reshape(ff.size, -1).astype(np.uint32) << 8
-        words[ff] = w
+        words[ff] = (place.astype(np.uint32) << 16) | r_t.reshape(ff.size, -1) \
+            | (b_t.reshape(ff.size, -1).astype(np.uint32) << 8)
     # the walk: every entry of a tile that starts afresh, the changed submaps' of the others
     walk = ~from_frame[pos] | changed[busy.sub[ent]]
     count = np.bincount(pos[walk], minlength=m).astype(np.int64)

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from agent.gpu import GpuContext
 from agent.mapbuilder.builder.packing import TEXEL_UNITS, Dense, dense_units
 from agent.mapbuilder.builder.reference import binomial_weights
-from agent.mapbuilder.builder.tiles import TILE, FrameStart, SubmapTable, TileLists
+from agent.mapbuilder.builder.tiles import TILE, FrameStart, SubmapTable, TileLists, entry_order
 from protocol.submap import OCCUPIED_THRESHOLD, Submap
 
 FUSE_SHADER = "build_fuse.wgsl"
@@ -271,10 +271,10 @@ class GpuKernels:
         r_t = np.empty((m, TILE, TILE), dtype=np.uint8)
         b_t = np.empty((m, TILE, TILE), dtype=np.uint8)
         w_t = np.empty((m, TILE, TILE), dtype=np.uint16)
-        for part in (~start.from_frame, start.from_frame):
+        for part, from_frame in ((~start.from_frame, False), (start.from_frame, True)):
             one = lists.select(part)
             r_t[part], b_t[part], w_t[part] = self._fuse(
-                one, table, offsets, wc, one.start_from if part is start.from_frame else None)
+                one, table, offsets, wc, one.start_from if from_frame else None)
         return r_t, b_t, w_t
 
     def _fuse(self, lists: TileLists, table: SubmapTable, offsets: NDArray[np.int64], wc: int,
@@ -286,8 +286,7 @@ class GpuKernels:
         # entries of the listed tiles, gathered in job order, then the winners' lists of the
         # tiles that start from the last frame
         total = int(lists.count.sum())
-        order = np.repeat(lists.start - (np.cumsum(lists.count) - lists.count), lists.count) \
-            + np.arange(total)
+        order = entry_order(lists.start, lists.count)
         w_total = 0 if start is None else int(start.w_count.sum())
         entries = np.empty((max(total + w_total, 1), 4), dtype=np.int32)
         if total:
@@ -299,8 +298,7 @@ class GpuKernels:
         jobs[:, 0] = np.cumsum(lists.count) - lists.count
         jobs[:, 1] = lists.count
         if start is not None:
-            w_order = np.repeat(start.w_start - (np.cumsum(start.w_count) - start.w_count),
-                                start.w_count) + np.arange(w_total)
+            w_order = entry_order(start.w_start, start.w_count)
             w = entries[total:total + w_total]
             w[:, 0] = start.w_sub[w_order]
             w[:, 1] = 0

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from agent.mapbuilder.builder import depth_cost
 from agent.mapbuilder.builder.packing import BLOCK, BLOCK_CELLS, NONE, HostSink
-from agent.mapbuilder.builder.tiles import FIXED_BITS, TILE, SubmapTable, TileLists
+from agent.mapbuilder.builder.tiles import FIXED_BITS, TILE, SubmapTable, TileLists, entry_order
 from protocol.submap import OCCUPIED_THRESHOLD, UNKNOWN
 
 _DI = np.tile(np.arange(TILE, dtype=np.int64), TILE)  # column within the tile, per cell
@@ -70,8 +70,7 @@ def fuse(lists: TileLists, table: SubmapTable, store: HostSink, offsets: NDArray
     # entries in listed-tile order, and the listed tile each belongs to
     n_entries = int(lists.count.sum())
     entry_tile = np.repeat(np.arange(m), lists.count)
-    order = np.repeat(lists.start - (np.cumsum(lists.count) - lists.count), lists.count) \
-        + np.arange(n_entries)
+    order = entry_order(lists.start, lists.count)
     best = np.full((m, TILE * TILE), np.iinfo(np.int64).max, dtype=np.int64)
     best_cell = np.full((m, TILE * TILE), -1, dtype=np.int64)
     for c0 in range(0, n_entries, _CHUNK_ENTRIES):

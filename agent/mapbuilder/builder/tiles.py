@@ -208,6 +208,12 @@ def footprint_tiles(table: SubmapTable, region: Region) -> NDArray[np.int64]:
     return out.astype(np.int64)
 
 
+def entry_order(start: NDArray[np.int64], count: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Positions in CSR entry arrays of every entry of the listed rows (``start``/``count``
+    per row), row after row."""
+    return np.repeat(start - (np.cumsum(count) - count), count) + np.arange(int(count.sum()))
+
+
 NO_WINNER = 0xFFFF
 """The winner recorded for a cell no submap knows (and the most submaps one render numbers)."""
 
