@@ -9,11 +9,12 @@
 // integers.
 //
 // `fuse_from_frame` starts from the last frame (an incremental render, docs/builder.md
-// "Walking only what changed"): its jobs' cells' words in `result` then hold the R | B << 8 the last frame drew
-// and, in the high half, where in the job's list of the tile's entries the submap that won
-// the cell sits (0xffff: none did). Each cell starts from that winner's cost, computed from
-// its entry and the drawn R without reading its grid, and the walk visits only the job's
-// entries of submaps that changed; the minimum is the same as over the whole list.
+// "Walking only what changed"): its jobs' cells' words in `result` then hold the R | B << 8
+// the last frame drew and, in the high half, where in the job's list of the tile's entries
+// the submap that won the cell sits (0xffff: none did). Each cell starts from that winner's
+// cost, computed from its entry and the drawn R without reading its grid, and the walk visits
+// only the job's entries of submaps that changed; the minimum is the same as over the whole
+// list.
 //
 // Why it is laid out like this (measured on lavapipe, Mesa's CPU Vulkan, where the shader
 // runs 8 invocations per SIMD vector and predicates every branch):
@@ -79,6 +80,15 @@ struct Cell {
     rb: u32,
 }
 
+// The depth cost of submap cell (u, v) of occupancy r, for the submap whose second texel is
+// `s1` (origin col, origin row, age cost, distance scale).
+fn cost_at(u: i32, v: i32, r: u32, s1: vec4<i32>) -> u32 {
+    let dc = u - s1.x;
+    let dr = v - s1.y;
+    return u32(dc * dc + dr * dr) * u32(s1.w) + u32(s1.z)
+        + (127u - min(u32(abs(i32(r) - 128)), 127u)) * params.wc;
+}
+
 // Offer output cell `cell` the submap cell at fixed-point coordinates (u_fx, v_fx) of submap
 // `sub` (texels s0, s1).
 fn visit(cell: ptr<function, Cell>, u_fx: i32, v_fx: i32, s0: vec4<i32>, s1: vec4<i32>,
@@ -93,10 +103,7 @@ fn visit(cell: ptr<function, Cell>, u_fx: i32, v_fx: i32, s0: vec4<i32>, s1: vec
     if (rb.x == 128u) {
         return;
     }
-    let dc = u - s1.x;
-    let dr = v - s1.y;
-    let cost = u32(dc * dc + dr * dr) * u32(s1.w) + u32(s1.z)
-        + (127u - min(u32(abs(i32(rb.x) - 128)), 127u)) * params.wc;
+    let cost = cost_at(u, v, rb.x, s1);
     if (cost < (*cell).cost || (cost == (*cell).cost && sub < (*cell).sub)) {
         *cell = Cell(cost, sub, rb.x | (rb.y << 8u));
     }
@@ -113,15 +120,10 @@ fn drawn(word: u32, first: u32, di: i32, row: i32) -> Cell {
     let sub = u32(e.x);
     let s0 = textureLoad(subs, table_at(2u * sub), 0);
     let s1 = textureLoad(subs, table_at(2u * sub + 1u), 0);
-    // as in `visit`: the cell's submap coordinates, its distance and certainty terms
+    // as in `visit`: the cell's submap coordinates, then its cost
     let u = (e.z + s0.x * di + s0.y * row) >> 16u;
     let v = (e.w - s0.y * di + s0.x * row) >> 16u;
-    let r = word & 0xffu;
-    let dc = u - s1.x;
-    let dr = v - s1.y;
-    let cost = u32(dc * dc + dr * dr) * u32(s1.w) + u32(s1.z)
-        + (127u - min(u32(abs(i32(r) - 128)), 127u)) * params.wc;
-    return Cell(cost, sub, word & 0xffffu);
+    return Cell(cost_at(u, v, word & 0xffu, s1), sub, word & 0xffffu);
 }
 
 // Two entry points of one body: `fuse` walks whole lists, `fuse_from_frame` starts each cell
