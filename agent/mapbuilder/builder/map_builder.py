@@ -42,7 +42,7 @@ from agent.mapbuilder.builder.tiles import (
     tile_lists,
 )
 from agent.mapbuilder.builder.window import choose_region, store_fits
-from protocol.submap import OCCUPIED_THRESHOLD, Submap, SubmapId
+from protocol.submap import Submap, SubmapId
 
 log = logging.getLogger(__name__)
 
@@ -243,23 +243,23 @@ class MapBuilder:
             e = [np.concatenate([a, b]) for a, b in zip(e, new, strict=True)]
             r_map, g_map, b_map = _writable(frame)
             winners = frame.winners
+            ordinals = None
             if winners is not None:
                 for i in np.flatnonzero(changed).tolist():
                     self._ordinals.setdefault(ids[i], len(self._ordinals))
+                ordinals = np.array([self._ordinals[k] for k in ids], dtype=np.uint16)
         else:
-            changed = np.ones(len(ids), dtype=bool)
             dirty = np.ones(region.n_tiles, dtype=bool)
             full_lists = tile_lists(table, region, None, None, known)
             e = list(self._entries_of(full_lists, table))
             r_map = np.full(region.shape, 128, dtype=np.uint8)
             g_map = np.zeros(region.shape, dtype=np.uint8)
             b_map = np.zeros(region.shape, dtype=np.uint8)
-            winners = None
+            winners = ordinals = None
             if self._kernels is not None and len(ids) < NO_WINNER:
                 self._ordinals = {k: i for i, k in enumerate(ids)}
+                ordinals = np.arange(len(ids), dtype=np.uint16)
                 winners = np.full((region.n_tiles, TILE * TILE), NO_WINNER, dtype=np.uint16)
-        ordinals = None if winners is None else \
-            np.array([self._ordinals[k] for k in ids], dtype=np.uint16)
 
         if dirty.any():
             incremental = frame is not None and frame.region == region
@@ -333,11 +333,9 @@ class MapBuilder:
         near = dilate(dirty, region)
         # which tiles hold an occupied cell, read only where it matters (near or next to it)
         ask = np.flatnonzero(dilate(near, region))
-        view = r_map.reshape(region.tiles_y, TILE, region.tiles_x, TILE)
         has_occ = np.zeros(region.n_tiles, dtype=bool)
         if ask.size:
-            block = view[ask // region.tiles_x, :, ask % region.tiles_x, :]
-            has_occ[ask] = (block.reshape(ask.size, -1).max(axis=1) > OCCUPIED_THRESHOLD)
+            has_occ[ask] = occupied(r_map, region, ask).any(axis=(1, 2))
         has_occ = dilate(has_occ, region)
         bt = np.flatnonzero(near & has_occ)
         put_tiles(g_map, region, np.flatnonzero(near & ~has_occ), np.uint8(0))
