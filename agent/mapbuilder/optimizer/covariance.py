@@ -22,6 +22,10 @@ from agent.mapbuilder.optimizer.graph import GraphError, PoseGraph
 from agent.mapbuilder.optimizer.spa import _Objective
 from agent.mapbuilder.optimizer.system import build_pattern, factorize
 
+COLUMNS_KEPT = 16
+"""Solved node columns a factor keeps: a matching pass asks about pairs that share a node (a
+new submap against many), and a pair then costs one node's solve instead of two."""
+
 
 class _Factor:
     """The factorised Hessian of one graph at one set of poses."""
@@ -59,10 +63,6 @@ class _Factor:
         return (self.version == graph.structure_version
                 and np.array_equal(self.poses, graph.arrays()["poses"]))
 
-
-COLUMNS_KEPT = 16
-"""Solved node columns a factor keeps: a matching pass asks about pairs that share a node (a
-new submap against many), and a pair then costs one node's solve instead of two."""
 
 # The matcher asks for many pairs of one graph between optimisations: keep the last factor of
 # each graph (weakly, so graphs are not kept alive) and reuse it while structure and poses are
