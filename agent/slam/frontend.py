@@ -90,6 +90,7 @@ class LocalSlam:
         self._mover_radius = 0.5
         self._mover_stamp = -np.inf
         self._scan_stamp = -np.inf
+        self._far_apart = False  # this scan is far from the last (RegistrationOptions.far_range)
         self._open_submap(stamp=0.0, reference=None)
 
     # ------------------------------------------------------------------ public API
@@ -231,9 +232,12 @@ class LocalSlam:
 
         # register against the submap
         hit = valid & ~moving
+        step = self.ekf.x[:2] - self._scan_pose[:2]
+        self._far_apart = bool(np.hypot(step[0], step[1]) > o.registration.rebuild_distance)
         if len(self.reference) and self.reference.tree is not None:
             pts = self.registration.prepare(ends[hit])
-            res = self.registration.register(pts, self.reference, self.ekf.x, self.ekf.P)
+            res = self.registration.register(pts, self.reference, self.ekf.x, self.ekf.P,
+                                             far_apart=self._far_apart)
             if res.searched:
                 self.stats.searched += 1
             if res.ok:
@@ -283,6 +287,9 @@ class LocalSlam:
         hits = transform_points(pose, hits_robot)
         self.grid.insert_scan(origin, dirs_robot @ rot.T, free, hits[grid_hit])
         normals, is_line, supported = scan_normals(hits, origin, self.options.registration)
+        if self._far_apart:  # isolated far returns too (RegistrationOptions.far_range)
+            far = self.options.registration.far_range
+            supported |= np.einsum("ni,ni->n", hits - origin, hits - origin) > far * far
         self.reference.add(hits[supported], normals[supported], is_line[supported])
         if self.reference.needs_rebuild() or self._moved_since_rebuild(pose):
             keep = ~self.grid.is_seen_through(self.reference.points)

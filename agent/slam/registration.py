@@ -5,7 +5,8 @@ points near the new origin, so the first scans of a submap have something to mat
 per 3 cm voxel. Each reference point carries a line normal from a local PCA of its neighbours
 along the scan it came from (cheap: no KD-tree query), averaged over the scans that saw it;
 scan points are pulled onto those lines (point-to-line, Censi's PLICP idea) or, where the
-neighbourhood is no line, onto the point itself.
+neighbourhood is no line, onto the point itself. A scan registered far from the previous one
+also pairs its far points (beyond ``far_range``) point-to-point with voxels no line reached.
 
 Outlier rejection is a Cauchy robust kernel whose scale is a few centimetres: a person or another
 robot in the scan produces residuals of decimetres and gets almost no weight, so it cannot pull
@@ -26,6 +27,9 @@ from scipy.spatial import cKDTree
 
 from agent.geometry import wrap_angle
 from agent.slam.options import RegistrationOptions
+
+_POINT_ROWS = np.array([1.0, 0.0])
+"""The normal given to a point-to-point pair: its two rows then span both axes."""
 
 
 def voxel_filter(points: NDArray[np.float64], voxel: float) -> NDArray[np.float64]:
@@ -213,6 +217,7 @@ class ScanRegistration:
 
     def __init__(self, options: RegistrationOptions | None = None) -> None:
         self.options = options or RegistrationOptions()
+        self._far = 0.0  # the point-to-point range of the registration under way
 
     def prepare(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
         """Thin a scan's robot-frame points for matching."""
@@ -225,16 +230,18 @@ class ScanRegistration:
 
     def register(
         self, points: NDArray[np.float64], reference: ReferenceCloud, prior: NDArray[np.float64],
-        prior_covariance: NDArray[np.float64] | None = None,
+        prior_covariance: NDArray[np.float64] | None = None, far_apart: bool = False,
     ) -> RegistrationResult:
         """ICP from ``prior``; where ``prior_covariance`` is wider than ICP's basin (and
         ``prior_search`` is on), also ICP from the best pose of a lattice search over the
         prior's uncertainty, the one with more inliers kept; on failure a correlative search
-        seeds a last ICP."""
+        seeds a last ICP. ``far_apart``: the scan is far from the previous one, so its points
+        beyond ``far_range`` also pair point-to-point with voxels no line reached."""
         o = self.options
         prior = np.asarray(prior, dtype=np.float64)
         if reference.tree is None or len(points) < o.min_points:
             return RegistrationResult(prior, np.eye(3), 0.0, 0, False)
+        self._far = o.far_range if far_apart else 0.0
         res = self._icp(points, reference, prior)
         window = self._search_window(prior_covariance)
         if window is not None:
@@ -309,7 +316,7 @@ class ScanRegistration:
         it = 0
         for it in range(1, o.max_iterations + 1):
             radius = max(o.min_correspondence, o.max_correspondence * 0.5 ** (it - 1))
-            corr = self._correspond(pts, ref, pose, radius)
+            corr = self._correspond(pts, ref, pose, radius, self._far)
             if len(corr[0]) < o.min_points:
                 return RegistrationResult(pose, np.eye(3), 0.0, it, False)
             done = False
@@ -325,7 +332,7 @@ class ScanRegistration:
             if done and radius <= o.min_correspondence:
                 break
         if not (done and radius <= o.min_correspondence):
-            corr = self._correspond(pts, ref, pose, o.min_correspondence)
+            corr = self._correspond(pts, ref, pose, o.min_correspondence, self._far)
         n_corr = len(corr[0])
         if n_corr < 3:
             return RegistrationResult(pose, np.eye(3), 0.0, it, False)
@@ -359,10 +366,12 @@ class ScanRegistration:
 
     @staticmethod
     def _correspond(
-        pts: NDArray[np.float64], ref: ReferenceCloud, pose: NDArray[np.float64], radius: float
+        pts: NDArray[np.float64], ref: ReferenceCloud, pose: NDArray[np.float64], radius: float,
+        far: float = 0.0,
     ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """Nearest reference point within ``radius`` of each transformed scan point:
-        (scan points, their partners, partner normals, weight of the along-line row)."""
+        (scan points, their partners, partner normals, weight of the along-line row). Where
+        ``far`` > 0, a scan point beyond it pairs point-to-point with a voxel no line reached."""
         c, s = np.cos(pose[2]), np.sin(pose[2])
         w = pts @ np.array([[c, s], [-s, c]]) + pose[:2]
         dist, j = ref.tree.query(w, distance_upper_bound=radius)
@@ -372,7 +381,12 @@ class ScanRegistration:
         # in both directions; one that no line point reached has a zero normal: it counts as
         # an inlier and constrains nothing (docs/replay.md, "Corners and isolated returns")
         along = np.where(ref.is_line[j], 0.0, 1.0)
-        return pts[v], ref.points[j], ref.normals[j], along
+        normals = ref.normals[j]
+        if far > 0:
+            p = pts[v]
+            lever = (p[:, 0] ** 2 + p[:, 1] ** 2 > far * far) & ~ref.is_line[j]
+            normals = np.where(lever[:, None], _POINT_ROWS, normals)
+        return pts[v], ref.points[j], normals, along
 
     @staticmethod
     def _rows(corr, pose):

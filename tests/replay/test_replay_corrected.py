@@ -3,7 +3,8 @@ against the corrected poses; and the realdata bench's command on a tiny slice.
 
 Bounds sit just above the figures measured on 2026-12-25 (carmen profile, seed 0; the lattice
 search of ``prior_search`` on, the reference rebuilt after ``rebuild_distance``; the odometry
-noise of a turn following the turn, not its chord); wrong
+noise of a turn following the turn, not its chord; far returns as partners of scans far
+apart); wrong
 closures may not exceed what was measured then. The whole logs' figures are the benchmark's
 (``magicmap bench realdata``, docs/BENCHMARKS.md).
 """
@@ -23,12 +24,12 @@ from tests.support.datasets import corrected_path
 # name, level, keyframes, measured (trans m, rot deg, ATE m, wrong closures),
 # bound (trans, rot, ATE)
 SLICES = [
-    ("seattle", "moderate", 120, (0.0198, 0.211, 0.050, 0), (0.022, 0.24, 0.055)),
-    ("freiburg-101", "moderate", 120, (0.0261, 0.230, 0.030, 0), (0.029, 0.26, 0.034)),
-    ("belgioioso", "moderate", 150, (0.0228, 0.300, 0.055, 0), (0.026, 0.33, 0.061)),
-    ("acapulco", "moderate", 150, (0.0385, 0.306, 0.118, 0), (0.043, 0.34, 0.131)),
-    ("edmonton", "moderate", 120, (0.0459, 0.375, 0.207, 0), (0.051, 0.42, 0.23)),
-    ("fhw", "hard", 120, (0.0542, 0.709, 0.259, 0), (0.060, 0.78, 0.29)),
+    ("seattle", "moderate", 120, (0.0197, 0.221, 0.043, 0), (0.022, 0.25, 0.048)),
+    ("freiburg-101", "moderate", 120, (0.0254, 0.226, 0.027, 0), (0.028, 0.25, 0.030)),
+    ("belgioioso", "moderate", 150, (0.0231, 0.294, 0.042, 0), (0.026, 0.33, 0.047)),
+    ("acapulco", "moderate", 150, (0.0402, 0.301, 0.082, 0), (0.045, 0.34, 0.091)),
+    ("edmonton", "moderate", 120, (0.0445, 0.339, 0.138, 0), (0.049, 0.38, 0.152)),
+    ("fhw", "hard", 120, (0.0488, 0.883, 0.110, 0), (0.054, 0.98, 0.122)),
 ]
 
 

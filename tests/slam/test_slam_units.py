@@ -149,6 +149,32 @@ def test_a_voxel_no_line_reached_explains_a_point_but_does_not_pull() -> None:
     assert abs(res.pose[1] - truth[1]) < 0.005 < abs(prior[1] - truth[1])
 
 
+def test_far_posts_pull_a_scan_registered_far_apart_and_near_ones_never() -> None:
+    """Scan points beyond ``far_range`` pair point-to-point with voxels no line reached, but
+    only in a registration of a scan far from the previous one (keyframe spacing): the far
+    returns are the heading's long lever there (docs/replay.md, "Far returns as partners")."""
+    rng = np.random.default_rng(4)
+    truth = np.array([0.3, -0.2, 0.05])
+    prior = truth + [0.06, -0.05, 0.012]
+    reg = ScanRegistration()
+    for lo, hi, pulls in ((6.0, 12.0, True), (1.0, 4.0, False)):
+        ang, rad = rng.uniform(-np.pi, np.pi, 150), rng.uniform(lo, hi, 150)
+        posts = truth[:2] + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=-1)
+        ref = ReferenceCloud()
+        ref.add(posts, np.zeros_like(posts), np.zeros(len(posts), dtype=bool))
+        ref.rebuild()
+        scan = transform_points(inverse(truth), posts)
+        res = reg.register(scan, ref, prior, far_apart=True)
+        assert res.ok
+        if pulls:
+            assert np.hypot(*(res.pose[:2] - truth[:2])) < 0.005
+            assert abs(res.pose[2] - truth[2]) < np.deg2rad(0.05)
+        else:
+            assert np.allclose(res.pose, prior)
+        # a scan a few centimetres from the last: no point-to-point rows at any range
+        assert np.allclose(reg.register(scan, ref, prior).pose, prior)
+
+
 def test_registration_without_reference_reports_failure() -> None:
     res = ScanRegistration().register(np.zeros((50, 2)), ReferenceCloud(), np.zeros(3))
     assert not res.ok
