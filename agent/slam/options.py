@@ -84,12 +84,13 @@ class RegistrationOptions:
     """Scan points scored per lattice pose (evenly subsampled)."""
     far_range: float = 5.0
     """In a scan registered far from the previous one (more than ``rebuild_distance`` from it:
-    keyframe logs, a slow scanner), returns beyond this range (m, from the sensor) join the
-    reference even where they are isolated, and scan points beyond it pair point-to-point with
-    reference voxels that no line reached. Far returns are the long lever on the heading that
-    point-to-line, reading a few metres of overlapping wall, lacks (docs/replay.md, "Far
-    returns as partners"); with scans a few centimetres apart the reference already covers
-    what they see, and their far returns, piled up, only add noise, so nothing changes there."""
+    keyframe logs, a slow scanner), returns beyond this range (m) of the sensor join the
+    reference even where they are isolated, and scan points beyond it of the robot pair
+    point-to-point with reference voxels that no line reached. Far returns are the long lever
+    on the heading that point-to-line, reading a few metres of overlapping wall, lacks
+    (docs/replay.md, "Far returns as partners"); with scans a few centimetres apart the
+    reference already covers what they see, and their far returns, piled up, only add noise,
+    so nothing changes there."""
     residual_floor: float = 0.01
     """Lower bound on the per-point residual sigma (m) used for the match's covariance, which
     keeps the EKF from trusting a single match beyond what 10 cm submaps can hold."""

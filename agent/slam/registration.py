@@ -217,7 +217,6 @@ class ScanRegistration:
 
     def __init__(self, options: RegistrationOptions | None = None) -> None:
         self.options = options or RegistrationOptions()
-        self._far = 0.0  # the point-to-point range of the registration under way
 
     def prepare(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
         """Thin a scan's robot-frame points for matching."""
@@ -236,24 +235,25 @@ class ScanRegistration:
         ``prior_search`` is on), also ICP from the best pose of a lattice search over the
         prior's uncertainty, the one with more inliers kept; on failure a correlative search
         seeds a last ICP. ``far_apart``: the scan is far from the previous one, so its points
-        beyond ``far_range`` also pair point-to-point with voxels no line reached."""
+        beyond ``far_range`` of the robot also pair point-to-point with voxels no line
+        reached."""
         o = self.options
         prior = np.asarray(prior, dtype=np.float64)
         if reference.tree is None or len(points) < o.min_points:
             return RegistrationResult(prior, np.eye(3), 0.0, 0, False)
-        self._far = o.far_range if far_apart else 0.0
-        res = self._icp(points, reference, prior)
+        far = o.far_range if far_apart else 0.0
+        res = self._icp(points, reference, prior, far)
         window = self._search_window(prior_covariance)
         if window is not None:
             seed = self._prior_search(points, reference, prior, *window)
-            res2 = self._icp(points, reference, seed)
+            res2 = self._icp(points, reference, seed, far)
             if res2.inlier_fraction > res.inlier_fraction:
                 res = RegistrationResult(res2.pose, res2.covariance, res2.inlier_fraction,
                                          res2.iterations, res2.ok, searched=True)
         if res.ok:
             return res
         seed = self._correlative_search(points, reference, prior)
-        res2 = self._icp(points, reference, seed)
+        res2 = self._icp(points, reference, seed, far)
         if res2.inlier_fraction > res.inlier_fraction:
             return RegistrationResult(res2.pose, res2.covariance, res2.inlier_fraction,
                                       res2.iterations, res2.ok, searched=True)
@@ -306,17 +306,19 @@ class ScanRegistration:
                          wrap_angle(angles[ia])])
 
     def _icp(
-        self, pts: NDArray[np.float64], ref: ReferenceCloud, start: NDArray[np.float64]
+        self, pts: NDArray[np.float64], ref: ReferenceCloud, start: NDArray[np.float64],
+        far: float = 0.0,
     ) -> RegistrationResult:
         """Gauss-Newton on robust point-to-line residuals; each KD-tree query of the
-        correspondences is followed by ``steps_per_query`` Gauss-Newton steps."""
+        correspondences is followed by ``steps_per_query`` Gauss-Newton steps. ``far``: see
+        ``_correspond``."""
         o = self.options
         pose = start.copy()
         c2 = o.robust_scale**2
         it = 0
         for it in range(1, o.max_iterations + 1):
             radius = max(o.min_correspondence, o.max_correspondence * 0.5 ** (it - 1))
-            corr = self._correspond(pts, ref, pose, radius, self._far)
+            corr = self._correspond(pts, ref, pose, radius, far)
             if len(corr[0]) < o.min_points:
                 return RegistrationResult(pose, np.eye(3), 0.0, it, False)
             done = False
@@ -332,7 +334,7 @@ class ScanRegistration:
             if done and radius <= o.min_correspondence:
                 break
         if not (done and radius <= o.min_correspondence):
-            corr = self._correspond(pts, ref, pose, o.min_correspondence, self._far)
+            corr = self._correspond(pts, ref, pose, o.min_correspondence, far)
         n_corr = len(corr[0])
         if n_corr < 3:
             return RegistrationResult(pose, np.eye(3), 0.0, it, False)
