@@ -90,7 +90,6 @@ class LocalSlam:
         self._mover_radius = 0.5
         self._mover_stamp = -np.inf
         self._scan_stamp = -np.inf
-        self._far_apart = False  # this scan is far from the last (RegistrationOptions.far_range)
         self._open_submap(stamp=0.0, reference=None)
 
     # ------------------------------------------------------------------ public API
@@ -233,11 +232,11 @@ class LocalSlam:
         # register against the submap
         hit = valid & ~moving
         step = self.ekf.x[:2] - self._scan_pose[:2]
-        self._far_apart = bool(np.hypot(step[0], step[1]) > o.registration.rebuild_distance)
+        far_apart = bool(np.hypot(step[0], step[1]) > o.registration.rebuild_distance)
         if len(self.reference) and self.reference.tree is not None:
             pts = self.registration.prepare(ends[hit])
             res = self.registration.register(pts, self.reference, self.ekf.x, self.ekf.P,
-                                             far_apart=self._far_apart)
+                                             far_apart=far_apart)
             if res.searched:
                 self.stats.searched += 1
             if res.ok:
@@ -262,7 +261,7 @@ class LocalSlam:
         free = np.where(no_return, missing, free)
         ref_hit = hit & (r <= o.registration.reference_max_range)
         grid_hit = r[ref_hit] <= o.grid.max_range
-        scan_data = ((sx, sy), dirs, free, ends[ref_hit], grid_hit)
+        scan_data = ((sx, sy), dirs, free, ends[ref_hit], grid_hit, far_apart)
         self._integrate(pose, *scan_data)
         self._scan_stamp = scan.stamp
 
@@ -277,17 +276,18 @@ class LocalSlam:
     def _integrate(
         self, pose: NDArray[np.float64], sensor_xy: tuple[float, float],
         dirs_robot: NDArray[np.float64], free: NDArray[np.float64],
-        hits_robot: NDArray[np.float64], grid_hit: NDArray[np.bool_],
+        hits_robot: NDArray[np.float64], grid_hit: NDArray[np.bool_], far_apart: bool,
     ) -> None:
         """Integrate a scan at ``pose``: free space and the ``grid_hit`` hits into the grid,
-        every hit (in beam order) into the registration reference."""
+        every hit (in beam order) into the registration reference, isolated far returns too
+        where the scan is ``far_apart`` from the last (``RegistrationOptions.far_range``)."""
         c, s = np.cos(pose[2]), np.sin(pose[2])
         rot = np.array([[c, -s], [s, c]])
         origin = transform_points(pose, np.array([sensor_xy]))[0]
         hits = transform_points(pose, hits_robot)
         self.grid.insert_scan(origin, dirs_robot @ rot.T, free, hits[grid_hit])
         normals, is_line, supported = scan_normals(hits, origin, self.options.registration)
-        if self._far_apart:  # isolated far returns too (RegistrationOptions.far_range)
+        if far_apart:
             far = self.options.registration.far_range
             supported |= np.einsum("ni,ni->n", hits - origin, hits - origin) > far * far
         self.reference.add(hits[supported], normals[supported], is_line[supported])
