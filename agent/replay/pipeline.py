@@ -47,6 +47,7 @@ from agent.mapbuilder.matcher.joins import (
     JoinOptions,
     alignment,
     disagreement,
+    strongest_per_piece,
 )
 from agent.mapbuilder.matcher.prior import index_graph
 from agent.mapbuilder.matcher.window import uncertainty_window
@@ -398,20 +399,24 @@ class ReplayPipeline:
 
     def _global_matches(self, source: SubmapId, others: list[SubmapId]) -> int:
         """Wide search of ``source`` (its component not yet joined to ``others``'): the targets
-        whose rotation-invariant shape descriptor is closest, not yet tried with it."""
+        whose rotation-invariant shape descriptor is closest, not yet tried with it; the best
+        proposal to each other piece goes to the join gate, the strongest first."""
         g = self.profile.global_search
         mine = self._descriptor(source)
         ranked = sorted((float(np.abs(self._descriptor(t) - mine).sum()), t) for t in others
                         if (t, source) not in self._tried)
         picks = [t for _, t in ranked[:g.tries_per_submap]]
         flat = PosePrior(np.zeros(3), source="global")
+        proposals = []
         for target in picks:
-            if self._same_component(target, source):
-                continue  # joined by an earlier pick of this round
             res = self._try(self.global_matcher, target, source, flat, validate=False)
-            if res is None:
-                continue
-            cand = Candidate(target, source, res.pose, res.information, res.score)
+            if res is not None:
+                proposals.append(Candidate(target, source, res.pose, res.information, res.score))
+        # the source speaks by its best proposal to each other piece (``strongest_per_piece``)
+        for cand in strongest_per_piece(proposals, lambda sid: self._find(sid.robot)):
+            target = cand.target
+            if self._same_component(target, source):
+                continue  # joined by a better proposal of this round
             vetoed = self.joins.counts.vetoed
             pair = self.joins.offer(self.graph, cand, confirm=self._confirm_join)
             if not pair:
@@ -419,7 +424,7 @@ class ReplayPipeline:
                     self.rejections.add("free_space_conflict")
                 continue
             moving, onto = self._find(source.robot), self._find(target.robot)
-            self._join(moving, onto, alignment(self.graph, target, source, res.pose))
+            self._join(moving, onto, alignment(self.graph, target, source, cand.z))
             for c in pair:
                 self._add_match(c.target, c.source, c.z, c.information)
             return 2

@@ -6,7 +6,13 @@ from __future__ import annotations
 import numpy as np
 
 from agent.geometry import relative
-from agent.mapbuilder.matcher.joins import Candidate, JoinGate, JoinOptions, components
+from agent.mapbuilder.matcher.joins import (
+    Candidate,
+    JoinGate,
+    JoinOptions,
+    components,
+    strongest_per_piece,
+)
 from agent.mapbuilder.optimizer import PoseGraph, SpaOptimizer, SpaOptions
 from protocol.submap import SubmapId
 
@@ -180,3 +186,19 @@ def test_a_vetoed_pair_keeps_the_mate_held() -> None:
     assert gate.counts.vetoed == 1 and gate.pending == [a]
     c = cand(truth, SubmapId("r1", 3), SubmapId("r2", 3))
     assert gate.offer(g, c, confirm=lambda mate, c: mate is a) == [a, c]
+
+
+def test_a_source_speaks_by_its_best_proposal_to_each_piece() -> None:
+    # r3/7 proposes three places in r1's piece (a look-alike corridor repeats) and one in r2's:
+    # only the best of each piece goes on, the strongest first
+    src = SubmapId("r3", 7)
+    z = np.zeros(3)
+
+    def c(robot: str, seq: int, score: float) -> Candidate:
+        return Candidate(SubmapId(robot, seq), src, z, MATCH, score)
+
+    weak, best, other, r2 = c("r1", 11, 0.38), c("r1", 118, 0.57), c("r1", 54, 0.37), \
+        c("r2", 4, 0.20)
+    out = strongest_per_piece([weak, r2, best, other], lambda sid: sid.robot)
+    assert out == [best, r2]
+    assert strongest_per_piece([], lambda sid: sid.robot) == []

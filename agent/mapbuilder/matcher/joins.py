@@ -32,7 +32,7 @@ computation on a pose graph: no I/O.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -211,6 +211,21 @@ def components(graph) -> dict[Hashable, int]:
     nothing), numbered in the order of each component's first node (``components_of``,
     vectorised and kept while the graph's structure is unchanged)."""
     return components_of(graph).of(graph)
+
+
+def strongest_per_piece(proposals: Iterable[Candidate], piece: Callable[[Hashable], Hashable]
+                        ) -> list[Candidate]:
+    """Of one source submap's proposals, the best-scoring one to each piece (``piece`` of its
+    target), best first. Where the scene repeats, a source proposes look-alikes beside the right
+    match, and a weaker one of them could find a mate its source's best disagrees with: the
+    source speaks once per piece, by its best (docs/replay.md, "A source speaks by its best
+    proposal")."""
+    best: dict[Hashable, Candidate] = {}
+    for c in proposals:
+        k = piece(c.target)
+        if k not in best or c.score > best[k].score:
+            best[k] = c
+    return sorted(best.values(), key=lambda c: -c.score)
 
 
 def alignment(graph, target: Hashable, source: Hashable, z: NDArray[np.float64]
