@@ -340,12 +340,16 @@ class ReplayPipeline:
                     continue
             if not self._validated(target, source, res.pose, res.information):
                 continue
-            self._add_match(target, source, res.pose, res.information)
+            edge = self._add_match(target, source, res.pose, res.information)
             if mate is not None:
                 self._loop_pending.remove(mate)
-                if self._validated(mate.target, mate.source, mate.z, mate.information):
-                    self._add_match(mate.target, mate.source, mate.z, mate.information)
-                    accepted += 1
+                if not self._validated(mate.target, mate.source, mate.z, mate.information):
+                    # the graph with this match rejects its mate: nothing confirms the
+                    # correction any more, so it goes too
+                    self._remove_match(edge, target, source)
+                    continue
+                self._add_match(mate.target, mate.source, mate.z, mate.information)
+                accepted += 1
             accepted += 1
             covered.append(target)
         return accepted
@@ -390,12 +394,21 @@ class ReplayPipeline:
         return res
 
     def _add_match(self, target: SubmapId, source: SubmapId, z: NDArray, information: NDArray
-                   ) -> None:
-        self.graph.add_edge(target, source, z, information, kind="match",
-                            robust=self.profile.match_robust)
+                   ):
+        """Add the match constraint ``target -> source``; returns its edge id."""
+        edge = self.graph.add_edge(target, source, z, information, kind="match",
+                                   robust=self.profile.match_robust)
         self.loop_closures += 1
         if target.robot != source.robot:
             self.inter_robot += 1
+        return edge
+
+    def _remove_match(self, edge, target: SubmapId, source: SubmapId) -> None:
+        """Undo ``_add_match`` (its edge id ``edge``)."""
+        self.graph.remove_edge(edge)
+        self.loop_closures -= 1
+        if target.robot != source.robot:
+            self.inter_robot -= 1
 
     def _global_matches(self, source: SubmapId, others: list[SubmapId]) -> int:
         """Wide search of ``source`` (its component not yet joined to ``others``'): the targets

@@ -86,3 +86,20 @@ def test_a_loop_correction_is_checked_against_the_free_space_seen_before() -> No
     for off in ([1.5, 0.0, 0.0], [0.0, 1.5, 0.0], [0.0, 0.0, np.radians(20.0)]):
         assert not pipe._consistent_join(source, target, compose(true, np.array(off)),
                                          count), off
+
+
+def test_a_removed_match_leaves_the_graph_and_counts_as_they_were() -> None:
+    """A confirmed correction whose mate fails validation is taken out again: the edge and the
+    counts of loop closures and inter-robot matches return to what they were."""
+    pipe = ReplayPipeline("carmen")
+    pipe.start(["a", "b"])
+    a, b = SubmapId("a", 0), SubmapId("b", 0)
+    edges, closures, inter = pipe.graph.num_edges, pipe.loop_closures, pipe.inter_robot
+    info = np.diag([1e4, 1e4, 1e5])
+    edge = pipe._add_match(a, b, np.array([1.0, 0.0, 0.0]), info)
+    assert (pipe.graph.num_edges, pipe.loop_closures, pipe.inter_robot) == \
+        (edges + 1, closures + 1, inter + 1)
+    pipe._remove_match(edge, a, b)
+    assert (pipe.graph.num_edges, pipe.loop_closures, pipe.inter_robot) == \
+        (edges, closures, inter)
+    assert not [e for e in pipe.graph.edges() if e.kind == "match"]
