@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -394,7 +394,7 @@ class ReplayPipeline:
         return res
 
     def _add_match(self, target: SubmapId, source: SubmapId, z: NDArray, information: NDArray
-                   ):
+                   ) -> Hashable:
         """Add the match constraint ``target -> source``; returns its edge id."""
         edge = self.graph.add_edge(target, source, z, information, kind="match",
                                    robust=self.profile.match_robust)
@@ -403,7 +403,7 @@ class ReplayPipeline:
             self.inter_robot += 1
         return edge
 
-    def _remove_match(self, edge, target: SubmapId, source: SubmapId) -> None:
+    def _remove_match(self, edge: Hashable, target: SubmapId, source: SubmapId) -> None:
         """Undo ``_add_match`` (its edge id ``edge``)."""
         self.graph.remove_edge(edge)
         self.loop_closures -= 1
