@@ -428,8 +428,6 @@ class ReplayPipeline:
         # the source speaks by its best proposal to each other piece (``strongest_per_piece``)
         for cand in strongest_per_piece(proposals, lambda sid: self._find(sid.robot)):
             target = cand.target
-            if self._same_component(target, source):
-                continue  # joined by a better proposal of this round
             vetoed = self.joins.counts.vetoed
             pair = self.joins.offer(self.graph, cand, confirm=self._confirm_join)
             if not pair:
